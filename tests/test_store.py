@@ -50,7 +50,7 @@ def test_create_refuses_a_non_empty_folder_and_open_a_non_store(tmp_path):
     (tmp_path / "x" / "file").write_text("x")
     with pytest.raises(VizlocError, match="not empty"):
         RunStore.create(tmp_path / "x", {})
-    with pytest.raises(InputError, match="meta.json is missing"):
+    with pytest.raises(InputError, match=r"meta\.json is missing"):
         RunStore.open(tmp_path / "x")
 
 
