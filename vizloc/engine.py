@@ -1,0 +1,270 @@
+"""The run engine: a pure step function and a generator of immutable :class:`Step` records.
+
+``localize_step(state, frame, ctx, rng) -> (state, Step)`` scores one query frame against the
+map (every key frame, or once converged the ones under the particles plus a random sample),
+runs the route filter's prediction and update, and packs what happened into a ``Step``.
+:func:`localize` drives it over a frame source. The CLI, the tests and the web app all run
+visual localization through these two functions.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from vizloc import route_filter as rf
+from vizloc.errors import ConfigError
+from vizloc.geo import Track, track_positions_at
+from vizloc.keyframes import KeyframeMap
+from vizloc.scorers import SCORER_NAMES, Scorer, make_scorer
+from vizloc.sources import Frame, open_source
+
+
+def _frozen(a: np.ndarray, dtype: Any) -> np.ndarray:
+    out = np.array(a, dtype=dtype, copy=True)
+    out.flags.writeable = False
+    return out
+
+
+@dataclass(frozen=True)
+class Step:
+    """One filter step. Immutable: arrays are read-only copies; later steps never change it.
+
+    particles: ``(N, 2)`` float32, columns ``s_m`` (arc length) and ``v_mps``.
+    log_weights: ``(N,)`` float32 normalised log weights (after the update, before resampling).
+    scored_idx / scores: ``(S,)`` key frames scored this step and their K(t).
+    top_idx / top_scores: ``(k,)`` best-matching key frames, best first.
+    error: absolute error in the run's ``error_unit`` (frames or metres), None without truth.
+    """
+
+    step: int
+    frame_index: int
+    t_s: float
+    particles: np.ndarray
+    log_weights: np.ndarray
+    estimate_s_m: float
+    estimate_xy_m: np.ndarray
+    estimate_yaw_rad: float
+    estimate_frame: float
+    spread_m: float
+    ess: float
+    resampled: bool
+    injected: int
+    converged: bool
+    scored_idx: np.ndarray
+    scores: np.ndarray
+    top_idx: np.ndarray
+    top_scores: np.ndarray
+    truth_s_m: float | None = None
+    truth_frame: float | None = None
+    error: float | None = None
+
+    def to_record(self) -> dict[str, Any]:
+        """A dict for :meth:`vizloc.store.RunStore.append`."""
+        return {name: getattr(self, name) for name in self.__dataclass_fields__}
+
+    @classmethod
+    def from_record(cls, rec: dict[str, Any]) -> Step:
+        """Inverse of :meth:`to_record` (arrays stay read-only)."""
+        return cls(**{name: rec[name] for name in cls.__dataclass_fields__ if name in rec})
+
+
+class Truth(Protocol):
+    """Ground truth of a query frame: ``(truth_s_m, truth_frame)`` and the error unit."""
+
+    unit: str
+    tolerance: float
+
+    def at(self, frame_index: int, t_s: float) -> tuple[float, float]: ...
+
+    def error(self, step_est_s_m: float, est_frame: float, truth: tuple[float, float]) -> float: ...
+
+
+@dataclass(frozen=True)
+class IndexTruth:
+    """Query frame i shows the place of reference-drive frame i (Gardens Point, Nordland)."""
+
+    kmap: KeyframeMap
+    tolerance: float = 2.0
+    unit: str = "frames"
+
+    def at(self, frame_index: int, t_s: float) -> tuple[float, float]:
+        return float(self.kmap.s_of_frame(np.array([frame_index]))[0]), float(frame_index)
+
+    def error(self, step_est_s_m: float, est_frame: float, truth: tuple[float, float]) -> float:
+        return abs(est_frame - truth[1])
+
+
+@dataclass(frozen=True)
+class TrackTruth:
+    """The query drive's own track, projected onto the mapped route; error along the route."""
+
+    kmap: KeyframeMap
+    track: Track
+    tolerance: float = 5.0
+    unit: str = "m"
+
+    def at(self, frame_index: int, t_s: float) -> tuple[float, float]:
+        xy = track_positions_at(self.track, np.array([frame_index]), np.array([t_s]))
+        s = float(self.kmap.project(xy)[0])
+        return s, float(self.kmap.frame_at(np.array([s]))[0])
+
+    def error(self, step_est_s_m: float, est_frame: float, truth: tuple[float, float]) -> float:
+        return abs(step_est_s_m - truth[0])
+
+
+@dataclass(frozen=True)
+class OdometrySpeed:
+    """Speed measurements of the query drive, ``t_s (K,)`` and ``speed_mps (K,)``."""
+
+    t_s: np.ndarray
+    speed_mps: np.ndarray
+
+    def at(self, t_s: float) -> float:
+        return float(np.interp(t_s, self.t_s, self.speed_mps))
+
+
+@dataclass(frozen=True)
+class LocalizeConfig:
+    """Parameters of a visual localization run."""
+
+    scorer: str = "patch-sad"
+    filter: rf.RouteFilterConfig = field(default_factory=rf.RouteFilterConfig)
+    fps: float | None = None
+    start: int = 0
+    stop: int | None = None
+    stride: int = 1
+
+    def validate(self) -> None:
+        if self.scorer not in SCORER_NAMES:
+            raise ConfigError("scorer", f"unknown scorer {self.scorer!r}; known: {SCORER_NAMES}")
+        if self.stride < 1:
+            raise ConfigError("stride", "must be >= 1")
+        if self.start < 0:
+            raise ConfigError("start", "must be >= 0")
+        self.filter.validate()
+
+
+@dataclass(frozen=True)
+class LocalizeContext:
+    """Everything a step needs that does not change during a run."""
+
+    kmap: KeyframeMap
+    model: rf.RouteModel
+    scorer: Scorer
+    descriptors: np.ndarray  # (M, h, w)
+    cfg: LocalizeConfig
+    truth: Truth | None = None
+    odometry: OdometrySpeed | None = None
+
+
+def make_context(
+    kmap: KeyframeMap,
+    cfg: LocalizeConfig,
+    truth: Truth | None = None,
+    odometry: OdometrySpeed | None = None,
+) -> LocalizeContext:
+    """Bind a map, a scorer and the run's configuration."""
+    cfg.validate()
+    model = rf.RouteModel(
+        keyframe_s_m=np.asarray(kmap.s_m, dtype=np.float64),
+        nominal_speed_mps=kmap.nominal_speed_mps,
+        keyframe_spacing_m=kmap.keyframe_spacing_m,
+    )
+    descriptors = np.ascontiguousarray(kmap.descriptors(cfg.scorer))
+    return LocalizeContext(kmap, model, make_scorer(cfg.scorer), descriptors, cfg, truth, odometry)
+
+
+def score_frame(
+    ctx: LocalizeContext, image: np.ndarray, state: rf.FilterState, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """K(t) of a frame: ``(scored_idx (S,), scores (S,), z_full (M,))``."""
+    query = ctx.scorer.describe(image)
+    m = ctx.descriptors.shape[0]
+    subset, random_part = rf.keyframes_to_score(state, ctx.model, ctx.cfg.filter, rng)
+    if subset is None:
+        idx = np.arange(m)
+        scores = ctx.scorer.score(query, ctx.descriptors)
+        background = scores
+    else:
+        idx = subset
+        scores = ctx.scorer.score(query, ctx.descriptors, index=subset)
+        assert random_part is not None
+        background = scores[np.searchsorted(subset, random_part)]
+    z = rf.standard_scores(scores, background)
+    z_full = np.zeros(m)
+    z_full[idx] = z
+    return idx, np.asarray(scores, dtype=np.float32), z_full
+
+
+def localize_step(
+    state: rf.FilterState,
+    frame: Frame,
+    step_index: int,
+    ctx: LocalizeContext,
+    rng: np.random.Generator,
+) -> tuple[rf.FilterState, Step]:
+    """One filter step on one query frame: predict, score, update. Pure but for ``rng``."""
+    fcfg = ctx.cfg.filter
+    dt = 0.0 if state.t_s is None else frame.t_s - state.t_s
+    odo = None if ctx.odometry is None else ctx.odometry.at(frame.t_s)
+    particles = (
+        rf.predict(state, dt, ctx.model, fcfg, rng, odo)
+        if state.t_s is not None
+        else state.particles
+    )
+    idx, scores, z_full = score_frame(ctx, frame.image, replace(state, particles=particles), rng)
+    new_state, upd = rf.update(state, particles, z_full, frame.t_s, ctx.model, fcfg, rng)
+    k = min(fcfg.top_k, idx.size)
+    order = np.argsort(-scores, kind="stable")[:k]
+    est_s = upd.estimate_s_m
+    est_xy = ctx.kmap.point_at(np.array([est_s]))[0]
+    est_frame = float(ctx.kmap.frame_at(np.array([est_s]))[0])
+    truth_s = truth_frame = error = None
+    if ctx.truth is not None:
+        truth = ctx.truth.at(frame.index, frame.t_s)
+        truth_s, truth_frame = truth
+        error = float(ctx.truth.error(est_s, est_frame, truth))
+    step = Step(
+        step=step_index,
+        frame_index=frame.index,
+        t_s=float(frame.t_s),
+        particles=_frozen(particles, np.float32),
+        log_weights=_frozen(upd.log_w, np.float32),
+        estimate_s_m=float(est_s),
+        estimate_xy_m=_frozen(est_xy, np.float64),
+        estimate_yaw_rad=float(ctx.kmap.heading_at(np.array([est_s]))[0]),
+        estimate_frame=est_frame,
+        spread_m=float(upd.spread_m),
+        ess=float(upd.ess),
+        resampled=upd.resampled,
+        injected=upd.injected,
+        converged=upd.converged,
+        scored_idx=_frozen(idx, np.int32),
+        scores=_frozen(scores, np.float32),
+        top_idx=_frozen(idx[order], np.int32),
+        top_scores=_frozen(scores[order], np.float32),
+        truth_s_m=truth_s,
+        truth_frame=truth_frame,
+        error=error,
+    )
+    return new_state, step
+
+
+def localize(
+    ctx: LocalizeContext,
+    query: str | Path,
+    seed: int = 0,
+) -> Iterator[Step]:
+    """Run the route filter over a query video or image folder, yielding one Step per frame."""
+    rng = np.random.default_rng(seed)
+    state = rf.init_state(ctx.model, ctx.cfg.filter, rng)
+    with open_source(query, fps=ctx.cfg.fps) as src:
+        frames = src.frames(start=ctx.cfg.start, stop=ctx.cfg.stop, stride=ctx.cfg.stride)
+        for k, frame in enumerate(frames):
+            state, step = localize_step(state, frame, k, ctx, rng)
+            yield step
