@@ -109,7 +109,7 @@ class TrackTruth:
     unit: str = "m"
 
     def at(self, frame_index: int, t_s: float) -> tuple[float, float]:
-        xy = track_positions_at(self.track, np.array([frame_index]), np.array([t_s]))
+        xy = track_positions_at(self.track, np.array([frame_index]), np.array([t_s]), clamp=True)
         s = float(self.kmap.project(xy)[0])
         return s, float(self.kmap.frame_at(np.array([s]))[0])
 

@@ -1,0 +1,216 @@
+"""The ``vizloc`` command line: glue only, every command calls the library.
+
+    vizloc build-map SOURCE [--track FILE | --spacing-m X] [--keyframe-spacing-m X] -o MAP_DIR
+    vizloc localize --map MAP_DIR QUERY [--truth FILE | --truth index] [--scorer NAME]
+                    [--particles N] [--seed S] -o RUN_DIR
+    vizloc eval [--data-dir DIR] [--quick] [--markdown FILE]
+    vizloc synth -o DIR
+    vizloc slam LOG [--particles N] [--seed S] -o RUN_DIR
+    vizloc demo [-o DIR]
+
+Errors in the input (a file, a line, a parameter) print ``vizloc: error: …`` and exit with 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import replace
+from pathlib import Path
+
+from vizloc import __version__
+from vizloc.errors import VizlocError
+
+
+def _progress_printer(label: str, every_s: float = 1.0):  # type: ignore[no-untyped-def]
+    last = [0.0]
+
+    def show(text: str, final: bool = False) -> None:
+        now = time.monotonic()
+        if final or now - last[0] >= every_s:
+            last[0] = now
+            end = "\n" if final else "\r"
+            print(f"{label}: {text}", end=end, file=sys.stderr, flush=True)
+
+    return show
+
+
+def _cmd_build_map(args: argparse.Namespace) -> int:
+    from vizloc.keyframes import BuildProgress, MapBuildConfig, build_map
+
+    cfg = MapBuildConfig(
+        keyframe_spacing_m=args.keyframe_spacing_m,
+        keyframe_every=args.keyframe_every,
+        spacing_m=args.spacing_m,
+        min_texture=args.min_texture,
+        fps=args.fps,
+        start=args.start,
+        stop=args.stop,
+        stride=args.stride,
+    )
+    show = _progress_printer("build-map")
+
+    def progress(p: BuildProgress) -> None:
+        show(
+            f"{p.frames_read}/{p.frames_total} frames, {p.keyframes} key frames, {p.skipped_texture} skipped"
+        )
+
+    kmap = build_map(args.source, args.output, cfg, track=args.track, progress=progress)
+    show(
+        f"{kmap.meta['frames_read']} frames, {kmap.size} key frames, "
+        f"{kmap.meta['skipped_texture']} skipped (no texture), route {kmap.length_m:.1f} m "
+        f"-> {args.output}",
+        final=True,
+    )
+    return 0
+
+
+def _cmd_localize(args: argparse.Namespace) -> int:
+    from vizloc.engine import LocalizeConfig, Step
+    from vizloc.route_filter import RouteFilterConfig
+    from vizloc.runs import run_localization
+
+    fcfg = replace(RouteFilterConfig(), particles=args.particles)
+    cfg = LocalizeConfig(
+        scorer=args.scorer,
+        filter=fcfg,
+        fps=args.fps,
+        start=args.start,
+        stop=args.stop,
+        stride=args.stride,
+    )
+    show = _progress_printer("localize")
+
+    def progress(step: Step) -> None:
+        err = "" if step.error is None else f", error {step.error:.2f}"
+        show(f"step {step.step}, s = {step.estimate_s_m:.1f} m, spread {step.spread_m:.1f} m{err}")
+
+    m = run_localization(
+        args.map,
+        args.query,
+        args.output,
+        cfg,
+        truth=args.truth,
+        tolerance=args.tolerance,
+        odometry=args.odometry,
+        seed=args.seed,
+        progress=progress,
+    )
+    summary = f"{m['frames']} frames at {m.get('frames_per_s', 0):.1f} frames/s"
+    if m.get("error_unit"):
+        frac = m.get("fraction_within_tolerance_after_convergence")
+        summary += (
+            f", converged at frame {m.get('converged_at_frame')}, "
+            f"{100 * (frac or 0):.1f} % within ±{m['tolerance']} {m['error_unit']} after convergence"
+        )
+    show(summary + f" -> {args.output}", final=True)
+    return 0
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from vizloc.evaluate import run_eval
+
+    run_eval(data_dir=args.data_dir, quick=args.quick, markdown=args.markdown, readme=args.readme)
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from vizloc.demo import run_demo
+
+    run_demo(Path(args.output), serve=args.serve, port=args.port)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="vizloc", description="Vehicle localization workbench")
+    parser.add_argument("--version", action="version", version=f"vizloc {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    def frames_args(p: argparse.ArgumentParser) -> None:
+        p.add_argument(
+            "--fps", type=float, default=None, help="frame rate of an image folder (default 1)"
+        )
+        p.add_argument("--start", type=int, default=0, help="first source frame")
+        p.add_argument("--stop", type=int, default=None, help="stop before this source frame")
+        p.add_argument("--stride", type=int, default=1, help="use every k-th frame")
+
+    b = sub.add_parser("build-map", help="build a key-frame map from a reference drive")
+    b.add_argument("source", help="video file or image folder of the reference drive")
+    g = b.add_mutually_exclusive_group()
+    g.add_argument("--track", help="geo-reference track of the drive (CSV or GPX)")
+    g.add_argument("--spacing-m", type=float, default=None, help="no track: frames this far apart")
+    b.add_argument("--keyframe-spacing-m", type=float, default=1.0, help="key frame every X m")
+    b.add_argument(
+        "--keyframe-every", type=int, default=None, help="key frame every k frames instead"
+    )
+    b.add_argument(
+        "--min-texture", type=float, default=0.02, help="skip frames below this texture score"
+    )
+    frames_args(b)
+    b.add_argument("-o", "--output", required=True, help="map folder to create")
+    b.set_defaults(func=_cmd_build_map)
+
+    from vizloc.scorers import SCORER_NAMES
+
+    loc = sub.add_parser("localize", help="localize a query drive against a map")
+    loc.add_argument("--map", required=True, help="map folder from build-map")
+    loc.add_argument("query", help="query video file or image folder")
+    loc.add_argument("--truth", default=None, help="'index' or a track file of the query drive")
+    loc.add_argument("--tolerance", type=float, default=None, help="error tolerance (frames or m)")
+    loc.add_argument(
+        "--odometry", default=None, help="speed CSV (t_s,speed_mps) of the query drive"
+    )
+    loc.add_argument("--scorer", choices=SCORER_NAMES, default="patch-sad")
+    loc.add_argument("--particles", type=int, default=2000)
+    loc.add_argument("--seed", type=int, default=0)
+    frames_args(loc)
+    loc.add_argument("-o", "--output", required=True, help="run folder to create")
+    loc.set_defaults(func=_cmd_localize)
+
+    ev = sub.add_parser("eval", help="the accuracy tables on the public datasets")
+    ev.add_argument(
+        "--data-dir",
+        default=None,
+        help="datasets folder (default: $VIZLOC_DATASETS or ../shared/data)",
+    )
+    ev.add_argument("--quick", action="store_true", help="shorter sequences")
+    ev.add_argument("--markdown", default=None, help="also write the table to this file")
+    ev.add_argument(
+        "--readme", default=None, help="replace the table between markers in this README"
+    )
+    ev.set_defaults(func=_cmd_eval)
+
+    d = sub.add_parser("demo", help="generate a drive, build its map, localize, report")
+    d.add_argument("-o", "--output", default="vizloc-demo", help="demo folder")
+    d.add_argument("--serve", action="store_true", help="open the dashboard afterwards")
+    d.add_argument("--port", type=int, default=8000)
+    d.set_defaults(func=_cmd_demo)
+
+    for module in ("vizloc.cli_synth", "vizloc.cli_slam"):
+        try:
+            mod = __import__(module, fromlist=["add_parser"])
+        except ImportError as exc:  # pragma: no cover - only while a module is being written
+            if exc.name != module:
+                raise
+            continue
+        mod.add_parser(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args))
+    except VizlocError as exc:
+        print(f"vizloc: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("vizloc: interrupted (nothing half-written was left behind)", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

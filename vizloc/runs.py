@@ -1,0 +1,231 @@
+"""A visual localization run from start to finish: steps into a RunStore, then the exports.
+
+A run folder holds::
+
+    store/            the RunStore (every Step; see vizloc.store)
+    trajectory.csv    t_s,x_m,y_m,yaw_rad plus step, frame_index, estimate_s_m, spread_m, ess,
+                      converged, truth_s_m, error
+    trajectory.tum    the estimate in TUM format (evo_ape reads it)
+    metrics.json      frames, converged_at_frame, fraction_within_tolerance (overall and after
+                      convergence), tolerance, median_error, error_unit, timings
+    report.html       the thesis's figures for the run
+
+The CLI writes the folder under a temporary sibling name and renames it when complete.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vizloc import metrics as mx
+from vizloc.engine import (
+    IndexTruth,
+    LocalizeConfig,
+    LocalizeContext,
+    OdometrySpeed,
+    Step,
+    TrackTruth,
+    Truth,
+    localize,
+    make_context,
+)
+from vizloc.errors import ConfigError, InputError, VizlocError
+from vizloc.geo import load_track
+from vizloc.keyframes import KeyframeMap, load_map
+from vizloc.report import write_report
+from vizloc.store import RunStore, write_json_atomic
+
+STORE_DIR = "store"
+
+
+def load_speed_csv(path: str | Path) -> OdometrySpeed:
+    """Read a speed/odometry CSV with header ``t_s,speed_mps`` (increasing times)."""
+    p = Path(path)
+    try:
+        fh = open(p, newline="", encoding="utf-8")
+    except OSError as exc:
+        raise InputError(p, f"cannot read: {exc.strerror}") from None
+    with fh:
+        reader = csv.reader(fh)
+        header = next(reader, None)
+        if header is None:
+            raise InputError(p, "empty file")
+        cols = [h.strip() for h in header]
+        if "t_s" not in cols or "speed_mps" not in cols:
+            raise InputError(p, f"header must have t_s and speed_mps, got {cols}", 1)
+        it, iv = cols.index("t_s"), cols.index("speed_mps")
+        t: list[float] = []
+        v: list[float] = []
+        for line_no, row in enumerate(reader, start=2):
+            if not row:
+                continue
+            try:
+                tt, vv = float(row[it]), float(row[iv])
+            except (ValueError, IndexError):
+                raise InputError(
+                    p, f"bad row {row!r}: need numbers for t_s and speed_mps", line_no
+                ) from None
+            if not (np.isfinite(tt) and np.isfinite(vv)) or vv < 0:
+                raise InputError(
+                    p, f"t_s must be finite and speed_mps finite and >= 0, got {row!r}", line_no
+                )
+            if t and tt <= t[-1]:
+                raise InputError(p, f"t_s {tt} does not increase (previous {t[-1]})", line_no)
+            t.append(tt)
+            v.append(vv)
+    if len(t) < 2:
+        raise InputError(p, "need at least 2 speed rows")
+    return OdometrySpeed(np.asarray(t), np.asarray(v))
+
+
+def make_truth(kmap: KeyframeMap, spec: str | Path | None, tolerance: float | None) -> Truth | None:
+    """``"index"`` (query frame i ↔ map-source frame i), a track file path, or None."""
+    if spec is None:
+        return None
+    if str(spec) == "index":
+        return IndexTruth(kmap, tolerance=2.0 if tolerance is None else tolerance)
+    track = load_track(spec)
+    return TrackTruth(kmap, track, tolerance=5.0 if tolerance is None else tolerance)
+
+
+def run_meta(
+    ctx: LocalizeContext, query: str | Path, seed: int, map_dir: str | Path
+) -> dict[str, Any]:
+    """The metadata a visual run's store carries (see vizloc.metrics / vizloc.report)."""
+    kmap = ctx.kmap
+    return {
+        "kind": "visual",
+        "map": str(map_dir),
+        "query": str(query),
+        "scorer": ctx.cfg.scorer,
+        "particles": ctx.cfg.filter.particles,
+        "seed": seed,
+        "error_unit": None if ctx.truth is None else ctx.truth.unit,
+        "tolerance": None if ctx.truth is None else ctx.truth.tolerance,
+        "n_keyframes": kmap.size,
+        "keyframe_s_m": [float(s) for s in kmap.s_m],
+        "route_length_m": kmap.length_m,
+        "config": asdict(ctx.cfg),
+        "status": "running",
+    }
+
+
+def write_exports(
+    run_dir: Path, store: RunStore, extra_metrics: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """trajectory.csv, trajectory.tum, metrics.json and report.html from a finished store."""
+    n = len(store)
+    if n == 0:
+        raise VizlocError(f"{store.path}: the run has no steps")
+    cols: dict[str, list[float]] = {
+        k: []
+        for k in (
+            "t_s",
+            "x",
+            "y",
+            "yaw",
+            "step",
+            "frame_index",
+            "estimate_s_m",
+            "spread_m",
+            "ess",
+            "converged",
+            "truth_s_m",
+            "error",
+        )
+    }
+    for k in range(n):
+        r = store.read(k)
+        cols["t_s"].append(r["t_s"])
+        cols["x"].append(float(r["estimate_xy_m"][0]))
+        cols["y"].append(float(r["estimate_xy_m"][1]))
+        cols["yaw"].append(r["estimate_yaw_rad"])
+        for name in ("step", "frame_index", "estimate_s_m", "spread_m", "ess"):
+            cols[name].append(float(r[name]))
+        cols["converged"].append(float(bool(r["converged"])))
+        cols["truth_s_m"].append(np.nan if r.get("truth_s_m") is None else float(r["truth_s_m"]))
+        cols["error"].append(np.nan if r.get("error") is None else float(r["error"]))
+    t = np.asarray(cols["t_s"])
+    xy = np.stack([cols["x"], cols["y"]], axis=1)
+    yaw = np.asarray(cols["yaw"])
+    extra = {name: np.asarray(cols[name]) for name in list(cols)[4:]}
+    mx.write_trajectory_csv(run_dir / "trajectory.csv", t, xy, yaw, extra)
+    mx.write_tum(run_dir / "trajectory.tum", t, xy, yaw)
+    metrics = mx.metrics_from_store(store)
+    metrics.update(extra_metrics or {})
+    write_json_atomic(run_dir / "metrics.json", metrics)
+    write_report(run_dir, store, metrics)
+    return metrics
+
+
+def run_localization(
+    map_dir: str | Path,
+    query: str | Path,
+    out_dir: str | Path,
+    cfg: LocalizeConfig | None = None,
+    truth: str | Path | None = None,
+    tolerance: float | None = None,
+    odometry: str | Path | None = None,
+    seed: int = 0,
+    progress: Callable[[Step], None] | None = None,
+) -> dict[str, Any]:
+    """Localize ``query`` against the map, writing the run folder ``out_dir`` atomically.
+
+    Returns the run's metrics (also in ``out_dir/metrics.json``).
+    """
+    out = Path(out_dir)
+    if out.exists():
+        raise VizlocError(f"{out}: run folder already exists")
+    if seed < 0:
+        raise ConfigError("seed", "must be >= 0")
+    cfg = cfg or LocalizeConfig()
+    kmap = load_map(map_dir)
+    ctx = make_context(
+        kmap,
+        cfg,
+        make_truth(kmap, truth, tolerance),
+        None if odometry is None else load_speed_csv(odometry),
+    )
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.running-{int(time.time() * 1000)}")
+    try:
+        store = RunStore.create(tmp / STORE_DIR, run_meta(ctx, query, seed, map_dir))
+        started = time.perf_counter()
+        with store:
+            for step in localize(ctx, query, seed=seed):
+                store.append(step.to_record())
+                if progress is not None:
+                    progress(step)
+            elapsed = time.perf_counter() - started
+            store.update_meta(status="done", seconds=elapsed)
+            metrics = write_exports(
+                tmp,
+                store,
+                {"seconds": elapsed, "frames_per_s": len(store) / max(elapsed, 1e-9)},
+            )
+        tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return metrics
+
+
+def read_metrics(run_dir: str | Path) -> dict[str, Any]:
+    """metrics.json of a finished run."""
+    p = Path(run_dir) / "metrics.json"
+    try:
+        data = json.loads(p.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise InputError(p, f"cannot read run metrics: {exc}") from None
+    if not isinstance(data, dict):
+        raise InputError(p, "run metrics are not a JSON object")
+    return data
