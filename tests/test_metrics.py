@@ -243,6 +243,13 @@ def test_failed_write_leaves_the_old_file_and_no_temp_file(tmp_path: Path) -> No
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.tum"]
 
 
+def test_written_files_get_the_usual_permissions(tmp_path: Path) -> None:
+    reference = tmp_path / "plain.txt"
+    reference.write_text("x")
+    path = write_tum(tmp_path / "a.tum", np.zeros(1), np.zeros((1, 2)), np.zeros(1))
+    assert path.stat().st_mode & 0o777 == reference.stat().st_mode & 0o777
+
+
 def test_trajectory_csv_has_header_and_extra_columns(tmp_path: Path) -> None:
     t = np.array([0.0, 0.5, 1.0])
     xy = np.array([[1.0, 2.0], [3.0, 4.0], [5.0, 6.25]])

@@ -66,11 +66,14 @@ def error_figure(
     """Error graph (thesis fig. 30): ``error`` ``(T,)`` against ``step`` ``(T,)``, NaN = gap.
 
     With a convergence step, a second panel shows the steps after it at a scale set by the
-    tolerance and the converged errors (the search phase's large errors would hide them).
+    tolerance and the converged errors, when the search phase's errors (more than twice the
+    99th percentile after convergence) would hide them.
     """
     after = error[converged_at_step:] if converged_at_step is not None else error[:0]
     after = after[np.isfinite(after)]
-    zoom = after.size > 0
+    finite = error[np.isfinite(error)]
+    after_top = float(np.percentile(after, 99.0)) if after.size else 0.0
+    zoom = after.size > 0 and after_top < 0.5 * float(np.max(finite))
     fig = _new_figure(10.0, 5.5 if zoom else 4.0)
     axes = fig.subplots(2, 1) if zoom else [fig.add_subplot()]
     for i, ax in enumerate(axes):
@@ -81,7 +84,7 @@ def error_figure(
         ax.set_ylabel(f"error [{unit}]")
         ax.set_ylim(bottom=0.0)
         if i == 1:
-            top = max(2.0 * tolerance, float(np.percentile(after, 99.0)) * 1.1, 1e-9)
+            top = max(2.0 * tolerance, after_top * 1.1, 1e-9)
             ax.set_xlim(converged_at_step, step[-1] if step.size else 1)
             ax.set_ylim(0.0, top)
             ax.set_title("after convergence", fontsize="medium")
@@ -221,6 +224,18 @@ def _histogram_panel(
     ax.set_ylabel("particles")
 
 
+def _weighted_interval(
+    s: np.ndarray, w: np.ndarray, q_lo: float, q_hi: float
+) -> tuple[float, float]:
+    """Weighted quantiles ``q_lo``, ``q_hi`` of ``s`` ``(N,)`` with weights ``w`` summing to 1."""
+    if s.size == 0:
+        return 0.0, 0.0
+    order = np.argsort(s, kind="stable")
+    cdf = np.cumsum(w[order])
+    lo, hi = np.interp([q_lo, q_hi], cdf, s[order])
+    return float(lo), float(hi)
+
+
 def snapshot_figure(
     s_m: np.ndarray,
     log_weights: np.ndarray,
@@ -236,8 +251,9 @@ def snapshot_figure(
     ``(N,)`` along ``[0, route_length_m]``, bars coloured by their share of the weights
     ``exp(log_weights)`` ``(N,)``; key frames as ticks, estimate and truth as lines.
 
-    When the weighted cloud is narrow (``8 sigma`` under an eighth of the route) a second
-    panel zooms to ``mean ± max(4 sigma, 1 m)``.
+    When the weighted cloud is narrow (its 5-95 % weighted interval ``[q05, q95]`` under an
+    eighth of the route; injected outliers do not count) a second panel zooms to that
+    interval padded by ``max((q95 - q05) / 2, 1 m)`` on each side.
     """
     s = np.asarray(s_m, dtype=np.float64)
     lw = np.asarray(log_weights, dtype=np.float64)
@@ -245,16 +261,15 @@ def snapshot_figure(
     w = np.where(np.isfinite(w), w, 0.0)
     w = w / w.sum() if w.sum() > 0 else np.full_like(s, 1.0 / max(s.size, 1))
     length = max(route_length_m, 1e-9)
-    mean = float(np.sum(w * s))
-    sigma = float(np.sqrt(np.sum(w * (s - mean) ** 2)))
-    zoom = s.size > 0 and 8.0 * sigma < length / 8.0
+    lo, hi = _weighted_interval(s, w, 0.05, 0.95)
+    zoom = s.size > 0 and hi - lo < length / 8.0
     fig = _new_figure(5.0, 4.6 if zoom else 3.2)
     axes = fig.subplots(2, 1) if zoom else [fig.add_subplot()]
     marks = (np.asarray(keyframe_s_m, dtype=np.float64), estimate_s_m, truth_s_m)
     _histogram_panel(axes[0], s, w, (0.0, length), bins, marks)
     if zoom:
-        half = max(4.0 * sigma, 1.0)
-        _histogram_panel(axes[1], s, w, (mean - half, mean + half), 40, marks)
+        pad = max(0.5 * (hi - lo), 1.0)
+        _histogram_panel(axes[1], s, w, (lo - pad, hi + pad), 40, marks)
         axes[1].set_title("zoom on the particle cloud", fontsize="small")
     mappable = ScalarMappable(norm=Normalize(0.0, 1.0), cmap="viridis")
     fig.colorbar(mappable, ax=axes, label="bin weight / heaviest bin")
