@@ -126,7 +126,10 @@ def report(tmp_path_factory: pytest.TempPathFactory) -> tuple[str, dict[str, Any
 
 
 def test_report_embeds_every_figure_as_a_decodable_png(report: tuple[str, Any]) -> None:
-    images = _pngs(report[0])
+    text = report[0]
+    assert "<script" not in text and "<link" not in text and "http" not in text  # no fetches
+    images = _pngs(text)
+    assert text.count("<img ") == len(images) == 8
     snapshots = [alt for alt in images if alt.startswith("particle snapshot")]
     assert sorted(snapshots) == [f"particle snapshot at step {k}" for k in (0, 20, 30, 59)]
     for alt in ("error graph", "K(t) matrix", "K(t)", "particle spread and ESS"):
