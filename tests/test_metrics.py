@@ -189,6 +189,15 @@ def test_read_series_gathers_block_maxima_of_the_scores(tmp_path: Path) -> None:
     np.testing.assert_allclose(series.scores, expected, rtol=1e-6)
 
 
+def test_scores_outside_the_map_name_the_store_and_step(tmp_path: Path) -> None:
+    with _store_with_errors(tmp_path / "run", [1.0] * 2, 0) as store:
+        store.append({"step": 2, "scored_idx": np.array([3], np.int32), "scores": np.ones(1)})
+        with pytest.raises(InputError) as info:
+            read_series(store, score_rows=10)
+    assert "step 2" in str(info.value)
+    assert info.value.path == str(tmp_path / "run")
+
+
 # --------------------------------------------------------------------------- TUM / CSV
 
 

@@ -230,8 +230,13 @@ def read_series(store: RunStore, score_rows: int = 0) -> RunSeries:
             xy[k] = rec["estimate_xy_m"]
         if n_rows and rec.get("scored_idx") is not None:
             idx = np.asarray(rec["scored_idx"], dtype=np.int64)
+            k_t = np.asarray(rec.get("scores", ()), dtype=np.float32)
+            if k_t.shape != idx.shape or (idx.size and (idx.min() < 0 or idx.max() >= n_kf)):
+                raise InputError(
+                    store.path, f"step {k}: scored_idx/scores do not fit {n_kf} key frames"
+                )
             row = scores[k // rows_step]
-            row[idx] = np.fmax(row[idx], np.asarray(rec["scores"], dtype=np.float32))
+            row[idx] = np.fmax(row[idx], k_t)
     return RunSeries(scalars=cols, estimate_xy_m=xy, scores=scores, rows_step=rows_step)
 
 
