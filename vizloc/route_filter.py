@@ -2,8 +2,8 @@
 
 State of particle i: arc length along the mapped route ``s_m`` and speed ``v_mps``.
 
-Initialisation (global, no prior): ``s ~ U[0, L]``, ``v ~ U[v_min, v_max]`` with the speed range
-relative to the reference drive's median speed ``v_map``.
+Initialisation (global, no position prior): ``s ~ U[0, L]``; ``v ~ v_map · exp(N(0, σ²))``
+clipped to ``[v_min, v_max]``, with ``v_map`` the reference drive's median speed.
 
 Motion (constant speed with noise, or an odometry speed when one is given)::
 
@@ -41,7 +41,9 @@ class RouteFilterConfig:
     """Parameters of the route particle filter (speeds relative to the map drive's ``v_map``).
 
     particles: number of particles N.
-    speed_min_rel, speed_max_rel: speed prior and bounds, as multiples of ``v_map``.
+    speed_min_rel, speed_max_rel: speed bounds, as multiples of ``v_map``.
+    speed_prior_sigma_log: the initial speed is ``v_map · exp(N(0, σ²))`` (log-normal about the
+        reference drive's speed: a vehicle on the same route tends to drive at a like speed).
     speed_noise_rel: σ_v of the speed random walk, multiples of ``v_map`` per √s.
     position_noise_kf: σ_s, in key-frame spacings per √s.
     odometry_noise_rel: σ of an odometry speed, multiples of ``v_map``.
@@ -61,11 +63,12 @@ class RouteFilterConfig:
     particles: int = 2000
     speed_min_rel: float = 0.0
     speed_max_rel: float = 2.5
-    speed_noise_rel: float = 0.1
+    speed_prior_sigma_log: float = 0.15
+    speed_noise_rel: float = 0.03
     position_noise_kf: float = 0.3
     odometry_noise_rel: float = 0.05
-    likelihood_lambda: float = 1.0
-    likelihood_floor: float = 0.05
+    likelihood_lambda: float = 0.3
+    likelihood_floor: float = 1e-3
     resample_ess_fraction: float = 0.5
     alpha_slow: float = 0.02
     alpha_fast: float = 0.3
@@ -146,7 +149,8 @@ def _uniform_particles(
 ) -> np.ndarray:
     v_map = model.nominal_speed_mps
     s = rng.uniform(model.start_m, model.end_m, n)
-    v = rng.uniform(cfg.speed_min_rel * v_map, cfg.speed_max_rel * v_map, n)
+    v = v_map * np.exp(rng.normal(0.0, cfg.speed_prior_sigma_log, n))
+    v = np.clip(v, cfg.speed_min_rel * v_map, cfg.speed_max_rel * v_map)
     return np.stack([s, v], axis=1)
 
 

@@ -1,0 +1,210 @@
+"""``vizloc eval``: the accuracy table on the public datasets, every method side by side.
+
+Pairs (reference drive → query drive, ground truth = same frame index):
+
+* Gardens Point walking ``day_left`` → ``day_right`` (±2 frames) and ``day_right`` →
+  ``night_right`` (±2 frames), 200 frames each;
+* Nordland ``summer`` → ``winter``, trimmed positions 1000–1999 (±1 frame).
+
+Methods: single-frame best match (argmax K(t)) and SeqSLAM-style sequence search for each
+scorer, and the route particle filter with each scorer, from a uniform prior (no initial guess).
+Maps are built with one key frame per frame (frames 1 m apart, 1 frame/s).
+"""
+
+from __future__ import annotations
+
+import shutil
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vizloc import metrics as mx
+from vizloc.baselines import seqslam, single_frame_best
+from vizloc.datasets import datasets_root
+from vizloc.engine import IndexTruth, LocalizeConfig, localize, make_context
+from vizloc.keyframes import KeyframeMap, MapBuildConfig, build_map
+from vizloc.scorers import SCORER_NAMES, make_scorer
+from vizloc.sources import open_source
+
+README_START = "<!-- eval:start -->"
+README_END = "<!-- eval:end -->"
+
+
+@dataclass(frozen=True)
+class Pair:
+    """One reference → query pair with frame-index ground truth."""
+
+    name: str
+    reference: str  # folder below the datasets root
+    query: str
+    tolerance: float
+    start: int = 0
+    stop: int | None = None
+
+
+def pairs(quick: bool = False) -> list[Pair]:
+    """The evaluated pairs (``quick`` shortens Nordland for a fast check)."""
+    n_nord = 300 if quick else 1000
+    return [
+        Pair(
+            "Gardens Point day_left → day_right",
+            "gardens_point_walking/day_left",
+            "gardens_point_walking/day_right",
+            2,
+        ),
+        Pair(
+            "Gardens Point day_right → night_right",
+            "gardens_point_walking/day_right",
+            "gardens_point_walking/night_right",
+            2,
+        ),
+        Pair(
+            f"Nordland summer → winter [1000, {1000 + n_nord})",
+            "nordland_trimmed/summer",
+            "nordland_trimmed/winter",
+            1,
+            1000,
+            1000 + n_nord,
+        ),
+    ]
+
+
+def score_matrix(
+    kmap: KeyframeMap, scorer_name: str, query: Path, start: int, stop: int | None
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(T, M)`` K of every query frame against every key frame, and the frame indices ``(T,)``."""
+    scorer = make_scorer(scorer_name)
+    refs = np.ascontiguousarray(kmap.descriptors(scorer_name))
+    rows = []
+    index = []
+    with open_source(query) as src:
+        for frame in src.frames(start=start, stop=stop):
+            rows.append(scorer.score(scorer.describe(frame.image), refs))
+            index.append(frame.index)
+    return np.stack(rows), np.asarray(index)
+
+
+def _baseline_rows(
+    pair: Pair, kmap: KeyframeMap, scorer_name: str, query: Path
+) -> Iterator[dict[str, Any]]:
+    scores, frame_index = score_matrix(kmap, scorer_name, query, pair.start, pair.stop)
+    truth = frame_index.astype(np.float64)
+    rate = kmap.nominal_speed_mps * 1.0 / kmap.keyframe_spacing_m  # 1 frame/s query
+    for method, kf in (
+        ("single-frame best match", single_frame_best(scores)),
+        ("SeqSLAM sequence search", seqslam(scores, rate)),
+    ):
+        est_frame = kmap.frame_index[kf].astype(np.float64)
+        summary = mx.single_frame_summary(np.abs(est_frame - truth), pair.tolerance, "frames")
+        yield {"pair": pair.name, "method": method, "scorer": scorer_name, **summary}
+
+
+def _filter_row(
+    pair: Pair, kmap: KeyframeMap, scorer_name: str, query: Path, seed: int
+) -> dict[str, Any]:
+    cfg = LocalizeConfig(scorer=scorer_name, start=pair.start, stop=pair.stop)
+    ctx = make_context(kmap, cfg, IndexTruth(kmap, tolerance=pair.tolerance))
+    errors, converged = [], []
+    started = time.perf_counter()
+    for step in localize(ctx, query, seed=seed):
+        errors.append(np.nan if step.error is None else step.error)
+        converged.append(step.converged)
+    elapsed = time.perf_counter() - started
+    summary = mx.summarize_visual(
+        np.asarray(errors), np.asarray(converged), pair.tolerance, "frames"
+    )
+    return {
+        "pair": pair.name,
+        "method": "particle filter",
+        "scorer": scorer_name,
+        "frames_per_s": len(errors) / elapsed,
+        **summary,
+    }
+
+
+def evaluate_pair(pair: Pair, root: Path, work: Path, seed: int = 0) -> list[dict[str, Any]]:
+    """Every method on one pair (the map is built in ``work``)."""
+    ref, query = root / pair.reference, root / pair.query
+    map_dir = work / f"map-{abs(hash(pair.name))}"
+    kmap = build_map(
+        ref,
+        map_dir,
+        MapBuildConfig(spacing_m=1.0, keyframe_spacing_m=1.0, start=pair.start, stop=pair.stop),
+    )
+    rows: list[dict[str, Any]] = []
+    for scorer_name in SCORER_NAMES:
+        rows.extend(_baseline_rows(pair, kmap, scorer_name, query))
+        rows.append(_filter_row(pair, kmap, scorer_name, query, seed))
+    return rows
+
+
+def _pct(v: Any) -> str:
+    return "–" if v is None else f"{100 * float(v):.1f} %"
+
+
+def markdown_table(rows: list[dict[str, Any]]) -> str:
+    """The accuracy table as Markdown."""
+    head = (
+        "| pair | method | scorer | frames | converged at frame | within tol. (after conv.) | within tol. (all) | median error |\n"
+        "|---|---|---|---:|---:|---:|---:|---:|\n"
+    )
+    lines = []
+    for r in rows:
+        conv = r.get("converged_at_frame")
+        lines.append(
+            f"| {r['pair']} (±{r['tolerance']:g}) | {r['method']} | {r['scorer']} | {r['frames']} | "
+            f"{'never' if conv is None else conv} | {_pct(r.get('fraction_within_tolerance_after_convergence'))} | "
+            f"{_pct(r.get('fraction_within_tolerance'))} | "
+            f"{'–' if r.get('median_error') is None else format(r['median_error'], '.2f')} {r['error_unit']} |"
+        )
+    return head + "\n".join(lines) + "\n"
+
+
+def replace_between_markers(path: Path, text: str) -> None:
+    """Put ``text`` between the eval markers of a README (atomically)."""
+    content = path.read_text(encoding="utf-8")
+    if README_START not in content or README_END not in content:
+        raise SystemExit(f"{path}: markers {README_START} / {README_END} not found")
+    head, rest = content.split(README_START, 1)
+    _, tail = rest.split(README_END, 1)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(f"{head}{README_START}\n{text}{README_END}{tail}", encoding="utf-8")
+    tmp.replace(path)
+
+
+def run_eval(
+    data_dir: str | Path | None = None,
+    quick: bool = False,
+    markdown: str | Path | None = None,
+    readme: str | Path | None = None,
+    seed: int = 0,
+) -> list[dict[str, Any]]:
+    """Evaluate every pair; print the table (and write it where asked)."""
+    root = datasets_root(data_dir)
+    work = Path(tempfile.mkdtemp(prefix="vizloc-eval-"))
+    rows: list[dict[str, Any]] = []
+    try:
+        for pair in pairs(quick):
+            t0 = time.perf_counter()
+            rows.extend(evaluate_pair(pair, root, work, seed))
+            print(f"eval: {pair.name} done in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    table = markdown_table(rows)
+    command = "vizloc eval" + (" --quick" if quick else "")
+    text = f"Produced by `{command}` (seed {seed}).\n\n{table}"
+    print(text)
+    if markdown:
+        Path(markdown).write_text(text, encoding="utf-8")
+    if readme:
+        replace_between_markers(Path(readme), text)
+    return rows
+
+
+__all__ = ["Pair", "evaluate_pair", "markdown_table", "pairs", "run_eval", "score_matrix"]
