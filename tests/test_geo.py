@@ -27,6 +27,12 @@ from vizloc.geo import (
 from vizloc.trackio import write_track_csv, write_track_gpx
 
 
+def arr(a: np.ndarray | None) -> np.ndarray:
+    """The array of an optional Track field (fails the test when it is None)."""
+    assert a is not None
+    return a
+
+
 # --------------------------------------------------------------------------- ENU
 def test_ecef_of_known_points_matches_the_ellipsoid_axes() -> None:
     x, y, z = wgs84_to_ecef(np.array([0.0, 0.0, 90.0, -90.0]), np.array([0.0, 90.0, 0.0, 0.0]))
@@ -107,12 +113,12 @@ def test_csv_lat_lon_track_is_converted_to_enu_about_the_first_point(tmp_path: P
     )
     tr = load_track(p)
     assert tr.origin_lat_lon_deg == (47.0, 8.0)
-    np.testing.assert_allclose(tr.t_s, [0.0, 1.0, 2.5])
+    np.testing.assert_allclose(arr(tr.t_s), [0.0, 1.0, 2.5])
     assert tr.frame is None
     np.testing.assert_allclose(tr.xy_m[0], [0.0, 0.0], atol=1e-9)
     assert tr.xy_m[1, 1] == pytest.approx(111.2, abs=0.2)  # 0.001° north
     assert tr.xy_m[2, 0] == pytest.approx(76.0, abs=0.3)  # 0.001° east at 47° N
-    np.testing.assert_allclose(tr.yaw_rad, [0.5, 0.6, 0.7])
+    np.testing.assert_allclose(arr(tr.yaw_rad), [0.5, 0.6, 0.7])
     assert not tr.xy_m.flags.writeable
 
 
@@ -124,7 +130,7 @@ def test_csv_metre_track_with_frames_keeps_its_coordinates(tmp_path: Path) -> No
     )
     tr = load_track(p)
     assert tr.lat_lon_deg is None and tr.origin_lat_lon_deg is None
-    np.testing.assert_array_equal(tr.frame, [0, 10, 20])
+    np.testing.assert_array_equal(arr(tr.frame), [0, 10, 20])
     np.testing.assert_allclose(tr.xy_m, [[1.5, 2.0], [3.5, 2.0], [5.5, 4.0]])
 
 
@@ -174,7 +180,7 @@ def test_written_csv_track_reads_back_identically(tmp_path: Path) -> None:
     lon = np.array([8.0, 8.0002, 8.0001])
     write_track_csv(tmp_path / "w.csv", {"t_s": np.array([0.0, 0.5, 1.0]), "lat": lat, "lon": lon})
     tr = load_track(tmp_path / "w.csv")
-    np.testing.assert_allclose(tr.lat_lon_deg, np.stack([lat, lon], 1), atol=1e-9)
+    np.testing.assert_allclose(arr(tr.lat_lon_deg), np.stack([lat, lon], 1), atol=1e-9)
     assert not list(tmp_path.glob(".*partial"))
 
 
@@ -193,8 +199,8 @@ GPX = """<?xml version="1.0" encoding="UTF-8"?>
 
 def test_gpx_track_times_are_relative_to_the_first_point_across_zones(tmp_path: Path) -> None:
     tr = load_track(write(tmp_path, "t.gpx", GPX))
-    np.testing.assert_allclose(tr.t_s, [0.0, 1.5, 4.0])
-    np.testing.assert_allclose(tr.alt_m, [400, 401, 402])
+    np.testing.assert_allclose(arr(tr.t_s), [0.0, 1.5, 4.0])
+    np.testing.assert_allclose(arr(tr.alt_m), [400, 401, 402])
     assert tr.xy_m[1, 1] == pytest.approx(111.2, abs=0.2)
     assert tr.origin_lat_lon_deg == (47.0, 8.0)
 
@@ -240,8 +246,8 @@ def test_written_gpx_reads_back_with_its_times(tmp_path: Path) -> None:
     t = np.array([0.0, 0.25, 10.0])
     write_track_gpx(tmp_path / "w.gpx", ll, t, datetime(2026, 1, 1, tzinfo=UTC))
     tr = load_track(tmp_path / "w.gpx")
-    np.testing.assert_allclose(tr.t_s, t, atol=1e-6)
-    np.testing.assert_allclose(tr.lat_lon_deg, ll, atol=1e-9)
+    np.testing.assert_allclose(arr(tr.t_s), t, atol=1e-6)
+    np.testing.assert_allclose(arr(tr.lat_lon_deg), ll, atol=1e-9)
 
 
 # --------------------------------------------------------------------------- interpolation
@@ -297,7 +303,7 @@ def test_route_point_heading_and_clamping() -> None:
         r.heading_at(np.array([0.0, 5.0, 10.5, 30.0])), [0, 0, math.pi / 2, math.pi / 2]
     )
     with pytest.raises(AttributeError):
-        r.s_m = np.zeros(3)  # type: ignore[misc]
+        setattr(r, "s_m", np.zeros(3))  # noqa: B010
     assert not r.xy_m.flags.writeable
 
 
