@@ -211,10 +211,15 @@ def log_likelihood(
 ) -> np.ndarray:
     """``(N,)`` log likelihood of each particle's arc length given z over all key frames ``(M,)``.
 
-    Key frames that were not scored carry z = 0 (the background level).
+    Key frames that were not scored carry z = 0 (the background level); non-finite z counts as
+    the frame's worst score, and a frame with no finite z at all is uninformative (all zeros).
     """
-    z_at = np.interp(s_m, model.keyframe_s_m, z_full)
-    z_max = float(np.max(z_full)) if z_full.size else 0.0
+    finite = np.isfinite(z_full)
+    if not finite.any():  # no information in this frame (e.g. every score -inf or NaN)
+        return np.zeros(np.shape(s_m))
+    z_clean = np.where(finite, z_full, np.min(z_full[finite]))
+    z_at = np.interp(s_m, model.keyframe_s_m, z_clean)
+    z_max = float(np.max(z_clean))
     like = np.exp(cfg.likelihood_lambda * (z_at - z_max)) + cfg.likelihood_floor
     return np.log(like)
 
