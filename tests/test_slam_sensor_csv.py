@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from vizloc.errors import InputError
 from vizloc.slam.motion import compose, wrap_angle
@@ -67,6 +69,22 @@ def test_interval_increment_is_in_the_first_body_frame() -> None:
     # turn 90° in place, then drive 1 m: from the first pose that is (0, 1) with yaw 90°
     inc = interval_increment(np.array([0.0, 1.0]), np.array([np.pi / 2, 0.0]))
     np.testing.assert_allclose(inc, [0.0, 1.0, np.pi / 2], atol=1e-12)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    steps=st.lists(st.tuples(st.floats(-0.5, 2.0), st.floats(-0.3, 0.3)), min_size=2, max_size=40),
+    cut=st.integers(1, 39),
+)
+def test_composing_interval_increments_equals_one_interval(
+    steps: list[tuple[float, float]], cut: int
+) -> None:
+    ds, dpsi = np.array(steps).T
+    k = min(cut, len(steps) - 1)
+    whole = interval_increment(ds, dpsi)
+    parts = compose(interval_increment(ds[:k], dpsi[:k]), interval_increment(ds[k:], dpsi[k:]))
+    np.testing.assert_allclose(parts[:2], whole[:2], atol=1e-9)
+    assert float(wrap_angle(parts[2] - whole[2])) == pytest.approx(0.0, abs=1e-9)
 
 
 def test_encoder_distances_and_yaw_of_a_differential_drive() -> None:
@@ -246,6 +264,20 @@ def test_non_increasing_time_is_reported_with_its_line(tmp_path: Path) -> None:
     _write(folder / "lidar.csv", "t_s,r_0,r_1", [[0.25, 1, 1], [0.55, 1, 1], [0.55, 1, 1]])
     err = _error(folder)
     assert err.path.endswith("lidar.csv") and err.line == 4 and "does not increase" in str(err)
+
+
+def test_header_with_a_byte_order_mark_is_read(tmp_path: Path) -> None:
+    folder = _folder(tmp_path)
+    enc = folder / "encoder.csv"
+    enc.write_bytes(b"\xef\xbb\xbf" + enc.read_bytes())
+    assert len(list(read_sensor_log(folder)[0])) == 3
+
+
+def test_binary_file_is_reported_not_a_traceback(tmp_path: Path) -> None:
+    folder = _folder(tmp_path)
+    (folder / "gyro.csv").write_bytes(b"t_s,droll_rad,dpitch_rad,dyaw_rad\n0.1,0,0,\xff\xfe\n")
+    err = _error(folder)
+    assert err.path.endswith("gyro.csv") and "not UTF-8" in str(err)
 
 
 def test_wrong_beam_count_on_a_row(tmp_path: Path) -> None:

@@ -35,11 +35,11 @@ def _digest(folder: Path) -> dict[str, str]:
 
 
 def test_same_seed_gives_identical_files(tmp_path: Path) -> None:
-    a = write_sensor_drive(tmp_path / "a", seed=3, duration_s=2.0)
-    b = write_sensor_drive(tmp_path / "b", seed=3, duration_s=2.0)
-    c = write_sensor_drive(tmp_path / "c", seed=4, duration_s=2.0)
+    a = write_sensor_drive(tmp_path / "a", seed=3, duration_s=1.0)
+    b = write_sensor_drive(tmp_path / "b", seed=3, duration_s=1.0)
+    c = write_sensor_drive(tmp_path / "c", seed=4, duration_s=1.0, cfg=NO_STEREO)
     da, db, dc = _digest(a), _digest(b), _digest(c)
-    assert len(da) == 6 + 1 + 2 * 4  # 6 files, stereo.csv, 4 pairs at 2 Hz (0.25 … 1.75 s)
+    assert len(da) == 6 + 1 + 2 * 2  # 6 files, stereo.csv, 2 pairs at 2 Hz (0.25, 0.75 s)
     assert da == db
     assert da["world.csv"] != dc["world.csv"] and da["lidar.csv"] != dc["lidar.csv"]
 

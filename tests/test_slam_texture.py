@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
 
 from vizloc.errors import ConfigError
+from vizloc.slam.sensor_csv import read_vehicle_toml, stereo_frames
+from vizloc.slam.synth import drive_textures, drive_world, write_sensor_drive
 from vizloc.slam.synth_world import (
     World,
     WorldConfig,
@@ -23,6 +27,7 @@ from vizloc.slam.texture import (
     disparity,
     disparity_valid,
     points_from_disparity,
+    texture_from_frames,
     texture_from_stereo,
 )
 
@@ -178,3 +183,30 @@ def test_bad_parameters_raise_config_errors() -> None:
         StereoCamera(baseline_m=0.0)
     with pytest.raises(ConfigError, match="cell_size_m"):
         TextureGrid((0.0, 0.0), 0.0, (2, 2))
+
+
+def test_texture_of_a_simulated_drive_matches_its_ground(tmp_path: Path) -> None:
+    folder = write_sensor_drive(tmp_path / "d", seed=4, duration_s=3.0)
+    camera = read_vehicle_toml(folder / "vehicle.toml").stereo
+    assert camera is not None
+    textures = drive_textures(4, drive_world(4))
+    truth = np.loadtxt(folder / "truth.csv", delimiter=",", skiprows=1)  # (N, 4)
+    expected = cv2.resize(textures.ground, None, fx=0.25, fy=0.25, interpolation=cv2.INTER_AREA)
+    shape = (expected.shape[0], expected.shape[1])
+
+    def mean_error(poses: np.ndarray) -> tuple[float, int]:
+        grid = TextureGrid(textures.origin_xy_m, 4 * textures.texel_m, shape)
+        texture_from_frames(grid, stereo_frames(folder), truth[:, 0], poses, camera)
+        seen = grid.count >= 3
+        return float(np.abs(grid.image().astype(int) - expected.astype(int))[seen].mean()), int(
+            seen.sum()
+        )
+
+    err_truth, cells = mean_error(truth[:, 1:])
+    err_off, _ = mean_error(truth[:, 1:] + [0.3, 0.0, 0.0])  # poses 30 cm off
+    print(
+        f"drive texture: {cells} cells, mean |ΔRGB| {err_truth:.2f} (truth) vs {err_off:.2f} (30 cm off)"
+    )
+    assert cells > 2000
+    assert err_truth < 8.0
+    assert err_off > 1.5 * err_truth

@@ -204,8 +204,8 @@ def _open_csv(path: Path, columns: tuple[str, ...] | None) -> tuple[list[str], l
     """Check the header of ``path``; return the header names and the indices of ``columns``."""
     if not path.is_file():
         raise InputError(path, "missing file")
-    with path.open(encoding="utf-8") as fh:
-        header = [h.strip() for h in fh.readline().strip().split(",")]
+    first = next(_lines(path), (1, ""))[1]
+    header = [h.strip() for h in first.split(",")]
     if header == [""]:
         raise InputError(path, "empty file (expected a header line)", 1)
     if columns is None:
@@ -216,34 +216,38 @@ def _open_csv(path: Path, columns: tuple[str, ...] | None) -> tuple[list[str], l
     return header, [header.index(c) for c in columns]
 
 
+def _lines(path: Path) -> Iterator[tuple[int, str]]:
+    """``(line number, stripped text)`` of a UTF-8 text file (a BOM is dropped), streamed."""
+    line_no = 0
+    with path.open(encoding="utf-8-sig") as fh:
+        try:
+            for line_no, line in enumerate(fh, start=1):
+                yield line_no, line.strip()
+        except UnicodeDecodeError:
+            raise InputError(path, f"not UTF-8 text (near line {line_no + 1})") from None
+
+
 def _rows(path: Path, index: list[int], n_fields: int) -> Iterator[tuple[int, float, np.ndarray]]:
     """Yield ``(line, t_s, values)`` with ``values`` the selected columns after ``t_s``."""
     last_t = -np.inf
-    with path.open(encoding="utf-8") as fh:
-        fh.readline()
-        for line_no, line in enumerate(fh, start=2):
-            text = line.strip()
-            if not text:
-                continue
-            parts = text.split(",")
-            if len(parts) != n_fields:
-                raise InputError(path, f"expected {n_fields} fields, got {len(parts)}", line_no)
-            try:
-                vals = np.array([parts[i] for i in index], dtype=np.float64)
-            except ValueError:
-                bad = next(p for p in (parts[i] for i in index) if not _is_float(p))
-                raise InputError(path, f"bad number {bad.strip()!r}", line_no) from None
-            t = float(vals[0])
-            if not np.isfinite(t):
-                raise InputError(
-                    path, f"time t_s is not finite: {parts[index[0]].strip()}", line_no
-                )
-            if t <= last_t:
-                raise InputError(
-                    path, f"time {t} s does not increase (previous {last_t} s)", line_no
-                )
-            last_t = t
-            yield line_no, t, vals[1:]
+    for line_no, text in _lines(path):
+        if line_no == 1 or not text:
+            continue
+        parts = text.split(",")
+        if len(parts) != n_fields:
+            raise InputError(path, f"expected {n_fields} fields, got {len(parts)}", line_no)
+        try:
+            vals = np.array([parts[i] for i in index], dtype=np.float64)
+        except ValueError:
+            bad = next(p for p in (parts[i] for i in index) if not _is_float(p))
+            raise InputError(path, f"bad number {bad.strip()!r}", line_no) from None
+        t = float(vals[0])
+        if not np.isfinite(t):
+            raise InputError(path, f"time t_s is not finite: {parts[index[0]].strip()}", line_no)
+        if t <= last_t:
+            raise InputError(path, f"time {t} s does not increase (previous {last_t} s)", line_no)
+        last_t = t
+        yield line_no, t, vals[1:]
 
 
 def _is_float(text: str) -> bool:

@@ -23,7 +23,12 @@ sub-millisecond jitter, so nothing is synchronous):
 Everything is written to a temporary folder beside ``out_dir`` and renamed into place, so a
 crash never leaves a half-written drive. One ``numpy.random.SeedSequence(seed)`` spawns an
 independent generator per component: the world does not depend on the duration, and the same
-seed gives byte-identical files.
+seed gives byte-identical files. :func:`drive_world` and :func:`drive_textures` regenerate
+the world and its textures of a seed, for evaluating maps and texture maps against the truth.
+
+Default drive (60 s, ≈170 m, one lap and a bit): 6000 encoder and gyro rows, 600 scans of
+286 beams, 120 stereo pairs of 320×240; ≈14 s to generate on 2 busy cores, most of it the
+rendering (≈0.1 s a pair).
 """
 
 from __future__ import annotations
@@ -43,6 +48,7 @@ from vizloc.slam.sensor_csv import VehicleParams, vehicle_toml_text
 from vizloc.slam.synth_world import (
     World,
     WorldConfig,
+    WorldTextures,
     cast_rays,
     loop_pose,
     make_textures,
@@ -215,12 +221,11 @@ def _lidar_rows(
 def _write_stereo(
     folder: Path,
     world: World,
+    textures: WorldTextures,
     cfg: SynthConfig,
-    rngs: tuple[np.random.Generator, np.random.Generator],
+    noise_rng: np.random.Generator,
     duration_s: float,
 ) -> None:
-    tex_rng, noise_rng = rngs
-    textures = make_textures(world, tex_rng, cfg.world)
     t = _clock(noise_rng, cfg.stereo_rate_hz, 0.25, duration_s, cfg.timestamp_jitter_s)
     poses = body_poses(world, cfg, t)
     for side in ("left", "right"):
@@ -241,6 +246,21 @@ def _write_stereo(
         "t_s,index",
         ["%.6f", "%d"],
     )
+
+
+def _generators(seed: int) -> list[np.random.Generator]:
+    """World, textures, encoder, gyro, LiDAR, camera: independent streams of one seed."""
+    return [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(6)]
+
+
+def drive_world(seed: int, cfg: SynthConfig | None = None) -> World:
+    """The world :func:`write_sensor_drive` generates for ``seed`` (for evaluation)."""
+    return make_world(_generators(seed)[0], (cfg or SynthConfig()).world)
+
+
+def drive_textures(seed: int, world: World, cfg: SynthConfig | None = None) -> WorldTextures:
+    """The textures :func:`write_sensor_drive` paints ``world`` with for ``seed``."""
+    return make_textures(world, _generators(seed)[1], (cfg or SynthConfig()).world)
 
 
 def _savetxt(path: Path, rows: np.ndarray, header: str, fmt: list[str] | str) -> None:
@@ -265,10 +285,8 @@ def write_sensor_drive(
         raise ConfigError("duration_s", f"must be > 0, got {duration_s}")
     if out_dir.exists() and not overwrite:
         raise ConfigError("out_dir", f"{out_dir} exists (pass overwrite=True to replace it)")
-    rng_world, rng_tex, rng_enc, rng_gyro, rng_lidar, rng_cam = (
-        np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(6)
-    )
-    world = make_world(rng_world, cfg.world)
+    _, _, rng_enc, rng_gyro, rng_lidar, rng_cam = _generators(seed)
+    world = drive_world(seed, cfg)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.tmp-", dir=out_dir.parent))
     try:
@@ -303,7 +321,7 @@ def write_sensor_drive(
         )
         _savetxt(tmp / "world.csv", world.segments, "x0_m,y0_m,x1_m,y1_m", "%.6f")
         if cfg.stereo:
-            _write_stereo(tmp, world, cfg, (rng_tex, rng_cam), duration_s)
+            _write_stereo(tmp, world, drive_textures(seed, world, cfg), cfg, rng_cam, duration_s)
         if out_dir.exists():
             trash = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.old-", dir=out_dir.parent))
             os.replace(out_dir, trash / "old")

@@ -22,7 +22,14 @@ Colouring. Points with ``|z_world| ≤ max_height_m`` are ground; each one adds 
 :class:`TextureGrid` cell under it (``np.bincount``), and the texture image is the mean colour
 per cell. The grid uses the occupancy grid's indexing: cell ``(row, col)`` covers
 ``x ∈ [x0 + col·c, x0 + (col+1)·c)``, ``y ∈ [y0 + row·c, y0 + (row+1)·c)`` (row grows with y;
-flip the rows for a north-up picture).
+flip the rows for a north-up picture), the indexing of :mod:`vizloc.slam.grid`. The texture
+grid does not grow: build it from the final occupancy grid's origin and shape and paint the
+frames afterwards along the estimated trajectory (:func:`texture_from_frames`).
+
+Accuracy. Depth error grows as ``δz = z² δd / (fx b)``; SGBM's sub-pixel fit is biased towards
+whole pixels (about ±0.25 px on a fronto-parallel plane), so points beyond ``max_depth_m``
+(default 12 m, where 0.25 px ≈ 0.2 m with fx = 320 px, b = 0.5 m) are not painted. The left
+``num_disparities_px`` columns of the left image have no disparity (SGBM's search range).
 
 Reference: seed 001 section VI; H. Hirschmüller, "Stereo processing by semiglobal matching and
 mutual information", IEEE TPAMI 30(2), 2008.
@@ -30,6 +37,7 @@ mutual information", IEEE TPAMI 30(2), 2008.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import cv2
@@ -253,7 +261,7 @@ def texture_from_stereo(
     pose: tuple[float, float, float] | np.ndarray,
     camera: StereoCamera,
     cfg: SgbmConfig | None = None,
-    max_depth_m: float = 20.0,
+    max_depth_m: float = 12.0,
 ) -> int:
     """One stereo pair (RGB uint8 ``(H, W, 3)``) at body ``pose`` onto ``grid``; points added."""
     disp = disparity(left, right, cfg)
@@ -261,3 +269,36 @@ def texture_from_stereo(
     colours = np.asarray(left).reshape(-1, 3)[disparity_valid(disp).reshape(-1)]
     near = pts_cam[:, 2] <= max_depth_m
     return grid.add_points(camera_to_world(pts_cam[near], pose, camera), colours[near])
+
+
+def texture_from_frames(
+    grid: TextureGrid,
+    frames: Iterable[tuple[float, np.ndarray, np.ndarray]],
+    trajectory_t_s: np.ndarray,
+    trajectory_poses: np.ndarray,
+    camera: StereoCamera,
+    cfg: SgbmConfig | None = None,
+    max_depth_m: float = 12.0,
+) -> int:
+    """Paint stereo frames ``(t_s, left, right)`` at poses interpolated in a trajectory.
+
+    ``trajectory_t_s`` ``(N,)`` increasing, ``trajectory_poses`` ``(N, 3)`` (x_m, y_m, yaw_rad) —
+    the truth, dead reckoning or the SLAM estimate. Yaw is unwrapped before interpolating;
+    frames outside the trajectory's time span are skipped. Returns the points added.
+    """
+    t = np.asarray(trajectory_t_s, dtype=np.float64)
+    poses = np.asarray(trajectory_poses, dtype=np.float64).reshape(-1, 3)
+    if t.shape[0] != poses.shape[0] or t.shape[0] == 0:
+        raise ConfigError("trajectory_poses", f"{poses.shape[0]} poses for {t.shape[0]} times")
+    yaw = np.unwrap(poses[:, 2])
+    added = 0
+    for t_s, left, right in frames:
+        if not t[0] <= t_s <= t[-1]:
+            continue
+        pose = (
+            np.interp(t_s, t, poses[:, 0]),
+            np.interp(t_s, t, poses[:, 1]),
+            np.interp(t_s, t, yaw),
+        )
+        added += texture_from_stereo(grid, left, right, pose, camera, cfg, max_depth_m)
+    return added
