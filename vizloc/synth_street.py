@@ -144,10 +144,8 @@ def build_street(
     rows = full[0].shape[0]
     q_atlas = atlas.copy()
     dim = 1.0 - shadow_strength
-    q_atlas[:rows] = (q_atlas[:rows] * dim).astype(np.uint8)
-    q_atlas[2 * rows : 2 * rows + small[0].shape[0]] = (
-        q_atlas[2 * rows : 2 * rows + small[0].shape[0]] * dim
-    ).astype(np.uint8)
+    for a, b in ((0, rows), (2 * rows, 2 * rows + small[0].shape[0])):
+        q_atlas[a:b] = cv2.convertScaleAbs(q_atlas[a:b], alpha=dim)
     ground, origin, to_px = ground_image(
         rng, shape.road_half_width_m, shape.facade_offset_m, xy, heading, s
     )
@@ -163,8 +161,10 @@ def build_street(
             b = min(a + 201, len(s))
             poly = np.concatenate([outer[a:b], inner[a:b][::-1]])
             cv2.fillPoly(mask, [np.round(poly * 16).astype(np.int32)], 255, cv2.LINE_AA, shift=4)
-        shade = cv2.GaussianBlur(mask, (0, 0), 2.0).astype(np.float32) / 255.0
-        q_ground = (ground * (1.0 - shadow_strength * shade[..., None])).astype(np.uint8)
+        soft = cv2.GaussianBlur(mask, (0, 0), 2.0)
+        for r in range(0, len(soft), 256):  # ground · (1 - strength · mask), in row blocks
+            lit = 1.0 - (shadow_strength / 255.0) * soft[r : r + 256].astype(np.float32)
+            q_ground[r : r + 256] = np.clip(ground[r : r + 256] * lit[..., None], 0, 255)
     # poles and trees on both pavements
     obj_s, obj_d = [], []
     for side in (1.0, -1.0):

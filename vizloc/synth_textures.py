@@ -91,6 +91,19 @@ def paint_building(
     img[:, c0:c1] = block
 
 
+def add_grain(
+    img: np.ndarray, rng: np.random.Generator, low: np.ndarray, sigma: float, rows: int = 256
+) -> np.ndarray:
+    """``clip(img + low + N(0, sigma²))`` as uint8, ``(H, W, 3)``; in row blocks to bound memory."""
+    out = np.empty(img.shape, np.uint8)
+    for r in range(0, img.shape[0], rows):
+        block = img[r : r + rows].astype(np.float32)
+        fine = rng.standard_normal(block.shape[:2], dtype=np.float32) * np.float32(sigma)
+        block += (low[r : r + rows] + fine)[..., None]
+        out[r : r + rows] = np.clip(block, 0, 255)
+    return out
+
+
 def facade_strip(
     rng: np.random.Generator, length_m: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -105,11 +118,7 @@ def facade_strip(
     img = np.zeros((rows, round(edges[-1] * FACADE_PX_PER_M), 3), np.float32)
     for k in range(len(widths)):
         paint_building(img, rng, edges[k], edges[k + 1], float(heights[k]))
-    grime = noise(rng, img.shape[0], img.shape[1], 24) * 14 + rng.normal(
-        0, 4, img.shape[:2]
-    ).astype(np.float32)
-    img += grime[..., None]
-    return np.clip(img, 0, 255).astype(np.uint8), edges, heights
+    return add_grain(img, rng, noise(rng, img.shape[0], img.shape[1], 24) * 14, 4.0), edges, heights
 
 
 def ground_image(
@@ -204,12 +213,10 @@ def ground_image(
             -1,
             cv2.LINE_AA,
         )
-    grain = noise(rng, h, w, 6) * 10 + rng.normal(0, 5, (h, w)).astype(np.float32)
-    out = np.clip(img.astype(np.float32) + grain[..., None], 0, 255).astype(np.uint8)
-    return out, (x_min, y_max), to_px
+    return add_grain(img, rng, noise(rng, h, w, 6) * 10, 5.0), (x_min, y_max), to_px
 
 
-def _wrappednoise(rng: np.random.Generator, cell_px: int) -> np.ndarray:
+def wrapped_noise(rng: np.random.Generator, cell_px: int) -> np.ndarray:
     """Sky-sized noise periodic in azimuth: n(x) = (1 - x/W) A(x + W) + (x/W) A(x)."""
     a = noise(rng, SKY_H, 2 * SKY_W, cell_px)
     x = (np.arange(SKY_W, dtype=np.float32) / SKY_W)[None, :]
@@ -224,7 +231,7 @@ def sky(rng: np.random.Generator, warm: bool) -> np.ndarray:
     else:
         top, low = np.array([205, 140, 80], np.float32), np.array([235, 215, 200], np.float32)
     img = low + (top - low) * el**0.6
-    clouds = np.clip(_wrappednoise(rng, 40) + 0.5 * _wrappednoise(rng, 12), 0, 1.5)
+    clouds = np.clip(wrapped_noise(rng, 40) + 0.5 * wrapped_noise(rng, 12), 0, 1.5)
     cloud_bgr = (
         np.array([200, 205, 215], np.float32) if warm else np.array([250, 250, 250], np.float32)
     )
