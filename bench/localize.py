@@ -1,0 +1,190 @@
+"""Speed of visual localization, as ratios measured in one run (these machines are noisy).
+
+    python bench/localize.py [--cache DIR] [--quick]
+
+1. Pipeline vs decode: frames/s of the whole pipeline (decode, describe, score against a
+   1,000-key-frame map, filter with 2,000 particles, append every step to a RunStore) on a
+   3-minute 640×480 H.264 query video, against decode-only frames/s of the same file.
+   Goal: ratio ≥ 0.5.
+2. Scoring cost per frame once converged at 1k, 10k and 50k key frames (random descriptors,
+   particles concentrated as after convergence). Goal: 50k ≤ 3 × the 1k cost.
+3. Peak RSS while localizing a 10-minute video (the query drive's frames looped), measured in a
+   child process with ``resource.getrusage``. Goal: ≤ 500 MB.
+
+Generated inputs are cached in ``--cache`` (default ``.vizloc-cache/bench``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from vizloc import route_filter as rf
+from vizloc.engine import LocalizeConfig, localize, make_context, score_frame
+from vizloc.keyframes import MapBuildConfig, build_map, load_map
+from vizloc.scorers import make_scorer
+from vizloc.sources import open_source, probe
+from vizloc.store import RunStore
+from vizloc.synth import SynthConfig, generate_drive
+from vizloc.videoio import write_video
+
+
+def prepare(cache: Path, duration_s: float) -> tuple[Path, Path]:
+    """A generated drive of ``duration_s`` and its 1,000-key-frame map (cached)."""
+    drive = cache / f"drive-{int(duration_s)}s"
+    if not (drive / "manifest.json").is_file():
+        print(f"generating a {duration_s:.0f} s drive…", file=sys.stderr)
+        generate_drive(drive, SynthConfig(duration_s=duration_s))
+    map_dir = cache / f"map-{int(duration_s)}s-1000kf"
+    if not (map_dir / "map.json").is_file():
+        manifest = json.loads((drive / "manifest.json").read_text())
+        spacing = manifest["map"]["length_m"] / 1000.0
+        print(f"building a 1,000-key-frame map (spacing {spacing:.2f} m)…", file=sys.stderr)
+        build_map(
+            drive / "map.mp4",
+            map_dir,
+            MapBuildConfig(keyframe_spacing_m=spacing),
+            track=drive / "map_track.csv",
+        )
+    return drive, map_dir
+
+
+def decode_fps(video: Path) -> float:
+    started = time.perf_counter()
+    n = 0
+    with open_source(video) as src:
+        for _ in src.frames():
+            n += 1
+    return n / (time.perf_counter() - started)
+
+
+def pipeline_fps(map_dir: Path, video: Path, particles: int) -> float:
+    kmap = load_map(map_dir)
+    cfg = LocalizeConfig(filter=replace(rf.RouteFilterConfig(), particles=particles))
+    ctx = make_context(kmap, cfg)
+    with tempfile.TemporaryDirectory() as tmp:
+        store = RunStore.create(Path(tmp) / "store", {"kind": "visual"})
+        started = time.perf_counter()
+        n = 0
+        for step in localize(ctx, video, seed=0):
+            store.append(step.to_record())
+            n += 1
+        elapsed = time.perf_counter() - started
+        store.close()
+    return n / elapsed
+
+
+def scoring_cost_ms(m: int, frames: int = 200) -> float:
+    """Mean ms per converged step (score subset + update) with ``m`` random key frames."""
+    rng = np.random.default_rng(0)
+    scorer = make_scorer("patch-sad")
+    query = scorer.describe(rng.integers(0, 255, (480, 640, 3), dtype=np.uint8))
+    descriptors = rng.standard_normal((m, *query.shape)).astype(np.float32)
+    s = np.arange(m, dtype=np.float64)
+    model = rf.RouteModel(s, 1.0, 1.0)
+    cfg = rf.RouteFilterConfig(particles=2000)
+    state = rf.init_state(model, cfg, rng)
+    parts = state.particles.copy()
+    parts[:, 0] = rng.normal(m / 2, 2.0, len(parts))
+    state = replace(state, particles=parts, converged=True)
+
+    class Ctx:  # the fields score_frame reads
+        pass
+
+    ctx = Ctx()
+    ctx.scorer = scorer  # type: ignore[attr-defined]
+    ctx.descriptors = descriptors  # type: ignore[attr-defined]
+    ctx.model = model  # type: ignore[attr-defined]
+    ctx.cfg = LocalizeConfig(filter=cfg)  # type: ignore[attr-defined]
+    image = rng.integers(0, 255, (480, 640, 3), dtype=np.uint8)
+    times = []
+    for t in range(frames):
+        t0 = time.perf_counter()
+        _, _, z = score_frame(ctx, image, state, rng)  # type: ignore[arg-type]
+        new_state, _ = rf.update(state, state.particles, z, float(t), model, cfg, rng)
+        times.append(time.perf_counter() - t0)
+        state = replace(new_state, particles=parts, converged=True)
+    return 1000 * float(np.median(times))
+
+
+def loop_video(src_video: Path, out: Path, minutes: float) -> Path:
+    if out.is_file():
+        return out
+    meta = probe(src_video)
+    need = int(minutes * 60 * meta.fps)
+
+    def frames():  # ping-pong through the drive until the length is reached
+        n = 0
+        while True:
+            with open_source(src_video) as src:
+                for f in src.frames():
+                    yield f.image
+                    n += 1
+                    if n >= need:
+                        return
+
+    print(f"encoding a {minutes:.0f}-minute video…", file=sys.stderr)
+    write_video(out, frames(), meta.fps, "h264")
+    return out
+
+
+def peak_rss_mb(map_dir: Path, video: Path) -> float:
+    code = (
+        "import resource,sys,tempfile;from pathlib import Path;"
+        "from vizloc.runs import run_localization;"
+        "d=tempfile.mkdtemp();"
+        f"run_localization({str(map_dir)!r},{str(video)!r},Path(d)/'run');"
+        "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    return int(out.stdout.strip().splitlines()[-1]) / 1024.0
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cache", default=".vizloc-cache/bench")
+    ap.add_argument("--quick", action="store_true", help="skip the 10-minute RSS run")
+    args = ap.parse_args()
+    cache = Path(args.cache)
+    cache.mkdir(parents=True, exist_ok=True)
+    drive, map_dir = prepare(cache, 180.0)
+    query = drive / "query.mp4"
+    meta = probe(query)
+    print(
+        f"query video: {meta.frames} frames, {meta.width}x{meta.height} {meta.codec}, {meta.duration_s:.0f} s"
+    )
+    dec = decode_fps(query)
+    pipe = pipeline_fps(map_dir, query, 2000)
+    print(
+        f"1. decode only {dec:.1f} frames/s; whole pipeline {pipe:.1f} frames/s; ratio {pipe / dec:.2f} (goal >= 0.5)"
+    )
+    costs = {m: scoring_cost_ms(m) for m in (1000, 10000, 50000)}
+    ratio = costs[50000] / costs[1000]
+    print(
+        "2. converged step cost: "
+        + ", ".join(f"{m // 1000}k {c:.2f} ms" for m, c in costs.items())
+        + f"; 50k / 1k = {ratio:.2f} (goal <= 3)"
+    )
+    if not args.quick:
+        long_video = loop_video(query, cache / "query-10min.mp4", 10.0)
+        rss = peak_rss_mb(map_dir, long_video)
+        print(
+            f"3. peak RSS localizing a {probe(long_video).duration_s / 60:.1f}-minute video: {rss:.0f} MB (goal <= 500)"
+        )
+    print(
+        f"(ru_maxrss of this process: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB)"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

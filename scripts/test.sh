@@ -1,0 +1,16 @@
+#!/usr/bin/env bash
+# The whole test suite: lint, format check, type check, then every test (real data included).
+# Real-data tests read the datasets folder: $VIZLOC_DATASETS or ../shared/data.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup.sh
+echo "== ruff check"; .venv/bin/ruff check vizloc app tests bench
+echo "== ruff format --check"; .venv/bin/ruff format --check vizloc app tests bench
+echo "== mypy"; .venv/bin/mypy vizloc app
+echo "== pytest"
+set +e
+.venv/bin/python -m pytest -W error -p no:cacheprovider "$@"
+rc=$?
+set -e
+if [ "$rc" -eq 5 ]; then echo "pytest collected no tests"; exit 1; fi
+exit "$rc"

@@ -1,0 +1,70 @@
+"""``vizloc demo``: the whole visual pipeline on a drive the project generates itself.
+
+1. ``vizloc synth``: two traversals of a procedural street (map and query videos, GPS tracks);
+2. ``vizloc build-map`` on the map drive with its GPS track;
+3. ``vizloc localize`` of the query drive, with its own track as ground truth;
+4. the run folder with trajectory, metrics and ``report.html``.
+
+Steps already done in the demo folder are reused, so a second call is quick. With ``serve``
+the dashboard opens on the demo afterwards.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from vizloc.keyframes import MapBuildConfig, build_map
+from vizloc.runs import read_metrics, run_localization
+from vizloc.synth import SynthConfig, generate_drive
+
+KEYFRAME_SPACING_M = 2.0
+
+
+def _say(text: str) -> None:
+    print(f"demo: {text}", file=sys.stderr, flush=True)
+
+
+def prepare_demo(root: Path, seed: int = 0) -> dict[str, Path]:
+    """Generate the drives, the map and one finished run under ``root`` (reusing what exists)."""
+    root.mkdir(parents=True, exist_ok=True)
+    drive = root / "drive"
+    if not (drive / "manifest.json").is_file():
+        _say("generating the demo drive (two traversals of a procedural street)…")
+        generate_drive(drive, SynthConfig(seed=seed))
+    map_dir = root / "map"
+    if not (map_dir / "map.json").is_file():
+        _say("building the key-frame map from the map drive…")
+        build_map(
+            drive / "map.mp4",
+            map_dir,
+            MapBuildConfig(keyframe_spacing_m=KEYFRAME_SPACING_M),
+            track=drive / "map_track.csv",
+        )
+    run_dir = root / "run"
+    if not (run_dir / "metrics.json").is_file():
+        _say("localizing the query drive (uniform prior, no initial guess)…")
+        run_localization(
+            map_dir, drive / "query.mp4", run_dir, truth=drive / "query_track.csv", seed=seed
+        )
+    return {"drive": drive, "map": map_dir, "run": run_dir}
+
+
+def run_demo(root: Path, serve: bool = False, port: int = 8000) -> dict[str, Path]:
+    """Prepare the demo and print where everything is (then serve the dashboard if asked)."""
+    paths = prepare_demo(root)
+    m = read_metrics(paths["run"])
+    frac = m.get("fraction_within_tolerance_after_convergence") or 0.0
+    _say(
+        f"{m['frames']} query frames; converged at frame {m.get('converged_at_frame')}; "
+        f"{100 * frac:.1f} % within ±{m['tolerance']:g} {m['error_unit']} after convergence; "
+        f"median error {m.get('median_error_after_convergence') or 0:.2f} {m['error_unit']}"
+    )
+    _say(f"report: {paths['run'] / 'report.html'}")
+    if serve:
+        try:
+            from app.serve import serve_demo  # the web layer, when installed
+        except ImportError as exc:
+            raise SystemExit(f"the dashboard is not available: {exc}") from None
+        serve_demo(root, paths, port=port)
+    return paths
