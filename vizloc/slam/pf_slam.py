@@ -1,0 +1,281 @@
+"""Particle-filter SLAM (seed 001, Step 3): predict, correlate, update the map, resample.
+
+One step for scan ``z_t`` with odometry increment ``u_t``:
+
+1. **Predict**: every particle ``x_i ← x_i ⊕ (u_t + ε_i)``, ``ε_i`` Gaussian
+   (:func:`vizloc.slam.motion.predict`).
+2. **Correlate**: the scan is correlated with the map's likelihood field over a
+   ``(dx, dy, dyaw)`` window around each particle (:mod:`vizloc.slam.scan_match`); the particle
+   moves to its best shift and ``log w_i += β · C_i / 255`` (``C_i``: its best correlation).
+3. **Map update**: the particle of largest weight is the estimate; its pose integrates the scan
+   into the single log-odds grid (:mod:`vizloc.slam.grid`).
+4. **Resample** (systematic) when ``ESS < resample_ess_ratio · N``; weights become uniform.
+
+The first scan is integrated at the origin with every particle there. :func:`step` is pure
+(the input state is never modified; the grid is a new value each step) and all randomness comes
+from the ``rng`` argument, so one seed gives one run, bit for bit. :func:`run` is the generator
+over a log (``next()`` is one step).
+
+Reference: S. Thrun, W. Burgard, D. Fox, *Probabilistic Robotics*, MIT Press 2005, ch. 4, 9, 13.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from vizloc import pf
+from vizloc.errors import ConfigError
+from vizloc.slam.grid import GridConfig, GridDelta, OccupancyGrid, empty_grid, integrate_scan
+from vizloc.slam.motion import MotionNoise, compose, predict
+from vizloc.slam.scan_match import (
+    LikelihoodField,
+    MatchConfig,
+    MatchResult,
+    apply_shift,
+    correlate,
+    distance_map,
+    field_from_distance,
+    match_window,
+    scan_points,
+)
+from vizloc.slam.types import ScanInput
+
+
+@dataclass(frozen=True)
+class SlamConfig:
+    """Filter parameters; ``beta`` is the log weight per unit of normalised correlation."""
+
+    n_particles: int = 30
+    beta: float = 0.5
+    resample_ess_ratio: float = 0.5
+    match_max_range_m: float = 20.0
+    motion: MotionNoise = field(default_factory=MotionNoise)
+    grid: GridConfig = field(default_factory=GridConfig)
+    match: MatchConfig = field(default_factory=MatchConfig)
+    coarse_search: bool = False
+    coarse: MatchConfig = field(
+        default_factory=lambda: MatchConfig(
+            shifts_xy=9,
+            step_xy_cells=3,
+            shifts_yaw=9,
+            step_yaw_rad=0.015,
+            sigma_m=0.2,
+            beam_stride=2,
+        )
+    )
+
+    def __post_init__(self) -> None:
+        if int(self.n_particles) != self.n_particles or not 1 <= self.n_particles <= 100_000:
+            raise ConfigError(
+                "n_particles", f"must be an integer in [1, 100000], got {self.n_particles!r}"
+            )
+        if not np.isfinite(self.beta) or self.beta < 0:
+            raise ConfigError("beta", f"must be a finite number ≥ 0, got {self.beta!r}")
+        if not 0.0 <= self.resample_ess_ratio <= 1.0:
+            raise ConfigError(
+                "resample_ess_ratio", f"must be in [0, 1], got {self.resample_ess_ratio!r}"
+            )
+        if not np.isfinite(self.match_max_range_m) or self.match_max_range_m <= 0:
+            raise ConfigError("match_max_range_m", f"must be > 0, got {self.match_max_range_m!r}")
+
+
+@dataclass(frozen=True)
+class SlamState:
+    """Filter state: particles ``(N, 3)``, log weights ``(N,)``, the map, dead reckoning ``(3,)``."""
+
+    particles: np.ndarray
+    log_w: np.ndarray
+    grid: OccupancyGrid
+    dead_reckoning: np.ndarray
+    n_steps: int = 0
+
+
+@dataclass(frozen=True)
+class SlamStep:
+    """One immutable step record (stored through :class:`vizloc.store.RunStore`).
+
+    ``particles`` ``(N, 3)``, ``log_w`` ``(N,)`` normalised, ``best_pose`` / ``dead_reckoning`` /
+    ``truth_pose`` ``(3,)`` ``(x_m, y_m, yaw_rad)``, ``grid_delta`` the cells this step changed.
+    """
+
+    index: int
+    t_s: float
+    particles: np.ndarray
+    log_w: np.ndarray
+    best_index: int
+    best_pose: np.ndarray
+    dead_reckoning: np.ndarray
+    truth_pose: np.ndarray | None
+    ess: float
+    resampled: bool
+    score: float
+    n_match_beams: int
+    grid_delta: GridDelta
+
+    def to_record(self) -> dict[str, Any]:
+        """A RunStore record; the delta's indices are stored as gaps (they compress well)."""
+        idx = self.grid_delta.index.astype(np.int64)
+        gaps = np.diff(idx, prepend=0).astype(np.int32)
+        return {
+            "index": self.index,
+            "t_s": self.t_s,
+            "particles": np.asarray(self.particles, dtype=np.float64),
+            "log_w": np.asarray(self.log_w, dtype=np.float64),
+            "best_index": self.best_index,
+            "best_pose": np.asarray(self.best_pose, dtype=np.float64),
+            "dead_reckoning": np.asarray(self.dead_reckoning, dtype=np.float64),
+            "truth_pose": None if self.truth_pose is None else [float(v) for v in self.truth_pose],
+            "ess": self.ess,
+            "resampled": self.resampled,
+            "score": self.score,
+            "n_match_beams": self.n_match_beams,
+            "grid_delta_gaps": gaps,
+            "grid_delta_units": self.grid_delta.units.astype(np.int16),
+            "grid_shape": list(self.grid_delta.shape),
+            "grid_origin_xy_m": list(self.grid_delta.origin_xy_m),
+            "grid_grew": self.grid_delta.grew,
+        }
+
+    @classmethod
+    def from_record(cls, rec: dict[str, Any]) -> SlamStep:
+        """Inverse of :meth:`to_record`."""
+        index = np.cumsum(np.asarray(rec["grid_delta_gaps"], dtype=np.int64)).astype(np.int32)
+        delta = GridDelta(
+            index=index,
+            units=np.asarray(rec["grid_delta_units"], dtype=np.int16),
+            shape=(int(rec["grid_shape"][0]), int(rec["grid_shape"][1])),
+            origin_xy_m=(float(rec["grid_origin_xy_m"][0]), float(rec["grid_origin_xy_m"][1])),
+            grew=bool(rec["grid_grew"]),
+        )
+        truth = rec.get("truth_pose")
+        return cls(
+            index=int(rec["index"]),
+            t_s=float(rec["t_s"]),
+            particles=np.asarray(rec["particles"]),
+            log_w=np.asarray(rec["log_w"]),
+            best_index=int(rec["best_index"]),
+            best_pose=np.asarray(rec["best_pose"]),
+            dead_reckoning=np.asarray(rec["dead_reckoning"]),
+            truth_pose=None if truth is None else np.asarray(truth, dtype=np.float64),
+            ess=float(rec["ess"]),
+            resampled=bool(rec["resampled"]),
+            score=float(rec["score"]),
+            n_match_beams=int(rec["n_match_beams"]),
+            grid_delta=delta,
+        )
+
+
+def initial_state(cfg: SlamConfig) -> SlamState:
+    """All particles at the origin with equal weights, an unknown grid around it."""
+    n = cfg.n_particles
+    return SlamState(
+        particles=np.zeros((n, 3)),
+        log_w=np.full(n, -np.log(n)),
+        grid=empty_grid(cfg.grid),
+        dead_reckoning=np.zeros(3),
+        n_steps=0,
+    )
+
+
+def _match_points(scan: ScanInput, cfg: SlamConfig) -> np.ndarray:
+    r = np.asarray(scan.ranges_m, dtype=np.float64)
+    keep = (
+        np.asarray(scan.valid, dtype=bool)
+        & (r < min(scan.max_range_m, cfg.match_max_range_m))
+        & (r > 0)
+    )
+    return scan_points(r, scan.angles_rad, keep, cfg.match.beam_stride)
+
+
+def _match(
+    particles: np.ndarray, points: np.ndarray, grid: OccupancyGrid, cfg: SlamConfig
+) -> tuple[np.ndarray, MatchResult]:
+    """Coarse (optional, wider steps, smoother field, fewer beams) then fine correlation; each
+    particle moves to its best shift. Returns the moved particles and the fine result."""
+    extra = int(cfg.coarse.xy_offsets_cells().max()) if cfg.coarse_search else 0
+    c0, r0, c1, r1 = match_window(
+        particles, points, grid.cell_m, grid.origin_xy_m, cfg.match, extra
+    )
+    h, w = grid.shape
+    window = (max(c0, 0), max(r0, 0), max(min(c1, w), 1), max(min(r1, h), 1))
+    dist, (wc0, wr0) = distance_map(grid, cfg.match, window)
+    if cfg.coarse_search:
+        coarse_field = field_from_distance(dist, grid.cell_m, cfg.coarse.sigma_m)
+        lf = LikelihoodField(coarse_field, wc0, wr0, grid.origin_xy_m, grid.cell_m)
+        sub = points[:: cfg.coarse.beam_stride]
+        particles = apply_shift(particles, correlate(particles, sub, lf, cfg.coarse).shift)
+    fine_field = field_from_distance(dist, grid.cell_m, cfg.match.sigma_m)
+    lf = LikelihoodField(fine_field, wc0, wr0, grid.origin_xy_m, grid.cell_m)
+    res = correlate(particles, points, lf, cfg.match)
+    return apply_shift(particles, res.shift), res
+
+
+def step(
+    state: SlamState, scan: ScanInput, cfg: SlamConfig, rng: np.random.Generator
+) -> tuple[SlamState, SlamStep]:
+    """One filter step (see the module docstring); ``state`` is left unchanged."""
+    n = cfg.n_particles
+    dr = compose(state.dead_reckoning, np.asarray(scan.odom_increment, dtype=np.float64))
+    points = _match_points(scan, cfg)
+    if state.n_steps == 0:
+        particles = state.particles.copy()
+        log_w = pf.log_normalize(state.log_w)
+        score = 0.0
+    else:
+        particles = predict(state.particles, scan.odom_increment, cfg.motion, rng)
+        particles, res = _match(particles, points, state.grid, cfg)
+        log_w = pf.log_normalize(state.log_w + cfg.beta * res.score / 255.0)
+        score = float(np.max(res.score))
+    best = int(np.argmax(log_w))
+    best_pose = particles[best].copy()
+    grid, delta = integrate_scan(
+        state.grid,
+        best_pose,
+        scan.ranges_m,
+        scan.angles_rad,
+        scan.valid,
+        scan.max_range_m,
+        cfg.grid,
+    )
+    ess = pf.effective_sample_size(log_w)
+    resampled = state.n_steps > 0 and ess < cfg.resample_ess_ratio * n
+    kept_particles, kept_w = particles, log_w
+    if resampled:
+        idx = pf.systematic_resample(log_w, rng)
+        kept_particles = particles[idx]
+        kept_w = np.full(n, -np.log(n))
+    truth = None if scan.truth_pose is None else np.asarray(scan.truth_pose, dtype=np.float64)
+    record = SlamStep(
+        index=scan.index,
+        t_s=scan.t_s,
+        particles=particles,
+        log_w=log_w,
+        best_index=best,
+        best_pose=best_pose,
+        dead_reckoning=dr,
+        truth_pose=truth,
+        ess=ess,
+        resampled=bool(resampled),
+        score=score,
+        n_match_beams=int(points.shape[0]),
+        grid_delta=delta,
+    )
+    new_state = SlamState(kept_particles, kept_w, grid, dr, state.n_steps + 1)
+    return new_state, record
+
+
+def run(
+    scans: Iterable[ScanInput],
+    cfg: SlamConfig,
+    rng: np.random.Generator,
+    state: SlamState | None = None,
+) -> Iterator[tuple[SlamState, SlamStep]]:
+    """Run the filter over a log, yielding ``(state, step)`` after every scan."""
+    st = initial_state(cfg) if state is None else state
+    for scan in scans:
+        st, rec = step(st, scan, cfg, rng)
+        yield st, rec

@@ -1,0 +1,227 @@
+"""Scan-to-map correlation over a (dx, dy, dyaw) window, vectorised over particles × shifts × beams.
+
+The map is turned into a likelihood field (Thrun et al., *Probabilistic Robotics*, §6.4): with
+``d(c)`` the distance from cell ``c`` to the nearest occupied cell (``units ≥
+occupied_min_units``), ``F(c) = round(255 · exp(−d(c)² / (2 σ²)))`` (uint8). The correlation of a
+scan with endpoints ``e_b`` (body frame, returns only) at pose ``(x, y, θ)`` shifted by
+``(i·s_xy, j·s_xy, k·s_yaw)`` is::
+
+    C_p(i, j, k) = Σ_b F( cell( (x, y) + R(θ + k·s_yaw) e_b ) + (i, j) )
+
+the seed's "map correlation" with a smoothed map. Translations are whole cells
+(``s_xy = step_xy_cells · cell_m``), so each (particle, yaw) pair needs one rotation and the
+translations are index offsets: the whole window is one gather of ``N·Y·S²·B`` field values.
+
+The best shift per particle is returned; :mod:`vizloc.slam.pf_slam` moves the particle there and
+weights it by ``exp(β · C_best / 255)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from vizloc.errors import ConfigError
+from vizloc.slam.grid import OccupancyGrid
+
+
+@dataclass(frozen=True)
+class MatchConfig:
+    """The search window and the likelihood field."""
+
+    shifts_xy: int = 9
+    step_xy_cells: int = 1
+    shifts_yaw: int = 9
+    step_yaw_rad: float = 0.01
+    sigma_m: float = 0.1
+    occupied_min_units: int = 1
+    beam_stride: int = 1
+
+    def __post_init__(self) -> None:
+        for name in ("shifts_xy", "shifts_yaw"):
+            v = getattr(self, name)
+            if int(v) != v or v < 1 or v % 2 == 0:
+                raise ConfigError(name, f"must be an odd integer ≥ 1, got {v!r}")
+        for name in ("step_xy_cells", "beam_stride", "occupied_min_units"):
+            v = getattr(self, name)
+            if int(v) != v or v < 1:
+                raise ConfigError(name, f"must be an integer ≥ 1, got {v!r}")
+        for name in ("step_yaw_rad", "sigma_m"):
+            v = getattr(self, name)
+            if not np.isfinite(v) or v <= 0:
+                raise ConfigError(name, f"must be a finite number > 0, got {v!r}")
+
+    def xy_offsets_cells(self) -> np.ndarray:
+        """``(S,)`` int64 cell offsets, centred on 0."""
+        h = self.shifts_xy // 2
+        return np.arange(-h, h + 1, dtype=np.int64) * self.step_xy_cells
+
+    def yaw_offsets_rad(self) -> np.ndarray:
+        """``(Y,)`` float64 yaw offsets, centred on 0."""
+        h = self.shifts_yaw // 2
+        return np.arange(-h, h + 1, dtype=np.float64) * self.step_yaw_rad
+
+
+@dataclass(frozen=True)
+class LikelihoodField:
+    """``field``: ``(H, W)`` uint8 over cells ``[col0, col0+W) × [row0, row0+H)`` of a grid."""
+
+    field: np.ndarray
+    col0: int
+    row0: int
+    origin_xy_m: tuple[float, float]
+    cell_m: float
+
+
+@dataclass(frozen=True)
+class MatchResult:
+    """Best shift of each particle: ``shift`` ``(N, 3)`` (dx_m, dy_m, dyaw_rad, world frame),
+    ``score`` ``(N,)`` the correlation there, ``scores`` ``(N, Y, S, S)`` the whole window
+    (axes: yaw, dy, dx)."""
+
+    shift: np.ndarray
+    score: np.ndarray
+    scores: np.ndarray
+
+
+def distance_map(
+    grid: OccupancyGrid, cfg: MatchConfig, window: tuple[int, int, int, int] | None = None
+) -> tuple[np.ndarray, tuple[int, int]]:
+    """Distance in cells ``(H', W')`` float32 to the nearest occupied cell, over the grid cells
+    ``window = (col0, row0, col1, row1)`` (exclusive ends; may extend past the grid, where the
+    map is unknown); ``inf``-like (1e6) where there is no obstacle at all. Default: whole grid."""
+    h, w = grid.shape
+    c0, r0, c1, r1 = window if window is not None else (0, 0, w, h)
+    occ = np.zeros((r1 - r0, c1 - c0), dtype=np.uint8)
+    gc0, gr0, gc1, gr1 = max(c0, 0), max(r0, 0), min(c1, w), min(r1, h)
+    if gc1 > gc0 and gr1 > gr0:
+        sub = grid.units[gr0:gr1, gc0:gc1] >= cfg.occupied_min_units
+        occ[gr0 - r0 : gr1 - r0, gc0 - c0 : gc1 - c0] = sub
+    if not occ.any():
+        return np.full(occ.shape, 1e6, dtype=np.float32), (c0, r0)
+    dist = cv2.distanceTransform(np.where(occ > 0, 0, 255).astype(np.uint8), cv2.DIST_L2, 5)
+    return dist, (c0, r0)
+
+
+def field_from_distance(dist_cells: np.ndarray, cell_m: float, sigma_m: float) -> np.ndarray:
+    """``round(255 · exp(−(d · cell_m)² / (2 σ²)))`` as uint8, same shape as ``dist_cells``."""
+    k = np.float32(-0.5 * (cell_m / sigma_m) ** 2)
+    d = np.minimum(dist_cells, np.float32(1e3))
+    return np.round(cv2.exp((d * d) * k) * 255.0).astype(np.uint8)
+
+
+def likelihood_field(
+    grid: OccupancyGrid, cfg: MatchConfig, window: tuple[int, int, int, int] | None = None
+) -> LikelihoodField:
+    """The field of the grid cells ``window`` (see :func:`distance_map`). Default: whole grid."""
+    dist, (c0, r0) = distance_map(grid, cfg, window)
+    field = field_from_distance(dist, grid.cell_m, cfg.sigma_m)
+    return LikelihoodField(field, c0, r0, grid.origin_xy_m, grid.cell_m)
+
+
+def scan_points(
+    ranges_m: np.ndarray, angles_rad: np.ndarray, keep: np.ndarray, stride: int = 1
+) -> np.ndarray:
+    """Body-frame endpoints ``(B', 2)`` of the beams where ``keep``, every ``stride``-th beam."""
+    r = np.asarray(ranges_m, dtype=np.float64)[::stride]
+    a = np.asarray(angles_rad, dtype=np.float64)[::stride]
+    k = np.asarray(keep, dtype=bool)[::stride]
+    return np.stack([r[k] * np.cos(a[k]), r[k] * np.sin(a[k])], axis=-1)
+
+
+def endpoint_cells(
+    poses: np.ndarray,
+    points: np.ndarray,
+    yaw_offsets: np.ndarray,
+    origin_xy_m: tuple[float, float],
+    cell_m: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Grid cells ``(ix, iy)``, each ``(N, Y, B)`` int64, of body points ``(B, 2)`` seen from
+    poses ``(N, 3)`` rotated by each yaw offset ``(Y,)``."""
+    th = poses[:, 2:3] + yaw_offsets[None, :]  # (N, Y)
+    c, s = np.cos(th)[..., None], np.sin(th)[..., None]
+    px, py = points[None, None, :, 0], points[None, None, :, 1]
+    wx = poses[:, 0, None, None] + c * px - s * py
+    wy = poses[:, 1, None, None] + s * px + c * py
+    ix = np.floor((wx - origin_xy_m[0]) / cell_m).astype(np.int64)
+    iy = np.floor((wy - origin_xy_m[1]) / cell_m).astype(np.int64)
+    return ix, iy
+
+
+def match_window(
+    poses: np.ndarray,
+    points: np.ndarray,
+    cell_m: float,
+    origin_xy_m: tuple[float, float],
+    cfg: MatchConfig,
+    extra_cells: int = 0,
+) -> tuple[int, int, int, int]:
+    """Grid-cell window ``(col0, row0, col1, row1)`` holding every shifted endpoint (plus
+    ``extra_cells`` on each side)."""
+    reach = float(np.hypot(points[:, 0], points[:, 1]).max()) if points.size else 0.0
+    margin = int(cfg.xy_offsets_cells().max()) + 2 + extra_cells
+    lo = np.floor((poses[:, :2].min(axis=0) - reach - np.asarray(origin_xy_m)) / cell_m)
+    hi = np.ceil((poses[:, :2].max(axis=0) + reach - np.asarray(origin_xy_m)) / cell_m)
+    return (
+        int(lo[0]) - margin,
+        int(lo[1]) - margin,
+        int(hi[0]) + margin + 1,
+        int(hi[1]) + margin + 1,
+    )
+
+
+def correlate(
+    poses: np.ndarray, points: np.ndarray, lf: LikelihoodField, cfg: MatchConfig
+) -> MatchResult:
+    """Correlation of a scan's body points ``(B, 2)`` for particle poses ``(N, 3)`` over the window.
+
+    Every shifted endpoint should fall inside ``lf`` (build it with :func:`match_window`);
+    endpoints outside are clamped onto the field's zero border and score 0.
+
+    Layout: the field is expanded to ``G[r, c, i] = F[r, c + dx_i]`` (``(H, W, S)`` uint8, read
+    as one ``S``-byte record per cell), so one gather of ``B × N × Y × S`` records fetches all
+    ``S²`` translations, and the sum over beams runs over the outermost, contiguous axis.
+    """
+    poses = np.asarray(poses, dtype=np.float64)
+    n = poses.shape[0]
+    yaw_off = cfg.yaw_offsets_rad()
+    xy_off = cfg.xy_offsets_cells()
+    s, ny = xy_off.size, yaw_off.size
+    b = points.shape[0]
+    if b == 0:
+        scores = np.zeros((n, ny, s, s), dtype=np.int64)
+    else:
+        reach = int(xy_off.max())
+        m = 2 * reach + 1  # zero border: clamped endpoints read only zeros
+        h, w = lf.field.shape
+        fp = np.zeros((h + 2 * m, w + 2 * m), dtype=np.uint8)
+        fp[m:-m, m:-m] = lf.field
+        hp, wp = fp.shape
+        fx = np.pad(fp, ((0, 0), (reach, reach)))
+        g = np.lib.stride_tricks.sliding_window_view(fx, 2 * reach + 1, axis=1)
+        g = np.ascontiguousarray(g[:, :, xy_off + reach])  # (Hp, Wp, S): G[r, c, i] = fp[r, c+dx_i]
+        records = g.reshape(-1).view(np.dtype((np.void, s)))
+        ix, iy = endpoint_cells(poses, points, yaw_off, lf.origin_xy_m, lf.cell_m)
+        cx = np.clip(ix - lf.col0 + m, 0, wp - 1)
+        cy = np.clip(iy - lf.row0 + m, reach, hp - 1 - reach)
+        base = np.ascontiguousarray((cy * wp + cx).astype(np.int32).transpose(2, 0, 1))  # (B,N,Y)
+        idx = base[..., None] + (xy_off * wp).astype(np.int32)  # (B, N, Y, S) over dy
+        vals = np.take(records, idx).view(np.uint8).reshape(b, n * ny * s * s)
+        acc = np.uint16 if b * 255 < 65536 else np.uint32
+        scores = np.add.reduce(vals, axis=0, dtype=acc).reshape(n, ny, s, s).astype(np.int64)
+    flat = scores.reshape(n, -1)
+    best = np.argmax(flat, axis=1)
+    k, j, i = np.unravel_index(best, (ny, s, s))
+    shift = np.stack([xy_off[i] * lf.cell_m, xy_off[j] * lf.cell_m, yaw_off[k]], axis=-1)
+    return MatchResult(
+        shift=shift, score=flat[np.arange(n), best].astype(np.float64), scores=scores
+    )
+
+
+def apply_shift(poses: np.ndarray, shift: np.ndarray) -> np.ndarray:
+    """Poses ``(N, 3)`` moved by world-frame shifts ``(N, 3)`` (yaw about the particle itself)."""
+    out = np.asarray(poses, dtype=np.float64) + shift
+    out[:, 2] = (out[:, 2] + np.pi) % (2 * np.pi) - np.pi
+    return out
