@@ -266,6 +266,16 @@ def test_non_increasing_time_is_reported_with_its_line(tmp_path: Path) -> None:
     assert err.path.endswith("lidar.csv") and err.line == 4 and "does not increase" in str(err)
 
 
+def test_rows_are_streamed_so_a_late_bad_row_fails_late(tmp_path: Path) -> None:
+    folder = _folder(tmp_path)
+    _write(folder / "lidar.csv", "t_s,r_0,r_1", ["0.25,1,1", "0.55,1,1", "0.85,1,x"])
+    scans = read_sensor_log(folder)[0]
+    assert [next(scans).index, next(scans).index] == [0, 1]
+    with pytest.raises(InputError, match="'x'") as info:
+        next(scans)
+    assert info.value.line == 4
+
+
 def test_header_with_a_byte_order_mark_is_read(tmp_path: Path) -> None:
     folder = _folder(tmp_path)
     enc = folder / "encoder.csv"
@@ -305,6 +315,7 @@ def test_lidar_header_must_match_the_vehicle_beam_count(tmp_path: Path) -> None:
             lambda t: t.replace("ticks_per_revolution = 100", "ticks_per_revolution = 1.5"),
             "wheels.ticks_per_revolution",
         ),
+        (lambda t: t.replace("min_range_m = 0.1", "min_rang_m = 0.1"), "lidar.min_rang_m"),
     ],
 )
 def test_bad_vehicle_parameter_names_the_key(

@@ -165,6 +165,15 @@ def read_vehicle_toml(path: Path) -> VehicleParams:
         raise InputError(path, f"not valid TOML: {err}", int(m.group(1)) if m else None) from None
     except UnicodeDecodeError:
         raise InputError(path, "not UTF-8 text") from None
+    known = {key for key, _ in _TOML_KEYS.values()} | {
+        f"stereo.{f.name}" for f in fields(StereoCamera)
+    }
+    for section, sub in table.items():
+        names = sub.keys() if isinstance(sub, dict) else [""]
+        for name in names:
+            key = f"{section}.{name}" if name else section
+            if key not in known:
+                raise InputError(path, f"unknown key '{key}' (a typo?)")
     values: dict[str, Any] = {
         f: _number(path, table, key, kind, 0.1 if f == "min_range_m" else None)
         for f, (key, kind) in _TOML_KEYS.items()
