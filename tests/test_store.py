@@ -130,3 +130,12 @@ def test_reading_a_corrupt_record_in_the_middle_names_the_step(tmp_path):
         fh.write(b"\x00" * 4)
     with pytest.raises(InputError, match="step 0 is corrupt"):
         RunStore.open(path).read(0)
+
+
+def test_reading_selected_fields_skips_the_other_arrays(tmp_path):
+    with RunStore.create(tmp_path / "run", {}) as store:
+        store.append(_record(4), compress=("grid",))
+    rec = RunStore.open(tmp_path / "run").read(0, fields=("idx",))
+    assert rec["step"] == 4 and rec["converged"] is True
+    assert "particles" not in rec and "grid" not in rec
+    np.testing.assert_array_equal(rec["idx"], np.arange(4))

@@ -220,8 +220,9 @@ def read_series(store: RunStore, score_rows: int = 0) -> RunSeries:
     rows_step = max(1, math.ceil(n / score_rows)) if score_rows > 0 and n else 1
     n_rows = math.ceil(n / rows_step) if score_rows > 0 and n_kf > 0 else 0
     scores = np.full((n_rows, n_kf), np.nan, dtype=np.float32)
+    wanted = ("estimate_xy_m", "scored_idx", "scores") if n_rows else ("estimate_xy_m",)
     for k in range(n):
-        rec = store.read(k)
+        rec = store.read(k, fields=wanted)
         for name, _dtype, _fill in _SCALARS:
             value = rec.get(name)
             if value is not None:

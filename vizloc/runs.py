@@ -122,17 +122,17 @@ def run_meta(
 def write_exports(
     run_dir: Path, store: RunStore, extra_metrics: dict[str, Any] | None = None
 ) -> dict[str, Any]:
-    """trajectory.csv, trajectory.tum, metrics.json and report.html from a finished store."""
-    n = len(store)
-    if n == 0:
+    """trajectory.csv, trajectory.tum, metrics.json and report.html from a finished store.
+
+    The store is read once (:func:`vizloc.metrics.read_series`); the report reuses the series.
+    """
+    if len(store) == 0:
         raise VizlocError(f"{store.path}: the run has no steps")
-    cols: dict[str, list[float]] = {
-        k: []
-        for k in (
-            "t_s",
-            "x",
-            "y",
-            "yaw",
+    series = mx.read_series(store, score_rows=800)
+    c = series.scalars
+    extra = {
+        name: c[name].astype(np.float64)
+        for name in (
             "step",
             "frame_index",
             "estimate_s_m",
@@ -143,27 +143,14 @@ def write_exports(
             "error",
         )
     }
-    for k in range(n):
-        r = store.read(k)
-        cols["t_s"].append(r["t_s"])
-        cols["x"].append(float(r["estimate_xy_m"][0]))
-        cols["y"].append(float(r["estimate_xy_m"][1]))
-        cols["yaw"].append(r["estimate_yaw_rad"])
-        for name in ("step", "frame_index", "estimate_s_m", "spread_m", "ess"):
-            cols[name].append(float(r[name]))
-        cols["converged"].append(float(bool(r["converged"])))
-        cols["truth_s_m"].append(np.nan if r.get("truth_s_m") is None else float(r["truth_s_m"]))
-        cols["error"].append(np.nan if r.get("error") is None else float(r["error"]))
-    t = np.asarray(cols["t_s"])
-    xy = np.stack([cols["x"], cols["y"]], axis=1)
-    yaw = np.asarray(cols["yaw"])
-    extra = {name: np.asarray(cols[name]) for name in list(cols)[4:]}
-    mx.write_trajectory_csv(run_dir / "trajectory.csv", t, xy, yaw, extra)
-    mx.write_tum(run_dir / "trajectory.tum", t, xy, yaw)
-    metrics = mx.metrics_from_store(store)
+    mx.write_trajectory_csv(
+        run_dir / "trajectory.csv", c["t_s"], series.estimate_xy_m, c["estimate_yaw_rad"], extra
+    )
+    mx.write_tum(run_dir / "trajectory.tum", c["t_s"], series.estimate_xy_m, c["estimate_yaw_rad"])
+    metrics = mx.metrics_from_series(series, store.meta)
     metrics.update(extra_metrics or {})
     write_json_atomic(run_dir / "metrics.json", metrics)
-    write_report(run_dir, store, metrics)
+    write_report(run_dir, store, metrics, series=series)
     return metrics
 
 

@@ -96,8 +96,11 @@ def encode_record(record: Mapping[str, Any], compress: Collection[str] = ()) -> 
     return b"".join(parts)
 
 
-def decode_record(buf: bytes) -> Record:
-    """Inverse of :func:`encode_record`; arrays are read-only views of ``buf`` (or copies)."""
+def decode_record(buf: bytes, fields: Collection[str] | None = None) -> Record:
+    """Inverse of :func:`encode_record`; arrays are read-only views of ``buf`` (or copies).
+
+    With ``fields``, only those arrays are decoded (scalars always are: they are cheap).
+    """
     if buf[:4] != MAGIC:
         raise VizlocError("not a vizloc step record (bad magic)")
     (hlen,) = _HEADER_LEN.unpack_from(buf, 4)
@@ -108,6 +111,8 @@ def decode_record(buf: bytes) -> Record:
         pos += (-pos) % 8
         raw = buf[pos : pos + nbytes]
         pos += nbytes
+        if fields is not None and name not in fields:
+            continue
         if packed:
             raw = zlib.decompress(raw)
         arr = np.frombuffer(raw, dtype=np.dtype(dtype)).reshape(shape)
@@ -216,8 +221,11 @@ class RunStore:
         offset, length, crc = _INDEX.unpack(raw)
         return int(offset), int(length), int(crc)
 
-    def read(self, k: int) -> Record:
-        """Step ``k`` (negative counts from the end) as a dict; arrays are read-only."""
+    def read(self, k: int, fields: Collection[str] | None = None) -> Record:
+        """Step ``k`` (negative counts from the end) as a dict; arrays are read-only.
+
+        ``fields`` limits the arrays decoded (e.g. skip particles when only scalars are needed).
+        """
         n = len(self)
         if k < 0:
             k += n
@@ -227,7 +235,7 @@ class RunStore:
         buf = os.pread(self._data_fd, length, offset)
         if len(buf) != length or zlib.crc32(buf) != crc:
             raise InputError(self.path / DATA_NAME, f"step {k} is corrupt (checksum mismatch)")
-        return decode_record(buf)
+        return decode_record(buf, fields)
 
     def read_field(self, name: str, steps: range | None = None) -> list[Any]:
         """One field of every step (or of ``steps``), e.g. for time series."""
