@@ -406,3 +406,20 @@ def test_gardens_point_frames_encode_to_h264_and_read_back(tmp_path: Path) -> No
             ]
         )
     assert err < 4.0
+
+
+@pytest.mark.parametrize(("codec", "ext"), [("h264", ".mp4"), ("vp9", ".webm")])
+def test_written_videos_have_a_key_frame_every_two_seconds(
+    tmp_path: Path, codec: str, ext: str
+) -> None:
+    p = tmp_path / f"k{ext}"
+    make_video(p, 40, codec)  # 8 fps, 5 s: a key frame at 0 and at most 2 s apart
+    with av.open(str(p)) as box:
+        stream = box.streams.video[0]
+        keys = sorted(
+            int(pk.pts) for pk in box.demux(stream) if pk.is_keyframe and pk.pts is not None
+        )
+        tb = float(stream.time_base or 1)
+    t_key = np.array(keys) * tb
+    assert t_key[0] == 0.0 and len(t_key) >= 3
+    assert np.diff(np.append(t_key, 5.0)).max() <= 2.0 + 1e-3

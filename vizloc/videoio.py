@@ -14,7 +14,8 @@ codec      encoder                        containers          notes
 
 Frames are ``(H, W, 3)`` uint8 BGR, all of one size. The file is written under a temporary
 name in the destination folder (``.NAME.partial.EXT``) and renamed at the end, so an error
-never leaves a half-written video behind.
+never leaves a half-written video behind. The PyAV codecs put a key frame every
+``KEYFRAME_INTERVAL_S`` (2 s), so a random-access read decodes at most 2 s of video.
 """
 
 from __future__ import annotations
@@ -47,7 +48,7 @@ _PYAV = {
     "vp8": ("libvpx", {"crf": "10", "b": "4M", "deadline": "realtime", "cpu-used": "8"}),
 }
 _FOURCC = {"mp4v": "mp4v", "mjpg": "MJPG"}
-IMAGE_EXTS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff")
+KEYFRAME_INTERVAL_S = 2.0  # PyAV codecs: a key frame every 2 s keeps seeking (scrubbing) cheap
 
 __all__ = ["CODECS", "encode_image_folder", "write_video"]
 
@@ -145,6 +146,7 @@ def _write_pyav(
         stream = out.add_stream(name, rate=rate, options=opts)
         assert isinstance(stream, av.VideoStream)
         stream.width, stream.height, stream.pix_fmt = w, h, "yuv420p"
+        stream.codec_context.gop_size = max(1, round(KEYFRAME_INTERVAL_S * fps))
         frame: np.ndarray | None = first
         while frame is not None:
             _check_frame(frame, n, first.shape)
