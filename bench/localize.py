@@ -157,6 +157,7 @@ def main() -> int:
     cache = Path(args.cache)
     cache.mkdir(parents=True, exist_ok=True)
     drive, map_dir = prepare(cache, 180.0)
+    print(f"map: {load_map(map_dir).size} key frames")
     query = drive / "query.mp4"
     meta = probe(query)
     print(

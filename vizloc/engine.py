@@ -20,6 +20,7 @@ from vizloc import route_filter as rf
 from vizloc.errors import ConfigError
 from vizloc.geo import Track, track_positions_at
 from vizloc.keyframes import KeyframeMap
+from vizloc.prefetch import prefetch
 from vizloc.scorers import SCORER_NAMES, Scorer, make_scorer
 from vizloc.sources import Frame, open_source
 
@@ -264,7 +265,7 @@ def localize(
     rng = np.random.default_rng(seed)
     state = rf.init_state(ctx.model, ctx.cfg.filter, rng)
     with open_source(query, fps=ctx.cfg.fps) as src:
-        frames = src.frames(start=ctx.cfg.start, stop=ctx.cfg.stop, stride=ctx.cfg.stride)
+        frames = prefetch(src.frames(start=ctx.cfg.start, stop=ctx.cfg.stop, stride=ctx.cfg.stride))
         for k, frame in enumerate(frames):
             state, step = localize_step(state, frame, k, ctx, rng)
             yield step
