@@ -152,7 +152,7 @@ def _frozen(a: np.ndarray | None, dtype: type) -> np.ndarray | None:
     return out
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Track:
     """A geo-referenced trajectory, K points (arrays are read-only).
 

@@ -264,7 +264,12 @@ def open_source(path: str | Path, *, fps: float | None = None) -> FrameSource:
 
 # --------------------------------------------------------------------------- sources
 class FrameSource:
-    """Common interface: ``meta``, ``frames(...)``, ``read(i)``, ``close()``; a context manager."""
+    """Common interface: ``meta``, ``frames(...)``, ``read(i)``, ``close()``; a context manager.
+
+    Each ``frames()`` call decodes through its own file handle; ``read`` keeps one decoder
+    positioned after the last frame it returned (a read a little ahead decodes forward, any
+    other seeks to the key frame before the target). Not safe to share between threads.
+    """
 
     meta: SourceMeta
 

@@ -216,6 +216,7 @@ def generate_drive(out_dir: str | Path, cfg: SynthConfig | None = None) -> dict[
     if out.exists() and not out.is_dir():
         raise InputError(out, "output path exists and is not a folder")
     out.mkdir(parents=True, exist_ok=True)
+    (out / "manifest.json").unlink(missing_ok=True)  # present again only once all files are new
     rng = np.random.default_rng(cfg.seed)
     t_map, s_map, d_map, t_q, s_q, d_q = plan_drives(cfg, rng)
     street = build_street(rng, float(s_map[-1]), cfg.street, cfg.light.shadow_strength)
