@@ -1,0 +1,371 @@
+"""Image-to-map scorers: one query frame against every key frame of a map gives K(t).
+
+A scorer turns a frame into a small float32 descriptor (:meth:`Scorer.describe`) and scores a
+query descriptor against a stack of map descriptors ``refs (M, h, w)`` in one vectorised call
+(:meth:`Scorer.score`), returning one similarity per key frame, **higher = better**, about 0 for
+unrelated images and 1 for identical ones. The particle filter turns K into a likelihood.
+
+Both scorers compare the *central window* of each reference (``shift_x_px``/``shift_y_px``
+pixels cut from every side) with the equally sized windows of the query at every offset
+``(dx, dy)`` in ``[-shift_x_px, shift_x_px] × [-shift_y_px, shift_y_px]``, and keep the best
+offset: a template search that tolerates the camera being a little off the mapped line.
+References are processed in chunks of ``chunk_refs`` so temporaries stay small for any M.
+
+``edge-ncc`` — the image correlation of Schlachtman (2010) §3.2.4: grey → Canny edges (at
+``edge_scale`` × the descriptor size, thresholds from the image's gradient quantiles) →
+Gaussian blur (tolerance to small misalignment) → area-downsample to ``size_wh_px``. The score is
+the zero-mean normalised cross-correlation
+
+    K_m = max_s  Σ_p (r_m(p) - r̄_m)(q_s(p) - q̄_s) / (‖r_m - r̄_m‖ ‖q_s - q̄_s‖),
+
+over the window pixels p. ``describe`` already normalises the central window of every descriptor
+(zero mean, unit L2 norm), so scoring is one matrix product ``R (M, h·w) @ Q (h·w, S)`` with the
+S shifted, normalised query windows zero-padded to full size. K ∈ [-1, 1]; a flat window
+(no edges) correlates 0 with everything.
+
+``patch-sad`` — SeqSLAM's image difference (Milford & Wyeth, ICRA 2012): grey → area-downsample to
+``size_wh_px`` → patch normalisation (``patch_px`` tiles to zero mean, unit std) → mean absolute
+difference D over the window, minimised over horizontal shifts (``shift_y_px`` is 0 by default).
+It is mapped to
+
+    K_m = 1 - min_s D_{m,s} / E[D],  E[D] = 2/√π ≈ 1.128,
+
+the expected |a - b| of two independent unit-variance Gaussians, so unrelated images score ≈ 0 and
+identical ones 1. For speed the differences are taken on descriptors quantised to 1/16 std in
+uint8 (``cv2.absdiff``; the range is -8 … +7.94 std, and a patch-normalised tile of n pixels
+never exceeds √(n-1) std, so tiles up to 8×8 never saturate); the sums are integers, so chunked,
+subset and full scoring agree bit for bit.
+
+Defaults were chosen on three pairs of different character (bench/scorer_accuracy.py: Gardens
+Point day→day with a lateral offset, day→night, Nordland summer→winter at 64×32 native): a
+shift range of about ±10 % of the width (lateral offsets between traversals), Canny keeping only
+the strongest 5 % of gradients (snow, foliage and night noise give many weak edges).
+
+References
+----------
+M. P. Schlachtman, "Monocular vision and image correlation to accomplish autonomous
+localization", MS thesis, Cal Poly San Luis Obispo, 2010.
+M. J. Milford, G. F. Wyeth, "SeqSLAM: Visual route-based navigation for sunny summer days and
+stormy winter nights", ICRA 2012.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+import cv2
+import numpy as np
+
+from vizloc.errors import ConfigError
+from vizloc.preprocess import (
+    auto_canny_thresholds,
+    patch_normalise,
+    resize,
+    smooth,
+    to_gray,
+)
+
+SCORER_NAMES = ("patch-sad", "edge-ncc")
+
+_SAD_LEVELS_PER_STD = 16.0  # uint8 quantisation of patch-normalised values: 1/16 std steps
+_EXPECTED_ABS_DIFF = 2.0 / np.sqrt(np.pi)  # E|a - b| for independent a, b ~ N(0, 1)
+
+
+@runtime_checkable
+class Scorer(Protocol):
+    """Describes frames and scores one query descriptor against many map descriptors."""
+
+    name: str
+
+    def describe(self, image: np.ndarray) -> np.ndarray:
+        """One BGR or grey frame (any size) → ``(h, w)`` float32 descriptor."""
+        ...
+
+    def score(
+        self, query: np.ndarray, refs: np.ndarray, index: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Similarity K of ``query (h, w)`` to ``refs (M, h, w)``: ``(M,)`` or ``(S,)`` float32.
+
+        ``index`` (S,) int selects the key frames to score; higher = better.
+        """
+        ...
+
+
+def _check_size(field: str, size_wh_px: tuple[int, int], shift_x: int, shift_y: int) -> None:
+    width, height = size_wh_px
+    if width < 4 or height < 4:
+        raise ConfigError(field, f"descriptor must be at least 4×4 px, got {size_wh_px}")
+    if shift_x < 0 or 2 * shift_x > width - 2:
+        raise ConfigError("shift_x_px", f"must be in [0, {(width - 2) // 2}], got {shift_x}")
+    if shift_y < 0 or 2 * shift_y > height - 2:
+        raise ConfigError("shift_y_px", f"must be in [0, {(height - 2) // 2}], got {shift_y}")
+
+
+def _check_chunk(chunk_refs: int) -> None:
+    if chunk_refs < 1:
+        raise ConfigError("chunk_refs", f"must be >= 1, got {chunk_refs}")
+
+
+@dataclass(frozen=True)
+class EdgeNccConfig:
+    """Edge-image normalised cross-correlation (the thesis's image correlation).
+
+    size_wh_px: descriptor (width, height) in pixels; every frame is resized to it.
+    edge_scale: Canny runs at ``edge_scale × size_wh_px`` (edges of the scene's structure,
+        not of leaves and sensor noise), then the edge map is area-averaged down.
+    canny_quantile: quantile of the gradient magnitude used as Canny's high threshold.
+    blur_sigma_px: Gaussian blur of the edge map, in descriptor pixels.
+    shift_x_px, shift_y_px: ± search range of the query offset, in descriptor pixels.
+    chunk_refs: references per matrix product (memory ≈ chunk × h·w × 4 bytes).
+    """
+
+    size_wh_px: tuple[int, int] = (64, 32)
+    edge_scale: int = 6
+    canny_quantile: float = 0.95
+    blur_sigma_px: float = 0.5
+    shift_x_px: int = 6
+    shift_y_px: int = 1
+    chunk_refs: int = 4096
+
+    def __post_init__(self) -> None:
+        _check_size("size_wh_px", self.size_wh_px, self.shift_x_px, self.shift_y_px)
+        if not 1 <= self.edge_scale <= 16:
+            raise ConfigError("edge_scale", f"must be in [1, 16], got {self.edge_scale}")
+        if not 0.0 < self.canny_quantile < 1.0:
+            raise ConfigError("canny_quantile", f"must be in (0, 1), got {self.canny_quantile}")
+        if not self.blur_sigma_px >= 0:
+            raise ConfigError("blur_sigma_px", f"must be >= 0, got {self.blur_sigma_px}")
+        _check_chunk(self.chunk_refs)
+
+
+@dataclass(frozen=True)
+class PatchSadConfig:
+    """SeqSLAM-style patch-normalised sum of absolute differences.
+
+    size_wh_px: low-resolution grey image (width, height) in pixels.
+    patch_px: side of the patch-normalisation tiles, pixels.
+    shift_x_px, shift_y_px: ± search range of the query offset, in descriptor pixels.
+    chunk_refs: references per vectorised block.
+    """
+
+    size_wh_px: tuple[int, int] = (48, 24)
+    patch_px: int = 6
+    shift_x_px: int = 6
+    shift_y_px: int = 0
+    chunk_refs: int = 512
+
+    def __post_init__(self) -> None:
+        _check_size("size_wh_px", self.size_wh_px, self.shift_x_px, self.shift_y_px)
+        if not 2 <= self.patch_px <= min(self.size_wh_px):
+            raise ConfigError(
+                "patch_px", f"must be in [2, {min(self.size_wh_px)}], got {self.patch_px}"
+            )
+        _check_chunk(self.chunk_refs)
+
+
+def _check_refs(
+    query: np.ndarray, refs: np.ndarray, index: np.ndarray | None, shape_hw: tuple[int, int]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    q = np.asarray(query, dtype=np.float32)
+    r = np.asarray(refs, dtype=np.float32)
+    if q.shape != shape_hw:
+        raise ConfigError("query", f"expected descriptor shape {shape_hw}, got {q.shape}")
+    if r.ndim != 3 or r.shape[1:] != shape_hw:
+        raise ConfigError("refs", f"expected (M, {shape_hw[0]}, {shape_hw[1]}), got {r.shape}")
+    idx = None
+    if index is not None:
+        idx = np.asarray(index)
+        if idx.ndim != 1 or (idx.size and not np.issubdtype(idx.dtype, np.integer)):
+            raise ConfigError("index", f"expected (S,) integers, got {idx.dtype} {idx.shape}")
+        idx = idx.astype(np.intp)
+        if idx.size and (idx.min() < 0 or idx.max() >= r.shape[0]):
+            raise ConfigError("index", f"key-frame indices must be in [0, {r.shape[0]})")
+    return q, r, idx
+
+
+def _ref_chunks(refs: np.ndarray, index: np.ndarray | None, chunk: int) -> Iterator[np.ndarray]:
+    """Blocks of ``refs`` (views for the full set, gathered copies for an index subset)."""
+    count = refs.shape[0] if index is None else index.size
+    for start in range(0, count, chunk):
+        if index is None:
+            yield refs[start : start + chunk]
+        else:
+            yield refs[index[start : start + chunk]]
+
+
+def _shift_windows(desc: np.ndarray, shift_x: int, shift_y: int) -> np.ndarray:
+    """All ``(2·sy+1)·(2·sx+1)`` windows of the size of the central window: ``(S, hc, wc)``."""
+    height, width = desc.shape
+    hc, wc = height - 2 * shift_y, width - 2 * shift_x
+    views = np.lib.stride_tricks.sliding_window_view(desc, (hc, wc))  # (2sy+1, 2sx+1, hc, wc)
+    return views.reshape(-1, hc, wc)
+
+
+def _unit_zero_mean(x: np.ndarray) -> np.ndarray:
+    """Each row of ``x (S, n)`` to zero mean and unit L2 norm; flat rows to 0 (float64)."""
+    x = x.astype(np.float64)
+    x = x - x.mean(axis=1, keepdims=True)
+    norm = np.sqrt(np.sum(x * x, axis=1, keepdims=True))
+    flat = norm < 1e-9
+    return np.where(flat, 0.0, x / np.where(flat, 1.0, norm))
+
+
+class EdgeNccScorer:
+    """``edge-ncc``: blurred Canny edges, zero-mean NCC, max over a small shift search."""
+
+    name = "edge-ncc"
+
+    def __init__(self, cfg: EdgeNccConfig | None = None) -> None:
+        self.cfg = cfg if cfg is not None else EdgeNccConfig()
+
+    @property
+    def shape_hw(self) -> tuple[int, int]:
+        """Descriptor shape ``(h, w)``."""
+        return self.cfg.size_wh_px[1], self.cfg.size_wh_px[0]
+
+    def describe(self, image: np.ndarray) -> np.ndarray:
+        """Frame → ``(h, w)`` float32 blurred edge density, central window zero-mean unit-norm."""
+        c = self.cfg
+        width, height = c.size_wh_px
+        gray = to_gray(image)
+        # Canny at edge_scale × the descriptor size, but never above the native size: edges of
+        # an upsampled image are edges of the interpolation (Nordland is 64×32 natively).
+        work_w = min(width * c.edge_scale, max(gray.shape[1], width))
+        work_h = min(height * c.edge_scale, max(gray.shape[0], height))
+        work = resize(gray, (work_w, work_h))
+        low, high = auto_canny_thresholds(work, c.canny_quantile)
+        edges = cv2.Canny(work, low, high)
+        blurred = smooth(edges, c.blur_sigma_px * work_w / width) / 255.0
+        desc = resize(blurred, c.size_wh_px).astype(np.float64)
+        sy, sx = c.shift_y_px, c.shift_x_px
+        centre = desc[sy : height - sy, sx : width - sx]
+        mean = centre.mean()
+        norm = np.sqrt(np.sum((centre - mean) ** 2))
+        if norm < 1e-9:
+            return np.zeros((height, width), np.float32)
+        return ((desc - mean) / norm).astype(np.float32)
+
+    def score(
+        self, query: np.ndarray, refs: np.ndarray, index: np.ndarray | None = None
+    ) -> np.ndarray:
+        """NCC of ``query (h, w)`` with each of ``refs (M, h, w)`` (or ``refs[index]``).
+
+        Returns ``(M,)`` (or ``(S,)``) float32 in [-1, 1], the best over all shifts.
+        """
+        k = self.score_shifts(query, refs, index)
+        return k.reshape(k.shape[0], k.shape[1] * k.shape[2]).max(axis=1, initial=-np.inf)
+
+    def score_shifts(
+        self, query: np.ndarray, refs: np.ndarray, index: np.ndarray | None = None
+    ) -> np.ndarray:
+        """NCC at every offset: ``(M or S, 2·shift_y_px + 1, 2·shift_x_px + 1)`` float32.
+
+        Entry ``[m, shift_y_px + dy, shift_x_px + dx]`` compares the reference's central window
+        with the query window moved by ``(dx, dy)``: it peaks where the query shows the
+        reference's content moved ``dx`` pixels right and ``dy`` down.
+        """
+        c = self.cfg
+        height, width = self.shape_hw
+        q, r, idx = _check_refs(query, refs, index, self.shape_hw)
+        sy, sx = c.shift_y_px, c.shift_x_px
+        windows = _shift_windows(q, sx, sy)
+        n_shift = windows.shape[0]
+        unit = _unit_zero_mean(windows.reshape(n_shift, -1))
+        # Zero-padding the windows to full size lets the (unnormalised) reference rows enter
+        # the product as they are; their central windows are zero-mean, unit-norm already.
+        padded = np.zeros((n_shift, height, width), np.float32)
+        padded[:, sy : height - sy, sx : width - sx] = unit.reshape(windows.shape)
+        q_mat = np.ascontiguousarray(padded.reshape(n_shift, -1).T)  # (h·w, S)
+        out = np.empty((r.shape[0] if idx is None else idx.size, n_shift), np.float32)
+        pos = 0
+        for block in _ref_chunks(r, idx, c.chunk_refs):
+            out[pos : pos + block.shape[0]] = block.reshape(block.shape[0], -1) @ q_mat
+            pos += block.shape[0]
+        np.clip(out, -1.0, 1.0, out=out)  # float32 rounding can overshoot ±1 by ~1e-6
+        return out.reshape(-1, 2 * sy + 1, 2 * sx + 1)
+
+
+class PatchSadScorer:
+    """``patch-sad``: patch-normalised low-res grey, mean |difference|, min over shifts."""
+
+    name = "patch-sad"
+
+    def __init__(self, cfg: PatchSadConfig | None = None) -> None:
+        self.cfg = cfg if cfg is not None else PatchSadConfig()
+
+    @property
+    def shape_hw(self) -> tuple[int, int]:
+        """Descriptor shape ``(h, w)``."""
+        return self.cfg.size_wh_px[1], self.cfg.size_wh_px[0]
+
+    def describe(self, image: np.ndarray) -> np.ndarray:
+        """Frame → ``(h, w)`` float32 patch-normalised low-resolution grey image."""
+        small = resize(to_gray(image), self.cfg.size_wh_px)
+        return patch_normalise(small, self.cfg.patch_px)
+
+    def score(
+        self, query: np.ndarray, refs: np.ndarray, index: np.ndarray | None = None
+    ) -> np.ndarray:
+        """``1 - MAD / (2/√π)`` of ``query (h, w)`` with each of ``refs (M, h, w)``.
+
+        Returns ``(M,)`` (or ``(S,)``) float32 ≤ 1, the best over all shifts.
+        """
+        k = self.score_shifts(query, refs, index)
+        return k.reshape(k.shape[0], k.shape[1] * k.shape[2]).max(axis=1, initial=-np.inf)
+
+    def score_shifts(
+        self, query: np.ndarray, refs: np.ndarray, index: np.ndarray | None = None
+    ) -> np.ndarray:
+        """K at every offset: ``(M or S, 2·shift_y_px + 1, 2·shift_x_px + 1)`` float32.
+
+        Same offset convention as :meth:`EdgeNccScorer.score_shifts`.
+        """
+        c = self.cfg
+        height, width = self.shape_hw
+        q, r, idx = _check_refs(query, refs, index, self.shape_hw)
+        sy, sx = c.shift_y_px, c.shift_x_px
+        n_pix = (height - 2 * sy) * (width - 2 * sx)
+        windows = _quantise(_shift_windows(q, sx, sy).reshape(-1, n_pix))  # (S, n) uint8
+        n_shift = windows.shape[0]
+        sad = np.empty((r.shape[0] if idx is None else idx.size, n_shift), np.int32)
+        tiled = np.zeros((n_shift, 0, n_pix), np.uint8)
+        pos = 0
+        for block in _ref_chunks(r, idx, c.chunk_refs):
+            n_blk = block.shape[0]
+            levels = _quantise(block.reshape(n_blk, -1)).reshape(n_blk, height, width)
+            centre = np.ascontiguousarray(levels[:, sy : height - sy, sx : width - sx])
+            centre = centre.reshape(n_blk, n_pix)
+            if tiled.shape[1] < n_blk:  # each query window repeated once per chunk row
+                tiled = np.repeat(windows[:, None, :], n_blk, axis=1)  # (S, C, n)
+            for s in range(n_shift):  # a dozen shifts; each is one SIMD pass over the chunk
+                diff = cv2.absdiff(centre, tiled[s, :n_blk])
+                row_sums = cv2.reduce(diff, 1, cv2.REDUCE_SUM, dtype=cv2.CV_32S)  # (C, 1)
+                sad[pos : pos + n_blk, s] = row_sums[:, 0]
+            pos += n_blk
+        mad = sad.astype(np.float64) / (_SAD_LEVELS_PER_STD * n_pix)
+        k = (1.0 - mad / _EXPECTED_ABS_DIFF).astype(np.float32)
+        return k.reshape(-1, 2 * sy + 1, 2 * sx + 1)
+
+
+def _quantise(z: np.ndarray) -> np.ndarray:
+    """``(R, n)`` patch-normalised values → uint8 at 1/16 std per level, 128 = 0.
+
+    One saturating, rounding pass: ``cv2.addWeighted`` computes ``z·16 + 0·z + 128``.
+    """
+    z = np.ascontiguousarray(z, dtype=np.float32)
+    return cv2.addWeighted(z, _SAD_LEVELS_PER_STD, z, 0.0, 128.0, dtype=cv2.CV_8U)
+
+
+def make_scorer(name: str, cfg: EdgeNccConfig | PatchSadConfig | None = None) -> Scorer:
+    """The scorer called ``name`` (one of :data:`SCORER_NAMES`) with ``cfg`` or its defaults."""
+    if name == "edge-ncc":
+        if cfg is not None and not isinstance(cfg, EdgeNccConfig):
+            raise ConfigError("cfg", f"edge-ncc takes an EdgeNccConfig, got {type(cfg).__name__}")
+        return EdgeNccScorer(cfg)
+    if name == "patch-sad":
+        if cfg is not None and not isinstance(cfg, PatchSadConfig):
+            raise ConfigError("cfg", f"patch-sad takes a PatchSadConfig, got {type(cfg).__name__}")
+        return PatchSadScorer(cfg)
+    raise ConfigError("scorer", f"unknown scorer {name!r}; choose one of {', '.join(SCORER_NAMES)}")
