@@ -8,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from vizloc.errors import ConfigError, InputError
 from vizloc.geo import (
@@ -78,6 +80,23 @@ def test_enu_round_trip_is_below_a_millimetre(origin: tuple[float, float]) -> No
     e2, n2, u2 = wgs84_to_enu(lat, lon, alt, *origin, 12.0)
     err = np.sqrt((e2 - e) ** 2 + (n2 - n) ** 2 + (u2 - u) ** 2)
     assert err.max() < 1e-3
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    lat0=st.floats(-89.99, 89.99),
+    lon0=st.floats(-180.0, 180.0),
+    e=st.floats(-20000.0, 20000.0),
+    n=st.floats(-20000.0, 20000.0),
+    u=st.floats(-500.0, 3000.0),
+)
+def test_enu_round_trip_holds_anywhere_on_earth(
+    lat0: float, lon0: float, e: float, n: float, u: float
+) -> None:
+    lat, lon, alt = enu_to_wgs84(e, n, u, lat0, lon0)
+    assert abs(float(lat)) <= 90.0 and abs(float(lon)) <= 180.0
+    e2, n2, u2 = wgs84_to_enu(lat, lon, alt, lat0, lon0)
+    assert math.dist((float(e2), float(n2), float(u2)), (e, n, u)) < 1e-3
 
 
 def test_enu_distance_matches_great_circle_for_short_baselines() -> None:

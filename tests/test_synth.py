@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from vizloc import cli_synth
-from vizloc.errors import ConfigError
+from vizloc.errors import ConfigError, InputError
 from vizloc.geo import Route, Track, load_track, wgs84_to_enu
 from vizloc.sources import open_source, probe
 from vizloc.synth import SynthConfig, generate_drive, plan_drives
@@ -152,6 +152,13 @@ def test_query_frames_are_darker_and_warmer_yet_show_the_same_places(drive: Path
     # measured for this seed: 0.57 vs 0.42, and 73 % of the query frames
     assert np.mean(same) > np.mean(far) + 0.08
     assert np.mean(np.array(same) > np.array(far)) >= 0.6
+
+
+def test_an_output_path_that_is_a_file_is_refused(tmp_path: Path) -> None:
+    (tmp_path / "f").write_text("x")
+    with pytest.raises(InputError, match="exists and is not a folder") as err:
+        generate_drive(tmp_path / "f", TINY)
+    assert err.value.path.endswith("f")
 
 
 def test_bad_config_names_the_parameter() -> None:
