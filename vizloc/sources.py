@@ -344,19 +344,27 @@ class VideoSource(FrameSource):
         self._reader: Generator[Frame, None, None] | None = None
         self._next = 0
 
-    def _decode(self, start: int) -> Generator[Frame, None, None]:
-        """Frames ``start, start + 1, …`` until the data ends; raises on early end or bad data."""
+    def _decode(self, start: int, seek: bool = True) -> Generator[Frame, None, None]:
+        """Frames ``start, start + 1, …`` until the data ends; raises on early end or bad data.
+
+        If a seek lands past ``start`` (a container with a poor index), decoding restarts
+        from the beginning of the file instead.
+        """
         n = self.meta.frames
         box = _open_container(self._path)
         expect = start
         try:
             stream = box.streams.video[0]
             stream.thread_type = "AUTO"
-            if start > 0:
+            if start > 0 and seek:
                 box.seek(int(self._pts[start]), stream=stream, backward=True, any_frame=False)
             last = -1
             for vf in box.decode(stream):
                 i = self._index_of.get(int(vf.pts), last + 1) if vf.pts is not None else last + 1
+                if last == -1 and i > start and seek and start > 0:
+                    box.close()
+                    yield from self._decode(start, seek=False)
+                    return
                 last = i
                 if i < start:
                     continue
