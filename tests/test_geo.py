@@ -348,3 +348,12 @@ def test_route_with_repeated_points_and_bad_input() -> None:
         Route(np.zeros((3, 2)))
     with pytest.raises(ConfigError, match="K >= 2"):
         Route(np.zeros((1, 2)))
+
+
+def test_csv_with_carriage_return_line_endings_keeps_line_numbers(tmp_path: Path) -> None:
+    (tmp_path / "cr.csv").write_bytes(b"t_s,x_m,y_m\r0,0,0\r1,1,0\r")
+    np.testing.assert_allclose(load_track(tmp_path / "cr.csv").xy_m, [[0, 0], [1, 0]])
+    (tmp_path / "bad.csv").write_bytes(b"t_s,x_m,y_m\r0,0,0\r1,abc,0\r")
+    with pytest.raises(InputError) as err:
+        load_track(tmp_path / "bad.csv")
+    assert err.value.line == 3
