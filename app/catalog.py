@@ -1,0 +1,193 @@
+"""The SQLite catalogue of sources, maps and runs (stdlib ``sqlite3``).
+
+One file, ``<data_dir>/catalog.sqlite``, three tables. Every write is one transaction; a
+connection is opened per operation (cheap, and safe across the job threads). Rows come back as
+plain dicts; JSON columns (``*_json``) are decoded into the key without the suffix.
+
+Statuses: a map is ``queued | building | done | failed | interrupted``; a run is
+``queued | running | paused | done | failed | interrupted``. :meth:`Catalog.mark_interrupted`
+runs at start-up: a job that was computing when the process died is ``interrupted`` (its
+RunStore keeps every step that was completely written).
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import time
+import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS sources (
+    id TEXT PRIMARY KEY, name TEXT NOT NULL, kind TEXT NOT NULL, path TEXT NOT NULL,
+    track_path TEXT, frames INTEGER NOT NULL, fps REAL NOT NULL, width INTEGER NOT NULL,
+    height INTEGER NOT NULL, duration_s REAL NOT NULL, codec TEXT NOT NULL,
+    bytes INTEGER NOT NULL, created_at REAL NOT NULL
+);
+CREATE TABLE IF NOT EXISTS maps (
+    id TEXT PRIMARY KEY, source_id TEXT NOT NULL REFERENCES sources(id), status TEXT NOT NULL,
+    path TEXT NOT NULL, frames_read INTEGER NOT NULL DEFAULT 0,
+    frames_total INTEGER NOT NULL DEFAULT 0, keyframes INTEGER NOT NULL DEFAULT 0,
+    config_json TEXT NOT NULL, error TEXT, created_at REAL NOT NULL, updated_at REAL NOT NULL
+);
+CREATE TABLE IF NOT EXISTS runs (
+    id TEXT PRIMARY KEY, map_id TEXT NOT NULL REFERENCES maps(id),
+    query_id TEXT NOT NULL REFERENCES sources(id), status TEXT NOT NULL, path TEXT NOT NULL,
+    steps INTEGER NOT NULL DEFAULT 0, total INTEGER NOT NULL DEFAULT 0,
+    truth TEXT, seed INTEGER NOT NULL, config_json TEXT NOT NULL, metrics_json TEXT,
+    error TEXT, created_at REAL NOT NULL, updated_at REAL NOT NULL,
+    started_at REAL, finished_at REAL
+);
+"""
+
+ACTIVE_MAP = ("queued", "building")
+ACTIVE_RUN = ("queued", "running", "paused")
+
+
+def new_id(prefix: str) -> str:
+    """A short random id such as ``run-3f9a0c1d2b4e``."""
+    return f"{prefix}-{uuid.uuid4().hex[:12]}"
+
+
+def _row(row: sqlite3.Row | None) -> dict[str, Any] | None:
+    if row is None:
+        return None
+    out: dict[str, Any] = {}
+    for key in row.keys():
+        value = row[key]
+        if key.endswith("_json"):
+            out[key[: -len("_json")]] = None if value is None else json.loads(value)
+        else:
+            out[key] = value
+    return out
+
+
+def _encode(fields: dict[str, Any]) -> dict[str, Any]:
+    out = {}
+    for key, value in fields.items():
+        if key in ("config", "metrics"):
+            out[f"{key}_json"] = None if value is None else json.dumps(value)
+        else:
+            out[key] = value
+    return out
+
+
+class Catalog:
+    """Sources, maps and runs of one data folder."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        with self._tx() as db:
+            db.executescript(_SCHEMA)
+
+    @contextmanager
+    def _tx(self) -> Iterator[sqlite3.Connection]:
+        db = sqlite3.connect(self.path, timeout=30.0)
+        db.row_factory = sqlite3.Row
+        db.execute("PRAGMA foreign_keys = ON")
+        try:
+            with db:  # commit on success, roll back on an exception
+                yield db
+        finally:
+            db.close()
+
+    def _insert(self, table: str, fields: dict[str, Any]) -> dict[str, Any]:
+        enc = _encode(fields)
+        cols = ", ".join(enc)
+        marks = ", ".join("?" for _ in enc)
+        with self._tx() as db:
+            db.execute(f"INSERT INTO {table} ({cols}) VALUES ({marks})", tuple(enc.values()))
+        got = self._get(table, fields["id"])
+        assert got is not None
+        return got
+
+    def _get(self, table: str, id_: str) -> dict[str, Any] | None:
+        with self._tx() as db:
+            return _row(db.execute(f"SELECT * FROM {table} WHERE id = ?", (id_,)).fetchone())
+
+    def _list(
+        self, table: str, where: str = "", args: tuple[Any, ...] = ()
+    ) -> list[dict[str, Any]]:
+        with self._tx() as db:
+            rows = db.execute(f"SELECT * FROM {table} {where} ORDER BY created_at, id", args)
+            return [r for r in map(_row, rows.fetchall()) if r is not None]
+
+    def _update(self, table: str, id_: str, fields: dict[str, Any]) -> None:
+        enc = _encode(fields)
+        if table != "sources":
+            enc["updated_at"] = time.time()
+        sets = ", ".join(f"{k} = ?" for k in enc)
+        with self._tx() as db:
+            db.execute(f"UPDATE {table} SET {sets} WHERE id = ?", (*enc.values(), id_))
+
+    # -- sources ---------------------------------------------------------------------------
+    def add_source(self, **fields: Any) -> dict[str, Any]:
+        return self._insert("sources", {"created_at": time.time(), **fields})
+
+    def get_source(self, id_: str) -> dict[str, Any] | None:
+        return self._get("sources", id_)
+
+    def list_sources(self) -> list[dict[str, Any]]:
+        return self._list("sources")
+
+    def source_users(self, id_: str) -> list[str]:
+        """Ids of the maps and runs that use source ``id_``."""
+        with self._tx() as db:
+            maps = db.execute("SELECT id FROM maps WHERE source_id = ?", (id_,)).fetchall()
+            runs = db.execute("SELECT id FROM runs WHERE query_id = ?", (id_,)).fetchall()
+        return [r[0] for r in maps] + [r[0] for r in runs]
+
+    def update_source(self, id_: str, **fields: Any) -> None:
+        self._update("sources", id_, fields)
+
+    def delete_source(self, id_: str) -> None:
+        with self._tx() as db:
+            db.execute("DELETE FROM sources WHERE id = ?", (id_,))
+
+    # -- maps ------------------------------------------------------------------------------
+    def add_map(self, **fields: Any) -> dict[str, Any]:
+        now = time.time()
+        return self._insert("maps", {"created_at": now, "updated_at": now, **fields})
+
+    def get_map(self, id_: str) -> dict[str, Any] | None:
+        return self._get("maps", id_)
+
+    def list_maps(self) -> list[dict[str, Any]]:
+        return self._list("maps")
+
+    def update_map(self, id_: str, **fields: Any) -> None:
+        self._update("maps", id_, fields)
+
+    # -- runs ------------------------------------------------------------------------------
+    def add_run(self, **fields: Any) -> dict[str, Any]:
+        now = time.time()
+        return self._insert("runs", {"created_at": now, "updated_at": now, **fields})
+
+    def get_run(self, id_: str) -> dict[str, Any] | None:
+        return self._get("runs", id_)
+
+    def list_runs(self) -> list[dict[str, Any]]:
+        return self._list("runs")
+
+    def update_run(self, id_: str, **fields: Any) -> None:
+        self._update("runs", id_, fields)
+
+    # -- start-up --------------------------------------------------------------------------
+    def mark_interrupted(self) -> int:
+        """Jobs left active by a previous process become ``interrupted``; returns how many."""
+        now = time.time()
+        with self._tx() as db:
+            a = db.execute(
+                "UPDATE maps SET status = 'interrupted', updated_at = ? WHERE status IN (?, ?)",
+                (now, *ACTIVE_MAP),
+            ).rowcount
+            b = db.execute(
+                "UPDATE runs SET status = 'interrupted', updated_at = ? WHERE status IN (?, ?, ?)",
+                (now, *ACTIVE_RUN),
+            ).rowcount
+        return int(a) + int(b)

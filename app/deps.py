@@ -1,0 +1,52 @@
+"""FastAPI dependencies: the shared :class:`~app.state.AppState` and 404 lookups."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+from fastapi import Depends, HTTPException, Path, Request, WebSocket
+
+from app.state import AppState
+
+
+def get_state(request: Request) -> AppState:
+    state: AppState = request.app.state.vizloc
+    return state
+
+
+def ws_state(websocket: WebSocket) -> AppState:
+    state: AppState = websocket.app.state.vizloc
+    return state
+
+
+StateDep = Annotated[AppState, Depends(get_state)]
+
+
+def not_found(kind: str, id_: str) -> HTTPException:
+    return HTTPException(status_code=404, detail=f"{kind} {id_!r} not found")
+
+
+def get_source_row(state: StateDep, source_id: Annotated[str, Path()]) -> dict[str, Any]:
+    row = state.catalog.get_source(source_id)
+    if row is None:
+        raise not_found("source", source_id)
+    return row
+
+
+def get_map_row(state: StateDep, map_id: Annotated[str, Path()]) -> dict[str, Any]:
+    row = state.catalog.get_map(map_id)
+    if row is None:
+        raise not_found("map", map_id)
+    return row
+
+
+def get_run_row(state: StateDep, run_id: Annotated[str, Path()]) -> dict[str, Any]:
+    row = state.run_info(run_id)
+    if row is None:
+        raise not_found("run", run_id)
+    return row
+
+
+SourceRow = Annotated[dict[str, Any], Depends(get_source_row)]
+MapRow = Annotated[dict[str, Any], Depends(get_map_row)]
+RunRow = Annotated[dict[str, Any], Depends(get_run_row)]

@@ -1,0 +1,312 @@
+"""Background jobs: map builds and localization runs in threads, with progress and control.
+
+A run job drives :func:`vizloc.engine.localize_step` itself, one query frame at a time, and
+appends each :class:`~vizloc.engine.Step` to the run's :class:`~vizloc.store.RunStore`. Between
+two steps it passes a gate where it honours the controls, so pausing and single-stepping are
+exact: ``pause`` returns once the worker is parked between steps, ``step`` lets exactly one
+more step through and returns once it is stored and the worker is parked again.
+
+At most ``max_jobs`` jobs compute at once (a semaphore); the others are ``queued``. Cancelling
+(or shutting down) a run stops it between steps: it becomes ``interrupted`` and keeps, and
+exports, the steps it computed. The catalogue holds the durable state; the live counters of an
+active job are in memory (:meth:`JobRunner.live`) and written to the catalogue a few times a
+second and at every change of status.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from app.catalog import Catalog
+from vizloc import route_filter as rf
+from vizloc.engine import LocalizeConfig, localize_step, make_context
+from vizloc.errors import VizlocError
+from vizloc.keyframes import BuildProgress, MapBuildConfig, build_map, load_map
+from vizloc.runs import STORE_DIR, make_truth, run_meta, write_exports
+from vizloc.sources import open_source
+from vizloc.store import RunStore
+
+log = logging.getLogger(__name__)
+
+_FLUSH_S = 0.25  # catalogue writes of progress at most this often
+_WAIT_S = 30.0  # longest a pause/step request waits for the worker
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """What a run job needs; paths are resolved by the caller."""
+
+    run_id: str
+    map_dir: Path
+    query_path: Path
+    run_dir: Path
+    cfg: LocalizeConfig
+    truth: str | None  # "index", a track file path, or None
+    tolerance: float | None
+    seed: int
+    delay_s: float = 0.0  # pause between steps (live demos)
+    start_paused: bool = False
+
+
+@dataclass
+class _Job:
+    id: str
+    kind: str  # "map" | "run"
+    cond: threading.Condition = field(default_factory=threading.Condition)
+    status: str = "queued"
+    steps: int = 0
+    total: int = 0
+    paused: bool = False
+    credits: int = 0
+    parked: bool = False
+    cancel: bool = False
+    finished: bool = False
+    thread: threading.Thread | None = None
+    flushed_at: float = 0.0
+
+
+class JobError(VizlocError):
+    """A control request that does not fit the job's state (HTTP 409)."""
+
+
+class JobRunner:
+    """Runs map builds and localization runs in background threads."""
+
+    def __init__(self, catalog: Catalog, max_jobs: int = 2) -> None:
+        self.catalog = catalog
+        self._slots = threading.BoundedSemaphore(max_jobs)
+        self._jobs: dict[str, _Job] = {}
+        self._lock = threading.Lock()
+
+    # -- submission ------------------------------------------------------------------------
+    def _start(self, job: _Job, target: Any, *args: Any) -> None:
+        with self._lock:
+            self._jobs[job.id] = job
+        job.thread = threading.Thread(
+            target=target, args=(job, *args), name=f"vizloc-{job.id}", daemon=True
+        )
+        job.thread.start()
+
+    def submit_map(
+        self, map_id: str, source: Path, out_dir: Path, cfg: MapBuildConfig, track: Path | None
+    ) -> None:
+        """Build a map in the background (status ``queued`` → ``building`` → ``done``)."""
+        self._start(_Job(map_id, "map"), self._build, source, out_dir, cfg, track)
+
+    def submit_run(self, spec: RunSpec) -> None:
+        """Start a localization run in the background."""
+        job = _Job(spec.run_id, "run", paused=spec.start_paused)
+        self._start(job, self._run, spec)
+
+    # -- queries and controls --------------------------------------------------------------
+    def _job(self, id_: str) -> _Job | None:
+        with self._lock:
+            return self._jobs.get(id_)
+
+    def live(self, id_: str) -> dict[str, Any] | None:
+        """Status and counters of an active job, or None when it is not running here."""
+        job = self._job(id_)
+        if job is None or job.finished:
+            return None
+        with job.cond:
+            return {"status": job.status, "steps": job.steps, "total": job.total}
+
+    def _wait(self, job: _Job, done: Any) -> None:
+        deadline = time.monotonic() + _WAIT_S
+        while not done() and not job.finished:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise JobError(f"{job.id}: the job did not respond within {_WAIT_S:g} s")
+            job.cond.wait(left)
+
+    def _active_run(self, id_: str) -> _Job:
+        job = self._job(id_)
+        if job is None or job.kind != "run" or job.finished:
+            raise JobError(f"run {id_} is not active")
+        return job
+
+    def pause(self, run_id: str) -> None:
+        """Stop the run between two steps; returns once the worker is parked."""
+        job = self._active_run(run_id)
+        with job.cond:
+            job.paused = True
+            job.cond.notify_all()
+            self._wait(job, lambda: job.parked or job.status == "queued")
+
+    def resume(self, run_id: str) -> None:
+        job = self._active_run(run_id)
+        with job.cond:
+            job.paused = False
+            job.credits = 0
+            if job.status == "paused":
+                job.status = "running"
+                self._flush_run(job, force=True)
+            job.cond.notify_all()
+
+    def step(self, run_id: str) -> None:
+        """Let exactly one step through a paused run; returns once it is stored."""
+        job = self._active_run(run_id)
+        with job.cond:
+            if not job.paused:
+                raise JobError(f"run {run_id} is not paused")
+            self._wait(job, lambda: job.parked)
+            target = job.steps + 1
+            job.credits += 1
+            job.cond.notify_all()
+            self._wait(job, lambda: job.steps >= target and job.parked)
+
+    def cancel(self, id_: str) -> bool:
+        """Ask a job to stop; True if it was active."""
+        job = self._job(id_)
+        if job is None or job.finished:
+            return False
+        with job.cond:
+            job.cancel = True
+            job.cond.notify_all()
+        return True
+
+    def shutdown(self, timeout_s: float = 30.0) -> None:
+        """Cancel every job and wait for the threads."""
+        with self._lock:
+            jobs = list(self._jobs.values())
+        for job in jobs:
+            self.cancel(job.id)
+        for job in jobs:
+            if job.thread is not None:
+                job.thread.join(timeout_s)
+
+    # -- workers ---------------------------------------------------------------------------
+    def _flush_run(self, job: _Job, force: bool = False, **extra: Any) -> None:
+        now = time.monotonic()
+        if force or now - job.flushed_at >= _FLUSH_S:
+            job.flushed_at = now
+            self.catalog.update_run(
+                job.id, status=job.status, steps=job.steps, total=job.total, **extra
+            )
+
+    def _gate(self, job: _Job, delay_s: float) -> bool:
+        """Between two steps: wait while paused (or for the delay); False to stop."""
+        with job.cond:
+            if delay_s > 0 and not job.paused and job.steps > 0:
+                job.cond.wait_for(lambda: job.cancel or job.paused, delay_s)
+            while not job.cancel and job.paused and job.credits == 0:
+                if not job.parked:
+                    job.parked = True
+                    job.status = "paused"
+                    self._flush_run(job, force=True)
+                    job.cond.notify_all()
+                job.cond.wait()
+            job.parked = False
+            if job.cancel:
+                return False
+            if job.paused:
+                job.credits -= 1
+            elif job.status != "running":
+                job.status = "running"
+                self._flush_run(job, force=True)
+            return True
+
+    def _run(self, job: _Job, spec: RunSpec) -> None:
+        with self._slots:
+            try:
+                self._run_body(job, spec)
+            except (VizlocError, OSError, ValueError) as exc:
+                self._finish_run(job, "failed", error=str(exc))
+            except Exception as exc:
+                log.exception("run %s failed", job.id)
+                self._finish_run(job, "failed", error=f"{type(exc).__name__}: {exc}")
+
+    def _finish_run(self, job: _Job, status: str, **extra: Any) -> None:
+        with job.cond:
+            job.status = status
+            self._flush_run(job, force=True, finished_at=time.time(), **extra)
+            job.finished = True
+            job.cond.notify_all()
+
+    def _run_body(self, job: _Job, spec: RunSpec) -> None:
+        if job.cancel:
+            self._finish_run(job, "interrupted", error="cancelled before it started")
+            return
+        with job.cond:
+            job.status = "paused" if job.paused else "running"
+        self._flush_run(job, force=True, started_at=time.time())
+        kmap = load_map(spec.map_dir)
+        ctx = make_context(kmap, spec.cfg, make_truth(kmap, spec.truth, spec.tolerance))
+        rng = np.random.default_rng(spec.seed)
+        state = rf.init_state(ctx.model, spec.cfg.filter, rng)
+        meta = run_meta(ctx, spec.query_path, spec.seed, spec.map_dir)
+        started = time.perf_counter()
+        with (
+            RunStore.create(spec.run_dir / STORE_DIR, meta) as store,
+            open_source(spec.query_path, fps=spec.cfg.fps) as src,
+        ):
+            stop = src.meta.frames if spec.cfg.stop is None else spec.cfg.stop
+            job.total = len(range(spec.cfg.start, min(stop, src.meta.frames), spec.cfg.stride))
+            frames = src.frames(start=spec.cfg.start, stop=spec.cfg.stop, stride=spec.cfg.stride)
+            for k, frame in enumerate(frames):
+                if not self._gate(job, spec.delay_s):
+                    break
+                state, step = localize_step(state, frame, k, ctx, rng)
+                store.append(step.to_record())
+                with job.cond:
+                    job.steps = k + 1
+                    job.cond.notify_all()
+                self._flush_run(job)
+            cancelled = job.cancel
+            elapsed = time.perf_counter() - started
+            status = "interrupted" if cancelled else "done"
+            store.update_meta(status=status, seconds=elapsed)
+            metrics = None
+            if len(store):
+                metrics = write_exports(
+                    spec.run_dir,
+                    store,
+                    {"seconds": elapsed, "frames_per_s": len(store) / max(elapsed, 1e-9)},
+                )
+        self._finish_run(job, status, metrics=metrics, error="cancelled" if cancelled else None)
+
+    def _build(
+        self, job: _Job, source: Path, out_dir: Path, cfg: MapBuildConfig, track: Path | None
+    ) -> None:
+        def progress(p: BuildProgress) -> None:
+            now = time.monotonic()
+            if now - job.flushed_at >= _FLUSH_S or p.frames_read == p.frames_total:
+                job.flushed_at = now
+                self.catalog.update_map(
+                    job.id,
+                    frames_read=p.frames_read,
+                    frames_total=p.frames_total,
+                    keyframes=p.keyframes,
+                )
+
+        with self._slots:
+            status, error, keyframes = "done", None, None
+            try:
+                if job.cancel:
+                    raise KeyboardInterrupt("cancelled")
+                self.catalog.update_map(job.id, status="building")
+                job.status = "building"
+                kmap = build_map(source, out_dir, cfg, track, progress, lambda: job.cancel)
+                keyframes = kmap.size
+            except KeyboardInterrupt:
+                status, error = "interrupted", "cancelled"
+            except (VizlocError, OSError, ValueError) as exc:
+                status, error = "failed", str(exc)
+            except Exception as exc:
+                log.exception("map build %s failed", job.id)
+                status, error = "failed", f"{type(exc).__name__}: {exc}"
+            fields: dict[str, Any] = {"status": status, "error": error}
+            if keyframes is not None:
+                fields["keyframes"] = keyframes
+            self.catalog.update_map(job.id, **fields)
+            with job.cond:
+                job.status = status
+                job.finished = True
+                job.cond.notify_all()

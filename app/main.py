@@ -1,0 +1,59 @@
+"""``create_app(settings)``: the FastAPI application of the dashboard.
+
+The lifespan opens the data folder (catalogue, job runner) and, unless ``settings.viser`` is
+false, starts the viser presenter on ``settings.viser_port`` (its own thread); at shutdown it
+cancels the jobs and stops viser. The pages in ``static/`` are served at ``/``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from pathlib import Path
+
+from fastapi import FastAPI, Request
+from fastapi.responses import JSONResponse
+from fastapi.staticfiles import StaticFiles
+
+from app.routes import maps, runs, sources, steps, system
+from app.settings import Settings
+from app.state import AppState
+from vizloc.errors import VizlocError
+
+STATIC_DIR = Path(__file__).resolve().parent.parent / "static"
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """The dashboard app; nothing starts until the ASGI lifespan runs."""
+    settings = settings or Settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        state = AppState(settings)
+        if settings.viser:
+            from app.scene import Presenter
+
+            state.presenter = Presenter(settings.host, settings.viser_port)
+        app.state.vizloc = state
+        try:
+            yield
+        finally:
+            state.close()
+            if state.presenter is not None:
+                state.presenter.stop()
+
+    app = FastAPI(
+        title="vizloc dashboard",
+        summary="Upload drives, build maps, run and scrub the route particle filter.",
+        version="0.1.0",
+        lifespan=lifespan,
+    )
+
+    @app.exception_handler(VizlocError)
+    async def vizloc_error(request: Request, exc: VizlocError) -> JSONResponse:
+        return JSONResponse({"detail": str(exc)}, status_code=422)
+
+    for module in (sources, maps, runs, steps, system):
+        app.include_router(module.router)
+    app.mount("/", StaticFiles(directory=STATIC_DIR, html=True), name="static")
+    return app

@@ -1,0 +1,109 @@
+"""``/api/maps``: build a key-frame map in the background, follow it, read its key frames."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from fastapi import APIRouter, HTTPException, Response
+from fastapi.responses import FileResponse
+
+from app.catalog import new_id
+from app.deps import MapRow, StateDep, not_found
+from app.schemas import MapCreate, MapOut
+from vizloc.errors import ConfigError
+from vizloc.keyframes import MapBuildConfig
+
+router = APIRouter(prefix="/api/maps", tags=["maps"])
+
+
+def _build_config(body: MapCreate, has_track: bool) -> MapBuildConfig:
+    spacing = body.spacing_m
+    if has_track and spacing is not None:
+        raise HTTPException(422, "spacing_m: give a track or a frame spacing, not both")
+    cfg = MapBuildConfig(
+        keyframe_spacing_m=body.keyframe_spacing_m,
+        keyframe_every=body.keyframe_every,
+        spacing_m=spacing,
+        min_texture=body.min_texture,
+        start=body.start,
+        stop=body.stop,
+        stride=body.stride,
+    )
+    try:
+        cfg.validate()
+    except ConfigError as exc:
+        raise HTTPException(422, str(exc)) from None
+    return cfg
+
+
+@router.post("", status_code=202, response_model=MapOut, responses={404: {}, 422: {}})
+def create_map(body: MapCreate, state: StateDep) -> MapOut:
+    """Queue a map build of ``source_id``; poll ``GET /api/maps/{id}`` for progress."""
+    src = state.catalog.get_source(body.source_id)
+    if src is None:
+        raise not_found("source", body.source_id)
+    track = Path(src["track_path"]) if body.use_track and src["track_path"] else None
+    cfg = _build_config(body, track is not None)
+    mid = new_id("map")
+    config: dict[str, Any] = body.model_dump()
+    row = state.catalog.add_map(
+        id=mid,
+        source_id=src["id"],
+        status="queued",
+        path=str(state.map_dir(mid)),
+        frames_total=src["frames"],
+        config=config,
+    )
+    state.runner.submit_map(mid, Path(src["path"]), state.map_dir(mid), cfg, track)
+    return MapOut(**row)
+
+
+@router.get("", response_model=list[MapOut])
+def list_maps(state: StateDep) -> list[MapOut]:
+    return [MapOut(**r) for r in state.catalog.list_maps()]
+
+
+@router.get("/{map_id}", response_model=MapOut, responses={404: {}})
+def get_map(row: MapRow) -> MapOut:
+    return MapOut(**row)
+
+
+@router.post("/{map_id}/cancel", response_model=MapOut, responses={404: {}})
+def cancel_map(state: StateDep, row: MapRow) -> MapOut:
+    state.runner.cancel(row["id"])
+    return MapOut(**row)
+
+
+def _done(row: dict[str, Any]) -> None:
+    if row["status"] != "done":
+        raise HTTPException(409, f"map {row['id']} is {row['status']}, not done")
+
+
+@router.get("/{map_id}/keyframes", responses={404: {}, 409: {"description": "not built"}})
+def keyframes(state: StateDep, row: MapRow) -> dict[str, Any]:
+    """Key frames of a built map: ``s_m``, ``xy_m`` (M, 2), ``frame_index``, ``yaw_rad``."""
+    _done(row)
+    km = state.kmap(row["id"])
+    return {
+        "count": km.size,
+        "route_length_m": km.length_m,
+        "s_m": km.s_m.tolist(),
+        "xy_m": km.xy_m.tolist(),
+        "yaw_rad": km.yaw_rad.tolist(),
+        "frame_index": km.frame_index.tolist(),
+    }
+
+
+@router.get(
+    "/{map_id}/keyframes/{k}.jpg",
+    response_class=Response,
+    responses={200: {"content": {"image/jpeg": {}}}, 404: {}, 409: {}},
+)
+def keyframe_thumbnail(state: StateDep, row: MapRow, k: int) -> FileResponse:
+    """The JPEG thumbnail of key frame ``k``."""
+    _done(row)
+    km = state.kmap(row["id"])
+    if not 0 <= k < km.size:
+        raise HTTPException(404, f"key frame {k} is outside 0..{km.size - 1}")
+    return FileResponse(km.thumbnail_path(k), media_type="image/jpeg")

@@ -1,0 +1,180 @@
+"""``/api/runs``: start a localization run, follow it, control it, export it.
+
+Controls act between two filter steps (see app.jobs): ``pause`` returns once the job is
+parked, ``step`` once exactly one more step is stored, ``resume`` and ``cancel`` at once.
+A control that does not fit the run's state (e.g. ``step`` on a finished run) is 409.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from fastapi import APIRouter, HTTPException
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import FileResponse
+
+from app.catalog import new_id
+from app.deps import RunRow, StateDep, not_found
+from app.jobs import JobError, RunSpec
+from app.schemas import RunCreate, RunOut
+from vizloc.engine import LocalizeConfig
+from vizloc.errors import ConfigError
+from vizloc.route_filter import RouteFilterConfig
+
+router = APIRouter(prefix="/api/runs", tags=["runs"])
+
+EXPORTS = {
+    "trajectory.csv": "text/csv",
+    "trajectory.tum": "text/plain",
+    "metrics.json": "application/json",
+    "report.html": "text/html",
+}
+
+
+def run_out(row: dict[str, Any]) -> RunOut:
+    total = row["total"] or 0
+    return RunOut(**row, progress=row["steps"] / total if total else 0.0)
+
+
+@router.post("", status_code=202, response_model=RunOut, responses={404: {}, 409: {}, 422: {}})
+def create_run(body: RunCreate, state: StateDep) -> RunOut:
+    """Start localizing ``query_id`` against ``map_id`` in the background."""
+    m = state.catalog.get_map(body.map_id)
+    if m is None:
+        raise not_found("map", body.map_id)
+    if m["status"] != "done":
+        raise HTTPException(409, f"map {m['id']} is {m['status']}, not done")
+    q = state.catalog.get_source(body.query_id)
+    if q is None:
+        raise not_found("source", body.query_id)
+    truth: str | None = None
+    if body.truth == "index":
+        truth = "index"
+    elif body.truth == "track":
+        if not q["track_path"]:
+            raise HTTPException(422, f"truth: source {q['id']} has no track")
+        truth = q["track_path"]
+    cfg = LocalizeConfig(
+        scorer=body.scorer,
+        filter=RouteFilterConfig(particles=body.particles),
+        start=body.start,
+        stop=body.stop,
+        stride=body.stride,
+    )
+    try:
+        cfg.validate()
+    except ConfigError as exc:
+        raise HTTPException(422, str(exc)) from None
+    rid = new_id("run")
+    row = state.catalog.add_run(
+        id=rid,
+        map_id=m["id"],
+        query_id=q["id"],
+        status="queued",
+        path=str(state.run_dir(rid)),
+        total=len(range(body.start, min(body.stop or q["frames"], q["frames"]), body.stride)),
+        truth=body.truth if truth else None,
+        seed=body.seed,
+        config=body.model_dump(),
+    )
+    spec = RunSpec(
+        run_id=rid,
+        map_dir=state.map_dir(m["id"]),
+        query_path=Path(q["path"]),
+        run_dir=state.run_dir(rid),
+        cfg=cfg,
+        truth=truth,
+        tolerance=body.tolerance,
+        seed=body.seed,
+        delay_s=body.delay_s,
+        start_paused=body.start_paused,
+    )
+    state.runner.submit_run(spec)
+    return run_out(row)
+
+
+@router.get("", response_model=list[RunOut])
+def list_runs(state: StateDep) -> list[RunOut]:
+    out = []
+    for r in state.catalog.list_runs():
+        info = state.run_info(r["id"])
+        out.append(run_out(info if info is not None else r))
+    return out
+
+
+@router.get("/{run_id}", response_model=RunOut, responses={404: {}})
+def get_run(row: RunRow) -> RunOut:
+    return run_out(row)
+
+
+async def _control(state: Any, run_id: str, action: str) -> RunOut:
+    try:
+        await run_in_threadpool(getattr(state.runner, action), run_id)
+    except JobError as exc:
+        raise HTTPException(409, str(exc)) from None
+    info = state.run_info(run_id)
+    assert info is not None
+    return run_out(info)
+
+
+_CONTROL_DOC: dict[int | str, dict[str, Any]] = {
+    404: {},
+    409: {"description": "the run is not in a state for this"},
+}
+
+
+@router.post("/{run_id}/pause", response_model=RunOut, responses=_CONTROL_DOC)
+async def pause_run(state: StateDep, row: RunRow) -> RunOut:
+    """Pause between two steps; the reply's ``steps`` is where it stopped."""
+    return await _control(state, row["id"], "pause")
+
+
+@router.post("/{run_id}/resume", response_model=RunOut, responses=_CONTROL_DOC)
+async def resume_run(state: StateDep, row: RunRow) -> RunOut:
+    return await _control(state, row["id"], "resume")
+
+
+@router.post("/{run_id}/step", response_model=RunOut, responses=_CONTROL_DOC)
+async def step_run(state: StateDep, row: RunRow) -> RunOut:
+    """Advance a paused run by exactly one filter step."""
+    return await _control(state, row["id"], "step")
+
+
+@router.post("/{run_id}/cancel", response_model=RunOut, responses={404: {}})
+async def cancel_run(state: StateDep, row: RunRow) -> RunOut:
+    """Stop the run between steps (it becomes ``interrupted`` and keeps its steps)."""
+    state.runner.cancel(row["id"])
+    return run_out(row)
+
+
+def _export(state: Any, row: dict[str, Any], name: str) -> FileResponse:
+    path = state.run_dir(row["id"]) / name
+    if not path.is_file():
+        raise HTTPException(409, f"run {row['id']} is {row['status']}: no {name} yet")
+    return FileResponse(path, media_type=EXPORTS[name], filename=f"{row['id']}-{name}")
+
+
+_EXPORT_DOC: dict[int | str, dict[str, Any]] = {404: {}, 409: {"description": "not finished"}}
+
+
+@router.get("/{run_id}/trajectory.csv", response_class=FileResponse, responses=_EXPORT_DOC)
+def trajectory_csv(state: StateDep, row: RunRow) -> FileResponse:
+    """The estimate per step (see vizloc.runs)."""
+    return _export(state, row, "trajectory.csv")
+
+
+@router.get("/{run_id}/trajectory.tum", response_class=FileResponse, responses=_EXPORT_DOC)
+def trajectory_tum(state: StateDep, row: RunRow) -> FileResponse:
+    """TUM rows ``t x y z qx qy qz qw`` (evo reads it)."""
+    return _export(state, row, "trajectory.tum")
+
+
+@router.get("/{run_id}/metrics.json", response_class=FileResponse, responses=_EXPORT_DOC)
+def metrics_json(state: StateDep, row: RunRow) -> FileResponse:
+    return _export(state, row, "metrics.json")
+
+
+@router.get("/{run_id}/report.html", response_class=FileResponse, responses=_EXPORT_DOC)
+def report_html(state: StateDep, row: RunRow) -> FileResponse:
+    return _export(state, row, "report.html")

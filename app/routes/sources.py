@@ -1,0 +1,263 @@
+"""``/api/sources``: upload (streamed to disk), list, show, delete, track, frame images.
+
+An upload is either a raw request body (``POST /api/sources?filename=drive.mp4``, streamed
+straight to its file: flat memory for any size) or ``multipart/form-data`` with a ``file``
+part and an optional ``track`` part (CSV/GPX). A ``.zip`` is an image folder. The upload lands
+in ``uploads/<tmp>/`` and is validated there (:func:`vizloc.sources.probe`,
+:func:`vizloc.geo.load_track`); only a valid one is moved to ``sources/<id>/`` and catalogued,
+otherwise the temp folder is removed and the reply is 422 with the reason.
+"""
+
+from __future__ import annotations
+
+import re
+import shutil
+import zipfile
+from pathlib import Path
+from typing import Annotated, Any
+
+import cv2
+from fastapi import APIRouter, HTTPException, Query, Request, Response
+from fastapi.concurrency import run_in_threadpool
+from starlette.datastructures import UploadFile
+
+from app.catalog import new_id
+from app.deps import SourceRow, StateDep
+from app.schemas import SourceOut
+from vizloc.errors import InputError, VizlocError
+from vizloc.geo import load_track
+from vizloc.sources import IMAGE_EXTS, probe
+
+router = APIRouter(prefix="/api/sources", tags=["sources"])
+
+_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._ -]{0,200}$")
+_TRACK_EXTS = (".csv", ".gpx")
+_CHUNK = 1 << 20
+
+
+def _safe_name(name: str | None, what: str) -> str:
+    base = Path(name or "").name
+    if not _NAME.match(base) or "." not in base:
+        raise HTTPException(422, f"{what}: {name!r} is not a plain file name with a suffix")
+    return base
+
+
+def source_out(row: dict[str, Any]) -> SourceOut:
+    return SourceOut(**row, has_track=row["track_path"] is not None)
+
+
+def _unzip_images(archive: Path, dest: Path) -> None:
+    try:
+        with zipfile.ZipFile(archive) as zf:
+            members = [
+                m
+                for m in zf.infolist()
+                if not m.is_dir() and Path(m.filename).suffix.lower() in IMAGE_EXTS
+            ]
+            if not members:
+                raise HTTPException(422, f"{archive.name}: the zip holds no images")
+            dest.mkdir()
+            for i, m in enumerate(members):
+                # flatten: no path from the archive reaches the disk
+                target = dest / f"{i:08d}_{_safe_name(Path(m.filename).name, 'zip member')}"
+                with zf.open(m) as src, open(target, "wb") as out:
+                    shutil.copyfileobj(src, out, _CHUNK)
+    except zipfile.BadZipFile as exc:
+        raise HTTPException(422, f"{archive.name}: not a zip file ({exc})") from None
+    archive.unlink()
+
+
+def _reason(exc: VizlocError, tmp: Path, names: dict[str, str]) -> str:
+    """The error for the client: the uploaded file names instead of server paths."""
+    if isinstance(exc, InputError):
+        p = Path(exc.path)
+        rel = p.relative_to(tmp) if p.is_relative_to(tmp) else Path(p.name)
+        name = names.get(rel.parts[0], rel.parts[0]) if rel.parts else "upload"
+        if len(rel.parts) > 1:  # an image inside an uploaded folder
+            name = f"{name}/{rel.name}"
+        where = f"{name}:{exc.line}" if exc.line is not None else name
+        return f"{where}: {exc.reason}"
+    return str(exc)
+
+
+def _validate(tmp: Path, media: Path, track: Path | None, names: dict[str, str]) -> dict[str, Any]:
+    """Probe the media (and parse the track); raises HTTPException 422 with the reason."""
+    if media.suffix.lower() == ".zip":
+        folder = tmp / "images"
+        names["images"] = media.name
+        _unzip_images(media, folder)
+        media = folder
+    try:
+        meta = probe(media)
+        if track is not None:
+            load_track(track)
+    except VizlocError as exc:
+        raise HTTPException(422, _reason(exc, tmp, names)) from None
+    size = (
+        sum(p.stat().st_size for p in media.iterdir()) if media.is_dir() else media.stat().st_size
+    )
+    return {
+        "kind": meta.kind,
+        "frames": meta.frames,
+        "fps": meta.fps,
+        "width": meta.width,
+        "height": meta.height,
+        "duration_s": meta.duration_s,
+        "codec": meta.codec,
+        "bytes": size,
+        "media": media,
+    }
+
+
+async def _save_part(part: UploadFile, dest: Path) -> None:
+    with open(dest, "wb") as out:
+        while chunk := await part.read(_CHUNK):
+            out.write(chunk)
+
+
+@router.post(
+    "",
+    status_code=201,
+    response_model=SourceOut,
+    responses={413: {"description": "too large"}, 422: {"description": "not a decodable drive"}},
+)
+async def upload_source(
+    request: Request,
+    state: StateDep,
+    filename: Annotated[str | None, Query(description="name of a raw-body upload")] = None,
+) -> SourceOut:
+    """Upload a drive (raw body with ``?filename=`` or multipart ``file`` [+ ``track``])."""
+    limit = state.settings.max_upload_mb << 20
+    tmp = state.data_dir / "uploads" / new_id("up")
+    tmp.mkdir()
+    try:
+        track: Path | None = None
+        names: dict[str, str] = {}  # stored name -> uploaded name
+        if request.headers.get("content-type", "").startswith("multipart/form-data"):
+            async with request.form(max_files=2) as form:
+                part = form.get("file")
+                if not isinstance(part, UploadFile):
+                    raise HTTPException(422, "multipart upload needs a 'file' part")
+                name = _safe_name(part.filename, "file")
+                media = tmp / name
+                await _save_part(part, media)
+                tpart = form.get("track")
+                if isinstance(tpart, UploadFile) and tpart.filename:
+                    tname = _safe_name(tpart.filename, "track")
+                    if Path(tname).suffix.lower() not in _TRACK_EXTS:
+                        raise HTTPException(422, f"track {tname!r}: expected .csv or .gpx")
+                    track = tmp / f"track{Path(tname).suffix.lower()}"
+                    names[track.name] = tname
+                    await _save_part(tpart, track)
+        else:
+            name = _safe_name(filename, "filename")
+            media = tmp / name
+            written = 0
+            with open(media, "wb") as out:
+                async for chunk in request.stream():
+                    written += len(chunk)
+                    if written > limit:
+                        raise HTTPException(
+                            413, f"upload exceeds {state.settings.max_upload_mb} MB"
+                        )
+                    out.write(chunk)
+            if written == 0:
+                raise HTTPException(422, f"{name}: the upload is empty")
+        info = await run_in_threadpool(_validate, tmp, media, track, names)
+        sid = new_id("src")
+        dest = state.source_dir(sid)
+        tmp.rename(dest)
+        media_path = dest / info.pop("media").relative_to(tmp)
+        row = state.catalog.add_source(
+            id=sid,
+            name=name,
+            path=str(media_path),
+            track_path=None if track is None else str(dest / track.name),
+            **info,
+        )
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return source_out(row)
+
+
+@router.get("", response_model=list[SourceOut])
+def list_sources(state: StateDep) -> list[SourceOut]:
+    return [source_out(r) for r in state.catalog.list_sources()]
+
+
+@router.get("/{source_id}", response_model=SourceOut, responses={404: {}})
+def get_source(row: SourceRow) -> SourceOut:
+    return source_out(row)
+
+
+@router.put("/{source_id}/track", response_model=SourceOut, responses={404: {}, 422: {}})
+async def put_track(request: Request, state: StateDep, row: SourceRow, filename: str) -> SourceOut:
+    """Attach (or replace) the source's track: a raw CSV/GPX body; validated first."""
+    name = _safe_name(filename, "filename")
+    ext = Path(name).suffix.lower()
+    if ext not in _TRACK_EXTS:
+        raise HTTPException(422, f"track {name!r}: expected .csv or .gpx")
+    dest = state.source_dir(row["id"])
+    tmp = dest / f".track-upload{ext}"
+    try:
+        with open(tmp, "wb") as out:
+            async for chunk in request.stream():
+                out.write(chunk)
+        try:
+            await run_in_threadpool(load_track, tmp)
+        except VizlocError as exc:
+            raise HTTPException(422, _reason(exc, dest, {tmp.name: name})) from None
+        final = dest / f"track{ext}"
+        tmp.replace(final)
+    finally:
+        tmp.unlink(missing_ok=True)
+    old = row["track_path"]
+    if old and Path(old) != final:
+        Path(old).unlink(missing_ok=True)
+    state.catalog.update_source(row["id"], track_path=str(final))
+    new = state.catalog.get_source(row["id"])
+    assert new is not None
+    return source_out(new)
+
+
+@router.delete("/{source_id}", status_code=204, responses={404: {}, 409: {"description": "in use"}})
+def delete_source(state: StateDep, row: SourceRow) -> Response:
+    users = state.catalog.source_users(row["id"])
+    if users:
+        raise HTTPException(409, f"source {row['id']} is used by {', '.join(users)}")
+    state.forget_source(row["id"])
+    state.catalog.delete_source(row["id"])
+    shutil.rmtree(state.source_dir(row["id"]), ignore_errors=True)
+    return Response(status_code=204)
+
+
+def jpeg_of_frame(state: Any, row: dict[str, Any], index: int, width_px: int | None) -> bytes:
+    """Frame ``index`` of a source as JPEG bytes (optionally resized to ``width_px``)."""
+    if not 0 <= index < row["frames"]:
+        raise HTTPException(404, f"frame {index} is outside 0..{row['frames'] - 1}")
+    with state.source(row["id"], Path(row["path"])) as src:
+        image = src.read(index).image
+    if width_px is not None and width_px < image.shape[1]:
+        h = max(1, round(image.shape[0] * width_px / image.shape[1]))
+        image = cv2.resize(image, (width_px, h), interpolation=cv2.INTER_AREA)
+    ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 85])
+    if not ok:
+        raise HTTPException(500, "JPEG encoding failed")
+    return bytes(buf)
+
+
+@router.get(
+    "/{source_id}/frames/{index}.jpg",
+    response_class=Response,
+    responses={200: {"content": {"image/jpeg": {}}}, 404: {}},
+)
+def source_frame(
+    state: StateDep,
+    row: SourceRow,
+    index: int,
+    width: Annotated[int | None, Query(ge=8, le=4096)] = None,
+) -> Response:
+    """One frame of the source as JPEG (a thumbnail with ``?width=``)."""
+    data = jpeg_of_frame(state, row, index, width)
+    return Response(data, media_type="image/jpeg", headers={"Cache-Control": "max-age=3600"})

@@ -1,0 +1,238 @@
+"""``/api/runs/{id}/steps/...``, ``/series`` and ``WS /live``: reading a run's recorded steps.
+
+Every read is a read from the run's RunStore (never a recomputation). ``particles.bin`` is the
+compact form of the particles: little-endian float32 rows ``(s_m, v_mps, log_w)``, shape (N, 3).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from typing import Annotated, Any
+
+import numpy as np
+from fastapi import APIRouter, HTTPException, Query, Response, WebSocket, WebSocketDisconnect
+
+from app.deps import RunRow, StateDep, ws_state
+from app.routes.sources import jpeg_of_frame
+from app.schemas import Match, StepOut
+from app.state import AppState
+from vizloc.errors import VizlocError
+from vizloc.metrics import read_series
+from vizloc.store import Record, RunStore
+
+router = APIRouter(prefix="/api/runs", tags=["steps"])
+
+FINAL = ("done", "failed", "interrupted")
+_POLL_S = 0.05
+
+
+def _record(state: AppState, row: dict[str, Any], k: int) -> tuple[RunStore, Record]:
+    store = state.store(row["id"])
+    n = 0 if store is None else len(store)
+    if store is None or not 0 <= k < n:
+        raise HTTPException(404, f"step {k} of run {row['id']} does not exist ({n} steps)")
+    return store, store.read(k)
+
+
+def _opt(value: Any) -> float | None:
+    return None if value is None else float(value)
+
+
+def step_json(state: AppState, row: dict[str, Any], rec: Record, particles: bool) -> StepOut:
+    """The API form of one step record (see :class:`app.schemas.StepOut`)."""
+    km = state.kmap(row["map_id"])
+    top = [
+        Match(
+            keyframe=int(i),
+            score=float(s),
+            s_m=float(km.s_m[i]),
+            frame_index=int(km.frame_index[i]),
+        )
+        for i, s in zip(rec["top_idx"], rec["top_scores"], strict=True)
+    ]
+    truth_s = _opt(rec.get("truth_s_m"))
+    truth_xy = None if truth_s is None else km.point_at(np.array([truth_s]))[0].tolist()
+    p = rec["particles"]
+    parts = None
+    if particles:
+        parts = {
+            "s_m": p[:, 0].tolist(),
+            "v_mps": p[:, 1].tolist(),
+            "log_w": rec["log_weights"].tolist(),
+        }
+    store = state.store(row["id"])
+    unit = None if store is None else store.meta.get("error_unit")
+    return StepOut(
+        step=rec["step"],
+        frame_index=rec["frame_index"],
+        t_s=rec["t_s"],
+        estimate_s_m=rec["estimate_s_m"],
+        estimate_xy_m=[float(v) for v in rec["estimate_xy_m"]],
+        estimate_yaw_rad=rec["estimate_yaw_rad"],
+        estimate_frame=rec["estimate_frame"],
+        spread_m=rec["spread_m"],
+        ess=rec["ess"],
+        resampled=rec["resampled"],
+        injected=rec["injected"],
+        converged=rec["converged"],
+        truth_s_m=truth_s,
+        truth_frame=_opt(rec.get("truth_frame")),
+        truth_xy_m=truth_xy,
+        error=_opt(rec.get("error")),
+        error_unit=unit,
+        n_particles=int(p.shape[0]),
+        top=top,
+        particles=parts,
+    )
+
+
+@router.get("/{run_id}/steps/{k}", response_model=StepOut, responses={404: {}})
+def get_step(
+    state: StateDep,
+    row: RunRow,
+    k: int,
+    particles: Annotated[bool, Query(description="include the particles as lists")] = True,
+) -> StepOut:
+    """Everything of step ``k``: estimate, spread, ESS, flags, top matches, truth, particles."""
+    _, rec = _record(state, row, k)
+    return step_json(state, row, rec, particles)
+
+
+@router.get(
+    "/{run_id}/steps/{k}/particles.bin",
+    response_class=Response,
+    responses={200: {"content": {"application/octet-stream": {}}}, 404: {}},
+)
+def get_particles(state: StateDep, row: RunRow, k: int) -> Response:
+    """Particles of step ``k``: float32 LE rows ``(s_m, v_mps, log_w)``; header X-Particles."""
+    _, rec = _record(state, row, k)
+    p = rec["particles"]
+    table = np.empty((p.shape[0], 3), dtype="<f4")
+    table[:, :2] = p
+    table[:, 2] = rec["log_weights"]
+    return Response(
+        table.tobytes(),
+        media_type="application/octet-stream",
+        headers={"X-Particles": str(p.shape[0]), "X-Columns": "s_m,v_mps,log_w"},
+    )
+
+
+@router.get("/{run_id}/steps/{k}/scores", responses={404: {}})
+def get_scores(state: StateDep, row: RunRow, k: int) -> dict[str, Any]:
+    """K(t) of step ``k`` over the map: the scored key frames, their arc length and score."""
+    _, rec = _record(state, row, k)
+    km = state.kmap(row["map_id"])
+    idx = rec["scored_idx"]
+    return {
+        "step": rec["step"],
+        "n_keyframes": km.size,
+        "keyframe_s_m": km.s_m.tolist(),
+        "scored_idx": idx.tolist(),
+        "scores": rec["scores"].tolist(),
+        "truth_s_m": _opt(rec.get("truth_s_m")),
+        "estimate_s_m": float(rec["estimate_s_m"]),
+    }
+
+
+@router.get(
+    "/{run_id}/steps/{k}/frame.jpg",
+    response_class=Response,
+    responses={200: {"content": {"image/jpeg": {}}}, 404: {}},
+)
+def get_frame(
+    state: StateDep,
+    row: RunRow,
+    k: int,
+    width: Annotated[int | None, Query(ge=8, le=4096)] = None,
+) -> Response:
+    """The query frame of step ``k`` as JPEG."""
+    _, rec = _record(state, row, k)
+    src = state.catalog.get_source(row["query_id"])
+    if src is None:
+        raise HTTPException(404, f"query source {row['query_id']} was deleted")
+    data = jpeg_of_frame(state, src, int(rec["frame_index"]), width)
+    return Response(data, media_type="image/jpeg", headers={"Cache-Control": "max-age=3600"})
+
+
+def _finite(a: np.ndarray) -> list[float | None]:
+    return [None if not math.isfinite(v) else float(v) for v in a.tolist()]
+
+
+@router.get("/{run_id}/series", responses={404: {}})
+def get_series(state: StateDep, row: RunRow) -> dict[str, Any]:
+    """Per-step scalars for the charts (NaN → null): error, spread, ESS, estimate, truth…"""
+    store = state.store(row["id"])
+    if store is None:
+        return {"steps": 0, "error_unit": None}
+    series = read_series(store)
+    names = ("step", "frame_index", "t_s", "estimate_s_m", "truth_s_m", "error")
+    out: dict[str, Any] = {"steps": len(series), "error_unit": store.meta.get("error_unit")}
+    for name in (*names, "spread_m", "ess"):
+        out[name] = _finite(series.scalars[name])
+    for name in ("converged", "resampled"):
+        out[name] = [bool(v) for v in series.scalars[name].tolist()]
+    out["tolerance"] = store.meta.get("tolerance")
+    return out
+
+
+def summary(rec: Record) -> dict[str, Any]:
+    """The scalars of a step for the live feed."""
+    return {
+        "type": "step",
+        "step": int(rec["step"]),
+        "frame_index": int(rec["frame_index"]),
+        "estimate_s_m": float(rec["estimate_s_m"]),
+        "truth_s_m": _opt(rec.get("truth_s_m")),
+        "error": _opt(rec.get("error")),
+        "spread_m": float(rec["spread_m"]),
+        "ess": float(rec["ess"]),
+        "converged": bool(rec["converged"]),
+        "resampled": bool(rec["resampled"]),
+    }
+
+
+@router.websocket("/{run_id}/live")
+async def live(websocket: WebSocket, run_id: str, start: int = 0) -> None:
+    """Each new step (``{"type": "step", ...}``) and status change (``"status"``) of a run.
+
+    Steps from ``?start=`` on are sent first; the socket closes after the run ends (code 1000)
+    or at once with code 4404 for an unknown run.
+    """
+    state = ws_state(websocket)
+    if state.catalog.get_run(run_id) is None:
+        await websocket.close(code=4404, reason="run not found")
+        return
+    await websocket.accept()
+    sent = max(0, start)
+    last: tuple[Any, ...] = ()
+    try:
+        while True:
+            info = state.run_info(run_id)
+            if info is None:
+                break
+            store = state.store(run_id)
+            n = 0 if store is None else len(store)
+            while store is not None and sent < n:
+                await websocket.send_json(summary(store.read(sent)))
+                sent += 1
+            key = (info["status"], info["steps"], info["total"])
+            if key != last:
+                last = key
+                await websocket.send_json(
+                    {
+                        "type": "status",
+                        "status": info["status"],
+                        "steps": info["steps"],
+                        "total": info["total"],
+                        "error": info["error"],
+                    }
+                )
+            if info["status"] in FINAL and sent >= n:
+                break
+            await asyncio.sleep(_POLL_S)
+        await websocket.close()
+    except WebSocketDisconnect:
+        return
+    except VizlocError as exc:  # after accept, an HTTP error reply is no longer possible
+        await websocket.close(code=1011, reason=str(exc)[:120])

@@ -1,0 +1,36 @@
+"""Dashboard settings from ``VIZLOC_*`` environment variables (pydantic-settings).
+
+=======================  ==============  ===================================================
+variable                 default         meaning
+=======================  ==============  ===================================================
+``VIZLOC_HOST``          ``127.0.0.1``   interface of the API and the viser server (loopback)
+``VIZLOC_PORT``          ``8000``        API / pages port
+``VIZLOC_VISER_PORT``    ``8080``        viser port (viser moves to the next free one)
+``VIZLOC_VISER``         ``true``        start the viser 3-D view at all
+``VIZLOC_DATA_DIR``      ``vizloc-data`` data folder: ``catalog.sqlite``, sources, maps, runs
+``VIZLOC_MAX_JOBS``      ``2``           map builds and runs computing at once
+``VIZLOC_MAX_UPLOAD_MB`` ``65536``       largest accepted upload
+=======================  ==============  ===================================================
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    """Where the dashboard listens and keeps its data."""
+
+    model_config = SettingsConfigDict(env_prefix="VIZLOC_", frozen=True)
+
+    host: str = "127.0.0.1"
+    port: Annotated[int, Field(ge=0, le=65535)] = 8000
+    viser_port: Annotated[int, Field(ge=1, le=65535)] = 8080
+    viser: bool = True
+    data_dir: Path = Path("vizloc-data")
+    max_jobs: Annotated[int, Field(ge=1, le=64)] = 2
+    max_upload_mb: Annotated[int, Field(ge=1)] = 65536
