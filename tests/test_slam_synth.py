@@ -12,7 +12,14 @@ from vizloc.errors import ConfigError
 from vizloc.slam.motion import compose, wrap_angle
 from vizloc.slam.sensor_csv import read_sensor_log, stereo_frames
 from vizloc.slam.synth import SynthConfig, write_sensor_drive
-from vizloc.slam.synth_world import loop_pose, make_world
+from vizloc.slam.synth_world import (
+    camera_pose_world,
+    cast_rays,
+    loop_pose,
+    make_textures,
+    make_world,
+    render_view,
+)
 from vizloc.slam.texture import StereoCamera
 
 NO_STEREO = SynthConfig(stereo=False)
@@ -153,3 +160,24 @@ def test_existing_folder_is_not_overwritten_and_failures_leave_nothing(tmp_path:
     ).joinpath("lidar.csv").read_bytes()
     with pytest.raises(ConfigError, match="duration_s"):
         write_sensor_drive(tmp_path / "f", duration_s=0.0)
+
+
+def test_rendered_depth_equals_a_brute_force_ray_cast() -> None:
+    world = make_world(np.random.default_rng(0))
+    textures = make_textures(world, np.random.default_rng(1))
+    camera = StereoCamera(fx_px=160, fy_px=160, cx_px=80, cy_px=60, width_px=160, height_px=120)
+    u, v = np.meshgrid(np.arange(160.0), np.arange(120.0))
+    rays = np.stack([(u - 80.0) / 160.0, (v - 60.0) / 160.0], axis=-1).reshape(-1, 1, 2)
+    for s in np.linspace(0.0, world.loop_length_m, 8, endpoint=False):
+        pose = loop_pose(world, np.array([s]))[0]
+        centre, _, r_wc = camera_pose_world(pose, camera)
+        _, depth, surface = render_view(world, textures, centre, r_wc, camera.K(), (160, 120))
+        d = rays[:, 0, :1] * r_wc[:, 0] + rays[:, 0, 1:] * r_wc[:, 1] + r_wc[:, 2]  # (HW, 3)
+        t_wall, _, _ = cast_rays(world.segments, centre[:2], d[:, :2])  # every pixel × segment
+        z = centre[2] + t_wall * d[:, 2]
+        t_wall = np.where((z >= 0) & (z <= world.wall_height_m), t_wall, np.inf)
+        with np.errstate(divide="ignore"):
+            t_ground = np.where(d[:, 2] < 0, -centre[2] / d[:, 2], np.inf)
+        expected = np.minimum(t_wall, t_ground).reshape(depth.shape)
+        np.testing.assert_allclose(depth, expected, rtol=1e-9)
+        assert ((surface == -2) == (t_ground < t_wall).reshape(depth.shape)).all()

@@ -44,12 +44,13 @@ class WorldConfig:
     corridor_m: float = 10.0
     corner_radius_m: float = 4.0
     wall_height_m: float = 4.0
-    n_pillars: int = 10
+    n_pillars: int = 30
     pillar_size_m: float = 0.5
-    n_boxes: int = 8
+    n_boxes: int = 20
     box_size_range_m: tuple[float, float] = (0.8, 1.6)
     texel_m: float = 0.025
     wall_texture_period_m: float = 12.0
+    max_wall_textures: int = 64
 
     def __post_init__(self) -> None:
         if not 0 < self.corner_radius_m < self.corridor_m / 2:
@@ -191,14 +192,17 @@ def cast_rays(
 @dataclass(frozen=True)
 class WorldTextures:
     """Ground texture ``(Hg, Wg, 3)`` (row ↔ y, col ↔ x from the world's corner) and a wall
-    atlas ``(M·Hw, Ww, 3)``: segment m owns rows ``[m·Hw, (m+1)·Hw)``, row 0 at the wall's top,
-    column = (distance along the segment mod period) / texel. RGB uint8."""
+    atlas ``(S·Hw, Ww, 3)`` of S textures: segment m is painted with slot ``wall_slot[m]``, rows
+    ``[slot·Hw, (slot+1)·Hw)``, row 0 at the wall's top, column = (distance along the segment
+    mod period) / texel. RGB uint8. The first S segments have their own slot, later ones
+    (obstacle faces beyond the atlas) reuse a random one."""
 
     ground: np.ndarray
     walls: np.ndarray
     texel_m: float
     wall_rows: int
     origin_xy_m: tuple[float, float]
+    wall_slot: np.ndarray
 
 
 def _value_noise(rng: np.random.Generator, shape: tuple[int, int], cell: int) -> np.ndarray:
@@ -237,13 +241,15 @@ def make_textures(
     rows = int(np.ceil(world.wall_height_m / tex)) + 2
     cols = int(np.ceil(cfg.wall_texture_period_m / tex))
     m = world.segments.shape[0]
-    if m * rows >= 32000 or cols >= 32000:
+    n_slots = min(m, cfg.max_wall_textures, 32000 // rows - 1)  # cv2.remap: < 32767 rows
+    if n_slots < 1 or cols >= 32000:
         raise ConfigError("texel_m", "wall atlas too large for cv2.remap; use a larger texel")
-    choice = np.atleast_1d(rng.integers(0, len(_PALETTE), size=m))
+    choice = np.atleast_1d(rng.integers(0, len(_PALETTE), size=n_slots))
     walls = np.concatenate(
         [_texture(rng, (rows, cols), _PALETTE[int(c)]) for c in choice.tolist()], axis=0
     )
-    return WorldTextures(ground, walls, tex, rows, (x0, y0))
+    slot = np.concatenate([np.arange(n_slots), rng.integers(0, n_slots, size=m - n_slots)])
+    return WorldTextures(ground, walls, tex, rows, (x0, y0), slot.astype(np.int64))
 
 
 def render_view(
@@ -264,7 +270,7 @@ def render_view(
     rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1]], axis=-1).reshape(-1, 2)
     r = np.asarray(R_world_cam, dtype=np.float64)
     d = rays[:, :1] * r[:, 0] + rays[:, 1:2] * r[:, 1] + r[:, 2]  # (HW, 3) = R·ray, z_opt = 1
-    t_wall, seg, lam = _first_walls(world.segments, o[:2], d[:, :2], 4 * width)
+    t_wall, seg, lam = _first_walls(world.segments, o[:2], d[:, :2], 8 * width)
     z_wall = o[2] + t_wall * d[:, 2]
     t_wall = np.where((z_wall >= 0) & (z_wall <= world.wall_height_m), t_wall, np.inf)
     with np.errstate(divide="ignore"):
@@ -280,7 +286,8 @@ def render_view(
     s0 = np.maximum(seg, 0)
     cols = textures.walls.shape[1]
     wx = (np.mod(lam * seg_len[s0], cols * tex) / tex).astype(np.float32)
-    wy = (s0 * textures.wall_rows + 1 + (world.wall_height_m - hit[:, 2]) / tex).astype(np.float32)
+    row0 = textures.wall_slot[s0] * textures.wall_rows + 1
+    wy = (row0 + (world.wall_height_m - hit[:, 2]) / tex).astype(np.float32)
     shape = (height, width)
     g_rgb = cv2.remap(
         textures.ground,
