@@ -153,6 +153,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cache", default=".vizloc-cache/bench")
     ap.add_argument("--quick", action="store_true", help="skip the 10-minute RSS run")
+    ap.add_argument("--readme", default=None, help="put the figures between the README's markers")
     args = ap.parse_args()
     cache = Path(args.cache)
     cache.mkdir(parents=True, exist_ok=True)
@@ -163,8 +164,13 @@ def main() -> int:
     print(
         f"query video: {meta.frames} frames, {meta.width}x{meta.height} {meta.codec}, {meta.duration_s:.0f} s"
     )
+    n_kf = load_map(map_dir).size
     dec = decode_fps(query)
     pipe = pipeline_fps(map_dir, query, 2000)
+    lines = [
+        f"| whole pipeline vs decode only ({meta.duration_s / 60:.1f}-min 640×480 H.264, {n_kf} key frames, "
+        f"2,000 particles) | {pipe:.0f} vs {dec:.0f} frames/s | **{pipe / dec:.2f}** | ≥ 0.5 |"
+    ]
     print(
         f"1. decode only {dec:.1f} frames/s; whole pipeline {pipe:.1f} frames/s; ratio {pipe / dec:.2f} (goal >= 0.5)"
     )
@@ -174,6 +180,11 @@ def main() -> int:
         "2. converged step cost: "
         + ", ".join(f"{m // 1000}k {c:.2f} ms" for m, c in costs.items())
         + f"; 50k / 1k = {ratio:.2f} (goal <= 3)"
+    )
+    lines.append(
+        "| converged step cost at 1k / 10k / 50k key frames | "
+        + " / ".join(f"{c:.2f}" for c in costs.values())
+        + f" ms | **{ratio:.2f}** (50k / 1k) | ≤ 3 |"
     )
     if not args.quick:
         long_video = loop_video(query, cache / "query-10min.mp4", 10.0)

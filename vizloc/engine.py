@@ -17,7 +17,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from vizloc import route_filter as rf
-from vizloc.errors import ConfigError
+from vizloc.errors import ConfigError, InputError
 from vizloc.geo import Track, track_positions_at
 from vizloc.keyframes import KeyframeMap
 from vizloc.prefetch import prefetch
@@ -177,7 +177,15 @@ def make_context(
         keyframe_spacing_m=kmap.keyframe_spacing_m,
     )
     descriptors = np.ascontiguousarray(kmap.descriptors(cfg.scorer))
-    return LocalizeContext(kmap, model, make_scorer(cfg.scorer), descriptors, cfg, truth, odometry)
+    scorer = make_scorer(cfg.scorer)
+    want = scorer.describe(np.zeros((64, 64, 3), dtype=np.uint8)).shape
+    if descriptors.shape[1:] != want:
+        raise InputError(
+            kmap.path,
+            f"the map's {cfg.scorer} descriptors are {descriptors.shape[1:]}, this vizloc makes {want}: "
+            "rebuild the map with this version",
+        )
+    return LocalizeContext(kmap, model, scorer, descriptors, cfg, truth, odometry)
 
 
 def score_frame(

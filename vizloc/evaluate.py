@@ -28,6 +28,7 @@ from vizloc import metrics as mx
 from vizloc.baselines import seqslam, single_frame_best
 from vizloc.datasets import datasets_root
 from vizloc.engine import IndexTruth, LocalizeConfig, localize, make_context
+from vizloc.errors import VizlocError
 from vizloc.keyframes import KeyframeMap, MapBuildConfig, build_map
 from vizloc.scorers import SCORER_NAMES, make_scorer
 from vizloc.sources import open_source
@@ -166,15 +167,17 @@ def markdown_table(rows: list[dict[str, Any]]) -> str:
     return head + "\n".join(lines) + "\n"
 
 
-def replace_between_markers(path: Path, text: str) -> None:
-    """Put ``text`` between the eval markers of a README (atomically)."""
+def replace_between_markers(
+    path: Path, text: str, start: str = README_START, end: str = README_END
+) -> None:
+    """Put ``text`` between two marker comments of a README (atomically)."""
     content = path.read_text(encoding="utf-8")
-    if README_START not in content or README_END not in content:
-        raise SystemExit(f"{path}: markers {README_START} / {README_END} not found")
-    head, rest = content.split(README_START, 1)
-    _, tail = rest.split(README_END, 1)
+    if start not in content or end not in content:
+        raise VizlocError(f"{path}: markers {start} / {end} not found")
+    head, rest = content.split(start, 1)
+    _, tail = rest.split(end, 1)
     tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(f"{head}{README_START}\n{text}{README_END}{tail}", encoding="utf-8")
+    tmp.write_text(f"{head}{start}\n{text}{end}{tail}", encoding="utf-8")
     tmp.replace(path)
 
 
