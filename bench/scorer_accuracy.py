@@ -104,24 +104,21 @@ def evaluate(scorer: Scorer, pair: Pair) -> tuple[float, float, float, float]:
 
 
 def variants() -> list[tuple[str, Scorer]]:
-    """Default scorers first, then a few descriptor sizes and shift ranges."""
+    """Default scorers first, then a few descriptor sizes, shift ranges and edge densities."""
+    e, p = EdgeNccConfig, PatchSadConfig
     return [
         ("edge-ncc default", EdgeNccScorer()),
-        ("edge-ncc 48x24", EdgeNccScorer(EdgeNccConfig(size_wh_px=(48, 24), shift_x_px=3))),
-        ("edge-ncc 96x48 sx6", EdgeNccScorer(EdgeNccConfig(size_wh_px=(96, 48), shift_x_px=6))),
-        ("edge-ncc sx0 sy0", EdgeNccScorer(EdgeNccConfig(shift_x_px=0, shift_y_px=0))),
-        ("edge-ncc sx8 sy2", EdgeNccScorer(EdgeNccConfig(shift_x_px=8))),
-        ("edge-ncc blur0", EdgeNccScorer(EdgeNccConfig(blur_sigma_px=0.0))),
-        ("edge-ncc blur1", EdgeNccScorer(EdgeNccConfig(blur_sigma_px=1.0))),
-        ("edge-ncc scale2", EdgeNccScorer(EdgeNccConfig(edge_scale=2))),
-        ("edge-ncc scale8", EdgeNccScorer(EdgeNccConfig(edge_scale=8))),
         ("patch-sad default", PatchSadScorer()),
-        ("patch-sad 48x24 p6", PatchSadScorer(PatchSadConfig((48, 24), patch_px=6, shift_x_px=3))),
-        ("patch-sad 32x16 p4", PatchSadScorer(PatchSadConfig((32, 16), patch_px=4, shift_x_px=2))),
-        ("patch-sad sx0", PatchSadScorer(PatchSadConfig(shift_x_px=0))),
-        ("patch-sad sx8", PatchSadScorer(PatchSadConfig(shift_x_px=8))),
-        ("patch-sad sy2", PatchSadScorer(PatchSadConfig(shift_y_px=2))),
-        ("patch-sad p16", PatchSadScorer(PatchSadConfig(patch_px=16))),
+        ("edge-ncc 48x24 sx5", EdgeNccScorer(e(size_wh_px=(48, 24), shift_x_px=5))),
+        (
+            "edge-ncc 96x48 sx9 sy2",
+            EdgeNccScorer(e((96, 48), edge_scale=4, shift_x_px=9, shift_y_px=2)),
+        ),
+        ("edge-ncc no shift", EdgeNccScorer(e(shift_x_px=0, shift_y_px=0))),
+        ("edge-ncc canny q0.8", EdgeNccScorer(e(canny_quantile=0.8))),
+        ("patch-sad 64x32 p8 sx8", PatchSadScorer(p((64, 32), patch_px=8, shift_x_px=8))),
+        ("patch-sad 32x16 p4 sx3", PatchSadScorer(p((32, 16), patch_px=4, shift_x_px=3))),
+        ("patch-sad no shift", PatchSadScorer(p(shift_x_px=0))),
     ]
 
 

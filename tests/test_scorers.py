@@ -143,6 +143,15 @@ def test_chunked_scoring_equals_unchunked(small: Scorer, large: Scorer) -> None:
     )
 
 
+@pytest.mark.parametrize("name", SCORER_NAMES)
+def test_float64_refs_score_like_float32_refs(name: str) -> None:
+    scorer = make_scorer(name)
+    refs = _refs(scorer, 6, (256, 128))
+    k32 = scorer.score(refs[1], refs)
+    k64 = scorer.score(refs[1], refs.astype(np.float64), np.arange(6))
+    assert np.allclose(k32, k64, rtol=0, atol=1e-6)
+
+
 def test_patch_sad_scores_are_bit_identical_across_chunks_and_subsets() -> None:
     refs = _refs(PatchSadScorer(), 15, (192, 96))
     query = refs[2] + 0.25

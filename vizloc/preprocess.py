@@ -19,7 +19,8 @@ Images are numpy arrays in OpenCV's layout: ``(H, W)`` grey or ``(H, W, 3)`` BGR
   frames and a covered lens when a map is built. The frame is reduced to a fixed 64×32 grey
   thumbnail (so the number does not depend on resolution and sensor noise is averaged away) and
   the score is the mean Sobel gradient magnitude ``mean(sqrt(gx² + gy²)) / 8`` in grey levels
-  per pixel. Recommended threshold: :data:`TEXTURE_MIN` — see its comment for the measurement.
+  per pixel (a ramp of 1 grey level per pixel scores 1). Recommended threshold:
+  :data:`TEXTURE_MIN` = 1.5 — see its comment for the measurement.
 """
 
 from __future__ import annotations
@@ -29,10 +30,12 @@ import numpy as np
 
 from vizloc.errors import ConfigError
 
-# Frames with texture_score below this carry too little structure to match. Measured with
-# bench/scorer_accuracy.py --texture on nordland_trimmed: frames the dataset notes call dark
-# (mean grey < 15) score 0.0-2.2 (median 0.3), normal frames 2.0-22 (median 7); Gardens Point
-# night_right, which is dark but textured, scores >= 3.4 on all 200 frames.
+# Frames with texture_score below this carry too little structure to match (measured with
+# `bench/scorer_accuracy.py --texture`). Nordland frames the dataset notes call dark (mean grey
+# < 15): summer 215 frames, median 0.44, 90 % below 1.53; winter 165, median 1.11, q90 1.84; the
+# dark frames above 1.5 look down a tunnel at its lit portal. Normal Nordland frames: 1 of
+# 6,772 below 1.5 (winter, 1.41, a snow-shed exit); 1 % quantile 7.2 (summer), 3.4 (winter).
+# Gardens Point, night included, never scores below 9.5.
 TEXTURE_MIN = 1.5
 
 _THUMB_WH = (64, 32)

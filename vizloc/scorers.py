@@ -2,8 +2,16 @@
 
 A scorer turns a frame into a small float32 descriptor (:meth:`Scorer.describe`) and scores a
 query descriptor against a stack of map descriptors ``refs (M, h, w)`` in one vectorised call
-(:meth:`Scorer.score`), returning one similarity per key frame, **higher = better**, about 0 for
-unrelated images and 1 for identical ones. The particle filter turns K into a likelihood.
+(:meth:`Scorer.score`), returning one similarity per key frame, **higher = better**, 1 for
+identical images and near 0 for unrelated ones. The particle filter turns K into a likelihood;
+mind the scale on real data (bench/scorer_accuracy.py pairs, medians over queries):
+
+    scorer     K at the true frame   K over all frames   std of K over frames (per query)
+    edge-ncc   0.36-0.38             0.15-0.18           0.085-0.11
+    patch-sad  0.10-0.22             0.055-0.10          0.055-0.063
+
+so the contrast lives in a few hundredths to tenths: a per-frame standardisation of K (z-scores
+over the key frames) makes one likelihood temperature fit both scorers.
 
 Both scorers compare the *central window* of each reference (``shift_x_px``/``shift_y_px``
 pixels cut from every side) with the equally sized windows of the query at every offset
@@ -169,7 +177,7 @@ def _check_refs(
     query: np.ndarray, refs: np.ndarray, index: np.ndarray | None, shape_hw: tuple[int, int]
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     q = np.asarray(query, dtype=np.float32)
-    r = np.asarray(refs, dtype=np.float32)
+    r = refs if isinstance(refs, np.ndarray) else np.asarray(refs, dtype=np.float32)
     if q.shape != shape_hw:
         raise ConfigError("query", f"expected descriptor shape {shape_hw}, got {q.shape}")
     if r.ndim != 3 or r.shape[1:] != shape_hw:
@@ -186,13 +194,17 @@ def _check_refs(
 
 
 def _ref_chunks(refs: np.ndarray, index: np.ndarray | None, chunk: int) -> Iterator[np.ndarray]:
-    """Blocks of ``refs`` (views for the full set, gathered copies for an index subset)."""
+    """Contiguous float32 blocks of ``refs`` (``index`` rows gathered when given).
+
+    Blocks of a contiguous float32 array are views; other dtypes and memory maps are converted
+    one block at a time, so no full-size copy of the map is ever made.
+    """
     count = refs.shape[0] if index is None else index.size
     for start in range(0, count, chunk):
         if index is None:
-            yield refs[start : start + chunk]
+            yield np.ascontiguousarray(refs[start : start + chunk], dtype=np.float32)
         else:
-            yield refs[index[start : start + chunk]]
+            yield np.ascontiguousarray(refs[index[start : start + chunk]], dtype=np.float32)
 
 
 def _shift_windows(desc: np.ndarray, shift_x: int, shift_y: int) -> np.ndarray:
