@@ -140,36 +140,38 @@ def accuracy_table(root: Path, only_defaults: bool) -> None:
         print(f"{label:<22}" + "".join(cells), flush=True)
 
 
-def _time_ms(fn: Callable[[], object], repeats: int) -> float:
-    """Median wall time of ``fn()`` over ``repeats`` calls, in ms (after one warm-up call)."""
+def _time_ms(fn: Callable[[], object], repeats: int) -> tuple[float, float]:
+    """(min, median) wall time of ``fn()`` over ``repeats`` calls in ms, after one warm-up.
+
+    The minimum is the cost on an idle machine; the median shows what other load added.
+    """
     fn()
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t0)
-    return float(np.median(times) * 1e3)
+    return float(np.min(times) * 1e3), float(np.median(times) * 1e3)
 
 
 def speed_table() -> None:
-    """Median ms of ``describe`` on a 640×480 frame and of ``score`` at M = 1k, 10k, 50k."""
+    """ms of ``describe`` on a 640×480 frame and of ``score`` at M = 1k, 10k, 50k: min (median)."""
     rng = np.random.default_rng(0)
     noise = rng.integers(0, 256, (480, 640, 3), dtype=np.uint8)
     frame = cv2.GaussianBlur(noise, (0, 0), 2.0)  # a textured 640×480 BGR frame
-    print(f"{'scorer':<12}| describe 640x480 | score M=1k | M=10k  | M=50k")
+    print("ms, min (median) over repeats")
+    print(f"{'scorer':<10}| {'describe 640x480':<17}| {'M=1k':<14}| {'M=10k':<14}| M=50k")
     for scorer in (EdgeNccScorer(), PatchSadScorer()):
         desc = scorer.describe(frame)
         refs = np.repeat(desc[None], 50_000, axis=0)
         refs += rng.standard_normal(refs.shape, dtype=np.float32) * 0.01
-        t_desc = _time_ms(partial(scorer.describe, frame), 30)
-        cells = [
+        timings = [_time_ms(partial(scorer.describe, frame), 30)]
+        timings += [
             _time_ms(partial(scorer.score, desc, refs[:m]), reps)
             for m, reps in ((1_000, 30), (10_000, 10), (50_000, 5))
         ]
-        print(
-            f"{scorer.name:<12}| {t_desc:8.2f} ms      | {cells[0]:7.2f} ms | "
-            f"{cells[1]:6.1f} | {cells[2]:6.1f} ms"
-        )
+        cells = [f"{lo:6.2f} ({med:6.2f})" for lo, med in timings]
+        print(f"{scorer.name:<10}| " + " | ".join(cells))
 
 
 def texture_table(root: Path) -> None:

@@ -237,3 +237,19 @@ def test_gardens_point_day_left_to_day_right_accuracy_floor(
     accuracy = float(np.mean(np.abs(best - np.arange(0, 200, 4)) <= 2))
     print(f"{name}: {accuracy:.3f}")
     assert accuracy >= floor
+
+
+@pytest.mark.parametrize(("name", "floor"), [("edge-ncc", 0.40), ("patch-sad", 0.25)])
+def test_nordland_summer_to_winter_accuracy_floor_at_native_64x32(name: str, floor: float) -> None:
+    """Best match within ±1 frame for 200 winter frames (trimmed positions 1210–1409)."""
+    root = datasets_root() / "nordland_trimmed"
+    summer = sorted((root / "summer").glob("images-*.png"))[1210:1410]
+    winter = sorted((root / "winter").glob("images-*.png"))[1210:1410]
+    assert len(summer) == len(winter) == 200, f"frames missing under {root}"
+    assert [p.name for p in summer] == [p.name for p in winter]
+    scorer = make_scorer(name)
+    refs = np.stack([scorer.describe(_read(p)) for p in summer])
+    best = np.array([np.argmax(scorer.score(scorer.describe(_read(p)), refs)) for p in winter])
+    accuracy = float(np.mean(np.abs(best - np.arange(200)) <= 1))
+    print(f"{name}: {accuracy:.3f}")
+    assert accuracy >= floor
