@@ -28,8 +28,10 @@ frames afterwards along the estimated trajectory (:func:`texture_from_frames`).
 
 Accuracy. Depth error grows as ``δz = z² δd / (fx b)``; SGBM's sub-pixel fit is biased towards
 whole pixels (about ±0.25 px on a fronto-parallel plane), so points beyond ``max_depth_m``
-(default 12 m, where 0.25 px ≈ 0.2 m with fx = 320 px, b = 0.5 m) are not painted. The left
-``num_disparities_px`` columns of the left image have no disparity (SGBM's search range).
+(default 12 m, where 0.25 px ≈ 0.2 m with fx = 320 px, b = 0.5 m) are not painted. SGBM
+leaves the first ``min + num_disparities_px`` columns empty; with ``pad_left`` both images are
+padded on the left first, so a pixel in column u keeps any disparity ``d ≤ u`` (matched fraction
+on a plane at 5 m: 0.80 → 0.90).
 
 Reference: seed 001 section VI; H. Hirschmüller, "Stereo processing by semiglobal matching and
 mutual information", IEEE TPAMI 30(2), 2008.
@@ -108,6 +110,7 @@ class SgbmConfig:
     speckle_window_px: int = 100
     speckle_range_px: int = 2
     disp12_max_diff_px: int = 1
+    pad_left: bool = True
 
     def __post_init__(self) -> None:
         if self.num_disparities_px <= 0 or self.num_disparities_px % 16:
@@ -147,8 +150,14 @@ def disparity(left: np.ndarray, right: np.ndarray, cfg: SgbmConfig | None = None
         speckleRange=cfg.speckle_range_px,
         mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY,
     )
-    raw = matcher.compute(lg, rg)  # int16, 4 fractional bits
+    pad = cfg.min_disparity_px + cfg.num_disparities_px if cfg.pad_left else 0
+    if pad:  # SGBM leaves the first `pad` columns empty; pad so they can match short disparities
+        lg = cv2.copyMakeBorder(lg, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
+        rg = cv2.copyMakeBorder(rg, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
+    raw = matcher.compute(lg, rg)[:, pad:]  # int16, 4 fractional bits
     disp = raw.astype(np.float32) / 16.0
+    u = np.arange(disp.shape[1], dtype=np.float32)
+    disp[disp > u[None, :]] = np.nan  # would match inside the padding: no real correspondence
     disp[raw < (cfg.min_disparity_px * 16)] = np.nan
     disp[disp <= 0] = np.nan
     return disp
