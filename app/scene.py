@@ -1,0 +1,234 @@
+"""The viser presenter: maps a recorded step of a run onto the 3-D scene. A view, no algorithm.
+
+Static layers are sent once per map (the route polyline, key-frame positions) or once per run
+(the trail buffers); per step only properties change: the particle cloud's points and colours
+(coloured by normalised weight, dark blue → yellow), the estimate's pose, and the trails.
+
+A trail is a fixed buffer of ``capacity`` segments (the run's step count); showing step k
+collapses the segments after k onto the point of step k, so scrubbing never changes the number
+of segments and stays a property update. Positions are local ENU metres (x east, y north,
+z up); particles float ``PARTICLE_Z_M`` above the ground.
+
+Every viewer of the viser server sees the presenter's current run and step.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+import viser
+
+from vizloc.keyframes import KeyframeMap
+from vizloc.store import RunStore
+
+PARTICLE_Z_M = 0.4
+TRAIL_Z_M = 0.2
+_LOW = np.array([30, 40, 120], dtype=np.float64)  # weight 0
+_HIGH = np.array([255, 210, 0], dtype=np.float64)  # the heaviest particle
+_ROUTE_POINTS = 2000
+
+
+@dataclass(frozen=True)
+class Shown:
+    """What the scene shows now."""
+
+    run_id: str | None
+    step: int | None
+    n_particles: int
+
+
+def weight_colors(log_w: np.ndarray) -> np.ndarray:
+    """``(N, 3)`` uint8 colours of particles from their log weights ``(N,)``."""
+    lw = np.asarray(log_w, dtype=np.float64)
+    w = np.exp(lw - np.max(lw)) if lw.size else lw
+    t = np.sqrt(np.clip(w, 0.0, 1.0))[:, None]  # sqrt: light particles stay visible
+    return np.rint(_LOW + t * (_HIGH - _LOW)).astype(np.uint8)
+
+
+def _segments(xy: np.ndarray, z: float) -> np.ndarray:
+    """``(max(P-1, 1), 2, 3)`` consecutive segments through ``(P, 2)`` points."""
+    p = np.concatenate([xy, np.full((len(xy), 1), z)], axis=1)
+    if len(p) < 2:
+        p = np.repeat(p[:1], 2, axis=0)
+    return np.stack([p[:-1], p[1:]], axis=1).astype(np.float32)
+
+
+def _collapsed(full: np.ndarray, k: int) -> np.ndarray:
+    """Segments of ``full`` up to step ``k``; later ones collapsed onto point k."""
+    out = full.copy()
+    if k < len(out):
+        tip = full[max(k - 1, 0), 1] if k > 0 else full[0, 0]
+        out[k:] = tip
+    return out
+
+
+class Presenter:
+    """Owns a :class:`viser.ViserServer` and the handles of the run view."""
+
+    def __init__(self, host: str, port: int) -> None:
+        self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        self.server.gui.configure_theme(show_share_button=False, show_logo=False)
+        self.server.scene.set_up_direction("+z")
+        self._lock = threading.Lock()
+        self._map_key: str | None = None
+        self._run_id: str | None = None
+        self._step: int | None = None
+        self._n = 0
+        self._est_full = np.zeros((1, 2, 3), np.float32)
+        self._truth_full: np.ndarray | None = None
+        self._cloud: viser.PointCloudHandle | None = None
+        self._est_trail: viser.LineSegmentsHandle | None = None
+        self._truth_trail: viser.LineSegmentsHandle | None = None
+        self._estimate: viser.FrameHandle | None = None
+        self._trails_len = 0
+        self._point_size = 0.5
+
+    @property
+    def port(self) -> int:
+        """The port viser actually listens on (it moves off a busy one)."""
+        return int(self.server.get_port())
+
+    def shown(self) -> Shown:
+        with self._lock:
+            return Shown(self._run_id, self._step, self._n)
+
+    def stop(self) -> None:
+        self.server.stop()
+
+    # -- static layers ---------------------------------------------------------------------
+    def _set_map(self, key: str, kmap: KeyframeMap) -> None:
+        scene = self.server.scene
+        xy = np.asarray(kmap.frames_xy_m, dtype=np.float64)
+        if len(xy) > _ROUTE_POINTS:
+            xy = xy[np.linspace(0, len(xy) - 1, _ROUTE_POINTS).round().astype(int)]
+        scene.add_line_segments(
+            "/map/route", _segments(xy, 0.0), (90, 90, 90), thickness=3.0, thickness_units="screen"
+        )
+        kf = np.concatenate([kmap.xy_m, np.full((kmap.size, 1), 0.05)], axis=1)
+        scene.add_point_cloud(
+            "/map/keyframes",
+            kf.astype(np.float32),
+            (40, 160, 60),
+            point_size=0.6,
+            point_shape="circle",
+        )
+        lo, hi = kmap.xy_m.min(axis=0), kmap.xy_m.max(axis=0)
+        centre = (lo + hi) / 2
+        extent = float(max(hi - lo).max()) if kmap.size else 10.0
+        cam = self.server.initial_camera
+        cam.look_at = (float(centre[0]), float(centre[1]), 0.0)
+        cam.position = (float(centre[0]), float(centre[1] - 0.35 * extent), 1.1 * extent + 5.0)
+        for client in self.server.get_clients().values():
+            client.camera.look_at = cam.look_at
+            client.camera.position = cam.position
+        self._point_size = max(0.4, extent / 120.0)
+        self._map_key = key
+
+    def _set_run(self, run_id: str, kmap: KeyframeMap, store: RunStore, capacity: int) -> None:
+        scene = self.server.scene
+        n = len(store)
+        est = np.full((max(capacity, n, 1), 2), np.nan)
+        truth = np.full_like(est, np.nan)
+        for k in range(n):
+            rec = store.read(k)
+            est[k] = rec["estimate_xy_m"]
+            if rec.get("truth_s_m") is not None:
+                truth[k] = kmap.point_at(np.array([rec["truth_s_m"]]))[0]
+        self._fill_trails(est, truth, n)
+        self._est_trail = scene.add_line_segments(
+            "/run/estimate_trail",
+            self._est_full,
+            (220, 40, 40),
+            thickness=4.0,
+            thickness_units="screen",
+        )
+        self._truth_trail = None
+        if self._truth_full is not None:
+            self._truth_trail = scene.add_line_segments(
+                "/run/truth_trail",
+                self._truth_full,
+                (30, 200, 80),
+                thickness=3.0,
+                thickness_units="screen",
+            )
+        self._estimate = scene.add_frame(
+            "/run/estimate", axes_length=3.0, axes_radius=0.25, origin_radius=0.6
+        )
+        self._cloud = None
+        self._run_id = run_id
+        self._est_xy, self._truth_xy = est, truth
+
+    def _fill_trails(self, est: np.ndarray, truth: np.ndarray, n: int) -> None:
+        """Trail buffers from the positions known so far (unknown ones repeat the last)."""
+        est = est.copy()
+        truth = truth.copy()
+        last = max(n, 1)
+        est[last:] = est[last - 1] if n else 0.0
+        self._est_full = _segments(np.nan_to_num(est), TRAIL_Z_M)
+        has_truth = bool(np.isfinite(truth[:last, 0]).any())
+        if has_truth:
+            good = truth[:last]
+            good = np.where(np.isfinite(good), good, np.nanmean(good, axis=0))
+            truth[:last] = good
+            truth[last:] = good[-1]
+            self._truth_full = _segments(truth, TRAIL_Z_M)
+        else:
+            self._truth_full = None
+        self._trails_len = n
+
+    # -- per step --------------------------------------------------------------------------
+    def show(
+        self,
+        run_id: str,
+        map_key: str,
+        kmap: KeyframeMap,
+        store: RunStore,
+        k: int,
+        capacity: int,
+    ) -> Shown:
+        """Show step ``k`` of run ``run_id`` (static layers are re-sent only on a change)."""
+        with self._lock:
+            if map_key != self._map_key:
+                self._set_map(map_key, kmap)
+                self._run_id = None
+            n = len(store)
+            if run_id != self._run_id or capacity > len(self._est_full) + 1:
+                self._set_run(run_id, kmap, store, capacity)
+            elif n > self._trails_len:  # a live run grew: extend the buffers' known part
+                for j in range(self._trails_len, n):
+                    rec = store.read(j)
+                    self._est_xy[j] = rec["estimate_xy_m"]
+                    if rec.get("truth_s_m") is not None:
+                        self._truth_xy[j] = kmap.point_at(np.array([rec["truth_s_m"]]))[0]
+                self._fill_trails(self._est_xy, self._truth_xy, n)
+            rec = store.read(k)
+            s = np.asarray(rec["particles"][:, 0], dtype=np.float64)
+            xy = kmap.point_at(s)
+            pts = np.concatenate([xy, np.full((len(xy), 1), PARTICLE_Z_M)], axis=1)
+            colors = weight_colors(rec["log_weights"])
+            yaw = float(rec["estimate_yaw_rad"])
+            ex, ey = (float(v) for v in rec["estimate_xy_m"])
+            with self.server.atomic():
+                if self._cloud is None or len(pts) != self._n:
+                    self._cloud = self.server.scene.add_point_cloud(
+                        "/run/particles",
+                        pts.astype(np.float32),
+                        colors,
+                        point_size=0.5,
+                        point_shape="circle",
+                        point_shading="flat",
+                    )
+                else:
+                    self._cloud.points = pts.astype(np.float32)
+                    self._cloud.colors = colors
+                assert self._est_trail is not None and self._estimate is not None
+                self._est_trail.points = _collapsed(self._est_full, k)
+                if self._truth_trail is not None and self._truth_full is not None:
+                    self._truth_trail.points = _collapsed(self._truth_full, k)
+                self._estimate.position = (ex, ey, TRAIL_Z_M)
+                self._estimate.wxyz = (float(np.cos(yaw / 2)), 0.0, 0.0, float(np.sin(yaw / 2)))
+            self._n = len(pts)
+            self._step = k
+            return Shown(run_id, k, self._n)

@@ -1,0 +1,116 @@
+// Canvas charts of the run player: time series with a cursor, K over the map, a histogram.
+
+function setup(canvas) {
+  const dpr = window.devicePixelRatio || 1;
+  const w = canvas.clientWidth || 300;
+  const h = canvas.clientHeight || 140;
+  if (canvas.width !== Math.round(w * dpr) || canvas.height !== Math.round(h * dpr)) {
+    canvas.width = Math.round(w * dpr);
+    canvas.height = Math.round(h * dpr);
+  }
+  const ctx = canvas.getContext("2d");
+  ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
+  ctx.clearRect(0, 0, w, h);
+  ctx.font = "11px system-ui, sans-serif";
+  return { ctx, w, h };
+}
+
+const PAD = { l: 42, r: 8, t: 8, b: 18 };
+
+function extent(arrays) {
+  let lo = Infinity, hi = -Infinity;
+  for (const a of arrays) for (const v of a) if (v !== null && Number.isFinite(v)) { lo = Math.min(lo, v); hi = Math.max(hi, v); }
+  if (!Number.isFinite(lo)) return [0, 1];
+  if (hi - lo < 1e-9) return [lo - 1, hi + 1];
+  return [Math.min(lo, 0), hi];
+}
+
+function axes(ctx, w, h, x0, x1, y0, y1) {
+  ctx.strokeStyle = "#d0d5dd";
+  ctx.fillStyle = "#667085";
+  ctx.beginPath();
+  ctx.moveTo(PAD.l, PAD.t); ctx.lineTo(PAD.l, h - PAD.b); ctx.lineTo(w - PAD.r, h - PAD.b);
+  ctx.stroke();
+  ctx.textAlign = "right";
+  ctx.fillText(y1.toPrecision(3), PAD.l - 4, PAD.t + 8);
+  ctx.fillText(y0.toPrecision(3), PAD.l - 4, h - PAD.b);
+  ctx.textAlign = "left";
+  ctx.fillText(String(Math.round(x0)), PAD.l, h - 4);
+  ctx.textAlign = "right";
+  ctx.fillText(String(Math.round(x1)), w - PAD.r, h - 4);
+  const sx = (x) => PAD.l + ((x - x0) / (x1 - x0 || 1)) * (w - PAD.l - PAD.r);
+  const sy = (y) => h - PAD.b - ((y - y0) / (y1 - y0 || 1)) * (h - PAD.t - PAD.b);
+  return { sx, sy };
+}
+
+function vline(ctx, x, h, color) {
+  ctx.strokeStyle = color;
+  ctx.lineWidth = 1.5;
+  ctx.beginPath(); ctx.moveTo(x, PAD.t); ctx.lineTo(x, h - PAD.b); ctx.stroke();
+  ctx.lineWidth = 1;
+}
+
+// lines: [{values: number[] (null = gap), color}], cursor: step index or null.
+export function timeSeries(canvas, lines, cursor) {
+  const { ctx, w, h } = setup(canvas);
+  const n = Math.max(1, ...lines.map((l) => l.values.length));
+  const [y0, y1] = extent(lines.map((l) => l.values));
+  const { sx, sy } = axes(ctx, w, h, 0, Math.max(n - 1, 1), y0, y1);
+  for (const line of lines) {
+    ctx.strokeStyle = line.color;
+    ctx.beginPath();
+    let pen = false;
+    line.values.forEach((v, i) => {
+      if (v === null || !Number.isFinite(v)) { pen = false; return; }
+      if (pen) ctx.lineTo(sx(i), sy(v)); else ctx.moveTo(sx(i), sy(v));
+      pen = true;
+    });
+    ctx.stroke();
+  }
+  if (cursor !== null && cursor !== undefined) vline(ctx, sx(cursor), h, "#101828");
+}
+
+// Map a click on a time-series canvas to a step index.
+export function stepAt(canvas, event, n) {
+  const rect = canvas.getBoundingClientRect();
+  const frac = (event.clientX - rect.left - PAD.l) / (rect.width - PAD.l - PAD.r);
+  return Math.max(0, Math.min(n - 1, Math.round(frac * (n - 1))));
+}
+
+// K over the map: bars at key-frame arc lengths; markers {x, color}.
+export function scoresChart(canvas, keyframeS, scoredIdx, scores, markers) {
+  const { ctx, w, h } = setup(canvas);
+  const x0 = keyframeS[0] ?? 0, x1 = keyframeS[keyframeS.length - 1] ?? 1;
+  const [y0, y1] = extent([scores]);
+  const { sx, sy } = axes(ctx, w, h, x0, x1, y0, y1);
+  const barW = Math.max(1, (w - PAD.l - PAD.r) / Math.max(keyframeS.length, 1) - 1);
+  ctx.fillStyle = "#7a9cc6";
+  scoredIdx.forEach((kf, i) => {
+    const x = sx(keyframeS[kf]);
+    const top = sy(scores[i]);
+    const base = sy(Math.max(y0, 0));
+    ctx.fillRect(x - barW / 2, Math.min(top, base), barW, Math.abs(base - top));
+  });
+  for (const m of markers) if (m.x !== null && m.x !== undefined) vline(ctx, sx(m.x), h, m.color);
+}
+
+// Weighted histogram of particle positions along the route.
+export function particleHistogram(canvas, sM, logW, lo, hi, markers, bins = 80) {
+  const { ctx, w, h } = setup(canvas);
+  const counts = new Float64Array(bins);
+  let maxLw = -Infinity;
+  for (const v of logW) maxLw = Math.max(maxLw, v);
+  sM.forEach((s, i) => {
+    const b = Math.min(bins - 1, Math.max(0, Math.floor(((s - lo) / (hi - lo || 1)) * bins)));
+    counts[b] += Math.exp(logW[i] - maxLw);
+  });
+  const [y0, y1] = extent([Array.from(counts)]);
+  const { sx, sy } = axes(ctx, w, h, lo, hi, y0, y1);
+  ctx.fillStyle = "#f59e0b";
+  const bw = (hi - lo) / bins;
+  counts.forEach((c, b) => {
+    const xa = sx(lo + b * bw), xb = sx(lo + (b + 1) * bw);
+    ctx.fillRect(xa, sy(c), Math.max(1, xb - xa - 0.5), sy(0) - sy(c));
+  });
+  for (const m of markers) if (m.x !== null && m.x !== undefined) vline(ctx, sx(m.x), h, m.color);
+}

@@ -1,0 +1,108 @@
+// Library page: sources, maps and runs with live status; upload, build and run forms.
+import { api, el, fmt, uploadRaw } from "./api.js";
+
+const $ = (sel) => document.querySelector(sel);
+
+function mb(bytes) { return `${(bytes / 1048576).toFixed(1)} MB`; }
+
+function fillSelect(select, rows, label) {
+  const keep = select.value;
+  select.replaceChildren(...rows.map((r) => el("option", { value: r.id }, label(r))));
+  if (rows.some((r) => r.id === keep)) select.value = keep;
+}
+
+function progressCell(value) {
+  const p = el("progress", { max: "1" });
+  p.value = value;
+  return el("td", {}, p, ` ${Math.round(value * 100)} %`);
+}
+
+async function refresh() {
+  const [sources, maps, runs] = await Promise.all([api("/api/sources"), api("/api/maps"), api("/api/runs")]);
+  $("#sources tbody").replaceChildren(...sources.map((s) => el("tr", { "data-id": s.id },
+    el("td", {}, s.id), el("td", {}, s.name), el("td", {}, s.frames), el("td", {}, mb(s.bytes)),
+    el("td", {}, fmt(s.fps, 1)), el("td", {}, s.has_track ? "yes" : "no"),
+    el("td", {}, el("button", { onclick: () => removeSource(s.id) }, "delete")))));
+  $("#maps tbody").replaceChildren(...maps.map((m) => el("tr", { "data-id": m.id },
+    el("td", {}, m.id), el("td", {}, m.source_id), el("td", { class: `status-${m.status}` }, m.status),
+    progressCell(m.frames_total ? m.frames_read / m.frames_total : 0), el("td", {}, m.keyframes),
+    el("td", { class: "error" }, m.error || ""))));
+  $("#runs tbody").replaceChildren(...runs.map((r) => el("tr", { "data-id": r.id },
+    el("td", {}, el("a", { href: `run.html?run=${encodeURIComponent(r.id)}` }, r.id)),
+    el("td", {}, r.map_id), el("td", {}, r.query_id),
+    el("td", { class: `status-${r.status}` }, r.status), progressCell(r.progress),
+    el("td", {}, r.metrics ? `${fmt(r.metrics.median_error)} ${r.metrics.error_unit || ""}` : "–"),
+    el("td", {}, el("a", { href: `run.html?run=${encodeURIComponent(r.id)}` }, "open player")))));
+  fillSelect($("#map-form [name=source_id]"), sources, (s) => `${s.name} (${s.id})`);
+  fillSelect($("#run-form [name=query_id]"), sources, (s) => `${s.name} (${s.id})`);
+  fillSelect($("#run-form [name=map_id]"), maps.filter((m) => m.status === "done"), (m) => `${m.id} (${m.keyframes} kf)`);
+  const busy = maps.some((m) => ["queued", "building"].includes(m.status)) ||
+    runs.some((r) => ["queued", "running"].includes(r.status));
+  setTimeout(refresh, busy ? 500 : 3000);
+}
+
+async function removeSource(id) {
+  try { await api(`/api/sources/${id}`, { method: "DELETE" }); } catch (e) { alert(e.message); }
+}
+
+async function upload(file, track) {
+  const bar = $("#upload-progress");
+  const msg = $("#upload-msg");
+  bar.hidden = false;
+  msg.textContent = `uploading ${file.name}…`;
+  msg.className = "";
+  try {
+    const src = await uploadRaw(`/api/sources?filename=${encodeURIComponent(file.name)}`, file, (p) => { bar.value = p; });
+    if (track) {
+      const res = await fetch(`/api/sources/${src.id}/track?filename=${encodeURIComponent(track.name)}`, { method: "PUT", body: track });
+      if (!res.ok) throw new Error(`track: ${(await res.json()).detail}`);
+    }
+    msg.textContent = `added ${src.id}: ${src.frames} frames`;
+  } catch (e) {
+    msg.textContent = e.message;
+    msg.className = "error";
+  }
+}
+
+function formJson(form) {
+  const out = {};
+  for (const [k, v] of new FormData(form).entries()) {
+    const input = form.querySelector(`[name=${k}]`);
+    out[k] = input && input.type === "number" ? Number(v) : v;
+  }
+  return out;
+}
+
+function wire() {
+  const drop = $("#drop");
+  drop.addEventListener("dragover", (e) => { e.preventDefault(); drop.classList.add("over"); });
+  drop.addEventListener("dragleave", () => drop.classList.remove("over"));
+  drop.addEventListener("drop", (e) => {
+    e.preventDefault();
+    drop.classList.remove("over");
+    const files = [...e.dataTransfer.files];
+    const video = files.find((f) => !/\.(csv|gpx)$/i.test(f.name));
+    const track = files.find((f) => /\.(csv|gpx)$/i.test(f.name));
+    if (video) upload(video, track);
+  });
+  $("#upload-btn").addEventListener("click", () => {
+    const f = $("#file-input").files[0];
+    if (f) upload(f, $("#track-input").files[0]);
+  });
+  $("#map-form").addEventListener("submit", async (e) => {
+    e.preventDefault();
+    $("#map-msg").textContent = "";
+    try { await api("/api/maps", { method: "POST", json: formJson(e.target) }); } catch (err) { $("#map-msg").textContent = err.message; }
+  });
+  $("#run-form").addEventListener("submit", async (e) => {
+    e.preventDefault();
+    $("#run-msg").textContent = "";
+    try {
+      const run = await api("/api/runs", { method: "POST", json: formJson(e.target) });
+      location.href = `run.html?run=${encodeURIComponent(run.id)}`;
+    } catch (err) { $("#run-msg").textContent = err.message; }
+  });
+}
+
+wire();
+refresh();

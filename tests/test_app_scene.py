@@ -1,0 +1,105 @@
+"""The viser presenter: static layers once, per step only property updates; the viser port."""
+
+from __future__ import annotations
+
+import socket
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from app.scene import PARTICLE_Z_M, Presenter, weight_colors
+from app.settings import Settings
+from app.testing import LiveServer, free_port
+from vizloc.engine import LocalizeConfig
+from vizloc.keyframes import KeyframeMap, MapBuildConfig, build_map
+from vizloc.route_filter import RouteFilterConfig
+from vizloc.runs import STORE_DIR, run_localization
+from vizloc.store import RunStore
+from vizloc.synth import SynthConfig, generate_drive
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory: pytest.TempPathFactory) -> tuple[KeyframeMap, Path]:
+    root = tmp_path_factory.mktemp("scene")
+    generate_drive(root / "drive", SynthConfig(duration_s=6, fps=8, width_px=128, height_px=96))
+    kmap = build_map(
+        root / "drive" / "map.mp4",
+        root / "map",
+        MapBuildConfig(keyframe_spacing_m=2.0),
+        track=root / "drive" / "map_track.csv",
+    )
+    run_localization(
+        root / "map",
+        root / "drive" / "query.mp4",
+        root / "run",
+        LocalizeConfig(filter=RouteFilterConfig(particles=300)),
+        truth=root / "drive" / "query_track.csv",
+    )
+    return kmap, root / "run" / STORE_DIR
+
+
+@pytest.fixture
+def presenter() -> Iterator[Presenter]:
+    p = Presenter("127.0.0.1", free_port())
+    yield p
+    p.stop()
+
+
+def test_weight_colours_run_from_dark_blue_to_yellow() -> None:
+    c = weight_colors(np.log(np.array([1e-9, 0.25, 1.0])))
+    assert c.dtype == np.uint8 and c.shape == (3, 3)
+    assert c[0].tolist() == [30, 40, 120] and c[2].tolist() == [255, 210, 0]
+    assert 30 < c[1, 0] < 255
+
+
+def test_scrubbing_updates_the_same_handles(
+    presenter: Presenter, recorded: tuple[KeyframeMap, Path]
+) -> None:
+    kmap, store_path = recorded
+    with RunStore.open(store_path) as store:
+        n = len(store)
+        shown = presenter.show("run-a", "map-a", kmap, store, 3, n)
+        assert (shown.run_id, shown.step, shown.n_particles) == ("run-a", 3, 300)
+        cloud, trail = presenter._cloud, presenter._est_trail
+        assert cloud is not None and trail is not None
+        for k in (n - 1, 0, n // 2):
+            presenter.show("run-a", "map-a", kmap, store, k, n)
+            assert presenter._cloud is cloud and presenter._est_trail is trail  # no re-add
+            rec = store.read(k)
+            expect = kmap.point_at(rec["particles"][:, 0].astype(np.float64))
+            np.testing.assert_allclose(
+                cloud.points[:, :2], expect, atol=0.05
+            )  # float16 on the wire
+            assert np.allclose(cloud.points[:, 2], PARTICLE_Z_M, atol=0.01)
+            np.testing.assert_array_equal(cloud.colors, weight_colors(rec["log_weights"]))
+            est = presenter._estimate
+            assert est is not None
+            np.testing.assert_allclose(est.position[:2], rec["estimate_xy_m"], atol=1e-6)
+            seg = trail.points
+            assert seg.shape == (n - 1, 2, 3)
+            # segments after step k collapse onto the estimate of step k
+            np.testing.assert_allclose(
+                seg[k:, :, :2].reshape(-1, 2) - rec["estimate_xy_m"], 0, atol=1e-3
+            )
+        assert presenter.shown().step == n // 2
+
+
+def test_api_reports_the_port_viser_actually_took(tmp_path: Path) -> None:
+    busy = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    busy.bind(("127.0.0.1", 0))
+    busy.listen(1)
+    taken = busy.getsockname()[1]
+    try:
+        settings = Settings(data_dir=tmp_path, viser_port=taken)
+        with LiveServer(settings) as srv, httpx.Client(base_url=srv.url) as api:
+            port = api.get("/api/config").json()["viser_port"]
+            assert port is not None and port != taken
+            page = httpx.get(f"http://127.0.0.1:{port}/", timeout=10)
+            assert page.status_code == 200 and "<html" in page.text.lower()
+            scene = api.put("/api/scene", json={"run_id": "run-nope", "step": 0})
+            assert scene.status_code == 404
+    finally:
+        busy.close()
