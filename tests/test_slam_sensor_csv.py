@@ -316,6 +316,7 @@ def test_lidar_header_must_match_the_vehicle_beam_count(tmp_path: Path) -> None:
             "wheels.ticks_per_revolution",
         ),
         (lambda t: t.replace("min_range_m = 0.1", "min_rang_m = 0.1"), "lidar.min_rang_m"),
+        (lambda t: t.replace("max_range_m = 10.0", "max_range_m = inf"), "lidar.max_range_m"),
     ],
 )
 def test_bad_vehicle_parameter_names_the_key(
@@ -338,7 +339,7 @@ def test_vehicle_toml_syntax_error_has_its_line(tmp_path: Path) -> None:
 
 
 def test_vehicle_toml_round_trips_with_stereo(tmp_path: Path) -> None:
-    vehicle = _vehicle(lidar_yaw_rad=-np.pi / 2)
+    vehicle = _vehicle(lidar_yaw_rad=np.float64(-np.pi / 2))  # numpy scalars write as plain numbers
     vehicle = VehicleParams(**{**vehicle.__dict__, "stereo": StereoCamera(pitch_rad=0.1)})
     (tmp_path / "vehicle.toml").write_text(vehicle_toml_text(vehicle))
     assert read_vehicle_toml(tmp_path / "vehicle.toml") == vehicle

@@ -148,6 +148,8 @@ def _number(
             path,
             f"key '{key}' must be {'an integer' if kind is int else 'a number'}, got {value!r}",
         )
+    if not np.isfinite(value):
+        raise InputError(path, f"key '{key}' must be finite, got {value!r}")
     if key in _POSITIVE and not value > 0:
         raise InputError(path, f"key '{key}' must be > 0, got {value!r}")
     return kind(value)
@@ -197,15 +199,17 @@ def vehicle_toml_text(params: VehicleParams) -> str:
     """The ``vehicle.toml`` text of ``params`` (the inverse of :func:`read_vehicle_toml`)."""
     lines: list[str] = []
     section = ""
-    for f, (key, _) in _TOML_KEYS.items():
+    for f, (key, kind) in _TOML_KEYS.items():
         sec, name = key.split(".")
         if sec != section:
-            lines.append(f"{'' if not lines else chr(10)}[{sec}]")
+            lines += ["", f"[{sec}]"] if lines else [f"[{sec}]"]
             section = sec
-        lines.append(f"{name} = {getattr(params, f)!r}")
+        lines.append(f"{name} = {kind(getattr(params, f))!r}")
     if params.stereo is not None:
-        lines.append("\n[stereo]")
-        lines += [f"{f.name} = {getattr(params.stereo, f.name)!r}" for f in fields(StereoCamera)]
+        lines += ["", "[stereo]"]
+        for field_ in fields(StereoCamera):
+            kind = int if field_.name in ("width_px", "height_px") else float
+            lines.append(f"{field_.name} = {kind(getattr(params.stereo, field_.name))!r}")
     return "\n".join(lines) + "\n"
 
 
