@@ -12,15 +12,9 @@ from hypothesis import strategies as st
 
 from vizloc.errors import InputError
 from vizloc.slam.motion import compose, wrap_angle
-from vizloc.slam.sensor_csv import (
-    SensorLogConfig,
-    VehicleParams,
-    read_sensor_log,
-    read_vehicle_toml,
-    stereo_frames,
-    vehicle_toml_text,
-)
+from vizloc.slam.sensor_csv import SensorLogConfig, read_sensor_log, stereo_frames
 from vizloc.slam.texture import StereoCamera
+from vizloc.slam.vehicle import VehicleParams, read_vehicle_toml, vehicle_toml_text
 from vizloc.slam.wheel_odometry import (
     body_distance_m,
     encoder_yaw_change_rad,

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from vizloc.errors import ConfigError
-from vizloc.slam.sensor_csv import read_vehicle_toml, stereo_frames
+from vizloc.slam.sensor_csv import stereo_frames
 from vizloc.slam.synth import drive_textures, drive_world, write_sensor_drive
 from vizloc.slam.synth_world import (
     World,
@@ -30,6 +30,7 @@ from vizloc.slam.texture import (
     texture_from_frames,
     texture_from_stereo,
 )
+from vizloc.slam.vehicle import read_vehicle_toml
 
 # fx 320 px, 320×240; b = 0.47 m puts the plane at 5 m at a fractional disparity (30.08 px)
 CAM = StereoCamera(x_m=0.0, y_m=0.0, z_m=1.5, pitch_rad=0.0, baseline_m=0.47)

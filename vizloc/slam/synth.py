@@ -44,7 +44,6 @@ import numpy as np
 
 from vizloc.errors import ConfigError
 from vizloc.slam.motion import wrap_angle
-from vizloc.slam.sensor_csv import VehicleParams, vehicle_toml_text
 from vizloc.slam.synth_world import (
     World,
     WorldConfig,
@@ -56,6 +55,7 @@ from vizloc.slam.synth_world import (
     render_stereo,
 )
 from vizloc.slam.texture import StereoCamera
+from vizloc.slam.vehicle import VehicleParams, vehicle_toml_text
 
 
 @dataclass(frozen=True)
