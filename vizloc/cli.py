@@ -16,7 +16,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
 
@@ -24,7 +24,7 @@ from vizloc import __version__
 from vizloc.errors import VizlocError
 
 
-def _progress_printer(label: str, every_s: float = 1.0):  # type: ignore[no-untyped-def]
+def _progress_printer(label: str, every_s: float = 1.0) -> Callable[..., None]:
     last = [0.0]
 
     def show(text: str, final: bool = False) -> None:
@@ -136,6 +136,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--stop", type=int, default=None, help="stop before this source frame")
         p.add_argument("--stride", type=int, default=1, help="use every k-th frame")
 
+    from vizloc.preprocess import TEXTURE_MIN
+
     b = sub.add_parser("build-map", help="build a key-frame map from a reference drive")
     b.add_argument("source", help="video file or image folder of the reference drive")
     g = b.add_mutually_exclusive_group()
@@ -146,7 +148,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--keyframe-every", type=int, default=None, help="key frame every k frames instead"
     )
     b.add_argument(
-        "--min-texture", type=float, default=0.02, help="skip frames below this texture score"
+        "--min-texture",
+        type=float,
+        default=TEXTURE_MIN,
+        help=f"skip frames whose texture score (mean gradient) is below (default {TEXTURE_MIN})",
     )
     frames_args(b)
     b.add_argument("-o", "--output", required=True, help="map folder to create")

@@ -35,7 +35,7 @@ import numpy as np
 
 from vizloc.errors import ConfigError, InputError, VizlocError
 from vizloc.geo import Track, load_track, spaced_track, track_positions_at
-from vizloc.preprocess import texture_score, to_gray
+from vizloc.preprocess import TEXTURE_MIN, texture_score, to_gray
 from vizloc.scorers import SCORER_NAMES, Scorer, make_scorer
 from vizloc.sources import open_source
 from vizloc.store import write_json_atomic
@@ -51,7 +51,8 @@ class MapBuildConfig:
         ``keyframe_every`` is set).
     keyframe_every: keep every k-th usable frame instead of spacing by distance.
     spacing_m: without a track, frames are taken as equally spaced this far apart along a line.
-    min_texture: frames whose :func:`vizloc.preprocess.texture_score` is below are skipped.
+    min_texture: frames whose :func:`vizloc.preprocess.texture_score` (mean gradient, grey
+        levels per pixel) is below are skipped; the default skips tunnels and black frames.
     scorers: descriptors stored for these scorers.
     thumb_width_px: width of the JPEG thumbnails.
     fps: frame rate for image folders (video files carry their own).
@@ -61,7 +62,7 @@ class MapBuildConfig:
     keyframe_spacing_m: float = 1.0
     keyframe_every: int | None = None
     spacing_m: float | None = None
-    min_texture: float = 0.02
+    min_texture: float = TEXTURE_MIN
     scorers: tuple[str, ...] = SCORER_NAMES
     thumb_width_px: int = 160
     fps: float | None = None
