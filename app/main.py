@@ -7,6 +7,7 @@ cancels the jobs and stops viser. The pages in ``static/`` are served at ``/``.
 
 from __future__ import annotations
 
+import threading
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
@@ -23,8 +24,12 @@ from vizloc.errors import VizlocError
 STATIC_DIR = Path(__file__).resolve().parent.parent / "static"
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
-    """The dashboard app; nothing starts until the ASGI lifespan runs."""
+def create_app(settings: Settings | None = None, demo_drive: Path | None = None) -> FastAPI:
+    """The dashboard app; nothing starts until the ASGI lifespan runs.
+
+    ``demo_drive``: a ``vizloc synth`` folder; when the catalogue is empty at start-up it is
+    seeded in the background with :func:`app.demo.seed_demo` (map, a finished and a live run).
+    """
     settings = settings or Settings()
 
     @asynccontextmanager
@@ -35,10 +40,20 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
             state.presenter = Presenter(settings.host, settings.viser_port)
         app.state.vizloc = state
+        seeder = None
+        if demo_drive is not None and not state.catalog.list_sources():
+            from app.demo import seed_demo
+
+            seeder = threading.Thread(
+                target=seed_demo, args=(state, demo_drive), name="vizloc-demo", daemon=True
+            )
+            seeder.start()
         try:
             yield
         finally:
             state.close()
+            if seeder is not None:
+                seeder.join(30)
             if state.presenter is not None:
                 state.presenter.stop()
 

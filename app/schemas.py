@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -34,14 +34,16 @@ class MapCreate(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     source_id: str
-    keyframe_spacing_m: float = Field(1.0, gt=0)
-    keyframe_every: int | None = Field(None, ge=1)
-    spacing_m: float | None = Field(None, gt=0, description="frame spacing without a track")
-    use_track: bool = Field(True, description="geo-reference with the source's track")
-    min_texture: float = Field(0.02, ge=0)
-    start: int = Field(0, ge=0)
-    stop: int | None = Field(None, ge=1)
-    stride: int = Field(1, ge=1)
+    keyframe_spacing_m: Annotated[float, Field(gt=0)] = 1.0
+    keyframe_every: Annotated[int | None, Field(ge=1)] = None
+    spacing_m: Annotated[float | None, Field(gt=0, description="frame spacing without a track")] = (
+        None
+    )
+    use_track: Annotated[bool, Field(description="geo-reference with the source's track")] = True
+    min_texture: Annotated[float, Field(ge=0)] = 0.02
+    start: Annotated[int, Field(ge=0)] = 0
+    stop: Annotated[int | None, Field(ge=1)] = None
+    stride: Annotated[int, Field(ge=1)] = 1
 
 
 class MapOut(_Out):
@@ -64,17 +66,20 @@ class RunCreate(BaseModel):
 
     map_id: str
     query_id: str
-    truth: Literal["none", "index", "track"] = Field(
-        "none", description="ground truth: none, frame index, or the query source's track"
-    )
-    tolerance: float | None = Field(None, gt=0)
+    truth: Annotated[
+        Literal["none", "index", "track"],
+        Field(description="ground truth: none, frame index, or the query source's track"),
+    ] = "none"
+    tolerance: Annotated[float | None, Field(gt=0)] = None
     scorer: str = "patch-sad"
-    particles: int = Field(2000, ge=10, le=1_000_000)
-    seed: int = Field(0, ge=0)
-    start: int = Field(0, ge=0)
-    stop: int | None = Field(None, ge=1)
-    stride: int = Field(1, ge=1)
-    delay_s: float = Field(0.0, ge=0, le=10, description="wait between steps (live demos)")
+    particles: Annotated[int, Field(ge=10, le=1_000_000)] = 2000
+    seed: Annotated[int, Field(ge=0)] = 0
+    start: Annotated[int, Field(ge=0)] = 0
+    stop: Annotated[int | None, Field(ge=1)] = None
+    stride: Annotated[int, Field(ge=1)] = 1
+    delay_s: Annotated[float, Field(ge=0, le=10, description="wait between steps (live demos)")] = (
+        0.0
+    )
     start_paused: bool = False
 
 
@@ -133,7 +138,7 @@ class SceneIn(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     run_id: str
-    step: int = Field(ge=0)
+    step: Annotated[int, Field(ge=0)]
 
 
 class ConfigOut(_Out):

@@ -9,6 +9,7 @@ from __future__ import annotations
 import socket
 import threading
 import time
+from pathlib import Path
 from types import TracebackType
 
 import uvicorn
@@ -27,9 +28,9 @@ def free_port() -> int:
 class LiveServer:
     """uvicorn serving :func:`app.main.create_app` in a background thread."""
 
-    def __init__(self, settings: Settings) -> None:
+    def __init__(self, settings: Settings, demo_drive: Path | None = None) -> None:
         self.settings = settings.model_copy(update={"host": "127.0.0.1", "port": free_port()})
-        self.app = create_app(self.settings)
+        self.app = create_app(self.settings, demo_drive)
         config = uvicorn.Config(
             self.app,
             host="127.0.0.1",

@@ -24,6 +24,7 @@ from starlette.datastructures import UploadFile
 from app.catalog import new_id
 from app.deps import SourceRow, StateDep
 from app.schemas import SourceOut
+from app.state import AppState
 from vizloc.errors import InputError, VizlocError
 from vizloc.geo import load_track
 from vizloc.sources import IMAGE_EXTS, probe
@@ -109,6 +110,49 @@ def _validate(tmp: Path, media: Path, track: Path | None, names: dict[str, str])
     }
 
 
+def ingest(
+    state: AppState, tmp: Path, media: Path, track: Path | None, names: dict[str, str]
+) -> dict[str, Any]:
+    """Validate an upload folder ``tmp`` (media + optional track), move it, catalogue it.
+
+    Raises HTTPException 422 with the reason; the caller removes ``tmp`` on failure.
+    """
+    info = _validate(tmp, media, track, names)
+    sid = new_id("src")
+    dest = state.source_dir(sid)
+    tmp.rename(dest)
+    media_path = dest / info.pop("media").relative_to(tmp)
+    return state.catalog.add_source(
+        id=sid,
+        name=media.name,
+        path=str(media_path),
+        track_path=None if track is None else str(dest / track.name),
+        **info,
+    )
+
+
+def import_local(state: AppState, media: Path, track: Path | None = None) -> dict[str, Any]:
+    """Catalogue a video file (or image folder) and track from the local disk (copied)."""
+    tmp = state.data_dir / "uploads" / new_id("up")
+    tmp.mkdir()
+    try:
+        dst = tmp / media.name
+        if media.is_dir():
+            shutil.copytree(media, dst)
+        else:
+            shutil.copyfile(media, dst)
+        tdst = None
+        names: dict[str, str] = {}
+        if track is not None:
+            tdst = tmp / f"track{track.suffix.lower()}"
+            shutil.copyfile(track, tdst)
+            names[tdst.name] = track.name
+        return ingest(state, tmp, dst, tdst, names)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
 async def _save_part(part: UploadFile, dest: Path) -> None:
     with open(dest, "wb") as out:
         while chunk := await part.read(_CHUNK):
@@ -163,18 +207,7 @@ async def upload_source(
                     out.write(chunk)
             if written == 0:
                 raise HTTPException(422, f"{name}: the upload is empty")
-        info = await run_in_threadpool(_validate, tmp, media, track, names)
-        sid = new_id("src")
-        dest = state.source_dir(sid)
-        tmp.rename(dest)
-        media_path = dest / info.pop("media").relative_to(tmp)
-        row = state.catalog.add_source(
-            id=sid,
-            name=name,
-            path=str(media_path),
-            track_path=None if track is None else str(dest / track.name),
-            **info,
-        )
+        row = await run_in_threadpool(ingest, state, tmp, media, track, names)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -1,0 +1,64 @@
+"""The ready demo: a generated drive catalogued, its map built, one finished and one live run.
+
+``seed_demo(state, drive_dir)`` expects the folder ``vizloc synth`` writes (``map.mp4``,
+``query.mp4``, ``map_track.csv``, ``query_track.csv``). It goes through the same functions as
+the API routes: import the two drives, build the map, run the query to the end, then start a
+second run that computes live (``live_delay_s`` between steps) so a viewer watches the
+particles converge.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+from app.routes.maps import create_map
+from app.routes.runs import create_run
+from app.routes.sources import import_local
+from app.schemas import MapCreate, RunCreate
+from app.state import AppState
+
+log = logging.getLogger(__name__)
+
+_FINAL = ("done", "failed", "interrupted")
+
+
+def _wait(state: AppState, kind: str, id_: str, timeout_s: float) -> str:
+    get = state.catalog.get_map if kind == "map" else state.run_info
+    deadline = time.monotonic() + timeout_s
+    while True:
+        row = get(id_)
+        status = "failed" if row is None else str(row["status"])
+        if status in _FINAL or time.monotonic() > deadline:
+            return status
+        time.sleep(0.1)
+
+
+def seed_demo(
+    state: AppState,
+    drive_dir: Path,
+    particles: int = 1000,
+    live_delay_s: float = 0.25,
+    keyframe_spacing_m: float = 1.0,
+) -> dict[str, str]:
+    """Populate an empty data folder with the demo; returns the ids (``map``, ``done_run``…)."""
+    d = Path(drive_dir)
+    src_map = import_local(state, d / "map.mp4", d / "map_track.csv")
+    src_query = import_local(state, d / "query.mp4", d / "query_track.csv")
+    kmap = create_map(
+        MapCreate(source_id=src_map["id"], keyframe_spacing_m=keyframe_spacing_m), state
+    )
+    ids = {"map_source": src_map["id"], "query_source": src_query["id"], "map": kmap.id}
+    if _wait(state, "map", kmap.id, 600) != "done":
+        log.error("demo map %s did not build", kmap.id)
+        return ids
+    body = RunCreate(
+        map_id=kmap.id, query_id=src_query["id"], truth="track", particles=particles, seed=0
+    )
+    finished = create_run(body, state)
+    ids["done_run"] = finished.id
+    _wait(state, "run", finished.id, 600)
+    live = create_run(body.model_copy(update={"seed": 1, "delay_s": live_delay_s}), state)
+    ids["live_run"] = live.id
+    return ids

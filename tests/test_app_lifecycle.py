@@ -1,0 +1,71 @@
+"""Start-up and shutdown of the dashboard: the ready demo, restart safety of runs."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+
+from app.catalog import Catalog
+from app.settings import Settings
+from app.testing import LiveServer
+from vizloc.synth import SynthConfig, generate_drive
+
+
+@pytest.fixture(scope="module")
+def drive(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("drive")
+    generate_drive(out, SynthConfig(duration_s=6, fps=8, width_px=128, height_px=96))
+    return out
+
+
+def _poll(api: httpx.Client, url: str, ok: Any, timeout_s: float = 60) -> Any:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        body = api.get(url).json()
+        if ok(body):
+            return body
+        assert time.monotonic() < deadline, body
+        time.sleep(0.1)
+
+
+def test_demo_start_up_gives_a_finished_run_and_a_live_one(tmp_path: Path, drive: Path) -> None:
+    settings = Settings(data_dir=tmp_path / "data", viser=False)
+    with LiveServer(settings, demo_drive=drive) as srv, httpx.Client(base_url=srv.url) as api:
+        runs = _poll(api, "/api/runs", lambda r: len(r) == 2 and r[1]["steps"] >= 2)
+        done, live = runs
+        assert done["status"] == "done" and done["steps"] == done["total"] > 0
+        assert done["metrics"]["fraction_within_tolerance"] > 0.5
+        assert live["status"] == "running" and live["config"]["delay_s"] > 0
+        assert live["steps"] < live["total"]
+        later = _poll(api, f"/api/runs/{live['id']}", lambda r: r["steps"] > live["steps"])
+        assert later["status"] == "running"
+        names = sorted(s["name"] for s in api.get("/api/sources").json())
+        assert names == ["map.mp4", "query.mp4"]
+    # a second start on the same folder does not seed again; the live run was interrupted
+    with LiveServer(settings, demo_drive=drive) as srv, httpx.Client(base_url=srv.url) as api:
+        runs = api.get("/api/runs").json()
+        assert [r["status"] for r in runs] == ["done", "interrupted"]
+        assert len(api.get("/api/sources").json()) == 2
+
+
+def test_a_run_left_running_by_a_crash_reads_as_interrupted_with_its_steps(
+    tmp_path: Path, drive: Path
+) -> None:
+    settings = Settings(data_dir=tmp_path / "data", viser=False)
+    with LiveServer(settings, demo_drive=drive) as srv, httpx.Client(base_url=srv.url) as api:
+        run = _poll(api, "/api/runs", lambda r: len(r) == 2 and r[1]["steps"] >= 3)[1]
+        paused = api.post(f"/api/runs/{run['id']}/pause").json()
+        kept = paused["steps"]
+    # the process "died" while the run was active: the catalogue still says running
+    Catalog(tmp_path / "data" / "catalog.sqlite").update_run(run["id"], status="running")
+    with LiveServer(settings) as srv, httpx.Client(base_url=srv.url) as api:
+        body = api.get(f"/api/runs/{run['id']}").json()
+        assert body["status"] == "interrupted" and body["steps"] == kept
+        last = api.get(f"/api/runs/{run['id']}/steps/{kept - 1}").json()
+        assert last["step"] == kept - 1
+        assert api.get(f"/api/runs/{run['id']}/steps/{kept}").status_code == 404
+        assert api.post(f"/api/runs/{run['id']}/step").status_code == 409
