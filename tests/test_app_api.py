@@ -208,6 +208,23 @@ def test_unknown_ids_are_404_and_bad_parameters_422(
     assert api.post(f"/api/runs/{done_run['id']}/step").status_code == 409
 
 
+def test_openapi_documents_every_route_with_its_errors(api: httpx.Client) -> None:
+    spec = api.get("/openapi.json").json()
+    paths = spec["paths"]
+    for path, method in (
+        ("/api/sources", "post"),
+        ("/api/sources/{source_id}", "delete"),
+        ("/api/maps", "post"),
+        ("/api/runs/{run_id}/step", "post"),
+        ("/api/runs/{run_id}/steps/{k}", "get"),
+        ("/api/runs/{run_id}/trajectory.tum", "get"),
+    ):
+        assert method in paths[path], (path, method)
+    assert "404" in paths["/api/runs/{run_id}/steps/{k}"]["get"]["responses"]
+    assert "409" in paths["/api/runs/{run_id}/step"]["post"]["responses"]
+    assert "422" in paths["/api/sources"]["post"]["responses"]
+
+
 def test_map_build_reports_its_key_frames(api: httpx.Client, built_map: dict, drive: dict) -> None:
     assert built_map["status"] == "done", built_map
     assert built_map["frames_read"] == built_map["frames_total"] == drive["map"]["frames"]

@@ -166,9 +166,8 @@ def test_upload_build_run_and_scrub_in_the_browser(
         expect(page.locator("#v-ess")).to_have_text(f"{step['ess']:.1f}")
         expect(page.locator("#v-error")).to_have_text(f"{step['error']:.2f} m")
         expect(page.locator("#matches figure")).to_have_count(len(step["top"]))
-        expect(page.locator("#f-converged")).to_have_class(
-            re.compile("on" if step["converged"] else "^flag$")
-        )
+        flag = re.compile(r"\bon\b") if step["converged"] else re.compile(r"^flag$")
+        expect(page.locator("#f-converged")).to_have_class(flag)
         # the presenter follows the cursor and the viser canvas shows something
         page.wait_for_selector(f'body[data-scene-step="{k}"]', timeout=30_000)
         assert api.get("/api/scene").json() == {"run_id": run_id, "step": k, "n_particles": 500}
@@ -190,6 +189,53 @@ def test_upload_build_run_and_scrub_in_the_browser(
         # the charts are drawn on canvas
         for chart in ("#chart-error", "#chart-ess", "#chart-scores", "#chart-particles"):
             assert _non_background_fraction(page.locator(chart).screenshot()) > 0.01, chart
+    finally:
+        api.close()
+        page.close()
+
+
+def _demo_ids(api: httpx.Client, drive: Path) -> tuple[str, str]:
+    """A built map and a query source in the server's catalogue (made through the API)."""
+    ids = []
+    for video, track in (("map.mp4", "map_track.csv"), ("query.mp4", "query_track.csv")):
+        files = {
+            "file": (video, (drive / video).read_bytes(), "video/mp4"),
+            "track": (track, (drive / track).read_bytes(), "text/csv"),
+        }
+        r = api.post("/api/sources", files=files)
+        assert r.status_code == 201, r.text
+        ids.append(r.json()["id"])
+    m = api.post("/api/maps", json={"source_id": ids[0], "keyframe_spacing_m": 2.0}).json()
+    _wait_status(api, f"/api/maps/{m['id']}", "done")
+    return m["id"], ids[1]
+
+
+def test_step_button_advances_a_paused_run_one_step_at_a_time(
+    server: LiveServer, drive: Path, browser: Browser
+) -> None:
+    api = httpx.Client(base_url=server.url, timeout=30)
+    page = browser.new_page(viewport={"width": 1400, "height": 1000})
+    try:
+        map_id, query_id = _demo_ids(api, drive)
+        body = {"map_id": map_id, "query_id": query_id, "truth": "track", "particles": 300}
+        run = api.post("/api/runs", json={**body, "start_paused": True}).json()
+        _wait_status(api, f"/api/runs/{run['id']}", "paused")
+        page.goto(f"{server.url}/run.html?run={run['id']}")
+        expect(page.locator("#job-step")).to_be_enabled(timeout=30_000)
+        for k in range(3):
+            page.click("#job-step")
+            page.wait_for_selector(f'body[data-step="{k}"]', timeout=30_000)
+            expect(page.locator("#cursor-label")).to_have_text(f"{k} / {k}")
+            assert api.get(f"/api/runs/{run['id']}").json()["steps"] == k + 1
+        step = api.get(f"/api/runs/{run['id']}/steps/2", params={"particles": False}).json()
+        expect(page.locator("#v-spread")).to_have_text(f"{step['spread_m']:.2f}")
+        flag = re.compile(r"\bon\b") if step["converged"] else re.compile(r"^flag$")
+        expect(page.locator("#f-converged")).to_have_class(flag)
+        expect(page.locator("#run-status")).to_contain_text("paused")
+        _shot(page, "run-player-paused.png")
+        page.click("#job-resume")
+        _wait_status(api, f"/api/runs/{run['id']}", "done")
+        expect(page.locator("#run-status")).to_contain_text("done", timeout=30_000)
     finally:
         api.close()
         page.close()
