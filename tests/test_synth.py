@@ -184,7 +184,9 @@ def test_cli_synth_writes_a_drive_and_reports_bad_sizes(
         ["synth", "-o", str(tmp_path / "d"), "--seed", "2", "--duration-s", "2", "--size", "64x48"]
     )
     assert code == 0
-    assert sorted(p.name for p in (tmp_path / "d").iterdir()) == sorted(FILES)
+    assert sorted(p.name for p in (tmp_path / "d").iterdir()) == sorted([*FILES, "slam"])
+    assert (tmp_path / "d" / "slam" / "lidar.csv").is_file()
+    assert (tmp_path / "d" / "slam" / "truth.csv").is_file()
     m = manifest(tmp_path / "d")
     assert (m["seed"], m["width_px"], m["height_px"], m["map"]["frames"]) == (2, 64, 48, 24)
     assert "wrote" in capsys.readouterr().out

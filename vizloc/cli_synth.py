@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from pathlib import Path
 from typing import Any
 
 from vizloc.errors import ConfigError, VizlocError
@@ -52,6 +53,11 @@ def add_parser(subparsers: Any) -> None:
         default=d.render_scale,
         help=f"render at this fraction of the size, then upscale (default {d.render_scale:g})",
     )
+    p.add_argument(
+        "--no-slam",
+        action="store_true",
+        help="skip the SLAM sensor drive (encoder/gyro/LiDAR/stereo CSV layout) in DIR/slam",
+    )
     p.set_defaults(func=run)
 
 
@@ -69,7 +75,16 @@ def run(args: argparse.Namespace) -> int:
         )
         t0 = time.perf_counter()
         manifest = generate_drive(args.out, cfg)
-        # SLAM sensor log of the same drive: the lead wires vizloc.slam.synth in here.
+        slam_dir = None
+        if not args.no_slam:
+            from vizloc.slam.synth import write_sensor_drive
+
+            slam_dir = write_sensor_drive(
+                Path(args.out) / "slam",
+                seed=args.seed,
+                duration_s=max(10.0, args.duration_s),
+                overwrite=True,
+            )
     except VizlocError as exc:
         print(f"vizloc synth: error: {exc}", file=sys.stderr)
         return 2
@@ -80,4 +95,6 @@ def run(args: argparse.Namespace) -> int:
         f"query {q['frames']} frames, {width}x{height} @ {cfg.fps:g} fps "
         f"in {time.perf_counter() - t0:.1f} s"
     )
+    if slam_dir is not None:
+        print(f"wrote {slam_dir}: SLAM sensor drive (encoders, gyro, LiDAR, stereo, truth)")
     return 0
