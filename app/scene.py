@@ -1,8 +1,10 @@
 """The viser presenter: maps a recorded step of a run onto the 3-D scene. A view, no algorithm.
 
-Static layers are sent once per map (the route polyline, key-frame positions) or once per run
+Static layers are sent once per map (the route polyline, key-frame positions, key-frame camera
+frustums with their thumbnails, at most ``MAX_FRUSTUMS``) or once per run
 (the trail buffers); per step only properties change: the particle cloud's points and colours
-(coloured by normalised weight, dark blue → yellow), the estimate's pose, and the trails.
+(coloured by normalised weight, dark blue → yellow), the estimate's pose, the trails, and the
+blue best-match frustum moved onto the step's best key frame.
 
 A trail is a fixed buffer of ``capacity`` segments (the run's step count); showing step k
 collapses the segments after k onto the point of step k, so scrubbing never changes the number
@@ -17,8 +19,10 @@ from __future__ import annotations
 import threading
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 import viser
+import viser.transforms
 
 from vizloc.keyframes import KeyframeMap
 from vizloc.store import RunStore
@@ -28,6 +32,9 @@ TRAIL_Z_M = 0.2
 _LOW = np.array([30, 40, 120], dtype=np.float64)  # weight 0
 _HIGH = np.array([255, 210, 0], dtype=np.float64)  # the heaviest particle
 _ROUTE_POINTS = 2000
+MAX_FRUSTUMS = 150  # key-frame frustums with thumbnails (evenly chosen on longer maps)
+CAMERA_Z_M = 1.5
+BEST_RGB = (37, 99, 235)
 
 
 @dataclass(frozen=True)
@@ -45,6 +52,14 @@ def weight_colors(log_w: np.ndarray) -> np.ndarray:
     w = np.exp(lw - np.max(lw)) if lw.size else lw
     t = np.sqrt(np.clip(w, 0.0, 1.0))[:, None]  # sqrt: light particles stay visible
     return np.rint(_LOW + t * (_HIGH - _LOW)).astype(np.uint8)
+
+
+def camera_wxyz(yaw_rad: float) -> tuple[float, float, float, float]:
+    """Orientation of a forward camera (x right, y down, z forward) on a vehicle at ``yaw``."""
+    c, s = float(np.cos(yaw_rad)), float(np.sin(yaw_rad))
+    r_world_cam = np.array([[s, 0.0, c], [-c, 0.0, s], [0.0, -1.0, 0.0]])
+    w, x, y, z = viser.transforms.SO3.from_matrix(r_world_cam).wxyz
+    return float(w), float(x), float(y), float(z)
 
 
 def _segments(xy: np.ndarray, z: float) -> np.ndarray:
@@ -84,6 +99,8 @@ class Presenter:
         self._estimate: viser.FrameHandle | None = None
         self._trails_len = 0
         self._point_size = 0.5
+        self._best: viser.CameraFrustumHandle | None = None
+        self._frustum_of: set[int] = set()
 
     @property
     def port(self) -> int:
@@ -114,6 +131,7 @@ class Presenter:
             point_size=0.6,
             point_shape="circle",
         )
+        self._add_frustums(kmap)
         lo, hi = kmap.xy_m.min(axis=0), kmap.xy_m.max(axis=0)
         centre = (lo + hi) / 2
         extent = float(max(hi - lo).max()) if kmap.size else 10.0
@@ -125,6 +143,38 @@ class Presenter:
             client.camera.position = cam.position
         self._point_size = max(0.4, extent / 120.0)
         self._map_key = key
+
+    def _add_frustums(self, kmap: KeyframeMap) -> None:
+        """Key-frame cameras with their thumbnails (sent once) and the best-match marker."""
+        scene = self.server.scene
+        scale = float(np.clip(kmap.keyframe_spacing_m * 0.6, 0.3, 5.0))
+        chosen = np.unique(np.linspace(0, kmap.size - 1, min(kmap.size, MAX_FRUSTUMS)).round())
+        aspect = 4 / 3
+        for k in chosen.astype(int):
+            thumb = cv2.imread(str(kmap.thumbnail_path(k)), cv2.IMREAD_COLOR)
+            image = None if thumb is None else thumb[:, :, ::-1]
+            if image is not None:
+                aspect = image.shape[1] / image.shape[0]
+            scene.add_camera_frustum(
+                f"/map/keyframes_cam/{k:06d}",
+                fov=1.0,
+                aspect=aspect,
+                scale=scale,
+                color=(120, 120, 120),
+                image=image,
+                wxyz=camera_wxyz(float(kmap.yaw_rad[k])),
+                position=(float(kmap.xy_m[k, 0]), float(kmap.xy_m[k, 1]), CAMERA_Z_M),
+            )
+        self._best = scene.add_camera_frustum(
+            "/run/best_match",
+            fov=1.0,
+            aspect=aspect,
+            scale=scale * 1.3,
+            thickness=0.08,
+            color=BEST_RGB,
+            visible=False,
+        )
+        self._frustum_of = {int(k) for k in chosen}
 
     def _set_run(self, run_id: str, kmap: KeyframeMap, store: RunStore, capacity: int) -> None:
         scene = self.server.scene
@@ -229,6 +279,15 @@ class Presenter:
                     self._truth_trail.points = _collapsed(self._truth_full, k)
                 self._estimate.position = (ex, ey, TRAIL_Z_M)
                 self._estimate.wxyz = (float(np.cos(yaw / 2)), 0.0, 0.0, float(np.sin(yaw / 2)))
+                if self._best is not None and len(rec["top_idx"]):
+                    best = int(rec["top_idx"][0])
+                    self._best.position = (
+                        float(kmap.xy_m[best, 0]),
+                        float(kmap.xy_m[best, 1]),
+                        CAMERA_Z_M,
+                    )
+                    self._best.wxyz = camera_wxyz(float(kmap.yaw_rad[best]))
+                    self._best.visible = True
             self._n = len(pts)
             self._step = k
             return Shown(run_id, k, self._n)

@@ -8,6 +8,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import cv2
 import httpx
 import numpy as np
 import pytest
@@ -271,6 +272,12 @@ def test_step_media_scores_and_binary_particles(
     rid, k = done_run["id"], 5
     frame = api.get(f"/api/runs/{rid}/steps/{k}/frame.jpg")
     assert frame.status_code == 200 and frame.content[:2] == b"\xff\xd8"
+    plain = cv2.imdecode(np.frombuffer(frame.content, np.uint8), cv2.IMREAD_COLOR)
+    assert plain.shape == (120, 160, 3)
+    over = api.get(f"/api/runs/{rid}/steps/{k}/frame.jpg", params={"edges": True}).content
+    edged = cv2.imdecode(np.frombuffer(over, np.uint8), cv2.IMREAD_COLOR).astype(int)
+    cyan = (edged[..., 0] > 200) & (edged[..., 1] > 200) & (edged[..., 2] < 90)
+    assert cyan.sum() > 100  # the edge overlay is painted
     sc = api.get(f"/api/runs/{rid}/steps/{k}/scores").json()
     assert sc["n_keyframes"] == built_map["keyframes"] == len(sc["keyframe_s_m"])
     assert len(sc["scored_idx"]) == len(sc["scores"]) > 0

@@ -9,8 +9,9 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
+import viser.transforms
 
-from app.scene import PARTICLE_Z_M, Presenter, weight_colors
+from app.scene import PARTICLE_Z_M, Presenter, camera_wxyz, weight_colors
 from app.settings import Settings
 from app.testing import LiveServer, free_port
 from vizloc.engine import LocalizeConfig
@@ -55,6 +56,13 @@ def test_weight_colours_run_from_dark_blue_to_yellow() -> None:
     assert 30 < c[1, 0] < 255
 
 
+def test_camera_looks_along_the_heading() -> None:
+    for yaw in (0.0, 0.7, -2.0):
+        r = viser.transforms.SO3(np.array(camera_wxyz(yaw))).as_matrix()
+        np.testing.assert_allclose(r[:, 2], [np.cos(yaw), np.sin(yaw), 0.0], atol=1e-9)  # forward
+        np.testing.assert_allclose(r[:, 1], [0.0, 0.0, -1.0], atol=1e-9)  # image down = world down
+
+
 def test_scrubbing_updates_the_same_handles(
     presenter: Presenter, recorded: tuple[KeyframeMap, Path]
 ) -> None:
@@ -78,6 +86,10 @@ def test_scrubbing_updates_the_same_handles(
             est = presenter._estimate
             assert est is not None
             np.testing.assert_allclose(est.position[:2], rec["estimate_xy_m"], atol=1e-6)
+            best = presenter._best
+            assert best is not None and best.visible
+            top = int(rec["top_idx"][0])
+            np.testing.assert_allclose(best.position[:2], kmap.xy_m[top], atol=1e-6)
             seg = trail.points
             assert seg.shape == (n - 1, 2, 3)
             # segments after step k collapse onto the estimate of step k

@@ -27,6 +27,7 @@ from app.schemas import SourceOut
 from app.state import AppState
 from vizloc.errors import InputError, VizlocError
 from vizloc.geo import load_track
+from vizloc.preprocess import canny_edges
 from vizloc.sources import IMAGE_EXTS, probe
 
 router = APIRouter(prefix="/api/sources", tags=["sources"])
@@ -265,12 +266,23 @@ def delete_source(state: StateDep, row: SourceRow) -> Response:
     return Response(status_code=204)
 
 
-def jpeg_of_frame(state: Any, row: dict[str, Any], index: int, width_px: int | None) -> bytes:
-    """Frame ``index`` of a source as JPEG bytes (optionally resized to ``width_px``)."""
+EDGE_BGR = (255, 255, 0)  # cyan edge overlay
+
+
+def jpeg_of_frame(
+    state: Any, row: dict[str, Any], index: int, width_px: int | None, edges: bool = False
+) -> bytes:
+    """Frame ``index`` of a source as JPEG bytes (optionally resized to ``width_px``).
+
+    ``edges`` paints the frame's Canny edges (:func:`vizloc.preprocess.canny_edges`) in cyan.
+    """
     if not 0 <= index < row["frames"]:
         raise HTTPException(404, f"frame {index} is outside 0..{row['frames'] - 1}")
     with state.source(row["id"], Path(row["path"])) as src:
         image = src.read(index).image
+    if edges:
+        image = image.copy()
+        image[canny_edges(image) > 0] = EDGE_BGR
     if width_px is not None and width_px < image.shape[1]:
         h = max(1, round(image.shape[0] * width_px / image.shape[1]))
         image = cv2.resize(image, (width_px, h), interpolation=cv2.INTER_AREA)

@@ -145,13 +145,14 @@ def get_frame(
     row: RunRow,
     k: int,
     width: Annotated[int | None, Query(ge=8, le=4096)] = None,
+    edges: Annotated[bool, Query(description="overlay the Canny edges in cyan")] = False,
 ) -> Response:
     """The query frame of step ``k`` as JPEG."""
     _, rec = _record(state, row, k)
     src = state.catalog.get_source(row["query_id"])
     if src is None:
         raise HTTPException(404, f"query source {row['query_id']} was deleted")
-    data = jpeg_of_frame(state, src, int(rec["frame_index"]), width)
+    data = jpeg_of_frame(state, src, int(rec["frame_index"]), width, edges)
     return Response(data, media_type="image/jpeg", headers={"Cache-Control": "max-age=3600"})
 
 

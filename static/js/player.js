@@ -94,7 +94,8 @@ function renderStep(s, sc) {
   $("#f-resampled").classList.toggle("on", s.resampled);
   $("#f-injected").classList.toggle("on", s.injected > 0);
   $("#f-injected").textContent = s.injected > 0 ? `injected ${s.injected}` : "injected";
-  $("#query-frame").src = `/api/runs/${runId}/steps/${s.step}/frame.jpg`;
+  const edges = $("#edges").checked ? "?edges=1" : "";
+  $("#query-frame").src = `/api/runs/${runId}/steps/${s.step}/frame.jpg${edges}`;
   $("#matches").replaceChildren(...s.top.map((m, i) => el("figure", { class: i === 0 ? "best" : "" },
     el("img", { src: `/api/maps/${state.run.map_id}/keyframes/${m.keyframe}.jpg`, alt: `key frame ${m.keyframe}` }),
     el("figcaption", {}, `kf ${m.keyframe} · ${fmt(m.score, 3)}`))));
@@ -163,6 +164,7 @@ async function control(action) {
 function wire() {
   $("#scrub").addEventListener("input", (e) => setCursor(Number(e.target.value)));
   $("#play").addEventListener("click", () => play(!state.playing));
+  $("#edges").addEventListener("change", () => { state.shown = null; loadStep(); });
   $("#speed").addEventListener("change", () => { if (state.playing) play(true); });
   $("#job-pause").addEventListener("click", () => control("pause"));
   $("#job-resume").addEventListener("click", () => control("resume"));
