@@ -7,6 +7,7 @@ compact form of the particles: little-endian float32 rows ``(s_m, v_mps, log_w)`
 from __future__ import annotations
 
 import asyncio
+import json
 import math
 from typing import Annotated, Any
 
@@ -39,8 +40,18 @@ def _opt(value: Any) -> float | None:
     return None if value is None else float(value)
 
 
-def step_json(state: AppState, row: dict[str, Any], rec: Record, particles: bool) -> StepOut:
-    """The API form of one step record (see :class:`app.schemas.StepOut`)."""
+def particle_lists(rec: Record) -> dict[str, list[float]]:
+    """The particles of a step record as ``s_m``, ``v_mps``, ``log_w`` lists (N,)."""
+    p = rec["particles"]
+    return {
+        "s_m": p[:, 0].tolist(),
+        "v_mps": p[:, 1].tolist(),
+        "log_w": rec["log_weights"].tolist(),
+    }
+
+
+def step_json(state: AppState, row: dict[str, Any], rec: Record) -> StepOut:
+    """The API form of one step record, without the particles (see :class:`StepOut`)."""
     km = state.kmap(row["map_id"])
     top = [
         Match(
@@ -53,14 +64,6 @@ def step_json(state: AppState, row: dict[str, Any], rec: Record, particles: bool
     ]
     truth_s = _opt(rec.get("truth_s_m"))
     truth_xy = None if truth_s is None else km.point_at(np.array([truth_s]))[0].tolist()
-    p = rec["particles"]
-    parts = None
-    if particles:
-        parts = {
-            "s_m": p[:, 0].tolist(),
-            "v_mps": p[:, 1].tolist(),
-            "log_w": rec["log_weights"].tolist(),
-        }
     store = state.store(row["id"])
     unit = None if store is None else store.meta.get("error_unit")
     return StepOut(
@@ -81,9 +84,8 @@ def step_json(state: AppState, row: dict[str, Any], rec: Record, particles: bool
         truth_xy_m=truth_xy,
         error=_opt(rec.get("error")),
         error_unit=unit,
-        n_particles=int(p.shape[0]),
+        n_particles=int(rec["particles"].shape[0]),
         top=top,
-        particles=parts,
     )
 
 
@@ -93,10 +95,13 @@ def get_step(
     row: RunRow,
     k: int,
     particles: Annotated[bool, Query(description="include the particles as lists")] = True,
-) -> StepOut:
+) -> Response:
     """Everything of step ``k``: estimate, spread, ESS, flags, top matches, truth, particles."""
     _, rec = _record(state, row, k)
-    return step_json(state, row, rec, particles)
+    body = step_json(state, row, rec).model_dump()
+    # the (N,) lists are plain floats from numpy: serialised directly, not validated again
+    body["particles"] = particle_lists(rec) if particles else None
+    return Response(json.dumps(body), media_type="application/json")
 
 
 @router.get(

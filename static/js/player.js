@@ -66,11 +66,12 @@ async function loadStep() {
   try {
     while (state.shown !== state.cursor) {
       const k = state.cursor;
-      const [step, scores] = await Promise.all([
-        api(`/api/runs/${runId}/steps/${k}`),
+      const [step, scores, particles] = await Promise.all([
+        api(`/api/runs/${runId}/steps/${k}?particles=false`),
         api(`/api/runs/${runId}/steps/${k}/scores`),
+        fetchParticles(k),
       ]);
-      renderStep(step, scores);
+      renderStep(step, scores, particles);
       state.shown = k;
     }
   } catch (e) {
@@ -80,7 +81,18 @@ async function loadStep() {
   }
 }
 
-function renderStep(s, sc) {
+// Particles of step k from the compact form: float32 rows (s_m, v_mps, log_w).
+async function fetchParticles(k) {
+  const res = await fetch(`/api/runs/${runId}/steps/${k}/particles.bin`);
+  if (!res.ok) throw new Error(`${res.status}: particles of step ${k}`);
+  const table = new Float32Array(await res.arrayBuffer());
+  const n = table.length / 3;
+  const sM = new Float32Array(n), logW = new Float32Array(n);
+  for (let i = 0; i < n; i++) { sM[i] = table[3 * i]; logW[i] = table[3 * i + 2]; }
+  return { s_m: sM, log_w: logW };
+}
+
+function renderStep(s, sc, particles) {
   const unit = s.error_unit || "";
   $("#v-step").textContent = String(s.step);
   $("#v-frame").textContent = String(s.frame_index);
@@ -102,7 +114,7 @@ function renderStep(s, sc) {
   const markers = [{ x: s.truth_s_m, color: "#12b76a" }, { x: s.estimate_s_m, color: "#d92d20" }];
   scoresChart($("#chart-scores"), sc.keyframe_s_m, sc.scored_idx, sc.scores, markers);
   const kfS = sc.keyframe_s_m;
-  if (s.particles) particleHistogram($("#chart-particles"), s.particles.s_m, s.particles.log_w, kfS[0], kfS[kfS.length - 1], markers);
+  particleHistogram($("#chart-particles"), particles.s_m, particles.log_w, kfS[0], kfS[kfS.length - 1], markers);
   document.body.dataset.step = String(s.step);
 }
 
