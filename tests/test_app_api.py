@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import time
+import zipfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -368,3 +369,42 @@ def test_live_socket_delivers_every_step_in_order(
                 statuses.append(msg["status"])
     assert steps == list(range(run["total"]))
     assert statuses[-1] == "done"
+
+
+def test_zip_of_images_becomes_an_image_folder_source(
+    api: httpx.Client, server: LiveServer, tmp_path: Path
+) -> None:
+    rng = np.random.default_rng(3)
+    archive = tmp_path / "walk.zip"
+    with zipfile.ZipFile(archive, "w") as zf:
+        for i in (1, 2, 10):  # natural order: img1, img2, img10
+            ok, png = cv2.imencode(".png", rng.integers(0, 255, (48, 64, 3), dtype=np.uint8))
+            assert ok
+            zf.writestr(f"../../etc/img{i}.png", png.tobytes())  # no path reaches the disk
+        zf.writestr("notes.txt", "ignored")
+    r = api.post("/api/sources", params={"filename": "walk.zip"}, content=archive.read_bytes())
+    assert r.status_code == 201, r.text
+    src = r.json()
+    assert (src["kind"], src["frames"], src["width"], src["height"]) == ("images", 3, 64, 48)
+    folder = Path(server.settings.data_dir) / "sources" / src["id"] / "images"
+    assert sorted(p.name for p in folder.iterdir()) == [
+        "00000000_img1.png",
+        "00000001_img2.png",
+        "00000002_img10.png",
+    ]
+    assert api.delete(f"/api/sources/{src['id']}").status_code == 204
+    assert api.get(f"/api/sources/{src['id']}").status_code == 404
+    assert not folder.parent.exists()
+    bad = api.post("/api/sources", params={"filename": "bad.zip"}, content=b"PK\x03\x04 broken")
+    assert bad.status_code == 422 and bad.json()["detail"].startswith("bad.zip: not a zip file")
+
+
+def test_an_upload_over_the_size_limit_is_413_and_leaves_nothing(tmp_path: Path) -> None:
+    with (
+        LiveServer(Settings(data_dir=tmp_path, viser=False, max_upload_mb=1)) as srv,
+        httpx.Client(base_url=srv.url) as client,
+    ):
+        r = client.post("/api/sources", params={"filename": "big.mp4"}, content=b"\0" * (3 << 20))
+        assert r.status_code == 413 and "1 MB" in r.json()["detail"]
+        assert list((tmp_path / "uploads").iterdir()) == []
+        assert client.get("/api/sources").json() == []
