@@ -16,8 +16,10 @@ Every viewer of the viser server sees the presenter's current run and step.
 
 from __future__ import annotations
 
+import socket
 import threading
 from dataclasses import dataclass
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -291,3 +293,39 @@ class Presenter:
             self._n = len(pts)
             self._step = k
             return Shown(run_id, k, self._n)
+
+
+def free_port() -> int:
+    """A TCP port of 127.0.0.1 that was free a moment ago."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def record_run(
+    kmap: KeyframeMap, store: RunStore, out_path: Path, fps: float = 8.0, max_frames: int = 600
+) -> int:
+    """Write a ``.viser`` recording of a run (played by viser's client with ``?playbackPath=``).
+
+    A private viser server on a free loopback port replays the steps (at most ``max_frames``,
+    evenly chosen) through a :class:`Presenter`, ``1 / fps`` seconds apart, so the live view is
+    left alone. Returns the number of frames recorded; the file is written atomically.
+    """
+    n = len(store)
+    if n == 0:
+        raise ValueError("the run has no steps to record")
+    steps = np.unique(np.linspace(0, n - 1, min(n, max_frames)).round().astype(int))
+    p = Presenter("127.0.0.1", free_port())
+    try:
+        p.show("recording", "recording", kmap, store, int(steps[0]), n)
+        serializer = p.server.get_scene_serializer()
+        for k in steps:
+            p.show("recording", "recording", kmap, store, int(k), n)
+            serializer.insert_sleep(1.0 / fps)
+        data = serializer.serialize()
+    finally:
+        p.stop()
+    tmp = out_path.with_name(f".{out_path.name}.partial")
+    tmp.write_bytes(data)
+    tmp.replace(out_path)
+    return len(steps)

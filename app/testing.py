@@ -6,7 +6,6 @@ thread on a free port of 127.0.0.1 (and viser, if enabled) and stops both on exi
 
 from __future__ import annotations
 
-import socket
 import threading
 import time
 from pathlib import Path
@@ -15,14 +14,8 @@ from types import TracebackType
 import uvicorn
 
 from app.main import create_app
+from app.scene import free_port
 from app.settings import Settings
-
-
-def free_port() -> int:
-    """A TCP port of 127.0.0.1 that was free a moment ago."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 class LiveServer:

@@ -186,6 +186,26 @@ def test_upload_build_run_and_scrub_in_the_browser(
         (ARTIFACTS / "viser-step0.png").write_bytes(png_0)
         assert _changed_fraction(png_0, png_k) > 0.002
         assert _trail_pixels(png_k) > _trail_pixels(png_0) + 30
+        # the .viser recording plays in viser's own client (offline player)
+        rec = api.get(f"/api/runs/{run_id}/recording.viser", timeout=120)
+        assert rec.status_code == 200 and rec.headers["access-control-allow-origin"] == "*"
+        viser_port = api.get("/api/config").json()["viser_port"]
+        link = page.locator("#export-viser").get_attribute("href")
+        assert link is not None and link.startswith(f"http://127.0.0.1:{viser_port}/?playbackPath=")
+        player = browser.new_page(viewport={"width": 900, "height": 600})
+        try:
+            player.goto(link)
+            player.locator("canvas").first.wait_for(timeout=30_000)
+            deadline = time.monotonic() + 40
+            while True:
+                time.sleep(1.0)
+                shot = player.screenshot()
+                if _trail_pixels(shot) > 30 or time.monotonic() > deadline:
+                    break
+            (ARTIFACTS / "recording.png").write_bytes(shot)
+            assert _trail_pixels(shot) > 30, "the recording shows no estimate trail"
+        finally:
+            player.close()
         # the charts are drawn on canvas
         for chart in ("#chart-error", "#chart-ess", "#chart-scores", "#chart-particles"):
             assert _non_background_fraction(page.locator(chart).screenshot()) > 0.01, chart

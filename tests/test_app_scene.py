@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import viser.transforms
 
-from app.scene import PARTICLE_Z_M, Presenter, camera_wxyz, weight_colors
+from app.scene import PARTICLE_Z_M, Presenter, camera_wxyz, record_run, weight_colors
 from app.settings import Settings
 from app.testing import LiveServer, free_port
 from vizloc.engine import LocalizeConfig
@@ -115,3 +115,16 @@ def test_api_reports_the_port_viser_actually_took(tmp_path: Path) -> None:
             assert scene.status_code == 404
     finally:
         busy.close()
+
+
+def test_a_recording_replays_every_step_into_a_viser_file(
+    recorded: tuple[KeyframeMap, Path], tmp_path: Path
+) -> None:
+    kmap, store_path = recorded
+    out = tmp_path / "run.viser"
+    with RunStore.open(store_path) as store:
+        frames = record_run(kmap, store, out, fps=10.0, max_frames=20)
+        assert frames == min(20, len(store))
+    data = out.read_bytes()
+    assert len(data) > 10_000
+    assert not list(tmp_path.glob(".*partial"))

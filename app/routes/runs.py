@@ -7,6 +7,7 @@ A control that does not fit the run's state (e.g. ``step`` on a finished run) is
 
 from __future__ import annotations
 
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -178,3 +179,43 @@ def metrics_json(state: StateDep, row: RunRow) -> FileResponse:
 @router.get("/{run_id}/report.html", response_class=FileResponse, responses=_EXPORT_DOC)
 def report_html(state: StateDep, row: RunRow) -> FileResponse:
     return _export(state, row, "report.html")
+
+
+_RECORD_LOCK = threading.Lock()
+
+
+@router.get(
+    "/{run_id}/recording.viser",
+    response_class=FileResponse,
+    responses={
+        200: {"content": {"application/octet-stream": {}}},
+        404: {},
+        409: {"description": "the run is still computing, or the 3-D view is disabled"},
+    },
+)
+def recording(state: StateDep, row: RunRow) -> FileResponse:
+    """A ``.viser`` recording of the run for viser's offline player (``?playbackPath=``).
+
+    Made on first request after the run ended (a private viser server replays the steps),
+    then cached in the run folder. Sent with ``Access-Control-Allow-Origin: *`` because the
+    viser client fetches it from its own port.
+    """
+    if row["status"] not in ("done", "failed", "interrupted"):
+        raise HTTPException(409, f"run {row['id']} is {row['status']}: record it once it ends")
+    if not state.settings.viser:
+        raise HTTPException(409, "the 3-D view is disabled (VIZLOC_VISER=false)")
+    path = state.run_dir(row["id"]) / "recording.viser"
+    with _RECORD_LOCK:
+        if not path.is_file():
+            store = state.store(row["id"])
+            if store is None or len(store) == 0:
+                raise HTTPException(409, f"run {row['id']} has no steps")
+            from app.scene import record_run
+
+            record_run(state.kmap(row["map_id"]), store, path)
+    return FileResponse(
+        path,
+        media_type="application/octet-stream",
+        filename=f"{row['id']}.viser",
+        headers={"Access-Control-Allow-Origin": "*"},
+    )

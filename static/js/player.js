@@ -27,6 +27,12 @@ function setStatus(run) {
   $("#run-status").textContent = `${run.status} · ${run.steps}/${run.total} steps`;
   $("#run-status").className = `sub status-${run.status}`;
   const active = !FINAL.includes(run.status);
+  const rec = $("#export-viser");
+  rec.hidden = active || !state.viserPort;
+  if (!rec.hidden) {
+    const file = `${location.origin}/api/runs/${runId}/recording.viser`;
+    rec.href = `${location.protocol}//${location.hostname}:${state.viserPort}/?playbackPath=${encodeURIComponent(file)}`;
+  }
   $("#job-pause").disabled = !(active && run.status !== "paused");
   $("#job-resume").disabled = run.status !== "paused";
   $("#job-step").disabled = run.status !== "paused";
@@ -203,9 +209,9 @@ async function main() {
   const [run, series, config] = await Promise.all([
     api(`/api/runs/${runId}`), api(`/api/runs/${runId}/series`), api("/api/config"),
   ]);
+  state.viserPort = config.viser_port;
   setStatus(run);
   state.series = series.steps ? series : { step: [], frame_index: [], estimate_s_m: [], truth_s_m: [], error: [], spread_m: [], ess: [], converged: [], resampled: [] };
-  state.viserPort = config.viser_port;
   if (config.viser_port) $("#viser").src = `${location.protocol}//${location.hostname}:${config.viser_port}/`;
   $("#scrub").max = String(Math.max(0, nSteps() - 1));
   if (!FINAL.includes(run.status)) connectLive();
