@@ -274,9 +274,10 @@ def test_step_media_scores_and_binary_particles(
     frame = api.get(f"/api/runs/{rid}/steps/{k}/frame.jpg")
     assert frame.status_code == 200 and frame.content[:2] == b"\xff\xd8"
     plain = cv2.imdecode(np.frombuffer(frame.content, np.uint8), cv2.IMREAD_COLOR)
-    assert plain.shape == (120, 160, 3)
+    assert plain is not None and plain.shape == (120, 160, 3)
     over = api.get(f"/api/runs/{rid}/steps/{k}/frame.jpg", params={"edges": True}).content
-    edged = cv2.imdecode(np.frombuffer(over, np.uint8), cv2.IMREAD_COLOR).astype(int)
+    edged = cv2.imdecode(np.frombuffer(over, np.uint8), cv2.IMREAD_COLOR)
+    assert edged is not None
     cyan = (edged[..., 0] > 200) & (edged[..., 1] > 200) & (edged[..., 2] < 90)
     assert cyan.sum() > 100  # the edge overlay is painted
     sc = api.get(f"/api/runs/{rid}/steps/{k}/scores").json()
