@@ -113,3 +113,16 @@ def test_likelihood_field_is_255_on_walls_and_falls_off_with_sigma() -> None:
 def test_even_window_is_a_config_error() -> None:
     with pytest.raises(ConfigError, match="shifts_xy"):
         MatchConfig(shifts_xy=8)
+
+
+def test_parabolic_refinement_finds_the_vertex_between_steps() -> None:
+    from vizloc.slam.scan_match import _vertex
+
+    # objective along dx: -(x - 0.3)² sampled at -4..4 → vertex 0.3 steps right of the best cell
+    x = np.arange(-4, 5, dtype=np.float64)
+    obj = np.broadcast_to(-((x - 0.3) ** 2), (1, 1, 9, 9)).copy()
+    at = (np.array([0]), np.array([4]), np.array([4]))
+    assert _vertex(obj, np.array([0]), at, axis=2)[0] == pytest.approx(0.3)
+    assert _vertex(obj, np.array([0]), at, axis=1)[0] == 0.0  # flat along dy
+    edge = (np.array([0]), np.array([4]), np.array([8]))
+    assert _vertex(obj, np.array([0]), edge, axis=2)[0] == 0.0  # no neighbour past the edge

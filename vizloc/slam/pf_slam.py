@@ -6,7 +6,9 @@ One step for scan ``z_t`` with odometry increment ``u_t``:
    (:func:`vizloc.slam.motion.predict`).
 2. **Correlate**: the scan is correlated with the map's likelihood field over a
    ``(dx, dy, dyaw)`` window around each particle (:mod:`vizloc.slam.scan_match`); the particle
-   moves to its best shift and ``log w_i += β · C_i / 255`` (``C_i``: its best correlation).
+   moves to the shift maximising ``β · C / 255 − |Δxy|² / 2σ_xy²`` (correlation plus the
+   odometry's translation prior, :func:`motion_penalty`) and ``log w_i += β · C_i / 255``
+   (``C_i``: its correlation there).
 3. **Map update**: the particle of largest weight is the estimate; its pose integrates the scan
    into the single log-odds grid (:mod:`vizloc.slam.grid`).
 4. **Resample** (systematic) when ``ESS < resample_ess_ratio · N``; weights become uniform.
@@ -56,6 +58,7 @@ class SlamConfig:
     motion: MotionNoise = field(default_factory=MotionNoise)
     grid: GridConfig = field(default_factory=GridConfig)
     match: MatchConfig = field(default_factory=MatchConfig)
+    motion_prior: bool = False
     coarse_search: bool = False
     coarse: MatchConfig = field(
         default_factory=lambda: MatchConfig(
@@ -191,11 +194,46 @@ def _match_points(scan: ScanInput, cfg: SlamConfig) -> np.ndarray:
     return scan_points(r, scan.angles_rad, keep, cfg.match.beam_stride)
 
 
+def motion_penalty(
+    particles: np.ndarray,
+    means: np.ndarray,
+    increment: np.ndarray,
+    cfg: SlamConfig,
+    match: MatchConfig,
+) -> np.ndarray:
+    """Translation prior over each particle's window ``(N, Y, S, S)`` in correlation units.
+
+    For particle ``i`` drawn around the noise-free prediction ``m_i = x_i ⊕ u`` and a window
+    shift ``s``: ``(255 / β) · |p_i + s − m_i|²_xy / 2σ_xy²`` with the σ_xy of
+    :func:`vizloc.slam.motion.noisy_increments`, so that the arg-max of ``C − penalty`` is the
+    maximum of ``β·C/255 + log prior``: in a corridor, where the scan cannot tell along-track
+    shifts apart and unmapped space ahead pulls the match backwards, odometry decides. Yaw gets
+    no prior: walls fix it well, and real odometry (Intel raw) has a yaw bias of ~1° a scan.
+    """
+    noise = cfg.motion
+    d = np.asarray(increment, dtype=np.float64)
+    dist = float(np.hypot(d[0], d[1]))
+    s_xy = noise.sigma_xy_m + noise.alpha_xy * dist
+    off = particles - means
+    dxy = match.xy_offsets_cells() * cfg.grid.cell_m
+    tx = off[:, 0, None, None] + dxy[None, None, :]  # (N, 1, S) over dx
+    ty = off[:, 1, None, None] + dxy[None, :, None]  # (N, S, 1) over dy
+    nll = 0.5 * (tx * tx + ty * ty) / s_xy**2  # (N, S, S)
+    pen = nll * (255.0 / max(cfg.beta, 1e-9))
+    return np.broadcast_to(pen[:, None, :, :], (off.shape[0], match.shifts_yaw, *pen.shape[1:]))
+
+
 def _match(
-    particles: np.ndarray, points: np.ndarray, grid: OccupancyGrid, cfg: SlamConfig
+    particles: np.ndarray,
+    points: np.ndarray,
+    grid: OccupancyGrid,
+    cfg: SlamConfig,
+    means: np.ndarray | None = None,
+    increment: np.ndarray | None = None,
 ) -> tuple[np.ndarray, MatchResult]:
     """Coarse (optional, wider steps, smoother field, fewer beams) then fine correlation; each
-    particle moves to its best shift. Returns the moved particles and the fine result."""
+    particle moves to its best shift (under the motion prior when ``means`` is given).
+    Returns the moved particles and the fine result."""
     extra = int(cfg.coarse.xy_offsets_cells().max()) if cfg.coarse_search else 0
     c0, r0, c1, r1 = match_window(
         particles, points, grid.cell_m, grid.origin_xy_m, cfg.match, extra
@@ -207,10 +245,19 @@ def _match(
         coarse_field = field_from_distance(dist, grid.cell_m, cfg.coarse.sigma_m)
         lf = LikelihoodField(coarse_field, wc0, wr0, grid.origin_xy_m, grid.cell_m)
         sub = points[:: cfg.coarse.beam_stride]
-        particles = apply_shift(particles, correlate(particles, sub, lf, cfg.coarse).shift)
+        pen_c = None
+        if means is not None and increment is not None and cfg.motion_prior:
+            pen_c = (
+                motion_penalty(particles, means, increment, cfg, cfg.coarse)
+                / cfg.coarse.beam_stride
+            )
+        particles = apply_shift(particles, correlate(particles, sub, lf, cfg.coarse, pen_c).shift)
     fine_field = field_from_distance(dist, grid.cell_m, cfg.match.sigma_m)
     lf = LikelihoodField(fine_field, wc0, wr0, grid.origin_xy_m, grid.cell_m)
-    res = correlate(particles, points, lf, cfg.match)
+    pen = None
+    if means is not None and increment is not None and cfg.motion_prior:
+        pen = motion_penalty(particles, means, increment, cfg, cfg.match)
+    res = correlate(particles, points, lf, cfg.match, pen)
     return apply_shift(particles, res.shift), res
 
 
@@ -226,8 +273,10 @@ def step(
         log_w = pf.log_normalize(state.log_w)
         score = 0.0
     else:
-        particles = predict(state.particles, scan.odom_increment, cfg.motion, rng)
-        particles, res = _match(particles, points, state.grid, cfg)
+        inc = np.asarray(scan.odom_increment, dtype=np.float64)
+        means = compose(state.particles, inc)
+        particles = predict(state.particles, inc, cfg.motion, rng)
+        particles, res = _match(particles, points, state.grid, cfg, means, inc)
         log_w = pf.log_normalize(state.log_w + cfg.beta * res.score / 255.0)
         score = float(np.max(res.score))
     best = int(np.argmax(log_w))

@@ -26,7 +26,7 @@ from vizloc.store import RunStore
 
 SNAPSHOT_KEY = "grid_snapshot"
 COMPRESSED = ("grid_snapshot", "grid_delta_gaps", "grid_delta_units")
-DEFAULT_SNAPSHOT_EVERY = 100
+DEFAULT_SNAPSHOT_EVERY = 50
 
 
 def append_step(

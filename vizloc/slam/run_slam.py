@@ -11,7 +11,7 @@ The folder, written under a temporary sibling name and renamed when complete::
     grid.npz          units (H, W) int16 log odds in log_odds_unit, origin_xy_m, cell_m
     grid.png          occupancy probability, north up (free white, occupied black, unknown grey)
     free_space.png    binary free-space map (white = free)
-    metrics.json      scans, seconds, scans_per_s, truth_scans, ate_rmse_m (SLAM) and
+    metrics.json      scans, seconds (wall), cpu_seconds, scans_per_s, truth_scans, ate_rmse_m (SLAM) and
                       ate_rmse_dead_reckoning_m after rigid 2-D alignment, and, for logs with
                       truth at every scan, the agreement with the map built from the truth poses
 
@@ -182,6 +182,7 @@ def run_slam(
     try:
         rows = _Table()
         started = time.perf_counter()
+        cpu_started = time.process_time()
         with RunStore.create(tmp / STORE_DIR, meta) as store:
             state = None
             for state, rec in run(
@@ -192,6 +193,7 @@ def run_slam(
                 if progress is not None:
                     progress(rec)
             elapsed = time.perf_counter() - started
+            cpu_s = time.process_time() - cpu_started
             if state is None:
                 raise VizlocError(f"{log}: the log has no scans")
             store.update_meta(status="done", seconds=elapsed, scans=len(store))
@@ -200,6 +202,7 @@ def run_slam(
             metrics: dict[str, Any] = {
                 "scans": len(store),
                 "seconds": elapsed,
+                "cpu_seconds": cpu_s,
                 "scans_per_s": len(store) / max(elapsed, 1e-9),
                 "particles": cfg.n_particles,
                 "seed": seed,

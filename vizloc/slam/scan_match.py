@@ -8,7 +8,8 @@ scan with endpoints ``e_b`` (body frame, returns only) at pose ``(x, y, θ)`` sh
 
     C_p(i, j, k) = Σ_b F( cell( (x, y) + R(θ + k·s_yaw) e_b ) + (i, j) )
 
-the seed's "map correlation" with a smoothed map. Translations are whole cells
+the seed's "map correlation" with a smoothed map. With ``refine``, the best shift is refined
+below the step on each axis by a parabola through the peak and its two neighbours. Translations are whole cells
 (``s_xy = step_xy_cells · cell_m``), so each (particle, yaw) pair needs one rotation and the
 translations are index offsets: the whole window is one gather of ``N·Y·S²·B`` field values.
 
@@ -38,6 +39,7 @@ class MatchConfig:
     sigma_m: float = 0.1
     occupied_min_units: int = 1
     beam_stride: int = 1
+    refine: bool = False
 
     def __post_init__(self) -> None:
         for name in ("shifts_xy", "shifts_yaw"):
@@ -173,12 +175,18 @@ def match_window(
 
 
 def correlate(
-    poses: np.ndarray, points: np.ndarray, lf: LikelihoodField, cfg: MatchConfig
+    poses: np.ndarray,
+    points: np.ndarray,
+    lf: LikelihoodField,
+    cfg: MatchConfig,
+    penalty: np.ndarray | None = None,
 ) -> MatchResult:
     """Correlation of a scan's body points ``(B, 2)`` for particle poses ``(N, 3)`` over the window.
 
     Every shifted endpoint should fall inside ``lf`` (build it with :func:`match_window`);
-    endpoints outside are clamped onto the field's zero border and score 0.
+    endpoints outside are clamped onto the field's zero border and score 0. ``penalty``
+    ``(N, Y, S, S)`` (score units, e.g. a motion prior) is subtracted before the arg-max; the
+    returned ``score`` is the correlation alone at the chosen shift.
 
     Layout: the field is expanded to ``G[r, c, i] = F[r, c + dx_i]`` (``(H, W, S)`` uint8, read
     as one ``S``-byte record per cell), so one gather of ``B × N × Y × S`` records fetches all
@@ -212,12 +220,41 @@ def correlate(
         acc = np.uint16 if b * 255 < 65536 else np.uint32
         scores = np.add.reduce(vals, axis=0, dtype=acc).reshape(n, ny, s, s).astype(np.int64)
     flat = scores.reshape(n, -1)
-    best = np.argmax(flat, axis=1)
+    objective = flat if penalty is None else flat - np.asarray(penalty).reshape(n, -1)
+    best = np.argmax(objective, axis=1)
     k, j, i = np.unravel_index(best, (ny, s, s))
     shift = np.stack([xy_off[i] * lf.cell_m, xy_off[j] * lf.cell_m, yaw_off[k]], axis=-1)
+    if cfg.refine:
+        obj = objective.reshape(n, ny, s, s).astype(np.float64)
+        rows = np.arange(n)
+        step_xy = cfg.step_xy_cells * lf.cell_m
+        shift[:, 0] += step_xy * _vertex(obj, rows, (k, j, i), axis=2)
+        shift[:, 1] += step_xy * _vertex(obj, rows, (k, j, i), axis=1)
+        shift[:, 2] += cfg.step_yaw_rad * _vertex(obj, rows, (k, j, i), axis=0)
     return MatchResult(
         shift=shift, score=flat[np.arange(n), best].astype(np.float64), scores=scores
     )
+
+
+def _vertex(obj: np.ndarray, rows: np.ndarray, at: tuple[np.ndarray, ...], axis: int) -> np.ndarray:
+    """Sub-step peak offset ``(N,)`` in steps, from a parabola through the best cell of
+    ``obj`` ``(N, Y, S, S)`` and its two neighbours along ``axis`` (0 = yaw, 1 = dy, 2 = dx):
+    ``δ = (f₋ − f₊) / (2 (f₋ − 2 f₀ + f₊))``, clipped to ±½; 0 at the window's edge or on a
+    flat or non-concave triple."""
+    size = obj.shape[axis + 1]
+    idx = list(at)
+    centre = idx[axis]
+    ok = (centre > 0) & (centre < size - 1)
+    lo, hi = idx.copy(), idx.copy()
+    lo[axis] = np.clip(centre - 1, 0, size - 1)
+    hi[axis] = np.clip(centre + 1, 0, size - 1)
+    f0 = obj[(rows, *idx)]
+    fm = obj[(rows, *lo)]
+    fp = obj[(rows, *hi)]
+    curv = fm - 2.0 * f0 + fp
+    ok &= curv < 0
+    delta = np.where(ok, 0.5 * (fm - fp) / np.where(ok, curv, -1.0), 0.0)
+    return np.clip(delta, -0.5, 0.5)
 
 
 def apply_shift(poses: np.ndarray, shift: np.ndarray) -> np.ndarray:
