@@ -141,6 +141,14 @@ def test_upload_build_run_and_scrub_in_the_browser(
         expect(page.locator("#maps tbody td.status-done")).to_have_count(1, timeout=60_000)
         map_id = api.get("/api/maps").json()[0]["id"]
         _shot(page, "library.png")
+        # the map page shows every key frame and the route
+        page.click(f"#maps a[href='map.html?map={map_id}']")
+        n_kf = api.get(f"/api/maps/{map_id}").json()["keyframes"]
+        page.wait_for_selector(f'body[data-keyframes="{n_kf}"]', timeout=30_000)
+        expect(page.locator("#keyframes figure")).to_have_count(n_kf)
+        assert _non_background_fraction(page.locator("#route").screenshot()) > 0.002
+        _shot(page, "map.png")
+        page.go_back()
         # start a run: the form leads to the player
         page.select_option("#run-form [name=map_id]", map_id)
         page.select_option("#run-form [name=query_id]", sources[1]["id"])

@@ -24,7 +24,7 @@ async function refresh() {
     el("td", {}, fmt(s.fps, 1)), el("td", {}, s.has_track ? "yes" : "no"),
     el("td", {}, el("button", { onclick: () => removeSource(s.id) }, "delete")))));
   $("#maps tbody").replaceChildren(...maps.map((m) => el("tr", { "data-id": m.id },
-    el("td", {}, m.id), el("td", {}, m.source_id), el("td", { class: `status-${m.status}` }, m.status),
+    el("td", {}, el("a", { href: `map.html?map=${encodeURIComponent(m.id)}` }, m.id)), el("td", {}, m.source_id), el("td", { class: `status-${m.status}` }, m.status),
     progressCell(m.frames_total ? m.frames_read / m.frames_total : 0), el("td", {}, m.keyframes),
     el("td", { class: "error" }, m.error || ""))));
   $("#runs tbody").replaceChildren(...runs.map((r) => el("tr", { "data-id": r.id },
