@@ -77,8 +77,11 @@ class Step:
 class Truth(Protocol):
     """Ground truth of a query frame: ``(truth_s_m, truth_frame)`` and the error unit."""
 
-    unit: str
-    tolerance: float
+    @property
+    def unit(self) -> str: ...
+
+    @property
+    def tolerance(self) -> float: ...
 
     def at(self, frame_index: int, t_s: float) -> tuple[float, float]: ...
 
