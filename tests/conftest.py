@@ -34,7 +34,9 @@ def write_folder(folder: Path, images: list[np.ndarray]) -> Path:
     return folder
 
 
-def degrade(images: list[np.ndarray], seed: int = 1, gain: float = 0.7, noise: float = 12.0) -> list[np.ndarray]:
+def degrade(
+    images: list[np.ndarray], seed: int = 1, gain: float = 0.7, noise: float = 12.0
+) -> list[np.ndarray]:
     """Darker, noisier, shifted copies (another traversal of the same places)."""
     rng = np.random.default_rng(seed)
     out = []

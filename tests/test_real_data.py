@@ -22,7 +22,9 @@ from vizloc.videoio import write_video
 
 def encode(folder: Path, out: Path, start: int = 0, stop: int | None = None) -> Path:
     with open_source(folder, fps=1.0) as src:
-        write_video(out, (f.image for f in src.frames(start=start, stop=stop)), fps=1.0, codec="h264")
+        write_video(
+            out, (f.image for f in src.frames(start=start, stop=stop)), fps=1.0, codec="h264"
+        )
     return out
 
 
@@ -41,7 +43,10 @@ def filter_summary(kmap, query: Path, scorer: str, tol: float) -> dict:
 def gp(data_root, tmp_path_factory):
     root = data_root / "gardens_point_walking"
     work = tmp_path_factory.mktemp("gp")
-    vids = {name: encode(root / name, work / f"{name}.mp4") for name in ("day_left", "day_right", "night_right")}
+    vids = {
+        name: encode(root / name, work / f"{name}.mp4")
+        for name in ("day_left", "day_right", "night_right")
+    }
     return work, vids
 
 

@@ -9,7 +9,9 @@ from vizloc import route_filter as rf
 from vizloc.errors import ConfigError
 
 M = 300
-MODEL = rf.RouteModel(keyframe_s_m=np.arange(M, dtype=np.float64), nominal_speed_mps=1.0, keyframe_spacing_m=1.0)
+MODEL = rf.RouteModel(
+    keyframe_s_m=np.arange(M, dtype=np.float64), nominal_speed_mps=1.0, keyframe_spacing_m=1.0
+)
 
 
 def peaked_scores(true_s: float, rng: np.random.Generator, peak: float = 3.0) -> np.ndarray:
@@ -18,7 +20,9 @@ def peaked_scores(true_s: float, rng: np.random.Generator, peak: float = 3.0) ->
     return rng.normal(0, 1, M) + peak * np.exp(-0.5 * ((s - true_s) / 1.0) ** 2)
 
 
-def run(truth: np.ndarray, cfg: rf.RouteFilterConfig, seed: int = 0, peak: float = 3.0) -> list[rf.Update]:
+def run(
+    truth: np.ndarray, cfg: rf.RouteFilterConfig, seed: int = 0, peak: float = 3.0
+) -> list[rf.Update]:
     rng = np.random.default_rng(seed)
     state = rf.init_state(MODEL, cfg, rng)
     out = []
@@ -105,7 +109,12 @@ def test_same_seed_same_updates():
 
 @pytest.mark.parametrize(
     ("field", "value"),
-    [("particles", 1), ("likelihood_floor", 0.0), ("speed_max_rel", -1.0), ("resample_ess_fraction", 2.0)],
+    [
+        ("particles", 1),
+        ("likelihood_floor", 0.0),
+        ("speed_max_rel", -1.0),
+        ("resample_ess_fraction", 2.0),
+    ],
 )
 def test_invalid_parameters_name_the_field(field, value):
     with pytest.raises(ConfigError, match=field):
