@@ -7,7 +7,8 @@
     .venv/bin/python bench/slam.py --json out.json
 
 ``corr``: 100 particles, 180 beams, 5 cm cells, a 9×9×9 (dx, dy, dyaw) window, on Intel raw
-scans matched against the map of the scans before them. The vectorised
+scans matched against the map of the scans before them; the likelihood field is built once per
+scan and timed apart, both correlations read the same field. The vectorised
 :func:`vizloc.slam.scan_match.correlate` is timed against a plain loop over particles and shifts
 (numpy over the beams of one shift only), which lives here and nowhere else; both must give the
 same scores. Every number printed is measured in this run.
@@ -94,28 +95,42 @@ def bench_correlation(n_vector: int = 30, n_loop: int = 3) -> dict[str, Any]:
     beams = [p.shape[0] for _, p in cases]
 
     t0 = time.perf_counter()
-    results = []
+    fields = []
     for poses, points in cases:
         win = match_window(poses, points, grid.cell_m, grid.origin_xy_m, cfg.match)
-        lf = likelihood_field(grid, cfg.match, win)
-        results.append((lf, correlate(poses, points, lf, cfg.match)))
-    vec_s = (time.perf_counter() - t0) / len(cases)
+        fields.append(likelihood_field(grid, cfg.match, win))
+    field_s = (time.perf_counter() - t0) / len(cases)
 
-    t0 = time.perf_counter()
-    for (poses, points), (lf, res) in zip(cases[:n_loop], results[:n_loop], strict=True):
+    t0, c0 = time.perf_counter(), time.process_time()
+    results = [
+        correlate(poses, points, lf, cfg.match)
+        for (poses, points), lf in zip(cases, fields, strict=True)
+    ]
+    vec_s = (time.perf_counter() - t0) / len(cases)
+    vec_cpu = (time.process_time() - c0) / len(cases)
+
+    t0, c0 = time.perf_counter(), time.process_time()
+    for (poses, points), lf, res in zip(
+        cases[:n_loop], fields[:n_loop], results[:n_loop], strict=True
+    ):
         scores = loop_correlate(poses, points, lf, cfg.match)
         if not np.array_equal(scores, res.scores):
             raise AssertionError("loop and vectorised correlation disagree")
     loop_s = (time.perf_counter() - t0) / n_loop
+    loop_cpu = (time.process_time() - c0) / n_loop
     return {
         "particles": 100,
         "window": "9x9x9",
         "cell_m": 0.05,
         "beams_per_scan_median": float(np.median(beams)),
         "beams_per_scan_max": int(max(beams)),
+        "likelihood_field_ms": 1e3 * field_s,
         "vectorised_scans_per_s": 1.0 / vec_s,
         "loop_scans_per_s": 1.0 / loop_s,
         "speedup": loop_s / vec_s,
+        "vectorised_cpu_ms": 1e3 * vec_cpu,
+        "loop_cpu_ms": 1e3 * loop_cpu,
+        "speedup_cpu": loop_cpu / vec_cpu,
         "scans_timed_vectorised": len(cases),
         "scans_timed_loop": n_loop,
     }
@@ -177,6 +192,7 @@ def bench_intel(tmp: Path, particles: int | None) -> dict[str, Any]:
         for k in (
             "scans",
             "seconds",
+            "cpu_seconds",
             "scans_per_s",
             "truth_scans",
             "ate_rmse_m",
@@ -228,7 +244,9 @@ def main(argv: list[str] | None = None) -> int:
             print(
                 f"correlation 100 particles x 9x9x9 x {c['beams_per_scan_median']:.0f} beams: "
                 f"vectorised {c['vectorised_scans_per_s']:.1f} scans/s, loop {c['loop_scans_per_s']:.2f} scans/s, "
-                f"speedup {c['speedup']:.1f}x",
+                f"speedup {c['speedup']:.1f}x wall, {c['speedup_cpu']:.1f}x CPU "
+                f"({c['vectorised_cpu_ms']:.1f} vs {c['loop_cpu_ms']:.0f} ms CPU a scan); "
+                f"likelihood field {c['likelihood_field_ms']:.1f} ms a scan (not in either)",
                 flush=True,
             )
         if args.part in ("all", "intel"):
