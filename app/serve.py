@@ -25,3 +25,21 @@ def serve(settings: Settings | None = None, demo_drive: Path | None = None) -> N
         ws="websockets-sansio",
     )
     uvicorn.Server(config).run()
+
+
+def serve_demo(folder: Path, settings: Settings | None = None) -> None:
+    """Generate the demo drive into ``folder/drive`` (once), then serve the dashboard on it.
+
+    The data folder is ``folder/data`` unless ``settings`` names one; an empty data folder is
+    seeded with the map, a finished run and a live run (:func:`app.demo.seed_demo`).
+    """
+    from vizloc.synth import generate_drive
+
+    folder = Path(folder)
+    drive = folder / "drive"
+    if not (drive / "manifest.json").is_file():
+        generate_drive(drive)
+    base = settings or Settings()
+    if "data_dir" not in base.model_fields_set:
+        base = base.model_copy(update={"data_dir": folder / "data"})
+    serve(base, demo_drive=drive)

@@ -69,3 +69,24 @@ def test_a_run_left_running_by_a_crash_reads_as_interrupted_with_its_steps(
         assert last["step"] == kept - 1
         assert api.get(f"/api/runs/{run['id']}/steps/{kept}").status_code == 404
         assert api.post(f"/api/runs/{run['id']}/step").status_code == 409
+
+
+def test_settings_come_from_vizloc_environment_variables(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    monkeypatch.setenv("VIZLOC_PORT", "9123")
+    monkeypatch.setenv("VIZLOC_VISER_PORT", "9124")
+    monkeypatch.setenv("VIZLOC_DATA_DIR", str(tmp_path))
+    monkeypatch.setenv("VIZLOC_VISER", "false")
+    s = Settings()
+    assert (s.host, s.port, s.viser_port, s.data_dir, s.viser) == (
+        "127.0.0.1",
+        9123,
+        9124,
+        tmp_path,
+        False,
+    )
+    assert Settings(port=1).port == 1  # explicit values (CLI flags) win over the environment
+    monkeypatch.setenv("VIZLOC_PORT", "not-a-port")
+    with pytest.raises(ValueError, match="port"):
+        Settings()
