@@ -6,7 +6,9 @@ two steps it passes a gate where it honours the controls, so pausing and single-
 exact: ``pause`` returns once the worker is parked between steps, ``step`` lets exactly one
 more step through and returns once it is stored and the worker is parked again.
 
-At most ``max_jobs`` jobs compute at once (a semaphore); the others are ``queued``. Cancelling
+At most ``max_jobs`` jobs compute at once (a semaphore); the others are ``queued``. A paused
+run gives its slot back while it is parked and takes one again to compute its next step.
+Cancelling
 (or shutting down) a run stops it between steps: it becomes ``interrupted`` and keeps, and
 exports, the steps it computed. The catalogue holds the durable state; the live counters of an
 active job are in memory (:meth:`JobRunner.live`) and written to the catalogue a few times a
@@ -69,6 +71,7 @@ class _Job:
     cancel: bool = False
     finished: bool = False
     thread: threading.Thread | None = None
+    holds_slot: bool = False
     flushed_at: float = 0.0
 
 
@@ -200,10 +203,16 @@ class JobRunner:
                 if not job.parked:
                     job.parked = True
                     job.status = "paused"
+                    self._release_slot(job)  # a parked run lets a queued job compute
                     self._flush_run(job, force=True)
                     job.cond.notify_all()
                 job.cond.wait()
             job.parked = False
+            while not job.cancel and not job.holds_slot:  # wait for a slot, controls stay free
+                if self._slots.acquire(timeout=0.0):
+                    job.holds_slot = True
+                else:
+                    job.cond.wait(0.05)
             if job.cancel:
                 return False
             if job.paused:
@@ -213,15 +222,30 @@ class JobRunner:
                 self._flush_run(job, force=True)
             return True
 
+    def _acquire_slot(self, job: _Job) -> None:
+        """Wait for a compute slot (status ``queued``); gives up when the job is cancelled."""
+        while not job.cancel:
+            if self._slots.acquire(timeout=0.1):
+                job.holds_slot = True
+                return
+
+    def _release_slot(self, job: _Job) -> None:
+        if job.holds_slot:
+            job.holds_slot = False
+            self._slots.release()
+
     def _run(self, job: _Job, spec: RunSpec) -> None:
-        with self._slots:
-            try:
-                self._run_body(job, spec)
-            except (VizlocError, OSError, ValueError) as exc:
-                self._finish_run(job, "failed", error=str(exc))
-            except Exception as exc:
-                log.exception("run %s failed", job.id)
-                self._finish_run(job, "failed", error=f"{type(exc).__name__}: {exc}")
+        self._acquire_slot(job)
+        try:
+            self._run_body(job, spec)
+        except (VizlocError, OSError, ValueError) as exc:
+            self._finish_run(job, "failed", error=str(exc))
+        except Exception as exc:
+            log.exception("run %s failed", job.id)
+            self._finish_run(job, "failed", error=f"{type(exc).__name__}: {exc}")
+        finally:
+            with job.cond:
+                self._release_slot(job)
 
     def _finish_run(self, job: _Job, status: str, **extra: Any) -> None:
         with job.cond:
@@ -286,7 +310,8 @@ class JobRunner:
                     keyframes=p.keyframes,
                 )
 
-        with self._slots:
+        self._acquire_slot(job)
+        try:
             status, error, keyframes = "done", None, None
             try:
                 if job.cancel:
@@ -310,3 +335,6 @@ class JobRunner:
                 job.status = status
                 job.finished = True
                 job.cond.notify_all()
+        finally:
+            with job.cond:
+                self._release_slot(job)

@@ -90,3 +90,29 @@ def test_settings_come_from_vizloc_environment_variables(
     monkeypatch.setenv("VIZLOC_PORT", "not-a-port")
     with pytest.raises(ValueError, match="port"):
         Settings()
+
+
+def test_a_paused_run_frees_its_slot_for_queued_jobs(tmp_path: Path, drive: Path) -> None:
+    settings = Settings(data_dir=tmp_path / "data", viser=False, max_jobs=1)
+    with LiveServer(settings) as srv, httpx.Client(base_url=srv.url, timeout=60) as api:
+        ids = []
+        for video, track in (("map.mp4", "map_track.csv"), ("query.mp4", "query_track.csv")):
+            files = {
+                "file": (video, (drive / video).read_bytes()),
+                "track": (track, (drive / track).read_bytes()),
+            }
+            ids.append(api.post("/api/sources", files=files).json()["id"])
+        m = api.post("/api/maps", json={"source_id": ids[0], "keyframe_spacing_m": 2.0}).json()
+        _poll(api, f"/api/maps/{m['id']}", lambda b: b["status"] == "done")
+        body = {"map_id": m["id"], "query_id": ids[1], "particles": 200}
+        held = api.post("/api/runs", json={**body, "start_paused": True}).json()
+        _poll(api, f"/api/runs/{held['id']}", lambda b: b["status"] == "paused")
+        # the only slot is free while the first run is parked: a second run computes to the end
+        other = api.post("/api/runs", json=body).json()
+        done = _poll(api, f"/api/runs/{other['id']}", lambda b: b["status"] == "done")
+        assert done["steps"] == done["total"] > 0
+        assert api.get(f"/api/runs/{held['id']}").json()["steps"] == 0
+        assert api.post(f"/api/runs/{held['id']}/step").json()["steps"] == 1
+        api.post(f"/api/runs/{held['id']}/resume")
+        end = _poll(api, f"/api/runs/{held['id']}", lambda b: b["status"] == "done")
+        assert end["steps"] == end["total"]
