@@ -8,8 +8,8 @@
    Goal: ratio ≥ 0.5.
 2. Scoring cost per frame once converged at 1k, 10k and 50k key frames (random descriptors,
    particles concentrated as after convergence). Goal: 50k ≤ 3 × the 1k cost.
-3. Peak RSS while localizing a 10-minute video (the query drive's frames looped), measured in a
-   child process with ``resource.getrusage``. Goal: ≤ 500 MB.
+3. Peak RSS while localizing a 10-minute video (the query drive's frames looped), exports and
+   report included, measured as the VmHWM of a fresh child process. Goal: ≤ 500 MB.
 
 Generated inputs are cached in ``--cache`` (default ``.vizloc-cache/bench``).
 """
@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import subprocess
 import sys
 import tempfile
@@ -47,12 +46,12 @@ def prepare(cache: Path, duration_s: float) -> tuple[Path, Path]:
     map_dir = cache / f"map-{int(duration_s)}s-1000kf"
     if not (map_dir / "map.json").is_file():
         manifest = json.loads((drive / "manifest.json").read_text())
-        spacing = manifest["map"]["length_m"] / 1000.0
-        print(f"building a 1,000-key-frame map (spacing {spacing:.2f} m)…", file=sys.stderr)
+        every = max(1, manifest["map"]["frames"] // 1000)
+        print(f"building a ~1,000-key-frame map (every {every} frames)…", file=sys.stderr)
         build_map(
             drive / "map.mp4",
             map_dir,
-            MapBuildConfig(keyframe_spacing_m=spacing),
+            MapBuildConfig(keyframe_every=every),
             track=drive / "map_track.csv",
         )
     return drive, map_dir
@@ -138,12 +137,17 @@ def loop_video(src_video: Path, out: Path, minutes: float) -> Path:
 
 
 def peak_rss_mb(map_dir: Path, video: Path) -> float:
+    """Peak resident memory (VmHWM, MB) of a fresh process that runs a whole localization.
+
+    ``ru_maxrss`` is no good here: Linux carries it across ``execve``, so a child would report
+    at least this (big) process's peak. VmHWM belongs to the child's own address space.
+    """
     code = (
-        "import resource,sys,tempfile;from pathlib import Path;"
+        "import tempfile;from pathlib import Path;"
         "from vizloc.runs import run_localization;"
         "d=tempfile.mkdtemp();"
         f"run_localization({str(map_dir)!r},{str(video)!r},Path(d)/'run');"
-        "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)"
+        "print([l for l in open('/proc/self/status') if l.startswith('VmHWM')][0].split()[1])"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     return int(out.stdout.strip().splitlines()[-1]) / 1024.0
@@ -192,9 +196,6 @@ def main() -> int:
         print(
             f"3. peak RSS localizing a {probe(long_video).duration_s / 60:.1f}-minute video: {rss:.0f} MB (goal <= 500)"
         )
-    print(
-        f"(ru_maxrss of this process: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB)"
-    )
     return 0
 
 
