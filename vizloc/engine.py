@@ -192,10 +192,18 @@ def make_context(
 
 
 def score_frame(
-    ctx: LocalizeContext, image: np.ndarray, state: rf.FilterState, rng: np.random.Generator
+    ctx: LocalizeContext,
+    image: np.ndarray,
+    state: rf.FilterState,
+    rng: np.random.Generator,
+    query: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """K(t) of a frame: ``(scored_idx (S,), scores (S,), z_full (M,))``."""
-    query = ctx.scorer.describe(image)
+    """K(t) of a frame: ``(scored_idx (S,), scores (S,), z_full (M,))``.
+
+    ``query`` is the frame's descriptor when it was already computed (``ctx.scorer.describe``).
+    """
+    if query is None:
+        query = ctx.scorer.describe(image)
     m = ctx.descriptors.shape[0]
     subset, random_part = rf.keyframes_to_score(state, ctx.model, ctx.cfg.filter, rng)
     if subset is None:
@@ -219,8 +227,12 @@ def localize_step(
     step_index: int,
     ctx: LocalizeContext,
     rng: np.random.Generator,
+    query: np.ndarray | None = None,
 ) -> tuple[rf.FilterState, Step]:
-    """One filter step on one query frame: predict, score, update. Pure but for ``rng``."""
+    """One filter step on one query frame: predict, score, update. Pure but for ``rng``.
+
+    ``query``: the frame's descriptor, if computed ahead (the result is the same).
+    """
     fcfg = ctx.cfg.filter
     dt = 0.0 if state.t_s is None else frame.t_s - state.t_s
     odo = None if ctx.odometry is None else ctx.odometry.at(frame.t_s)
@@ -229,10 +241,13 @@ def localize_step(
         if state.t_s is not None
         else state.particles
     )
-    idx, scores, z_full = score_frame(ctx, frame.image, replace(state, particles=particles), rng)
+    idx, scores, z_full = score_frame(
+        ctx, frame.image, replace(state, particles=particles), rng, query
+    )
     new_state, upd = rf.update(state, particles, z_full, frame.t_s, ctx.model, fcfg, rng)
     k = min(fcfg.top_k, idx.size)
-    order = np.argsort(-scores, kind="stable")[:k]
+    top = np.argpartition(-scores, k - 1)[:k] if k < scores.size else np.arange(scores.size)
+    order = top[np.argsort(-scores[top], kind="stable")]
     est_s = upd.estimate_s_m
     est_xy = ctx.kmap.point_at(np.array([est_s]))[0]
     est_frame = float(ctx.kmap.frame_at(np.array([est_s]))[0])
@@ -276,7 +291,9 @@ def localize(
     rng = np.random.default_rng(seed)
     state = rf.init_state(ctx.model, ctx.cfg.filter, rng)
     with open_source(query, fps=ctx.cfg.fps) as src:
-        frames = prefetch(src.frames(start=ctx.cfg.start, stop=ctx.cfg.stop, stride=ctx.cfg.stride))
-        for k, frame in enumerate(frames):
-            state, step = localize_step(state, frame, k, ctx, rng)
+        frames = src.frames(start=ctx.cfg.start, stop=ctx.cfg.stop, stride=ctx.cfg.stride)
+        # Decoding and describing (OpenCV, PyAV: both release the GIL) run ahead on a thread.
+        described = prefetch((f, ctx.scorer.describe(f.image)) for f in frames)
+        for k, (frame, query_desc) in enumerate(described):
+            state, step = localize_step(state, frame, k, ctx, rng, query_desc)
             yield step

@@ -322,7 +322,10 @@ def _estimate(
     w = pf.normalized_weights(log_w)
     radius = cfg.converged_radius_kf * model.keyframe_spacing_m
     n_bins = max(8, int(np.ceil((model.end_m - model.start_m) / radius)))
-    hist, edges = np.histogram(s, bins=n_bins, range=(model.start_m, model.end_m + 1e-9), weights=w)
+    width = (model.end_m + 1e-9 - model.start_m) / n_bins
+    bins = np.clip(((s - model.start_m) / width).astype(np.int64), 0, n_bins - 1)
+    hist = np.bincount(bins, weights=w, minlength=n_bins)
+    edges = model.start_m + width * np.arange(n_bins + 1)
     # Heaviest pair of adjacent bins (a window of 2 radii), then refine with the weighted mean.
     pair = hist[:-1] + hist[1:] if n_bins > 1 else hist
     b = int(np.argmax(pair))
