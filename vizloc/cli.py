@@ -6,7 +6,8 @@
     vizloc eval [--data-dir DIR] [--quick] [--markdown FILE]
     vizloc synth -o DIR
     vizloc slam LOG [--particles N] [--seed S] -o RUN_DIR
-    vizloc demo [-o DIR]
+    vizloc demo [-o DIR] [--serve]
+    vizloc serve [--host H] [--port P] [--viser-port P] [--data-dir DIR] [--demo SYNTH_DIR]
 
 Errors in the input (a file, a line, a parameter) print ``vizloc: error: …`` and exit with 2.
 """
@@ -19,6 +20,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 from vizloc import __version__
 from vizloc.errors import VizlocError
@@ -119,7 +121,22 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 def _cmd_demo(args: argparse.Namespace) -> int:
     from vizloc.demo import run_demo
 
-    run_demo(Path(args.output), serve=args.serve, port=args.port)
+    run_demo(Path(args.output), serve=args.serve, host=args.host, port=args.port)
+    return 0
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    from app.serve import serve  # the web layer, imported only for this command
+    from app.settings import Settings
+
+    fields: dict[str, Any] = {
+        "host": args.host,
+        "port": args.port,
+        "viser_port": args.viser_port,
+        "data_dir": args.data_dir,
+    }
+    settings = Settings(**{k: v for k, v in fields.items() if v is not None})
+    serve(settings, demo_drive=None if args.demo is None else Path(args.demo))
     return 0
 
 
@@ -189,9 +206,24 @@ def build_parser() -> argparse.ArgumentParser:
 
     d = sub.add_parser("demo", help="generate a drive, build its map, localize, report")
     d.add_argument("-o", "--output", default="vizloc-demo", help="demo folder")
-    d.add_argument("--serve", action="store_true", help="open the dashboard afterwards")
-    d.add_argument("--port", type=int, default=8000)
+    d.add_argument("--serve", action="store_true", help="open the dashboard on the demo instead")
+    d.add_argument("--host", default=None, help="dashboard interface (default 127.0.0.1)")
+    d.add_argument("--port", type=int, default=None, help="dashboard port (default 8000)")
     d.set_defaults(func=_cmd_demo)
+
+    sv = sub.add_parser(
+        "serve", help="the web dashboard (FastAPI + viser), settings from VIZLOC_* too"
+    )
+    sv.add_argument("--host", default=None, help="interface (default 127.0.0.1: loopback only)")
+    sv.add_argument("--port", type=int, default=None, help="API and pages port (default 8000)")
+    sv.add_argument(
+        "--viser-port", type=int, default=None, help="viser port (default 8080; moves if busy)"
+    )
+    sv.add_argument("--data-dir", default=None, help="data folder (catalogue, sources, maps, runs)")
+    sv.add_argument(
+        "--demo", default=None, help="a `vizloc synth` folder to seed an empty data folder with"
+    )
+    sv.set_defaults(func=_cmd_serve)
 
     for module in ("vizloc.cli_synth", "vizloc.cli_slam"):
         try:

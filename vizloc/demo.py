@@ -6,13 +6,14 @@
 4. the run folder with trajectory, metrics and ``report.html``.
 
 Steps already done in the demo folder are reused, so a second call is quick. With ``serve``
-the dashboard opens on the demo afterwards.
+the dashboard (``app.serve.serve_demo``) opens on the same generated drive instead.
 """
 
 from __future__ import annotations
 
 import sys
 from pathlib import Path
+from typing import Any
 
 from vizloc.keyframes import MapBuildConfig, build_map
 from vizloc.runs import read_metrics, run_localization
@@ -50,8 +51,24 @@ def prepare_demo(root: Path, seed: int = 0) -> dict[str, Path]:
     return {"drive": drive, "map": map_dir, "run": run_dir}
 
 
-def run_demo(root: Path, serve: bool = False, port: int = 8000) -> dict[str, Path]:
-    """Prepare the demo and print where everything is (then serve the dashboard if asked)."""
+def run_demo(
+    root: Path, serve: bool = False, host: str | None = None, port: int | None = None
+) -> dict[str, Path]:
+    """Prepare the demo and print where everything is; with ``serve``, open the dashboard on it.
+
+    The dashboard seeds its own data folder (``root/data``) with the map, a finished run and a
+    run that computes live, from the same generated drive (``root/drive``).
+    """
+    if serve:
+        from app.serve import serve_demo  # the web layer, imported only when asked for
+        from app.settings import Settings
+
+        overrides: dict[str, Any] = {
+            k: v for k, v in (("host", host), ("port", port)) if v is not None
+        }
+        _say("opening the dashboard on the demo (the first start generates the drive, ~1 min)…")
+        serve_demo(root, Settings(**overrides))
+        return {"drive": root / "drive", "data": root / "data"}
     paths = prepare_demo(root)
     m = read_metrics(paths["run"])
     frac = m.get("fraction_within_tolerance_after_convergence") or 0.0
@@ -61,10 +78,4 @@ def run_demo(root: Path, serve: bool = False, port: int = 8000) -> dict[str, Pat
         f"median error {m.get('median_error_after_convergence') or 0:.2f} {m['error_unit']}"
     )
     _say(f"report: {paths['run'] / 'report.html'}")
-    if serve:
-        try:
-            from app.serve import serve_demo  # the web layer, when installed
-        except ImportError as exc:
-            raise SystemExit(f"the dashboard is not available: {exc}") from None
-        serve_demo(root, paths, port=port)
     return paths
