@@ -1,0 +1,98 @@
+"""A multi-hundred-MB raw upload streams to disk: the server's peak RSS barely moves.
+
+The server is a real ``python -m app`` subprocess (uvicorn on a loopback port, viser off), so
+its ``VmHWM`` (peak resident set, ``/proc/PID/status``) is the server's alone. The body is
+300 MB that is not a video: the route streams it to ``uploads/``, probes it, replies 422 and
+removes it; the catalogue stays empty.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+BODY_MB = 300
+CHUNK = 1 << 20  # 1 MiB per write from the client
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def vm_kb(pid: int, field: str) -> int:
+    """A ``VmXXX`` line of ``/proc/PID/status`` in kB (e.g. ``VmHWM``, the peak RSS)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith(f"{field}:"):
+            return int(line.split()[1])
+    raise KeyError(field)
+
+
+@pytest.fixture()
+def server(tmp_path: Path) -> Iterator[tuple[subprocess.Popen[bytes], str, Path]]:
+    data = tmp_path / "data"
+    port = _free_port()
+    env = {**os.environ, "VIZLOC_VISER": "false"}
+    cmd = [sys.executable, "-m", "app", "--port", str(port), "--data-dir", str(data)]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stderr=subprocess.DEVNULL)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 30
+        while True:
+            assert proc.poll() is None, "the server exited at start-up"
+            assert time.monotonic() < deadline, "the server did not start within 30 s"
+            try:
+                if httpx.get(url + "/api/sources", timeout=1).status_code == 200:
+                    break
+            except httpx.TransportError:
+                time.sleep(0.1)
+        yield proc, url, data
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def _body(total_mb: int) -> Iterator[bytes]:
+    chunk = os.urandom(CHUNK)
+    for _ in range(total_mb):
+        yield chunk
+
+
+def test_300_mb_raw_upload_raises_server_peak_rss_by_under_a_tenth_of_the_body(
+    server: tuple[subprocess.Popen[bytes], str, Path],
+) -> None:
+    proc, url, data = server
+    with httpx.Client(base_url=url, timeout=60) as api:
+        api.get("/api/sources")  # one request served before the baseline
+        before_kb = vm_kb(proc.pid, "VmHWM")
+        started = time.perf_counter()
+        r = api.post(
+            "/api/sources",
+            params={"filename": "big.mp4"},
+            content=_body(BODY_MB),
+            headers={"content-type": "application/octet-stream"},
+        )
+        elapsed_s = time.perf_counter() - started
+        after_kb = vm_kb(proc.pid, "VmHWM")
+        listed = api.get("/api/sources").json()
+    assert r.status_code == 422, r.text
+    assert "big.mp4" in r.json()["detail"]
+    growth_mb = (after_kb - before_kb) / 1024
+    assert growth_mb < BODY_MB / 10, f"peak RSS grew {growth_mb:.0f} MB for a {BODY_MB} MB body"
+    assert listed == []
+    assert list((data / "uploads").iterdir()) == []  # the rejected body was removed
+    assert BODY_MB / elapsed_s > 30, f"{BODY_MB / elapsed_s:.0f} MB/s"
