@@ -197,10 +197,12 @@ def score_frame(
     state: rf.FilterState,
     rng: np.random.Generator,
     query: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """K(t) of a frame: ``(scored_idx (S,), scores (S,), z_full (M,))``.
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, rf.FilterState]:
+    """K(t) of a frame: ``(scored_idx (S,), scores (S,), z_full (M,), state)``.
 
-    ``query`` is the frame's descriptor when it was already computed (``ctx.scorer.describe``).
+    ``z_full`` holds the standard scores of the key-frame-normalised K (0 where not scored);
+    the returned state carries the updated per-key-frame means. ``query`` is the frame's
+    descriptor when it was already computed (``ctx.scorer.describe``).
     """
     if query is None:
         query = ctx.scorer.describe(image)
@@ -209,16 +211,21 @@ def score_frame(
     if subset is None:
         idx = np.arange(m)
         scores = ctx.scorer.score(query, ctx.descriptors)
-        background = scores
     else:
         idx = subset
         scores = ctx.scorer.score(query, ctx.descriptors, index=subset)
+    adjusted, kf_mean, kf_count = rf.keyframe_normalise(scores, idx, state, ctx.cfg.filter)
+    if subset is None:
+        background = adjusted
+    else:
         assert random_part is not None
-        background = scores[np.searchsorted(subset, random_part)]
-    z = rf.standard_scores(scores, background)
+        background = adjusted[np.searchsorted(subset, random_part)]
+    z = rf.standard_scores(adjusted, background)
     z_full = np.zeros(m)
     z_full[idx] = z
-    return idx, np.asarray(scores, dtype=np.float32), z_full
+    if kf_mean.size:
+        state = replace(state, kf_mean=kf_mean, kf_count=kf_count)
+    return idx, np.asarray(scores, dtype=np.float32), z_full, state
 
 
 def localize_step(
@@ -241,10 +248,19 @@ def localize_step(
         if state.t_s is not None
         else state.particles
     )
-    idx, scores, z_full = score_frame(
+    idx, scores, z_full, scored = score_frame(
         ctx, frame.image, replace(state, particles=particles), rng, query
     )
-    new_state, upd = rf.update(state, particles, z_full, frame.t_s, ctx.model, fcfg, rng)
+    # `scored` carries the updated key-frame means; the update starts from the old particles.
+    new_state, upd = rf.update(
+        replace(scored, particles=state.particles),
+        particles,
+        z_full,
+        frame.t_s,
+        ctx.model,
+        fcfg,
+        rng,
+    )
     k = min(fcfg.top_k, idx.size)
     top = np.argpartition(-scores, k - 1)[:k] if k < scores.size else np.arange(scores.size)
     order = top[np.argsort(-scores[top], kind="stable")]

@@ -45,6 +45,12 @@ class RouteFilterConfig:
     speed_prior_sigma_log: the initial speed is ``v_map · exp(N(0, σ²))`` (log-normal about the
         reference drive's speed: a vehicle on the same route tends to drive at a like speed).
     speed_noise_rel: σ_v of the speed random walk, multiples of ``v_map`` per √s.
+    resample_speed_jitter_log: at resampling, the second and later copies of a particle get
+        their speed multiplied by ``exp(N(0, σ²))``.
+    keyframe_mean_alpha, keyframe_mean_min_count: each key frame's running mean score over the
+        query frames that scored it (exponential, rate α, plain mean for the first 1/α) is
+        subtracted from its K once it has this many samples: a key frame that matches
+        everything (sky, fog, a blank wall) stops attracting the particles.
     position_noise_kf: σ_s, in key-frame spacings per √s.
     odometry_noise_rel: σ of an odometry speed, multiples of ``v_map``.
     likelihood_lambda: λ, sharpness of the likelihood in standard scores.
@@ -65,6 +71,9 @@ class RouteFilterConfig:
     speed_max_rel: float = 2.5
     speed_prior_sigma_log: float = 0.15
     speed_noise_rel: float = 0.03
+    resample_speed_jitter_log: float = 0.05
+    keyframe_mean_alpha: float = 0.01
+    keyframe_mean_min_count: int = 5
     position_noise_kf: float = 0.3
     odometry_noise_rel: float = 0.05
     likelihood_lambda: float = 0.3
@@ -95,6 +104,8 @@ class RouteFilterConfig:
             ("converged_radius_kf", self.converged_radius_kf > 0, "must be > 0"),
             ("subset_random", self.subset_random >= 8, "must be >= 8"),
             ("top_k", self.top_k >= 1, "must be >= 1"),
+            ("keyframe_mean_alpha", 0 <= self.keyframe_mean_alpha <= 1, "must be in [0, 1]"),
+            ("resample_speed_jitter_log", self.resample_speed_jitter_log >= 0, "must be >= 0"),
         ]
         for name, ok, msg in checks:
             if not ok:
@@ -128,6 +139,8 @@ class FilterState:
     w_fast: float
     converged: bool
     t_s: float | None  # time of the last processed frame
+    kf_mean: np.ndarray | None = None  # (M,) running mean K of each key frame
+    kf_count: np.ndarray | None = None  # (M,) how many query frames scored it
 
 
 @dataclass(frozen=True)
@@ -165,6 +178,8 @@ def init_state(model: RouteModel, cfg: RouteFilterConfig, rng: np.random.Generat
         w_fast=0.0,
         converged=False,
         t_s=None,
+        kf_mean=np.zeros(model.keyframe_s_m.shape[0]),
+        kf_count=np.zeros(model.keyframe_s_m.shape[0], dtype=np.int64),
     )
 
 
@@ -191,6 +206,29 @@ def predict(
     s_new = s + v_new * dt + rng.normal(0.0, 1.0, n) * sigma_s
     s_new = np.clip(s_new, model.start_m, model.end_m)
     return np.stack([s_new, v_new], axis=1)
+
+
+def keyframe_normalise(
+    scores: np.ndarray, idx: np.ndarray, state: FilterState, cfg: RouteFilterConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(K - mean_j (S,), new kf_mean (M,), new kf_count (M,))`` for scored key frames ``idx``.
+
+    The mean of key frame j is updated with ``w = max(α, 1 / (count_j + 1))`` (a plain mean
+    at first, then exponential); it is subtracted once ``count_j ≥ keyframe_mean_min_count``.
+    """
+    if state.kf_mean is None or state.kf_count is None:
+        return np.asarray(scores, dtype=np.float64), np.zeros(0), np.zeros(0, dtype=np.int64)
+    k = np.asarray(scores, dtype=np.float64)
+    mean = state.kf_mean[idx]
+    count = state.kf_count[idx]
+    adjusted = k - np.where(count >= cfg.keyframe_mean_min_count, mean, 0.0)
+    w = np.maximum(cfg.keyframe_mean_alpha, 1.0 / (count + 1.0))
+    new_mean = state.kf_mean.copy()
+    new_count = state.kf_count.copy()
+    finite = np.isfinite(k)
+    new_mean[idx[finite]] = (mean + w * (k - mean))[finite]
+    new_count[idx[finite]] = count[finite] + 1
+    return adjusted, new_mean, new_count
 
 
 def standard_scores(scores: np.ndarray, background: np.ndarray) -> np.ndarray:
@@ -282,6 +320,21 @@ def update(
     if resampled:
         idx = pf.systematic_resample(log_w, rng)
         new_particles = particles[idx]
+        if cfg.resample_speed_jitter_log > 0:
+            # Copies of a particle (not the first) try a slightly different speed: free
+            # diversity, since the first copy keeps the hypothesis as it was.
+            dup = np.zeros(n, dtype=bool)
+            dup[1:] = idx[1:] == idx[:-1]  # systematic resampling returns sorted indices
+            n_dup = int(np.count_nonzero(dup))
+            if n_dup:
+                new_particles = new_particles.copy()
+                v_map = model.nominal_speed_mps
+                v = new_particles[dup, 1] * np.exp(
+                    rng.normal(0.0, cfg.resample_speed_jitter_log, n_dup)
+                )
+                new_particles[dup, 1] = np.clip(
+                    v, cfg.speed_min_rel * v_map, cfg.speed_max_rel * v_map
+                )
         inject_frac = min(cfg.max_inject_fraction, max(0.0, 1.0 - w_fast / max(w_slow, 1e-300)))
         injected = int(np.floor(inject_frac * n))
         if injected > 0:
