@@ -4,7 +4,9 @@ Static layers are sent once per map (the route polyline, key-frame positions, ke
 frustums with their thumbnails, at most ``MAX_FRUSTUMS``) or once per run
 (the trail buffers); per step only properties change: the particle cloud's points and colours
 (coloured by normalised weight, dark blue → yellow), the estimate's pose, the trails, and the
-blue best-match frustum moved onto the step's best key frame.
+blue best-match frustum moved onto the step's best key frame, and the belief heat line on the
+ground: the route cut into ``B`` cells of arc length (sent once per map as line segments), each
+coloured per step by the particles' normalised weight in it (dark → red → yellow).
 
 A trail is a fixed buffer of ``capacity`` segments (the run's step count); showing step k
 collapses the segments after k onto the point of step k, so scrubbing never changes the number
@@ -37,6 +39,10 @@ _ROUTE_POINTS = 2000
 MAX_FRUSTUMS = 150  # key-frame frustums with thumbnails (evenly chosen on longer maps)
 CAMERA_Z_M = 1.5
 BEST_RGB = (37, 99, 235)
+BELIEF_Z_M = 0.1  # the heat line lies just above the route (z = 0)
+BELIEF_MAX_CELLS = 400  # cells of the belief line along the route
+# heat ramp from no belief to the heaviest cell, RGB stops at t = 0, 1/3, 2/3, 1
+_HEAT = np.array([[45, 45, 60], [150, 30, 110], [235, 80, 30], [255, 230, 70]], np.float64)
 
 
 @dataclass(frozen=True)
@@ -54,6 +60,45 @@ def weight_colors(log_w: np.ndarray) -> np.ndarray:
     w = np.exp(lw - np.max(lw)) if lw.size else lw
     t = np.sqrt(np.clip(w, 0.0, 1.0))[:, None]  # sqrt: light particles stay visible
     return np.rint(_LOW + t * (_HIGH - _LOW)).astype(np.uint8)
+
+
+def belief_edges(kmap: KeyframeMap) -> np.ndarray:
+    """``(B + 1,)`` arc-length cell edges [m] over the map's route, about one per key frame."""
+    s0 = float(kmap.s_m[0]) if kmap.size else 0.0
+    s1 = max(float(kmap.s_m[-1]) if kmap.size else 0.0, s0 + 1e-3)
+    cells = int(np.clip(round((s1 - s0) / max(kmap.keyframe_spacing_m, 1e-3)), 1, BELIEF_MAX_CELLS))
+    return np.linspace(s0, s1, cells + 1)
+
+
+def belief_histogram(s_m: np.ndarray, log_w: np.ndarray, edges_m: np.ndarray) -> np.ndarray:
+    """``(B,)`` share of the particle weight in each cell ``[edges[i], edges[i+1])``; sums to 1.
+
+    s_m, log_w: ``(N,)`` particle arc lengths and log weights (unnormalised is fine); particles
+    beyond the ends count in the end cells. With no finite weight every particle counts alike.
+    """
+    s = np.asarray(s_m, dtype=np.float64)
+    lw = np.asarray(log_w, dtype=np.float64)
+    cells = len(edges_m) - 1
+    finite = np.isfinite(lw)
+    if not finite.any():
+        w = np.ones_like(lw)
+    else:
+        w = np.where(finite, np.exp(lw - np.max(lw[finite])), 0.0)  # w = exp(lw - max lw)
+    idx = np.clip(np.searchsorted(edges_m, s, side="right") - 1, 0, cells - 1)
+    hist = np.bincount(idx, weights=w, minlength=cells)[:cells]
+    total = float(hist.sum())
+    return hist / total if total > 0 else hist
+
+
+def heat_colors(belief: np.ndarray) -> np.ndarray:
+    """``(B, 3)`` uint8 colours of cells from their belief ``(B,)``, scaled to the heaviest."""
+    b = np.asarray(belief, dtype=np.float64)
+    peak = float(b.max()) if b.size else 0.0
+    t = np.sqrt(b / peak) if peak > 0 else np.zeros_like(b)  # sqrt: thin tails stay visible
+    x = t * (len(_HEAT) - 1)
+    lo = np.minimum(x.astype(int), len(_HEAT) - 2)
+    f = (x - lo)[:, None]
+    return np.rint(_HEAT[lo] * (1 - f) + _HEAT[lo + 1] * f).astype(np.uint8)
 
 
 def camera_wxyz(yaw_rad: float) -> tuple[float, float, float, float]:
@@ -103,6 +148,8 @@ class Presenter:
         self._point_size = 0.5
         self._best: viser.CameraFrustumHandle | None = None
         self._frustum_of: set[int] = set()
+        self._belief: viser.LineSegmentsHandle | None = None
+        self._belief_edges = np.zeros(2)
 
     @property
     def port(self) -> int:
@@ -137,6 +184,7 @@ class Presenter:
         lo, hi = kmap.xy_m.min(axis=0), kmap.xy_m.max(axis=0)
         centre = (lo + hi) / 2
         extent = float(max(hi - lo).max()) if kmap.size else 10.0
+        self._add_belief(kmap, extent)
         cam = self.server.initial_camera
         cam.look_at = (float(centre[0]), float(centre[1]), 0.0)
         cam.position = (float(centre[0]), float(centre[1] - 0.35 * extent), 1.1 * extent + 5.0)
@@ -177,6 +225,23 @@ class Presenter:
             visible=False,
         )
         self._frustum_of = {int(k) for k in chosen}
+
+    def _add_belief(self, kmap: KeyframeMap, extent_m: float) -> None:
+        """The belief heat line: one ground segment per arc-length cell, all cold until a step."""
+        edges = belief_edges(kmap)
+        ends = kmap.point_at(edges)  # (B + 1, 2)
+        z = np.full((len(edges), 1), BELIEF_Z_M)
+        p = np.concatenate([ends, z], axis=1)
+        segments = np.stack([p[:-1], p[1:]], axis=1).astype(np.float32)  # (B, 2, 3)
+        colors = np.repeat(heat_colors(np.zeros(len(edges) - 1))[:, None, :], 2, axis=1)
+        self._belief = self.server.scene.add_line_segments(
+            "/run/belief",
+            segments,
+            colors,
+            thickness=float(np.clip(extent_m / 80.0, 0.8, 6.0)),
+            thickness_units="world",
+        )
+        self._belief_edges = edges
 
     def _set_run(self, run_id: str, kmap: KeyframeMap, store: RunStore, capacity: int) -> None:
         scene = self.server.scene
@@ -290,6 +355,9 @@ class Presenter:
                     )
                     self._best.wxyz = camera_wxyz(float(kmap.yaw_rad[best]))
                     self._best.visible = True
+                if self._belief is not None:
+                    belief = belief_histogram(s, rec["log_weights"], self._belief_edges)
+                    self._belief.colors = np.repeat(heat_colors(belief)[:, None, :], 2, axis=1)
             self._n = len(pts)
             self._step = k
             return Shown(run_id, k, self._n)

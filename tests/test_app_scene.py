@@ -11,7 +11,16 @@ import numpy as np
 import pytest
 import viser.transforms
 
-from app.scene import PARTICLE_Z_M, Presenter, camera_wxyz, record_run, weight_colors
+from app.scene import (
+    PARTICLE_Z_M,
+    Presenter,
+    belief_edges,
+    belief_histogram,
+    camera_wxyz,
+    heat_colors,
+    record_run,
+    weight_colors,
+)
 from app.settings import Settings
 from app.testing import LiveServer, free_port
 from vizloc.engine import LocalizeConfig
@@ -97,6 +106,56 @@ def test_scrubbing_updates_the_same_handles(
                 seg[k:, :, :2].reshape(-1, 2) - rec["estimate_xy_m"], 0, atol=1e-3
             )
         assert presenter.shown().step == n // 2
+
+
+def test_belief_histogram_puts_each_particles_weight_in_its_cell() -> None:
+    edges = np.array([0.0, 2.0, 4.0, 6.0])
+    s = np.array([1.0, 1.2, 5.0, 9.0])  # 9 m lies past the end: it counts in the last cell
+    log_w = np.log(np.array([0.2, 0.2, 0.5, 0.1])) + 3.0  # unnormalised
+    np.testing.assert_allclose(belief_histogram(s, log_w, edges), [0.4, 0.0, 0.6], atol=1e-12)
+    flat = belief_histogram(s, np.full(4, -np.inf), edges)  # no finite weight: no NaN
+    np.testing.assert_allclose(flat, [0.5, 0.0, 0.5], atol=1e-12)
+
+
+def test_heat_colours_run_from_cold_to_yellow_at_the_heaviest_cell() -> None:
+    c = heat_colors(np.array([0.0, 0.05, 0.6]))
+    assert c.dtype == np.uint8 and c.shape == (3, 3)
+    assert c[0].tolist() == [45, 45, 60] and c[2].tolist() == [255, 230, 70]
+    assert c[0, 0] < c[1, 0] < 255
+    assert (heat_colors(np.zeros(4)) == [45, 45, 60]).all()
+
+
+def test_belief_heat_line_recolours_one_handle_per_step(
+    presenter: Presenter, recorded: tuple[KeyframeMap, Path]
+) -> None:
+    kmap, store_path = recorded
+    edges = belief_edges(kmap)
+    cells = len(edges) - 1
+    assert 2 <= cells <= 400
+    assert abs(edges[1] - edges[0] - kmap.keyframe_spacing_m) < 0.5 * kmap.keyframe_spacing_m
+    with RunStore.open(store_path) as store:
+        n = len(store)
+        presenter.show("run-b", "map-b", kmap, store, 0, n)
+        line = presenter._belief
+        assert line is not None
+        ends = line.points[:, :, :2].astype(np.float64)
+        np.testing.assert_allclose(ends[:, 0], kmap.point_at(edges[:-1]), atol=0.05)
+        np.testing.assert_allclose(ends[:, 1], kmap.point_at(edges[1:]), atol=0.05)
+        for k in (n - 1, 0, n // 2):
+            presenter.show("run-b", "map-b", kmap, store, k, n)
+            assert presenter._belief is line  # a property update, not a new node
+            rec = store.read(k)
+            belief = belief_histogram(rec["particles"][:, 0], rec["log_weights"], edges)
+            assert abs(belief.sum() - 1.0) < 1e-9
+            assert line.colors.shape == (cells, 2, 3)
+            np.testing.assert_array_equal(line.colors[:, 0], heat_colors(belief))
+            np.testing.assert_array_equal(line.colors[:, 1], heat_colors(belief))
+        last = store.read(n - 1)
+        presenter.show("run-b", "map-b", kmap, store, n - 1, n)
+        hot = int(np.argmax(line.colors[:, 0].astype(int).sum(axis=1)))
+        centre_m = (edges[hot] + edges[hot + 1]) / 2
+        assert last["converged"]
+        assert abs(centre_m - last["estimate_s_m"]) <= 2 * (edges[1] - edges[0])
 
 
 def test_api_reports_the_port_viser_actually_took(tmp_path: Path) -> None:
