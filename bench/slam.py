@@ -235,6 +235,9 @@ def main(argv: list[str] | None = None) -> int:
         "--logs", default="intel,aces,freiburg-079", help="CARMEN logs (comma separated)"
     )
     ap.add_argument("--json", help="also write the results to this file")
+    ap.add_argument(
+        "--readme", help="with --part all: put the table between the README's slam markers"
+    )
     args = ap.parse_args(argv)
     results: dict[str, Any] = {}
     with tempfile.TemporaryDirectory(prefix="vizloc-bench-slam-") as tmp_name:
@@ -278,7 +281,48 @@ def main(argv: list[str] | None = None) -> int:
                 )
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1), encoding="utf-8")
+    if args.readme:
+        from vizloc.evaluate import replace_between_markers
+
+        replace_between_markers(
+            Path(args.readme), readme_table(results), "<!-- slam:start -->", "<!-- slam:end -->"
+        )
     return 0
+
+
+def readme_table(results: dict[str, Any]) -> str:
+    """The SLAM accuracy and speed figures of one bench run as Markdown."""
+    rows = [
+        "| log | scans | PF-SLAM ATE RMSE | dead-reckoning ATE RMSE | map agreement (co-known cells) |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    if "intel_raw" in results:
+        r = results["intel_raw"]
+        rows.append(
+            f"| Intel raw odometry (at {r['truth_scans']} matched scans) | {r['scans']} | {r['ate_rmse_m']:.3f} m | "
+            f"{r['ate_rmse_dead_reckoning_m']:.2f} m | – |"
+        )
+    for name, r in results.get("carmen", {}).items():
+        rows.append(
+            f"| CARMEN {name}, odometry noise σ 0.03 m / 0.01 rad | {r['scans']} | {r['ate_rmse_m']:.3f} m | "
+            f"{r['ate_rmse_dead_reckoning_m']:.2f} m | {100 * r['map_agreement']:.1f} % |"
+        )
+    out = (
+        "Produced by `python bench/slam.py --readme README.md` (seed 0).\n\n"
+        + "\n".join(rows)
+        + "\n"
+    )
+    if "correlation" in results:
+        c = results["correlation"]
+        out += (
+            f"\nScan correlation, 100 particles × 9×9×9 window × {c['beams_per_scan_median']:.0f} beams: "
+            f"vectorised {c['vectorised_scans_per_s']:.1f} scans/s vs a per-particle, per-shift loop "
+            f"{c['loop_scans_per_s']:.2f} scans/s — **{c['speedup']:.0f}×** in the same run.\n"
+        )
+    if "intel_raw" in results:
+        r = results["intel_raw"]
+        out += f"Whole Intel raw log: {r['seconds']:.0f} s wall ({r['scans_per_s']:.1f} scans/s).\n"
+    return out
 
 
 if __name__ == "__main__":
