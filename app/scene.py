@@ -238,7 +238,7 @@ class Presenter:
             "/run/belief",
             segments,
             colors,
-            thickness=float(np.clip(extent_m / 80.0, 0.8, 6.0)),
+            thickness=float(np.clip(extent_m / 40.0, 1.5, 8.0)),
             thickness_units="world",
         )
         self._belief_edges = edges
