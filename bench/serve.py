@@ -415,7 +415,7 @@ def main() -> int:
         work = Path(tmp)
         print("generating a drive…", file=sys.stderr)
         drive = work / "drive"
-        generate_drive(drive, SynthConfig(duration_s=40, fps=8, width_px=160, height_px=120))
+        generate_drive(drive, SynthConfig(duration_s=80, fps=8, width_px=160, height_px=120))
         with (
             ServerProcess(work / "data") as srv,
             httpx.Client(base_url=srv.url, timeout=120) as api,
