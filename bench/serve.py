@@ -15,7 +15,9 @@ loopback port, viser off, a fresh data folder in a temp dir) and stops it at the
    file on the same disk (best of two rounds each). The file is not a video: the server
    streams it to ``uploads/``, probes it, replies 422 and deletes it, so what is measured is
    the streaming path plus the validation that rejects it. The server's RSS is sampled every
-   10 ms during the upload (flat memory: peak − before). Goal: ratio ≥ 0.5.
+   10 ms during the upload (flat memory: peak − before). For context, the same file to a bare
+   uvicorn ASGI app that only writes the body (:data:`BARE_APP`): the HTTP stack's ceiling.
+   The client is ``socket.sendfile`` (next to no CPU). Goal: ratio ≥ 0.5.
 3. Live delivery: a real run (generated drive, 2,000 particles, no delay between steps)
    followed over ``WS /api/runs/{id}/live`` from its creation; steps/s received (first to last
    step message) against steps/s the job computed (its loop time in the store's meta).
@@ -74,11 +76,33 @@ def vm_kb(pid: int, field: str) -> int:
     raise KeyError(field)
 
 
-class ServerProcess:
-    """``python -m app`` on a free loopback port (viser off), terminated on exit."""
+# A bare ASGI app that writes a request body to argv[2]: the ceiling of uvicorn's body path.
+BARE_APP = """
+import sys, uvicorn
+async def app(scope, receive, send):
+    if scope["type"] != "http":
+        return
+    with open(sys.argv[2], "wb") as out:
+        more = True
+        while more:
+            msg = await receive()
+            out.write(msg.get("body", b""))
+            more = msg.get("more_body", False)
+    await send({"type": "http.response.start", "status": 200, "headers": []})
+    await send({"type": "http.response.body", "body": b""})
+uvicorn.run(app, host="127.0.0.1", port=int(sys.argv[1]), log_level="warning")
+"""
 
-    def __init__(self, data_dir: Path) -> None:
+
+class ServerProcess:
+    """``python -m app`` on a free loopback port (viser off), terminated on exit.
+
+    With ``bare_out``, the server is :data:`BARE_APP` writing each body to that file instead.
+    """
+
+    def __init__(self, data_dir: Path, bare_out: Path | None = None) -> None:
         self.data_dir = data_dir
+        self.bare_out = bare_out
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.proc: subprocess.Popen[bytes] | None = None
@@ -91,6 +115,10 @@ class ServerProcess:
     def __enter__(self) -> ServerProcess:
         cmd = [sys.executable, "-m", "app", "--port", str(self.port)]
         cmd += ["--data-dir", str(self.data_dir)]
+        ready = "/api/sources"
+        if self.bare_out is not None:
+            cmd = [sys.executable, "-c", BARE_APP, str(self.port), str(self.bare_out)]
+            ready = "/"
         env = {**os.environ, "VIZLOC_VISER": "false"}
         self.proc = subprocess.Popen(
             cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
@@ -101,7 +129,7 @@ class ServerProcess:
                 self.__exit__(None, None, None)
                 raise RuntimeError("the server did not start")
             try:
-                if httpx.get(self.url + "/api/sources", timeout=1).status_code == 200:
+                if httpx.get(self.url + ready, timeout=1).status_code == 200:
                     return self
             except httpx.TransportError:
                 time.sleep(0.1)
@@ -278,6 +306,8 @@ def make_file(path: Path, size_mb: int, seed: int = 0) -> None:
     with open(path, "wb") as out:
         for _ in range(size_mb):
             out.write(rng.bytes(CHUNK))
+        out.flush()
+        os.fsync(out.fileno())  # no writeback of this file competes with the timed writes
 
 
 class RssSampler:
@@ -332,24 +362,29 @@ def upload_vs_copy(
     """Best-of-``rounds`` seconds of a raw streamed upload and of a disk copy of one file."""
     big = work / "big.mp4"
     make_file(big, size_mb)
-    copy_s, upload_s, synced_s = [], [], []
+    copy_s, upload_s, synced_s, bare_s = [], [], [], []
     rss_before_kb, rss_peak_kb = vm_kb(srv.pid, "VmRSS"), 0
-    for _ in range(rounds):
-        t0 = time.perf_counter()
-        shutil.copyfile(big, work / "copy.bin")
-        copy_s.append(time.perf_counter() - t0)
-        fd = os.open(work / "copy.bin", os.O_RDONLY)
-        os.fsync(fd)  # the copy's pages reach the disk: the durable-copy time, for context
-        os.close(fd)
-        synced_s.append(time.perf_counter() - t0)
-        (work / "copy.bin").unlink()
-        with RssSampler(srv.pid) as rss:
+    with ServerProcess(work, bare_out=work / "bare.bin") as bare:
+        for _ in range(rounds):  # interleaved: copy, bare app, our route
             t0 = time.perf_counter()
-            status, reply = post_file(srv.url, f"/api/sources?filename={big.name}", big)
-            upload_s.append(time.perf_counter() - t0)
-        rss_peak_kb = max(rss_peak_kb, rss.peak_kb)
-        if status != 422:
-            raise RuntimeError(f"expected 422 for random bytes, got {status}: {reply}")
+            post_file(bare.url, "/", big)
+            bare_s.append(time.perf_counter() - t0)
+            (work / "bare.bin").unlink()
+            t0 = time.perf_counter()
+            shutil.copyfile(big, work / "copy.bin")
+            copy_s.append(time.perf_counter() - t0)
+            fd = os.open(work / "copy.bin", os.O_RDONLY)
+            os.fsync(fd)  # the copy's pages reach the disk: the durable-copy time, for context
+            os.close(fd)
+            synced_s.append(time.perf_counter() - t0)
+            (work / "copy.bin").unlink()
+            with RssSampler(srv.pid) as rss:
+                t0 = time.perf_counter()
+                status, reply = post_file(srv.url, f"/api/sources?filename={big.name}", big)
+                upload_s.append(time.perf_counter() - t0)
+            rss_peak_kb = max(rss_peak_kb, rss.peak_kb)
+            if status != 422:
+                raise RuntimeError(f"expected 422 for random bytes, got {status}: {reply}")
     left = list((srv.data_dir / "uploads").iterdir())
     big.unlink()
     mb = size_mb * CHUNK / 1e6
@@ -359,6 +394,7 @@ def upload_vs_copy(
         "synced_copy_mb_per_s": mb / min(synced_s),
         "upload_mb_per_s": mb / min(upload_s),
         "ratio": min(copy_s) / min(upload_s),
+        "bare_mb_per_s": mb / min(bare_s),
         "rss_before_mb": rss_before_kb / 1024,
         "rss_peak_mb": rss_peak_kb / 1024,
         "reply": json.loads(reply)["detail"],
@@ -388,7 +424,8 @@ def table(
         f"| raw streamed upload of {up['mb']:,.0f} MB (rejected as not a video after the "
         f"stream; uvicorn with {up['http']}) vs `shutil.copyfile` | {up['upload_mb_per_s']:.0f} vs "
         f"{up['copy_mb_per_s']:.0f} MB/s = **{up['ratio']:.2f}** (copy + fsync "
-        f"{up['synced_copy_mb_per_s']:.0f} MB/s) | ≥ 0.5 |"
+        f"{up['synced_copy_mb_per_s']:.0f} MB/s; a bare uvicorn app writing the body: "
+        f"{up['bare_mb_per_s']:.0f} MB/s) | ≥ 0.5 |"
     )
     rows.append(
         f"| server RSS during that upload (before → peak) | {up['rss_before_mb']:.0f} → "
@@ -437,7 +474,8 @@ def main() -> int:
             up = upload_vs_copy(srv, api, work, args.upload_mb)
             print(
                 f"2. upload ({up['http']}) {up['upload_mb_per_s']:.0f} MB/s vs copy {up['copy_mb_per_s']:.0f} "
-                f"MB/s (copy + fsync {up['synced_copy_mb_per_s']:.0f} MB/s): ratio {up['ratio']:.2f}; server RSS {up['rss_before_mb']:.0f} MB before, "
+                f"MB/s (copy + fsync {up['synced_copy_mb_per_s']:.0f} MB/s, bare uvicorn app "
+                f"{up['bare_mb_per_s']:.0f} MB/s): ratio {up['ratio']:.2f}; server RSS {up['rss_before_mb']:.0f} MB before, "
                 f"peak {up['rss_peak_mb']:.0f} MB during; reply 422 {up['reply']!r}; "
                 f"{up['left_behind']} files left in uploads/"
             )
