@@ -193,8 +193,23 @@ def main() -> int:
     if not args.quick:
         long_video = loop_video(query, cache / "query-10min.mp4", 10.0)
         rss = peak_rss_mb(map_dir, long_video)
-        print(
-            f"3. peak RSS localizing a {probe(long_video).duration_s / 60:.1f}-minute video: {rss:.0f} MB (goal <= 500)"
+        minutes = probe(long_video).duration_s / 60
+        print(f"3. peak RSS localizing a {minutes:.1f}-minute video: {rss:.0f} MB (goal <= 500)")
+        lines.append(
+            f"| peak RSS localizing a {minutes:.0f}-minute 640×480 video (exports included) | {rss:.0f} MB | – | ≤ 500 MB |"
+        )
+    table = (
+        "Produced by `python bench/localize.py --readme README.md` on this project's 2-core machine "
+        "(each ratio is measured within one run).\n\n| measure | figures | ratio | goal |\n|---|---|---:|---|\n"
+        + "\n".join(lines)
+        + "\n"
+    )
+    print(table)
+    if args.readme:
+        from vizloc.evaluate import replace_between_markers
+
+        replace_between_markers(
+            Path(args.readme), table, "<!-- bench-localize:start -->", "<!-- bench-localize:end -->"
         )
     return 0
 

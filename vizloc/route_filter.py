@@ -270,16 +270,21 @@ def keyframes_to_score(
 ) -> tuple[np.ndarray | None, np.ndarray | None]:
     """Which key frames to score this step: ``(subset, random_part)`` or ``(None, None)`` = all.
 
-    Once converged, the key frames under the particles (weighted 0.5–99.5 % range ± a margin)
-    plus ``subset_random`` random key frames; the random ones also estimate the background.
+    Once converged: every key frame within ``subset_margin_kf`` of a key frame that holds
+    particle weight (so two clusters cost two windows, not the whole stretch between them),
+    plus ``subset_random`` random key frames, which also estimate the background of K.
     """
     m = model.keyframe_s_m.shape[0]
     if not state.converged:
         return None, None
-    lo, hi = pf.weighted_quantiles(state.particles[:, 0], state.log_w, np.array([0.005, 0.995]))
-    margin = cfg.subset_margin_kf * model.keyframe_spacing_m
-    i0, i1 = np.searchsorted(model.keyframe_s_m, [lo - margin, hi + margin])
-    window = np.arange(max(0, int(i0) - 1), min(m, int(i1) + 1))
+    w = pf.normalized_weights(state.log_w)
+    nearest = np.clip(np.searchsorted(model.keyframe_s_m, state.particles[:, 0]), 0, m - 1)
+    held = np.bincount(nearest, weights=w, minlength=m) > 1.0 / len(w)
+    r = max(1, int(np.ceil(cfg.subset_margin_kf)))
+    c = np.concatenate([[0], np.cumsum(held)])
+    lo = np.clip(np.arange(m) - r, 0, m)
+    hi = np.clip(np.arange(m) + r + 1, 0, m)
+    window = np.flatnonzero(c[hi] - c[lo] > 0)
     if window.size + cfg.subset_random >= m // 2:
         return None, None
     random_part = rng.choice(m, size=cfg.subset_random, replace=False)
