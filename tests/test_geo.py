@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -357,3 +358,11 @@ def test_csv_with_carriage_return_line_endings_keeps_line_numbers(tmp_path: Path
     with pytest.raises(InputError) as err:
         load_track(tmp_path / "bad.csv")
     assert err.value.line == 3
+
+
+def test_frame_times_with_rounding_error_at_the_track_ends_are_inside() -> None:
+    """299 / 10 fps is 29.900000000000002 s: still the last point of a track ending at 29.9 s."""
+    track = spaced_track(2, 1.0)
+    timed = replace(track, t_s=np.array([0.0, 29.9]), frame=None)
+    xy = track_positions_at(timed, np.array([0, 299]), np.array([0.0, 299 / 10]))
+    np.testing.assert_allclose(xy[1], [1.0, 0.0])

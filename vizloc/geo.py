@@ -213,7 +213,9 @@ def _interp_keys(
     else:
         raise InputError(track.path or "<track>", "track has neither times nor frame indices")
     if not clamp:
-        outside = np.flatnonzero((x < xp[0]) | (x > xp[-1]))
+        # Frame times computed as index / fps carry rounding error: allow 1 µs (or 1e-9 frame).
+        slack = 1e-9 if track.frame is not None else 1e-6
+        outside = np.flatnonzero((x < xp[0] - slack) | (x > xp[-1] + slack))
         if outside.size:
             k = int(outside[0])
             raise InputError(
