@@ -306,11 +306,35 @@ class PatchSadScorer:
 
     def __init__(self, cfg: PatchSadConfig | None = None) -> None:
         self.cfg = cfg if cfg is not None else PatchSadConfig()
+        # The quantised central windows of the last map scored: (refs object, (M, n) uint8).
+        # A map's descriptors never change, so scoring frame after frame against the same
+        # array quantises it once (a quarter of its float32 size), not once per frame.
+        self._centres: tuple[np.ndarray, np.ndarray] | None = None
 
     @property
     def shape_hw(self) -> tuple[int, int]:
         """Descriptor shape ``(h, w)``."""
         return self.cfg.size_wh_px[1], self.cfg.size_wh_px[0]
+
+    def _ref_centres(self, refs: np.ndarray, r: np.ndarray) -> np.ndarray:
+        """``(M, n)`` uint8 quantised central windows of every ref (cached per refs object)."""
+        if self._centres is not None and self._centres[0] is refs:
+            return self._centres[1]
+        c = self.cfg
+        height, width = self.shape_hw
+        sy, sx = c.shift_y_px, c.shift_x_px
+        n_pix = (height - 2 * sy) * (width - 2 * sx)
+        out = np.empty((r.shape[0], n_pix), np.uint8)
+        pos = 0
+        for block in _ref_chunks(r, None, c.chunk_refs):
+            n_blk = block.shape[0]
+            levels = _quantise(block.reshape(n_blk, -1)).reshape(n_blk, height, width)
+            out[pos : pos + n_blk] = levels[:, sy : height - sy, sx : width - sx].reshape(
+                n_blk, n_pix
+            )
+            pos += n_blk
+        self._centres = (refs, out)
+        return out
 
     def describe(self, image: np.ndarray) -> np.ndarray:
         """Frame → ``(h, w)`` float32 patch-normalised low-resolution grey image."""
@@ -342,20 +366,18 @@ class PatchSadScorer:
         windows = _quantise(_shift_windows(q, sx, sy).reshape(-1, n_pix))  # (S, n) uint8
         n_shift = windows.shape[0]
         sad = np.empty((r.shape[0] if idx is None else idx.size, n_shift), np.int32)
-        tiled = np.zeros((n_shift, 0, n_pix), np.uint8)
-        pos = 0
-        for block in _ref_chunks(r, idx, c.chunk_refs):
-            n_blk = block.shape[0]
-            levels = _quantise(block.reshape(n_blk, -1)).reshape(n_blk, height, width)
-            centre = np.ascontiguousarray(levels[:, sy : height - sy, sx : width - sx])
-            centre = centre.reshape(n_blk, n_pix)
-            if tiled.shape[1] < n_blk:  # each query window repeated once per chunk row
-                tiled = np.repeat(windows[:, None, :], n_blk, axis=1)  # (S, C, n)
+        centres = self._ref_centres(refs, r)
+        rows = centres if idx is None else centres[idx]
+        n_rows = rows.shape[0]
+        tiled = np.empty((n_shift, min(c.chunk_refs, max(n_rows, 1)), n_pix), np.uint8)
+        tiled[...] = windows[:, None, :]  # each query window repeated once per chunk row
+        for pos in range(0, n_rows, c.chunk_refs):
+            centre = rows[pos : pos + c.chunk_refs]
+            n_blk = centre.shape[0]
             for s in range(n_shift):  # a dozen shifts; each is one SIMD pass over the chunk
                 diff = cv2.absdiff(centre, tiled[s, :n_blk])
                 row_sums = cv2.reduce(diff, 1, cv2.REDUCE_SUM, dtype=cv2.CV_32S)  # (C, 1)
                 sad[pos : pos + n_blk, s] = row_sums[:, 0]
-            pos += n_blk
         mad = sad.astype(np.float64) / (_SAD_LEVELS_PER_STD * n_pix)
         k = (1.0 - mad / _EXPECTED_ABS_DIFF).astype(np.float32)
         return k.reshape(-1, 2 * sy + 1, 2 * sx + 1)
