@@ -1,4 +1,4 @@
-"""A real dashboard server on a loopback port, for tests and benchmarks.
+"""A real dashboard server on a loopback port, for tests and benchmarks (and their helpers).
 
 ``with LiveServer(settings) as srv: httpx.get(srv.url + "/api/sources")`` starts uvicorn in a
 thread on a free port of 127.0.0.1 (and viser, if enabled) and stops both on exit.
@@ -16,6 +16,8 @@ import uvicorn
 from app.main import create_app
 from app.scene import free_port
 from app.settings import Settings
+
+__all__ = ["LiveServer", "free_port", "vm_kb"]
 
 
 class LiveServer:
@@ -53,3 +55,11 @@ class LiveServer:
     ) -> None:
         self.server.should_exit = True
         self.thread.join(60)
+
+
+def vm_kb(pid: int, field: str) -> int:
+    """A ``VmXXX`` line of ``/proc/PID/status`` in kB (``VmRSS`` now, ``VmHWM`` the peak)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith(f"{field}:"):
+            return int(line.split()[1])
+    raise KeyError(field)

@@ -32,7 +32,6 @@ import importlib.util
 import json
 import os
 import shutil
-import socket
 import subprocess
 import sys
 import tempfile
@@ -48,6 +47,7 @@ import numpy as np
 from websockets.sync.client import connect
 
 from app.catalog import Catalog, new_id
+from app.testing import free_port, vm_kb
 from vizloc.errors import VizlocError
 from vizloc.evaluate import replace_between_markers
 from vizloc.runs import STORE_DIR
@@ -60,20 +60,6 @@ MARK_END = "<!-- bench-serve:end -->"
 CHUNK = 1 << 20  # upload / file generation chunk [bytes]
 START_TIMEOUT_S = 60.0
 JOB_TIMEOUT_S = 300.0
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def vm_kb(pid: int, field: str) -> int:
-    """A ``VmXXX`` line of ``/proc/PID/status`` in kB (``VmRSS`` now, ``VmHWM`` the peak)."""
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith(f"{field}:"):
-            return int(line.split()[1])
-    raise KeyError(field)
 
 
 # A bare ASGI app that writes a request body to argv[2]: the ceiling of uvicorn's body path.

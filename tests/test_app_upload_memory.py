@@ -9,7 +9,6 @@ removes it; the catalogue stays empty.
 from __future__ import annotations
 
 import os
-import socket
 import subprocess
 import sys
 import time
@@ -19,29 +18,17 @@ from pathlib import Path
 import httpx
 import pytest
 
+from app.testing import free_port, vm_kb
+
 ROOT = Path(__file__).resolve().parent.parent
 BODY_MB = 300
 CHUNK = 1 << 20  # 1 MiB per write from the client
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def vm_kb(pid: int, field: str) -> int:
-    """A ``VmXXX`` line of ``/proc/PID/status`` in kB (e.g. ``VmHWM``, the peak RSS)."""
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith(f"{field}:"):
-            return int(line.split()[1])
-    raise KeyError(field)
-
-
 @pytest.fixture()
 def server(tmp_path: Path) -> Iterator[tuple[subprocess.Popen[bytes], str, Path]]:
     data = tmp_path / "data"
-    port = _free_port()
+    port = free_port()
     env = {**os.environ, "VIZLOC_VISER": "false"}
     cmd = [sys.executable, "-m", "app", "--port", str(port), "--data-dir", str(data)]
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stderr=subprocess.DEVNULL)
