@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from vizloc.metrics import align_rigid_2d
 from vizloc.slam.grid import OccupancyGrid
 
 
@@ -48,12 +49,7 @@ def align_rigid(est_xy: np.ndarray, ref_xy: np.ndarray) -> Alignment:
     g = np.asarray(ref_xy, dtype=np.float64).reshape(-1, 2)
     if p.shape != g.shape or p.shape[0] == 0:
         raise ValueError(f"need matching non-empty (K, 2) arrays, got {p.shape} and {g.shape}")
-    mp, mg = p.mean(axis=0), g.mean(axis=0)
-    h = (p - mp).T @ (g - mg)
-    u, _, vt = np.linalg.svd(h)
-    d = np.sign(np.linalg.det(vt.T @ u.T)) or 1.0
-    r = vt.T @ np.diag([1.0, d]) @ u.T
-    t = mg - r @ mp
+    r, t = align_rigid_2d(p, g)
     return Alignment(r, t, float(np.arctan2(r[1, 0], r[0, 0])))
 
 
