@@ -7,6 +7,7 @@ from typing import Annotated, Any
 from fastapi import Depends, HTTPException, Path, Request, WebSocket
 
 from app.state import AppState
+from vizloc.errors import ConfigError
 
 
 def get_state(request: Request) -> AppState:
@@ -20,6 +21,15 @@ def ws_state(websocket: WebSocket) -> AppState:
 
 
 StateDep = Annotated[AppState, Depends(get_state)]
+
+
+def validated(cfg: Any) -> Any:
+    """``cfg`` after its ``validate()``; a :class:`ConfigError` becomes 422 naming the field."""
+    try:
+        cfg.validate()
+    except ConfigError as exc:
+        raise HTTPException(422, str(exc)) from None
+    return cfg
 
 
 def not_found(kind: str, id_: str) -> HTTPException:

@@ -9,9 +9,8 @@ from fastapi import APIRouter, HTTPException, Response
 from fastapi.responses import FileResponse
 
 from app.catalog import new_id
-from app.deps import MapRow, StateDep, not_found
+from app.deps import MapRow, StateDep, not_found, validated
 from app.schemas import MapCreate, MapOut
-from vizloc.errors import ConfigError
 from vizloc.keyframes import MapBuildConfig
 
 router = APIRouter(prefix="/api/maps", tags=["maps"])
@@ -30,10 +29,7 @@ def _build_config(body: MapCreate, has_track: bool) -> MapBuildConfig:
         stop=body.stop,
         stride=body.stride,
     )
-    try:
-        cfg.validate()
-    except ConfigError as exc:
-        raise HTTPException(422, str(exc)) from None
+    validated(cfg)
     return cfg
 
 

@@ -16,11 +16,10 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse
 
 from app.catalog import new_id
-from app.deps import RunRow, StateDep, not_found
+from app.deps import RunRow, StateDep, not_found, validated
 from app.jobs import JobError, RunSpec
 from app.schemas import RunCreate, RunOut
 from vizloc.engine import LocalizeConfig
-from vizloc.errors import ConfigError
 from vizloc.route_filter import RouteFilterConfig
 
 router = APIRouter(prefix="/api/runs", tags=["runs"])
@@ -63,10 +62,7 @@ def create_run(body: RunCreate, state: StateDep) -> RunOut:
         stop=body.stop,
         stride=body.stride,
     )
-    try:
-        cfg.validate()
-    except ConfigError as exc:
-        raise HTTPException(422, str(exc)) from None
+    validated(cfg)
     rid = new_id("run")
     row = state.catalog.add_run(
         id=rid,
