@@ -6,6 +6,8 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from vizloc.preprocess import TEXTURE_MIN
+
 
 class _Out(BaseModel):
     model_config = ConfigDict(extra="ignore", frozen=True)
@@ -40,7 +42,7 @@ class MapCreate(BaseModel):
         None
     )
     use_track: Annotated[bool, Field(description="geo-reference with the source's track")] = True
-    min_texture: Annotated[float, Field(ge=0)] = 0.02
+    min_texture: Annotated[float, Field(ge=0)] = TEXTURE_MIN
     start: Annotated[int, Field(ge=0)] = 0
     stop: Annotated[int | None, Field(ge=1)] = None
     stride: Annotated[int, Field(ge=1)] = 1
