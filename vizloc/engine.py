@@ -9,6 +9,7 @@ visual localization through these two functions.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -17,6 +18,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from vizloc import route_filter as rf
+from vizloc.describe_process import described_frames
 from vizloc.errors import ConfigError, InputError
 from vizloc.geo import Track, track_positions_at
 from vizloc.keyframes import KeyframeMap
@@ -142,6 +144,10 @@ class LocalizeConfig:
     start: int = 0
     stop: int | None = None
     stride: int = 1
+    # Where query frames are decoded and described: "process" (a child process, so the
+    # filter keeps a core of its own), "thread" (a read-ahead thread), or "auto": a process
+    # for queries of at least PROCESS_MIN_FRAMES frames on a machine with two or more cores.
+    frame_worker: str = "auto"
 
     def validate(self) -> None:
         if self.scorer not in SCORER_NAMES:
@@ -150,7 +156,17 @@ class LocalizeConfig:
             raise ConfigError("stride", "must be >= 1")
         if self.start < 0:
             raise ConfigError("start", "must be >= 0")
+        if self.frame_worker not in FRAME_WORKERS:
+            raise ConfigError(
+                "frame_worker",
+                f"must be one of {', '.join(FRAME_WORKERS)}, got {self.frame_worker!r}",
+            )
         self.filter.validate()
+
+
+FRAME_WORKERS = ("auto", "process", "thread")
+# A child process costs ~0.5 s to start; below this many frames a thread is cheaper.
+PROCESS_MIN_FRAMES = 600
 
 
 @dataclass(frozen=True)
@@ -306,10 +322,32 @@ def localize(
     """Run the route filter over a query video or image folder, yielding one Step per frame."""
     rng = np.random.default_rng(seed)
     state = rf.init_state(ctx.model, ctx.cfg.filter, rng)
-    with open_source(query, fps=ctx.cfg.fps) as src:
-        frames = src.frames(start=ctx.cfg.start, stop=ctx.cfg.stop, stride=ctx.cfg.stride)
-        # Decoding and describing (OpenCV, PyAV: both release the GIL) run ahead on a thread.
-        described = prefetch((f, ctx.scorer.describe(f.image)) for f in frames)
-        for k, (frame, query_desc) in enumerate(described):
-            state, step = localize_step(state, frame, k, ctx, rng, query_desc)
-            yield step
+    for k, (frame, query_desc) in enumerate(described_query(ctx, query)):
+        state, step = localize_step(state, frame, k, ctx, rng, query_desc)
+        yield step
+
+
+def described_query(ctx: LocalizeContext, query: str | Path) -> Iterator[tuple[Frame, np.ndarray]]:
+    """``(frame, descriptor)`` of each query frame the run reads, decoded ahead of the filter.
+
+    Frames described in a child process (``frame_worker``) carry no pixels.
+    """
+    c = ctx.cfg
+    with open_source(query, fps=c.fps) as src:
+        n = len(
+            range(
+                c.start,
+                src.meta.frames if c.stop is None else min(c.stop, src.meta.frames),
+                c.stride,
+            )
+        )
+        use_process = c.frame_worker == "process" or (
+            c.frame_worker == "auto" and n >= PROCESS_MIN_FRAMES and (os.cpu_count() or 1) > 1
+        )
+        if not use_process:
+            frames = src.frames(start=c.start, stop=c.stop, stride=c.stride)
+            yield from prefetch((f, ctx.scorer.describe(f.image)) for f in frames)
+            return
+    yield from described_frames(
+        query, ctx.scorer, fps=c.fps, start=c.start, stop=c.stop, stride=c.stride
+    )

@@ -61,7 +61,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import cv2
 import numpy as np
@@ -86,6 +86,12 @@ class Scorer(Protocol):
     """Describes frames and scores one query descriptor against many map descriptors."""
 
     name: str
+    cfg: Any  # the scorer's config dataclass (EdgeNccConfig or PatchSadConfig)
+
+    @property
+    def shape_hw(self) -> tuple[int, int]:
+        """Descriptor shape ``(h, w)``."""
+        ...
 
     def describe(self, image: np.ndarray) -> np.ndarray:
         """One BGR or grey frame (any size) → ``(h, w)`` float32 descriptor."""
