@@ -136,21 +136,27 @@ def loop_video(src_video: Path, out: Path, minutes: float) -> Path:
     return out
 
 
-def peak_rss_mb(map_dir: Path, video: Path) -> float:
-    """Peak resident memory (VmHWM, MB) of a fresh process that runs a whole localization.
+def peak_rss_mb(map_dir: Path, video: Path) -> tuple[float, float]:
+    """Peak resident memory (MB) of a fresh process running a whole localization, and of the
+    frame-describing child process it starts: ``(run process, describing child)``.
 
-    ``ru_maxrss`` is no good here: Linux carries it across ``execve``, so a child would report
-    at least this (big) process's peak. VmHWM belongs to the child's own address space.
+    The run process's figure is its VmHWM (its own address space; ``ru_maxrss`` is no good
+    for it, since Linux carries that across ``execve``, so it would report at least this big
+    bench process's peak). The child's is ``ru_maxrss`` of the run process's children, which
+    for the same reason also counts the run process's size when it started the child: an
+    upper bound, so their sum bounds the pair's peak from above.
     """
     code = (
-        "import tempfile;from pathlib import Path;"
+        "import resource,tempfile;from pathlib import Path;"
         "from vizloc.runs import run_localization;"
         "d=tempfile.mkdtemp();"
         f"run_localization({str(map_dir)!r},{str(video)!r},Path(d)/'run');"
-        "print([l for l in open('/proc/self/status') if l.startswith('VmHWM')][0].split()[1])"
+        "print([l for l in open('/proc/self/status') if l.startswith('VmHWM')][0].split()[1],"
+        "resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    return int(out.stdout.strip().splitlines()[-1]) / 1024.0
+    own, child = out.stdout.strip().splitlines()[-1].split()
+    return int(own) / 1024.0, int(child) / 1024.0
 
 
 def main() -> int:
@@ -192,11 +198,16 @@ def main() -> int:
     )
     if not args.quick:
         long_video = loop_video(query, cache / "query-10min.mp4", 10.0)
-        rss = peak_rss_mb(map_dir, long_video)
+        own, child = peak_rss_mb(map_dir, long_video)
+        rss = own + child
         minutes = probe(long_video).duration_s / 60
-        print(f"3. peak RSS localizing a {minutes:.1f}-minute video: {rss:.0f} MB (goal <= 500)")
+        print(
+            f"3. peak RSS localizing a {minutes:.1f}-minute video: {own:.0f} MB run process + "
+            f"≤ {child:.0f} MB frame-describing child = ≤ {rss:.0f} MB (goal <= 500)"
+        )
         lines.append(
-            f"| peak RSS localizing a {minutes:.0f}-minute 640×480 video (exports included) | {rss:.0f} MB | – | ≤ 500 MB |"
+            f"| peak RSS localizing a {minutes:.0f}-minute 640×480 video (exports included; run "
+            f"process + frame-describing child, an upper bound) | {own:.0f} + {child:.0f} MB | – | ≤ 500 MB |"
         )
     table = (
         "Produced by `python bench/localize.py --readme README.md` on this project's 2-core machine "
