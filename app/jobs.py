@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from app.catalog import Catalog
+from app.live_maps import LiveKeyframes
 from vizloc import route_filter as rf
 from vizloc.engine import LocalizeConfig, localize_step, make_context
 from vizloc.errors import VizlocError
@@ -87,6 +88,7 @@ class JobRunner:
         self._slots = threading.BoundedSemaphore(max_jobs)
         self._jobs: dict[str, _Job] = {}
         self._lock = threading.Lock()
+        self._building: dict[str, LiveKeyframes] = {}  # map id → key frames selected so far
 
     # -- submission ------------------------------------------------------------------------
     def _start(self, job: _Job, target: Any, *args: Any) -> None:
@@ -101,6 +103,8 @@ class JobRunner:
         self, map_id: str, source: Path, out_dir: Path, cfg: MapBuildConfig, track: Path | None
     ) -> None:
         """Build a map in the background (status ``queued`` → ``building`` → ``done``)."""
+        with self._lock:
+            self._building[map_id] = LiveKeyframes()
         self._start(_Job(map_id, "map"), self._build, source, out_dir, cfg, track)
 
     def submit_run(self, spec: RunSpec) -> None:
@@ -120,6 +124,11 @@ class JobRunner:
             return None
         with job.cond:
             return {"status": job.status, "steps": job.steps, "total": job.total}
+
+    def building(self, map_id: str) -> LiveKeyframes | None:
+        """The key frames selected so far by a build that is queued or running here."""
+        with self._lock:
+            return self._building.get(map_id)
 
     def _wait(self, job: _Job, done: Any) -> None:
         deadline = time.monotonic() + _WAIT_S
@@ -299,7 +308,11 @@ class JobRunner:
     def _build(
         self, job: _Job, source: Path, out_dir: Path, cfg: MapBuildConfig, track: Path | None
     ) -> None:
+        live = self.building(job.id)
+
         def progress(p: BuildProgress) -> None:
+            if live is not None:
+                live.add(p)
             now = time.monotonic()
             if now - job.flushed_at >= _FLUSH_S or p.frames_read == p.frames_total:
                 job.flushed_at = now
@@ -331,6 +344,8 @@ class JobRunner:
             if keyframes is not None:
                 fields["keyframes"] = keyframes
             self.catalog.update_map(job.id, **fields)
+            with self._lock:
+                self._building.pop(job.id, None)
             with job.cond:
                 job.status = status
                 job.finished = True

@@ -101,6 +101,11 @@ class BuildProgress:
     keyframes: int
     skipped_texture: int
     keyframe_index: int | None = None  # the key frame just added, if any
+    # Of that key frame: its source frame, arc length, position and JPEG thumbnail.
+    keyframe_frame: int | None = None
+    keyframe_s_m: float | None = None
+    keyframe_xy_m: tuple[float, float] | None = None
+    keyframe_jpeg: bytes | None = None
 
 
 @dataclass
@@ -336,6 +341,7 @@ def _build_into(
             s_list.append(s_acc)
             gray = to_gray(frame.image)
             added: int | None = None
+            thumb: bytes | None = None
             if texture_score(gray) < cfg.min_texture:
                 skipped += 1
             else:
@@ -350,11 +356,19 @@ def _build_into(
                     kf_rows.append(len(frames_index) - 1)
                     for sc in scorers:
                         descs[sc.name].append(sc.describe(frame.image))
-                    (tmp / "thumbs" / f"{added:06d}.jpg").write_bytes(
-                        _thumbnail(frame.image, cfg.thumb_width_px)
-                    )
+                    thumb = _thumbnail(frame.image, cfg.thumb_width_px)
+                    (tmp / "thumbs" / f"{added:06d}.jpg").write_bytes(thumb)
             if progress is not None:
-                progress(BuildProgress(n_read, total, len(kf_rows), skipped, added))
+                kf: dict[str, Any] = {}
+                if added is not None:
+                    x, y = frames_xy[-1]
+                    kf = {
+                        "keyframe_frame": int(frame.index),
+                        "keyframe_s_m": float(s_acc),
+                        "keyframe_xy_m": (float(x), float(y)),
+                        "keyframe_jpeg": thumb,
+                    }
+                progress(BuildProgress(n_read, total, len(kf_rows), skipped, added, **kf))
     if len(kf_rows) < 2:
         raise InputError(source, f"only {len(kf_rows)} usable key frame(s): a map needs at least 2")
     f_index = np.asarray(frames_index, dtype=np.int64)

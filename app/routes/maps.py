@@ -78,10 +78,18 @@ def _done(row: dict[str, Any]) -> None:
 
 @router.get("/{map_id}/keyframes", responses={404: {}, 409: {"description": "not built"}})
 def keyframes(state: StateDep, row: MapRow) -> dict[str, Any]:
-    """Key frames of a built map: ``s_m``, ``xy_m`` (M, 2), ``frame_index``, ``yaw_rad``."""
+    """Key frames of a map: ``s_m``, ``xy_m`` (M, 2), ``frame_index``, ``yaw_rad``.
+
+    While the map builds, the key frames selected so far (``complete`` false; ``thumbnails``
+    lists the recent ones whose JPEG can be fetched before the build ends).
+    """
+    live = state.runner.building(row["id"]) if row["status"] in ("queued", "building") else None
+    if live is not None:
+        return {**live.snapshot(), "complete": False}
     _done(row)
     km = state.kmap(row["id"])
     return {
+        "complete": True,
         "count": km.size,
         "route_length_m": km.length_m,
         "s_m": km.s_m.tolist(),
@@ -96,8 +104,16 @@ def keyframes(state: StateDep, row: MapRow) -> dict[str, Any]:
     response_class=Response,
     responses={200: {"content": {"image/jpeg": {}}}, 404: {}, 409: {}},
 )
-def keyframe_thumbnail(state: StateDep, row: MapRow, k: int) -> FileResponse:
-    """The JPEG thumbnail of key frame ``k``."""
+def keyframe_thumbnail(state: StateDep, row: MapRow, k: int) -> Response:
+    """The JPEG thumbnail of key frame ``k`` (while building: one of the recent key frames)."""
+    live = state.runner.building(row["id"]) if row["status"] in ("queued", "building") else None
+    if live is not None:
+        jpeg = live.thumbnail(k)
+        if jpeg is None:
+            raise HTTPException(
+                404, f"key frame {k} is not one of the recent ones kept while building"
+            )
+        return Response(jpeg, media_type="image/jpeg")
     _done(row)
     km = state.kmap(row["id"])
     if not 0 <= k < km.size:

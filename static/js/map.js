@@ -23,13 +23,20 @@ function drawRoute(canvas, xy) {
   for (const [x, y] of xy) { ctx.beginPath(); ctx.arc(sx(x), sy(y), 2.5, 0, 2 * Math.PI); ctx.fill(); }
 }
 
-async function showKeyframes(m) {
+const figure = (kf, k) => el("figure", {},
+  el("img", { src: `/api/maps/${mapId}/keyframes/${k}.jpg`, alt: `key frame ${k}`, loading: "lazy" }),
+  el("figcaption", {}, `kf ${k} · s ${fmt(kf.s_m[k], 1)} m · frame ${kf.frame_index[k]}`));
+
+async function showKeyframes() {
   const kf = await api(`/api/maps/${mapId}/keyframes`);
-  drawRoute($("#route"), kf.xy_m);
-  $("#keyframes").replaceChildren(...kf.s_m.map((s, k) => el("figure", {},
-    el("img", { src: `/api/maps/${mapId}/keyframes/${k}.jpg`, alt: `key frame ${k}`, loading: "lazy" }),
-    el("figcaption", {}, `kf ${k} · s ${fmt(s, 1)} m · frame ${kf.frame_index[k]}`))));
+  if (kf.count) drawRoute($("#route"), kf.xy_m);
+  // While building only the recent key frames have a thumbnail to show: newest first.
+  const shown = kf.complete ? kf.s_m.map((_, k) => k) : [...kf.thumbnails].reverse();
+  $("#keyframes").replaceChildren(...shown.map((k) => figure(kf, k)));
+  $("#kf-note").textContent = kf.complete ? "" :
+    `selected so far: ${kf.count} key frames; the ${shown.length} newest shown while the build runs`;
   document.body.dataset.keyframes = String(kf.count);
+  document.body.dataset.complete = String(kf.complete);
 }
 
 async function poll() {
@@ -41,8 +48,12 @@ async function poll() {
   $("#map-error").textContent = m.error || "";
   $("#map-params tbody").replaceChildren(...Object.entries(m.config).map(([k, v]) =>
     el("tr", {}, el("th", {}, k), el("td", {}, v === null ? "–" : String(v)))));
-  if (m.status === "done") await showKeyframes(m);
-  else if (["queued", "building"].includes(m.status)) setTimeout(poll, 300);
+  if (m.status === "done") await showKeyframes();
+  else if (["queued", "building"].includes(m.status)) {
+    // The build may finish between the two requests: the next poll shows the whole map.
+    if (m.status === "building") await showKeyframes().catch(() => {});
+    setTimeout(poll, 500);
+  }
 }
 
 if (mapId) { $("#map-title").textContent = mapId; poll(); }
