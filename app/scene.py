@@ -101,6 +101,37 @@ def heat_colors(belief: np.ndarray) -> np.ndarray:
     return np.rint(_HEAT[lo] * (1 - f) + _HEAT[lo + 1] * f).astype(np.uint8)
 
 
+def overview_camera(
+    xy_m: np.ndarray, elevation_deg: float = 50.0
+) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """``(position, look_at)`` of a camera that frames the route ``xy_m (M, 2)`` in a wide view.
+
+    The camera looks at the route's centre from the side of its main axis (its principal
+    direction), tilted down ``elevation_deg``, so a long route lies across the landscape
+    view instead of along its short side; the distance fits the route's length in the
+    viewer's horizontal field of view.
+    """
+    pts = np.asarray(xy_m, dtype=np.float64).reshape(-1, 2)
+    if pts.shape[0] == 0:
+        return (0.0, -10.0, 10.0), (0.0, 0.0, 0.0)
+    centre = (pts.min(axis=0) + pts.max(axis=0)) / 2
+    d = pts - pts.mean(axis=0)
+    _, vecs = np.linalg.eigh(d.T @ d)
+    axis = vecs[:, -1]  # the route's main direction
+    side = np.array([-axis[1], axis[0]])
+    along = d @ axis
+    across = d @ side
+    length = max(float(np.ptp(along)), 2.0 * float(np.ptp(across)), 5.0)
+    dist = 0.5 * length + 3.0
+    el = np.radians(elevation_deg)
+    pos = centre - side * dist * np.cos(el)
+    return (float(pos[0]), float(pos[1]), float(dist * np.sin(el))), (
+        float(centre[0]),
+        float(centre[1]),
+        0.0,
+    )
+
+
 def camera_wxyz(yaw_rad: float) -> tuple[float, float, float, float]:
     """Orientation of a forward camera (x right, y down, z forward) on a vehicle at ``yaw``."""
     c, s = float(np.cos(yaw_rad)), float(np.sin(yaw_rad))
@@ -131,7 +162,9 @@ class Presenter:
 
     def __init__(self, host: str, port: int) -> None:
         self.server = viser.ViserServer(host=host, port=port, verbose=False)
-        self.server.gui.configure_theme(show_share_button=False, show_logo=False)
+        self.server.gui.configure_theme(
+            show_share_button=False, show_logo=False, control_width="small"
+        )
         self.server.scene.set_up_direction("+z")
         self._lock = threading.Lock()
         self._map_key: str | None = None
@@ -182,12 +215,10 @@ class Presenter:
         )
         self._add_frustums(kmap)
         lo, hi = kmap.xy_m.min(axis=0), kmap.xy_m.max(axis=0)
-        centre = (lo + hi) / 2
         extent = float(max(hi - lo).max()) if kmap.size else 10.0
         self._add_belief(kmap, extent)
         cam = self.server.initial_camera
-        cam.look_at = (float(centre[0]), float(centre[1]), 0.0)
-        cam.position = (float(centre[0]), float(centre[1] - 0.35 * extent), 1.1 * extent + 5.0)
+        cam.position, cam.look_at = overview_camera(kmap.xy_m)
         for client in self.server.get_clients().values():
             client.camera.look_at = cam.look_at
             client.camera.position = cam.position

@@ -18,6 +18,7 @@ from app.scene import (
     belief_histogram,
     camera_wxyz,
     heat_colors,
+    overview_camera,
     record_run,
     weight_colors,
 )
@@ -187,3 +188,23 @@ def test_a_recording_replays_every_step_into_a_viser_file(
     data = out.read_bytes()
     assert len(data) > 10_000
     assert not list(tmp_path.glob(".*partial"))
+
+
+@pytest.mark.parametrize("heading_deg", [0.0, 90.0, 33.0])
+def test_overview_camera_looks_at_a_long_route_from_its_side(heading_deg: float) -> None:
+    t = np.linspace(0.0, 400.0, 200)
+    a = np.radians(heading_deg)
+    xy = np.stack([t * np.cos(a), t * np.sin(a)], axis=1) + np.array([1000.0, -50.0])
+    xy[:, 0] += 5 * np.sin(t / 20) * np.sin(a)  # a gently winding street
+    pos, look = overview_camera(xy)
+    centre = (xy.min(axis=0) + xy.max(axis=0)) / 2
+    assert look == pytest.approx((centre[0], centre[1], 0.0))
+    offset = np.array(pos[:2]) - centre
+    along = np.array([np.cos(a), np.sin(a)])
+    assert abs(offset @ along) < 0.05 * np.linalg.norm(offset)  # beside the route, not behind
+    assert pos[2] > 0
+    view = np.array(look) - np.array(pos)
+    view /= np.linalg.norm(view)
+    to_pts = np.concatenate([xy, np.zeros((len(xy), 1))], axis=1) - np.array(pos)
+    cos = (to_pts @ view) / np.linalg.norm(to_pts, axis=1)
+    assert np.degrees(np.arccos(cos.min())) < 50.0  # inside the viewer's horizontal field of view
