@@ -2,9 +2,9 @@
 
 ``seed_demo(state, drive_dir)`` expects the folder ``vizloc synth`` writes (``map.mp4``,
 ``query.mp4``, ``map_track.csv``, ``query_track.csv``). It goes through the same functions as
-the API routes: import the two drives, build the map, run the query to the end, then start a
-second run that computes live (``live_delay_s`` between steps) so a viewer watches the
-particles converge.
+the API routes: import the two drives, build the map, start a run that computes live
+(``live_delay_s`` between steps) so a viewer watches the particles converge, and beside it a
+run of the query to the end.
 """
 
 from __future__ import annotations
@@ -56,9 +56,11 @@ def seed_demo(
     body = RunCreate(
         map_id=kmap.id, query_id=src_query["id"], truth="track", particles=particles, seed=0
     )
+    # The live run starts first, so a viewer sees particles converge as soon as the map is
+    # built; the finished run computes beside it (it is paced by nothing but the CPU).
+    live = create_run(body.model_copy(update={"seed": 1, "delay_s": live_delay_s}), state)
+    ids["live_run"] = live.id
     finished = create_run(body, state)
     ids["done_run"] = finished.id
     _wait(state, "run", finished.id, 600)
-    live = create_run(body.model_copy(update={"seed": 1, "delay_s": live_delay_s}), state)
-    ids["live_run"] = live.id
     return ids

@@ -35,8 +35,13 @@ def _poll(api: httpx.Client, url: str, ok: Any, timeout_s: float = 60) -> Any:
 def test_demo_start_up_gives_a_finished_run_and_a_live_one(tmp_path: Path, drive: Path) -> None:
     settings = Settings(data_dir=tmp_path / "data", viser=False)
     with LiveServer(settings, demo_drive=drive) as srv, httpx.Client(base_url=srv.url) as api:
-        runs = _poll(api, "/api/runs", lambda r: len(r) == 2 and r[1]["steps"] >= 2)
-        done, live = runs
+        runs = _poll(
+            api,
+            "/api/runs",
+            lambda r: len(r) == 2 and {x["status"] for x in r} == {"done", "running"},
+        )
+        live, done = sorted(runs, key=lambda r: -r["config"]["delay_s"])
+        assert live["id"] == runs[0]["id"]  # the live run starts first, as soon as the map is built
         assert done["status"] == "done" and done["steps"] == done["total"] > 0
         assert done["metrics"]["fraction_within_tolerance"] > 0.5
         assert live["status"] == "running" and live["config"]["delay_s"] > 0
@@ -47,8 +52,8 @@ def test_demo_start_up_gives_a_finished_run_and_a_live_one(tmp_path: Path, drive
         assert names == ["map.mp4", "query.mp4"]
     # a second start on the same folder does not seed again; the live run was interrupted
     with LiveServer(settings, demo_drive=drive) as srv, httpx.Client(base_url=srv.url) as api:
-        runs = api.get("/api/runs").json()
-        assert [r["status"] for r in runs] == ["done", "interrupted"]
+        runs = {r["id"]: r["status"] for r in api.get("/api/runs").json()}
+        assert runs == {done["id"]: "done", live["id"]: "interrupted"}
         assert len(api.get("/api/sources").json()) == 2
 
 
@@ -57,7 +62,7 @@ def test_a_run_left_running_by_a_crash_reads_as_interrupted_with_its_steps(
 ) -> None:
     settings = Settings(data_dir=tmp_path / "data", viser=False)
     with LiveServer(settings, demo_drive=drive) as srv, httpx.Client(base_url=srv.url) as api:
-        run = _poll(api, "/api/runs", lambda r: len(r) == 2 and r[1]["steps"] >= 3)[1]
+        run = _poll(api, "/api/runs", lambda r: len(r) == 2 and r[0]["steps"] >= 3)[0]
         paused = api.post(f"/api/runs/{run['id']}/pause").json()
         kept = paused["steps"]
     # the process "died" while the run was active: the catalogue still says running
