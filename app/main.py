@@ -1,8 +1,10 @@
 """``create_app(settings)``: the FastAPI application of the dashboard.
 
 The lifespan opens the data folder (catalogue, job runner) and, unless ``settings.viser`` is
-false, starts the viser presenter on ``settings.viser_port`` (its own thread); at shutdown it
-cancels the jobs and stops viser. The pages in ``static/`` are served at ``/``.
+false, starts the viser presenter on ``127.0.0.1:settings.viser_port`` (its own thread; always
+loopback, the pages reach it through ``/viser/``, :mod:`app.viser_proxy`); at shutdown it
+cancels the jobs and stops viser. The pages in ``static/`` are served at ``/``. With a token
+(``settings.token``; required off loopback) every request passes :class:`app.auth.TokenAuth`.
 """
 
 from __future__ import annotations
@@ -16,6 +18,8 @@ from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 
+from app import viser_proxy
+from app.auth import TokenAuth, is_loopback
 from app.routes import maps, runs, sources, steps, system
 from app.settings import Settings
 from app.state import AppState
@@ -31,6 +35,11 @@ def create_app(settings: Settings | None = None, demo_drive: Path | None = None)
     seeded in the background with :func:`app.demo.seed_demo` (map, a finished and a live run).
     """
     settings = settings or Settings()
+    if settings.token is None and not is_loopback(settings.host):
+        raise ValueError(
+            f"{settings.host} is not a loopback address: a token is required "
+            "(app.auth.with_token makes one)"
+        )
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -38,7 +47,7 @@ def create_app(settings: Settings | None = None, demo_drive: Path | None = None)
         if settings.viser:
             from app.scene import Presenter
 
-            state.presenter = Presenter(settings.host, settings.viser_port)
+            state.presenter = Presenter("127.0.0.1", settings.viser_port)
         app.state.vizloc = state
         seeder = None
         if demo_drive is not None and not state.catalog.list_sources():
@@ -68,7 +77,9 @@ def create_app(settings: Settings | None = None, demo_drive: Path | None = None)
     async def vizloc_error(request: Request, exc: VizlocError) -> JSONResponse:
         return JSONResponse({"detail": str(exc)}, status_code=422)
 
-    for module in (sources, maps, runs, steps, system):
+    for module in (sources, maps, runs, steps, system, viser_proxy):
         app.include_router(module.router)
+    if settings.token is not None:
+        app.add_middleware(TokenAuth, token=settings.token.get_secret_value(), port=settings.port)
     app.mount("/", StaticFiles(directory=STATIC_DIR, html=True), name="static")
     return app

@@ -2,12 +2,33 @@
 
 from __future__ import annotations
 
+import logging
+import socket
 from pathlib import Path
 
 import uvicorn
 
+from app.auth import RedactToken, is_loopback, with_token
 from app.main import create_app
 from app.settings import Settings
+
+
+def access_message(settings: Settings, generated: bool) -> str:
+    """The one console line about access: where to open the dashboard, with which token."""
+    host = settings.host
+    if host in ("0.0.0.0", "::", ""):  # every interface: name this machine instead
+        host = socket.gethostname()
+    base = f"http://{host}:{settings.port}/"
+    if settings.token is None:
+        return f"vizloc: dashboard at {base} (loopback only, no token)"
+    if generated:
+        token = settings.token.get_secret_value()
+        return (
+            f"vizloc: dashboard at {base} - open {base}?token={token} once "
+            "(scripts: 'Authorization: Bearer <token>'); set VIZLOC_TOKEN to keep a token"
+        )
+    where = "" if is_loopback(settings.host) else " (required off loopback)"
+    return f"vizloc: dashboard at {base} - open it with ?token=<your VIZLOC_TOKEN>{where}"
 
 
 def serve(settings: Settings | None = None, demo_drive: Path | None = None) -> None:
@@ -16,7 +37,7 @@ def serve(settings: Settings | None = None, demo_drive: Path | None = None) -> N
     ``demo_drive`` (a ``vizloc synth`` folder) seeds an empty data folder with the demo: the
     map, one finished run and one computing live (see :mod:`app.demo`).
     """
-    settings = settings or Settings()
+    settings, generated = with_token(settings or Settings())
     config = uvicorn.Config(
         create_app(settings, demo_drive),
         host=settings.host,
@@ -24,6 +45,8 @@ def serve(settings: Settings | None = None, demo_drive: Path | None = None) -> N
         log_level="info",
         ws="websockets-sansio",
     )
+    logging.getLogger("uvicorn.access").addFilter(RedactToken())
+    print(access_message(settings, generated), flush=True)
     uvicorn.Server(config).run()
 
 

@@ -10,16 +10,20 @@ variable                 default         meaning
 ``VIZLOC_DATA_DIR``      ``vizloc-data`` data folder: ``catalog.sqlite``, sources, maps, runs
 ``VIZLOC_MAX_JOBS``      ``2``           map builds and runs computing at once
 ``VIZLOC_MAX_UPLOAD_MB`` ``65536``       largest accepted upload
+``VIZLOC_TOKEN``         (none)          access token; off loopback one is generated if unset
 =======================  ==============  ===================================================
 """
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Annotated
 
-from pydantic import Field
+from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+_TOKEN_RE = re.compile(r"[A-Za-z0-9_.~-]{16,}")
 
 
 class Settings(BaseSettings):
@@ -34,3 +38,12 @@ class Settings(BaseSettings):
     data_dir: Path = Path("vizloc-data")
     max_jobs: Annotated[int, Field(ge=1, le=64)] = 2
     max_upload_mb: Annotated[int, Field(ge=1)] = 65536
+    token: SecretStr | None = None
+
+    @field_validator("token")
+    @classmethod
+    def _token_is_url_safe(cls, v: SecretStr | None) -> SecretStr | None:
+        """At least 16 URL-safe characters (it travels in a URL, a header and a cookie)."""
+        if v is not None and not _TOKEN_RE.fullmatch(v.get_secret_value()):
+            raise ValueError("the token needs at least 16 characters of A-Z a-z 0-9 - _ . ~")
+        return v

@@ -199,7 +199,7 @@ def test_upload_build_run_and_scrub_in_the_browser(
         assert rec.status_code == 200 and rec.headers["access-control-allow-origin"] == "*"
         viser_port = api.get("/api/config").json()["viser_port"]
         link = page.locator("#export-viser").get_attribute("href")
-        assert link is not None and link.startswith(f"http://127.0.0.1:{viser_port}/?playbackPath=")
+        assert link is not None and link.startswith(f"{server.url}/viser/?playbackPath=")
         player = browser.new_page(viewport={"width": 900, "height": 600})
         try:
             player.goto(link)

@@ -7,7 +7,7 @@
     vizloc synth -o DIR
     vizloc slam LOG [--particles N] [--seed S] -o RUN_DIR
     vizloc demo [-o DIR] [--serve]
-    vizloc serve [--host H] [--port P] [--viser-port P] [--data-dir DIR] [--demo SYNTH_DIR]
+    vizloc serve [--host H] [--port P] [--viser-port P] [--data-dir DIR] [--token T] [--demo SYNTH_DIR]
 
 Errors in the input (a file, a line, a parameter) print ``vizloc: error: …`` and exit with 2.
 """
@@ -134,6 +134,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         "port": args.port,
         "viser_port": args.viser_port,
         "data_dir": args.data_dir,
+        "token": args.token,
     }
     settings = Settings(**{k: v for k, v in fields.items() if v is not None})
     serve(settings, demo_drive=None if args.demo is None else Path(args.demo))
@@ -220,6 +221,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--viser-port", type=int, default=None, help="viser port (default 8080; moves if busy)"
     )
     sv.add_argument("--data-dir", default=None, help="data folder (catalogue, sources, maps, runs)")
+    sv.add_argument(
+        "--token",
+        default=None,
+        help="access token (default VIZLOC_TOKEN; off loopback one is generated and printed)",
+    )
     sv.add_argument(
         "--demo", default=None, help="a `vizloc synth` folder to seed an empty data folder with"
     )

@@ -31,7 +31,7 @@ function setStatus(run) {
   rec.hidden = active || !state.viserPort;
   if (!rec.hidden) {
     const file = `${location.origin}/api/runs/${runId}/recording.viser`;
-    rec.href = `${location.protocol}//${location.hostname}:${state.viserPort}/?playbackPath=${encodeURIComponent(file)}`;
+    rec.href = `${location.origin}/viser/?playbackPath=${encodeURIComponent(file)}`;
   }
   $("#job-pause").disabled = !(active && run.status !== "paused");
   $("#job-resume").disabled = run.status !== "paused";
@@ -212,7 +212,8 @@ async function main() {
   state.viserPort = config.viser_port;
   setStatus(run);
   state.series = series.steps ? series : { step: [], frame_index: [], estimate_s_m: [], truth_s_m: [], error: [], spread_m: [], ess: [], converged: [], resampled: [] };
-  if (config.viser_port) $("#viser").src = `${location.protocol}//${location.hostname}:${config.viser_port}/`;
+  // viser stays on loopback: the app proxies its client and socket at /viser/ (same origin, same token)
+  if (config.viser_port) $("#viser").src = "/viser/";
   $("#scrub").max = String(Math.max(0, nSteps() - 1));
   if (!FINAL.includes(run.status)) connectLive();
   if (nSteps()) setCursor(Math.min(state.cursor, nSteps() - 1), { push: false });
