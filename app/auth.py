@@ -28,11 +28,11 @@ import logging
 import re
 import secrets
 from collections.abc import Awaitable, Callable, MutableMapping
-from http.cookies import SimpleCookie
 from typing import Any
 from urllib.parse import parse_qsl, urlencode
 
 from pydantic import SecretStr
+from starlette.requests import cookie_parser
 
 from app.settings import Settings
 
@@ -107,13 +107,10 @@ class TokenAuth:
             if self._matches(value.strip()):
                 return None, False
             return "the bearer token is wrong", False
-        cookies = SimpleCookie()
-        try:
-            cookies.load(_header(scope, b"cookie") or "")
-        except Exception:  # a malformed Cookie header: treat as absent
-            cookies = SimpleCookie()
+        # starlette's lenient parser: another app's odd cookie on this host must not hide ours
+        cookies = cookie_parser(_header(scope, b"cookie") or "")
         if self.cookie in cookies:
-            if self._matches(cookies[self.cookie].value):
+            if self._matches(cookies[self.cookie]):
                 return None, False
             return "the token cookie is stale (the server has a new token): open ?token=", False
         return (
@@ -142,7 +139,8 @@ class TokenAuth:
         """303 to the same URL without ``?token=`` (history and Referer never hold it)."""
         query = parse_qsl(bytes(scope.get("query_string", b"")).decode("latin-1"))
         rest = urlencode([(k, v) for k, v in query if k != QUERY_KEY])
-        location = scope.get("root_path", "") + scope["path"] + (f"?{rest}" if rest else "")
+        path = bytes(scope.get("raw_path") or scope["path"].encode()).decode("latin-1")
+        location = path + (f"?{rest}" if rest else "")
         cookie = f"{self.cookie}={self._token.decode()}; Path=/; HttpOnly; SameSite=Strict" + (
             "; Secure" if scope.get("scheme") == "https" else ""
         )

@@ -65,7 +65,8 @@ async def viser_file(
     if any(part in ("..", ".") for part in path.replace("\\", "/").split("/")):
         raise HTTPException(404, f"{path!r}: not a file of the viser client")
     url = httpx.URL(scheme="http", host=UPSTREAM_HOST, port=_viser_port(state), path="/" + path)
-    async with httpx.AsyncClient(timeout=30) as client:
+    # plain HTTP to loopback: no certificates to load (~80 ms a client), no HTTP_PROXY detour
+    async with httpx.AsyncClient(timeout=30, verify=False, trust_env=False) as client:
         try:
             upstream = await client.get(
                 url, params=request.query_params, headers={"accept-encoding": "identity"}

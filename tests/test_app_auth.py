@@ -177,6 +177,20 @@ def test_wrong_credentials_get_401_with_the_reason(
     assert r.status_code == 401 and reason in r.json()["detail"]
 
 
+def test_the_cookie_is_found_beside_other_apps_odd_cookies(server: LiveServer) -> None:
+    name = cookie_name(server.settings.port)
+    odd = 'prefs={"theme": "dark"}; _xsrf=2|ab|cd; ' + f"{name}={TOKEN}; last=1"
+    r = httpx.get(server.url + "/api/sources", headers={"Cookie": odd})
+    assert r.status_code == 200, r.text
+
+
+def test_the_redirect_keeps_the_path_as_sent(anon: httpx.Client) -> None:
+    r = anon.get("/run.html?run=a%20b&token=" + TOKEN)
+    assert r.status_code == 303 and r.headers["location"] == "/run.html?run=a+b"
+    r = anon.get(f"/viser/?token={TOKEN}")
+    assert r.status_code == 303 and r.headers["location"] == "/viser/"
+
+
 def test_a_stale_cookie_is_named_as_such(server: LiveServer) -> None:
     name = cookie_name(server.settings.port)
     r = httpx.get(server.url + "/api/sources", headers={"Cookie": f"{name}={'z' * 26}"})
