@@ -196,3 +196,32 @@ class RedactToken(logging.Filter):
                 _TOKEN_IN_QUERY.sub(r"\1…", a) if isinstance(a, str) else a for a in record.args
             )
         return True
+
+
+def document_token(app: Any) -> None:
+    """Add the token to ``app``'s OpenAPI schema: the two schemes and a 401 on every operation."""
+    build = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is not None:  # built once, like FastAPI's own
+            cached: dict[str, Any] = app.openapi_schema
+            return cached
+        schema: dict[str, Any] = build()
+        schemes = schema.setdefault("components", {}).setdefault("securitySchemes", {})
+        schemes["bearer"] = {"type": "http", "scheme": "bearer"}
+        schemes["cookie"] = {
+            "type": "apiKey",
+            "in": "cookie",
+            "name": "vizloc_token_<port>",
+            "description": "set by opening any page once with ?token=<token> (303 + Set-Cookie)",
+        }
+        schema["security"] = [{"bearer": []}, {"cookie": []}]
+        denied = {"description": "no token, or a wrong one (the reason is in `detail`)"}
+        for item in schema.get("paths", {}).values():
+            for op in item.values():
+                if isinstance(op, dict) and "responses" in op:
+                    op["responses"].setdefault("401", denied)
+        app.openapi_schema = schema
+        return schema
+
+    app.openapi = openapi

@@ -19,7 +19,7 @@ from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 
 from app import viser_proxy
-from app.auth import TokenAuth, is_loopback
+from app.auth import TokenAuth, document_token, is_loopback
 from app.routes import maps, runs, sources, steps, system
 from app.settings import Settings
 from app.state import AppState
@@ -81,5 +81,6 @@ def create_app(settings: Settings | None = None, demo_drive: Path | None = None)
         app.include_router(module.router)
     if settings.token is not None:
         app.add_middleware(TokenAuth, token=settings.token.get_secret_value(), port=settings.port)
+        document_token(app)
     app.mount("/", StaticFiles(directory=STATIC_DIR, html=True), name="static")
     return app

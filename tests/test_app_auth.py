@@ -129,6 +129,10 @@ def test_every_route_of_the_openapi_schema_needs_the_token(
     ]
     assert len(operations) >= 30, operations
     assert ("GET", "/viser/{path}") in operations
+    assert schema["components"]["securitySchemes"]["bearer"] == {"type": "http", "scheme": "bearer"}
+    assert all(
+        "401" in op["responses"] for item in schema["paths"].values() for op in item.values()
+    )
     for method, path in operations:
         url = _concrete(path)
         r = anon.request(method, url)
