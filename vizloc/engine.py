@@ -9,20 +9,23 @@ visual localization through these two functions.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from dataclasses import dataclass, field, replace
+import hashlib
+import json
+from collections.abc import Generator, Iterator
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
 
 from vizloc import route_filter as rf
+from vizloc.checkpoint import Checkpoint
 from vizloc.errors import ConfigError, InputError
 from vizloc.geo import Track, track_positions_at
 from vizloc.keyframes import KeyframeMap
 from vizloc.prefetch import prefetch
 from vizloc.scorers import SCORER_NAMES, Scorer, make_scorer
-from vizloc.sources import Frame, open_source
+from vizloc.sources import Frame, FrameSource, open_source
 
 
 def _frozen(a: np.ndarray, dtype: Any) -> np.ndarray:
@@ -298,18 +301,77 @@ def localize_step(
     return new_state, step
 
 
+def initial_checkpoint(ctx: LocalizeContext, seed: int) -> Checkpoint:
+    """Step 0 of a run: the seeded generator after the global initialisation of the filter."""
+    rng = np.random.default_rng(seed)
+    state = rf.init_state(ctx.model, ctx.cfg.filter, rng)
+    return Checkpoint(0, ctx.cfg.start, state, dict(rng.bit_generator.state))
+
+
+def run_fingerprint(ctx: LocalizeContext, seed: int) -> str:
+    """A short hash of what decides a run's steps: configuration, seed, map, truth.
+
+    A checkpoint carries it, so a run is never resumed with another configuration.
+    """
+    truth = None
+    if ctx.truth is not None:
+        truth = [type(ctx.truth).__name__, ctx.truth.unit, ctx.truth.tolerance]
+    odo = None
+    if ctx.odometry is not None:
+        odo = hashlib.sha256(ctx.odometry.t_s.tobytes() + ctx.odometry.speed_mps.tobytes())
+    doc = {
+        "cfg": asdict(ctx.cfg),
+        "seed": int(seed),
+        "map": hashlib.sha256(np.ascontiguousarray(ctx.model.keyframe_s_m).tobytes()).hexdigest(),
+        "descriptors": list(ctx.descriptors.shape),
+        "truth": truth,
+        "odometry": None if odo is None else odo.hexdigest(),
+    }
+    return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def localize_steps(
+    ctx: LocalizeContext, src: FrameSource, start: Checkpoint
+) -> Generator[tuple[Step, Checkpoint], None, None]:
+    """Steps ``start.steps, …`` of a run, each with the checkpoint right after it.
+
+    The query source is read from ``start.next_frame`` on (same stride and stop as the run's
+    configuration); frames are decoded and described ahead on a thread
+    (:func:`vizloc.prefetch.prefetch`), which stops when the generator is closed.
+    """
+    cfg = ctx.cfg
+    rng = start.make_rng()
+    state = start.state
+    frames = src.frames(start=start.next_frame, stop=cfg.stop, stride=cfg.stride)
+    # Decoding and describing (OpenCV, PyAV: both release the GIL) run ahead on a thread.
+    described = prefetch((f, ctx.scorer.describe(f.image)) for f in frames)
+    try:
+        for k, (frame, query_desc) in enumerate(described, start=start.steps):
+            state, step = localize_step(state, frame, k, ctx, rng, query_desc)
+            after = Checkpoint(
+                k + 1, frame.index + cfg.stride, state, dict(rng.bit_generator.state)
+            )
+            yield step, after
+    finally:
+        described.close()
+
+
 def localize(
     ctx: LocalizeContext,
     query: str | Path,
     seed: int = 0,
+    resume: Checkpoint | None = None,
 ) -> Iterator[Step]:
-    """Run the route filter over a query video or image folder, yielding one Step per frame."""
-    rng = np.random.default_rng(seed)
-    state = rf.init_state(ctx.model, ctx.cfg.filter, rng)
+    """Run the route filter over a query video or image folder, yielding one Step per frame.
+
+    ``resume``: go on from a checkpoint of a run with the same ``ctx`` and ``seed`` (the
+    steps from ``resume.steps`` on are those of the uninterrupted run).
+    """
+    start = initial_checkpoint(ctx, seed) if resume is None else resume
     with open_source(query, fps=ctx.cfg.fps) as src:
-        frames = src.frames(start=ctx.cfg.start, stop=ctx.cfg.stop, stride=ctx.cfg.stride)
-        # Decoding and describing (OpenCV, PyAV: both release the GIL) run ahead on a thread.
-        described = prefetch((f, ctx.scorer.describe(f.image)) for f in frames)
-        for k, (frame, query_desc) in enumerate(described):
-            state, step = localize_step(state, frame, k, ctx, rng, query_desc)
-            yield step
+        steps = localize_steps(ctx, src, start)
+        try:
+            for step, _ in steps:
+                yield step
+        finally:
+            steps.close()

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from vizloc import metrics as mx
+from vizloc.checkpoint import Checkpoint, load_checkpoint
 from vizloc.engine import (
     IndexTruth,
     LocalizeConfig,
@@ -35,14 +36,16 @@ from vizloc.engine import (
     Step,
     TrackTruth,
     Truth,
+    initial_checkpoint,
     localize,
     make_context,
+    run_fingerprint,
 )
 from vizloc.errors import ConfigError, InputError, VizlocError
 from vizloc.geo import load_track
 from vizloc.keyframes import KeyframeMap, load_map
 from vizloc.report import write_report
-from vizloc.store import RunStore, write_json_atomic
+from vizloc.store import RunStore, StoreCorrupt, write_json_atomic
 
 STORE_DIR = "store"
 
@@ -204,6 +207,50 @@ def run_localization(
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return metrics
+
+
+def open_for_resume(
+    store_dir: str | Path, ctx: LocalizeContext, seed: int, truncate: bool = True
+) -> tuple[RunStore, Checkpoint, str]:
+    """Open an interrupted run's store for appending, at its last checkpoint.
+
+    Returns ``(store, checkpoint, why)``. The store is cut back to the checkpoint's steps (the
+    steps after it are computed again, and come out the same). Without a usable checkpoint
+    (none yet, a damaged one, or one ahead of what the store kept) the run starts again from
+    step 0, which is exact too; ``why`` says which. A checkpoint made with another
+    configuration or seed is refused (:class:`~vizloc.errors.InputError`). With
+    ``truncate=False`` the caller cuts the store (``store.truncate(checkpoint.steps)``) itself,
+    e.g. after recording the new step count elsewhere.
+    """
+    store = RunStore.open(store_dir, writable=True)
+    try:
+        key = run_fingerprint(ctx, seed)
+        why = "checkpoint"
+        try:
+            ckpt = load_checkpoint(store.path, key)
+        except InputError as exc:
+            if "another run configuration" in exc.reason:
+                raise
+            ckpt, why = None, f"damaged checkpoint ({exc.reason}): from step 0"
+        if ckpt is None:
+            why = why if why != "checkpoint" else "no checkpoint: from step 0"
+            ckpt = initial_checkpoint(ctx, seed)
+        elif ckpt.steps > len(store):
+            why = (
+                f"checkpoint at step {ckpt.steps} is ahead of the {len(store)} stored: from step 0"
+            )
+            ckpt = initial_checkpoint(ctx, seed)
+        if ckpt.steps:
+            # the last kept step must be the one the checkpoint followed
+            last = store.read(ckpt.steps - 1, fields=())
+            if int(last["step"]) != ckpt.steps - 1:
+                raise StoreCorrupt(store.path, f"step {ckpt.steps - 1} is stored as {last['step']}")
+        if truncate:
+            store.truncate(ckpt.steps)
+        return store, ckpt, why
+    except BaseException:
+        store.close()
+        raise
 
 
 def read_metrics(run_dir: str | Path) -> dict[str, Any]:

@@ -17,6 +17,12 @@ entry carries the record's CRC-32. Opening a store checks the last entries again
 drops a torn tail (a partial entry, an entry pointing past the data, a CRC mismatch), so after a
 ``kill -9`` the store reads as the steps that were completely written. Readers use ``pread`` on
 the open files, so a dashboard may read a store while another thread or process appends to it.
+
+Damage that a crash cannot explain (garbage in the data, an index cut short, fewer steps than
+the metadata's ``steps`` of a finished run) is :class:`StoreCorrupt`: :meth:`RunStore.check`
+looks for it when a store is opened, :meth:`RunStore.read` when a record's checksum is wrong.
+:meth:`RunStore.truncate` cuts a store back to its first ``n`` steps (to resume a run from a
+checkpoint).
 """
 
 from __future__ import annotations
@@ -42,6 +48,10 @@ DATA_NAME = "steps.dat"
 INDEX_NAME = "steps.idx"
 
 Record = dict[str, Any]
+
+
+class StoreCorrupt(InputError):
+    """A run store whose files do not hold what its index or metadata say."""
 
 
 def write_json_atomic(path: Path, obj: Any) -> None:
@@ -138,6 +148,7 @@ class RunStore:
         self._data_end = os.fstat(self._data_fd).st_size
         self._valid = 0
         self._index_seen = 0
+        self.torn = 0  # index entries dropped at open (a torn tail)
 
     # -- construction -------------------------------------------------------------------
     @classmethod
@@ -186,7 +197,9 @@ class RunStore:
             offset, length, _ = self._entry(n - 1)
             data_end = offset + length
         self._valid = n
-        self._index_seen = os.fstat(self._index_fd).st_size // _INDEX.size
+        index_bytes = os.fstat(self._index_fd).st_size
+        self._index_seen = index_bytes // _INDEX.size
+        self.torn = self._index_seen - n + (1 if index_bytes % _INDEX.size else 0)
         self._data_end = data_end
         if self.writable:
             os.ftruncate(self._index_fd, n * _INDEX.size)
@@ -208,8 +221,9 @@ class RunStore:
             return self._valid
         # A reader sees steps appended since it opened (a live writer elsewhere); the writer
         # appends data before the index entry, so every new entry is complete.
+        # A writer that resumed from a checkpoint may have cut the store back: follow it down.
         n = os.fstat(self._index_fd).st_size // _INDEX.size
-        if n > self._index_seen:
+        if n != self._index_seen:
             self._index_seen = n
             self._valid = n
         return self._valid
@@ -234,7 +248,7 @@ class RunStore:
         offset, length, crc = self._entry(k)
         buf = os.pread(self._data_fd, length, offset)
         if len(buf) != length or zlib.crc32(buf) != crc:
-            raise InputError(self.path / DATA_NAME, f"step {k} is corrupt (checksum mismatch)")
+            raise StoreCorrupt(self.path / DATA_NAME, f"step {k} is corrupt (checksum mismatch)")
         return decode_record(buf, fields)
 
     def read_field(self, name: str, steps: range | None = None) -> list[Any]:
@@ -257,6 +271,57 @@ class RunStore:
         self._data_end = offset + len(buf)
         self._valid += 1
         return self._valid - 1
+
+    def truncate(self, n: int) -> None:
+        """Keep only steps ``0 … n - 1`` (index first, so a crash in between stays readable)."""
+        if not self.writable:
+            raise VizlocError(f"{self.path}: run store is open read-only")
+        if not 0 <= n <= self._valid:
+            raise IndexError(f"cannot truncate {self._valid} steps to {n}")
+        data_end = 0
+        if n:
+            offset, length, _ = self._entry(n - 1)
+            data_end = offset + length
+        os.ftruncate(self._index_fd, n * _INDEX.size)
+        os.ftruncate(self._data_fd, data_end)
+        self._valid = n
+        self._data_end = data_end
+
+    def check(self, expected_steps: int | None = None, finished: bool = False) -> None:
+        """Raise :class:`StoreCorrupt` with the reason when the store is damaged.
+
+        Checks every index entry (in order, inside the data file), the checksum of the first
+        and the last record, and the count: at least ``expected_steps`` (what the catalogue
+        last saw), exactly the metadata's ``steps`` once finished. A torn tail is a crash's
+        mark and fine while a run is interrupted; in a ``finished`` run it is damage.
+        """
+        n = len(self)
+        where = self.path
+        if finished and self.torn:
+            raise StoreCorrupt(where, f"the finished run has {self.torn} torn index entries")
+        meta_steps = self._meta.get("steps")
+        if finished and isinstance(meta_steps, int) and n != meta_steps:
+            raise StoreCorrupt(where, f"{n} readable steps, the run finished with {meta_steps}")
+        if expected_steps is not None and n < expected_steps:
+            raise StoreCorrupt(where, f"{n} readable steps, {expected_steps} were stored")
+        if n == 0:
+            return
+        raw = os.pread(self._index_fd, n * _INDEX.size, 0)
+        table = np.frombuffer(
+            raw, dtype=np.dtype([("o", "<u8"), ("n", "<u8"), ("c", "<u4"), ("p", "V4")])
+        )
+        ends = table["o"] + table["n"]
+        if table["o"][0] != 0 or np.any(table["o"][1:] != ends[:-1]):
+            bad = (
+                0 if table["o"][0] != 0 else int(np.flatnonzero(table["o"][1:] != ends[:-1])[0]) + 1
+            )
+            raise StoreCorrupt(
+                where / INDEX_NAME, f"index entry {bad} does not follow the one before"
+            )
+        if int(ends[-1]) > os.fstat(self._data_fd).st_size:
+            raise StoreCorrupt(where / DATA_NAME, "the data file is shorter than its index")
+        for k in {0, n - 1}:
+            self.read(k, fields=())
 
     def update_meta(self, **fields: Any) -> None:
         """Merge ``fields`` into the metadata and rewrite ``meta.json`` atomically."""

@@ -1,0 +1,214 @@
+"""Checkpoints and resume: a run cut at step k and resumed equals the uninterrupted run exactly."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+from dataclasses import fields, replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vizloc.checkpoint import (
+    CHECKPOINT_NAME,
+    Checkpoint,
+    decode_checkpoint,
+    encode_checkpoint,
+    load_checkpoint,
+    save_checkpoint,
+)
+from vizloc.engine import (
+    IndexTruth,
+    LocalizeConfig,
+    Step,
+    initial_checkpoint,
+    localize,
+    localize_steps,
+    make_context,
+    run_fingerprint,
+)
+from vizloc.errors import InputError
+from vizloc.keyframes import MapBuildConfig, build_map
+from vizloc.route_filter import FilterState
+from vizloc.runs import open_for_resume, run_meta
+from vizloc.sources import open_source
+from vizloc.store import RunStore
+
+
+@pytest.fixture(scope="module")
+def route_map(route_folders, tmp_path_factory):
+    ref, _ = route_folders
+    return build_map(
+        ref,
+        tmp_path_factory.mktemp("m") / "map",
+        MapBuildConfig(spacing_m=2.0, keyframe_spacing_m=2.0),
+    )
+
+
+@pytest.fixture(scope="module")
+def query(route_folders) -> Path:
+    return route_folders[1]
+
+
+@pytest.fixture(scope="module")
+def ctx(route_map):
+    # stride 2 and a late start: the resumed source must be re-seeked on the same grid
+    cfg = LocalizeConfig(start=3, stride=2)
+    return make_context(route_map, cfg, IndexTruth(route_map, tolerance=2.0))
+
+
+def assert_steps_equal(a: Step, b: Step) -> None:
+    for f in fields(Step):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if isinstance(x, np.ndarray):
+            assert x.dtype == y.dtype and x.shape == y.shape, f.name
+            np.testing.assert_array_equal(x, y, err_msg=f"step {a.step}: {f.name}")
+        else:
+            assert x == y, f"step {a.step}: {f.name}: {x!r} != {y!r}"
+
+
+def test_checkpoint_round_trips_every_float_and_the_rng_position(
+    ctx, query, tmp_path: Path
+) -> None:
+    start = initial_checkpoint(ctx, seed=5)
+    with open_source(query) as src:
+        gen = localize_steps(ctx, src, start)
+        for _ in range(30):
+            _, ckpt = next(gen)
+        gen.close()
+    assert ckpt.state.converged  # the subset scoring (an RNG draw) is in play
+    save_checkpoint(tmp_path, ckpt, "key-1")
+    again = load_checkpoint(tmp_path, "key-1")
+    assert again is not None and again.steps == 30 and again.next_frame == 3 + 2 * 30
+    for f in fields(FilterState):
+        x, y = getattr(ckpt.state, f.name), getattr(again.state, f.name)
+        if isinstance(x, np.ndarray):
+            assert x.dtype == y.dtype
+            np.testing.assert_array_equal(x, y)
+        else:
+            assert x == y
+    a, b = ckpt.make_rng(), again.make_rng()
+    np.testing.assert_array_equal(a.random(1000), b.random(1000))
+    with pytest.raises(InputError, match="another run configuration"):
+        load_checkpoint(tmp_path, "key-2")
+    assert load_checkpoint(tmp_path / "nowhere") is None
+
+
+def test_damaged_checkpoint_bytes_are_refused_with_a_reason(ctx) -> None:
+    data = encode_checkpoint(initial_checkpoint(ctx, 0), "k")
+    with pytest.raises(InputError, match="bad magic"):
+        decode_checkpoint(b"XXXX" + data[4:])
+    flipped = bytearray(data)
+    flipped[-3] ^= 0xFF
+    with pytest.raises(InputError, match="checksum mismatch"):
+        decode_checkpoint(bytes(flipped))
+    with pytest.raises(InputError, match="bad magic"):
+        decode_checkpoint(data[:5])
+
+
+@pytest.mark.parametrize("cut", [1, 17, 41])
+def test_run_cut_at_step_k_and_resumed_equals_the_uninterrupted_run(ctx, query, cut: int) -> None:
+    full = list(localize(ctx, query, seed=11))
+    assert len(full) == len(range(3, 120, 2))
+    with open_source(query) as src:
+        gen = localize_steps(ctx, src, initial_checkpoint(ctx, 11))
+        head = [next(gen) for _ in range(cut)]
+        gen.close()  # the "crash": the generator and its prefetch thread are gone
+    ckpt = head[-1][1]
+    # what survives a crash is the file: resume from its bytes, not the live object
+    restored, _ = decode_checkpoint(encode_checkpoint(ckpt))
+    tail = list(localize(ctx, query, seed=11, resume=restored))
+    resumed = [s for s, _ in head] + tail
+    assert len(resumed) == len(full)
+    for a, b in zip(full, resumed, strict=True):
+        assert_steps_equal(a, b)
+
+
+def test_another_seed_from_the_same_checkpoint_step_differs(ctx, query) -> None:
+    # the comparison above can fail: a resume with the wrong RNG state gives other steps
+    full = list(localize(ctx, query, seed=11))
+    with open_source(query) as src:
+        gen = localize_steps(ctx, src, initial_checkpoint(ctx, 11))
+        ckpt = [next(gen) for _ in range(10)][-1][1]
+        gen.close()
+    wrong = replace(ckpt, rng_state=dict(np.random.default_rng(99).bit_generator.state))
+    tail = list(localize(ctx, query, seed=11, resume=wrong))
+    assert any(
+        not np.array_equal(a.particles, b.particles) for a, b in zip(full[10:], tail, strict=True)
+    )
+
+
+def test_fingerprint_changes_with_the_seed_and_the_configuration(route_map, ctx) -> None:
+    other = make_context(route_map, replace(ctx.cfg, stride=1), ctx.truth)
+    assert run_fingerprint(ctx, 1) == run_fingerprint(ctx, 1)
+    assert run_fingerprint(ctx, 1) != run_fingerprint(ctx, 2)
+    assert run_fingerprint(ctx, 1) != run_fingerprint(other, 1)
+
+
+def test_a_store_killed_mid_run_resumes_from_its_checkpoint_to_identical_steps(
+    ctx, query, route_map, tmp_path: Path
+) -> None:
+    """A real process writes the store and a checkpoint every 7 steps, then is killed -9."""
+    store_dir = tmp_path / "store"
+    script = textwrap.dedent(
+        f"""
+        import os
+        from vizloc.engine import IndexTruth, LocalizeConfig, initial_checkpoint, localize_steps
+        from vizloc.engine import make_context, run_fingerprint
+        from vizloc.checkpoint import save_checkpoint
+        from vizloc.keyframes import load_map
+        from vizloc.runs import run_meta
+        from vizloc.sources import open_source
+        from vizloc.store import RunStore
+        kmap = load_map({str(route_map.path)!r})
+        ctx = make_context(kmap, LocalizeConfig(start=3, stride=2), IndexTruth(kmap, tolerance=2.0))
+        store = RunStore.create({str(store_dir)!r}, run_meta(ctx, {str(query)!r}, 4, kmap.path))
+        key = run_fingerprint(ctx, 4)
+        with open_source({str(query)!r}) as src:
+            for step, ckpt in localize_steps(ctx, src, initial_checkpoint(ctx, 4)):
+                store.append(step.to_record())
+                if ckpt.steps % 7 == 0:
+                    save_checkpoint(store.path, ckpt, key, fsync=False)
+                if ckpt.steps == 25:
+                    os.kill(os.getpid(), 9)
+        """
+    )
+    proc = subprocess.run([sys.executable, "-c", script], check=False)
+    assert proc.returncode == -9
+    assert (store_dir / CHECKPOINT_NAME).is_file()
+    store, ckpt, why = open_for_resume(store_dir, ctx, 4)
+    assert (ckpt.steps, why, len(store)) == (21, "checkpoint", 21)  # steps 21..24 cut back
+    with store, open_source(query) as src:
+        for step, _ in localize_steps(ctx, src, ckpt):
+            store.append(step.to_record())
+    full = list(localize(ctx, query, seed=4))
+    with RunStore.open(store_dir) as again:
+        assert len(again) == len(full)
+        for k, want in enumerate(full):
+            assert_steps_equal(Step.from_record(again.read(k)), want)
+    # a checkpoint of another seed is refused; a missing one starts again from step 0
+    with pytest.raises(InputError, match="another run configuration"):
+        open_for_resume(store_dir, ctx, 5)
+    (store_dir / CHECKPOINT_NAME).unlink()
+    store, ckpt, why = open_for_resume(store_dir, ctx, 4)
+    with store:
+        assert (ckpt.steps, len(store)) == (0, 0) and "from step 0" in why
+
+
+def test_open_for_resume_ignores_a_checkpoint_ahead_of_the_store(
+    ctx, query, route_map, tmp_path
+) -> None:
+    store = RunStore.create(tmp_path / "s", run_meta(ctx, query, 0, route_map.path))
+    with store, open_source(query) as src:
+        gen = localize_steps(ctx, src, initial_checkpoint(ctx, 0))
+        for _ in range(5):
+            step, ckpt = next(gen)
+            store.append(step.to_record())
+        gen.close()
+        ahead = Checkpoint(9, ckpt.next_frame + 8, ckpt.state, ckpt.rng_state)
+        save_checkpoint(store.path, ahead, run_fingerprint(ctx, 0))
+    store, got, why = open_for_resume(tmp_path / "s", ctx, 0)
+    with store:
+        assert got.steps == 0 and "ahead" in why and len(store) == 0
