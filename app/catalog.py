@@ -5,9 +5,10 @@ connection is opened per operation (cheap, and safe across the job threads). Row
 plain dicts; JSON columns (``*_json``) are decoded into the key without the suffix.
 
 Statuses: a map is ``queued | building | done | failed | interrupted``; a run is
-``queued | running | paused | done | failed | interrupted``. :meth:`Catalog.mark_interrupted`
-runs at start-up: a job that was computing when the process died is ``interrupted`` (its
-RunStore keeps every step that was completely written).
+``queued | running | paused | done | failed | interrupted | corrupt``. At start-up
+(:mod:`app.recovery`) a job that was computing when the process died becomes ``interrupted``
+(its RunStore keeps every step that was completely written; a run resumes from its last
+checkpoint) and a run whose folder is damaged ``corrupt``.
 """
 
 from __future__ import annotations
@@ -176,6 +177,21 @@ class Catalog:
 
     def update_run(self, id_: str, **fields: Any) -> None:
         self._update("runs", id_, fields)
+
+    def claim_run(self, id_: str, from_status: str, **fields: Any) -> bool:
+        """Update run ``id_`` only if its status is ``from_status`` (one transaction).
+
+        True when it was: two requests racing to resume a run cannot both start it.
+        """
+        enc = _encode(fields)
+        enc["updated_at"] = time.time()
+        sets = ", ".join(f"{k} = ?" for k in enc)
+        with self._tx() as db:
+            cur = db.execute(
+                f"UPDATE runs SET {sets} WHERE id = ? AND status = ?",
+                (*enc.values(), id_, from_status),
+            )
+            return cur.rowcount == 1
 
     # -- start-up --------------------------------------------------------------------------
     def mark_interrupted(self) -> int:

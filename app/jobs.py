@@ -13,6 +13,11 @@ Cancelling
 exports, the steps it computed. The catalogue holds the durable state; the live counters of an
 active job are in memory (:meth:`JobRunner.live`) and written to the catalogue a few times a
 second and at every change of status.
+
+Resume: a run job writes a checkpoint (:mod:`vizloc.checkpoint`: filter state and RNG state)
+at step 0, every ``checkpoint_every`` steps and where it stops. A spec with ``resume=True``
+reopens the store at its last checkpoint (:func:`vizloc.runs.open_for_resume`) and goes on
+from there; the resumed steps equal those of an uninterrupted run.
 """
 
 from __future__ import annotations
@@ -24,14 +29,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from app.catalog import Catalog
-from vizloc import route_filter as rf
-from vizloc.engine import LocalizeConfig, localize_step, make_context
+from vizloc.checkpoint import Checkpoint, save_checkpoint
+from vizloc.engine import (
+    LocalizeConfig,
+    initial_checkpoint,
+    localize_steps,
+    make_context,
+    run_fingerprint,
+)
 from vizloc.errors import VizlocError
 from vizloc.keyframes import BuildProgress, MapBuildConfig, build_map, load_map
-from vizloc.runs import STORE_DIR, make_truth, run_meta, write_exports
+from vizloc.runs import STORE_DIR, make_truth, open_for_resume, run_meta, write_exports
 from vizloc.sources import open_source
 from vizloc.store import RunStore
 
@@ -55,6 +64,9 @@ class RunSpec:
     seed: int
     delay_s: float = 0.0  # pause between steps (live demos)
     start_paused: bool = False
+    resume: bool = False  # go on from the store's last checkpoint
+    checkpoint_every: int = 50  # steps between two checkpoints
+    checkpoint_fsync: bool = True  # fsync store and checkpoint (survives a power cut)
 
 
 @dataclass
@@ -263,38 +275,67 @@ class JobRunner:
         self._flush_run(job, force=True, started_at=time.time())
         kmap = load_map(spec.map_dir)
         ctx = make_context(kmap, spec.cfg, make_truth(kmap, spec.truth, spec.tolerance))
-        rng = np.random.default_rng(spec.seed)
-        state = rf.init_state(ctx.model, spec.cfg.filter, rng)
-        meta = run_meta(ctx, spec.query_path, spec.seed, spec.map_dir)
+        key = run_fingerprint(ctx, spec.seed)
+        store_dir = spec.run_dir / STORE_DIR
+        if spec.resume:
+            store, start, why = open_for_resume(store_dir, ctx, spec.seed, truncate=False)
+            log.info("run %s resumes at step %d (%s)", job.id, start.steps, why)
+            # the catalogue never counts more steps than the store holds (recovery checks it)
+            self.catalog.update_run(job.id, steps=start.steps)
+            store.truncate(start.steps)
+            store.update_meta(status="running")
+        else:
+            store = RunStore.create(
+                store_dir, run_meta(ctx, spec.query_path, spec.seed, spec.map_dir)
+            )
+            start = initial_checkpoint(ctx, spec.seed)
         started = time.perf_counter()
-        with (
-            RunStore.create(spec.run_dir / STORE_DIR, meta) as store,
-            open_source(spec.query_path, fps=spec.cfg.fps) as src,
-        ):
+        with store, open_source(spec.query_path, fps=spec.cfg.fps) as src:
             stop = src.meta.frames if spec.cfg.stop is None else spec.cfg.stop
             job.total = len(range(spec.cfg.start, min(stop, src.meta.frames), spec.cfg.stride))
-            frames = src.frames(start=spec.cfg.start, stop=spec.cfg.stop, stride=spec.cfg.stride)
-            for k, frame in enumerate(frames):
-                if not self._gate(job, spec.delay_s):
-                    break
-                state, step = localize_step(state, frame, k, ctx, rng)
-                store.append(step.to_record())
-                with job.cond:
-                    job.steps = k + 1
-                    job.cond.notify_all()
-                self._flush_run(job)
+            with job.cond:
+                job.steps = start.steps
+            self._checkpoint(store, start, key, spec)
+            last = start
+            steps = localize_steps(ctx, src, start)
+            try:
+                while job.steps < job.total and self._gate(job, spec.delay_s):
+                    item = next(steps, None)
+                    if item is None:
+                        break
+                    step, last = item
+                    store.append(step.to_record())
+                    with job.cond:
+                        job.steps = last.steps
+                        job.cond.notify_all()
+                    if last.steps % spec.checkpoint_every == 0:
+                        self._checkpoint(store, last, key, spec)
+                    self._flush_run(job)
+            finally:
+                steps.close()
+            self._checkpoint(store, last, key, spec)  # where it stopped: a resume is exact
             cancelled = job.cancel
             elapsed = time.perf_counter() - started
             status = "interrupted" if cancelled else "done"
-            store.update_meta(status=status, seconds=elapsed)
+            store.update_meta(status=status, seconds=elapsed, steps=len(store))
             metrics = None
             if len(store):
                 metrics = write_exports(
                     spec.run_dir,
                     store,
-                    {"seconds": elapsed, "frames_per_s": len(store) / max(elapsed, 1e-9)},
+                    {
+                        "seconds": elapsed,
+                        "frames_per_s": (len(store) - start.steps) / max(elapsed, 1e-9),
+                    },
                 )
         self._finish_run(job, status, metrics=metrics, error="cancelled" if cancelled else None)
+
+    @staticmethod
+    def _checkpoint(store: RunStore, ckpt: Checkpoint, key: str, spec: RunSpec) -> None:
+        """Checkpoint after the store holds its steps (with fsync: the store is flushed first)."""
+        if spec.checkpoint_fsync:
+            store.sync()
+        save_checkpoint(store.path, ckpt, key, fsync=spec.checkpoint_fsync)
 
     def _build(
         self, job: _Job, source: Path, out_dir: Path, cfg: MapBuildConfig, track: Path | None

@@ -18,7 +18,7 @@ from fastapi.staticfiles import StaticFiles
 
 from app.routes import maps, runs, sources, steps, system
 from app.settings import Settings
-from app.state import AppState
+from app.state import AppState, CorruptRun
 from vizloc.errors import VizlocError
 
 STATIC_DIR = Path(__file__).resolve().parent.parent / "static"
@@ -67,6 +67,10 @@ def create_app(settings: Settings | None = None, demo_drive: Path | None = None)
     @app.exception_handler(VizlocError)
     async def vizloc_error(request: Request, exc: VizlocError) -> JSONResponse:
         return JSONResponse({"detail": str(exc)}, status_code=422)
+
+    @app.exception_handler(CorruptRun)
+    async def corrupt_run(request: Request, exc: CorruptRun) -> JSONResponse:
+        return JSONResponse({"detail": str(exc)}, status_code=409)
 
     for module in (sources, maps, runs, steps, system):
         app.include_router(module.router)

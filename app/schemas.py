@@ -89,7 +89,7 @@ class RunOut(_Out):
     id: str
     map_id: str
     query_id: str
-    status: Literal["queued", "running", "paused", "done", "failed", "interrupted"]
+    status: Literal["queued", "running", "paused", "done", "failed", "interrupted", "corrupt"]
     steps: int
     total: int
     progress: float

@@ -10,6 +10,7 @@ variable                 default         meaning
 ``VIZLOC_DATA_DIR``      ``vizloc-data`` data folder: ``catalog.sqlite``, sources, maps, runs
 ``VIZLOC_MAX_JOBS``      ``2``           map builds and runs computing at once
 ``VIZLOC_MAX_UPLOAD_MB`` ``65536``       largest accepted upload
+``VIZLOC_CHECKPOINT_EVERY`` ``50``       run steps between two resume checkpoints
 =======================  ==============  ===================================================
 """
 
@@ -34,3 +35,4 @@ class Settings(BaseSettings):
     data_dir: Path = Path("vizloc-data")
     max_jobs: Annotated[int, Field(ge=1, le=64)] = 2
     max_upload_mb: Annotated[int, Field(ge=1)] = 65536
+    checkpoint_every: Annotated[int, Field(ge=1, le=100_000)] = 50

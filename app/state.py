@@ -19,16 +19,27 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from app.catalog import Catalog
+from app.catalog import ACTIVE_RUN, Catalog
 from app.jobs import JobRunner
+from app.recovery import Recovery, mark_corrupt, recover
 from app.settings import Settings
+from vizloc.errors import VizlocError
 from vizloc.keyframes import KeyframeMap, load_map
 from vizloc.runs import STORE_DIR
 from vizloc.sources import FrameSource, open_source
-from vizloc.store import RunStore
+from vizloc.store import RunStore, StoreCorrupt
 
 if TYPE_CHECKING:
     from app.scene import Presenter
+
+
+class CorruptRun(VizlocError):
+    """A run whose folder is damaged: reported (HTTP 409 with the reason), never served."""
+
+    def __init__(self, run_id: str, reason: str) -> None:
+        self.run_id = run_id
+        self.reason = reason
+        super().__init__(f"run {run_id} is corrupt: {reason}")
 
 
 class AppState:
@@ -40,7 +51,7 @@ class AppState:
         for sub in ("uploads", "sources", "maps", "runs"):
             (self.data_dir / sub).mkdir(parents=True, exist_ok=True)
         self.catalog = Catalog(self.data_dir / "catalog.sqlite")
-        self.catalog.mark_interrupted()
+        self.recovery: Recovery = recover(self.data_dir, self.catalog)  # after a crash
         self.runner = JobRunner(self.catalog, settings.max_jobs)
         self.presenter: Presenter | None = None
         self._lock = threading.Lock()
@@ -82,15 +93,50 @@ class AppState:
             return km
 
     def store(self, run_id: str) -> RunStore | None:
-        """The run's store opened read-only, or None before the job created it."""
+        """The run's store opened read-only, or None before the job created it.
+
+        A store opened here for the first time is checked (:meth:`RunStore.check`); a damaged
+        one marks the run ``corrupt`` and raises :class:`CorruptRun`.
+        """
         with self._lock:
             st = self._stores.get(run_id)
-            if st is None:
-                path = self.run_dir(run_id) / STORE_DIR
-                if not (path / "meta.json").is_file():  # RunStore.create writes it last
-                    return None
-                st = self._stores[run_id] = RunStore.open(path)
+        if st is not None:
             return st
+        row = self.catalog.get_run(run_id)
+        if row is not None and row["status"] == "corrupt":
+            raise CorruptRun(run_id, row["error"] or "the run folder is damaged")
+        path = self.run_dir(run_id) / STORE_DIR
+        if not (path / "meta.json").is_file():  # RunStore.create writes it last
+            return None
+        try:
+            st = RunStore.open(path)
+        except StoreCorrupt as exc:
+            raise self.corrupt(run_id, exc) from None
+        try:
+            if row is not None and row["status"] not in ACTIVE_RUN:
+                st.check(expected_steps=row["steps"], finished=row["status"] == "done")
+        except StoreCorrupt as exc:
+            st.close()
+            raise self.corrupt(run_id, exc) from None
+        with self._lock:
+            other = self._stores.setdefault(run_id, st)
+        if other is not st:  # another request opened it meanwhile
+            st.close()
+        return other
+
+    def corrupt(self, run_id: str, exc: StoreCorrupt) -> CorruptRun:
+        """Record a damaged store found while serving; the error to raise (HTTP 409)."""
+        reason = f"{Path(exc.path).name}: {exc.reason}"
+        mark_corrupt(self.catalog, run_id, reason)
+        self.forget_store(run_id)
+        return CorruptRun(run_id, f"the run folder is damaged: {reason}")
+
+    def forget_store(self, run_id: str) -> None:
+        """Drop the cached reader of a run (its store was cut back or found damaged)."""
+        with self._lock:
+            st = self._stores.pop(run_id, None)
+        if st is not None:
+            st.close()
 
     @contextmanager
     def source(self, source_id: str, path: Path) -> Iterator[FrameSource]:

@@ -3,6 +3,11 @@
 Controls act between two filter steps (see app.jobs): ``pause`` returns once the job is
 parked, ``step`` once exactly one more step is stored, ``resume`` and ``cancel`` at once.
 A control that does not fit the run's state (e.g. ``step`` on a finished run) is 409.
+
+``resume`` on an ``interrupted`` run (cancelled, or left running when the server died) starts
+its job again from the run's last checkpoint (:mod:`vizloc.checkpoint`): the store is cut back
+to the checkpoint's step and the steps from there on equal an uninterrupted run's. A
+``corrupt`` run is 409 with the reason.
 """
 
 from __future__ import annotations
@@ -37,17 +42,10 @@ def run_out(row: dict[str, Any]) -> RunOut:
     return RunOut(**row, progress=row["steps"] / total if total else 0.0)
 
 
-@router.post("", status_code=202, response_model=RunOut, responses={404: {}, 409: {}, 422: {}})
-def create_run(body: RunCreate, state: StateDep) -> RunOut:
-    """Start localizing ``query_id`` against ``map_id`` in the background."""
-    m = state.catalog.get_map(body.map_id)
-    if m is None:
-        raise not_found("map", body.map_id)
-    if m["status"] != "done":
-        raise HTTPException(409, f"map {m['id']} is {m['status']}, not done")
-    q = state.catalog.get_source(body.query_id)
-    if q is None:
-        raise not_found("source", body.query_id)
+def _spec(
+    state: Any, body: RunCreate, q: dict[str, Any], rid: str, resume: bool = False
+) -> RunSpec:
+    """The job's spec for a run of ``body`` on query source row ``q`` (422 when invalid)."""
     truth: str | None = None
     if body.truth == "index":
         truth = "index"
@@ -63,21 +61,9 @@ def create_run(body: RunCreate, state: StateDep) -> RunOut:
         stride=body.stride,
     )
     validated(cfg)
-    rid = new_id("run")
-    row = state.catalog.add_run(
-        id=rid,
-        map_id=m["id"],
-        query_id=q["id"],
-        status="queued",
-        path=str(state.run_dir(rid)),
-        total=len(range(body.start, min(body.stop or q["frames"], q["frames"]), body.stride)),
-        truth=body.truth if truth else None,
-        seed=body.seed,
-        config=body.model_dump(),
-    )
-    spec = RunSpec(
+    return RunSpec(
         run_id=rid,
-        map_dir=state.map_dir(m["id"]),
+        map_dir=state.map_dir(body.map_id),
         query_path=Path(q["path"]),
         run_dir=state.run_dir(rid),
         cfg=cfg,
@@ -85,10 +71,68 @@ def create_run(body: RunCreate, state: StateDep) -> RunOut:
         tolerance=body.tolerance,
         seed=body.seed,
         delay_s=body.delay_s,
-        start_paused=body.start_paused,
+        start_paused=body.start_paused and not resume,
+        resume=resume,
+        checkpoint_every=state.settings.checkpoint_every,
+    )
+
+
+@router.post("", status_code=202, response_model=RunOut, responses={404: {}, 409: {}, 422: {}})
+def create_run(body: RunCreate, state: StateDep) -> RunOut:
+    """Start localizing ``query_id`` against ``map_id`` in the background."""
+    m = state.catalog.get_map(body.map_id)
+    if m is None:
+        raise not_found("map", body.map_id)
+    if m["status"] != "done":
+        raise HTTPException(409, f"map {m['id']} is {m['status']}, not done")
+    q = state.catalog.get_source(body.query_id)
+    if q is None:
+        raise not_found("source", body.query_id)
+    rid = new_id("run")
+    spec = _spec(state, body, q, rid)
+    row = state.catalog.add_run(
+        id=rid,
+        map_id=m["id"],
+        query_id=q["id"],
+        status="queued",
+        path=str(state.run_dir(rid)),
+        total=len(range(body.start, min(body.stop or q["frames"], q["frames"]), body.stride)),
+        truth=body.truth if spec.truth else None,
+        seed=body.seed,
+        config=body.model_dump(),
     )
     state.runner.submit_run(spec)
     return run_out(row)
+
+
+def resume_interrupted(state: Any, row: dict[str, Any]) -> RunOut:
+    """Start an interrupted run's job again from its last checkpoint (409 when it cannot)."""
+    rid = row["id"]
+    store = state.store(rid)  # raises CorruptRun (409) for a damaged folder
+    if store is not None and store.meta.get("kind", "visual") != "visual":
+        raise HTTPException(409, f"run {rid} is a {store.meta.get('kind')} run: not resumable")
+    m = state.catalog.get_map(row["map_id"])
+    if m is None or m["status"] != "done":
+        raise HTTPException(409, f"run {rid}: its map {row['map_id']} is not available")
+    q = state.catalog.get_source(row["query_id"])
+    if q is None:
+        raise HTTPException(409, f"run {rid}: its query source {row['query_id']} was deleted")
+    try:
+        body = RunCreate(**row["config"])
+    except ValueError as exc:
+        raise HTTPException(
+            409, f"run {rid}: its stored configuration is invalid ({exc})"
+        ) from None
+    spec = _spec(state, body, q, rid, resume=store is not None)
+    if not state.catalog.claim_run(
+        rid, "interrupted", status="queued", error=None, metrics=None, finished_at=None
+    ):
+        raise HTTPException(409, f"run {rid} is no longer interrupted")
+    state.forget_store(rid)  # the job cuts the store back to its checkpoint
+    state.runner.submit_run(spec)
+    info = state.run_info(rid)
+    assert info is not None
+    return run_out(info)
 
 
 @router.get("", response_model=list[RunOut])
@@ -129,6 +173,11 @@ async def pause_run(state: StateDep, row: RunRow) -> RunOut:
 
 @router.post("/{run_id}/resume", response_model=RunOut, responses=_CONTROL_DOC)
 async def resume_run(state: StateDep, row: RunRow) -> RunOut:
+    """Resume a paused run; an ``interrupted`` one goes on from its last checkpoint."""
+    if row["status"] == "interrupted" and state.runner.live(row["id"]) is None:
+        return await run_in_threadpool(resume_interrupted, state, row)
+    if row["status"] == "corrupt":
+        raise HTTPException(409, f"run {row['id']} is corrupt: {row['error']}")
     return await _control(state, row["id"], "resume")
 
 

@@ -20,11 +20,11 @@ from app.schemas import Match, StepOut
 from app.state import AppState
 from vizloc.errors import VizlocError
 from vizloc.metrics import read_series
-from vizloc.store import Record, RunStore
+from vizloc.store import Record, RunStore, StoreCorrupt
 
 router = APIRouter(prefix="/api/runs", tags=["steps"])
 
-FINAL = ("done", "failed", "interrupted")
+FINAL = ("done", "failed", "interrupted", "corrupt")
 _POLL_S = 0.05
 
 
@@ -33,7 +33,10 @@ def _record(state: AppState, row: dict[str, Any], k: int) -> tuple[RunStore, Rec
     n = 0 if store is None else len(store)
     if store is None or not 0 <= k < n:
         raise HTTPException(404, f"step {k} of run {row['id']} does not exist ({n} steps)")
-    return store, store.read(k)
+    try:
+        return store, store.read(k)
+    except StoreCorrupt as exc:  # a record's checksum is wrong: the run is reported corrupt
+        raise state.corrupt(row["id"], exc) from None
 
 
 def _opt(value: Any) -> float | None:
@@ -171,7 +174,10 @@ def get_series(state: StateDep, row: RunRow) -> dict[str, Any]:
     store = state.store(row["id"])
     if store is None:
         return {"steps": 0, "error_unit": None}
-    series = read_series(store)
+    try:
+        series = read_series(store)
+    except StoreCorrupt as exc:
+        raise state.corrupt(row["id"], exc) from None
     names = ("step", "frame_index", "t_s", "estimate_s_m", "truth_s_m", "error")
     out: dict[str, Any] = {"steps": len(series), "error_unit": store.meta.get("error_unit")}
     for name in (*names, "spread_m", "ess"):

@@ -4,7 +4,7 @@ import { api, el, fmt } from "./api.js";
 import { particleHistogram, scoresChart, stepAt, timeSeries } from "./charts.js";
 
 const $ = (sel) => document.querySelector(sel);
-const FINAL = ["done", "failed", "interrupted"];
+const FINAL = ["done", "failed", "interrupted", "corrupt"];
 const BASE_RATE = 8; // steps per second at 1×
 
 const params = new URLSearchParams(location.search);
@@ -34,7 +34,7 @@ function setStatus(run) {
     rec.href = `${location.protocol}//${location.hostname}:${state.viserPort}/?playbackPath=${encodeURIComponent(file)}`;
   }
   $("#job-pause").disabled = !(active && run.status !== "paused");
-  $("#job-resume").disabled = run.status !== "paused";
+  $("#job-resume").disabled = !["paused", "interrupted"].includes(run.status);
   $("#job-step").disabled = run.status !== "paused";
 }
 
@@ -176,7 +176,12 @@ function connectLive() {
 }
 
 async function control(action) {
-  try { setStatus(await api(`/api/runs/${runId}/${action}`, { method: "POST" })); } catch (e) { alert(e.message); }
+  // resuming an interrupted run goes back to its last checkpoint: reload the recorded steps
+  const restart = action === "resume" && state.run.status === "interrupted";
+  try {
+    setStatus(await api(`/api/runs/${runId}/${action}`, { method: "POST" }));
+    if (restart) location.reload();
+  } catch (e) { alert(e.message); }
 }
 
 function wire() {
