@@ -1,0 +1,302 @@
+"""``kill -9`` of a real dashboard process (``python -m app``) during an upload, a map build and a
+run; after a restart the catalogue and the data folder agree, and an interrupted run resumes to
+exactly the steps of an uninterrupted run of the same spec.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import cv2
+import httpx
+import numpy as np
+import pytest
+
+from app.catalog import Catalog
+from vizloc.checkpoint import load_checkpoint
+from vizloc.keyframes import load_map
+from vizloc.store import DATA_NAME, RunStore
+from vizloc.synth import SynthConfig, generate_drive
+
+CHECKPOINT_EVERY = 10
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+class ServerProcess:
+    """``python -m app`` on a free loopback port with its own data folder (no viser)."""
+
+    def __init__(self, data_dir: Path) -> None:
+        self.data_dir = data_dir
+        self.proc: subprocess.Popen[bytes] | None = None
+        self.url = ""
+
+    def start(self) -> ServerProcess:
+        port = _free_port()
+        env = {
+            **os.environ,
+            "VIZLOC_VISER": "false",
+            "VIZLOC_CHECKPOINT_EVERY": str(CHECKPOINT_EVERY),
+        }
+        log = open(self.data_dir.parent / f"server-{port}.log", "wb")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "app", "--port", str(port), "--data-dir", str(self.data_dir)],
+            env=env,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+        )
+        log.close()
+        self.url = f"http://127.0.0.1:{port}"
+        deadline = time.monotonic() + 60
+        while True:
+            assert self.proc.poll() is None, f"the server exited ({self.proc.returncode})"
+            try:
+                if httpx.get(self.url + "/api/sources", timeout=2).status_code == 200:
+                    return self
+            except httpx.TransportError:
+                pass
+            assert time.monotonic() < deadline, "the server did not start"
+            time.sleep(0.1)
+
+    def kill9(self) -> None:
+        assert self.proc is not None
+        os.kill(self.proc.pid, signal.SIGKILL)
+        assert self.proc.wait(30) == -signal.SIGKILL
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(60)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(10)
+
+
+@pytest.fixture()
+def server(tmp_path: Path) -> Iterator[ServerProcess]:
+    srv = ServerProcess(tmp_path / "data")
+    try:
+        yield srv
+    finally:
+        srv.stop()
+
+
+@pytest.fixture(scope="module")
+def drive(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("drive")
+    generate_drive(out, SynthConfig(duration_s=6, fps=8, width_px=128, height_px=96))
+    return out
+
+
+@pytest.fixture(scope="module")
+def big_video(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """200 frames of 640×480 MJPG (~13 MB): a texture sliding by 4 px per frame."""
+    path = tmp_path_factory.mktemp("big") / "long.avi"
+    rng = np.random.default_rng(0)
+    n, w, h = 200, 640, 480
+    tex = cv2.resize(
+        rng.random((60, 500)).astype(np.float32), (4 * n + w, h), interpolation=cv2.INTER_CUBIC
+    )
+    tex8 = np.clip(tex * 200 + 20, 0, 255).astype(np.uint8)
+    out = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10, (w, h))
+    for i in range(n):
+        out.write(
+            cv2.cvtColor(np.ascontiguousarray(tex8[:, 4 * i : 4 * i + w]), cv2.COLOR_GRAY2BGR)
+        )
+    out.release()
+    return path
+
+
+def _poll(api: httpx.Client, url: str, ok: Any, timeout_s: float = 120) -> Any:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        body = api.get(url).json()
+        if ok(body):
+            return body
+        assert time.monotonic() < deadline, body
+        time.sleep(0.05)
+
+
+def _upload(api: httpx.Client, video: Path, track: Path | None = None) -> dict[str, Any]:
+    files: dict[str, Any] = {"file": (video.name, video.read_bytes())}
+    if track is not None:
+        files["track"] = (track.name, track.read_bytes())
+    res = api.post("/api/sources", files=files)
+    assert res.status_code == 201, res.text
+    return dict(res.json())
+
+
+def _assert_catalogue_matches_folders(data: Path) -> None:
+    """No source row without its files, no source folder without a row, no temp leftovers."""
+    cat = Catalog(data / "catalog.sqlite")
+    rows = {r["id"]: r for r in cat.list_sources()}
+    assert sorted(p.name for p in (data / "sources").iterdir()) == sorted(rows)
+    for row in rows.values():
+        assert Path(row["path"]).exists(), row
+    assert list((data / "uploads").iterdir()) == []
+    assert [p.name for p in (data / "maps").iterdir() if p.name.startswith(".")] == []
+    for m in cat.list_maps():
+        folder = data / "maps" / m["id"]
+        if m["status"] == "done":
+            assert load_map(folder).size == m["keyframes"] > 0
+        else:
+            assert not folder.exists(), m
+
+
+def test_kill_during_an_upload_leaves_no_partial_file_after_restart(
+    server: ServerProcess, big_video: Path, drive: Path
+) -> None:
+    data = server.data_dir
+    server.start()
+    sent = {"bytes": 0}
+    partial: list[int] = []
+
+    def slow_body() -> Iterator[bytes]:
+        with open(big_video, "rb") as fh:
+            while chunk := fh.read(64 << 10):
+                yield chunk
+                sent["bytes"] += len(chunk)
+                time.sleep(0.005)
+                if sent["bytes"] >= 4 << 20 and not partial:
+                    # the server holds a partial upload on disk: now it dies
+                    deadline = time.monotonic() + 10
+                    while not partial and time.monotonic() < deadline:
+                        files = [p for p in (data / "uploads").rglob("*") if p.is_file()]
+                        if files and files[0].stat().st_size > 1 << 20:
+                            partial.append(files[0].stat().st_size)
+                        time.sleep(0.02)
+                    server.kill9()
+
+    with pytest.raises(httpx.TransportError):
+        httpx.post(
+            f"{server.url}/api/sources",
+            params={"filename": big_video.name},
+            content=slow_body(),
+            timeout=30,
+        )
+    assert partial and partial[0] < big_video.stat().st_size  # it died mid-stream
+    assert any((data / "uploads").rglob("*.avi"))  # the partial file was left behind
+    server.start()
+    with httpx.Client(base_url=server.url, timeout=60) as api:
+        assert api.get("/api/sources").json() == []
+        _assert_catalogue_matches_folders(data)
+        # the server works after the restart: a complete upload is catalogued
+        row = _upload(api, drive / "map.mp4", drive / "map_track.csv")
+        assert row["frames"] == 48 and row["has_track"]
+    _assert_catalogue_matches_folders(data)
+
+
+def test_kill_during_a_map_build_leaves_no_half_written_map(
+    server: ServerProcess, big_video: Path
+) -> None:
+    data = server.data_dir
+    server.start()
+    with httpx.Client(base_url=server.url, timeout=60) as api:
+        src = _upload(api, big_video)
+        m = api.post("/api/maps", json={"source_id": src["id"], "spacing_m": 1.0}).json()
+        _poll(
+            api,
+            f"/api/maps/{m['id']}",
+            lambda b: b["status"] == "building" and 10 <= b["frames_read"] < b["frames_total"],
+        )
+        building = [p for p in (data / "maps").iterdir() if ".building-" in p.name]
+        assert building and any(building[0].rglob("*.jpg"))  # half a map on disk
+        server.kill9()
+    server.start()
+    with httpx.Client(base_url=server.url, timeout=60) as api:
+        got = api.get(f"/api/maps/{m['id']}").json()
+        assert got["status"] == "interrupted" and "stopped" in got["error"]
+        assert api.get(f"/api/maps/{m['id']}/keyframes").status_code == 409
+        assert not (data / "maps" / m["id"]).exists()
+        _assert_catalogue_matches_folders(data)
+        # the source survived: a new build of it (its first 30 frames) completes and loads
+        again = api.post(
+            "/api/maps", json={"source_id": src["id"], "spacing_m": 1.0, "stop": 30}
+        ).json()
+        done = _poll(
+            api, f"/api/maps/{again['id']}", lambda b: b["status"] not in ("queued", "building")
+        )
+        assert done["status"] == "done" and done["keyframes"] == 30
+    _assert_catalogue_matches_folders(data)
+
+
+def _records(store_dir: Path) -> list[dict[str, Any]]:
+    with RunStore.open(store_dir) as store:
+        return [store.read(k) for k in range(len(store))]
+
+
+def _assert_same_records(a: list[dict[str, Any]], b: list[dict[str, Any]]) -> None:
+    assert len(a) == len(b)
+    for ra, rb in zip(a, b, strict=True):
+        assert ra.keys() == rb.keys()
+        for name, va in ra.items():
+            if isinstance(va, np.ndarray):
+                np.testing.assert_array_equal(va, rb[name], err_msg=f"step {ra['step']}: {name}")
+            else:
+                assert va == rb[name], f"step {ra['step']}: {name}"
+
+
+def test_kill_during_a_run_then_resume_gives_the_uninterrupted_steps(
+    server: ServerProcess, drive: Path
+) -> None:
+    data = server.data_dir
+    server.start()
+    with httpx.Client(base_url=server.url, timeout=60) as api:
+        map_src = _upload(api, drive / "map.mp4", drive / "map_track.csv")
+        query = _upload(api, drive / "query.mp4", drive / "query_track.csv")
+        m = api.post("/api/maps", json={"source_id": map_src["id"]}).json()
+        _poll(api, f"/api/maps/{m['id']}", lambda b: b["status"] == "done")
+        body = {"map_id": m["id"], "query_id": query["id"], "truth": "track", "particles": 300}
+        run = api.post("/api/runs", json={**body, "seed": 3, "delay_s": 0.1}).json()
+        _poll(api, f"/api/runs/{run['id']}", lambda b: b["steps"] >= 2 * CHECKPOINT_EVERY + 3)
+        server.kill9()
+    store_dir = data / "runs" / run["id"] / "store"
+    with RunStore.open(store_dir) as st:
+        stored = len(st)
+    ckpt = load_checkpoint(store_dir)
+    assert ckpt is not None and ckpt.steps % CHECKPOINT_EVERY == 0
+    assert (
+        0 < ckpt.steps < stored < query["frames"]
+    )  # steps after the checkpoint will be computed again
+
+    server.start()
+    with httpx.Client(base_url=server.url, timeout=60) as api:
+        url = f"/api/runs/{run['id']}"
+        got = api.get(url).json()
+        assert got["status"] == "interrupted" and got["steps"] == stored
+        assert api.get(f"{url}/steps/{stored - 1}").status_code == 200
+        assert api.post(f"{url}/step").status_code == 409  # not a paused live run
+        res = api.post(f"{url}/resume")
+        assert res.status_code == 200, res.text
+        assert res.json()["status"] in ("queued", "running")
+        assert api.post(f"{url}/resume").status_code in (200, 409)  # never a second job
+        done = _poll(api, url, lambda b: b["status"] in ("done", "failed", "interrupted"))
+        n = query["frames"]
+        assert done["status"] == "done" and done["steps"] == done["total"] == n
+        assert done["metrics"]["frames"] == n
+        # the same spec, never interrupted (the delay between steps changes no numbers)
+        ref = api.post("/api/runs", json={**body, "seed": 3}).json()
+        _poll(api, f"/api/runs/{ref['id']}", lambda b: b["status"] == "done")
+        # a finished run is not resumed (nothing to resume): 409 with the reason
+        res = api.post(f"/api/runs/{ref['id']}/resume")
+        assert res.status_code == 409 and "not active" in res.json()["detail"]
+    resumed = _records(store_dir)
+    uninterrupted = _records(data / "runs" / ref["id"] / "store")
+    _assert_same_records(resumed, uninterrupted)
+    assert (store_dir / DATA_NAME).read_bytes() == (
+        data / "runs" / ref["id"] / "store" / DATA_NAME
+    ).read_bytes()
+    _assert_catalogue_matches_folders(data)
