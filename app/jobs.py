@@ -15,7 +15,8 @@ active job are in memory (:meth:`JobRunner.live`) and written to the catalogue a
 second and at every change of status.
 
 Resume: a run job writes a checkpoint (:mod:`vizloc.checkpoint`: filter state and RNG state)
-at step 0, every ``checkpoint_every`` steps and where it stops. A spec with ``resume=True``
+at step 0, every ``checkpoint_every`` steps (but at most one per ``checkpoint_min_s``: an
+fsync'ed checkpoint costs ~30 ms, see bench/checkpoint.py) and where it stops. A spec with ``resume=True``
 reopens the store at its last checkpoint (:func:`vizloc.runs.open_for_resume`) and goes on
 from there; the resumed steps equal those of an uninterrupted run.
 """
@@ -65,7 +66,8 @@ class RunSpec:
     delay_s: float = 0.0  # pause between steps (live demos)
     start_paused: bool = False
     resume: bool = False  # go on from the store's last checkpoint
-    checkpoint_every: int = 50  # steps between two checkpoints
+    checkpoint_every: int = 50  # steps between two checkpoints, at least
+    checkpoint_min_s: float = 1.0  # and at least this long between two [s]
     checkpoint_fsync: bool = True  # fsync store and checkpoint (survives a power cut)
 
 
@@ -296,7 +298,7 @@ class JobRunner:
             with job.cond:
                 job.steps = start.steps
             self._checkpoint(store, start, key, spec)
-            last = start
+            last, saved, saved_at = start, start.steps, time.monotonic()
             steps = localize_steps(ctx, src, start)
             try:
                 while job.steps < job.total and self._gate(job, spec.delay_s):
@@ -308,8 +310,12 @@ class JobRunner:
                     with job.cond:
                         job.steps = last.steps
                         job.cond.notify_all()
-                    if last.steps % spec.checkpoint_every == 0:
+                    if (
+                        last.steps - saved >= spec.checkpoint_every
+                        and time.monotonic() - saved_at >= spec.checkpoint_min_s
+                    ):
                         self._checkpoint(store, last, key, spec)
+                        saved, saved_at = last.steps, time.monotonic()
                     self._flush_run(job)
             finally:
                 steps.close()

@@ -15,7 +15,8 @@
   their last checkpoint); each run's store is checked (:meth:`vizloc.store.RunStore.check`)
   and a damaged one is ``corrupt`` with the reason, so it is never served as if it were fine.
   An interrupted run's ``steps`` becomes what its store really holds.
-* Temporary files of atomic writes (``.*.tmp<pid>``) left in run folders are removed.
+* Temporary files of atomic writes (``.*.tmp*``) left in run folders, and half-uploaded tracks
+  (``sources/<id>/.track-upload.*``), are removed.
 """
 
 from __future__ import annotations
@@ -83,6 +84,8 @@ def _recover_sources(data_dir: Path, catalog: Catalog, rec: Recovery) -> None:
         if p.name not in rows:
             _remove(p, data_dir, rec)
     for sid, row in rows.items():
+        for tmp in sorted((data_dir / "sources" / sid).glob(".track-upload*")):
+            _remove(tmp, data_dir, rec)  # a track upload that never finished
         if Path(row["path"]).exists():
             continue
         if catalog.source_users(sid):
@@ -122,8 +125,9 @@ def _recover_runs(data_dir: Path, catalog: Catalog, rec: Recovery) -> None:
             rec.runs[row["id"]] = "interrupted"
             row["status"] = "interrupted"
         store_dir = data_dir / "runs" / row["id"] / STORE_DIR
-        for tmp in store_dir.glob(".*.tmp*") if store_dir.is_dir() else ():
-            _remove(tmp, data_dir, rec)
+        for folder in (store_dir.parent, store_dir):
+            for tmp in sorted(folder.glob(".*.tmp*")) if folder.is_dir() else ():
+                _remove(tmp, data_dir, rec)
         if row["status"] not in ("interrupted", "done"):
             continue
         if not (store_dir / META_NAME).is_file():

@@ -10,8 +10,10 @@ variable                 default         meaning
 ``VIZLOC_DATA_DIR``      ``vizloc-data`` data folder: ``catalog.sqlite``, sources, maps, runs
 ``VIZLOC_MAX_JOBS``      ``2``           map builds and runs computing at once
 ``VIZLOC_MAX_UPLOAD_MB`` ``65536``       largest accepted upload
-``VIZLOC_CHECKPOINT_EVERY`` ``50``       run steps between two resume checkpoints
 =======================  ==============  ===================================================
+
+``VIZLOC_CHECKPOINT_EVERY`` (default 50) and ``VIZLOC_CHECKPOINT_MIN_S`` (default 1.0): a run
+writes its resume checkpoint every that many steps but at most once per that many seconds.
 """
 
 from __future__ import annotations
@@ -36,3 +38,4 @@ class Settings(BaseSettings):
     max_jobs: Annotated[int, Field(ge=1, le=64)] = 2
     max_upload_mb: Annotated[int, Field(ge=1)] = 65536
     checkpoint_every: Annotated[int, Field(ge=1, le=100_000)] = 50
+    checkpoint_min_s: Annotated[float, Field(ge=0, le=3600)] = 1.0

@@ -49,6 +49,7 @@ class ServerProcess:
             **os.environ,
             "VIZLOC_VISER": "false",
             "VIZLOC_CHECKPOINT_EVERY": str(CHECKPOINT_EVERY),
+            "VIZLOC_CHECKPOINT_MIN_S": "0",
         }
         log = open(self.data_dir.parent / f"server-{port}.log", "wb")
         self.proc = subprocess.Popen(

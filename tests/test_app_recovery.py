@@ -50,6 +50,7 @@ def test_recovery_removes_leftovers_and_settles_maps_left_building(
     # a source with its file, one whose file is gone, and a folder nobody catalogued
     (data / "sources" / "src-ok").mkdir()
     (data / "sources" / "src-ok" / "a.mp4").write_bytes(b"x")
+    (data / "sources" / "src-ok" / ".track-upload.csv").write_text("t_s,x_m\n0,")
     _source_row(cat, "src-ok", data / "sources" / "src-ok" / "a.mp4")
     _source_row(cat, "src-gone", data / "sources" / "src-gone" / "b.mp4")
     (data / "sources" / "src-orphan").mkdir()
@@ -71,6 +72,7 @@ def test_recovery_removes_leftovers_and_settles_maps_left_building(
     assert sorted(rec.removed) == [
         "maps/.map-dead.building-123",
         "maps/map-half",
+        "sources/src-ok/.track-upload.csv",
         "sources/src-orphan",
         "uploads/up-1",
     ]

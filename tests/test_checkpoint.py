@@ -212,3 +212,24 @@ def test_open_for_resume_ignores_a_checkpoint_ahead_of_the_store(
     store, got, why = open_for_resume(tmp_path / "s", ctx, 0)
     with store:
         assert got.steps == 0 and "ahead" in why and len(store) == 0
+
+
+def test_truncate_cuts_a_store_back_and_a_reader_follows(tmp_path: Path) -> None:
+    store = RunStore.create(tmp_path / "s", {"kind": "test"})
+    for k in range(10):
+        store.append({"step": k, "a": np.full(100, k, dtype=np.float32)})
+    reader = RunStore.open(tmp_path / "s")
+    assert len(reader) == 10
+    store.truncate(4)
+    assert len(store) == 4 and len(reader) == 4
+    for k in range(4, 7):
+        assert store.append({"step": k, "a": np.full(100, -k, dtype=np.float32)}) == k
+    assert len(reader) == 7 and float(reader.read(6)["a"][0]) == -6
+    assert float(reader.read(3)["a"][0]) == 3
+    with pytest.raises(IndexError):
+        store.truncate(8)
+    store.close()
+    reader.close()
+    with RunStore.open(tmp_path / "s") as again:
+        again.check(expected_steps=7)
+        assert len(again) == 7 and again.torn == 0

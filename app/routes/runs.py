@@ -74,6 +74,7 @@ def _spec(
         start_paused=body.start_paused and not resume,
         resume=resume,
         checkpoint_every=state.settings.checkpoint_every,
+        checkpoint_min_s=state.settings.checkpoint_min_s,
     )
 
 
@@ -129,6 +130,8 @@ def resume_interrupted(state: Any, row: dict[str, Any]) -> RunOut:
     ):
         raise HTTPException(409, f"run {rid} is no longer interrupted")
     state.forget_store(rid)  # the job cuts the store back to its checkpoint
+    for name in (*EXPORTS, "recording.viser"):  # made from the steps before the interruption
+        (state.run_dir(rid) / name).unlink(missing_ok=True)
     state.runner.submit_run(spec)
     info = state.run_info(rid)
     assert info is not None
