@@ -14,6 +14,7 @@ from app.catalog import Catalog
 from app.recovery import recover
 from app.settings import Settings
 from app.testing import LiveServer
+from vizloc.checkpoint import load_checkpoint
 from vizloc.keyframes import MapBuildConfig, build_map
 from vizloc.store import DATA_NAME, INDEX_NAME, META_NAME
 from vizloc.synth import SynthConfig, generate_drive
@@ -174,3 +175,38 @@ def test_a_damaged_run_folder_is_reported_corrupt_not_served(tmp_path: Path, dri
         assert api.get(f"/api/runs/{intact}/series").json()["steps"] == n
         listed = {r["id"]: r["status"] for r in api.get("/api/runs").json()}
         assert listed[intact] == "done" and listed[cut_index] == "corrupt"
+
+
+def test_a_cancelled_run_checkpoints_where_it_stopped_and_resumes_exactly(
+    tmp_path: Path, drive: Path
+) -> None:
+    settings = Settings(data_dir=tmp_path / "data", viser=False)
+    with LiveServer(settings) as srv, httpx.Client(base_url=srv.url, timeout=60) as api:
+        files = {
+            "file": ("map.mp4", (drive / "map.mp4").read_bytes()),
+            "track": ("map_track.csv", (drive / "map_track.csv").read_bytes()),
+        }
+        src = api.post("/api/sources", files=files).json()
+        m = api.post("/api/maps", json={"source_id": src["id"]}).json()
+        _poll(api, f"/api/maps/{m['id']}", lambda b: b["status"] == "done")
+        body = {"map_id": m["id"], "query_id": src["id"], "particles": 200, "seed": 9}
+        run = api.post("/api/runs", json={**body, "delay_s": 0.05}).json()
+        url = f"/api/runs/{run['id']}"
+        _poll(api, url, lambda b: b["steps"] >= 5)
+        api.post(f"{url}/cancel")
+        stopped = _poll(api, url, lambda b: b["status"] == "interrupted")
+        store_dir = tmp_path / "data" / "runs" / run["id"] / "store"
+        ckpt = load_checkpoint(store_dir)
+        assert ckpt is not None and ckpt.steps == stopped["steps"] < stopped["total"]
+        assert (tmp_path / "data" / "runs" / run["id"] / "metrics.json").is_file()
+        assert api.post(f"{url}/resume").status_code == 200
+        done = _poll(api, url, lambda b: b["status"] in ("done", "failed", "interrupted"))
+        assert done["status"] == "done" and done["steps"] == done["total"]
+        ref = api.post("/api/runs", json=body).json()
+        _poll(api, f"/api/runs/{ref['id']}", lambda b: b["status"] == "done")
+        for k in (0, stopped["steps"] - 1, stopped["steps"], done["total"] - 1):
+            a = api.get(f"{url}/steps/{k}").json()
+            b = api.get(f"/api/runs/{ref['id']}/steps/{k}").json()
+            assert a == b, k
+    ref_dir = tmp_path / "data" / "runs" / ref["id"] / "store"
+    assert (store_dir / DATA_NAME).read_bytes() == (ref_dir / DATA_NAME).read_bytes()
