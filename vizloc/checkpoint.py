@@ -44,6 +44,10 @@ _CRC = struct.Struct("<I")
 _BIT_GENERATORS = ("PCG64", "PCG64DXSM", "Philox", "SFC64", "MT19937")
 
 
+class CheckpointMismatch(InputError):
+    """A checkpoint written by a run of another configuration or seed."""
+
+
 @dataclass(frozen=True)
 class Checkpoint:
     """Where a run stands between two steps.
@@ -159,7 +163,8 @@ def save_checkpoint(folder: str | Path, ckpt: Checkpoint, key: str = "", fsync: 
 def load_checkpoint(folder: str | Path, key: str | None = None) -> Checkpoint | None:
     """The checkpoint in ``folder``, or None when there is none.
 
-    Raises InputError when the file is damaged or (with ``key``) belongs to another run spec.
+    Raises InputError when the file is damaged, :class:`CheckpointMismatch` when (with
+    ``key``) it belongs to another run configuration.
     """
     path = Path(folder) / CHECKPOINT_NAME
     try:
@@ -170,5 +175,5 @@ def load_checkpoint(folder: str | Path, key: str | None = None) -> Checkpoint | 
         raise InputError(path, f"cannot read checkpoint: {exc.strerror}") from None
     ckpt, stored_key = decode_checkpoint(buf, path)
     if key is not None and stored_key != key:
-        raise InputError(path, "checkpoint belongs to another run configuration")
+        raise CheckpointMismatch(path, "checkpoint belongs to another run configuration")
     return ckpt

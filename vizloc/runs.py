@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from vizloc import metrics as mx
-from vizloc.checkpoint import Checkpoint, load_checkpoint
+from vizloc.checkpoint import Checkpoint, CheckpointMismatch, load_checkpoint
 from vizloc.engine import (
     IndexTruth,
     LocalizeConfig,
@@ -218,7 +218,7 @@ def open_for_resume(
     steps after it are computed again, and come out the same). Without a usable checkpoint
     (none yet, a damaged one, or one ahead of what the store kept) the run starts again from
     step 0, which is exact too; ``why`` says which. A checkpoint made with another
-    configuration or seed is refused (:class:`~vizloc.errors.InputError`). With
+    configuration or seed is refused (:class:`~vizloc.checkpoint.CheckpointMismatch`). With
     ``truncate=False`` the caller cuts the store (``store.truncate(checkpoint.steps)``) itself,
     e.g. after recording the new step count elsewhere.
     """
@@ -228,9 +228,9 @@ def open_for_resume(
         why = "checkpoint"
         try:
             ckpt = load_checkpoint(store.path, key)
+        except CheckpointMismatch:
+            raise
         except InputError as exc:
-            if "another run configuration" in exc.reason:
-                raise
             ckpt, why = None, f"damaged checkpoint ({exc.reason}): from step 0"
         if ckpt is None:
             why = why if why != "checkpoint" else "no checkpoint: from step 0"
