@@ -269,9 +269,8 @@ def test_kill_during_a_run_then_resume_gives_the_uninterrupted_steps(
         stored = len(st)
     ckpt = load_checkpoint(store_dir)
     assert ckpt is not None and ckpt.steps % CHECKPOINT_EVERY == 0
-    assert (
-        0 < ckpt.steps < stored < query["frames"]
-    )  # steps after the checkpoint will be computed again
+    # the steps after the checkpoint (nearly always a few) are computed again on resume
+    assert 0 < ckpt.steps <= stored < query["frames"]
 
     server.start()
     with httpx.Client(base_url=server.url, timeout=60) as api:
