@@ -12,6 +12,9 @@ variable                 default         meaning
 ``VIZLOC_MAX_UPLOAD_MB`` ``65536``       largest accepted upload
 ``VIZLOC_TOKEN``         (none)          access token; off loopback one is generated if unset
 =======================  ==============  ===================================================
+
+``VIZLOC_CHECKPOINT_EVERY`` (default 50) and ``VIZLOC_CHECKPOINT_MIN_S`` (default 1.0): a run
+writes its resume checkpoint every that many steps but at most once per that many seconds.
 """
 
 from __future__ import annotations
@@ -47,3 +50,5 @@ class Settings(BaseSettings):
         if v is not None and not _TOKEN_RE.fullmatch(v.get_secret_value()):
             raise ValueError("the token needs at least 16 characters of A-Z a-z 0-9 - _ . ~")
         return v
+    checkpoint_every: Annotated[int, Field(ge=1, le=100_000)] = 50
+    checkpoint_min_s: Annotated[float, Field(ge=0, le=3600)] = 1.0

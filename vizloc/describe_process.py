@@ -23,7 +23,7 @@ import struct
 import subprocess
 import sys
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Generator, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
@@ -64,7 +64,7 @@ def described_frames(
     start: int = 0,
     stop: int | None = None,
     stride: int = 1,
-) -> Iterator[tuple[Frame, np.ndarray]]:
+) -> Generator[tuple[Frame, np.ndarray], None, None]:
     """``(frame, scorer.describe(frame.image))`` for each frame, computed in a child process.
 
     The yielded frames carry :data:`NO_PIXELS` instead of their image. The descriptors are
@@ -114,7 +114,7 @@ def _read_exact(stream: IO[bytes], n: int) -> bytes | None:
 
 def _read_stream(
     stream: IO[bytes], proc: subprocess.Popen[bytes], err: IO[bytes]
-) -> Iterator[tuple[Frame, np.ndarray]]:
+) -> Generator[tuple[Frame, np.ndarray], None, None]:
     shape: tuple[int, int] | None = None
     while True:
         head = _read_exact(stream, _HEADER.size)
