@@ -15,6 +15,7 @@ Errors in the input (a file, a line, a parameter) print ``vizloc: error: …`` a
 from __future__ import annotations
 
 import argparse
+import errno
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -243,6 +244,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(args.func(args))
     except VizlocError as exc:
         print(f"vizloc: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        if exc.errno not in (errno.ENOSPC, errno.EDQUOT):
+            raise
+        where = f": {exc.filename}" if exc.filename else ""
+        print(f"vizloc: error: the disk is full{where} ({exc.strerror})", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("vizloc: interrupted (nothing half-written was left behind)", file=sys.stderr)

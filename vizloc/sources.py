@@ -18,7 +18,9 @@ decodes everything up front.
 Image folders: ``*.jpg|jpeg|png|bmp|tif|tiff`` (case-insensitive, hidden files and
 sub-folders ignored) in natural sort order (``img2.png`` before ``img10.png``),
 ``t_s = index / fps`` with ``fps`` 1.0 unless given. All images must share the first one's
-size. Images are decoded as 3-channel BGR (grey files are expanded).
+size. Images are decoded as 3-channel BGR (grey files are expanded). Each image's size is read
+from its header (Pillow, no decoding) first, so an absurd size (say 20000×20000) is refused
+before a gigabyte of pixels is allocated; videos are checked on their stream header.
 
 Every problem raises :class:`vizloc.errors.InputError` naming the file (the image, for a bad
 image in a folder) and what is wrong.
@@ -28,6 +30,8 @@ from __future__ import annotations
 
 import math
 import re
+import struct
+import warnings
 from collections.abc import Generator, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,11 +41,13 @@ import av
 import av.error
 import cv2
 import numpy as np
+import PIL.Image
 
 from vizloc.errors import ConfigError, InputError
 
 MIN_SIDE_PX = 8
 MAX_SIDE_PX = 16384
+MAX_PIXELS = 50_000_000  # one frame; 8K UHD (7680×4320) is 33 M
 IMAGE_EXTS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff")
 _IMAGE_CODEC = {
     ".jpg": "jpeg",
@@ -101,6 +107,12 @@ def _check_size(path: Path | str, width: int, height: int) -> None:
             path,
             f"absurd frame size {width}x{height}: each side must be "
             f"{MIN_SIDE_PX}..{MAX_SIDE_PX} px",
+        )
+    if width * height > MAX_PIXELS:
+        raise InputError(
+            path,
+            f"absurd frame size {width}x{height}: {width * height / 1e6:.0f} M pixels, "
+            f"the limit is {MAX_PIXELS / 1e6:.0f} M",
         )
 
 
@@ -200,7 +212,33 @@ def _list_images(folder: Path) -> list[Path]:
     return sorted(files, key=lambda p: natural_key(p.name))
 
 
+def _header_size(path: Path) -> tuple[int, int] | None:
+    """``(width, height)`` from the image file's header (nothing decoded), None if unknown."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", PIL.Image.DecompressionBombWarning)
+            with PIL.Image.open(path) as im:
+                return int(im.width), int(im.height)
+    except PIL.Image.DecompressionBombError:  # Pillow will not even say the size
+        limit = 2 * (PIL.Image.MAX_IMAGE_PIXELS or 0) / 1e6
+        raise InputError(
+            path,
+            f"absurd frame size: the header announces over {limit:.0f} M pixels, "
+            f"the limit is {MAX_PIXELS / 1e6:.0f} M",
+        ) from None
+    except (OSError, ValueError, SyntaxError, struct.error):
+        return None  # not an image Pillow knows: cv2 below reports it
+
+
 def _read_image(path: Path, shape: tuple[int, int] | None = None) -> np.ndarray:
+    size = _header_size(path)
+    if size is not None:
+        if shape is not None and size != (shape[1], shape[0]):
+            raise InputError(
+                path,
+                f"image is {size[0]}x{size[1]}, the folder's first image is {shape[1]}x{shape[0]}",
+            )
+        _check_size(path, *size)
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         reason = "empty file (0 bytes)" if path.stat().st_size == 0 else "cannot decode image"

@@ -19,6 +19,9 @@ document order, with ``<time>`` (ISO 8601; no zone means UTC) and optional ``<el
 line numbers; documents with a ``<!DOCTYPE`` are refused, which rules out entity-expansion
 and external-entity attacks without needing ``defusedxml``.
 
+A track file over ``MAX_TRACK_BYTES`` (64 MiB; a day of 10 Hz fixes is ~50 MB of CSV) is refused
+before it is read, which bounds the memory a hostile "billion rows" file can take.
+
 Lat/lon tracks are converted to local ENU metres (x = east, y = north) about the first point.
 """
 
@@ -35,7 +38,9 @@ import numpy as np
 from vizloc.errors import InputError
 from vizloc.geo import Track, wgs84_to_enu
 
-__all__ = ["read_track", "write_track_csv", "write_track_gpx"]
+__all__ = ["MAX_TRACK_BYTES", "read_track", "write_track_csv", "write_track_gpx"]
+
+MAX_TRACK_BYTES = 64 << 20
 
 
 def _from_lat_lon(lat: np.ndarray, lon: np.ndarray, alt: np.ndarray | None) -> np.ndarray:
@@ -68,6 +73,11 @@ def read_track(path: str | Path) -> Track:
     p = Path(path)
     if not p.is_file():
         raise InputError(p, "track file does not exist")
+    size = p.stat().st_size
+    if size > MAX_TRACK_BYTES:
+        raise InputError(
+            p, f"track file is {size / 2**20:.0f} MiB, the limit is {MAX_TRACK_BYTES >> 20} MiB"
+        )
     ext = p.suffix.lower()
     if ext == ".csv":
         return _load_csv(p)

@@ -5,14 +5,15 @@ straight to its file: flat memory for any size) or ``multipart/form-data`` with 
 part and an optional ``track`` part (CSV/GPX). A ``.zip`` is an image folder. The upload lands
 in ``uploads/<tmp>/`` and is validated there (:func:`vizloc.sources.probe`,
 :func:`vizloc.geo.load_track`); only a valid one is moved to ``sources/<id>/`` and catalogued,
-otherwise the temp folder is removed and the reply is 422 with the reason.
+otherwise the temp folder is removed and the reply is 422 with the reason. Bodies are limited
+to ``max_upload_mb`` (413), zips are extracted under the limits of :mod:`app.limits`, and a full
+disk answers 507 (see there); in every refusal the temp folder is removed.
 """
 
 from __future__ import annotations
 
 import re
 import shutil
-import zipfile
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -23,12 +24,20 @@ from starlette.datastructures import UploadFile
 
 from app.catalog import new_id
 from app.deps import SourceRow, StateDep
+from app.limits import (
+    FREE_SPACE_EVERY,
+    check_free_space,
+    limited_request,
+    require_free_space,
+    unzip_images,
+)
 from app.schemas import SourceOut
 from app.state import AppState
 from vizloc.errors import InputError, VizlocError
 from vizloc.geo import load_track
 from vizloc.preprocess import canny_edges
 from vizloc.sources import IMAGE_EXTS, probe
+from vizloc.trackio import MAX_TRACK_BYTES
 
 router = APIRouter(prefix="/api/sources", tags=["sources"])
 
@@ -38,8 +47,10 @@ _CHUNK = 1 << 20
 
 
 def _safe_name(name: str | None, what: str) -> str:
-    base = Path(name or "").name
-    if not _NAME.match(base) or "." not in base:
+    base = name or ""
+    if "/" in base or "\\" in base:
+        raise HTTPException(422, f"{what}: {name!r} holds a path separator; give a plain file name")
+    if not _NAME.match(base) or "." not in base or base.endswith("."):
         raise HTTPException(422, f"{what}: {name!r} is not a plain file name with a suffix")
     return base
 
@@ -48,25 +59,8 @@ def source_out(row: dict[str, Any]) -> SourceOut:
     return SourceOut(**row, has_track=row["track_path"] is not None)
 
 
-def _unzip_images(archive: Path, dest: Path) -> None:
-    try:
-        with zipfile.ZipFile(archive) as zf:
-            members = [
-                m
-                for m in zf.infolist()
-                if not m.is_dir() and Path(m.filename).suffix.lower() in IMAGE_EXTS
-            ]
-            if not members:
-                raise HTTPException(422, f"{archive.name}: the zip holds no images")
-            dest.mkdir()
-            for i, m in enumerate(members):
-                # flatten: no path from the archive reaches the disk
-                target = dest / f"{i:08d}_{_safe_name(Path(m.filename).name, 'zip member')}"
-                with zf.open(m) as src, open(target, "wb") as out:
-                    shutil.copyfileobj(src, out, _CHUNK)
-    except zipfile.BadZipFile as exc:
-        raise HTTPException(422, f"{archive.name}: not a zip file ({exc})") from None
-    archive.unlink()
+def _is_image(name: str) -> bool:
+    return not name.startswith(".") and Path(name).suffix.lower() in IMAGE_EXTS
 
 
 def _reason(exc: VizlocError, tmp: Path, names: dict[str, str]) -> str:
@@ -82,12 +76,14 @@ def _reason(exc: VizlocError, tmp: Path, names: dict[str, str]) -> str:
     return str(exc)
 
 
-def _validate(tmp: Path, media: Path, track: Path | None, names: dict[str, str]) -> dict[str, Any]:
+def _validate(
+    tmp: Path, media: Path, track: Path | None, names: dict[str, str], limit_mb: int
+) -> dict[str, Any]:
     """Probe the media (and parse the track); raises HTTPException 422 with the reason."""
     if media.suffix.lower() == ".zip":
         folder = tmp / "images"
         names["images"] = media.name
-        _unzip_images(media, folder)
+        unzip_images(media, folder, _is_image, lambda n: _safe_name(n, "zip member"), limit_mb)
         media = folder
     try:
         meta = probe(media)
@@ -118,7 +114,7 @@ def ingest(
 
     Raises HTTPException 422 with the reason; the caller removes ``tmp`` on failure.
     """
-    info = _validate(tmp, media, track, names)
+    info = _validate(tmp, media, track, names, state.settings.max_upload_mb)
     sid = new_id("src")
     dest = state.source_dir(sid)
     tmp.rename(dest)
@@ -164,7 +160,11 @@ async def _save_part(part: UploadFile, dest: Path) -> None:
     "",
     status_code=201,
     response_model=SourceOut,
-    responses={413: {"description": "too large"}, 422: {"description": "not a decodable drive"}},
+    responses={
+        413: {"description": "over the upload limit (VIZLOC_MAX_UPLOAD_MB)"},
+        422: {"description": "not a decodable drive, a bad track or file name"},
+        507: {"description": "the data folder's disk is full"},
+    },
 )
 async def upload_source(
     request: Request,
@@ -172,7 +172,8 @@ async def upload_source(
     filename: Annotated[str | None, Query(description="name of a raw-body upload")] = None,
 ) -> SourceOut:
     """Upload a drive (raw body with ``?filename=`` or multipart ``file`` [+ ``track``])."""
-    limit = state.settings.max_upload_mb << 20
+    request = limited_request(request, state.settings.max_upload_mb)
+    require_free_space(state.data_dir, request)
     tmp = state.data_dir / "uploads" / new_id("up")
     tmp.mkdir()
     try:
@@ -200,11 +201,9 @@ async def upload_source(
             written = 0
             with open(media, "wb") as out:
                 async for chunk in request.stream():
+                    if written // FREE_SPACE_EVERY != (written + len(chunk)) // FREE_SPACE_EVERY:
+                        check_free_space(state.data_dir)
                     written += len(chunk)
-                    if written > limit:
-                        raise HTTPException(
-                            413, f"upload exceeds {state.settings.max_upload_mb} MB"
-                        )
                     out.write(chunk)
             if written == 0:
                 raise HTTPException(422, f"{name}: the upload is empty")
@@ -225,9 +224,20 @@ def get_source(row: SourceRow) -> SourceOut:
     return source_out(row)
 
 
-@router.put("/{source_id}/track", response_model=SourceOut, responses={404: {}, 422: {}})
+@router.put(
+    "/{source_id}/track",
+    response_model=SourceOut,
+    responses={
+        404: {"description": "unknown source"},
+        413: {"description": "over the track or upload limit"},
+        422: {"description": "not a readable CSV/GPX track, or a bad file name"},
+        507: {"description": "the data folder's disk is full"},
+    },
+)
 async def put_track(request: Request, state: StateDep, row: SourceRow, filename: str) -> SourceOut:
     """Attach (or replace) the source's track: a raw CSV/GPX body; validated first."""
+    request = limited_request(request, min(state.settings.max_upload_mb, MAX_TRACK_BYTES >> 20))
+    require_free_space(state.data_dir, request)
     name = _safe_name(filename, "filename")
     ext = Path(name).suffix.lower()
     if ext not in _TRACK_EXTS:
