@@ -38,6 +38,7 @@ from __future__ import annotations
 import csv
 import gzip
 import io
+import zipfile
 import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, replace
@@ -242,17 +243,31 @@ def read_truth_matches(path: str | Path, n_scans: int) -> dict[int, tuple[float,
 
 def _load_intel(path: Path) -> dict[str, np.ndarray]:
     try:
-        with np.load(path, allow_pickle=False) as z:
+        with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:
+            if not isinstance(z, np.lib.npyio.NpzFile):
+                raise InputError(path, "not an npz archive (a single .npy array)")
             data = {k: np.asarray(z[k]) for k in z.files}
-    except (OSError, ValueError, zlib.error) as exc:
+    except (
+        OSError,
+        ValueError,
+        EOFError,
+        zlib.error,
+        zipfile.BadZipFile,
+        NotImplementedError,
+    ) as exc:
         raise InputError(path, f"not a readable npz: {exc}") from None
     for key in ("ranges", "valid", "odom_increment", "beam_angles", "max_range"):
         if key not in data:
             raise InputError(path, f"missing array {key!r} (keys: {sorted(data)})")
+        kind = data[key].dtype.kind
+        if kind not in "fiub" or (key != "valid" and kind == "b"):
+            raise InputError(path, f"{key!r} must hold real numbers, got dtype {data[key].dtype}")
     t, b = data["ranges"].shape if data["ranges"].ndim == 2 else (0, 0)
-    if data["ranges"].ndim != 2 or t == 0:
-        raise InputError(path, f"'ranges' must be (T, B) with T > 0, got {data['ranges'].shape}")
-    expect = {"valid": (t, b), "odom_increment": (t, 3), "beam_angles": (b,)}
+    if data["ranges"].ndim != 2 or t == 0 or b == 0:
+        raise InputError(
+            path, f"'ranges' must be (T, B) with T > 0 and B > 0, got {data['ranges'].shape}"
+        )
+    expect = {"valid": (t, b), "odom_increment": (t, 3), "beam_angles": (b,), "max_range": ()}
     for key, shape in expect.items():
         if data[key].shape != shape:
             raise InputError(path, f"{key!r} must have shape {shape}, got {data[key].shape}")
@@ -261,6 +276,9 @@ def _load_intel(path: Path) -> dict[str, np.ndarray]:
         if bad.any():
             row = int(np.argwhere(bad)[0][0])
             raise InputError(path, f"{key!r} row {row} is not finite")
+    max_range = float(data["max_range"])
+    if not (np.isfinite(max_range) and max_range > 0):
+        raise InputError(path, f"'max_range' must be a finite number > 0, got {max_range}")
     return data
 
 

@@ -33,6 +33,7 @@ Reference: seed 001 ("Particle Filter SLAM: an academic project", sections IV an
 
 from __future__ import annotations
 
+import math
 import re
 import tomllib
 from dataclasses import dataclass, fields
@@ -115,7 +116,11 @@ def _number(
             path,
             f"key '{key}' must be {'an integer' if kind is int else 'a number'}, got {value!r}",
         )
-    if not np.isfinite(value):
+    try:
+        finite = math.isfinite(value)
+    except OverflowError:  # an integer beyond float range
+        finite = False
+    if not finite:
         raise InputError(path, f"key '{key}' must be finite, got {value!r}")
     if key in _POSITIVE and not value > 0:
         raise InputError(path, f"key '{key}' must be > 0, got {value!r}")
