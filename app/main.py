@@ -17,6 +17,7 @@ from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 
 from app.limits import install_disk_full_handler
+from app.openapi_doc import complete_openapi
 from app.routes import maps, runs, sources, steps, system
 from app.settings import Settings
 from app.state import AppState
@@ -70,6 +71,7 @@ def create_app(settings: Settings | None = None, demo_drive: Path | None = None)
         return JSONResponse({"detail": str(exc)}, status_code=422)
 
     install_disk_full_handler(app)
+    complete_openapi(app)
     for module in (sources, maps, runs, steps, system):
         app.include_router(module.router)
     app.mount("/", StaticFiles(directory=STATIC_DIR, html=True), name="static")
