@@ -12,6 +12,7 @@ import math
 from typing import Annotated, Any
 
 import numpy as np
+import orjson
 from fastapi import APIRouter, HTTPException, Query, Response, WebSocket, WebSocketDisconnect
 
 from app.deps import RunRow, StateDep, ws_state
@@ -90,7 +91,7 @@ def step_json(state: AppState, row: dict[str, Any], rec: Record) -> StepOut:
 
 
 @router.get("/{run_id}/steps/{k}", response_model=StepOut, responses={404: {}})
-def get_step(
+async def get_step(
     state: StateDep,
     row: RunRow,
     k: int,
@@ -99,9 +100,28 @@ def get_step(
     """Everything of step ``k``: estimate, spread, ESS, flags, top matches, truth, particles."""
     _, rec = _record(state, row, k)
     body = step_json(state, row, rec).model_dump()
-    # the (N,) lists are plain floats from numpy: serialised directly, not validated again
-    body["particles"] = particle_lists(rec) if particles else None
-    return Response(json.dumps(body), media_type="application/json")
+    return Response(step_bytes(body, rec if particles else None), media_type="application/json")
+
+
+def step_bytes(body: dict[str, Any], rec: Record | None) -> bytes:
+    """``body`` (+ the particles of ``rec``) as JSON bytes; the particles are not validated again.
+
+    orjson writes the (N,) float64 arrays in C (0.4 ms for 2,000 particles against 10 ms for
+    ``json.dumps`` of their lists — the step route's cost, and GIL time taken from the filter
+    jobs under load, see bench/load.py); the text is the same as ``json.dumps`` would write.
+    Non-finite values (which orjson would write as ``null``) take the ``json.dumps`` path.
+    """
+    if rec is None:
+        return orjson.dumps({**body, "particles": None})
+    p = rec["particles"]
+    arrays = {
+        "s_m": np.ascontiguousarray(p[:, 0], dtype=np.float64),
+        "v_mps": np.ascontiguousarray(p[:, 1], dtype=np.float64),
+        "log_w": np.ascontiguousarray(rec["log_weights"], dtype=np.float64),
+    }
+    if not all(np.isfinite(a).all() for a in arrays.values()):
+        return json.dumps({**body, "particles": particle_lists(rec)}).encode()
+    return orjson.dumps({**body, "particles": arrays}, option=orjson.OPT_SERIALIZE_NUMPY)
 
 
 @router.get(
@@ -109,7 +129,7 @@ def get_step(
     response_class=Response,
     responses={200: {"content": {"application/octet-stream": {}}}, 404: {}},
 )
-def get_particles(state: StateDep, row: RunRow, k: int) -> Response:
+async def get_particles(state: StateDep, row: RunRow, k: int) -> Response:
     """Particles of step ``k``: float32 LE rows ``(s_m, v_mps, log_w)``; header X-Particles."""
     _, rec = _record(state, row, k)
     p = rec["particles"]
@@ -124,7 +144,7 @@ def get_particles(state: StateDep, row: RunRow, k: int) -> Response:
 
 
 @router.get("/{run_id}/steps/{k}/scores", responses={404: {}})
-def get_scores(state: StateDep, row: RunRow, k: int) -> dict[str, Any]:
+async def get_scores(state: StateDep, row: RunRow, k: int) -> dict[str, Any]:
     """K(t) of step ``k`` over the map: the scored key frames, their arc length and score."""
     _, rec = _record(state, row, k)
     km = state.kmap(row["map_id"])
