@@ -85,7 +85,12 @@ def seeded(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[LiveServe
 
 
 def _real(value: Any, real: Any) -> Any:
-    """The real id for about half of the generated values (chosen by the value's hash)."""
+    """The real id for about half of the generated values (chosen by the value's hash).
+
+    Only a value of the real one's type is swapped: a negative case stays invalid.
+    """
+    if type(value) is not type(real):
+        return value
     return real if zlib.crc32(repr(value).encode()) % 2 == 0 else value
 
 
@@ -97,12 +102,16 @@ def _aim(case: Any, ids: dict[str, Any]) -> None:
             params[name] = _real(params[name], ids[name])
     if isinstance(case.body, dict):
         for name in ("source_id", "map_id", "query_id", "run_id"):
-            if isinstance(case.body.get(name), str):  # a wrong type stays wrong (negative)
+            if name in case.body:
                 case.body[name] = _real(case.body[name], ids[name])
         if case.path == "/api/runs" and case.method.upper() == "POST":
-            if isinstance(case.body.get("particles"), int):
-                case.body["particles"] = min(max(case.body["particles"], 10), 400)
-            case.body["delay_s"] = 0.0
+            # only valid values are made cheaper: an invalid one must still be refused
+            particles = case.body.get("particles")
+            if type(particles) is int and 10 <= particles <= 1_000_000:
+                case.body["particles"] = min(particles, 400)
+            delay = case.body.get("delay_s")
+            if type(delay) in (int, float) and 0 <= delay <= 10:
+                case.body["delay_s"] = 0.0
 
 
 def _strategies(op: Any) -> st.SearchStrategy[Any]:

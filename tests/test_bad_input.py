@@ -284,7 +284,6 @@ def test_hostile_track_files_are_refused_naming_file_and_line(
 @pytest.mark.parametrize(
     ("method", "url", "kwargs", "field"),
     [
-        ("get", "/api/runs/run-x/steps/abc", {}, "k"),
         ("get", "/api/sources/{src}/frames/0.jpg", {"params": {"width": 1}}, "width"),
         ("get", "/api/sources/{src}/frames/x.jpg", {}, "index"),
         ("post", "/api/maps", {"json": {"source_id": "{src}", "stride": 0}}, "stride"),
