@@ -142,7 +142,8 @@ class Scrubbers:
         period = 1.0 / self.rate_hz if self.rate_hz > 0 else 0.0
         next_at = time.perf_counter() + period * rng.random()  # spread the clients' phases
         while not self._stop.is_set():
-            if not self._go.is_set():
+            if not self._go.is_set():  # paused: a browser would not keep the socket either
+                conn.close()
                 self._go.wait(0.1)
                 next_at = time.perf_counter()
                 continue
