@@ -20,6 +20,8 @@ from fastapi.staticfiles import StaticFiles
 
 from app import viser_proxy
 from app.auth import TokenAuth, document_token, is_loopback
+from app.limits import install_disk_full_handler
+from app.openapi_doc import complete_openapi
 from app.routes import maps, runs, sources, steps, system
 from app.settings import Settings
 from app.state import AppState, CorruptRun
@@ -81,6 +83,8 @@ def create_app(settings: Settings | None = None, demo_drive: Path | None = None)
     async def corrupt_run(request: Request, exc: CorruptRun) -> JSONResponse:
         return JSONResponse({"detail": str(exc)}, status_code=409)
 
+    install_disk_full_handler(app)
+    complete_openapi(app)
     for module in (sources, maps, runs, steps, system, viser_proxy):
         app.include_router(module.router)
     if settings.token is not None:

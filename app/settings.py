@@ -50,5 +50,6 @@ class Settings(BaseSettings):
         if v is not None and not _TOKEN_RE.fullmatch(v.get_secret_value()):
             raise ValueError("the token needs at least 16 characters of A-Z a-z 0-9 - _ . ~")
         return v
+
     checkpoint_every: Annotated[int, Field(ge=1, le=100_000)] = 50
     checkpoint_min_s: Annotated[float, Field(ge=0, le=3600)] = 1.0
