@@ -1,0 +1,148 @@
+"""Run a generator in a child Python process and iterate over its items in the parent.
+
+Work that makes many small NumPy calls holds the GIL most of the time, so two such loops on
+threads of one process (a filter and a video decoder, or two filter runs beside a web server)
+take turns instead of using two cores. A child process has its own interpreter.
+
+``iterate_in_child("pkg.module:function", *args)`` starts ``python -m vizloc.child_iter``,
+sends it the function's name and its (pickled) arguments on stdin; the child calls
+``function(*args)`` and writes each item it yields, pickled, on stdout, each behind a fixed
+header (kind, length). The parent reads with blocking ``read`` calls (they release the GIL);
+the pipe buffer is the read-ahead, so a parent that stops reading parks the child. An
+exception in the child comes back as the same :class:`InputError` or :class:`ConfigError`
+(same message), anything else as a :class:`VizlocError` naming its type; closing the
+iterator early kills the child. Items and arguments must be picklable.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import os
+import pickle
+import struct
+import subprocess
+import sys
+import tempfile
+from collections.abc import Generator, Iterable
+from pathlib import Path
+from typing import IO, Any
+
+from vizloc.errors import ConfigError, InputError, VizlocError
+
+_HEADER = struct.Struct("<bQ")  # kind, payload bytes
+_ITEM, _DONE, _ERROR = 0, 1, 2
+_PIPE_BYTES = 1 << 20
+_F_SETPIPE_SZ = 1031  # Linux fcntl; elsewhere the default pipe size is kept
+
+
+def iterate_in_child(target: str, *args: Any) -> Generator[Any, None, None]:
+    """The items of ``module.function(*args)`` (``target`` = ``"module:function"``), computed
+    in a child process."""
+    env = dict(os.environ)
+    package_root = str(Path(__file__).resolve().parent.parent)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (package_root, env.get("PYTHONPATH")) if p)
+    with tempfile.TemporaryFile() as err:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "vizloc.child_iter"],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=err,
+            env=env,
+        )
+        assert proc.stdin is not None and proc.stdout is not None
+        try:
+            _widen_pipe(proc.stdout)
+            proc.stdin.write(pickle.dumps((target, args), protocol=pickle.HIGHEST_PROTOCOL))
+            proc.stdin.close()
+            yield from _read_items(proc.stdout, proc, err)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            proc.wait()
+            proc.stdout.close()
+            if not proc.stdin.closed:
+                proc.stdin.close()
+
+
+def _widen_pipe(stream: IO[bytes]) -> None:
+    try:
+        import fcntl
+
+        fcntl.fcntl(stream.fileno(), _F_SETPIPE_SZ, _PIPE_BYTES)
+    except (ImportError, OSError):  # not Linux, or above /proc/sys/fs/pipe-max-size
+        pass
+
+
+def _read_exact(stream: IO[bytes], n: int) -> bytes | None:
+    data = stream.read(n) if n else b""
+    return data if data is not None and len(data) == n else None
+
+
+def _read_items(
+    stream: IO[bytes], proc: subprocess.Popen[bytes], err: IO[bytes]
+) -> Generator[Any, None, None]:
+    while True:
+        head = _read_exact(stream, _HEADER.size)
+        payload = None if head is None else _read_exact(stream, _HEADER.unpack(head)[1])
+        if head is None or payload is None:
+            raise VizlocError(_died(proc, err))
+        kind = _HEADER.unpack(head)[0]
+        if kind == _DONE:
+            return
+        if kind == _ERROR:
+            raise _error_from(json.loads(payload))
+        yield pickle.loads(payload)
+
+
+def _died(proc: subprocess.Popen[bytes], err: IO[bytes]) -> str:
+    code = proc.wait()
+    err.seek(0)
+    tail = err.read()[-2000:].decode("utf-8", "replace").strip()
+    return f"the worker process ended unexpectedly (exit code {code})" + (
+        f": {tail}" if tail else ""
+    )
+
+
+def _error_from(info: dict[str, Any]) -> VizlocError:
+    if info["kind"] == "input":
+        return InputError(info["path"], info["reason"], info.get("line"))
+    if info["kind"] == "config":
+        return ConfigError(info["field"], info["reason"])
+    return VizlocError(info["message"])
+
+
+def _error_info(exc: BaseException) -> dict[str, Any]:
+    if isinstance(exc, InputError):
+        return {"kind": "input", "path": exc.path, "reason": exc.reason, "line": exc.line}
+    if isinstance(exc, ConfigError):
+        return {"kind": "config", "field": exc.field, "reason": exc.reason}
+    if isinstance(exc, VizlocError):
+        return {"kind": "other", "message": str(exc)}
+    return {"kind": "other", "message": f"{type(exc).__name__}: {exc}"}
+
+
+def _child(stdin: IO[bytes], stdout: IO[bytes]) -> int:
+    target, args = pickle.loads(stdin.read())
+    module, _, name = target.partition(":")
+    func = getattr(importlib.import_module(module), name)
+    try:
+        items: Iterable[Any] = func(*args)
+        for item in items:
+            payload = pickle.dumps(item, protocol=pickle.HIGHEST_PROTOCOL)
+            stdout.write(_HEADER.pack(_ITEM, len(payload)))
+            stdout.write(payload)
+    except Exception as exc:  # handed to the parent, which raises it
+        payload = json.dumps(_error_info(exc)).encode()
+        stdout.write(_HEADER.pack(_ERROR, len(payload)) + payload)
+    else:
+        stdout.write(_HEADER.pack(_DONE, 0))
+    stdout.flush()
+    return 0
+
+
+if __name__ == "__main__":
+    try:
+        sys.exit(_child(sys.stdin.buffer, sys.stdout.buffer))
+    except BrokenPipeError:  # the parent stopped reading (closed the iterator early)
+        sys.exit(0)
