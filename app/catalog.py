@@ -4,6 +4,10 @@ One file, ``<data_dir>/catalog.sqlite``, three tables. Every write is one transa
 connection is opened per operation (cheap, and safe across the job threads). Rows come back as
 plain dicts; JSON columns (``*_json``) are decoded into the key without the suffix.
 
+A run is ``kind`` ``visual`` (``map_id`` + ``query_id``, the query drive) or ``slam``
+(``query_id`` is the SLAM log source, no map). A source of ``kind`` ``slam`` is a laser log:
+``frames`` counts its scans, ``width`` its beams, ``codec`` the log format.
+
 Statuses: a map is ``queued | building | done | failed | interrupted``; a run is
 ``queued | running | paused | done | failed | interrupted``. :meth:`Catalog.mark_interrupted`
 runs at start-up: a job that was computing when the process died is ``interrupted`` (its
@@ -35,7 +39,7 @@ CREATE TABLE IF NOT EXISTS maps (
     config_json TEXT NOT NULL, error TEXT, created_at REAL NOT NULL, updated_at REAL NOT NULL
 );
 CREATE TABLE IF NOT EXISTS runs (
-    id TEXT PRIMARY KEY, map_id TEXT NOT NULL REFERENCES maps(id),
+    id TEXT PRIMARY KEY, kind TEXT NOT NULL DEFAULT 'visual', map_id TEXT REFERENCES maps(id),
     query_id TEXT NOT NULL REFERENCES sources(id), status TEXT NOT NULL, path TEXT NOT NULL,
     steps INTEGER NOT NULL DEFAULT 0, total INTEGER NOT NULL DEFAULT 0,
     truth TEXT, seed INTEGER NOT NULL, config_json TEXT NOT NULL, metrics_json TEXT,
@@ -43,6 +47,11 @@ CREATE TABLE IF NOT EXISTS runs (
     started_at REAL, finished_at REAL
 );
 """
+# Catalogues written before SLAM runs: runs had no ``kind`` and a mandatory ``map_id``.
+_RUN_COLUMNS_V1 = (
+    "id, map_id, query_id, status, path, steps, total, truth, seed, config_json, metrics_json, "
+    "error, created_at, updated_at, started_at, finished_at"
+)
 
 ACTIVE_MAP = ("queued", "building")
 ACTIVE_RUN = ("queued", "running", "paused")
@@ -84,6 +93,21 @@ class Catalog:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         with self._tx() as db:
             db.executescript(_SCHEMA)
+        self._migrate()
+
+    def _migrate(self) -> None:
+        """Bring a catalogue of an older vizloc up to date (one transaction)."""
+        with self._tx() as db:
+            cols = {r[1] for r in db.execute("PRAGMA table_info(runs)").fetchall()}
+            if "kind" in cols:
+                return
+            db.execute("ALTER TABLE runs RENAME TO runs_v1")
+            create = _SCHEMA[_SCHEMA.index("CREATE TABLE IF NOT EXISTS runs") :]
+            db.execute(create.strip().rstrip(";"))
+            db.execute(
+                f"INSERT INTO runs ({_RUN_COLUMNS_V1}) SELECT {_RUN_COLUMNS_V1} FROM runs_v1"
+            )
+            db.execute("DROP TABLE runs_v1")
 
     @contextmanager
     def _tx(self) -> Iterator[sqlite3.Connection]:

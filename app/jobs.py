@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from app.catalog import Catalog
+from app.slam_jobs import SlamRunSpec, run_slam_job
 from vizloc import route_filter as rf
 from vizloc.engine import LocalizeConfig, localize_step, make_context
 from vizloc.errors import VizlocError
@@ -103,8 +104,8 @@ class JobRunner:
         """Build a map in the background (status ``queued`` → ``building`` → ``done``)."""
         self._start(_Job(map_id, "map"), self._build, source, out_dir, cfg, track)
 
-    def submit_run(self, spec: RunSpec) -> None:
-        """Start a localization run in the background."""
+    def submit_run(self, spec: RunSpec | SlamRunSpec) -> None:
+        """Start a localization run (or a PF-SLAM run, app.slam_jobs) in the background."""
         job = _Job(spec.run_id, "run", paused=spec.start_paused)
         self._start(job, self._run, spec)
 
@@ -234,10 +235,13 @@ class JobRunner:
             job.holds_slot = False
             self._slots.release()
 
-    def _run(self, job: _Job, spec: RunSpec) -> None:
+    def _run(self, job: _Job, spec: RunSpec | SlamRunSpec) -> None:
         self._acquire_slot(job)
         try:
-            self._run_body(job, spec)
+            if isinstance(spec, SlamRunSpec):
+                run_slam_job(self, job, spec)
+            else:
+                self._run_body(job, spec)
         except (VizlocError, OSError, ValueError) as exc:
             self._finish_run(job, "failed", error=str(exc))
         except Exception as exc:

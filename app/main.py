@@ -16,7 +16,7 @@ from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 
-from app.routes import maps, runs, sources, steps, system
+from app.routes import maps, runs, slam, sources, steps, system
 from app.settings import Settings
 from app.state import AppState
 from vizloc.errors import VizlocError
@@ -68,7 +68,7 @@ def create_app(settings: Settings | None = None, demo_drive: Path | None = None)
     async def vizloc_error(request: Request, exc: VizlocError) -> JSONResponse:
         return JSONResponse({"detail": str(exc)}, status_code=422)
 
-    for module in (sources, maps, runs, steps, system):
+    for module in (sources, maps, runs, steps, slam, system):
         app.include_router(module.router)
     app.mount("/", StaticFiles(directory=STATIC_DIR, html=True), name="static")
     return app

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag
 
 from vizloc.preprocess import TEXTURE_MIN
 
@@ -14,11 +14,13 @@ class _Out(BaseModel):
 
 
 class SourceOut(_Out):
-    """An uploaded drive: a video file or an image folder, with an optional track."""
+    """An uploaded drive (a video file or an image folder, with an optional track) or a SLAM
+    laser log (``kind`` ``slam``: ``frames`` = scans, ``width`` = beams per scan, ``codec`` = the
+    log format ``carmen`` | ``intel_raw`` | ``sensor_csv``, ``has_track`` = truth poses)."""
 
     id: str
     name: str
-    kind: str  # "video" | "images"
+    kind: str  # "video" | "images" | "slam"
     frames: int
     fps: float
     width: int
@@ -66,6 +68,7 @@ class RunCreate(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
+    kind: Literal["visual"] = "visual"
     map_id: str
     query_id: str
     truth: Annotated[
@@ -85,9 +88,55 @@ class RunCreate(BaseModel):
     start_paused: bool = False
 
 
+class OdometryNoiseIn(BaseModel):
+    """Gaussian noise added to every odometry increment (for logs whose odometry is the truth)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    sigma_xy_m: Annotated[float, Field(ge=0, le=10)] = 0.0
+    sigma_yaw_rad: Annotated[float, Field(ge=0, le=3.2)] = 0.0
+
+
+class SlamRunCreate(BaseModel):
+    """PF-SLAM over a SLAM log source (see vizloc.slam.pf_slam.SlamConfig).
+
+    ``params`` is nested like ``SlamConfig`` (``{"grid": {"cell_m": 0.1}, "beta": 0.5}``), the
+    same as a ``vizloc slam --params`` file; ``particles`` overrides ``params.n_particles``.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    kind: Literal["slam"]
+    source_id: str
+    particles: Annotated[int, Field(ge=1, le=100_000)] = 30
+    seed: Annotated[int, Field(ge=0)] = 0
+    odometry_noise: OdometryNoiseIn | None = None
+    max_scans: Annotated[int | None, Field(ge=1)] = None
+    snapshot_every: Annotated[
+        int, Field(ge=1, le=10_000, description="a full grid every this many steps")
+    ] = 50
+    params: dict[str, Any] | None = None
+    delay_s: Annotated[float, Field(ge=0, le=10, description="wait between steps (live demos)")] = (
+        0.0
+    )
+    start_paused: bool = False
+
+
+def _run_kind(value: Any) -> str:
+    kind = value.get("kind", "visual") if isinstance(value, dict) else getattr(value, "kind", None)
+    return kind if kind in ("visual", "slam") else "visual"
+
+
+AnyRunCreate = Annotated[
+    Annotated[RunCreate, Tag("visual")] | Annotated[SlamRunCreate, Tag("slam")],
+    Discriminator(_run_kind),
+]
+
+
 class RunOut(_Out):
     id: str
-    map_id: str
+    kind: Literal["visual", "slam"] = "visual"
+    map_id: str | None
     query_id: str
     status: Literal["queued", "running", "paused", "done", "failed", "interrupted"]
     steps: int
@@ -133,6 +182,35 @@ class StepOut(_Out):
     error_unit: str | None
     n_particles: int
     top: list[Match]
+    particles: dict[str, list[float]] | None = None
+
+
+class SlamStepOut(_Out):
+    """One PF-SLAM step. Poses are ``[x_m, y_m, yaw_rad]`` in the map frame (the first scan at
+    the origin); ``truth_pose`` is the log's truth moved into that frame at the first step with
+    truth (null where the log has none) and ``error_m`` the estimate's distance to it.
+    ``grid_*`` place the occupancy grid of this step (``…/grid.png``): cell ``(row, col)``
+    covers ``x ∈ origin_x + col·cell``, ``y ∈ origin_y + row·cell``. ``particles`` holds
+    ``x_m``, ``y_m``, ``yaw_rad`` and ``log_w`` lists (N,)."""
+
+    kind: Literal["slam"] = "slam"
+    step: int
+    scan_index: int
+    t_s: float
+    pose: list[float]
+    dead_reckoning: list[float]
+    truth_pose: list[float] | None
+    error_m: float | None
+    ess: float
+    resampled: bool
+    score: float
+    n_match_beams: int
+    n_particles: int
+    best_index: int
+    grid_shape: list[int]
+    grid_origin_xy_m: list[float]
+    grid_cell_m: float
+    has_scan: bool
     particles: dict[str, list[float]] | None = None
 
 

@@ -39,6 +39,8 @@ def create_map(body: MapCreate, state: StateDep) -> MapOut:
     src = state.catalog.get_source(body.source_id)
     if src is None:
         raise not_found("source", body.source_id)
+    if src["kind"] == "slam":
+        raise HTTPException(422, f"source_id: source {src['id']} is a SLAM log, not a drive")
     track = Path(src["track_path"]) if body.use_track and src["track_path"] else None
     cfg = _build_config(body, track is not None)
     mid = new_id("map")

@@ -18,7 +18,8 @@ from fastapi.responses import FileResponse
 from app.catalog import new_id
 from app.deps import RunRow, StateDep, not_found, validated
 from app.jobs import JobError, RunSpec
-from app.schemas import RunCreate, RunOut
+from app.routes.slam import create_slam_run
+from app.schemas import AnyRunCreate, RunOut, SlamRunCreate
 from vizloc.engine import LocalizeConfig
 from vizloc.route_filter import RouteFilterConfig
 
@@ -38,8 +39,11 @@ def run_out(row: dict[str, Any]) -> RunOut:
 
 
 @router.post("", status_code=202, response_model=RunOut, responses={404: {}, 409: {}, 422: {}})
-def create_run(body: RunCreate, state: StateDep) -> RunOut:
-    """Start localizing ``query_id`` against ``map_id`` in the background."""
+def create_run(body: AnyRunCreate, state: StateDep) -> RunOut:
+    """Start a run in the background: localize ``query_id`` against ``map_id`` (``kind``
+    ``visual``, the default) or PF-SLAM over the log ``source_id`` (``kind`` ``slam``)."""
+    if isinstance(body, SlamRunCreate):
+        return run_out(create_slam_run(body, state))
     m = state.catalog.get_map(body.map_id)
     if m is None:
         raise not_found("map", body.map_id)
@@ -48,6 +52,8 @@ def create_run(body: RunCreate, state: StateDep) -> RunOut:
     q = state.catalog.get_source(body.query_id)
     if q is None:
         raise not_found("source", body.query_id)
+    if q["kind"] == "slam":
+        raise HTTPException(422, f"query_id: source {q['id']} is a SLAM log, not a drive video")
     truth: str | None = None
     if body.truth == "index":
         truth = "index"
@@ -200,6 +206,8 @@ def recording(state: StateDep, row: RunRow) -> FileResponse:
         raise HTTPException(409, f"run {row['id']} is {row['status']}: record it once it ends")
     if not state.settings.viser:
         raise HTTPException(409, "the 3-D view is disabled (VIZLOC_VISER=false)")
+    if row["kind"] == "slam":
+        raise HTTPException(409, f"run {row['id']} is a SLAM run: no recording (not built yet)")
     path = state.run_dir(row["id"]) / "recording.viser"
     with _RECORD_LOCK:
         if not path.is_file():

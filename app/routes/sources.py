@@ -1,5 +1,9 @@
 """``/api/sources``: upload (streamed to disk), list, show, delete, track, frame images.
 
+A SLAM laser log (CARMEN ``.log``/``.log.gz``, Intel-style ``.npz``, or a ``.zip`` of the
+seed's sensor folder) is a source of kind ``slam``, validated by streaming it once
+(:mod:`app.slam_sources`).
+
 An upload is either a raw request body (``POST /api/sources?filename=drive.mp4``, streamed
 straight to its file: flat memory for any size) or ``multipart/form-data`` with a ``file``
 part and an optional ``track`` part (CSV/GPX). A ``.zip`` is an image folder. The upload lands
@@ -24,6 +28,7 @@ from starlette.datastructures import UploadFile
 from app.catalog import new_id
 from app.deps import SourceRow, StateDep
 from app.schemas import SourceOut
+from app.slam_sources import is_slam_name, probe_log, unzip_sensor_folder, zip_is_sensor_folder
 from app.state import AppState
 from vizloc.errors import InputError, VizlocError
 from vizloc.geo import load_track
@@ -82,9 +87,29 @@ def _reason(exc: VizlocError, tmp: Path, names: dict[str, str]) -> str:
     return str(exc)
 
 
+def _validate_slam(tmp: Path, media: Path, names: dict[str, str]) -> dict[str, Any]:
+    """Unpack (a sensor-folder zip) and stream a SLAM log; HTTPException 422 with the reason."""
+    try:
+        if media.suffix.lower() == ".zip":
+            folder = tmp / "sensor"
+            names["sensor"] = media.name
+            unzip_sensor_folder(media, folder)
+            media = folder
+        return probe_log(media)
+    except VizlocError as exc:
+        raise HTTPException(422, _reason(exc, tmp, names)) from None
+    except zipfile.BadZipFile as exc:
+        raise HTTPException(422, f"{media.name}: not a zip file ({exc})") from None
+
+
 def _validate(tmp: Path, media: Path, track: Path | None, names: dict[str, str]) -> dict[str, Any]:
     """Probe the media (and parse the track); raises HTTPException 422 with the reason."""
-    if media.suffix.lower() == ".zip":
+    zipped = media.suffix.lower() == ".zip"
+    if is_slam_name(media.name) or (zipped and zip_is_sensor_folder(media)):
+        if track is not None:
+            raise HTTPException(422, f"track: a SLAM log ({media.name}) takes no track file")
+        return _validate_slam(tmp, media, names)
+    if zipped:
         folder = tmp / "images"
         names["images"] = media.name
         _unzip_images(media, folder)
@@ -108,6 +133,7 @@ def _validate(tmp: Path, media: Path, track: Path | None, names: dict[str, str])
         "codec": meta.codec,
         "bytes": size,
         "media": media,
+        "track": track,
     }
 
 
@@ -123,11 +149,12 @@ def ingest(
     dest = state.source_dir(sid)
     tmp.rename(dest)
     media_path = dest / info.pop("media").relative_to(tmp)
+    track_at = info.pop("track")
     return state.catalog.add_source(
         id=sid,
         name=media.name,
         path=str(media_path),
-        track_path=None if track is None else str(dest / track.name),
+        track_path=None if track_at is None else str(dest / track_at.relative_to(tmp)),
         **info,
     )
 
@@ -164,14 +191,21 @@ async def _save_part(part: UploadFile, dest: Path) -> None:
     "",
     status_code=201,
     response_model=SourceOut,
-    responses={413: {"description": "too large"}, 422: {"description": "not a decodable drive"}},
+    responses={
+        413: {"description": "too large"},
+        422: {"description": "not a decodable drive, or not a SLAM log with at least one scan"},
+    },
 )
 async def upload_source(
     request: Request,
     state: StateDep,
     filename: Annotated[str | None, Query(description="name of a raw-body upload")] = None,
 ) -> SourceOut:
-    """Upload a drive (raw body with ``?filename=`` or multipart ``file`` [+ ``track``])."""
+    """Upload a drive (raw body with ``?filename=`` or multipart ``file`` [+ ``track``]).
+
+    A SLAM log (``.log``, ``.log.gz``, ``.npz``, or a ``.zip`` of a sensor folder with its
+    ``vehicle.toml``) becomes a source of kind ``slam``.
+    """
     limit = state.settings.max_upload_mb << 20
     tmp = state.data_dir / "uploads" / new_id("up")
     tmp.mkdir()
@@ -225,9 +259,15 @@ def get_source(row: SourceRow) -> SourceOut:
     return source_out(row)
 
 
-@router.put("/{source_id}/track", response_model=SourceOut, responses={404: {}, 422: {}})
+@router.put(
+    "/{source_id}/track",
+    response_model=SourceOut,
+    responses={404: {}, 409: {"description": "a SLAM log"}, 422: {}},
+)
 async def put_track(request: Request, state: StateDep, row: SourceRow, filename: str) -> SourceOut:
     """Attach (or replace) the source's track: a raw CSV/GPX body; validated first."""
+    if row["kind"] == "slam":
+        raise HTTPException(409, f"source {row['id']} is a SLAM log: its truth is in the log")
     name = _safe_name(filename, "filename")
     ext = Path(name).suffix.lower()
     if ext not in _TRACK_EXTS:
@@ -276,6 +316,8 @@ def jpeg_of_frame(
 
     ``edges`` paints the frame's Canny edges (:func:`vizloc.preprocess.canny_edges`) in cyan.
     """
+    if row["kind"] == "slam":
+        raise HTTPException(409, f"source {row['id']} is a SLAM log: it has no image frames")
     if not 0 <= index < row["frames"]:
         raise HTTPException(404, f"frame {index} is outside 0..{row['frames'] - 1}")
     with state.source(row["id"], Path(row["path"])) as src:
@@ -295,7 +337,7 @@ def jpeg_of_frame(
 @router.get(
     "/{source_id}/frames/{index}.jpg",
     response_class=Response,
-    responses={200: {"content": {"image/jpeg": {}}}, 404: {}},
+    responses={200: {"content": {"image/jpeg": {}}}, 404: {}, 409: {"description": "a SLAM log"}},
 )
 def source_frame(
     state: StateDep,

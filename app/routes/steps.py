@@ -1,7 +1,8 @@
 """``/api/runs/{id}/steps/...``, ``/series`` and ``WS /live``: reading a run's recorded steps.
 
 Every read is a read from the run's RunStore (never a recomputation). ``particles.bin`` is the
-compact form of the particles: little-endian float32 rows ``(s_m, v_mps, log_w)``, shape (N, 3).
+compact form of the particles: little-endian float32 rows ``(s_m, v_mps, log_w)``, shape (N, 3)
+(a SLAM run: ``(x_m, y_m, yaw_rad, log_w)``, (N, 4); its own routes are in app.routes.slam).
 """
 
 from __future__ import annotations
@@ -15,8 +16,9 @@ import numpy as np
 from fastapi import APIRouter, HTTPException, Query, Response, WebSocket, WebSocketDisconnect
 
 from app.deps import RunRow, StateDep, ws_state
+from app.routes.slam import slam_particles_table, slam_series, slam_step_json, slam_summary
 from app.routes.sources import jpeg_of_frame
-from app.schemas import Match, StepOut
+from app.schemas import Match, SlamStepOut, StepOut
 from app.state import AppState
 from vizloc.errors import VizlocError
 from vizloc.metrics import read_series
@@ -89,15 +91,21 @@ def step_json(state: AppState, row: dict[str, Any], rec: Record) -> StepOut:
     )
 
 
-@router.get("/{run_id}/steps/{k}", response_model=StepOut, responses={404: {}})
+@router.get("/{run_id}/steps/{k}", response_model=StepOut | SlamStepOut, responses={404: {}})
 def get_step(
     state: StateDep,
     row: RunRow,
     k: int,
     particles: Annotated[bool, Query(description="include the particles as lists")] = True,
 ) -> Response:
-    """Everything of step ``k``: estimate, spread, ESS, flags, top matches, truth, particles."""
-    _, rec = _record(state, row, k)
+    """Everything of step ``k``: estimate, spread, ESS, flags, top matches, truth, particles.
+
+    A SLAM run's step is a :class:`SlamStepOut` (pose, dead reckoning, truth, ESS, grid frame).
+    """
+    store, rec = _record(state, row, k)
+    if row["kind"] == "slam":
+        body_slam = slam_step_json(store, k, rec, particles)
+        return Response(json.dumps(body_slam), media_type="application/json")
     body = step_json(state, row, rec).model_dump()
     # the (N,) lists are plain floats from numpy: serialised directly, not validated again
     body["particles"] = particle_lists(rec) if particles else None
@@ -110,8 +118,18 @@ def get_step(
     responses={200: {"content": {"application/octet-stream": {}}}, 404: {}},
 )
 def get_particles(state: StateDep, row: RunRow, k: int) -> Response:
-    """Particles of step ``k``: float32 LE rows ``(s_m, v_mps, log_w)``; header X-Particles."""
+    """Particles of step ``k``: float32 LE rows ``(s_m, v_mps, log_w)``; header X-Particles.
+
+    A SLAM run: rows ``(x_m, y_m, yaw_rad, log_w)`` (header ``X-Columns`` names them).
+    """
     _, rec = _record(state, row, k)
+    if row["kind"] == "slam":
+        t = slam_particles_table(rec)
+        return Response(
+            t.tobytes(),
+            media_type="application/octet-stream",
+            headers={"X-Particles": str(t.shape[0]), "X-Columns": "x_m,y_m,yaw_rad,log_w"},
+        )
     p = rec["particles"]
     table = np.empty((p.shape[0], 3), dtype="<f4")
     table[:, :2] = p
@@ -123,9 +141,20 @@ def get_particles(state: StateDep, row: RunRow, k: int) -> Response:
     )
 
 
-@router.get("/{run_id}/steps/{k}/scores", responses={404: {}})
+_VISUAL_ONLY: dict[int | str, dict[str, Any]] = {
+    409: {"description": "a SLAM run (no map, no frames)"}
+}
+
+
+def _visual(row: dict[str, Any]) -> None:
+    if row["kind"] == "slam":
+        raise HTTPException(409, f"run {row['id']} is a SLAM run: no key-frame map or frames")
+
+
+@router.get("/{run_id}/steps/{k}/scores", responses={404: {}, **_VISUAL_ONLY})
 def get_scores(state: StateDep, row: RunRow, k: int) -> dict[str, Any]:
     """K(t) of step ``k`` over the map: the scored key frames, their arc length and score."""
+    _visual(row)
     _, rec = _record(state, row, k)
     km = state.kmap(row["map_id"])
     idx = rec["scored_idx"]
@@ -143,7 +172,7 @@ def get_scores(state: StateDep, row: RunRow, k: int) -> dict[str, Any]:
 @router.get(
     "/{run_id}/steps/{k}/frame.jpg",
     response_class=Response,
-    responses={200: {"content": {"image/jpeg": {}}}, 404: {}},
+    responses={200: {"content": {"image/jpeg": {}}}, 404: {}, **_VISUAL_ONLY},
 )
 def get_frame(
     state: StateDep,
@@ -153,6 +182,7 @@ def get_frame(
     edges: Annotated[bool, Query(description="overlay the Canny edges in cyan")] = False,
 ) -> Response:
     """The query frame of step ``k`` as JPEG."""
+    _visual(row)
     _, rec = _record(state, row, k)
     src = state.catalog.get_source(row["query_id"])
     if src is None:
@@ -167,10 +197,16 @@ def _finite(a: np.ndarray) -> list[float | None]:
 
 @router.get("/{run_id}/series", responses={404: {}})
 def get_series(state: StateDep, row: RunRow) -> dict[str, Any]:
-    """Per-step scalars for the charts (NaN → null): error, spread, ESS, estimate, truth…"""
+    """Per-step scalars for the charts (NaN → null): error, spread, ESS, estimate, truth…
+
+    A SLAM run: ``ess``, ``resampled``, ``score``, ``error_m`` and the trajectories ``slam``,
+    ``dr`` (dead reckoning) and ``truth`` as ``[x_m, y_m]`` rows (null where unknown).
+    """
     store = state.store(row["id"])
     if store is None:
-        return {"steps": 0, "error_unit": None}
+        return {"steps": 0, "error_unit": None, "kind": row["kind"]}
+    if row["kind"] == "slam":
+        return slam_series(store)
     series = read_series(store)
     names = ("step", "frame_index", "t_s", "estimate_s_m", "truth_s_m", "error")
     out: dict[str, Any] = {"steps": len(series), "error_unit": store.meta.get("error_unit")}
@@ -206,9 +242,11 @@ async def live(websocket: WebSocket, run_id: str, start: int = 0) -> None:
     or at once with code 4404 for an unknown run.
     """
     state = ws_state(websocket)
-    if state.catalog.get_run(run_id) is None:
+    first = state.catalog.get_run(run_id)
+    if first is None:
         await websocket.close(code=4404, reason="run not found")
         return
+    slam = first["kind"] == "slam"
     await websocket.accept()
     sent = max(0, start)
     last: tuple[Any, ...] = ()
@@ -220,7 +258,11 @@ async def live(websocket: WebSocket, run_id: str, start: int = 0) -> None:
             store = state.store(run_id)
             n = 0 if store is None else len(store)
             while store is not None and sent < n:
-                await websocket.send_json(summary(store.read(sent)))
+                if slam:
+                    rec = store.read(sent, fields=("best_pose", "dead_reckoning"))
+                    await websocket.send_json(slam_summary(sent, rec))
+                else:
+                    await websocket.send_json(summary(store.read(sent)))
                 sent += 1
             key = (info["status"], info["steps"], info["total"])
             if key != last:

@@ -15,17 +15,20 @@ the log odds are integers, the rebuilt grid equals the live grid exactly.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 
 from vizloc.errors import InputError
-from vizloc.slam.grid import OccupancyGrid
+from vizloc.slam.grid import OccupancyGrid, beam_endpoints
 from vizloc.slam.pf_slam import SlamStep
+from vizloc.slam.types import ScanInput
 from vizloc.store import RunStore
 
 SNAPSHOT_KEY = "grid_snapshot"
-COMPRESSED = ("grid_snapshot", "grid_delta_gaps", "grid_delta_units")
+SCAN_KEYS = ("scan_ranges_m", "scan_angles_rad", "scan_valid")
+COMPRESSED = ("grid_snapshot", "grid_delta_gaps", "grid_delta_units", *SCAN_KEYS)
 DEFAULT_SNAPSHOT_EVERY = 50
 
 
@@ -34,9 +37,19 @@ def append_step(
     step: SlamStep,
     grid: OccupancyGrid,
     snapshot_every: int = DEFAULT_SNAPSHOT_EVERY,
+    extra: Mapping[str, Any] | None = None,
 ) -> int:
-    """Append ``step`` (whose delta produced ``grid``) to ``store``; returns the step number."""
+    """Append ``step`` (whose delta produced ``grid``) to ``store``; returns the step number.
+
+    ``extra``: more fields of the record (e.g. :func:`scan_fields`); they may not replace the
+    step's own fields.
+    """
     rec: dict[str, Any] = step.to_record()
+    if extra:
+        clash = sorted(set(extra) & set(rec))
+        if clash:
+            raise ValueError(f"extra fields would replace the step's own: {clash}")
+        rec.update(extra)
     k = len(store)
     if step.grid_delta.grew or k % max(1, snapshot_every) == 0:
         rec[SNAPSHOT_KEY] = np.ascontiguousarray(grid.units, dtype=np.int16)
@@ -74,3 +87,28 @@ def grid_at(store: RunStore, k: int) -> OccupancyGrid:
         flat[_delta_index(d)] = np.asarray(d["grid_delta_units"], dtype=np.int16)
     origin = (float(rec["grid_origin_xy_m"][0]), float(rec["grid_origin_xy_m"][1]))
     return OccupancyGrid(units, origin, float(rec["grid_cell_m"]))
+
+
+def scan_fields(scan: ScanInput) -> dict[str, Any]:
+    """The scan of a step as extra record fields (``(B,)`` ranges, angles, valid; max range)."""
+    return {
+        "scan_ranges_m": np.asarray(scan.ranges_m, dtype=np.float32),
+        "scan_angles_rad": np.asarray(scan.angles_rad, dtype=np.float32),
+        "scan_valid": np.asarray(scan.valid, dtype=np.uint8),
+        "scan_max_range_m": float(scan.max_range_m),
+    }
+
+
+def scan_world(rec: Mapping[str, Any], pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Beam end points ``(B, 2)`` in the map frame of a record's scan seen from ``pose`` ``(3,)``,
+    and ``(B,)`` bool hits. A beam without a return ends at ``scan_max_range_m``.
+
+    Raises KeyError when the record holds no scan (stores written without :func:`scan_fields`).
+    """
+    ranges = np.asarray(rec["scan_ranges_m"], dtype=np.float64)
+    hit = np.asarray(rec["scan_valid"], dtype=bool)
+    max_r = float(rec["scan_max_range_m"])
+    r = np.where(hit, ranges, max_r)
+    r = np.where(np.isfinite(r), np.minimum(r, max_r), max_r)
+    ends = beam_endpoints(np.asarray(pose, dtype=np.float64), r, rec["scan_angles_rad"])
+    return ends, hit

@@ -74,7 +74,7 @@ def _write_png(path: Path, img: np.ndarray) -> None:
         raise VizlocError(f"{path}: could not write the image")
 
 
-class _Table:
+class StepTable:
     """The per-step numbers the exports need (the steps themselves live in the store)."""
 
     def __init__(self) -> None:
@@ -137,6 +137,44 @@ def reference_agreement(
     }
 
 
+def write_exports(
+    folder: Path,
+    table: dict[str, np.ndarray],
+    grid: OccupancyGrid,
+    cfg: SlamConfig,
+    metrics: dict[str, Any],
+    log: Path,
+    info: LogInfo,
+    max_scans: int | None = None,
+) -> dict[str, Any]:
+    """Write trajectory CSV/TUM, grid npz/PNG, free-space PNG and ``metrics.json`` to ``folder``.
+
+    ``table`` is :meth:`StepTable.arrays`; ``metrics`` (updated in place and returned) gets the
+    ATE numbers and, for logs with truth at every scan, the map agreement.
+    """
+    metrics.update(trajectory_metrics(table))
+    metrics.update(reference_agreement(log, info, table, grid, cfg, max_scans))
+    extra = {
+        "step": table["step"],
+        "dr_x_m": table["dr"][:, 0],
+        "dr_y_m": table["dr"][:, 1],
+        "dr_yaw_rad": table["dr"][:, 2],
+        "truth_x_m": table["truth"][:, 0],
+        "truth_y_m": table["truth"][:, 1],
+        "truth_yaw_rad": table["truth"][:, 2],
+        "ess": table["ess"],
+        "score": table["score"],
+    }
+    best = table["best"]
+    mx.write_trajectory_csv(folder / "trajectory.csv", table["t_s"], best[:, :2], best[:, 2], extra)
+    mx.write_tum(folder / "trajectory.tum", table["t_s"], best[:, :2], best[:, 2])
+    _save_grid(folder / "grid.npz", grid, cfg)
+    _write_png(folder / "grid.png", probability_image(grid, cfg.grid))
+    _write_png(folder / "free_space.png", free_space_image(grid))
+    write_json_atomic(folder / "metrics.json", metrics)
+    return metrics
+
+
 def run_slam(
     log: str | Path,
     out_dir: str | Path,
@@ -180,7 +218,7 @@ def run_slam(
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.running-{int(time.time() * 1000)}")
     try:
-        rows = _Table()
+        rows = StepTable()
         started = time.perf_counter()
         cpu_started = time.process_time()
         with RunStore.create(tmp / STORE_DIR, meta) as store:
@@ -209,28 +247,7 @@ def run_slam(
                 "odometry_noise": meta["odometry_noise"],
                 "store_bytes": store.disk_bytes(),
             }
-        metrics.update(trajectory_metrics(table))
-        metrics.update(reference_agreement(log, info, table, grid, cfg, max_scans))
-        extra = {
-            "step": table["step"],
-            "dr_x_m": table["dr"][:, 0],
-            "dr_y_m": table["dr"][:, 1],
-            "dr_yaw_rad": table["dr"][:, 2],
-            "truth_x_m": table["truth"][:, 0],
-            "truth_y_m": table["truth"][:, 1],
-            "truth_yaw_rad": table["truth"][:, 2],
-            "ess": table["ess"],
-            "score": table["score"],
-        }
-        best = table["best"]
-        mx.write_trajectory_csv(
-            tmp / "trajectory.csv", table["t_s"], best[:, :2], best[:, 2], extra
-        )
-        mx.write_tum(tmp / "trajectory.tum", table["t_s"], best[:, :2], best[:, 2])
-        _save_grid(tmp / "grid.npz", grid, cfg)
-        _write_png(tmp / "grid.png", probability_image(grid, cfg.grid))
-        _write_png(tmp / "free_space.png", free_space_image(grid))
-        write_json_atomic(tmp / "metrics.json", metrics)
+        write_exports(tmp, table, grid, cfg, metrics, log, info, max_scans)
         tmp.rename(out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)

@@ -1,0 +1,278 @@
+"""PF-SLAM runs in the API: creation, and the SLAM form of a recorded step.
+
+``POST /api/runs`` with ``{"kind": "slam", "source_id": …}`` lands in :func:`create_slam_run`
+(app.routes.runs dispatches on ``kind``). The generic step routes of app.routes.steps
+(``/steps/{k}``, ``/particles.bin``, ``/series``, ``WS /live``) call the functions here for a
+SLAM run; the routes of this module exist for SLAM runs only:
+
+* ``GET /api/runs/{id}/steps/{k}/grid.png`` — the occupancy grid after step ``k``, rebuilt
+  from the store's snapshot + deltas (:func:`vizloc.slam.replay.grid_at`), north up
+  (free white, occupied black, unknown grey); headers ``X-Grid-Origin`` (``x_m,y_m`` of the
+  lower-left corner), ``X-Grid-Cell`` (m) and ``X-Grid-Shape`` (``rows,cols``);
+* ``GET /api/runs/{id}/steps/{k}/scan`` — the scan of step ``k`` in the map frame, seen from
+  the step's estimate: beam end points and which beams returned (no-return beams end at the
+  sensor's max range);
+* ``GET /api/runs/{id}/grid.png`` — the final grid of a finished run (the export).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from fastapi import APIRouter, HTTPException, Response
+from fastapi.responses import FileResponse
+
+from app.catalog import new_id
+from app.deps import RunRow, StateDep, not_found
+from app.schemas import SlamRunCreate, SlamStepOut
+from app.slam_jobs import SlamRunSpec
+from app.state import AppState
+from vizloc.errors import ConfigError
+from vizloc.slam.grid import GridConfig, probability_image
+from vizloc.slam.params import config_from_mapping
+from vizloc.slam.pf_slam import SlamConfig
+from vizloc.slam.replay import grid_at, scan_world
+from vizloc.slam.run_slam import OdometryNoise
+from vizloc.store import Record, RunStore
+
+router = APIRouter(prefix="/api/runs", tags=["slam"])
+
+_SERIES_FIELDS = ("best_pose", "dead_reckoning")
+_NOT_SLAM: dict[int | str, dict[str, Any]] = {409: {"description": "not a SLAM run"}}
+
+
+def slam_config(body: SlamRunCreate) -> SlamConfig:
+    """The filter configuration of a request; HTTPException 422 naming the field."""
+    try:
+        cfg = config_from_mapping(body.params or {})
+        return dataclasses.replace(cfg, n_particles=body.particles)
+    except ConfigError as exc:
+        where = "particles" if exc.field == "n_particles" else f"params.{exc.field}"
+        raise HTTPException(422, f"{where}: {exc.reason}") from None
+    except TypeError as exc:  # a wrong value type deep in a nested config
+        raise HTTPException(422, f"params: {exc}") from None
+
+
+def create_slam_run(body: SlamRunCreate, state: AppState) -> dict[str, Any]:
+    """Catalogue and start a SLAM run over the log ``body.source_id``; the catalogue row."""
+    src = state.catalog.get_source(body.source_id)
+    if src is None:
+        raise not_found("source", body.source_id)
+    if src["kind"] != "slam":
+        raise HTTPException(
+            422, f"source_id: source {src['id']} is a {src['kind']} drive, not a SLAM log"
+        )
+    cfg = slam_config(body)
+    noise = None
+    if body.odometry_noise is not None:
+        noise = OdometryNoise(body.odometry_noise.sigma_xy_m, body.odometry_noise.sigma_yaw_rad)
+    rid = new_id("run")
+    total = src["frames"] if body.max_scans is None else min(src["frames"], body.max_scans)
+    row = state.catalog.add_run(
+        id=rid,
+        kind="slam",
+        map_id=None,
+        query_id=src["id"],
+        status="queued",
+        path=str(state.run_dir(rid)),
+        total=total,
+        truth="log" if src["track_path"] else None,
+        seed=body.seed,
+        config=body.model_dump(),
+    )
+    spec = SlamRunSpec(
+        run_id=rid,
+        log_path=Path(src["path"]),
+        run_dir=state.run_dir(rid),
+        cfg=cfg,
+        seed=body.seed,
+        total=total,
+        odometry_noise=noise,
+        max_scans=body.max_scans,
+        snapshot_every=body.snapshot_every,
+        delay_s=body.delay_s,
+        start_paused=body.start_paused,
+    )
+    state.runner.submit_run(spec)
+    return row
+
+
+# -- reading steps ---------------------------------------------------------------------------
+def _pose(value: Any) -> list[float] | None:
+    return None if value is None else [float(v) for v in np.asarray(value).reshape(-1)[:3]]
+
+
+def _error_m(pose: list[float], truth: list[float] | None) -> float | None:
+    return None if truth is None else float(math.hypot(pose[0] - truth[0], pose[1] - truth[1]))
+
+
+def cell_m(store: RunStore) -> float:
+    return float(store.meta["config"]["grid"]["cell_m"])
+
+
+def slam_step_json(store: RunStore, k: int, rec: Record, particles: bool) -> dict[str, Any]:
+    """The API form of a SLAM step record (see :class:`app.schemas.SlamStepOut`)."""
+    pose = _pose(rec["best_pose"])
+    assert pose is not None
+    truth = _pose(rec.get("truth_map_pose"))
+    p = np.asarray(rec["particles"])
+    body = SlamStepOut(
+        step=k,
+        scan_index=int(rec["index"]),
+        t_s=float(rec["t_s"]),
+        pose=pose,
+        dead_reckoning=_pose(rec["dead_reckoning"]) or [0.0, 0.0, 0.0],
+        truth_pose=truth,
+        error_m=_error_m(pose, truth),
+        ess=float(rec["ess"]),
+        resampled=bool(rec["resampled"]),
+        score=float(rec["score"]),
+        n_match_beams=int(rec["n_match_beams"]),
+        n_particles=int(p.shape[0]),
+        best_index=int(rec["best_index"]),
+        grid_shape=[int(v) for v in rec["grid_shape"]],
+        grid_origin_xy_m=[float(v) for v in rec["grid_origin_xy_m"]],
+        grid_cell_m=cell_m(store),
+        has_scan="scan_ranges_m" in rec,
+    ).model_dump()
+    if particles:
+        body["particles"] = {
+            "x_m": p[:, 0].tolist(),
+            "y_m": p[:, 1].tolist(),
+            "yaw_rad": p[:, 2].tolist(),
+            "log_w": np.asarray(rec["log_w"]).tolist(),
+        }
+    return body
+
+
+def slam_particles_table(rec: Record) -> np.ndarray:
+    """``(N, 4)`` float32 LE rows ``(x_m, y_m, yaw_rad, log_w)`` of a SLAM step."""
+    p = np.asarray(rec["particles"])
+    table = np.empty((p.shape[0], 4), dtype="<f4")
+    table[:, :3] = p
+    table[:, 3] = rec["log_w"]
+    return table
+
+
+def slam_series(store: RunStore) -> dict[str, Any]:
+    """Per-step scalars and the three trajectories (``[x, y]`` rows, null where unknown)."""
+    n = len(store)
+    out: dict[str, Any] = {"kind": "slam", "steps": n}
+    cols: dict[str, list[Any]] = {
+        k: []
+        for k in ("step", "t_s", "ess", "resampled", "score", "error_m", "slam", "dr", "truth")
+    }
+    for k in range(n):
+        rec = store.read(k, fields=_SERIES_FIELDS)
+        pose = _pose(rec["best_pose"])
+        assert pose is not None
+        truth = _pose(rec.get("truth_map_pose"))
+        dr = _pose(rec["dead_reckoning"])
+        assert dr is not None
+        cols["step"].append(k)
+        cols["t_s"].append(float(rec["t_s"]))
+        cols["ess"].append(float(rec["ess"]))
+        cols["resampled"].append(bool(rec["resampled"]))
+        cols["score"].append(float(rec["score"]))
+        cols["error_m"].append(_error_m(pose, truth))
+        cols["slam"].append(pose[:2])
+        cols["dr"].append(dr[:2])
+        cols["truth"].append(None if truth is None else truth[:2])
+    out.update(cols)
+    out["n_particles"] = int(store.meta["config"]["n_particles"])
+    return out
+
+
+def slam_summary(k: int, rec: Record) -> dict[str, Any]:
+    """The scalars of a SLAM step for the live feed."""
+    pose = _pose(rec["best_pose"])
+    assert pose is not None
+    truth = _pose(rec.get("truth_map_pose"))
+    return {
+        "type": "step",
+        "kind": "slam",
+        "step": k,
+        "t_s": float(rec["t_s"]),
+        "ess": float(rec["ess"]),
+        "resampled": bool(rec["resampled"]),
+        "score": float(rec["score"]),
+        "error_m": _error_m(pose, truth),
+        "pose": pose,
+        "dead_reckoning": _pose(rec["dead_reckoning"]),
+        "truth_pose": truth,
+    }
+
+
+def _slam_store(state: AppState, row: dict[str, Any], k: int | None = None) -> RunStore:
+    if row["kind"] != "slam":
+        raise HTTPException(409, f"run {row['id']} is a {row['kind']} run, not a SLAM run")
+    store = state.store(row["id"])
+    n = 0 if store is None else len(store)
+    if store is None or (k is not None and not 0 <= k < n):
+        raise HTTPException(404, f"step {k} of run {row['id']} does not exist ({n} steps)")
+    return store
+
+
+def grid_png(store: RunStore, k: int) -> tuple[bytes, dict[str, str]]:
+    """PNG bytes of the grid after step ``k`` and the headers that place it in the map frame."""
+    grid = grid_at(store, k)
+    img = probability_image(grid, GridConfig(**store.meta["config"]["grid"]))
+    ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    if not ok:
+        raise HTTPException(500, "PNG encoding failed")
+    headers = {
+        "X-Grid-Origin": f"{grid.origin_xy_m[0]:.6f},{grid.origin_xy_m[1]:.6f}",
+        "X-Grid-Cell": f"{grid.cell_m:.6f}",
+        "X-Grid-Shape": f"{grid.shape[0]},{grid.shape[1]}",
+        "Cache-Control": "max-age=3600",
+    }
+    return bytes(buf), headers
+
+
+@router.get(
+    "/{run_id}/steps/{k}/grid.png",
+    response_class=Response,
+    responses={200: {"content": {"image/png": {}}}, 404: {}, **_NOT_SLAM},
+)
+def get_grid_png(state: StateDep, row: RunRow, k: int) -> Response:
+    """The occupancy grid after step ``k`` (north up; placed by the ``X-Grid-*`` headers)."""
+    store = _slam_store(state, row, k)
+    data, headers = grid_png(store, k)
+    return Response(data, media_type="image/png", headers=headers)
+
+
+@router.get("/{run_id}/steps/{k}/scan", responses={404: {}, **_NOT_SLAM})
+def get_scan(state: StateDep, row: RunRow, k: int) -> dict[str, Any]:
+    """The scan of step ``k`` in the map frame from the step's estimate ``origin``: beam end
+    points ``endpoints_xy_m`` (B, 2) and ``hit`` (B,) (False: no return, drawn to max range)."""
+    store = _slam_store(state, row, k)
+    rec = store.read(k, fields=("best_pose", "scan_ranges_m", "scan_angles_rad", "scan_valid"))
+    if "scan_ranges_m" not in rec:
+        raise HTTPException(404, f"run {row['id']} did not record its scans")
+    pose = np.asarray(rec["best_pose"], dtype=np.float64)
+    ends, hit = scan_world(rec, pose)
+    return {
+        "step": k,
+        "origin": [float(v) for v in pose],
+        "endpoints_xy_m": np.round(ends, 4).tolist(),
+        "hit": hit.tolist(),
+        "max_range_m": float(rec["scan_max_range_m"]),
+    }
+
+
+@router.get(
+    "/{run_id}/grid.png",
+    response_class=FileResponse,
+    responses={200: {"content": {"image/png": {}}}, 404: {}, 409: {"description": "not finished"}},
+)
+def final_grid_png(state: StateDep, row: RunRow) -> FileResponse:
+    """The final occupancy grid of a SLAM run (written when it ends)."""
+    path = state.run_dir(row["id"]) / "grid.png"
+    if row["kind"] != "slam" or not path.is_file():
+        raise HTTPException(409, f"run {row['id']} is {row['status']}: no grid.png")
+    return FileResponse(path, media_type="image/png", filename=f"{row['id']}-grid.png")

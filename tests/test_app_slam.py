@@ -1,0 +1,326 @@
+"""PF-SLAM runs in the dashboard API, against a real uvicorn server on a loopback port.
+
+The log is a slice of the real CARMEN ``aces-corrected`` log (the first lines, gzipped into a
+temp folder at test time: about 60 scans), uploaded like any drive.
+"""
+
+from __future__ import annotations
+
+import gzip
+import io
+import itertools
+import json
+import shutil
+import time
+import zipfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import cv2
+import httpx
+import numpy as np
+import pytest
+from websockets.sync.client import connect
+
+from app.settings import Settings
+from app.testing import LiveServer
+from vizloc.datasets import datasets_root
+from vizloc.slam.synth import write_sensor_drive
+
+ACES = "carmen_2d_laser/aces-corrected.log.gz"
+LINES = 1400  # ≈ 63 scans of aces
+PARTICLES = 20
+
+
+def carmen_slice(dest: Path, lines: int = LINES) -> Path:
+    """The first ``lines`` lines of the real aces log, gzipped into ``dest``."""
+    src = datasets_root() / ACES
+    if not src.is_file():
+        pytest.fail(f"{src} is missing: set VIZLOC_DATASETS (see shared/data/SOURCES.md)")
+    out = dest / "aces-corrected-head.log.gz"
+    with gzip.open(src, "rt") as fh, gzip.open(out, "wt") as w:
+        w.writelines(itertools.islice(fh, lines))
+    return out
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
+    data = tmp_path_factory.mktemp("slam-data")
+    with LiveServer(Settings(data_dir=data, viser=False)) as srv:
+        yield srv
+
+
+@pytest.fixture(scope="module")
+def api(server: LiveServer) -> Iterator[httpx.Client]:
+    with httpx.Client(base_url=server.url, timeout=60) as client:
+        yield client
+
+
+@pytest.fixture(scope="module")
+def log_source(api: httpx.Client, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    path = carmen_slice(tmp_path_factory.mktemp("carmen"))
+    r = api.post(f"/api/sources?filename={path.name}", content=path.read_bytes())
+    assert r.status_code == 201, r.text
+    return r.json()
+
+
+def _wait(api: httpx.Client, url: str, statuses: tuple[str, ...], timeout_s: float = 120) -> dict:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        body = api.get(url).json()
+        if body["status"] in statuses:
+            return body
+        assert body["status"] != "failed", body
+        assert time.monotonic() < deadline, f"{url} stuck at {body}"
+        time.sleep(0.05)
+
+
+@pytest.fixture(scope="module")
+def done_run(api: httpx.Client, log_source: dict[str, Any]) -> dict[str, Any]:
+    body = {"kind": "slam", "source_id": log_source["id"], "particles": PARTICLES, "seed": 3}
+    r = api.post("/api/runs", json=body)
+    assert r.status_code == 202, r.text
+    return _wait(api, f"/api/runs/{r.json()['id']}", ("done",))
+
+
+def _png(data: bytes) -> np.ndarray:
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    assert img is not None, "not a PNG"
+    return img
+
+
+def test_a_carmen_log_upload_is_catalogued_as_a_slam_source(log_source: dict[str, Any]) -> None:
+    assert log_source["kind"] == "slam"
+    assert log_source["codec"] == "carmen"
+    assert 55 <= log_source["frames"] <= 70  # scans in the slice
+    assert log_source["width"] == 180  # beams
+    assert log_source["has_track"]  # a corrected log carries its truth poses
+    assert log_source["duration_s"] > 0
+
+
+def test_a_slam_run_reads_steps_zero_k_and_last(
+    api: httpx.Client, done_run: dict[str, Any], log_source: dict[str, Any]
+) -> None:
+    rid = done_run["id"]
+    n = log_source["frames"]
+    assert done_run["kind"] == "slam" and done_run["map_id"] is None
+    assert done_run["steps"] == done_run["total"] == n
+    m = done_run["metrics"]
+    assert m["scans"] == n and m["ate_rmse_m"] is not None and m["ate_rmse_m"] < 0.5
+    s0 = api.get(f"/api/runs/{rid}/steps/0").json()
+    assert s0["kind"] == "slam" and s0["step"] == 0
+    assert s0["pose"] == [0.0, 0.0, 0.0] and s0["dead_reckoning"] == [0.0, 0.0, 0.0]
+    # truth is moved into the map frame at the first scan: there it is the origin too
+    assert np.allclose(s0["truth_pose"], 0.0, atol=1e-9)
+    assert len(s0["particles"]["x_m"]) == PARTICLES == s0["n_particles"]
+    k = n // 2
+    sk = api.get(f"/api/runs/{rid}/steps/{k}").json()
+    last = api.get(f"/api/runs/{rid}/steps/{n - 1}").json()
+    assert sk["step"] == k and last["step"] == n - 1
+    for s in (sk, last):
+        assert 1.0 <= s["ess"] <= PARTICLES
+        assert s["error_m"] is not None and s["error_m"] < 0.5
+        assert s["has_scan"] and s["grid_cell_m"] == pytest.approx(0.05)
+        p = s["particles"]
+        best = s["best_index"]
+        assert [p["x_m"][best], p["y_m"][best], p["yaw_rad"][best]] == pytest.approx(s["pose"])
+    # the robot moved: the last pose is away from the start
+    assert np.hypot(*last["pose"][:2]) > 1.0
+    assert api.get(f"/api/runs/{rid}/steps/{n}").status_code == 404
+    # the trajectory export has one row per step
+    rows = api.get(f"/api/runs/{rid}/trajectory.tum").text.strip().splitlines()
+    assert len([r for r in rows if not r.startswith("#")]) == n
+    assert json.loads(api.get(f"/api/runs/{rid}/metrics.json").text)["scans"] == n
+    final = _png(api.get(f"/api/runs/{rid}/grid.png").content)
+    last_png = _png(api.get(f"/api/runs/{rid}/steps/{n - 1}/grid.png").content)
+    assert np.array_equal(final, last_png)  # the export equals the rebuilt last step
+
+
+def test_grid_png_at_step_k_differs_from_step_zero(api: httpx.Client, done_run: dict) -> None:
+    rid = done_run["id"]
+    k = done_run["steps"] // 2
+    r0 = api.get(f"/api/runs/{rid}/steps/0/grid.png")
+    rk = api.get(f"/api/runs/{rid}/steps/{k}/grid.png")
+    assert r0.headers["content-type"] == "image/png"
+    g0, gk = _png(r0.content), _png(rk.content)
+    assert g0.ndim == 2 and g0.dtype == np.uint8
+    rows, cols = (int(v) for v in rk.headers["X-Grid-Shape"].split(","))
+    assert gk.shape == (rows, cols)
+    # free (white), occupied (dark) and unknown (128) cells all appear
+    assert (gk > 200).sum() > 1000 and (gk < 60).sum() > 100 and (gk == 128).sum() > 0
+    if g0.shape == gk.shape:
+        assert (g0 != gk).sum() > 1000
+    known0 = int((g0 != 128).sum())
+    known_k = int((gk != 128).sum())
+    assert known_k > known0 * 1.2  # k steps mapped more of the building than the first scan
+
+
+def test_scan_endpoints_are_in_the_map_frame(api: httpx.Client, done_run: dict) -> None:
+    rid = done_run["id"]
+    k = done_run["steps"] // 2
+    step = api.get(f"/api/runs/{rid}/steps/{k}?particles=false").json()
+    scan = api.get(f"/api/runs/{rid}/steps/{k}/scan").json()
+    assert scan["origin"] == pytest.approx(step["pose"])
+    ends = np.asarray(scan["endpoints_xy_m"])
+    hit = np.asarray(scan["hit"])
+    assert ends.shape == (180, 2) and hit.shape == (180,) and hit.sum() > 100
+    # each hit lies on an occupied cell (or next to one) of the grid of that step
+    rk = api.get(f"/api/runs/{rid}/steps/{k}/grid.png")
+    grid = _png(rk.content)
+    ox, oy = (float(v) for v in rk.headers["X-Grid-Origin"].split(","))
+    cell = float(rk.headers["X-Grid-Cell"])
+    col = np.floor((ends[hit, 0] - ox) / cell).astype(int)
+    row = grid.shape[0] - 1 - np.floor((ends[hit, 1] - oy) / cell).astype(int)  # north up
+    dark = cv2.erode(grid, np.ones((3, 3), np.uint8)) < 100  # within one cell of occupied
+    assert dark[row, col].mean() > 0.9
+
+
+def test_series_hold_ess_and_the_three_trajectories(api: httpx.Client, done_run: dict) -> None:
+    rid = done_run["id"]
+    s = api.get(f"/api/runs/{rid}/series").json()
+    n = done_run["steps"]
+    assert s["kind"] == "slam" and s["steps"] == n
+    for name in ("ess", "resampled", "error_m", "slam", "dr", "truth"):
+        assert len(s[name]) == n, name
+    assert s["slam"][0] == [0.0, 0.0] and s["dr"][0] == [0.0, 0.0]
+    last = api.get(f"/api/runs/{rid}/steps/{n - 1}?particles=false").json()
+    assert s["slam"][-1] == pytest.approx(last["pose"][:2])
+    assert s["dr"][-1] == pytest.approx(last["dead_reckoning"][:2])
+    assert s["truth"][-1] == pytest.approx(last["truth_pose"][:2])
+    assert all(1.0 <= e <= PARTICLES + 1e-9 for e in s["ess"])
+
+
+def test_particles_bin_of_a_slam_step(api: httpx.Client, done_run: dict) -> None:
+    rid = done_run["id"]
+    r = api.get(f"/api/runs/{rid}/steps/5/particles.bin")
+    assert r.headers["X-Columns"] == "x_m,y_m,yaw_rad,log_w"
+    table = np.frombuffer(r.content, dtype="<f4").reshape(-1, 4)
+    js = api.get(f"/api/runs/{rid}/steps/5").json()["particles"]
+    assert table.shape == (PARTICLES, 4)
+    assert np.allclose(table[:, 0], js["x_m"], atol=1e-4)
+    assert np.allclose(table[:, 3], js["log_w"], atol=1e-4)
+
+
+def test_a_paused_slam_run_steps_one_at_a_time_and_streams_live(
+    api: httpx.Client, server: LiveServer, log_source: dict[str, Any]
+) -> None:
+    body = {
+        "kind": "slam",
+        "source_id": log_source["id"],
+        "particles": 10,
+        "start_paused": True,
+        "odometry_noise": {"sigma_xy_m": 0.02, "sigma_yaw_rad": 0.01},
+    }
+    rid = api.post("/api/runs", json=body).json()["id"]
+    run = _wait(api, f"/api/runs/{rid}", ("paused",))
+    assert run["steps"] == 0
+    for expect in (1, 2, 3):
+        r = api.post(f"/api/runs/{rid}/step")
+        assert r.status_code == 200, r.text
+        assert r.json()["steps"] == expect
+        assert api.get(f"/api/runs/{rid}").json()["steps"] == expect
+    assert api.get(f"/api/runs/{rid}/steps/2").status_code == 200
+    assert api.get(f"/api/runs/{rid}/steps/3").status_code == 404
+    ws_url = server.url.replace("http", "ws") + f"/api/runs/{rid}/live"
+    with connect(ws_url) as ws:
+        first = [json.loads(ws.recv(timeout=10)) for _ in range(4)]
+        steps = [m for m in first if m["type"] == "step"]
+        assert [m["step"] for m in steps] == [0, 1, 2]
+        assert all(m["kind"] == "slam" and len(m["pose"]) == 3 for m in steps)
+        assert api.post(f"/api/runs/{rid}/resume").status_code == 200
+        api.post(f"/api/runs/{rid}/pause")
+        paused_at = api.get(f"/api/runs/{rid}").json()["steps"]
+        api.post(f"/api/runs/{rid}/cancel")
+        done = _wait(api, f"/api/runs/{rid}", ("interrupted",))
+        assert done["steps"] >= paused_at >= 3
+        seen = [m["step"] for m in steps]
+        while True:
+            m = json.loads(ws.recv(timeout=10))
+            if m["type"] == "step":
+                seen.append(m["step"])
+            elif m["status"] == "interrupted":
+                break
+    assert seen == list(range(done["steps"]))
+    # an interrupted run keeps and exports the steps it computed
+    tum = api.get(f"/api/runs/{rid}/trajectory.tum").text.strip().splitlines()
+    assert len([r for r in tum if not r.startswith("#")]) == done["steps"]
+
+
+def test_bad_logs_are_refused_with_a_reason_and_leave_nothing(
+    api: httpx.Client, server: LiveServer, tmp_path: Path
+) -> None:
+    before = api.get("/api/sources").json()
+    bad_line = carmen_slice(tmp_path, 200).read_bytes()
+    lines = gzip.decompress(bad_line).decode().splitlines(keepends=True)
+    flaser = next(i for i, line in enumerate(lines) if line.startswith("FLASER"))
+    parts = lines[flaser].split()
+    parts[5] = "x0.7"  # a range that is not a number
+    lines[flaser] = " ".join(parts) + "\n"
+    cases = {
+        "broken.log": ("".join(lines).encode(), f"broken.log:{flaser + 1}: FLASER range"),
+        "empty-scans.log": (b"PARAM robot_x 0\nODOM 0 0 0 0 0 0 1.0 host 1.0\n", "no FLASER"),
+        "noise.npz": (b"this is not an npz", "not a readable npz"),
+        "trunc.log.gz": (bad_line[: len(bad_line) // 2], "trunc.log.gz"),
+    }
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as zf:
+        zf.writestr("drive/vehicle.toml", "not = [valid toml\n")
+        zf.writestr("drive/lidar.csv", "t_s,r_0\n0,1\n")
+    cases["sensor.zip"] = (buf.getvalue(), "sensor.zip/vehicle.toml")
+    for name, (data, reason) in cases.items():
+        r = api.post(f"/api/sources?filename={name}", content=data)
+        assert r.status_code == 422, (name, r.text)
+        assert reason in r.json()["detail"], (name, r.json())
+        assert str(server.settings.data_dir) not in r.json()["detail"]
+    assert api.get("/api/sources").json() == before
+    uploads = Path(server.settings.data_dir) / "uploads"
+    assert list(uploads.iterdir()) == []
+
+
+def test_a_zip_of_the_seed_sensor_folder_is_a_slam_source(
+    api: httpx.Client, tmp_path: Path
+) -> None:
+    drive = write_sensor_drive(tmp_path / "drive", seed=1, duration_s=3.0)
+    shutil.rmtree(drive / "stereo")  # not needed by SLAM; keeps the upload small
+    archive = shutil.make_archive(str(tmp_path / "sensor"), "zip", tmp_path, "drive")
+    r = api.post("/api/sources?filename=sensor.zip", content=Path(archive).read_bytes())
+    assert r.status_code == 201, r.text
+    src = r.json()
+    assert src["kind"] == "slam" and src["codec"] == "sensor_csv" and src["has_track"]
+    assert src["frames"] >= 20
+
+
+def test_slam_run_parameters_are_validated_naming_the_field(
+    api: httpx.Client, log_source: dict[str, Any]
+) -> None:
+    sid = log_source["id"]
+    cases = [
+        ({"kind": "slam", "source_id": sid, "particles": 0}, "particles"),
+        ({"kind": "slam", "source_id": sid, "seed": -1}, "seed"),
+        ({"kind": "slam", "source_id": sid, "odometry_noise": {"sigma_xy_m": -1}}, "sigma_xy_m"),
+        ({"kind": "slam", "source_id": sid, "particle": 5}, "particle"),
+        ({"kind": "slam", "source_id": sid, "params": {"grid": {"cel_m": 1}}}, "params.grid.cel_m"),
+        ({"kind": "slam", "source_id": sid, "params": {"beta": -1.0}}, "params.beta"),
+    ]
+    for body, field in cases:
+        r = api.post("/api/runs", json=body)
+        assert r.status_code == 422, (body, r.text)
+        assert field in json.dumps(r.json()["detail"]), (body, r.json())
+    assert api.post("/api/runs", json={"kind": "slam", "source_id": "src-nope"}).status_code == 404
+    # a SLAM log is not a drive video, and a visual run's routes refuse a SLAM run
+    r = api.post("/api/runs", json={"map_id": "map-nope", "query_id": sid})
+    assert r.status_code == 404  # the map is looked up first
+    r = api.post("/api/maps", json={"source_id": sid})
+    assert r.status_code == 422 and "SLAM log" in r.json()["detail"]
+
+
+def test_openapi_documents_the_slam_routes(api: httpx.Client) -> None:
+    spec = api.get("/openapi.json").json()
+    paths = spec["paths"]
+    for path in ("/api/runs/{run_id}/steps/{k}/grid.png", "/api/runs/{run_id}/steps/{k}/scan"):
+        responses = paths[path]["get"]["responses"]
+        assert {"200", "404", "409"} <= set(responses), path
+    body = paths["/api/runs"]["post"]["requestBody"]["content"]["application/json"]["schema"]
+    assert "SlamRunCreate" in json.dumps(body) and "RunCreate" in json.dumps(body)
+    assert "SlamStepOut" in json.dumps(paths["/api/runs/{run_id}/steps/{k}"]["get"])
