@@ -13,7 +13,9 @@ collapses the segments after k onto the point of step k, so scrubbing never chan
 of segments and stays a property update. Positions are local ENU metres (x east, y north,
 z up); particles float ``PARTICLE_Z_M`` above the ground.
 
-Every viewer of the viser server sees the presenter's current run and step.
+Every viewer of the viser server sees the presenter's current run and step. A PF-SLAM run is
+drawn by :class:`app.scene_slam.SlamLayers` (:meth:`Presenter.show_slam`); switching between a
+visual and a SLAM run clears the scene.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import socket
 import threading
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -30,6 +33,9 @@ import viser.transforms
 
 from vizloc.keyframes import KeyframeMap
 from vizloc.store import RunStore
+
+if TYPE_CHECKING:
+    from app.scene_slam import SlamLayers
 
 PARTICLE_Z_M = 0.4
 TRAIL_Z_M = 0.2
@@ -150,6 +156,7 @@ class Presenter:
         self._frustum_of: set[int] = set()
         self._belief: viser.LineSegmentsHandle | None = None
         self._belief_edges = np.zeros(2)
+        self._slam: SlamLayers | None = None
 
     @property
     def port(self) -> int:
@@ -307,6 +314,10 @@ class Presenter:
     ) -> Shown:
         """Show step ``k`` of run ``run_id`` (static layers are re-sent only on a change)."""
         with self._lock:
+            if self._slam is not None:  # a SLAM run was shown: start from an empty scene
+                self.server.scene.reset()
+                self._slam = None
+                self._map_key = None
             if map_key != self._map_key:
                 self._set_map(map_key, kmap)
                 self._run_id = None
@@ -359,6 +370,27 @@ class Presenter:
                     belief = belief_histogram(s, rec["log_weights"], self._belief_edges)
                     self._belief.colors = np.repeat(heat_colors(belief)[:, None, :], 2, axis=1)
             self._n = len(pts)
+            self._step = k
+            return Shown(run_id, k, self._n)
+
+    def show_slam(self, run_id: str, store: RunStore, k: int, capacity: int) -> Shown:
+        """Show step ``k`` of the PF-SLAM run ``run_id`` (see app.scene_slam)."""
+        from app.scene_slam import SlamLayers
+
+        with self._lock:
+            fresh = self._slam is None or self._slam.run_id != run_id
+            if fresh:
+                self.server.scene.reset()
+                self._map_key = None
+                self._run_id = None
+                self._cloud = self._est_trail = self._truth_trail = None
+                self._estimate = self._best = self._belief = None
+                self._slam = SlamLayers(self.server, run_id)
+            assert self._slam is not None
+            self._n = self._slam.show(store, k, capacity)
+            if fresh:
+                self._slam.look_at(store)
+            self._run_id = run_id
             self._step = k
             return Shown(run_id, k, self._n)
 

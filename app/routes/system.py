@@ -31,6 +31,11 @@ async def put_scene(body: SceneIn, state: StateDep) -> dict[str, object]:
     n = 0 if store is None else len(store)
     if store is None or body.step >= n:
         raise HTTPException(404, f"step {body.step} of run {body.run_id} does not exist ({n})")
+    if run["kind"] == "slam":
+        shown = await run_in_threadpool(
+            presenter.show_slam, body.run_id, store, body.step, run["total"] or n
+        )
+        return {"run_id": shown.run_id, "step": shown.step, "n_particles": shown.n_particles}
     kmap = state.kmap(run["map_id"])
     shown = await run_in_threadpool(
         presenter.show, body.run_id, run["map_id"], kmap, store, body.step, run["total"] or n

@@ -202,6 +202,12 @@ function wire() {
 async function main() {
   if (!runId) { $("#run-title").textContent = "no run given (?run=…)"; return; }
   $("#run-title").textContent = runId;
+  const first = await api(`/api/runs/${runId}`);
+  if (first.kind === "slam") { // a PF-SLAM run has its own panels (slam_player.js)
+    const { startSlamPlayer } = await import("./slam_player.js");
+    startSlamPlayer(first);
+    return;
+  }
   for (const [id, name] of [["#export-tum", "trajectory.tum"], ["#export-csv", "trajectory.csv"], ["#export-report", "report.html"]]) {
     $(id).href = `/api/runs/${runId}/${name}`;
   }

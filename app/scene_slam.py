@@ -1,0 +1,239 @@
+"""The viser layers of a PF-SLAM run: a view of its recorded steps, no algorithm.
+
+* the occupancy grid of the cursor step on the ground (``z = 0``), an image texture: sent only
+  when the shown step changes, re-created only when the grid grew (new size or origin);
+  grids are upscaled nearest-neighbour so cells stay sharp (at most ``GRID_MAX_PX`` a side);
+* the particles, a point cloud coloured by normalised weight (as visual runs);
+* the SLAM (red), dead-reckoning (orange) and truth (green) trails: fixed buffers of one segment
+  per step, sent once per run; showing step k collapses the segments after k onto point k;
+* the current scan rays from the estimate to each beam's return (cyan), and the estimate's frame.
+
+Positions are map-frame metres (the first scan at the origin), z up. The grid image's rows are
+north up (:func:`vizloc.slam.grid.probability_image`), which is the image's +y in viser.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import cv2
+import numpy as np
+import viser
+
+from app.scene import weight_colors
+from vizloc.slam.grid import GridConfig, probability_image
+from vizloc.slam.replay import grid_at, scan_world
+from vizloc.store import RunStore
+
+GRID_MAX_PX = 1024
+PARTICLE_Z_M = 0.15
+TRAIL_Z_M = 0.08
+SCAN_Z_M = 0.05
+SLAM_RGB = (217, 45, 32)
+DR_RGB = (247, 144, 9)
+TRUTH_RGB = (18, 183, 106)
+SCAN_RGB = (6, 174, 212)
+_TRAIL_FIELDS = ("best_pose", "dead_reckoning")
+
+
+def grid_texture(units_img: np.ndarray) -> np.ndarray:
+    """``(h, w, 3)`` uint8 RGB texture of a north-up grid image ``(H, W)`` uint8."""
+    h, w = units_img.shape
+    side = max(h, w)
+    if side <= GRID_MAX_PX:
+        f = max(1, GRID_MAX_PX // side)
+        img = np.repeat(np.repeat(units_img, f, axis=0), f, axis=1)
+    else:
+        s = GRID_MAX_PX / side
+        size = (max(1, round(w * s)), max(1, round(h * s)))
+        img = cv2.resize(units_img, size, interpolation=cv2.INTER_AREA)
+    return np.ascontiguousarray(np.repeat(img[:, :, None], 3, axis=2))
+
+
+def _segments(xy: np.ndarray, z: float) -> np.ndarray:
+    """``(max(P-1, 1), 2, 3)`` consecutive segments through ``(P, 2)`` points."""
+    p = np.concatenate([xy, np.full((len(xy), 1), z)], axis=1)
+    if len(p) < 2:
+        p = np.repeat(p[:1], 2, axis=0)
+    return np.stack([p[:-1], p[1:]], axis=1).astype(np.float32)
+
+
+def _collapsed(full: np.ndarray, k: int) -> np.ndarray:
+    out = full.copy()
+    if k < len(out):
+        out[k:] = full[max(k - 1, 0), 1] if k > 0 else full[0, 0]
+    return out
+
+
+def _filled(xy: np.ndarray, n: int) -> np.ndarray:
+    """Unknown rows (NaN, and rows past ``n``) repeat the last known point (or the first)."""
+    out = xy.copy()
+    good = np.isfinite(out[:, 0])
+    good[n:] = False
+    if not good.any():
+        return np.zeros_like(out)
+    idx = np.where(good, np.arange(len(out)), 0)
+    np.maximum.accumulate(idx, out=idx)
+    first = int(np.argmax(good))
+    idx[:first] = first
+    return out[idx]
+
+
+class SlamLayers:
+    """The handles of one SLAM run in a viser scene (``/slam/...``)."""
+
+    def __init__(self, server: viser.ViserServer, run_id: str) -> None:
+        self.server = server
+        self.run_id = run_id
+        self.capacity = 0
+        self._known = 0
+        self._xy: dict[str, np.ndarray] = {}
+        self._full: dict[str, np.ndarray] = {}
+        self._trails: dict[str, viser.LineSegmentsHandle] = {}
+        self._grid: viser.ImageHandle | None = None
+        self._grid_key: tuple[Any, ...] | None = None
+        self._grid_step: int | None = None
+        self._cloud: viser.PointCloudHandle | None = None
+        self._rays: viser.LineSegmentsHandle | None = None
+        self._estimate: viser.FrameHandle | None = None
+        self._n = 0
+
+    # -- trails ----------------------------------------------------------------------------
+    def _read_trails(self, store: RunStore, start: int, n: int) -> None:
+        for k in range(start, n):
+            rec = store.read(k, fields=_TRAIL_FIELDS)
+            self._xy["slam"][k] = np.asarray(rec["best_pose"])[:2]
+            self._xy["dr"][k] = np.asarray(rec["dead_reckoning"])[:2]
+            truth = rec.get("truth_map_pose")
+            if truth is not None:
+                self._xy["truth"][k] = truth[:2]
+        self._known = n
+
+    def _set_trails(self, store: RunStore, capacity: int) -> None:
+        n = len(store)
+        self.capacity = max(capacity, n, 1)
+        self._xy = {k: np.full((self.capacity, 2), np.nan) for k in ("slam", "dr", "truth")}
+        self._read_trails(store, 0, n)
+        self._refill(n)
+        scene = self.server.scene
+        for name, rgb, width in (
+            ("truth", TRUTH_RGB, 3.0),
+            ("dr", DR_RGB, 3.0),
+            ("slam", SLAM_RGB, 4.0),
+        ):
+            self._trails[name] = scene.add_line_segments(
+                f"/slam/trail_{name}",
+                self._full[name],
+                rgb,
+                thickness=width,
+                thickness_units="screen",
+                visible=name != "truth" or bool(np.isfinite(self._xy["truth"][:, 0]).any()),
+            )
+
+    def _refill(self, n: int) -> None:
+        self._full = {k: _segments(_filled(v, n), TRAIL_Z_M) for k, v in self._xy.items()}
+
+    # -- per step --------------------------------------------------------------------------
+    def _show_grid(self, store: RunStore, k: int) -> None:
+        if self._grid_step == k:
+            return  # nothing changed: no image is sent
+        grid = grid_at(store, k)
+        img = grid_texture(probability_image(grid, GridConfig(**store.meta["config"]["grid"])))
+        h, w = grid.shape
+        width_m, height_m = w * grid.cell_m, h * grid.cell_m
+        key = (grid.shape, grid.origin_xy_m, grid.cell_m)
+        centre = (grid.origin_xy_m[0] + width_m / 2, grid.origin_xy_m[1] + height_m / 2, 0.0)
+        if self._grid is None or key != self._grid_key:
+            self._grid = self.server.scene.add_image(
+                "/slam/grid", img, width_m, height_m, format="png", position=centre
+            )
+            self._grid_key = key
+        else:
+            self._grid.image = img
+        self._grid_step = k
+
+    def show(self, store: RunStore, k: int, capacity: int) -> int:
+        """Show step ``k``; returns the number of particles shown."""
+        n = len(store)
+        if not self._trails or capacity > self.capacity:
+            self._set_trails(store, capacity)
+        elif n > self._known:  # a live run grew
+            self._read_trails(store, self._known, n)
+            self._refill(n)
+            if np.isfinite(self._xy["truth"][:, 0]).any():
+                self._trails["truth"].visible = True
+        rec = store.read(
+            k,
+            fields=(
+                "particles",
+                "log_w",
+                "best_pose",
+                "scan_ranges_m",
+                "scan_angles_rad",
+                "scan_valid",
+            ),
+        )
+        p = np.asarray(rec["particles"], dtype=np.float64)
+        pts = np.concatenate([p[:, :2], np.full((len(p), 1), PARTICLE_Z_M)], axis=1)
+        pts = pts.astype(np.float32)
+        colors = weight_colors(np.asarray(rec["log_w"]))
+        pose = np.asarray(rec["best_pose"], dtype=np.float64)
+        rays = None
+        if "scan_ranges_m" in rec:
+            ends, hit = scan_world(rec, pose)
+            e = ends[hit]
+            start = np.broadcast_to([pose[0], pose[1], SCAN_Z_M], (len(e), 3))
+            end = np.concatenate([e, np.full((len(e), 1), SCAN_Z_M)], axis=1)
+            rays = np.stack([start, end], axis=1).astype(np.float32)
+            if len(rays) == 0:
+                rays = np.zeros((1, 2, 3), np.float32)
+        scene = self.server.scene
+        with self.server.atomic():
+            self._show_grid(store, k)
+            for name, handle in self._trails.items():
+                handle.points = _collapsed(self._full[name], k)
+            if self._cloud is None or len(pts) != self._n:
+                self._cloud = scene.add_point_cloud(
+                    "/slam/particles",
+                    pts,
+                    colors,
+                    point_size=0.08,
+                    point_shape="circle",
+                    point_shading="flat",
+                )
+            else:
+                self._cloud.points = pts
+                self._cloud.colors = colors
+            if rays is not None:
+                if self._rays is None or self._rays.points.shape != rays.shape:
+                    self._rays = scene.add_line_segments(
+                        "/slam/scan", rays, SCAN_RGB, thickness=1.0, thickness_units="screen"
+                    )
+                else:
+                    self._rays.points = rays
+            if self._estimate is None:
+                self._estimate = scene.add_frame(
+                    "/slam/estimate", axes_length=0.6, axes_radius=0.04, origin_radius=0.08
+                )
+            yaw = float(pose[2])
+            self._estimate.position = (float(pose[0]), float(pose[1]), TRAIL_Z_M)
+            self._estimate.wxyz = (float(np.cos(yaw / 2)), 0.0, 0.0, float(np.sin(yaw / 2)))
+        self._n = len(pts)
+        return self._n
+
+    def look_at(self, store: RunStore) -> None:
+        """Point the cameras at the part of the map the run covers (on a new run)."""
+        n = len(store)
+        if n == 0:
+            return
+        xy = self._xy["slam"][:n]
+        good = xy[np.isfinite(xy[:, 0])]
+        lo, hi = good.min(axis=0) - 5.0, good.max(axis=0) + 5.0
+        centre = (lo + hi) / 2
+        extent = float(max(hi - lo))
+        cam = self.server.initial_camera
+        cam.look_at = (float(centre[0]), float(centre[1]), 0.0)
+        cam.position = (float(centre[0]), float(centre[1] - 0.3 * extent), 1.8 * extent + 5.0)
+        for client in self.server.get_clients().values():
+            client.camera.look_at = cam.look_at
+            client.camera.position = cam.position

@@ -1,0 +1,332 @@
+// Run player of a PF-SLAM run: the same scrub bar, keys, play/step and job controls as a
+// visual run (player.js hands over here), with the occupancy grid of the cursor step drawn on a
+// canvas under the scan rays, the particles and the SLAM / dead-reckoning / truth trajectories,
+// the ESS and error time series, and the viser view following the cursor.
+import { api, fmt } from "./api.js";
+import { stepAt, timeSeries } from "./charts.js";
+
+const $ = (sel) => document.querySelector(sel);
+const FINAL = ["done", "failed", "interrupted"];
+const BASE_RATE = 8; // steps per second at 1×
+const COLORS = { slam: "#d92d20", dr: "#f79009", truth: "#12b76a", scan: "#06aed4", particle: "#2563eb" };
+
+const params = new URLSearchParams(location.search);
+const runId = params.get("run");
+const state = {
+  run: null,
+  series: null,
+  cursor: Number(params.get("step") || 0),
+  shown: null,
+  view: null, // { step, grid (Image), scan }
+  loading: false,
+  playing: null,
+  sceneBusy: false,
+  sceneWanted: null,
+  viserPort: null,
+};
+
+function emptySeries() {
+  return { step: [], t_s: [], ess: [], resampled: [], score: [], error_m: [], slam: [], dr: [], truth: [] };
+}
+
+function nSteps() { return state.series ? state.series.step.length : 0; }
+
+function setStatus(run) {
+  state.run = run;
+  $("#run-status").textContent = `PF-SLAM · ${run.status} · ${run.steps}/${run.total} steps`;
+  $("#run-status").className = `sub status-${run.status}`;
+  const active = !FINAL.includes(run.status);
+  $("#job-pause").disabled = !(active && run.status !== "paused");
+  $("#job-resume").disabled = run.status !== "paused";
+  $("#job-step").disabled = run.status !== "paused";
+}
+
+function setCursor(k, { push = true } = {}) {
+  const n = nSteps();
+  if (n === 0) return;
+  k = Math.max(0, Math.min(n - 1, Math.round(k)));
+  state.cursor = k;
+  $("#scrub").value = String(k);
+  $("#cursor-label").textContent = `${k} / ${n - 1}`;
+  if (push) {
+    const url = new URL(location.href);
+    url.searchParams.set("step", String(k));
+    history.replaceState(null, "", url);
+  }
+  drawSeries();
+  loadStep();
+  syncScene();
+}
+
+function dist(a, b) { return a && b ? Math.hypot(a[0] - b[0], a[1] - b[1]) : null; }
+
+function drawSeries() {
+  const s = state.series;
+  if (!s) return;
+  timeSeries($("#chart-slam-ess"), [{ values: s.ess, color: "#067647" }], state.cursor);
+  const drErr = s.dr.map((p, i) => dist(p, s.truth[i]));
+  timeSeries($("#chart-slam-error"), [
+    { values: drErr, color: COLORS.dr },
+    { values: s.error_m, color: COLORS.slam },
+  ], state.cursor);
+}
+
+function loadImage(src) {
+  return new Promise((resolve, reject) => {
+    const img = new Image();
+    img.onload = () => resolve(img);
+    img.onerror = () => reject(new Error(`could not load ${src}`));
+    img.src = src;
+  });
+}
+
+// Fetch and show the cursor step; a newer cursor while loading is fetched right after.
+async function loadStep() {
+  if (state.loading) return;
+  state.loading = true;
+  try {
+    while (state.shown !== state.cursor) {
+      const k = state.cursor;
+      const base = `/api/runs/${runId}/steps/${k}`;
+      const [step, grid] = await Promise.all([api(base), loadImage(`${base}/grid.png`)]);
+      const scan = step.has_scan ? await api(`${base}/scan`) : null;
+      state.view = { step, grid, scan };
+      renderStep(step);
+      drawMap();
+      state.shown = k;
+    }
+  } catch (e) {
+    $("#run-status").textContent = e.message;
+  } finally {
+    state.loading = false;
+  }
+}
+
+function xy(p) { return p ? `${fmt(p[0], 2)}, ${fmt(p[1], 2)}` : "–"; }
+
+function renderStep(s) {
+  $("#s-step").textContent = String(s.step);
+  $("#s-scan").textContent = String(s.scan_index);
+  $("#s-t").textContent = fmt(s.t_s, 2);
+  $("#s-pose").textContent = `${xy(s.pose)} · ${fmt((s.pose[2] * 180) / Math.PI, 1)}`;
+  $("#s-dr").textContent = xy(s.dead_reckoning);
+  $("#s-truth").textContent = xy(s.truth_pose);
+  $("#s-error").textContent = fmt(s.error_m, 3);
+  $("#s-ess").textContent = `${fmt(s.ess, 1)} / ${s.n_particles}`;
+  $("#s-resampled").classList.toggle("on", s.resampled);
+  document.body.dataset.step = String(s.step);
+}
+
+// Bounding box [x0, x1, y0, y1] of the trajectories up to the step and the step's scan hits,
+// with a 3 m margin and at least 12 m a side; clipped to the grid ``whole``.
+function seenBox(s, scan, whole) {
+  let x0 = Infinity, x1 = -Infinity, y0 = Infinity, y1 = -Infinity;
+  const add = (p) => { if (p) { x0 = Math.min(x0, p[0]); x1 = Math.max(x1, p[0]); y0 = Math.min(y0, p[1]); y1 = Math.max(y1, p[1]); } };
+  const ser = state.series;
+  for (const name of ["slam", "dr", "truth"]) for (let i = 0; i <= s.step && i < ser[name].length; i++) add(ser[name][i]);
+  add(s.pose);
+  if (scan) scan.endpoints_xy_m.forEach((e, i) => { if (scan.hit[i]) add(e); });
+  const m = 3, min = 12;
+  x0 -= m; x1 += m; y0 -= m; y1 += m;
+  const cx = (x0 + x1) / 2, cy = (y0 + y1) / 2;
+  const hw = Math.max((x1 - x0) / 2, min / 2), hh = Math.max((y1 - y0) / 2, min / 2);
+  return [Math.max(cx - hw, whole[0]), Math.min(cx + hw, whole[1]), Math.max(cy - hh, whole[2]), Math.min(cy + hh, whole[3])];
+}
+
+// The map canvas: grid image of the step, then trajectories, scan rays, particles and the pose.
+function drawMap() {
+  const v = state.view;
+  const canvas = $("#slam-map");
+  if (!v) return;
+  const dpr = window.devicePixelRatio || 1;
+  const cw = canvas.clientWidth || 600, ch = canvas.clientHeight || 500;
+  if (canvas.width !== Math.round(cw * dpr) || canvas.height !== Math.round(ch * dpr)) {
+    canvas.width = Math.round(cw * dpr);
+    canvas.height = Math.round(ch * dpr);
+  }
+  const ctx = canvas.getContext("2d");
+  ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
+  ctx.fillStyle = "#808080";
+  ctx.fillRect(0, 0, cw, ch);
+  const s = v.step;
+  const [rows, cols] = s.grid_shape;
+  const [ox, oy] = s.grid_origin_xy_m;
+  const cell = s.grid_cell_m;
+  // world window: the whole grid, 20 m around the robot, or (default) what the run has seen:
+  // the trajectories so far and this scan, with a margin
+  let x0 = ox, x1 = ox + cols * cell, y0 = oy, y1 = oy + rows * cell;
+  if ($("#l-follow").checked) {
+    const half = 10;
+    x0 = s.pose[0] - half; x1 = s.pose[0] + half; y0 = s.pose[1] - half; y1 = s.pose[1] + half;
+  } else if (!$("#l-whole").checked) {
+    [x0, x1, y0, y1] = seenBox(s, v.scan, [x0, x1, y0, y1]);
+  }
+  const scale = Math.min(cw / (x1 - x0), ch / (y1 - y0)); // px per metre
+  const offX = (cw - (x1 - x0) * scale) / 2, offY = (ch - (y1 - y0) * scale) / 2;
+  const px = (x) => offX + (x - x0) * scale;
+  const py = (y) => offY + (y1 - y) * scale; // north up
+  ctx.imageSmoothingEnabled = scale * cell < 1; // smooth only when cells are below a pixel
+  ctx.imageSmoothingQuality = "high";
+  ctx.drawImage(v.grid, px(ox), py(oy + rows * cell), cols * cell * scale, rows * cell * scale);
+  const upto = s.step;
+  const ser = state.series;
+  if ($("#l-trails").checked && ser) {
+    // truth last and thinner, dashed: where SLAM is right it lies on the SLAM line
+    for (const [name, color, width] of [["dr", COLORS.dr, 3], ["slam", COLORS.slam, 3], ["truth", COLORS.truth, 1.5]]) {
+      const pts = ser[name];
+      ctx.strokeStyle = color;
+      ctx.lineWidth = width;
+      ctx.setLineDash(name === "truth" ? [6, 4] : []);
+      ctx.beginPath();
+      let pen = false;
+      for (let i = 0; i <= upto && i < pts.length; i++) {
+        const p = pts[i];
+        if (!p) { pen = false; continue; }
+        if (pen) ctx.lineTo(px(p[0]), py(p[1])); else ctx.moveTo(px(p[0]), py(p[1]));
+        pen = true;
+      }
+      ctx.stroke();
+    }
+    ctx.setLineDash([]);
+  }
+  if ($("#l-scan").checked && v.scan) {
+    const [sx, sy] = v.scan.origin;
+    ctx.lineWidth = 1;
+    ctx.strokeStyle = "rgba(6, 174, 212, 0.35)";
+    ctx.beginPath();
+    v.scan.endpoints_xy_m.forEach((e, i) => {
+      if (!v.scan.hit[i]) return;
+      ctx.moveTo(px(sx), py(sy)); ctx.lineTo(px(e[0]), py(e[1]));
+    });
+    ctx.stroke();
+    ctx.fillStyle = COLORS.scan;
+    v.scan.endpoints_xy_m.forEach((e, i) => {
+      if (v.scan.hit[i]) ctx.fillRect(px(e[0]) - 1.5, py(e[1]) - 1.5, 3, 3);
+    });
+  }
+  if ($("#l-particles").checked && s.particles) {
+    ctx.fillStyle = COLORS.particle;
+    const p = s.particles;
+    for (let i = 0; i < p.x_m.length; i++) {
+      ctx.beginPath();
+      ctx.arc(px(p.x_m[i]), py(p.y_m[i]), 2.5, 0, 2 * Math.PI);
+      ctx.fill();
+    }
+  }
+  // the estimate: a red arrow along its yaw
+  const [ex, ey, yaw] = s.pose;
+  const len = Math.max(12, 0.6 * scale);
+  ctx.strokeStyle = COLORS.slam;
+  ctx.fillStyle = COLORS.slam;
+  ctx.lineWidth = 3;
+  ctx.beginPath();
+  ctx.moveTo(px(ex), py(ey));
+  ctx.lineTo(px(ex) + len * Math.cos(yaw), py(ey) - len * Math.sin(yaw));
+  ctx.stroke();
+  ctx.beginPath();
+  ctx.arc(px(ex), py(ey), 4, 0, 2 * Math.PI);
+  ctx.fill();
+  ctx.lineWidth = 1;
+  // scale bar
+  const bar = [1, 2, 5, 10, 20, 50].find((m) => m * scale >= 60) || 100;
+  ctx.fillStyle = "#101828";
+  ctx.fillRect(12, ch - 16, bar * scale, 4);
+  ctx.font = "12px system-ui, sans-serif";
+  ctx.fillText(`${bar} m`, 12, ch - 22);
+  canvas.dataset.step = String(s.step);
+}
+
+// Ask the presenter to show the cursor step (one request in flight; the latest wins).
+async function syncScene() {
+  state.sceneWanted = state.cursor;
+  if (state.sceneBusy || !state.viserPort) return;
+  state.sceneBusy = true;
+  try {
+    while (state.sceneWanted !== null) {
+      const k = state.sceneWanted;
+      state.sceneWanted = null;
+      await api("/api/scene", { method: "PUT", json: { run_id: runId, step: k } });
+      document.body.dataset.sceneStep = String(k);
+    }
+  } catch (e) {
+    console.warn("scene", e);
+  } finally {
+    state.sceneBusy = false;
+  }
+}
+
+function play(on) {
+  if (state.playing) { clearInterval(state.playing); state.playing = null; }
+  $("#play").textContent = on ? "❚❚ pause" : "▶ play";
+  if (!on) return;
+  const rate = BASE_RATE * Number($("#speed").value);
+  state.playing = setInterval(() => {
+    if (state.cursor >= nSteps() - 1) {
+      if (FINAL.includes(state.run.status)) play(false);
+      return;
+    }
+    setCursor(state.cursor + 1);
+  }, 1000 / rate);
+}
+
+function connectLive() {
+  const proto = location.protocol === "https:" ? "wss" : "ws";
+  const ws = new WebSocket(`${proto}://${location.host}/api/runs/${runId}/live?start=${nSteps()}`);
+  ws.onmessage = (ev) => {
+    const msg = JSON.parse(ev.data);
+    if (msg.type === "step") {
+      const s = state.series;
+      const follow = state.cursor >= nSteps() - 1;
+      s.step.push(msg.step); s.t_s.push(msg.t_s); s.ess.push(msg.ess);
+      s.resampled.push(msg.resampled); s.score.push(msg.score); s.error_m.push(msg.error_m);
+      s.slam.push(msg.pose.slice(0, 2)); s.dr.push(msg.dead_reckoning.slice(0, 2));
+      s.truth.push(msg.truth_pose ? msg.truth_pose.slice(0, 2) : null);
+      $("#scrub").max = String(nSteps() - 1);
+      if (follow && !state.playing) setCursor(nSteps() - 1, { push: false });
+      else { $("#cursor-label").textContent = `${state.cursor} / ${nSteps() - 1}`; drawSeries(); }
+    } else if (msg.type === "status") {
+      setStatus({ ...state.run, status: msg.status, steps: msg.steps, total: msg.total });
+    }
+  };
+}
+
+async function control(action) {
+  try { setStatus(await api(`/api/runs/${runId}/${action}`, { method: "POST" })); } catch (e) { alert(e.message); }
+}
+
+function wire() {
+  $("#scrub").addEventListener("input", (e) => setCursor(Number(e.target.value)));
+  $("#play").addEventListener("click", () => play(!state.playing));
+  $("#speed").addEventListener("change", () => { if (state.playing) play(true); });
+  $("#job-pause").addEventListener("click", () => control("pause"));
+  $("#job-resume").addEventListener("click", () => control("resume"));
+  $("#job-step").addEventListener("click", () => control("step"));
+  for (const id of ["#l-scan", "#l-particles", "#l-trails", "#l-follow", "#l-whole"]) $(id).addEventListener("change", drawMap);
+  for (const id of ["#chart-slam-ess", "#chart-slam-error"]) {
+    $(id).addEventListener("click", (e) => setCursor(stepAt(e.currentTarget, e, nSteps())));
+  }
+  document.addEventListener("keydown", (e) => {
+    if (e.target.tagName === "INPUT" && e.target.type !== "range" && e.target.type !== "checkbox") return;
+    if (e.key === "ArrowRight") { setCursor(state.cursor + 1); e.preventDefault(); }
+    else if (e.key === "ArrowLeft") { setCursor(state.cursor - 1); e.preventDefault(); }
+    else if (e.key === " ") { play(!state.playing); e.preventDefault(); }
+  });
+  window.addEventListener("resize", () => { drawSeries(); drawMap(); });
+}
+
+export async function startSlamPlayer(run) {
+  document.body.classList.add("slam");
+  $("#visual-panels").hidden = true;
+  $("#slam-panels").hidden = false;
+  $("#export-tum").href = `/api/runs/${runId}/trajectory.tum`;
+  $("#export-csv").href = `/api/runs/${runId}/trajectory.csv`;
+  wire();
+  const [series, config] = await Promise.all([api(`/api/runs/${runId}/series`), api("/api/config")]);
+  state.viserPort = config.viser_port;
+  setStatus(run);
+  state.series = series.steps ? series : emptySeries();
+  if (config.viser_port) $("#slam-viser").src = `${location.protocol}//${location.hostname}:${config.viser_port}/`;
+  $("#scrub").max = String(Math.max(0, nSteps() - 1));
+  if (!FINAL.includes(run.status)) connectLive();
+  if (nSteps()) setCursor(Math.min(state.cursor, nSteps() - 1), { push: false });
+}
