@@ -1,10 +1,12 @@
 """The ready demo: a generated drive catalogued, its map built, one finished and one live run.
 
 ``seed_demo(state, drive_dir)`` expects the folder ``vizloc synth`` writes (``map.mp4``,
-``query.mp4``, ``map_track.csv``, ``query_track.csv``). It goes through the same functions as
-the API routes: import the two drives, build the map, run the query to the end, then start a
-second run that computes live (``live_delay_s`` between steps) so a viewer watches the
-particles converge.
+``query.mp4``, ``map_track.csv``, ``query_track.csv``) and, when present, the SLAM sensor
+drive in ``slam/`` (:func:`vizloc.demo.ensure_sensor_drive`). It goes through the same
+functions as the API routes: import the drives, start a PF-SLAM run over the sensor drive (it
+computes beside the map build and finishes in seconds), build the map, run the query to the end,
+then start a second run that computes live (``live_delay_s`` between steps) so a viewer watches
+the particles converge.
 """
 
 from __future__ import annotations
@@ -15,8 +17,9 @@ from pathlib import Path
 
 from app.routes.maps import create_map
 from app.routes.runs import create_run
+from app.routes.slam import create_slam_run
 from app.routes.sources import import_local
-from app.schemas import MapCreate, RunCreate
+from app.schemas import MapCreate, RunCreate, SlamRunCreate
 from app.state import AppState
 
 log = logging.getLogger(__name__)
@@ -41,6 +44,7 @@ def seed_demo(
     particles: int = 1000,
     live_delay_s: float = 0.25,
     keyframe_spacing_m: float = 1.0,
+    slam_particles: int = 30,
 ) -> dict[str, str]:
     """Populate an empty data folder with the demo; returns the ids (``map``, ``done_run``…)."""
     d = Path(drive_dir)
@@ -50,6 +54,13 @@ def seed_demo(
         MapCreate(source_id=src_map["id"], keyframe_spacing_m=keyframe_spacing_m), state
     )
     ids = {"map_source": src_map["id"], "query_source": src_query["id"], "map": kmap.id}
+    if (d / "slam" / "vehicle.toml").is_file():
+        src_slam = import_local(state, d / "slam")
+        slam = create_slam_run(
+            SlamRunCreate(kind="slam", source_id=src_slam["id"], particles=slam_particles),
+            state,
+        )
+        ids.update(slam_source=src_slam["id"], slam_run=slam["id"])
     if _wait(state, "map", kmap.id, 600) != "done":
         log.error("demo map %s did not build", kmap.id)
         return ids

@@ -31,14 +31,17 @@ def serve_demo(folder: Path, settings: Settings | None = None) -> None:
     """Generate the demo drive into ``folder/drive`` (once), then serve the dashboard on it.
 
     The data folder is ``folder/data`` unless ``settings`` names one; an empty data folder is
-    seeded with the map, a finished run and a live run (:func:`app.demo.seed_demo`).
+    seeded with the map, a finished run and a live run (:func:`app.demo.seed_demo`), and a
+    finished PF-SLAM run on the generated sensor drive ``folder/drive/slam``.
     """
+    from vizloc.demo import ensure_sensor_drive
     from vizloc.synth import generate_drive
 
     folder = Path(folder)
     drive = folder / "drive"
     if not (drive / "manifest.json").is_file():
         generate_drive(drive)
+    ensure_sensor_drive(drive)
     base = settings or Settings()
     if "data_dir" not in base.model_fields_set:
         base = base.model_copy(update={"data_dir": folder / "data"})

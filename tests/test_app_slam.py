@@ -26,6 +26,7 @@ from websockets.sync.client import connect
 from app.settings import Settings
 from app.testing import LiveServer
 from vizloc.datasets import datasets_root
+from vizloc.slam.synth import SynthConfig as SensorSynthConfig
 from vizloc.slam.synth import write_sensor_drive
 
 ACES = "carmen_2d_laser/aces-corrected.log.gz"
@@ -324,3 +325,31 @@ def test_openapi_documents_the_slam_routes(api: httpx.Client) -> None:
     body = paths["/api/runs"]["post"]["requestBody"]["content"]["application/json"]["schema"]
     assert "SlamRunCreate" in json.dumps(body) and "RunCreate" in json.dumps(body)
     assert "SlamStepOut" in json.dumps(paths["/api/runs/{run_id}/steps/{k}"]["get"])
+
+
+def test_the_demo_includes_a_finished_slam_run_on_the_sensor_drive(tmp_path: Path) -> None:
+    from vizloc.synth import SynthConfig, generate_drive
+
+    drive = tmp_path / "drive"
+    generate_drive(drive, SynthConfig(duration_s=4, fps=8, width_px=128, height_px=96))
+    write_sensor_drive(drive / "slam", duration_s=4.0, cfg=SensorSynthConfig(stereo=False))
+    settings = Settings(data_dir=tmp_path / "data", viser=False)
+    with LiveServer(settings, demo_drive=drive) as srv, httpx.Client(base_url=srv.url) as api:
+        deadline = time.monotonic() + 120
+        while True:
+            runs = api.get("/api/runs").json()
+            slam = [r for r in runs if r["kind"] == "slam"]
+            if slam and slam[0]["status"] == "done":
+                break
+            assert not slam or slam[0]["status"] != "failed", slam
+            assert time.monotonic() < deadline, runs
+            time.sleep(0.2)
+        run = slam[0]
+        src = api.get(f"/api/sources/{run['query_id']}").json()
+        assert src["kind"] == "slam" and src["codec"] == "sensor_csv"
+        assert run["steps"] == src["frames"] >= 30
+        assert run["metrics"]["ate_rmse_m"] < 0.2  # the simulated drive has truth everywhere
+        k = run["steps"] - 1
+        assert api.get(f"/api/runs/{run['id']}/steps/{k}/grid.png").status_code == 200
+        kinds = sorted(s["kind"] for s in api.get("/api/sources").json())
+        assert kinds == ["slam", "video", "video"]

@@ -3,7 +3,9 @@
 1. ``vizloc synth``: two traversals of a procedural street (map and query videos, GPS tracks);
 2. ``vizloc build-map`` on the map drive with its GPS track;
 3. ``vizloc localize`` of the query drive, with its own track as ground truth;
-4. the run folder with trajectory, metrics and ``report.html``.
+4. the run folder with trajectory, metrics and ``report.html``;
+5. the second system: a simulated sensor drive (encoders, gyro, LiDAR, with truth; no stereo,
+   which SLAM does not use) in ``drive/slam`` and a PF-SLAM run over it (``slam_run``).
 
 Steps already done in the demo folder are reused, so a second call is quick. With ``serve``
 the dashboard (``app.serve.serve_demo``) opens on the same generated drive instead.
@@ -20,6 +22,26 @@ from vizloc.runs import read_metrics, run_localization
 from vizloc.synth import SynthConfig, generate_drive
 
 KEYFRAME_SPACING_M = 2.0
+SENSOR_DRIVE_S = 20.0  # 200 LiDAR scans: a few seconds of SLAM
+SENSOR_DIR = "slam"
+
+
+def ensure_sensor_drive(drive: Path, seed: int = 0) -> Path:
+    """The simulated SLAM sensor drive in ``drive/slam`` (written once, ~2 s)."""
+    from vizloc.slam.synth import SynthConfig as SensorSynthConfig
+    from vizloc.slam.synth import write_sensor_drive
+
+    out = drive / SENSOR_DIR
+    if not (out / "vehicle.toml").is_file():
+        _say("simulating the SLAM sensor drive (encoders, gyro, LiDAR)…")
+        write_sensor_drive(
+            out,
+            seed=seed,
+            duration_s=SENSOR_DRIVE_S,
+            cfg=SensorSynthConfig(stereo=False),
+            overwrite=True,
+        )
+    return out
 
 
 def _say(text: str) -> None:
@@ -48,7 +70,14 @@ def prepare_demo(root: Path, seed: int = 0) -> dict[str, Path]:
         run_localization(
             map_dir, drive / "query.mp4", run_dir, truth=drive / "query_track.csv", seed=seed
         )
-    return {"drive": drive, "map": map_dir, "run": run_dir}
+    sensor = ensure_sensor_drive(drive, seed)
+    slam_dir = root / "slam_run"
+    if not (slam_dir / "metrics.json").is_file():
+        from vizloc.slam.run_slam import run_slam
+
+        _say("PF-SLAM over the sensor drive…")
+        run_slam(sensor, slam_dir, seed=seed)
+    return {"drive": drive, "map": map_dir, "run": run_dir, "slam_run": slam_dir}
 
 
 def run_demo(
@@ -78,4 +107,10 @@ def run_demo(
         f"median error {m.get('median_error_after_convergence') or 0:.2f} {m['error_unit']}"
     )
     _say(f"report: {paths['run'] / 'report.html'}")
+    sm = read_metrics(paths["slam_run"])
+    _say(
+        f"PF-SLAM: {sm['scans']} scans, ATE RMSE {sm['ate_rmse_m']:.3f} m "
+        f"(dead reckoning {sm['ate_rmse_dead_reckoning_m']:.3f} m); grid: "
+        f"{paths['slam_run'] / 'grid.png'}"
+    )
     return paths

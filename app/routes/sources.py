@@ -28,7 +28,13 @@ from starlette.datastructures import UploadFile
 from app.catalog import new_id
 from app.deps import SourceRow, StateDep
 from app.schemas import SourceOut
-from app.slam_sources import is_slam_name, probe_log, unzip_sensor_folder, zip_is_sensor_folder
+from app.slam_sources import (
+    VEHICLE_FILE,
+    is_slam_name,
+    probe_log,
+    unzip_sensor_folder,
+    zip_is_sensor_folder,
+)
 from app.state import AppState
 from vizloc.errors import InputError, VizlocError
 from vizloc.geo import load_track
@@ -105,7 +111,8 @@ def _validate_slam(tmp: Path, media: Path, names: dict[str, str]) -> dict[str, A
 def _validate(tmp: Path, media: Path, track: Path | None, names: dict[str, str]) -> dict[str, Any]:
     """Probe the media (and parse the track); raises HTTPException 422 with the reason."""
     zipped = media.suffix.lower() == ".zip"
-    if is_slam_name(media.name) or (zipped and zip_is_sensor_folder(media)):
+    sensor_dir = media.is_dir() and (media / VEHICLE_FILE).is_file()  # import_local of a folder
+    if is_slam_name(media.name) or sensor_dir or (zipped and zip_is_sensor_folder(media)):
         if track is not None:
             raise HTTPException(422, f"track: a SLAM log ({media.name}) takes no track file")
         return _validate_slam(tmp, media, names)
