@@ -3,7 +3,8 @@
 * the occupancy grid of the cursor step on the ground (``z = 0``), an image texture: sent only
   when the shown step changes, re-created only when the grid grew (new size or origin);
   grids are upscaled nearest-neighbour so cells stay sharp (at most ``GRID_MAX_PX`` a side);
-* the particles, a point cloud coloured by normalised weight (as visual runs);
+* the particles, a point cloud coloured by normalised weight (as visual runs), placed at the
+  estimate with the points relative to it (viser sends points as float16);
 * the SLAM (red), dead-reckoning (orange) and truth (green) trails: fixed buffers of one segment
   per step, sent once per run; showing step k collapses the segments after k onto point k;
 * the current scan rays from the estimate to each beam's return (cyan), and the estimate's frame.
@@ -174,10 +175,12 @@ class SlamLayers:
             ),
         )
         p = np.asarray(rec["particles"], dtype=np.float64)
-        pts = np.concatenate([p[:, :2], np.full((len(p), 1), PARTICLE_Z_M)], axis=1)
-        pts = pts.astype(np.float32)
-        colors = weight_colors(np.asarray(rec["log_w"]))
         pose = np.asarray(rec["best_pose"], dtype=np.float64)
+        # viser sends points as float16: relative to the estimate they keep millimetres
+        rel = p[:, :2] - pose[:2]
+        pts = np.concatenate([rel, np.zeros((len(p), 1))], axis=1).astype(np.float32)
+        cloud_at = (float(pose[0]), float(pose[1]), PARTICLE_Z_M)
+        colors = weight_colors(np.asarray(rec["log_w"]))
         rays = None
         if "scan_ranges_m" in rec:
             ends, hit = scan_world(rec, pose)
@@ -200,10 +203,12 @@ class SlamLayers:
                     point_size=0.08,
                     point_shape="circle",
                     point_shading="flat",
+                    position=cloud_at,
                 )
             else:
                 self._cloud.points = pts
                 self._cloud.colors = colors
+                self._cloud.position = cloud_at
             if rays is not None:
                 if self._rays is None or self._rays.points.shape != rays.shape:
                     self._rays = scene.add_line_segments(
