@@ -15,6 +15,7 @@ north up (:func:`vizloc.slam.grid.probability_image`), which is the image's +y i
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import cv2
@@ -242,3 +243,31 @@ class SlamLayers:
         for client in self.server.get_clients().values():
             client.camera.look_at = cam.look_at
             client.camera.position = cam.position
+
+
+def record_slam_run(
+    store: RunStore, out_path: Path, fps: float = 8.0, max_frames: int = 600
+) -> int:
+    """A ``.viser`` recording of a SLAM run (as :func:`app.scene.record_run` for visual runs):
+    a private viser server replays at most ``max_frames`` evenly chosen steps; written
+    atomically. Returns the number of frames recorded."""
+    from app.scene import Presenter, free_port
+
+    n = len(store)
+    if n == 0:
+        raise ValueError("the run has no steps to record")
+    steps = np.unique(np.linspace(0, n - 1, min(n, max_frames)).round().astype(int))
+    p = Presenter("127.0.0.1", free_port())
+    try:
+        p.show_slam("recording", store, int(steps[0]), n)
+        serializer = p.server.get_scene_serializer()
+        for k in steps:
+            p.show_slam("recording", store, int(k), n)
+            serializer.insert_sleep(1.0 / fps)
+        data = serializer.serialize()
+    finally:
+        p.stop()
+    tmp = out_path.with_name(f".{out_path.name}.partial")
+    tmp.write_bytes(data)
+    tmp.replace(out_path)
+    return len(steps)

@@ -110,3 +110,14 @@ def test_the_texture_keeps_cells_sharp(tmp_path: Path) -> None:
     assert (tex[:512, :512] == 0).all() and (tex[:512, 512:] == 255).all()
     big = np.zeros((3000, 1500), np.uint8)
     assert grid_texture(big).shape == (1024, 512, 3)
+
+
+def test_a_slam_run_records_to_a_viser_file(store: RunStore, tmp_path: Path) -> None:
+    from app.scene_slam import record_slam_run
+
+    out = tmp_path / "run.viser"
+    frames = record_slam_run(store, out, max_frames=5)
+    assert frames == 5
+    data = out.read_bytes()
+    assert len(data) > 10_000  # the grid textures and layers are in it
+    assert not (tmp_path / ".run.viser.partial").exists()

@@ -353,3 +353,48 @@ def test_the_demo_includes_a_finished_slam_run_on_the_sensor_drive(tmp_path: Pat
         assert api.get(f"/api/runs/{run['id']}/steps/{k}/grid.png").status_code == 200
         kinds = sorted(s["kind"] for s in api.get("/api/sources").json())
         assert kinds == ["slam", "video", "video"]
+
+
+def test_a_catalogue_from_before_slam_runs_is_migrated_keeping_its_runs(tmp_path: Path) -> None:
+    import sqlite3
+
+    from app.catalog import Catalog
+
+    path = tmp_path / "catalog.sqlite"
+    old = """
+    CREATE TABLE sources (id TEXT PRIMARY KEY, name TEXT NOT NULL, kind TEXT NOT NULL,
+      path TEXT NOT NULL, track_path TEXT, frames INTEGER NOT NULL, fps REAL NOT NULL,
+      width INTEGER NOT NULL, height INTEGER NOT NULL, duration_s REAL NOT NULL,
+      codec TEXT NOT NULL, bytes INTEGER NOT NULL, created_at REAL NOT NULL);
+    CREATE TABLE maps (id TEXT PRIMARY KEY, source_id TEXT NOT NULL REFERENCES sources(id),
+      status TEXT NOT NULL, path TEXT NOT NULL, frames_read INTEGER NOT NULL DEFAULT 0,
+      frames_total INTEGER NOT NULL DEFAULT 0, keyframes INTEGER NOT NULL DEFAULT 0,
+      config_json TEXT NOT NULL, error TEXT, created_at REAL NOT NULL, updated_at REAL NOT NULL);
+    CREATE TABLE runs (id TEXT PRIMARY KEY, map_id TEXT NOT NULL REFERENCES maps(id),
+      query_id TEXT NOT NULL REFERENCES sources(id), status TEXT NOT NULL, path TEXT NOT NULL,
+      steps INTEGER NOT NULL DEFAULT 0, total INTEGER NOT NULL DEFAULT 0, truth TEXT,
+      seed INTEGER NOT NULL, config_json TEXT NOT NULL, metrics_json TEXT, error TEXT,
+      created_at REAL NOT NULL, updated_at REAL NOT NULL, started_at REAL, finished_at REAL);
+    INSERT INTO sources VALUES ('src-1', 'q.mp4', 'video', '/x', NULL, 9, 8, 4, 3, 1, 'h264', 1, 1);
+    INSERT INTO maps VALUES ('map-1', 'src-1', 'done', '/m', 9, 9, 3, '{}', NULL, 1, 1);
+    INSERT INTO runs VALUES ('run-1', 'map-1', 'src-1', 'done', '/r', 9, 9, 'track', 0, '{}',
+      '{"median_error": 1.5}', NULL, 1, 1, NULL, NULL);
+    """
+    with sqlite3.connect(path) as db:
+        db.executescript(old)
+    cat = Catalog(path)
+    run = cat.get_run("run-1")
+    assert run is not None
+    assert run["kind"] == "visual" and run["map_id"] == "map-1"
+    assert run["metrics"] == {"median_error": 1.5} and run["steps"] == 9
+    cat.add_run(
+        id="run-2",
+        kind="slam",
+        map_id=None,
+        query_id="src-1",
+        status="queued",
+        path="/s",
+        seed=0,
+        config={},
+    )
+    assert [r["kind"] for r in Catalog(path).list_runs()] == ["visual", "slam"]

@@ -206,17 +206,20 @@ def recording(state: StateDep, row: RunRow) -> FileResponse:
         raise HTTPException(409, f"run {row['id']} is {row['status']}: record it once it ends")
     if not state.settings.viser:
         raise HTTPException(409, "the 3-D view is disabled (VIZLOC_VISER=false)")
-    if row["kind"] == "slam":
-        raise HTTPException(409, f"run {row['id']} is a SLAM run: no recording (not built yet)")
     path = state.run_dir(row["id"]) / "recording.viser"
     with _RECORD_LOCK:
         if not path.is_file():
             store = state.store(row["id"])
             if store is None or len(store) == 0:
                 raise HTTPException(409, f"run {row['id']} has no steps")
-            from app.scene import record_run
+            if row["kind"] == "slam":
+                from app.scene_slam import record_slam_run
 
-            record_run(state.kmap(row["map_id"]), store, path)
+                record_slam_run(store, path)
+            else:
+                from app.scene import record_run
+
+                record_run(state.kmap(row["map_id"]), store, path)
     return FileResponse(
         path,
         media_type="application/octet-stream",

@@ -39,6 +39,12 @@ function setStatus(run) {
   $("#job-pause").disabled = !(active && run.status !== "paused");
   $("#job-resume").disabled = run.status !== "paused";
   $("#job-step").disabled = run.status !== "paused";
+  const rec = $("#export-viser");
+  rec.hidden = active || !state.viserPort;
+  if (!rec.hidden) {
+    const file = `${location.origin}/api/runs/${runId}/recording.viser`;
+    rec.href = `${location.protocol}//${location.hostname}:${state.viserPort}/?playbackPath=${encodeURIComponent(file)}`;
+  }
 }
 
 function setCursor(k, { push = true } = {}) {

@@ -1,0 +1,90 @@
+"""PF-SLAM runs in the dashboard: job speed and scrubbing latency on a real uvicorn server.
+
+    python bench/slam_serve.py [--log carmen_2d_laser/intel-corrected.log.gz] [--particles 30]
+                               [--samples 200] [--seed 0]
+
+Uploads a CARMEN log from ``$VIZLOC_DATASETS`` to a loopback server (viser off), runs PF-SLAM
+as a background job to the end, then fetches ``/steps/{k}/grid.png`` (the grid rebuilt from a
+snapshot + deltas), ``/steps/{k}`` (JSON with particles) and ``/steps/{k}/scan`` at random
+steps k: p50 / p95 / p99 latencies in ms, and the job's scans/s against
+:func:`vizloc.slam.run_slam.run_slam` on the same log in the same process.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+from app.settings import Settings
+from app.testing import LiveServer
+from vizloc.datasets import datasets_root
+from vizloc.slam.pf_slam import SlamConfig
+from vizloc.slam.run_slam import run_slam
+
+
+def _percentiles(ms: list[float]) -> str:
+    p50, p95, p99 = np.percentile(ms, [50, 95, 99])
+    return f"{p50:.1f} / {p95:.1f} / {p99:.1f} ms"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--log", default="carmen_2d_laser/intel-corrected.log.gz")
+    ap.add_argument("--particles", type=int, default=30)
+    ap.add_argument("--samples", type=int, default=200)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    log = datasets_root() / args.log
+    with tempfile.TemporaryDirectory(prefix="bench-slam-serve-") as tmp:
+        t0 = time.perf_counter()
+        direct = run_slam(log, Path(tmp) / "direct", SlamConfig(n_particles=args.particles))
+        direct_s = time.perf_counter() - t0
+        settings = Settings(data_dir=Path(tmp) / "data", viser=False)
+        with LiveServer(settings) as srv, httpx.Client(base_url=srv.url, timeout=120) as api:
+            t0 = time.perf_counter()
+            r = api.post(f"/api/sources?filename={log.name}", content=log.read_bytes())
+            r.raise_for_status()
+            upload_s = time.perf_counter() - t0
+            src = r.json()
+            body = {"kind": "slam", "source_id": src["id"], "particles": args.particles}
+            t0 = time.perf_counter()
+            run = api.post("/api/runs", json=body).json()
+            while (run := api.get(f"/api/runs/{run['id']}").json())["status"] != "done":
+                assert run["status"] in ("queued", "running"), run
+                time.sleep(0.2)
+            job_s = time.perf_counter() - t0
+            n = run["steps"]
+            rng = np.random.default_rng(args.seed)
+            steps = rng.integers(0, n, args.samples)
+            times: dict[str, list[float]] = {"grid.png": [], "step JSON": [], "scan": []}
+            shape = ""
+            for k in steps:
+                for name, path in (
+                    ("grid.png", f"/steps/{k}/grid.png"),
+                    ("step JSON", f"/steps/{k}"),
+                    ("scan", f"/steps/{k}/scan"),
+                ):
+                    t = time.perf_counter()
+                    resp = api.get(f"/api/runs/{run['id']}{path}")
+                    times[name].append(1e3 * (time.perf_counter() - t))
+                    resp.raise_for_status()
+                    if name == "grid.png":
+                        shape = resp.headers["X-Grid-Shape"]
+    print(f"log {args.log}: {n} scans, {args.particles} particles; final grid {shape} cells")
+    print(f"upload + validation: {upload_s:.2f} s ({src['bytes'] / 1e6:.1f} MB)")
+    print(
+        f"dashboard job {n / job_s:.1f} scans/s vs run_slam {direct['scans'] / direct_s:.1f} "
+        f"scans/s = {direct_s / job_s:.2f}; ATE job {run['metrics']['ate_rmse_m']:.3f} m, "
+        f"run_slam {direct['ate_rmse_m']:.3f} m"
+    )
+    for name, ms in times.items():
+        print(f"{name} at {args.samples} random steps (p50 / p95 / p99): {_percentiles(ms)}")
+
+
+if __name__ == "__main__":
+    main()
