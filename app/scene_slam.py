@@ -23,8 +23,8 @@ import numpy as np
 import viser
 
 from app.scene import weight_colors
-from vizloc.slam.grid import GridConfig, probability_image
-from vizloc.slam.replay import grid_at, scan_world
+from vizloc.slam.grid import GridConfig
+from vizloc.slam.replay import grid_at, grid_image, scan_world
 from vizloc.store import RunStore
 
 GRID_MAX_PX = 1024
@@ -140,7 +140,7 @@ class SlamLayers:
         if self._grid_step == k:
             return  # nothing changed: no image is sent
         grid = grid_at(store, k)
-        img = grid_texture(probability_image(grid, GridConfig(**store.meta["config"]["grid"])))
+        img = grid_texture(grid_image(grid, GridConfig(**store.meta["config"]["grid"])))
         h, w = grid.shape
         width_m, height_m = w * grid.cell_m, h * grid.cell_m
         key = (grid.shape, grid.origin_xy_m, grid.cell_m)

@@ -121,3 +121,14 @@ def test_a_slam_run_records_to_a_viser_file(store: RunStore, tmp_path: Path) -> 
     data = out.read_bytes()
     assert len(data) > 10_000  # the grid textures and layers are in it
     assert not (tmp_path / ".run.viser.partial").exists()
+
+
+def test_grid_image_by_look_up_equals_the_probability_image() -> None:
+    from vizloc.slam.grid import GridConfig, OccupancyGrid
+    from vizloc.slam.replay import grid_image
+
+    cfg = GridConfig()
+    units = np.arange(cfg.min_units, cfg.max_units + 1, dtype=np.int16)
+    units = np.resize(units, (37, 41))
+    grid = OccupancyGrid(units, (1.0, -2.0), cfg.cell_m)
+    assert np.array_equal(grid_image(grid, cfg), probability_image(grid, cfg))

@@ -33,10 +33,10 @@ from app.schemas import SlamRunCreate, SlamStepOut
 from app.slam_jobs import SlamRunSpec
 from app.state import AppState
 from vizloc.errors import ConfigError
-from vizloc.slam.grid import GridConfig, probability_image
+from vizloc.slam.grid import GridConfig
 from vizloc.slam.params import config_from_mapping
 from vizloc.slam.pf_slam import SlamConfig
-from vizloc.slam.replay import grid_at, scan_world
+from vizloc.slam.replay import grid_at, grid_image, scan_world
 from vizloc.slam.run_slam import OdometryNoise
 from vizloc.store import Record, RunStore
 
@@ -221,7 +221,7 @@ def _slam_store(state: AppState, row: dict[str, Any], k: int | None = None) -> R
 def grid_png(store: RunStore, k: int) -> tuple[bytes, dict[str, str]]:
     """PNG bytes of the grid after step ``k`` and the headers that place it in the map frame."""
     grid = grid_at(store, k)
-    img = probability_image(grid, GridConfig(**store.meta["config"]["grid"]))
+    img = grid_image(grid, GridConfig(**store.meta["config"]["grid"]))
     ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
     if not ok:
         raise HTTPException(500, "PNG encoding failed")

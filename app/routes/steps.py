@@ -30,12 +30,17 @@ FINAL = ("done", "failed", "interrupted")
 _POLL_S = 0.05
 
 
-def _record(state: AppState, row: dict[str, Any], k: int) -> tuple[RunStore, Record]:
+def _record(
+    state: AppState, row: dict[str, Any], k: int, fields: tuple[str, ...] | None = None
+) -> tuple[RunStore, Record]:
     store = state.store(row["id"])
     n = 0 if store is None else len(store)
     if store is None or not 0 <= k < n:
         raise HTTPException(404, f"step {k} of run {row['id']} does not exist ({n} steps)")
-    return store, store.read(k)
+    return store, store.read(k, fields)
+
+
+_SLAM_STEP_FIELDS = ("particles", "log_w", "best_pose", "dead_reckoning", "scan_ranges_m")
 
 
 def _opt(value: Any) -> float | None:
@@ -102,8 +107,9 @@ def get_step(
 
     A SLAM run's step is a :class:`SlamStepOut` (pose, dead reckoning, truth, ESS, grid frame).
     """
-    store, rec = _record(state, row, k)
-    if row["kind"] == "slam":
+    slam = row["kind"] == "slam"
+    store, rec = _record(state, row, k, _SLAM_STEP_FIELDS if slam else None)
+    if slam:
         body_slam = slam_step_json(store, k, rec, particles)
         return Response(json.dumps(body_slam), media_type="application/json")
     body = step_json(state, row, rec).model_dump()

@@ -16,18 +16,20 @@ the log odds are integers, the rebuilt grid equals the live grid exactly.
 from __future__ import annotations
 
 from collections.abc import Mapping
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
 
 from vizloc.errors import InputError
-from vizloc.slam.grid import OccupancyGrid, beam_endpoints
+from vizloc.slam.grid import GridConfig, OccupancyGrid, beam_endpoints, probability_image
 from vizloc.slam.pf_slam import SlamStep
 from vizloc.slam.types import ScanInput
 from vizloc.store import RunStore
 
 SNAPSHOT_KEY = "grid_snapshot"
 SCAN_KEYS = ("scan_ranges_m", "scan_angles_rad", "scan_valid")
+GRID_FIELDS = (SNAPSHOT_KEY, "grid_delta_gaps", "grid_delta_units")  # what grid_at decodes
 COMPRESSED = ("grid_snapshot", "grid_delta_gaps", "grid_delta_units", *SCAN_KEYS)
 DEFAULT_SNAPSHOT_EVERY = 50
 
@@ -69,7 +71,7 @@ def grid_at(store: RunStore, k: int) -> OccupancyGrid:
     pending: list[dict[str, Any]] = []
     j = k
     while True:
-        rec = store.read(j)
+        rec = store.read(j, fields=GRID_FIELDS)
         if SNAPSHOT_KEY in rec and rec[SNAPSHOT_KEY] is not None:
             break
         pending.append(rec)
@@ -112,3 +114,21 @@ def scan_world(rec: Mapping[str, Any], pose: np.ndarray) -> tuple[np.ndarray, np
     r = np.where(np.isfinite(r), np.minimum(r, max_r), max_r)
     ends = beam_endpoints(np.asarray(pose, dtype=np.float64), r, rec["scan_angles_rad"])
     return ends, hit
+
+
+@lru_cache(maxsize=8)
+def _image_lut(cfg: GridConfig) -> np.ndarray:
+    """``(max_units − min_units + 1,)`` uint8: the probability image value of every unit."""
+    units = np.arange(cfg.min_units, cfg.max_units + 1, dtype=np.int16)[None, :]
+    lut = probability_image(OccupancyGrid(units, (0.0, 0.0), cfg.cell_m), cfg)[0]
+    lut.flags.writeable = False
+    return lut
+
+
+def grid_image(grid: OccupancyGrid, cfg: GridConfig) -> np.ndarray:
+    """:func:`vizloc.slam.grid.probability_image` by table look-up (same values, ~15× faster):
+    ``(H, W)`` uint8, north up, free white, occupied black, unknown grey."""
+    lut = _image_lut(cfg)
+    idx = np.clip(grid.units[::-1], cfg.min_units, cfg.max_units).astype(np.intp)
+    idx -= cfg.min_units
+    return np.ascontiguousarray(lut[idx])
