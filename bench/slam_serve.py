@@ -5,7 +5,7 @@
 
 Uploads a CARMEN log from ``$VIZLOC_DATASETS`` to a loopback server (viser off), runs PF-SLAM
 as a background job to the end, then fetches ``/steps/{k}/grid.png`` (the grid rebuilt from a
-snapshot + deltas), ``/steps/{k}`` (JSON with particles) and ``/steps/{k}/scan`` at random
+snapshot + deltas; whole, and cropped to the known cells), ``/steps/{k}`` (JSON with particles) and ``/steps/{k}/scan`` at random
 steps k: p50 / p95 / p99 latencies in ms, and the job's scans/s against
 :func:`vizloc.slam.run_slam.run_slam` on the same log in the same process.
 """
@@ -61,11 +61,17 @@ def main() -> None:
             n = run["steps"]
             rng = np.random.default_rng(args.seed)
             steps = rng.integers(0, n, args.samples)
-            times: dict[str, list[float]] = {"grid.png": [], "step JSON": [], "scan": []}
+            times: dict[str, list[float]] = {
+                "grid.png": [],
+                "grid.png?crop=1": [],
+                "step JSON": [],
+                "scan": [],
+            }
             shape = ""
             for k in steps:
                 for name, path in (
                     ("grid.png", f"/steps/{k}/grid.png"),
+                    ("grid.png?crop=1", f"/steps/{k}/grid.png?crop=1"),
                     ("step JSON", f"/steps/{k}"),
                     ("scan", f"/steps/{k}/scan"),
                 ):

@@ -155,6 +155,17 @@ def test_grid_png_at_step_k_differs_from_step_zero(api: httpx.Client, done_run: 
     known0 = int((g0 != 128).sum())
     known_k = int((gk != 128).sum())
     assert known_k > known0 * 1.2  # k steps mapped more of the building than the first scan
+    # ?crop=1: the part with the known cells, placed by its own headers, the same pixels
+    rc = api.get(f"/api/runs/{rid}/steps/{k}/grid.png?crop=1")
+    gc = _png(rc.content)
+    assert gc.shape[0] < gk.shape[0] or gc.shape[1] < gk.shape[1]
+    assert int((gc != 128).sum()) == known_k
+    cell = float(rk.headers["X-Grid-Cell"])
+    ox, oy = (float(v) for v in rk.headers["X-Grid-Origin"].split(","))
+    cx, cy = (float(v) for v in rc.headers["X-Grid-Origin"].split(","))
+    c0, r0 = round((cx - ox) / cell), round((cy - oy) / cell)  # row 0 is the south edge
+    top = gk.shape[0] - r0 - gc.shape[0]  # north-up images: count rows from the top
+    assert np.array_equal(gk[top : top + gc.shape[0], c0 : c0 + gc.shape[1]], gc)
 
 
 def test_scan_endpoints_are_in_the_map_frame(api: httpx.Client, done_run: dict) -> None:

@@ -8,7 +8,8 @@ SLAM run; the routes of this module exist for SLAM runs only:
 * ``GET /api/runs/{id}/steps/{k}/grid.png`` — the occupancy grid after step ``k``, rebuilt
   from the store's snapshot + deltas (:func:`vizloc.slam.replay.grid_at`), north up
   (free white, occupied black, unknown grey); headers ``X-Grid-Origin`` (``x_m,y_m`` of the
-  lower-left corner), ``X-Grid-Cell`` (m) and ``X-Grid-Shape`` (``rows,cols``);
+  lower-left corner), ``X-Grid-Cell`` (m) and ``X-Grid-Shape`` (``rows,cols``); ``?crop=1``
+  sends only the part that holds known cells (less to encode and draw; the player uses it);
 * ``GET /api/runs/{id}/steps/{k}/scan`` — the scan of step ``k`` in the map frame, seen from
   the step's estimate: beam end points and which beams returned (no-return beams end at the
   sensor's max range);
@@ -20,11 +21,11 @@ from __future__ import annotations
 import dataclasses
 import math
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import cv2
 import numpy as np
-from fastapi import APIRouter, HTTPException, Response
+from fastapi import APIRouter, HTTPException, Query, Response
 from fastapi.responses import FileResponse
 
 from app.catalog import new_id
@@ -33,7 +34,7 @@ from app.schemas import SlamRunCreate, SlamStepOut
 from app.slam_jobs import SlamRunSpec
 from app.state import AppState
 from vizloc.errors import ConfigError
-from vizloc.slam.grid import GridConfig
+from vizloc.slam.grid import GridConfig, OccupancyGrid
 from vizloc.slam.params import config_from_mapping
 from vizloc.slam.pf_slam import SlamConfig
 from vizloc.slam.replay import grid_at, grid_image, scan_world
@@ -218,9 +219,23 @@ def _slam_store(state: AppState, row: dict[str, Any], k: int | None = None) -> R
     return store
 
 
-def grid_png(store: RunStore, k: int) -> tuple[bytes, dict[str, str]]:
+def known_crop(grid: OccupancyGrid) -> OccupancyGrid:
+    """The smallest part of ``grid`` holding every known cell (units ≠ 0), at least 1×1."""
+    known = grid.units != 0
+    rows = np.flatnonzero(known.any(axis=1))
+    cols = np.flatnonzero(known.any(axis=0))
+    if rows.size == 0:
+        return OccupancyGrid(grid.units[:1, :1], grid.origin_xy_m, grid.cell_m)
+    r0, r1, c0, c1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+    origin = (grid.origin_xy_m[0] + c0 * grid.cell_m, grid.origin_xy_m[1] + r0 * grid.cell_m)
+    return OccupancyGrid(grid.units[r0:r1, c0:c1], origin, grid.cell_m)
+
+
+def grid_png(store: RunStore, k: int, crop: bool = False) -> tuple[bytes, dict[str, str]]:
     """PNG bytes of the grid after step ``k`` and the headers that place it in the map frame."""
     grid = grid_at(store, k)
+    if crop:
+        grid = known_crop(grid)
     img = grid_image(grid, GridConfig(**store.meta["config"]["grid"]))
     ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
     if not ok:
@@ -239,10 +254,15 @@ def grid_png(store: RunStore, k: int) -> tuple[bytes, dict[str, str]]:
     response_class=Response,
     responses={200: {"content": {"image/png": {}}}, 404: {}, **_NOT_SLAM},
 )
-def get_grid_png(state: StateDep, row: RunRow, k: int) -> Response:
+def get_grid_png(
+    state: StateDep,
+    row: RunRow,
+    k: int,
+    crop: Annotated[bool, Query(description="only the part holding known cells")] = False,
+) -> Response:
     """The occupancy grid after step ``k`` (north up; placed by the ``X-Grid-*`` headers)."""
     store = _slam_store(state, row, k)
-    data, headers = grid_png(store, k)
+    data, headers = grid_png(store, k, crop)
     return Response(data, media_type="image/png", headers=headers)
 
 

@@ -77,13 +77,15 @@ function drawSeries() {
   ], state.cursor);
 }
 
-function loadImage(src) {
-  return new Promise((resolve, reject) => {
-    const img = new Image();
-    img.onload = () => resolve(img);
-    img.onerror = () => reject(new Error(`could not load ${src}`));
-    img.src = src;
-  });
+// The grid of a step, cropped to its known cells, and where it lies (X-Grid-* headers).
+async function loadGrid(base) {
+  const res = await fetch(`${base}/grid.png?crop=1`);
+  if (!res.ok) throw new Error(`${res.status}: grid of ${base}`);
+  const [ox, oy] = res.headers.get("X-Grid-Origin").split(",").map(Number);
+  const [rows, cols] = res.headers.get("X-Grid-Shape").split(",").map(Number);
+  const cell = Number(res.headers.get("X-Grid-Cell"));
+  const image = await createImageBitmap(await res.blob());
+  return { image, ox, oy, rows, cols, cell };
 }
 
 // Fetch and show the cursor step; a newer cursor while loading is fetched right after.
@@ -94,7 +96,7 @@ async function loadStep() {
     while (state.shown !== state.cursor) {
       const k = state.cursor;
       const base = `/api/runs/${runId}/steps/${k}`;
-      const [step, grid] = await Promise.all([api(base), loadImage(`${base}/grid.png`)]);
+      const [step, grid] = await Promise.all([api(base), loadGrid(base)]);
       const scan = step.has_scan ? await api(`${base}/scan`) : null;
       state.view = { step, grid, scan };
       renderStep(step);
@@ -155,9 +157,7 @@ function drawMap() {
   ctx.fillStyle = "#808080";
   ctx.fillRect(0, 0, cw, ch);
   const s = v.step;
-  const [rows, cols] = s.grid_shape;
-  const [ox, oy] = s.grid_origin_xy_m;
-  const cell = s.grid_cell_m;
+  const { rows, cols, ox, oy, cell } = v.grid;
   // world window: the whole grid, 20 m around the robot, or (default) what the run has seen:
   // the trajectories so far and this scan, with a margin
   let x0 = ox, x1 = ox + cols * cell, y0 = oy, y1 = oy + rows * cell;
@@ -173,7 +173,7 @@ function drawMap() {
   const py = (y) => offY + (y1 - y) * scale; // north up
   ctx.imageSmoothingEnabled = scale * cell < 1; // smooth only when cells are below a pixel
   ctx.imageSmoothingQuality = "high";
-  ctx.drawImage(v.grid, px(ox), py(oy + rows * cell), cols * cell * scale, rows * cell * scale);
+  ctx.drawImage(v.grid.image, px(ox), py(oy + rows * cell), cols * cell * scale, rows * cell * scale);
   const upto = s.step;
   const ser = state.series;
   if ($("#l-trails").checked && ser) {
