@@ -17,14 +17,18 @@ import tempfile
 import time
 from pathlib import Path
 
+import cv2
 import httpx
 import numpy as np
 
 from app.settings import Settings
 from app.testing import LiveServer
 from vizloc.datasets import datasets_root
+from vizloc.slam.grid import GridConfig
 from vizloc.slam.pf_slam import SlamConfig
-from vizloc.slam.run_slam import run_slam
+from vizloc.slam.replay import grid_at, grid_image
+from vizloc.slam.run_slam import STORE_DIR, run_slam
+from vizloc.store import RunStore
 
 
 def _percentiles(ms: list[float]) -> str:
@@ -81,6 +85,22 @@ def main() -> None:
                     resp.raise_for_status()
                     if name == "grid.png":
                         shape = resp.headers["X-Grid-Shape"]
+            # the same steps in-process: rebuild (grid_at), image (look-up), PNG encoding
+            store = RunStore.open(Path(tmp) / "data" / "runs" / run["id"] / STORE_DIR)
+            gcfg = GridConfig(**store.meta["config"]["grid"])
+            parts: dict[str, list[float]] = {"grid_at": [], "grid_image": [], "PNG encode": []}
+            for k in steps:
+                t = time.perf_counter()
+                grid = grid_at(store, int(k))
+                t1 = time.perf_counter()
+                img = grid_image(grid, gcfg)
+                t2 = time.perf_counter()
+                cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+                t3 = time.perf_counter()
+                parts["grid_at"].append(1e3 * (t1 - t))
+                parts["grid_image"].append(1e3 * (t2 - t1))
+                parts["PNG encode"].append(1e3 * (t3 - t2))
+            store.close()
     print(f"log {args.log}: {n} scans, {args.particles} particles; final grid {shape} cells")
     print(f"upload + validation: {upload_s:.2f} s ({src['bytes'] / 1e6:.1f} MB)")
     print(
@@ -90,6 +110,8 @@ def main() -> None:
     )
     for name, ms in times.items():
         print(f"{name} at {args.samples} random steps (p50 / p95 / p99): {_percentiles(ms)}")
+    for name, ms in parts.items():
+        print(f"  in-process {name} (p50 / p95 / p99): {_percentiles(ms)}")
 
 
 if __name__ == "__main__":
