@@ -19,8 +19,9 @@ from app.routes.maps import create_map
 from app.routes.runs import create_run
 from app.routes.slam import create_slam_run
 from app.routes.sources import import_local
-from app.schemas import MapCreate, RunCreate, SlamRunCreate
+from app.schemas import MapCreate, OdometryNoiseIn, RunCreate, SlamRunCreate
 from app.state import AppState
+from vizloc.demo import ODOMETRY_NOISE
 
 log = logging.getLogger(__name__)
 
@@ -56,10 +57,11 @@ def seed_demo(
     ids = {"map_source": src_map["id"], "query_source": src_query["id"], "map": kmap.id}
     if (d / "slam" / "vehicle.toml").is_file():
         src_slam = import_local(state, d / "slam")
-        slam = create_slam_run(
-            SlamRunCreate(kind="slam", source_id=src_slam["id"], particles=slam_particles),
-            state,
+        noise = OdometryNoiseIn(sigma_xy_m=ODOMETRY_NOISE[0], sigma_yaw_rad=ODOMETRY_NOISE[1])
+        body_slam = SlamRunCreate(
+            kind="slam", source_id=src_slam["id"], particles=slam_particles, odometry_noise=noise
         )
+        slam = create_slam_run(body_slam, state)
         ids.update(slam_source=src_slam["id"], slam_run=slam["id"])
     if _wait(state, "map", kmap.id, 600) != "done":
         log.error("demo map %s did not build", kmap.id)

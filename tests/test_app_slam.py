@@ -360,6 +360,7 @@ def test_the_demo_includes_a_finished_slam_run_on_the_sensor_drive(tmp_path: Pat
         assert src["kind"] == "slam" and src["codec"] == "sensor_csv"
         assert run["steps"] == src["frames"] >= 30
         assert run["metrics"]["ate_rmse_m"] < 0.2  # the simulated drive has truth everywhere
+        assert run["config"]["odometry_noise"]["sigma_yaw_rad"] > 0  # dead reckoning drifts
         k = run["steps"] - 1
         assert api.get(f"/api/runs/{run['id']}/steps/{k}/grid.png").status_code == 200
         kinds = sorted(s["kind"] for s in api.get("/api/sources").json())

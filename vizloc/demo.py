@@ -5,7 +5,8 @@
 3. ``vizloc localize`` of the query drive, with its own track as ground truth;
 4. the run folder with trajectory, metrics and ``report.html``;
 5. the second system: a simulated sensor drive (encoders, gyro, LiDAR, with truth; no stereo,
-   which SLAM does not use) in ``drive/slam`` and a PF-SLAM run over it (``slam_run``).
+   which SLAM does not use) in ``drive/slam`` and a PF-SLAM run over it (``slam_run``), with
+   ``ODOMETRY_NOISE`` added to the odometry so that dead reckoning drifts.
 
 Steps already done in the demo folder are reused, so a second call is quick. With ``serve``
 the dashboard (``app.serve.serve_demo``) opens on the same generated drive instead.
@@ -24,6 +25,9 @@ from vizloc.synth import SynthConfig, generate_drive
 KEYFRAME_SPACING_M = 2.0
 SENSOR_DRIVE_S = 20.0  # 200 LiDAR scans: a few seconds of SLAM
 SENSOR_DIR = "slam"
+# noise added to the simulated odometry increments so that dead reckoning drifts visibly
+# (σ xy m, σ yaw rad per scan); PF-SLAM corrects it against the map
+ODOMETRY_NOISE = (0.03, 0.02)
 
 
 def ensure_sensor_drive(drive: Path, seed: int = 0) -> Path:
@@ -73,10 +77,10 @@ def prepare_demo(root: Path, seed: int = 0) -> dict[str, Path]:
     sensor = ensure_sensor_drive(drive, seed)
     slam_dir = root / "slam_run"
     if not (slam_dir / "metrics.json").is_file():
-        from vizloc.slam.run_slam import run_slam
+        from vizloc.slam.run_slam import OdometryNoise, run_slam
 
-        _say("PF-SLAM over the sensor drive…")
-        run_slam(sensor, slam_dir, seed=seed)
+        _say("PF-SLAM over the sensor drive (odometry with added noise)…")
+        run_slam(sensor, slam_dir, seed=seed, odometry_noise=OdometryNoise(*ODOMETRY_NOISE))
     return {"drive": drive, "map": map_dir, "run": run_dir, "slam_run": slam_dir}
 
 
