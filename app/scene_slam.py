@@ -1,7 +1,7 @@
 """The viser layers of a PF-SLAM run: a view of its recorded steps, no algorithm.
 
-* the occupancy grid of the cursor step on the ground (``z = 0``), an image texture: sent only
-  when the shown step changes, re-created only when the grid grew (new size or origin);
+* the occupancy grid of the cursor step on the ground (``z = 0``), an image texture of its
+  known part: sent only when the shown step changes, re-created only when that part grew;
   grids are upscaled nearest-neighbour so cells stay sharp (at most ``GRID_MAX_PX`` a side);
 * the particles, a point cloud coloured by normalised weight (as visual runs), placed at the
   estimate with the points relative to it (viser sends points as float16);
@@ -24,7 +24,7 @@ import viser
 
 from app.scene import weight_colors
 from vizloc.slam.grid import GridConfig
-from vizloc.slam.replay import grid_at, grid_image, scan_world
+from vizloc.slam.replay import grid_at, grid_image, known_part, scan_world
 from vizloc.store import RunStore
 
 GRID_MAX_PX = 1024
@@ -139,7 +139,7 @@ class SlamLayers:
     def _show_grid(self, store: RunStore, k: int) -> None:
         if self._grid_step == k:
             return  # nothing changed: no image is sent
-        grid = grid_at(store, k)
+        grid = known_part(grid_at(store, k))  # the unknown margin is not sent
         img = grid_texture(grid_image(grid, GridConfig(**store.meta["config"]["grid"])))
         h, w = grid.shape
         width_m, height_m = w * grid.cell_m, h * grid.cell_m

@@ -19,7 +19,7 @@ from vizloc.slam.grid import probability_image
 from vizloc.slam.logs import open_log
 from vizloc.slam.params import config_to_dict
 from vizloc.slam.pf_slam import SlamConfig, run
-from vizloc.slam.replay import append_step, grid_at, scan_fields, scan_world
+from vizloc.slam.replay import append_step, grid_at, known_part, scan_fields, scan_world
 from vizloc.slam.synth import SynthConfig, write_sensor_drive
 from vizloc.store import RunStore
 
@@ -62,7 +62,8 @@ def test_a_step_shows_its_grid_particles_trails_and_scan(
     layers = presenter._slam
     assert layers is not None and layers._grid is not None and layers._cloud is not None
     rec = store.read(k)
-    grid = grid_at(store, k)
+    grid = known_part(grid_at(store, k))
+    assert (grid.units != 0).any(axis=0).all() and (grid.units != 0).any(axis=1).all()
     want = grid_texture(probability_image(grid, CFG.grid))
     assert np.array_equal(layers._grid.image, want)
     _, w = grid.shape
@@ -95,7 +96,8 @@ def test_the_grid_image_is_sent_only_when_the_step_changes(
     assert layers._grid is grid and layers._grid.image is image
     presenter.show_slam("run-a", store, n - 1, n)
     assert layers._cloud is cloud  # per step only properties change
-    if grid_at(store, n - 1).shape == grid_at(store, n - 2).shape:
+    a, b = known_part(grid_at(store, n - 1)), known_part(grid_at(store, n - 2))
+    if a.shape == b.shape and a.origin_xy_m == b.origin_xy_m:
         assert layers._grid is grid  # the same node, a new texture
     assert layers._grid is not None and layers._grid.image is not image
     # another run starts from an empty scene with new layers

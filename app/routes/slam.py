@@ -34,10 +34,10 @@ from app.schemas import SlamRunCreate, SlamStepOut
 from app.slam_jobs import SlamRunSpec
 from app.state import AppState
 from vizloc.errors import ConfigError
-from vizloc.slam.grid import GridConfig, OccupancyGrid
+from vizloc.slam.grid import GridConfig
 from vizloc.slam.params import config_from_mapping
 from vizloc.slam.pf_slam import SlamConfig
-from vizloc.slam.replay import grid_at, grid_image, scan_world
+from vizloc.slam.replay import grid_at, grid_image, known_part, scan_world
 from vizloc.slam.run_slam import OdometryNoise
 from vizloc.store import Record, RunStore
 
@@ -219,23 +219,11 @@ def _slam_store(state: AppState, row: dict[str, Any], k: int | None = None) -> R
     return store
 
 
-def known_crop(grid: OccupancyGrid) -> OccupancyGrid:
-    """The smallest part of ``grid`` holding every known cell (units ≠ 0), at least 1×1."""
-    known = grid.units != 0
-    rows = np.flatnonzero(known.any(axis=1))
-    cols = np.flatnonzero(known.any(axis=0))
-    if rows.size == 0:
-        return OccupancyGrid(grid.units[:1, :1], grid.origin_xy_m, grid.cell_m)
-    r0, r1, c0, c1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
-    origin = (grid.origin_xy_m[0] + c0 * grid.cell_m, grid.origin_xy_m[1] + r0 * grid.cell_m)
-    return OccupancyGrid(grid.units[r0:r1, c0:c1], origin, grid.cell_m)
-
-
 def grid_png(store: RunStore, k: int, crop: bool = False) -> tuple[bytes, dict[str, str]]:
     """PNG bytes of the grid after step ``k`` and the headers that place it in the map frame."""
     grid = grid_at(store, k)
     if crop:
-        grid = known_crop(grid)
+        grid = known_part(grid)
     img = grid_image(grid, GridConfig(**store.meta["config"]["grid"]))
     ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
     if not ok:

@@ -132,3 +132,16 @@ def grid_image(grid: OccupancyGrid, cfg: GridConfig) -> np.ndarray:
     idx = np.clip(grid.units[::-1], cfg.min_units, cfg.max_units).astype(np.intp)
     idx -= cfg.min_units
     return np.ascontiguousarray(lut[idx])
+
+
+def known_part(grid: OccupancyGrid) -> OccupancyGrid:
+    """The smallest part of ``grid`` holding every known cell (units ≠ 0), at least 1×1, with
+    its own origin (a view of the same cells)."""
+    known = grid.units != 0
+    rows = np.flatnonzero(known.any(axis=1))
+    cols = np.flatnonzero(known.any(axis=0))
+    if rows.size == 0:
+        return OccupancyGrid(grid.units[:1, :1], grid.origin_xy_m, grid.cell_m)
+    r0, r1, c0, c1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+    origin = (grid.origin_xy_m[0] + c0 * grid.cell_m, grid.origin_xy_m[1] + r0 * grid.cell_m)
+    return OccupancyGrid(grid.units[r0:r1, c0:c1], origin, grid.cell_m)
