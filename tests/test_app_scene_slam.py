@@ -134,3 +134,7 @@ def test_grid_image_by_look_up_equals_the_probability_image() -> None:
     units = np.resize(units, (37, 41))
     grid = OccupancyGrid(units, (1.0, -2.0), cfg.cell_m)
     assert np.array_equal(grid_image(grid, cfg), probability_image(grid, cfg))
+    wide = GridConfig(min_units=-400, max_units=300)  # more than 256 values: numpy look-up
+    units = np.resize(np.arange(-400, 301, dtype=np.int16), (30, 50))
+    grid = OccupancyGrid(units, (0.0, 0.0), wide.cell_m)
+    assert np.array_equal(grid_image(grid, wide), probability_image(grid, wide))

@@ -19,6 +19,7 @@ from collections.abc import Mapping
 from functools import lru_cache
 from typing import Any
 
+import cv2
 import numpy as np
 
 from vizloc.errors import InputError
@@ -126,12 +127,16 @@ def _image_lut(cfg: GridConfig) -> np.ndarray:
 
 
 def grid_image(grid: OccupancyGrid, cfg: GridConfig) -> np.ndarray:
-    """:func:`vizloc.slam.grid.probability_image` by table look-up (same values, ~15× faster):
-    ``(H, W)`` uint8, north up, free white, occupied black, unknown grey."""
+    """:func:`vizloc.slam.grid.probability_image` by table look-up (the same values, many times
+    faster): ``(H, W)`` uint8, north up, free white, occupied black, unknown grey."""
     lut = _image_lut(cfg)
-    idx = np.clip(grid.units[::-1], cfg.min_units, cfg.max_units).astype(np.intp)
-    idx -= cfg.min_units
-    return np.ascontiguousarray(lut[idx])
+    units = np.clip(grid.units[::-1], cfg.min_units, cfg.max_units)
+    if lut.size <= 256:  # OpenCV's 8-bit table look-up
+        idx8 = (units - np.int16(cfg.min_units)).astype(np.uint8)
+        table = np.zeros(256, np.uint8)
+        table[: lut.size] = lut
+        return np.ascontiguousarray(cv2.LUT(idx8, table))
+    return np.ascontiguousarray(lut[(units - np.int16(cfg.min_units)).astype(np.intp)])
 
 
 def known_part(grid: OccupancyGrid) -> OccupancyGrid:
