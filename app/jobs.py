@@ -32,6 +32,7 @@ from typing import Any
 
 from app.catalog import Catalog
 from app.live_maps import LiveKeyframes
+from app.slam_jobs import SlamRunSpec, run_slam_job
 from vizloc.checkpoint import Checkpoint, save_checkpoint
 from vizloc.engine import (
     LocalizeConfig,
@@ -121,8 +122,8 @@ class JobRunner:
             self._building[map_id] = LiveKeyframes()
         self._start(_Job(map_id, "map"), self._build, source, out_dir, cfg, track)
 
-    def submit_run(self, spec: RunSpec) -> None:
-        """Start a localization run in the background."""
+    def submit_run(self, spec: RunSpec | SlamRunSpec) -> None:
+        """Start a localization run (or a PF-SLAM run, app.slam_jobs) in the background."""
         job = _Job(spec.run_id, "run", paused=spec.start_paused)
         self._start(job, self._run, spec)
 
@@ -257,10 +258,13 @@ class JobRunner:
             job.holds_slot = False
             self._slots.release()
 
-    def _run(self, job: _Job, spec: RunSpec) -> None:
+    def _run(self, job: _Job, spec: RunSpec | SlamRunSpec) -> None:
         self._acquire_slot(job)
         try:
-            self._run_body(job, spec)
+            if isinstance(spec, SlamRunSpec):
+                run_slam_job(self, job, spec)
+            else:
+                self._run_body(job, spec)
         except (VizlocError, OSError, ValueError) as exc:
             self._finish_run(job, "failed", error=str(exc))
         except Exception as exc:

@@ -23,7 +23,8 @@ from fastapi.responses import FileResponse
 from app.catalog import new_id
 from app.deps import RunRow, StateDep, not_found, validated
 from app.jobs import JobError, RunSpec
-from app.schemas import RunCreate, RunOut
+from app.routes.slam import create_slam_run
+from app.schemas import AnyRunCreate, RunCreate, RunOut, SlamRunCreate
 from vizloc.engine import LocalizeConfig
 from vizloc.route_filter import RouteFilterConfig
 
@@ -79,8 +80,11 @@ def _spec(
 
 
 @router.post("", status_code=202, response_model=RunOut, responses={404: {}, 409: {}, 422: {}})
-def create_run(body: RunCreate, state: StateDep) -> RunOut:
-    """Start localizing ``query_id`` against ``map_id`` in the background."""
+def create_run(body: AnyRunCreate, state: StateDep) -> RunOut:
+    """Start a run in the background: localize ``query_id`` against ``map_id`` (``kind``
+    ``visual``, the default) or PF-SLAM over the log ``source_id`` (``kind`` ``slam``)."""
+    if isinstance(body, SlamRunCreate):
+        return run_out(create_slam_run(body, state))
     m = state.catalog.get_map(body.map_id)
     if m is None:
         raise not_found("map", body.map_id)
@@ -89,6 +93,8 @@ def create_run(body: RunCreate, state: StateDep) -> RunOut:
     q = state.catalog.get_source(body.query_id)
     if q is None:
         raise not_found("source", body.query_id)
+    if q["kind"] == "slam":
+        raise HTTPException(422, f"query_id: source {q['id']} is a SLAM log, not a drive video")
     rid = new_id("run")
     spec = _spec(state, body, q, rid)
     row = state.catalog.add_run(
@@ -258,9 +264,14 @@ def recording(state: StateDep, row: RunRow) -> FileResponse:
             store = state.store(row["id"])
             if store is None or len(store) == 0:
                 raise HTTPException(409, f"run {row['id']} has no steps")
-            from app.scene import record_run
+            if row["kind"] == "slam":
+                from app.scene_slam import record_slam_run
 
-            record_run(state.kmap(row["map_id"]), store, path)
+                record_slam_run(store, path)
+            else:
+                from app.scene import record_run
+
+                record_run(state.kmap(row["map_id"]), store, path)
     return FileResponse(
         path,
         media_type="application/octet-stream",

@@ -1,5 +1,9 @@
 """``/api/sources``: upload (streamed to disk), list, show, delete, track, frame images.
 
+A SLAM laser log (CARMEN ``.log``/``.log.gz``, Intel-style ``.npz``, or a ``.zip`` of the
+seed's sensor folder) is a source of kind ``slam``, validated by streaming it once
+(:mod:`app.slam_sources`).
+
 An upload is either a raw request body (``POST /api/sources?filename=drive.mp4``, streamed
 straight to its file: flat memory for any size) or ``multipart/form-data`` with a ``file``
 part and an optional ``track`` part (CSV/GPX). A ``.zip`` is an image folder. The upload lands
@@ -14,6 +18,7 @@ from __future__ import annotations
 
 import re
 import shutil
+import zipfile
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -32,6 +37,13 @@ from app.limits import (
     unzip_images,
 )
 from app.schemas import SourceOut
+from app.slam_sources import (
+    VEHICLE_FILE,
+    is_slam_name,
+    probe_log,
+    unzip_sensor_folder,
+    zip_is_sensor_folder,
+)
 from app.state import AppState
 from vizloc.errors import InputError, VizlocError
 from vizloc.geo import load_track
@@ -76,11 +88,32 @@ def _reason(exc: VizlocError, tmp: Path, names: dict[str, str]) -> str:
     return str(exc)
 
 
+def _validate_slam(tmp: Path, media: Path, names: dict[str, str]) -> dict[str, Any]:
+    """Unpack (a sensor-folder zip) and stream a SLAM log; HTTPException 422 with the reason."""
+    try:
+        if media.suffix.lower() == ".zip":
+            folder = tmp / "sensor"
+            names["sensor"] = media.name
+            unzip_sensor_folder(media, folder)
+            media = folder
+        return probe_log(media)
+    except VizlocError as exc:
+        raise HTTPException(422, _reason(exc, tmp, names)) from None
+    except zipfile.BadZipFile as exc:
+        raise HTTPException(422, f"{media.name}: not a zip file ({exc})") from None
+
+
 def _validate(
     tmp: Path, media: Path, track: Path | None, names: dict[str, str], limit_mb: int
 ) -> dict[str, Any]:
     """Probe the media (and parse the track); raises HTTPException 422 with the reason."""
-    if media.suffix.lower() == ".zip":
+    zipped = media.suffix.lower() == ".zip"
+    sensor_dir = media.is_dir() and (media / VEHICLE_FILE).is_file()  # import_local of a folder
+    if is_slam_name(media.name) or sensor_dir or (zipped and zip_is_sensor_folder(media)):
+        if track is not None:
+            raise HTTPException(422, f"track: a SLAM log ({media.name}) takes no track file")
+        return _validate_slam(tmp, media, names)
+    if zipped:
         folder = tmp / "images"
         names["images"] = media.name
         unzip_images(media, folder, _is_image, lambda n: _safe_name(n, "zip member"), limit_mb)
@@ -104,6 +137,7 @@ def _validate(
         "codec": meta.codec,
         "bytes": size,
         "media": media,
+        "track": track,
     }
 
 
@@ -119,11 +153,12 @@ def ingest(
     dest = state.source_dir(sid)
     tmp.rename(dest)
     media_path = dest / info.pop("media").relative_to(tmp)
+    track_at = info.pop("track")
     return state.catalog.add_source(
         id=sid,
         name=media.name,
         path=str(media_path),
-        track_path=None if track is None else str(dest / track.name),
+        track_path=None if track_at is None else str(dest / track_at.relative_to(tmp)),
         **info,
     )
 
@@ -162,7 +197,7 @@ async def _save_part(part: UploadFile, dest: Path) -> None:
     response_model=SourceOut,
     responses={
         413: {"description": "over the upload limit (VIZLOC_MAX_UPLOAD_MB)"},
-        422: {"description": "not a decodable drive, a bad track or file name"},
+        422: {"description": "not a drive, not a SLAM log with a scan, a bad track or name"},
         507: {"description": "the data folder's disk is full"},
     },
 )
@@ -171,7 +206,11 @@ async def upload_source(
     state: StateDep,
     filename: Annotated[str | None, Query(description="name of a raw-body upload")] = None,
 ) -> SourceOut:
-    """Upload a drive (raw body with ``?filename=`` or multipart ``file`` [+ ``track``])."""
+    """Upload a drive (raw body with ``?filename=`` or multipart ``file`` [+ ``track``]).
+
+    A SLAM log (``.log``, ``.log.gz``, ``.npz``, or a ``.zip`` of a sensor folder with its
+    ``vehicle.toml``) becomes a source of kind ``slam``.
+    """
     request = limited_request(request, state.settings.max_upload_mb)
     require_free_space(state.data_dir, request)
     tmp = state.data_dir / "uploads" / new_id("up")
@@ -229,6 +268,7 @@ def get_source(row: SourceRow) -> SourceOut:
     response_model=SourceOut,
     responses={
         404: {"description": "unknown source"},
+        409: {"description": "a SLAM log (its truth is in the log)"},
         413: {"description": "over the track or upload limit"},
         422: {"description": "not a readable CSV/GPX track, or a bad file name"},
         507: {"description": "the data folder's disk is full"},
@@ -238,6 +278,8 @@ async def put_track(request: Request, state: StateDep, row: SourceRow, filename:
     """Attach (or replace) the source's track: a raw CSV/GPX body; validated first."""
     request = limited_request(request, min(state.settings.max_upload_mb, MAX_TRACK_BYTES >> 20))
     require_free_space(state.data_dir, request)
+    if row["kind"] == "slam":
+        raise HTTPException(409, f"source {row['id']} is a SLAM log: its truth is in the log")
     name = _safe_name(filename, "filename")
     ext = Path(name).suffix.lower()
     if ext not in _TRACK_EXTS:
@@ -286,6 +328,8 @@ def jpeg_of_frame(
 
     ``edges`` paints the frame's Canny edges (:func:`vizloc.preprocess.canny_edges`) in cyan.
     """
+    if row["kind"] == "slam":
+        raise HTTPException(409, f"source {row['id']} is a SLAM log: it has no image frames")
     if not 0 <= index < row["frames"]:
         raise HTTPException(404, f"frame {index} is outside 0..{row['frames'] - 1}")
     with state.source(row["id"], Path(row["path"])) as src:
@@ -305,7 +349,7 @@ def jpeg_of_frame(
 @router.get(
     "/{source_id}/frames/{index}.jpg",
     response_class=Response,
-    responses={200: {"content": {"image/jpeg": {}}}, 404: {}},
+    responses={200: {"content": {"image/jpeg": {}}}, 404: {}, 409: {"description": "a SLAM log"}},
 )
 def source_frame(
     state: StateDep,

@@ -1,7 +1,8 @@
 """``/api/runs/{id}/steps/...``, ``/series`` and ``WS /live``: reading a run's recorded steps.
 
 Every read is a read from the run's RunStore (never a recomputation). ``particles.bin`` is the
-compact form of the particles: little-endian float32 rows ``(s_m, v_mps, log_w)``, shape (N, 3).
+compact form of the particles: little-endian float32 rows ``(s_m, v_mps, log_w)``, shape (N, 3)
+(a SLAM run: ``(x_m, y_m, yaw_rad, log_w)``, (N, 4); its own routes are in app.routes.slam).
 """
 
 from __future__ import annotations
@@ -16,8 +17,9 @@ import orjson
 from fastapi import APIRouter, HTTPException, Query, Response, WebSocket, WebSocketDisconnect
 
 from app.deps import RunRow, StateDep, ws_state
+from app.routes.slam import slam_particles_table, slam_series, slam_step_json, slam_summary
 from app.routes.sources import jpeg_of_frame
-from app.schemas import Match, StepOut
+from app.schemas import Match, SlamStepOut, StepOut
 from app.state import AppState
 from vizloc.errors import VizlocError
 from vizloc.metrics import read_series
@@ -29,15 +31,20 @@ FINAL = ("done", "failed", "interrupted", "corrupt")
 _POLL_S = 0.05
 
 
-def _record(state: AppState, row: dict[str, Any], k: int) -> tuple[RunStore, Record]:
+def _record(
+    state: AppState, row: dict[str, Any], k: int, fields: tuple[str, ...] | None = None
+) -> tuple[RunStore, Record]:
     store = state.store(row["id"])
     n = 0 if store is None else len(store)
     if store is None or not 0 <= k < n:
         raise HTTPException(404, f"step {k} of run {row['id']} does not exist ({n} steps)")
     try:
-        return store, store.read(k)
+        return store, store.read(k, fields)
     except StoreCorrupt as exc:  # a record's checksum is wrong: the run is reported corrupt
         raise state.corrupt(row["id"], exc) from None
+
+
+_SLAM_STEP_FIELDS = ("particles", "log_w", "best_pose", "dead_reckoning", "scan_ranges_m")
 
 
 def _opt(value: Any) -> float | None:
@@ -93,15 +100,22 @@ def step_json(state: AppState, row: dict[str, Any], rec: Record) -> StepOut:
     )
 
 
-@router.get("/{run_id}/steps/{k}", response_model=StepOut, responses={404: {}})
+@router.get("/{run_id}/steps/{k}", response_model=StepOut | SlamStepOut, responses={404: {}})
 async def get_step(
     state: StateDep,
     row: RunRow,
     k: int,
     particles: Annotated[bool, Query(description="include the particles as lists")] = True,
 ) -> Response:
-    """Everything of step ``k``: estimate, spread, ESS, flags, top matches, truth, particles."""
-    _, rec = _record(state, row, k)
+    """Everything of step ``k``: estimate, spread, ESS, flags, top matches, truth, particles.
+
+    A SLAM run's step is a :class:`SlamStepOut` (pose, dead reckoning, truth, ESS, grid frame).
+    """
+    slam = row["kind"] == "slam"
+    store, rec = _record(state, row, k, _SLAM_STEP_FIELDS if slam else None)
+    if slam:
+        body_slam = slam_step_json(store, k, rec, particles)
+        return Response(json.dumps(body_slam), media_type="application/json")
     body = step_json(state, row, rec).model_dump()
     return Response(step_bytes(body, rec if particles else None), media_type="application/json")
 
@@ -133,8 +147,18 @@ def step_bytes(body: dict[str, Any], rec: Record | None) -> bytes:
     responses={200: {"content": {"application/octet-stream": {}}}, 404: {}},
 )
 async def get_particles(state: StateDep, row: RunRow, k: int) -> Response:
-    """Particles of step ``k``: float32 LE rows ``(s_m, v_mps, log_w)``; header X-Particles."""
+    """Particles of step ``k``: float32 LE rows ``(s_m, v_mps, log_w)``; header X-Particles.
+
+    A SLAM run: rows ``(x_m, y_m, yaw_rad, log_w)`` (header ``X-Columns`` names them).
+    """
     _, rec = _record(state, row, k)
+    if row["kind"] == "slam":
+        t = slam_particles_table(rec)
+        return Response(
+            t.tobytes(),
+            media_type="application/octet-stream",
+            headers={"X-Particles": str(t.shape[0]), "X-Columns": "x_m,y_m,yaw_rad,log_w"},
+        )
     p = rec["particles"]
     table = np.empty((p.shape[0], 3), dtype="<f4")
     table[:, :2] = p
@@ -146,9 +170,20 @@ async def get_particles(state: StateDep, row: RunRow, k: int) -> Response:
     )
 
 
-@router.get("/{run_id}/steps/{k}/scores", responses={404: {}})
+_VISUAL_ONLY: dict[int | str, dict[str, Any]] = {
+    409: {"description": "a SLAM run (no map, no frames)"}
+}
+
+
+def _visual(row: dict[str, Any]) -> None:
+    if row["kind"] == "slam":
+        raise HTTPException(409, f"run {row['id']} is a SLAM run: no key-frame map or frames")
+
+
+@router.get("/{run_id}/steps/{k}/scores", responses={404: {}, **_VISUAL_ONLY})
 async def get_scores(state: StateDep, row: RunRow, k: int) -> dict[str, Any]:
     """K(t) of step ``k`` over the map: the scored key frames, their arc length and score."""
+    _visual(row)
     _, rec = _record(state, row, k)
     km = state.kmap(row["map_id"])
     idx = rec["scored_idx"]
@@ -166,7 +201,7 @@ async def get_scores(state: StateDep, row: RunRow, k: int) -> dict[str, Any]:
 @router.get(
     "/{run_id}/steps/{k}/frame.jpg",
     response_class=Response,
-    responses={200: {"content": {"image/jpeg": {}}}, 404: {}},
+    responses={200: {"content": {"image/jpeg": {}}}, 404: {}, **_VISUAL_ONLY},
 )
 def get_frame(
     state: StateDep,
@@ -176,6 +211,7 @@ def get_frame(
     edges: Annotated[bool, Query(description="overlay the Canny edges in cyan")] = False,
 ) -> Response:
     """The query frame of step ``k`` as JPEG."""
+    _visual(row)
     _, rec = _record(state, row, k)
     src = state.catalog.get_source(row["query_id"])
     if src is None:
@@ -190,11 +226,17 @@ def _finite(a: np.ndarray) -> list[float | None]:
 
 @router.get("/{run_id}/series", responses={404: {}})
 def get_series(state: StateDep, row: RunRow) -> dict[str, Any]:
-    """Per-step scalars for the charts (NaN → null): error, spread, ESS, estimate, truth…"""
+    """Per-step scalars for the charts (NaN → null): error, spread, ESS, estimate, truth…
+
+    A SLAM run: ``ess``, ``resampled``, ``score``, ``error_m`` and the trajectories ``slam``,
+    ``dr`` (dead reckoning) and ``truth`` as ``[x_m, y_m]`` rows (null where unknown).
+    """
     store = state.store(row["id"])
     if store is None:
-        return {"steps": 0, "error_unit": None}
+        return {"steps": 0, "error_unit": None, "kind": row["kind"]}
     try:
+        if row["kind"] == "slam":
+            return slam_series(store)
         series = read_series(store)
     except StoreCorrupt as exc:
         raise state.corrupt(row["id"], exc) from None
@@ -232,9 +274,11 @@ async def live(websocket: WebSocket, run_id: str, start: int = 0) -> None:
     or at once with code 4404 for an unknown run.
     """
     state = ws_state(websocket)
-    if state.catalog.get_run(run_id) is None:
+    first = state.catalog.get_run(run_id)
+    if first is None:
         await websocket.close(code=4404, reason="run not found")
         return
+    slam = first["kind"] == "slam"
     await websocket.accept()
     sent = max(0, start)
     last: tuple[Any, ...] = ()
@@ -246,7 +290,11 @@ async def live(websocket: WebSocket, run_id: str, start: int = 0) -> None:
             store = state.store(run_id)
             n = 0 if store is None else len(store)
             while store is not None and sent < n:
-                await websocket.send_json(summary(store.read(sent)))
+                if slam:
+                    rec = store.read(sent, fields=("best_pose", "dead_reckoning"))
+                    await websocket.send_json(slam_summary(sent, rec))
+                else:
+                    await websocket.send_json(summary(store.read(sent)))
                 sent += 1
             key = (info["status"], info["steps"], info["total"])
             if key != last:

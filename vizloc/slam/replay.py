@@ -15,17 +15,23 @@ the log odds are integers, the rebuilt grid equals the live grid exactly.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from functools import lru_cache
 from typing import Any
 
+import cv2
 import numpy as np
 
 from vizloc.errors import InputError
-from vizloc.slam.grid import OccupancyGrid
+from vizloc.slam.grid import GridConfig, OccupancyGrid, beam_endpoints, probability_image
 from vizloc.slam.pf_slam import SlamStep
+from vizloc.slam.types import ScanInput
 from vizloc.store import RunStore
 
 SNAPSHOT_KEY = "grid_snapshot"
-COMPRESSED = ("grid_snapshot", "grid_delta_gaps", "grid_delta_units")
+SCAN_KEYS = ("scan_ranges_m", "scan_angles_rad", "scan_valid")
+GRID_FIELDS = (SNAPSHOT_KEY, "grid_delta_gaps", "grid_delta_units")  # what grid_at decodes
+COMPRESSED = ("grid_snapshot", "grid_delta_gaps", "grid_delta_units", *SCAN_KEYS)
 DEFAULT_SNAPSHOT_EVERY = 50
 
 
@@ -34,9 +40,19 @@ def append_step(
     step: SlamStep,
     grid: OccupancyGrid,
     snapshot_every: int = DEFAULT_SNAPSHOT_EVERY,
+    extra: Mapping[str, Any] | None = None,
 ) -> int:
-    """Append ``step`` (whose delta produced ``grid``) to ``store``; returns the step number."""
+    """Append ``step`` (whose delta produced ``grid``) to ``store``; returns the step number.
+
+    ``extra``: more fields of the record (e.g. :func:`scan_fields`); they may not replace the
+    step's own fields.
+    """
     rec: dict[str, Any] = step.to_record()
+    if extra:
+        clash = sorted(set(extra) & set(rec))
+        if clash:
+            raise ValueError(f"extra fields would replace the step's own: {clash}")
+        rec.update(extra)
     k = len(store)
     if step.grid_delta.grew or k % max(1, snapshot_every) == 0:
         rec[SNAPSHOT_KEY] = np.ascontiguousarray(grid.units, dtype=np.int16)
@@ -56,7 +72,7 @@ def grid_at(store: RunStore, k: int) -> OccupancyGrid:
     pending: list[dict[str, Any]] = []
     j = k
     while True:
-        rec = store.read(j)
+        rec = store.read(j, fields=GRID_FIELDS)
         if SNAPSHOT_KEY in rec and rec[SNAPSHOT_KEY] is not None:
             break
         pending.append(rec)
@@ -74,3 +90,63 @@ def grid_at(store: RunStore, k: int) -> OccupancyGrid:
         flat[_delta_index(d)] = np.asarray(d["grid_delta_units"], dtype=np.int16)
     origin = (float(rec["grid_origin_xy_m"][0]), float(rec["grid_origin_xy_m"][1]))
     return OccupancyGrid(units, origin, float(rec["grid_cell_m"]))
+
+
+def scan_fields(scan: ScanInput) -> dict[str, Any]:
+    """The scan of a step as extra record fields (``(B,)`` ranges, angles, valid; max range)."""
+    return {
+        "scan_ranges_m": np.asarray(scan.ranges_m, dtype=np.float32),
+        "scan_angles_rad": np.asarray(scan.angles_rad, dtype=np.float32),
+        "scan_valid": np.asarray(scan.valid, dtype=np.uint8),
+        "scan_max_range_m": float(scan.max_range_m),
+    }
+
+
+def scan_world(rec: Mapping[str, Any], pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Beam end points ``(B, 2)`` in the map frame of a record's scan seen from ``pose`` ``(3,)``,
+    and ``(B,)`` bool hits. A beam without a return ends at ``scan_max_range_m``.
+
+    Raises KeyError when the record holds no scan (stores written without :func:`scan_fields`).
+    """
+    ranges = np.asarray(rec["scan_ranges_m"], dtype=np.float64)
+    hit = np.asarray(rec["scan_valid"], dtype=bool)
+    max_r = float(rec["scan_max_range_m"])
+    r = np.where(hit, ranges, max_r)
+    r = np.where(np.isfinite(r), np.minimum(r, max_r), max_r)
+    ends = beam_endpoints(np.asarray(pose, dtype=np.float64), r, rec["scan_angles_rad"])
+    return ends, hit
+
+
+@lru_cache(maxsize=8)
+def _image_lut(cfg: GridConfig) -> np.ndarray:
+    """``(max_units − min_units + 1,)`` uint8: the probability image value of every unit."""
+    units = np.arange(cfg.min_units, cfg.max_units + 1, dtype=np.int16)[None, :]
+    lut = probability_image(OccupancyGrid(units, (0.0, 0.0), cfg.cell_m), cfg)[0]
+    lut.flags.writeable = False
+    return lut
+
+
+def grid_image(grid: OccupancyGrid, cfg: GridConfig) -> np.ndarray:
+    """:func:`vizloc.slam.grid.probability_image` by table look-up (the same values, many times
+    faster): ``(H, W)`` uint8, north up, free white, occupied black, unknown grey."""
+    lut = _image_lut(cfg)
+    units = np.clip(grid.units[::-1], cfg.min_units, cfg.max_units)
+    if lut.size <= 256:  # OpenCV's 8-bit table look-up
+        idx8 = (units - np.int16(cfg.min_units)).astype(np.uint8)
+        table = np.zeros(256, np.uint8)
+        table[: lut.size] = lut
+        return np.ascontiguousarray(cv2.LUT(idx8, table))
+    return np.ascontiguousarray(lut[(units - np.int16(cfg.min_units)).astype(np.intp)])
+
+
+def known_part(grid: OccupancyGrid) -> OccupancyGrid:
+    """The smallest part of ``grid`` holding every known cell (units ≠ 0), at least 1×1, with
+    its own origin (a view of the same cells)."""
+    known = grid.units != 0
+    rows = np.flatnonzero(known.any(axis=1))
+    cols = np.flatnonzero(known.any(axis=0))
+    if rows.size == 0:
+        return OccupancyGrid(grid.units[:1, :1], grid.origin_xy_m, grid.cell_m)
+    r0, r1, c0, c1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+    origin = (grid.origin_xy_m[0] + c0 * grid.cell_m, grid.origin_xy_m[1] + r0 * grid.cell_m)
+    return OccupancyGrid(grid.units[r0:r1, c0:c1], origin, grid.cell_m)
