@@ -37,12 +37,12 @@ from vizloc.checkpoint import Checkpoint, save_checkpoint
 from vizloc.engine import (
     LocalizeConfig,
     initial_checkpoint,
-    localize_steps,
     make_context,
     run_fingerprint,
 )
 from vizloc.errors import VizlocError
 from vizloc.keyframes import BuildProgress, MapBuildConfig, build_map, load_map
+from vizloc.run_worker import records_here, records_in_child
 from vizloc.runs import STORE_DIR, make_truth, open_for_resume, run_meta, write_exports
 from vizloc.sources import open_source
 from vizloc.store import RunStore
@@ -71,6 +71,7 @@ class RunSpec:
     checkpoint_every: int = 50  # steps between two checkpoints, at least
     checkpoint_min_s: float = 1.0  # and at least this long between two [s]
     checkpoint_fsync: bool = True  # fsync store and checkpoint (survives a power cut)
+    worker: str = "process"  # where the steps are computed: "process" (a child) or "thread"
 
 
 @dataclass
@@ -312,14 +313,20 @@ class JobRunner:
                 job.steps = start.steps
             self._checkpoint(store, start, key, spec)
             last, saved, saved_at = start, start.steps, time.monotonic()
-            steps = localize_steps(ctx, src, start)
+            steps = (
+                records_in_child(
+                    spec.map_dir, spec.cfg, spec.truth, spec.tolerance, spec.query_path, start
+                )
+                if spec.worker == "process"
+                else records_here(ctx, src, start)
+            )
             try:
                 while job.steps < job.total and self._gate(job, spec.delay_s):
                     item = next(steps, None)
                     if item is None:
                         break
-                    step, last = item
-                    store.append(step.to_record())
+                    record, last = item
+                    store.append(record)
                     with job.cond:
                         job.steps = last.steps
                         job.cond.notify_all()

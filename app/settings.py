@@ -15,13 +15,15 @@ variable                 default         meaning
 
 ``VIZLOC_CHECKPOINT_EVERY`` (default 50) and ``VIZLOC_CHECKPOINT_MIN_S`` (default 1.0): a run
 writes its resume checkpoint every that many steps but at most once per that many seconds.
+``VIZLOC_RUN_WORKER`` (default ``process``): a visual run's filter computes in a child process
+(two runs and the server's requests then use separate cores), or ``thread`` on the job's thread.
 """
 
 from __future__ import annotations
 
 import re
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -53,3 +55,6 @@ class Settings(BaseSettings):
 
     checkpoint_every: Annotated[int, Field(ge=1, le=100_000)] = 50
     checkpoint_min_s: Annotated[float, Field(ge=0, le=3600)] = 1.0
+    # Where a visual run's filter computes: in a child process (runs and requests do not
+    # share one GIL) or on the job's thread.
+    run_worker: Literal["process", "thread"] = "process"

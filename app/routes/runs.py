@@ -76,6 +76,7 @@ def _spec(
         resume=resume,
         checkpoint_every=state.settings.checkpoint_every,
         checkpoint_min_s=state.settings.checkpoint_min_s,
+        worker=state.settings.run_worker,
     )
 
 

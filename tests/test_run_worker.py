@@ -1,0 +1,61 @@
+"""A run's steps computed in a child process equal the steps computed on the caller's thread."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vizloc.child_iter import iterate_in_child
+from vizloc.engine import LocalizeConfig, initial_checkpoint, make_context
+from vizloc.errors import InputError, VizlocError
+from vizloc.keyframes import MapBuildConfig, build_map, load_map
+from vizloc.run_worker import records_here, records_in_child
+from vizloc.runs import make_truth
+from vizloc.sources import open_source
+
+
+@pytest.fixture(scope="module")
+def built(route_folders, tmp_path_factory):
+    ref, query = route_folders
+    root = tmp_path_factory.mktemp("worker")
+    build_map(ref, root / "map", MapBuildConfig(spacing_m=2.0, keyframe_spacing_m=2.0))
+    return root / "map", query
+
+
+def _same(a: dict, b: dict) -> None:
+    assert a.keys() == b.keys()
+    for name in a:
+        if isinstance(a[name], np.ndarray):
+            np.testing.assert_array_equal(a[name], b[name])
+        else:
+            assert a[name] == b[name], name
+
+
+def test_child_records_equal_records_here_from_the_start_and_from_a_checkpoint(built):
+    map_dir, query = built
+    kmap = load_map(map_dir)
+    cfg = LocalizeConfig(stride=2)
+    ctx = make_context(kmap, cfg, make_truth(kmap, "index", 2.0))
+    start = initial_checkpoint(ctx, seed=5)
+    with open_source(query) as src:
+        here = list(records_here(ctx, src, start))
+    child = list(records_in_child(map_dir, cfg, "index", 2.0, query, start))
+    assert len(here) == len(child) == 60
+    for (ra, ca), (rb, cb) in zip(here, child, strict=True):
+        _same(ra, rb)
+        assert (ca.steps, ca.next_frame) == (cb.steps, cb.next_frame)
+        assert ca.rng_state == cb.rng_state
+    # resuming in a child from the checkpoint after step 20 gives the same later steps
+    later = list(records_in_child(map_dir, cfg, "index", 2.0, query, here[19][1]))
+    assert len(later) == 40
+    for (ra, _), (rb, _) in zip(here[20:], later, strict=True):
+        _same(ra, rb)
+
+
+def test_errors_in_the_child_arrive_as_the_same_errors(tmp_path):
+    missing = tmp_path / "nothing.mp4"
+    with pytest.raises(InputError, match="does not exist") as err:
+        list(iterate_in_child("vizloc.sources:open_source", str(missing)))
+    assert err.value.path == str(missing)
+    with pytest.raises(VizlocError, match="ZeroDivisionError"):
+        list(iterate_in_child("operator:truediv", 1, 0))
