@@ -114,28 +114,7 @@ def unzip_images(
                 raise HTTPException(
                     422, f"{label}: {len(members)} images, the limit is {MAX_ZIP_MEMBERS}"
                 )
-            total = 0
-            for m in members:
-                if stat.S_ISLNK(m.external_attr >> 16):
-                    raise HTTPException(422, f"{label}: member {m.filename!r} is a symbolic link")
-                if m.file_size > _RATIO_FLOOR and m.file_size > MAX_ZIP_RATIO * max(
-                    m.compress_size, 1
-                ):
-                    raise HTTPException(
-                        422,
-                        f"{label}: member {m.filename!r} expands {m.file_size / max(m.compress_size, 1):.0f}"
-                        f" times (over {MAX_ZIP_RATIO}): a zip bomb, not images",
-                    )
-                total += m.file_size
-            if total > limit_mb << 20:
-                raise HTTPException(
-                    413, f"{label}: expands to {total >> 20} MiB, over the {limit_mb} MB limit"
-                )
-            free = shutil.disk_usage(archive.parent).free
-            if total + FREE_SPACE_RESERVE > free:
-                raise HTTPException(
-                    507, f"{_FULL}: {free >> 20} MiB free, {label} expands to {total >> 20} MiB"
-                )
+            check_members(label, members, limit_mb, archive.parent)
             dest.mkdir()
             for i, m in enumerate(members):
                 target = dest / f"{i:08d}_{safe_name(member_name(m.filename))}"
@@ -168,3 +147,28 @@ def install_disk_full_handler(app: FastAPI) -> None:
 
     app.add_exception_handler(OSError, disk_full)
     app.add_exception_handler(sqlite3.OperationalError, disk_full)
+
+
+def check_members(label: str, members: list[zipfile.ZipInfo], limit_mb: int, folder: Path) -> None:
+    """Refuse archive ``members`` before extracting any: symbolic links and zip bombs (422),
+    more than ``limit_mb`` expanded (413), more than ``folder``'s disk holds (507)."""
+    total = 0
+    for m in members:
+        if stat.S_ISLNK(m.external_attr >> 16):
+            raise HTTPException(422, f"{label}: member {m.filename!r} is a symbolic link")
+        if m.file_size > _RATIO_FLOOR and m.file_size > MAX_ZIP_RATIO * max(m.compress_size, 1):
+            raise HTTPException(
+                422,
+                f"{label}: member {m.filename!r} expands {m.file_size / max(m.compress_size, 1):.0f}"
+                f" times (over {MAX_ZIP_RATIO}): a zip bomb",
+            )
+        total += m.file_size
+    if total > limit_mb << 20:
+        raise HTTPException(
+            413, f"{label}: expands to {total >> 20} MiB, over the {limit_mb} MB limit"
+        )
+    free = shutil.disk_usage(folder).free
+    if total + FREE_SPACE_RESERVE > free:
+        raise HTTPException(
+            507, f"{_FULL}: {free >> 20} MiB free, {label} expands to {total >> 20} MiB"
+        )

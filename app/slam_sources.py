@@ -23,6 +23,7 @@ import zipfile
 from pathlib import Path, PurePosixPath
 from typing import Any
 
+from app.limits import check_members
 from vizloc.errors import InputError
 from vizloc.slam.logs import open_log
 
@@ -56,12 +57,18 @@ def zip_is_sensor_folder(archive: Path) -> bool:
         return False
 
 
-def unzip_sensor_folder(archive: Path, dest: Path) -> None:
-    """Extract the sensor folder of ``archive`` into ``dest`` (paths below its root only)."""
+def unzip_sensor_folder(archive: Path, dest: Path, limit_mb: int) -> None:
+    """Extract the sensor folder of ``archive`` into ``dest`` (paths below its root only).
+
+    Symbolic links, zip bombs, more than ``limit_mb`` expanded or than the disk holds are
+    refused before anything is extracted (:func:`app.limits.check_members`).
+    """
     with zipfile.ZipFile(archive) as zf:
         root = _sensor_root(zf)
         if root is None:
             raise InputError(archive, f"the zip holds no {VEHICLE_FILE}")
+        files = [m for m in zf.infolist() if not m.is_dir()]
+        check_members(archive.name, files, limit_mb, archive.parent)
         dest.mkdir()
         for m in zf.infolist():
             p = PurePosixPath(m.filename)

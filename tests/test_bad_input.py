@@ -205,6 +205,26 @@ def test_zip_bombs_are_refused_by_ratio_and_by_expanded_size(
     )
 
 
+def test_sensor_folder_zips_get_the_same_bomb_and_link_checks(
+    api: httpx.Client, server: LiveServer
+) -> None:
+    toml = b"[wheels]\n"  # which zip is a sensor folder: the one holding vehicle.toml
+    bomb = zipped({"drive/vehicle.toml": toml, "drive/lidar.csv": b"\0" * (300 << 20)})
+    send = lambda: api.post("/api/sources", params={"filename": "s.zip"}, content=bomb)  # noqa: E731
+    detail = refused(api, server, 422, send)
+    assert detail.startswith("s.zip: member 'drive/lidar.csv' expands ") and "zip bomb" in detail
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as zf:
+        zf.writestr("drive/vehicle.toml", toml)
+        link = zipfile.ZipInfo("drive/encoder.csv")
+        link.external_attr = 0o120777 << 16  # S_IFLNK
+        zf.writestr(link, "/etc/passwd")
+    send = lambda: api.post("/api/sources", params={"filename": "l.zip"}, content=buf.getvalue())  # noqa: E731
+    assert refused(api, server, 422, send) == (
+        "l.zip: member 'drive/encoder.csv' is a symbolic link"
+    )
+
+
 @pytest.mark.parametrize(
     ("w", "h", "reason"),
     [

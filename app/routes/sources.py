@@ -88,13 +88,13 @@ def _reason(exc: VizlocError, tmp: Path, names: dict[str, str]) -> str:
     return str(exc)
 
 
-def _validate_slam(tmp: Path, media: Path, names: dict[str, str]) -> dict[str, Any]:
+def _validate_slam(tmp: Path, media: Path, names: dict[str, str], limit_mb: int) -> dict[str, Any]:
     """Unpack (a sensor-folder zip) and stream a SLAM log; HTTPException 422 with the reason."""
     try:
         if media.suffix.lower() == ".zip":
             folder = tmp / "sensor"
             names["sensor"] = media.name
-            unzip_sensor_folder(media, folder)
+            unzip_sensor_folder(media, folder, limit_mb)
             media = folder
         return probe_log(media)
     except VizlocError as exc:
@@ -112,7 +112,7 @@ def _validate(
     if is_slam_name(media.name) or sensor_dir or (zipped and zip_is_sensor_folder(media)):
         if track is not None:
             raise HTTPException(422, f"track: a SLAM log ({media.name}) takes no track file")
-        return _validate_slam(tmp, media, names)
+        return _validate_slam(tmp, media, names, limit_mb)
     if zipped:
         folder = tmp / "images"
         names["images"] = media.name
