@@ -1,10 +1,19 @@
 """PF-SLAM benchmark: correlation speed, the whole Intel raw log, CARMEN logs, run storage.
 
-    .venv/bin/python bench/slam.py                 # everything (about 10 minutes on 2 cores)
+    .venv/bin/python bench/slam.py                 # everything, seeds 0–4 (about 50 min on 2 cores)
     .venv/bin/python bench/slam.py --part corr     # vectorised vs loop correlation only
     .venv/bin/python bench/slam.py --part intel    # the 2,726-scan Intel raw log
     .venv/bin/python bench/slam.py --part carmen   # intel, aces, freiburg-079 with odometry noise
     .venv/bin/python bench/slam.py --json out.json
+    .venv/bin/python bench/slam.py --seeds 0       # seed 0 only (about 10 minutes)
+    .venv/bin/python bench/slam.py --jobs 2 --spread-budget-s 1200   # spread 2 runs at a time
+
+Accuracy is reported for seed 0 (timings, storage and the map agreement come from that run) and
+as the spread over ``--seeds`` (default 0–4): mean and worst ATE RMSE, worst map agreement. The
+seed sets both the filter's generator and, for CARMEN, the odometry noise drawn onto the
+corrected increments. ``--spread-budget-s`` bounds the extra seeds' wall time: once it is spent,
+the seeds not yet run are skipped and the table names the seeds actually run. The spread runs
+come after every timed run, so ``--jobs`` never slows a timed one.
 
 ``corr``: 100 particles, 180 beams, 5 cm cells, a 9×9×9 (dx, dy, dyaw) window, on Intel raw
 scans matched against the map of the scans before them; the likelihood field is built once per
@@ -19,9 +28,11 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+import shutil
 import sys
 import tempfile
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -80,8 +91,12 @@ def loop_correlate(
 def bench_correlation(n_vector: int = 30, n_loop: int = 3) -> dict[str, Any]:
     """Scans/s of the correlation step, vectorised and looped, on the same scans and map."""
     path = datasets_root() / "intel_lab_raw" / "intel_raw_scans_odometry.npz"
-    cfg = SlamConfig(n_particles=100, match_max_range_m=30.0, grid=GridConfig(cell_m=0.05))
-    assert cfg.match.shifts_xy == 9 and cfg.match.shifts_yaw == 9
+    cfg = SlamConfig(
+        n_particles=100,
+        match_max_range_m=30.0,
+        grid=GridConfig(cell_m=0.05),
+        match=MatchConfig(shifts_xy=9, shifts_yaw=9),
+    )
     stream, _ = open_log(path)
     scans = list(itertools.islice(stream, 200 + n_vector))
     *_, (state, _) = run(scans[:200], cfg, np.random.default_rng(0))
@@ -182,11 +197,82 @@ def bench_storage(run_dir: Path, samples: int = 40) -> dict[str, Any]:
     }
 
 
-def bench_intel(tmp: Path, particles: int | None) -> dict[str, Any]:
-    """The whole Intel raw log with the default configuration (or ``particles``)."""
+def log_path(name: str) -> Path:
+    """``intel_raw`` or the name of a CARMEN corrected log."""
+    if name == "intel_raw":
+        return datasets_root() / "intel_lab_raw" / "intel_raw_scans_odometry.npz"
+    return datasets_root() / "carmen_2d_laser" / f"{name}-corrected.log.gz"
+
+
+def run_one(name: str, seed: int, out_dir: Path, particles: int | None) -> dict[str, Any]:
+    """One whole-log run: Intel raw as is, a CARMEN log with :data:`CARMEN_NOISE`."""
     cfg = SlamConfig() if particles is None else SlamConfig(n_particles=particles)
-    path = datasets_root() / "intel_lab_raw" / "intel_raw_scans_odometry.npz"
-    m = run_slam(path, tmp / "intel_raw", cfg, seed=0)
+    noise = None if name == "intel_raw" else CARMEN_NOISE
+    return run_slam(log_path(name), out_dir, cfg, seed=seed, odometry_noise=noise)
+
+
+def _spread_task(
+    name: str, seed: int, tmp: str, particles: int | None, deadline: float
+) -> dict[str, Any] | None:
+    """A spread run, or None when the wall-clock ``deadline`` (epoch seconds) has passed."""
+    if time.time() >= deadline:
+        return None
+    out = Path(tmp) / f"{name}-seed{seed}"
+    try:
+        return run_one(name, seed, out, particles)
+    finally:
+        shutil.rmtree(out, ignore_errors=True)
+
+
+def seed_spread(seeds: list[int], runs: dict[int, dict[str, Any] | None]) -> dict[str, Any]:
+    """ATE (and worst map agreement, when known) over the seeds that ran (None: skipped)."""
+    done = {s: m for s, m in runs.items() if m is not None}
+    ate = {s: float(done[s]["ate_rmse_m"]) for s in seeds if s in done}
+    out: dict[str, Any] = {
+        "seeds_run": list(ate),
+        "seeds_skipped": [s for s in seeds if s not in ate],
+        "ate_by_seed": ate,
+        "ate_mean_m": float(np.mean(list(ate.values()))),
+        "ate_worst_m": float(np.max(list(ate.values()))),
+    }
+    if all("map_agreement" in m for m in done.values()):
+        out["map_agreement_worst"] = float(min(m["map_agreement"] for m in done.values()))
+    return out
+
+
+def bench_spread(
+    first: dict[str, dict[str, Any]],
+    seeds: list[int],
+    tmp: Path,
+    particles: int | None,
+    budget_s: float,
+    jobs: int,
+) -> dict[str, dict[str, Any]]:
+    """Every log of ``first`` (its ``seeds[0]`` metrics) over the other seeds, ``jobs`` runs at
+    a time; runs not started within ``budget_s`` are skipped."""
+    deadline = time.time() + budget_s
+    tasks = [(name, s) for s in seeds[1:] for name in first]
+    results: dict[tuple[str, int], dict[str, Any] | None] = {}
+    if jobs > 1 and tasks:
+        with ProcessPoolExecutor(max_workers=jobs) as pool:
+            futures = {
+                t: pool.submit(_spread_task, t[0], t[1], str(tmp), particles, deadline)
+                for t in tasks
+            }
+            results = {t: f.result() for t, f in futures.items()}
+    else:
+        results = {t: _spread_task(t[0], t[1], str(tmp), particles, deadline) for t in tasks}
+    out = {}
+    for name, m in first.items():
+        runs: dict[int, dict[str, Any] | None] = {seeds[0]: m}
+        runs.update({s: results[(name, s)] for s in seeds[1:]})
+        out[name] = seed_spread(seeds, runs)
+    return out
+
+
+def bench_intel(tmp: Path, particles: int | None, seed: int) -> dict[str, Any]:
+    """The whole Intel raw log with the default configuration (or ``particles``)."""
+    m = run_one("intel_raw", seed, tmp / "intel_raw", particles)
     out = {
         k: m[k]
         for k in (
@@ -204,12 +290,11 @@ def bench_intel(tmp: Path, particles: int | None) -> dict[str, Any]:
     return out
 
 
-def bench_carmen(tmp: Path, logs: list[str]) -> dict[str, Any]:
+def bench_carmen(tmp: Path, logs: list[str], seed: int) -> dict[str, Any]:
     """CARMEN corrected logs with Gaussian odometry noise (σ_xy 0.03 m, σ_yaw 0.01 rad per scan)."""
     out: dict[str, Any] = {}
     for name in logs:
-        path = datasets_root() / "carmen_2d_laser" / f"{name}-corrected.log.gz"
-        m = run_slam(path, tmp / name, SlamConfig(), seed=0, odometry_noise=CARMEN_NOISE)
+        m = run_one(name, seed, tmp / name, None)
         keys = (
             "scans",
             "seconds",
@@ -234,12 +319,32 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--logs", default="intel,aces,freiburg-079", help="CARMEN logs (comma separated)"
     )
+    ap.add_argument(
+        "--seeds",
+        default="0,1,2,3,4",
+        help="seeds of the spread, the first one timed (comma separated)",
+    )
+    ap.add_argument(
+        "--spread-budget-s",
+        type=float,
+        default=3600.0,
+        help="wall-clock budget of the seeds after the first (default 3600)",
+    )
+    ap.add_argument(
+        "--jobs", type=int, default=1, help="spread runs at a time (processes, default 1)"
+    )
     ap.add_argument("--json", help="also write the results to this file")
     ap.add_argument(
         "--readme", help="with --part all: put the table between the README's slam markers"
     )
     args = ap.parse_args(argv)
-    results: dict[str, Any] = {}
+    try:
+        seeds = [int(v) for v in args.seeds.split(",") if v.strip()]
+    except ValueError:
+        ap.error(f"--seeds: expected comma-separated integers, got {args.seeds!r}")
+    if not seeds or min(seeds) < 0 or len(set(seeds)) != len(seeds):
+        ap.error(f"--seeds: expected distinct integers ≥ 0, got {args.seeds!r}")
+    results: dict[str, Any] = {"seeds": seeds}
     with tempfile.TemporaryDirectory(prefix="vizloc-bench-slam-") as tmp_name:
         tmp = Path(tmp_name)
         if args.part in ("all", "corr"):
@@ -253,7 +358,7 @@ def main(argv: list[str] | None = None) -> int:
                 flush=True,
             )
         if args.part in ("all", "intel"):
-            results["intel_raw"] = r = bench_intel(tmp, args.particles)
+            results["intel_raw"] = r = bench_intel(tmp, args.particles, seeds[0])
             s = r["storage"]
             print(
                 f"intel raw {r['scans']} scans, {r['particles']} particles: {r['seconds']:.1f} s wall, "
@@ -270,7 +375,8 @@ def main(argv: list[str] | None = None) -> int:
                 flush=True,
             )
         if args.part in ("all", "carmen"):
-            results["carmen"] = cm = bench_carmen(tmp, [s for s in args.logs.split(",") if s])
+            logs = [s for s in args.logs.split(",") if s]
+            results["carmen"] = cm = bench_carmen(tmp, logs, seeds[0])
             for name, r in cm.items():
                 print(
                     f"carmen {name} ({r['scans']} scans, noise 0.03 m / 0.01 rad per scan): ATE SLAM "
@@ -279,6 +385,16 @@ def main(argv: list[str] | None = None) -> int:
                     f"co-known cells, occupied recall {100 * r['map_occupied_recall']:.1f} %; {r['seconds']:.0f} s",
                     flush=True,
                 )
+        first: dict[str, dict[str, Any]] = dict(results.get("carmen", {}))
+        if "intel_raw" in results:
+            first = {"intel_raw": results["intel_raw"], **first}
+        if len(seeds) > 1 and first:
+            spread = bench_spread(
+                first, seeds, tmp, args.particles, args.spread_budget_s, args.jobs
+            )
+            for name, sp in spread.items():
+                first[name]["spread"] = sp
+                print(f"{name}: {spread_text(sp)}", flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1), encoding="utf-8")
     if args.readme:
@@ -290,27 +406,62 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def spread_text(sp: dict[str, Any]) -> str:
+    """One line: the ATE of every seed run, mean and worst, the seeds skipped."""
+    each = ", ".join(f"{s}: {a:.3f}" for s, a in sp["ate_by_seed"].items())
+    out = f"seeds {each} m; mean {sp['ate_mean_m']:.3f} m, worst {sp['ate_worst_m']:.3f} m"
+    if "map_agreement_worst" in sp:
+        out += f"; worst map agreement {100 * sp['map_agreement_worst']:.1f} %"
+    if sp["seeds_skipped"]:
+        out += f" (skipped, budget spent: {sp['seeds_skipped']})"
+    return out
+
+
+def _seeds_label(seeds: list[int]) -> str:
+    return (
+        f"{seeds[0]}–{seeds[-1]}"
+        if len(seeds) > 2 and seeds == list(range(seeds[0], seeds[-1] + 1))
+        else ", ".join(str(s) for s in seeds)
+    )
+
+
 def readme_table(results: dict[str, Any]) -> str:
     """The SLAM accuracy and speed figures of one bench run as Markdown."""
+    seeds = results.get("seeds", [0])
     rows = [
-        "| log | scans | PF-SLAM ATE RMSE | dead-reckoning ATE RMSE | map agreement (co-known cells) |",
-        "|---|---:|---:|---:|---:|",
+        f"| log | scans | PF-SLAM ATE RMSE, seed {seeds[0]} | ATE mean / worst (seeds) "
+        f"| dead-reckoning ATE RMSE, seed {seeds[0]} | map agreement (co-known cells), seed "
+        f"{seeds[0]} / worst |",
+        "|---|---:|---:|---:|---:|---:|",
     ]
+
+    def spread_cells(r: dict[str, Any]) -> tuple[str, str]:
+        sp = r.get("spread")
+        if sp is None:
+            return "–", "–"
+        ate = (
+            f"{sp['ate_mean_m']:.3f} / {sp['ate_worst_m']:.3f} m ({_seeds_label(sp['seeds_run'])})"
+        )
+        agree = f"{100 * sp['map_agreement_worst']:.1f} %" if "map_agreement_worst" in sp else "–"
+        return ate, agree
+
     if "intel_raw" in results:
         r = results["intel_raw"]
+        ate, _ = spread_cells(r)
         rows.append(
             f"| Intel raw odometry (at {r['truth_scans']} matched scans) | {r['scans']} | {r['ate_rmse_m']:.3f} m | "
-            f"{r['ate_rmse_dead_reckoning_m']:.2f} m | – |"
+            f"{ate} | {r['ate_rmse_dead_reckoning_m']:.2f} m | – |"
         )
     for name, r in results.get("carmen", {}).items():
+        ate, agree = spread_cells(r)
         rows.append(
             f"| CARMEN {name}, odometry noise σ 0.03 m / 0.01 rad | {r['scans']} | {r['ate_rmse_m']:.3f} m | "
-            f"{r['ate_rmse_dead_reckoning_m']:.2f} m | {100 * r['map_agreement']:.1f} % |"
+            f"{ate} | {r['ate_rmse_dead_reckoning_m']:.2f} m | {100 * r['map_agreement']:.1f} % / {agree} |"
         )
     out = (
-        "Produced by `python bench/slam.py --readme README.md` (seed 0).\n\n"
-        + "\n".join(rows)
-        + "\n"
+        f"Produced by `python bench/slam.py --readme README.md` (seed {seeds[0]} timed; the "
+        "spread is over the seeds named, each seed drawing both the filter's noise and the "
+        "CARMEN odometry noise).\n\n" + "\n".join(rows) + "\n"
     )
     if "correlation" in results:
         c = results["correlation"]
