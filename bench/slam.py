@@ -468,11 +468,15 @@ def readme_table(results: dict[str, Any]) -> str:
         out += (
             f"\nScan correlation, 100 particles × 9×9×9 window × {c['beams_per_scan_median']:.0f} beams: "
             f"vectorised {c['vectorised_scans_per_s']:.1f} scans/s vs a per-particle, per-shift loop "
-            f"{c['loop_scans_per_s']:.2f} scans/s — **{c['speedup']:.0f}×** in the same run.\n"
+            f"{c['loop_scans_per_s']:.2f} scans/s — **{c['speedup']:.0f}×** in the same run "
+            f"({c['speedup_cpu']:.0f}× in CPU time).\n"
         )
     if "intel_raw" in results:
         r = results["intel_raw"]
-        out += f"Whole Intel raw log: {r['seconds']:.0f} s wall ({r['scans_per_s']:.1f} scans/s).\n"
+        out += (
+            f"Whole Intel raw log: {r['seconds']:.0f} s wall ({r['scans_per_s']:.1f} scans/s), "
+            f"{r['cpu_seconds']:.0f} s CPU.\n"
+        )
     return out
 
 
