@@ -228,6 +228,7 @@ def write_big_run(data_dir: Path, template_run: str, map_id: str, query_id: str,
             rec = records[k % len(records)]
             rec["step"] = k
             store.append(rec)
+        store.update_meta(steps=steps)  # a finished run's metadata counts its steps
     now = time.time()
     catalog.add_run(
         id=rid,
