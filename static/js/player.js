@@ -1,26 +1,26 @@
 // Run player: scrub bar over the recorded steps (URL ?run=…&step=…), panels, charts, live feed,
-// job controls, and the viser view (embedded; the presenter follows the cursor).
+// job controls, and the viser view (embedded; the presenter follows the cursor). The scrub bar,
+// play, keys, job controls, live feed and presenter sync are the shared timeline (timeline.js).
 import { api, el, fmt } from "./api.js";
-import { particleHistogram, scoresChart, stepAt, timeSeries } from "./charts.js";
+import { particleHistogram, scoresChart, timeSeries } from "./charts.js";
+import { createTimeline, timelineState } from "./timeline.js";
 
 const $ = (sel) => document.querySelector(sel);
 const FINAL = ["done", "failed", "interrupted", "corrupt"];
-const BASE_RATE = 8; // steps per second at 1×
+const SERIES = ["step", "frame_index", "estimate_s_m", "truth_s_m", "error", "spread_m", "ess", "converged", "resampled"];
 
-const params = new URLSearchParams(location.search);
-const runId = params.get("run");
-const state = {
-  run: null,
-  series: null,
-  cursor: Number(params.get("step") || 0),
-  shown: null,
-  loading: false,
-  playing: null,
-  sceneBusy: false,
-  sceneWanted: null,
-};
-
-function nSteps() { return state.series ? state.series.step.length : 0; }
+const runId = new URLSearchParams(location.search).get("run");
+const state = { run: null, series: null, viserPort: null, ...timelineState() };
+const timeline = createTimeline(state, runId, {
+  final: FINAL,
+  drawSeries,
+  showStep,
+  appendStep: (msg) => { for (const name of SERIES) state.series[name].push(msg[name]); },
+  setStatus,
+  charts: ["#chart-error", "#chart-ess"],
+  keyTypes: ["range"],
+  onResize: drawSeries,
+});
 
 function setStatus(run) {
   state.run = run;
@@ -38,23 +38,6 @@ function setStatus(run) {
   $("#job-step").disabled = run.status !== "paused";
 }
 
-function setCursor(k, { push = true } = {}) {
-  const n = nSteps();
-  if (n === 0) return;
-  k = Math.max(0, Math.min(n - 1, Math.round(k)));
-  state.cursor = k;
-  $("#scrub").value = String(k);
-  $("#cursor-label").textContent = `${k} / ${n - 1}`;
-  if (push) {
-    const url = new URL(location.href);
-    url.searchParams.set("step", String(k));
-    history.replaceState(null, "", url);
-  }
-  drawSeries();
-  loadStep();
-  syncScene();
-}
-
 function drawSeries() {
   const s = state.series;
   if (!s) return;
@@ -65,26 +48,14 @@ function drawSeries() {
   timeSeries($("#chart-ess"), [{ values: s.ess, color: "#067647" }], state.cursor);
 }
 
-// Fetch and show the cursor step; a newer cursor while loading is fetched right after.
-async function loadStep() {
-  if (state.loading) return;
-  state.loading = true;
-  try {
-    while (state.shown !== state.cursor) {
-      const k = state.cursor;
-      const [step, scores, particles] = await Promise.all([
-        api(`/api/runs/${runId}/steps/${k}?particles=false`),
-        api(`/api/runs/${runId}/steps/${k}/scores`),
-        fetchParticles(k),
-      ]);
-      renderStep(step, scores, particles);
-      state.shown = k;
-    }
-  } catch (e) {
-    $("#run-status").textContent = e.message;
-  } finally {
-    state.loading = false;
-  }
+// Fetch and show step k: its numbers, query frame, best matches, scores and particles.
+async function showStep(k) {
+  const [step, scores, particles] = await Promise.all([
+    api(`/api/runs/${runId}/steps/${k}?particles=false`),
+    api(`/api/runs/${runId}/steps/${k}/scores`),
+    fetchParticles(k),
+  ]);
+  renderStep(step, scores, particles);
 }
 
 // Particles of step k from the compact form: float32 rows (s_m, v_mps, log_w).
@@ -124,84 +95,9 @@ function renderStep(s, sc, particles) {
   document.body.dataset.step = String(s.step);
 }
 
-// Ask the presenter to show the cursor step (one request in flight; the latest wins).
-async function syncScene() {
-  state.sceneWanted = state.cursor;
-  if (state.sceneBusy || !state.viserPort) return;
-  state.sceneBusy = true;
-  try {
-    while (state.sceneWanted !== null) {
-      const k = state.sceneWanted;
-      state.sceneWanted = null;
-      await api("/api/scene", { method: "PUT", json: { run_id: runId, step: k } });
-      document.body.dataset.sceneStep = String(k);
-    }
-  } catch (e) {
-    console.warn("scene", e);
-  } finally {
-    state.sceneBusy = false;
-  }
-}
-
-function play(on) {
-  if (state.playing) { clearInterval(state.playing); state.playing = null; }
-  $("#play").textContent = on ? "❚❚ pause" : "▶ play";
-  if (!on) return;
-  const rate = BASE_RATE * Number($("#speed").value);
-  state.playing = setInterval(() => {
-    if (state.cursor >= nSteps() - 1) {
-      if (FINAL.includes(state.run.status)) play(false);
-      return;
-    }
-    setCursor(state.cursor + 1);
-  }, 1000 / rate);
-}
-
-function connectLive() {
-  const proto = location.protocol === "https:" ? "wss" : "ws";
-  const ws = new WebSocket(`${proto}://${location.host}/api/runs/${runId}/live?start=${nSteps()}`);
-  ws.onmessage = (ev) => {
-    const msg = JSON.parse(ev.data);
-    if (msg.type === "step") {
-      const s = state.series;
-      const follow = state.cursor >= nSteps() - 1;
-      for (const name of ["step", "frame_index", "estimate_s_m", "truth_s_m", "error", "spread_m", "ess", "converged", "resampled"]) s[name].push(msg[name]);
-      $("#scrub").max = String(nSteps() - 1);
-      if (follow && !state.playing) setCursor(nSteps() - 1, { push: false });
-      else { $("#cursor-label").textContent = `${state.cursor} / ${nSteps() - 1}`; drawSeries(); }
-    } else if (msg.type === "status") {
-      setStatus({ ...state.run, status: msg.status, steps: msg.steps, total: msg.total });
-    }
-  };
-}
-
-async function control(action) {
-  // resuming an interrupted run goes back to its last checkpoint: reload the recorded steps
-  const restart = action === "resume" && state.run.status === "interrupted";
-  try {
-    setStatus(await api(`/api/runs/${runId}/${action}`, { method: "POST" }));
-    if (restart) location.reload();
-  } catch (e) { alert(e.message); }
-}
-
 function wire() {
-  $("#scrub").addEventListener("input", (e) => setCursor(Number(e.target.value)));
-  $("#play").addEventListener("click", () => play(!state.playing));
-  $("#edges").addEventListener("change", () => { state.shown = null; loadStep(); });
-  $("#speed").addEventListener("change", () => { if (state.playing) play(true); });
-  $("#job-pause").addEventListener("click", () => control("pause"));
-  $("#job-resume").addEventListener("click", () => control("resume"));
-  $("#job-step").addEventListener("click", () => control("step"));
-  for (const id of ["#chart-error", "#chart-ess"]) {
-    $(id).addEventListener("click", (e) => setCursor(stepAt(e.currentTarget, e, nSteps())));
-  }
-  document.addEventListener("keydown", (e) => {
-    if (e.target.tagName === "INPUT" && e.target.type !== "range") return;
-    if (e.key === "ArrowRight") { setCursor(state.cursor + 1); e.preventDefault(); }
-    else if (e.key === "ArrowLeft") { setCursor(state.cursor - 1); e.preventDefault(); }
-    else if (e.key === " ") { play(!state.playing); e.preventDefault(); }
-  });
-  window.addEventListener("resize", drawSeries);
+  timeline.wire();
+  $("#edges").addEventListener("change", () => timeline.reloadStep());
 }
 
 async function main() {
@@ -222,12 +118,10 @@ async function main() {
   ]);
   state.viserPort = config.viser_port;
   setStatus(run);
-  state.series = series.steps ? series : { step: [], frame_index: [], estimate_s_m: [], truth_s_m: [], error: [], spread_m: [], ess: [], converged: [], resampled: [] };
+  state.series = series.steps ? series : Object.fromEntries(SERIES.map((name) => [name, []]));
   // viser stays on loopback: the app proxies its client and socket at /viser/ (same origin, same token)
   if (config.viser_port) $("#viser").src = "/viser/";
-  $("#scrub").max = String(Math.max(0, nSteps() - 1));
-  if (!FINAL.includes(run.status)) connectLive();
-  if (nSteps()) setCursor(Math.min(state.cursor, nSteps() - 1), { push: false });
+  timeline.start();
 }
 
 main();

@@ -1,35 +1,37 @@
 // Run player of a PF-SLAM run: the same scrub bar, keys, play/step and job controls as a
-// visual run (player.js hands over here), with the occupancy grid of the cursor step drawn on a
-// canvas under the scan rays, the particles and the SLAM / dead-reckoning / truth trajectories,
-// the ESS and error time series, and the viser view following the cursor.
+// visual run (timeline.js; player.js hands over here), with the occupancy grid of the cursor
+// step drawn on a canvas under the scan rays, the particles and the SLAM / dead-reckoning /
+// truth trajectories, the ESS and error time series, and the viser view following the cursor.
 import { api, fmt } from "./api.js";
-import { stepAt, timeSeries } from "./charts.js";
+import { timeSeries } from "./charts.js";
+import { createTimeline, timelineState } from "./timeline.js";
 
 const $ = (sel) => document.querySelector(sel);
 const FINAL = ["done", "failed", "interrupted"];
-const BASE_RATE = 8; // steps per second at 1×
 const COLORS = { slam: "#d92d20", dr: "#f79009", truth: "#12b76a", scan: "#06aed4", particle: "#2563eb" };
 
-const params = new URLSearchParams(location.search);
-const runId = params.get("run");
+const runId = new URLSearchParams(location.search).get("run");
 const state = {
   run: null,
   series: null,
-  cursor: Number(params.get("step") || 0),
-  shown: null,
   view: null, // { step, grid (Image), scan }
-  loading: false,
-  playing: null,
-  sceneBusy: false,
-  sceneWanted: null,
   viserPort: null,
+  ...timelineState(),
 };
+const timeline = createTimeline(state, runId, {
+  final: FINAL,
+  drawSeries,
+  showStep,
+  appendStep,
+  setStatus,
+  charts: ["#chart-slam-ess", "#chart-slam-error"],
+  keyTypes: ["range", "checkbox"],
+  onResize: () => { drawSeries(); drawMap(); },
+});
 
 function emptySeries() {
   return { step: [], t_s: [], ess: [], resampled: [], score: [], error_m: [], slam: [], dr: [], truth: [] };
 }
-
-function nSteps() { return state.series ? state.series.step.length : 0; }
 
 function setStatus(run) {
   state.run = run;
@@ -45,23 +47,6 @@ function setStatus(run) {
     const file = `${location.origin}/api/runs/${runId}/recording.viser`;
     rec.href = `${location.protocol}//${location.hostname}:${state.viserPort}/?playbackPath=${encodeURIComponent(file)}`;
   }
-}
-
-function setCursor(k, { push = true } = {}) {
-  const n = nSteps();
-  if (n === 0) return;
-  k = Math.max(0, Math.min(n - 1, Math.round(k)));
-  state.cursor = k;
-  $("#scrub").value = String(k);
-  $("#cursor-label").textContent = `${k} / ${n - 1}`;
-  if (push) {
-    const url = new URL(location.href);
-    url.searchParams.set("step", String(k));
-    history.replaceState(null, "", url);
-  }
-  drawSeries();
-  loadStep();
-  syncScene();
 }
 
 function dist(a, b) { return a && b ? Math.hypot(a[0] - b[0], a[1] - b[1]) : null; }
@@ -88,26 +73,14 @@ async function loadGrid(base) {
   return { image, ox, oy, rows, cols, cell };
 }
 
-// Fetch and show the cursor step; a newer cursor while loading is fetched right after.
-async function loadStep() {
-  if (state.loading) return;
-  state.loading = true;
-  try {
-    while (state.shown !== state.cursor) {
-      const k = state.cursor;
-      const base = `/api/runs/${runId}/steps/${k}`;
-      const [step, grid] = await Promise.all([api(base), loadGrid(base)]);
-      const scan = step.has_scan ? await api(`${base}/scan`) : null;
-      state.view = { step, grid, scan };
-      renderStep(step);
-      drawMap();
-      state.shown = k;
-    }
-  } catch (e) {
-    $("#run-status").textContent = e.message;
-  } finally {
-    state.loading = false;
-  }
+// Fetch and show step k: its numbers, grid, scan and particles on the map canvas.
+async function showStep(k) {
+  const base = `/api/runs/${runId}/steps/${k}`;
+  const [step, grid] = await Promise.all([api(base), loadGrid(base)]);
+  const scan = step.has_scan ? await api(`${base}/scan`) : null;
+  state.view = { step, grid, scan };
+  renderStep(step);
+  drawMap();
 }
 
 function xy(p) { return p ? `${fmt(p[0], 2)}, ${fmt(p[1], 2)}` : "–"; }
@@ -242,82 +215,18 @@ function drawMap() {
   canvas.dataset.step = String(s.step);
 }
 
-// Ask the presenter to show the cursor step (one request in flight; the latest wins).
-async function syncScene() {
-  state.sceneWanted = state.cursor;
-  if (state.sceneBusy || !state.viserPort) return;
-  state.sceneBusy = true;
-  try {
-    while (state.sceneWanted !== null) {
-      const k = state.sceneWanted;
-      state.sceneWanted = null;
-      await api("/api/scene", { method: "PUT", json: { run_id: runId, step: k } });
-      document.body.dataset.sceneStep = String(k);
-    }
-  } catch (e) {
-    console.warn("scene", e);
-  } finally {
-    state.sceneBusy = false;
-  }
-}
-
-function play(on) {
-  if (state.playing) { clearInterval(state.playing); state.playing = null; }
-  $("#play").textContent = on ? "❚❚ pause" : "▶ play";
-  if (!on) return;
-  const rate = BASE_RATE * Number($("#speed").value);
-  state.playing = setInterval(() => {
-    if (state.cursor >= nSteps() - 1) {
-      if (FINAL.includes(state.run.status)) play(false);
-      return;
-    }
-    setCursor(state.cursor + 1);
-  }, 1000 / rate);
-}
-
-function connectLive() {
-  const proto = location.protocol === "https:" ? "wss" : "ws";
-  const ws = new WebSocket(`${proto}://${location.host}/api/runs/${runId}/live?start=${nSteps()}`);
-  ws.onmessage = (ev) => {
-    const msg = JSON.parse(ev.data);
-    if (msg.type === "step") {
-      const s = state.series;
-      const follow = state.cursor >= nSteps() - 1;
-      s.step.push(msg.step); s.t_s.push(msg.t_s); s.ess.push(msg.ess);
-      s.resampled.push(msg.resampled); s.score.push(msg.score); s.error_m.push(msg.error_m);
-      s.slam.push(msg.pose.slice(0, 2)); s.dr.push(msg.dead_reckoning.slice(0, 2));
-      s.truth.push(msg.truth_pose ? msg.truth_pose.slice(0, 2) : null);
-      $("#scrub").max = String(nSteps() - 1);
-      if (follow && !state.playing) setCursor(nSteps() - 1, { push: false });
-      else { $("#cursor-label").textContent = `${state.cursor} / ${nSteps() - 1}`; drawSeries(); }
-    } else if (msg.type === "status") {
-      setStatus({ ...state.run, status: msg.status, steps: msg.steps, total: msg.total });
-    }
-  };
-}
-
-async function control(action) {
-  try { setStatus(await api(`/api/runs/${runId}/${action}`, { method: "POST" })); } catch (e) { alert(e.message); }
+// A live step message into the series (positions as (x, y); truth null where there is none).
+function appendStep(msg) {
+  const s = state.series;
+  s.step.push(msg.step); s.t_s.push(msg.t_s); s.ess.push(msg.ess);
+  s.resampled.push(msg.resampled); s.score.push(msg.score); s.error_m.push(msg.error_m);
+  s.slam.push(msg.pose.slice(0, 2)); s.dr.push(msg.dead_reckoning.slice(0, 2));
+  s.truth.push(msg.truth_pose ? msg.truth_pose.slice(0, 2) : null);
 }
 
 function wire() {
-  $("#scrub").addEventListener("input", (e) => setCursor(Number(e.target.value)));
-  $("#play").addEventListener("click", () => play(!state.playing));
-  $("#speed").addEventListener("change", () => { if (state.playing) play(true); });
-  $("#job-pause").addEventListener("click", () => control("pause"));
-  $("#job-resume").addEventListener("click", () => control("resume"));
-  $("#job-step").addEventListener("click", () => control("step"));
+  timeline.wire();
   for (const id of ["#l-scan", "#l-particles", "#l-trails", "#l-follow", "#l-whole"]) $(id).addEventListener("change", drawMap);
-  for (const id of ["#chart-slam-ess", "#chart-slam-error"]) {
-    $(id).addEventListener("click", (e) => setCursor(stepAt(e.currentTarget, e, nSteps())));
-  }
-  document.addEventListener("keydown", (e) => {
-    if (e.target.tagName === "INPUT" && e.target.type !== "range" && e.target.type !== "checkbox") return;
-    if (e.key === "ArrowRight") { setCursor(state.cursor + 1); e.preventDefault(); }
-    else if (e.key === "ArrowLeft") { setCursor(state.cursor - 1); e.preventDefault(); }
-    else if (e.key === " ") { play(!state.playing); e.preventDefault(); }
-  });
-  window.addEventListener("resize", () => { drawSeries(); drawMap(); });
 }
 
 export async function startSlamPlayer(run) {
@@ -332,7 +241,5 @@ export async function startSlamPlayer(run) {
   setStatus(run);
   state.series = series.steps ? series : emptySeries();
   if (config.viser_port) $("#slam-viser").src = `${location.protocol}//${location.hostname}:${config.viser_port}/`;
-  $("#scrub").max = String(Math.max(0, nSteps() - 1));
-  if (!FINAL.includes(run.status)) connectLive();
-  if (nSteps()) setCursor(Math.min(state.cursor, nSteps() - 1), { push: false });
+  timeline.start();
 }
