@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import socket
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -146,7 +147,12 @@ def camera_wxyz(yaw_rad: float) -> tuple[float, float, float, float]:
     return float(w), float(x), float(y), float(z)
 
 
-def _segments(xy: np.ndarray, z: float) -> np.ndarray:
+def yaw_wxyz(yaw_rad: float) -> tuple[float, float, float, float]:
+    """Quaternion ``(w, x, y, z)`` of a turn by ``yaw_rad`` about +z (counter-clockwise)."""
+    return (float(np.cos(yaw_rad / 2)), 0.0, 0.0, float(np.sin(yaw_rad / 2)))
+
+
+def segments(xy: np.ndarray, z: float) -> np.ndarray:
     """``(max(P-1, 1), 2, 3)`` consecutive segments through ``(P, 2)`` points."""
     p = np.concatenate([xy, np.full((len(xy), 1), z)], axis=1)
     if len(p) < 2:
@@ -154,13 +160,26 @@ def _segments(xy: np.ndarray, z: float) -> np.ndarray:
     return np.stack([p[:-1], p[1:]], axis=1).astype(np.float32)
 
 
-def _collapsed(full: np.ndarray, k: int) -> np.ndarray:
+def collapsed(full: np.ndarray, k: int) -> np.ndarray:
     """Segments of ``full`` up to step ``k``; later ones collapsed onto point k."""
     out = full.copy()
     if k < len(out):
         tip = full[max(k - 1, 0), 1] if k > 0 else full[0, 0]
         out[k:] = tip
     return out
+
+
+def aim_cameras(
+    server: viser.ViserServer,
+    position: tuple[float, float, float],
+    look_at: tuple[float, float, float],
+) -> None:
+    """Point the initial camera of new viewers and the camera of every connected one."""
+    cam = server.initial_camera
+    cam.position, cam.look_at = position, look_at
+    for client in server.get_clients().values():
+        client.camera.look_at = cam.look_at
+        client.camera.position = cam.position
 
 
 class Presenter:
@@ -210,7 +229,7 @@ class Presenter:
         if len(xy) > _ROUTE_POINTS:
             xy = xy[np.linspace(0, len(xy) - 1, _ROUTE_POINTS).round().astype(int)]
         scene.add_line_segments(
-            "/map/route", _segments(xy, 0.0), (90, 90, 90), thickness=3.0, thickness_units="screen"
+            "/map/route", segments(xy, 0.0), (90, 90, 90), thickness=3.0, thickness_units="screen"
         )
         kf = np.concatenate([kmap.xy_m, np.full((kmap.size, 1), 0.05)], axis=1)
         scene.add_point_cloud(
@@ -224,11 +243,7 @@ class Presenter:
         lo, hi = kmap.xy_m.min(axis=0), kmap.xy_m.max(axis=0)
         extent = float(max(hi - lo).max()) if kmap.size else 10.0
         self._add_belief(kmap, extent)
-        cam = self.server.initial_camera
-        cam.position, cam.look_at = overview_camera(kmap.xy_m)
-        for client in self.server.get_clients().values():
-            client.camera.look_at = cam.look_at
-            client.camera.position = cam.position
+        aim_cameras(self.server, *overview_camera(kmap.xy_m))
         self._point_size = max(0.4, extent / 120.0)
         self._map_key = key
 
@@ -321,14 +336,14 @@ class Presenter:
         truth = truth.copy()
         last = max(n, 1)
         est[last:] = est[last - 1] if n else 0.0
-        self._est_full = _segments(np.nan_to_num(est), TRAIL_Z_M)
+        self._est_full = segments(np.nan_to_num(est), TRAIL_Z_M)
         has_truth = bool(np.isfinite(truth[:last, 0]).any())
         if has_truth:
             good = truth[:last]
             good = np.where(np.isfinite(good), good, np.nanmean(good, axis=0))
             truth[:last] = good
             truth[last:] = good[-1]
-            self._truth_full = _segments(truth, TRAIL_Z_M)
+            self._truth_full = segments(truth, TRAIL_Z_M)
         else:
             self._truth_full = None
         self._trails_len = n
@@ -383,11 +398,11 @@ class Presenter:
                     self._cloud.points = pts.astype(np.float32)
                     self._cloud.colors = colors
                 assert self._est_trail is not None and self._estimate is not None
-                self._est_trail.points = _collapsed(self._est_full, k)
+                self._est_trail.points = collapsed(self._est_full, k)
                 if self._truth_trail is not None and self._truth_full is not None:
-                    self._truth_trail.points = _collapsed(self._truth_full, k)
+                    self._truth_trail.points = collapsed(self._truth_full, k)
                 self._estimate.position = (ex, ey, TRAIL_Z_M)
-                self._estimate.wxyz = (float(np.cos(yaw / 2)), 0.0, 0.0, float(np.sin(yaw / 2)))
+                self._estimate.wxyz = yaw_wxyz(yaw)
                 if self._best is not None and len(rec["top_idx"]):
                     best = int(rec["top_idx"][0])
                     self._best.position = (
@@ -433,25 +448,24 @@ def free_port() -> int:
         return int(sock.getsockname()[1])
 
 
-def record_run(
-    kmap: KeyframeMap, store: RunStore, out_path: Path, fps: float = 8.0, max_frames: int = 600
+def record_steps(
+    n: int, show: Callable[[Presenter, int], None], out_path: Path, fps: float, max_frames: int
 ) -> int:
-    """Write a ``.viser`` recording of a run (played by viser's client with ``?playbackPath=``).
+    """Write a ``.viser`` recording of the ``n`` steps a ``show(presenter, k)`` draws.
 
     A private viser server on a free loopback port replays the steps (at most ``max_frames``,
     evenly chosen) through a :class:`Presenter`, ``1 / fps`` seconds apart, so the live view is
     left alone. Returns the number of frames recorded; the file is written atomically.
     """
-    n = len(store)
     if n == 0:
         raise ValueError("the run has no steps to record")
     steps = np.unique(np.linspace(0, n - 1, min(n, max_frames)).round().astype(int))
     p = Presenter("127.0.0.1", free_port())
     try:
-        p.show("recording", "recording", kmap, store, int(steps[0]), n)
+        show(p, int(steps[0]))
         serializer = p.server.get_scene_serializer()
         for k in steps:
-            p.show("recording", "recording", kmap, store, int(k), n)
+            show(p, int(k))
             serializer.insert_sleep(1.0 / fps)
         data = serializer.serialize()
     finally:
@@ -460,3 +474,16 @@ def record_run(
     tmp.write_bytes(data)
     tmp.replace(out_path)
     return len(steps)
+
+
+def record_run(
+    kmap: KeyframeMap, store: RunStore, out_path: Path, fps: float = 8.0, max_frames: int = 600
+) -> int:
+    """Write a ``.viser`` recording of a run (played by viser's client with ``?playbackPath=``),
+    at most ``max_frames`` evenly chosen steps (:func:`record_steps`)."""
+    n = len(store)
+
+    def show(p: Presenter, k: int) -> None:
+        p.show("recording", "recording", kmap, store, k, n)
+
+    return record_steps(n, show, out_path, fps, max_frames)

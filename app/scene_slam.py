@@ -22,7 +22,15 @@ import cv2
 import numpy as np
 import viser
 
-from app.scene import weight_colors
+from app.scene import (
+    Presenter,
+    aim_cameras,
+    collapsed,
+    record_steps,
+    segments,
+    weight_colors,
+    yaw_wxyz,
+)
 from vizloc.slam.grid import GridConfig
 from vizloc.slam.replay import grid_at, grid_image, known_part, scan_world
 from vizloc.store import RunStore
@@ -50,21 +58,6 @@ def grid_texture(units_img: np.ndarray) -> np.ndarray:
         size = (max(1, round(w * s)), max(1, round(h * s)))
         img = cv2.resize(units_img, size, interpolation=cv2.INTER_AREA)
     return np.ascontiguousarray(np.repeat(img[:, :, None], 3, axis=2))
-
-
-def _segments(xy: np.ndarray, z: float) -> np.ndarray:
-    """``(max(P-1, 1), 2, 3)`` consecutive segments through ``(P, 2)`` points."""
-    p = np.concatenate([xy, np.full((len(xy), 1), z)], axis=1)
-    if len(p) < 2:
-        p = np.repeat(p[:1], 2, axis=0)
-    return np.stack([p[:-1], p[1:]], axis=1).astype(np.float32)
-
-
-def _collapsed(full: np.ndarray, k: int) -> np.ndarray:
-    out = full.copy()
-    if k < len(out):
-        out[k:] = full[max(k - 1, 0), 1] if k > 0 else full[0, 0]
-    return out
 
 
 def _filled(xy: np.ndarray, n: int) -> np.ndarray:
@@ -133,7 +126,7 @@ class SlamLayers:
             )
 
     def _refill(self, n: int) -> None:
-        self._full = {k: _segments(_filled(v, n), TRAIL_Z_M) for k, v in self._xy.items()}
+        self._full = {k: segments(_filled(v, n), TRAIL_Z_M) for k, v in self._xy.items()}
 
     # -- per step --------------------------------------------------------------------------
     def _show_grid(self, store: RunStore, k: int) -> None:
@@ -195,7 +188,7 @@ class SlamLayers:
         with self.server.atomic():
             self._show_grid(store, k)
             for name, handle in self._trails.items():
-                handle.points = _collapsed(self._full[name], k)
+                handle.points = collapsed(self._full[name], k)
             if self._cloud is None or len(pts) != self._n:
                 self._cloud = scene.add_point_cloud(
                     "/slam/particles",
@@ -223,7 +216,7 @@ class SlamLayers:
                 )
             yaw = float(pose[2])
             self._estimate.position = (float(pose[0]), float(pose[1]), TRAIL_Z_M)
-            self._estimate.wxyz = (float(np.cos(yaw / 2)), 0.0, 0.0, float(np.sin(yaw / 2)))
+            self._estimate.wxyz = yaw_wxyz(yaw)
         self._n = len(pts)
         return self._n
 
@@ -237,37 +230,20 @@ class SlamLayers:
         lo, hi = good.min(axis=0) - 5.0, good.max(axis=0) + 5.0
         centre = (lo + hi) / 2
         extent = float(max(hi - lo))
-        cam = self.server.initial_camera
-        cam.look_at = (float(centre[0]), float(centre[1]), 0.0)
-        cam.position = (float(centre[0]), float(centre[1] - 0.3 * extent), 1.8 * extent + 5.0)
-        for client in self.server.get_clients().values():
-            client.camera.look_at = cam.look_at
-            client.camera.position = cam.position
+        look_at = (float(centre[0]), float(centre[1]), 0.0)
+        position = (float(centre[0]), float(centre[1] - 0.3 * extent), 1.8 * extent + 5.0)
+        aim_cameras(self.server, position, look_at)
 
 
 def record_slam_run(
     store: RunStore, out_path: Path, fps: float = 8.0, max_frames: int = 600
 ) -> int:
     """A ``.viser`` recording of a SLAM run (as :func:`app.scene.record_run` for visual runs):
-    a private viser server replays at most ``max_frames`` evenly chosen steps; written
-    atomically. Returns the number of frames recorded."""
-    from app.scene import Presenter, free_port
-
+    at most ``max_frames`` evenly chosen steps (:func:`app.scene.record_steps`). Returns the
+    number of frames recorded."""
     n = len(store)
-    if n == 0:
-        raise ValueError("the run has no steps to record")
-    steps = np.unique(np.linspace(0, n - 1, min(n, max_frames)).round().astype(int))
-    p = Presenter("127.0.0.1", free_port())
-    try:
-        p.show_slam("recording", store, int(steps[0]), n)
-        serializer = p.server.get_scene_serializer()
-        for k in steps:
-            p.show_slam("recording", store, int(k), n)
-            serializer.insert_sleep(1.0 / fps)
-        data = serializer.serialize()
-    finally:
-        p.stop()
-    tmp = out_path.with_name(f".{out_path.name}.partial")
-    tmp.write_bytes(data)
-    tmp.replace(out_path)
-    return len(steps)
+
+    def show(p: Presenter, k: int) -> None:
+        p.show_slam("recording", store, k, n)
+
+    return record_steps(n, show, out_path, fps, max_frames)
