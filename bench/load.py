@@ -3,7 +3,7 @@
     .venv/bin/python bench/load.py [--seconds 60] [--clients 20] [--rate-hz 10] [--readme README.md]
 
 Loopback only and bounded: the bench starts its own server (``python -m app`` on a free port
-of 127.0.0.1, viser off, a temp data folder, via bench/serve.py's ``ServerProcess``), runs
+of 127.0.0.1, viser off, a temp data folder, via bench/serve.py's ``served_drive``), runs
 three phases of fixed length and stops everything at the end (runs still computing are
 cancelled; the temp folder is removed).
 
@@ -30,7 +30,6 @@ import importlib.util
 import signal
 import statistics
 import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
@@ -39,10 +38,6 @@ from urllib.parse import urlsplit
 
 import httpx
 import numpy as np
-
-from vizloc.errors import VizlocError
-from vizloc.evaluate import replace_between_markers
-from vizloc.synth import SynthConfig, generate_drive
 
 ROOT = Path(__file__).resolve().parent.parent
 MARK_START = "<!-- bench-load:start -->"
@@ -54,10 +49,12 @@ COMPUTING = 2  # runs at once during the load phase (the server's default VIZLOC
 
 
 def _bench_serve() -> Any:
-    """bench/serve.py as a module (its ServerProcess and prepare())."""
+    """bench/serve.py as a module (its served_drive(), wait_done(), percentiles_ms() and
+    write_readme())."""
     spec = importlib.util.spec_from_file_location("bench_serve", ROOT / "bench" / "serve.py")
     assert spec is not None and spec.loader is not None
     mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # its dataclasses look their module up
     spec.loader.exec_module(mod)
     return mod
 
@@ -73,21 +70,6 @@ def start_run(api: httpx.Client, map_id: str, query_id: str, seed: int) -> str:
     r = api.post("/api/runs", json=body)
     r.raise_for_status()
     return str(r.json()["id"])
-
-
-def wait_run(api: httpx.Client, run_id: str) -> dict[str, Any]:
-    deadline = time.monotonic() + RUN_TIMEOUT_S
-    while (run := api.get(f"/api/runs/{run_id}").json())["status"] not in (
-        "done",
-        "failed",
-        "interrupted",
-    ):
-        if time.monotonic() > deadline:
-            raise RuntimeError(f"run {run_id} still {run['status']} after {RUN_TIMEOUT_S:g} s")
-        time.sleep(0.1)
-    if run["status"] != "done":
-        raise RuntimeError(f"run {run_id} {run['status']}: {run.get('error')}")
-    return dict(run)
 
 
 def frames_per_s(run: dict[str, Any]) -> float:
@@ -181,11 +163,6 @@ def _stop_on_sigterm(signum: int, frame: object) -> None:
     raise SystemExit(143)  # unwinds the with-blocks: server stopped, temp folder removed
 
 
-def percentiles_ms(samples_s: list[float]) -> tuple[float, float, float]:
-    p50, p95, p99 = np.percentile(np.array(samples_s) * 1e3, [50, 95, 99])
-    return float(p50), float(p95), float(p99)
-
-
 def computing_phase(
     api: httpx.Client, map_id: str, query_id: str, seconds: float, first_seed: int
 ) -> tuple[list[float], int]:
@@ -260,47 +237,41 @@ def main() -> int:
     signal.signal(signal.SIGTERM, _stop_on_sigterm)
     serve = _bench_serve()
     started = time.perf_counter()
-    with tempfile.TemporaryDirectory(prefix="vizloc-bench-load-") as tmp:
-        work = Path(tmp)
-        print("generating a drive…", file=sys.stderr)
-        drive = work / "drive"
-        generate_drive(drive, SynthConfig(duration_s=80, fps=8, width_px=160, height_px=120))
-        with (
-            serve.ServerProcess(work / "data") as srv,
-            httpx.Client(base_url=srv.url, timeout=120) as api,
-        ):
-            print(f"server pid {srv.pid} on {srv.url}; building the map…", file=sys.stderr)
-            map_id, query_id = serve.prepare(api, drive)
-            alone_runs = [wait_run(api, start_run(api, map_id, query_id, s)) for s in range(3)]
-            alone_fps = [frames_per_s(r) for r in alone_runs]
-            scrubbed = alone_runs[0]
-            print(f"1. alone: {', '.join(f'{v:.0f}' for v in alone_fps)} frames/s", file=sys.stderr)
-            with Scrubbers(
-                srv.url, scrubbed["id"], scrubbed["steps"], args.clients, args.rate_hz
-            ) as sc:
-                time.sleep(args.idle_seconds)
-                idle_lat, idle_err = sc.take()
-                print(f"2. scrubbing only: {len(idle_lat)} requests", file=sys.stderr)
-                sc.pause()
-                pair_fps, _ = computing_phase(api, map_id, query_id, args.compute_seconds, 50)
-                print(f"3. two runs, no clients: {_fmt(pair_fps)} frames/s", file=sys.stderr)
-                sc.take()
-                sc.resume()
-                loaded_fps, cut = computing_phase(api, map_id, query_id, args.seconds, 100)
-                load_lat, load_err = sc.take()
-            print(
-                f"4. load: {len(load_lat)} requests, {len(load_err)} errors, runs "
-                f"{', '.join(f'{v:.0f}' for v in loaded_fps)} frames/s ({cut} cut off)",
-                file=sys.stderr,
-            )
+    with serve.served_drive("vizloc-bench-load-") as b:
+        srv, api, map_id, query_id = b.srv, b.api, b.map_id, b.query_id
+        alone_runs = [
+            serve.wait_done(api, f"/api/runs/{start_run(api, map_id, query_id, s)}")
+            for s in range(3)
+        ]
+        alone_fps = [frames_per_s(r) for r in alone_runs]
+        scrubbed = alone_runs[0]
+        print(f"1. alone: {', '.join(f'{v:.0f}' for v in alone_fps)} frames/s", file=sys.stderr)
+        with Scrubbers(
+            srv.url, scrubbed["id"], scrubbed["steps"], args.clients, args.rate_hz
+        ) as sc:
+            time.sleep(args.idle_seconds)
+            idle_lat, idle_err = sc.take()
+            print(f"2. scrubbing only: {len(idle_lat)} requests", file=sys.stderr)
+            sc.pause()
+            pair_fps, _ = computing_phase(api, map_id, query_id, args.compute_seconds, 50)
+            print(f"3. two runs, no clients: {_fmt(pair_fps)} frames/s", file=sys.stderr)
+            sc.take()
+            sc.resume()
+            loaded_fps, cut = computing_phase(api, map_id, query_id, args.seconds, 100)
+            load_lat, load_err = sc.take()
+        print(
+            f"4. load: {len(load_lat)} requests, {len(load_err)} errors, runs "
+            f"{', '.join(f'{v:.0f}' for v in loaded_fps)} frames/s ({cut} cut off)",
+            file=sys.stderr,
+        )
     if not loaded_fps or not pair_fps:
         print("no run finished inside the load window: lengthen --seconds", file=sys.stderr)
         return 1
     alone, loaded = statistics.median(alone_fps), statistics.median(loaded_fps)
     result = {
-        "idle_ms": percentiles_ms(idle_lat),
+        "idle_ms": serve.percentiles_ms(idle_lat),
         "idle_n": len(idle_lat),
-        "load_ms": percentiles_ms(load_lat),
+        "load_ms": serve.percentiles_ms(load_lat),
         "load_n": len(load_lat),
         "errors": len(load_err) + len(idle_err),
         "error_kinds": sorted(set(load_err + idle_err)),
@@ -317,13 +288,7 @@ def main() -> int:
     if result["error_kinds"]:
         print(f"error kinds: {result['error_kinds']}", file=sys.stderr)
     print(f"bench took {time.perf_counter() - started:.0f} s", file=sys.stderr)
-    if args.readme is not None:
-        try:
-            replace_between_markers(args.readme, text, MARK_START, MARK_END)
-        except VizlocError as exc:
-            print(f"--readme: {exc}", file=sys.stderr)
-            return 1
-    return 0
+    return int(serve.write_readme(args.readme, text, MARK_START, MARK_END))
 
 
 if __name__ == "__main__":

@@ -37,6 +37,9 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
 from typing import Any
@@ -136,7 +139,8 @@ class ServerProcess:
             self.proc.wait()
 
 
-def _wait(api: httpx.Client, url: str) -> dict[str, Any]:
+def wait_done(api: httpx.Client, url: str) -> dict[str, Any]:
+    """The job at ``url`` once done; RuntimeError if it failed, was interrupted or timed out."""
     deadline = time.monotonic() + JOB_TIMEOUT_S
     while True:
         body: dict[str, Any] = api.get(url).json()
@@ -173,8 +177,47 @@ def prepare(api: httpx.Client, drive: Path) -> tuple[str, str]:
     kmap = api.post("/api/maps", json={"source_id": m.json()["id"]})
     kmap.raise_for_status()
     mid = kmap.json()["id"]
-    _wait(api, f"/api/maps/{mid}")
+    wait_done(api, f"/api/maps/{mid}")
     return mid, qid
+
+
+@dataclass(frozen=True)
+class Served:
+    """A bench server over a generated drive, the drive's map built and its query uploaded."""
+
+    work: Path  # the temp folder (drive/, data/), removed on exit
+    srv: ServerProcess
+    api: httpx.Client
+    map_id: str
+    query_id: str
+
+
+@contextmanager
+def served_drive(prefix: str) -> Iterator[Served]:
+    """An 80 s generated drive in a temp folder, a server on it and a client (:func:`prepare`)."""
+    with tempfile.TemporaryDirectory(prefix=prefix) as tmp:
+        work = Path(tmp)
+        print("generating a drive…", file=sys.stderr)
+        drive = work / "drive"
+        generate_drive(drive, SynthConfig(duration_s=80, fps=8, width_px=160, height_px=120))
+        with (
+            ServerProcess(work / "data") as srv,
+            httpx.Client(base_url=srv.url, timeout=120) as api,
+        ):
+            print(f"server pid {srv.pid} on {srv.url}; building the map…", file=sys.stderr)
+            map_id, query_id = prepare(api, drive)
+            yield Served(work, srv, api, map_id, query_id)
+
+
+def write_readme(readme: Path | None, text: str, start: str, end: str) -> int:
+    """Put ``text`` between the markers of ``readme`` (if given); the exit status (0 or 1)."""
+    if readme is not None:
+        try:
+            replace_between_markers(readme, text, start, end)
+        except VizlocError as exc:
+            print(f"--readme: {exc}", file=sys.stderr)
+            return 1
+    return 0
 
 
 def live_delivery(
@@ -197,7 +240,7 @@ def live_delivery(
                 steps_seen.append(int(msg["step"]))
             if time.monotonic() > deadline:
                 raise RuntimeError("the live feed did not end")
-    run = _wait(api, f"/api/runs/{rid}")
+    run = wait_done(api, f"/api/runs/{rid}")
     meta = json.loads((srv.data_dir / "runs" / rid / STORE_DIR / "meta.json").read_text())
     n = int(run["steps"])
     job_rate = n / float(meta["seconds"])
@@ -434,47 +477,32 @@ def main() -> int:
     ap.add_argument("--readme", type=Path, default=None, help="put the table between markers")
     args = ap.parse_args()
     started = time.perf_counter()
-    with tempfile.TemporaryDirectory(prefix="vizloc-bench-serve-") as tmp:
-        work = Path(tmp)
-        print("generating a drive…", file=sys.stderr)
-        drive = work / "drive"
-        generate_drive(drive, SynthConfig(duration_s=80, fps=8, width_px=160, height_px=120))
-        with (
-            ServerProcess(work / "data") as srv,
-            httpx.Client(base_url=srv.url, timeout=120) as api,
-        ):
-            print(f"server pid {srv.pid} on {srv.url}; building the map…", file=sys.stderr)
-            map_id, query_id = prepare(api, drive)
-            live = live_delivery(srv, api, map_id, query_id, args.particles)
-            print(
-                f"3. live: job {live['job_steps_per_s']:.1f} steps/s, WebSocket "
-                f"{live['ws_steps_per_s']:.1f} steps/s, ratio {live['ratio']:.2f}; "
-                f"{live['received']}/{live['steps']} steps, in order: {live['in_order']}"
-            )
-            print(f"writing a {args.steps}-step run…", file=sys.stderr)
-            big = write_big_run(srv.data_dir, live["run_id"], map_id, query_id, args.steps)
-            lat = fetch_latency(api, big, args.steps, args.particles, args.fetches)
-            for name, (p50, p95, p99) in lat.items():
-                print(f"1. {name}: p50 {p50:.2f} ms, p95 {p95:.2f} ms, p99 {p99:.2f} ms")
-            print(f"generating a {args.upload_mb} MiB file…", file=sys.stderr)
-            up = upload_vs_copy(srv, api, work, args.upload_mb)
-            print(
-                f"2. upload ({up['http']}) {up['upload_mb_per_s']:.0f} MB/s vs copy {up['copy_mb_per_s']:.0f} "
-                f"MB/s (copy + fsync {up['synced_copy_mb_per_s']:.0f} MB/s, bare uvicorn app "
-                f"{up['bare_mb_per_s']:.0f} MB/s): ratio {up['ratio']:.2f}; server RSS {up['rss_before_mb']:.0f} MB before, "
-                f"peak {up['rss_peak_mb']:.0f} MB during; reply 422 {up['reply']!r}; "
-                f"{up['left_behind']} files left in uploads/"
-            )
+    with served_drive("vizloc-bench-serve-") as b:
+        srv, api, map_id, query_id = b.srv, b.api, b.map_id, b.query_id
+        live = live_delivery(srv, api, map_id, query_id, args.particles)
+        print(
+            f"3. live: job {live['job_steps_per_s']:.1f} steps/s, WebSocket "
+            f"{live['ws_steps_per_s']:.1f} steps/s, ratio {live['ratio']:.2f}; "
+            f"{live['received']}/{live['steps']} steps, in order: {live['in_order']}"
+        )
+        print(f"writing a {args.steps}-step run…", file=sys.stderr)
+        big = write_big_run(srv.data_dir, live["run_id"], map_id, query_id, args.steps)
+        lat = fetch_latency(api, big, args.steps, args.particles, args.fetches)
+        for name, (p50, p95, p99) in lat.items():
+            print(f"1. {name}: p50 {p50:.2f} ms, p95 {p95:.2f} ms, p99 {p99:.2f} ms")
+        print(f"generating a {args.upload_mb} MiB file…", file=sys.stderr)
+        up = upload_vs_copy(srv, api, b.work, args.upload_mb)
+        print(
+            f"2. upload ({up['http']}) {up['upload_mb_per_s']:.0f} MB/s vs copy {up['copy_mb_per_s']:.0f} "
+            f"MB/s (copy + fsync {up['synced_copy_mb_per_s']:.0f} MB/s, bare uvicorn app "
+            f"{up['bare_mb_per_s']:.0f} MB/s): ratio {up['ratio']:.2f}; server RSS {up['rss_before_mb']:.0f} MB before, "
+            f"peak {up['rss_peak_mb']:.0f} MB during; reply 422 {up['reply']!r}; "
+            f"{up['left_behind']} files left in uploads/"
+        )
     text = table(lat, up, live, args.steps, args.particles)
     print(text)
     print(f"bench took {time.perf_counter() - started:.0f} s", file=sys.stderr)
-    if args.readme is not None:
-        try:
-            replace_between_markers(args.readme, text, MARK_START, MARK_END)
-        except VizlocError as exc:
-            print(f"--readme: {exc}", file=sys.stderr)
-            return 1
-    return 0
+    return write_readme(args.readme, text, MARK_START, MARK_END)
 
 
 if __name__ == "__main__":
