@@ -169,19 +169,6 @@ def collapsed(full: np.ndarray, k: int) -> np.ndarray:
     return out
 
 
-def aim_cameras(
-    server: viser.ViserServer,
-    position: tuple[float, float, float],
-    look_at: tuple[float, float, float],
-) -> None:
-    """Point the initial camera of new viewers and the camera of every connected one."""
-    cam = server.initial_camera
-    cam.position, cam.look_at = position, look_at
-    for client in server.get_clients().values():
-        client.camera.look_at = cam.look_at
-        client.camera.position = cam.position
-
-
 class Presenter:
     """Owns a :class:`viser.ViserServer` and the handles of the run view."""
 
@@ -243,7 +230,11 @@ class Presenter:
         lo, hi = kmap.xy_m.min(axis=0), kmap.xy_m.max(axis=0)
         extent = float(max(hi - lo).max()) if kmap.size else 10.0
         self._add_belief(kmap, extent)
-        aim_cameras(self.server, *overview_camera(kmap.xy_m))
+        cam = self.server.initial_camera
+        cam.position, cam.look_at = overview_camera(kmap.xy_m)
+        for client in self.server.get_clients().values():
+            client.camera.look_at = cam.look_at
+            client.camera.position = cam.position
         self._point_size = max(0.4, extent / 120.0)
         self._map_key = key
 

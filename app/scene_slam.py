@@ -24,7 +24,6 @@ import viser
 
 from app.scene import (
     Presenter,
-    aim_cameras,
     collapsed,
     record_steps,
     segments,
@@ -230,9 +229,12 @@ class SlamLayers:
         lo, hi = good.min(axis=0) - 5.0, good.max(axis=0) + 5.0
         centre = (lo + hi) / 2
         extent = float(max(hi - lo))
-        look_at = (float(centre[0]), float(centre[1]), 0.0)
-        position = (float(centre[0]), float(centre[1] - 0.3 * extent), 1.8 * extent + 5.0)
-        aim_cameras(self.server, position, look_at)
+        cam = self.server.initial_camera
+        cam.look_at = (float(centre[0]), float(centre[1]), 0.0)
+        cam.position = (float(centre[0]), float(centre[1] - 0.3 * extent), 1.8 * extent + 5.0)
+        for client in self.server.get_clients().values():
+            client.camera.look_at = cam.look_at
+            client.camera.position = cam.position
 
 
 def record_slam_run(
