@@ -1,14 +1,25 @@
-"""Shared fixtures: small generated drives (image folders) and the real datasets folder."""
+"""Shared fixtures: small generated drives (image folders), a map of one, the real datasets
+folder, an API client of a module's ``server`` and a Chromium browser."""
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
+import httpx
 import numpy as np
 import pytest
+from helpers import CHROMIUM, FLAGS
 
 from vizloc.datasets import datasets_root
+from vizloc.keyframes import KeyframeMap, MapBuildConfig, build_map
+
+if TYPE_CHECKING:
+    from playwright.sync_api import Browser
+
+    from app.testing import LiveServer
 
 
 def place_images(n: int, seed: int = 0, size: tuple[int, int] = (96, 64)) -> list[np.ndarray]:
@@ -61,3 +72,35 @@ def route_folders(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]
 def data_root() -> Path:
     """The real datasets (fails, never skips, when they are missing)."""
     return datasets_root()
+
+
+@pytest.fixture(scope="module")
+def route_map(
+    route_folders: tuple[Path, Path], tmp_path_factory: pytest.TempPathFactory
+) -> KeyframeMap:
+    """A map of the reference drive of :func:`route_folders`, a key frame every 2 m."""
+    ref, _ = route_folders
+    return build_map(
+        ref,
+        tmp_path_factory.mktemp("m") / "map",
+        MapBuildConfig(spacing_m=2.0, keyframe_spacing_m=2.0),
+    )
+
+
+@pytest.fixture(scope="module")
+def api(server: LiveServer) -> Iterator[httpx.Client]:
+    """A keep-alive client of the test module's ``server`` fixture."""
+    with httpx.Client(base_url=server.url, timeout=60) as client:
+        yield client
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Browser]:
+    """Debian's Chromium through Playwright (never ``playwright install``)."""
+    from playwright.sync_api import sync_playwright
+
+    # launch() gives every browser a fresh temporary profile (its own --user-data-dir)
+    with sync_playwright() as pw:
+        b = pw.chromium.launch(executable_path=CHROMIUM, args=FLAGS, headless=True)
+        yield b
+        b.close()

@@ -12,7 +12,6 @@ would otherwise ask for a million particles at 10 s a step).
 from __future__ import annotations
 
 import os
-import time
 import zlib
 from collections.abc import Iterator
 from pathlib import Path
@@ -21,6 +20,7 @@ from typing import Any
 import httpx
 import pytest
 import schemathesis
+from helpers import wait_status
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from schemathesis import GenerationMode
@@ -35,15 +35,6 @@ MAX_EXAMPLES = int(os.environ.get("VIZLOC_SCHEMA_EXAMPLES", "20"))  # per operat
 # including "schema-invalid data must be rejected".
 EXCLUDED = [schemathesis.checks.positive_data_acceptance]
 REQUEST_TIMEOUT_S = 30
-
-
-def _wait(api: httpx.Client, url: str, timeout_s: float = 90) -> dict[str, Any]:
-    deadline = time.monotonic() + timeout_s
-    while (body := api.get(url).json())["status"] not in ("done", "failed"):
-        assert time.monotonic() < deadline, body
-        time.sleep(0.05)
-    assert body["status"] == "done", body
-    return body
 
 
 @pytest.fixture(scope="module")
@@ -70,10 +61,10 @@ def seeded(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[LiveServe
         query = api.post("/api/sources", files=files)
         assert query.status_code == 201, query.text
         m = api.post("/api/maps", json={"source_id": src.json()["id"]})
-        built = _wait(api, f"/api/maps/{m.json()['id']}")
+        built = wait_status(api, f"/api/maps/{m.json()['id']}", "done")
         body = {"map_id": built["id"], "query_id": query.json()["id"], "particles": 300}
         r = api.post("/api/runs", json={**body, "truth": "track"})
-        run = _wait(api, f"/api/runs/{r.json()['id']}")
+        run = wait_status(api, f"/api/runs/{r.json()['id']}", "done")
         ids = {
             "source_id": src.json()["id"],
             "query_id": query.json()["id"],

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import time
 import zipfile
@@ -13,6 +14,7 @@ import cv2
 import httpx
 import numpy as np
 import pytest
+from helpers import wait_status
 from websockets.sync.client import connect
 
 from app.settings import Settings
@@ -42,20 +44,7 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
         yield srv
 
 
-@pytest.fixture(scope="module")
-def api(server: LiveServer) -> Iterator[httpx.Client]:
-    with httpx.Client(base_url=server.url, timeout=60) as client:
-        yield client
-
-
-def _wait(api: httpx.Client, url: str, statuses: tuple[str, ...], timeout_s: float = 60) -> dict:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        body = api.get(url).json()
-        if body["status"] in statuses:
-            return body
-        assert time.monotonic() < deadline, f"{url} stuck at {body}"
-        time.sleep(0.05)
+_wait = functools.partial(wait_status, timeout_s=60)
 
 
 def _upload(api: httpx.Client, video: Path, track: Path | None) -> httpx.Response:

@@ -17,15 +17,8 @@ from typing import Any
 import httpx
 import pytest
 import websockets
-from playwright.sync_api import Browser, WebSocket, sync_playwright
-from test_app_browser import (
-    ARTIFACTS,
-    CHROMIUM,
-    FLAGS,
-    _non_background_fraction,
-    _settled_shot,
-    _wait_status,
-)
+from helpers import ARTIFACTS, map_and_query, non_background_fraction, settled, wait_status
+from playwright.sync_api import Browser, WebSocket
 
 from app.settings import Settings
 from app.testing import LiveServer, free_port
@@ -43,33 +36,15 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
 
 
 @pytest.fixture(scope="module")
-def browser() -> Iterator[Browser]:
-    with sync_playwright() as pw:
-        b = pw.chromium.launch(executable_path=CHROMIUM, args=FLAGS, headless=True)
-        yield b
-        b.close()
-
-
-@pytest.fixture(scope="module")
 def run_id(server: LiveServer, tmp_path_factory: pytest.TempPathFactory) -> str:
     """A finished run (map drive → map → query drive), made through the API with the token."""
     drive = tmp_path_factory.mktemp("auth-browser-drive")
     generate_drive(drive, SynthConfig(duration_s=6, fps=8, width_px=160, height_px=120))
     with httpx.Client(base_url=server.url, timeout=60, headers=BEARER) as api:
-        ids = []
-        for video, track in (("map.mp4", "map_track.csv"), ("query.mp4", "query_track.csv")):
-            files = {
-                "file": (video, (drive / video).read_bytes(), "video/mp4"),
-                "track": (track, (drive / track).read_bytes(), "text/csv"),
-            }
-            r = api.post("/api/sources", files=files)
-            assert r.status_code == 201, r.text
-            ids.append(r.json()["id"])
-        m = api.post("/api/maps", json={"source_id": ids[0], "keyframe_spacing_m": 2.0}).json()
-        _wait_status(api, f"/api/maps/{m['id']}", "done")
-        body = {"map_id": m["id"], "query_id": ids[1], "truth": "track", "particles": 400}
+        map_id, query_id = map_and_query(api, drive, keyframe_spacing_m=2.0)
+        body = {"map_id": map_id, "query_id": query_id, "truth": "track", "particles": 400}
         run = api.post("/api/runs", json=body).json()
-        _wait_status(api, f"/api/runs/{run['id']}", "done")
+        wait_status(api, f"/api/runs/{run['id']}", "done")
         rid: str = run["id"]
         return rid
 
@@ -124,11 +99,13 @@ def test_the_run_player_shows_the_3d_view_through_the_authenticated_proxy(
         assert page.locator("#viser").get_attribute("src") == "/viser/"
         frame = page.frame_locator("#viser")
         frame.locator("canvas").first.wait_for(timeout=30_000)
-        png = _settled_shot(page, lambda shot: _non_background_fraction(shot) > 0.02)
+        png = settled(
+            page.locator("#viser").screenshot, lambda s: non_background_fraction(s) > 0.02
+        )
         ARTIFACTS.mkdir(exist_ok=True)
         (ARTIFACTS / "auth-viser-proxy.png").write_bytes(png)
         page.screenshot(path=str(ARTIFACTS / "auth-run-player.png"), full_page=True)
-        assert _non_background_fraction(png) > 0.02, "the proxied viser view looks blank"
+        assert non_background_fraction(png) > 0.02, "the proxied viser view looks blank"
         # the viser client connected back through the app's origin, not viser's own port
         viser_port = httpx.get(f"{server.url}/api/config", headers=BEARER).json()["viser_port"]
         urls = [ws.url for ws in sockets]

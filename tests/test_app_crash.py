@@ -5,6 +5,7 @@ exactly the steps of an uninterrupted run of the same spec.
 
 from __future__ import annotations
 
+import functools
 import os
 import signal
 import socket
@@ -19,6 +20,7 @@ import cv2
 import httpx
 import numpy as np
 import pytest
+from helpers import make_map, poll, upload
 
 from app.catalog import Catalog
 from vizloc.checkpoint import load_checkpoint
@@ -121,23 +123,7 @@ def big_video(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
-def _poll(api: httpx.Client, url: str, ok: Any, timeout_s: float = 120) -> Any:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        body = api.get(url).json()
-        if ok(body):
-            return body
-        assert time.monotonic() < deadline, body
-        time.sleep(0.05)
-
-
-def _upload(api: httpx.Client, video: Path, track: Path | None = None) -> dict[str, Any]:
-    files: dict[str, Any] = {"file": (video.name, video.read_bytes())}
-    if track is not None:
-        files["track"] = (track.name, track.read_bytes())
-    res = api.post("/api/sources", files=files)
-    assert res.status_code == 201, res.text
-    return dict(res.json())
+_poll = functools.partial(poll, timeout_s=120)
 
 
 def _assert_catalogue_matches_folders(data: Path) -> None:
@@ -195,7 +181,7 @@ def test_kill_during_an_upload_leaves_no_partial_file_after_restart(
         assert api.get("/api/sources").json() == []
         _assert_catalogue_matches_folders(data)
         # the server works after the restart: a complete upload is catalogued
-        row = _upload(api, drive / "map.mp4", drive / "map_track.csv")
+        row = upload(api, drive / "map.mp4", drive / "map_track.csv")
         assert row["frames"] == 48 and row["has_track"]
     _assert_catalogue_matches_folders(data)
 
@@ -206,7 +192,7 @@ def test_kill_during_a_map_build_leaves_no_half_written_map(
     data = server.data_dir
     server.start()
     with httpx.Client(base_url=server.url, timeout=60) as api:
-        src = _upload(api, big_video)
+        src = upload(api, big_video)
         m = api.post("/api/maps", json={"source_id": src["id"], "spacing_m": 1.0}).json()
         _poll(
             api,
@@ -256,10 +242,9 @@ def test_kill_during_a_run_then_resume_gives_the_uninterrupted_steps(
     data = server.data_dir
     server.start()
     with httpx.Client(base_url=server.url, timeout=60) as api:
-        map_src = _upload(api, drive / "map.mp4", drive / "map_track.csv")
-        query = _upload(api, drive / "query.mp4", drive / "query_track.csv")
-        m = api.post("/api/maps", json={"source_id": map_src["id"]}).json()
-        _poll(api, f"/api/maps/{m['id']}", lambda b: b["status"] == "done")
+        map_src = upload(api, drive / "map.mp4", drive / "map_track.csv")
+        query = upload(api, drive / "query.mp4", drive / "query_track.csv")
+        m = make_map(api, map_src["id"], timeout_s=120)
         body = {"map_id": m["id"], "query_id": query["id"], "truth": "track", "particles": 300}
         run = api.post("/api/runs", json={**body, "seed": 3, "delay_s": 0.1}).json()
         _poll(api, f"/api/runs/{run['id']}", lambda b: b["steps"] >= 2 * CHECKPOINT_EVERY + 3)

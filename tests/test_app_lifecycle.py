@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
-from typing import Any
 
 import httpx
 import pytest
+from helpers import map_and_query, poll
 
 from app.catalog import Catalog
 from app.settings import Settings
@@ -22,20 +21,10 @@ def drive(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
-def _poll(api: httpx.Client, url: str, ok: Any, timeout_s: float = 60) -> Any:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        body = api.get(url).json()
-        if ok(body):
-            return body
-        assert time.monotonic() < deadline, body
-        time.sleep(0.1)
-
-
 def test_demo_start_up_gives_a_finished_run_and_a_live_one(tmp_path: Path, drive: Path) -> None:
     settings = Settings(data_dir=tmp_path / "data", viser=False)
     with LiveServer(settings, demo_drive=drive) as srv, httpx.Client(base_url=srv.url) as api:
-        runs = _poll(
+        runs = poll(
             api,
             "/api/runs",
             lambda r: len(r) == 2 and {x["status"] for x in r} == {"done", "running"},
@@ -46,7 +35,7 @@ def test_demo_start_up_gives_a_finished_run_and_a_live_one(tmp_path: Path, drive
         assert done["metrics"]["fraction_within_tolerance"] > 0.5
         assert live["status"] == "running" and live["config"]["delay_s"] > 0
         assert live["steps"] < live["total"]
-        later = _poll(api, f"/api/runs/{live['id']}", lambda r: r["steps"] > live["steps"])
+        later = poll(api, f"/api/runs/{live['id']}", lambda r: r["steps"] > live["steps"])
         assert later["status"] == "running"
         names = sorted(s["name"] for s in api.get("/api/sources").json())
         assert names == ["map.mp4", "query.mp4"]
@@ -62,7 +51,7 @@ def test_a_run_left_running_by_a_crash_reads_as_interrupted_with_its_steps(
 ) -> None:
     settings = Settings(data_dir=tmp_path / "data", viser=False)
     with LiveServer(settings, demo_drive=drive) as srv, httpx.Client(base_url=srv.url) as api:
-        run = _poll(api, "/api/runs", lambda r: len(r) == 2 and r[0]["steps"] >= 3)[0]
+        run = poll(api, "/api/runs", lambda r: len(r) == 2 and r[0]["steps"] >= 3)[0]
         paused = api.post(f"/api/runs/{run['id']}/pause").json()
         kept = paused["steps"]
     # the process "died" while the run was active: the catalogue still says running
@@ -100,24 +89,16 @@ def test_settings_come_from_vizloc_environment_variables(
 def test_a_paused_run_frees_its_slot_for_queued_jobs(tmp_path: Path, drive: Path) -> None:
     settings = Settings(data_dir=tmp_path / "data", viser=False, max_jobs=1)
     with LiveServer(settings) as srv, httpx.Client(base_url=srv.url, timeout=60) as api:
-        ids = []
-        for video, track in (("map.mp4", "map_track.csv"), ("query.mp4", "query_track.csv")):
-            files = {
-                "file": (video, (drive / video).read_bytes()),
-                "track": (track, (drive / track).read_bytes()),
-            }
-            ids.append(api.post("/api/sources", files=files).json()["id"])
-        m = api.post("/api/maps", json={"source_id": ids[0], "keyframe_spacing_m": 2.0}).json()
-        _poll(api, f"/api/maps/{m['id']}", lambda b: b["status"] == "done")
-        body = {"map_id": m["id"], "query_id": ids[1], "particles": 200}
+        map_id, query_id = map_and_query(api, drive, keyframe_spacing_m=2.0, timeout_s=60)
+        body = {"map_id": map_id, "query_id": query_id, "particles": 200}
         held = api.post("/api/runs", json={**body, "start_paused": True}).json()
-        _poll(api, f"/api/runs/{held['id']}", lambda b: b["status"] == "paused")
+        poll(api, f"/api/runs/{held['id']}", lambda b: b["status"] == "paused")
         # the only slot is free while the first run is parked: a second run computes to the end
         other = api.post("/api/runs", json=body).json()
-        done = _poll(api, f"/api/runs/{other['id']}", lambda b: b["status"] == "done")
+        done = poll(api, f"/api/runs/{other['id']}", lambda b: b["status"] == "done")
         assert done["steps"] == done["total"] > 0
         assert api.get(f"/api/runs/{held['id']}").json()["steps"] == 0
         assert api.post(f"/api/runs/{held['id']}/step").json()["steps"] == 1
         api.post(f"/api/runs/{held['id']}/resume")
-        end = _poll(api, f"/api/runs/{held['id']}", lambda b: b["status"] == "done")
+        end = poll(api, f"/api/runs/{held['id']}", lambda b: b["status"] == "done")
         assert end["steps"] == end["total"]

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
+import functools
 import os
-import time
 from pathlib import Path
-from typing import Any
 
 import httpx
 import pytest
+from helpers import make_map, poll, upload
 
 from app.catalog import Catalog
 from app.recovery import recover
@@ -97,14 +97,7 @@ def drive(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
-def _poll(api: httpx.Client, url: str, ok: Any, timeout_s: float = 90) -> Any:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        body = api.get(url).json()
-        if ok(body):
-            return body
-        assert time.monotonic() < deadline, body
-        time.sleep(0.05)
+_poll = functools.partial(poll, timeout_s=90)
 
 
 def _garble(path: Path, offset: int, n: int = 64) -> None:
@@ -117,13 +110,8 @@ def test_a_damaged_run_folder_is_reported_corrupt_not_served(tmp_path: Path, dri
     settings = Settings(data_dir=tmp_path / "data", viser=False)
     runs: list[str] = []
     with LiveServer(settings) as srv, httpx.Client(base_url=srv.url, timeout=60) as api:
-        files = {
-            "file": ("map.mp4", (drive / "map.mp4").read_bytes()),
-            "track": ("map_track.csv", (drive / "map_track.csv").read_bytes()),
-        }
-        src = api.post("/api/sources", files=files).json()
-        m = api.post("/api/maps", json={"source_id": src["id"]}).json()
-        _poll(api, f"/api/maps/{m['id']}", lambda b: b["status"] == "done")
+        src = upload(api, drive / "map.mp4", drive / "map_track.csv")
+        m = make_map(api, src["id"])
         body = {"map_id": m["id"], "query_id": src["id"], "particles": 100, "truth": "index"}
         for seed in range(5):
             runs.append(api.post("/api/runs", json={**body, "seed": seed}).json()["id"])
@@ -182,13 +170,8 @@ def test_a_cancelled_run_checkpoints_where_it_stopped_and_resumes_exactly(
 ) -> None:
     settings = Settings(data_dir=tmp_path / "data", viser=False)
     with LiveServer(settings) as srv, httpx.Client(base_url=srv.url, timeout=60) as api:
-        files = {
-            "file": ("map.mp4", (drive / "map.mp4").read_bytes()),
-            "track": ("map_track.csv", (drive / "map_track.csv").read_bytes()),
-        }
-        src = api.post("/api/sources", files=files).json()
-        m = api.post("/api/maps", json={"source_id": src["id"]}).json()
-        _poll(api, f"/api/maps/{m['id']}", lambda b: b["status"] == "done")
+        src = upload(api, drive / "map.mp4", drive / "map_track.csv")
+        m = make_map(api, src["id"])
         body = {"map_id": m["id"], "query_id": src["id"], "particles": 200, "seed": 9}
         run = api.post("/api/runs", json={**body, "delay_s": 0.05}).json()
         url = f"/api/runs/{run['id']}"

@@ -6,6 +6,7 @@ temp folder at test time: about 60 scans), uploaded like any drive.
 
 from __future__ import annotations
 
+import functools
 import gzip
 import io
 import itertools
@@ -21,6 +22,7 @@ import cv2
 import httpx
 import numpy as np
 import pytest
+from helpers import wait_status
 from websockets.sync.client import connect
 
 from app.settings import Settings
@@ -53,12 +55,6 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
 
 
 @pytest.fixture(scope="module")
-def api(server: LiveServer) -> Iterator[httpx.Client]:
-    with httpx.Client(base_url=server.url, timeout=60) as client:
-        yield client
-
-
-@pytest.fixture(scope="module")
 def log_source(api: httpx.Client, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     path = carmen_slice(tmp_path_factory.mktemp("carmen"))
     r = api.post(f"/api/sources?filename={path.name}", content=path.read_bytes())
@@ -66,15 +62,7 @@ def log_source(api: httpx.Client, tmp_path_factory: pytest.TempPathFactory) -> d
     return r.json()
 
 
-def _wait(api: httpx.Client, url: str, statuses: tuple[str, ...], timeout_s: float = 120) -> dict:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        body = api.get(url).json()
-        if body["status"] in statuses:
-            return body
-        assert body["status"] != "failed", body
-        assert time.monotonic() < deadline, f"{url} stuck at {body}"
-        time.sleep(0.05)
+_wait = functools.partial(wait_status, timeout_s=120)
 
 
 @pytest.fixture(scope="module")

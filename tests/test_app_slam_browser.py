@@ -8,24 +8,22 @@ Screenshots go to ``test-artifacts/`` (git-ignored): ``slam-library.png``,
 from __future__ import annotations
 
 import re
-import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import httpx
 import numpy as np
 import pytest
-from playwright.sync_api import Browser, Page, expect, sync_playwright
-from test_app_browser import (
+from helpers import (
     ARTIFACTS,
-    CHROMIUM,
-    FLAGS,
-    _changed_fraction,
-    _decode,
-    _non_background_fraction,
-    _shot,
-    _wait_status,
+    changed_fraction,
+    decode,
+    non_background_fraction,
+    settled,
+    shot,
+    wait_status,
 )
+from playwright.sync_api import Browser, Page, expect
 from test_app_slam import carmen_slice
 
 from app.settings import Settings
@@ -40,32 +38,19 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
 
 
 @pytest.fixture(scope="module")
-def browser() -> Iterator[Browser]:
-    with sync_playwright() as pw:
-        b = pw.chromium.launch(executable_path=CHROMIUM, args=FLAGS, headless=True)
-        yield b
-        b.close()
-
-
-@pytest.fixture(scope="module")
 def log_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return carmen_slice(tmp_path_factory.mktemp("slam-browser-log"))
 
 
 def _colour_pixels(png: bytes, rgb: tuple[int, int, int], tol: int = 40) -> int:
-    bgr = _decode(png)
+    bgr = decode(png)
     want = np.array(rgb[::-1])
     return int(np.sum(np.abs(bgr - want).sum(axis=2) < tol))
 
 
-def _viser_shot(page: Page, ok: Callable[[bytes], bool], timeout_s: float = 40) -> bytes:
+def _viser_shot(page: Page, ok: Callable[[bytes], bool]) -> bytes:
     """Screenshots of the SLAM player's viser iframe until ``ok`` holds (software WebGL)."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        time.sleep(1.0)
-        png = page.locator("#slam-viser").screenshot()
-        if ok(png) or time.monotonic() > deadline:
-            return png
+    return settled(page.locator("#slam-viser").screenshot, ok)
 
 
 def _scrub(page: Page, k: int) -> None:
@@ -90,11 +75,11 @@ def test_a_slam_run_scrubs_in_the_player(
         assert src["kind"] == "slam"
         expect(page.locator("#slam-form [name=source_id] option")).to_have_count(1)
         page.fill("#slam-form [name=particles]", "20")
-        _shot(page, "slam-library.png")
+        shot(page, "slam-library.png")
         page.click("#slam-form button[type=submit]")
         page.wait_for_url(re.compile(r"/run\.html\?run=run-"))
         run_id = page.url.split("run=")[1].split("&")[0]
-        run = _wait_status(api, f"/api/runs/{run_id}", "done", timeout_s=120)
+        run = wait_status(api, f"/api/runs/{run_id}", "done", timeout_s=120)
         assert run["kind"] == "slam" and run["steps"] == src["frames"]
         # the player of a finished SLAM run: the SLAM panels, not the visual ones
         page.goto(f"{server.url}/run.html?run={run_id}&step=0")
@@ -123,28 +108,28 @@ def test_a_slam_run_scrubs_in_the_player(
         # the map canvas: grid (free white, walls black), scan rays, trajectories, particles
         map_k = page.locator("#slam-map").screenshot()
         (ARTIFACTS / f"slam-map-step{k}.png").write_bytes(map_k)
-        assert _non_background_fraction(map_k) > 0.05, "the map canvas looks blank"
+        assert non_background_fraction(map_k) > 0.05, "the map canvas looks blank"
         assert _colour_pixels(map_k, (255, 255, 255), 30) > 2000  # free space
         assert _colour_pixels(map_k, (6, 174, 212)) > 50  # scan end points
         assert _colour_pixels(map_k, (217, 45, 32)) > 30  # SLAM trajectory and pose
         assert _colour_pixels(map_k, (18, 183, 106)) > 10  # truth trajectory (dashed, on top)
-        assert _changed_fraction(map0, map_k) > 0.02  # the map grew and the robot moved
+        assert changed_fraction(map0, map_k) > 0.02  # the map grew and the robot moved
         for chart in ("#chart-slam-ess", "#chart-slam-error"):
-            assert _non_background_fraction(page.locator(chart).screenshot()) > 0.01, chart
+            assert non_background_fraction(page.locator(chart).screenshot()) > 0.01, chart
         # the viser view follows the cursor and shows the grid and the layers
         page.wait_for_selector(f'body[data-scene-step="{k}"]', timeout=30_000)
         scene = api.get("/api/scene").json()
         assert scene == {"run_id": run_id, "step": k, "n_particles": 20}
         page.frame_locator("#slam-viser").locator("canvas").first.wait_for(timeout=30_000)
-        png_k = _viser_shot(page, lambda png: _non_background_fraction(png) > 0.05)
+        png_k = _viser_shot(page, lambda png: non_background_fraction(png) > 0.05)
         (ARTIFACTS / f"slam-viser-step{k}.png").write_bytes(png_k)
-        _shot(page, "slam-run-player.png")
-        assert _non_background_fraction(png_k) > 0.05, "viser view looks blank"
+        shot(page, "slam-run-player.png")
+        assert non_background_fraction(png_k) > 0.05, "viser view looks blank"
         _scrub(page, 0)
         page.wait_for_selector('body[data-scene-step="0"]', timeout=30_000)
-        png_0 = _viser_shot(page, lambda png: _changed_fraction(png, png_k) > 0.01)
+        png_0 = _viser_shot(page, lambda png: changed_fraction(png, png_k) > 0.01)
         (ARTIFACTS / "slam-viser-step0.png").write_bytes(png_0)
-        assert _changed_fraction(png_0, png_k) > 0.01, "the 3-D view did not follow the cursor"
+        assert changed_fraction(png_0, png_k) > 0.01, "the 3-D view did not follow the cursor"
         # the finished run offers its .viser recording for viser's offline player
         viser_port = api.get("/api/config").json()["viser_port"]
         link = page.locator("#export-viser").get_attribute("href")
@@ -168,7 +153,7 @@ def test_step_button_advances_a_paused_slam_run(
             sources = [r.json()]
         body = {"kind": "slam", "source_id": sources[0]["id"], "particles": 10}
         run = api.post("/api/runs", json={**body, "start_paused": True}).json()
-        _wait_status(api, f"/api/runs/{run['id']}", "paused")
+        wait_status(api, f"/api/runs/{run['id']}", "paused")
         page.goto(f"{server.url}/run.html?run={run['id']}")
         expect(page.locator("#job-step")).to_be_enabled(timeout=30_000)
         for k in range(3):
@@ -178,7 +163,7 @@ def test_step_button_advances_a_paused_slam_run(
             assert api.get(f"/api/runs/{run['id']}").json()["steps"] == k + 1
         expect(page.locator("#run-status")).to_contain_text("paused")
         page.click("#job-resume")
-        _wait_status(api, f"/api/runs/{run['id']}", "done", timeout_s=120)
+        wait_status(api, f"/api/runs/{run['id']}", "done", timeout_s=120)
         expect(page.locator("#run-status")).to_contain_text("done", timeout=30_000)
     finally:
         api.close()

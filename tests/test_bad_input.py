@@ -70,12 +70,6 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
 
 
 @pytest.fixture(scope="module")
-def api(server: LiveServer) -> Iterator[httpx.Client]:
-    with httpx.Client(base_url=server.url, timeout=60) as client:
-        yield client
-
-
-@pytest.fixture(scope="module")
 def source(api: httpx.Client) -> dict[str, Any]:
     body = zipped({f"f{i}.png": png(seed=i) for i in range(3)})
     r = api.post("/api/sources", params={"filename": "walk.zip"}, content=body)

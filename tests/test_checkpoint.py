@@ -30,21 +30,10 @@ from vizloc.engine import (
     run_fingerprint,
 )
 from vizloc.errors import InputError
-from vizloc.keyframes import MapBuildConfig, build_map
 from vizloc.route_filter import FilterState
 from vizloc.runs import open_for_resume, run_meta
 from vizloc.sources import open_source
 from vizloc.store import RunStore
-
-
-@pytest.fixture(scope="module")
-def route_map(route_folders, tmp_path_factory):
-    ref, _ = route_folders
-    return build_map(
-        ref,
-        tmp_path_factory.mktemp("m") / "map",
-        MapBuildConfig(spacing_m=2.0, keyframe_spacing_m=2.0),
-    )
 
 
 @pytest.fixture(scope="module")

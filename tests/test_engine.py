@@ -10,16 +10,6 @@ from vizloc.errors import ConfigError, InputError, VizlocError
 from vizloc.keyframes import MapBuildConfig, build_map, load_map
 
 
-@pytest.fixture(scope="module")
-def route_map(route_folders, tmp_path_factory):
-    ref, _ = route_folders
-    return build_map(
-        ref,
-        tmp_path_factory.mktemp("m") / "map",
-        MapBuildConfig(spacing_m=2.0, keyframe_spacing_m=2.0),
-    )
-
-
 def test_map_has_a_key_frame_every_spacing_with_thumbnails_and_descriptors(route_map):
     assert route_map.size == 120
     np.testing.assert_allclose(np.diff(route_map.s_m), 2.0)
