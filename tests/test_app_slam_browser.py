@@ -130,10 +130,11 @@ def test_a_slam_run_scrubs_in_the_player(
         png_0 = _viser_shot(page, lambda png: changed_fraction(png, png_k) > 0.01)
         (ARTIFACTS / "slam-viser-step0.png").write_bytes(png_0)
         assert changed_fraction(png_0, png_k) > 0.01, "the 3-D view did not follow the cursor"
-        # the finished run offers its .viser recording for viser's offline player
-        viser_port = api.get("/api/config").json()["viser_port"]
+        # the 3-D view and the recording go through the app's /viser/ proxy (viser stays on
+        # loopback, behind the same token), never viser's own port
+        assert page.locator("#slam-viser").get_attribute("src") == "/viser/"
         link = page.locator("#export-viser").get_attribute("href")
-        assert link is not None and link.startswith(f"http://127.0.0.1:{viser_port}/?playbackPath=")
+        assert link is not None and link.startswith(f"{server.url}/viser/?playbackPath=")
         rec = api.get(f"/api/runs/{run_id}/recording.viser", timeout=120)
         assert rec.status_code == 200 and len(rec.content) > 10_000
     finally:

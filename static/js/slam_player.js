@@ -7,7 +7,7 @@ import { timeSeries } from "./charts.js";
 import { createTimeline, timelineState } from "./timeline.js";
 
 const $ = (sel) => document.querySelector(sel);
-const FINAL = ["done", "failed", "interrupted"];
+const FINAL = ["done", "failed", "interrupted", "corrupt"];
 const COLORS = { slam: "#d92d20", dr: "#f79009", truth: "#12b76a", scan: "#06aed4", particle: "#2563eb" };
 
 const runId = new URLSearchParams(location.search).get("run");
@@ -45,7 +45,7 @@ function setStatus(run) {
   rec.hidden = active || !state.viserPort;
   if (!rec.hidden) {
     const file = `${location.origin}/api/runs/${runId}/recording.viser`;
-    rec.href = `${location.protocol}//${location.hostname}:${state.viserPort}/?playbackPath=${encodeURIComponent(file)}`;
+    rec.href = `${location.origin}/viser/?playbackPath=${encodeURIComponent(file)}`;
   }
 }
 
@@ -240,6 +240,7 @@ export async function startSlamPlayer(run) {
   state.viserPort = config.viser_port;
   setStatus(run);
   state.series = series.steps ? series : emptySeries();
-  if (config.viser_port) $("#slam-viser").src = `${location.protocol}//${location.hostname}:${config.viser_port}/`;
+  // viser stays on loopback: the app proxies its client and socket at /viser/ (same origin, same token)
+  if (config.viser_port) $("#slam-viser").src = "/viser/";
   timeline.start();
 }
