@@ -109,14 +109,21 @@ class MotionNoise:
                 raise ConfigError(name, f"must be a finite number ≥ 0, got {value!r}")
 
 
+def noise_sigmas(increment: np.ndarray, noise: MotionNoise) -> tuple[float, float]:
+    """``(σ_xy, σ_yaw)`` of the noise on one increment ``(3,)`` (see the module docstring)."""
+    d = np.asarray(increment, dtype=np.float64)
+    dist = float(np.hypot(d[0], d[1]))
+    s_xy = noise.sigma_xy_m + noise.alpha_xy * dist
+    s_yaw = noise.sigma_yaw_rad + noise.alpha_yaw * abs(float(d[2])) + noise.alpha_yaw_per_m * dist
+    return s_xy, s_yaw
+
+
 def noisy_increments(
     increment: np.ndarray, n: int, noise: MotionNoise, rng: np.random.Generator
 ) -> np.ndarray:
     """``n`` noisy copies ``(n, 3)`` of one increment ``(3,)``, one Gaussian draw per component."""
     d = np.asarray(increment, dtype=np.float64)
-    dist = float(np.hypot(d[0], d[1]))
-    s_xy = noise.sigma_xy_m + noise.alpha_xy * dist
-    s_yaw = noise.sigma_yaw_rad + noise.alpha_yaw * abs(float(d[2])) + noise.alpha_yaw_per_m * dist
+    s_xy, s_yaw = noise_sigmas(d, noise)
     eps = rng.standard_normal((n, 3))
     return d[None, :] + eps * np.array([s_xy, s_xy, s_yaw])[None, :]
 

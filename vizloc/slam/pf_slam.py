@@ -33,6 +33,7 @@ from vizloc import pf
 from vizloc.errors import ConfigError
 from vizloc.slam.grid import GridConfig, GridDelta, OccupancyGrid, empty_grid, integrate_scan
 from vizloc.slam.motion import MotionNoise, compose, predict
+from vizloc.slam.proposal import draw, prior_nll
 from vizloc.slam.scan_match import (
     LikelihoodField,
     MatchConfig,
@@ -45,6 +46,9 @@ from vizloc.slam.scan_match import (
     scan_points,
 )
 from vizloc.slam.types import ScanInput
+
+ESTIMATES = ("best", "mode_mean")
+PROPOSALS = ("window_max", "optimal")
 
 
 @dataclass(frozen=True)
@@ -59,6 +63,10 @@ class SlamConfig:
     grid: GridConfig = field(default_factory=GridConfig)
     match: MatchConfig = field(default_factory=MatchConfig)
     motion_prior: bool = False
+    estimate: str = "best"
+    proposal: str = "window_max"
+    mode_sigma_xy_m: float = 0.2
+    mode_sigma_yaw_rad: float = 0.1
     coarse_search: bool = False
     coarse: MatchConfig = field(
         default_factory=lambda: MatchConfig(
@@ -82,6 +90,18 @@ class SlamConfig:
             raise ConfigError(
                 "resample_ess_ratio", f"must be in [0, 1], got {self.resample_ess_ratio!r}"
             )
+        if self.proposal not in PROPOSALS:
+            raise ConfigError(
+                "proposal", f"must be one of {', '.join(PROPOSALS)}, got {self.proposal!r}"
+            )
+        if self.estimate not in ESTIMATES:
+            raise ConfigError(
+                "estimate", f"must be one of {', '.join(ESTIMATES)}, got {self.estimate!r}"
+            )
+        for name in ("mode_sigma_xy_m", "mode_sigma_yaw_rad"):
+            v = getattr(self, name)
+            if not np.isfinite(v) or v <= 0:
+                raise ConfigError(name, f"must be a finite number > 0, got {v!r}")
         if not np.isfinite(self.match_max_range_m) or self.match_max_range_m <= 0:
             raise ConfigError("match_max_range_m", f"must be > 0, got {self.match_max_range_m!r}")
 
@@ -184,6 +204,31 @@ def initial_state(cfg: SlamConfig) -> SlamState:
     )
 
 
+def mode_estimate(
+    particles: np.ndarray, log_w: np.ndarray, sigma_xy_m: float, sigma_yaw_rad: float
+) -> tuple[int, np.ndarray]:
+    """The particle at the densest place of the weighted cloud and the weighted mean around it.
+
+    Density at particle ``i``: ``D_i = Σ_j w_j exp(−½ d²_ij)`` with
+    ``d²_ij = |Δxy|² / σ_xy² + Δyaw² / σ_yaw²``; the mean is over the particles with
+    ``d² ≤ 4`` from the densest one, weighted by ``w_j exp(−½ d²)``, yaw averaged as offsets
+    from it. Where the scan cannot tell poses apart (a corridor's length), this follows the
+    cloud — the odometry — instead of whichever particle is luckiest this step.
+    """
+    w = pf.normalized_weights(log_w)
+    dxy = particles[:, None, :2] - particles[None, :, :2]
+    dyaw = (particles[:, None, 2] - particles[None, :, 2] + np.pi) % (2 * np.pi) - np.pi
+    d2 = (dxy[..., 0] ** 2 + dxy[..., 1] ** 2) / sigma_xy_m**2 + dyaw**2 / sigma_yaw_rad**2
+    k = np.exp(-0.5 * d2)
+    mode = int(np.argmax(k @ w))
+    near = (d2[mode] <= 4.0) * k[mode] * w
+    near = near / near.sum()
+    pose = particles[mode].copy()
+    pose[:2] = near @ particles[:, :2]
+    pose[2] = float((particles[mode, 2] + near @ dyaw[:, mode] + np.pi) % (2 * np.pi) - np.pi)
+    return mode, pose
+
+
 def _match_points(scan: ScanInput, cfg: SlamConfig) -> np.ndarray:
     r = np.asarray(scan.ranges_m, dtype=np.float64)
     keep = (
@@ -221,6 +266,43 @@ def motion_penalty(
     nll = 0.5 * (tx * tx + ty * ty) / s_xy**2  # (N, S, S)
     pen = nll * (255.0 / max(cfg.beta, 1e-9))
     return np.broadcast_to(pen[:, None, :, :], (off.shape[0], match.shifts_yaw, *pen.shape[1:]))
+
+
+def _fine_field(
+    particles: np.ndarray, points: np.ndarray, grid: OccupancyGrid, cfg: SlamConfig
+) -> LikelihoodField:
+    """The likelihood field over every shifted endpoint of ``particles`` (fine window)."""
+    c0, r0, c1, r1 = match_window(particles, points, grid.cell_m, grid.origin_xy_m, cfg.match)
+    h, w = grid.shape
+    window = (max(c0, 0), max(r0, 0), max(min(c1, w), 1), max(min(r1, h), 1))
+    dist, (wc0, wr0) = distance_map(grid, cfg.match, window)
+    field = field_from_distance(dist, grid.cell_m, cfg.match.sigma_m)
+    return LikelihoodField(field, wc0, wr0, grid.origin_xy_m, grid.cell_m)
+
+
+def coarse_centres(
+    means: np.ndarray, points: np.ndarray, grid: OccupancyGrid, cfg: SlamConfig, inc: np.ndarray
+) -> np.ndarray:
+    """Each prediction ``(N, 3)`` moved to the arg-max of ``β·C/255 − prior`` over the coarse
+    window (smoother field, every ``beam_stride``-th beam, its correlation scaled back)."""
+    c = cfg.coarse
+    c0, r0, c1, r1 = match_window(means, points, grid.cell_m, grid.origin_xy_m, c)
+    h, w = grid.shape
+    window = (max(c0, 0), max(r0, 0), max(min(c1, w), 1), max(min(r1, h), 1))
+    dist, (wc0, wr0) = distance_map(grid, c, window)
+    lf = LikelihoodField(
+        field_from_distance(dist, grid.cell_m, c.sigma_m), wc0, wr0, grid.origin_xy_m, grid.cell_m
+    )
+    res = correlate(means, points[:: c.beam_stride], lf, c)
+    nll = prior_nll(np.zeros_like(means), inc, cfg.motion, c, grid.cell_m)
+    n = means.shape[0]
+    obj = (cfg.beta * c.beam_stride / 255.0) * res.scores.reshape(n, -1) - nll.reshape(n, -1)
+    best = np.argmax(obj, axis=1)
+    s = c.xy_offsets_cells().size
+    k, j, i = np.unravel_index(best, (c.shifts_yaw, s, s))
+    xy = c.xy_offsets_cells() * grid.cell_m
+    shift = np.stack([xy[i], xy[j], c.yaw_offsets_rad()[k]], axis=-1)
+    return apply_shift(means, shift)
 
 
 def _match(
@@ -272,6 +354,21 @@ def step(
         particles = state.particles.copy()
         log_w = pf.log_normalize(state.log_w)
         score = 0.0
+    elif cfg.proposal == "optimal":
+        inc = np.asarray(scan.odom_increment, dtype=np.float64)
+        means = compose(state.particles, inc)
+        centres = (
+            coarse_centres(means, points, state.grid, cfg, inc) if cfg.coarse_search else means
+        )
+        res = correlate(centres, points, _fine_field(centres, points, state.grid, cfg), cfg.match)
+        cell = state.grid.cell_m
+        off = centres - means
+        off[:, 2] = (off[:, 2] + np.pi) % (2 * np.pi) - np.pi
+        nll = prior_nll(off, inc, cfg.motion, cfg.match, cell)
+        prop = draw(res, nll, cfg.beta, cfg.match, cell, rng)
+        particles = apply_shift(centres, prop.shift)
+        log_w = pf.log_normalize(state.log_w + prop.log_evidence)
+        score = float(np.max(prop.score))
     else:
         inc = np.asarray(scan.odom_increment, dtype=np.float64)
         means = compose(state.particles, inc)
@@ -279,8 +376,13 @@ def step(
         particles, res = _match(particles, points, state.grid, cfg, means, inc)
         log_w = pf.log_normalize(state.log_w + cfg.beta * res.score / 255.0)
         score = float(np.max(res.score))
-    best = int(np.argmax(log_w))
-    best_pose = particles[best].copy()
+    if cfg.estimate == "mode_mean" and state.n_steps > 0:
+        best, best_pose = mode_estimate(
+            particles, log_w, cfg.mode_sigma_xy_m, cfg.mode_sigma_yaw_rad
+        )
+    else:
+        best = int(np.argmax(log_w))
+        best_pose = particles[best].copy()
     grid, delta = integrate_scan(
         state.grid,
         best_pose,
