@@ -2,7 +2,8 @@
 
     vizloc build-map SOURCE [--track FILE | --spacing-m X] [--keyframe-spacing-m X] -o MAP_DIR
     vizloc localize --map MAP_DIR QUERY [--truth FILE | --truth index] [--scorer NAME]
-                    [--particles N] [--seed S] -o RUN_DIR
+                    [--particles N] [--seed S] [--checkpoint-every N] -o RUN_DIR
+    vizloc resume RUN_DIR [--checkpoint-every N]
     vizloc eval [--data-dir DIR] [--quick] [--markdown FILE]
     vizloc synth -o DIR
     vizloc slam LOG [--particles N] [--seed S] -o RUN_DIR
@@ -70,8 +71,36 @@ def _cmd_build_map(args: argparse.Namespace) -> int:
     return 0
 
 
+def _step_printer(label: str) -> tuple[Callable[[Any], None], Callable[..., None]]:
+    """``(progress of a Step, the printer)`` of a visual run."""
+    show = _progress_printer(label)
+
+    def progress(step: Any) -> None:
+        err = "" if step.error is None else f", error {step.error:.2f}"
+        show(f"step {step.step}, s = {step.estimate_s_m:.1f} m, spread {step.spread_m:.1f} m{err}")
+
+    return progress, show
+
+
+def _run_summary(m: dict[str, Any], out: Path | str) -> str:
+    summary = f"{m['frames']} frames at {m.get('frames_per_s', 0):.1f} frames/s"
+    if m.get("error_unit"):
+        frac = m.get("fraction_within_tolerance_after_convergence")
+        summary += (
+            f", converged at frame {m.get('converged_at_frame')}, "
+            f"{100 * (frac or 0):.1f} % within ±{m['tolerance']} {m['error_unit']} after convergence"
+        )
+    return summary + f" -> {out}"
+
+
+def _checkpoint_policy(args: argparse.Namespace) -> Any:
+    from vizloc.run_loop import CheckpointPolicy
+
+    return CheckpointPolicy(every=args.checkpoint_every, min_s=args.checkpoint_min_s)
+
+
 def _cmd_localize(args: argparse.Namespace) -> int:
-    from vizloc.engine import LocalizeConfig, Step
+    from vizloc.engine import LocalizeConfig
     from vizloc.route_filter import RouteFilterConfig
     from vizloc.runs import run_localization
 
@@ -84,12 +113,7 @@ def _cmd_localize(args: argparse.Namespace) -> int:
         stop=args.stop,
         stride=args.stride,
     )
-    show = _progress_printer("localize")
-
-    def progress(step: Step) -> None:
-        err = "" if step.error is None else f", error {step.error:.2f}"
-        show(f"step {step.step}, s = {step.estimate_s_m:.1f} m, spread {step.spread_m:.1f} m{err}")
-
+    progress, show = _step_printer("localize")
     m = run_localization(
         args.map,
         args.query,
@@ -100,15 +124,23 @@ def _cmd_localize(args: argparse.Namespace) -> int:
         odometry=args.odometry,
         seed=args.seed,
         progress=progress,
+        checkpoints=_checkpoint_policy(args),
     )
-    summary = f"{m['frames']} frames at {m.get('frames_per_s', 0):.1f} frames/s"
-    if m.get("error_unit"):
-        frac = m.get("fraction_within_tolerance_after_convergence")
-        summary += (
-            f", converged at frame {m.get('converged_at_frame')}, "
-            f"{100 * (frac or 0):.1f} % within ±{m['tolerance']} {m['error_unit']} after convergence"
-        )
-    show(summary + f" -> {args.output}", final=True)
+    show(_run_summary(m, args.output), final=True)
+    return 0
+
+
+def _cmd_resume(args: argparse.Namespace) -> int:
+    from vizloc.resume import resume_localization
+
+    progress, show = _step_printer("resume")
+    m, out = resume_localization(
+        args.run_dir,
+        progress=progress,
+        checkpoints=_checkpoint_policy(args),
+        note=lambda text: print(f"resume: {text}", file=sys.stderr, flush=True),
+    )
+    show(_run_summary(m, out), final=True)
     return 0
 
 
@@ -155,6 +187,20 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--stop", type=int, default=None, help="stop before this source frame")
         p.add_argument("--stride", type=int, default=1, help="use every k-th frame")
 
+    def checkpoint_args(p: argparse.ArgumentParser) -> None:
+        p.add_argument(
+            "--checkpoint-every",
+            type=int,
+            default=50,
+            help="checkpoint every N steps at least (default 50; `vizloc resume` starts there)",
+        )
+        p.add_argument(
+            "--checkpoint-min-s",
+            type=float,
+            default=1.0,
+            help="and at least this many seconds apart (default 1)",
+        )
+
     from vizloc.preprocess import TEXTURE_MIN
 
     b = sub.add_parser("build-map", help="build a key-frame map from a reference drive")
@@ -190,8 +236,18 @@ def build_parser() -> argparse.ArgumentParser:
     loc.add_argument("--particles", type=int, default=2000)
     loc.add_argument("--seed", type=int, default=0)
     frames_args(loc)
+    checkpoint_args(loc)
     loc.add_argument("-o", "--output", required=True, help="run folder to create")
     loc.set_defaults(func=_cmd_localize)
+
+    res = sub.add_parser(
+        "resume", help="go on with an interrupted `vizloc localize` run from its checkpoint"
+    )
+    res.add_argument(
+        "run_dir", help="the run folder given to localize -o (or its .NAME.partial folder)"
+    )
+    checkpoint_args(res)
+    res.set_defaults(func=_cmd_resume)
 
     ev = sub.add_parser("eval", help="the accuracy tables on the public datasets")
     ev.add_argument(
@@ -257,8 +313,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         where = f": {exc.filename}" if exc.filename else ""
         print(f"vizloc: error: the disk is full{where} ({exc.strerror})", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("vizloc: interrupted (nothing half-written was left behind)", file=sys.stderr)
+    except KeyboardInterrupt as exc:
+        # a run says where it stopped and how to go on; anything else leaves nothing behind
+        reason = str(exc) or "interrupted (nothing half-written was left behind)"
+        print(f"vizloc: {reason}", file=sys.stderr)
         return 130
 
 

@@ -18,7 +18,6 @@ from __future__ import annotations
 import csv
 import json
 import shutil
-import time
 from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
@@ -37,7 +36,6 @@ from vizloc.engine import (
     TrackTruth,
     Truth,
     initial_checkpoint,
-    localize,
     make_context,
     run_fingerprint,
 )
@@ -45,6 +43,13 @@ from vizloc.errors import ConfigError, InputError, VizlocError
 from vizloc.geo import load_track
 from vizloc.keyframes import KeyframeMap, load_map
 from vizloc.report import write_report
+from vizloc.run_loop import (
+    CheckpointPolicy,
+    FolderLock,
+    RunInterrupted,
+    compute_steps,
+    partial_dir,
+)
 from vizloc.store import RunStore, StoreCorrupt, write_json_atomic
 
 STORE_DIR = "store"
@@ -157,6 +162,28 @@ def write_exports(
     return metrics
 
 
+def run_inputs(
+    map_dir: str | Path,
+    query: str | Path,
+    truth: str | Path | None,
+    tolerance: float | None,
+    odometry: str | Path | None,
+) -> dict[str, Any]:
+    """What a run was started with, as absolute paths: the ``inputs`` of its metadata, from
+    which :func:`resume_localization` rebuilds its context."""
+
+    def absolute(p: str | Path | None) -> str | None:
+        return None if p is None else str(Path(p).resolve())
+
+    return {
+        "map": absolute(map_dir),
+        "query": absolute(query),
+        "truth": "index" if str(truth) == "index" else absolute(truth),
+        "tolerance": tolerance,
+        "odometry": absolute(odometry),
+    }
+
+
 def run_localization(
     map_dir: str | Path,
     query: str | Path,
@@ -167,17 +194,30 @@ def run_localization(
     odometry: str | Path | None = None,
     seed: int = 0,
     progress: Callable[[Step], None] | None = None,
+    checkpoints: CheckpointPolicy | None = None,
 ) -> dict[str, Any]:
     """Localize ``query`` against the map, writing the run folder ``out_dir`` atomically.
 
-    Returns the run's metrics (also in ``out_dir/metrics.json``).
+    The run is computed in ``.NAME.partial`` beside ``out_dir`` (:mod:`vizloc.run_loop`), with
+    checkpoints as ``checkpoints`` says, and renamed when complete. A run that is killed
+    leaves that folder behind, and :func:`resume_localization` goes on with it; a Ctrl-C
+    checkpoints where it stopped and raises :class:`~vizloc.run_loop.RunInterrupted`; any
+    other error removes it. Returns the run's metrics (also in ``out_dir/metrics.json``).
     """
     out = Path(out_dir)
+    partial = partial_dir(out)
     if out.exists():
         raise VizlocError(f"{out}: run folder already exists")
+    if partial.exists():
+        raise VizlocError(
+            f"{out}: an interrupted run of it is in {partial}: `vizloc resume {out}` goes on "
+            "with it (or remove that folder to start again)"
+        )
     if seed < 0:
         raise ConfigError("seed", "must be >= 0")
     cfg = cfg or LocalizeConfig()
+    policy = checkpoints or CheckpointPolicy()
+    policy.validate()
     kmap = load_map(map_dir)
     ctx = make_context(
         kmap,
@@ -186,26 +226,49 @@ def run_localization(
         None if odometry is None else load_speed_csv(odometry),
     )
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.running-{int(time.time() * 1000)}")
+    partial.mkdir()
+    lock = FolderLock(partial)
     try:
-        store = RunStore.create(tmp / STORE_DIR, run_meta(ctx, query, seed, map_dir))
-        started = time.perf_counter()
+        meta = run_meta(ctx, query, seed, map_dir)
+        meta["inputs"] = run_inputs(map_dir, query, truth, tolerance, odometry)
+        store = RunStore.create(partial / STORE_DIR, meta)
         with store:
-            for step in localize(ctx, query, seed=seed):
-                store.append(step.to_record())
-                if progress is not None:
-                    progress(step)
-            elapsed = time.perf_counter() - started
-            store.update_meta(status="done", seconds=elapsed)
-            metrics = write_exports(
-                tmp,
-                store,
-                {"seconds": elapsed, "frames_per_s": len(store) / max(elapsed, 1e-9)},
-            )
-        tmp.rename(out)
+            start = initial_checkpoint(ctx, seed)
+            key = run_fingerprint(ctx, seed)
+            metrics = finish_run(ctx, query, store, start, key, partial, out, policy, progress)
+    except RunInterrupted:
+        raise  # the partial folder stays, checkpointed where it stopped
     except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+        shutil.rmtree(partial, ignore_errors=True)
         raise
+    finally:
+        lock.release()
+    return metrics
+
+
+def finish_run(
+    ctx: LocalizeContext,
+    query: str | Path,
+    store: RunStore,
+    start: Checkpoint,
+    key: str,
+    partial: Path,
+    out: Path,
+    policy: CheckpointPolicy,
+    progress: Callable[[Step], None] | None,
+) -> dict[str, Any]:
+    """The steps from ``start`` on, the exports, and the rename of ``partial`` to ``out``."""
+    elapsed = compute_steps(ctx, query, store, start, key, out, policy, progress)
+    try:
+        store.update_meta(status="done", seconds=elapsed, steps=len(store))
+        metrics = write_exports(
+            partial,
+            store,
+            {"seconds": elapsed, "frames_per_s": (len(store) - start.steps) / max(elapsed, 1e-9)},
+        )
+    except KeyboardInterrupt:
+        raise RunInterrupted(out, len(store)) from None  # every step is in: resume exports
+    partial.rename(out)
     return metrics
 
 
