@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from app.catalog import ACTIVE_RUN, Catalog
+from app.image_cache import ImageCache
 from app.jobs import JobRunner
 from app.recovery import Recovery, mark_corrupt, recover
 from app.settings import Settings
@@ -58,6 +59,7 @@ class AppState:
         self._maps: dict[str, KeyframeMap] = {}
         self._stores: dict[str, RunStore] = {}
         self._sources: dict[str, tuple[FrameSource, threading.Lock]] = {}
+        self.images = ImageCache()  # encoded grid images of SLAM steps
 
     # -- paths -----------------------------------------------------------------------------
     def source_dir(self, id_: str) -> Path:
@@ -135,6 +137,7 @@ class AppState:
         """Drop the cached reader of a run (its store was cut back or found damaged)."""
         with self._lock:
             st = self._stores.pop(run_id, None)
+        self.images.drop_run(run_id)
         if st is not None:
             st.close()
 

@@ -28,8 +28,11 @@ from websockets.sync.client import connect
 from app.settings import Settings
 from app.testing import LiveServer
 from vizloc.datasets import datasets_root
+from vizloc.slam.grid import GridConfig
+from vizloc.slam.replay import grid_at, grid_image, known_part
 from vizloc.slam.synth import SynthConfig as SensorSynthConfig
 from vizloc.slam.synth import write_sensor_drive
+from vizloc.store import RunStore
 
 ACES = "carmen_2d_laser/aces-corrected.log.gz"
 LINES = 1400  # ≈ 63 scans of aces
@@ -154,6 +157,29 @@ def test_grid_png_at_step_k_differs_from_step_zero(api: httpx.Client, done_run: 
     c0, r0 = round((cx - ox) / cell), round((cy - oy) / cell)  # row 0 is the south edge
     top = gk.shape[0] - r0 - gc.shape[0]  # north-up images: count rows from the top
     assert np.array_equal(gk[top : top + gc.shape[0], c0 : c0 + gc.shape[1]], gc)
+
+
+def test_grid_png_holds_exactly_the_rebuilt_grid_and_is_encoded_once_per_step(
+    api: httpx.Client, server: LiveServer, done_run: dict[str, Any]
+) -> None:
+    rid = done_run["id"]
+    store = RunStore.open(Path(server.settings.data_dir) / "runs" / rid / "store")
+    gcfg = GridConfig(**store.meta["config"]["grid"])
+    cache = server.app.state.vizloc.images
+    with store:
+        for k in (0, done_run["steps"] // 3, done_run["steps"] - 1):
+            grid = grid_at(store, k)
+            for crop, part in ((False, grid), (True, known_part(grid))):
+                url = f"/api/runs/{rid}/steps/{k}/grid.png?crop={int(crop)}"
+                first = api.get(url)
+                hits = cache.stats()["hits"]
+                again = api.get(url)
+                assert cache.stats()["hits"] == hits + 1  # the second answer is the kept bytes
+                assert again.content == first.content and again.headers == first.headers
+                # lossless: every pixel is the look-up image of the rebuilt grid
+                assert np.array_equal(_png(first.content), grid_image(part, gcfg)), (k, crop)
+                rows, cols = part.shape
+                assert first.headers["X-Grid-Shape"] == f"{rows},{cols}"
 
 
 def test_scan_endpoints_are_in_the_map_frame(api: httpx.Client, done_run: dict) -> None:

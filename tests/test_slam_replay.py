@@ -78,3 +78,22 @@ def test_a_large_grid_rebuilds_within_100_ms_from_a_snapshot_and_49_deltas(tmp_p
         elapsed = time.process_time() - t0
     np.testing.assert_array_equal(g.units, units)
     assert elapsed < 0.1
+
+
+def test_grid_png_is_lossless_and_smaller_than_the_default_encoding() -> None:
+    import cv2
+
+    from vizloc.slam.replay import grid_image, grid_png
+
+    rng = np.random.default_rng(0)
+    cfg = GridConfig()
+    units = np.zeros((900, 700), np.int16)  # unknown, with a free room and walls
+    units[100:800, 100:600] = -40
+    units[100:800, 100:104] = 90
+    units[rng.integers(0, 900, 4000), rng.integers(0, 700, 4000)] = rng.integers(-60, 60, 4000)
+    img = grid_image(OccupancyGrid(units, (0.0, 0.0), cfg.cell_m), cfg)
+    data = grid_png(img)
+    back = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    assert back.dtype == np.uint8 and np.array_equal(back, img)
+    ok, default = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    assert ok and len(data) < len(default)

@@ -23,7 +23,6 @@ import math
 from pathlib import Path
 from typing import Annotated, Any
 
-import cv2
 import numpy as np
 from fastapi import APIRouter, HTTPException, Query, Response
 from fastapi.responses import FileResponse
@@ -38,6 +37,7 @@ from vizloc.slam.grid import GridConfig
 from vizloc.slam.params import config_from_mapping
 from vizloc.slam.pf_slam import SlamConfig
 from vizloc.slam.replay import grid_at, grid_image, known_part, scan_world
+from vizloc.slam.replay import grid_png as encode_grid_png
 from vizloc.slam.run_slam import OdometryNoise
 from vizloc.store import Record, RunStore
 
@@ -225,16 +225,13 @@ def grid_png(store: RunStore, k: int, crop: bool = False) -> tuple[bytes, dict[s
     if crop:
         grid = known_part(grid)
     img = grid_image(grid, GridConfig(**store.meta["config"]["grid"]))
-    ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
-    if not ok:
-        raise HTTPException(500, "PNG encoding failed")
     headers = {
         "X-Grid-Origin": f"{grid.origin_xy_m[0]:.6f},{grid.origin_xy_m[1]:.6f}",
         "X-Grid-Cell": f"{grid.cell_m:.6f}",
         "X-Grid-Shape": f"{grid.shape[0]},{grid.shape[1]}",
         "Cache-Control": "max-age=3600",
     }
-    return bytes(buf), headers
+    return encode_grid_png(img), headers
 
 
 @router.get(
@@ -248,9 +245,17 @@ def get_grid_png(
     k: int,
     crop: Annotated[bool, Query(description="only the part holding known cells")] = False,
 ) -> Response:
-    """The occupancy grid after step ``k`` (north up; placed by the ``X-Grid-*`` headers)."""
+    """The occupancy grid after step ``k`` (north up; placed by the ``X-Grid-*`` headers).
+
+    A stored step never changes: its encoded image is kept (:class:`app.image_cache.ImageCache`)
+    and sent again when asked for once more."""
     store = _slam_store(state, row, k)
-    data, headers = grid_png(store, k, crop)
+    key = (row["id"], k, crop)
+    hit = state.images.get(key)
+    if hit is None:
+        hit = grid_png(store, k, crop)
+        state.images.put(key, *hit)
+    data, headers = hit
     return Response(data, media_type="image/png", headers=headers)
 
 
