@@ -4,7 +4,12 @@ Accepted (see :func:`vizloc.slam.logs.open_log`):
 
 * a CARMEN log, ``.log`` or ``.log.gz``;
 * an Intel-style raw ``.npz`` (``ranges``, ``valid``, ``odom_increment``, ``beam_angles``,
-  ``max_range``);
+  ``max_range``), optionally with a truth CSV as the upload's second part (multipart
+  ``track``) or later (``PUT /api/sources/{id}/track``): header ``raw_scan_index,x_m,y_m,
+  theta_rad`` (more columns allowed, e.g. the Intel dataset's
+  ``raw_scan_to_corrected_pose_matches.csv`` as it is), one pose per line for the scans it
+  knows. It is stored beside the npz under that dataset name, where
+  :func:`vizloc.slam.logs.read_intel_raw` finds it;
 * a ``.zip`` of the seed's sensor folder: it holds a ``vehicle.toml`` (with ``lidar.csv``,
   ``encoder.csv``, ``gyro.csv`` and optionally ``truth.csv`` and ``stereo/`` beside it). A zip
   without a ``vehicle.toml`` is an image folder (app.routes.sources).
@@ -25,7 +30,7 @@ from typing import Any
 
 from app.limits import check_members
 from vizloc.errors import InputError
-from vizloc.slam.logs import open_log
+from vizloc.slam.logs import MATCHES_CSV, intel_raw_info, open_log, read_truth_matches
 
 SLAM_SUFFIXES = (".log", ".log.gz", ".npz")
 VEHICLE_FILE = "vehicle.toml"
@@ -107,7 +112,8 @@ def probe_log(path: Path) -> dict[str, Any]:
         track = truth_file if truth and truth_file.is_file() else None
     else:
         size = path.stat().st_size
-        track = path if truth and info.kind == "carmen" else None
+        track = {"carmen": path, "intel_raw": path.parent / MATCHES_CSV}.get(info.kind)
+        track = track if truth else None
     return {
         "kind": "slam",
         "frames": n,
@@ -120,3 +126,19 @@ def probe_log(path: Path) -> dict[str, Any]:
         "media": path,
         "track": track,
     }
+
+
+def takes_truth_csv(name: str) -> bool:
+    """Whether a SLAM log of this name takes its truth as a separate CSV (an Intel-style npz;
+    CARMEN corrected logs and sensor folders carry their own)."""
+    return name.lower().endswith(".npz")
+
+
+def check_truth_csv(npz: Path, csv_path: Path) -> int:
+    """Parse a truth CSV for the npz log ``npz``; the number of poses. InputError naming the
+    CSV and line, or saying that it holds no pose."""
+    n_scans = intel_raw_info(npz).n_scans or 0
+    poses = read_truth_matches(csv_path, n_scans)
+    if not poses:
+        raise InputError(csv_path, "the truth CSV holds no poses (only a header)")
+    return len(poses)

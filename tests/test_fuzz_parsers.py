@@ -1,7 +1,7 @@
 """Fuzzing the file parsers with hypothesis: any bytes give a parsed result or an InputError.
 
 Never another exception, never a hang (each example has a deadline). Parsers: CSV and GPX
-tracks (vizloc.trackio), CARMEN logs and the Intel npz (vizloc.slam.logs), the seed's sensor
+tracks (vizloc.trackio), CARMEN logs, the Intel npz and its truth CSV (vizloc.slam.logs), the seed's sensor
 folder (vizloc.slam.sensor_csv) and its vehicle.toml (vizloc.slam.vehicle). Inputs are either
 raw bytes or text assembled from the formats' own tokens (so that examples get past the header
 and reach the row parsers); a valid file is the base that the folder fuzzing mutates.
@@ -25,7 +25,7 @@ from hypothesis import strategies as st
 
 from vizloc.errors import InputError
 from vizloc.geo import load_track
-from vizloc.slam.logs import intel_raw_info, read_carmen, read_intel_raw
+from vizloc.slam.logs import intel_raw_info, read_carmen, read_intel_raw, read_truth_matches
 from vizloc.slam.sensor_csv import read_sensor_log
 from vizloc.slam.vehicle import VehicleParams, read_vehicle_toml, vehicle_toml_text
 
@@ -197,6 +197,23 @@ def test_any_intel_npz_parses_or_is_an_input_error(tmp_path: Path, data: bytes) 
     scans = outcome(_intel, tmp_path / "intel.npz", data)
     for s in scans or []:
         assert s.ranges_m.shape == s.valid.shape and np.isfinite(s.max_range_m)
+
+
+TRUTH_HEADERS = st.lists(
+    st.sampled_from(
+        ["raw_scan_index", "x_m", "y_m", "theta_rad", "corrected_flaser_index", "junk"]
+    ),
+    min_size=1,
+    max_size=7,
+).map(",".join)
+
+
+@FUZZ
+@given(data=encodings(lines_of(TRUTH_HEADERS, ",")))
+def test_any_truth_csv_of_an_npz_parses_or_is_an_input_error(tmp_path: Path, data: bytes) -> None:
+    poses = outcome(lambda p: read_truth_matches(p, 20), tmp_path / "truth.csv", data)
+    for k, pose in (poses or {}).items():
+        assert 0 <= k < 20 and np.all(np.isfinite(pose))
 
 
 def test_an_npz_holding_a_pickled_object_is_refused(tmp_path: Path) -> None:

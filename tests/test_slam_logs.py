@@ -154,7 +154,7 @@ def test_intel_raw_missing_key_and_not_an_npz(tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     ("body", "line", "message"),
     [
-        ("raw,x\n", 1, "header must be"),
+        ("raw,x\n", 1, "header must name raw_scan_index, x_m, y_m, theta_rad"),
         (
             "raw_scan_index,corrected_flaser_index,x_m,y_m,theta_rad,carmen_timestamp_s\n1,1,1,1\n",
             2,

@@ -39,8 +39,10 @@ from app.limits import (
 from app.schemas import SourceOut
 from app.slam_sources import (
     VEHICLE_FILE,
+    check_truth_csv,
     is_slam_name,
     probe_log,
+    takes_truth_csv,
     unzip_sensor_folder,
     zip_is_sensor_folder,
 )
@@ -48,6 +50,7 @@ from app.state import AppState
 from vizloc.errors import InputError, VizlocError
 from vizloc.geo import load_track
 from vizloc.preprocess import canny_edges
+from vizloc.slam.logs import MATCHES_CSV
 from vizloc.sources import IMAGE_EXTS, probe
 from vizloc.trackio import MAX_TRACK_BYTES
 
@@ -111,7 +114,19 @@ def _validate(
     sensor_dir = media.is_dir() and (media / VEHICLE_FILE).is_file()  # import_local of a folder
     if is_slam_name(media.name) or sensor_dir or (zipped and zip_is_sensor_folder(media)):
         if track is not None:
-            raise HTTPException(422, f"track: a SLAM log ({media.name}) takes no track file")
+            if not takes_truth_csv(media.name) or track.suffix != ".csv":
+                raise HTTPException(
+                    422,
+                    f"track: a SLAM log ({media.name}) takes no track file"
+                    + (" but a truth CSV" if takes_truth_csv(media.name) else ""),
+                )
+            beside = media.parent / MATCHES_CSV  # where the npz reader finds its truth
+            track.rename(beside)
+            names[MATCHES_CSV] = names.pop(track.name, track.name)
+            try:
+                check_truth_csv(media, beside)
+            except VizlocError as exc:
+                raise HTTPException(422, _reason(exc, tmp, names)) from None
         return _validate_slam(tmp, media, names, limit_mb)
     if zipped:
         folder = tmp / "images"
@@ -268,22 +283,29 @@ def get_source(row: SourceRow) -> SourceOut:
     response_model=SourceOut,
     responses={
         404: {"description": "unknown source"},
-        409: {"description": "a SLAM log (its truth is in the log)"},
+        409: {"description": "a SLAM log that carries its own truth (CARMEN, sensor folder)"},
         413: {"description": "over the track or upload limit"},
         422: {"description": "not a readable CSV/GPX track, or a bad file name"},
         507: {"description": "the data folder's disk is full"},
     },
 )
 async def put_track(request: Request, state: StateDep, row: SourceRow, filename: str) -> SourceOut:
-    """Attach (or replace) the source's track: a raw CSV/GPX body; validated first."""
+    """Attach (or replace) the source's track: a raw CSV/GPX body; validated first.
+
+    For an Intel-style ``.npz`` SLAM log, the body is its truth CSV (``raw_scan_index,x_m,
+    y_m,theta_rad``); runs started afterwards measure their error and ATE against it.
+    """
     request = limited_request(request, min(state.settings.max_upload_mb, MAX_TRACK_BYTES >> 20))
     require_free_space(state.data_dir, request)
-    if row["kind"] == "slam":
+    truth_csv = row["kind"] == "slam" and row["codec"] == "intel_raw"
+    if row["kind"] == "slam" and not truth_csv:
         raise HTTPException(409, f"source {row['id']} is a SLAM log: its truth is in the log")
     name = _safe_name(filename, "filename")
     ext = Path(name).suffix.lower()
-    if ext not in _TRACK_EXTS:
-        raise HTTPException(422, f"track {name!r}: expected .csv or .gpx")
+    if ext not in ((".csv",) if truth_csv else _TRACK_EXTS):
+        raise HTTPException(
+            422, f"track {name!r}: expected .csv" + ("" if truth_csv else " or .gpx")
+        )
     dest = state.source_dir(row["id"])
     tmp = dest / f".track-upload{ext}"
     try:
@@ -291,10 +313,13 @@ async def put_track(request: Request, state: StateDep, row: SourceRow, filename:
             async for chunk in request.stream():
                 out.write(chunk)
         try:
-            await run_in_threadpool(load_track, tmp)
+            if truth_csv:
+                await run_in_threadpool(check_truth_csv, Path(row["path"]), tmp)
+            else:
+                await run_in_threadpool(load_track, tmp)
         except VizlocError as exc:
             raise HTTPException(422, _reason(exc, dest, {tmp.name: name})) from None
-        final = dest / f"track{ext}"
+        final = Path(row["path"]).parent / MATCHES_CSV if truth_csv else dest / f"track{ext}"
         tmp.replace(final)
     finally:
         tmp.unlink(missing_ok=True)

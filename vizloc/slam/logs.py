@@ -26,7 +26,8 @@ Intel raw (``.npz``, converted from the MRPT rawlog, see ``shared/data/SOURCES.m
 motion from scan ``k`` to ``k+1``, ``beam_angles`` (B,), ``max_range``. Scan ``k``'s increment
 is therefore row ``k−1``. Truth, where known, comes from ``raw_scan_to_corrected_pose_matches.csv``
 beside the npz (header ``raw_scan_index,corrected_flaser_index,x_m,y_m,theta_rad,
-carmen_timestamp_s``).
+carmen_timestamp_s``; any CSV whose header names ``raw_scan_index,x_m,y_m,theta_rad`` will do,
+:func:`read_truth_matches`).
 
 A folder is the seed's CSV sensor layout, read by :func:`vizloc.slam.sensor_csv.read_sensor_log`.
 
@@ -214,30 +215,66 @@ def read_carmen(
         raise InputError(path, "no FLASER or ROBOTLASER1 scans in the log")
 
 
+TRUTH_COLUMNS = ("raw_scan_index", "x_m", "y_m", "theta_rad")  # what a truth CSV must name
+
+
 def read_truth_matches(path: str | Path, n_scans: int) -> dict[int, tuple[float, float, float]]:
-    """Sparse truth ``{raw_scan_index: (x_m, y_m, yaw_rad)}`` from the matches CSV."""
+    """Sparse truth ``{raw_scan_index: (x_m, y_m, yaw_rad)}`` from a truth CSV.
+
+    The header names the columns (in any order): ``raw_scan_index``, ``x_m``, ``y_m`` and
+    ``theta_rad`` are needed, others (the matches file's ``corrected_flaser_index`` and
+    ``carmen_timestamp_s``) are ignored. A scan index appears at most once and lies in
+    ``0 … n_scans − 1``. Errors name the file and line.
+    """
     path = Path(path)
     out: dict[int, tuple[float, float, float]] = {}
-    with open(path, newline="", encoding="utf-8") as fh:
-        rows = csv.reader(fh)
-        header = next(rows, None)
-        if header is None or [h.strip() for h in header] != MATCHES_HEADER:
-            raise InputError(path, f"header must be {','.join(MATCHES_HEADER)}", 1)
-        for line_no, row in enumerate(rows, start=2):
-            if not row:
-                continue
-            if len(row) != len(MATCHES_HEADER):
-                raise InputError(path, f"expected 6 fields, got {len(row)}", line_no)
-            try:
-                k = int(row[0])
-            except ValueError:
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise InputError(path, f"cannot read: {exc.strerror}") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = raw.count(b"\n", 0, exc.start) + 1
+        raise InputError(path, f"not UTF-8 text (byte {exc.start})", line) from None
+    line_no = 1
+    try:
+        with io.StringIO(text, newline="") as fh:
+            rows = csv.reader(fh)
+            header = next(rows, None)
+            cols = [h.strip() for h in header] if header is not None else []
+            missing = [c for c in TRUTH_COLUMNS if c not in cols]
+            if missing:
                 raise InputError(
-                    path, f"raw_scan_index {row[0]!r} is not an integer", line_no
-                ) from None
-            x, y, th = _floats(path, line_no, row[2:5], "pose")
-            if not 0 <= k < n_scans:
-                raise InputError(path, f"raw_scan_index {k} outside 0…{n_scans - 1}", line_no)
-            out[k] = (float(x), float(y), float(th))
+                    path,
+                    f"header must name {', '.join(TRUTH_COLUMNS)} (missing {', '.join(missing)}; "
+                    f"got {','.join(cols) or 'nothing'})",
+                    1,
+                )
+            at = [cols.index(c) for c in TRUTH_COLUMNS]
+            seen: dict[int, int] = {}
+            for line_no, row in enumerate(rows, start=2):
+                if not row:
+                    continue
+                if len(row) != len(cols):
+                    raise InputError(path, f"expected {len(cols)} fields, got {len(row)}", line_no)
+                try:
+                    k = int(row[at[0]])
+                except ValueError:
+                    raise InputError(
+                        path, f"raw_scan_index {row[at[0]]!r} is not an integer", line_no
+                    ) from None
+                x, y, th = _floats(path, line_no, [row[i] for i in at[1:]], "pose")
+                if not 0 <= k < n_scans:
+                    raise InputError(path, f"raw_scan_index {k} outside 0…{n_scans - 1}", line_no)
+                if k in seen:
+                    raise InputError(
+                        path, f"raw_scan_index {k} appears twice (also line {seen[k]})", line_no
+                    )
+                seen[k] = line_no
+                out[k] = (float(x), float(y), float(th))
+    except csv.Error as exc:
+        raise InputError(path, f"not a CSV file ({exc})", line_no) from None
     return out
 
 
