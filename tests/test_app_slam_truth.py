@@ -14,7 +14,8 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
-from helpers import wait_status
+from helpers import shot, wait_status
+from playwright.sync_api import Browser, expect
 
 from app.settings import Settings
 from app.testing import LiveServer
@@ -192,3 +193,23 @@ def test_a_truth_csv_goes_only_with_an_npz(
     assert (
         r.status_code == 422 and "a SLAM log (room.log) takes no track file" in r.json()["detail"]
     )
+
+
+def test_the_library_page_uploads_an_npz_with_its_truth_csv(
+    server: LiveServer, api: httpx.Client, log: dict[str, Any], browser: Browser
+) -> None:
+    page = browser.new_page(viewport={"width": 1400, "height": 900})
+    try:
+        page.goto(f"{server.url}/")
+        page.set_input_files("#file-input", str(log["npz"]))
+        page.set_input_files("#track-input", str(log["csv"]))
+        page.click("#upload-btn")
+        expect(page.locator("#upload-msg")).to_contain_text(f": {SCANS} scans", timeout=30_000)
+        sid = page.locator("#upload-msg").inner_text().split()[1].rstrip(":")
+        row = page.locator(f'#sources tr[data-id="{sid}"]')
+        expect(row).to_contain_text("loop.npz", timeout=30_000)
+        expect(row.locator("td").nth(5)).to_have_text("yes", timeout=30_000)
+        shot(page, "library-npz-with-truth.png")
+    finally:
+        page.close()
+    assert api.get(f"/api/sources/{sid}").json()["has_track"]

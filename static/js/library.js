@@ -38,7 +38,10 @@ async function refresh() {
     el("td", {}, r.kind === "slam" ? "PF-SLAM" : r.map_id), el("td", {}, r.query_id),
     el("td", { class: `status-${r.status}` }, r.status), progressCell(r.progress),
     el("td", {}, runQuality(r)),
-    el("td", {}, el("a", { href: `run.html?run=${encodeURIComponent(r.id)}` }, "open player")))));
+    el("td", {}, el("a", { href: `run.html?run=${encodeURIComponent(r.id)}` }, "open player"),
+      r.status === "interrupted" && r.kind !== "slam"
+        ? el("button", { class: "resume", title: "go on from the run's last checkpoint", onclick: (e) => resumeRun(r.id, e.currentTarget) }, "resume")
+        : ""))));
   const drives = sources.filter((s) => s.kind !== "slam");
   fillSelect($("#map-form [name=source_id]"), drives, (s) => `${s.name} (${s.id})`);
   fillSelect($("#run-form [name=query_id]"), drives, (s) => `${s.name} (${s.id})`);
@@ -47,6 +50,16 @@ async function refresh() {
   const busy = maps.some((m) => ["queued", "building"].includes(m.status)) ||
     runs.some((r) => ["queued", "running"].includes(r.status));
   setTimeout(refresh, busy ? 500 : 3000);
+}
+
+// An interrupted run goes on from its last checkpoint (its steps equal an uninterrupted run's).
+// The table shows the new status at its next refresh.
+async function resumeRun(id, button) {
+  button.disabled = true;
+  button.textContent = "resuming…";
+  try {
+    await api(`/api/runs/${id}/resume`, { method: "POST" });
+  } catch (e) { button.disabled = false; button.textContent = "resume"; alert(e.message); }
 }
 
 async function removeSource(id) {
