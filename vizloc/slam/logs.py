@@ -53,14 +53,6 @@ from vizloc.slam.motion import between
 from vizloc.slam.types import ScanInput
 
 MATCHES_CSV = "raw_scan_to_corrected_pose_matches.csv"
-MATCHES_HEADER = [
-    "raw_scan_index",
-    "corrected_flaser_index",
-    "x_m",
-    "y_m",
-    "theta_rad",
-    "carmen_timestamp_s",
-]
 
 
 @dataclass(frozen=True)
