@@ -2,6 +2,12 @@
 
 from __future__ import annotations
 
+import os
+import signal
+import threading
+import time
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -59,3 +65,49 @@ def test_errors_in_the_child_arrive_as_the_same_errors(tmp_path):
     assert err.value.path == str(missing)
     with pytest.raises(VizlocError, match="ZeroDivisionError"):
         list(iterate_in_child("operator:truediv", 1, 0))
+
+
+def _children_of(pid: int) -> list[int]:
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def test_a_child_stopped_and_continued_mid_write_still_delivers_every_item_intact(monkeypatch):
+    # A debugger or profiler (py-spy) stops the child with signals; a pipe write interrupted
+    # so returns a partial count. With PYTHONUNBUFFERED=1 the child's stdout is a raw FileIO
+    # whose write() is one syscall: the bytes it did not write were lost and the stream broke
+    # (seen as "UnpicklingError: pickle data was truncated" in a run under py-spy).
+    monkeypatch.setenv("PYTHONUNBUFFERED", "1")
+    item = bytes(range(256)) * 8192  # 2 MiB: more than the pipe holds
+    items = iterate_in_child("itertools:repeat", item, 40)
+    got = [next(items)]
+    children = _children_of(os.getpid())
+    assert len(children) == 1
+    stop = threading.Event()
+
+    def poke() -> None:
+        while not stop.is_set():
+            os.kill(children[0], signal.SIGSTOP)
+            time.sleep(0.002)
+            os.kill(children[0], signal.SIGCONT)
+            time.sleep(0.002)
+
+    poker = threading.Thread(target=poke, daemon=True)
+    poker.start()
+    try:
+        for x in items:
+            got.append(x)
+            time.sleep(0.01)  # a slow reader: the child blocks in write() most of the time
+    finally:
+        stop.set()
+        poker.join()
+        items.close()
+    assert len(got) == 40
+    assert all(x == item for x in got)

@@ -122,6 +122,21 @@ def _error_info(exc: BaseException) -> dict[str, Any]:
     return {"kind": "other", "message": f"{type(exc).__name__}: {exc}"}
 
 
+def _write_all(stream: IO[bytes], data: bytes) -> None:
+    """Write every byte of ``data``.
+
+    ``sys.stdout.buffer`` is a raw ``FileIO`` under ``PYTHONUNBUFFERED=1`` (``python -u``):
+    its ``write`` is one ``write(2)``, which a signal (a debugger or profiler stopping the
+    process, ``kill -STOP``/``-CONT``) can cut short on a full pipe; the rest must follow.
+    """
+    view = memoryview(data)
+    while view:
+        n = stream.write(view)
+        if n is None:  # a non-blocking stream that is full: not what a child is given
+            raise BlockingIOError("the parent's pipe is non-blocking")
+        view = view[n:]
+
+
 def _child(stdin: IO[bytes], stdout: IO[bytes]) -> int:
     target, args = pickle.loads(stdin.read())
     module, _, name = target.partition(":")
@@ -130,13 +145,13 @@ def _child(stdin: IO[bytes], stdout: IO[bytes]) -> int:
         items: Iterable[Any] = func(*args)
         for item in items:
             payload = pickle.dumps(item, protocol=pickle.HIGHEST_PROTOCOL)
-            stdout.write(_HEADER.pack(_ITEM, len(payload)))
-            stdout.write(payload)
+            _write_all(stdout, _HEADER.pack(_ITEM, len(payload)))
+            _write_all(stdout, payload)
     except Exception as exc:  # handed to the parent, which raises it
         payload = json.dumps(_error_info(exc)).encode()
-        stdout.write(_HEADER.pack(_ERROR, len(payload)) + payload)
+        _write_all(stdout, _HEADER.pack(_ERROR, len(payload)) + payload)
     else:
-        stdout.write(_HEADER.pack(_DONE, 0))
+        _write_all(stdout, _HEADER.pack(_DONE, 0))
     stdout.flush()
     return 0
 
