@@ -38,12 +38,13 @@ from vizloc.engine import (
     LocalizeConfig,
     initial_checkpoint,
     make_context,
+    make_truth,
     run_fingerprint,
 )
 from vizloc.errors import VizlocError
 from vizloc.keyframes import BuildProgress, MapBuildConfig, build_map, load_map
 from vizloc.run_worker import records_here, records_in_child
-from vizloc.runs import STORE_DIR, make_truth, open_for_resume, run_meta, write_exports
+from vizloc.runs import STORE_DIR, open_for_resume, run_meta, write_exports
 from vizloc.sources import open_source
 from vizloc.store import RunStore
 

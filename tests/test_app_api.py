@@ -19,10 +19,9 @@ from websockets.sync.client import connect
 
 from app.settings import Settings
 from app.testing import LiveServer
-from vizloc.engine import LocalizeConfig, localize, make_context
+from vizloc.engine import LocalizeConfig, localize, make_context, make_truth
 from vizloc.keyframes import load_map
 from vizloc.route_filter import RouteFilterConfig
-from vizloc.runs import make_truth
 from vizloc.synth import SynthConfig, generate_drive
 
 PARTICLES = 400

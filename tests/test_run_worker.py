@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import os
 import signal
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -12,11 +14,10 @@ import numpy as np
 import pytest
 
 from vizloc.child_iter import iterate_in_child
-from vizloc.engine import LocalizeConfig, initial_checkpoint, make_context
+from vizloc.engine import LocalizeConfig, initial_checkpoint, make_context, make_truth
 from vizloc.errors import InputError, VizlocError
 from vizloc.keyframes import MapBuildConfig, build_map, load_map
 from vizloc.run_worker import records_here, records_in_child
-from vizloc.runs import make_truth
 from vizloc.sources import open_source
 
 
@@ -111,3 +112,14 @@ def test_a_child_stopped_and_continued_mid_write_still_delivers_every_item_intac
         items.close()
     assert len(got) == 40
     assert all(x == item for x in got)
+
+
+def test_the_run_worker_child_does_not_import_the_report_stack():
+    # A dashboard run's child imports vizloc.run_worker before its first step; matplotlib
+    # (the report's figures) was half of its ~1 s start-up, paid by every run.
+    code = (
+        "import sys, vizloc.child_iter, vizloc.run_worker, vizloc.describe_process\n"
+        "print(','.join(sorted(n for n in ('matplotlib', 'vizloc.report') if n in sys.modules)))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == ""

@@ -23,7 +23,7 @@ from vizloc import route_filter as rf
 from vizloc.checkpoint import Checkpoint
 from vizloc.describe_process import described_frames
 from vizloc.errors import ConfigError, InputError
-from vizloc.geo import Track, track_positions_at
+from vizloc.geo import Track, load_track, track_positions_at
 from vizloc.keyframes import KeyframeMap
 from vizloc.prefetch import prefetch
 from vizloc.scorers import SCORER_NAMES, Scorer, make_scorer
@@ -124,6 +124,16 @@ class TrackTruth:
 
     def error(self, step_est_s_m: float, est_frame: float, truth: tuple[float, float]) -> float:
         return abs(step_est_s_m - truth[0])
+
+
+def make_truth(kmap: KeyframeMap, spec: str | Path | None, tolerance: float | None) -> Truth | None:
+    """``"index"`` (query frame i ↔ map-source frame i), a track file path, or None."""
+    if spec is None:
+        return None
+    if str(spec) == "index":
+        return IndexTruth(kmap, tolerance=2.0 if tolerance is None else tolerance)
+    track = load_track(spec)
+    return TrackTruth(kmap, track, tolerance=5.0 if tolerance is None else tolerance)
 
 
 @dataclass(frozen=True)

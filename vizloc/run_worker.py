@@ -17,9 +17,14 @@ from typing import Any
 
 from vizloc.checkpoint import Checkpoint
 from vizloc.child_iter import iterate_in_child
-from vizloc.engine import LocalizeConfig, LocalizeContext, localize_steps, make_context
+from vizloc.engine import (
+    LocalizeConfig,
+    LocalizeContext,
+    localize_steps,
+    make_context,
+    make_truth,
+)
 from vizloc.keyframes import load_map
-from vizloc.runs import make_truth
 from vizloc.sources import FrameSource, open_source
 
 Records = Generator[tuple[dict[str, Any], Checkpoint], None, None]

@@ -29,21 +29,18 @@ import numpy as np
 from vizloc import metrics as mx
 from vizloc.checkpoint import Checkpoint, CheckpointMismatch, load_checkpoint
 from vizloc.engine import (
-    IndexTruth,
     LocalizeConfig,
     LocalizeContext,
     OdometrySpeed,
     Step,
-    TrackTruth,
-    Truth,
     initial_checkpoint,
     localize,
     make_context,
+    make_truth,
     run_fingerprint,
 )
 from vizloc.errors import ConfigError, InputError, VizlocError
-from vizloc.geo import load_track
-from vizloc.keyframes import KeyframeMap, load_map
+from vizloc.keyframes import load_map
 from vizloc.report import write_report
 from vizloc.store import RunStore, StoreCorrupt, write_json_atomic
 
@@ -88,16 +85,6 @@ def load_speed_csv(path: str | Path) -> OdometrySpeed:
     if len(t) < 2:
         raise InputError(p, "need at least 2 speed rows")
     return OdometrySpeed(np.asarray(t), np.asarray(v))
-
-
-def make_truth(kmap: KeyframeMap, spec: str | Path | None, tolerance: float | None) -> Truth | None:
-    """``"index"`` (query frame i ↔ map-source frame i), a track file path, or None."""
-    if spec is None:
-        return None
-    if str(spec) == "index":
-        return IndexTruth(kmap, tolerance=2.0 if tolerance is None else tolerance)
-    track = load_track(spec)
-    return TrackTruth(kmap, track, tolerance=5.0 if tolerance is None else tolerance)
 
 
 def run_meta(
