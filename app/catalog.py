@@ -4,6 +4,12 @@ One file, ``<data_dir>/catalog.sqlite``, three tables. Every write is one transa
 connection is opened per operation (cheap, and safe across the job threads). Rows come back as
 plain dicts; JSON columns (``*_json``) are decoded into the key without the suffix.
 
+Run rows are also kept in memory once read (:meth:`Catalog.get_run`, :meth:`Catalog.peek_run`):
+every step request of a scrubbing client looks its run up, and opening SQLite for it was a
+tenth of the request. Every write of a run row through this object drops the cached copy, and
+a read that raced a write is not kept (a generation counter), so the cache is exact as long as
+this object is the only writer while it is used — the server owns its data folder.
+
 A run is ``kind`` ``visual`` (``map_id`` + ``query_id``, the query drive) or ``slam``
 (``query_id`` is the SLAM log source, no map). A source of ``kind`` ``slam`` is a laser log:
 ``frames`` counts its scans, ``width`` its beams, ``codec`` the log format.
@@ -19,6 +25,7 @@ from __future__ import annotations
 
 import json
 import sqlite3
+import threading
 import time
 import uuid
 from collections.abc import Iterator
@@ -56,6 +63,7 @@ _RUN_COLUMNS_V1 = (
 
 ACTIVE_MAP = ("queued", "building")
 ACTIVE_RUN = ("queued", "running", "paused")
+FINAL_RUN = ("done", "failed", "interrupted", "corrupt")
 
 
 def new_id(prefix: str) -> str:
@@ -63,7 +71,7 @@ def new_id(prefix: str) -> str:
     return f"{prefix}-{uuid.uuid4().hex[:12]}"
 
 
-def _row(row: sqlite3.Row | None) -> dict[str, Any] | None:
+def _row(row: sqlite3.Row | dict[str, Any] | None) -> dict[str, Any] | None:
     if row is None:
         return None
     out: dict[str, Any] = {}
@@ -92,6 +100,9 @@ class Catalog:
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._runs_lock = threading.Lock()
+        self._runs: dict[str, dict[str, Any]] = {}  # run id → raw column values
+        self._runs_gen = 0  # bumped by every write of a run row
         with self._tx() as db:
             db.executescript(_SCHEMA)
         self._migrate()
@@ -127,6 +138,8 @@ class Catalog:
         marks = ", ".join("?" for _ in enc)
         with self._tx() as db:
             db.execute(f"INSERT INTO {table} ({cols}) VALUES ({marks})", tuple(enc.values()))
+        if table == "runs":
+            self._forget_runs(fields["id"])
         got = self._get(table, fields["id"])
         assert got is not None
         return got
@@ -147,8 +160,21 @@ class Catalog:
         if table != "sources":
             enc["updated_at"] = time.time()
         sets = ", ".join(f"{k} = ?" for k in enc)
-        with self._tx() as db:
-            db.execute(f"UPDATE {table} SET {sets} WHERE id = ?", (*enc.values(), id_))
+        try:
+            with self._tx() as db:
+                db.execute(f"UPDATE {table} SET {sets} WHERE id = ?", (*enc.values(), id_))
+        finally:
+            if table == "runs":
+                self._forget_runs(id_)
+
+    def _forget_runs(self, id_: str | None = None) -> None:
+        """Drop the cached row of run ``id_`` (of every run: None), after a write."""
+        with self._runs_lock:
+            self._runs_gen += 1
+            if id_ is None:
+                self._runs.clear()
+            else:
+                self._runs.pop(id_, None)
 
     # -- sources ---------------------------------------------------------------------------
     def add_source(self, **fields: Any) -> dict[str, Any]:
@@ -194,7 +220,27 @@ class Catalog:
         return self._insert("runs", {"created_at": now, "updated_at": now, **fields})
 
     def get_run(self, id_: str) -> dict[str, Any] | None:
-        return self._get("runs", id_)
+        """The run's row (from memory once read; see the module docstring)."""
+        row = self.peek_run(id_)
+        if row is not None:
+            return row
+        with self._runs_lock:
+            gen = self._runs_gen
+        with self._tx() as db:
+            found = db.execute("SELECT * FROM runs WHERE id = ?", (id_,)).fetchone()
+        if found is None:
+            return None
+        raw = {key: found[key] for key in found.keys()}
+        with self._runs_lock:
+            if self._runs_gen == gen:  # no write since the read began: the row is current
+                self._runs[id_] = raw
+        return _row(raw)
+
+    def peek_run(self, id_: str) -> dict[str, Any] | None:
+        """The run's row if it is in memory, else None (never touches the database)."""
+        with self._runs_lock:
+            raw = self._runs.get(id_)
+        return _row(raw)
 
     def list_runs(self) -> list[dict[str, Any]]:
         return self._list("runs")
@@ -210,12 +256,15 @@ class Catalog:
         enc = _encode(fields)
         enc["updated_at"] = time.time()
         sets = ", ".join(f"{k} = ?" for k in enc)
-        with self._tx() as db:
-            cur = db.execute(
-                f"UPDATE runs SET {sets} WHERE id = ? AND status = ?",
-                (*enc.values(), id_, from_status),
-            )
-            return cur.rowcount == 1
+        try:
+            with self._tx() as db:
+                cur = db.execute(
+                    f"UPDATE runs SET {sets} WHERE id = ? AND status = ?",
+                    (*enc.values(), id_, from_status),
+                )
+                return cur.rowcount == 1
+        finally:
+            self._forget_runs(id_)
 
     # -- start-up --------------------------------------------------------------------------
     def mark_interrupted(self) -> int:
@@ -230,4 +279,5 @@ class Catalog:
                 "UPDATE runs SET status = 'interrupted', updated_at = ? WHERE status IN (?, ?, ?)",
                 (now, *ACTIVE_RUN),
             ).rowcount
+        self._forget_runs()
         return int(a) + int(b)

@@ -1,16 +1,23 @@
-"""FastAPI dependencies: the shared :class:`~app.state.AppState` and 404 lookups."""
+"""FastAPI dependencies: the shared :class:`~app.state.AppState` and 404 lookups.
+
+FastAPI runs a plain ``def`` dependency in its thread pool: two thread hops per step request
+(with the GIL taken back and forth each time) were a third of its cost. :func:`get_state` and
+:func:`get_run_row` are ``async``; the run lookup reads SQLite (and may wait for a job's
+lock) only in the pool, when the row of a finished run is not already in memory.
+"""
 
 from __future__ import annotations
 
 from typing import Annotated, Any
 
 from fastapi import Depends, HTTPException, Path, Request, WebSocket
+from starlette.concurrency import run_in_threadpool
 
 from app.state import AppState
 from vizloc.errors import ConfigError
 
 
-def get_state(request: Request) -> AppState:
+async def get_state(request: Request) -> AppState:
     state: AppState = request.app.state.vizloc
     return state
 
@@ -50,8 +57,10 @@ def get_map_row(state: StateDep, map_id: Annotated[str, Path()]) -> dict[str, An
     return row
 
 
-def get_run_row(state: StateDep, run_id: Annotated[str, Path()]) -> dict[str, Any]:
-    row = state.run_info(run_id)
+async def get_run_row(state: StateDep, run_id: Annotated[str, Path()]) -> dict[str, Any]:
+    row = state.final_run_row(run_id)
+    if row is None:
+        row = await run_in_threadpool(state.run_info, run_id)
     if row is None:
         raise not_found("run", run_id)
     return row

@@ -19,7 +19,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from app.catalog import ACTIVE_RUN, Catalog
+from app.catalog import ACTIVE_RUN, FINAL_RUN, Catalog
 from app.jobs import JobRunner
 from app.recovery import Recovery, mark_corrupt, recover
 from app.settings import Settings
@@ -83,6 +83,16 @@ class AppState:
                 fresh = self.catalog.get_run(id_)
                 row = fresh if fresh is not None else row
         return row
+
+    def final_run_row(self, id_: str) -> dict[str, Any] | None:
+        """The row of a run in a final status if the catalogue has it in memory, else None.
+
+        Never blocks (no database, no job lock): the step routes call it on the event loop.
+        No job computes a run whose catalogue status is final (a resume first sets it back to
+        ``queued``), so the row needs no live counters.
+        """
+        row = self.catalog.peek_run(id_)
+        return row if row is not None and row["status"] in FINAL_RUN else None
 
     # -- caches ----------------------------------------------------------------------------
     def kmap(self, map_id: str) -> KeyframeMap:
