@@ -16,18 +16,20 @@ import numpy as np
 import orjson
 from fastapi import APIRouter, HTTPException, Query, Response, WebSocket, WebSocketDisconnect
 
+from app.catalog import FINAL_RUN
 from app.deps import RunRow, StateDep, ws_state
 from app.routes.slam import slam_particles_table, slam_series, slam_step_json, slam_summary
 from app.routes.sources import jpeg_of_frame
-from app.schemas import Match, SlamStepOut, StepOut
+from app.schemas import SlamStepOut, StepOut
 from app.state import AppState
 from vizloc.errors import VizlocError
+from vizloc.keyframes import KeyframeMap
 from vizloc.metrics import read_series
 from vizloc.store import Record, RunStore, StoreCorrupt
 
 router = APIRouter(prefix="/api/runs", tags=["steps"])
 
-FINAL = ("done", "failed", "interrupted", "corrupt")
+FINAL = FINAL_RUN
 _POLL_S = 0.05
 
 
@@ -61,43 +63,55 @@ def particle_lists(rec: Record) -> dict[str, list[float]]:
     }
 
 
-def step_json(state: AppState, row: dict[str, Any], rec: Record) -> StepOut:
-    """The API form of one step record, without the particles (see :class:`StepOut`)."""
-    km = state.kmap(row["map_id"])
+def step_json(state: AppState, row: dict[str, Any], rec: Record) -> dict[str, Any]:
+    """The API form of one step record, without the particles (see :func:`step_body`)."""
+    store = state.store(row["id"])
+    unit = None if store is None else store.meta.get("error_unit")
+    return step_body(rec, state.kmap(row["map_id"]), unit)
+
+
+def step_body(rec: Record, km: KeyframeMap, error_unit: str | None) -> dict[str, Any]:
+    """What ``StepOut(...).model_dump()`` gives for ``rec`` (``particles`` None), built directly.
+
+    The step route is the dashboard's hottest (every scrubbing client, ~150 requests/s under
+    load); validating a :class:`StepOut` with its :class:`Match` list per request is work the
+    record does not need: its fields have the types below (the same coercions pydantic makes,
+    in the model's field order; ``tests/test_step_json.py`` compares both on a real run).
+    ``StepOut`` stays the route's documented ``response_model``.
+    """
     top = [
-        Match(
-            keyframe=int(i),
-            score=float(s),
-            s_m=float(km.s_m[i]),
-            frame_index=int(km.frame_index[i]),
-        )
-        for i, s in zip(rec["top_idx"], rec["top_scores"], strict=True)
+        {
+            "keyframe": int(i),
+            "score": float(sc),
+            "s_m": float(km.s_m[i]),
+            "frame_index": int(km.frame_index[i]),
+        }
+        for i, sc in zip(rec["top_idx"].tolist(), rec["top_scores"].tolist(), strict=True)
     ]
     truth_s = _opt(rec.get("truth_s_m"))
     truth_xy = None if truth_s is None else km.point_at(np.array([truth_s]))[0].tolist()
-    store = state.store(row["id"])
-    unit = None if store is None else store.meta.get("error_unit")
-    return StepOut(
-        step=rec["step"],
-        frame_index=rec["frame_index"],
-        t_s=rec["t_s"],
-        estimate_s_m=rec["estimate_s_m"],
-        estimate_xy_m=[float(v) for v in rec["estimate_xy_m"]],
-        estimate_yaw_rad=rec["estimate_yaw_rad"],
-        estimate_frame=rec["estimate_frame"],
-        spread_m=rec["spread_m"],
-        ess=rec["ess"],
-        resampled=rec["resampled"],
-        injected=rec["injected"],
-        converged=rec["converged"],
-        truth_s_m=truth_s,
-        truth_frame=_opt(rec.get("truth_frame")),
-        truth_xy_m=truth_xy,
-        error=_opt(rec.get("error")),
-        error_unit=unit,
-        n_particles=int(rec["particles"].shape[0]),
-        top=top,
-    )
+    return {
+        "step": int(rec["step"]),
+        "frame_index": int(rec["frame_index"]),
+        "t_s": float(rec["t_s"]),
+        "estimate_s_m": float(rec["estimate_s_m"]),
+        "estimate_xy_m": [float(v) for v in rec["estimate_xy_m"]],
+        "estimate_yaw_rad": float(rec["estimate_yaw_rad"]),
+        "estimate_frame": float(rec["estimate_frame"]),
+        "spread_m": float(rec["spread_m"]),
+        "ess": float(rec["ess"]),
+        "resampled": bool(rec["resampled"]),
+        "injected": int(rec["injected"]),
+        "converged": bool(rec["converged"]),
+        "truth_s_m": truth_s,
+        "truth_frame": _opt(rec.get("truth_frame")),
+        "truth_xy_m": truth_xy,
+        "error": _opt(rec.get("error")),
+        "error_unit": error_unit,
+        "n_particles": int(rec["particles"].shape[0]),
+        "top": top,
+        "particles": None,
+    }
 
 
 @router.get("/{run_id}/steps/{k}", response_model=StepOut | SlamStepOut, responses={404: {}})
@@ -116,7 +130,7 @@ async def get_step(
     if slam:
         body_slam = slam_step_json(store, k, rec, particles)
         return Response(json.dumps(body_slam), media_type="application/json")
-    body = step_json(state, row, rec).model_dump()
+    body = step_json(state, row, rec)
     return Response(step_bytes(body, rec if particles else None), media_type="application/json")
 
 
