@@ -87,18 +87,22 @@ def test_a_child_stopped_and_continued_mid_write_still_delivers_every_item_intac
     # (seen as "UnpicklingError: pickle data was truncated" in a run under py-spy).
     monkeypatch.setenv("PYTHONUNBUFFERED", "1")
     item = bytes(range(256)) * 8192  # 2 MiB: more than the pipe holds
+    before = set(_children_of(os.getpid()))
     items = iterate_in_child("itertools:repeat", item, 40)
     got = [next(items)]
-    children = _children_of(os.getpid())
+    children = sorted(set(_children_of(os.getpid())) - before)
     assert len(children) == 1
     stop = threading.Event()
 
     def poke() -> None:
-        while not stop.is_set():
-            os.kill(children[0], signal.SIGSTOP)
-            time.sleep(0.002)
-            os.kill(children[0], signal.SIGCONT)
-            time.sleep(0.002)
+        try:
+            while not stop.is_set():
+                os.kill(children[0], signal.SIGSTOP)
+                time.sleep(0.002)
+                os.kill(children[0], signal.SIGCONT)
+                time.sleep(0.002)
+        except ProcessLookupError:  # the child wrote its last item and ended
+            pass
 
     poker = threading.Thread(target=poke, daemon=True)
     poker.start()
