@@ -159,7 +159,8 @@ class LocalizeConfig:
     stride: int = 1
     # Where query frames are decoded and described: "process" (a child process, so the
     # filter keeps a core of its own), "thread" (a read-ahead thread), or "auto": a process
-    # for queries of at least PROCESS_MIN_FRAMES frames on a machine with two or more cores.
+    # for queries of at least PROCESS_MIN_PIXELS (frames × pixels per frame) on a machine
+    # with two or more cores.
     frame_worker: str = "auto"
 
     def validate(self) -> None:
@@ -178,8 +179,13 @@ class LocalizeConfig:
 
 
 FRAME_WORKERS = ("auto", "process", "thread")
-# A child process costs ~0.5 s to start; below this many frames a thread is cheaper.
-PROCESS_MIN_FRAMES = 600
+# A describing child process costs ~0.25 s of CPU to start, and pickling every descriptor
+# across a pipe; it pays off when decoding + describing is real work beside the filter. That
+# work is about 0.27 ms + 7 ns per pixel per frame (2.4 ms for a 640×480 H.264 frame, 0.4 ms
+# for 160×120): the threshold is 600 frames of 640×480 (1.4 s of work). Smaller queries are
+# described on a read-ahead thread (a 741-frame 160×120 query — bench/load.py's — ran faster
+# alone that way, and under load the child's start-up and pipe were pure overhead).
+PROCESS_MIN_PIXELS = 600 * 640 * 480
 
 
 @dataclass(frozen=True)
@@ -392,8 +398,9 @@ def described_query(
     c = ctx.cfg
     end = src.meta.frames if c.stop is None else min(c.stop, src.meta.frames)
     n = len(range(first, end, c.stride))
+    pixels = n * src.meta.width * src.meta.height
     use_process = c.frame_worker == "process" or (
-        c.frame_worker == "auto" and n >= PROCESS_MIN_FRAMES and (os.cpu_count() or 1) > 1
+        c.frame_worker == "auto" and pixels >= PROCESS_MIN_PIXELS and (os.cpu_count() or 1) > 1
     )
     if use_process:
         return described_frames(
