@@ -43,6 +43,7 @@ from vizloc.engine import (
 )
 from vizloc.errors import VizlocError
 from vizloc.keyframes import BuildProgress, MapBuildConfig, build_map, load_map
+from vizloc.report import REPORT_NAME
 from vizloc.run_worker import records_here, records_in_child
 from vizloc.runs import STORE_DIR, open_for_resume, run_meta, write_exports
 from vizloc.sources import open_source
@@ -301,6 +302,7 @@ class JobRunner:
             self.catalog.update_run(job.id, steps=start.steps)
             store.truncate(start.steps)
             store.update_meta(status="running")
+            (spec.run_dir / REPORT_NAME).unlink(missing_ok=True)  # of the interrupted steps
         else:
             store = RunStore.create(
                 store_dir, run_meta(ctx, spec.query_path, spec.seed, spec.map_dir)
@@ -354,7 +356,9 @@ class JobRunner:
                         "seconds": elapsed,
                         "frames_per_s": (len(store) - start.steps) / max(elapsed, 1e-9),
                     },
+                    report=False,  # rendered on first request (app.routes.runs.report_html)
                 )
+            (spec.run_dir / REPORT_NAME).unlink(missing_ok=True)  # rendered before a resume
         self._finish_run(job, status, metrics=metrics, error="cancelled" if cancelled else None)
 
     @staticmethod

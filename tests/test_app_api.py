@@ -300,6 +300,23 @@ def test_tum_and_csv_exports_have_one_row_per_step(api: httpx.Client, done_run: 
     assert metrics["frames"] == done_run["steps"] and metrics["error_unit"] == "m"
 
 
+def test_the_report_is_rendered_on_first_request_then_kept(
+    api: httpx.Client, server: LiveServer, done_run: dict, built_map: dict, sources: dict
+) -> None:
+    # the job writes trajectory and metrics; the report's figures wait until someone asks
+    folder = server.settings.data_dir / "runs" / done_run["id"]
+    assert (folder / "metrics.json").is_file() and not (folder / "report.html").exists()
+    first = api.get(f"/api/runs/{done_run['id']}/report.html")
+    assert first.status_code == 200 and first.headers["content-type"].startswith("text/html")
+    assert first.text.startswith("<!doctype html>") and "<img" in first.text
+    kept = (folder / "report.html").stat().st_mtime_ns
+    assert api.get(f"/api/runs/{done_run['id']}/report.html").text == first.text
+    assert (folder / "report.html").stat().st_mtime_ns == kept  # served, not rendered again
+    live = _start_run(api, built_map, sources, start_paused=True)
+    assert api.get(f"/api/runs/{live['id']}/report.html").status_code == 409  # not ended yet
+    api.post(f"/api/runs/{live['id']}/cancel")
+
+
 def test_a_paused_run_advances_exactly_one_step_per_step_request(
     api: httpx.Client, built_map: dict, sources: dict
 ) -> None:

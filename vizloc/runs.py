@@ -110,11 +110,16 @@ def run_meta(
 
 
 def write_exports(
-    run_dir: Path, store: RunStore, extra_metrics: dict[str, Any] | None = None
+    run_dir: Path,
+    store: RunStore,
+    extra_metrics: dict[str, Any] | None = None,
+    report: bool = True,
 ) -> dict[str, Any]:
     """trajectory.csv, trajectory.tum, metrics.json and report.html from a finished store.
 
     The store is read once (:func:`vizloc.metrics.read_series`); the report reuses the series.
+    ``report=False`` leaves the report out (its figures are most of the cost, ~0.8 s of
+    matplotlib; the dashboard renders it when it is first asked for).
     """
     if len(store) == 0:
         raise VizlocError(f"{store.path}: the run has no steps")
@@ -140,7 +145,8 @@ def write_exports(
     metrics = mx.metrics_from_series(series, store.meta)
     metrics.update(extra_metrics or {})
     write_json_atomic(run_dir / "metrics.json", metrics)
-    write_report(run_dir, store, metrics, series=series)
+    if report:
+        write_report(run_dir, store, metrics, series=series)
     return metrics
 
 

@@ -12,6 +12,7 @@ to the checkpoint's step and the steps from there on equal an uninterrupted run'
 
 from __future__ import annotations
 
+import json
 import threading
 from pathlib import Path
 from typing import Any
@@ -20,12 +21,13 @@ from fastapi import APIRouter, HTTPException
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse
 
-from app.catalog import new_id
+from app.catalog import FINAL_RUN, new_id
 from app.deps import RunRow, StateDep, not_found, validated
 from app.jobs import JobError, RunSpec
 from app.routes.slam import create_slam_run
 from app.schemas import AnyRunCreate, RunCreate, RunOut, SlamRunCreate
 from vizloc.engine import LocalizeConfig
+from vizloc.report import REPORT_NAME, write_report
 from vizloc.route_filter import RouteFilterConfig
 
 router = APIRouter(prefix="/api/runs", tags=["runs"])
@@ -231,9 +233,26 @@ def metrics_json(state: StateDep, row: RunRow) -> FileResponse:
     return _export(state, row, "metrics.json")
 
 
+_REPORT_LOCK = threading.Lock()
+
+
 @router.get("/{run_id}/report.html", response_class=FileResponse, responses=_EXPORT_DOC)
 def report_html(state: StateDep, row: RunRow) -> FileResponse:
-    return _export(state, row, "report.html")
+    """The run's HTML report (error, K(t), spread and ESS, particle snapshots).
+
+    A visual run's report is rendered on first request once the run has ended, then kept in
+    the run folder (the job writes the other exports; the report's figures, ~0.8 s of
+    matplotlib per run, took CPU from the runs still computing and from the requests).
+    """
+    run_dir = state.run_dir(row["id"])
+    metrics = run_dir / "metrics.json"
+    if row["kind"] == "visual" and row["status"] in FINAL_RUN and metrics.is_file():
+        with _REPORT_LOCK:
+            if not (run_dir / REPORT_NAME).is_file():
+                store = state.store(row["id"])
+                if store is not None and len(store):
+                    write_report(run_dir, store, json.loads(metrics.read_text(encoding="utf-8")))
+    return _export(state, row, REPORT_NAME)
 
 
 _RECORD_LOCK = threading.Lock()
