@@ -7,8 +7,9 @@ import time
 import numpy as np
 import pytest
 
+from vizloc import engine
 from vizloc.describe_process import NO_PIXELS, described_frames
-from vizloc.engine import IndexTruth, LocalizeConfig, localize, make_context
+from vizloc.engine import IndexTruth, LocalizeConfig, described_query, localize, make_context
 from vizloc.errors import ConfigError, InputError
 from vizloc.keyframes import MapBuildConfig, build_map
 from vizloc.scorers import make_scorer
@@ -93,3 +94,23 @@ def test_unknown_frame_worker_is_rejected(drive):
     kmap, _ = drive
     with pytest.raises(ConfigError, match="frame_worker"):
         make_context(kmap, LocalizeConfig(frame_worker="gpu"))
+
+
+def test_auto_describes_in_a_child_only_above_the_pixel_threshold(drive, monkeypatch):
+    # 120 frames of 96×64 are 0.7 M pixels: far below 600 frames of 640×480, so a thread
+    kmap, video = drive
+    ctx = make_context(kmap, LocalizeConfig(frame_worker="auto"))
+    with open_source(video) as src:
+        frames = described_query(ctx, src, 0)
+        first, _ = next(frames)
+        frames.close()
+        assert first.image is not NO_PIXELS and first.image.shape == (64, 96, 3)
+        monkeypatch.setattr(engine, "PROCESS_MIN_PIXELS", 120 * 96 * 64)  # exactly this query
+        frames = described_query(ctx, src, 0)
+        first, _ = next(frames)
+        frames.close()
+        assert first.image is NO_PIXELS  # decoded and described in the child
+        frames = described_query(ctx, src, 1)  # one frame fewer: under the threshold again
+        first, _ = next(frames)
+        frames.close()
+        assert first.image is not NO_PIXELS
