@@ -2,15 +2,22 @@
 
 from __future__ import annotations
 
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from vizloc.child_iter import iterate_in_child
-from vizloc.engine import LocalizeConfig, initial_checkpoint, make_context
+from vizloc.engine import LocalizeConfig, initial_checkpoint, make_context, make_truth
 from vizloc.errors import InputError, VizlocError
 from vizloc.keyframes import MapBuildConfig, build_map, load_map
 from vizloc.run_worker import records_here, records_in_child
-from vizloc.runs import make_truth
 from vizloc.sources import open_source
 
 
@@ -59,3 +66,64 @@ def test_errors_in_the_child_arrive_as_the_same_errors(tmp_path):
     assert err.value.path == str(missing)
     with pytest.raises(VizlocError, match="ZeroDivisionError"):
         list(iterate_in_child("operator:truediv", 1, 0))
+
+
+def _children_of(pid: int) -> list[int]:
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def test_a_child_stopped_and_continued_mid_write_still_delivers_every_item_intact(monkeypatch):
+    # A debugger or profiler (py-spy) stops the child with signals; a pipe write interrupted
+    # so returns a partial count. With PYTHONUNBUFFERED=1 the child's stdout is a raw FileIO
+    # whose write() is one syscall: the bytes it did not write were lost and the stream broke
+    # (seen as "UnpicklingError: pickle data was truncated" in a run under py-spy).
+    monkeypatch.setenv("PYTHONUNBUFFERED", "1")
+    item = bytes(range(256)) * 8192  # 2 MiB: more than the pipe holds
+    before = set(_children_of(os.getpid()))
+    items = iterate_in_child("itertools:repeat", item, 40)
+    got = [next(items)]
+    children = sorted(set(_children_of(os.getpid())) - before)
+    assert len(children) == 1
+    stop = threading.Event()
+
+    def poke() -> None:
+        try:
+            while not stop.is_set():
+                os.kill(children[0], signal.SIGSTOP)
+                time.sleep(0.002)
+                os.kill(children[0], signal.SIGCONT)
+                time.sleep(0.002)
+        except ProcessLookupError:  # the child wrote its last item and ended
+            pass
+
+    poker = threading.Thread(target=poke, daemon=True)
+    poker.start()
+    try:
+        for x in items:
+            got.append(x)
+            time.sleep(0.01)  # a slow reader: the child blocks in write() most of the time
+    finally:
+        stop.set()
+        poker.join()
+        items.close()
+    assert len(got) == 40
+    assert all(x == item for x in got)
+
+
+def test_the_run_worker_child_does_not_import_the_report_stack():
+    # A dashboard run's child imports vizloc.run_worker before its first step; matplotlib
+    # (the report's figures) was half of its ~1 s start-up, paid by every run.
+    code = (
+        "import sys, vizloc.child_iter, vizloc.run_worker, vizloc.describe_process\n"
+        "print(','.join(sorted(n for n in ('matplotlib', 'vizloc.report') if n in sys.modules)))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == ""

@@ -28,20 +28,17 @@ import numpy as np
 from vizloc import metrics as mx
 from vizloc.checkpoint import Checkpoint, CheckpointMismatch, load_checkpoint
 from vizloc.engine import (
-    IndexTruth,
     LocalizeConfig,
     LocalizeContext,
     OdometrySpeed,
     Step,
-    TrackTruth,
-    Truth,
     initial_checkpoint,
     make_context,
+    make_truth,
     run_fingerprint,
 )
 from vizloc.errors import ConfigError, InputError, VizlocError
-from vizloc.geo import load_track
-from vizloc.keyframes import KeyframeMap, load_map
+from vizloc.keyframes import load_map
 from vizloc.report import write_report
 from vizloc.run_loop import (
     CheckpointPolicy,
@@ -95,16 +92,6 @@ def load_speed_csv(path: str | Path) -> OdometrySpeed:
     return OdometrySpeed(np.asarray(t), np.asarray(v))
 
 
-def make_truth(kmap: KeyframeMap, spec: str | Path | None, tolerance: float | None) -> Truth | None:
-    """``"index"`` (query frame i ↔ map-source frame i), a track file path, or None."""
-    if spec is None:
-        return None
-    if str(spec) == "index":
-        return IndexTruth(kmap, tolerance=2.0 if tolerance is None else tolerance)
-    track = load_track(spec)
-    return TrackTruth(kmap, track, tolerance=5.0 if tolerance is None else tolerance)
-
-
 def run_meta(
     ctx: LocalizeContext, query: str | Path, seed: int, map_dir: str | Path
 ) -> dict[str, Any]:
@@ -128,11 +115,16 @@ def run_meta(
 
 
 def write_exports(
-    run_dir: Path, store: RunStore, extra_metrics: dict[str, Any] | None = None
+    run_dir: Path,
+    store: RunStore,
+    extra_metrics: dict[str, Any] | None = None,
+    report: bool = True,
 ) -> dict[str, Any]:
     """trajectory.csv, trajectory.tum, metrics.json and report.html from a finished store.
 
     The store is read once (:func:`vizloc.metrics.read_series`); the report reuses the series.
+    ``report=False`` leaves the report out (its figures are most of the cost, ~0.8 s of
+    matplotlib; the dashboard renders it when it is first asked for).
     """
     if len(store) == 0:
         raise VizlocError(f"{store.path}: the run has no steps")
@@ -158,7 +150,8 @@ def write_exports(
     metrics = mx.metrics_from_series(series, store.meta)
     metrics.update(extra_metrics or {})
     write_json_atomic(run_dir / "metrics.json", metrics)
-    write_report(run_dir, store, metrics, series=series)
+    if report:
+        write_report(run_dir, store, metrics, series=series)
     return metrics
 
 
