@@ -33,7 +33,7 @@ from vizloc import pf
 from vizloc.errors import ConfigError
 from vizloc.slam.grid import GridConfig, GridDelta, OccupancyGrid, empty_grid, integrate_scan
 from vizloc.slam.motion import MotionNoise, compose, predict
-from vizloc.slam.proposal import draw, prior_nll
+from vizloc.slam.proposal import propose
 from vizloc.slam.scan_match import (
     LikelihoodField,
     MatchConfig,
@@ -268,43 +268,6 @@ def motion_penalty(
     return np.broadcast_to(pen[:, None, :, :], (off.shape[0], match.shifts_yaw, *pen.shape[1:]))
 
 
-def _fine_field(
-    particles: np.ndarray, points: np.ndarray, grid: OccupancyGrid, cfg: SlamConfig
-) -> LikelihoodField:
-    """The likelihood field over every shifted endpoint of ``particles`` (fine window)."""
-    c0, r0, c1, r1 = match_window(particles, points, grid.cell_m, grid.origin_xy_m, cfg.match)
-    h, w = grid.shape
-    window = (max(c0, 0), max(r0, 0), max(min(c1, w), 1), max(min(r1, h), 1))
-    dist, (wc0, wr0) = distance_map(grid, cfg.match, window)
-    field = field_from_distance(dist, grid.cell_m, cfg.match.sigma_m)
-    return LikelihoodField(field, wc0, wr0, grid.origin_xy_m, grid.cell_m)
-
-
-def coarse_centres(
-    means: np.ndarray, points: np.ndarray, grid: OccupancyGrid, cfg: SlamConfig, inc: np.ndarray
-) -> np.ndarray:
-    """Each prediction ``(N, 3)`` moved to the arg-max of ``β·C/255 − prior`` over the coarse
-    window (smoother field, every ``beam_stride``-th beam, its correlation scaled back)."""
-    c = cfg.coarse
-    c0, r0, c1, r1 = match_window(means, points, grid.cell_m, grid.origin_xy_m, c)
-    h, w = grid.shape
-    window = (max(c0, 0), max(r0, 0), max(min(c1, w), 1), max(min(r1, h), 1))
-    dist, (wc0, wr0) = distance_map(grid, c, window)
-    lf = LikelihoodField(
-        field_from_distance(dist, grid.cell_m, c.sigma_m), wc0, wr0, grid.origin_xy_m, grid.cell_m
-    )
-    res = correlate(means, points[:: c.beam_stride], lf, c)
-    nll = prior_nll(np.zeros_like(means), inc, cfg.motion, c, grid.cell_m)
-    n = means.shape[0]
-    obj = (cfg.beta * c.beam_stride / 255.0) * res.scores.reshape(n, -1) - nll.reshape(n, -1)
-    best = np.argmax(obj, axis=1)
-    s = c.xy_offsets_cells().size
-    k, j, i = np.unravel_index(best, (c.shifts_yaw, s, s))
-    xy = c.xy_offsets_cells() * grid.cell_m
-    shift = np.stack([xy[i], xy[j], c.yaw_offsets_rad()[k]], axis=-1)
-    return apply_shift(means, shift)
-
-
 def _match(
     particles: np.ndarray,
     points: np.ndarray,
@@ -357,16 +320,10 @@ def step(
     elif cfg.proposal == "optimal":
         inc = np.asarray(scan.odom_increment, dtype=np.float64)
         means = compose(state.particles, inc)
-        centres = (
-            coarse_centres(means, points, state.grid, cfg, inc) if cfg.coarse_search else means
-        )
-        res = correlate(centres, points, _fine_field(centres, points, state.grid, cfg), cfg.match)
-        cell = state.grid.cell_m
-        off = centres - means
-        off[:, 2] = (off[:, 2] + np.pi) % (2 * np.pi) - np.pi
-        nll = prior_nll(off, inc, cfg.motion, cfg.match, cell)
-        prop = draw(res, nll, cfg.beta, cfg.match, cell, rng)
-        particles = apply_shift(centres, prop.shift)
+        coarse = cfg.coarse if cfg.coarse_search else None
+        prop = propose(means, points, state.grid, inc, cfg.motion, cfg.match, coarse, cfg.beta, rng)
+        assert prop.poses is not None
+        particles = prop.poses
         log_w = pf.log_normalize(state.log_w + prop.log_evidence)
         score = float(np.max(prop.score))
     else:

@@ -12,8 +12,8 @@ log evidence ``log Σ_s exp(log q_i(s))``: the scan likelihood averaged over whe
 puts the robot, rather than its maximum (the prior's normaliser is the same for every particle
 and cancels). Real odometry can be off by more than the fine window (Intel raw: up to 0.12 rad
 in one scan), so the window is first centred on the arg-max of the same product over a coarse,
-wider window (:func:`vizloc.slam.pf_slam.coarse_centres`); the prior stays centred on the
-prediction.
+wider window (:func:`coarse_centres`); the prior stays centred on the prediction. Both
+windows read one distance transform of the map.
 
 This is the "improved proposal" of G. Grisetti, C. Stachniss, W. Burgard, *Improved Techniques
 for Grid Mapping with Rao-Blackwellized Particle Filters*, IEEE T-RO 23(1), 2007 (§IV), on the
@@ -29,18 +29,90 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from vizloc.slam.grid import OccupancyGrid
 from vizloc.slam.motion import MotionNoise, noise_sigmas
-from vizloc.slam.scan_match import MatchConfig, MatchResult
+from vizloc.slam.scan_match import (
+    LikelihoodField,
+    MatchConfig,
+    MatchResult,
+    apply_shift,
+    correlate,
+    distance_map,
+    field_from_distance,
+    match_window,
+)
 
 
 @dataclass(frozen=True)
 class Proposal:
-    """``shift`` ``(N, 3)`` drawn per particle (world frame), ``log_evidence`` ``(N,)``,
-    ``score`` ``(N,)`` the correlation at the drawn shift."""
+    """``shift`` ``(N, 3)`` drawn per particle (world frame, from its window's centre),
+    ``log_evidence`` ``(N,)``, ``score`` ``(N,)`` the correlation at the drawn shift; ``poses``
+    ``(N, 3)`` the drawn poses (filled by :func:`propose`)."""
 
     shift: np.ndarray
     log_evidence: np.ndarray
     score: np.ndarray
+    poses: np.ndarray | None = None
+
+
+def propose(
+    means: np.ndarray,
+    points: np.ndarray,
+    grid: OccupancyGrid,
+    increment: np.ndarray,
+    noise: MotionNoise,
+    match: MatchConfig,
+    coarse: MatchConfig | None,
+    beta: float,
+    rng: np.random.Generator,
+) -> Proposal:
+    """Draw every particle from its prediction ``means`` ``(N, 3)`` (see the module docstring);
+    ``coarse`` (or None) is the centring window."""
+    extra = int(coarse.xy_offsets_cells().max()) if coarse is not None else 0
+    c0, r0, c1, r1 = match_window(means, points, grid.cell_m, grid.origin_xy_m, match, extra)
+    h, w = grid.shape
+    window = (max(c0, 0), max(r0, 0), max(min(c1, w), 1), max(min(r1, h), 1))
+    dist, (wc0, wr0) = distance_map(grid, match, window)
+
+    def field(sigma_m: float) -> LikelihoodField:
+        f = field_from_distance(dist, grid.cell_m, sigma_m)
+        return LikelihoodField(f, wc0, wr0, grid.origin_xy_m, grid.cell_m)
+
+    centres = means
+    if coarse is not None:
+        centres = coarse_centres(
+            means, points, field(coarse.sigma_m), increment, noise, coarse, beta
+        )
+    res = correlate(centres, points, field(match.sigma_m), match)
+    off = centres - means
+    off[:, 2] = (off[:, 2] + np.pi) % (2 * np.pi) - np.pi
+    nll = prior_nll(off, increment, noise, match, grid.cell_m)
+    prop = draw(res, nll, beta, match, grid.cell_m, rng)
+    return Proposal(prop.shift, prop.log_evidence, prop.score, apply_shift(centres, prop.shift))
+
+
+def coarse_centres(
+    means: np.ndarray,
+    points: np.ndarray,
+    lf: LikelihoodField,
+    increment: np.ndarray,
+    noise: MotionNoise,
+    coarse: MatchConfig,
+    beta: float,
+) -> np.ndarray:
+    """Each prediction ``(N, 3)`` moved to the arg-max of ``β·C/255 − prior`` over the coarse
+    window (its smoother field ``lf``, every ``beam_stride``-th beam, the correlation scaled
+    back to all beams)."""
+    res = correlate(means, points[:: coarse.beam_stride], lf, coarse)
+    nll = prior_nll(np.zeros_like(means), increment, noise, coarse, lf.cell_m)
+    n = means.shape[0]
+    obj = (beta * coarse.beam_stride / 255.0) * res.scores.reshape(n, -1) - nll.reshape(n, -1)
+    best = np.argmax(obj, axis=1)
+    s = coarse.xy_offsets_cells().size
+    k, j, i = np.unravel_index(best, (coarse.shifts_yaw, s, s))
+    xy = coarse.xy_offsets_cells() * lf.cell_m
+    shift = np.stack([xy[i], xy[j], coarse.yaw_offsets_rad()[k]], axis=-1)
+    return apply_shift(means, shift)
 
 
 def prior_nll(
