@@ -206,7 +206,10 @@ class SlamStepOut(_Out):
     score: float
     n_match_beams: int
     n_particles: int
-    best_index: int
+    best_index: int = Field(
+        description="the particle at the estimate: the densest one, whose neighbourhood's "
+        "weighted mean is `pose` (configuration `estimate`)"
+    )
     grid_shape: list[int]
     grid_origin_xy_m: list[float]
     grid_cell_m: float

@@ -116,7 +116,9 @@ def test_a_slam_run_reads_steps_zero_k_and_last(
         assert s["has_scan"] and s["grid_cell_m"] == pytest.approx(0.05)
         p = s["particles"]
         best = s["best_index"]
-        assert [p["x_m"][best], p["y_m"][best], p["yaw_rad"][best]] == pytest.approx(s["pose"])
+        # the estimate is the weighted mean around the densest particle (mode_mean)
+        assert np.hypot(p["x_m"][best] - s["pose"][0], p["y_m"][best] - s["pose"][1]) < 0.4
+        assert abs(p["yaw_rad"][best] - s["pose"][2]) < 0.2
     # the robot moved: the last pose is away from the start
     assert np.hypot(*last["pose"][:2]) > 1.0
     assert api.get(f"/api/runs/{rid}/steps/{n}").status_code == 404

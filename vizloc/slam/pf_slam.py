@@ -1,24 +1,31 @@
 """Particle-filter SLAM (seed 001, Step 3): predict, correlate, update the map, resample.
 
-One step for scan ``z_t`` with odometry increment ``u_t``:
+One step for scan ``z_t`` with odometry increment ``u_t`` (default configuration):
 
-1. **Predict**: every particle ``x_i ← x_i ⊕ (u_t + ε_i)``, ``ε_i`` Gaussian
-   (:func:`vizloc.slam.motion.predict`).
-2. **Correlate**: the scan is correlated with the map's likelihood field over a
-   ``(dx, dy, dyaw)`` window around each particle (:mod:`vizloc.slam.scan_match`); the particle
-   moves to the shift maximising ``β · C / 255 − |Δxy|² / 2σ_xy²`` (correlation plus the
-   odometry's translation prior, :func:`motion_penalty`) and ``log w_i += β · C_i / 255``
-   (``C_i``: its correlation there).
-3. **Map update**: the particle of largest weight is the estimate; its pose integrates the scan
-   into the single log-odds grid (:mod:`vizloc.slam.grid`).
+1. **Predict and correlate**: each particle's noise-free prediction ``m_i = x_i ⊕ u_t`` is
+   centred on the best pose of a coarse window, then the scan is correlated with the map's
+   likelihood field over a fine ``(dx, dy, dyaw)`` window there (:mod:`vizloc.slam.scan_match`).
+2. **Draw and weight**: the particle is drawn from odometry prior × scan likelihood over that
+   window and ``log w_i`` grows by the window's evidence (:mod:`vizloc.slam.proposal`; the
+   prior's noise is the seed's Gaussian noise on v and ω, :class:`MotionNoise`).
+3. **Map update**: the estimate is the weighted mean around the densest particle
+   (:func:`mode_estimate`); its pose integrates the scan into the single log-odds grid
+   (:mod:`vizloc.slam.grid`).
 4. **Resample** (systematic) when ``ESS < resample_ess_ratio · N``; weights become uniform.
+
+With ``proposal="window_max"`` (the first version) steps 1–2 are instead: sample
+``x_i ← x_i ⊕ (u_t + ε_i)`` (:func:`vizloc.slam.motion.predict`), move to the window's best
+shift (optionally under the translation prior, :func:`motion_penalty`) and add
+``β · C_i / 255`` to the log weight; with ``estimate="best"`` the particle of largest weight
+is the estimate.
 
 The first scan is integrated at the origin with every particle there. :func:`step` is pure
 (the input state is never modified; the grid is a new value each step) and all randomness comes
 from the ``rng`` argument, so one seed gives one run, bit for bit. :func:`run` is the generator
 over a log (``next()`` is one step).
 
-Reference: S. Thrun, W. Burgard, D. Fox, *Probabilistic Robotics*, MIT Press 2005, ch. 4, 9, 13.
+References: S. Thrun, W. Burgard, D. Fox, *Probabilistic Robotics*, MIT Press 2005, ch. 4, 9,
+13; G. Grisetti, C. Stachniss, W. Burgard, IEEE T-RO 23(1), 2007 (the proposal).
 """
 
 from __future__ import annotations
@@ -53,27 +60,37 @@ PROPOSALS = ("window_max", "optimal")
 
 @dataclass(frozen=True)
 class SlamConfig:
-    """Filter parameters; ``beta`` is the log weight per unit of normalised correlation."""
+    """Filter parameters; ``beta`` is the log weight per unit of normalised correlation.
+
+    ``proposal``: ``"optimal"`` (default) draws each particle from odometry prior × scan
+    likelihood over its window and weights it by the evidence (:mod:`vizloc.slam.proposal`);
+    ``"window_max"`` (the first version) samples the motion noise, moves each particle to its
+    window's best shift (``motion_prior`` adds the translation prior there) and weights it by
+    that maximum. ``estimate``: ``"mode_mean"`` (default, :func:`mode_estimate`) or ``"best"``
+    (the particle of largest weight); the estimate is the pose whose scan enters the map.
+    ``coarse_search`` centres each fine window on a coarse, wider one first (``coarse``).
+    The defaults were chosen on the Intel raw and CARMEN logs over seeds 0–4 (README).
+    """
 
     n_particles: int = 30
     beta: float = 0.5
     resample_ess_ratio: float = 0.5
     match_max_range_m: float = 20.0
-    motion: MotionNoise = field(default_factory=MotionNoise)
+    motion: MotionNoise = field(default_factory=lambda: MotionNoise(sigma_yaw_rad=0.025))
     grid: GridConfig = field(default_factory=GridConfig)
-    match: MatchConfig = field(default_factory=MatchConfig)
+    match: MatchConfig = field(default_factory=lambda: MatchConfig(step_yaw_rad=0.005))
     motion_prior: bool = False
-    estimate: str = "best"
-    proposal: str = "window_max"
+    estimate: str = "mode_mean"
+    proposal: str = "optimal"
     mode_sigma_xy_m: float = 0.2
     mode_sigma_yaw_rad: float = 0.1
-    coarse_search: bool = False
+    coarse_search: bool = True
     coarse: MatchConfig = field(
         default_factory=lambda: MatchConfig(
-            shifts_xy=9,
+            shifts_xy=5,
             step_xy_cells=3,
-            shifts_yaw=9,
-            step_yaw_rad=0.015,
+            shifts_yaw=13,
+            step_yaw_rad=0.02,
             sigma_m=0.2,
             beam_stride=2,
         )

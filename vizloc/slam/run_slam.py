@@ -4,7 +4,7 @@ The folder, written under a temporary sibling name and renamed when complete::
 
     store/            RunStore: one SlamStep record per scan, grid snapshots + deltas
                       (vizloc.slam.replay.grid_at rebuilds the grid at any step)
-    trajectory.csv    t_s,x_m,y_m,yaw_rad (best particle) plus step, dr_x_m, dr_y_m, dr_yaw_rad
+    trajectory.csv    t_s,x_m,y_m,yaw_rad (the estimate) plus step, dr_x_m, dr_y_m, dr_yaw_rad
                       (dead reckoning), truth_x_m, truth_y_m, truth_yaw_rad (nan if unknown),
                       ess, score
     trajectory.tum    the estimate in TUM format (t tx ty tz qx qy qz qw)
