@@ -337,7 +337,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--readme", help="with --part all: put the table between the README's slam markers"
     )
+    ap.add_argument(
+        "--table-from",
+        metavar="JSON",
+        help="run nothing: write the README table (--readme) from a --json file of an earlier run",
+    )
     args = ap.parse_args(argv)
+    if args.table_from:
+        if not args.readme:
+            ap.error("--table-from needs --readme")
+        from vizloc.evaluate import replace_between_markers
+
+        saved = json.loads(Path(args.table_from).read_text(encoding="utf-8"))
+        replace_between_markers(
+            Path(args.readme), readme_table(saved), "<!-- slam:start -->", "<!-- slam:end -->"
+        )
+        return 0
     try:
         seeds = [int(v) for v in args.seeds.split(",") if v.strip()]
     except ValueError:
@@ -429,31 +444,34 @@ def readme_table(results: dict[str, Any]) -> str:
     """The SLAM accuracy and speed figures of one bench run as Markdown."""
     seeds = results.get("seeds", [0])
     rows = [
-        f"| log | scans | PF-SLAM ATE RMSE, seed {seeds[0]} | ATE mean / worst (seeds) "
+        f"| log | scans | PF-SLAM ATE RMSE, seed {seeds[0]} | ATE mean / worst (seeds), runs ≤ goal "
         f"| dead-reckoning ATE RMSE, seed {seeds[0]} | map agreement (co-known cells), seed "
         f"{seeds[0]} / worst |",
         "|---|---:|---:|---:|---:|---:|",
     ]
 
-    def spread_cells(r: dict[str, Any]) -> tuple[str, str]:
+    def spread_cells(r: dict[str, Any], goal: float) -> tuple[str, str]:
         sp = r.get("spread")
         if sp is None:
             return "–", "–"
+        ates = list(sp["ate_by_seed"].values())
+        ok = sum(a <= goal for a in ates)
         ate = (
-            f"{sp['ate_mean_m']:.3f} / {sp['ate_worst_m']:.3f} m ({_seeds_label(sp['seeds_run'])})"
+            f"{sp['ate_mean_m']:.3f} / {sp['ate_worst_m']:.3f} m ({_seeds_label(sp['seeds_run'])}), "
+            f"{ok} of {len(ates)} ≤ {goal} m"
         )
         agree = f"{100 * sp['map_agreement_worst']:.1f} %" if "map_agreement_worst" in sp else "–"
         return ate, agree
 
     if "intel_raw" in results:
         r = results["intel_raw"]
-        ate, _ = spread_cells(r)
+        ate, _ = spread_cells(r, 0.25)
         rows.append(
             f"| Intel raw odometry (at {r['truth_scans']} matched scans) | {r['scans']} | {r['ate_rmse_m']:.3f} m | "
             f"{ate} | {r['ate_rmse_dead_reckoning_m']:.2f} m | – |"
         )
     for name, r in results.get("carmen", {}).items():
-        ate, agree = spread_cells(r)
+        ate, agree = spread_cells(r, 0.3)
         rows.append(
             f"| CARMEN {name}, odometry noise σ 0.03 m / 0.01 rad | {r['scans']} | {r['ate_rmse_m']:.3f} m | "
             f"{ate} | {r['ate_rmse_dead_reckoning_m']:.2f} m | {100 * r['map_agreement']:.1f} % / {agree} |"

@@ -94,3 +94,19 @@ def test_mode_estimate_takes_the_heavier_cluster_and_averages_across_the_yaw_wra
     assert idx < 20
     assert np.allclose(pose[:2], a[:, :2].mean(axis=0), atol=0.02)
     assert abs(abs(pose[2]) - np.pi) < 0.011
+
+
+def test_mode_estimate_of_a_large_cloud_stays_bounded_and_finds_the_heavier_cluster() -> None:
+    """50,000 particles: the density is taken over the heaviest ones only (no 50,000² matrix)."""
+    rng = np.random.default_rng(4)
+    n = 50_000
+    a = np.column_stack(
+        [rng.normal(0.0, 0.05, n // 2), rng.normal(0.0, 0.05, n // 2), np.zeros(n // 2)]
+    )
+    b = np.column_stack(
+        [rng.normal(3.0, 0.05, n // 2), rng.normal(0.0, 0.05, n // 2), np.zeros(n // 2)]
+    )
+    log_w = np.concatenate([np.zeros(n // 2), np.full(n // 2, np.log(2.0))])
+    idx, pose = mode_estimate(np.vstack([a, b]), log_w, 0.2, 0.1)
+    assert idx >= n // 2
+    assert np.allclose(pose[:2], [3.0, 0.0], atol=0.01)

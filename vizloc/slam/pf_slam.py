@@ -221,6 +221,14 @@ def initial_state(cfg: SlamConfig) -> SlamState:
     )
 
 
+MODE_CANDIDATES = 256
+MODE_SUPPORT = 4096
+
+
+def _yaw_diff(a: np.ndarray | float, b: np.ndarray | float) -> np.ndarray:
+    return (np.asarray(a) - b + np.pi) % (2 * np.pi) - np.pi
+
+
 def mode_estimate(
     particles: np.ndarray, log_w: np.ndarray, sigma_xy_m: float, sigma_yaw_rad: float
 ) -> tuple[int, np.ndarray]:
@@ -230,19 +238,32 @@ def mode_estimate(
     ``d²_ij = |Δxy|² / σ_xy² + Δyaw² / σ_yaw²``; the mean is over the particles with
     ``d² ≤ 4`` from the densest one, weighted by ``w_j exp(−½ d²)``, yaw averaged as offsets
     from it. Where the scan cannot tell poses apart (a corridor's length), this follows the
-    cloud — the odometry — instead of whichever particle is luckiest this step.
+    cloud — the odometry — instead of whichever particle is luckiest this step. Above
+    :data:`MODE_SUPPORT` particles the density is evaluated at the :data:`MODE_CANDIDATES`
+    heaviest ones over the :data:`MODE_SUPPORT` heaviest (memory stays bounded); the mean is
+    always over all of them.
     """
     w = pf.normalized_weights(log_w)
-    dxy = particles[:, None, :2] - particles[None, :, :2]
-    dyaw = (particles[:, None, 2] - particles[None, :, 2] + np.pi) % (2 * np.pi) - np.pi
-    d2 = (dxy[..., 0] ** 2 + dxy[..., 1] ** 2) / sigma_xy_m**2 + dyaw**2 / sigma_yaw_rad**2
-    k = np.exp(-0.5 * d2)
-    mode = int(np.argmax(k @ w))
-    near = (d2[mode] <= 4.0) * k[mode] * w
+    n = particles.shape[0]
+    order = np.argsort(-w, kind="stable")
+    cand = order[:MODE_CANDIDATES] if n > MODE_SUPPORT else order
+    supp = order[:MODE_SUPPORT]
+
+    def dist2(i: np.ndarray, j: np.ndarray) -> np.ndarray:
+        dxy = particles[i, None, :2] - particles[None, j, :2]
+        dyaw = _yaw_diff(particles[i, None, 2], particles[None, j, 2])
+        return (dxy[..., 0] ** 2 + dxy[..., 1] ** 2) / sigma_xy_m**2 + dyaw**2 / sigma_yaw_rad**2
+
+    density = np.exp(-0.5 * dist2(cand, supp)) @ w[supp]
+    mode = int(cand[int(np.argmax(density))])
+    d2 = dist2(np.array([mode]), np.arange(n))[0]
+    near = (d2 <= 4.0) * np.exp(-0.5 * d2) * w
     near = near / near.sum()
     pose = particles[mode].copy()
     pose[:2] = near @ particles[:, :2]
-    pose[2] = float((particles[mode, 2] + near @ dyaw[:, mode] + np.pi) % (2 * np.pi) - np.pi)
+    pose[2] = float(
+        _yaw_diff(particles[mode, 2] + near @ _yaw_diff(particles[:, 2], particles[mode, 2]), 0.0)
+    )
     return mode, pose
 
 
