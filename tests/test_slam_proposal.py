@@ -110,3 +110,34 @@ def test_mode_estimate_of_a_large_cloud_stays_bounded_and_finds_the_heavier_clus
     idx, pose = mode_estimate(np.vstack([a, b]), log_w, 0.2, 0.1)
     assert idx >= n // 2
     assert np.allclose(pose[:2], [3.0, 0.0], atol=0.01)
+
+
+def test_gaussian_draws_have_the_windows_mean_and_covariance() -> None:
+    """20,000 Gaussian draws: their mean and covariance equal q's moments (plus each step's
+    uniform spread) within sampling error; the evidence equals the grid draw's."""
+    n = 20_000
+    dx = np.arange(5) - 2
+    scores = np.broadcast_to((255 * 2 * (dx + 2))[None, None, None, :], (n, 3, 5, 5)).astype(
+        np.int64
+    )
+    nll = prior_nll(np.zeros((n, 3)), INC, NOISE, MATCH, CELL)
+    res = _result(scores)
+    g = draw(res, nll, 0.5, MATCH, CELL, np.random.default_rng(5), gaussian=True)
+    grid = draw(res, nll, 0.5, MATCH, CELL, np.random.default_rng(5))
+    assert np.allclose(g.log_evidence, grid.log_evidence)
+    logq = 0.5 * scores[0].reshape(-1) / 255.0 - nll[0].reshape(-1)
+    q = np.exp(logq - logq.max())
+    q /= q.sum()
+    kk, jj, ii = np.meshgrid([-0.02, 0.0, 0.02], dx * CELL, dx * CELL, indexing="ij")
+    offs = np.stack([ii.reshape(-1), jj.reshape(-1), kk.reshape(-1)], axis=-1)
+    mu = q @ offs
+    cov = (offs - mu).T @ ((offs - mu) * q[:, None]) + np.diag(
+        np.array([CELL, CELL, 0.02]) ** 2 / 12
+    )
+    assert np.allclose(g.shift.mean(axis=0), mu, atol=4 * np.sqrt(np.diag(cov) / n))
+    got = np.cov(g.shift.T)
+    assert np.allclose(np.diag(got), np.diag(cov), rtol=0.05)
+    se = np.sqrt(np.outer(np.diag(cov), np.diag(cov)) / n)  # of an off-diagonal entry
+    assert np.all(np.abs(got - cov) < 4 * se + 1e-12)
+    # continuous: the draws are not on the window's cells
+    assert np.unique(np.round(g.shift[:, 0], 9)).size > 1000

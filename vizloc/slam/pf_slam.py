@@ -5,8 +5,8 @@ One step for scan ``z_t`` with odometry increment ``u_t`` (default configuration
 1. **Predict and correlate**: each particle's noise-free prediction ``m_i = x_i ⊕ u_t`` is
    centred on the best pose of a coarse window, then the scan is correlated with the map's
    likelihood field over a fine ``(dx, dy, dyaw)`` window there (:mod:`vizloc.slam.scan_match`).
-2. **Draw and weight**: the particle is drawn from odometry prior × scan likelihood over that
-   window and ``log w_i`` grows by the window's evidence (:mod:`vizloc.slam.proposal`; the
+2. **Draw and weight**: the particle is drawn from the Gaussian (mean, covariance) of odometry
+   prior × scan likelihood over that window and ``log w_i`` grows by the window's evidence (:mod:`vizloc.slam.proposal`; the
    prior's noise is the seed's Gaussian noise on v and ω, :class:`MotionNoise`).
 3. **Map update**: the estimate is the weighted mean around the densest particle
    (:func:`mode_estimate`); its pose integrates the scan into the single log-odds grid
@@ -55,15 +55,16 @@ from vizloc.slam.scan_match import (
 from vizloc.slam.types import ScanInput
 
 ESTIMATES = ("best", "mode_mean")
-PROPOSALS = ("window_max", "optimal")
+PROPOSALS = ("window_max", "optimal", "optimal_grid")
 
 
 @dataclass(frozen=True)
 class SlamConfig:
     """Filter parameters; ``beta`` is the log weight per unit of normalised correlation.
 
-    ``proposal``: ``"optimal"`` (default) draws each particle from odometry prior × scan
-    likelihood over its window and weights it by the evidence (:mod:`vizloc.slam.proposal`);
+    ``proposal``: ``"optimal"`` (default) draws each particle from the Gaussian of odometry
+    prior × scan likelihood over its window and weights it by the evidence
+    (:mod:`vizloc.slam.proposal`); ``"optimal_grid"`` draws it from the window's cells instead;
     ``"window_max"`` (the first version) samples the motion noise, moves each particle to its
     window's best shift (``motion_prior`` adds the translation prior there) and weights it by
     that maximum. ``estimate``: ``"mode_mean"`` (default, :func:`mode_estimate`) or ``"best"``
@@ -355,11 +356,14 @@ def step(
         particles = state.particles.copy()
         log_w = pf.log_normalize(state.log_w)
         score = 0.0
-    elif cfg.proposal == "optimal":
+    elif cfg.proposal in ("optimal", "optimal_grid"):
         inc = np.asarray(scan.odom_increment, dtype=np.float64)
         means = compose(state.particles, inc)
         coarse = cfg.coarse if cfg.coarse_search else None
-        prop = propose(means, points, state.grid, inc, cfg.motion, cfg.match, coarse, cfg.beta, rng)
+        gaussian = cfg.proposal == "optimal"
+        prop = propose(
+            means, points, state.grid, inc, cfg.motion, cfg.match, coarse, cfg.beta, rng, gaussian
+        )
         assert prop.poses is not None
         particles = prop.poses
         log_w = pf.log_normalize(state.log_w + prop.log_evidence)

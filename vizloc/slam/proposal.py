@@ -7,7 +7,8 @@ For particle ``i`` with noise-free prediction ``m_i = x_i ⊕ u`` the correlatio
 
 with ``C_i`` the scan correlation (:func:`vizloc.slam.scan_match.correlate`) and ``σ_xy``,
 ``σ_yaw`` the odometry noise of this increment (:func:`vizloc.slam.motion.noise_sigmas`). The
-particle's new pose is **drawn** from ``q_i`` (normalised), and its log weight grows by the
+particle's new pose is **drawn** from the Gaussian of ``q_i``'s mean and covariance (continuous;
+or, with ``gaussian=False``, from ``q_i``'s cells themselves), and its log weight grows by the
 log evidence ``log Σ_s exp(log q_i(s))``: the scan likelihood averaged over where odometry
 puts the robot, rather than its maximum (the prior's normaliser is the same for every particle
 and cancels). Real odometry can be off by more than the fine window (Intel raw: up to 0.12 rad
@@ -65,6 +66,7 @@ def propose(
     coarse: MatchConfig | None,
     beta: float,
     rng: np.random.Generator,
+    gaussian: bool = False,
 ) -> Proposal:
     """Draw every particle from its prediction ``means`` ``(N, 3)`` (see the module docstring);
     ``coarse`` (or None) is the centring window."""
@@ -87,7 +89,7 @@ def propose(
     off = centres - means
     off[:, 2] = (off[:, 2] + np.pi) % (2 * np.pi) - np.pi
     nll = prior_nll(off, increment, noise, match, grid.cell_m)
-    prop = draw(res, nll, beta, match, grid.cell_m, rng)
+    prop = draw(res, nll, beta, match, grid.cell_m, rng, gaussian)
     return Proposal(prop.shift, prop.log_evidence, prop.score, apply_shift(centres, prop.shift))
 
 
@@ -144,9 +146,12 @@ def draw(
     match: MatchConfig,
     cell_m: float,
     rng: np.random.Generator,
+    gaussian: bool = False,
 ) -> Proposal:
     """Sample one shift per particle from ``q_i`` (see the module docstring); one uniform draw
-    per particle from ``rng``."""
+    per particle from ``rng``. With ``gaussian``, from the Gaussian of ``q_i``'s mean and
+    covariance instead (plus each window step's own uniform spread), as Grisetti et al. do:
+    continuous poses, one ``(N, 3)`` normal draw."""
     n = res.scores.shape[0]
     flat = res.scores.reshape(n, -1)
     logq = (beta / 255.0) * flat - nll.reshape(n, -1)
@@ -154,12 +159,41 @@ def draw(
     q = np.exp(logq - top)
     total = q.sum(axis=1)
     log_evidence = top[:, 0] + np.log(total)
+    s = match.xy_offsets_cells().size
+    if gaussian:
+        return _draw_gaussian(q / total[:, None], flat, log_evidence, match, cell_m, rng)
     cdf = np.cumsum(q, axis=1)
     u = rng.random(n) * total
     pick = np.minimum((cdf < u[:, None]).sum(axis=1), flat.shape[1] - 1)
-    s = match.xy_offsets_cells().size
     k, j, i = np.unravel_index(pick, (match.shifts_yaw, s, s))
     xy = match.xy_offsets_cells() * cell_m
     shift = np.stack([xy[i], xy[j], match.yaw_offsets_rad()[k]], axis=-1)
     score = flat[np.arange(n), pick].astype(np.float64)
+    return Proposal(shift=shift, log_evidence=log_evidence, score=score)
+
+
+def _draw_gaussian(
+    q: np.ndarray,
+    flat: np.ndarray,
+    log_evidence: np.ndarray,
+    match: MatchConfig,
+    cell_m: float,
+    rng: np.random.Generator,
+) -> Proposal:
+    """Shifts ``~ N(μ_i, Σ_i)`` of the normalised window weights ``q`` ``(N, K)``."""
+    n = q.shape[0]
+    xy = match.xy_offsets_cells() * cell_m
+    yaw = match.yaw_offsets_rad()
+    kk, jj, ii = np.meshgrid(yaw, xy, xy, indexing="ij")
+    offs = np.stack([ii.reshape(-1), jj.reshape(-1), kk.reshape(-1)], axis=-1)  # (K, 3)
+    mu = q @ offs
+    d = offs[None, :, :] - mu[:, None, :]
+    cov = np.einsum("nk,nki,nkj->nij", q, d, d)
+    step = np.array(
+        [match.step_xy_cells * cell_m, match.step_xy_cells * cell_m, match.step_yaw_rad]
+    )
+    cov += np.diag(step**2 / 12.0)[None]
+    chol = np.linalg.cholesky(cov)
+    shift = mu + np.einsum("nij,nj->ni", chol, rng.standard_normal((n, 3)))
+    score = flat[np.arange(n), np.argmax(q, axis=1)].astype(np.float64)
     return Proposal(shift=shift, log_evidence=log_evidence, score=score)
