@@ -79,7 +79,7 @@ class SlamConfig:
     match_max_range_m: float = 20.0
     motion: MotionNoise = field(default_factory=lambda: MotionNoise(sigma_yaw_rad=0.025))
     grid: GridConfig = field(default_factory=GridConfig)
-    match: MatchConfig = field(default_factory=lambda: MatchConfig(step_yaw_rad=0.005))
+    match: MatchConfig = field(default_factory=MatchConfig)
     motion_prior: bool = False
     estimate: str = "mode_mean"
     proposal: str = "optimal"
