@@ -42,15 +42,13 @@ from vizloc.slam.grid import GridConfig, GridDelta, OccupancyGrid, empty_grid, i
 from vizloc.slam.motion import MotionNoise, compose, predict
 from vizloc.slam.proposal import propose
 from vizloc.slam.scan_match import (
-    LikelihoodField,
     MatchConfig,
     MatchResult,
     apply_shift,
     correlate,
-    distance_map,
-    field_from_distance,
-    match_window,
+    field_of,
     scan_points,
+    window_distance,
 )
 from vizloc.slam.types import ScanInput
 
@@ -319,15 +317,9 @@ def _match(
     particle moves to its best shift (under the motion prior when ``means`` is given).
     Returns the moved particles and the fine result."""
     extra = int(cfg.coarse.xy_offsets_cells().max()) if cfg.coarse_search else 0
-    c0, r0, c1, r1 = match_window(
-        particles, points, grid.cell_m, grid.origin_xy_m, cfg.match, extra
-    )
-    h, w = grid.shape
-    window = (max(c0, 0), max(r0, 0), max(min(c1, w), 1), max(min(r1, h), 1))
-    dist, (wc0, wr0) = distance_map(grid, cfg.match, window)
+    dist, corner = window_distance(grid, particles, points, cfg.match, extra)
     if cfg.coarse_search:
-        coarse_field = field_from_distance(dist, grid.cell_m, cfg.coarse.sigma_m)
-        lf = LikelihoodField(coarse_field, wc0, wr0, grid.origin_xy_m, grid.cell_m)
+        lf = field_of(dist, corner, grid, cfg.coarse.sigma_m)
         sub = points[:: cfg.coarse.beam_stride]
         pen_c = None
         if means is not None and increment is not None and cfg.motion_prior:
@@ -336,8 +328,7 @@ def _match(
                 / cfg.coarse.beam_stride
             )
         particles = apply_shift(particles, correlate(particles, sub, lf, cfg.coarse, pen_c).shift)
-    fine_field = field_from_distance(dist, grid.cell_m, cfg.match.sigma_m)
-    lf = LikelihoodField(fine_field, wc0, wr0, grid.origin_xy_m, grid.cell_m)
+    lf = field_of(dist, corner, grid, cfg.match.sigma_m)
     pen = None
     if means is not None and increment is not None and cfg.motion_prior:
         pen = motion_penalty(particles, means, increment, cfg, cfg.match)

@@ -38,9 +38,8 @@ from vizloc.slam.scan_match import (
     MatchResult,
     apply_shift,
     correlate,
-    distance_map,
-    field_from_distance,
-    match_window,
+    field_of,
+    window_distance,
 )
 
 
@@ -71,21 +70,12 @@ def propose(
     """Draw every particle from its prediction ``means`` ``(N, 3)`` (see the module docstring);
     ``coarse`` (or None) is the centring window."""
     extra = int(coarse.xy_offsets_cells().max()) if coarse is not None else 0
-    c0, r0, c1, r1 = match_window(means, points, grid.cell_m, grid.origin_xy_m, match, extra)
-    h, w = grid.shape
-    window = (max(c0, 0), max(r0, 0), max(min(c1, w), 1), max(min(r1, h), 1))
-    dist, (wc0, wr0) = distance_map(grid, match, window)
-
-    def field(sigma_m: float) -> LikelihoodField:
-        f = field_from_distance(dist, grid.cell_m, sigma_m)
-        return LikelihoodField(f, wc0, wr0, grid.origin_xy_m, grid.cell_m)
-
+    dist, corner = window_distance(grid, means, points, match, extra)
     centres = means
     if coarse is not None:
-        centres = coarse_centres(
-            means, points, field(coarse.sigma_m), increment, noise, coarse, beta
-        )
-    res = correlate(centres, points, field(match.sigma_m), match)
+        lf = field_of(dist, corner, grid, coarse.sigma_m)
+        centres = coarse_centres(means, points, lf, increment, noise, coarse, beta)
+    res = correlate(centres, points, field_of(dist, corner, grid, match.sigma_m), match)
     off = centres - means
     off[:, 2] = (off[:, 2] + np.pi) % (2 * np.pi) - np.pi
     nll = prior_nll(off, increment, noise, match, grid.cell_m)
@@ -159,9 +149,9 @@ def draw(
     q = np.exp(logq - top)
     total = q.sum(axis=1)
     log_evidence = top[:, 0] + np.log(total)
-    s = match.xy_offsets_cells().size
     if gaussian:
         return _draw_gaussian(q / total[:, None], flat, log_evidence, match, cell_m, rng)
+    s = match.xy_offsets_cells().size
     cdf = np.cumsum(q, axis=1)
     u = rng.random(n) * total
     pick = np.minimum((cdf < u[:, None]).sum(axis=1), flat.shape[1] - 1)

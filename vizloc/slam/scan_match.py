@@ -174,6 +174,28 @@ def match_window(
     )
 
 
+def window_distance(
+    grid: OccupancyGrid,
+    poses: np.ndarray,
+    points: np.ndarray,
+    cfg: MatchConfig,
+    extra_cells: int = 0,
+) -> tuple[np.ndarray, tuple[int, int]]:
+    """:func:`distance_map` over the :func:`match_window` of ``poses`` (clipped to the grid)."""
+    c0, r0, c1, r1 = match_window(poses, points, grid.cell_m, grid.origin_xy_m, cfg, extra_cells)
+    h, w = grid.shape
+    window = (max(c0, 0), max(r0, 0), max(min(c1, w), 1), max(min(r1, h), 1))
+    return distance_map(grid, cfg, window)
+
+
+def field_of(
+    dist: np.ndarray, corner: tuple[int, int], grid: OccupancyGrid, sigma_m: float
+) -> LikelihoodField:
+    """The likelihood field of a distance map whose first cell is ``corner`` (col, row)."""
+    f = field_from_distance(dist, grid.cell_m, sigma_m)
+    return LikelihoodField(f, corner[0], corner[1], grid.origin_xy_m, grid.cell_m)
+
+
 def correlate(
     poses: np.ndarray,
     points: np.ndarray,
