@@ -140,3 +140,21 @@ def test_probability_and_free_space_image() -> None:
 def test_grid_config_rejects_a_zero_cell() -> None:
     with pytest.raises(ConfigError, match="cell_m"):
         GridConfig(cell_m=0.0)
+
+
+def test_integrate_scans_equals_one_scan_at_a_time_including_growth() -> None:
+    from vizloc.slam.grid import integrate_scans, map_from_poses
+    from vizloc.slam.room import box_room, loop_poses, simulate
+
+    cfg = GridConfig(initial_size_m=4.0, grow_chunk_m=2.0)  # the room's rays leave it at once
+    poses = loop_poses(25)
+    scans = simulate(poses, box_room(), max_range_m=12.0)
+    want = map_from_poses(scans, list(poses), cfg)
+    start = empty_grid(cfg)
+    got = integrate_scans(start, scans, list(poses), cfg)
+    assert got.origin_xy_m == want.origin_xy_m
+    np.testing.assert_array_equal(got.units, want.units)
+    assert not start.units.any()  # the input grid is left alone
+    half = map_from_poses(scans[:10], list(poses[:10]), cfg)
+    rest = integrate_scans(half, scans[10:], list(poses[10:]), cfg)
+    np.testing.assert_array_equal(rest.units, want.units)

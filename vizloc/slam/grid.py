@@ -160,7 +160,7 @@ def _grown(grid: OccupancyGrid, lo: np.ndarray, hi: np.ndarray, cfg: GridConfig)
     return OccupancyGrid(units, origin, grid.cell_m)
 
 
-def integrate_scan(
+def _scan_cells(
     grid: OccupancyGrid,
     pose: np.ndarray,
     ranges_m: np.ndarray,
@@ -168,11 +168,9 @@ def integrate_scan(
     valid: np.ndarray,
     max_range_m: float,
     cfg: GridConfig,
-) -> tuple[OccupancyGrid, GridDelta]:
-    """Add one scan seen from ``pose`` ``(3,)``; returns the new grid and the changed cells.
-
-    ``ranges_m``, ``angles_rad``, ``valid``: ``(B,)``. The input grid is not modified.
-    """
+) -> tuple[OccupancyGrid, np.ndarray, np.ndarray]:
+    """The grid (grown if a ray leaves it) and the flat indices of the cells one scan passes
+    (``free``) and ends in (``occupied``); a cell may repeat."""
     pose = np.asarray(pose, dtype=np.float64)
     r = np.asarray(ranges_m, dtype=np.float64)
     hit = np.asarray(valid, dtype=bool) & np.isfinite(r) & (r < max_range_m) & (r > 0)
@@ -186,7 +184,7 @@ def integrate_scan(
     if grown is not grid:
         start = grown.cell_of(pose[:2])
         end_cells = grown.cell_of(ends)
-    h, w = grown.shape
+    w = grown.shape[1]
     xs, ys, mask = bresenham(int(start[0]), int(start[1]), end_cells[:, 0], end_cells[:, 1])
     length = mask.sum(axis=1) - 1
     flat = ys * w + xs
@@ -194,7 +192,26 @@ def integrate_scan(
     is_end[np.arange(mask.shape[0]), length] = True
     free_idx = flat[mask & ~(is_end & hit[:, None])]
     occ_idx = flat[is_end & hit[:, None]]
+    return grown, free_idx, occ_idx
 
+
+def integrate_scan(
+    grid: OccupancyGrid,
+    pose: np.ndarray,
+    ranges_m: np.ndarray,
+    angles_rad: np.ndarray,
+    valid: np.ndarray,
+    max_range_m: float,
+    cfg: GridConfig,
+) -> tuple[OccupancyGrid, GridDelta]:
+    """Add one scan seen from ``pose`` ``(3,)``; returns the new grid and the changed cells.
+
+    ``ranges_m``, ``angles_rad``, ``valid``: ``(B,)``. The input grid is not modified.
+    """
+    grown, free_idx, occ_idx = _scan_cells(
+        grid, pose, ranges_m, angles_rad, valid, max_range_m, cfg
+    )
+    h, w = grown.shape
     old = grown.units.reshape(-1)
     new = old.copy()
     lo, hi = cfg.min_units, cfg.max_units
@@ -216,6 +233,28 @@ def integrate_scan(
         grew=grown is not grid,
     )
     return new_grid, delta
+
+
+def integrate_scans(
+    grid: OccupancyGrid,
+    scans: Iterable[ScanInput],
+    poses: Iterable[np.ndarray],
+    cfg: GridConfig,
+) -> OccupancyGrid:
+    """Every scan integrated at its pose in order, exactly as repeated :func:`integrate_scan`,
+    without the per-scan copy and delta (for redrawing a map). ``grid`` is not modified."""
+    cur = OccupancyGrid(grid.units.copy(), grid.origin_xy_m, grid.cell_m)
+    lo, hi = cfg.min_units, cfg.max_units
+    for scan, pose in zip(scans, poses, strict=True):
+        grown, free_idx, occ_idx = _scan_cells(
+            cur, pose, scan.ranges_m, scan.angles_rad, scan.valid, scan.max_range_m, cfg
+        )
+        flat = grown.units.reshape(-1)
+        occ = np.clip(flat[occ_idx].astype(np.int32) + cfg.occupied_units, lo, hi)
+        flat[free_idx] = np.clip(flat[free_idx].astype(np.int32) - cfg.free_units, lo, hi)
+        flat[occ_idx] = occ
+        cur = grown
+    return cur
 
 
 def apply_delta(units: np.ndarray, delta: GridDelta) -> None:
