@@ -10,7 +10,8 @@ The whole API in five calls::
     vizloc.slam.replay.grid_at(RunStore.open("RUN_DIR/store"), k)        # the grid at step k
 
 Modules: ``motion`` (SE(2), differential drive, odometry noise), ``grid`` (log-odds grid,
-Bresenham), ``scan_match`` (correlation window), ``pf_slam`` (the filter), ``logs`` (CARMEN,
+Bresenham), ``scan_match`` (correlation window), ``proposal`` (the scan-matched proposal),
+``pf_slam`` (the filter), ``loops`` (loop closure), ``pose_graph`` (its optimiser), ``logs`` (CARMEN,
 Intel raw), ``evaluate`` (ATE, map agreement), ``replay`` (snapshots + deltas), ``run_slam``
 (run folder), ``params`` (parameter files), ``room`` (a generated world for tests).
 """

@@ -39,7 +39,14 @@ import numpy as np
 from vizloc import pf
 from vizloc.errors import ConfigError
 from vizloc.slam.grid import GridConfig, GridDelta, OccupancyGrid, empty_grid, integrate_scan
-from vizloc.slam.motion import MotionNoise, compose, predict
+from vizloc.slam.loops import (
+    History,
+    LoopConfig,
+    grid_change,
+    moved_rigidly,
+    try_close,
+)
+from vizloc.slam.motion import MotionNoise, between, compose, predict
 from vizloc.slam.proposal import propose
 from vizloc.slam.scan_match import (
     MatchConfig,
@@ -84,6 +91,7 @@ class SlamConfig:
     mode_sigma_xy_m: float = 0.2
     mode_sigma_yaw_rad: float = 0.1
     coarse_search: bool = True
+    loops: LoopConfig = field(default_factory=LoopConfig)
     coarse: MatchConfig = field(
         default_factory=lambda: MatchConfig(
             shifts_xy=5,
@@ -131,6 +139,7 @@ class SlamState:
     grid: OccupancyGrid
     dead_reckoning: np.ndarray
     n_steps: int = 0
+    history: History | None = None
 
 
 @dataclass(frozen=True)
@@ -154,6 +163,8 @@ class SlamStep:
     score: float
     n_match_beams: int
     grid_delta: GridDelta
+    corrected_poses: np.ndarray | None = None
+    loop_step: int = -1
 
     def to_record(self) -> dict[str, Any]:
         """A RunStore record; the delta's indices are stored as gaps (they compress well)."""
@@ -177,6 +188,10 @@ class SlamStep:
             "grid_shape": list(self.grid_delta.shape),
             "grid_origin_xy_m": list(self.grid_delta.origin_xy_m),
             "grid_grew": self.grid_delta.grew,
+            "corrected_poses": None
+            if self.corrected_poses is None
+            else np.asarray(self.corrected_poses, dtype=np.float64),
+            "loop_step": self.loop_step,
         }
 
     @classmethod
@@ -191,6 +206,7 @@ class SlamStep:
             grew=bool(rec["grid_grew"]),
         )
         truth = rec.get("truth_pose")
+        corrected = rec.get("corrected_poses")
         return cls(
             index=int(rec["index"]),
             t_s=float(rec["t_s"]),
@@ -205,6 +221,8 @@ class SlamStep:
             score=float(rec["score"]),
             n_match_beams=int(rec["n_match_beams"]),
             grid_delta=delta,
+            corrected_poses=None if corrected is None else np.asarray(corrected, dtype=np.float64),
+            loop_step=int(rec.get("loop_step", -1)),
         )
 
 
@@ -217,6 +235,7 @@ def initial_state(cfg: SlamConfig) -> SlamState:
         grid=empty_grid(cfg.grid),
         dead_reckoning=np.zeros(3),
         n_steps=0,
+        history=History() if cfg.loops.enabled else None,
     )
 
 
@@ -373,8 +392,18 @@ def step(
     else:
         best = int(np.argmax(log_w))
         best_pose = particles[best].copy()
+    base, closure, history, chain_z = state.grid, None, state.history, None
+    if history is not None and state.n_steps > 0:
+        chain_z = between(history.poses[-1], best_pose)  # the graph's edge from the step before
+        history, closure, chain_z = try_close(
+            history, best_pose, chain_z, scan, points, cfg.loops, cfg.grid
+        )
+        if closure is not None:
+            particles = moved_rigidly(particles, best_pose, closure.poses[-1])
+            best_pose = closure.poses[-1].copy()
+            base = closure.grid
     grid, delta = integrate_scan(
-        state.grid,
+        base,
         best_pose,
         scan.ranges_m,
         scan.angles_rad,
@@ -382,6 +411,10 @@ def step(
         scan.max_range_m,
         cfg.grid,
     )
+    if closure is not None:
+        delta = grid_change(state.grid, grid)
+    if history is not None:
+        history = history.appended(best_pose, scan, points, grid, chain_z, cfg.loops)
     ess = pf.effective_sample_size(log_w)
     resampled = state.n_steps > 0 and ess < cfg.resample_ess_ratio * n
     kept_particles, kept_w = particles, log_w
@@ -404,8 +437,10 @@ def step(
         score=score,
         n_match_beams=int(points.shape[0]),
         grid_delta=delta,
+        corrected_poses=None if closure is None else closure.poses,
+        loop_step=-1 if closure is None else closure.old_step,
     )
-    new_state = SlamState(kept_particles, kept_w, grid, dr, state.n_steps + 1)
+    new_state = SlamState(kept_particles, kept_w, grid, dr, state.n_steps + 1, history)
     return new_state, record
 
 

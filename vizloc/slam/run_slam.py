@@ -79,12 +79,19 @@ class StepTable:
 
     def __init__(self) -> None:
         self.rows: dict[str, list[Any]] = {
-            k: [] for k in ("t_s", "best", "dr", "truth", "ess", "score")
+            k: [] for k in ("t_s", "best", "online", "dr", "truth", "ess", "score")
         }
+        self.closures = 0
 
     def add(self, s: SlamStep) -> None:
+        """One step; a loop closure's corrected poses replace the earlier steps' (``best``
+        is the final trajectory, ``online`` the estimate as it was at each step)."""
         self.rows["t_s"].append(s.t_s)
+        if s.corrected_poses is not None:
+            self.rows["best"][: len(s.corrected_poses) - 1] = list(s.corrected_poses[:-1])
+            self.closures += 1
         self.rows["best"].append(np.asarray(s.best_pose, dtype=np.float64))
+        self.rows["online"].append(np.asarray(s.best_pose, dtype=np.float64))
         self.rows["dr"].append(np.asarray(s.dead_reckoning, dtype=np.float64))
         self.rows["truth"].append(np.full(3, np.nan) if s.truth_pose is None else s.truth_pose)
         self.rows["ess"].append(s.ess)
@@ -92,23 +99,22 @@ class StepTable:
 
     def arrays(self) -> dict[str, np.ndarray]:
         out = {k: np.asarray(v, dtype=np.float64) for k, v in self.rows.items()}
-        for k in ("best", "dr", "truth"):
+        for k in ("best", "online", "dr", "truth"):
             out[k] = out[k].reshape(-1, 3)
         out["step"] = np.arange(out["t_s"].size, dtype=np.float64)
         return out
 
 
 def trajectory_metrics(table: dict[str, np.ndarray]) -> dict[str, Any]:
-    """ATE of SLAM and of dead reckoning at the scans with truth (None below 3 matches)."""
+    """ATE of SLAM's final trajectory, of its online estimates and of dead reckoning at the
+    scans with truth (None below 3 matches)."""
     has = np.isfinite(table["truth"][:, 0])
     out: dict[str, Any] = {"truth_scans": int(has.sum())}
-    if has.sum() >= 3:
-        truth_xy = table["truth"][has, :2]
-        out["ate_rmse_m"], _ = ate_rmse(table["best"][has, :2], truth_xy)
-        out["ate_rmse_dead_reckoning_m"], _ = ate_rmse(table["dr"][has, :2], truth_xy)
-    else:
-        out["ate_rmse_m"] = None
-        out["ate_rmse_dead_reckoning_m"] = None
+    keys = {"ate_rmse_m": "best", "ate_rmse_online_m": "online", "ate_rmse_dead_reckoning_m": "dr"}
+    for key, col in keys.items():
+        out[key] = (
+            ate_rmse(table[col][has, :2], table["truth"][has, :2])[0] if has.sum() >= 3 else None
+        )
     return out
 
 
@@ -246,6 +252,7 @@ def run_slam(
                 "seed": seed,
                 "odometry_noise": meta["odometry_noise"],
                 "store_bytes": store.disk_bytes(),
+                "loop_closures": rows.closures,
             }
         write_exports(tmp, table, grid, cfg, metrics, log, info, max_scans)
         tmp.rename(out)
