@@ -214,6 +214,11 @@ class SlamStepOut(_Out):
     grid_origin_xy_m: list[float]
     grid_cell_m: float
     has_scan: bool
+    loop_closed_with: int | None = Field(
+        default=None,
+        description="the old step this step closed a loop on (the trajectory and the map "
+        "before it were corrected), null otherwise",
+    )
     particles: dict[str, list[float]] | None = None
 
 

@@ -177,7 +177,9 @@ def test_grid_png_holds_exactly_the_rebuilt_grid_and_is_encoded_once_per_step(
                 hits = cache.stats()["hits"]
                 again = api.get(url)
                 assert cache.stats()["hits"] == hits + 1  # the second answer is the kept bytes
-                assert again.content == first.content and again.headers == first.headers
+                assert again.content == first.content
+                same = {k: v for k, v in again.headers.items() if k != "date"}
+                assert same == {k: v for k, v in first.headers.items() if k != "date"}
                 # lossless: every pixel is the look-up image of the rebuilt grid
                 assert np.array_equal(_png(first.content), grid_image(part, gcfg)), (k, crop)
                 rows, cols = part.shape

@@ -43,7 +43,7 @@ from vizloc.store import Record, RunStore
 
 router = APIRouter(prefix="/api/runs", tags=["slam"])
 
-_SERIES_FIELDS = ("best_pose", "dead_reckoning")
+_SERIES_FIELDS = ("best_pose", "dead_reckoning", "corrected_poses", "loop_step")
 _NOT_SLAM: dict[int | str, dict[str, Any]] = {409: {"description": "not a SLAM run"}}
 
 
@@ -140,6 +140,7 @@ def slam_step_json(store: RunStore, k: int, rec: Record, particles: bool) -> dic
         grid_origin_xy_m=[float(v) for v in rec["grid_origin_xy_m"]],
         grid_cell_m=cell_m(store),
         has_scan="scan_ranges_m" in rec,
+        loop_closed_with=None if int(rec.get("loop_step", -1)) < 0 else int(rec["loop_step"]),
     ).model_dump()
     if particles:
         body["particles"] = {
@@ -161,13 +162,17 @@ def slam_particles_table(rec: Record) -> np.ndarray:
 
 
 def slam_series(store: RunStore) -> dict[str, Any]:
-    """Per-step scalars and the three trajectories (``[x, y]`` rows, null where unknown)."""
+    """Per-step scalars and the three trajectories (``[x, y]`` rows, null where unknown), and
+    each loop closure: its step, the old step it closed on and every earlier step's corrected
+    ``[x, y]`` (``closures``; the trajectory as known at step k is the last closure's at or
+    before k, then the estimates after it)."""
     n = len(store)
     out: dict[str, Any] = {"kind": "slam", "steps": n}
     cols: dict[str, list[Any]] = {
         k: []
         for k in ("step", "t_s", "ess", "resampled", "score", "error_m", "slam", "dr", "truth")
     }
+    closures: list[dict[str, Any]] = []
     for k in range(n):
         rec = store.read(k, fields=_SERIES_FIELDS)
         pose = _pose(rec["best_pose"])
@@ -184,7 +189,12 @@ def slam_series(store: RunStore) -> dict[str, Any]:
         cols["slam"].append(pose[:2])
         cols["dr"].append(dr[:2])
         cols["truth"].append(None if truth is None else truth[:2])
+        corrected = rec.get("corrected_poses")
+        if corrected is not None:
+            xy = np.round(np.asarray(corrected, dtype=np.float64)[:, :2], 4)
+            closures.append({"step": k, "old_step": int(rec["loop_step"]), "xy": xy.tolist()})
     out.update(cols)
+    out["closures"] = closures
     out["n_particles"] = int(store.meta["config"]["n_particles"])
     return out
 

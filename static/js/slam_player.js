@@ -30,7 +30,16 @@ const timeline = createTimeline(state, runId, {
 });
 
 function emptySeries() {
-  return { step: [], t_s: [], ess: [], resampled: [], score: [], error_m: [], slam: [], dr: [], truth: [] };
+  return { step: [], t_s: [], ess: [], resampled: [], score: [], error_m: [], slam: [], dr: [], truth: [], closures: [] };
+}
+
+// The SLAM trajectory as known at step k: the last loop closure's corrected poses at or
+// before k, then the estimates after it (the map of step k is drawn at these poses).
+function slamTrack(ser, k) {
+  let last = null;
+  for (const c of ser.closures || []) if (c.step <= k) last = c;
+  if (!last) return ser.slam;
+  return last.xy.concat(ser.slam.slice(last.xy.length));
 }
 
 function setStatus(run) {
@@ -95,6 +104,9 @@ function renderStep(s) {
   $("#s-error").textContent = fmt(s.error_m, 3);
   $("#s-ess").textContent = `${fmt(s.ess, 1)} / ${s.n_particles}`;
   $("#s-resampled").classList.toggle("on", s.resampled);
+  const loop = s.loop_closed_with;
+  $("#s-loop").classList.toggle("on", loop !== null && loop !== undefined);
+  $("#s-loop").title = loop === null || loop === undefined ? "" : `closed a loop on step ${loop}: the trajectory and map before it were corrected`;
   document.body.dataset.step = String(s.step);
 }
 
@@ -152,7 +164,7 @@ function drawMap() {
   if ($("#l-trails").checked && ser) {
     // truth last and thinner, dashed: where SLAM is right it lies on the SLAM line
     for (const [name, color, width] of [["dr", COLORS.dr, 3], ["slam", COLORS.slam, 3], ["truth", COLORS.truth, 1.5]]) {
-      const pts = ser[name];
+      const pts = name === "slam" ? slamTrack(ser, upto) : ser[name];
       ctx.strokeStyle = color;
       ctx.lineWidth = width;
       ctx.setLineDash(name === "truth" ? [6, 4] : []);
