@@ -282,6 +282,8 @@ def bench_intel(tmp: Path, particles: int | None, seed: int) -> dict[str, Any]:
             "scans_per_s",
             "truth_scans",
             "ate_rmse_m",
+            "ate_rmse_online_m",
+            "loop_closures",
             "ate_rmse_dead_reckoning_m",
             "particles",
         )
@@ -299,6 +301,8 @@ def bench_carmen(tmp: Path, logs: list[str], seed: int) -> dict[str, Any]:
             "scans",
             "seconds",
             "ate_rmse_m",
+            "ate_rmse_online_m",
+            "loop_closures",
             "ate_rmse_dead_reckoning_m",
             "map_agreement",
             "map_coverage",
@@ -444,7 +448,8 @@ def readme_table(results: dict[str, Any]) -> str:
     """The SLAM accuracy and speed figures of one bench run as Markdown."""
     seeds = results.get("seeds", [0])
     rows = [
-        f"| log | scans | PF-SLAM ATE RMSE, seed {seeds[0]} | ATE mean / worst (seeds), runs ≤ goal "
+        f"| log | scans | PF-SLAM ATE RMSE, seed {seeds[0]} (online estimates; loop closures) "
+        "| ATE mean / worst (seeds), runs ≤ goal "
         f"| dead-reckoning ATE RMSE, seed {seeds[0]} | map agreement (co-known cells), seed "
         f"{seeds[0]} / worst |",
         "|---|---:|---:|---:|---:|---:|",
@@ -463,17 +468,22 @@ def readme_table(results: dict[str, Any]) -> str:
         agree = f"{100 * sp['map_agreement_worst']:.1f} %" if "map_agreement_worst" in sp else "–"
         return ate, agree
 
+    def seed0(r: dict[str, Any]) -> str:
+        if "ate_rmse_online_m" not in r:  # results saved before loop closure
+            return f"{r['ate_rmse_m']:.3f} m"
+        return f"{r['ate_rmse_m']:.3f} m ({r['ate_rmse_online_m']:.3f} m; {r['loop_closures']})"
+
     if "intel_raw" in results:
         r = results["intel_raw"]
         ate, _ = spread_cells(r, 0.25)
         rows.append(
-            f"| Intel raw odometry (at {r['truth_scans']} matched scans) | {r['scans']} | {r['ate_rmse_m']:.3f} m | "
+            f"| Intel raw odometry (at {r['truth_scans']} matched scans) | {r['scans']} | {seed0(r)} | "
             f"{ate} | {r['ate_rmse_dead_reckoning_m']:.2f} m | – |"
         )
     for name, r in results.get("carmen", {}).items():
         ate, agree = spread_cells(r, 0.3)
         rows.append(
-            f"| CARMEN {name}, odometry noise σ 0.03 m / 0.01 rad | {r['scans']} | {r['ate_rmse_m']:.3f} m | "
+            f"| CARMEN {name}, odometry noise σ 0.03 m / 0.01 rad | {r['scans']} | {seed0(r)} | "
             f"{ate} | {r['ate_rmse_dead_reckoning_m']:.2f} m | {100 * r['map_agreement']:.1f} % / {agree} |"
         )
     out = (

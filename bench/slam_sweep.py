@@ -41,7 +41,8 @@ def goal_m(name: str) -> float:
 
 
 def one(overrides: str, name: str, seed: int) -> tuple[str, int, float, float]:
-    """``(log, seed, ATE RMSE, seconds)`` of one whole-log run."""
+    """``(log, seed, ATE RMSE, seconds)`` of one whole-log run (the final trajectory: loop
+    closures correct the estimates before them)."""
     cfg = config_from_mapping(json.loads(overrides))
     scans, _ = open_log(log_path(name))
     if name != "intel_raw":
@@ -50,10 +51,13 @@ def one(overrides: str, name: str, seed: int) -> tuple[str, int, float, float]:
     t0 = time.perf_counter()
     est, truth = [], []
     for _, rec in run(scans, cfg, np.random.default_rng(seed)):
-        if rec.truth_pose is not None:
-            est.append(rec.best_pose[:2])
-            truth.append(rec.truth_pose[:2])
-    ate, _ = ate_rmse(np.array(est), np.array(truth))
+        if rec.corrected_poses is not None:  # a loop closure moved the earlier estimates
+            est[: len(rec.corrected_poses) - 1] = list(rec.corrected_poses[:-1, :2])
+        est.append(rec.best_pose[:2])
+        truth.append(rec.truth_pose[:2] if rec.truth_pose is not None else (np.nan, np.nan))
+    e, t = np.array(est), np.array(truth)
+    has = np.isfinite(t[:, 0])
+    ate, _ = ate_rmse(e[has], t[has])
     return name, seed, float(ate), time.perf_counter() - t0
 
 

@@ -10,7 +10,7 @@ steps, so the drift is never undone. This module keeps the map pose and the scan
    estimate, within ``radius_m``.
 2. **Match** the current scan against a *map of old scans only* (the ``submap_scans`` scans
    either side of the candidate, their beam end points rasterised) over a wide window
-   (``search``: ±1.5 m, ±0.15 rad), then a fine window at its peak; the matched pose is the
+   (``search``: ±1.4 m, ±0.15 rad on ``search_cell_m`` cells), then a fine window at its peak; the matched pose is the
    mean of ``exp(fine_beta·C/255)`` over the fine window.
 3. **Accept** when the match explains the scan (mean field per beam ≥ ``min_score``) and has
    no rival (the best score farther than ``rival_m`` from the peak is below
@@ -60,10 +60,11 @@ class LoopConfig:
     min_gap: int = 60
     radius_m: float = 8.0
     submap_scans: int = 10
+    search_cell_m: float = 0.1
     search: MatchConfig = field(
         default_factory=lambda: MatchConfig(
-            shifts_xy=21,
-            step_xy_cells=3,
+            shifts_xy=15,
+            step_xy_cells=2,
             shifts_yaw=31,
             step_yaw_rad=0.01,
             sigma_m=0.2,
@@ -73,7 +74,7 @@ class LoopConfig:
     local: MatchConfig = field(
         default_factory=lambda: MatchConfig(
             shifts_xy=11,
-            step_xy_cells=2,
+            step_xy_cells=1,
             shifts_yaw=31,
             step_yaw_rad=0.01,
             sigma_m=0.2,
@@ -106,6 +107,7 @@ class LoopConfig:
             raise ConfigError("loops.rederive", f"must be an integer ≥ 0, got {self.rederive!r}")
         positive = (
             "radius_m",
+            "search_cell_m",
             "fine_beta",
             "rival_m",
             "sigma_chain_xy_m",
@@ -234,8 +236,9 @@ def match_scans(
     if points.shape[0] < 10 or len(scans) == 0:
         return None
     reach = float(np.max(np.hypot(points[:, 0], points[:, 1])))
-    size = 2.0 * (reach + search.shifts_xy * search.step_xy_cells * grid_cfg.cell_m + 1.0)
-    sub = endpoint_grid(scans, poses, guess, size, grid_cfg)
+    coarse_cfg = replace(grid_cfg, cell_m=cfg.search_cell_m)
+    size = 2.0 * (reach + search.shifts_xy * search.step_xy_cells * cfg.search_cell_m + 1.0)
+    sub = endpoint_grid(scans, poses, guess, size, coarse_cfg)
     p = np.asarray(guess, dtype=np.float64)[None]
     few = points[:: search.beam_stride]
     dist, corner = window_distance(sub, p, few, search)
@@ -244,11 +247,13 @@ def match_scans(
     peak = float(wide.score[0])
     if peak <= 0:
         return None
-    xy = search.xy_offsets_cells() * grid_cfg.cell_m
+    xy = search.xy_offsets_cells() * cfg.search_cell_m
     far = (xy[None, :, None] - wide.shift[0, 1]) ** 2 + (xy[None, None, :] - wide.shift[0, 0]) ** 2
     rivals = np.where(np.broadcast_to(far > cfg.rival_m**2, scores.shape), scores, 0.0)
     ambiguity = float(rivals.max()) / peak
     centre = apply_shift(p, wide.shift)
+    fine_size = 2.0 * (reach + cfg.fine.shifts_xy * cfg.fine.step_xy_cells * grid_cfg.cell_m + 1.0)
+    sub = endpoint_grid(scans, poses, centre[0], fine_size, grid_cfg)
     dist, corner = window_distance(sub, centre, points, cfg.fine)
     fine = correlate(centre, points, field_of(dist, corner, sub, cfg.fine.sigma_m), cfg.fine)
     logq = (cfg.fine_beta / 255.0) * fine.scores.reshape(-1).astype(np.float64)

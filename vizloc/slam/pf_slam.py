@@ -13,6 +13,12 @@ One step for scan ``z_t`` with odometry increment ``u_t`` (default configuration
    (:mod:`vizloc.slam.grid`).
 4. **Resample** (systematic) when ``ESS < resample_ess_ratio · N``; weights become uniform.
 
+With ``loops.enabled`` (default) every few steps the scan is also matched against old scans
+where the route comes back (:mod:`vizloc.slam.loops`); an accepted loop that the trajectory
+contradicts bends it (a pose graph), redraws the map from the corrected poses and moves the
+particles with the estimate before step 3. The step record then carries ``corrected_poses``
+(every step's corrected pose so far) and ``loop_step`` (the old step it closed on).
+
 With ``proposal="window_max"`` (the first version) steps 1–2 are instead: sample
 ``x_i ← x_i ⊕ (u_t + ε_i)`` (:func:`vizloc.slam.motion.predict`), move to the window's best
 shift (optionally under the translation prior, :func:`motion_penalty`) and add
@@ -75,6 +81,8 @@ class SlamConfig:
     that maximum. ``estimate``: ``"mode_mean"`` (default, :func:`mode_estimate`) or ``"best"``
     (the particle of largest weight); the estimate is the pose whose scan enters the map.
     ``coarse_search`` centres each fine window on a coarse, wider one first (``coarse``).
+    ``loops``: loop closure (:class:`vizloc.slam.loops.LoopConfig`; ``enabled = false`` is the
+    filter alone).
     The defaults were chosen on the Intel raw and CARMEN logs over seeds 0–4 (README).
     """
 
