@@ -23,7 +23,8 @@ from vizloc.slam.room import box_room, loop_poses, simulate
 from vizloc.slam.scan_match import scan_points
 
 GRID = GridConfig()
-CFG = LoopConfig(min_gap=30, every=1, radius_m=3.0, snapshot_every=10)
+# the loop is 12.6 m long, 0.31 m between scans
+CFG = LoopConfig(min_gap_m=9.0, every_m=0.1, radius_m=3.0, submap_m=3.0, snapshot_every=10)
 
 
 def _points(scan) -> np.ndarray:  # type: ignore[no-untyped-def]
@@ -65,7 +66,13 @@ def test_a_revisit_bends_the_trajectory_back_onto_the_truth_and_redraws_the_map(
     k = 60
     hist = _history(scans[:k], est[:k], CFG)
     hist2, closure, _ = try_close(
-        hist, est[k], between(est[k - 1], est[k]), scans[k], _points(scans[k]), CFG, GRID
+        hist,
+        est[k],
+        between(est[k - 1], est[k]),
+        scans[k],
+        _points(scans[k]),
+        CFG,
+        GRID,
     )
     assert closure is not None
     assert abs(closure.old_step - 20) <= 3  # the first lap's pose at the same place
@@ -96,7 +103,13 @@ def test_a_consistent_trajectory_records_the_loop_but_moves_nothing(two_laps) ->
     k = 60
     hist = _history(scans[:k], truth[:k], CFG)
     hist2, closure, _ = try_close(
-        hist, truth[k], between(truth[k - 1], truth[k]), scans[k], _points(scans[k]), CFG, GRID
+        hist,
+        truth[k],
+        between(truth[k - 1], truth[k]),
+        scans[k],
+        _points(scans[k]),
+        CFG,
+        GRID,
     )
     assert closure is None
     assert len(hist2.loops) == 1
@@ -109,7 +122,7 @@ def test_a_consistent_trajectory_records_the_loop_but_moves_nothing(two_laps) ->
 
 def test_no_try_before_the_gap_nor_twice_within_every(two_laps) -> None:  # type: ignore[no-untyped-def]
     truth, scans = two_laps
-    cfg = LoopConfig(min_gap=30, every=5, radius_m=3.0)
+    cfg = LoopConfig(min_gap_m=9.0, every_m=1.5, radius_m=3.0)
     hist = _history(scans[:25], truth[:25], cfg)
     same, closure, _ = try_close(
         hist, truth[25], np.zeros(3), scans[25], _points(scans[25]), cfg, GRID
@@ -122,7 +135,7 @@ def test_no_try_before_the_gap_nor_twice_within_every(two_laps) -> None:  # type
         truth[60], scans[60], _points(scans[60]), empty_grid(GRID), np.zeros(3), cfg
     )
     again, _, _ = try_close(tried, truth[61], np.zeros(3), scans[61], _points(scans[61]), cfg, GRID)
-    assert again is tried  # 1 step < every
+    assert again is tried  # 1 step: 0.31 m < every_m
 
 
 def test_a_featureless_corridor_is_not_a_loop() -> None:
@@ -178,7 +191,7 @@ def test_grid_change_lists_changed_cells_or_everything_after_growth() -> None:
 
 @pytest.mark.parametrize(
     ("field", "value"),
-    [("every", 0), ("radius_m", -1.0), ("min_score", 1.5), ("min_correction_m", float("nan"))],
+    [("every_m", -1.0), ("radius_m", -1.0), ("min_score", 1.5), ("min_correction_m", float("nan"))],
 )
 def test_bad_loop_parameters_name_the_field(field: str, value: float) -> None:
     with pytest.raises(ConfigError, match=f"loops.{field}"):
@@ -197,7 +210,8 @@ def test_rederived_edges_undo_the_filters_pull_onto_old_map(two_laps) -> None:  
     pulled[k - 9 : k + 1, 0] += np.linspace(0.03, 0.3, 10)  # the last 10 steps drawn 3 cm/step off
     hist = _history(noisy[:k], pulled[:k], CFG)
     chain = np.vstack([hist.chain, between(pulled[k - 1], pulled[k])[None]])
-    out = rederived_chain(hist, chain, noisy[k], _points(noisy[k]), CFG, GRID)
+    cfg = replace(CFG, rederive_m=4.0)  # 13 steps
+    out = rederived_chain(hist, chain, noisy[k], _points(noisy[k]), cfg, GRID)
 
     def across(edges: np.ndarray) -> np.ndarray:  # the pose of step k seen from step k − 10
         p = np.zeros(3)
@@ -210,4 +224,5 @@ def test_rederived_edges_undo_the_filters_pull_onto_old_map(two_laps) -> None:  
     off = np.hypot(*(across(out) - truth_rel)[:2])
     assert off_filter > 0.25
     assert off < 0.05
-    np.testing.assert_array_equal(out[: k - CFG.rederive], chain[: k - CFG.rederive])  # untouched
+    redone = 14
+    np.testing.assert_array_equal(out[: k - redone], chain[: k - redone])  # untouched

@@ -20,7 +20,13 @@ from vizloc.store import RunStore
 
 # three laps of the room; any disagreement bends the trajectory (thresholds 0) so that loop
 # closures happen on this small world
-LOOPS = {"min_gap": 30, "radius_m": 3.0, "min_correction_m": 0.0, "min_correction_rad": 0.0}
+LOOPS = {
+    "min_gap_m": 9.0,
+    "submap_m": 3.0,
+    "radius_m": 3.0,
+    "min_correction_m": 0.0,
+    "min_correction_rad": 0.0,
+}
 
 
 @pytest.fixture(scope="module")
@@ -43,12 +49,12 @@ def _records(run: Path) -> list[dict[str, Any]]:
 def test_the_final_trajectory_is_the_last_closures_poses_then_the_estimates(run_dir: Path) -> None:
     recs = _records(run_dir)
     closing = [k for k, r in enumerate(recs) if r["corrected_poses"] is not None]
-    assert closing and closing[0] >= LOOPS["min_gap"]
+    assert closing and closing[0] >= 29  # 9 m of path at 0.31 m a scan
     last = closing[-1]
     corrected = np.asarray(recs[last]["corrected_poses"])
     assert corrected.shape == (last + 1, 3)
     np.testing.assert_allclose(corrected[-1], recs[last]["best_pose"])
-    assert 0 <= recs[last]["loop_step"] < last - LOOPS["min_gap"] + 1
+    assert 0 <= recs[last]["loop_step"] < last - 28
     with (run_dir / "trajectory.csv").open() as fh:
         rows = list(csv.DictReader(fh))
     xy = np.array([[float(r["x_m"]), float(r["y_m"])] for r in rows])

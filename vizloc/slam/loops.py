@@ -4,20 +4,22 @@ The particle filter (:mod:`vizloc.slam.pf_slam`) keeps one map; what it drew whi
 (a long exploration before the first loop, e.g. CARMEN aces: 240 scans 1 m apart) stays in it,
 and as the loop comes into view the filter pulls its estimate onto the old map over a few
 steps, so the drift is never undone. This module keeps the map pose and the scan of every step
-(:class:`History`) and, every ``LoopConfig.every`` steps:
+(:class:`History`; distances along the route are path lengths, so that the parameters mean
+the same at 0.1 m or 1 m between scans) and, every ``every_m`` of path:
 
-1. **Candidate**: the scan at least ``min_gap`` steps back whose pose is nearest the current
-   estimate, within ``radius_m``.
-2. **Match** the current scan against a *map of old scans only* (the ``submap_scans`` scans
-   either side of the candidate, their beam end points rasterised) over a wide window
-   (``search``: ±1.4 m, ±0.15 rad on ``search_cell_m`` cells), then a fine window at its peak; the matched pose is the
-   mean of ``exp(fine_beta·C/255)`` over the fine window.
+1. **Candidate**: the scan at least ``min_gap_m`` of path back whose pose is nearest the
+   current estimate, within ``radius_m``.
+2. **Match** the current scan against a *map of old scans only* (those within ``submap_m``
+   of path either side of the candidate, their beam end points rasterised) over a wide
+   window (``search``: ±1.4 m, ±0.15 rad on ``search_cell_m`` cells), then a fine window at
+   its peak; the matched pose is the mean of ``exp(fine_beta·C/255)`` over the fine window.
 3. **Accept** when the match explains the scan (mean field per beam ≥ ``min_score``) and has
    no rival (the best score farther than ``rival_m`` from the peak is below
    ``max_ambiguity`` × the peak's): a corridor's length is not a loop.
-4. **Redo the last steps' relative poses** (``rederive`` steps, each only once) by matching
-   each scan against the ``local_scans`` before it from the odometry's guess: the filter's own
-   relative poses there hold its pull onto the old map, which would hide the loop's error.
+4. **Redo the last steps' relative poses** (the last ``rederive_m`` of path, each step once)
+   by matching each scan against the ``local_scans`` before it from the odometry's guess:
+   the filter's own relative poses there hold its pull onto the old map, which would hide
+   the loop's error (they are kept where the two agree on the current pose).
 5. **Correct** when an edge added since the last optimisation is off by more than
    ``min_correction_m`` / ``min_correction_rad``: the pose graph of every step's relative pose
    from the one before (``sigma_chain_*``) and every accepted loop (``sigma_loop_*``) is
@@ -56,10 +58,11 @@ class LoopConfig:
     """When and how loops are closed (see the module docstring)."""
 
     enabled: bool = True
-    every: int = 3
-    min_gap: int = 60
+    every_m: float = 2.0
+    min_gap_m: float = 40.0
     radius_m: float = 8.0
-    submap_scans: int = 10
+    submap_m: float = 8.0
+    submap_max: int = 20
     search_cell_m: float = 0.1
     search: MatchConfig = field(
         default_factory=lambda: MatchConfig(
@@ -82,7 +85,7 @@ class LoopConfig:
         )
     )
     local_scans: int = 5
-    rederive: int = 30
+    rederive_m: float = 25.0
     fine: MatchConfig = field(default_factory=MatchConfig)
     fine_beta: float = 5.0
     min_score: float = 0.55
@@ -99,12 +102,10 @@ class LoopConfig:
     redraw_rad: float = 0.0025
 
     def __post_init__(self) -> None:
-        for name in ("every", "min_gap", "submap_scans", "local_scans", "snapshot_every"):
+        for name in ("local_scans", "submap_max", "snapshot_every"):
             v = getattr(self, name)
             if int(v) != v or v < 1:
                 raise ConfigError(f"loops.{name}", f"must be an integer ≥ 1, got {v!r}")
-        if int(self.rederive) != self.rederive or self.rederive < 0:
-            raise ConfigError("loops.rederive", f"must be an integer ≥ 0, got {self.rederive!r}")
         positive = (
             "radius_m",
             "search_cell_m",
@@ -125,7 +126,14 @@ class LoopConfig:
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
                 raise ConfigError(f"loops.{name}", f"must be in [0, 1], got {v!r}")
-        for name in ("min_correction_m", "min_correction_rad"):
+        for name in (
+            "every_m",
+            "min_gap_m",
+            "submap_m",
+            "rederive_m",
+            "min_correction_m",
+            "min_correction_rad",
+        ):
             v = getattr(self, name)
             if not np.isfinite(v) or v < 0:
                 raise ConfigError(f"loops.{name}", f"must be a finite number ≥ 0, got {v!r}")
@@ -142,6 +150,7 @@ class History:
     scans: tuple[ScanInput, ...] = ()
     points: tuple[np.ndarray, ...] = ()
     chain: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    travel: np.ndarray = field(default_factory=lambda: np.zeros(0))
     loops: tuple[tuple[int, int, np.ndarray], ...] = ()
     snapshots: tuple[tuple[int, OccupancyGrid], ...] = ()
     last_try: int = 0
@@ -165,15 +174,19 @@ class History:
         if k % cfg.snapshot_every == 0:
             snaps = (*snaps, (k, grid))
         poses = np.vstack([self.poses, np.asarray(pose, dtype=np.float64)[None]])
-        chain = self.chain
+        chain, step_m = self.chain, 0.0
         if chain_z is not None:
             chain = np.vstack([chain, np.asarray(chain_z, dtype=np.float64)[None]])
+            step_m = float(np.hypot(chain_z[0], chain_z[1]))
+        last = float(self.travel[-1]) if self.travel.size else 0.0
+        travel = np.append(self.travel, last + step_m)
         return replace(
             self,
             poses=poses,
             scans=(*self.scans, scan),
             points=(*self.points, points),
             chain=chain,
+            travel=travel,
             snapshots=snaps,
         )
 
@@ -319,13 +332,16 @@ def rederived_chain(
     cfg: LoopConfig,
     grid_cfg: GridConfig,
 ) -> np.ndarray:
-    """``chain`` (every step's, the current one last) with the edges of the last ``rederive``
-    steps not yet redone replaced by scan-to-scan matching (each scan against the
+    """``chain`` (every step's, the current one last) with the edges of the last ``rederive_m``
+    of path not yet redone replaced by scan-to-scan matching (each scan against the
     ``local_scans`` before it, chained from the odometry's guess): where the filter pulled its
     estimate onto old map as the loop came into view, its relative poses hold that pull; these
-    do not."""
+    do not. Where both put the current step within ``min_correction_*`` of each other, there
+    was no pull and the filter's edges (scan-to-map, the more precise) stay."""
     k = hist.poses.shape[0]
-    start = max(hist.rederived + 1, k - cfg.rederive + 1, 1)
+    here = hist.travel[-1] + float(np.hypot(chain[-1, 0], chain[-1, 1]))
+    first = int(np.searchsorted(hist.travel, here - cfg.rederive_m, side="left"))
+    start = max(hist.rederived + 1, first, 1)
     if start > k:
         return chain
     q = np.vstack([hist.poses, hist.poses[-1:]])  # q[k] is filled below
@@ -341,6 +357,13 @@ def rederived_chain(
             out[i - 1] = between(q[i - 1], q[i])
         else:
             q[i] = compose(q[i - 1], chain[i - 1])
+    # the filter's last pose seen from where the window starts, by its own edges and by these
+    own = hist.poses[start - 1]
+    for z in chain[start - 1 : k]:
+        own = compose(own, z)
+    pull = between(own, q[k])
+    if np.hypot(pull[0], pull[1]) < cfg.min_correction_m and abs(pull[2]) < cfg.min_correction_rad:
+        return chain  # no pull worth a correction: the filter's edges are the better ones
     return out
 
 
@@ -358,23 +381,32 @@ def try_close(
     and any accepted loop recorded; poses optimised), the closure when the map was redrawn and
     the current step's edge from the previous one (``chain_z``, or redone)."""
     k = hist.poses.shape[0]  # the current step's index
-    if k - hist.last_try < cfg.every or k <= cfg.min_gap:
+    here = hist.travel[-1] + float(np.hypot(chain_z[0], chain_z[1]))  # path length so far
+    if here - hist.travel[hist.last_try] < cfg.every_m:
+        return hist, None, chain_z
+    n_old = int(np.searchsorted(hist.travel, here - cfg.min_gap_m, side="right"))
+    if n_old == 0:
         return hist, None, chain_z
     hist = replace(hist, last_try=k)
-    old_poses = hist.poses[: k - cfg.min_gap + 1]
-    d = np.hypot(old_poses[:, 0] - pose[0], old_poses[:, 1] - pose[1])
+    d = np.hypot(hist.poses[:n_old, 0] - pose[0], hist.poses[:n_old, 1] - pose[1])
     old = int(np.argmin(d))
     if d[old] > cfg.radius_m:
         return hist, None, chain_z
-    lo = max(0, old - cfg.submap_scans)
-    hi = min(k - cfg.min_gap + 1, old + cfg.submap_scans + 1)
-    m = match_scans(hist.scans[lo:hi], hist.poses[lo:hi], pose, points, cfg.search, cfg, grid_cfg)
+    lo = int(np.searchsorted(hist.travel, hist.travel[old] - cfg.submap_m, side="left"))
+    hi = min(
+        n_old, int(np.searchsorted(hist.travel, hist.travel[old] + cfg.submap_m, side="right"))
+    )
+    # at most submap_max scans, evenly along the path: the old map's density (how easily a
+    # wrong pose fits it) must not depend on how many scans the log takes per metre
+    pick = np.unique(np.linspace(lo, hi - 1, min(hi - lo, cfg.submap_max)).round().astype(int))
+    sub_scans = tuple(hist.scans[j] for j in pick)
+    m = match_scans(sub_scans, hist.poses[pick], pose, points, cfg.search, cfg, grid_cfg)
     if m is None or m.score < cfg.min_score or m.ambiguity > cfg.max_ambiguity:
         return hist, None, chain_z
     hist = replace(hist, loops=(*hist.loops, (old, k, between(hist.poses[old], m.pose))))
     poses = np.vstack([hist.poses, np.asarray(pose, dtype=np.float64)[None]])
     chain = np.vstack([hist.chain, np.asarray(chain_z, dtype=np.float64)[None]])
-    if cfg.rederive > 0:
+    if cfg.rederive_m > 0:
         chain = rederived_chain(hist, chain, scan, points, cfg, grid_cfg)
         hist = replace(hist, chain=chain[:-1], rederived=k)
         chain_z = chain[-1]
