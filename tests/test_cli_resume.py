@@ -80,6 +80,9 @@ def _start_and_stop(drive: dict[str, Path], out: Path, sig: int, at_least: int) 
     )
     store = partial_dir(out) / "store"
     deadline = time.monotonic() + 120
+    # the run is let go in 5 ms slices and held (SIGSTOP) while its checkpoint is read, so that
+    # a busy machine cannot let it finish between two looks (it does ~270 steps a second)
+    os.kill(proc.pid, signal.SIGSTOP)
     try:
         while True:
             assert proc.poll() is None, "the run ended before it was stopped"
@@ -90,8 +93,11 @@ def _start_and_stop(drive: dict[str, Path], out: Path, sig: int, at_least: int) 
             if ckpt is not None and ckpt.steps >= at_least:
                 break
             assert time.monotonic() < deadline, "no checkpoint appeared"
-            time.sleep(0.003)
+            os.kill(proc.pid, signal.SIGCONT)
+            time.sleep(0.005)
+            os.kill(proc.pid, signal.SIGSTOP)
         os.kill(proc.pid, sig)
+        os.kill(proc.pid, signal.SIGCONT)
         proc.wait(60)
     finally:
         if proc.poll() is None:
