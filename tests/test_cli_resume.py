@@ -77,6 +77,9 @@ def _start_and_stop(drive: dict[str, Path], out: Path, sig: int, at_least: int) 
         [sys.executable, "-m", "vizloc.cli", *map(str, _localize_args(drive, out))],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
+        # a test run started in the background (CI) has SIGINT ignored, which its children
+        # inherit; Ctrl-C must reach this one as it reaches a run in a terminal
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     store = partial_dir(out) / "store"
     deadline = time.monotonic() + 120
