@@ -19,8 +19,9 @@ from vizloc.slam.grid import (
 
 
 def _cells(x0: int, y0: int, x1: int, y1: int) -> list[tuple[int, int]]:
-    xs, ys, mask = bresenham(x0, y0, np.array([x1]), np.array([y1]))
-    return [(int(x), int(y)) for x, y in zip(xs[0][mask[0]], ys[0][mask[0]], strict=True)]
+    xs, ys, offsets = bresenham(x0, y0, np.array([x1]), np.array([y1]))
+    assert offsets.tolist() == [0, xs.size]
+    return [(int(x), int(y)) for x, y in zip(xs, ys, strict=True)]
 
 
 @pytest.mark.parametrize(
@@ -41,10 +42,10 @@ def test_bresenham_matches_hand_computed_cells(
 
 
 def test_bresenham_traces_many_beams_at_once_with_their_own_lengths() -> None:
-    xs, ys, mask = bresenham(2, 3, np.array([2, 7, 2]), np.array([3, 3, 0]))
-    assert mask.sum(axis=1).tolist() == [1, 6, 4]
-    assert xs[1][mask[1]].tolist() == [2, 3, 4, 5, 6, 7]
-    assert ys[2][mask[2]].tolist() == [3, 2, 1, 0]
+    xs, ys, offsets = bresenham(2, 3, np.array([2, 7, 2]), np.array([3, 3, 0]))
+    assert offsets.tolist() == [0, 1, 7, 11]
+    assert xs[1:7].tolist() == [2, 3, 4, 5, 6, 7]
+    assert ys[7:11].tolist() == [3, 2, 1, 0]
 
 
 CFG = GridConfig(

@@ -115,25 +115,28 @@ def bresenham(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Cells of the lines from ``(x0, y0)`` to each ``(x1[b], y1[b])``, both ends included.
 
-    Returns ``(xs, ys, mask)``, each ``(B, L_max + 1)``: cell ``k`` of beam ``b`` is
-    ``(xs[b, k], ys[b, k])`` where ``mask[b, k]`` (``k ≤ L_b``); ``k = L_b`` is the end cell.
+    Returns ``(xs, ys, offsets)``: the cells of every beam one after the other, beam ``b``'s
+    being ``xs[offsets[b]:offsets[b + 1]]`` (``ys`` likewise), its end cell last; ``offsets``
+    is ``(B + 1,)``. (Ragged, not padded to the longest beam: a scan's ranges vary a lot.)
     """
     x1 = np.asarray(x1, dtype=np.int64).reshape(-1)
     y1 = np.asarray(y1, dtype=np.int64).reshape(-1)
     dx, dy = x1 - x0, y1 - y0
     adx, ady = np.abs(dx), np.abs(dy)
     length = np.maximum(adx, ady)
-    minor = np.minimum(adx, ady)
-    l_max = int(length.max()) if length.size else 0
-    k = np.arange(l_max + 1, dtype=np.int64)[None, :]
-    mask = k <= length[:, None]
-    denom = np.maximum(length, 1)[:, None]
-    minor_off = (2 * k * minor[:, None] + denom) // (2 * denom)
-    x_major = (adx >= ady)[:, None]
-    sx, sy = np.sign(dx)[:, None], np.sign(dy)[:, None]
-    xs = x0 + sx * np.where(x_major, k, minor_off)
-    ys = y0 + sy * np.where(x_major, minor_off, k)
-    return xs, ys, mask
+    offsets = np.zeros(length.size + 1, dtype=np.int64)
+    np.cumsum(length + 1, out=offsets[1:])
+    beam = np.repeat(np.arange(length.size), length + 1)
+    k = (np.arange(offsets[-1]) - offsets[beam]).astype(np.float64)
+    # step k moves round-half-up(k·|d|/L) cells along each axis (k along the major one), away
+    # from the start: floor((k·|d|)/L + ½) in float64 is exact (a quotient of integers this
+    # small is never within an ulp of a half) and far faster than integer floor division
+    denom = np.maximum(length, 1).astype(np.float64)[beam]
+    off_x = np.floor(k * adx[beam] / denom + 0.5).astype(np.int64)
+    off_y = np.floor(k * ady[beam] / denom + 0.5).astype(np.int64)
+    xs = x0 + np.sign(dx)[beam] * off_x
+    ys = y0 + np.sign(dy)[beam] * off_y
+    return xs, ys, offsets
 
 
 def beam_endpoints(pose: np.ndarray, ranges_m: np.ndarray, angles_rad: np.ndarray) -> np.ndarray:
@@ -185,13 +188,12 @@ def _scan_cells(
         start = grown.cell_of(pose[:2])
         end_cells = grown.cell_of(ends)
     w = grown.shape[1]
-    xs, ys, mask = bresenham(int(start[0]), int(start[1]), end_cells[:, 0], end_cells[:, 1])
-    length = mask.sum(axis=1) - 1
+    xs, ys, offsets = bresenham(int(start[0]), int(start[1]), end_cells[:, 0], end_cells[:, 1])
     flat = ys * w + xs
-    is_end = np.zeros_like(mask)
-    is_end[np.arange(mask.shape[0]), length] = True
-    free_idx = flat[mask & ~(is_end & hit[:, None])]
-    occ_idx = flat[is_end & hit[:, None]]
+    free = np.ones(flat.size, dtype=bool)
+    free[offsets[1:][hit] - 1] = False  # a hit beam's end cell is occupied, not free
+    free_idx = flat[free]
+    occ_idx = (end_cells[:, 1] * w + end_cells[:, 0])[hit]
     return grown, free_idx, occ_idx
 
 
