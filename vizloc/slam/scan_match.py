@@ -152,6 +152,11 @@ def endpoint_cells(
     return ix, iy
 
 
+def field_reach_cells(sigma_m: float, cell_m: float) -> int:
+    """Cells from an obstacle beyond which the field (:func:`field_from_distance`) is 0."""
+    return int(np.ceil(sigma_m * np.sqrt(2.0 * np.log(510.0)) / cell_m))
+
+
 def match_window(
     poses: np.ndarray,
     points: np.ndarray,
@@ -159,18 +164,47 @@ def match_window(
     origin_xy_m: tuple[float, float],
     cfg: MatchConfig,
     extra_cells: int = 0,
+    extra_yaw_rad: float = 0.0,
+    sigma_m: float | None = None,
 ) -> tuple[int, int, int, int]:
-    """Grid-cell window ``(col0, row0, col1, row1)`` holding every shifted endpoint (plus
-    ``extra_cells`` on each side)."""
-    reach = float(np.hypot(points[:, 0], points[:, 1]).max()) if points.size else 0.0
-    margin = int(cfg.xy_offsets_cells().max()) + 2 + extra_cells
-    lo = np.floor((poses[:, :2].min(axis=0) - reach - np.asarray(origin_xy_m)) / cell_m)
-    hi = np.ceil((poses[:, :2].max(axis=0) + reach - np.asarray(origin_xy_m)) / cell_m)
+    """Grid-cell window ``(col0, row0, col1, row1)`` holding every shifted endpoint of every
+    pose ``(N, 3)`` (``extra_cells`` and ``extra_yaw_rad`` more shift on each side, e.g. a
+    coarse search before this one), plus the reach of the widest field read off it (``sigma_m``,
+    default ``cfg.sigma_m``), so that the field at every endpoint is the whole map's.
+
+    The endpoints' box is the poses' box plus the box of the body points rotated over the
+    poses' yaw span and the window's (sampled every 0.05 rad, plus the arcs' bulge past the
+    samples): a scan's end points fill about a fifth of the square of its longest beam."""
+    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
+    sigma = cfg.sigma_m if sigma_m is None else max(sigma_m, cfg.sigma_m)
+    margin = int(cfg.xy_offsets_cells().max()) + extra_cells + field_reach_cells(sigma, cell_m)
+    margin += 2
+    lo = poses[:, :2].min(axis=0)
+    hi = poses[:, :2].max(axis=0)
+    if points.size:
+        reach = float(np.hypot(points[:, 0], points[:, 1]).max())
+        rel = (poses[:, 2] - poses[0, 2] + np.pi) % (2 * np.pi) - np.pi
+        half = float(cfg.yaw_offsets_rad().max()) + extra_yaw_rad
+        a0 = poses[0, 2] + rel.min() - half
+        a1 = poses[0, 2] + rel.max() + half
+        if a1 - a0 >= np.pi / 2:
+            lo, hi = lo - reach, hi + reach
+        else:
+            n = max(2, int(np.ceil((a1 - a0) / 0.05)) + 1)
+            a = np.linspace(a0, a1, n)[:, None]
+            c, s = np.cos(a), np.sin(a)
+            wx = c * points[None, :, 0] - s * points[None, :, 1]
+            wy = s * points[None, :, 0] + c * points[None, :, 1]
+            bulge = reach * (1.0 - np.cos(0.5 * (a1 - a0) / (n - 1)))
+            lo = lo + np.array([wx.min(), wy.min()]) - bulge
+            hi = hi + np.array([wx.max(), wy.max()]) + bulge
+    c_lo = np.floor((lo - np.asarray(origin_xy_m)) / cell_m)
+    c_hi = np.ceil((hi - np.asarray(origin_xy_m)) / cell_m)
     return (
-        int(lo[0]) - margin,
-        int(lo[1]) - margin,
-        int(hi[0]) + margin + 1,
-        int(hi[1]) + margin + 1,
+        int(c_lo[0]) - margin,
+        int(c_lo[1]) - margin,
+        int(c_hi[0]) + margin + 1,
+        int(c_hi[1]) + margin + 1,
     )
 
 
@@ -180,9 +214,13 @@ def window_distance(
     points: np.ndarray,
     cfg: MatchConfig,
     extra_cells: int = 0,
+    extra_yaw_rad: float = 0.0,
+    sigma_m: float | None = None,
 ) -> tuple[np.ndarray, tuple[int, int]]:
     """:func:`distance_map` over the :func:`match_window` of ``poses`` (clipped to the grid)."""
-    c0, r0, c1, r1 = match_window(poses, points, grid.cell_m, grid.origin_xy_m, cfg, extra_cells)
+    c0, r0, c1, r1 = match_window(
+        poses, points, grid.cell_m, grid.origin_xy_m, cfg, extra_cells, extra_yaw_rad, sigma_m
+    )
     h, w = grid.shape
     window = (max(c0, 0), max(r0, 0), max(min(c1, w), 1), max(min(r1, h), 1))
     return distance_map(grid, cfg, window)
