@@ -6,7 +6,9 @@
 * the particles, a point cloud coloured by normalised weight (as visual runs), placed at the
   estimate with the points relative to it (viser sends points as float16);
 * the SLAM (red), dead-reckoning (orange) and truth (green) trails: fixed buffers of one segment
-  per step, sent once per run; showing step k collapses the segments after k onto point k;
+  per step, sent once per run; showing step k collapses the segments after k onto point k. The
+  SLAM trail is the trajectory as known at step k: the corrected poses of the last loop closure
+  at or before k (``corrected_poses``), then the estimates after it;
 * the current scan rays from the estimate to each beam's return (cyan), and the estimate's frame.
 
 Positions are map-frame metres (the first scan at the origin), z up. The grid image's rows are
@@ -42,7 +44,7 @@ SLAM_RGB = (217, 45, 32)
 DR_RGB = (247, 144, 9)
 TRUTH_RGB = (18, 183, 106)
 SCAN_RGB = (6, 174, 212)
-_TRAIL_FIELDS = ("best_pose", "dead_reckoning")
+_TRAIL_FIELDS = ("best_pose", "dead_reckoning", "corrected_poses")
 
 
 def grid_texture(units_img: np.ndarray) -> np.ndarray:
@@ -83,6 +85,8 @@ class SlamLayers:
         self._known = 0
         self._xy: dict[str, np.ndarray] = {}
         self._full: dict[str, np.ndarray] = {}
+        self._closures: list[tuple[int, np.ndarray]] = []  # (step, corrected xy of steps ≤ it)
+        self._bent: tuple[int, np.ndarray] | None = None  # (closure index, its SLAM segments)
         self._trails: dict[str, viser.LineSegmentsHandle] = {}
         self._grid: viser.ImageHandle | None = None
         self._grid_key: tuple[Any, ...] | None = None
@@ -101,12 +105,16 @@ class SlamLayers:
             truth = rec.get("truth_map_pose")
             if truth is not None:
                 self._xy["truth"][k] = truth[:2]
+            corrected = rec.get("corrected_poses")
+            if corrected is not None:
+                self._closures.append((k, np.asarray(corrected, dtype=np.float64)[:, :2]))
         self._known = n
 
     def _set_trails(self, store: RunStore, capacity: int) -> None:
         n = len(store)
         self.capacity = max(capacity, n, 1)
         self._xy = {k: np.full((self.capacity, 2), np.nan) for k in ("slam", "dr", "truth")}
+        self._closures = []
         self._read_trails(store, 0, n)
         self._refill(n)
         scene = self.server.scene
@@ -126,6 +134,24 @@ class SlamLayers:
 
     def _refill(self, n: int) -> None:
         self._full = {k: segments(_filled(v, n), TRAIL_Z_M) for k, v in self._xy.items()}
+        self._bent = None
+
+    def _trail(self, name: str, k: int) -> np.ndarray:
+        """All segments of trail ``name`` as known at step ``k`` (see the module docstring)."""
+        if name != "slam":
+            return self._full[name]
+        last = -1
+        for i, (step, _) in enumerate(self._closures):
+            if step <= k:
+                last = i
+        if last < 0:
+            return self._full["slam"]
+        if self._bent is None or self._bent[0] != last:
+            xy = self._xy["slam"].copy()
+            corrected = self._closures[last][1]
+            xy[: len(corrected)] = corrected
+            self._bent = (last, segments(_filled(xy, self._known), TRAIL_Z_M))
+        return self._bent[1]
 
     # -- per step --------------------------------------------------------------------------
     def _show_grid(self, store: RunStore, k: int) -> None:
@@ -187,7 +213,7 @@ class SlamLayers:
         with self.server.atomic():
             self._show_grid(store, k)
             for name, handle in self._trails.items():
-                handle.points = collapsed(self._full[name], k)
+                handle.points = collapsed(self._trail(name, k), k)
             if self._cloud is None or len(pts) != self._n:
                 self._cloud = scene.add_point_cloud(
                     "/slam/particles",

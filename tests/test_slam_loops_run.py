@@ -11,6 +11,8 @@ import numpy as np
 import pytest
 
 from app.routes.slam import slam_series, slam_step_json
+from app.scene import Presenter
+from app.testing import free_port
 from vizloc.slam.params import config_from_mapping
 from vizloc.slam.pf_slam import SlamStep
 from vizloc.slam.replay import grid_at
@@ -102,3 +104,32 @@ def test_the_dashboard_series_and_step_carry_the_closures(run_dir: Path) -> None
             == recs[k]["loop_step"]
         )
         assert slam_step_json(store, 1, store.read(1), False)["loop_closed_with"] is None
+
+
+def test_the_viser_slam_trail_follows_the_corrections(run_dir: Path) -> None:
+    recs = _records(run_dir)
+    c = next(k for k, r in enumerate(recs) if r["corrected_poses"] is not None)
+    online = np.array([r["best_pose"][:2] for r in recs])
+    corrected = np.asarray(recs[c]["corrected_poses"])[:, :2]
+    assert np.abs(corrected - online[: c + 1]).max() > 1e-3  # the closure moved the path
+    presenter = Presenter("127.0.0.1", free_port())
+    try:
+        with RunStore.open(run_dir / "store") as store:
+            n = len(store)
+            presenter.show_slam("loops", store, c - 1, n)
+            layers = presenter._slam
+            assert layers is not None
+            before = np.asarray(layers._trails["slam"].points)[:, 1, :2]
+            np.testing.assert_allclose(before[: c - 1], online[1:c], atol=1e-4)
+            presenter.show_slam("loops", store, c, n)
+            at = np.asarray(layers._trails["slam"].points)[:, 1, :2]
+            np.testing.assert_allclose(at[:c], corrected[1:], atol=1e-4)
+            # past the last closure: its poses, then the estimates after it
+            last = max(k for k, r in enumerate(recs) if r["corrected_poses"] is not None)
+            presenter.show_slam("loops", store, n - 1, n)
+            end = np.asarray(layers._trails["slam"].points)[:, 1, :2]
+            final = np.asarray(recs[last]["corrected_poses"])[:, :2]
+            np.testing.assert_allclose(end[:last], final[1:], atol=1e-4)
+            np.testing.assert_allclose(end[last:], online[last + 1 :], atol=1e-4)
+    finally:
+        presenter.stop()
