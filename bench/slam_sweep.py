@@ -21,6 +21,7 @@ import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -40,25 +41,60 @@ def goal_m(name: str) -> float:
     return 0.25 if name == "intel_raw" else 0.3
 
 
-def one(overrides: str, name: str, seed: int) -> tuple[str, int, float, float]:
-    """``(log, seed, ATE RMSE, seconds)`` of one whole-log run (the final trajectory: loop
-    closures correct the estimates before them)."""
+def one(overrides: str, name: str, seed: int) -> dict[str, Any]:
+    """One whole-log run: ``log``, ``seed``, ``ate_m`` (the final trajectory: loop closures
+    correct the estimates before them), ``dr_ate_m`` (dead reckoning), ``scans``, ``seconds``."""
     cfg = config_from_mapping(json.loads(overrides))
     scans, _ = open_log(log_path(name))
     if name != "intel_raw":
         rng = np.random.default_rng([seed, 1])
         scans = add_odometry_noise(scans, CARMEN_NOISE.sigma_xy_m, CARMEN_NOISE.sigma_yaw_rad, rng)
     t0 = time.perf_counter()
-    est, truth = [], []
+    est, dr, truth = [], [], []
     for _, rec in run(scans, cfg, np.random.default_rng(seed)):
         if rec.corrected_poses is not None:  # a loop closure moved the earlier estimates
             est[: len(rec.corrected_poses) - 1] = list(rec.corrected_poses[:-1, :2])
         est.append(rec.best_pose[:2])
+        dr.append(rec.dead_reckoning[:2])
         truth.append(rec.truth_pose[:2] if rec.truth_pose is not None else (np.nan, np.nan))
-    e, t = np.array(est), np.array(truth)
+    secs = time.perf_counter() - t0
+    e, d, t = np.array(est), np.array(dr), np.array(truth)
     has = np.isfinite(t[:, 0])
     ate, _ = ate_rmse(e[has], t[has])
-    return name, seed, float(ate), time.perf_counter() - t0
+    dr_ate, _ = ate_rmse(d[has], t[has])
+    return {
+        "log": name,
+        "seed": seed,
+        "ate_m": float(ate),
+        "dr_ate_m": float(dr_ate),
+        "scans": len(est),
+        "seconds": secs,
+    }
+
+
+def readme_table(overrides: str, specs: list[str], runs: list[dict[str, Any]]) -> str:
+    """The runs of one sweep as Markdown, a row per log."""
+    by_log: dict[str, list[dict[str, Any]]] = {}
+    for r in runs:
+        by_log.setdefault(r["log"], []).append(r)
+    rows = [
+        "| log | scans | ATE RMSE by seed | mean / worst | runs ≤ goal | dead reckoning, mean |",
+        "|---|---:|---|---:|---:|---:|",
+    ]
+    for name, rs in by_log.items():
+        ates = [r["ate_m"] for r in rs]
+        each = ", ".join(f"{r['seed']}: {r['ate_m']:.3f}" for r in rs)
+        ok = sum(a <= goal_m(name) for a in ates)
+        dr = np.mean([r["dr_ate_m"] for r in rs])
+        rows.append(
+            f"| {name} | {rs[0]['scans']} | {each} m | {np.mean(ates):.3f} / {max(ates):.3f} m "
+            f"| {ok} of {len(ates)} ≤ {goal_m(name)} m | {dr:.2f} m |"
+        )
+    return (
+        f"Produced by `python bench/slam_sweep.py '{overrides}' {' '.join(specs)} --readme "
+        "README.md`; CARMEN logs with odometry noise "
+        "σ 0.03 m / 0.01 rad, the final trajectory's ATE.\n\n" + "\n".join(rows) + "\n"
+    )
 
 
 def parse_runs(specs: list[str]) -> list[tuple[str, int]]:
@@ -80,6 +116,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("overrides", help="JSON object of SlamConfig overrides ('{}': the defaults)")
     ap.add_argument("runs", nargs="+", help="LOG:SEEDS, e.g. aces:0-4")
     ap.add_argument("--jobs", type=int, default=2, help="runs at a time (processes)")
+    ap.add_argument("--readme", help="put the table between the README's slam-other markers")
     args = ap.parse_args(argv)
     try:
         config_from_mapping(json.loads(args.overrides))
@@ -90,17 +127,32 @@ def main(argv: list[str] | None = None) -> int:
         if not log_path(name).is_file():
             ap.error(f"{name}: no such log ({log_path(name)})")
     results: dict[str, list[float]] = {}
+    done: list[dict[str, Any]] = []
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         futures = [pool.submit(one, args.overrides, n, s) for n, s in runs]
         for f in futures:
-            name, seed, ate, secs = f.result()
-            results.setdefault(name, []).append(ate)
-            print(f"{name} seed {seed}: ATE {ate:.3f} m ({secs:.0f} s)", flush=True)
+            r = f.result()
+            done.append(r)
+            results.setdefault(r["log"], []).append(r["ate_m"])
+            print(
+                f"{r['log']} seed {r['seed']}: ATE {r['ate_m']:.3f} m, dead reckoning "
+                f"{r['dr_ate_m']:.2f} m ({r['seconds']:.0f} s)",
+                flush=True,
+            )
     for name, ates in results.items():
         ok = sum(a <= goal_m(name) for a in ates)
         print(
             f"{name}: mean {np.mean(ates):.3f} m, worst {np.max(ates):.3f} m, "
             f"{ok}/{len(ates)} runs ≤ {goal_m(name)} m   {args.overrides}"
+        )
+    if args.readme:
+        from vizloc.evaluate import replace_between_markers
+
+        replace_between_markers(
+            Path(args.readme),
+            readme_table(args.overrides, args.runs, done),
+            "<!-- slam-other:start -->",
+            "<!-- slam-other:end -->",
         )
     return 0
 

@@ -154,6 +154,29 @@ def test_a_featureless_corridor_is_not_a_loop() -> None:
     assert hist2.loops == ()
 
 
+def test_a_corridor_of_repeating_doors_a_period_off_is_not_a_loop_when_verified() -> None:
+    # doors every 3 m on both walls: a drift of one period puts the scan on a perfect twin of
+    # the place, more than the wide search's reach (1.4 m) from the true one
+    doors = [(3.0 * i, s, 3.0 * i + 2.0, s) for i in range(-40, 40) for s in (-1.0, 1.0)]
+    walls = np.asarray(doors, dtype=np.float64)
+    out = np.stack([np.arange(50) * 0.5, np.zeros(50), np.zeros(50)], axis=-1)
+    back = np.stack([out[-1, 0] - np.arange(1, 51) * 0.5, np.zeros(50), np.full(50, np.pi)], -1)
+    truth = np.vstack([out, back])
+    scans = simulate(truth, walls)
+    k = 80  # back at x = 9.5 m, where step 19 was on the way out
+    drifted = truth[k] + np.array([3.0, 0.0, 0.0])
+    for verify, loops in ((False, 1), (True, 0)):
+        cfg = replace(CFG, verify=verify)  # the default verifies
+        hist = _history(scans[:k], truth[:k], cfg)
+        hist2, _, _ = try_close(hist, drifted, np.zeros(3), scans[k], _points(scans[k]), cfg, GRID)
+        assert len(hist2.loops) == loops
+        if loops:  # unverified, the twin is taken: the loop edge is a period off the truth
+            old, new, z = hist2.loops[0]
+            assert new == k
+            err = z - between(truth[old], truth[k])
+            assert abs(abs(err[0]) - 3.0) < 0.2
+
+
 def test_endpoint_grid_marks_only_end_points(two_laps) -> None:  # type: ignore[no-untyped-def]
     truth, scans = two_laps
     g = endpoint_grid(tuple(scans[:1]), truth[:1], truth[0], 30.0, GRID)
@@ -191,7 +214,14 @@ def test_grid_change_lists_changed_cells_or_everything_after_growth() -> None:
 
 @pytest.mark.parametrize(
     ("field", "value"),
-    [("every_m", -1.0), ("radius_m", -1.0), ("min_score", 1.5), ("min_correction_m", float("nan"))],
+    [
+        ("every_m", -1.0),
+        ("radius_m", -1.0),
+        ("min_score", 1.5),
+        ("min_correction_m", float("nan")),
+        ("verify_cell_m", 0.0),
+        ("verify_max_ambiguity", 1.2),
+    ],
 )
 def test_bad_loop_parameters_name_the_field(field: str, value: float) -> None:
     with pytest.raises(ConfigError, match=f"loops.{field}"):

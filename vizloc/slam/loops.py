@@ -15,7 +15,12 @@ the same at 0.1 m or 1 m between scans) and, every ``every_m`` of path:
    its peak; the matched pose is the mean of ``exp(fine_beta·C/255)`` over the fine window.
 3. **Accept** when the match explains the scan (mean field per beam ≥ ``min_score``) and has
    no rival (the best score farther than ``rival_m`` from the peak is below
-   ``max_ambiguity`` × the peak's): a corridor's length is not a loop.
+   ``max_ambiguity`` × the peak's): a corridor's length is not a loop. With ``verify``, nor
+   may a twin beyond the wide window: over a window seven times as wide on coarse cells
+   (``verify_search``: ±10 m on 0.4 m cells), the best score more than ``rival_m`` past the
+   wide window's reach must stay below ``verify_max_ambiguity`` × the score at the match. Where
+   the drift exceeds the wide window (MIT's infinite corridor after 700 m: 14 m), a corridor of
+   repeating doors otherwise offers a false loop at the nearest twin.
 4. **Redo the last steps' relative poses** (the last ``rederive_m`` of path, each step once)
    by matching each scan against the ``local_scans`` before it from the odometry's guess:
    the filter's own relative poses there hold its pull onto the old map, which would hide
@@ -84,6 +89,19 @@ class LoopConfig:
             beam_stride=2,
         )
     )
+    verify: bool = True
+    verify_cell_m: float = 0.4
+    verify_max_ambiguity: float = 0.97
+    verify_search: MatchConfig = field(
+        default_factory=lambda: MatchConfig(
+            shifts_xy=51,
+            step_xy_cells=1,
+            shifts_yaw=31,
+            step_yaw_rad=0.01,
+            sigma_m=0.4,
+            beam_stride=4,
+        )
+    )
     local_scans: int = 5
     rederive_m: float = 25.0
     fine: MatchConfig = field(default_factory=MatchConfig)
@@ -109,6 +127,7 @@ class LoopConfig:
         positive = (
             "radius_m",
             "search_cell_m",
+            "verify_cell_m",
             "fine_beta",
             "rival_m",
             "sigma_chain_xy_m",
@@ -122,7 +141,7 @@ class LoopConfig:
             v = getattr(self, name)
             if not np.isfinite(v) or v <= 0:
                 raise ConfigError(f"loops.{name}", f"must be a finite number > 0, got {v!r}")
-        for name in ("min_score", "max_ambiguity"):
+        for name in ("min_score", "max_ambiguity", "verify_max_ambiguity"):
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
                 raise ConfigError(f"loops.{name}", f"must be in [0, 1], got {v!r}")
@@ -232,6 +251,7 @@ class Match:
     pose: np.ndarray
     score: float
     ambiguity: float
+    far_rival: float = 0.0
 
 
 def match_scans(
@@ -264,6 +284,9 @@ def match_scans(
     far = (xy[None, :, None] - wide.shift[0, 1]) ** 2 + (xy[None, None, :] - wide.shift[0, 0]) ** 2
     rivals = np.where(np.broadcast_to(far > cfg.rival_m**2, scores.shape), scores, 0.0)
     ambiguity = float(rivals.max()) / peak
+    far = 0.0
+    if cfg.verify and search is cfg.search:
+        far = _far_rival(scans, poses, p, points, wide.shift[0], cfg, grid_cfg)
     centre = apply_shift(p, wide.shift)
     fine_size = 2.0 * (reach + cfg.fine.shifts_xy * cfg.fine.step_xy_cells * grid_cfg.cell_m + 1.0)
     sub = endpoint_grid(scans, poses, centre[0], fine_size, grid_cfg)
@@ -277,7 +300,36 @@ def match_scans(
     offs = np.stack([ii.reshape(-1), jj.reshape(-1), kk.reshape(-1)], axis=-1)
     matched = apply_shift(centre, (q @ offs)[None])[0]
     score = float(fine.score[0]) / (255.0 * points.shape[0])
-    return Match(matched, score, ambiguity)
+    return Match(matched, score, ambiguity, far)
+
+
+def _far_rival(
+    scans: tuple[ScanInput, ...],
+    poses: np.ndarray,
+    p: np.ndarray,
+    points: np.ndarray,
+    shift: np.ndarray,
+    cfg: LoopConfig,
+    grid_cfg: GridConfig,
+) -> float:
+    """The best score more than ``rival_m`` beyond the wide search's reach from its peak
+    ``shift``, over the much wider, coarser ``verify_search``, relative to the score there."""
+    v = cfg.verify_search
+    reach = float(np.max(np.hypot(points[:, 0], points[:, 1])))
+    size = 2.0 * (reach + v.shifts_xy * v.step_xy_cells * cfg.verify_cell_m + 1.0)
+    sub = endpoint_grid(scans, poses, p[0], size, replace(grid_cfg, cell_m=cfg.verify_cell_m))
+    few = points[:: v.beam_stride]
+    dist, corner = window_distance(sub, p, few, v)
+    res = correlate(p, few, field_of(dist, corner, sub, v.sigma_m), v)
+    scores = res.scores[0].astype(np.float64)
+    xy = v.xy_offsets_cells() * cfg.verify_cell_m
+    d2 = (xy[None, :, None] - shift[1]) ** 2 + (xy[None, None, :] - shift[0]) ** 2
+    d2 = np.broadcast_to(d2, scores.shape)
+    near = cfg.rival_m + cfg.verify_cell_m
+    here = float(np.where(d2 <= near**2, scores, 0.0).max())
+    w = cfg.search.shifts_xy // 2 * cfg.search.step_xy_cells * cfg.search_cell_m
+    far = float(np.where(d2 > (w + cfg.rival_m) ** 2, scores, 0.0).max())
+    return far / here if here > 0 else 1.0
 
 
 def _edges(
@@ -402,6 +454,8 @@ def try_close(
     sub_scans = tuple(hist.scans[j] for j in pick)
     m = match_scans(sub_scans, hist.poses[pick], pose, points, cfg.search, cfg, grid_cfg)
     if m is None or m.score < cfg.min_score or m.ambiguity > cfg.max_ambiguity:
+        return hist, None, chain_z
+    if m.far_rival > cfg.verify_max_ambiguity:
         return hist, None, chain_z
     hist = replace(hist, loops=(*hist.loops, (old, k, between(hist.poses[old], m.pose))))
     poses = np.vstack([hist.poses, np.asarray(pose, dtype=np.float64)[None]])
