@@ -343,14 +343,8 @@ def _match(
     """Coarse (optional, wider steps, smoother field, fewer beams) then fine correlation; each
     particle moves to its best shift (under the motion prior when ``means`` is given).
     Returns the moved particles and the fine result."""
-    if cfg.coarse_search:
-        c = cfg.coarse
-        extra, extra_yaw = int(c.xy_offsets_cells().max()), float(c.yaw_offsets_rad().max())
-        dist, corner = window_distance(
-            grid, particles, points, cfg.match, extra, extra_yaw, c.sigma_m
-        )
-    else:
-        dist, corner = window_distance(grid, particles, points, cfg.match)
+    before = cfg.coarse if cfg.coarse_search else None
+    dist, corner = window_distance(grid, particles, points, cfg.match, before)
     if cfg.coarse_search:
         lf = field_of(dist, corner, grid, cfg.coarse.sigma_m)
         sub = points[:: cfg.coarse.beam_stride]

@@ -69,14 +69,7 @@ def propose(
 ) -> Proposal:
     """Draw every particle from its prediction ``means`` ``(N, 3)`` (see the module docstring);
     ``coarse`` (or None) is the centring window."""
-    if coarse is None:
-        dist, corner = window_distance(grid, means, points, match)
-    else:
-        extra, extra_yaw = (
-            int(coarse.xy_offsets_cells().max()),
-            float(coarse.yaw_offsets_rad().max()),
-        )
-        dist, corner = window_distance(grid, means, points, match, extra, extra_yaw, coarse.sigma_m)
+    dist, corner = window_distance(grid, means, points, match, coarse)
     centres = means
     if coarse is not None:
         lf = field_of(dist, corner, grid, coarse.sigma_m)

@@ -163,20 +163,22 @@ def match_window(
     cell_m: float,
     origin_xy_m: tuple[float, float],
     cfg: MatchConfig,
-    extra_cells: int = 0,
-    extra_yaw_rad: float = 0.0,
-    sigma_m: float | None = None,
+    before: MatchConfig | None = None,
 ) -> tuple[int, int, int, int]:
     """Grid-cell window ``(col0, row0, col1, row1)`` holding every shifted endpoint of every
-    pose ``(N, 3)`` (``extra_cells`` and ``extra_yaw_rad`` more shift on each side, e.g. a
-    coarse search before this one), plus the reach of the widest field read off it (``sigma_m``,
-    default ``cfg.sigma_m``), so that the field at every endpoint is the whole map's.
+    pose ``(N, 3)`` (after the shifts of a search ``before`` this one too, e.g. a coarse
+    centring), plus the reach of the widest field read off it, so that the field at every
+    endpoint is the whole map's.
 
     The endpoints' box is the poses' box plus the box of the body points rotated over the
     poses' yaw span and the window's (sampled every 0.05 rad, plus the arcs' bulge past the
     samples): a scan's end points fill about a fifth of the square of its longest beam."""
     poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
-    sigma = cfg.sigma_m if sigma_m is None else max(sigma_m, cfg.sigma_m)
+    extra_cells, extra_yaw_rad, sigma = 0, 0.0, cfg.sigma_m
+    if before is not None:
+        extra_cells = int(before.xy_offsets_cells().max())
+        extra_yaw_rad = float(before.yaw_offsets_rad().max())
+        sigma = max(sigma, before.sigma_m)
     margin = int(cfg.xy_offsets_cells().max()) + extra_cells + field_reach_cells(sigma, cell_m)
     margin += 2
     lo = poses[:, :2].min(axis=0)
@@ -213,14 +215,10 @@ def window_distance(
     poses: np.ndarray,
     points: np.ndarray,
     cfg: MatchConfig,
-    extra_cells: int = 0,
-    extra_yaw_rad: float = 0.0,
-    sigma_m: float | None = None,
+    before: MatchConfig | None = None,
 ) -> tuple[np.ndarray, tuple[int, int]]:
     """:func:`distance_map` over the :func:`match_window` of ``poses`` (clipped to the grid)."""
-    c0, r0, c1, r1 = match_window(
-        poses, points, grid.cell_m, grid.origin_xy_m, cfg, extra_cells, extra_yaw_rad, sigma_m
-    )
+    c0, r0, c1, r1 = match_window(poses, points, grid.cell_m, grid.origin_xy_m, cfg, before)
     h, w = grid.shape
     window = (max(c0, 0), max(r0, 0), max(min(c1, w), 1), max(min(r1, h), 1))
     return distance_map(grid, cfg, window)
