@@ -50,6 +50,7 @@ from vizloc.slam.motion import between, compose
 from vizloc.slam.pose_graph import Edges, optimize, residuals
 from vizloc.slam.scan_match import (
     MatchConfig,
+    MatchResult,
     apply_shift,
     correlate,
     field_of,
@@ -269,13 +270,8 @@ def match_scans(
     if points.shape[0] < 10 or len(scans) == 0:
         return None
     reach = float(np.max(np.hypot(points[:, 0], points[:, 1])))
-    coarse_cfg = replace(grid_cfg, cell_m=cfg.search_cell_m)
-    size = 2.0 * (reach + search.shifts_xy * search.step_xy_cells * cfg.search_cell_m + 1.0)
-    sub = endpoint_grid(scans, poses, guess, size, coarse_cfg)
     p = np.asarray(guess, dtype=np.float64)[None]
-    few = points[:: search.beam_stride]
-    dist, corner = window_distance(sub, p, few, search)
-    wide = correlate(p, few, field_of(dist, corner, sub, search.sigma_m), search)
+    wide = _search_end_points(scans, poses, p, points, search, cfg.search_cell_m, grid_cfg)
     scores = wide.scores[0].astype(np.float64)
     peak = float(wide.score[0])
     if peak <= 0:
@@ -303,6 +299,25 @@ def match_scans(
     return Match(matched, score, ambiguity, far)
 
 
+def _search_end_points(
+    scans: tuple[ScanInput, ...],
+    poses: np.ndarray,
+    p: np.ndarray,
+    points: np.ndarray,
+    search: MatchConfig,
+    cell_m: float,
+    grid_cfg: GridConfig,
+) -> MatchResult:
+    """The ``search`` window around pose ``p`` ``(1, 3)`` (every ``beam_stride``-th beam)
+    against the end points of ``scans`` drawn at ``poses`` on ``cell_m`` cells."""
+    reach = float(np.max(np.hypot(points[:, 0], points[:, 1])))
+    size = 2.0 * (reach + search.shifts_xy * search.step_xy_cells * cell_m + 1.0)
+    sub = endpoint_grid(scans, poses, p[0], size, replace(grid_cfg, cell_m=cell_m))
+    few = points[:: search.beam_stride]
+    dist, corner = window_distance(sub, p, few, search)
+    return correlate(p, few, field_of(dist, corner, sub, search.sigma_m), search)
+
+
 def _far_rival(
     scans: tuple[ScanInput, ...],
     poses: np.ndarray,
@@ -315,12 +330,7 @@ def _far_rival(
     """The best score more than ``rival_m`` beyond the wide search's reach from its peak
     ``shift``, over the much wider, coarser ``verify_search``, relative to the score there."""
     v = cfg.verify_search
-    reach = float(np.max(np.hypot(points[:, 0], points[:, 1])))
-    size = 2.0 * (reach + v.shifts_xy * v.step_xy_cells * cfg.verify_cell_m + 1.0)
-    sub = endpoint_grid(scans, poses, p[0], size, replace(grid_cfg, cell_m=cfg.verify_cell_m))
-    few = points[:: v.beam_stride]
-    dist, corner = window_distance(sub, p, few, v)
-    res = correlate(p, few, field_of(dist, corner, sub, v.sigma_m), v)
+    res = _search_end_points(scans, poses, p, points, v, cfg.verify_cell_m, grid_cfg)
     scores = res.scores[0].astype(np.float64)
     xy = v.xy_offsets_cells() * cfg.verify_cell_m
     d2 = (xy[None, :, None] - shift[1]) ** 2 + (xy[None, None, :] - shift[0]) ** 2
