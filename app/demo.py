@@ -2,7 +2,7 @@
 
 ``seed_demo(state, drive_dir)`` expects the folder ``vizloc synth`` writes (``map.mp4``,
 ``query.mp4``, ``map_track.csv``, ``query_track.csv``) and, when present, the SLAM sensor
-drive in ``slam/`` (:func:`vizloc.demo.ensure_sensor_drive`). It goes through the same
+drive in ``slam/`` (:func:`vizloc.synth.demo.ensure_sensor_drive`). It goes through the same
 functions as the API routes: import the drives, start a PF-SLAM run over the sensor drive (it
 computes beside the map build and finishes in seconds), build the map, start a run that
 computes live (``live_delay_s`` between steps) so a viewer watches the particles converge, and
@@ -21,7 +21,7 @@ from app.routes.slam import create_slam_run
 from app.routes.sources import import_local
 from app.schemas import MapCreate, OdometryNoiseIn, RunCreate, SlamRunCreate
 from app.state import AppState
-from vizloc.demo import ODOMETRY_NOISE
+from vizloc.synth.demo import ODOMETRY_NOISE
 
 log = logging.getLogger(__name__)
 

@@ -1,7 +1,7 @@
 """Background jobs: map builds and localization runs in threads, with progress and control.
 
-A run job drives :func:`vizloc.engine.localize_step` itself, one query frame at a time, and
-appends each :class:`~vizloc.engine.Step` to the run's :class:`~vizloc.store.RunStore`. Between
+A run job drives :func:`vizloc.route.engine.localize_step` itself, one query frame at a time, and
+appends each :class:`~vizloc.route.engine.Step` to the run's :class:`~vizloc.run.store.RunStore`. Between
 two steps it passes a gate where it honours the controls, so pausing and single-stepping are
 exact: ``pause`` returns once the worker is parked between steps, ``step`` lets exactly one
 more step through and returns once it is stored and the worker is parked again.
@@ -14,10 +14,10 @@ exports, the steps it computed. The catalogue holds the durable state; the live 
 active job are in memory (:meth:`JobRunner.live`) and written to the catalogue a few times a
 second and at every change of status.
 
-Resume: a run job writes a checkpoint (:mod:`vizloc.checkpoint`: filter state and RNG state)
+Resume: a run job writes a checkpoint (:mod:`vizloc.run.checkpoint`: filter state and RNG state)
 at step 0, every ``checkpoint_every`` steps (but at most one per ``checkpoint_min_s``: an
 fsync'ed checkpoint costs ~30 ms, see bench/checkpoint.py) and where it stops. A spec with ``resume=True``
-reopens the store at its last checkpoint (:func:`vizloc.runs.open_for_resume`) and goes on
+reopens the store at its last checkpoint (:func:`vizloc.route.run.open_for_resume`) and goes on
 from there; the resumed steps equal those of an uninterrupted run.
 """
 
@@ -33,21 +33,21 @@ from typing import Any
 from app.catalog import Catalog
 from app.live_maps import LiveKeyframes
 from app.slam_jobs import SlamRunSpec, run_slam_job
-from vizloc.checkpoint import Checkpoint, save_checkpoint
-from vizloc.engine import (
+from vizloc.errors import VizlocError
+from vizloc.io.sources import open_source
+from vizloc.route.engine import (
     LocalizeConfig,
     initial_checkpoint,
     make_context,
     make_truth,
     run_fingerprint,
 )
-from vizloc.errors import VizlocError
-from vizloc.keyframes import BuildProgress, MapBuildConfig, build_map, load_map
-from vizloc.report import REPORT_NAME
-from vizloc.run_worker import records_here, records_in_child
-from vizloc.runs import STORE_DIR, open_for_resume, run_meta, write_exports
-from vizloc.sources import open_source
-from vizloc.store import RunStore
+from vizloc.route.keyframes import BuildProgress, MapBuildConfig, build_map, load_map
+from vizloc.route.report import REPORT_NAME
+from vizloc.route.run import STORE_DIR, open_for_resume, run_meta, write_exports
+from vizloc.run.checkpoint import Checkpoint, save_checkpoint
+from vizloc.run.store import RunStore
+from vizloc.run.worker import records_here, records_in_child
 
 log = logging.getLogger(__name__)
 

@@ -1,6 +1,6 @@
 """The key frames of a map build in progress, as the builder selects them.
 
-The builder reports each key frame it adds (:class:`vizloc.keyframes.BuildProgress`); the
+The builder reports each key frame it adds (:class:`vizloc.route.keyframes.BuildProgress`); the
 job keeps their positions here, and the JPEG thumbnails of the most recent ones, so the map
 page can draw the route and show the latest key frames while the build runs. Memory stays
 bounded: positions are a few numbers per key frame, thumbnails are kept for the last
@@ -13,7 +13,7 @@ import threading
 from collections import OrderedDict
 from typing import Any
 
-from vizloc.keyframes import BuildProgress
+from vizloc.route.keyframes import BuildProgress
 
 KEEP_THUMBNAILS = 48
 

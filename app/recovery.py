@@ -12,7 +12,7 @@
   the middle of a delete) is removed; a row whose file is gone is removed when nothing uses
   it, otherwise kept with a warning in the log.
 * Runs left ``queued``/``running``/``paused`` become ``interrupted`` (they can be resumed from
-  their last checkpoint); each run's store is checked (:meth:`vizloc.store.RunStore.check`)
+  their last checkpoint); each run's store is checked (:meth:`vizloc.run.store.RunStore.check`)
   and a damaged one is ``corrupt`` with the reason, so it is never served as if it were fine.
   An interrupted run's ``steps`` becomes what its store really holds.
 * Temporary files of atomic writes (``.*.tmp*``) left in run folders, and half-uploaded tracks
@@ -29,9 +29,9 @@ from typing import Any
 
 from app.catalog import ACTIVE_MAP, ACTIVE_RUN, Catalog
 from vizloc.errors import VizlocError
-from vizloc.keyframes import load_map
-from vizloc.runs import STORE_DIR
-from vizloc.store import META_NAME, RunStore, StoreCorrupt
+from vizloc.route.keyframes import load_map
+from vizloc.route.run import STORE_DIR
+from vizloc.run.store import META_NAME, RunStore, StoreCorrupt
 
 log = logging.getLogger(__name__)
 

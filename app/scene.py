@@ -32,8 +32,8 @@ import numpy as np
 import viser
 import viser.transforms
 
-from vizloc.keyframes import KeyframeMap
-from vizloc.store import RunStore
+from vizloc.route.keyframes import KeyframeMap
+from vizloc.run.store import RunStore
 
 if TYPE_CHECKING:
     from app.scene_slam import SlamLayers

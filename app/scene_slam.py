@@ -32,9 +32,9 @@ from app.scene import (
     weight_colors,
     yaw_wxyz,
 )
+from vizloc.run.store import RunStore
 from vizloc.slam.grid import GridConfig
 from vizloc.slam.replay import grid_at, grid_image, known_part, scan_world
-from vizloc.store import RunStore
 
 GRID_MAX_PX = 1024
 PARTICLE_Z_M = 0.15

@@ -6,7 +6,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag
 
-from vizloc.preprocess import TEXTURE_MIN
+from vizloc.route.preprocess import TEXTURE_MIN
 
 
 class _Out(BaseModel):
@@ -33,7 +33,7 @@ class SourceOut(_Out):
 
 
 class MapCreate(BaseModel):
-    """Build a key-frame map from a source (see vizloc.keyframes.MapBuildConfig)."""
+    """Build a key-frame map from a source (see vizloc.route.keyframes.MapBuildConfig)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -64,7 +64,7 @@ class MapOut(_Out):
 
 
 class RunCreate(BaseModel):
-    """Localize a query source against a map (see vizloc.engine.LocalizeConfig)."""
+    """Localize a query source against a map (see vizloc.route.engine.LocalizeConfig)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 

@@ -57,8 +57,8 @@ def serve_demo(folder: Path, settings: Settings | None = None) -> None:
     seeded with the map, a finished run and a live run (:func:`app.demo.seed_demo`), and a
     finished PF-SLAM run on the generated sensor drive ``folder/drive/slam``.
     """
-    from vizloc.demo import ensure_sensor_drive
-    from vizloc.synth import generate_drive
+    from vizloc.synth.demo import ensure_sensor_drive
+    from vizloc.synth.drive import generate_drive
 
     folder = Path(folder)
     drive = folder / "drive"

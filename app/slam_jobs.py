@@ -28,6 +28,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from vizloc.run.store import RunStore
 from vizloc.slam.logs import add_odometry_noise, open_log
 from vizloc.slam.motion import between, compose
 from vizloc.slam.params import config_to_dict
@@ -35,7 +36,6 @@ from vizloc.slam.pf_slam import SlamConfig, initial_state
 from vizloc.slam.pf_slam import step as slam_step
 from vizloc.slam.replay import append_step, scan_fields
 from vizloc.slam.run_slam import STORE_DIR, OdometryNoise, StepTable, write_exports
-from vizloc.store import RunStore
 
 if TYPE_CHECKING:
     from app.jobs import JobRunner, _Job

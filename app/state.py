@@ -7,8 +7,8 @@ not thread-safe). Folder layout under ``data_dir``::
     catalog.sqlite      the catalogue (app.catalog)
     uploads/            partial uploads (removed on success or failure)
     sources/<id>/       an uploaded video (or image folder) and its track
-    maps/<id>/          a key-frame map (vizloc.keyframes)
-    runs/<id>/          a run folder (vizloc.runs): store/, exports
+    maps/<id>/          a key-frame map (vizloc.route.keyframes)
+    runs/<id>/          a run folder (vizloc.route.run): store/, exports
 """
 
 from __future__ import annotations
@@ -25,10 +25,10 @@ from app.jobs import JobRunner
 from app.recovery import Recovery, mark_corrupt, recover
 from app.settings import Settings
 from vizloc.errors import VizlocError
-from vizloc.keyframes import KeyframeMap, load_map
-from vizloc.runs import STORE_DIR
-from vizloc.sources import FrameSource, open_source
-from vizloc.store import RunStore, StoreCorrupt
+from vizloc.io.sources import FrameSource, open_source
+from vizloc.route.keyframes import KeyframeMap, load_map
+from vizloc.route.run import STORE_DIR
+from vizloc.run.store import RunStore, StoreCorrupt
 
 if TYPE_CHECKING:
     from app.scene import Presenter

@@ -8,9 +8,9 @@ per place; a degraded traversal of it is localized for ``--steps`` steps, each a
 RunStore. After every step, in the same run (so a noisy shared machine shifts all of them
 alike), the bench times
 
-* the step itself (``localize_step`` through :func:`vizloc.engine.localize_steps`, plus the
+* the step itself (``localize_step`` through :func:`vizloc.route.engine.localize_steps`, plus the
   store append),
-* a checkpoint without fsync (:func:`vizloc.checkpoint.save_checkpoint`; enough for a killed
+* a checkpoint without fsync (:func:`vizloc.run.checkpoint.save_checkpoint`; enough for a killed
   process: the page cache survives it),
 * every 50 steps: fsync of the store (the 50 steps since the last one) and a checkpoint with
   fsync (survives a power cut). The dashboard's default writes one every 50 steps but at most
@@ -19,7 +19,7 @@ alike), the bench times
 Reported: mean and median ms of each, the overhead per step of a checkpoint every step and
 every 50 steps (the dashboard's default, ``VIZLOC_CHECKPOINT_EVERY``), the checkpoint's size
 against the store's bytes per step, and the time a resume takes to reopen the store at its
-checkpoint (:func:`vizloc.runs.open_for_resume`).
+checkpoint (:func:`vizloc.route.run.open_for_resume`).
 """
 
 from __future__ import annotations
@@ -34,8 +34,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from vizloc.checkpoint import save_checkpoint
-from vizloc.engine import (
+from vizloc.io.sources import open_source
+from vizloc.route.engine import (
     IndexTruth,
     LocalizeConfig,
     LocalizeContext,
@@ -44,12 +44,12 @@ from vizloc.engine import (
     make_context,
     run_fingerprint,
 )
-from vizloc.evaluate import replace_between_markers
-from vizloc.keyframes import MapBuildConfig, build_map
-from vizloc.route_filter import RouteFilterConfig
-from vizloc.runs import open_for_resume, run_meta
-from vizloc.sources import open_source
-from vizloc.store import RunStore
+from vizloc.route.evaluate import replace_between_markers
+from vizloc.route.filter import RouteFilterConfig
+from vizloc.route.keyframes import MapBuildConfig, build_map
+from vizloc.route.run import open_for_resume, run_meta
+from vizloc.run.checkpoint import save_checkpoint
+from vizloc.run.store import RunStore
 
 MARK_START = "<!-- bench-checkpoint:start -->"
 MARK_END = "<!-- bench-checkpoint:end -->"

@@ -7,7 +7,7 @@ of 127.0.0.1, viser off, a temp data folder, via bench/serve.py's ``served_drive
 three phases of fixed length and stops everything at the end (runs still computing are
 cancelled; the temp folder is removed).
 
-1. **Alone**: the same filter run (generated drive from :mod:`vizloc.synth`, 2,000
+1. **Alone**: the same filter run (generated drive from :mod:`vizloc.synth.drive`, 2,000
    particles, seed 0) three times, one at a time, nothing else on the server: the filter's
    frames/s from each run's own loop time (``metrics.frames_per_s``), median of three.
 2. **Scrubbing only** (``--idle-seconds``), right after 1.: ``--clients`` threads, each a keep-alive

@@ -27,14 +27,14 @@ from pathlib import Path
 
 import numpy as np
 
-from vizloc import route_filter as rf
-from vizloc.engine import LocalizeConfig, localize, make_context, score_frame
-from vizloc.keyframes import MapBuildConfig, build_map, load_map
-from vizloc.scorers import make_scorer
-from vizloc.sources import open_source, probe
-from vizloc.store import RunStore
-from vizloc.synth import SynthConfig, generate_drive
-from vizloc.videoio import write_video
+from vizloc.io.sources import open_source, probe
+from vizloc.io.videoio import write_video
+from vizloc.route import filter as rf
+from vizloc.route.engine import LocalizeConfig, localize, make_context, score_frame
+from vizloc.route.keyframes import MapBuildConfig, build_map, load_map
+from vizloc.route.scorers import make_scorer
+from vizloc.run.store import RunStore
+from vizloc.synth.drive import SynthConfig, generate_drive
 
 
 def prepare(cache: Path, duration_s: float) -> tuple[Path, Path]:
@@ -148,7 +148,7 @@ def peak_rss_mb(map_dir: Path, video: Path) -> tuple[float, float]:
     """
     code = (
         "import resource,tempfile;from pathlib import Path;"
-        "from vizloc.runs import run_localization;"
+        "from vizloc.route.run import run_localization;"
         "d=tempfile.mkdtemp();"
         f"run_localization({str(map_dir)!r},{str(video)!r},Path(d)/'run');"
         "print([l for l in open('/proc/self/status') if l.startswith('VmHWM')][0].split()[1],"
@@ -217,7 +217,7 @@ def main() -> int:
     )
     print(table)
     if args.readme:
-        from vizloc.evaluate import replace_between_markers
+        from vizloc.route.evaluate import replace_between_markers
 
         replace_between_markers(
             Path(args.readme), table, "<!-- bench-localize:start -->", "<!-- bench-localize:end -->"

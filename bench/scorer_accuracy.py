@@ -30,9 +30,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from vizloc.datasets import datasets_root
-from vizloc.preprocess import TEXTURE_MIN, texture_score
-from vizloc.scorers import EdgeNccConfig, EdgeNccScorer, PatchSadConfig, PatchSadScorer, Scorer
+from vizloc.io.datasets import datasets_root
+from vizloc.route.preprocess import TEXTURE_MIN, texture_score
+from vizloc.route.scorers import (
+    EdgeNccConfig,
+    EdgeNccScorer,
+    PatchSadConfig,
+    PatchSadScorer,
+    Scorer,
+)
 
 NORDLAND_START = 1210  # trimmed position of the first frame of the slice
 NORDLAND_COUNT = 1000

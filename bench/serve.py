@@ -52,10 +52,10 @@ from websockets.sync.client import connect
 from app.catalog import Catalog, new_id
 from app.testing import free_port, vm_kb
 from vizloc.errors import VizlocError
-from vizloc.evaluate import replace_between_markers
-from vizloc.runs import STORE_DIR
-from vizloc.store import RunStore
-from vizloc.synth import SynthConfig, generate_drive
+from vizloc.route.evaluate import replace_between_markers
+from vizloc.route.run import STORE_DIR
+from vizloc.run.store import RunStore
+from vizloc.synth.drive import SynthConfig, generate_drive
 
 ROOT = Path(__file__).resolve().parent.parent
 MARK_START = "<!-- bench-serve:start -->"

@@ -38,7 +38,8 @@ from typing import Any
 
 import numpy as np
 
-from vizloc.datasets import datasets_root
+from vizloc.io.datasets import datasets_root
+from vizloc.run.store import RunStore
 from vizloc.slam.grid import GridConfig
 from vizloc.slam.logs import open_log
 from vizloc.slam.motion import MotionNoise, predict
@@ -52,7 +53,6 @@ from vizloc.slam.scan_match import (
     likelihood_field,
     match_window,
 )
-from vizloc.store import RunStore
 
 CARMEN_NOISE = OdometryNoise(sigma_xy_m=0.03, sigma_yaw_rad=0.01)
 
@@ -350,7 +350,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.table_from:
         if not args.readme:
             ap.error("--table-from needs --readme")
-        from vizloc.evaluate import replace_between_markers
+        from vizloc.route.evaluate import replace_between_markers
 
         saved = json.loads(Path(args.table_from).read_text(encoding="utf-8"))
         replace_between_markers(
@@ -417,7 +417,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1), encoding="utf-8")
     if args.readme:
-        from vizloc.evaluate import replace_between_markers
+        from vizloc.route.evaluate import replace_between_markers
 
         replace_between_markers(
             Path(args.readme), readme_table(results), "<!-- slam:start -->", "<!-- slam:end -->"

@@ -146,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{ok}/{len(ates)} runs ≤ {goal_m(name)} m   {args.overrides}"
         )
     if args.readme:
-        from vizloc.evaluate import replace_between_markers
+        from vizloc.route.evaluate import replace_between_markers
 
         replace_between_markers(
             Path(args.readme),

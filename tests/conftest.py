@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 from helpers import CHROMIUM, FLAGS
 
-from vizloc.datasets import datasets_root
-from vizloc.keyframes import KeyframeMap, MapBuildConfig, build_map
+from vizloc.io.datasets import datasets_root
+from vizloc.route.keyframes import KeyframeMap, MapBuildConfig, build_map
 
 if TYPE_CHECKING:
     from playwright.sync_api import Browser

@@ -27,7 +27,7 @@ from schemathesis import GenerationMode
 
 from app.settings import Settings
 from app.testing import LiveServer
-from vizloc.synth import SynthConfig, generate_drive
+from vizloc.synth.drive import SynthConfig, generate_drive
 
 MAX_EXAMPLES = int(os.environ.get("VIZLOC_SCHEMA_EXAMPLES", "20"))  # per operation
 # "schema-valid data must be accepted" cannot hold for uploads and ids: a schema-valid body of

@@ -19,10 +19,10 @@ from websockets.sync.client import connect
 
 from app.settings import Settings
 from app.testing import LiveServer
-from vizloc.engine import LocalizeConfig, localize, make_context, make_truth
-from vizloc.keyframes import load_map
-from vizloc.route_filter import RouteFilterConfig
-from vizloc.synth import SynthConfig, generate_drive
+from vizloc.route.engine import LocalizeConfig, localize, make_context, make_truth
+from vizloc.route.filter import RouteFilterConfig
+from vizloc.route.keyframes import load_map
+from vizloc.synth.drive import SynthConfig, generate_drive
 
 PARTICLES = 400
 
@@ -233,7 +233,7 @@ def test_finished_run_steps_equal_the_batch_engine(
     n = drive["query"]["frames"]
     assert done_run["steps"] == done_run["total"] == n and done_run["progress"] == 1.0
     assert done_run["metrics"]["frames"] == n
-    # the same seed through vizloc.engine.localize gives the very same steps
+    # the same seed through vizloc.route.engine.localize gives the very same steps
     kmap = load_map(Path(server.settings.data_dir) / "maps" / built_map["id"])
     cfg = LocalizeConfig(filter=RouteFilterConfig(particles=PARTICLES))
     ctx = make_context(kmap, cfg, make_truth(kmap, drive["dir"] / "query_track.csv", None))

@@ -386,7 +386,10 @@ def test_vizloc_serve_takes_the_token_and_never_logs_it(tmp_path: Path, via: str
         env["VIZLOC_TOKEN"] = TOKEN
     out = (tmp_path / "console.txt").open("w+")
     proc = subprocess.Popen(
-        [sys.executable, "-m", "vizloc.cli", *args], stdout=out, stderr=subprocess.STDOUT, env=env
+        [sys.executable, "-m", "vizloc.cli.main", *args],
+        stdout=out,
+        stderr=subprocess.STDOUT,
+        env=env,
     )
     try:
         url = f"http://127.0.0.1:{port}"

@@ -22,7 +22,7 @@ from playwright.sync_api import Browser, WebSocket
 
 from app.settings import Settings
 from app.testing import LiveServer, free_port
-from vizloc.synth import SynthConfig, generate_drive
+from vizloc.synth.drive import SynthConfig, generate_drive
 
 TOKEN = "browser-token-0123456789abcdef"
 BEARER = {"Authorization": f"Bearer {TOKEN}"}

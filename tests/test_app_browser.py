@@ -27,7 +27,7 @@ from playwright.sync_api import Browser, expect
 
 from app.settings import Settings
 from app.testing import LiveServer, free_port
-from vizloc.synth import SynthConfig, generate_drive
+from vizloc.synth.drive import SynthConfig, generate_drive
 
 
 @pytest.fixture(scope="module")

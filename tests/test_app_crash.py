@@ -23,10 +23,10 @@ import pytest
 from helpers import make_map, poll, upload
 
 from app.catalog import Catalog
-from vizloc.checkpoint import load_checkpoint
-from vizloc.keyframes import load_map
-from vizloc.store import DATA_NAME, RunStore
-from vizloc.synth import SynthConfig, generate_drive
+from vizloc.route.keyframes import load_map
+from vizloc.run.checkpoint import load_checkpoint
+from vizloc.run.store import DATA_NAME, RunStore
+from vizloc.synth.drive import SynthConfig, generate_drive
 
 CHECKPOINT_EVERY = 10
 

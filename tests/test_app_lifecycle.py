@@ -11,7 +11,7 @@ from helpers import map_and_query, poll
 from app.catalog import Catalog
 from app.settings import Settings
 from app.testing import LiveServer
-from vizloc.synth import SynthConfig, generate_drive
+from vizloc.synth.drive import SynthConfig, generate_drive
 
 
 @pytest.fixture(scope="module")

@@ -12,8 +12,8 @@ import numpy as np
 from app.live_maps import KEEP_THUMBNAILS, LiveKeyframes
 from app.settings import Settings
 from app.testing import LiveServer
-from vizloc.keyframes import BuildProgress, MapBuildConfig, build_map
-from vizloc.synth import SynthConfig, generate_drive
+from vizloc.route.keyframes import BuildProgress, MapBuildConfig, build_map
+from vizloc.synth.drive import SynthConfig, generate_drive
 
 
 def test_live_keyframes_follow_the_builder_and_keep_only_recent_thumbnails(tmp_path: Path):

@@ -17,8 +17,8 @@ import pytest
 
 from app.settings import Settings
 from app.testing import LiveServer
-from vizloc.datasets import datasets_root
-from vizloc.videoio import encode_image_folder
+from vizloc.io.datasets import datasets_root
+from vizloc.io.videoio import encode_image_folder
 
 ROUTE_SCALE_M = 500.0  # gp_pos.csv is normalised to the route map; an assumed size in metres
 

@@ -14,10 +14,10 @@ from app.catalog import Catalog
 from app.recovery import recover
 from app.settings import Settings
 from app.testing import LiveServer
-from vizloc.checkpoint import load_checkpoint
-from vizloc.keyframes import MapBuildConfig, build_map
-from vizloc.store import DATA_NAME, INDEX_NAME, META_NAME
-from vizloc.synth import SynthConfig, generate_drive
+from vizloc.route.keyframes import MapBuildConfig, build_map
+from vizloc.run.checkpoint import load_checkpoint
+from vizloc.run.store import DATA_NAME, INDEX_NAME, META_NAME
+from vizloc.synth.drive import SynthConfig, generate_drive
 
 
 def _source_row(cat: Catalog, sid: str, path: Path) -> None:

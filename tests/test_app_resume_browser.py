@@ -20,8 +20,8 @@ from playwright.sync_api import Browser, expect
 
 from app.settings import Settings
 from app.testing import LiveServer
-from vizloc.store import DATA_NAME
-from vizloc.synth import SynthConfig, generate_drive
+from vizloc.run.store import DATA_NAME
+from vizloc.synth.drive import SynthConfig, generate_drive
 
 
 @pytest.fixture(scope="module")

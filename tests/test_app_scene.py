@@ -24,12 +24,12 @@ from app.scene import (
 )
 from app.settings import Settings
 from app.testing import LiveServer, free_port
-from vizloc.engine import LocalizeConfig
-from vizloc.keyframes import KeyframeMap, MapBuildConfig, build_map
-from vizloc.route_filter import RouteFilterConfig
-from vizloc.runs import STORE_DIR, run_localization
-from vizloc.store import RunStore
-from vizloc.synth import SynthConfig, generate_drive
+from vizloc.route.engine import LocalizeConfig
+from vizloc.route.filter import RouteFilterConfig
+from vizloc.route.keyframes import KeyframeMap, MapBuildConfig, build_map
+from vizloc.route.run import STORE_DIR, run_localization
+from vizloc.run.store import RunStore
+from vizloc.synth.drive import SynthConfig, generate_drive
 
 
 @pytest.fixture(scope="module")

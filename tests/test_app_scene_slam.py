@@ -15,13 +15,13 @@ import pytest
 from app.scene import Presenter, weight_colors
 from app.scene_slam import PARTICLE_Z_M, grid_texture
 from app.testing import free_port
+from vizloc.run.store import RunStore
 from vizloc.slam.grid import probability_image
 from vizloc.slam.logs import open_log
 from vizloc.slam.params import config_to_dict
 from vizloc.slam.pf_slam import SlamConfig, run
 from vizloc.slam.replay import append_step, grid_at, known_part, scan_fields, scan_world
 from vizloc.slam.synth import SynthConfig, write_sensor_drive
-from vizloc.store import RunStore
 
 CFG = SlamConfig(n_particles=12)
 

@@ -27,12 +27,12 @@ from websockets.sync.client import connect
 
 from app.settings import Settings
 from app.testing import LiveServer
-from vizloc.datasets import datasets_root
+from vizloc.io.datasets import datasets_root
+from vizloc.run.store import RunStore
 from vizloc.slam.grid import GridConfig
 from vizloc.slam.replay import grid_at, grid_image, known_part
 from vizloc.slam.synth import SynthConfig as SensorSynthConfig
 from vizloc.slam.synth import write_sensor_drive
-from vizloc.store import RunStore
 
 ACES = "carmen_2d_laser/aces-corrected.log.gz"
 LINES = 1400  # ≈ 63 scans of aces
@@ -357,7 +357,7 @@ def test_openapi_documents_the_slam_routes(api: httpx.Client) -> None:
 
 
 def test_the_demo_includes_a_finished_slam_run_on_the_sensor_drive(tmp_path: Path) -> None:
-    from vizloc.synth import SynthConfig, generate_drive
+    from vizloc.synth.drive import SynthConfig, generate_drive
 
     drive = tmp_path / "drive"
     generate_drive(drive, SynthConfig(duration_s=4, fps=8, width_px=128, height_px=96))

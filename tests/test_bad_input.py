@@ -26,8 +26,7 @@ from app.limits import FREE_SPACE_RESERVE
 from app.settings import Settings
 from app.testing import LiveServer, vm_kb
 from vizloc.errors import InputError
-from vizloc.geo import load_track
-from vizloc.trackio import MAX_TRACK_BYTES
+from vizloc.io.trackio import MAX_TRACK_BYTES, read_track
 
 LIMIT_MB = 4
 
@@ -130,7 +129,7 @@ def test_a_track_file_over_64_mib_is_refused_before_it_is_read(tmp_path: Path) -
         fh.write(b"t_s,x_m,y_m\n")
         fh.truncate(MAX_TRACK_BYTES + 1)
     with pytest.raises(InputError, match="track file is 64 MiB, the limit is 64 MiB"):
-        load_track(p)
+        read_track(p)
 
 
 # --------------------------------------------------------------------------- names
@@ -241,7 +240,7 @@ def test_absurd_image_sizes_are_refused_from_the_header_before_decoding(
 def test_a_huge_second_image_is_refused_when_read_not_decoded(tmp_path: Path) -> None:
     (tmp_path / "a.png").write_bytes(png())
     (tmp_path / "b.png").write_bytes(png_header_only(20000, 20000))
-    from vizloc.sources import open_source
+    from vizloc.io.sources import open_source
 
     with open_source(tmp_path) as src, pytest.raises(InputError, match=r"b\.png") as err:
         src.read(1)
@@ -384,7 +383,7 @@ def test_the_cli_reports_a_full_disk_and_leaves_no_map(small_disk: Path, tmp_pat
         [
             sys.executable,
             "-m",
-            "vizloc.cli",
+            "vizloc.cli.main",
             "build-map",
             str(drive),
             "--spacing-m",

@@ -11,15 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vizloc.checkpoint import (
-    CHECKPOINT_NAME,
-    Checkpoint,
-    decode_checkpoint,
-    encode_checkpoint,
-    load_checkpoint,
-    save_checkpoint,
-)
-from vizloc.engine import (
+from vizloc.errors import InputError
+from vizloc.io.sources import open_source
+from vizloc.route.engine import (
     IndexTruth,
     LocalizeConfig,
     Step,
@@ -29,11 +23,17 @@ from vizloc.engine import (
     make_context,
     run_fingerprint,
 )
-from vizloc.errors import InputError
-from vizloc.route_filter import FilterState
-from vizloc.runs import open_for_resume, run_meta
-from vizloc.sources import open_source
-from vizloc.store import RunStore
+from vizloc.route.filter import FilterState
+from vizloc.route.run import open_for_resume, run_meta
+from vizloc.run.checkpoint import (
+    CHECKPOINT_NAME,
+    Checkpoint,
+    decode_checkpoint,
+    encode_checkpoint,
+    load_checkpoint,
+    save_checkpoint,
+)
+from vizloc.run.store import RunStore
 
 
 @pytest.fixture(scope="module")
@@ -144,13 +144,13 @@ def test_a_store_killed_mid_run_resumes_from_its_checkpoint_to_identical_steps(
     script = textwrap.dedent(
         f"""
         import os
-        from vizloc.engine import IndexTruth, LocalizeConfig, initial_checkpoint, localize_steps
-        from vizloc.engine import make_context, run_fingerprint
-        from vizloc.checkpoint import save_checkpoint
-        from vizloc.keyframes import load_map
-        from vizloc.runs import run_meta
-        from vizloc.sources import open_source
-        from vizloc.store import RunStore
+        from vizloc.route.engine import IndexTruth, LocalizeConfig, initial_checkpoint, localize_steps
+        from vizloc.route.engine import make_context, run_fingerprint
+        from vizloc.run.checkpoint import save_checkpoint
+        from vizloc.route.keyframes import load_map
+        from vizloc.route.run import run_meta
+        from vizloc.io.sources import open_source
+        from vizloc.run.store import RunStore
         kmap = load_map({str(route_map.path)!r})
         ctx = make_context(kmap, LocalizeConfig(start=3, stride=2), IndexTruth(kmap, tolerance=2.0))
         store = RunStore.create({str(store_dir)!r}, run_meta(ctx, {str(query)!r}, 4, kmap.path))

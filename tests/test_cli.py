@@ -9,13 +9,16 @@ from pathlib import Path
 
 import numpy as np
 
-from vizloc.cli import main
-from vizloc.metrics import read_tum
+from vizloc.cli.main import main
+from vizloc.run.metrics import read_tum
 
 
 def vizloc(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "vizloc.cli", *args], capture_output=True, text=True, check=False
+        [sys.executable, "-m", "vizloc.cli.main", *args],
+        capture_output=True,
+        text=True,
+        check=False,
     )
 
 

@@ -14,18 +14,18 @@ from pathlib import Path
 
 import pytest
 
-from vizloc.checkpoint import load_checkpoint
-from vizloc.keyframes import MapBuildConfig, build_map
-from vizloc.run_loop import partial_dir
-from vizloc.store import DATA_NAME, INDEX_NAME, META_NAME, RunStore
-from vizloc.synth import SynthConfig, generate_drive
+from vizloc.route.keyframes import MapBuildConfig, build_map
+from vizloc.run.checkpoint import load_checkpoint
+from vizloc.run.driver import partial_dir
+from vizloc.run.store import DATA_NAME, INDEX_NAME, META_NAME, RunStore
+from vizloc.synth.drive import SynthConfig, generate_drive
 
 CHECKPOINT_EVERY = 10
 
 
 def _vizloc(*args: str | Path) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "vizloc.cli", *map(str, args)],
+        [sys.executable, "-m", "vizloc.cli.main", *map(str, args)],
         capture_output=True,
         text=True,
         check=False,
@@ -74,7 +74,7 @@ def _start_and_stop(drive: dict[str, Path], out: Path, sig: int, at_least: int) 
     """Start ``vizloc localize -o out``, send ``sig`` once its checkpoint is at step
     ``at_least`` or later; the process's exit status and standard error."""
     proc = subprocess.Popen(
-        [sys.executable, "-m", "vizloc.cli", *map(str, _localize_args(drive, out))],
+        [sys.executable, "-m", "vizloc.cli.main", *map(str, _localize_args(drive, out))],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         # a test run started in the background (CI) has SIGINT ignored, which its children

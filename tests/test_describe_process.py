@@ -7,14 +7,14 @@ import time
 import numpy as np
 import pytest
 
-from vizloc import engine
-from vizloc.describe_process import NO_PIXELS, described_frames
-from vizloc.engine import IndexTruth, LocalizeConfig, described_query, localize, make_context
 from vizloc.errors import ConfigError, InputError
-from vizloc.keyframes import MapBuildConfig, build_map
-from vizloc.scorers import make_scorer
-from vizloc.sources import open_source
-from vizloc.videoio import encode_image_folder
+from vizloc.io.sources import open_source
+from vizloc.io.videoio import encode_image_folder
+from vizloc.route import engine
+from vizloc.route.describe import NO_PIXELS, described_frames
+from vizloc.route.engine import IndexTruth, LocalizeConfig, described_query, localize, make_context
+from vizloc.route.keyframes import MapBuildConfig, build_map
+from vizloc.route.scorers import make_scorer
 
 
 @pytest.fixture(scope="module")

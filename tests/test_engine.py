@@ -5,9 +5,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vizloc.engine import IndexTruth, LocalizeConfig, Step, localize, make_context
 from vizloc.errors import ConfigError, InputError, VizlocError
-from vizloc.keyframes import MapBuildConfig, build_map, load_map
+from vizloc.route.engine import IndexTruth, LocalizeConfig, Step, localize, make_context
+from vizloc.route.keyframes import MapBuildConfig, build_map, load_map
 
 
 def test_map_has_a_key_frame_every_spacing_with_thumbnails_and_descriptors(route_map):
@@ -102,7 +102,7 @@ def test_filter_localizes_the_degraded_traversal(route_map, route_folders):
 def test_once_converged_only_the_keyframes_under_the_particles_are_scored(route_map, route_folders):
     from dataclasses import replace
 
-    from vizloc.route_filter import RouteFilterConfig
+    from vizloc.route.filter import RouteFilterConfig
 
     _, query = route_folders
     fcfg = replace(RouteFilterConfig(), subset_random=8, subset_margin_kf=3.0)

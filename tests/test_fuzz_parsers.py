@@ -1,7 +1,7 @@
 """Fuzzing the file parsers with hypothesis: any bytes give a parsed result or an InputError.
 
 Never another exception, never a hang (each example has a deadline). Parsers: CSV and GPX
-tracks (vizloc.trackio), CARMEN logs, the Intel npz and its truth CSV (vizloc.slam.logs), the seed's sensor
+tracks (vizloc.io.trackio), CARMEN logs, the Intel npz and its truth CSV (vizloc.slam.logs), the seed's sensor
 folder (vizloc.slam.sensor_csv) and its vehicle.toml (vizloc.slam.vehicle). Inputs are either
 raw bytes or text assembled from the formats' own tokens (so that examples get past the header
 and reach the row parsers); a valid file is the base that the folder fuzzing mutates.
@@ -24,7 +24,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from vizloc.errors import InputError
-from vizloc.geo import load_track
+from vizloc.io.trackio import read_track
 from vizloc.slam.logs import intel_raw_info, read_carmen, read_intel_raw, read_truth_matches
 from vizloc.slam.sensor_csv import read_sensor_log
 from vizloc.slam.vehicle import VehicleParams, read_vehicle_toml, vehicle_toml_text
@@ -84,7 +84,7 @@ CSV_HEADERS = st.lists(
 @FUZZ
 @given(data=encodings(lines_of(CSV_HEADERS, ",")))
 def test_any_csv_track_parses_or_is_an_input_error(tmp_path: Path, data: bytes) -> None:
-    track = outcome(load_track, tmp_path / "t.csv", data)
+    track = outcome(read_track, tmp_path / "t.csv", data)
     if track is not None:
         assert track.xy_m.shape[0] >= 2 and np.all(np.isfinite(track.xy_m))
 
@@ -111,7 +111,7 @@ GPX = st.builds(
 @FUZZ
 @given(data=encodings(GPX))
 def test_any_gpx_track_parses_or_is_an_input_error(tmp_path: Path, data: bytes) -> None:
-    track = outcome(load_track, tmp_path / "t.gpx", data)
+    track = outcome(read_track, tmp_path / "t.gpx", data)
     if track is not None:
         assert track.t_s is not None and np.all(np.diff(track.t_s) > 0)
         assert np.all(np.isfinite(track.xy_m))

@@ -13,7 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from vizloc.errors import ConfigError, InputError
-from vizloc.geo import (
+from vizloc.io.geo import (
     WGS84_A_M,
     WGS84_B_M,
     WGS84_E2,
@@ -21,13 +21,12 @@ from vizloc.geo import (
     arc_length,
     enu_to_wgs84,
     lat_lon_at,
-    load_track,
     spaced_track,
     track_positions_at,
     wgs84_to_ecef,
     wgs84_to_enu,
 )
-from vizloc.trackio import write_track_csv, write_track_gpx
+from vizloc.io.trackio import read_track, write_track_csv, write_track_gpx
 
 
 def arr(a: np.ndarray | None) -> np.ndarray:
@@ -131,7 +130,7 @@ def test_csv_lat_lon_track_is_converted_to_enu_about_the_first_point(tmp_path: P
         "t.csv",
         "t_s,lat,lon,yaw_rad\n0,47.0,8.0,0.5\n1,47.001,8.0,0.6\n2.5,47.001,8.001,0.7\n",
     )
-    tr = load_track(p)
+    tr = read_track(p)
     assert tr.origin_lat_lon_deg == (47.0, 8.0)
     np.testing.assert_allclose(arr(tr.t_s), [0.0, 1.0, 2.5])
     assert tr.frame is None
@@ -148,7 +147,7 @@ def test_csv_metre_track_with_frames_keeps_its_coordinates(tmp_path: Path) -> No
         "m.csv",
         "# comment\nframe,x_m,y_m,extra\n0,1.5,2.0,a\n\n10,3.5,2.0,b\n20,5.5,4.0,c\n",
     )
-    tr = load_track(p)
+    tr = read_track(p)
     assert tr.lat_lon_deg is None and tr.origin_lat_lon_deg is None
     np.testing.assert_array_equal(arr(tr.frame), [0, 10, 20])
     np.testing.assert_allclose(tr.xy_m, [[1.5, 2.0], [3.5, 2.0], [5.5, 4.0]])
@@ -175,7 +174,7 @@ def test_malformed_csv_names_the_file_line_and_reason(
 ) -> None:
     p = write(tmp_path, "bad_track.csv", text)
     with pytest.raises(InputError) as err:
-        load_track(p)
+        read_track(p)
     assert err.value.line == line
     assert reason in str(err.value)
     assert str(err.value).startswith(f"{p}:{line}: ")
@@ -184,22 +183,22 @@ def test_malformed_csv_names_the_file_line_and_reason(
 def test_a_track_of_one_point_is_rejected(tmp_path: Path) -> None:
     p = write(tmp_path, "one.csv", "t_s,x_m,y_m\n0,0,0\n")
     with pytest.raises(InputError, match="at least 2 points, found 1") as err:
-        load_track(p)
+        read_track(p)
     assert "one.csv" in str(err.value)
 
 
 def test_missing_file_and_unknown_extension_are_named(tmp_path: Path) -> None:
     with pytest.raises(InputError, match="does not exist"):
-        load_track(tmp_path / "nope.csv")
+        read_track(tmp_path / "nope.csv")
     with pytest.raises(InputError, match=r"unknown track format '\.kml'"):
-        load_track(write(tmp_path, "t.kml", "x"))
+        read_track(write(tmp_path, "t.kml", "x"))
 
 
 def test_written_csv_track_reads_back_identically(tmp_path: Path) -> None:
     lat = np.array([47.0, 47.0001, 47.0003])
     lon = np.array([8.0, 8.0002, 8.0001])
     write_track_csv(tmp_path / "w.csv", {"t_s": np.array([0.0, 0.5, 1.0]), "lat": lat, "lon": lon})
-    tr = load_track(tmp_path / "w.csv")
+    tr = read_track(tmp_path / "w.csv")
     np.testing.assert_allclose(arr(tr.lat_lon_deg), np.stack([lat, lon], 1), atol=1e-9)
     assert not list(tmp_path.glob(".*partial"))
 
@@ -218,7 +217,7 @@ GPX = """<?xml version="1.0" encoding="UTF-8"?>
 
 
 def test_gpx_track_times_are_relative_to_the_first_point_across_zones(tmp_path: Path) -> None:
-    tr = load_track(write(tmp_path, "t.gpx", GPX))
+    tr = read_track(write(tmp_path, "t.gpx", GPX))
     np.testing.assert_allclose(arr(tr.t_s), [0.0, 1.5, 4.0])
     np.testing.assert_allclose(arr(tr.alt_m), [400, 401, 402])
     assert tr.xy_m[1, 1] == pytest.approx(111.2, abs=0.2)
@@ -242,7 +241,7 @@ def test_malformed_gpx_points_name_the_line(
         text = GPX.replace("10:00:01.5Z", "09:59:59Z")
         reason = "time must increase strictly"
     with pytest.raises(InputError) as err:
-        load_track(write(tmp_path, "bad.gpx", text))
+        read_track(write(tmp_path, "bad.gpx", text))
     assert err.value.line == line
     assert reason in str(err.value)
     assert "bad.gpx" in str(err.value)
@@ -251,21 +250,21 @@ def test_malformed_gpx_points_name_the_line(
 def test_gpx_without_time_broken_xml_and_doctype_are_rejected(tmp_path: Path) -> None:
     no_time = GPX.replace("<time>2024-05-01T10:00:01.5Z</time>", "")
     with pytest.raises(InputError, match="has no <time>") as err:
-        load_track(write(tmp_path, "a.gpx", no_time))
+        read_track(write(tmp_path, "a.gpx", no_time))
     assert err.value.line == 5
     with pytest.raises(InputError, match="malformed XML") as err:
-        load_track(write(tmp_path, "b.gpx", GPX.replace("</trkseg></trk>", "</trk>")))
+        read_track(write(tmp_path, "b.gpx", GPX.replace("</trkseg></trk>", "</trk>")))
     assert err.value.line == 8
     bomb = '<?xml version="1.0"?>\n<!DOCTYPE gpx [<!ENTITY a "aaaa">]>\n<gpx></gpx>\n'
     with pytest.raises(InputError, match="DOCTYPE declarations are not allowed"):
-        load_track(write(tmp_path, "c.gpx", bomb))
+        read_track(write(tmp_path, "c.gpx", bomb))
 
 
 def test_written_gpx_reads_back_with_its_times(tmp_path: Path) -> None:
     ll = np.array([[47.0, 8.0], [47.0005, 8.0005], [47.001, 8.001]])
     t = np.array([0.0, 0.25, 10.0])
     write_track_gpx(tmp_path / "w.gpx", ll, t, datetime(2026, 1, 1, tzinfo=UTC))
-    tr = load_track(tmp_path / "w.gpx")
+    tr = read_track(tmp_path / "w.gpx")
     np.testing.assert_allclose(arr(tr.t_s), t, atol=1e-6)
     np.testing.assert_allclose(arr(tr.lat_lon_deg), ll, atol=1e-9)
 
@@ -282,7 +281,7 @@ def test_positions_interpolate_by_frame_when_the_track_has_frames() -> None:
 def test_positions_interpolate_by_time_and_outside_the_span_is_an_error_unless_clamped(
     tmp_path: Path,
 ) -> None:
-    tr = load_track(write(tmp_path, "t.csv", "t_s,x_m,y_m\n1,0,0\n3,10,20\n"))
+    tr = read_track(write(tmp_path, "t.csv", "t_s,x_m,y_m\n1,0,0\n3,10,20\n"))
     xy = track_positions_at(tr, np.array([0, 1]), np.array([1.5, 2.0]))
     np.testing.assert_allclose(xy, [[2.5, 5.0], [5.0, 10.0]])
     with pytest.raises(
@@ -295,7 +294,7 @@ def test_positions_interpolate_by_time_and_outside_the_span_is_an_error_unless_c
 
 
 def test_lat_lon_at_interpolates_across_the_antimeridian(tmp_path: Path) -> None:
-    tr = load_track(write(tmp_path, "t.csv", "t_s,lat,lon\n0,10,179.9\n2,10,-179.9\n"))
+    tr = read_track(write(tmp_path, "t.csv", "t_s,lat,lon\n0,10,179.9\n2,10,-179.9\n"))
     ll = lat_lon_at(tr, np.array([0, 1]), np.array([0.5, 1.5]))
     np.testing.assert_allclose(ll, [[10, 179.95], [10, -179.95]], atol=1e-9)
     with pytest.raises(InputError, match="no lat/lon"):
@@ -353,10 +352,10 @@ def test_route_with_repeated_points_and_bad_input() -> None:
 
 def test_csv_with_carriage_return_line_endings_keeps_line_numbers(tmp_path: Path) -> None:
     (tmp_path / "cr.csv").write_bytes(b"t_s,x_m,y_m\r0,0,0\r1,1,0\r")
-    np.testing.assert_allclose(load_track(tmp_path / "cr.csv").xy_m, [[0, 0], [1, 0]])
+    np.testing.assert_allclose(read_track(tmp_path / "cr.csv").xy_m, [[0, 0], [1, 0]])
     (tmp_path / "bad.csv").write_bytes(b"t_s,x_m,y_m\r0,0,0\r1,abc,0\r")
     with pytest.raises(InputError) as err:
-        load_track(tmp_path / "bad.csv")
+        read_track(tmp_path / "bad.csv")
     assert err.value.line == 3
 
 

@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from vizloc.errors import ConfigError, InputError
-from vizloc.metrics import (
+from vizloc.run.metrics import (
     align_rigid_2d,
     ate_rmse,
     metrics_from_store,
@@ -23,7 +23,7 @@ from vizloc.metrics import (
     write_trajectory_csv,
     write_tum,
 )
-from vizloc.store import RunStore
+from vizloc.run.store import RunStore
 
 # error per step; step 2 has no truth; the filter's flag is first set at step 1
 ERROR = np.array([5.0, 1.0, np.nan, 0.5, 3.0])

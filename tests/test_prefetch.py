@@ -5,7 +5,7 @@ import time
 
 import pytest
 
-from vizloc.prefetch import prefetch
+from vizloc.io.prefetch import prefetch
 
 
 def test_items_come_in_order():

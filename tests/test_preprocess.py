@@ -10,9 +10,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from vizloc.datasets import datasets_root
 from vizloc.errors import ConfigError
-from vizloc.preprocess import (
+from vizloc.io.datasets import datasets_root
+from vizloc.route.preprocess import (
     TEXTURE_MIN,
     auto_canny_thresholds,
     canny_edges,

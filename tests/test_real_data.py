@@ -12,12 +12,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vizloc import metrics as mx
-from vizloc.baselines import single_frame_best
-from vizloc.engine import IndexTruth, LocalizeConfig, localize, make_context
-from vizloc.keyframes import MapBuildConfig, build_map
-from vizloc.sources import open_source, probe
-from vizloc.videoio import write_video
+from vizloc.io.sources import open_source, probe
+from vizloc.io.videoio import write_video
+from vizloc.route.baselines import single_frame_best
+from vizloc.route.engine import IndexTruth, LocalizeConfig, localize, make_context
+from vizloc.route.keyframes import MapBuildConfig, build_map
+from vizloc.run import metrics as mx
 
 
 def encode(folder: Path, out: Path, start: int = 0, stop: int | None = None) -> Path:
@@ -63,7 +63,7 @@ def test_gardens_point_day_left_to_day_right(gp):
     assert s["converged_at_frame"] is not None and s["converged_at_frame"] <= 15
     assert s["fraction_within_tolerance_after_convergence"] >= 0.95
     # the filter beats the single-frame best match
-    from vizloc.evaluate import score_matrix
+    from vizloc.route.evaluate import score_matrix
 
     k, frames = score_matrix(kmap, "patch-sad", vids["day_right"], 0, None)
     single = np.abs(kmap.frame_index[single_frame_best(k)] - frames) <= 2

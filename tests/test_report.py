@@ -12,12 +12,12 @@ import cv2
 import numpy as np
 import pytest
 
-from vizloc.engine import Step
 from vizloc.errors import ConfigError
-from vizloc.metrics import metrics_from_store, read_series
-from vizloc.report import ReportConfig, render_report, snapshot_steps, write_report
-from vizloc.report_figures import error_figure, keyframe_coordinate, snapshot_figure
-from vizloc.store import RunStore
+from vizloc.route.engine import Step
+from vizloc.route.report import ReportConfig, render_report, snapshot_steps, write_report
+from vizloc.route.report_figures import error_figure, keyframe_coordinate, snapshot_figure
+from vizloc.run.metrics import metrics_from_store, read_series
+from vizloc.run.store import RunStore
 
 ROUTE_M = 200.0
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

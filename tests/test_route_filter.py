@@ -5,8 +5,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from vizloc import route_filter as rf
 from vizloc.errors import ConfigError
+from vizloc.route import filter as rf
 
 M = 300
 MODEL = rf.RouteModel(

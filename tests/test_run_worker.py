@@ -13,12 +13,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vizloc.child_iter import iterate_in_child
-from vizloc.engine import LocalizeConfig, initial_checkpoint, make_context, make_truth
 from vizloc.errors import InputError, VizlocError
-from vizloc.keyframes import MapBuildConfig, build_map, load_map
-from vizloc.run_worker import records_here, records_in_child
-from vizloc.sources import open_source
+from vizloc.io.sources import open_source
+from vizloc.route.engine import LocalizeConfig, initial_checkpoint, make_context, make_truth
+from vizloc.route.keyframes import MapBuildConfig, build_map, load_map
+from vizloc.run.child_iter import iterate_in_child
+from vizloc.run.worker import records_here, records_in_child
 
 
 @pytest.fixture(scope="module")
@@ -62,7 +62,7 @@ def test_child_records_equal_records_here_from_the_start_and_from_a_checkpoint(b
 def test_errors_in_the_child_arrive_as_the_same_errors(tmp_path):
     missing = tmp_path / "nothing.mp4"
     with pytest.raises(InputError, match="does not exist") as err:
-        list(iterate_in_child("vizloc.sources:open_source", str(missing)))
+        list(iterate_in_child("vizloc.io.sources:open_source", str(missing)))
     assert err.value.path == str(missing)
     with pytest.raises(VizlocError, match="ZeroDivisionError"):
         list(iterate_in_child("operator:truediv", 1, 0))
@@ -119,11 +119,11 @@ def test_a_child_stopped_and_continued_mid_write_still_delivers_every_item_intac
 
 
 def test_the_run_worker_child_does_not_import_the_report_stack():
-    # A dashboard run's child imports vizloc.run_worker before its first step; matplotlib
+    # A dashboard run's child imports vizloc.run.worker before its first step; matplotlib
     # (the report's figures) was half of its ~1 s start-up, paid by every run.
     code = (
-        "import sys, vizloc.child_iter, vizloc.run_worker, vizloc.describe_process\n"
-        "print(','.join(sorted(n for n in ('matplotlib', 'vizloc.report') if n in sys.modules)))\n"
+        "import sys, vizloc.run.child_iter, vizloc.run.worker, vizloc.route.describe\n"
+        "print(','.join(sorted(n for n in ('matplotlib', 'vizloc.route.report') if n in sys.modules)))\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == ""

@@ -9,9 +9,9 @@ import cv2
 import numpy as np
 import pytest
 
-from vizloc.datasets import datasets_root
 from vizloc.errors import ConfigError
-from vizloc.scorers import (
+from vizloc.io.datasets import datasets_root
+from vizloc.route.scorers import (
     SCORER_NAMES,
     EdgeNccConfig,
     EdgeNccScorer,

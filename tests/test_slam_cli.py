@@ -10,11 +10,11 @@ import cv2
 import numpy as np
 import pytest
 
-from vizloc import cli_slam
+from vizloc.cli.main import slam as cli_slam
 from vizloc.errors import ConfigError
+from vizloc.run.store import RunStore
 from vizloc.slam.replay import grid_at
 from vizloc.slam.room import box_room, loop_poses, simulate, write_carmen
-from vizloc.store import RunStore
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -82,7 +82,7 @@ def test_slam_writes_the_whole_run_folder(
 def test_bad_log_leaves_no_run_folder_and_exits_2(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from vizloc.cli import main
+    from vizloc.cli.main import main
 
     log = tmp_path / "bad.log"
     log.write_text("FLASER 2 1.0 2.0 0 0 0 0 0 0 1 h 1\nFLASER 2 1.0\n")
@@ -94,7 +94,7 @@ def test_bad_log_leaves_no_run_folder_and_exits_2(
 
 
 def test_existing_output_and_bad_flags_are_refused(tmp_path: Path) -> None:
-    from vizloc.cli import main
+    from vizloc.cli.main import main
 
     log = _log(tmp_path, n=5)
     (tmp_path / "taken").mkdir()

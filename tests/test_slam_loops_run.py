@@ -13,12 +13,12 @@ import pytest
 from app.routes.slam import slam_series, slam_step_json
 from app.scene import Presenter
 from app.testing import free_port
+from vizloc.run.store import RunStore
 from vizloc.slam.params import config_from_mapping
 from vizloc.slam.pf_slam import SlamStep
 from vizloc.slam.replay import grid_at
 from vizloc.slam.room import box_room, loop_poses, simulate, write_carmen
 from vizloc.slam.run_slam import OdometryNoise, run_slam
-from vizloc.store import RunStore
 
 # three laps of the room; any disagreement bends the trajectory (thresholds 0) so that loop
 # closures happen on this small world

@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 
 from vizloc.errors import ConfigError, InputError
+from vizloc.run.store import RunStore
 from vizloc.slam.evaluate import ate_rmse
 from vizloc.slam.grid import GridConfig
 from vizloc.slam.logs import add_odometry_noise
 from vizloc.slam.params import config_from_mapping, load_params
 from vizloc.slam.pf_slam import SlamConfig, SlamStep, initial_state, run, step
 from vizloc.slam.room import box_room, loop_poses, simulate
-from vizloc.store import RunStore
 
 CFG = SlamConfig(n_particles=20, grid=GridConfig(initial_size_m=12.0, free_ray_max_m=12.0))
 

@@ -9,7 +9,7 @@ import itertools
 
 import numpy as np
 
-from vizloc.datasets import datasets_root
+from vizloc.io.datasets import datasets_root
 from vizloc.slam.evaluate import ate_rmse, map_agreement
 from vizloc.slam.grid import map_from_poses
 from vizloc.slam.logs import add_odometry_noise, open_log

@@ -8,11 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from vizloc.run.store import RunStore
 from vizloc.slam.grid import GridConfig, GridDelta, OccupancyGrid
 from vizloc.slam.pf_slam import SlamConfig, SlamStep, run
 from vizloc.slam.replay import append_step, grid_at
 from vizloc.slam.room import box_room, loop_poses, simulate
-from vizloc.store import RunStore
 
 
 def test_replayed_grid_equals_the_live_grid_at_every_checked_step(tmp_path: Path) -> None:

@@ -11,10 +11,10 @@ import cv2
 import numpy as np
 import pytest
 
-from vizloc.datasets import datasets_root
 from vizloc.errors import ConfigError, InputError
-from vizloc.sources import natural_key, open_source, probe
-from vizloc.videoio import encode_image_folder, write_video
+from vizloc.io.datasets import datasets_root
+from vizloc.io.sources import natural_key, open_source, probe
+from vizloc.io.videoio import encode_image_folder, write_video
 
 W, H, FPS = 64, 48, 8.0
 CODECS = [("h264", ".mp4", "h264"), ("vp9", ".webm", "vp9"), ("vp8", ".webm", "vp8"),

@@ -12,11 +12,11 @@ import pytest
 
 from app.routes.steps import particle_lists, step_body, step_bytes
 from app.schemas import Match, StepOut
-from vizloc.engine import LocalizeConfig, initial_checkpoint, make_context, make_truth
-from vizloc.keyframes import KeyframeMap
-from vizloc.run_worker import records_here
-from vizloc.sources import open_source
-from vizloc.store import decode_record, encode_record
+from vizloc.io.sources import open_source
+from vizloc.route.engine import LocalizeConfig, initial_checkpoint, make_context, make_truth
+from vizloc.route.keyframes import KeyframeMap
+from vizloc.run.store import decode_record, encode_record
+from vizloc.run.worker import records_here
 
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from vizloc.errors import InputError, VizlocError
-from vizloc.store import DATA_NAME, INDEX_NAME, RunStore
+from vizloc.run.store import DATA_NAME, INDEX_NAME, RunStore
 
 
 def _record(k: int) -> dict:
@@ -85,7 +85,7 @@ def test_store_written_by_a_killed_process_reads_every_complete_step(tmp_path):
     script = textwrap.dedent(
         f"""
         import os, numpy as np
-        from vizloc.store import RunStore
+        from vizloc.run.store import RunStore
         s = RunStore.create({str(path)!r}, {{"kind": "test"}})
         for k in range(200):
             s.append({{"step": k, "a": np.full(5000, k, dtype=np.float32)}})

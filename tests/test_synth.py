@@ -11,11 +11,12 @@ import cv2
 import numpy as np
 import pytest
 
-from vizloc import cli_synth
+from vizloc.cli.main import synth as cli_synth
 from vizloc.errors import ConfigError, InputError
-from vizloc.geo import Route, Track, load_track, wgs84_to_enu
-from vizloc.sources import open_source, probe
-from vizloc.synth import SynthConfig, generate_drive, plan_drives
+from vizloc.io.geo import Route, Track, wgs84_to_enu
+from vizloc.io.sources import open_source, probe
+from vizloc.io.trackio import read_track
+from vizloc.synth.drive import SynthConfig, generate_drive, plan_drives
 
 TINY = SynthConfig(seed=7, duration_s=8.0, fps=5.0, width_px=96, height_px=72)
 FILES = [
@@ -66,13 +67,13 @@ def test_manifest_describes_the_videos_and_tracks(drive: Path) -> None:
             72,
         )
         assert meta.fps == 5.0
-    csv_track = load_track(drive / "map_track.csv")
+    csv_track = read_track(drive / "map_track.csv")
     assert len(csv_track) == m["map"]["frames"]
-    assert len(load_track(drive / "query_track.csv")) == m["query"]["frames"]
+    assert len(read_track(drive / "query_track.csv")) == m["query"]["frames"]
 
 
 def test_map_track_csv_and_gpx_agree(drive: Path) -> None:
-    csv_track, gpx_track = load_track(drive / "map_track.csv"), load_track(drive / "map_track.gpx")
+    csv_track, gpx_track = read_track(drive / "map_track.csv"), read_track(drive / "map_track.gpx")
     assert csv_track.t_s is not None and gpx_track.t_s is not None and csv_track.yaw_rad is not None
     np.testing.assert_allclose(gpx_track.t_s, csv_track.t_s, atol=1e-3)
     np.testing.assert_allclose(gpx_track.xy_m, csv_track.xy_m, atol=1e-3)
@@ -94,8 +95,8 @@ def test_same_seed_gives_identical_tracks_and_frames_and_another_seed_differs(
 
 def test_query_ground_truth_covers_the_map_route_at_the_lateral_offset(drive: Path) -> None:
     origin = manifest(drive)["origin_lat_lon_deg"]
-    map_xy = enu_xy(load_track(drive / "map_track.csv"), origin)
-    q_xy = enu_xy(load_track(drive / "query_track.csv"), origin)
+    map_xy = enu_xy(read_track(drive / "map_track.csv"), origin)
+    q_xy = enu_xy(read_track(drive / "query_track.csv"), origin)
     route = Route(map_xy)
     s_q = route.project(q_xy)
     assert s_q[0] == pytest.approx(0.0, abs=0.3)
@@ -109,12 +110,12 @@ def test_query_ground_truth_covers_the_map_route_at_the_lateral_offset(drive: Pa
 def test_query_speed_varies_unlike_the_map_speed(drive: Path) -> None:
     origin = manifest(drive)["origin_lat_lon_deg"]
     map_v = (
-        np.linalg.norm(np.diff(enu_xy(load_track(drive / "map_track.csv"), origin), axis=0), axis=1)
+        np.linalg.norm(np.diff(enu_xy(read_track(drive / "map_track.csv"), origin), axis=0), axis=1)
         * 5.0
     )
     q_v = (
         np.linalg.norm(
-            np.diff(enu_xy(load_track(drive / "query_track.csv"), origin), axis=0), axis=1
+            np.diff(enu_xy(read_track(drive / "query_track.csv"), origin), axis=0), axis=1
         )
         * 5.0
     )
@@ -130,9 +131,9 @@ def _grey(img: np.ndarray) -> np.ndarray:
 
 def test_query_frames_are_darker_and_warmer_yet_show_the_same_places(drive: Path) -> None:
     origin = manifest(drive)["origin_lat_lon_deg"]
-    map_track = load_track(drive / "map_track.csv")
+    map_track = read_track(drive / "map_track.csv")
     route = Route(enu_xy(map_track, origin))
-    s_q = route.project(enu_xy(load_track(drive / "query_track.csv"), origin))
+    s_q = route.project(enu_xy(read_track(drive / "query_track.csv"), origin))
     with open_source(drive / "map.mp4") as ms, open_source(drive / "query.mp4") as qs:
         maps = [f.image for f in ms.frames()]
         queries = [f.image for f in qs.frames()]

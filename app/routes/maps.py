@@ -11,7 +11,7 @@ from fastapi.responses import FileResponse
 from app.catalog import new_id
 from app.deps import MapRow, StateDep, not_found, validated
 from app.schemas import MapCreate, MapOut
-from vizloc.keyframes import MapBuildConfig
+from vizloc.route.keyframes import MapBuildConfig
 
 router = APIRouter(prefix="/api/maps", tags=["maps"])
 

@@ -5,7 +5,7 @@ parked, ``step`` once exactly one more step is stored, ``resume`` and ``cancel``
 A control that does not fit the run's state (e.g. ``step`` on a finished run) is 409.
 
 ``resume`` on an ``interrupted`` run (cancelled, or left running when the server died) starts
-its job again from the run's last checkpoint (:mod:`vizloc.checkpoint`): the store is cut back
+its job again from the run's last checkpoint (:mod:`vizloc.run.checkpoint`): the store is cut back
 to the checkpoint's step and the steps from there on equal an uninterrupted run's. A
 ``corrupt`` run is 409 with the reason.
 """
@@ -26,9 +26,9 @@ from app.deps import RunRow, StateDep, not_found, validated
 from app.jobs import JobError, RunSpec
 from app.routes.slam import create_slam_run
 from app.schemas import AnyRunCreate, RunCreate, RunOut, SlamRunCreate
-from vizloc.engine import LocalizeConfig
-from vizloc.report import REPORT_NAME, write_report
-from vizloc.route_filter import RouteFilterConfig
+from vizloc.route.engine import LocalizeConfig
+from vizloc.route.filter import RouteFilterConfig
+from vizloc.route.report import REPORT_NAME, write_report
 
 router = APIRouter(prefix="/api/runs", tags=["runs"])
 
@@ -218,7 +218,7 @@ _EXPORT_DOC: dict[int | str, dict[str, Any]] = {404: {}, 409: {"description": "n
 
 @router.get("/{run_id}/trajectory.csv", response_class=FileResponse, responses=_EXPORT_DOC)
 def trajectory_csv(state: StateDep, row: RunRow) -> FileResponse:
-    """The estimate per step (see vizloc.runs)."""
+    """The estimate per step (see vizloc.route.run)."""
     return _export(state, row, "trajectory.csv")
 
 

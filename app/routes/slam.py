@@ -33,13 +33,13 @@ from app.schemas import SlamRunCreate, SlamStepOut
 from app.slam_jobs import SlamRunSpec
 from app.state import AppState
 from vizloc.errors import ConfigError
+from vizloc.run.store import Record, RunStore
 from vizloc.slam.grid import GridConfig
 from vizloc.slam.params import config_from_mapping
 from vizloc.slam.pf_slam import SlamConfig
 from vizloc.slam.replay import grid_at, grid_image, known_part, scan_world
 from vizloc.slam.replay import grid_png as encode_grid_png
 from vizloc.slam.run_slam import OdometryNoise
-from vizloc.store import Record, RunStore
 
 router = APIRouter(prefix="/api/runs", tags=["slam"])
 

@@ -7,8 +7,8 @@ seed's sensor folder) is a source of kind ``slam``, validated by streaming it on
 An upload is either a raw request body (``POST /api/sources?filename=drive.mp4``, streamed
 straight to its file: flat memory for any size) or ``multipart/form-data`` with a ``file``
 part and an optional ``track`` part (CSV/GPX). A ``.zip`` is an image folder. The upload lands
-in ``uploads/<tmp>/`` and is validated there (:func:`vizloc.sources.probe`,
-:func:`vizloc.geo.load_track`); only a valid one is moved to ``sources/<id>/`` and catalogued,
+in ``uploads/<tmp>/`` and is validated there (:func:`vizloc.io.sources.probe`,
+:func:`vizloc.io.trackio.read_track`); only a valid one is moved to ``sources/<id>/`` and catalogued,
 otherwise the temp folder is removed and the reply is 422 with the reason. Bodies are limited
 to ``max_upload_mb`` (413), zips are extracted under the limits of :mod:`app.limits`, and a full
 disk answers 507 (see there); in every refusal the temp folder is removed.
@@ -48,11 +48,10 @@ from app.slam_sources import (
 )
 from app.state import AppState
 from vizloc.errors import InputError, VizlocError
-from vizloc.geo import load_track
-from vizloc.preprocess import canny_edges
+from vizloc.io.sources import IMAGE_EXTS, probe
+from vizloc.io.trackio import MAX_TRACK_BYTES, read_track
+from vizloc.route.preprocess import canny_edges
 from vizloc.slam.logs import MATCHES_CSV
-from vizloc.sources import IMAGE_EXTS, probe
-from vizloc.trackio import MAX_TRACK_BYTES
 
 router = APIRouter(prefix="/api/sources", tags=["sources"])
 
@@ -136,7 +135,7 @@ def _validate(
     try:
         meta = probe(media)
         if track is not None:
-            load_track(track)
+            read_track(track)
     except VizlocError as exc:
         raise HTTPException(422, _reason(exc, tmp, names)) from None
     size = (
@@ -316,7 +315,7 @@ async def put_track(request: Request, state: StateDep, row: SourceRow, filename:
             if truth_csv:
                 await run_in_threadpool(check_truth_csv, Path(row["path"]), tmp)
             else:
-                await run_in_threadpool(load_track, tmp)
+                await run_in_threadpool(read_track, tmp)
         except VizlocError as exc:
             raise HTTPException(422, _reason(exc, dest, {tmp.name: name})) from None
         final = Path(row["path"]).parent / MATCHES_CSV if truth_csv else dest / f"track{ext}"
@@ -351,7 +350,7 @@ def jpeg_of_frame(
 ) -> bytes:
     """Frame ``index`` of a source as JPEG bytes (optionally resized to ``width_px``).
 
-    ``edges`` paints the frame's Canny edges (:func:`vizloc.preprocess.canny_edges`) in cyan.
+    ``edges`` paints the frame's Canny edges (:func:`vizloc.route.preprocess.canny_edges`) in cyan.
     """
     if row["kind"] == "slam":
         raise HTTPException(409, f"source {row['id']} is a SLAM log: it has no image frames")

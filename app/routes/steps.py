@@ -23,9 +23,9 @@ from app.routes.sources import jpeg_of_frame
 from app.schemas import SlamStepOut, StepOut
 from app.state import AppState
 from vizloc.errors import VizlocError
-from vizloc.keyframes import KeyframeMap
-from vizloc.metrics import read_series
-from vizloc.store import Record, RunStore, StoreCorrupt
+from vizloc.route.keyframes import KeyframeMap
+from vizloc.run.metrics import read_series
+from vizloc.run.store import Record, RunStore, StoreCorrupt
 
 router = APIRouter(prefix="/api/runs", tags=["steps"])
 

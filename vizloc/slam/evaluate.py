@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from vizloc.metrics import align_rigid_2d
+from vizloc.run.metrics import align_rigid_2d
 from vizloc.slam.grid import OccupancyGrid
 
 

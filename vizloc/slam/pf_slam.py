@@ -152,7 +152,7 @@ class SlamState:
 
 @dataclass(frozen=True)
 class SlamStep:
-    """One immutable step record (stored through :class:`vizloc.store.RunStore`).
+    """One immutable step record (stored through :class:`vizloc.run.store.RunStore`).
 
     ``particles`` ``(N, 3)``, ``log_w`` ``(N,)`` normalised, ``best_pose`` / ``dead_reckoning`` /
     ``truth_pose`` ``(3,)`` ``(x_m, y_m, yaw_rad)``, ``grid_delta`` the cells this step changed.

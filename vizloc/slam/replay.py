@@ -23,10 +23,10 @@ import cv2
 import numpy as np
 
 from vizloc.errors import InputError
+from vizloc.run.store import RunStore
 from vizloc.slam.grid import GridConfig, OccupancyGrid, beam_endpoints, probability_image
 from vizloc.slam.pf_slam import SlamStep
 from vizloc.slam.types import ScanInput
-from vizloc.store import RunStore
 
 SNAPSHOT_KEY = "grid_snapshot"
 SCAN_KEYS = ("scan_ranges_m", "scan_angles_rad", "scan_valid")

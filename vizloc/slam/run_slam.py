@@ -33,8 +33,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-from vizloc import metrics as mx
 from vizloc.errors import ConfigError, VizlocError
+from vizloc.run import metrics as mx
+from vizloc.run.store import RunStore, write_json_atomic
 from vizloc.slam.evaluate import ate_rmse, map_agreement
 from vizloc.slam.grid import (
     OccupancyGrid,
@@ -46,7 +47,6 @@ from vizloc.slam.logs import LogInfo, add_odometry_noise, open_log
 from vizloc.slam.params import config_to_dict
 from vizloc.slam.pf_slam import SlamConfig, SlamStep, run
 from vizloc.slam.replay import DEFAULT_SNAPSHOT_EVERY, append_step
-from vizloc.store import RunStore, write_json_atomic
 
 STORE_DIR = "store"
 

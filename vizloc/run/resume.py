@@ -1,11 +1,11 @@
 """Resuming a command-line run that was interrupted (``vizloc resume RUN_DIR``).
 
-``vizloc localize … -o runs/r1`` computes in ``runs/.r1.partial`` (:mod:`vizloc.run_loop`).
+``vizloc localize … -o runs/r1`` computes in ``runs/.r1.partial`` (:mod:`vizloc.run.driver`).
 When it is killed (``kill -9``, a power cut, a Ctrl-C) that folder stays, with the run's store
 and its last checkpoint. :func:`resume_localization` finds it from ``runs/r1`` (or is given it),
 rebuilds the run's context from the store's metadata (``config``, ``seed`` and the absolute
 ``inputs`` paths: map, query, truth, tolerance, odometry), cuts the store back to the
-checkpoint (:func:`vizloc.runs.open_for_resume`), computes the remaining steps and renames the
+checkpoint (:func:`vizloc.route.run.open_for_resume`), computes the remaining steps and renames the
 folder to ``runs/r1``. The steps equal those of an uninterrupted run, byte for byte.
 
 Before anything is written the whole store is checked read-only (every record's checksum and
@@ -20,19 +20,19 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-from vizloc.checkpoint import load_checkpoint
-from vizloc.engine import LocalizeConfig, Step, make_context, run_fingerprint
 from vizloc.errors import InputError, VizlocError
-from vizloc.keyframes import load_map
-from vizloc.route_filter import RouteFilterConfig
-from vizloc.run_loop import (
+from vizloc.route.engine import LocalizeConfig, Step, make_context, run_fingerprint
+from vizloc.route.filter import RouteFilterConfig
+from vizloc.route.keyframes import load_map
+from vizloc.route.run import STORE_DIR, finish_run, load_speed_csv, make_truth, open_for_resume
+from vizloc.run.checkpoint import load_checkpoint
+from vizloc.run.driver import (
     CheckpointPolicy,
     FolderLock,
     partial_dir,
     run_dir_of,
 )
-from vizloc.runs import STORE_DIR, finish_run, load_speed_csv, make_truth, open_for_resume
-from vizloc.store import META_NAME, RunStore, StoreCorrupt
+from vizloc.run.store import META_NAME, RunStore, StoreCorrupt
 
 
 class CannotResume(VizlocError):
@@ -89,7 +89,7 @@ def find_interrupted(run_dir: str | Path) -> tuple[Path, Path]:
 
 def verify_store(store_dir: Path) -> dict[str, Any]:
     """Read-only check of a whole store (index, every record's checksum and step number);
-    its metadata. Raises :class:`~vizloc.store.StoreCorrupt` / InputError with the reason."""
+    its metadata. Raises :class:`~vizloc.run.store.StoreCorrupt` / InputError with the reason."""
     if not store_dir.is_dir():
         raise InputError(store_dir, "not a run store (the folder is missing)")
     with RunStore.open(store_dir) as st:

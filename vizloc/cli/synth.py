@@ -1,7 +1,7 @@
 """``vizloc synth -o DIR [--seed S] [--duration-s X] [--size WxH] [--fps F]``: the demo drive.
 
-Glue only: parses the arguments into a :class:`vizloc.synth.SynthConfig` and calls
-:func:`vizloc.synth.generate_drive`. Exit code 0 on success, 2 on a bad parameter or path.
+Glue only: parses the arguments into a :class:`vizloc.synth.drive.SynthConfig` and calls
+:func:`vizloc.synth.drive.generate_drive`. Exit code 0 on success, 2 on a bad parameter or path.
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from vizloc.errors import ConfigError, VizlocError
-from vizloc.synth import SynthConfig, generate_drive
+from vizloc.synth.drive import SynthConfig, generate_drive
 
 
 def parse_size(text: str) -> tuple[int, int]:

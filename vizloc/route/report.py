@@ -4,10 +4,10 @@ Sections: metrics table; error graph (absent, and said so, when the run has no t
 for every key frame (image; plus curves for few key frames); particle spread and ESS;
 particle snapshots at the first step, the convergence step (the filter's own flag), the middle
 and the last step; the run parameters (nested metadata as dotted keys). The figures come from
-:mod:`vizloc.report_figures` as PNG bytes and are embedded as ``data:image/png;base64`` URIs,
+:mod:`vizloc.route.report_figures` as PNG bytes and are embedded as ``data:image/png;base64`` URIs,
 so the file opens anywhere without a server or network.
 
-Long runs stay small: the step records are read once (:func:`vizloc.metrics.read_series`) and
+Long runs stay small: the step records are read once (:func:`vizloc.run.metrics.read_series`) and
 K(t) is reduced to at most ``ReportConfig.max_score_rows`` blocks of consecutive steps (block
 maximum); every figure is a fixed number of pixels. Every string that reaches the HTML goes
 through :func:`html.escape`; the file is written to a temp path and renamed over
@@ -28,8 +28,7 @@ from typing import Any
 import numpy as np
 
 from vizloc.errors import ConfigError
-from vizloc.metrics import RunSeries, read_series, write_text_atomic
-from vizloc.report_figures import (
+from vizloc.route.report_figures import (
     error_figure,
     filter_figure,
     keyframe_coordinate,
@@ -37,7 +36,8 @@ from vizloc.report_figures import (
     scores_figure,
     snapshot_figure,
 )
-from vizloc.store import RunStore
+from vizloc.run.metrics import RunSeries, read_series, write_text_atomic
+from vizloc.run.store import RunStore
 
 REPORT_NAME = "report.html"
 

@@ -67,7 +67,7 @@ import cv2
 import numpy as np
 
 from vizloc.errors import ConfigError
-from vizloc.preprocess import (
+from vizloc.route.preprocess import (
     auto_canny_thresholds,
     patch_normalise,
     resize,

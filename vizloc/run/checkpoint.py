@@ -1,18 +1,18 @@
 """Checkpoints of a visual run: the filter state and the RNG state after a step, stored durably.
 
 A resumed run must produce the same steps as an uninterrupted one, bit for bit. Everything a
-step depends on that changes during a run is the :class:`~vizloc.route_filter.FilterState`
+step depends on that changes during a run is the :class:`~vizloc.route.filter.FilterState`
 (particles, log weights, AMCL averages, convergence flag, time of the last frame, the running
 per-key-frame means) and the state of the run's ``numpy.random.Generator``
 (``bit_generator.state``). A :class:`Checkpoint` holds both, with the number of steps done and
-the index of the next query frame; :func:`vizloc.engine.localize_steps` starts from one and
+the index of the next query frame; :func:`vizloc.route.engine.localize_steps` starts from one and
 yields one after every step.
 
 File format (``checkpoint.bin`` in the run store's folder)::
 
     b"VZC1"   magic
     u32       CRC-32 of the rest (little endian)
-    record    a vizloc.store record: scalars ``steps``, ``next_frame``, ``converged``,
+    record    a vizloc.run.store record: scalars ``steps``, ``next_frame``, ``converged``,
               ``has_t``, ``rng`` (the bit generator's state dict), ``key`` (the run's
               fingerprint); arrays ``particles`` (N, 2) f8, ``log_w`` (N,) f8,
               ``floats`` (3,) f8 = w_slow, w_fast, t_s, and ``kf_mean`` (M,) f8,
@@ -35,8 +35,8 @@ from typing import Any
 import numpy as np
 
 from vizloc.errors import InputError
-from vizloc.route_filter import FilterState
-from vizloc.store import decode_record, encode_record
+from vizloc.route.filter import FilterState
+from vizloc.run.store import decode_record, encode_record
 
 MAGIC = b"VZC1"
 CHECKPOINT_NAME = "checkpoint.bin"

@@ -4,7 +4,7 @@ Work that makes many small NumPy calls holds the GIL most of the time, so two su
 threads of one process (a filter and a video decoder, or two filter runs beside a web server)
 take turns instead of using two cores. A child process has its own interpreter.
 
-``iterate_in_child("pkg.module:function", *args)`` starts ``python -m vizloc.child_iter``,
+``iterate_in_child("pkg.module:function", *args)`` starts ``python -m vizloc.run.child_iter``,
 sends it the function's name and its (pickled) arguments on stdin; the child calls
 ``function(*args)`` and writes each item it yields, pickled, on stdout, each behind a fixed
 header (kind, length). The parent reads with blocking ``read`` calls (they release the GIL);
@@ -44,7 +44,7 @@ def iterate_in_child(target: str, *args: Any) -> Generator[Any, None, None]:
     env["PYTHONPATH"] = os.pathsep.join(p for p in (package_root, env.get("PYTHONPATH")) if p)
     with tempfile.TemporaryFile() as err:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "vizloc.child_iter"],
+            [sys.executable, "-m", "vizloc.run.child_iter"],
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
             stderr=err,

@@ -145,7 +145,7 @@ class FilterState:
 
 @dataclass(frozen=True)
 class Update:
-    """What one filter update did (the engine turns it into a :class:`~vizloc.engine.Step`)."""
+    """What one filter update did (the engine turns it into a :class:`~vizloc.route.engine.Step`)."""
 
     estimate_s_m: float
     spread_m: float

@@ -3,7 +3,7 @@
 Decoding (PyAV) and describing (OpenCV) each release the GIL only inside their C calls; run
 on a thread beside a filter that makes many small NumPy calls, they spend most of their time
 waiting for the GIL (measured: a Python loop on another thread cuts PyAV's decode rate by
-3–5×). In a child process (:func:`vizloc.child_iter.iterate_in_child`) decode + describe and
+3–5×). In a child process (:func:`vizloc.run.child_iter.iterate_in_child`) decode + describe and
 the filter really run side by side on two cores. Errors in the child come back as the same
 :class:`InputError` or :class:`ConfigError`; closing the iterator early kills the child.
 """
@@ -16,9 +16,9 @@ from typing import Any
 
 import numpy as np
 
-from vizloc.child_iter import iterate_in_child
-from vizloc.scorers import Scorer, make_scorer
-from vizloc.sources import Frame, open_source
+from vizloc.io.sources import Frame, open_source
+from vizloc.route.scorers import Scorer, make_scorer
+from vizloc.run.child_iter import iterate_in_child
 
 # Placeholder image of the frames this module yields: the pixels stay in the child.
 NO_PIXELS = np.zeros((0, 0, 3), np.uint8)
@@ -41,7 +41,7 @@ def described_frames(
     """
     # The scorer's name and config, not the scorer: it caches arrays of the map it scored.
     items = iterate_in_child(
-        "vizloc.describe_process:describe_source",
+        "vizloc.route.describe:describe_source",
         str(path),
         fps,
         int(start),

@@ -3,10 +3,10 @@
 ``vizloc localize`` computes a run in a *partial folder* beside the run folder it was asked
 for (``runs/.r1.partial`` for ``-o runs/r1``) and renames it when the run is complete. While it
 computes, the loop here appends every step to the run's store and writes a checkpoint
-(:mod:`vizloc.checkpoint`) at step 0, every ``every`` steps but at most one per ``min_s``
+(:mod:`vizloc.run.checkpoint`) at step 0, every ``every`` steps but at most one per ``min_s``
 seconds (an fsync'ed checkpoint costs ~30 ms, see ``bench/checkpoint.py``), and where a Ctrl-C
 stops it. A run killed any other way keeps its last checkpoint; ``vizloc resume runs/r1``
-(:func:`vizloc.runs.resume_localization`) goes on from there, and the steps come out the same
+(:func:`vizloc.route.run.resume_localization`) goes on from there, and the steps come out the same
 as those of an uninterrupted run.
 
 The partial folder is locked (``flock`` on the folder itself) while a process computes in it,
@@ -23,11 +23,11 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from vizloc.checkpoint import Checkpoint, save_checkpoint
-from vizloc.engine import LocalizeContext, Step, localize_steps
 from vizloc.errors import VizlocError
-from vizloc.sources import open_source
-from vizloc.store import RunStore
+from vizloc.io.sources import open_source
+from vizloc.route.engine import LocalizeContext, Step, localize_steps
+from vizloc.run.checkpoint import Checkpoint, save_checkpoint
+from vizloc.run.store import RunStore
 
 PARTIAL_SUFFIX = ".partial"
 

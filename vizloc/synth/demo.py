@@ -18,9 +18,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from vizloc.keyframes import MapBuildConfig, build_map
-from vizloc.runs import read_metrics, run_localization
-from vizloc.synth import SynthConfig, generate_drive
+from vizloc.route.keyframes import MapBuildConfig, build_map
+from vizloc.route.run import read_metrics, run_localization
+from vizloc.synth.drive import SynthConfig, generate_drive
 
 KEYFRAME_SPACING_M = 2.0
 SENSOR_DRIVE_S = 20.0  # 200 LiDAR scans: a few seconds of SLAM

@@ -2,7 +2,7 @@
 
 A run folder holds::
 
-    store/            the RunStore (every Step; see vizloc.store)
+    store/            the RunStore (every Step; see vizloc.run.store)
     trajectory.csv    t_s,x_m,y_m,yaw_rad plus step, frame_index, estimate_s_m, spread_m, ess,
                       converged, truth_s_m, error
     trajectory.tum    the estimate in TUM format (evo_ape reads it)
@@ -25,9 +25,8 @@ from typing import Any
 
 import numpy as np
 
-from vizloc import metrics as mx
-from vizloc.checkpoint import Checkpoint, CheckpointMismatch, load_checkpoint
-from vizloc.engine import (
+from vizloc.errors import ConfigError, InputError, VizlocError
+from vizloc.route.engine import (
     LocalizeConfig,
     LocalizeContext,
     OdometrySpeed,
@@ -37,17 +36,18 @@ from vizloc.engine import (
     make_truth,
     run_fingerprint,
 )
-from vizloc.errors import ConfigError, InputError, VizlocError
-from vizloc.keyframes import load_map
-from vizloc.report import write_report
-from vizloc.run_loop import (
+from vizloc.route.keyframes import load_map
+from vizloc.route.report import write_report
+from vizloc.run import metrics as mx
+from vizloc.run.checkpoint import Checkpoint, CheckpointMismatch, load_checkpoint
+from vizloc.run.driver import (
     CheckpointPolicy,
     FolderLock,
     RunInterrupted,
     compute_steps,
     partial_dir,
 )
-from vizloc.store import RunStore, StoreCorrupt, write_json_atomic
+from vizloc.run.store import RunStore, StoreCorrupt, write_json_atomic
 
 STORE_DIR = "store"
 
@@ -95,7 +95,7 @@ def load_speed_csv(path: str | Path) -> OdometrySpeed:
 def run_meta(
     ctx: LocalizeContext, query: str | Path, seed: int, map_dir: str | Path
 ) -> dict[str, Any]:
-    """The metadata a visual run's store carries (see vizloc.metrics / vizloc.report)."""
+    """The metadata a visual run's store carries (see vizloc.run.metrics / vizloc.route.report)."""
     kmap = ctx.kmap
     return {
         "kind": "visual",
@@ -122,7 +122,7 @@ def write_exports(
 ) -> dict[str, Any]:
     """trajectory.csv, trajectory.tum, metrics.json and report.html from a finished store.
 
-    The store is read once (:func:`vizloc.metrics.read_series`); the report reuses the series.
+    The store is read once (:func:`vizloc.run.metrics.read_series`); the report reuses the series.
     ``report=False`` leaves the report out (its figures are most of the cost, ~0.8 s of
     matplotlib; the dashboard renders it when it is first asked for).
     """
@@ -191,10 +191,10 @@ def run_localization(
 ) -> dict[str, Any]:
     """Localize ``query`` against the map, writing the run folder ``out_dir`` atomically.
 
-    The run is computed in ``.NAME.partial`` beside ``out_dir`` (:mod:`vizloc.run_loop`), with
+    The run is computed in ``.NAME.partial`` beside ``out_dir`` (:mod:`vizloc.run.driver`), with
     checkpoints as ``checkpoints`` says, and renamed when complete. A run that is killed
     leaves that folder behind, and :func:`resume_localization` goes on with it; a Ctrl-C
-    checkpoints where it stopped and raises :class:`~vizloc.run_loop.RunInterrupted`; any
+    checkpoints where it stopped and raises :class:`~vizloc.run.driver.RunInterrupted`; any
     other error removes it. Returns the run's metrics (also in ``out_dir/metrics.json``).
     """
     out = Path(out_dir)
@@ -274,7 +274,7 @@ def open_for_resume(
     steps after it are computed again, and come out the same). Without a usable checkpoint
     (none yet, a damaged one, or one ahead of what the store kept) the run starts again from
     step 0, which is exact too; ``why`` says which. A checkpoint made with another
-    configuration or seed is refused (:class:`~vizloc.checkpoint.CheckpointMismatch`). With
+    configuration or seed is refused (:class:`~vizloc.run.checkpoint.CheckpointMismatch`). With
     ``truncate=False`` the caller cuts the store (``store.truncate(checkpoint.steps)``) itself,
     e.g. after recording the new step count elsewhere.
     """

@@ -19,15 +19,16 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from vizloc import route_filter as rf
-from vizloc.checkpoint import Checkpoint
-from vizloc.describe_process import described_frames
 from vizloc.errors import ConfigError, InputError
-from vizloc.geo import Track, load_track, track_positions_at
-from vizloc.keyframes import KeyframeMap
-from vizloc.prefetch import prefetch
-from vizloc.scorers import SCORER_NAMES, Scorer, make_scorer
-from vizloc.sources import Frame, FrameSource, open_source
+from vizloc.io.geo import Track, track_positions_at
+from vizloc.io.prefetch import prefetch
+from vizloc.io.sources import Frame, FrameSource, open_source
+from vizloc.io.trackio import read_track
+from vizloc.route import filter as rf
+from vizloc.route.describe import described_frames
+from vizloc.route.keyframes import KeyframeMap
+from vizloc.route.scorers import SCORER_NAMES, Scorer, make_scorer
+from vizloc.run.checkpoint import Checkpoint
 
 
 def _frozen(a: np.ndarray, dtype: Any) -> np.ndarray:
@@ -70,7 +71,7 @@ class Step:
     error: float | None = None
 
     def to_record(self) -> dict[str, Any]:
-        """A dict for :meth:`vizloc.store.RunStore.append`."""
+        """A dict for :meth:`vizloc.run.store.RunStore.append`."""
         return {name: getattr(self, name) for name in self.__dataclass_fields__}
 
     @classmethod
@@ -132,7 +133,7 @@ def make_truth(kmap: KeyframeMap, spec: str | Path | None, tolerance: float | No
         return None
     if str(spec) == "index":
         return IndexTruth(kmap, tolerance=2.0 if tolerance is None else tolerance)
-    track = load_track(spec)
+    track = read_track(spec)
     return TrackTruth(kmap, track, tolerance=5.0 if tolerance is None else tolerance)
 
 
@@ -391,8 +392,8 @@ def described_query(
 ) -> Generator[tuple[Frame, np.ndarray], None, None]:
     """``(frame, descriptor)`` of the query frames from ``first`` on, decoded ahead of the filter.
 
-    On a thread (:func:`vizloc.prefetch.prefetch`), or in a child process
-    (:func:`vizloc.describe_process.described_frames`, frames without pixels) as the
+    On a thread (:func:`vizloc.io.prefetch.prefetch`), or in a child process
+    (:func:`vizloc.route.describe.described_frames`, frames without pixels) as the
     configuration's ``frame_worker`` says.
     """
     c = ctx.cfg

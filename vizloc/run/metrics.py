@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 
 from vizloc.errors import ConfigError, InputError
-from vizloc.store import RunStore
+from vizloc.run.store import RunStore
 
 ERROR_UNITS = ("frames", "m")
 

@@ -42,7 +42,7 @@ def _progress_printer(label: str, every_s: float = 1.0) -> Callable[..., None]:
 
 
 def _cmd_build_map(args: argparse.Namespace) -> int:
-    from vizloc.keyframes import BuildProgress, MapBuildConfig, build_map
+    from vizloc.route.keyframes import BuildProgress, MapBuildConfig, build_map
 
     cfg = MapBuildConfig(
         keyframe_spacing_m=args.keyframe_spacing_m,
@@ -94,15 +94,15 @@ def _run_summary(m: dict[str, Any], out: Path | str) -> str:
 
 
 def _checkpoint_policy(args: argparse.Namespace) -> Any:
-    from vizloc.run_loop import CheckpointPolicy
+    from vizloc.run.driver import CheckpointPolicy
 
     return CheckpointPolicy(every=args.checkpoint_every, min_s=args.checkpoint_min_s)
 
 
 def _cmd_localize(args: argparse.Namespace) -> int:
-    from vizloc.engine import LocalizeConfig
-    from vizloc.route_filter import RouteFilterConfig
-    from vizloc.runs import run_localization
+    from vizloc.route.engine import LocalizeConfig
+    from vizloc.route.filter import RouteFilterConfig
+    from vizloc.route.run import run_localization
 
     fcfg = replace(RouteFilterConfig(), particles=args.particles)
     cfg = LocalizeConfig(
@@ -131,7 +131,7 @@ def _cmd_localize(args: argparse.Namespace) -> int:
 
 
 def _cmd_resume(args: argparse.Namespace) -> int:
-    from vizloc.resume import resume_localization
+    from vizloc.run.resume import resume_localization
 
     progress, show = _step_printer("resume")
     m, out = resume_localization(
@@ -145,14 +145,14 @@ def _cmd_resume(args: argparse.Namespace) -> int:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
-    from vizloc.evaluate import run_eval
+    from vizloc.route.evaluate import run_eval
 
     run_eval(data_dir=args.data_dir, quick=args.quick, markdown=args.markdown, readme=args.readme)
     return 0
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from vizloc.demo import run_demo
+    from vizloc.synth.demo import run_demo
 
     run_demo(Path(args.output), serve=args.serve, host=args.host, port=args.port)
     return 0
@@ -201,7 +201,7 @@ def build_parser() -> argparse.ArgumentParser:
             help="and at least this many seconds apart (default 1)",
         )
 
-    from vizloc.preprocess import TEXTURE_MIN
+    from vizloc.route.preprocess import TEXTURE_MIN
 
     b = sub.add_parser("build-map", help="build a key-frame map from a reference drive")
     b.add_argument("source", help="video file or image folder of the reference drive")
@@ -222,7 +222,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("-o", "--output", required=True, help="map folder to create")
     b.set_defaults(func=_cmd_build_map)
 
-    from vizloc.scorers import SCORER_NAMES
+    from vizloc.route.scorers import SCORER_NAMES
 
     loc = sub.add_parser("localize", help="localize a query drive against a map")
     loc.add_argument("--map", required=True, help="map folder from build-map")
@@ -288,7 +288,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sv.set_defaults(func=_cmd_serve)
 
-    for module in ("vizloc.cli_synth", "vizloc.cli_slam"):
+    for module in ("vizloc.cli.synth", "vizloc.cli.slam"):
         try:
             mod = __import__(module, fromlist=["add_parser"])
         except ImportError as exc:  # pragma: no cover - only while a module is being written

@@ -34,11 +34,12 @@ import cv2
 import numpy as np
 
 from vizloc.errors import ConfigError, InputError, VizlocError
-from vizloc.geo import Track, load_track, spaced_track, track_positions_at
-from vizloc.preprocess import TEXTURE_MIN, texture_score, to_gray
-from vizloc.scorers import SCORER_NAMES, Scorer, make_scorer
-from vizloc.sources import open_source
-from vizloc.store import write_json_atomic
+from vizloc.io.geo import Track, spaced_track, track_positions_at
+from vizloc.io.sources import open_source
+from vizloc.io.trackio import read_track
+from vizloc.route.preprocess import TEXTURE_MIN, texture_score, to_gray
+from vizloc.route.scorers import SCORER_NAMES, Scorer, make_scorer
+from vizloc.run.store import write_json_atomic
 
 MAP_VERSION = 1
 
@@ -51,7 +52,7 @@ class MapBuildConfig:
         ``keyframe_every`` is set).
     keyframe_every: keep every k-th usable frame instead of spacing by distance.
     spacing_m: without a track, frames are taken as equally spaced this far apart along a line.
-    min_texture: frames whose :func:`vizloc.preprocess.texture_score` (mean gradient, grey
+    min_texture: frames whose :func:`vizloc.route.preprocess.texture_score` (mean gradient, grey
         levels per pixel) is below are skipped; the default skips tunnels and black frames.
     scorers: descriptors stored for these scorers.
     thumb_width_px: width of the JPEG thumbnails.
@@ -282,7 +283,7 @@ def build_map(
         raise VizlocError(f"{out}: map folder already exists")
     if track is not None and cfg.spacing_m is not None:
         raise ConfigError("spacing_m", "give a track or a frame spacing, not both")
-    trk = load_track(track) if isinstance(track, str | Path) else track
+    trk = read_track(track) if isinstance(track, str | Path) else track
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.building-{int(time.time() * 1000)}")
     tmp.mkdir()
@@ -380,7 +381,7 @@ def _build_into(
     rows = np.asarray(kf_rows)
     yaw_all = _headings(f_xy)
     if trk.lat_lon_deg is not None:
-        from vizloc.geo import lat_lon_at
+        from vizloc.io.geo import lat_lon_at
 
         lat_lon = np.asarray(lat_lon_at(trk, f_index[rows], f_t[rows]), dtype=np.float64)
     else:

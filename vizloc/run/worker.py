@@ -3,9 +3,9 @@
 The web app's run jobs are threads of the server; a filter step makes many small NumPy calls
 and holds the GIL most of the time, so two runs computing at once, and the requests of the
 people scrubbing them, would take turns on one core. :func:`records_in_child` computes the
-steps in a child process (:mod:`vizloc.child_iter`) and hands the parent each step's store
+steps in a child process (:mod:`vizloc.run.child_iter`) and hands the parent each step's store
 record with the checkpoint after it; :func:`records_here` is the same on the caller's thread.
-Both give the same records: the child runs :func:`vizloc.engine.localize_steps` on the same
+Both give the same records: the child runs :func:`vizloc.route.engine.localize_steps` on the same
 map, configuration and checkpoint.
 """
 
@@ -15,17 +15,17 @@ from collections.abc import Generator
 from pathlib import Path
 from typing import Any
 
-from vizloc.checkpoint import Checkpoint
-from vizloc.child_iter import iterate_in_child
-from vizloc.engine import (
+from vizloc.io.sources import FrameSource, open_source
+from vizloc.route.engine import (
     LocalizeConfig,
     LocalizeContext,
     localize_steps,
     make_context,
     make_truth,
 )
-from vizloc.keyframes import load_map
-from vizloc.sources import FrameSource, open_source
+from vizloc.route.keyframes import load_map
+from vizloc.run.checkpoint import Checkpoint
+from vizloc.run.child_iter import iterate_in_child
 
 Records = Generator[tuple[dict[str, Any], Checkpoint], None, None]
 
@@ -50,7 +50,7 @@ def records_in_child(
 ) -> Records:
     """What :func:`records_here` yields, computed in a child process (closing it kills it)."""
     items = iterate_in_child(
-        "vizloc.run_worker:_child_records",
+        "vizloc.run.worker:_child_records",
         str(map_dir),
         cfg,
         truth,

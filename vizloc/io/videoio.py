@@ -193,7 +193,7 @@ def encode_image_folder(
     Images are read one at a time (the folder is never held in memory); an unreadable image
     or one whose size differs from the first raises :class:`InputError` naming it.
     """
-    from vizloc.sources import open_source  # sources imports nothing from here at import time
+    from vizloc.io.sources import open_source  # sources imports nothing from here at import time
 
     with open_source(folder, fps=fps) as src:
         return write_video(out_path, (f.image for f in src.frames()), fps, codec)

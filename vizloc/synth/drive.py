@@ -1,6 +1,6 @@
 """The generated demo drive: two traversals of one procedural street, geo-referenced.
 
-``generate_drive(out_dir, SynthConfig(seed=...))`` renders (with :mod:`vizloc.synth_street`)
+``generate_drive(out_dir, SynthConfig(seed=...))`` renders (with :mod:`vizloc.synth.street`)
 
 * a **map drive**: near-constant speed (±6 %) in the outer lane, neutral daylight;
 * a **query drive** over the same route: a different, strongly varying speed
@@ -11,7 +11,7 @@
 
 The query starts where the map starts and ends where it ends, so its ground truth covers the
 map route. Positions are local ENU metres (x east, y north, the route starts at the origin,
-yaw counter-clockwise from +x), converted to WGS84 with :func:`vizloc.geo.enu_to_wgs84` about
+yaw counter-clockwise from +x), converted to WGS84 with :func:`vizloc.io.geo.enu_to_wgs84` about
 ``origin_lat_deg, origin_lon_deg``.
 
 Files written to ``out_dir`` (each atomically: temporary name, then rename; the manifest last,
@@ -46,10 +46,10 @@ import cv2
 import numpy as np
 
 from vizloc.errors import ConfigError, InputError
-from vizloc.geo import enu_to_wgs84
-from vizloc.synth_street import Camera, Street, StreetRenderer, StreetShape, build_street
-from vizloc.trackio import write_track_csv, write_track_gpx
-from vizloc.videoio import write_video
+from vizloc.io.geo import enu_to_wgs84
+from vizloc.io.trackio import write_track_csv, write_track_gpx
+from vizloc.io.videoio import write_video
+from vizloc.synth.street import Camera, Street, StreetRenderer, StreetShape, build_street
 
 __all__ = ["Drive", "QueryLight", "SynthConfig", "generate_drive", "plan_drives"]
 
@@ -253,7 +253,7 @@ def generate_drive(out_dir: str | Path, cfg: SynthConfig | None = None) -> dict[
     write_track_csv(out / "query_track.csv", {"t_s": t_q, "lat": q_lat, "lon": q_lon})
     v_q = np.diff(s_q) * cfg.fps
     manifest: dict[str, object] = {
-        "generator": "vizloc.synth",
+        "generator": "vizloc.synth.drive",
         "format_version": 1,
         "seed": cfg.seed,
         "fps": cfg.fps,

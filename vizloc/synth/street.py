@@ -10,7 +10,7 @@ floor height, window grid, ground-floor shop front or doors and cornice, so ever
 while the structure (windows in rows) repeats, as in a real street. Poles (street lamps) and trees
 stand on the pavement. The ground is a top-down orthophoto (asphalt, lane markings, zebra
 crossings, patches, pavement), drawn with OpenCV; the sky is a panorama with clouds. The
-textures are painted by :mod:`vizloc.synth_textures`.
+textures are painted by :mod:`vizloc.synth.textures`.
 
 The camera
 ----------
@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from vizloc.synth_textures import (
+from vizloc.synth.textures import (
     FACADE_PX_PER_M,
     GROUND_PX_PER_M,
     MAX_BUILDING_M,

@@ -1,7 +1,6 @@
 """Geo-reference tracks, WGS84 ↔ local ENU metres, and the mapped route as a polyline.
 
-Reading and writing track files (CSV, GPX): :mod:`vizloc.trackio`; :func:`load_track` is
-re-exported here.
+Reading and writing track files (CSV, GPX): :mod:`vizloc.io.trackio`.
 
 ENU
 ---
@@ -33,7 +32,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
@@ -51,7 +49,6 @@ __all__ = [
     "ecef_to_wgs84",
     "enu_to_wgs84",
     "lat_lon_at",
-    "load_track",
     "spaced_track",
     "track_positions_at",
     "wgs84_to_ecef",
@@ -187,13 +184,6 @@ class Track:
 
     def __len__(self) -> int:
         return int(self.xy_m.shape[0])
-
-
-def load_track(path: str | Path) -> Track:
-    """Read a ``.csv`` or ``.gpx`` track (formats in :mod:`vizloc.trackio`)."""
-    from vizloc.trackio import read_track  # trackio builds on this module's Track and ENU
-
-    return read_track(path)
 
 
 # --------------------------------------------------------------------------- interpolation

@@ -24,14 +24,14 @@ from typing import Any
 
 import numpy as np
 
-from vizloc import metrics as mx
-from vizloc.baselines import seqslam, single_frame_best
-from vizloc.datasets import datasets_root
-from vizloc.engine import IndexTruth, LocalizeConfig, localize, make_context
 from vizloc.errors import VizlocError
-from vizloc.keyframes import KeyframeMap, MapBuildConfig, build_map
-from vizloc.scorers import SCORER_NAMES, make_scorer
-from vizloc.sources import open_source
+from vizloc.io.datasets import datasets_root
+from vizloc.io.sources import open_source
+from vizloc.route.baselines import seqslam, single_frame_best
+from vizloc.route.engine import IndexTruth, LocalizeConfig, localize, make_context
+from vizloc.route.keyframes import KeyframeMap, MapBuildConfig, build_map
+from vizloc.route.scorers import SCORER_NAMES, make_scorer
+from vizloc.run import metrics as mx
 
 README_START = "<!-- eval:start -->"
 README_END = "<!-- eval:end -->"

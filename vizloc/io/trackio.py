@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from vizloc.errors import InputError
-from vizloc.geo import Track, wgs84_to_enu
+from vizloc.io.geo import Track, wgs84_to_enu
 
 __all__ = ["MAX_TRACK_BYTES", "read_track", "write_track_csv", "write_track_gpx"]
 

@@ -1,0 +1,3 @@
+"""What every run shares, whatever its kind: the run driver (steps → store, checkpoints,
+pause / single-step / cancel gates), the RunStore, checkpoints, child-process workers, resume,
+trajectory exports and metrics."""

@@ -1,0 +1,1 @@
+"""Generated worlds and drives for the demo and the tests."""
