@@ -1,7 +1,7 @@
 """Cost of resume checkpoints (filter state + RNG state) against the run's own steps, one run.
 
     .venv/bin/python bench/checkpoint.py [--keyframes 1000] [--particles 2000] [--steps 400]
-                                         [--readme README.md]
+                                         [--readme docs/robustness.md]
 
 A generated route (``--keyframes`` distinct places, 96×64 images) is mapped with one key frame
 per place; a degraded traversal of it is localized for ``--steps`` steps, each appended to a
@@ -121,8 +121,9 @@ def main() -> int:
         shutil.rmtree(root, ignore_errors=True)
     step = float(ms["step"].mean())
     lines = [
-        f"Produced by `python bench/checkpoint.py --readme README.md` ({args.keyframes} key "
-        f"frames, {args.particles:,} particles, {args.steps} steps, all timed in one run).",
+        "Produced by `python bench/checkpoint.py --readme docs/robustness.md` "
+        f"({args.keyframes} key frames, {args.particles:,} particles, {args.steps} steps, "
+        "all timed in one run).",
         "",
         "| what | mean / median ms | overhead per step |",
         "|---|---:|---:|",

@@ -1,6 +1,6 @@
 """Speed of the dashboard server, as ratios and percentiles measured in one run.
 
-    .venv/bin/python bench/serve.py [--upload-mb 1024] [--fetches 400] [--readme README.md]
+    .venv/bin/python bench/serve.py [--upload-mb 1024] [--fetches 400] [--readme docs/performance.md]
 
 The bench starts a real server itself (``python -m app`` in a subprocess: uvicorn on a free
 loopback port, viser off, a fresh data folder in a temp dir) and stops it at the end.

@@ -339,7 +339,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--json", help="also write the results to this file")
     ap.add_argument(
-        "--readme", help="with --part all: put the table between the README's slam markers"
+        "--readme", help="with --part all: put the table between this file's slam markers"
     )
     ap.add_argument(
         "--table-from",
@@ -487,7 +487,7 @@ def readme_table(results: dict[str, Any]) -> str:
             f"{ate} | {r['ate_rmse_dead_reckoning_m']:.2f} m | {100 * r['map_agreement']:.1f} % / {agree} |"
         )
     out = (
-        f"Produced by `python bench/slam.py --readme README.md` (seed {seeds[0]} timed; the "
+        f"Produced by `python bench/slam.py --readme docs/slam.md` (seed {seeds[0]} timed; the "
         "spread is over the seeds named, each seed drawing both the filter's noise and the "
         "CARMEN odometry noise).\n\n" + "\n".join(rows) + "\n"
     )

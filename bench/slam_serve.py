@@ -1,7 +1,7 @@
 """PF-SLAM runs in the dashboard: job speed and scrubbing latency on a real uvicorn server.
 
     python bench/slam_serve.py [--log carmen_2d_laser/intel-corrected.log.gz] [--particles 30]
-                               [--samples 200] [--seed 0] [--readme README.md]
+                               [--samples 200] [--seed 0] [--readme docs/performance.md]
 
 Uploads a CARMEN log from ``$VIZLOC_DATASETS`` to a loopback server (viser off), runs PF-SLAM
 as a background job to the end, then fetches ``/steps/{k}/grid.png`` (the grid rebuilt from a
@@ -147,8 +147,9 @@ def main() -> None:
         print(f"  in-process {name} (p50 / p95 / p99): {_percentiles(ms)}")
     kb = {name: np.median(v) / 1e3 for name, v in sizes.items()}
     table = (
-        f"Produced by `python bench/slam_serve.py --readme README.md` ({args.log}, {n} scans, "
-        f"{args.particles} particles, a {shape.replace(',', ' × ')}-cell grid; a real uvicorn "
+        "Produced by `python bench/slam_serve.py --readme docs/performance.md` "
+        f"({args.log}, {n} scans, {args.particles} particles, "
+        f"a {shape.replace(',', ' × ')}-cell grid; a real uvicorn "
         f"server on loopback; {len(steps)} distinct random steps; load average {load} on the "
         "2 shared cores).\n\n"
         "| measure | p50 / p95 / p99 |\n|---|---|\n"

@@ -10,7 +10,7 @@ nested like a parameter file (``{"match": {"step_yaw_rad": 0.01}}``); each furth
 (σ 0.03 m / 0.01 rad), drawn from ``default_rng([seed, 1])`` as in ``run_slam``, so a seed here
 gives the same ATE as ``bench/slam.py`` and ``vizloc slam``. Prints the ATE of every run, then
 per log the mean, the worst and how many runs meet the issue's goal (Intel raw ≤ 0.25 m,
-CARMEN ≤ 0.3 m). The README's "what was tried" numbers come from this.
+CARMEN ≤ 0.3 m). The "what was tried" numbers of docs/slam.md come from this.
 """
 
 from __future__ import annotations
@@ -92,7 +92,7 @@ def readme_table(overrides: str, specs: list[str], runs: list[dict[str, Any]]) -
         )
     return (
         f"Produced by `python bench/slam_sweep.py '{overrides}' {' '.join(specs)} --readme "
-        "README.md`; CARMEN logs with odometry noise "
+        "docs/slam.md`; CARMEN logs with odometry noise "
         "σ 0.03 m / 0.01 rad, the final trajectory's ATE.\n\n" + "\n".join(rows) + "\n"
     )
 
@@ -116,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("overrides", help="JSON object of SlamConfig overrides ('{}': the defaults)")
     ap.add_argument("runs", nargs="+", help="LOG:SEEDS, e.g. aces:0-4")
     ap.add_argument("--jobs", type=int, default=2, help="runs at a time (processes)")
-    ap.add_argument("--readme", help="put the table between the README's slam-other markers")
+    ap.add_argument("--readme", help="put the table between this file's slam-other markers")
     args = ap.parse_args(argv)
     try:
         config_from_mapping(json.loads(args.overrides))
