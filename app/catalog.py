@@ -33,6 +33,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+from vizloc.run.driver import ACTIVE_STATUSES, FINAL_STATUSES
+
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS sources (
     id TEXT PRIMARY KEY, name TEXT NOT NULL, kind TEXT NOT NULL, path TEXT NOT NULL,
@@ -62,8 +64,8 @@ _RUN_COLUMNS_V1 = (
 )
 
 ACTIVE_MAP = ("queued", "building")
-ACTIVE_RUN = ("queued", "running", "paused")
-FINAL_RUN = ("done", "failed", "interrupted", "corrupt")
+ACTIVE_RUN = ACTIVE_STATUSES
+FINAL_RUN = FINAL_STATUSES
 
 
 def new_id(prefix: str) -> str:

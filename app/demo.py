@@ -17,15 +17,13 @@ from pathlib import Path
 
 from app.routes.maps import create_map
 from app.routes.runs import create_run
-from app.routes.slam import create_slam_run
 from app.routes.sources import import_local
 from app.schemas import MapCreate, OdometryNoiseIn, RunCreate, SlamRunCreate
 from app.state import AppState
+from vizloc.run.driver import FINAL_STATUSES
 from vizloc.synth.demo import ODOMETRY_NOISE
 
 log = logging.getLogger(__name__)
-
-_FINAL = ("done", "failed", "interrupted")
 
 
 def _wait(state: AppState, kind: str, id_: str, timeout_s: float) -> str:
@@ -34,7 +32,7 @@ def _wait(state: AppState, kind: str, id_: str, timeout_s: float) -> str:
     while True:
         row = get(id_)
         status = "failed" if row is None else str(row["status"])
-        if status in _FINAL or time.monotonic() > deadline:
+        if status in FINAL_STATUSES or time.monotonic() > deadline:
             return status
         time.sleep(0.1)
 
@@ -61,8 +59,8 @@ def seed_demo(
         body_slam = SlamRunCreate(
             kind="slam", source_id=src_slam["id"], particles=slam_particles, odometry_noise=noise
         )
-        slam = create_slam_run(body_slam, state)
-        ids.update(slam_source=src_slam["id"], slam_run=slam["id"])
+        slam = create_run(body_slam, state)
+        ids.update(slam_source=src_slam["id"], slam_run=slam.id)
     if _wait(state, "map", kmap.id, 600) != "done":
         log.error("demo map %s did not build", kmap.id)
         return ids

@@ -1,24 +1,24 @@
-"""Background jobs: map builds and localization runs in threads, with progress and control.
+"""Background jobs: map builds and runs of any kind in threads, with progress and control.
 
-A run job drives :func:`vizloc.route.engine.localize_step` itself, one query frame at a time, and
-appends each :class:`~vizloc.route.engine.Step` to the run's :class:`~vizloc.run.store.RunStore`. Between
-two steps it passes a gate where it honours the controls, so pausing and single-stepping are
-exact: ``pause`` returns once the worker is parked between steps, ``step`` lets exactly one
-more step through and returns once it is stored and the worker is parked again.
+A run job hands its run kind (:mod:`vizloc.run.kinds`) to the run driver
+(:func:`vizloc.run.driver.drive`), which appends each step to the run's store and checkpoints
+it; this module only provides the driver's gate and what the web needs around it. Between two
+steps the gate honours the controls, so pausing and single-stepping are exact: ``pause``
+returns once the worker is parked between steps, ``step`` lets exactly one more step through
+and returns once it is stored and the worker is parked again.
 
 At most ``max_jobs`` jobs compute at once (a semaphore); the others are ``queued``. A paused
-run gives its slot back while it is parked and takes one again to compute its next step.
-Cancelling
-(or shutting down) a run stops it between steps: it becomes ``interrupted`` and keeps, and
-exports, the steps it computed. The catalogue holds the durable state; the live counters of an
-active job are in memory (:meth:`JobRunner.live`) and written to the catalogue a few times a
-second and at every change of status.
+run gives its slot back while it is parked and takes one again to compute its next step; a
+pause that comes while it waits for a slot parks it there. Cancelling (or shutting down) a run
+stops it between steps: it becomes ``interrupted`` and keeps, and exports, the steps it
+computed. The catalogue holds the durable state; the live counters of an active job are in
+memory (:meth:`JobRunner.live`) and written to the catalogue a few times a second and at every
+change of status.
 
-Resume: a run job writes a checkpoint (:mod:`vizloc.run.checkpoint`: filter state and RNG state)
-at step 0, every ``checkpoint_every`` steps (but at most one per ``checkpoint_min_s``: an
-fsync'ed checkpoint costs ~30 ms, see bench/checkpoint.py) and where it stops. A spec with ``resume=True``
-reopens the store at its last checkpoint (:func:`vizloc.route.run.open_for_resume`) and goes on
-from there; the resumed steps equal those of an uninterrupted run.
+Resume: the driver checkpoints at step 0, every ``checkpoint_every`` steps (but at most one per
+``checkpoint_min_s``) and where it stops. A spec with ``resume=True`` reopens the store at its
+last checkpoint (:func:`vizloc.run.resume.open_for_resume`) and goes on from there; the resumed
+steps equal those of an uninterrupted run.
 """
 
 from __future__ import annotations
@@ -26,28 +26,22 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from app.catalog import Catalog
 from app.live_maps import LiveKeyframes
-from app.slam_jobs import SlamRunSpec, run_slam_job
 from vizloc.errors import VizlocError
-from vizloc.io.sources import open_source
-from vizloc.route.engine import (
-    LocalizeConfig,
-    initial_checkpoint,
-    make_context,
-    make_truth,
-    run_fingerprint,
-)
-from vizloc.route.keyframes import BuildProgress, MapBuildConfig, build_map, load_map
+from vizloc.route.keyframes import BuildProgress, MapBuildConfig, build_map
 from vizloc.route.report import REPORT_NAME
-from vizloc.route.run import STORE_DIR, open_for_resume, run_meta, write_exports
-from vizloc.run.checkpoint import Checkpoint, save_checkpoint
+from vizloc.run.checkpoint import Checkpoint
+from vizloc.run.driver import CheckpointPolicy, drive, finish
+from vizloc.run.folder import STORE_DIR
+from vizloc.run.kinds import Record, RunKind
+from vizloc.run.resume import open_for_resume
 from vizloc.run.store import RunStore
-from vizloc.run.worker import records_here, records_in_child
 
 log = logging.getLogger(__name__)
 
@@ -57,23 +51,15 @@ _WAIT_S = 30.0  # longest a pause/step request waits for the worker
 
 @dataclass(frozen=True)
 class RunSpec:
-    """What a run job needs; paths are resolved by the caller."""
+    """What a run job needs: its run (a kind's :class:`~vizloc.run.kinds.RunKind`) and where."""
 
     run_id: str
-    map_dir: Path
-    query_path: Path
     run_dir: Path
-    cfg: LocalizeConfig
-    truth: str | None  # "index", a track file path, or None
-    tolerance: float | None
-    seed: int
+    make_run: Callable[[], RunKind]  # called in the job's thread (loading a map takes a while)
     delay_s: float = 0.0  # pause between steps (live demos)
     start_paused: bool = False
     resume: bool = False  # go on from the store's last checkpoint
-    checkpoint_every: int = 50  # steps between two checkpoints, at least
-    checkpoint_min_s: float = 1.0  # and at least this long between two [s]
-    checkpoint_fsync: bool = True  # fsync store and checkpoint (survives a power cut)
-    worker: str = "process"  # where the steps are computed: "process" (a child) or "thread"
+    checkpoints: CheckpointPolicy = field(default_factory=CheckpointPolicy)
 
 
 @dataclass
@@ -125,8 +111,8 @@ class JobRunner:
             self._building[map_id] = LiveKeyframes()
         self._start(_Job(map_id, "map"), self._build, source, out_dir, cfg, track)
 
-    def submit_run(self, spec: RunSpec | SlamRunSpec) -> None:
-        """Start a localization run (or a PF-SLAM run, app.slam_jobs) in the background."""
+    def submit_run(self, spec: RunSpec) -> None:
+        """Start a run of any kind in the background."""
         job = _Job(spec.run_id, "run", paused=spec.start_paused)
         self._start(job, self._run, spec)
 
@@ -222,26 +208,27 @@ class JobRunner:
             )
 
     def _gate(self, job: _Job, delay_s: float) -> bool:
-        """Between two steps: wait while paused (or for the delay); False to stop."""
+        """Between two steps: wait while paused (or for the delay) and for a compute slot;
+        False to stop. A pause that comes while the job waits for a slot parks it."""
         with job.cond:
             if delay_s > 0 and not job.paused and job.steps > 0:
                 job.cond.wait_for(lambda: job.cancel or job.paused, delay_s)
-            while not job.cancel and job.paused and job.credits == 0:
-                if not job.parked:
-                    job.parked = True
-                    job.status = "paused"
-                    self._release_slot(job)  # a parked run lets a queued job compute
-                    self._flush_run(job, force=True)
-                    job.cond.notify_all()
-                job.cond.wait()
-            job.parked = False
-            while not job.cancel and not job.holds_slot:  # wait for a slot, controls stay free
-                if self._slots.acquire(timeout=0.0):
+            while True:
+                while not job.cancel and job.paused and job.credits == 0:
+                    if not job.parked:
+                        job.parked = True
+                        job.status = "paused"
+                        self._release_slot(job)  # a parked run lets a queued job compute
+                        self._flush_run(job, force=True)
+                        job.cond.notify_all()
+                    job.cond.wait()
+                job.parked = False
+                if job.cancel:
+                    return False
+                if job.holds_slot or self._slots.acquire(timeout=0.0):
                     job.holds_slot = True
-                else:
-                    job.cond.wait(0.05)
-            if job.cancel:
-                return False
+                    break
+                job.cond.wait(0.05)  # no slot yet: controls stay free, a pause parks it
             if job.paused:
                 job.credits -= 1
             elif job.status != "running":
@@ -261,13 +248,10 @@ class JobRunner:
             job.holds_slot = False
             self._slots.release()
 
-    def _run(self, job: _Job, spec: RunSpec | SlamRunSpec) -> None:
+    def _run(self, job: _Job, spec: RunSpec) -> None:
         self._acquire_slot(job)
         try:
-            if isinstance(spec, SlamRunSpec):
-                run_slam_job(self, job, spec)
-            else:
-                self._run_body(job, spec)
+            self._run_body(job, spec)
         except (VizlocError, OSError, ValueError) as exc:
             self._finish_run(job, "failed", error=str(exc))
         except Exception as exc:
@@ -284,6 +268,21 @@ class JobRunner:
             job.finished = True
             job.cond.notify_all()
 
+    def _open_store(self, job: _Job, spec: RunSpec, run: RunKind) -> tuple[RunStore, Checkpoint]:
+        """The run's store and the checkpoint it starts from (its last one on a resume)."""
+        store_dir = spec.run_dir / STORE_DIR
+        if not spec.resume:
+            spec.run_dir.mkdir(parents=True, exist_ok=True)
+            return RunStore.create(store_dir, run.meta()), run.initial()
+        store, start, why = open_for_resume(store_dir, run, truncate=False)
+        log.info("run %s resumes at step %d (%s)", job.id, start.steps, why)
+        # the catalogue never counts more steps than the store holds (recovery checks it)
+        self.catalog.update_run(job.id, steps=start.steps)
+        store.truncate(start.steps)
+        store.update_meta(status="running")
+        (spec.run_dir / REPORT_NAME).unlink(missing_ok=True)  # of the interrupted steps
+        return store, start
+
     def _run_body(self, job: _Job, spec: RunSpec) -> None:
         if job.cancel:
             self._finish_run(job, "interrupted", error="cancelled before it started")
@@ -291,82 +290,33 @@ class JobRunner:
         with job.cond:
             job.status = "paused" if job.paused else "running"
         self._flush_run(job, force=True, started_at=time.time())
-        kmap = load_map(spec.map_dir)
-        ctx = make_context(kmap, spec.cfg, make_truth(kmap, spec.truth, spec.tolerance))
-        key = run_fingerprint(ctx, spec.seed)
-        store_dir = spec.run_dir / STORE_DIR
-        if spec.resume:
-            store, start, why = open_for_resume(store_dir, ctx, spec.seed, truncate=False)
-            log.info("run %s resumes at step %d (%s)", job.id, start.steps, why)
-            # the catalogue never counts more steps than the store holds (recovery checks it)
-            self.catalog.update_run(job.id, steps=start.steps)
-            store.truncate(start.steps)
-            store.update_meta(status="running")
-            (spec.run_dir / REPORT_NAME).unlink(missing_ok=True)  # of the interrupted steps
-        else:
-            store = RunStore.create(
-                store_dir, run_meta(ctx, spec.query_path, spec.seed, spec.map_dir)
-            )
-            start = initial_checkpoint(ctx, spec.seed)
-        started = time.perf_counter()
-        with store, open_source(spec.query_path, fps=spec.cfg.fps) as src:
-            stop = src.meta.frames if spec.cfg.stop is None else spec.cfg.stop
-            job.total = len(range(spec.cfg.start, min(stop, src.meta.frames), spec.cfg.stride))
+        run = spec.make_run()
+        store, start = self._open_store(job, spec, run)
+        with store:
             with job.cond:
+                job.total = run.total()
                 job.steps = start.steps
-            self._checkpoint(store, start, key, spec)
-            last, saved, saved_at = start, start.steps, time.monotonic()
-            steps = (
-                records_in_child(
-                    spec.map_dir, spec.cfg, spec.truth, spec.tolerance, spec.query_path, start
-                )
-                if spec.worker == "process"
-                else records_here(ctx, src, start)
-            )
-            try:
-                while job.steps < job.total and self._gate(job, spec.delay_s):
-                    item = next(steps, None)
-                    if item is None:
-                        break
-                    record, last = item
-                    store.append(record)
-                    with job.cond:
-                        job.steps = last.steps
-                        job.cond.notify_all()
-                    if (
-                        last.steps - saved >= spec.checkpoint_every
-                        and time.monotonic() - saved_at >= spec.checkpoint_min_s
-                    ):
-                        self._checkpoint(store, last, key, spec)
-                        saved, saved_at = last.steps, time.monotonic()
-                    self._flush_run(job)
-            finally:
-                steps.close()
-            self._checkpoint(store, last, key, spec)  # where it stopped: a resume is exact
-            cancelled = job.cancel
-            elapsed = time.perf_counter() - started
-            status = "interrupted" if cancelled else "done"
-            store.update_meta(status=status, seconds=elapsed, steps=len(store))
-            metrics = None
-            if len(store):
-                metrics = write_exports(
-                    spec.run_dir,
-                    store,
-                    {
-                        "seconds": elapsed,
-                        "frames_per_s": (len(store) - start.steps) / max(elapsed, 1e-9),
-                    },
-                    report=False,  # rendered on first request (app.routes.runs.report_html)
-                )
-            (spec.run_dir / REPORT_NAME).unlink(missing_ok=True)  # rendered before a resume
-        self._finish_run(job, status, metrics=metrics, error="cancelled" if cancelled else None)
 
-    @staticmethod
-    def _checkpoint(store: RunStore, ckpt: Checkpoint, key: str, spec: RunSpec) -> None:
-        """Checkpoint after the store holds its steps (with fsync: the store is flushed first)."""
-        if spec.checkpoint_fsync:
-            store.sync()
-        save_checkpoint(store.path, ckpt, key, fsync=spec.checkpoint_fsync)
+            def on_step(rec: Record) -> None:
+                with job.cond:
+                    job.steps += 1
+                    job.cond.notify_all()
+                self._flush_run(job)
+
+            result = drive(
+                run,
+                store,
+                start,
+                spec.checkpoints,
+                gate=lambda: self._gate(job, spec.delay_s),
+                on_step=on_step,
+            )
+            metrics = finish(run, spec.run_dir, store, result)
+            (spec.run_dir / REPORT_NAME).unlink(missing_ok=True)  # rendered before a resume
+        status = "interrupted" if result.stopped else "done"
+        self._finish_run(
+            job, status, metrics=metrics, error="cancelled" if result.stopped else None
+        )
 
     def _build(
         self, job: _Job, source: Path, out_dir: Path, cfg: MapBuildConfig, track: Path | None

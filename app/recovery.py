@@ -30,7 +30,7 @@ from typing import Any
 from app.catalog import ACTIVE_MAP, ACTIVE_RUN, Catalog
 from vizloc.errors import VizlocError
 from vizloc.route.keyframes import load_map
-from vizloc.route.run import STORE_DIR
+from vizloc.run.folder import STORE_DIR
 from vizloc.run.store import META_NAME, RunStore, StoreCorrupt
 
 log = logging.getLogger(__name__)

@@ -26,6 +26,7 @@ import viser
 
 from app.scene import (
     Presenter,
+    Shown,
     collapsed,
     record_steps,
     segments,
@@ -78,9 +79,8 @@ def _filled(xy: np.ndarray, n: int) -> np.ndarray:
 class SlamLayers:
     """The handles of one SLAM run in a viser scene (``/slam/...``)."""
 
-    def __init__(self, server: viser.ViserServer, run_id: str) -> None:
+    def __init__(self, server: viser.ViserServer) -> None:
         self.server = server
-        self.run_id = run_id
         self.capacity = 0
         self._known = 0
         self._xy: dict[str, np.ndarray] = {}
@@ -172,8 +172,8 @@ class SlamLayers:
             self._grid.image = img
         self._grid_step = k
 
-    def show(self, store: RunStore, k: int, capacity: int) -> int:
-        """Show step ``k``; returns the number of particles shown."""
+    def show(self, run_id: str, store: RunStore, k: int, capacity: int) -> int:
+        """Show step ``k`` (the layers are one run's); returns the number of particles shown."""
         n = len(store)
         if not self._trails or capacity > self.capacity:
             self._set_trails(store, capacity)
@@ -263,15 +263,20 @@ class SlamLayers:
             client.camera.position = cam.position
 
 
+def show_slam(presenter: Presenter, run_id: str, store: RunStore, k: int, capacity: int) -> Shown:
+    """Show step ``k`` of the SLAM run ``run_id`` (a new run clears the scene)."""
+    return presenter.show(f"slam:{run_id}", SlamLayers, run_id, store, k, capacity)
+
+
 def record_slam_run(
     store: RunStore, out_path: Path, fps: float = 8.0, max_frames: int = 600
 ) -> int:
-    """A ``.viser`` recording of a SLAM run (as :func:`app.scene.record_run` for visual runs):
+    """A ``.viser`` recording of a SLAM run (as :func:`app.scene_route.record_run` for visual runs):
     at most ``max_frames`` evenly chosen steps (:func:`app.scene.record_steps`). Returns the
     number of frames recorded."""
     n = len(store)
 
     def show(p: Presenter, k: int) -> None:
-        p.show_slam("recording", store, k, n)
+        show_slam(p, "recording", store, k, n)
 
     return record_steps(n, show, out_path, fps, max_frames)

@@ -232,3 +232,10 @@ class SceneIn(BaseModel):
 class ConfigOut(_Out):
     viser_port: int | None
     data_dir: str
+
+
+class PanelsOut(_Out):
+    """What the run player shows for a run: its kind and the panels of that kind."""
+
+    kind: str
+    panels: list[str]

@@ -27,7 +27,7 @@ from app.settings import Settings
 from vizloc.errors import VizlocError
 from vizloc.io.sources import FrameSource, open_source
 from vizloc.route.keyframes import KeyframeMap, load_map
-from vizloc.route.run import STORE_DIR
+from vizloc.run.folder import STORE_DIR
 from vizloc.run.store import RunStore, StoreCorrupt
 
 if TYPE_CHECKING:
@@ -135,6 +135,16 @@ class AppState:
         if other is not st:  # another request opened it meanwhile
             st.close()
         return other
+
+    def read_step(
+        self, run_id: str, store: RunStore, k: int, fields: tuple[str, ...] | None = None
+    ) -> dict[str, Any]:
+        """Step ``k`` of a run's store; a record whose checksum is wrong marks the run
+        corrupt and raises :class:`CorruptRun` (HTTP 409)."""
+        try:
+            return store.read(k, fields)
+        except StoreCorrupt as exc:
+            raise self.corrupt(run_id, exc) from None
 
     def corrupt(self, run_id: str, exc: StoreCorrupt) -> CorruptRun:
         """Record a damaged store found while serving; the error to raise (HTTP 409)."""

@@ -19,7 +19,7 @@ alike), the bench times
 Reported: mean and median ms of each, the overhead per step of a checkpoint every step and
 every 50 steps (the dashboard's default, ``VIZLOC_CHECKPOINT_EVERY``), the checkpoint's size
 against the store's bytes per step, and the time a resume takes to reopen the store at its
-checkpoint (:func:`vizloc.route.run.open_for_resume`).
+checkpoint (:func:`vizloc.run.resume.open_for_resume`).
 """
 
 from __future__ import annotations
@@ -47,8 +47,9 @@ from vizloc.route.engine import (
 from vizloc.route.evaluate import replace_between_markers
 from vizloc.route.filter import RouteFilterConfig
 from vizloc.route.keyframes import MapBuildConfig, build_map
-from vizloc.route.run import open_for_resume, run_meta
+from vizloc.route.run import STATE_TYPES, VisualRun, run_meta
 from vizloc.run.checkpoint import save_checkpoint
+from vizloc.run.resume import open_for_resume
 from vizloc.run.store import RunStore
 
 MARK_START = "<!-- bench-checkpoint:start -->"
@@ -80,11 +81,11 @@ def _measure(
         for step, ckpt in gen:
             store.append(step.to_record())
             t1 = time.perf_counter()
-            save_checkpoint(store.path, ckpt, key, fsync=False)
+            save_checkpoint(store.path, ckpt, STATE_TYPES, key, fsync=False)
             t2 = time.perf_counter()
             if ckpt.steps % EVERY == 0:  # as the dashboard does: 50 steps of store data to flush
                 store.sync()
-                ckpt_bytes = save_checkpoint(store.path, ckpt, key, fsync=True)
+                ckpt_bytes = save_checkpoint(store.path, ckpt, STATE_TYPES, key, fsync=True)
                 t["fsync"].append(time.perf_counter() - t2)
             t["step"].append(t1 - t0)
             t["no fsync"].append(t2 - t1)
@@ -114,7 +115,7 @@ def main() -> int:
         ctx = make_context(kmap, cfg, IndexTruth(kmap))
         ms, ck, rec = _measure(ctx, query, root / "run", args.steps)
         t = time.perf_counter()
-        store, ckpt, _ = open_for_resume(root / "run", ctx, 0)
+        store, ckpt, _ = open_for_resume(root / "run", VisualRun.from_context(ctx, query, 0))
         store.close()
         reopen_ms = (time.perf_counter() - t) * 1e3
     finally:

@@ -53,7 +53,7 @@ from app.catalog import Catalog, new_id
 from app.testing import free_port, vm_kb
 from vizloc.errors import VizlocError
 from vizloc.route.evaluate import replace_between_markers
-from vizloc.route.run import STORE_DIR
+from vizloc.run.folder import STORE_DIR
 from vizloc.run.store import RunStore
 from vizloc.synth.drive import SynthConfig, generate_drive
 

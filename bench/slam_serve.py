@@ -29,11 +29,12 @@ from app.settings import Settings
 from app.testing import LiveServer
 from vizloc.io.datasets import datasets_root
 from vizloc.route.evaluate import replace_between_markers
+from vizloc.run.folder import STORE_DIR
 from vizloc.run.store import RunStore
 from vizloc.slam.grid import GridConfig
 from vizloc.slam.pf_slam import SlamConfig
 from vizloc.slam.replay import grid_at, grid_image, grid_png
-from vizloc.slam.run_slam import STORE_DIR, run_slam
+from vizloc.slam.run_slam import run_slam
 
 MARK_START = "<!-- bench-slam-serve:start -->"
 MARK_END = "<!-- bench-slam-serve:end -->"

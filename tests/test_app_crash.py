@@ -24,6 +24,7 @@ from helpers import make_map, poll, upload
 
 from app.catalog import Catalog
 from vizloc.route.keyframes import load_map
+from vizloc.route.run import STATE_TYPES
 from vizloc.run.checkpoint import load_checkpoint
 from vizloc.run.store import DATA_NAME, RunStore
 from vizloc.synth.drive import SynthConfig, generate_drive
@@ -252,7 +253,7 @@ def test_kill_during_a_run_then_resume_gives_the_uninterrupted_steps(
     store_dir = data / "runs" / run["id"] / "store"
     with RunStore.open(store_dir) as st:
         stored = len(st)
-    ckpt = load_checkpoint(store_dir)
+    ckpt = load_checkpoint(store_dir, STATE_TYPES)
     assert ckpt is not None and ckpt.steps % CHECKPOINT_EVERY == 0
     # the steps after the checkpoint (nearly always a few) are computed again on resume
     assert 0 < ckpt.steps <= stored < query["frames"]

@@ -15,6 +15,7 @@ from app.recovery import recover
 from app.settings import Settings
 from app.testing import LiveServer
 from vizloc.route.keyframes import MapBuildConfig, build_map
+from vizloc.route.run import STATE_TYPES
 from vizloc.run.checkpoint import load_checkpoint
 from vizloc.run.store import DATA_NAME, INDEX_NAME, META_NAME
 from vizloc.synth.drive import SynthConfig, generate_drive
@@ -179,7 +180,7 @@ def test_a_cancelled_run_checkpoints_where_it_stopped_and_resumes_exactly(
         api.post(f"{url}/cancel")
         stopped = _poll(api, url, lambda b: b["status"] == "interrupted")
         store_dir = tmp_path / "data" / "runs" / run["id"] / "store"
-        ckpt = load_checkpoint(store_dir)
+        ckpt = load_checkpoint(store_dir, STATE_TYPES)
         assert ckpt is not None and ckpt.steps == stopped["steps"] < stopped["total"]
         assert (tmp_path / "data" / "runs" / run["id"] / "metrics.json").is_file()
         assert api.post(f"{url}/resume").status_code == 200

@@ -11,23 +11,23 @@ import numpy as np
 import pytest
 import viser.transforms
 
-from app.scene import (
+from app.scene import Presenter, camera_wxyz, weight_colors
+from app.scene_route import (
     PARTICLE_Z_M,
-    Presenter,
     belief_edges,
     belief_histogram,
-    camera_wxyz,
     heat_colors,
     overview_camera,
     record_run,
-    weight_colors,
+    show_route,
 )
 from app.settings import Settings
 from app.testing import LiveServer, free_port
 from vizloc.route.engine import LocalizeConfig
 from vizloc.route.filter import RouteFilterConfig
 from vizloc.route.keyframes import KeyframeMap, MapBuildConfig, build_map
-from vizloc.route.run import STORE_DIR, run_localization
+from vizloc.route.run import run_localization
+from vizloc.run.folder import STORE_DIR
 from vizloc.run.store import RunStore
 from vizloc.synth.drive import SynthConfig, generate_drive
 
@@ -79,13 +79,13 @@ def test_scrubbing_updates_the_same_handles(
     kmap, store_path = recorded
     with RunStore.open(store_path) as store:
         n = len(store)
-        shown = presenter.show("run-a", "map-a", kmap, store, 3, n)
+        shown = show_route(presenter, "run-a", "map-a", kmap, store, 3, n)
         assert (shown.run_id, shown.step, shown.n_particles) == ("run-a", 3, 300)
-        cloud, trail = presenter._cloud, presenter._est_trail
+        cloud, trail = presenter.layers._cloud, presenter.layers._est_trail
         assert cloud is not None and trail is not None
         for k in (n - 1, 0, n // 2):
-            presenter.show("run-a", "map-a", kmap, store, k, n)
-            assert presenter._cloud is cloud and presenter._est_trail is trail  # no re-add
+            show_route(presenter, "run-a", "map-a", kmap, store, k, n)
+            assert presenter.layers._cloud is cloud and presenter.layers._est_trail is trail  # no re-add
             rec = store.read(k)
             expect = kmap.point_at(rec["particles"][:, 0].astype(np.float64))
             np.testing.assert_allclose(
@@ -93,10 +93,10 @@ def test_scrubbing_updates_the_same_handles(
             )  # float16 on the wire
             assert np.allclose(cloud.points[:, 2], PARTICLE_Z_M, atol=0.01)
             np.testing.assert_array_equal(cloud.colors, weight_colors(rec["log_weights"]))
-            est = presenter._estimate
+            est = presenter.layers._estimate
             assert est is not None
             np.testing.assert_allclose(est.position[:2], rec["estimate_xy_m"], atol=1e-6)
-            best = presenter._best
+            best = presenter.layers._best
             assert best is not None and best.visible
             top = int(rec["top_idx"][0])
             np.testing.assert_allclose(best.position[:2], kmap.xy_m[top], atol=1e-6)
@@ -136,15 +136,15 @@ def test_belief_heat_line_recolours_one_handle_per_step(
     assert abs(edges[1] - edges[0] - kmap.keyframe_spacing_m) < 0.5 * kmap.keyframe_spacing_m
     with RunStore.open(store_path) as store:
         n = len(store)
-        presenter.show("run-b", "map-b", kmap, store, 0, n)
-        line = presenter._belief
+        show_route(presenter, "run-b", "map-b", kmap, store, 0, n)
+        line = presenter.layers._belief
         assert line is not None
         ends = line.points[:, :, :2].astype(np.float64)
         np.testing.assert_allclose(ends[:, 0], kmap.point_at(edges[:-1]), atol=0.05)
         np.testing.assert_allclose(ends[:, 1], kmap.point_at(edges[1:]), atol=0.05)
         for k in (n - 1, 0, n // 2):
-            presenter.show("run-b", "map-b", kmap, store, k, n)
-            assert presenter._belief is line  # a property update, not a new node
+            show_route(presenter, "run-b", "map-b", kmap, store, k, n)
+            assert presenter.layers._belief is line  # a property update, not a new node
             rec = store.read(k)
             belief = belief_histogram(rec["particles"][:, 0], rec["log_weights"], edges)
             assert abs(belief.sum() - 1.0) < 1e-9
@@ -152,7 +152,7 @@ def test_belief_heat_line_recolours_one_handle_per_step(
             np.testing.assert_array_equal(line.colors[:, 0], heat_colors(belief))
             np.testing.assert_array_equal(line.colors[:, 1], heat_colors(belief))
         last = store.read(n - 1)
-        presenter.show("run-b", "map-b", kmap, store, n - 1, n)
+        show_route(presenter, "run-b", "map-b", kmap, store, n - 1, n)
         hot = int(np.argmax(line.colors[:, 0].astype(int).sum(axis=1)))
         centre_m = (edges[hot] + edges[hot + 1]) / 2
         assert last["converged"]

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from app.scene import Presenter, weight_colors
-from app.scene_slam import PARTICLE_Z_M, grid_texture
+from app.scene_slam import PARTICLE_Z_M, grid_texture, show_slam
 from app.testing import free_port
 from vizloc.run.store import RunStore
 from vizloc.slam.grid import probability_image
@@ -57,9 +57,9 @@ def test_a_step_shows_its_grid_particles_trails_and_scan(
 ) -> None:
     n = len(store)
     k = n // 2
-    shown = presenter.show_slam("run-a", store, k, n)
+    shown = show_slam(presenter, "run-a", store, k, n)
     assert (shown.run_id, shown.step, shown.n_particles) == ("run-a", k, 12)
-    layers = presenter._slam
+    layers = presenter.layers
     assert layers is not None and layers._grid is not None and layers._cloud is not None
     rec = store.read(k)
     grid = known_part(grid_at(store, k))
@@ -88,21 +88,21 @@ def test_the_grid_image_is_sent_only_when_the_step_changes(
     presenter: Presenter, store: RunStore
 ) -> None:
     n = len(store)
-    presenter.show_slam("run-a", store, n - 2, n)
-    layers = presenter._slam
+    show_slam(presenter, "run-a", store, n - 2, n)
+    layers = presenter.layers
     assert layers is not None
     grid, image, cloud = layers._grid, layers._grid.image, layers._cloud  # type: ignore[union-attr]
-    presenter.show_slam("run-a", store, n - 2, n)  # the same step: nothing new is sent
+    show_slam(presenter, "run-a", store, n - 2, n)  # the same step: nothing new is sent
     assert layers._grid is grid and layers._grid.image is image
-    presenter.show_slam("run-a", store, n - 1, n)
+    show_slam(presenter, "run-a", store, n - 1, n)
     assert layers._cloud is cloud  # per step only properties change
     a, b = known_part(grid_at(store, n - 1)), known_part(grid_at(store, n - 2))
     if a.shape == b.shape and a.origin_xy_m == b.origin_xy_m:
         assert layers._grid is grid  # the same node, a new texture
     assert layers._grid is not None and layers._grid.image is not image
     # another run starts from an empty scene with new layers
-    presenter.show_slam("run-b", store, 0, n)
-    assert presenter._slam is not layers and presenter.shown().run_id == "run-b"
+    show_slam(presenter, "run-b", store, 0, n)
+    assert presenter.layers is not layers and presenter.shown().run_id == "run-b"
 
 
 def test_the_texture_keeps_cells_sharp(tmp_path: Path) -> None:

@@ -24,7 +24,7 @@ from vizloc.route.engine import (
     run_fingerprint,
 )
 from vizloc.route.filter import FilterState
-from vizloc.route.run import open_for_resume, run_meta
+from vizloc.route.run import STATE_TYPES, VisualRun, run_meta
 from vizloc.run.checkpoint import (
     CHECKPOINT_NAME,
     Checkpoint,
@@ -33,6 +33,7 @@ from vizloc.run.checkpoint import (
     load_checkpoint,
     save_checkpoint,
 )
+from vizloc.run.resume import open_for_resume
 from vizloc.run.store import RunStore
 
 
@@ -68,8 +69,8 @@ def test_checkpoint_round_trips_every_float_and_the_rng_position(
             _, ckpt = next(gen)
         gen.close()
     assert ckpt.state.converged  # the subset scoring (an RNG draw) is in play
-    save_checkpoint(tmp_path, ckpt, "key-1")
-    again = load_checkpoint(tmp_path, "key-1")
+    save_checkpoint(tmp_path, ckpt, STATE_TYPES, "key-1")
+    again = load_checkpoint(tmp_path, STATE_TYPES, "key-1")
     assert again is not None and again.steps == 30 and again.next_frame == 3 + 2 * 30
     for f in fields(FilterState):
         x, y = getattr(ckpt.state, f.name), getattr(again.state, f.name)
@@ -81,20 +82,20 @@ def test_checkpoint_round_trips_every_float_and_the_rng_position(
     a, b = ckpt.make_rng(), again.make_rng()
     np.testing.assert_array_equal(a.random(1000), b.random(1000))
     with pytest.raises(InputError, match="another run configuration"):
-        load_checkpoint(tmp_path, "key-2")
-    assert load_checkpoint(tmp_path / "nowhere") is None
+        load_checkpoint(tmp_path, STATE_TYPES, "key-2")
+    assert load_checkpoint(tmp_path / "nowhere", STATE_TYPES) is None
 
 
 def test_damaged_checkpoint_bytes_are_refused_with_a_reason(ctx) -> None:
-    data = encode_checkpoint(initial_checkpoint(ctx, 0), "k")
+    data = encode_checkpoint(initial_checkpoint(ctx, 0), STATE_TYPES, "k")
     with pytest.raises(InputError, match="bad magic"):
-        decode_checkpoint(b"XXXX" + data[4:])
+        decode_checkpoint(b"XXXX" + data[4:], STATE_TYPES)
     flipped = bytearray(data)
     flipped[-3] ^= 0xFF
     with pytest.raises(InputError, match="checksum mismatch"):
-        decode_checkpoint(bytes(flipped))
+        decode_checkpoint(bytes(flipped), STATE_TYPES)
     with pytest.raises(InputError, match="bad magic"):
-        decode_checkpoint(data[:5])
+        decode_checkpoint(data[:5], STATE_TYPES)
 
 
 @pytest.mark.parametrize("cut", [1, 17, 41])
@@ -107,7 +108,7 @@ def test_run_cut_at_step_k_and_resumed_equals_the_uninterrupted_run(ctx, query, 
         gen.close()  # the "crash": the generator and its prefetch thread are gone
     ckpt = head[-1][1]
     # what survives a crash is the file: resume from its bytes, not the live object
-    restored, _ = decode_checkpoint(encode_checkpoint(ckpt))
+    restored, _ = decode_checkpoint(encode_checkpoint(ckpt, STATE_TYPES), STATE_TYPES)
     tail = list(localize(ctx, query, seed=11, resume=restored))
     resumed = [s for s, _ in head] + tail
     assert len(resumed) == len(full)
@@ -148,7 +149,7 @@ def test_a_store_killed_mid_run_resumes_from_its_checkpoint_to_identical_steps(
         from vizloc.route.engine import make_context, run_fingerprint
         from vizloc.run.checkpoint import save_checkpoint
         from vizloc.route.keyframes import load_map
-        from vizloc.route.run import run_meta
+        from vizloc.route.run import STATE_TYPES, run_meta
         from vizloc.io.sources import open_source
         from vizloc.run.store import RunStore
         kmap = load_map({str(route_map.path)!r})
@@ -159,7 +160,7 @@ def test_a_store_killed_mid_run_resumes_from_its_checkpoint_to_identical_steps(
             for step, ckpt in localize_steps(ctx, src, initial_checkpoint(ctx, 4)):
                 store.append(step.to_record())
                 if ckpt.steps % 7 == 0:
-                    save_checkpoint(store.path, ckpt, key, fsync=False)
+                    save_checkpoint(store.path, ckpt, STATE_TYPES, key, fsync=False)
                 if ckpt.steps == 25:
                     os.kill(os.getpid(), 9)
         """
@@ -167,7 +168,7 @@ def test_a_store_killed_mid_run_resumes_from_its_checkpoint_to_identical_steps(
     proc = subprocess.run([sys.executable, "-c", script], check=False)
     assert proc.returncode == -9
     assert (store_dir / CHECKPOINT_NAME).is_file()
-    store, ckpt, why = open_for_resume(store_dir, ctx, 4)
+    store, ckpt, why = open_for_resume(store_dir, VisualRun.from_context(ctx, query, 4))
     assert (ckpt.steps, why, len(store)) == (21, "checkpoint", 21)  # steps 21..24 cut back
     with store, open_source(query) as src:
         for step, _ in localize_steps(ctx, src, ckpt):
@@ -179,9 +180,9 @@ def test_a_store_killed_mid_run_resumes_from_its_checkpoint_to_identical_steps(
             assert_steps_equal(Step.from_record(again.read(k)), want)
     # a checkpoint of another seed is refused; a missing one starts again from step 0
     with pytest.raises(InputError, match="another run configuration"):
-        open_for_resume(store_dir, ctx, 5)
+        open_for_resume(store_dir, VisualRun.from_context(ctx, query, 5))
     (store_dir / CHECKPOINT_NAME).unlink()
-    store, ckpt, why = open_for_resume(store_dir, ctx, 4)
+    store, ckpt, why = open_for_resume(store_dir, VisualRun.from_context(ctx, query, 4))
     with store:
         assert (ckpt.steps, len(store)) == (0, 0) and "from step 0" in why
 
@@ -197,8 +198,8 @@ def test_open_for_resume_ignores_a_checkpoint_ahead_of_the_store(
             store.append(step.to_record())
         gen.close()
         ahead = Checkpoint(9, ckpt.next_frame + 8, ckpt.state, ckpt.rng_state)
-        save_checkpoint(store.path, ahead, run_fingerprint(ctx, 0))
-    store, got, why = open_for_resume(tmp_path / "s", ctx, 0)
+        save_checkpoint(store.path, ahead, STATE_TYPES, run_fingerprint(ctx, 0))
+    store, got, why = open_for_resume(tmp_path / "s", VisualRun.from_context(ctx, query, 0))
     with store:
         assert got.steps == 0 and "ahead" in why and len(store) == 0
 

@@ -15,8 +15,9 @@ from pathlib import Path
 import pytest
 
 from vizloc.route.keyframes import MapBuildConfig, build_map
+from vizloc.route.run import STATE_TYPES
 from vizloc.run.checkpoint import load_checkpoint
-from vizloc.run.driver import partial_dir
+from vizloc.run.folder import partial_dir
 from vizloc.run.store import DATA_NAME, INDEX_NAME, META_NAME, RunStore
 from vizloc.synth.drive import SynthConfig, generate_drive
 
@@ -90,7 +91,7 @@ def _start_and_stop(drive: dict[str, Path], out: Path, sig: int, at_least: int) 
         while True:
             assert proc.poll() is None, "the run ended before it was stopped"
             try:
-                ckpt = load_checkpoint(store)
+                ckpt = load_checkpoint(store, STATE_TYPES)
             except Exception:  # a checkpoint being renamed into place: look again
                 ckpt = None
             if ckpt is not None and ckpt.steps >= at_least:
@@ -149,7 +150,7 @@ def test_a_killed_localize_resumes_to_the_uninterrupted_steps_byte_for_byte(
     store_dir = partial_dir(run) / "store"
     with RunStore.open(store_dir) as st:
         stored = len(st)
-    ckpt = load_checkpoint(store_dir)
+    ckpt = load_checkpoint(store_dir, STATE_TYPES)
     assert ckpt is not None and ckpt.steps % CHECKPOINT_EVERY == 0
     with RunStore.open(uninterrupted / "store") as ref:
         total = len(ref)
@@ -185,7 +186,7 @@ def test_ctrl_c_checkpoints_where_it_stopped_and_resume_recomputes_nothing(
     with RunStore.open(store_dir) as st:
         stored = len(st)
         assert st.meta["status"] == "interrupted" and st.meta["steps"] == stored
-    ckpt = load_checkpoint(store_dir)
+    ckpt = load_checkpoint(store_dir, STATE_TYPES)
     assert ckpt is not None and ckpt.steps == stored < 275  # exactly where it stopped
     assert f"interrupted after {stored} steps; `vizloc resume {out}` goes on" in err
     # a second localize of the same folder points at the interrupted run, and keeps it

@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 
 from vizloc.errors import InputError, VizlocError
-from vizloc.io.sources import open_source
 from vizloc.route.engine import LocalizeConfig, initial_checkpoint, make_context, make_truth
 from vizloc.route.keyframes import MapBuildConfig, build_map, load_map
+from vizloc.route.run import run_inputs
+from vizloc.route.worker import records_here, records_in_child
 from vizloc.run.child_iter import iterate_in_child
-from vizloc.run.worker import records_here, records_in_child
 
 
 @pytest.fixture(scope="module")
@@ -44,16 +44,16 @@ def test_child_records_equal_records_here_from_the_start_and_from_a_checkpoint(b
     cfg = LocalizeConfig(stride=2)
     ctx = make_context(kmap, cfg, make_truth(kmap, "index", 2.0))
     start = initial_checkpoint(ctx, seed=5)
-    with open_source(query) as src:
-        here = list(records_here(ctx, src, start))
-    child = list(records_in_child(map_dir, cfg, "index", 2.0, query, start))
+    here = list(records_here(ctx, query, start))
+    inputs = run_inputs(map_dir, query, "index", 2.0, None)
+    child = list(records_in_child(inputs, cfg, 5, start))
     assert len(here) == len(child) == 60
     for (ra, ca), (rb, cb) in zip(here, child, strict=True):
         _same(ra, rb)
         assert (ca.steps, ca.next_frame) == (cb.steps, cb.next_frame)
         assert ca.rng_state == cb.rng_state
     # resuming in a child from the checkpoint after step 20 gives the same later steps
-    later = list(records_in_child(map_dir, cfg, "index", 2.0, query, here[19][1]))
+    later = list(records_in_child(inputs, cfg, 5, here[19][1]))
     assert len(later) == 40
     for (ra, _), (rb, _) in zip(here[20:], later, strict=True):
         _same(ra, rb)
@@ -119,10 +119,10 @@ def test_a_child_stopped_and_continued_mid_write_still_delivers_every_item_intac
 
 
 def test_the_run_worker_child_does_not_import_the_report_stack():
-    # A dashboard run's child imports vizloc.run.worker before its first step; matplotlib
+    # A dashboard run's child imports vizloc.route.worker before its first step; matplotlib
     # (the report's figures) was half of its ~1 s start-up, paid by every run.
     code = (
-        "import sys, vizloc.run.child_iter, vizloc.run.worker, vizloc.route.describe\n"
+        "import sys, vizloc.run.child_iter, vizloc.route.worker, vizloc.route.describe\n"
         "print(','.join(sorted(n for n in ('matplotlib', 'vizloc.route.report') if n in sys.modules)))\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)

@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from vizloc.cli.main import slam as cli_slam
+from vizloc.cli import slam as cli_slam
 from vizloc.errors import ConfigError
 from vizloc.run.store import RunStore
 from vizloc.slam.replay import grid_at

@@ -40,7 +40,7 @@ def _history(scans, poses: np.ndarray, cfg: LoopConfig) -> History:  # type: ign
             grid, pose, scan.ranges_m, scan.angles_rad, scan.valid, scan.max_range_m, GRID
         )
         chain = None if k == 0 else between(poses[k - 1], pose)
-        hist = hist.appended(pose, scan, _points(scan), grid, chain, cfg)
+        hist = hist.appended(pose, scan, _points(scan), grid, chain, cfg.snapshot_every)
     return hist
 
 
@@ -132,7 +132,7 @@ def test_no_try_before_the_gap_nor_twice_within_every(two_laps) -> None:  # type
     tried, _, _ = try_close(hist, truth[60], np.zeros(3), scans[60], _points(scans[60]), cfg, GRID)
     assert tried.last_try == 60
     tried = tried.appended(
-        truth[60], scans[60], _points(scans[60]), empty_grid(GRID), np.zeros(3), cfg
+        truth[60], scans[60], _points(scans[60]), empty_grid(GRID), np.zeros(3), cfg.snapshot_every
     )
     again, _, _ = try_close(tried, truth[61], np.zeros(3), scans[61], _points(scans[61]), cfg, GRID)
     assert again is tried  # 1 step: 0.31 m < every_m

@@ -10,8 +10,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from app.routes.slam import slam_series, slam_step_json
+from app.kinds.slam import slam_series, slam_step_json
 from app.scene import Presenter
+from app.scene_slam import show_slam
 from app.testing import free_port
 from vizloc.run.store import RunStore
 from vizloc.slam.params import config_from_mapping
@@ -116,17 +117,17 @@ def test_the_viser_slam_trail_follows_the_corrections(run_dir: Path) -> None:
     try:
         with RunStore.open(run_dir / "store") as store:
             n = len(store)
-            presenter.show_slam("loops", store, c - 1, n)
-            layers = presenter._slam
+            show_slam(presenter, "loops", store, c - 1, n)
+            layers = presenter.layers
             assert layers is not None
             before = np.asarray(layers._trails["slam"].points)[:, 1, :2]
             np.testing.assert_allclose(before[: c - 1], online[1:c], atol=1e-4)
-            presenter.show_slam("loops", store, c, n)
+            show_slam(presenter, "loops", store, c, n)
             at = np.asarray(layers._trails["slam"].points)[:, 1, :2]
             np.testing.assert_allclose(at[:c], corrected[1:], atol=1e-4)
             # past the last closure: its poses, then the estimates after it
             last = max(k for k, r in enumerate(recs) if r["corrected_poses"] is not None)
-            presenter.show_slam("loops", store, n - 1, n)
+            show_slam(presenter, "loops", store, n - 1, n)
             end = np.asarray(layers._trails["slam"].points)[:, 1, :2]
             final = np.asarray(recs[last]["corrected_poses"])[:, :2]
             np.testing.assert_allclose(end[:last], final[1:], atol=1e-4)

@@ -10,13 +10,12 @@ import numpy as np
 import orjson
 import pytest
 
-from app.routes.steps import particle_lists, step_body, step_bytes
+from app.kinds.visual import particle_lists, step_body, step_bytes
 from app.schemas import Match, StepOut
-from vizloc.io.sources import open_source
 from vizloc.route.engine import LocalizeConfig, initial_checkpoint, make_context, make_truth
 from vizloc.route.keyframes import KeyframeMap
+from vizloc.route.worker import records_here
 from vizloc.run.store import decode_record, encode_record
-from vizloc.run.worker import records_here
 
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
@@ -70,8 +69,7 @@ def test_step_body_equals_the_pydantic_model_dump_on_every_step_of_a_run(
     _, query = route_folders
     ctx = make_context(route_map, LocalizeConfig(), make_truth(route_map, truth, None))
     unit = None if ctx.truth is None else ctx.truth.unit
-    with open_source(query) as src:
-        records = [rec for rec, _ in records_here(ctx, src, initial_checkpoint(ctx, seed=1))]
+    records = [rec for rec, _ in records_here(ctx, query, initial_checkpoint(ctx, seed=1))]
     assert len(records) == 120 and any(r["converged"] for r in records)
     for rec in records:
         # the stored form: JSON scalars and read-only arrays, as the route reads them

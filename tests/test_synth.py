@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-from vizloc.cli.main import synth as cli_synth
+from vizloc.cli import synth as cli_synth
 from vizloc.errors import ConfigError, InputError
 from vizloc.io.geo import Route, Track, wgs84_to_enu
 from vizloc.io.sources import open_source, probe

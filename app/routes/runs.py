@@ -12,23 +12,20 @@ to the checkpoint's step and the steps from there on equal an uninterrupted run'
 
 from __future__ import annotations
 
-import json
 import threading
-from pathlib import Path
 from typing import Any
 
 from fastapi import APIRouter, HTTPException
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse
 
-from app.catalog import FINAL_RUN, new_id
-from app.deps import RunRow, StateDep, not_found, validated
+from app.catalog import new_id
+from app.deps import RunRow, StateDep
 from app.jobs import JobError, RunSpec
-from app.routes.slam import create_slam_run
-from app.schemas import AnyRunCreate, RunCreate, RunOut, SlamRunCreate
-from vizloc.route.engine import LocalizeConfig
-from vizloc.route.filter import RouteFilterConfig
-from vizloc.route.report import REPORT_NAME, write_report
+from app.kinds import adapter, adapter_of
+from app.schemas import AnyRunCreate, PanelsOut, RunOut
+from app.state import AppState
+from vizloc.run.driver import CheckpointPolicy
 
 router = APIRouter(prefix="/api/runs", tags=["runs"])
 
@@ -45,95 +42,45 @@ def run_out(row: dict[str, Any]) -> RunOut:
     return RunOut(**row, progress=row["steps"] / total if total else 0.0)
 
 
-def _spec(
-    state: Any, body: RunCreate, q: dict[str, Any], rid: str, resume: bool = False
-) -> RunSpec:
-    """The job's spec for a run of ``body`` on query source row ``q`` (422 when invalid)."""
-    truth: str | None = None
-    if body.truth == "index":
-        truth = "index"
-    elif body.truth == "track":
-        if not q["track_path"]:
-            raise HTTPException(422, f"truth: source {q['id']} has no track")
-        truth = q["track_path"]
-    cfg = LocalizeConfig(
-        scorer=body.scorer,
-        filter=RouteFilterConfig(particles=body.particles),
-        start=body.start,
-        stop=body.stop,
-        stride=body.stride,
-    )
-    validated(cfg)
-    return RunSpec(
-        run_id=rid,
-        map_dir=state.map_dir(body.map_id),
-        query_path=Path(q["path"]),
-        run_dir=state.run_dir(rid),
-        cfg=cfg,
-        truth=truth,
-        tolerance=body.tolerance,
-        seed=body.seed,
-        delay_s=body.delay_s,
-        start_paused=body.start_paused and not resume,
-        resume=resume,
-        checkpoint_every=state.settings.checkpoint_every,
-        checkpoint_min_s=state.settings.checkpoint_min_s,
-        worker=state.settings.run_worker,
-    )
+def _checkpoints(state: AppState) -> CheckpointPolicy:
+    return CheckpointPolicy(state.settings.checkpoint_every, state.settings.checkpoint_min_s)
 
 
 @router.post("", status_code=202, response_model=RunOut, responses={404: {}, 409: {}, 422: {}})
 def create_run(body: AnyRunCreate, state: StateDep) -> RunOut:
     """Start a run in the background: localize ``query_id`` against ``map_id`` (``kind``
     ``visual``, the default) or PF-SLAM over the log ``source_id`` (``kind`` ``slam``)."""
-    if isinstance(body, SlamRunCreate):
-        return run_out(create_slam_run(body, state))
-    m = state.catalog.get_map(body.map_id)
-    if m is None:
-        raise not_found("map", body.map_id)
-    if m["status"] != "done":
-        raise HTTPException(409, f"map {m['id']} is {m['status']}, not done")
-    q = state.catalog.get_source(body.query_id)
-    if q is None:
-        raise not_found("source", body.query_id)
-    if q["kind"] == "slam":
-        raise HTTPException(422, f"query_id: source {q['id']} is a SLAM log, not a drive video")
+    kind = adapter(body.kind)
     rid = new_id("run")
-    spec = _spec(state, body, q, rid)
+    fields, make_run = kind.start(state, body, rid)
     row = state.catalog.add_run(
-        id=rid,
-        map_id=m["id"],
-        query_id=q["id"],
-        status="queued",
-        path=str(state.run_dir(rid)),
-        total=len(range(body.start, min(body.stop or q["frames"], q["frames"]), body.stride)),
-        truth=body.truth if spec.truth else None,
-        seed=body.seed,
-        config=body.model_dump(),
+        id=rid, kind=kind.name, status="queued", path=str(state.run_dir(rid)), **fields
+    )
+    spec = RunSpec(
+        rid,
+        state.run_dir(rid),
+        make_run,
+        delay_s=body.delay_s,
+        start_paused=body.start_paused,
+        checkpoints=_checkpoints(state),
     )
     state.runner.submit_run(spec)
     return run_out(row)
 
 
-def resume_interrupted(state: Any, row: dict[str, Any]) -> RunOut:
+def resume_interrupted(state: AppState, row: dict[str, Any]) -> RunOut:
     """Start an interrupted run's job again from its last checkpoint (409 when it cannot)."""
     rid = row["id"]
     store = state.store(rid)  # raises CorruptRun (409) for a damaged folder
-    if store is not None and store.meta.get("kind", "visual") != "visual":
-        raise HTTPException(409, f"run {rid} is a {store.meta.get('kind')} run: not resumable")
-    m = state.catalog.get_map(row["map_id"])
-    if m is None or m["status"] != "done":
-        raise HTTPException(409, f"run {rid}: its map {row['map_id']} is not available")
-    q = state.catalog.get_source(row["query_id"])
-    if q is None:
-        raise HTTPException(409, f"run {rid}: its query source {row['query_id']} was deleted")
-    try:
-        body = RunCreate(**row["config"])
-    except ValueError as exc:
-        raise HTTPException(
-            409, f"run {rid}: its stored configuration is invalid ({exc})"
-        ) from None
-    spec = _spec(state, body, q, rid, resume=store is not None)
+    make_run = adapter_of(row).resume(state, row)
+    spec = RunSpec(
+        rid,
+        state.run_dir(rid),
+        make_run,
+        delay_s=float(row["config"].get("delay_s", 0.0)),
+        resume=store is not None,
+        checkpoints=_checkpoints(state),
+    )
     if not state.catalog.claim_run(
         rid, "interrupted", status="queued", error=None, metrics=None, finished_at=None
     ):
@@ -159,6 +106,13 @@ def list_runs(state: StateDep) -> list[RunOut]:
 @router.get("/{run_id}", response_model=RunOut, responses={404: {}})
 def get_run(row: RunRow) -> RunOut:
     return run_out(row)
+
+
+@router.get("/{run_id}/panels", response_model=PanelsOut, responses={404: {}})
+def get_panels(row: RunRow) -> PanelsOut:
+    """The run player's panels for this run's kind (the page builds itself from them)."""
+    kind = adapter_of(row)
+    return PanelsOut(kind=kind.name, panels=list(kind.panels))
 
 
 async def _control(state: Any, run_id: str, action: str) -> RunOut:
@@ -233,28 +187,6 @@ def metrics_json(state: StateDep, row: RunRow) -> FileResponse:
     return _export(state, row, "metrics.json")
 
 
-_REPORT_LOCK = threading.Lock()
-
-
-@router.get("/{run_id}/report.html", response_class=FileResponse, responses=_EXPORT_DOC)
-def report_html(state: StateDep, row: RunRow) -> FileResponse:
-    """The run's HTML report (error, K(t), spread and ESS, particle snapshots).
-
-    A visual run's report is rendered on first request once the run has ended, then kept in
-    the run folder (the job writes the other exports; the report's figures, ~0.8 s of
-    matplotlib per run, took CPU from the runs still computing and from the requests).
-    """
-    run_dir = state.run_dir(row["id"])
-    metrics = run_dir / "metrics.json"
-    if row["kind"] == "visual" and row["status"] in FINAL_RUN and metrics.is_file():
-        with _REPORT_LOCK:
-            if not (run_dir / REPORT_NAME).is_file():
-                store = state.store(row["id"])
-                if store is not None and len(store):
-                    write_report(run_dir, store, json.loads(metrics.read_text(encoding="utf-8")))
-    return _export(state, row, REPORT_NAME)
-
-
 _RECORD_LOCK = threading.Lock()
 
 
@@ -284,14 +216,7 @@ def recording(state: StateDep, row: RunRow) -> FileResponse:
             store = state.store(row["id"])
             if store is None or len(store) == 0:
                 raise HTTPException(409, f"run {row['id']} has no steps")
-            if row["kind"] == "slam":
-                from app.scene_slam import record_slam_run
-
-                record_slam_run(store, path)
-            else:
-                from app.scene import record_run
-
-                record_run(state.kmap(row["map_id"]), store, path)
+            adapter_of(row).record(state, row, store, path)
     return FileResponse(
         path,
         media_type="application/octet-stream",

@@ -22,13 +22,13 @@ import zipfile
 from pathlib import Path
 from typing import Annotated, Any
 
-import cv2
 from fastapi import APIRouter, HTTPException, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from starlette.datastructures import UploadFile
 
 from app.catalog import new_id
 from app.deps import SourceRow, StateDep
+from app.frames import jpeg_of_frame
 from app.limits import (
     FREE_SPACE_EVERY,
     check_free_space,
@@ -50,7 +50,6 @@ from app.state import AppState
 from vizloc.errors import InputError, VizlocError
 from vizloc.io.sources import IMAGE_EXTS, probe
 from vizloc.io.trackio import MAX_TRACK_BYTES, read_track
-from vizloc.route.preprocess import canny_edges
 from vizloc.slam.logs import MATCHES_CSV
 
 router = APIRouter(prefix="/api/sources", tags=["sources"])
@@ -340,34 +339,6 @@ def delete_source(state: StateDep, row: SourceRow) -> Response:
     state.catalog.delete_source(row["id"])
     shutil.rmtree(state.source_dir(row["id"]), ignore_errors=True)
     return Response(status_code=204)
-
-
-EDGE_BGR = (255, 255, 0)  # cyan edge overlay
-
-
-def jpeg_of_frame(
-    state: Any, row: dict[str, Any], index: int, width_px: int | None, edges: bool = False
-) -> bytes:
-    """Frame ``index`` of a source as JPEG bytes (optionally resized to ``width_px``).
-
-    ``edges`` paints the frame's Canny edges (:func:`vizloc.route.preprocess.canny_edges`) in cyan.
-    """
-    if row["kind"] == "slam":
-        raise HTTPException(409, f"source {row['id']} is a SLAM log: it has no image frames")
-    if not 0 <= index < row["frames"]:
-        raise HTTPException(404, f"frame {index} is outside 0..{row['frames'] - 1}")
-    with state.source(row["id"], Path(row["path"])) as src:
-        image = src.read(index).image
-    if edges:
-        image = image.copy()
-        image[canny_edges(image) > 0] = EDGE_BGR
-    if width_px is not None and width_px < image.shape[1]:
-        h = max(1, round(image.shape[0] * width_px / image.shape[1]))
-        image = cv2.resize(image, (width_px, h), interpolation=cv2.INTER_AREA)
-    ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 85])
-    if not ok:
-        raise HTTPException(500, "JPEG encoding failed")
-    return bytes(buf)
 
 
 @router.get(

@@ -6,6 +6,7 @@ from fastapi import APIRouter, HTTPException
 from fastapi.concurrency import run_in_threadpool
 
 from app.deps import StateDep, not_found
+from app.kinds import adapter_of
 from app.schemas import ConfigOut, SceneIn
 
 router = APIRouter(prefix="/api", tags=["system"])
@@ -31,15 +32,7 @@ async def put_scene(body: SceneIn, state: StateDep) -> dict[str, object]:
     n = 0 if store is None else len(store)
     if store is None or body.step >= n:
         raise HTTPException(404, f"step {body.step} of run {body.run_id} does not exist ({n})")
-    if run["kind"] == "slam":
-        shown = await run_in_threadpool(
-            presenter.show_slam, body.run_id, store, body.step, run["total"] or n
-        )
-        return {"run_id": shown.run_id, "step": shown.step, "n_particles": shown.n_particles}
-    kmap = state.kmap(run["map_id"])
-    shown = await run_in_threadpool(
-        presenter.show, body.run_id, run["map_id"], kmap, store, body.step, run["total"] or n
-    )
+    shown = await run_in_threadpool(adapter_of(run).show, presenter, state, run, store, body.step)
     return {"run_id": shown.run_id, "step": shown.step, "n_particles": shown.n_particles}
 
 

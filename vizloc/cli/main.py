@@ -21,10 +21,13 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import replace
+from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Any
 
 from vizloc import __version__
+from vizloc.cli import slam as cli_slam
+from vizloc.cli import synth as cli_synth
 from vizloc.errors import VizlocError
 
 
@@ -71,18 +74,26 @@ def _cmd_build_map(args: argparse.Namespace) -> int:
     return 0
 
 
-def _step_printer(label: str) -> tuple[Callable[[Any], None], Callable[..., None]]:
-    """``(progress of a Step, the printer)`` of a visual run."""
+def _step_printer(label: str) -> tuple[Callable[[dict[str, Any]], None], Callable[..., None]]:
+    """``(progress of a step record, the printer)`` of a run of any kind."""
     show = _progress_printer(label)
 
-    def progress(step: Any) -> None:
-        err = "" if step.error is None else f", error {step.error:.2f}"
-        show(f"step {step.step}, s = {step.estimate_s_m:.1f} m, spread {step.spread_m:.1f} m{err}")
+    def progress(rec: dict[str, Any]) -> None:
+        text = f"step {rec['step']}"
+        if "estimate_s_m" in rec:
+            text += f", s = {rec['estimate_s_m']:.1f} m, spread {rec['spread_m']:.1f} m"
+        if rec.get("error") is not None:
+            text += f", error {rec['error']:.2f}"
+        show(text)
 
     return progress, show
 
 
 def _run_summary(m: dict[str, Any], out: Path | str) -> str:
+    if "scans" in m:  # a SLAM run
+        ate = m.get("ate_rmse_m")
+        summary = f"{m['scans']} scans at {m.get('scans_per_s', 0):.1f} scans/s"
+        return summary + ("" if ate is None else f", ATE {ate:.3f} m") + f" -> {out}"
     summary = f"{m['frames']} frames at {m.get('frames_per_s', 0):.1f} frames/s"
     if m.get("error_unit"):
         frac = m.get("fraction_within_tolerance_after_convergence")
@@ -102,7 +113,8 @@ def _checkpoint_policy(args: argparse.Namespace) -> Any:
 def _cmd_localize(args: argparse.Namespace) -> int:
     from vizloc.route.engine import LocalizeConfig
     from vizloc.route.filter import RouteFilterConfig
-    from vizloc.route.run import run_localization
+    from vizloc.route.run import VisualRun
+    from vizloc.run.folder import run_in_folder
 
     fcfg = replace(RouteFilterConfig(), particles=args.particles)
     cfg = LocalizeConfig(
@@ -114,29 +126,20 @@ def _cmd_localize(args: argparse.Namespace) -> int:
         stride=args.stride,
     )
     progress, show = _step_printer("localize")
-    m = run_localization(
-        args.map,
-        args.query,
-        args.output,
-        cfg,
-        truth=args.truth,
-        tolerance=args.tolerance,
-        odometry=args.odometry,
-        seed=args.seed,
-        progress=progress,
-        checkpoints=_checkpoint_policy(args),
-    )
+    policy = _checkpoint_policy(args)
+    run = VisualRun(args.map, args.query, cfg, args.truth, args.tolerance, args.odometry, args.seed)
+    m = run_in_folder(run, args.output, policy, progress)
     show(_run_summary(m, args.output), final=True)
     return 0
 
 
 def _cmd_resume(args: argparse.Namespace) -> int:
-    from vizloc.run.resume import resume_localization
+    from vizloc.run.resume import resume_in_folder
 
     progress, show = _step_printer("resume")
-    m, out = resume_localization(
+    m, out = resume_in_folder(
         args.run_dir,
-        progress=progress,
+        on_step=progress,
         checkpoints=_checkpoint_policy(args),
         note=lambda text: print(f"resume: {text}", file=sys.stderr, flush=True),
     )
@@ -152,26 +155,24 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
+    if args.serve:
+        serve_demo = getattr(args, "serve_demo", None)
+        if serve_demo is None:
+            raise VizlocError(
+                "--serve: the dashboard is not installed (its `app` package registers it)"
+            )
+        return int(serve_demo(Path(args.output), args))
     from vizloc.synth.demo import run_demo
 
-    run_demo(Path(args.output), serve=args.serve, host=args.host, port=args.port)
+    run_demo(Path(args.output))
     return 0
 
 
-def _cmd_serve(args: argparse.Namespace) -> int:
-    from app.serve import serve  # the web layer, imported only for this command
-    from app.settings import Settings
-
-    fields: dict[str, Any] = {
-        "host": args.host,
-        "port": args.port,
-        "viser_port": args.viser_port,
-        "data_dir": args.data_dir,
-        "token": args.token,
-    }
-    settings = Settings(**{k: v for k, v in fields.items() if v is not None})
-    serve(settings, demo_drive=None if args.demo is None else Path(args.demo))
-    return 0
+def _register_plugins(sub: Any) -> None:
+    """Commands of other packages (the dashboard's ``serve``), by ``vizloc.commands`` entry
+    point: each is a function that takes the sub-parsers."""
+    for ep in entry_points(group="vizloc.commands"):
+        ep.load()(sub)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -241,7 +242,8 @@ def build_parser() -> argparse.ArgumentParser:
     loc.set_defaults(func=_cmd_localize)
 
     res = sub.add_parser(
-        "resume", help="go on with an interrupted `vizloc localize` run from its checkpoint"
+        "resume",
+        help="go on with an interrupted `vizloc localize` or `vizloc slam` run from its checkpoint",
     )
     res.add_argument(
         "run_dir", help="the run folder given to localize -o (or its .NAME.partial folder)"
@@ -269,33 +271,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--port", type=int, default=None, help="dashboard port (default 8000)")
     d.set_defaults(func=_cmd_demo)
 
-    sv = sub.add_parser(
-        "serve", help="the web dashboard (FastAPI + viser), settings from VIZLOC_* too"
-    )
-    sv.add_argument("--host", default=None, help="interface (default 127.0.0.1: loopback only)")
-    sv.add_argument("--port", type=int, default=None, help="API and pages port (default 8000)")
-    sv.add_argument(
-        "--viser-port", type=int, default=None, help="viser port (default 8080; moves if busy)"
-    )
-    sv.add_argument("--data-dir", default=None, help="data folder (catalogue, sources, maps, runs)")
-    sv.add_argument(
-        "--token",
-        default=None,
-        help="access token (default VIZLOC_TOKEN; off loopback one is generated and printed)",
-    )
-    sv.add_argument(
-        "--demo", default=None, help="a `vizloc synth` folder to seed an empty data folder with"
-    )
-    sv.set_defaults(func=_cmd_serve)
-
-    for module in ("vizloc.cli.synth", "vizloc.cli.slam"):
-        try:
-            mod = __import__(module, fromlist=["add_parser"])
-        except ImportError as exc:  # pragma: no cover - only while a module is being written
-            if exc.name != module:
-                raise
-            continue
-        mod.add_parser(sub)
+    cli_slam.add_parser(sub)
+    cli_synth.add_parser(sub)
+    _register_plugins(sub)
     return parser
 
 

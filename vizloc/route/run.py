@@ -1,4 +1,9 @@
-"""A visual localization run from start to finish: steps into a RunStore, then the exports.
+"""The visual run kind: a query localized against a map, as the run driver computes it.
+
+:class:`VisualRun` is what :mod:`vizloc.run.driver` needs of a visual run (metadata,
+fingerprint, initial checkpoint, the steps from a checkpoint — on the caller's thread or in a
+child process —, the exports); :func:`from_meta` rebuilds it from a store's metadata for
+resume; :func:`run_localization` is ``vizloc localize``.
 
 A run folder holds::
 
@@ -15,10 +20,8 @@ The CLI writes the folder under a temporary sibling name and renames it when com
 
 from __future__ import annotations
 
-import csv
 import json
-import shutil
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -26,70 +29,29 @@ from typing import Any
 import numpy as np
 
 from vizloc.errors import ConfigError, InputError, VizlocError
+from vizloc.io.sources import open_source
 from vizloc.route.engine import (
     LocalizeConfig,
     LocalizeContext,
-    OdometrySpeed,
     Step,
     initial_checkpoint,
     make_context,
     make_truth,
     run_fingerprint,
 )
+from vizloc.route.filter import FilterState, RouteFilterConfig
 from vizloc.route.keyframes import load_map
 from vizloc.route.report import write_report
+from vizloc.route.speed import load_speed_csv
+from vizloc.route.worker import Records, records_here, records_in_child
 from vizloc.run import metrics as mx
-from vizloc.run.checkpoint import Checkpoint, CheckpointMismatch, load_checkpoint
-from vizloc.run.driver import (
-    CheckpointPolicy,
-    FolderLock,
-    RunInterrupted,
-    compute_steps,
-    partial_dir,
-)
-from vizloc.run.store import RunStore, StoreCorrupt, write_json_atomic
+from vizloc.run.checkpoint import Checkpoint
+from vizloc.run.driver import CheckpointPolicy
+from vizloc.run.folder import run_in_folder
+from vizloc.run.store import RunStore, write_json_atomic
 
-STORE_DIR = "store"
-
-
-def load_speed_csv(path: str | Path) -> OdometrySpeed:
-    """Read a speed/odometry CSV with header ``t_s,speed_mps`` (increasing times)."""
-    p = Path(path)
-    try:
-        fh = open(p, newline="", encoding="utf-8")
-    except OSError as exc:
-        raise InputError(p, f"cannot read: {exc.strerror}") from None
-    with fh:
-        reader = csv.reader(fh)
-        header = next(reader, None)
-        if header is None:
-            raise InputError(p, "empty file")
-        cols = [h.strip() for h in header]
-        if "t_s" not in cols or "speed_mps" not in cols:
-            raise InputError(p, f"header must have t_s and speed_mps, got {cols}", 1)
-        it, iv = cols.index("t_s"), cols.index("speed_mps")
-        t: list[float] = []
-        v: list[float] = []
-        for line_no, row in enumerate(reader, start=2):
-            if not row:
-                continue
-            try:
-                tt, vv = float(row[it]), float(row[iv])
-            except (ValueError, IndexError):
-                raise InputError(
-                    p, f"bad row {row!r}: need numbers for t_s and speed_mps", line_no
-                ) from None
-            if not (np.isfinite(tt) and np.isfinite(vv)) or vv < 0:
-                raise InputError(
-                    p, f"t_s must be finite and speed_mps finite and >= 0, got {row!r}", line_no
-                )
-            if t and tt <= t[-1]:
-                raise InputError(p, f"t_s {tt} does not increase (previous {t[-1]})", line_no)
-            t.append(tt)
-            v.append(vv)
-    if len(t) < 2:
-        raise InputError(p, "need at least 2 speed rows")
-    return OdometrySpeed(np.asarray(t), np.asarray(v))
+NAME = "visual"
+STATE_TYPES = {"FilterState": FilterState}
 
 
 def run_meta(
@@ -177,6 +139,115 @@ def run_inputs(
     }
 
 
+def config_from_meta(cfg: Mapping[str, Any]) -> LocalizeConfig:
+    """The :class:`LocalizeConfig` of a store's ``config`` (``asdict`` of it) back."""
+    fields = dict(cfg)
+    try:
+        fields["filter"] = RouteFilterConfig(**fields["filter"])
+        return LocalizeConfig(**fields)
+    except (KeyError, TypeError) as exc:
+        raise ValueError(f"the run's config does not fit this vizloc ({exc})") from None
+
+
+class VisualRun:
+    """A visual localization run (a :class:`vizloc.run.kinds.RunKind`).
+
+    ``worker``: where the steps are computed, ``"thread"`` (the caller's) or ``"process"``
+    (a child, :func:`records_in_child`; the dashboard's runs). ``report``: write the HTML
+    report with the exports (the dashboard renders it when first asked for).
+    """
+
+    name = NAME
+    state_types = STATE_TYPES
+    compress: tuple[str, ...] = ()
+
+    def __init__(
+        self,
+        map_dir: str | Path,
+        query: str | Path,
+        cfg: LocalizeConfig | None = None,
+        truth: str | Path | None = None,
+        tolerance: float | None = None,
+        odometry: str | Path | None = None,
+        seed: int = 0,
+        worker: str = "thread",
+        report: bool = True,
+    ) -> None:
+        if int(seed) != seed or not 0 <= seed < 2**63:
+            raise ConfigError("seed", f"must be an integer in [0, 2^63), got {seed!r}")
+        if worker not in ("thread", "process"):
+            raise ConfigError("worker", f"must be thread or process, got {worker!r}")
+        self.cfg = cfg or LocalizeConfig()
+        self.map_dir, self.query = map_dir, query
+        self.inputs = run_inputs(map_dir, query, truth, tolerance, odometry)
+        self.seed = int(seed)
+        self.worker = worker
+        self.report = report
+        kmap = load_map(map_dir)
+        self.ctx = make_context(
+            kmap,
+            self.cfg,
+            make_truth(kmap, truth, tolerance),
+            None if odometry is None else load_speed_csv(odometry),
+        )
+
+    @classmethod
+    def from_context(
+        cls, ctx: LocalizeContext, query: str | Path, seed: int = 0, map_dir: str | Path = ""
+    ) -> VisualRun:
+        """The run of an existing context (the map, truth and odometry already loaded)."""
+        run = cls.__new__(cls)
+        run.cfg, run.ctx, run.seed = ctx.cfg, ctx, int(seed)
+        run.map_dir, run.query = map_dir or ctx.kmap.path, query
+        run.inputs = run_inputs(run.map_dir, query, None, None, None)
+        run.worker, run.report = "thread", True
+        return run
+
+    def meta(self) -> dict[str, Any]:
+        meta = run_meta(self.ctx, self.query, self.seed, self.map_dir)
+        meta["inputs"] = dict(self.inputs)
+        return meta
+
+    def fingerprint(self) -> str:
+        return run_fingerprint(self.ctx, self.seed)
+
+    def initial(self) -> Checkpoint:
+        return initial_checkpoint(self.ctx, self.seed)
+
+    def total(self) -> int:
+        c = self.cfg
+        with open_source(self.inputs["query"], fps=c.fps) as src:
+            frames = src.meta.frames
+        stop = frames if c.stop is None else min(c.stop, frames)
+        return len(range(c.start, stop, c.stride))
+
+    def steps(self, start: Checkpoint) -> Records:
+        if self.worker == "process":
+            return records_in_child(self.inputs, self.cfg, self.seed, start)
+        return records_here(self.ctx, self.inputs["query"], start)
+
+    def exports(
+        self, folder: Path, store: RunStore, last: Checkpoint, timing: Mapping[str, float]
+    ) -> dict[str, Any]:
+        extra = {"seconds": timing["seconds"], "frames_per_s": timing["steps_per_s"]}
+        return write_exports(folder, store, extra, report=self.report)
+
+
+def from_meta(meta: Mapping[str, Any], worker: str = "thread") -> VisualRun:
+    """The run of a store's metadata (``inputs``, ``config``, ``seed``) again."""
+    inputs = meta["inputs"]
+    return VisualRun(
+        inputs["map"],
+        inputs["query"],
+        config_from_meta(meta["config"]),
+        inputs["truth"],
+        inputs["tolerance"],
+        inputs["odometry"],
+        int(meta["seed"]),
+        worker=worker,
+    )
+
+
 def run_localization(
     map_dir: str | Path,
     query: str | Path,
@@ -191,122 +262,15 @@ def run_localization(
 ) -> dict[str, Any]:
     """Localize ``query`` against the map, writing the run folder ``out_dir`` atomically.
 
-    The run is computed in ``.NAME.partial`` beside ``out_dir`` (:mod:`vizloc.run.driver`), with
+    The run is computed in ``.NAME.partial`` beside ``out_dir`` (:mod:`vizloc.run.folder`), with
     checkpoints as ``checkpoints`` says, and renamed when complete. A run that is killed
-    leaves that folder behind, and :func:`resume_localization` goes on with it; a Ctrl-C
-    checkpoints where it stopped and raises :class:`~vizloc.run.driver.RunInterrupted`; any
-    other error removes it. Returns the run's metrics (also in ``out_dir/metrics.json``).
+    leaves that folder behind, and ``vizloc resume`` goes on with it; a Ctrl-C checkpoints
+    where it stopped and raises :class:`~vizloc.run.driver.RunInterrupted`; any other error
+    removes it. Returns the run's metrics (also in ``out_dir/metrics.json``).
     """
-    out = Path(out_dir)
-    partial = partial_dir(out)
-    if out.exists():
-        raise VizlocError(f"{out}: run folder already exists")
-    if partial.exists():
-        raise VizlocError(
-            f"{out}: an interrupted run of it is in {partial}: `vizloc resume {out}` goes on "
-            "with it (or remove that folder to start again)"
-        )
-    if seed < 0:
-        raise ConfigError("seed", "must be >= 0")
-    cfg = cfg or LocalizeConfig()
-    policy = checkpoints or CheckpointPolicy()
-    policy.validate()
-    kmap = load_map(map_dir)
-    ctx = make_context(
-        kmap,
-        cfg,
-        make_truth(kmap, truth, tolerance),
-        None if odometry is None else load_speed_csv(odometry),
-    )
-    out.parent.mkdir(parents=True, exist_ok=True)
-    partial.mkdir()
-    lock = FolderLock(partial)
-    try:
-        meta = run_meta(ctx, query, seed, map_dir)
-        meta["inputs"] = run_inputs(map_dir, query, truth, tolerance, odometry)
-        store = RunStore.create(partial / STORE_DIR, meta)
-        with store:
-            start = initial_checkpoint(ctx, seed)
-            key = run_fingerprint(ctx, seed)
-            metrics = finish_run(ctx, query, store, start, key, partial, out, policy, progress)
-    except RunInterrupted:
-        raise  # the partial folder stays, checkpointed where it stopped
-    except BaseException:
-        shutil.rmtree(partial, ignore_errors=True)
-        raise
-    finally:
-        lock.release()
-    return metrics
-
-
-def finish_run(
-    ctx: LocalizeContext,
-    query: str | Path,
-    store: RunStore,
-    start: Checkpoint,
-    key: str,
-    partial: Path,
-    out: Path,
-    policy: CheckpointPolicy,
-    progress: Callable[[Step], None] | None,
-) -> dict[str, Any]:
-    """The steps from ``start`` on, the exports, and the rename of ``partial`` to ``out``."""
-    elapsed = compute_steps(ctx, query, store, start, key, out, policy, progress)
-    try:
-        store.update_meta(status="done", seconds=elapsed, steps=len(store))
-        metrics = write_exports(
-            partial,
-            store,
-            {"seconds": elapsed, "frames_per_s": (len(store) - start.steps) / max(elapsed, 1e-9)},
-        )
-    except KeyboardInterrupt:
-        raise RunInterrupted(out, len(store)) from None  # every step is in: resume exports
-    partial.rename(out)
-    return metrics
-
-
-def open_for_resume(
-    store_dir: str | Path, ctx: LocalizeContext, seed: int, truncate: bool = True
-) -> tuple[RunStore, Checkpoint, str]:
-    """Open an interrupted run's store for appending, at its last checkpoint.
-
-    Returns ``(store, checkpoint, why)``. The store is cut back to the checkpoint's steps (the
-    steps after it are computed again, and come out the same). Without a usable checkpoint
-    (none yet, a damaged one, or one ahead of what the store kept) the run starts again from
-    step 0, which is exact too; ``why`` says which. A checkpoint made with another
-    configuration or seed is refused (:class:`~vizloc.run.checkpoint.CheckpointMismatch`). With
-    ``truncate=False`` the caller cuts the store (``store.truncate(checkpoint.steps)``) itself,
-    e.g. after recording the new step count elsewhere.
-    """
-    store = RunStore.open(store_dir, writable=True)
-    try:
-        key = run_fingerprint(ctx, seed)
-        why = "checkpoint"
-        try:
-            ckpt = load_checkpoint(store.path, key)
-        except CheckpointMismatch:
-            raise
-        except InputError as exc:
-            ckpt, why = None, f"damaged checkpoint ({exc.reason}): from step 0"
-        if ckpt is None:
-            why = why if why != "checkpoint" else "no checkpoint: from step 0"
-            ckpt = initial_checkpoint(ctx, seed)
-        elif ckpt.steps > len(store):
-            why = (
-                f"checkpoint at step {ckpt.steps} is ahead of the {len(store)} stored: from step 0"
-            )
-            ckpt = initial_checkpoint(ctx, seed)
-        if ckpt.steps:
-            # the last kept step must be the one the checkpoint followed
-            last = store.read(ckpt.steps - 1, fields=())
-            if int(last["step"]) != ckpt.steps - 1:
-                raise StoreCorrupt(store.path, f"step {ckpt.steps - 1} is stored as {last['step']}")
-        if truncate:
-            store.truncate(ckpt.steps)
-        return store, ckpt, why
-    except BaseException:
-        store.close()
-        raise
+    run = VisualRun(map_dir, query, cfg, truth, tolerance, odometry, seed)
+    on_step = None if progress is None else (lambda rec: progress(Step.from_record(rec)))
+    return run_in_folder(run, out_dir, checkpoints, on_step)
 
 
 def read_metrics(run_dir: str | Path) -> dict[str, Any]:

@@ -1,33 +1,36 @@
-"""Checkpoints of a visual run: the filter state and the RNG state after a step, stored durably.
+"""Checkpoints: a run's filter state and RNG state after a step, stored durably, for any kind.
 
 A resumed run must produce the same steps as an uninterrupted one, bit for bit. Everything a
-step depends on that changes during a run is the :class:`~vizloc.route.filter.FilterState`
-(particles, log weights, AMCL averages, convergence flag, time of the last frame, the running
-per-key-frame means) and the state of the run's ``numpy.random.Generator``
-(``bit_generator.state``). A :class:`Checkpoint` holds both, with the number of steps done and
-the index of the next query frame; :func:`vizloc.route.engine.localize_steps` starts from one and
-yields one after every step.
+step depends on that changes during a run is the kind's filter state (a tree of frozen
+dataclasses, tuples and numpy arrays: the route filter's :class:`~vizloc.route.filter.FilterState`,
+PF-SLAM's state with its map and loop history) and the state of the run's
+``numpy.random.Generator`` (``bit_generator.state``). A :class:`Checkpoint` holds both, with
+the number of steps done and the index of the next input (query frame, log scan).
 
 File format (``checkpoint.bin`` in the run store's folder)::
 
-    b"VZC1"   magic
+    b"VZC2"   magic
     u32       CRC-32 of the rest (little endian)
-    record    a vizloc.run.store record: scalars ``steps``, ``next_frame``, ``converged``,
-              ``has_t``, ``rng`` (the bit generator's state dict), ``key`` (the run's
-              fingerprint); arrays ``particles`` (N, 2) f8, ``log_w`` (N,) f8,
-              ``floats`` (3,) f8 = w_slow, w_fast, t_s, and ``kf_mean`` (M,) f8,
-              ``kf_count`` (M,) i8 when the filter keeps them
+    record    a vizloc.run.store record: scalars ``steps``, ``next_frame``, ``rng`` (the bit
+              generator's state dict), ``key`` (the run's fingerprint), ``tree`` (the state's
+              skeleton, below); arrays ``a0, a1, …`` (the state's arrays, zlib-compressed)
+
+The skeleton is JSON: ``{"d": type name, "f": {field: node}}`` for a dataclass of one of the
+kind's state types (:class:`StateTypes`; nothing else is ever constructed), ``{"t": [...]}`` a
+tuple, ``{"l": [...]}`` a list, ``{"a": i}`` array ``a{i}``, ``{"v": value}`` a JSON scalar
+(floats round-trip exactly, NaN and infinities included).
 
 The file is written to a temporary name and renamed (optionally with fsync of the file and
 the folder), so after a crash it is the previous checkpoint or the new one, never half of one.
-Every array is stored at full precision: a checkpoint restores the exact floats.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import struct
 import zlib
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -35,13 +38,14 @@ from typing import Any
 import numpy as np
 
 from vizloc.errors import InputError
-from vizloc.route.filter import FilterState
 from vizloc.run.store import decode_record, encode_record
 
-MAGIC = b"VZC1"
+MAGIC = b"VZC2"
 CHECKPOINT_NAME = "checkpoint.bin"
 _CRC = struct.Struct("<I")
 _BIT_GENERATORS = ("PCG64", "PCG64DXSM", "Philox", "SFC64", "MT19937")
+
+StateTypes = Mapping[str, type]  # the dataclasses a kind's state is made of, by name
 
 
 class CheckpointMismatch(InputError):
@@ -53,14 +57,14 @@ class Checkpoint:
     """Where a run stands between two steps.
 
     steps: steps done (the run's store holds steps ``0 … steps - 1``).
-    next_frame: index of the query frame of step ``steps``.
-    state: the filter state after step ``steps - 1`` (the initial state when ``steps == 0``).
+    next_frame: index of the input of step ``steps`` (query frame, log scan).
+    state: the kind's filter state after step ``steps - 1`` (its initial state at 0).
     rng_state: ``Generator.bit_generator.state`` at that moment (a dict, JSON-compatible).
     """
 
     steps: int
     next_frame: int
-    state: FilterState
+    state: Any
     rng_state: dict[str, Any]
 
     def make_rng(self) -> np.random.Generator:
@@ -78,30 +82,79 @@ def restore_rng(rng_state: dict[str, Any]) -> np.random.Generator:
     return np.random.Generator(bit_gen)
 
 
-def encode_checkpoint(ckpt: Checkpoint, key: str = "") -> bytes:
+# ------------------------------------------------------------------------------ state trees
+def pack_tree(obj: Any, types: StateTypes) -> tuple[Any, list[np.ndarray]]:
+    """``(skeleton, arrays)`` of a state tree (see the module docstring)."""
+    arrays: list[np.ndarray] = []
+    names = {cls: name for name, cls in types.items()}
+
+    def node(x: Any) -> Any:
+        if isinstance(x, np.ndarray):
+            arrays.append(x)
+            return {"a": len(arrays) - 1}
+        if dataclasses.is_dataclass(x) and not isinstance(x, type):
+            name = names.get(type(x))
+            if name is None:
+                raise TypeError(f"{type(x).__name__} is not one of the state types {sorted(types)}")
+            return {
+                "d": name,
+                "f": {f.name: node(getattr(x, f.name)) for f in dataclasses.fields(x)},
+            }
+        if isinstance(x, tuple):
+            return {"t": [node(v) for v in x]}
+        if isinstance(x, list):
+            return {"l": [node(v) for v in x]}
+        if isinstance(x, np.generic):
+            return {"v": x.item()}
+        if x is None or isinstance(x, bool | int | float | str):
+            return {"v": x}
+        raise TypeError(f"a checkpoint cannot hold a {type(x).__name__}")
+
+    return node(obj), arrays
+
+
+def unpack_tree(skeleton: Any, arrays: Mapping[str, np.ndarray], types: StateTypes) -> Any:
+    """Inverse of :func:`pack_tree`; arrays come back as writable copies, like a live state."""
+
+    def value(n: Any) -> Any:
+        if not isinstance(n, dict) or len(n) not in (1, 2):
+            raise ValueError(f"bad state node {n!r:.80}")
+        if "a" in n:
+            return np.array(arrays[f"a{int(n['a'])}"])
+        if "d" in n:
+            cls = types.get(n["d"])
+            if cls is None:
+                raise ValueError(f"unknown state type {n['d']!r}")
+            return cls(**{k: value(v) for k, v in n["f"].items()})
+        if "t" in n:
+            return tuple(value(v) for v in n["t"])
+        if "l" in n:
+            return [value(v) for v in n["l"]]
+        return n["v"]
+
+    return value(skeleton)
+
+
+# ------------------------------------------------------------------------------------ files
+def encode_checkpoint(ckpt: Checkpoint, types: StateTypes, key: str = "") -> bytes:
     """The checkpoint file's bytes (see the module docstring)."""
-    st = ckpt.state
+    skeleton, arrays = pack_tree(ckpt.state, types)
     rec: dict[str, Any] = {
         "steps": int(ckpt.steps),
         "next_frame": int(ckpt.next_frame),
-        "converged": bool(st.converged),
-        "has_t": st.t_s is not None,
         "rng": ckpt.rng_state,
         "key": key,
-        "particles": np.asarray(st.particles, dtype=np.float64),
-        "log_w": np.asarray(st.log_w, dtype=np.float64),
-        "floats": np.array(
-            [st.w_slow, st.w_fast, np.nan if st.t_s is None else st.t_s], dtype=np.float64
-        ),
+        "tree": skeleton,
     }
-    if st.kf_mean is not None and st.kf_count is not None:
-        rec["kf_mean"] = np.asarray(st.kf_mean, dtype=np.float64)
-        rec["kf_count"] = np.asarray(st.kf_count, dtype=np.int64)
-    body = encode_record(rec)
+    names = [f"a{i}" for i in range(len(arrays))]
+    rec.update(zip(names, arrays, strict=True))
+    body = encode_record(rec, compress=names)
     return MAGIC + _CRC.pack(zlib.crc32(body)) + body
 
 
-def decode_checkpoint(buf: bytes, where: str | Path = "checkpoint") -> tuple[Checkpoint, str]:
+def decode_checkpoint(
+    buf: bytes, types: StateTypes, where: str | Path = "checkpoint"
+) -> tuple[Checkpoint, str]:
     """Inverse of :func:`encode_checkpoint`: ``(checkpoint, key)``; InputError when damaged."""
     if len(buf) < 8 or buf[:4] != MAGIC:
         raise InputError(where, "not a vizloc checkpoint (bad magic)")
@@ -111,19 +164,7 @@ def decode_checkpoint(buf: bytes, where: str | Path = "checkpoint") -> tuple[Che
         raise InputError(where, "checkpoint is corrupt (checksum mismatch)")
     try:
         rec = decode_record(body)
-        floats = rec["floats"]
-        kf_mean = rec.get("kf_mean")
-        kf_count = rec.get("kf_count")
-        state = FilterState(
-            particles=np.array(rec["particles"]),  # writable copies, like a live state
-            log_w=np.array(rec["log_w"]),
-            w_slow=float(floats[0]),
-            w_fast=float(floats[1]),
-            converged=bool(rec["converged"]),
-            t_s=float(floats[2]) if rec["has_t"] else None,
-            kf_mean=None if kf_mean is None else np.array(kf_mean),
-            kf_count=None if kf_count is None else np.array(kf_count),
-        )
+        state = unpack_tree(rec["tree"], rec, types)
         ckpt = Checkpoint(int(rec["steps"]), int(rec["next_frame"]), state, dict(rec["rng"]))
         restore_rng(ckpt.rng_state)  # refuses a state numpy cannot load
         return ckpt, str(rec["key"])
@@ -131,14 +172,16 @@ def decode_checkpoint(buf: bytes, where: str | Path = "checkpoint") -> tuple[Che
         raise InputError(where, f"checkpoint is corrupt ({type(exc).__name__}: {exc})") from None
 
 
-def save_checkpoint(folder: str | Path, ckpt: Checkpoint, key: str = "", fsync: bool = True) -> int:
+def save_checkpoint(
+    folder: str | Path, ckpt: Checkpoint, types: StateTypes, key: str = "", fsync: bool = True
+) -> int:
     """Write ``folder/checkpoint.bin`` atomically (temp file + rename); returns its size.
 
     ``fsync`` also flushes the file and the folder to the disk (survives a power cut, not just
     a killed process).
     """
     folder = Path(folder)
-    data = encode_checkpoint(ckpt, key)
+    data = encode_checkpoint(ckpt, types, key)
     final = folder / CHECKPOINT_NAME
     tmp = folder / f".{CHECKPOINT_NAME}.tmp{os.getpid()}"
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o666)
@@ -160,7 +203,9 @@ def save_checkpoint(folder: str | Path, ckpt: Checkpoint, key: str = "", fsync: 
     return len(data)
 
 
-def load_checkpoint(folder: str | Path, key: str | None = None) -> Checkpoint | None:
+def load_checkpoint(
+    folder: str | Path, types: StateTypes, key: str | None = None
+) -> Checkpoint | None:
     """The checkpoint in ``folder``, or None when there is none.
 
     Raises InputError when the file is damaged, :class:`CheckpointMismatch` when (with
@@ -173,7 +218,7 @@ def load_checkpoint(folder: str | Path, key: str | None = None) -> Checkpoint | 
         return None
     except OSError as exc:
         raise InputError(path, f"cannot read checkpoint: {exc.strerror}") from None
-    ckpt, stored_key = decode_checkpoint(buf, path)
+    ckpt, stored_key = decode_checkpoint(buf, types, path)
     if key is not None and stored_key != key:
         raise CheckpointMismatch(path, "checkpoint belongs to another run configuration")
     return ckpt

@@ -1,40 +1,42 @@
-"""The checkpointed step loop of a command-line run, and the lock of its partial folder.
+"""The run driver: the one loop that turns a run kind's steps into a stored, checkpointed run.
 
-``vizloc localize`` computes a run in a *partial folder* beside the run folder it was asked
-for (``runs/.r1.partial`` for ``-o runs/r1``) and renames it when the run is complete. While it
-computes, the loop here appends every step to the run's store and writes a checkpoint
-(:mod:`vizloc.run.checkpoint`) at step 0, every ``every`` steps but at most one per ``min_s``
-seconds (an fsync'ed checkpoint costs ~30 ms, see ``bench/checkpoint.py``), and where a Ctrl-C
-stops it. A run killed any other way keeps its last checkpoint; ``vizloc resume runs/r1``
-(:func:`vizloc.route.run.resume_localization`) goes on from there, and the steps come out the same
-as those of an uninterrupted run.
+Every run goes through :func:`drive`, whatever made it (``vizloc localize``, ``vizloc slam``,
+``vizloc resume``, a dashboard job) and whatever its kind (:mod:`vizloc.run.kinds`):
 
-The partial folder is locked (``flock`` on the folder itself) while a process computes in it,
-so a second ``vizloc resume`` of a run that is still computing is refused; the kernel drops
-the lock when the process dies, however it dies.
+1. checkpoint the start (:mod:`vizloc.run.checkpoint`);
+2. before each step, ask the ``gate`` (pause, single step and cancel live there; a gate that
+   returns False stops the run between two steps), then take the kind's next ``(record,
+   checkpoint)`` and append the record to the run's :class:`~vizloc.run.store.RunStore`;
+3. checkpoint every ``policy.every`` steps, but at most once per ``policy.min_s`` seconds (an
+   fsync'ed checkpoint costs ~30 ms, see ``bench/checkpoint.py``), and where the run stops;
+4. report each stored step to ``on_step``.
+
+A Ctrl-C between two steps checkpoints where the run stopped, marks the store
+``interrupted`` and raises :class:`RunInterrupted`. A run killed any other way keeps its last
+checkpoint; resuming from it (:mod:`vizloc.run.resume`) gives the steps of an uninterrupted
+run, byte for byte. :func:`finish` then sets the store's status and writes the kind's exports.
 """
 
 from __future__ import annotations
 
-import fcntl
-import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
-from vizloc.errors import VizlocError
-from vizloc.io.sources import open_source
-from vizloc.route.engine import LocalizeContext, Step, localize_steps
+from vizloc.errors import ConfigError
 from vizloc.run.checkpoint import Checkpoint, save_checkpoint
+from vizloc.run.kinds import Record, RunKind
 from vizloc.run.store import RunStore
 
-PARTIAL_SUFFIX = ".partial"
+ACTIVE_STATUSES = ("queued", "running", "paused")  # a run that is computing or will
+FINAL_STATUSES = ("done", "failed", "interrupted", "corrupt")  # a run that computes no more
 
 
 @dataclass(frozen=True)
 class CheckpointPolicy:
-    """When a run writes its checkpoint (besides step 0 and where it stops).
+    """When a run writes its checkpoint (besides the start and where it stops).
 
     every: steps between two checkpoints, at least.
     min_s: and at least this long between two [s].
@@ -45,13 +47,11 @@ class CheckpointPolicy:
     min_s: float = 1.0
     fsync: bool = True
 
-    def validate(self) -> None:
-        from vizloc.errors import ConfigError
-
-        if self.every < 1:
-            raise ConfigError("checkpoint_every", f"must be >= 1, got {self.every}")
+    def __post_init__(self) -> None:
+        if int(self.every) != self.every or self.every < 1:
+            raise ConfigError("checkpoint_every", f"must be an integer >= 1, got {self.every!r}")
         if not self.min_s >= 0:
-            raise ConfigError("checkpoint_min_s", f"must be >= 0, got {self.min_s}")
+            raise ConfigError("checkpoint_min_s", f"must be >= 0, got {self.min_s!r}")
 
 
 class RunInterrupted(KeyboardInterrupt):
@@ -65,88 +65,102 @@ class RunInterrupted(KeyboardInterrupt):
         )
 
 
-def partial_dir(run_dir: str | Path) -> Path:
-    """The folder a run is computed in before it is renamed to ``run_dir``."""
-    out = Path(run_dir)
-    return out.with_name(f".{out.name}{PARTIAL_SUFFIX}")
+@dataclass(frozen=True)
+class DriveResult:
+    """How a drive ended.
+
+    last: the checkpoint after the last stored step.
+    computed: steps computed by this drive (the store holds ``last.steps``).
+    seconds, cpu_seconds: wall and CPU time of this drive [s].
+    stopped: the gate stopped it before the kind ran out of steps.
+    """
+
+    last: Checkpoint
+    computed: int
+    seconds: float
+    cpu_seconds: float
+    stopped: bool
+
+    def timing(self) -> dict[str, float]:
+        """``seconds``, ``cpu_seconds``, ``steps_per_s`` of this drive (for the metrics)."""
+        return {
+            "seconds": self.seconds,
+            "cpu_seconds": self.cpu_seconds,
+            "steps_per_s": self.computed / max(self.seconds, 1e-9),
+        }
 
 
-def run_dir_of(partial: Path) -> Path | None:
-    """The run folder a partial folder becomes, or None when ``partial`` is not named like one."""
-    name = partial.name
-    if (
-        name.startswith(".")
-        and name.endswith(PARTIAL_SUFFIX)
-        and len(name) > 1 + len(PARTIAL_SUFFIX)
-    ):
-        return partial.with_name(name[1 : -len(PARTIAL_SUFFIX)])
-    return None
-
-
-class FolderLock:
-    """An exclusive ``flock`` on a folder, held until :meth:`release` (or the process ends)."""
-
-    def __init__(self, folder: Path) -> None:
-        self.folder = folder
-        self._fd = os.open(folder, os.O_RDONLY)
-        try:
-            fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            os.close(self._fd)
-            raise VizlocError(
-                f"{folder}: the run is being computed by another process right now"
-            ) from None
-
-    def release(self) -> None:
-        if self._fd >= 0:
-            os.close(self._fd)  # closing the descriptor drops the lock
-            self._fd = -1
-
-
-def compute_steps(
-    ctx: LocalizeContext,
-    query: str | Path,
+def drive(
+    kind: RunKind,
     store: RunStore,
     start: Checkpoint,
-    key: str,
-    run_dir: Path,
     policy: CheckpointPolicy,
-    progress: Callable[[Step], None] | None = None,
-) -> float:
-    """Append the steps from ``start`` on to ``store``, checkpointing as ``policy`` says.
+    gate: Callable[[], bool] | None = None,
+    on_step: Callable[[Record], None] | None = None,
+    run_dir: Path | None = None,
+) -> DriveResult:
+    """Append the steps from ``start`` on to ``store`` (see the module docstring).
 
-    Returns the seconds spent. A Ctrl-C between two steps checkpoints where the run stopped,
-    marks the store ``interrupted`` and raises :class:`RunInterrupted` (naming ``run_dir``).
+    ``gate`` is asked before every step but the ones past the run's end; ``run_dir`` is the
+    folder a :class:`RunInterrupted` names (default: the store's parent).
     """
+    key = kind.fingerprint()
 
     def checkpoint(ckpt: Checkpoint) -> None:
         if policy.fsync:
             store.sync()  # the checkpoint never points past what the disk holds
-        save_checkpoint(store.path, ckpt, key, fsync=policy.fsync)
+        save_checkpoint(store.path, ckpt, kind.state_types, key, fsync=policy.fsync)
 
-    started = time.perf_counter()
+    started, cpu_started = time.perf_counter(), time.process_time()
+    total = kind.total()
     checkpoint(start)
     last, saved, saved_at = start, start.steps, time.monotonic()
+    stopped = False
+    steps = kind.steps(start)
     try:
-        with open_source(query, fps=ctx.cfg.fps) as src:
-            steps = localize_steps(ctx, src, start)
-            try:
-                for step, after in steps:
-                    store.append(step.to_record())
-                    last = after
-                    if progress is not None:
-                        progress(step)
-                    if (
-                        last.steps - saved >= policy.every
-                        and time.monotonic() - saved_at >= policy.min_s
-                    ):
-                        checkpoint(last)
-                        saved, saved_at = last.steps, time.monotonic()
-            finally:
-                steps.close()
+        while last.steps < total:
+            if gate is not None and not gate():
+                stopped = True
+                break
+            item = next(steps, None)
+            if item is None:
+                break
+            record, last = item
+            store.append(record, compress=kind.compress)
+            if on_step is not None:
+                on_step(record)
+            if last.steps - saved >= policy.every and time.monotonic() - saved_at >= policy.min_s:
+                checkpoint(last)
+                saved, saved_at = last.steps, time.monotonic()
     except KeyboardInterrupt:
+        steps.close()
         checkpoint(last)
         store.update_meta(status="interrupted", steps=len(store))
-        raise RunInterrupted(run_dir, last.steps) from None
-    checkpoint(last)  # at the end: a run killed before its rename resumes with nothing to do
-    return time.perf_counter() - started
+        raise RunInterrupted(run_dir or store.path.parent, last.steps) from None
+    finally:
+        steps.close()
+    checkpoint(last)  # where it stopped: a resume goes on exactly from here
+    return DriveResult(
+        last,
+        last.steps - start.steps,
+        time.perf_counter() - started,
+        time.process_time() - cpu_started,
+        stopped,
+    )
+
+
+def finish(
+    kind: RunKind,
+    folder: Path,
+    store: RunStore,
+    result: DriveResult,
+    extra: Mapping[str, Any] | None = None,
+) -> dict[str, Any] | None:
+    """Set the store's final status (``interrupted`` when the gate stopped the run, else
+    ``done``) and write the kind's exports of the steps stored (None when there are none)."""
+    status = "interrupted" if result.stopped else "done"
+    store.update_meta(status=status, seconds=result.seconds, steps=len(store))
+    if len(store) == 0:
+        return None
+    timing = {**result.timing(), **(extra or {})}
+    return kind.exports(folder, store, result.last, timing)

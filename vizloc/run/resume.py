@@ -1,12 +1,13 @@
-"""Resuming a command-line run that was interrupted (``vizloc resume RUN_DIR``).
+"""Resuming an interrupted run of any kind (``vizloc resume RUN_DIR``, dashboard resume).
 
-``vizloc localize … -o runs/r1`` computes in ``runs/.r1.partial`` (:mod:`vizloc.run.driver`).
-When it is killed (``kill -9``, a power cut, a Ctrl-C) that folder stays, with the run's store
-and its last checkpoint. :func:`resume_localization` finds it from ``runs/r1`` (or is given it),
-rebuilds the run's context from the store's metadata (``config``, ``seed`` and the absolute
-``inputs`` paths: map, query, truth, tolerance, odometry), cuts the store back to the
-checkpoint (:func:`vizloc.route.run.open_for_resume`), computes the remaining steps and renames the
-folder to ``runs/r1``. The steps equal those of an uninterrupted run, byte for byte.
+``vizloc localize … -o runs/r1`` and ``vizloc slam … -o runs/r1`` compute in
+``runs/.r1.partial`` (:mod:`vizloc.run.folder`). When the run is killed (``kill -9``, a power
+cut, a Ctrl-C) that folder stays, with the run's store and its last checkpoint.
+:func:`resume_in_folder` finds it from ``runs/r1`` (or is given it), rebuilds the run from the
+store's metadata (its kind's ``from_meta``: configuration, seed and the absolute ``inputs``),
+cuts the store back to the checkpoint (:func:`open_for_resume`), computes the remaining steps
+and renames the folder to ``runs/r1``. The steps equal those of an uninterrupted run, byte for
+byte.
 
 Before anything is written the whole store is checked read-only (every record's checksum and
 step number, the index, the metadata) and the checkpoint is matched to the configuration, so a
@@ -16,22 +17,15 @@ configuration) changes nothing.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from vizloc.errors import InputError, VizlocError
-from vizloc.route.engine import LocalizeConfig, Step, make_context, run_fingerprint
-from vizloc.route.filter import RouteFilterConfig
-from vizloc.route.keyframes import load_map
-from vizloc.route.run import STORE_DIR, finish_run, load_speed_csv, make_truth, open_for_resume
-from vizloc.run.checkpoint import load_checkpoint
-from vizloc.run.driver import (
-    CheckpointPolicy,
-    FolderLock,
-    partial_dir,
-    run_dir_of,
-)
+from vizloc.run.checkpoint import Checkpoint, CheckpointMismatch, load_checkpoint
+from vizloc.run.driver import CheckpointPolicy
+from vizloc.run.folder import STORE_DIR, FolderLock, complete, partial_dir, run_dir_of
+from vizloc.run.kinds import Record, RunKind, from_meta
 from vizloc.run.store import META_NAME, RunStore, StoreCorrupt
 
 
@@ -41,16 +35,6 @@ class CannotResume(VizlocError):
     def __init__(self, run_dir: Path, reason: str) -> None:
         self.run_dir = run_dir
         super().__init__(f"cannot resume {run_dir}: {reason}")
-
-
-def config_from_meta(cfg: Mapping[str, Any]) -> LocalizeConfig:
-    """The :class:`LocalizeConfig` of a store's ``config`` (``asdict`` of it) back."""
-    fields = dict(cfg)
-    try:
-        fields["filter"] = RouteFilterConfig(**fields["filter"])
-        return LocalizeConfig(**fields)
-    except (KeyError, TypeError) as exc:
-        raise ValueError(f"the run's config does not fit this vizloc ({exc})") from None
 
 
 def find_interrupted(run_dir: str | Path) -> tuple[Path, Path]:
@@ -101,9 +85,55 @@ def verify_store(store_dir: Path) -> dict[str, Any]:
         return st.meta
 
 
-def resume_localization(
+def open_for_resume(
+    store_dir: str | Path, kind: RunKind, truncate: bool = True
+) -> tuple[RunStore, Checkpoint, str]:
+    """Open an interrupted run's store for appending, at its last checkpoint.
+
+    Returns ``(store, checkpoint, why)``. The store is cut back to the checkpoint's steps (the
+    steps after it are computed again, and come out the same). Without a usable checkpoint
+    (none yet, a damaged one, or one ahead of what the store kept) the run starts again from
+    step 0, which is exact too; ``why`` says which. A checkpoint made with another
+    configuration or seed is refused (:class:`~vizloc.run.checkpoint.CheckpointMismatch`). With
+    ``truncate=False`` the caller cuts the store (``store.truncate(checkpoint.steps)``) itself,
+    e.g. after recording the new step count elsewhere.
+    """
+    store = RunStore.open(store_dir, writable=True)
+    try:
+        why = "checkpoint"
+        ckpt: Checkpoint | None
+        try:
+            ckpt = load_checkpoint(store.path, kind.state_types, kind.fingerprint())
+        except CheckpointMismatch:
+            raise
+        except InputError as exc:
+            ckpt, why = None, f"damaged checkpoint ({exc.reason}): from step 0"
+        if ckpt is None:
+            why = why if why != "checkpoint" else "no checkpoint: from step 0"
+            ckpt = kind.initial()
+        elif ckpt.steps > len(store):
+            why = (
+                f"checkpoint at step {ckpt.steps} is ahead of the {len(store)} stored: from step 0"
+            )
+            ckpt = kind.initial()
+        if ckpt.steps:
+            # the last kept step must be the one the checkpoint followed
+            last = store.read(ckpt.steps - 1, fields=())
+            if last.get("step") != ckpt.steps - 1:
+                raise StoreCorrupt(
+                    store.path, f"step {ckpt.steps - 1} is stored as {last.get('step')}"
+                )
+        if truncate:
+            store.truncate(ckpt.steps)
+        return store, ckpt, why
+    except BaseException:
+        store.close()
+        raise
+
+
+def resume_in_folder(
     run_dir: str | Path,
-    progress: Callable[[Step], None] | None = None,
+    on_step: Callable[[Record], None] | None = None,
     checkpoints: CheckpointPolicy | None = None,
     note: Callable[[str], None] | None = None,
 ) -> tuple[dict[str, Any], Path]:
@@ -112,8 +142,6 @@ def resume_localization(
     Returns ``(metrics, run folder)``. ``note`` hears where the run goes on from.
     """
     partial, out = find_interrupted(run_dir)
-    policy = checkpoints or CheckpointPolicy()
-    policy.validate()
     try:
         lock = FolderLock(partial)
     except VizlocError as exc:
@@ -124,32 +152,25 @@ def resume_localization(
             meta = verify_store(store_dir)
             if meta.get("status") == "done" and out.exists():
                 raise CannotResume(out, "the run is finished (status done): nothing to resume")
-            if meta.get("kind") != "visual" or not isinstance(meta.get("inputs"), dict):
+            if not isinstance(meta.get("inputs"), dict):
                 raise InputError(
                     store_dir / META_NAME,
-                    "not a run of `vizloc localize` (its metadata has no inputs to resume from)",
+                    "not a run of `vizloc localize` or `vizloc slam` (its metadata has no "
+                    "inputs to resume from)",
                 )
-            inputs = meta["inputs"]
-            seed = int(meta["seed"])
-            cfg = config_from_meta(meta["config"])
-            kmap = load_map(inputs["map"])
-            truth = make_truth(kmap, inputs["truth"], inputs["tolerance"])
-            odometry = None if inputs["odometry"] is None else load_speed_csv(inputs["odometry"])
-            ctx = make_context(kmap, cfg, truth, odometry)
-            key = run_fingerprint(ctx, seed)
-            load_checkpoint(store_dir, key)  # another configuration is refused before a write
+            kind = from_meta(meta)
+            # another configuration is refused before a write
+            load_checkpoint(store_dir, kind.state_types, kind.fingerprint())
         except CannotResume:
             raise
         except (VizlocError, KeyError, TypeError, ValueError) as exc:
             raise CannotResume(out, str(exc)) from None
-        store, start, why = open_for_resume(store_dir, ctx, seed)
+        store, start, why = open_for_resume(store_dir, kind)
         with store:
             store.update_meta(status="running")
             if note is not None:
                 note(f"resuming {out} at step {start.steps} ({why})")
-            metrics = finish_run(
-                ctx, inputs["query"], store, start, key, partial, out, policy, progress
-            )
+            metrics = complete(kind, store, start, partial, out, checkpoints, on_step)
     finally:
         lock.release()
     return metrics, out

@@ -45,8 +45,8 @@ import numpy as np
 from vizloc import pf
 from vizloc.errors import ConfigError
 from vizloc.slam.grid import GridConfig, GridDelta, OccupancyGrid, empty_grid, integrate_scan
+from vizloc.slam.history import History
 from vizloc.slam.loops import (
-    History,
     LoopConfig,
     grid_change,
     moved_rigidly,
@@ -422,7 +422,7 @@ def step(
     if closure is not None:
         delta = grid_change(state.grid, grid)
     if history is not None:
-        history = history.appended(best_pose, scan, points, grid, chain_z, cfg.loops)
+        history = history.appended(best_pose, scan, points, grid, chain_z, cfg.loops.snapshot_every)
     ess = pf.effective_sample_size(log_w)
     resampled = state.n_steps > 0 and ess < cfg.resample_ess_ratio * n
     kept_particles, kept_w = particles, log_w

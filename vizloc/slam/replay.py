@@ -35,6 +35,34 @@ COMPRESSED = ("grid_snapshot", "grid_delta_gaps", "grid_delta_units", *SCAN_KEYS
 DEFAULT_SNAPSHOT_EVERY = 50
 
 
+def step_record(
+    step: SlamStep,
+    grid: OccupancyGrid,
+    k: int,
+    snapshot_every: int = DEFAULT_SNAPSHOT_EVERY,
+    scan: ScanInput | None = None,
+    extra: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """The store record of ``step``, step ``k`` of its run, whose delta produced ``grid``.
+
+    It holds the grid snapshot when ``k`` is a multiple of ``snapshot_every`` or the grid grew,
+    the scan (:func:`scan_fields`) when given, and ``extra`` fields, which may not replace the
+    step's own. Store it with ``compress=COMPRESSED``.
+    """
+    rec: dict[str, Any] = step.to_record()
+    more = dict(extra or {})
+    if scan is not None:
+        more.update(scan_fields(scan))
+    clash = sorted(set(more) & set(rec))
+    if clash:
+        raise ValueError(f"extra fields would replace the step's own: {clash}")
+    rec.update(more)
+    if step.grid_delta.grew or k % max(1, snapshot_every) == 0:
+        rec[SNAPSHOT_KEY] = np.ascontiguousarray(grid.units, dtype=np.int16)
+        rec["grid_cell_m"] = float(grid.cell_m)
+    return rec
+
+
 def append_step(
     store: RunStore,
     step: SlamStep,
@@ -42,21 +70,8 @@ def append_step(
     snapshot_every: int = DEFAULT_SNAPSHOT_EVERY,
     extra: Mapping[str, Any] | None = None,
 ) -> int:
-    """Append ``step`` (whose delta produced ``grid``) to ``store``; returns the step number.
-
-    ``extra``: more fields of the record (e.g. :func:`scan_fields`); they may not replace the
-    step's own fields.
-    """
-    rec: dict[str, Any] = step.to_record()
-    if extra:
-        clash = sorted(set(extra) & set(rec))
-        if clash:
-            raise ValueError(f"extra fields would replace the step's own: {clash}")
-        rec.update(extra)
-    k = len(store)
-    if step.grid_delta.grew or k % max(1, snapshot_every) == 0:
-        rec[SNAPSHOT_KEY] = np.ascontiguousarray(grid.units, dtype=np.int16)
-        rec["grid_cell_m"] = float(grid.cell_m)
+    """Append ``step`` (whose delta produced ``grid``) to ``store``; returns the step number."""
+    rec = step_record(step, grid, len(store), snapshot_every, extra=extra)
     return store.append(rec, compress=COMPRESSED)
 
 

@@ -1,8 +1,12 @@
-"""A PF-SLAM run from a log to a run folder (the library behind ``vizloc slam``).
+"""The PF-SLAM run kind: a laser log through the filter, as the run driver computes it.
 
-The folder, written under a temporary sibling name and renamed when complete::
+:class:`SlamRun` is what :mod:`vizloc.run.driver` needs of a SLAM run (metadata, fingerprint,
+initial checkpoint, the steps from a checkpoint, the exports); :func:`from_meta` rebuilds it
+from a store's metadata for resume; :func:`run_slam` is ``vizloc slam``. The folder, written
+under a temporary sibling name and renamed when complete (:mod:`vizloc.run.folder`)::
 
-    store/            RunStore: one SlamStep record per scan, grid snapshots + deltas
+    store/            RunStore: one SlamStep record per scan with the scan itself, the truth
+                      in the map frame, grid snapshots + deltas
                       (vizloc.slam.replay.grid_at rebuilds the grid at any step)
     trajectory.csv    t_s,x_m,y_m,yaw_rad (the estimate) plus step, dr_x_m, dr_y_m, dr_yaw_rad
                       (dead reckoning), truth_x_m, truth_y_m, truth_yaw_rad (nan if unknown),
@@ -16,16 +20,22 @@ The folder, written under a temporary sibling name and renamed when complete::
                       truth at every scan, the agreement with the map built from the truth poses
 
 Odometry noise for logs whose odometry is the truth (CARMEN corrected):
-:func:`vizloc.slam.logs.add_odometry_noise` with its own generator ``default_rng([seed, 1])``;
-the filter draws from ``default_rng(seed)``.
+:func:`vizloc.slam.logs.add_odometry_noise` with its own generator ``default_rng([seed, 1])``
+(drawn again from scan 0 on a resume, so the noise is the same); the filter draws from
+``default_rng(seed)``.
+
+Truth in the map frame (``truth_map_pose`` of a step): the filter's map frame puts the first
+scan at the origin, the log's truth lives in its own frame. At the first step with truth,
+``T_map_truth = best_pose ⊕ truth⁻¹`` is fixed (it is part of the checkpointed state), and
+every truth pose is stored as ``T_map_truth ⊕ truth``.
 """
 
 from __future__ import annotations
 
+import hashlib
 import itertools
-import shutil
-import time
-from collections.abc import Callable
+import json
+from collections.abc import Callable, Generator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -35,6 +45,9 @@ import numpy as np
 
 from vizloc.errors import ConfigError, VizlocError
 from vizloc.run import metrics as mx
+from vizloc.run.checkpoint import Checkpoint
+from vizloc.run.driver import CheckpointPolicy
+from vizloc.run.folder import run_in_folder
 from vizloc.run.store import RunStore, write_json_atomic
 from vizloc.slam.evaluate import ate_rmse, map_agreement
 from vizloc.slam.grid import (
@@ -43,12 +56,16 @@ from vizloc.slam.grid import (
     map_from_poses,
     probability_image,
 )
+from vizloc.slam.history import History
 from vizloc.slam.logs import LogInfo, add_odometry_noise, open_log
-from vizloc.slam.params import config_to_dict
-from vizloc.slam.pf_slam import SlamConfig, SlamStep, run
-from vizloc.slam.replay import DEFAULT_SNAPSHOT_EVERY, append_step
+from vizloc.slam.motion import between, compose
+from vizloc.slam.params import config_from_mapping, config_to_dict
+from vizloc.slam.pf_slam import SlamConfig, SlamState, SlamStep, initial_state
+from vizloc.slam.pf_slam import step as slam_step
+from vizloc.slam.replay import COMPRESSED, DEFAULT_SNAPSHOT_EVERY, step_record
+from vizloc.slam.types import ScanInput
 
-STORE_DIR = "store"
+NAME = "slam"
 
 
 @dataclass(frozen=True)
@@ -83,19 +100,31 @@ class StepTable:
         }
         self.closures = 0
 
-    def add(self, s: SlamStep) -> None:
-        """One step; a loop closure's corrected poses replace the earlier steps' (``best``
-        is the final trajectory, ``online`` the estimate as it was at each step)."""
-        self.rows["t_s"].append(s.t_s)
-        if s.corrected_poses is not None:
-            self.rows["best"][: len(s.corrected_poses) - 1] = list(s.corrected_poses[:-1])
+    def add(self, rec: Mapping[str, Any]) -> None:
+        """One step's record; a loop closure's corrected poses replace the earlier steps'
+        (``best`` is the final trajectory, ``online`` the estimate as it was at each step)."""
+        self.rows["t_s"].append(float(rec["t_s"]))
+        corrected = rec.get("corrected_poses")
+        if corrected is not None:
+            self.rows["best"][: len(corrected) - 1] = list(np.asarray(corrected)[:-1])
             self.closures += 1
-        self.rows["best"].append(np.asarray(s.best_pose, dtype=np.float64))
-        self.rows["online"].append(np.asarray(s.best_pose, dtype=np.float64))
-        self.rows["dr"].append(np.asarray(s.dead_reckoning, dtype=np.float64))
-        self.rows["truth"].append(np.full(3, np.nan) if s.truth_pose is None else s.truth_pose)
-        self.rows["ess"].append(s.ess)
-        self.rows["score"].append(s.score)
+        best = np.asarray(rec["best_pose"], dtype=np.float64)
+        self.rows["best"].append(best)
+        self.rows["online"].append(best)
+        self.rows["dr"].append(np.asarray(rec["dead_reckoning"], dtype=np.float64))
+        truth = rec.get("truth_pose")
+        self.rows["truth"].append(np.full(3, np.nan) if truth is None else np.asarray(truth))
+        self.rows["ess"].append(float(rec["ess"]))
+        self.rows["score"].append(float(rec["score"]))
+
+    @classmethod
+    def of_store(cls, store: RunStore) -> StepTable:
+        """The table of every step in ``store``."""
+        table = cls()
+        fields = ("best_pose", "dead_reckoning", "corrected_poses")
+        for k in range(len(store)):
+            table.add(store.read(k, fields=fields))
+        return table
 
     def arrays(self) -> dict[str, np.ndarray]:
         out = {k: np.asarray(v, dtype=np.float64) for k, v in self.rows.items()}
@@ -181,6 +210,175 @@ def write_exports(
     return metrics
 
 
+@dataclass(frozen=True)
+class SlamRunState:
+    """What a SLAM run carries from step to step: the filter's state and ``T_map_truth``
+    ``(3,)`` (None until the first step with truth)."""
+
+    filter: SlamState
+    anchor: np.ndarray | None = None
+
+
+STATE_TYPES = {
+    "SlamRunState": SlamRunState,
+    "SlamState": SlamState,
+    "OccupancyGrid": OccupancyGrid,
+    "History": History,
+    "ScanInput": ScanInput,
+}
+Records = Generator[tuple[dict[str, Any], Checkpoint], None, None]
+
+
+def truth_in_map(anchor: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """``(3,)`` truth pose in the map frame: ``anchor ⊕ truth`` with ``anchor = T_map_truth``."""
+    return np.asarray(compose(anchor, truth), dtype=np.float64)
+
+
+class SlamRun:
+    """A PF-SLAM run over a log (a :class:`vizloc.run.kinds.RunKind`).
+
+    ``n_scans``: the log's scan count when the caller knows it (else it is counted once).
+    """
+
+    name = NAME
+    state_types = STATE_TYPES
+    compress = COMPRESSED
+
+    def __init__(
+        self,
+        log: str | Path,
+        cfg: SlamConfig | None = None,
+        seed: int = 0,
+        odometry_noise: OdometryNoise | None = None,
+        snapshot_every: int = DEFAULT_SNAPSHOT_EVERY,
+        max_scans: int | None = None,
+        n_scans: int | None = None,
+    ) -> None:
+        if int(seed) != seed or not 0 <= seed < 2**63:
+            raise ConfigError("seed", f"must be an integer in [0, 2^63), got {seed!r}")
+        if max_scans is not None and max_scans < 1:
+            raise ConfigError("max_scans", f"must be ≥ 1, got {max_scans}")
+        if snapshot_every < 1:
+            raise ConfigError("snapshot_every", f"must be ≥ 1, got {snapshot_every}")
+        self.log = Path(log)
+        self.cfg = cfg or SlamConfig()
+        self.seed = int(seed)
+        self.noise = odometry_noise
+        self.snapshot_every = int(snapshot_every)
+        self.max_scans = max_scans
+        _, self.info = open_log(self.log)  # refuses a missing or unreadable log now
+        self._n_scans = n_scans if n_scans is not None else self.info.n_scans
+
+    def _noise_list(self) -> list[float] | None:
+        return None if self.noise is None else [self.noise.sigma_xy_m, self.noise.sigma_yaw_rad]
+
+    def meta(self) -> dict[str, Any]:
+        return {
+            "kind": NAME,
+            "log": str(self.log),
+            "log_kind": self.info.kind,
+            "seed": self.seed,
+            "odometry_noise": self._noise_list(),
+            "snapshot_every": self.snapshot_every,
+            "config": config_to_dict(self.cfg),
+            "inputs": {"log": str(self.log.resolve()), "max_scans": self.max_scans},
+            "status": "running",
+        }
+
+    def fingerprint(self) -> str:
+        doc = {
+            "cfg": config_to_dict(self.cfg),
+            "seed": self.seed,
+            "noise": self._noise_list(),
+            "snapshot_every": self.snapshot_every,
+            "max_scans": self.max_scans,
+            "log": [self.info.kind, self.info.n_scans],
+        }
+        return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
+
+    def initial(self) -> Checkpoint:
+        rng = np.random.default_rng(self.seed)
+        return Checkpoint(
+            0, 0, SlamRunState(initial_state(self.cfg)), dict(rng.bit_generator.state)
+        )
+
+    def total(self) -> int:
+        if self._n_scans is None:
+            scans, _ = open_log(self.log)
+            self._n_scans = sum(1 for _ in scans)
+        n = self._n_scans
+        return n if self.max_scans is None else min(n, self.max_scans)
+
+    def _scans(self) -> Any:
+        scans, _ = open_log(self.log)
+        if self.noise is not None:
+            noise_rng = np.random.default_rng([self.seed, 1])
+            scans = add_odometry_noise(
+                scans, self.noise.sigma_xy_m, self.noise.sigma_yaw_rad, noise_rng
+            )
+        return scans
+
+    def steps(self, start: Checkpoint) -> Records:
+        rng = start.make_rng()
+        state: SlamRunState = start.state
+        scans = itertools.islice(self._scans(), start.next_frame, self.max_scans)
+        for k, scan in enumerate(scans, start=start.steps):
+            filt, rec = slam_step(state.filter, scan, self.cfg, rng)
+            anchor = state.anchor
+            extra: dict[str, Any] = {"step": k}
+            if rec.truth_pose is not None:
+                if anchor is None:  # T_map_truth = best ⊕ truth⁻¹
+                    anchor = np.asarray(
+                        compose(rec.best_pose, between(rec.truth_pose, np.zeros(3)))
+                    )
+                extra["truth_map_pose"] = [float(v) for v in truth_in_map(anchor, rec.truth_pose)]
+            state = SlamRunState(filt, anchor)
+            record = step_record(rec, filt.grid, k, self.snapshot_every, scan, extra)
+            yield (
+                record,
+                Checkpoint(
+                    k + 1,
+                    start.next_frame + (k + 1 - start.steps),
+                    state,
+                    dict(rng.bit_generator.state),
+                ),
+            )
+
+    def exports(
+        self, folder: Path, store: RunStore, last: Checkpoint, timing: Mapping[str, float]
+    ) -> dict[str, Any]:
+        n = len(store)
+        table = StepTable.of_store(store)
+        metrics: dict[str, Any] = {
+            "scans": n,
+            "seconds": timing["seconds"],
+            "cpu_seconds": timing["cpu_seconds"],
+            "scans_per_s": timing["steps_per_s"],
+            "particles": self.cfg.n_particles,
+            "seed": self.seed,
+            "odometry_noise": self._noise_list(),
+            "store_bytes": store.disk_bytes(),
+            "loop_closures": table.closures,
+        }
+        grid = last.state.filter.grid
+        return write_exports(
+            folder, table.arrays(), grid, self.cfg, metrics, self.log, self.info, n
+        )
+
+
+def from_meta(meta: Mapping[str, Any], worker: str = "thread") -> SlamRun:
+    """The run of a store's metadata again (SLAM runs compute on the caller's thread)."""
+    noise = meta.get("odometry_noise")
+    return SlamRun(
+        meta["inputs"]["log"],
+        config_from_mapping(meta["config"]),
+        int(meta["seed"]),
+        None if noise is None else OdometryNoise(float(noise[0]), float(noise[1])),
+        int(meta["snapshot_every"]),
+        meta["inputs"].get("max_scans"),
+    )
+
+
 def run_slam(
     log: str | Path,
     out_dir: str | Path,
@@ -190,73 +388,10 @@ def run_slam(
     snapshot_every: int = DEFAULT_SNAPSHOT_EVERY,
     max_scans: int | None = None,
     progress: Callable[[SlamStep], None] | None = None,
+    checkpoints: CheckpointPolicy | None = None,
 ) -> dict[str, Any]:
-    """Run PF-SLAM over ``log`` into the folder ``out_dir`` (atomically); returns the metrics."""
-    cfg = cfg or SlamConfig()
-    log = Path(log)
-    out = Path(out_dir)
-    if seed < 0:
-        raise ConfigError("seed", f"must be ≥ 0, got {seed}")
-    if max_scans is not None and max_scans < 1:
-        raise ConfigError("max_scans", f"must be ≥ 1, got {max_scans}")
-    if snapshot_every < 1:
-        raise ConfigError("snapshot_every", f"must be ≥ 1, got {snapshot_every}")
-    if out.exists():
-        raise VizlocError(f"{out}: run folder already exists")
-    scans, info = open_log(log)
-    if odometry_noise is not None:
-        noise_rng = np.random.default_rng([seed, 1])
-        scans = add_odometry_noise(
-            scans, odometry_noise.sigma_xy_m, odometry_noise.sigma_yaw_rad, noise_rng
-        )
-    meta = {
-        "kind": "slam",
-        "log": str(log),
-        "log_kind": info.kind,
-        "seed": seed,
-        "odometry_noise": None
-        if odometry_noise is None
-        else [odometry_noise.sigma_xy_m, odometry_noise.sigma_yaw_rad],
-        "snapshot_every": snapshot_every,
-        "config": config_to_dict(cfg),
-        "status": "running",
-    }
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.running-{int(time.time() * 1000)}")
-    try:
-        rows = StepTable()
-        started = time.perf_counter()
-        cpu_started = time.process_time()
-        with RunStore.create(tmp / STORE_DIR, meta) as store:
-            state = None
-            for state, rec in run(
-                itertools.islice(scans, max_scans), cfg, np.random.default_rng(seed)
-            ):
-                append_step(store, rec, state.grid, snapshot_every)
-                rows.add(rec)
-                if progress is not None:
-                    progress(rec)
-            elapsed = time.perf_counter() - started
-            cpu_s = time.process_time() - cpu_started
-            if state is None:
-                raise VizlocError(f"{log}: the log has no scans")
-            store.update_meta(status="done", seconds=elapsed, scans=len(store))
-            grid = state.grid
-            table = rows.arrays()
-            metrics: dict[str, Any] = {
-                "scans": len(store),
-                "seconds": elapsed,
-                "cpu_seconds": cpu_s,
-                "scans_per_s": len(store) / max(elapsed, 1e-9),
-                "particles": cfg.n_particles,
-                "seed": seed,
-                "odometry_noise": meta["odometry_noise"],
-                "store_bytes": store.disk_bytes(),
-                "loop_closures": rows.closures,
-            }
-        write_exports(tmp, table, grid, cfg, metrics, log, info, max_scans)
-        tmp.rename(out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return metrics
+    """Run PF-SLAM over ``log`` into the folder ``out_dir`` (atomically, resumable with
+    ``vizloc resume``); returns the metrics."""
+    run = SlamRun(log, cfg, seed, odometry_noise, snapshot_every, max_scans)
+    on_step = None if progress is None else (lambda rec: progress(SlamStep.from_record(rec)))
+    return run_in_folder(run, out_dir, checkpoints, on_step)

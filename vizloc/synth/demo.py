@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Any
 
 from vizloc.route.keyframes import MapBuildConfig, build_map
 from vizloc.route.run import read_metrics, run_localization
@@ -84,24 +83,9 @@ def prepare_demo(root: Path, seed: int = 0) -> dict[str, Path]:
     return {"drive": drive, "map": map_dir, "run": run_dir, "slam_run": slam_dir}
 
 
-def run_demo(
-    root: Path, serve: bool = False, host: str | None = None, port: int | None = None
-) -> dict[str, Path]:
-    """Prepare the demo and print where everything is; with ``serve``, open the dashboard on it.
-
-    The dashboard seeds its own data folder (``root/data``) with the map, a finished run and a
-    run that computes live, from the same generated drive (``root/drive``).
-    """
-    if serve:
-        from app.serve import serve_demo  # the web layer, imported only when asked for
-        from app.settings import Settings
-
-        overrides: dict[str, Any] = {
-            k: v for k, v in (("host", host), ("port", port)) if v is not None
-        }
-        _say("opening the dashboard on the demo (the first start generates the drive, ~1 min)…")
-        serve_demo(root, Settings(**overrides))
-        return {"drive": root / "drive", "data": root / "data"}
+def run_demo(root: Path) -> dict[str, Path]:
+    """Prepare the demo and print where everything is (``vizloc demo``; with ``--serve`` the
+    dashboard, :mod:`app.cli`, serves it instead)."""
     paths = prepare_demo(root)
     m = read_metrics(paths["run"])
     frac = m.get("fraction_within_tolerance_after_convergence") or 0.0

@@ -1,9 +1,7 @@
-"""PF-SLAM runs in the API: creation, and the SLAM form of a recorded step.
+"""The web side of PF-SLAM runs: requests to runs, step JSON, series, live feed, viser layers.
 
-``POST /api/runs`` with ``{"kind": "slam", "source_id": …}`` lands in :func:`create_slam_run`
-(app.routes.runs dispatches on ``kind``). The generic step routes of app.routes.steps
-(``/steps/{k}``, ``/particles.bin``, ``/series``, ``WS /live``) call the functions here for a
-SLAM run; the routes of this module exist for SLAM runs only:
+``particles.bin`` rows are little-endian float32 ``(x_m, y_m, yaw_rad, log_w)``. The routes
+here exist for SLAM runs only:
 
 * ``GET /api/runs/{id}/steps/{k}/grid.png`` — the occupancy grid after step ``k``, rebuilt
   from the store's snapshot + deltas (:func:`vizloc.slam.replay.grid_at`), north up
@@ -19,31 +17,36 @@ SLAM run; the routes of this module exist for SLAM runs only:
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any
 
 import numpy as np
 from fastapi import APIRouter, HTTPException, Query, Response
 from fastapi.responses import FileResponse
+from pydantic import BaseModel
 
-from app.catalog import new_id
 from app.deps import RunRow, StateDep, not_found
+from app.scene import Presenter, Shown
+from app.scene_slam import record_slam_run, show_slam
 from app.schemas import SlamRunCreate, SlamStepOut
-from app.slam_jobs import SlamRunSpec
 from app.state import AppState
 from vizloc.errors import ConfigError
-from vizloc.run.store import Record, RunStore
+from vizloc.run.kinds import Record, RunKind
+from vizloc.run.store import RunStore
 from vizloc.slam.grid import GridConfig
 from vizloc.slam.params import config_from_mapping
 from vizloc.slam.pf_slam import SlamConfig
 from vizloc.slam.replay import grid_at, grid_image, known_part, scan_world
 from vizloc.slam.replay import grid_png as encode_grid_png
-from vizloc.slam.run_slam import OdometryNoise
+from vizloc.slam.run_slam import OdometryNoise, SlamRun
 
 router = APIRouter(prefix="/api/runs", tags=["slam"])
 
 _SERIES_FIELDS = ("best_pose", "dead_reckoning", "corrected_poses", "loop_step")
+_STEP_FIELDS = ("particles", "log_w", "best_pose", "dead_reckoning", "scan_ranges_m")
 _NOT_SLAM: dict[int | str, dict[str, Any]] = {409: {"description": "not a SLAM run"}}
 
 
@@ -57,50 +60,6 @@ def slam_config(body: SlamRunCreate) -> SlamConfig:
         raise HTTPException(422, f"{where}: {exc.reason}") from None
     except TypeError as exc:  # a wrong value type deep in a nested config
         raise HTTPException(422, f"params: {exc}") from None
-
-
-def create_slam_run(body: SlamRunCreate, state: AppState) -> dict[str, Any]:
-    """Catalogue and start a SLAM run over the log ``body.source_id``; the catalogue row."""
-    src = state.catalog.get_source(body.source_id)
-    if src is None:
-        raise not_found("source", body.source_id)
-    if src["kind"] != "slam":
-        raise HTTPException(
-            422, f"source_id: source {src['id']} is a {src['kind']} drive, not a SLAM log"
-        )
-    cfg = slam_config(body)
-    noise = None
-    if body.odometry_noise is not None:
-        noise = OdometryNoise(body.odometry_noise.sigma_xy_m, body.odometry_noise.sigma_yaw_rad)
-    rid = new_id("run")
-    total = src["frames"] if body.max_scans is None else min(src["frames"], body.max_scans)
-    row = state.catalog.add_run(
-        id=rid,
-        kind="slam",
-        map_id=None,
-        query_id=src["id"],
-        status="queued",
-        path=str(state.run_dir(rid)),
-        total=total,
-        truth="log" if src["track_path"] else None,
-        seed=body.seed,
-        config=body.model_dump(),
-    )
-    spec = SlamRunSpec(
-        run_id=rid,
-        log_path=Path(src["path"]),
-        run_dir=state.run_dir(rid),
-        cfg=cfg,
-        seed=body.seed,
-        total=total,
-        odometry_noise=noise,
-        max_scans=body.max_scans,
-        snapshot_every=body.snapshot_every,
-        delay_s=body.delay_s,
-        start_paused=body.start_paused,
-    )
-    state.runner.submit_run(spec)
-    return row
 
 
 # -- reading steps ---------------------------------------------------------------------------
@@ -150,15 +109,6 @@ def slam_step_json(store: RunStore, k: int, rec: Record, particles: bool) -> dic
             "log_w": np.asarray(rec["log_w"]).tolist(),
         }
     return body
-
-
-def slam_particles_table(rec: Record) -> np.ndarray:
-    """``(N, 4)`` float32 LE rows ``(x_m, y_m, yaw_rad, log_w)`` of a SLAM step."""
-    p = np.asarray(rec["particles"])
-    table = np.empty((p.shape[0], 4), dtype="<f4")
-    table[:, :3] = p
-    table[:, 3] = rec["log_w"]
-    return table
 
 
 def slam_series(store: RunStore) -> dict[str, Any]:
@@ -219,8 +169,101 @@ def slam_summary(k: int, rec: Record) -> dict[str, Any]:
     }
 
 
+class SlamAdapter:
+    """PF-SLAM runs in the web layer (see :mod:`app.kinds`)."""
+
+    name = "slam"
+    panels: tuple[str, ...] = ("grid", "trajectories", "particles", "error", "ess", "scene")
+    step_fields: tuple[str, ...] | None = _STEP_FIELDS
+    summary_fields: tuple[str, ...] | None = ("best_pose", "dead_reckoning")
+    router = router
+
+    def _make_run(self, body: SlamRunCreate, src: dict[str, Any]) -> Callable[[], RunKind]:
+        cfg = slam_config(body)
+        noise = None
+        if body.odometry_noise is not None:
+            noise = OdometryNoise(body.odometry_noise.sigma_xy_m, body.odometry_noise.sigma_yaw_rad)
+        log, n_scans = Path(src["path"]), int(src["frames"])
+
+        def make() -> RunKind:
+            return SlamRun(log, cfg, body.seed, noise, body.snapshot_every, body.max_scans, n_scans)
+
+        return make
+
+    def start(
+        self, state: AppState, body: BaseModel, run_id: str
+    ) -> tuple[dict[str, Any], Callable[[], RunKind]]:
+        assert isinstance(body, SlamRunCreate)
+        src = state.catalog.get_source(body.source_id)
+        if src is None:
+            raise not_found("source", body.source_id)
+        if src["kind"] != "slam":
+            raise HTTPException(
+                422, f"source_id: source {src['id']} is a {src['kind']} drive, not a SLAM log"
+            )
+        make = self._make_run(body, src)
+        total = src["frames"] if body.max_scans is None else min(src["frames"], body.max_scans)
+        row = {
+            "map_id": None,
+            "query_id": src["id"],
+            "total": total,
+            "truth": "log" if src["track_path"] else None,
+            "seed": body.seed,
+            "config": body.model_dump(),
+        }
+        return row, make
+
+    def resume(self, state: AppState, row: dict[str, Any]) -> Callable[[], RunKind]:
+        src = state.catalog.get_source(row["query_id"])
+        if src is None:
+            raise HTTPException(409, f"run {row['id']}: its log {row['query_id']} was deleted")
+        try:
+            body = SlamRunCreate(**row["config"])
+        except ValueError as exc:
+            raise HTTPException(
+                409, f"run {row['id']}: its stored configuration is invalid ({exc})"
+            ) from None
+        return self._make_run(body, src)
+
+    def step_response(
+        self,
+        state: AppState,
+        row: dict[str, Any],
+        store: RunStore,
+        k: int,
+        rec: Record,
+        particles: bool,
+    ) -> bytes:
+        return json.dumps(slam_step_json(store, k, rec, particles)).encode()
+
+    def particles_table(self, rec: Record) -> tuple[np.ndarray, str]:
+        p = np.asarray(rec["particles"])
+        table = np.empty((p.shape[0], 4), dtype="<f4")
+        table[:, :3] = p
+        table[:, 3] = rec["log_w"]
+        return table, "x_m,y_m,yaw_rad,log_w"
+
+    def series(self, state: AppState, row: dict[str, Any], store: RunStore) -> dict[str, Any]:
+        return slam_series(store)
+
+    def summary(self, k: int, rec: Record) -> dict[str, Any]:
+        return slam_summary(k, rec)
+
+    def show(
+        self, presenter: Presenter, state: AppState, row: dict[str, Any], store: RunStore, k: int
+    ) -> Shown:
+        return show_slam(presenter, row["id"], store, k, row["total"] or len(store))
+
+    def record(self, state: AppState, row: dict[str, Any], store: RunStore, path: Path) -> None:
+        record_slam_run(store, path)
+
+
+ADAPTER = SlamAdapter()
+
+
+# -- routes of SLAM runs only ----------------------------------------------------------------
 def _slam_store(state: AppState, row: dict[str, Any], k: int | None = None) -> RunStore:
-    if row["kind"] != "slam":
+    if row["kind"] != ADAPTER.name:
         raise HTTPException(409, f"run {row['id']} is a {row['kind']} run, not a SLAM run")
     store = state.store(row["id"])
     n = 0 if store is None else len(store)
@@ -296,6 +339,6 @@ def get_scan(state: StateDep, row: RunRow, k: int) -> dict[str, Any]:
 def final_grid_png(state: StateDep, row: RunRow) -> FileResponse:
     """The final occupancy grid of a SLAM run (written when it ends)."""
     path = state.run_dir(row["id"]) / "grid.png"
-    if row["kind"] != "slam" or not path.is_file():
+    if row["kind"] != ADAPTER.name or not path.is_file():
         raise HTTPException(409, f"run {row['id']} is {row['status']}: no grid.png")
     return FileResponse(path, media_type="image/png", filename=f"{row['id']}-grid.png")

@@ -1,0 +1,102 @@
+"""Run kinds as the run driver sees them, and the registry that finds a kind by its name.
+
+A kind (visual route localization, PF-SLAM) is one module that provides :class:`RunKind`
+objects; the driver (:mod:`vizloc.run.driver`), the run folders (:mod:`vizloc.run.folder`),
+resume and the dashboard use nothing else of it. A kind module defines:
+
+``NAME``
+    the kind's name, as in a store's ``meta["kind"]``;
+``STATE_TYPES``
+    the dataclasses its filter state is made of (what a checkpoint may construct);
+``from_meta(meta, worker="thread") -> RunKind``
+    the run again from its store's metadata (resume, dashboard recovery).
+
+The registry maps a name to the module by import string, so this layer never imports the
+kinds above it; a third kind is one more line in :data:`KIND_MODULES`.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Generator, Mapping
+from pathlib import Path
+from types import ModuleType
+from typing import Any, Protocol
+
+from vizloc.errors import VizlocError
+from vizloc.run.checkpoint import Checkpoint, StateTypes
+from vizloc.run.store import RunStore
+
+KIND_MODULES: dict[str, str] = {
+    "visual": "vizloc.route.run",
+    "slam": "vizloc.slam.run_slam",
+}
+
+Record = dict[str, Any]
+
+
+class RunKind(Protocol):
+    """One run of one kind: what it computes and how its folder is finished."""
+
+    @property
+    def name(self) -> str:
+        """The kind's name (``meta["kind"]``)."""
+        ...
+
+    @property
+    def state_types(self) -> StateTypes:
+        """The dataclasses of its filter state (what its checkpoints may construct)."""
+        ...
+
+    @property
+    def compress(self) -> tuple[str, ...]:
+        """The record arrays the store zlib-compresses."""
+        ...
+
+    def meta(self) -> dict[str, Any]:
+        """The store's metadata at creation: ``kind``, the absolute ``inputs``, ``config``,
+        ``seed``, ``status`` and whatever the kind's readers need."""
+        ...
+
+    def fingerprint(self) -> str:
+        """A short hash of what decides the steps (a checkpoint of another run is refused)."""
+        ...
+
+    def initial(self) -> Checkpoint:
+        """Step 0: the seeded filter state before the first input."""
+        ...
+
+    def total(self) -> int:
+        """How many steps the whole run makes."""
+        ...
+
+    def steps(self, start: Checkpoint) -> Generator[tuple[Record, Checkpoint], None, None]:
+        """``(store record, checkpoint after it)`` of the steps from ``start`` on; closing the
+        iterator stops the computation (a child process, a decoder thread)."""
+        ...
+
+    def exports(
+        self, folder: Path, store: RunStore, last: Checkpoint, timing: Mapping[str, float]
+    ) -> dict[str, Any]:
+        """Write the run folder's exports from the finished (or stopped) store; the metrics."""
+        ...
+
+
+def kind_module(name: str) -> ModuleType:
+    """The module of the kind ``name``."""
+    path = KIND_MODULES.get(name)
+    if path is None:
+        raise VizlocError(f"unknown run kind {name!r}; known: {', '.join(KIND_MODULES)}")
+    return importlib.import_module(path)
+
+
+def from_meta(meta: Mapping[str, Any], worker: str = "thread") -> RunKind:
+    """The run described by a store's metadata (its kind's ``from_meta``)."""
+    run: RunKind = kind_module(str(meta.get("kind", "visual"))).from_meta(meta, worker=worker)
+    return run
+
+
+def state_types(name: str) -> StateTypes:
+    """The state types of the kind ``name`` (to read its checkpoints)."""
+    types: StateTypes = kind_module(name).STATE_TYPES
+    return types
