@@ -10,6 +10,7 @@ from fastapi import HTTPException
 
 from vizloc.route.preprocess import canny_edges
 
+IMAGE_SOURCES = ("video", "images")  # source kinds made of image frames (a map, a query)
 EDGE_BGR = (255, 255, 0)  # cyan edge overlay
 
 
@@ -20,7 +21,7 @@ def jpeg_of_frame(
 
     ``edges`` paints the frame's Canny edges (:func:`vizloc.route.preprocess.canny_edges`) in cyan.
     """
-    if row["kind"] == "slam":
+    if row["kind"] not in IMAGE_SOURCES:
         raise HTTPException(409, f"source {row['id']} is a SLAM log: it has no image frames")
     if not 0 <= index < row["frames"]:
         raise HTTPException(404, f"frame {index} is outside 0..{row['frames'] - 1}")

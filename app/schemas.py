@@ -7,6 +7,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag
 
 from vizloc.route.preprocess import TEXTURE_MIN
+from vizloc.run.driver import RunStatus
 
 
 class _Out(BaseModel):
@@ -29,6 +30,7 @@ class SourceOut(_Out):
     codec: str
     bytes: int
     has_track: bool
+    feeds: str  # the kind of run it is the input of ("visual", "slam")
     created_at: float
 
 
@@ -138,7 +140,9 @@ class RunOut(_Out):
     kind: Literal["visual", "slam"] = "visual"
     map_id: str | None
     query_id: str
-    status: Literal["queued", "running", "paused", "done", "failed", "interrupted", "corrupt"]
+    status: RunStatus
+    label: str  # what the run is on: its map, or the kind's name for a run without one
+    quality: str | None  # its result in a few words (median error, ATE), once it has metrics
     steps: int
     total: int
     progress: float
@@ -232,6 +236,8 @@ class SceneIn(BaseModel):
 class ConfigOut(_Out):
     viser_port: int | None
     data_dir: str
+    active_statuses: list[str]  # a run in one of these computes (or will)
+    final_statuses: list[str]  # a run in one of these records no more steps
 
 
 class PanelsOut(_Out):

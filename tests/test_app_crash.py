@@ -6,6 +6,7 @@ exactly the steps of an uninterrupted run of the same spec.
 from __future__ import annotations
 
 import functools
+import json
 import os
 import signal
 import socket
@@ -27,6 +28,7 @@ from vizloc.route.keyframes import load_map
 from vizloc.route.run import STATE_TYPES
 from vizloc.run.checkpoint import load_checkpoint
 from vizloc.run.store import DATA_NAME, RunStore
+from vizloc.slam.run_slam import STATE_TYPES as SLAM_TYPES
 from vizloc.synth.drive import SynthConfig, generate_drive
 
 CHECKPOINT_EVERY = 10
@@ -286,3 +288,65 @@ def test_kill_during_a_run_then_resume_gives_the_uninterrupted_steps(
         data / "runs" / ref["id"] / "store" / DATA_NAME
     ).read_bytes()
     _assert_catalogue_matches_folders(data)
+
+
+def test_a_killed_slam_run_resumes_byte_identical_to_vizloc_slam(
+    server: ServerProcess, tmp_path: Path
+) -> None:
+    """A dashboard PF-SLAM run killed with the server resumes (``POST …/resume``) to exactly the
+    store and exports of ``vizloc slam`` over the same log with the same seed and noise."""
+    from vizloc.slam.room import box_room, loop_poses, simulate, write_carmen
+
+    poses = loop_poses(120)
+    log = write_carmen(
+        tmp_path / "room-corrected.log.gz", poses, simulate(poses, box_room(), n_beams=180)
+    )
+    params = {"grid": {"initial_size_m": 12.0, "free_ray_max_m": 12.0}}
+    (tmp_path / "p.json").write_text(json.dumps(params))
+    cli_run = tmp_path / "cli-run"
+    r = subprocess.run(
+        [sys.executable, "-m", "vizloc.cli.main", "slam", str(log), "--params",
+         str(tmp_path / "p.json"), "--particles", "12", "--seed", "5",
+         "--odometry-noise", "0.02,0.01", "--quiet", "-o", str(cli_run)],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    data = server.data_dir
+    server.start()
+    with httpx.Client(base_url=server.url, timeout=60) as api:
+        res = api.post(f"/api/sources?filename={log.name}", content=log.read_bytes())
+        assert res.status_code == 201, res.text
+        body = {
+            "kind": "slam",
+            "source_id": res.json()["id"],
+            "particles": 12,
+            "seed": 5,
+            "odometry_noise": {"sigma_xy_m": 0.02, "sigma_yaw_rad": 0.01},
+            "params": params,
+        }
+        run = api.post("/api/runs", json={**body, "delay_s": 0.1}).json()
+        _poll(api, f"/api/runs/{run['id']}", lambda b: b["steps"] >= 2 * CHECKPOINT_EVERY + 3)
+        server.kill9()
+    run_dir = data / "runs" / run["id"]
+    ckpt = load_checkpoint(run_dir / "store", SLAM_TYPES)
+    assert ckpt is not None and ckpt.steps % CHECKPOINT_EVERY == 0 and ckpt.steps > 0
+    server.start()
+    with httpx.Client(base_url=server.url, timeout=60) as api:
+        url = f"/api/runs/{run['id']}"
+        assert api.get(url).json()["status"] == "interrupted"
+        res = api.post(f"{url}/resume")
+        assert res.status_code == 200, res.text
+        done = _poll(api, url, lambda b: b["status"] in ("done", "failed", "interrupted"))
+        assert done["status"] == "done" and done["steps"] == 120
+    assert (run_dir / "store" / DATA_NAME).read_bytes() == (
+        cli_run / "store" / DATA_NAME
+    ).read_bytes()
+    for name in ("trajectory.tum", "trajectory.csv", "grid.npz", "grid.png", "free_space.png"):
+        assert (run_dir / name).read_bytes() == (cli_run / name).read_bytes(), name
+    web_metrics = json.loads((run_dir / "metrics.json").read_text())
+    cli_metrics = json.loads((cli_run / "metrics.json").read_text())
+    assert web_metrics.keys() == cli_metrics.keys()
+    timing = {"seconds", "cpu_seconds", "scans_per_s", "store_bytes"}
+    assert {k: v for k, v in web_metrics.items() if k not in timing} == {
+        k: v for k, v in cli_metrics.items() if k not in timing
+    }

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import httpx
@@ -102,3 +103,29 @@ def test_a_paused_run_frees_its_slot_for_queued_jobs(tmp_path: Path, drive: Path
         api.post(f"/api/runs/{held['id']}/resume")
         end = poll(api, f"/api/runs/{held['id']}", lambda b: b["status"] == "done")
         assert end["steps"] == end["total"]
+
+
+def test_a_pause_while_a_run_waits_for_a_slot_holds(tmp_path: Path, drive: Path) -> None:
+    """A run resumed while every slot is taken waits for one; a pause that comes meanwhile
+    parks it there: it computes nothing until it is resumed again."""
+    settings = Settings(data_dir=tmp_path / "data", viser=False, max_jobs=1)
+    with LiveServer(settings) as srv, httpx.Client(base_url=srv.url, timeout=60) as api:
+        map_id, query_id = map_and_query(api, drive, keyframe_spacing_m=2.0, timeout_s=60)
+        body = {"map_id": map_id, "query_id": query_id, "particles": 200}
+        held = api.post("/api/runs", json={**body, "start_paused": True}).json()
+        url = f"/api/runs/{held['id']}"
+        poll(api, url, lambda b: b["status"] == "paused")
+        # a slow run takes the only slot
+        busy = api.post("/api/runs", json={**body, "delay_s": 0.2}).json()
+        poll(api, f"/api/runs/{busy['id']}", lambda b: b["status"] == "running" and b["steps"] > 0)
+        assert api.post(f"{url}/resume").status_code == 200  # it now waits for the slot
+        paused = api.post(f"{url}/pause")
+        assert paused.status_code == 200 and paused.json()["status"] == "paused"
+        api.post(f"/api/runs/{busy['id']}/cancel")
+        poll(api, f"/api/runs/{busy['id']}", lambda b: b["status"] == "interrupted")
+        time.sleep(1.0)  # the slot is free now: a pause that did not hold would compute here
+        now = api.get(url).json()
+        assert now["status"] == "paused" and now["steps"] == 0
+        api.post(f"{url}/resume")
+        end = poll(api, url, lambda b: b["status"] == "done")
+        assert end["steps"] == end["total"] > 0

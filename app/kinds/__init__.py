@@ -11,11 +11,14 @@ never branch on the kind. An adapter provides (:class:`KindAdapter`):
 * ``step_response(state, row, store, k, rec, particles)``: the JSON bytes of ``GET …/steps/{k}``
   (``step_fields``: the record arrays it reads);
 * ``particles_table(rec)``: ``(N, C)`` float32 rows and their column names (``particles.bin``);
-* ``series(state, row, store)``: the per-step arrays of ``GET …/series``;
+* ``series(state, row, store)``: the per-step arrays of ``GET …/series`` (empty ones before
+  the first step), the names of a live step's values;
 * ``summary(k, rec)``: one step of the live feed (``summary_fields``: the arrays it reads);
 * ``show(presenter, state, row, store, k)`` and ``record(state, row, store, path)``: the viser
   layers of a step, a ``.viser`` recording;
 * ``panels``: the run player's panels for the kind (the front end asks ``GET …/panels``);
+* ``headline(row)``: what the run is on and its result in a few words (the runs table);
+* ``source_kinds``: the kinds of source it runs on (a source's ``feeds``);
 * ``router``: the routes that exist for this kind only (e.g. a SLAM step's grid image).
 
 A third kind is one library kind module (:mod:`vizloc.run.kinds`), one adapter module here and
@@ -46,7 +49,10 @@ class KindAdapter(Protocol):
     panels: tuple[str, ...]
     step_fields: tuple[str, ...] | None
     summary_fields: tuple[str, ...] | None
+    source_kinds: tuple[str, ...]
     router: APIRouter
+
+    def headline(self, row: dict[str, Any]) -> tuple[str, str | None]: ...
 
     def start(
         self, state: AppState, body: BaseModel, run_id: str
@@ -66,7 +72,9 @@ class KindAdapter(Protocol):
 
     def particles_table(self, rec: Record) -> tuple[np.ndarray, str]: ...
 
-    def series(self, state: AppState, row: dict[str, Any], store: RunStore) -> dict[str, Any]: ...
+    def series(
+        self, state: AppState, row: dict[str, Any], store: RunStore | None
+    ) -> dict[str, Any]: ...
 
     def summary(self, k: int, rec: Record) -> dict[str, Any]: ...
 
@@ -91,6 +99,14 @@ def adapter(kind: str) -> KindAdapter:
 def adapter_of(row: dict[str, Any]) -> KindAdapter:
     """The adapter of a run's catalogue row."""
     return adapter(str(row.get("kind") or "visual"))
+
+
+def feeds(source_kind: str) -> str:
+    """The kind of run a source of ``source_kind`` is the input of."""
+    for a in ADAPTERS.values():
+        if source_kind in a.source_kinds:
+            return a.name
+    raise ValueError(f"no run kind takes a {source_kind!r} source")
 
 
 def all_adapters() -> list[KindAdapter]:

@@ -111,12 +111,12 @@ def slam_step_json(store: RunStore, k: int, rec: Record, particles: bool) -> dic
     return body
 
 
-def slam_series(store: RunStore) -> dict[str, Any]:
+def slam_series(store: RunStore | None) -> dict[str, Any]:
     """Per-step scalars and the three trajectories (``[x, y]`` rows, null where unknown), and
     each loop closure: its step, the old step it closed on and every earlier step's corrected
     ``[x, y]`` (``closures``; the trajectory as known at step k is the last closure's at or
     before k, then the estimates after it)."""
-    n = len(store)
+    n = 0 if store is None else len(store)
     out: dict[str, Any] = {"kind": "slam", "steps": n}
     cols: dict[str, list[Any]] = {
         k: []
@@ -124,6 +124,7 @@ def slam_series(store: RunStore) -> dict[str, Any]:
     }
     closures: list[dict[str, Any]] = []
     for k in range(n):
+        assert store is not None
         rec = store.read(k, fields=_SERIES_FIELDS)
         pose = _pose(rec["best_pose"])
         assert pose is not None
@@ -145,7 +146,7 @@ def slam_series(store: RunStore) -> dict[str, Any]:
             closures.append({"step": k, "old_step": int(rec["loop_step"]), "xy": xy.tolist()})
     out.update(cols)
     out["closures"] = closures
-    out["n_particles"] = int(store.meta["config"]["n_particles"])
+    out["n_particles"] = None if store is None else int(store.meta["config"]["n_particles"])
     return out
 
 
@@ -176,7 +177,13 @@ class SlamAdapter:
     panels: tuple[str, ...] = ("grid", "trajectories", "particles", "error", "ess", "scene")
     step_fields: tuple[str, ...] | None = _STEP_FIELDS
     summary_fields: tuple[str, ...] | None = ("best_pose", "dead_reckoning")
+    source_kinds: tuple[str, ...] = ("slam",)
     router = router
+
+    def headline(self, row: dict[str, Any]) -> tuple[str, str | None]:
+        m = row.get("metrics")
+        ate = None if not m else m.get("ate_rmse_m")
+        return "PF-SLAM", None if ate is None else f"ATE {ate:.3f} m"
 
     def _make_run(self, body: SlamRunCreate, src: dict[str, Any]) -> Callable[[], RunKind]:
         cfg = slam_config(body)
@@ -243,7 +250,9 @@ class SlamAdapter:
         table[:, 3] = rec["log_w"]
         return table, "x_m,y_m,yaw_rad,log_w"
 
-    def series(self, state: AppState, row: dict[str, Any], store: RunStore) -> dict[str, Any]:
+    def series(
+        self, state: AppState, row: dict[str, Any], store: RunStore | None
+    ) -> dict[str, Any]:
         return slam_series(store)
 
     def summary(self, k: int, rec: Record) -> dict[str, Any]:

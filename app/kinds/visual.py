@@ -42,6 +42,19 @@ _VISUAL_ONLY: dict[int | str, dict[str, Any]] = {
 }
 
 
+SERIES_FLOATS = (
+    "step",
+    "frame_index",
+    "t_s",
+    "estimate_s_m",
+    "truth_s_m",
+    "error",
+    "spread_m",
+    "ess",
+)
+SERIES_FLAGS = ("converged", "resampled")
+
+
 def _opt(value: Any) -> float | None:
     return None if value is None else float(value)
 
@@ -134,7 +147,15 @@ class VisualAdapter:
     panels: tuple[str, ...] = ("frames", "scores", "route", "particles", "error", "ess", "scene")
     step_fields: tuple[str, ...] | None = None
     summary_fields: tuple[str, ...] | None = None
+    source_kinds: tuple[str, ...] = ("video", "images")
     router = router
+
+    def headline(self, row: dict[str, Any]) -> tuple[str, str | None]:
+        m = row.get("metrics")
+        quality = None
+        if m and m.get("median_error") is not None:
+            quality = f"median error {m['median_error']:.3g} {m.get('error_unit') or ''}".strip()
+        return str(row["map_id"]), quality
 
     def _make_run(
         self, state: AppState, body: RunCreate, q: dict[str, Any]
@@ -227,30 +248,39 @@ class VisualAdapter:
         table[:, 2] = rec["log_weights"]
         return table, "s_m,v_mps,log_w"
 
-    def series(self, state: AppState, row: dict[str, Any], store: RunStore) -> dict[str, Any]:
+    def series(
+        self, state: AppState, row: dict[str, Any], store: RunStore | None
+    ) -> dict[str, Any]:
+        """Per-step arrays (:data:`SERIES_FLOATS`, :data:`SERIES_FLAGS`; NaN → null), the same
+        names as a live step's (:meth:`summary`)."""
+        if store is None or len(store) == 0:
+            empty: dict[str, Any] = {name: [] for name in (*SERIES_FLOATS, *SERIES_FLAGS)}
+            meta = {} if store is None else store.meta
+            return {
+                "steps": 0,
+                "error_unit": meta.get("error_unit"),
+                "tolerance": meta.get("tolerance"),
+                **empty,
+            }
         series = read_series(store)
-        names = ("step", "frame_index", "t_s", "estimate_s_m", "truth_s_m", "error")
         out: dict[str, Any] = {"steps": len(series), "error_unit": store.meta.get("error_unit")}
-        for name in (*names, "spread_m", "ess"):
+        for name in SERIES_FLOATS:
             out[name] = _finite(series.scalars[name])
-        for name in ("converged", "resampled"):
+        for name in SERIES_FLAGS:
             out[name] = [bool(v) for v in series.scalars[name].tolist()]
         out["tolerance"] = store.meta.get("tolerance")
         return out
 
     def summary(self, k: int, rec: Record) -> dict[str, Any]:
-        return {
-            "type": "step",
-            "step": int(rec["step"]),
-            "frame_index": int(rec["frame_index"]),
-            "estimate_s_m": float(rec["estimate_s_m"]),
-            "truth_s_m": _opt(rec.get("truth_s_m")),
-            "error": _opt(rec.get("error")),
-            "spread_m": float(rec["spread_m"]),
-            "ess": float(rec["ess"]),
-            "converged": bool(rec["converged"]),
-            "resampled": bool(rec["resampled"]),
-        }
+        """One step for the live feed: a value of every series (:meth:`series`)."""
+        out: dict[str, Any] = {"type": "step"}
+        for name in SERIES_FLOATS:
+            v = rec.get(name)
+            out[name] = None if v is None or not math.isfinite(float(v)) else float(v)
+        out["step"], out["frame_index"] = int(rec["step"]), int(rec["frame_index"])
+        for name in SERIES_FLAGS:
+            out[name] = bool(rec[name])
+        return out
 
     def show(
         self, presenter: Presenter, state: AppState, row: dict[str, Any], store: RunStore, k: int

@@ -10,6 +10,7 @@ from fastapi.responses import FileResponse
 
 from app.catalog import new_id
 from app.deps import MapRow, StateDep, not_found, validated
+from app.frames import IMAGE_SOURCES
 from app.schemas import MapCreate, MapOut
 from vizloc.route.keyframes import MapBuildConfig
 
@@ -39,7 +40,7 @@ def create_map(body: MapCreate, state: StateDep) -> MapOut:
     src = state.catalog.get_source(body.source_id)
     if src is None:
         raise not_found("source", body.source_id)
-    if src["kind"] == "slam":
+    if src["kind"] not in IMAGE_SOURCES:
         raise HTTPException(422, f"source_id: source {src['id']} is a SLAM log, not a drive")
     track = Path(src["track_path"]) if body.use_track and src["track_path"] else None
     cfg = _build_config(body, track is not None)

@@ -39,7 +39,10 @@ EXPORTS = {
 
 def run_out(row: dict[str, Any]) -> RunOut:
     total = row["total"] or 0
-    return RunOut(**row, progress=row["steps"] / total if total else 0.0)
+    label, quality = adapter_of(row).headline(row)
+    return RunOut(
+        **row, label=label, quality=quality, progress=row["steps"] / total if total else 0.0
+    )
 
 
 def _checkpoints(state: AppState) -> CheckpointPolicy:

@@ -28,7 +28,8 @@ from starlette.datastructures import UploadFile
 
 from app.catalog import new_id
 from app.deps import SourceRow, StateDep
-from app.frames import jpeg_of_frame
+from app.frames import IMAGE_SOURCES, jpeg_of_frame
+from app.kinds import feeds
 from app.limits import (
     FREE_SPACE_EVERY,
     check_free_space,
@@ -69,7 +70,7 @@ def _safe_name(name: str | None, what: str) -> str:
 
 
 def source_out(row: dict[str, Any]) -> SourceOut:
-    return SourceOut(**row, has_track=row["track_path"] is not None)
+    return SourceOut(**row, has_track=row["track_path"] is not None, feeds=feeds(row["kind"]))
 
 
 def _is_image(name: str) -> bool:
@@ -295,8 +296,9 @@ async def put_track(request: Request, state: StateDep, row: SourceRow, filename:
     """
     request = limited_request(request, min(state.settings.max_upload_mb, MAX_TRACK_BYTES >> 20))
     require_free_space(state.data_dir, request)
-    truth_csv = row["kind"] == "slam" and row["codec"] == "intel_raw"
-    if row["kind"] == "slam" and not truth_csv:
+    is_log = row["kind"] not in IMAGE_SOURCES
+    truth_csv = is_log and row["codec"] == "intel_raw"
+    if is_log and not truth_csv:
         raise HTTPException(409, f"source {row['id']} is a SLAM log: its truth is in the log")
     name = _safe_name(filename, "filename")
     ext = Path(name).suffix.lower()

@@ -75,8 +75,6 @@ def get_series(state: StateDep, row: RunRow) -> dict[str, Any]:
     estimate and truth; a SLAM run's ``ess``, ``resampled``, ``score``, ``error_m`` and the
     trajectories ``slam``, ``dr`` (dead reckoning) and ``truth`` as ``[x_m, y_m]`` rows."""
     store = state.store(row["id"])
-    if store is None:
-        return {"steps": 0, "error_unit": None, "kind": row["kind"]}
     try:
         return adapter_of(row).series(state, row, store)
     except StoreCorrupt as exc:

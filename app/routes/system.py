@@ -8,15 +8,22 @@ from fastapi.concurrency import run_in_threadpool
 from app.deps import StateDep, not_found
 from app.kinds import adapter_of
 from app.schemas import ConfigOut, SceneIn
+from vizloc.run.driver import ACTIVE_STATUSES, FINAL_STATUSES
 
 router = APIRouter(prefix="/api", tags=["system"])
 
 
 @router.get("/config", response_model=ConfigOut)
 def get_config(state: StateDep) -> ConfigOut:
-    """The viser port (viser moves to the next free port silently) and the data folder."""
+    """The viser port (viser moves to the next free port silently), the data folder and the
+    run statuses (active: computing or about to; final: no more steps)."""
     port = None if state.presenter is None else state.presenter.port
-    return ConfigOut(viser_port=port, data_dir=str(state.data_dir))
+    return ConfigOut(
+        viser_port=port,
+        data_dir=str(state.data_dir),
+        active_statuses=list(ACTIVE_STATUSES),
+        final_statuses=list(FINAL_STATUSES),
+    )
 
 
 @router.put("/scene", responses={404: {}, 409: {"description": "no 3-D view"}})

@@ -17,12 +17,6 @@ function progressCell(value) {
   return el("td", {}, p, ` ${Math.round(value * 100)} %`);
 }
 
-function runQuality(r) {
-  if (!r.metrics) return "–";
-  if (r.kind === "slam") return r.metrics.ate_rmse_m == null ? "–" : `ATE ${fmt(r.metrics.ate_rmse_m, 3)} m`;
-  return `${fmt(r.metrics.median_error)} ${r.metrics.error_unit || ""}`;
-}
-
 async function refresh() {
   const [sources, maps, runs] = await Promise.all([api("/api/sources"), api("/api/maps"), api("/api/runs")]);
   $("#sources tbody").replaceChildren(...sources.map((s) => el("tr", { "data-id": s.id },
@@ -35,17 +29,18 @@ async function refresh() {
     el("td", { class: "error" }, m.error || ""))));
   $("#runs tbody").replaceChildren(...runs.map((r) => el("tr", { "data-id": r.id },
     el("td", {}, el("a", { href: `run.html?run=${encodeURIComponent(r.id)}` }, r.id)),
-    el("td", {}, r.kind === "slam" ? "PF-SLAM" : r.map_id), el("td", {}, r.query_id),
+    el("td", {}, r.label), el("td", {}, r.query_id),
     el("td", { class: `status-${r.status}` }, r.status), progressCell(r.progress),
-    el("td", {}, runQuality(r)),
+    el("td", {}, r.quality || "–"),
     el("td", {}, el("a", { href: `run.html?run=${encodeURIComponent(r.id)}` }, "open player"),
-      r.status === "interrupted" && r.kind !== "slam"
+      r.status === "interrupted"
         ? el("button", { class: "resume", title: "go on from the run's last checkpoint", onclick: (e) => resumeRun(r.id, e.currentTarget) }, "resume")
         : ""))));
-  const drives = sources.filter((s) => s.kind !== "slam");
-  fillSelect($("#map-form [name=source_id]"), drives, (s) => `${s.name} (${s.id})`);
-  fillSelect($("#run-form [name=query_id]"), drives, (s) => `${s.name} (${s.id})`);
-  fillSelect($("#slam-form [name=source_id]"), sources.filter((s) => s.kind === "slam"), (s) => `${s.name} (${s.frames} scans, ${s.id})`);
+  // each form starts a run of its kind (data-kind) on the sources that feed that kind
+  const feeding = (form) => sources.filter((s) => s.feeds === form.dataset.kind);
+  fillSelect($("#map-form [name=source_id]"), feeding($("#run-form")), (s) => `${s.name} (${s.id})`);
+  fillSelect($("#run-form [name=query_id]"), feeding($("#run-form")), (s) => `${s.name} (${s.id})`);
+  fillSelect($("#slam-form [name=source_id]"), feeding($("#slam-form")), (s) => `${s.name} (${s.frames} scans, ${s.id})`);
   fillSelect($("#run-form [name=map_id]"), maps.filter((m) => m.status === "done"), (m) => `${m.id} (${m.keyframes} kf)`);
   const busy = maps.some((m) => ["queued", "building"].includes(m.status)) ||
     runs.some((r) => ["queued", "running"].includes(r.status));
@@ -78,7 +73,7 @@ async function upload(file, track) {
       const res = await fetch(`/api/sources/${src.id}/track?filename=${encodeURIComponent(track.name)}`, { method: "PUT", body: track });
       if (!res.ok) throw new Error(`track: ${(await res.json()).detail}`);
     }
-    msg.textContent = `added ${src.id}: ${src.frames} ${src.kind === "slam" ? "scans" : "frames"}`;
+    msg.textContent = `added ${src.id}: ${src.frames} ${src.feeds === $("#slam-form").dataset.kind ? "scans" : "frames"}`;
   } catch (e) {
     msg.textContent = e.message;
     msg.className = "error";
@@ -119,7 +114,7 @@ function wire() {
     e.preventDefault();
     $("#slam-msg").textContent = "";
     const f = formJson(e.target);
-    const body = { kind: "slam", source_id: f.source_id, particles: f.particles, seed: f.seed, delay_s: f.delay_s };
+    const body = { kind: e.target.dataset.kind, source_id: f.source_id, particles: f.particles, seed: f.seed, delay_s: f.delay_s };
     if (f.sigma_xy_m > 0 || f.sigma_yaw_rad > 0) body.odometry_noise = { sigma_xy_m: f.sigma_xy_m, sigma_yaw_rad: f.sigma_yaw_rad };
     try {
       const run = await api("/api/runs", { method: "POST", json: body });

@@ -1,5 +1,5 @@
-// Run player of a PF-SLAM run: the same scrub bar, keys, play/step and job controls as a
-// visual run (timeline.js; player.js hands over here), with the occupancy grid of the cursor
+// Run player of a PF-SLAM run (run.js starts it): the same scrub bar, keys, play/step and job
+// controls as a visual run (timeline.js), with the occupancy grid of the cursor
 // step drawn on a canvas under the scan rays, the particles and the SLAM / dead-reckoning /
 // truth trajectories, the ESS and error time series, and the viser view following the cursor.
 import { api, fmt } from "./api.js";
@@ -7,7 +7,6 @@ import { timeSeries } from "./charts.js";
 import { createTimeline, timelineState } from "./timeline.js";
 
 const $ = (sel) => document.querySelector(sel);
-const FINAL = ["done", "failed", "interrupted", "corrupt"];
 const COLORS = { slam: "#d92d20", dr: "#f79009", truth: "#12b76a", scan: "#06aed4", particle: "#2563eb" };
 
 const runId = new URLSearchParams(location.search).get("run");
@@ -16,10 +15,11 @@ const state = {
   series: null,
   view: null, // { step, grid (Image), scan }
   viserPort: null,
+  final: [],
   ...timelineState(),
 };
 const timeline = createTimeline(state, runId, {
-  final: FINAL,
+  final: state.final,
   drawSeries,
   showStep,
   appendStep,
@@ -28,10 +28,6 @@ const timeline = createTimeline(state, runId, {
   keyTypes: ["range", "checkbox"],
   onResize: () => { drawSeries(); drawMap(); },
 });
-
-function emptySeries() {
-  return { step: [], t_s: [], ess: [], resampled: [], score: [], error_m: [], slam: [], dr: [], truth: [], closures: [] };
-}
 
 // The SLAM trajectory as known at step k: the last loop closure's corrected poses at or
 // before k, then the estimates after it (the map of step k is drawn at these poses).
@@ -46,9 +42,9 @@ function setStatus(run) {
   state.run = run;
   $("#run-status").textContent = `PF-SLAM · ${run.status} · ${run.steps}/${run.total} steps`;
   $("#run-status").className = `sub status-${run.status}`;
-  const active = !FINAL.includes(run.status);
+  const active = !state.final.includes(run.status);
   $("#job-pause").disabled = !(active && run.status !== "paused");
-  $("#job-resume").disabled = run.status !== "paused";
+  $("#job-resume").disabled = !["paused", "interrupted"].includes(run.status);
   $("#job-step").disabled = run.status !== "paused";
   const rec = $("#export-viser");
   rec.hidden = active || !state.viserPort;
@@ -241,17 +237,17 @@ function wire() {
   for (const id of ["#l-scan", "#l-particles", "#l-trails", "#l-follow", "#l-whole"]) $(id).addEventListener("change", drawMap);
 }
 
-export async function startSlamPlayer(run) {
-  document.body.classList.add("slam");
-  $("#visual-panels").hidden = true;
-  $("#slam-panels").hidden = false;
+// Start the player on the run ``run`` (GET /api/runs/{id}) with the server's ``config``.
+export async function start(run, config) {
   $("#export-tum").href = `/api/runs/${runId}/trajectory.tum`;
   $("#export-csv").href = `/api/runs/${runId}/trajectory.csv`;
+  $("#export-report").hidden = true;
+  state.final.push(...config.final_statuses);
   wire();
-  const [series, config] = await Promise.all([api(`/api/runs/${runId}/series`), api("/api/config")]);
+  const series = await api(`/api/runs/${runId}/series`);
   state.viserPort = config.viser_port;
   setStatus(run);
-  state.series = series.steps ? series : emptySeries();
+  state.series = series;
   // viser stays on loopback: the app proxies its client and socket at /viser/ (same origin, same token)
   if (config.viser_port) $("#slam-viser").src = "/viser/";
   timeline.start();

@@ -22,6 +22,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
@@ -30,8 +31,20 @@ from vizloc.run.checkpoint import Checkpoint, save_checkpoint
 from vizloc.run.kinds import Record, RunKind
 from vizloc.run.store import RunStore
 
-ACTIVE_STATUSES = ("queued", "running", "paused")  # a run that is computing or will
-FINAL_STATUSES = ("done", "failed", "interrupted", "corrupt")  # a run that computes no more
+class RunStatus(StrEnum):
+    """Where a run stands (a store's ``meta["status"]``, the dashboard's catalogue)."""
+
+    QUEUED = "queued"  # waiting for a compute slot
+    RUNNING = "running"
+    PAUSED = "paused"  # parked between two steps
+    DONE = "done"  # every step computed, exports written
+    FAILED = "failed"
+    INTERRUPTED = "interrupted"  # stopped between two steps; resumable from its checkpoint
+    CORRUPT = "corrupt"  # its folder is damaged
+
+
+ACTIVE_STATUSES = tuple(s.value for s in (RunStatus.QUEUED, RunStatus.RUNNING, RunStatus.PAUSED))
+FINAL_STATUSES = tuple(s.value for s in RunStatus if s.value not in ACTIVE_STATUSES)
 
 
 @dataclass(frozen=True)

@@ -1,21 +1,23 @@
-// Run player: scrub bar over the recorded steps (URL ?run=…&step=…), panels, charts, live feed,
-// job controls, and the viser view (embedded; the presenter follows the cursor). The scrub bar,
-// play, keys, job controls, live feed and presenter sync are the shared timeline (timeline.js).
+// Run player of a visual run (run.js starts it): the query frame and its best matches, K over
+// the map, particles along the route, error/spread and ESS charts, and the viser view (embedded;
+// the presenter follows the cursor). The scrub bar, play, keys, job controls, live feed and
+// presenter sync are the shared timeline (timeline.js).
 import { api, el, fmt } from "./api.js";
 import { particleHistogram, scoresChart, timeSeries } from "./charts.js";
 import { createTimeline, timelineState } from "./timeline.js";
 
 const $ = (sel) => document.querySelector(sel);
-const FINAL = ["done", "failed", "interrupted", "corrupt"];
-const SERIES = ["step", "frame_index", "estimate_s_m", "truth_s_m", "error", "spread_m", "ess", "converged", "resampled"];
 
 const runId = new URLSearchParams(location.search).get("run");
-const state = { run: null, series: null, viserPort: null, ...timelineState() };
+const state = { run: null, series: null, viserPort: null, final: [], ...timelineState() };
 const timeline = createTimeline(state, runId, {
-  final: FINAL,
+  final: state.final,
   drawSeries,
   showStep,
-  appendStep: (msg) => { for (const name of SERIES) state.series[name].push(msg[name]); },
+  // a live step carries every per-step value of the series (the server's one step schema)
+  appendStep: (msg) => {
+    for (const [name, values] of Object.entries(state.series)) if (Array.isArray(values)) values.push(msg[name]);
+  },
   setStatus,
   charts: ["#chart-error", "#chart-ess"],
   keyTypes: ["range"],
@@ -26,7 +28,7 @@ function setStatus(run) {
   state.run = run;
   $("#run-status").textContent = `${run.status} · ${run.steps}/${run.total} steps`;
   $("#run-status").className = `sub status-${run.status}`;
-  const active = !FINAL.includes(run.status);
+  const active = !state.final.includes(run.status);
   const rec = $("#export-viser");
   rec.hidden = active || !state.viserPort;
   if (!rec.hidden) {
@@ -100,28 +102,18 @@ function wire() {
   $("#edges").addEventListener("change", () => timeline.reloadStep());
 }
 
-async function main() {
-  if (!runId) { $("#run-title").textContent = "no run given (?run=…)"; return; }
-  $("#run-title").textContent = runId;
-  const first = await api(`/api/runs/${runId}`);
-  if (first.kind === "slam") { // a PF-SLAM run has its own panels (slam_player.js)
-    const { startSlamPlayer } = await import("./slam_player.js");
-    startSlamPlayer(first);
-    return;
-  }
+// Start the player on the run ``run`` (GET /api/runs/{id}) with the server's ``config``.
+export async function start(run, config) {
   for (const [id, name] of [["#export-tum", "trajectory.tum"], ["#export-csv", "trajectory.csv"], ["#export-report", "report.html"]]) {
     $(id).href = `/api/runs/${runId}/${name}`;
   }
+  state.final.push(...config.final_statuses);
   wire();
-  const [run, series, config] = await Promise.all([
-    api(`/api/runs/${runId}`), api(`/api/runs/${runId}/series`), api("/api/config"),
-  ]);
+  const series = await api(`/api/runs/${runId}/series`);
   state.viserPort = config.viser_port;
   setStatus(run);
-  state.series = series.steps ? series : Object.fromEntries(SERIES.map((name) => [name, []]));
+  state.series = series;
   // viser stays on loopback: the app proxies its client and socket at /viser/ (same origin, same token)
   if (config.viser_port) $("#viser").src = "/viser/";
   timeline.start();
 }
-
-main();
