@@ -75,7 +75,7 @@ def test_weights_stay_normalised_and_resampling_follows_the_ess() -> None:
     for s in steps:
         assert abs(np.exp(s.log_w).sum() - 1.0) < 1e-9
         assert 1.0 <= s.ess <= CFG.n_particles + 1e-9
-        assert s.resampled == (s.index > 0 and s.ess < CFG.resample_ess_ratio * CFG.n_particles)
+        assert s.resampled == (s.index > 0 and s.ess < CFG.resample_ess_fraction * CFG.n_particles)
 
 
 def test_step_record_round_trips_through_the_run_store(tmp_path: Path) -> None:

@@ -4,11 +4,12 @@
     vizloc localize --map MAP_DIR QUERY [--truth FILE | --truth index] [--scorer NAME]
                     [--particles N] [--seed S] [--checkpoint-every N] -o RUN_DIR
     vizloc resume RUN_DIR [--checkpoint-every N]
+    vizloc fork RUN_DIR --step K [--config FILE.toml] [--set KEY=VALUE ...] -o NEW_RUN
     vizloc eval [--data-dir DIR] [--quick] [--markdown FILE]
     vizloc synth -o DIR
     vizloc slam LOG [--particles N] [--seed S] -o RUN_DIR
     vizloc demo [-o DIR] [--serve]
-    vizloc serve [--host H] [--port P] [--viser-port P] [--data-dir DIR] [--token T] [--demo SYNTH_DIR]
+    vizloc serve …    (registered by the dashboard, ``app.cli``)
 
 Errors in the input (a file, a line, a parameter) print ``vizloc: error: …`` and exit with 2.
 """
@@ -26,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from vizloc import __version__
+from vizloc.cli import fork as cli_fork
 from vizloc.cli import slam as cli_slam
 from vizloc.cli import synth as cli_synth
 from vizloc.errors import VizlocError
@@ -272,6 +274,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.set_defaults(func=_cmd_demo)
 
     cli_slam.add_parser(sub)
+    cli_fork.add_parser(sub)
     cli_synth.add_parser(sub)
     _register_plugins(sub)
     return parser

@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from vizloc.configs import apply_mapping, flat_keys
 from vizloc.errors import ConfigError, InputError, VizlocError
 from vizloc.io.sources import open_source
 from vizloc.route.engine import (
@@ -246,6 +247,24 @@ def from_meta(meta: Mapping[str, Any], worker: str = "thread") -> VisualRun:
         int(meta["seed"]),
         worker=worker,
     )
+
+
+FORK_FIXED = ("scorer", "filter.particles", "fps", "start", "stop", "stride")
+
+
+def forked(meta: Mapping[str, Any], params: Mapping[str, Any], worker: str = "thread") -> VisualRun:
+    """The run of a fork of the run of ``meta`` with ``params`` over its configuration.
+
+    The map, the query and the truth stay the parent's; :data:`FORK_FIXED` cannot change
+    either (the particle count, the frames read, the scorer whose calibration the state
+    holds): a key among them is a ConfigError naming it.
+    """
+    for key in flat_keys(params):
+        if key in FORK_FIXED:
+            raise ConfigError(key, "cannot change in a fork (it is the parent's to step k)")
+    cfg = apply_mapping(config_from_meta(meta["config"]), params)
+    run = from_meta({**meta, "config": asdict(cfg)}, worker=worker)
+    return run
 
 
 def run_localization(

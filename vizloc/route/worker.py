@@ -50,14 +50,14 @@ def records_in_child(
     computing in a server's threads would take turns on one core with the requests of the
     people scrubbing them; a child computes on its own.
     """
-    items = iterate_in_child("vizloc.route.worker:_child_records", dict(inputs), cfg, seed, start)
+    items = iterate_in_child("vizloc.route.worker:child_records", dict(inputs), cfg, seed, start)
     try:
         yield from items
     finally:
         items.close()
 
 
-def _child_records(
+def child_records(
     inputs: dict[str, Any], cfg: LocalizeConfig, seed: int, start: Checkpoint
 ) -> Records:
     kmap = load_map(inputs["map"])

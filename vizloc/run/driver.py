@@ -31,6 +31,7 @@ from vizloc.run.checkpoint import Checkpoint, save_checkpoint
 from vizloc.run.kinds import Record, RunKind
 from vizloc.run.store import RunStore
 
+
 class RunStatus(StrEnum):
     """Where a run stands (a store's ``meta["status"]``, the dashboard's catalogue)."""
 

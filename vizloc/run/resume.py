@@ -25,6 +25,7 @@ from vizloc.errors import InputError, VizlocError
 from vizloc.run.checkpoint import Checkpoint, CheckpointMismatch, load_checkpoint
 from vizloc.run.driver import CheckpointPolicy
 from vizloc.run.folder import STORE_DIR, FolderLock, complete, partial_dir, run_dir_of
+from vizloc.run.fork import fork_floor
 from vizloc.run.kinds import Record, RunKind, from_meta
 from vizloc.run.store import META_NAME, RunStore, StoreCorrupt
 
@@ -116,6 +117,12 @@ def open_for_resume(
                 f"checkpoint at step {ckpt.steps} is ahead of the {len(store)} stored: from step 0"
             )
             ckpt = kind.initial()
+        if ckpt.steps < fork_floor(store.meta):
+            raise InputError(
+                store.path,
+                f"{why}, and a fork cannot start again before the steps it shares with its "
+                "parent: fork the parent again",
+            )
         if ckpt.steps:
             # the last kept step must be the one the checkpoint followed
             last = store.read(ckpt.steps - 1, fields=())
@@ -165,7 +172,10 @@ def resume_in_folder(
             raise
         except (VizlocError, KeyError, TypeError, ValueError) as exc:
             raise CannotResume(out, str(exc)) from None
-        store, start, why = open_for_resume(store_dir, kind)
+        try:
+            store, start, why = open_for_resume(store_dir, kind)
+        except VizlocError as exc:
+            raise CannotResume(out, str(exc)) from None
         with store:
             store.update_meta(status="running")
             if note is not None:

@@ -240,6 +240,11 @@ class RunStore:
 
         ``fields`` limits the arrays decoded (e.g. skip particles when only scalars are needed).
         """
+        return decode_record(self.read_raw(k), fields)
+
+    def read_raw(self, k: int) -> bytes:
+        """The stored bytes of step ``k`` (its checksum checked), as :func:`encode_record`
+        wrote them."""
         n = len(self)
         if k < 0:
             k += n
@@ -249,7 +254,7 @@ class RunStore:
         buf = os.pread(self._data_fd, length, offset)
         if len(buf) != length or zlib.crc32(buf) != crc:
             raise StoreCorrupt(self.path / DATA_NAME, f"step {k} is corrupt (checksum mismatch)")
-        return decode_record(buf, fields)
+        return buf
 
     def read_field(self, name: str, steps: range | None = None) -> list[Any]:
         """One field of every step (or of ``steps``), e.g. for time series."""
@@ -259,9 +264,12 @@ class RunStore:
     # -- writing --------------------------------------------------------------------------
     def append(self, record: Mapping[str, Any], compress: Collection[str] = ()) -> int:
         """Append one record; returns its step number. Data first, then the index entry."""
+        return self.append_raw(encode_record(record, compress))
+
+    def append_raw(self, buf: bytes) -> int:
+        """Append a record already encoded (:meth:`read_raw` of another store); its number."""
         if not self.writable:
             raise VizlocError(f"{self.path}: run store is open read-only")
-        buf = encode_record(record, compress)
         offset = self._data_end
         written = os.pwrite(self._data_fd, buf, offset)
         if written != len(buf):

@@ -24,36 +24,17 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from vizloc.errors import ConfigError, InputError
+from vizloc.configs import apply_mapping
+from vizloc.errors import InputError
 from vizloc.slam.pf_slam import SlamConfig
 
-
-def _build(cls: type, base: Any, values: Mapping[str, Any], prefix: str) -> Any:
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    changes: dict[str, Any] = {}
-    for key, value in values.items():
-        name = f"{prefix}{key}"
-        if key not in fields:
-            raise ConfigError(name, f"unknown parameter (known: {', '.join(sorted(fields))})")
-        current = getattr(base, key)
-        if dataclasses.is_dataclass(current):
-            if not isinstance(value, Mapping):
-                raise ConfigError(name, "must be a table of parameters")
-            changes[key] = _build(type(current), current, value, f"{name}.")
-        elif isinstance(value, Mapping | list) or isinstance(value, bool) != isinstance(
-            current, bool
-        ):
-            raise ConfigError(name, f"must be a {type(current).__name__}, got {value!r}")
-        elif isinstance(current, int | float) and not isinstance(value, int | float):
-            raise ConfigError(name, f"must be a number, got {value!r}")
-        else:
-            changes[key] = type(current)(value) if isinstance(current, float) else value
-    return dataclasses.replace(base, **changes)
+# parameters that were renamed: their old names are still read (files and stores written before)
+RENAMED = {"resample_ess_ratio": "resample_ess_fraction"}
 
 
 def config_from_mapping(values: Mapping[str, Any], base: SlamConfig | None = None) -> SlamConfig:
     """A :class:`SlamConfig` with ``values`` (nested mapping) applied over ``base``."""
-    return _build(SlamConfig, base or SlamConfig(), values, "")
+    return apply_mapping(base or SlamConfig(), values, renamed=RENAMED)
 
 
 def load_params(path: str | Path, base: SlamConfig | None = None) -> SlamConfig:

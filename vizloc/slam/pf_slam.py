@@ -11,7 +11,7 @@ One step for scan ``z_t`` with odometry increment ``u_t`` (default configuration
 3. **Map update**: the estimate is the weighted mean around the densest particle
    (:func:`mode_estimate`); its pose integrates the scan into the single log-odds grid
    (:mod:`vizloc.slam.grid`).
-4. **Resample** (systematic) when ``ESS < resample_ess_ratio · N``; weights become uniform.
+4. **Resample** (systematic) when ``ESS < resample_ess_fraction · N``; weights become uniform.
 
 With ``loops.enabled`` (default) every few steps the scan is also matched against old scans
 where the route comes back (:mod:`vizloc.slam.loops`); an accepted loop that the trajectory
@@ -88,7 +88,7 @@ class SlamConfig:
 
     n_particles: int = 30
     beta: float = 0.5
-    resample_ess_ratio: float = 0.5
+    resample_ess_fraction: float = 0.5
     match_max_range_m: float = 20.0
     motion: MotionNoise = field(default_factory=lambda: MotionNoise(sigma_yaw_rad=0.025))
     grid: GridConfig = field(default_factory=GridConfig)
@@ -118,9 +118,9 @@ class SlamConfig:
             )
         if not np.isfinite(self.beta) or self.beta < 0:
             raise ConfigError("beta", f"must be a finite number ≥ 0, got {self.beta!r}")
-        if not 0.0 <= self.resample_ess_ratio <= 1.0:
+        if not 0.0 <= self.resample_ess_fraction <= 1.0:
             raise ConfigError(
-                "resample_ess_ratio", f"must be in [0, 1], got {self.resample_ess_ratio!r}"
+                "resample_ess_fraction", f"must be in [0, 1], got {self.resample_ess_fraction!r}"
             )
         if self.proposal not in PROPOSALS:
             raise ConfigError(
@@ -424,7 +424,7 @@ def step(
     if history is not None:
         history = history.appended(best_pose, scan, points, grid, chain_z, cfg.loops.snapshot_every)
     ess = pf.effective_sample_size(log_w)
-    resampled = state.n_steps > 0 and ess < cfg.resample_ess_ratio * n
+    resampled = state.n_steps > 0 and ess < cfg.resample_ess_fraction * n
     kept_particles, kept_w = particles, log_w
     if resampled:
         idx = pf.systematic_resample(log_w, rng)

@@ -43,6 +43,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from vizloc.configs import flat_keys
 from vizloc.errors import ConfigError, VizlocError
 from vizloc.run import metrics as mx
 from vizloc.run.checkpoint import Checkpoint
@@ -377,6 +378,19 @@ def from_meta(meta: Mapping[str, Any], worker: str = "thread") -> SlamRun:
         int(meta["snapshot_every"]),
         meta["inputs"].get("max_scans"),
     )
+
+
+FORK_FIXED = ("n_particles", "grid")  # the particle count; the grid's cells and rules
+
+
+def forked(meta: Mapping[str, Any], params: Mapping[str, Any], worker: str = "thread") -> SlamRun:
+    """The run of a fork of the SLAM run of ``meta`` with ``params`` over its configuration;
+    a key under :data:`FORK_FIXED` is a ConfigError naming it."""
+    for key in flat_keys(params):
+        if key.split(".")[0] in FORK_FIXED:
+            raise ConfigError(key, "cannot change in a fork (it is the parent's to step k)")
+    cfg = config_from_mapping(params, config_from_mapping(meta["config"]))
+    return from_meta({**meta, "config": config_to_dict(cfg)}, worker=worker)
 
 
 def run_slam(

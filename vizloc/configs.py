@@ -1,0 +1,109 @@
+"""Frozen configuration dataclasses from mappings: nested tables or dotted keys, checked.
+
+Every stage's configuration is a frozen dataclass (``LocalizeConfig``, ``SlamConfig``, …).
+:func:`apply_mapping` puts values over one: nested like the dataclass (``{"filter":
+{"likelihood_lambda": 0.3}}``, as a TOML or JSON file reads) or dotted
+(``{"filter.likelihood_lambda": 0.3}``, as a sweep or a fork names a parameter). An unknown
+key, a wrong type or a table where a value belongs raises :class:`ConfigError` naming the key
+(``filter.likelihod_lambda``); the dataclass's own checks (``__post_init__``) name the value
+that is out of range. :func:`flat` is the other way: every leaf of a configuration by its
+dotted key, e.g. to say which parameters two runs differ in.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from typing import Any, TypeVar
+
+from vizloc.errors import ConfigError
+
+C = TypeVar("C")
+
+
+def nested(values: Mapping[str, Any]) -> dict[str, Any]:
+    """``values`` with dotted keys turned into nested tables (nested ones are kept)."""
+    out: dict[str, Any] = {}
+    for key, value in values.items():
+        parts = str(key).split(".")
+        node = out
+        for i, part in enumerate(parts[:-1]):
+            child = node.setdefault(part, {})
+            if not isinstance(child, dict):
+                raise ConfigError(".".join(parts[: i + 1]), "is a value and a table at once")
+            node = child
+        leaf = parts[-1]
+        if isinstance(value, Mapping):
+            merged = node.setdefault(leaf, {})
+            if not isinstance(merged, dict):
+                raise ConfigError(str(key), "is a value and a table at once")
+            merged.update(nested(value))
+        elif isinstance(node.get(leaf), dict):
+            raise ConfigError(str(key), "is a value and a table at once")
+        else:
+            node[leaf] = value
+    return out
+
+
+def apply_mapping(
+    base: C, values: Mapping[str, Any], prefix: str = "", renamed: Mapping[str, str] | None = None
+) -> C:
+    """``base`` with ``values`` (nested or dotted, see the module docstring) put over it.
+
+    ``renamed`` maps old top-level names to new ones (files written before a rename).
+    """
+    if not dataclasses.is_dataclass(base) or isinstance(base, type):
+        raise TypeError(f"not a configuration dataclass: {base!r}")
+    fields = {f.name for f in dataclasses.fields(base)}
+    changes: dict[str, Any] = {}
+    for old_key, value in nested(values).items():
+        key = (renamed or {}).get(old_key, old_key)
+        name = f"{prefix}{key}"
+        if key not in fields:
+            raise ConfigError(name, f"unknown parameter (known: {', '.join(sorted(fields))})")
+        current = getattr(base, key)
+        if dataclasses.is_dataclass(current):
+            if not isinstance(value, Mapping):
+                raise ConfigError(name, "must be a table of parameters")
+            changes[key] = apply_mapping(current, value, f"{name}.")
+        elif isinstance(value, Mapping | list) or isinstance(value, bool) != isinstance(
+            current, bool
+        ):
+            raise ConfigError(name, f"must be a {type(current).__name__}, got {value!r}")
+        elif isinstance(current, int | float) and not isinstance(value, int | float):
+            raise ConfigError(name, f"must be a number, got {value!r}")
+        elif isinstance(current, int) and not isinstance(current, bool) and value != int(value):
+            raise ConfigError(name, f"must be an integer, got {value!r}")
+        elif isinstance(current, str) and not isinstance(value, str):
+            raise ConfigError(name, f"must be a string, got {value!r}")
+        elif isinstance(current, int) and not isinstance(current, bool):
+            changes[key] = int(value)
+        else:
+            changes[key] = float(value) if isinstance(current, float) else value
+    return dataclasses.replace(base, **changes)
+
+
+def flat_keys(values: Mapping[str, Any]) -> list[str]:
+    """The dotted keys of the leaves of ``values`` (nested or dotted)."""
+
+    def walk(node: Mapping[str, Any], prefix: str) -> list[str]:
+        out: list[str] = []
+        for key, value in node.items():
+            out += (
+                walk(value, f"{prefix}{key}.") if isinstance(value, Mapping) else [f"{prefix}{key}"]
+            )
+        return out
+
+    return walk(nested(values), "")
+
+
+def flat(cfg: Any, prefix: str = "") -> dict[str, Any]:
+    """Every leaf value of a configuration dataclass by its dotted key."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(value) and not isinstance(value, type):
+            out.update(flat(value, f"{prefix}{f.name}."))
+        else:
+            out[f"{prefix}{f.name}"] = value
+    return out
