@@ -54,9 +54,16 @@ CREATE TABLE IF NOT EXISTS runs (
     steps INTEGER NOT NULL DEFAULT 0, total INTEGER NOT NULL DEFAULT 0,
     truth TEXT, seed INTEGER NOT NULL, config_json TEXT NOT NULL, metrics_json TEXT,
     error TEXT, created_at REAL NOT NULL, updated_at REAL NOT NULL,
-    started_at REAL, finished_at REAL
+    started_at REAL, finished_at REAL,
+    parent_id TEXT REFERENCES runs(id), fork_step INTEGER, name TEXT
 );
 """
+# Columns added since (a catalogue without them gets them, empty).
+_RUN_COLUMNS_ADDED = (
+    "parent_id TEXT REFERENCES runs(id)",
+    "fork_step INTEGER",
+    "name TEXT",
+)
 # Catalogues written before SLAM runs: runs had no ``kind`` and a mandatory ``map_id``.
 _RUN_COLUMNS_V1 = (
     "id, map_id, query_id, status, path, steps, total, truth, seed, config_json, metrics_json, "
@@ -114,6 +121,9 @@ class Catalog:
         with self._tx() as db:
             cols = {r[1] for r in db.execute("PRAGMA table_info(runs)").fetchall()}
             if "kind" in cols:
+                for column in _RUN_COLUMNS_ADDED:
+                    if column.split()[0] not in cols:
+                        db.execute(f"ALTER TABLE runs ADD COLUMN {column}")
                 return
             db.execute("ALTER TABLE runs RENAME TO runs_v1")
             create = _SCHEMA[_SCHEMA.index("CREATE TABLE IF NOT EXISTS runs") :]

@@ -39,6 +39,7 @@ from vizloc.route.report import REPORT_NAME
 from vizloc.run.checkpoint import Checkpoint
 from vizloc.run.driver import CheckpointPolicy, drive, finish
 from vizloc.run.folder import STORE_DIR
+from vizloc.run.fork import start_fork
 from vizloc.run.kinds import Record, RunKind
 from vizloc.run.resume import open_for_resume
 from vizloc.run.store import RunStore
@@ -50,16 +51,27 @@ _WAIT_S = 30.0  # longest a pause/step request waits for the worker
 
 
 @dataclass(frozen=True)
+class ForkFrom:
+    """A fork's parent: its run folder, the last step they share, the fork's parameters."""
+
+    parent_dir: Path
+    step: int
+    params: dict[str, Any]
+
+
+@dataclass(frozen=True)
 class RunSpec:
     """What a run job needs: its run (a kind's :class:`~vizloc.run.kinds.RunKind`) and where."""
 
     run_id: str
     run_dir: Path
-    make_run: Callable[[], RunKind]  # called in the job's thread (loading a map takes a while)
+    make_run: Callable[[], RunKind] | None  # called in the job's thread (a map takes a while)
     delay_s: float = 0.0  # pause between steps (live demos)
     start_paused: bool = False
     resume: bool = False  # go on from the store's last checkpoint
     checkpoints: CheckpointPolicy = field(default_factory=CheckpointPolicy)
+    fork: ForkFrom | None = None  # a new fork: its store starts as a copy of the parent's steps
+    worker: str = "process"  # where a fork's visual steps compute (see vizloc.route.run)
 
 
 @dataclass
@@ -268,12 +280,22 @@ class JobRunner:
             job.finished = True
             job.cond.notify_all()
 
-    def _open_store(self, job: _Job, spec: RunSpec, run: RunKind) -> tuple[RunStore, Checkpoint]:
-        """The run's store and the checkpoint it starts from (its last one on a resume)."""
+    def _open_store(self, job: _Job, spec: RunSpec) -> tuple[RunKind, RunStore, Checkpoint]:
+        """The run, its store and the checkpoint it starts from: step 0, a new fork's state
+        after the steps it shares with its parent, or the store's last checkpoint (resume)."""
         store_dir = spec.run_dir / STORE_DIR
+        if spec.fork is not None and not spec.resume:
+            spec.run_dir.mkdir(parents=True, exist_ok=True)
+            f = spec.fork
+            with RunStore.open(f.parent_dir / STORE_DIR) as parent:
+                return start_fork(
+                    parent, f.step, f.params, store_dir, spec.worker, str(f.parent_dir)
+                )
+        assert spec.make_run is not None
+        run = spec.make_run()
         if not spec.resume:
             spec.run_dir.mkdir(parents=True, exist_ok=True)
-            return RunStore.create(store_dir, run.meta()), run.initial()
+            return run, RunStore.create(store_dir, run.meta()), run.initial()
         store, start, why = open_for_resume(store_dir, run, truncate=False)
         log.info("run %s resumes at step %d (%s)", job.id, start.steps, why)
         # the catalogue never counts more steps than the store holds (recovery checks it)
@@ -281,7 +303,7 @@ class JobRunner:
         store.truncate(start.steps)
         store.update_meta(status="running")
         (spec.run_dir / REPORT_NAME).unlink(missing_ok=True)  # of the interrupted steps
-        return store, start
+        return run, store, start
 
     def _run_body(self, job: _Job, spec: RunSpec) -> None:
         if job.cancel:
@@ -290,8 +312,7 @@ class JobRunner:
         with job.cond:
             job.status = "paused" if job.paused else "running"
         self._flush_run(job, force=True, started_at=time.time())
-        run = spec.make_run()
-        store, start = self._open_store(job, spec, run)
+        run, store, start = self._open_store(job, spec)
         with store:
             with job.cond:
                 job.total = run.total()

@@ -23,7 +23,7 @@ from app.auth import TokenAuth, document_token, is_loopback
 from app.kinds import all_adapters
 from app.limits import install_disk_full_handler
 from app.openapi_doc import complete_openapi
-from app.routes import maps, runs, sources, steps, system
+from app.routes import compare, maps, runs, sources, steps, system
 from app.settings import Settings
 from app.state import AppState, CorruptRun
 from vizloc.errors import VizlocError
@@ -86,7 +86,7 @@ def create_app(settings: Settings | None = None, demo_drive: Path | None = None)
 
     install_disk_full_handler(app)
     complete_openapi(app)
-    for module in (sources, maps, runs, steps, system, viser_proxy):
+    for module in (sources, maps, runs, steps, compare, system, viser_proxy):
         app.include_router(module.router)
     for kind in all_adapters():  # the routes of one run kind only
         app.include_router(kind.router)

@@ -155,6 +155,9 @@ class RunOut(_Out):
     updated_at: float
     started_at: float | None
     finished_at: float | None
+    parent_id: str | None = None  # a fork: the run it shares its first steps with
+    fork_step: int | None = None  # … up to and including this step
+    name: str | None = None
 
 
 class Match(_Out):
@@ -245,3 +248,26 @@ class PanelsOut(_Out):
 
     kind: str
     panels: list[str]
+
+
+class ForkCreate(BaseModel):
+    """A fork of a run at ``step``: the run's steps ``0 … step``, then ``params`` (nested or
+    dotted keys of the run's configuration; see ``GET /api/runs/{id}/config``)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    step: Annotated[int, Field(ge=0, strict=True)]
+    params: dict[str, Any] = {}
+    name: Annotated[str | None, Field(max_length=200)] = None
+    delay_s: Annotated[float, Field(ge=0, le=10, description="wait between steps (live demos)")] = (
+        0.0
+    )
+    start_paused: bool = False
+
+
+class RunConfigOut(_Out):
+    """A run's whole configuration by dotted key, and the keys a fork cannot change."""
+
+    kind: str
+    config: dict[str, Any]
+    fixed: list[str]

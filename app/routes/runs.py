@@ -13,6 +13,7 @@ to the checkpoint's step and the steps from there on equal an uninterrupted run'
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
 from typing import Any
 
 from fastapi import APIRouter, HTTPException
@@ -21,11 +22,13 @@ from fastapi.responses import FileResponse
 
 from app.catalog import new_id
 from app.deps import RunRow, StateDep
-from app.jobs import JobError, RunSpec
+from app.jobs import ForkFrom, JobError, RunSpec
 from app.kinds import adapter, adapter_of
-from app.schemas import AnyRunCreate, PanelsOut, RunOut
+from app.schemas import AnyRunCreate, ForkCreate, PanelsOut, RunConfigOut, RunOut
 from app.state import AppState
+from vizloc.errors import ConfigError
 from vizloc.run.driver import CheckpointPolicy
+from vizloc.run.kinds import RunKind, config_view, fork_config, from_meta
 
 router = APIRouter(prefix="/api/runs", tags=["runs"])
 
@@ -71,11 +74,29 @@ def create_run(body: AnyRunCreate, state: StateDep) -> RunOut:
     return run_out(row)
 
 
+def _fork_of(state: AppState, row: dict[str, Any]) -> ForkFrom | None:
+    if row.get("parent_id") is None:
+        return None
+    return ForkFrom(
+        state.run_dir(row["parent_id"]), int(row["fork_step"]), dict(row["config"]["params"])
+    )
+
+
 def resume_interrupted(state: AppState, row: dict[str, Any]) -> RunOut:
-    """Start an interrupted run's job again from its last checkpoint (409 when it cannot)."""
+    """Start an interrupted run's job again from its last checkpoint (409 when it cannot).
+
+    The run is rebuilt from its store's metadata (configuration, seed, inputs); a run stopped
+    before its store was made starts again as it was asked for."""
     rid = row["id"]
     store = state.store(rid)  # raises CorruptRun (409) for a damaged folder
-    make_run = adapter_of(row).resume(state, row)
+    make_run: Callable[[], RunKind] | None
+    if store is not None:
+        meta, worker = store.meta, state.settings.run_worker
+        make_run = lambda: from_meta(meta, worker)  # noqa: E731
+    elif row.get("parent_id") is None:
+        make_run = adapter_of(row).resume(state, row)
+    else:
+        make_run = None  # a fork: made again from its parent
     spec = RunSpec(
         rid,
         state.run_dir(rid),
@@ -83,6 +104,8 @@ def resume_interrupted(state: AppState, row: dict[str, Any]) -> RunOut:
         delay_s=float(row["config"].get("delay_s", 0.0)),
         resume=store is not None,
         checkpoints=_checkpoints(state),
+        fork=_fork_of(state, row),
+        worker=state.settings.run_worker,
     )
     if not state.catalog.claim_run(
         rid, "interrupted", status="queued", error=None, metrics=None, finished_at=None
@@ -109,6 +132,58 @@ def list_runs(state: StateDep) -> list[RunOut]:
 @router.get("/{run_id}", response_model=RunOut, responses={404: {}})
 def get_run(row: RunRow) -> RunOut:
     return run_out(row)
+
+
+@router.post("/{run_id}/fork", status_code=202, response_model=RunOut, responses={404: {}, 422: {}})
+def fork_run(body: ForkCreate, state: StateDep, row: RunRow) -> RunOut:
+    """Start a fork of the run at ``step``: the run's steps ``0 … step``, then ``params`` over
+    its configuration, from its exact state after ``step`` (a fork with no ``params`` is the
+    run again, byte for byte). What a fork cannot change is a 422 naming it."""
+    store = state.store(row["id"])
+    n = 0 if store is None else len(store)
+    if store is None or body.step >= n:
+        raise HTTPException(
+            422, f"step: run {row['id']} has {n} stored steps, so it forks at 0 … {n - 1}"
+        )
+    try:
+        fork_config(store.meta, body.params)
+    except ConfigError as exc:
+        raise HTTPException(422, f"params.{exc.field}: {exc.reason}") from None
+    rid = new_id("run")
+    kept = {k: row[k] for k in ("kind", "map_id", "query_id", "total", "truth", "seed")}
+    out = state.catalog.add_run(
+        id=rid,
+        status="queued",
+        path=str(state.run_dir(rid)),
+        parent_id=row["id"],
+        fork_step=body.step,
+        name=body.name,
+        config=body.model_dump(),
+        **kept,
+    )
+    spec = RunSpec(
+        rid,
+        state.run_dir(rid),
+        None,
+        delay_s=body.delay_s,
+        start_paused=body.start_paused,
+        checkpoints=_checkpoints(state),
+        fork=ForkFrom(state.run_dir(row["id"]), body.step, dict(body.params)),
+        worker=state.settings.run_worker,
+    )
+    state.runner.submit_run(spec)
+    return run_out(out)
+
+
+@router.get("/{run_id}/config", response_model=RunConfigOut, responses={404: {}, 409: {}})
+def get_config(state: StateDep, row: RunRow) -> RunConfigOut:
+    """The run's whole configuration by dotted key (what a fork's ``params`` name) and the
+    keys, or key prefixes, that a fork cannot change."""
+    store = state.store(row["id"])
+    if store is None:
+        raise HTTPException(409, f"run {row['id']} has not started: no configuration yet")
+    config, fixed = config_view(store.meta)
+    return RunConfigOut(kind=row["kind"], config=config, fixed=fixed)
 
 
 @router.get("/{run_id}/panels", response_model=PanelsOut, responses={404: {}})

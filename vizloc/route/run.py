@@ -47,6 +47,7 @@ from vizloc.route.speed import load_speed_csv
 from vizloc.route.worker import Records, records_here, records_in_child
 from vizloc.run import metrics as mx
 from vizloc.run.checkpoint import Checkpoint
+from vizloc.run.compare import Track
 from vizloc.run.driver import CheckpointPolicy
 from vizloc.run.folder import run_in_folder
 from vizloc.run.store import RunStore, write_json_atomic
@@ -249,22 +250,49 @@ def from_meta(meta: Mapping[str, Any], worker: str = "thread") -> VisualRun:
     )
 
 
+def track_of(store: RunStore) -> Track:
+    """What a visual run is compared on (:mod:`vizloc.run.compare`): the query frame of each
+    step, the estimate in frames (frame-index truth) or metres along the route, the error."""
+    series = mx.read_series(store)
+    c = series.scalars
+    unit = store.meta.get("error_unit")
+    pos = c["estimate_frame"] if unit == "frames" else c["estimate_s_m"]
+    return Track(
+        align=c["frame_index"].astype(np.int64),
+        position=np.asarray(pos, dtype=np.float64)[:, None],
+        error=np.asarray(c["error"], dtype=np.float64),
+        localized=c["converged"].astype(bool),
+        tolerance=store.meta.get("tolerance"),
+        unit=unit,
+    )
+
+
 FORK_FIXED = ("scorer", "filter.particles", "fps", "start", "stop", "stride")
 
 
-def forked(meta: Mapping[str, Any], params: Mapping[str, Any], worker: str = "thread") -> VisualRun:
-    """The run of a fork of the run of ``meta`` with ``params`` over its configuration.
+def config_of(meta: Mapping[str, Any]) -> LocalizeConfig:
+    """The configuration of the run of a store's metadata."""
+    return config_from_meta(meta["config"])
+
+
+def fork_config(meta: Mapping[str, Any], params: Mapping[str, Any]) -> dict[str, Any]:
+    """The configuration (as stored) of a fork of the run of ``meta`` with ``params`` over it.
 
     The map, the query and the truth stay the parent's; :data:`FORK_FIXED` cannot change
     either (the particle count, the frames read, the scorer whose calibration the state
-    holds): a key among them is a ConfigError naming it.
+    holds): a key among them is a ConfigError naming it, as is an unknown key or a bad value.
     """
     for key in flat_keys(params):
         if key in FORK_FIXED:
             raise ConfigError(key, "cannot change in a fork (it is the parent's to step k)")
-    cfg = apply_mapping(config_from_meta(meta["config"]), params)
-    run = from_meta({**meta, "config": asdict(cfg)}, worker=worker)
-    return run
+    cfg = apply_mapping(config_of(meta), params)
+    cfg.validate()
+    return asdict(cfg)
+
+
+def forked(meta: Mapping[str, Any], params: Mapping[str, Any], worker: str = "thread") -> VisualRun:
+    """The run of a fork of the run of ``meta`` with ``params`` (:func:`fork_config`)."""
+    return from_meta({**meta, "config": fork_config(meta, params)}, worker=worker)
 
 
 def run_localization(

@@ -9,7 +9,15 @@ resume and the dashboard use nothing else of it. A kind module defines:
 ``STATE_TYPES``
     the dataclasses its filter state is made of (what a checkpoint may construct);
 ``from_meta(meta, worker="thread") -> RunKind``
-    the run again from its store's metadata (resume, dashboard recovery).
+    the run again from its store's metadata (resume, dashboard recovery);
+``config_of(meta)``
+    the run's configuration dataclass;
+``track_of(store)``
+    what the run is compared on (:class:`vizloc.run.compare.Track`);
+``FORK_FIXED``, ``fork_config(meta, params)``, ``forked(meta, params, worker)``
+    what a fork cannot change (dotted keys or their first part), the stored configuration of a
+    fork with ``params`` over the run's (a ConfigError names a bad key), and the fork's run
+    (:mod:`vizloc.run.fork`).
 
 The registry maps a name to the module by import string, so this layer never imports the
 kinds above it; a third kind is one more line in :data:`KIND_MODULES`.
@@ -23,8 +31,10 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any, Protocol
 
+from vizloc.configs import flat
 from vizloc.errors import VizlocError
 from vizloc.run.checkpoint import Checkpoint, StateTypes
+from vizloc.run.compare import Track
 from vizloc.run.store import RunStore
 
 KIND_MODULES: dict[str, str] = {
@@ -94,6 +104,25 @@ def from_meta(meta: Mapping[str, Any], worker: str = "thread") -> RunKind:
     """The run described by a store's metadata (its kind's ``from_meta``)."""
     run: RunKind = kind_module(str(meta.get("kind", "visual"))).from_meta(meta, worker=worker)
     return run
+
+
+def config_view(meta: Mapping[str, Any]) -> tuple[dict[str, Any], list[str]]:
+    """A run's whole configuration by dotted key, and the keys (or key prefixes) a fork
+    cannot change."""
+    module = kind_module(str(meta.get("kind", "visual")))
+    return flat(module.config_of(meta)), list(module.FORK_FIXED)
+
+
+def fork_config(meta: Mapping[str, Any], params: Mapping[str, Any]) -> dict[str, Any]:
+    """The stored configuration of a fork of the run of ``meta`` with ``params`` (checked)."""
+    cfg: dict[str, Any] = kind_module(str(meta.get("kind", "visual"))).fork_config(meta, params)
+    return cfg
+
+
+def track_of(store: RunStore) -> Track:
+    """What the run in ``store`` is compared on (its kind's ``track_of``)."""
+    track: Track = kind_module(str(store.meta.get("kind", "visual"))).track_of(store)
+    return track
 
 
 def state_types(name: str) -> StateTypes:

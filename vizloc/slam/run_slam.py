@@ -47,6 +47,7 @@ from vizloc.configs import flat_keys
 from vizloc.errors import ConfigError, VizlocError
 from vizloc.run import metrics as mx
 from vizloc.run.checkpoint import Checkpoint
+from vizloc.run.compare import Track
 from vizloc.run.driver import CheckpointPolicy
 from vizloc.run.folder import run_in_folder
 from vizloc.run.store import RunStore, write_json_atomic
@@ -380,17 +381,44 @@ def from_meta(meta: Mapping[str, Any], worker: str = "thread") -> SlamRun:
     )
 
 
+COMPARE_TOLERANCE_M = 0.3  # two SLAM estimates this far apart have parted (the ATE goal)
+
+
+def track_of(store: RunStore) -> Track:
+    """What a SLAM run is compared on (:mod:`vizloc.run.compare`): the scan of each step, the
+    estimate's map x, y, its distance to the truth in the map frame (NaN without truth)."""
+    n = len(store)
+    xy, err = np.zeros((n, 2)), np.full(n, np.nan)
+    for k in range(n):
+        rec = store.read(k, fields=("best_pose",))
+        xy[k] = np.asarray(rec["best_pose"], dtype=np.float64)[:2]
+        truth = rec.get("truth_map_pose")
+        if truth is not None:
+            err[k] = float(np.hypot(xy[k, 0] - truth[0], xy[k, 1] - truth[1]))
+    return Track(np.arange(n), xy, err, np.ones(n, bool), COMPARE_TOLERANCE_M, "m")
+
+
 FORK_FIXED = ("n_particles", "grid")  # the particle count; the grid's cells and rules
 
 
-def forked(meta: Mapping[str, Any], params: Mapping[str, Any], worker: str = "thread") -> SlamRun:
-    """The run of a fork of the SLAM run of ``meta`` with ``params`` over its configuration;
-    a key under :data:`FORK_FIXED` is a ConfigError naming it."""
+def config_of(meta: Mapping[str, Any]) -> SlamConfig:
+    """The configuration of the SLAM run of a store's metadata."""
+    return config_from_mapping(meta["config"])
+
+
+def fork_config(meta: Mapping[str, Any], params: Mapping[str, Any]) -> dict[str, Any]:
+    """The configuration (as stored) of a fork of the SLAM run of ``meta`` with ``params``
+    over it; a key under :data:`FORK_FIXED`, unknown, or with a bad value is a ConfigError
+    naming it."""
     for key in flat_keys(params):
         if key.split(".")[0] in FORK_FIXED:
             raise ConfigError(key, "cannot change in a fork (it is the parent's to step k)")
-    cfg = config_from_mapping(params, config_from_mapping(meta["config"]))
-    return from_meta({**meta, "config": config_to_dict(cfg)}, worker=worker)
+    return config_to_dict(config_from_mapping(params, config_of(meta)))
+
+
+def forked(meta: Mapping[str, Any], params: Mapping[str, Any], worker: str = "thread") -> SlamRun:
+    """The run of a fork of the SLAM run of ``meta`` with ``params`` (:func:`fork_config`)."""
+    return from_meta({**meta, "config": fork_config(meta, params)}, worker=worker)
 
 
 def run_slam(
