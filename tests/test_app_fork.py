@@ -25,12 +25,6 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
 
 
 @pytest.fixture(scope="module")
-def api(server: LiveServer) -> Iterator[httpx.Client]:
-    with httpx.Client(base_url=server.url, timeout=60) as client:
-        yield client
-
-
-@pytest.fixture(scope="module")
 def parent(api: httpx.Client, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     drive = tmp_path_factory.mktemp("fork-drive")
     generate_drive(drive, SynthConfig(duration_s=8, fps=8, width_px=128, height_px=96))

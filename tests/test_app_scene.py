@@ -85,7 +85,9 @@ def test_scrubbing_updates_the_same_handles(
         assert cloud is not None and trail is not None
         for k in (n - 1, 0, n // 2):
             show_route(presenter, "run-a", "map-a", kmap, store, k, n)
-            assert presenter.layers._cloud is cloud and presenter.layers._est_trail is trail  # no re-add
+            assert (
+                presenter.layers._cloud is cloud and presenter.layers._est_trail is trail
+            )  # no re-add
             rec = store.read(k)
             expect = kmap.point_at(rec["particles"][:, 0].astype(np.float64))
             np.testing.assert_allclose(

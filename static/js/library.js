@@ -27,8 +27,11 @@ async function refresh() {
     el("td", {}, el("a", { href: `map.html?map=${encodeURIComponent(m.id)}` }, m.id)), el("td", {}, m.source_id), el("td", { class: `status-${m.status}` }, m.status),
     progressCell(m.frames_total ? m.frames_read / m.frames_total : 0), el("td", {}, m.keyframes),
     el("td", { class: "error" }, m.error || ""))));
+  const picked = new Set([...document.querySelectorAll("#runs input.pick:checked")].map((c) => c.value));
   $("#runs tbody").replaceChildren(...runs.map((r) => el("tr", { "data-id": r.id },
-    el("td", {}, el("a", { href: `run.html?run=${encodeURIComponent(r.id)}` }, r.id)),
+    el("td", {}, pickBox(r.id, picked.has(r.id)),
+      el("a", { href: `run.html?run=${encodeURIComponent(r.id)}` }, r.name || r.id),
+      r.parent_id ? el("small", { class: "sub" }, ` fork of ${r.parent_id} at ${r.fork_step}`) : ""),
     el("td", {}, r.label), el("td", {}, r.query_id),
     el("td", { class: `status-${r.status}` }, r.status), progressCell(r.progress),
     el("td", {}, r.quality || "–"),
@@ -45,6 +48,18 @@ async function refresh() {
   const busy = maps.some((m) => ["queued", "building"].includes(m.status)) ||
     runs.some((r) => ["queued", "running"].includes(r.status));
   setTimeout(refresh, busy ? 500 : 3000);
+}
+
+function pickBox(id, checked) {
+  const box = el("input", { type: "checkbox", class: "pick", value: id, title: "compare", "aria-label": `compare ${id}` });
+  box.checked = checked;
+  return box;
+}
+
+// The runs ticked in the table, side by side on one timeline (runs of one input).
+function compareSelected() {
+  const ids = [...document.querySelectorAll("#runs input.pick:checked")].map((c) => c.value);
+  if (ids.length) location.href = `compare.html?runs=${ids.map(encodeURIComponent).join(",")}`;
 }
 
 // An interrupted run goes on from its last checkpoint (its steps equal an uninterrupted run's).
@@ -90,6 +105,7 @@ function formJson(form) {
 }
 
 function wire() {
+  $("#compare-runs").addEventListener("click", compareSelected);
   const drop = $("#drop");
   drop.addEventListener("dragover", (e) => { e.preventDefault(); drop.classList.add("over"); });
   drop.addEventListener("dragleave", () => drop.classList.remove("over"));

@@ -1,6 +1,7 @@
 // The run page: asks the server what kind of run ?run=… is and which panels it has, shows
 // those panels and starts that kind's player (KIND_player.js, which exports start(run, config)).
 import { api } from "./api.js";
+import { wireForks } from "./fork.js";
 
 const runId = new URLSearchParams(location.search).get("run");
 
@@ -16,6 +17,7 @@ async function main() {
   for (const node of document.querySelectorAll("[data-panel]")) {
     if (!panels.panels.includes(node.dataset.panel)) node.hidden = true;
   }
+  wireForks(run);
   const player = await import(`./${panels.kind}_player.js`);
   await player.start(run, config);
 }

@@ -140,6 +140,7 @@ export function createTimeline(state, runId, opts) {
       $(id).addEventListener("click", (e) => setCursor(stepAt(e.currentTarget, e, nSteps())));
     }
     document.addEventListener("keydown", (e) => {
+      if (e.target.closest && e.target.closest("dialog")) return; // a form over the player
       if (e.target.tagName === "INPUT" && !keyTypes.includes(e.target.type)) return;
       if (e.key === "ArrowRight") { setCursor(state.cursor + 1); e.preventDefault(); }
       else if (e.key === "ArrowLeft") { setCursor(state.cursor - 1); e.preventDefault(); }
