@@ -76,6 +76,7 @@ def compare_runs(state: AppState, ids: list[str]) -> dict[str, Any]:
             "position": [_finite(col) for col in t.position.T],
             "error": _finite(t.error),
             "localized": t.localized.tolist(),
+            "ess": _finite(t.ess),
         }
         for row, t in zip(rows, tracks, strict=True)
     }

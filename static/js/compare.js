@@ -25,6 +25,7 @@ function draw() {
   const lines = (f) => d.runs.map((r, i) => ({ values: aligned(r.id, f(d.series[r.id])), color: COLORS[i % COLORS.length] }));
   timeSeries($("#chart-error"), lines((s) => s.error), state.cursor);
   timeSeries($("#chart-position"), lines((s) => s.position[0]), state.cursor);
+  timeSeries($("#chart-ess"), lines((s) => s.ess), state.cursor);
   const bars = d.runs.map((r, i) => ({
     values: aligned(r.id, d.series[r.id].localized.map((on) => (on ? d.runs.length - i : null))),
     color: COLORS[i % COLORS.length],
@@ -54,9 +55,9 @@ function showCursor() {
 
 function setCursor(i) {
   state.cursor = Math.max(0, Math.min(state.inputs.length - 1, Math.round(i)));
-  const url = new URL(location.href);
-  url.searchParams.set("step", String(state.inputs[state.cursor]));
-  history.replaceState(null, "", url);
+  // the run ids stay readable in the URL (searchParams.set would write the commas as %2C)
+  const runs = ids.map(encodeURIComponent).join(",");
+  history.replaceState(null, "", `${location.pathname}?runs=${runs}&step=${state.inputs[state.cursor]}`);
   showCursor();
 }
 
@@ -114,7 +115,7 @@ async function main() {
   $("#position-unit").textContent = d.unit ? `(${d.unit})` : "";
   $("#scrub").max = String(Math.max(0, state.inputs.length - 1));
   $("#scrub").addEventListener("input", (e) => setCursor(Number(e.target.value)));
-  for (const id of ["#chart-error", "#chart-position", "#chart-state"]) {
+  for (const id of ["#chart-error", "#chart-position", "#chart-ess", "#chart-state"]) {
     $(id).addEventListener("click", (e) => setCursor(stepAt($(id), e, state.inputs.length)));
   }
   document.addEventListener("keydown", (e) => {

@@ -262,6 +262,7 @@ def track_of(store: RunStore) -> Track:
         position=np.asarray(pos, dtype=np.float64)[:, None],
         error=np.asarray(c["error"], dtype=np.float64),
         localized=c["converged"].astype(bool),
+        ess=np.asarray(c["ess"], dtype=np.float64) / max(1, int(store.meta["particles"])),
         tolerance=store.meta.get("tolerance"),
         unit=unit,
     )

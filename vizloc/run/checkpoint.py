@@ -17,8 +17,10 @@ File format (``checkpoint.bin`` in the run store's folder)::
 
 The skeleton is JSON: ``{"d": type name, "f": {field: node}}`` for a dataclass of one of the
 kind's state types (:class:`StateTypes`; nothing else is ever constructed), ``{"t": [...]}`` a
-tuple, ``{"l": [...]}`` a list, ``{"a": i}`` array ``a{i}``, ``{"v": value}`` a JSON scalar
-(floats round-trip exactly, NaN and infinities included).
+tuple, ``{"l": [...]}`` a list, ``{"a": i}`` array ``a{i}``, ``{"z": i, "shape", "dtype"}`` an
+integer array that is mostly zeros (a grid: its unknown cells) stored as the flat indices
+``a{i}`` and values ``a{i+1}`` of its other cells, ``{"v": value}`` a JSON scalar (floats
+round-trip exactly, NaN and infinities included). Integer arrays are zlib-compressed.
 
 The file is written to a temporary name and renamed (optionally with fsync of the file and
 the folder), so after a crash it is the previous checkpoint or the new one, never half of one.
@@ -44,6 +46,7 @@ MAGIC = b"VZC2"
 CHECKPOINT_NAME = "checkpoint.bin"
 _CRC = struct.Struct("<I")
 _BIT_GENERATORS = ("PCG64", "PCG64DXSM", "Philox", "SFC64", "MT19937")
+SPARSE_MIN = 4096  # integer arrays at least this big are stored sparse when mostly zeros
 
 StateTypes = Mapping[str, type]  # the dataclasses a kind's state is made of, by name
 
@@ -90,6 +93,11 @@ def pack_tree(obj: Any, types: StateTypes) -> tuple[Any, list[np.ndarray]]:
 
     def node(x: Any) -> Any:
         if isinstance(x, np.ndarray):
+            if x.dtype.kind in "iu" and x.size >= SPARSE_MIN and x.size < 2**31:
+                nz = np.flatnonzero(x)
+                if nz.size * 4 < x.size:  # mostly zeros (a grid's unknown cells): indices + values
+                    arrays.extend([nz.astype(np.int32), x.reshape(-1)[nz]])
+                    return {"z": len(arrays) - 2, "shape": list(x.shape), "dtype": x.dtype.str}
             arrays.append(x)
             return {"a": len(arrays) - 1}
         if dataclasses.is_dataclass(x) and not isinstance(x, type):
@@ -117,10 +125,15 @@ def unpack_tree(skeleton: Any, arrays: Mapping[str, np.ndarray], types: StateTyp
     """Inverse of :func:`pack_tree`; arrays come back as writable copies, like a live state."""
 
     def value(n: Any) -> Any:
-        if not isinstance(n, dict) or len(n) not in (1, 2):
+        if not isinstance(n, dict) or len(n) not in (1, 2, 3):
             raise ValueError(f"bad state node {n!r:.80}")
         if "a" in n:
             return np.array(arrays[f"a{int(n['a'])}"])
+        if "z" in n:
+            i = int(n["z"])
+            out = np.zeros(int(np.prod(n["shape"])), dtype=np.dtype(n["dtype"]))
+            out[arrays[f"a{i}"]] = arrays[f"a{i + 1}"]
+            return out.reshape(n["shape"])
         if "d" in n:
             cls = types.get(n["d"])
             if cls is None:
@@ -148,7 +161,10 @@ def encode_checkpoint(ckpt: Checkpoint, types: StateTypes, key: str = "") -> byt
     }
     names = [f"a{i}" for i in range(len(arrays))]
     rec.update(zip(names, arrays, strict=True))
-    body = encode_record(rec, compress=names)
+    # integers (grid cells, their indices) compress well; the floats of scans and particles
+    # hardly at all, for most of the time zlib would take
+    packed = [name for name, a in zip(names, arrays, strict=True) if a.dtype.kind in "iub"]
+    body = encode_record(rec, compress=packed)
     return MAGIC + _CRC.pack(zlib.crc32(body)) + body
 
 

@@ -29,6 +29,7 @@ class Track:
     position: ``(T, D)`` the estimate in ``unit`` (D = 1 along a route, 2 on a SLAM map).
     error: ``(T,)`` error against the truth in ``unit``, NaN where there is none.
     localized: ``(T,)`` bool, the run said it knows where it is.
+    ess: ``(T,)`` the particles' effective sample size, as a share of the particle count.
     tolerance, unit: what counts as right, and the unit of position and error.
     """
 
@@ -36,6 +37,7 @@ class Track:
     position: np.ndarray
     error: np.ndarray
     localized: np.ndarray
+    ess: np.ndarray
     tolerance: float | None
     unit: str | None
 

@@ -7,8 +7,11 @@ Every run goes through :func:`drive`, whatever made it (``vizloc localize``, ``v
 2. before each step, ask the ``gate`` (pause, single step and cancel live there; a gate that
    returns False stops the run between two steps), then take the kind's next ``(record,
    checkpoint)`` and append the record to the run's :class:`~vizloc.run.store.RunStore`;
-3. checkpoint every ``policy.every`` steps, but at most once per ``policy.min_s`` seconds (an
-   fsync'ed checkpoint costs ~30 ms, see ``bench/checkpoint.py``), and where the run stops;
+3. checkpoint every ``policy.every`` steps from the start (the first such step once the time
+   allows it), but at most once per ``policy.min_s`` seconds (an
+   fsync'ed checkpoint of a visual run costs ~30 ms, see ``bench/checkpoint.py``) and never
+   taking more than ``policy.max_share`` of the time (a SLAM run's state holds its whole
+   map history, so its checkpoints grow with the run), and where the run stops;
 4. report each stored step to ``on_step``.
 
 A Ctrl-C between two steps checkpoints where the run stopped, marks the store
@@ -54,11 +57,14 @@ class CheckpointPolicy:
 
     every: steps between two checkpoints, at least.
     min_s: and at least this long between two [s].
+    max_share: and at least the last checkpoint's cost / max_share between two: checkpoints
+        take at most this share of the run's time.
     fsync: flush the store and the checkpoint to the disk (survives a power cut too).
     """
 
     every: int = 50
     min_s: float = 1.0
+    max_share: float = 0.05
     fsync: bool = True
 
     def __post_init__(self) -> None:
@@ -66,6 +72,8 @@ class CheckpointPolicy:
             raise ConfigError("checkpoint_every", f"must be an integer >= 1, got {self.every!r}")
         if not self.min_s >= 0:
             raise ConfigError("checkpoint_min_s", f"must be >= 0, got {self.min_s!r}")
+        if not 0 < self.max_share <= 1:
+            raise ConfigError("checkpoint_max_share", f"must be in (0, 1], got {self.max_share!r}")
 
 
 class RunInterrupted(KeyboardInterrupt):
@@ -87,6 +95,7 @@ class DriveResult:
     computed: steps computed by this drive (the store holds ``last.steps``).
     seconds, cpu_seconds: wall and CPU time of this drive [s].
     stopped: the gate stopped it before the kind ran out of steps.
+    checkpoints, checkpoint_seconds: how many checkpoints it wrote, and the wall time they took.
     """
 
     last: Checkpoint
@@ -94,6 +103,8 @@ class DriveResult:
     seconds: float
     cpu_seconds: float
     stopped: bool
+    checkpoints: int = 0
+    checkpoint_seconds: float = 0.0
 
     def timing(self) -> dict[str, float]:
         """``seconds``, ``cpu_seconds``, ``steps_per_s`` of this drive (for the metrics)."""
@@ -120,15 +131,23 @@ def drive(
     """
     key = kind.fingerprint()
 
-    def checkpoint(ckpt: Checkpoint) -> None:
+    spent = [0, 0.0]  # checkpoints written, seconds
+
+    def checkpoint(ckpt: Checkpoint) -> float:
+        """Write ``ckpt``; the seconds it took."""
+        began = time.monotonic()
         if policy.fsync:
             store.sync()  # the checkpoint never points past what the disk holds
         save_checkpoint(store.path, ckpt, kind.state_types, key, fsync=policy.fsync)
+        took = time.monotonic() - began
+        spent[0] += 1
+        spent[1] += took
+        return took
 
     started, cpu_started = time.perf_counter(), time.process_time()
     total = kind.total()
-    checkpoint(start)
-    last, saved, saved_at = start, start.steps, time.monotonic()
+    cost = checkpoint(start)
+    last, saved_at = start, time.monotonic()
     stopped = False
     steps = kind.steps(start)
     try:
@@ -143,9 +162,11 @@ def drive(
             store.append(record, compress=kind.compress)
             if on_step is not None:
                 on_step(record)
-            if last.steps - saved >= policy.every and time.monotonic() - saved_at >= policy.min_s:
-                checkpoint(last)
-                saved, saved_at = last.steps, time.monotonic()
+            wait_s = max(policy.min_s, cost / policy.max_share)
+            on_beat = (last.steps - start.steps) % policy.every == 0
+            if on_beat and time.monotonic() - saved_at >= wait_s:
+                cost = checkpoint(last)
+                saved_at = time.monotonic()
     except KeyboardInterrupt:
         steps.close()
         checkpoint(last)
@@ -160,6 +181,8 @@ def drive(
         time.perf_counter() - started,
         time.process_time() - cpu_started,
         stopped,
+        int(spent[0]),
+        float(spent[1]),
     )
 
 

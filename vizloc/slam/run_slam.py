@@ -388,14 +388,16 @@ def track_of(store: RunStore) -> Track:
     """What a SLAM run is compared on (:mod:`vizloc.run.compare`): the scan of each step, the
     estimate's map x, y, its distance to the truth in the map frame (NaN without truth)."""
     n = len(store)
-    xy, err = np.zeros((n, 2)), np.full(n, np.nan)
+    xy, err, ess = np.zeros((n, 2)), np.full(n, np.nan), np.zeros(n)
+    n_particles = max(1, int(store.meta["config"]["n_particles"]))
     for k in range(n):
         rec = store.read(k, fields=("best_pose",))
         xy[k] = np.asarray(rec["best_pose"], dtype=np.float64)[:2]
+        ess[k] = float(rec["ess"]) / n_particles
         truth = rec.get("truth_map_pose")
         if truth is not None:
             err[k] = float(np.hypot(xy[k, 0] - truth[0], xy[k, 1] - truth[1]))
-    return Track(np.arange(n), xy, err, np.ones(n, bool), COMPARE_TOLERANCE_M, "m")
+    return Track(np.arange(n), xy, err, np.ones(n, bool), ess, COMPARE_TOLERANCE_M, "m")
 
 
 FORK_FIXED = ("n_particles", "grid")  # the particle count; the grid's cells and rules
