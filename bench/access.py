@@ -100,6 +100,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--requests", type=int, default=300)
     p.add_argument("--updates", type=int, default=100)
+    p.add_argument("--readme", help="put the table between this file's bench-access markers")
     args = p.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
@@ -131,9 +132,23 @@ def main() -> None:
         ("scene update, viser socket direct", got["direct"]),
         ("scene update, through WS /viser", got["proxied"]),
     ]
-    print("| what | n | p50 ms | p95 ms |\n|---|---:|---:|---:|")
+    lines = [
+        "Produced by `python bench/access.py --readme docs/api.md` (real servers on loopback, "
+        "one run on this project's 2-core machine).",
+        "",
+        "| what | n | p50 ms | p95 ms |",
+        "|---|---:|---:|---:|",
+    ]
     for name, values in rows:
-        print(f"| {name} | {len(values)} | {pct(values, 50):.2f} | {pct(values, 95):.2f} |")
+        lines.append(f"| {name} | {len(values)} | {pct(values, 50):.2f} | {pct(values, 95):.2f} |")
+    table = "\n".join(lines) + "\n"
+    print(table)
+    if args.readme:
+        from vizloc.route.evaluate import replace_between_markers
+
+        replace_between_markers(
+            Path(args.readme), table, "<!-- bench-access:start -->", "<!-- bench-access:end -->"
+        )
 
 
 if __name__ == "__main__":

@@ -487,7 +487,7 @@ def readme_table(results: dict[str, Any]) -> str:
             f"{ate} | {r['ate_rmse_dead_reckoning_m']:.2f} m | {100 * r['map_agreement']:.1f} % / {agree} |"
         )
     out = (
-        f"Produced by `python bench/slam.py --readme docs/slam.md` (seed {seeds[0]} timed; the "
+        f"Produced by `python bench/slam.py --readme README.md` (seed {seeds[0]} timed; the "
         "spread is over the seeds named, each seed drawing both the filter's noise and the "
         "CARMEN odometry noise).\n\n" + "\n".join(rows) + "\n"
     )
