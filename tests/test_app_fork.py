@@ -10,7 +10,7 @@ from typing import Any
 
 import httpx
 import pytest
-from helpers import map_and_query, wait_status
+from helpers import map_and_query, poll, wait_status
 
 from app.settings import Settings
 from app.testing import LiveServer
@@ -109,3 +109,20 @@ def test_what_a_fork_cannot_do_is_a_422_naming_it(
     assert api.post("/api/runs/run-nope/fork", json={"step": 1}).status_code == 404
     assert api.get("/api/compare", params={"runs": "run-nope"}).status_code == 404
     assert api.get("/api/compare", params={"runs": ""}).status_code == 422
+
+
+def test_a_running_parent_forks_only_at_its_checkpointed_steps(
+    api: httpx.Client, parent: dict[str, Any]
+) -> None:
+    body = {k: parent["config"][k] for k in ("map_id", "query_id", "truth", "particles", "seed")}
+    live = api.post("/api/runs", json={**body, "delay_s": 0.15}).json()
+    url = f"/api/runs/{live['id']}"
+    poll(api, url, lambda b: b["steps"] >= 53)  # the checkpoint of step 50 is written
+    before = len(api.get("/api/runs").json())
+    res = api.post(f"{url}/fork", json={"step": 52})
+    assert res.status_code == 409 and "0 … 49" in res.json()["detail"], res.text
+    assert len(api.get("/api/runs").json()) == before  # nothing created
+    fork = api.post(f"{url}/fork", json={"step": 20}).json()
+    api.post(f"{url}/cancel")
+    done = wait_status(api, f"/api/runs/{fork['id']}", "done")
+    assert done["fork_step"] == 20 and done["steps"] == done["total"]

@@ -51,7 +51,9 @@ def _tree(folder: Path) -> dict[str, bytes]:
     return {
         str(p.relative_to(folder)): p.read_bytes()
         for p in sorted(folder.rglob("*"))
-        if p.is_file() and p.name not in ("meta.json", "metrics.json", "checkpoint.bin")
+        if p.is_file()
+        and p.name not in ("meta.json", "metrics.json", "checkpoint.bin")
+        and "checkpoints" not in p.parts
     }
 
 

@@ -27,7 +27,8 @@ from app.kinds import adapter, adapter_of
 from app.schemas import AnyRunCreate, ForkCreate, PanelsOut, RunConfigOut, RunOut
 from app.state import AppState
 from vizloc.errors import ConfigError
-from vizloc.run.driver import CheckpointPolicy
+from vizloc.run.checkpoint import checkpoint_steps
+from vizloc.run.driver import ACTIVE_STATUSES, CheckpointPolicy
 from vizloc.run.kinds import RunKind, config_view, fork_config, from_meta
 
 router = APIRouter(prefix="/api/runs", tags=["runs"])
@@ -139,12 +140,20 @@ def fork_run(body: ForkCreate, state: StateDep, row: RunRow) -> RunOut:
     """Start a fork of the run at ``step``: the run's steps ``0 … step``, then ``params`` over
     its configuration, from its exact state after ``step`` (a fork with no ``params`` is the
     run again, byte for byte). What a fork cannot change is a 422 naming it."""
-    store = state.store(row["id"])
+    store = state.store(row["id"])  # a corrupt run: 409 with the reason
     n = 0 if store is None else len(store)
     if store is None or body.step >= n:
         raise HTTPException(
             422, f"step: run {row['id']} has {n} stored steps, so it forks at 0 … {n - 1}"
         )
+    if row["status"] in ACTIVE_STATUSES:  # its steps after the newest checkpoint may be redone
+        saved = checkpoint_steps(store.path) or 0
+        if body.step >= saved:
+            raise HTTPException(
+                409,
+                f"step: run {row['id']} is {row['status']}; it forks at its checkpointed steps, "
+                f"0 … {saved - 1}, until it ends",
+            )
     try:
         fork_config(store.meta, body.params)
     except ConfigError as exc:

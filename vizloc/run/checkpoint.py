@@ -19,7 +19,8 @@ The skeleton is JSON: ``{"d": type name, "f": {field: node}}`` for a dataclass o
 kind's state types (:class:`StateTypes`; nothing else is ever constructed), ``{"t": [...]}`` a
 tuple, ``{"l": [...]}`` a list, ``{"a": i}`` array ``a{i}``, ``{"z": i, "shape", "dtype"}`` an
 integer array that is mostly zeros (a grid: its unknown cells) stored as the flat indices
-``a{i}`` and values ``a{i+1}`` of its other cells, ``{"v": value}`` a JSON scalar (floats
+``a{i}`` and values ``a{i+1}`` of its other cells (an array met twice is stored once and named
+twice), ``{"v": value}`` a JSON scalar (floats
 round-trip exactly, NaN and infinities included). Integer arrays are zlib-compressed.
 
 The file is written to a temporary name and renamed (optionally with fsync of the file and
@@ -90,16 +91,26 @@ def pack_tree(obj: Any, types: StateTypes) -> tuple[Any, list[np.ndarray]]:
     """``(skeleton, arrays)`` of a state tree (see the module docstring)."""
     arrays: list[np.ndarray] = []
     names = {cls: name for name, cls in types.items()}
+    seen: dict[int, Any] = {}  # id of an array met before → its node (stored once)
 
     def node(x: Any) -> Any:
         if isinstance(x, np.ndarray):
-            if x.dtype.kind in "iu" and x.size >= SPARSE_MIN and x.size < 2**31:
-                nz = np.flatnonzero(x)
-                if nz.size * 4 < x.size:  # mostly zeros (a grid's unknown cells): indices + values
-                    arrays.extend([nz.astype(np.int32), x.reshape(-1)[nz]])
-                    return {"z": len(arrays) - 2, "shape": list(x.shape), "dtype": x.dtype.str}
-            arrays.append(x)
-            return {"a": len(arrays) - 1}
+            if id(x) in seen:
+                return seen[id(x)]
+            seen[id(x)] = out = array_node(x)
+            return out
+        return other_node(x)
+
+    def array_node(x: np.ndarray) -> Any:
+        if x.dtype.kind in "iu" and x.size >= SPARSE_MIN and x.size < 2**31:
+            nz = np.flatnonzero(x)
+            if nz.size * 4 < x.size:  # mostly zeros (a grid's unknown cells): indices + values
+                arrays.extend([nz.astype(np.int32), x.reshape(-1)[nz]])
+                return {"z": len(arrays) - 2, "shape": list(x.shape), "dtype": x.dtype.str}
+        arrays.append(x)
+        return {"a": len(arrays) - 1}
+
+    def other_node(x: Any) -> Any:
         if dataclasses.is_dataclass(x) and not isinstance(x, type):
             name = names.get(type(x))
             if name is None:
@@ -122,18 +133,27 @@ def pack_tree(obj: Any, types: StateTypes) -> tuple[Any, list[np.ndarray]]:
 
 
 def unpack_tree(skeleton: Any, arrays: Mapping[str, np.ndarray], types: StateTypes) -> Any:
-    """Inverse of :func:`pack_tree`; arrays come back as writable copies, like a live state."""
+    """Inverse of :func:`pack_tree`; arrays come back as writable copies, like a live state
+    (one array for every node that names the same stored one, as the packed state shared it)."""
+    made: dict[tuple[str, int], np.ndarray] = {}
+
+    def array(kind: str, i: int, n: dict[str, Any]) -> np.ndarray:
+        if (kind, i) not in made:
+            if kind == "a":
+                made[kind, i] = np.array(arrays[f"a{i}"])
+            else:
+                out = np.zeros(int(np.prod(n["shape"])), dtype=np.dtype(n["dtype"]))
+                out[arrays[f"a{i}"]] = arrays[f"a{i + 1}"]
+                made[kind, i] = out.reshape(n["shape"])
+        return made[kind, i]
 
     def value(n: Any) -> Any:
         if not isinstance(n, dict) or len(n) not in (1, 2, 3):
             raise ValueError(f"bad state node {n!r:.80}")
         if "a" in n:
-            return np.array(arrays[f"a{int(n['a'])}"])
+            return array("a", int(n["a"]), n)
         if "z" in n:
-            i = int(n["z"])
-            out = np.zeros(int(np.prod(n["shape"])), dtype=np.dtype(n["dtype"]))
-            out[arrays[f"a{i}"]] = arrays[f"a{i + 1}"]
-            return out.reshape(n["shape"])
+            return array("z", int(n["z"]), n)
         if "d" in n:
             cls = types.get(n["d"])
             if cls is None:
@@ -217,6 +237,80 @@ def save_checkpoint(
         finally:
             os.close(dfd)
     return len(data)
+
+
+HISTORY_DIR = "checkpoints"
+HISTORY_MAX = 32  # checkpoints kept besides the last one, thinned by halves beyond it
+
+
+def keep_in_history(folder: str | Path, steps: int, budget_bytes: int | None = None) -> None:
+    """Keep the checkpoint just written in ``folder`` as ``checkpoints/<steps>.bin`` (a hard
+    link: the next checkpoint replaces ``checkpoint.bin`` by a rename, so this one stays).
+
+    Forks start from the nearest kept checkpoint (:func:`nearest_in_history`). At most
+    :data:`HISTORY_MAX` are kept, and at most ``budget_bytes`` of them: beyond either, every
+    other one is dropped (the first and the newest stay), so the history thins evenly.
+    """
+    folder = Path(folder)
+    hist = folder / HISTORY_DIR
+    hist.mkdir(exist_ok=True)
+    target = hist / f"{steps:09d}.bin"
+    target.unlink(missing_ok=True)
+    os.link(folder / CHECKPOINT_NAME, target)
+    kept = sorted(hist.glob("*.bin"))
+
+    def too_many(files: list[Path]) -> bool:
+        if len(files) > HISTORY_MAX:
+            return True
+        return (
+            budget_bytes is not None
+            and len(files) > 2
+            and sum(f.stat().st_size for f in files) > budget_bytes
+        )
+
+    while too_many(kept):
+        drop = kept[1:-1:2]
+        for f in drop:
+            f.unlink(missing_ok=True)
+        kept = [f for f in kept if f not in drop]
+
+
+def nearest_in_history(
+    folder: str | Path, types: StateTypes, key: str, at_most: int
+) -> Checkpoint | None:
+    """The kept checkpoint with the most steps, but at most ``at_most``, of the run with
+    fingerprint ``key`` (None when there is none; a damaged one is passed over)."""
+    hist = Path(folder) / HISTORY_DIR
+    if not hist.is_dir():
+        return None
+    candidates = []
+    for f in hist.glob("*.bin"):
+        try:
+            steps = int(f.stem)
+        except ValueError:
+            continue
+        if steps <= at_most:
+            candidates.append((steps, f))
+    for _, f in sorted(candidates, reverse=True):
+        try:
+            ckpt, stored_key = decode_checkpoint(f.read_bytes(), types, f)
+        except (OSError, InputError):
+            continue
+        if stored_key == key:
+            return ckpt
+    return None
+
+
+def checkpoint_steps(folder: str | Path) -> int | None:
+    """The step count of the checkpoint in ``folder`` (None when there is none or it is
+    damaged), read without building its state."""
+    try:
+        buf = (Path(folder) / CHECKPOINT_NAME).read_bytes()
+    except OSError:
+        return None
+    if len(buf) < 8 or buf[:4] != MAGIC or zlib.crc32(buf[8:]) != _CRC.unpack_from(buf, 4)[0]:
+        return None
+    return int(decode_record(buf[8:], fields=())["steps"])
 
 
 def load_checkpoint(

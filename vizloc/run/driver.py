@@ -14,6 +14,10 @@ Every run goes through :func:`drive`, whatever made it (``vizloc localize``, ``v
    map history, so its checkpoints grow with the run), and where the run stops;
 4. report each stored step to ``on_step``.
 
+Every checkpoint is also kept in the store's ``checkpoints/`` (a hard link, thinned to a bounded
+count and to no more disk than the steps take), so a fork at step k starts from a state near k
+instead of recomputing from step 0 (:mod:`vizloc.run.fork`).
+
 A Ctrl-C between two steps checkpoints where the run stopped, marks the store
 ``interrupted`` and raises :class:`RunInterrupted`. A run killed any other way keeps its last
 checkpoint; resuming from it (:mod:`vizloc.run.resume`) gives the steps of an uninterrupted
@@ -30,7 +34,7 @@ from pathlib import Path
 from typing import Any
 
 from vizloc.errors import ConfigError
-from vizloc.run.checkpoint import Checkpoint, save_checkpoint
+from vizloc.run.checkpoint import Checkpoint, keep_in_history, save_checkpoint
 from vizloc.run.kinds import Record, RunKind
 from vizloc.run.store import RunStore
 
@@ -139,6 +143,7 @@ def drive(
         if policy.fsync:
             store.sync()  # the checkpoint never points past what the disk holds
         save_checkpoint(store.path, ckpt, kind.state_types, key, fsync=policy.fsync)
+        keep_in_history(store.path, ckpt.steps, budget_bytes=store.disk_bytes())
         took = time.monotonic() - began
         spent[0] += 1
         spent[1] += took

@@ -2,8 +2,9 @@
 
 A fork of run P at step k holds P's steps ``0 … k`` byte for byte, and from step ``k + 1`` on
 computes with its own parameters from the exact filter and RNG state P had after step k. That
-state is P's checkpoint when it lies at or before step k + 1, else P's steps recomputed from
-step 0 with P's own parameters (from P's parent's state where P is itself a fork); every
+state is P's checkpoint nearest before step k + 1 (the last one, or one its store kept,
+:func:`vizloc.run.checkpoint.keep_in_history`) with P's steps from there recomputed to k; or
+without one, from step 0 with P's own parameters (from P's parent's state where P is itself a fork); every
 recomputed step is checked against P's stored one (a step that recomputes differently stops
 the fork: the parent was made by another vizloc).
 
@@ -23,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from vizloc.errors import ConfigError, InputError, VizlocError
-from vizloc.run.checkpoint import Checkpoint, load_checkpoint
+from vizloc.run.checkpoint import Checkpoint, load_checkpoint, nearest_in_history
 from vizloc.run.driver import CheckpointPolicy, RunInterrupted
 from vizloc.run.folder import STORE_DIR, FolderLock, complete, partial_dir
 from vizloc.run.kinds import Record, RunKind, from_meta, kind_module
@@ -49,8 +50,11 @@ def state_after(store: RunStore, run: RunKind, k: int) -> Checkpoint:
     step checked byte for byte against the stored one: from step 0, or for a fork from its
     parent's state after the steps they share (asked of the parent's folder, recursively).
     """
-    ckpt = load_checkpoint(store.path, run.state_types, run.fingerprint())
-    if ckpt is not None and ckpt.steps <= k + 1:
+    key = run.fingerprint()
+    ckpt = load_checkpoint(store.path, run.state_types, key)
+    if ckpt is None or ckpt.steps > k + 1:
+        ckpt = nearest_in_history(store.path, run.state_types, key, k + 1)
+    if ckpt is not None:
         start = ckpt
     else:
         fork = store.meta.get(FORK_KEY)
