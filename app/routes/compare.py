@@ -77,11 +77,15 @@ def compare_runs(state: AppState, ids: list[str]) -> dict[str, Any]:
             "error": _finite(t.error),
             "localized": t.localized.tolist(),
             "ess": _finite(t.ess),
+            "xy_m": [_finite(t.xy_m[:, 0]), _finite(t.xy_m[:, 1])],
+            "truth_xy_m": [_finite(t.truth_xy_m[:, 0]), _finite(t.truth_xy_m[:, 1])],
         }
         for row, t in zip(rows, tracks, strict=True)
     }
     first = tracks[0]
+    route = None if first.route_xy_m is None else [_finite(c) for c in first.route_xy_m.T]
     return {
+        "route_xy_m": route,
         "runs": out_runs,
         "differing": keys,
         "tolerance": first.tolerance,

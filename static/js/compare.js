@@ -8,6 +8,7 @@ import { stepAt, timeSeries } from "./charts.js";
 
 const $ = (sel) => document.querySelector(sel);
 const COLORS = ["#d92d20", "#2563eb", "#067647", "#f79009", "#7a5af8", "#0e9384", "#c11574", "#475467"];
+const MAX_MARKS = 5; // stretches shown per run and pair
 const params = new URLSearchParams(location.search);
 const ids = (params.get("runs") || "").split(",").filter(Boolean);
 const state = { data: null, inputs: [], index: new Map(), cursor: 0 };
@@ -33,6 +34,55 @@ function draw() {
   timeSeries($("#chart-state"), bars, state.cursor);
 }
 
+// Every run's estimate trail up to the cursor on one map (and the truth, and a visual run's
+// route), north up, scaled to fit; a dot at each run's estimate at the cursor.
+function drawMap() {
+  const d = state.data;
+  const canvas = $("#map-view");
+  const dpr = window.devicePixelRatio || 1;
+  const w = canvas.clientWidth || 400, h = canvas.clientHeight || 300;
+  canvas.width = Math.round(w * dpr); canvas.height = Math.round(h * dpr);
+  const ctx = canvas.getContext("2d");
+  ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
+  ctx.clearRect(0, 0, w, h);
+  const pts = [];
+  const add = (xs, ys) => xs.forEach((x, i) => { if (x !== null && ys[i] !== null) pts.push([x, ys[i]]); });
+  if (d.route_xy_m) add(d.route_xy_m[0], d.route_xy_m[1]);
+  for (const r of d.runs) { add(...d.series[r.id].xy_m); add(...d.series[r.id].truth_xy_m); }
+  if (!pts.length) return;
+  const xs = pts.map((p) => p[0]), ys = pts.map((p) => p[1]);
+  const [x0, x1, y0, y1] = [Math.min(...xs), Math.max(...xs), Math.min(...ys), Math.max(...ys)];
+  const scale = Math.min((w - 20) / Math.max(x1 - x0, 1e-6), (h - 20) / Math.max(y1 - y0, 1e-6));
+  const px = (x) => 10 + (x - x0) * scale, py = (y) => h - 10 - (y - y0) * scale;
+  const path = (xs2, ys2, upto, color, width, dash) => {
+    ctx.strokeStyle = color; ctx.lineWidth = width; ctx.setLineDash(dash);
+    ctx.beginPath();
+    let pen = false;
+    for (let i = 0; i < Math.min(upto, xs2.length); i++) {
+      if (xs2[i] === null || ys2[i] === null) { pen = false; continue; }
+      if (pen) ctx.lineTo(px(xs2[i]), py(ys2[i])); else ctx.moveTo(px(xs2[i]), py(ys2[i]));
+      pen = true;
+    }
+    ctx.stroke(); ctx.setLineDash([]);
+  };
+  if (d.route_xy_m) path(d.route_xy_m[0], d.route_xy_m[1], Infinity, "#c0c4cc", 4, []);
+  const input = state.inputs[state.cursor];
+  const first = d.series[d.runs[0].id];
+  const upto0 = first.align.filter((a) => a <= input).length;
+  path(first.truth_xy_m[0], first.truth_xy_m[1], upto0, "#12b76a", 2, [6, 4]);
+  d.runs.forEach((r, i) => {
+    const s = d.series[r.id];
+    const upto = s.align.filter((a) => a <= input).length;
+    const color = COLORS[i % COLORS.length];
+    path(s.xy_m[0], s.xy_m[1], upto, color, 2, []);
+    const k = upto - 1;
+    if (k >= 0 && s.xy_m[0][k] !== null) {
+      ctx.fillStyle = color;
+      ctx.beginPath(); ctx.arc(px(s.xy_m[0][k]), py(s.xy_m[1][k]), 5, 0, 2 * Math.PI); ctx.fill();
+    }
+  });
+}
+
 function showCursor() {
   const d = state.data;
   const input = state.inputs[state.cursor];
@@ -51,6 +101,7 @@ function showCursor() {
   }));
   document.body.dataset.cursor = String(input);
   draw();
+  drawMap();
 }
 
 function setCursor(i) {
@@ -92,9 +143,12 @@ function marks() {
       out.push(el("button", { class: "mark apart", "data-input": dv.first_apart, onclick: () => jumpTo(dv.first_apart) }, `${tag}: apart from input ${dv.first_apart}`));
     } else out.push(el("span", { class: "mark same" }, `${tag}: never apart by more than ${dv.tolerance} ${dv.unit || ""}`));
     for (const [who, spans] of [[dv.b, dv.b_only], [dv.a, dv.a_only]]) {
-      for (const [lo, hi] of spans.slice(0, 12)) {
+      // the longest stretches first: where one run is right for a while and the other is not
+      const longest = [...spans].sort((p, q) => (q[1] - q[0]) - (p[1] - p[0])).slice(0, MAX_MARKS);
+      for (const [lo, hi] of longest.sort((p, q) => p[0] - q[0])) {
         out.push(el("button", { class: "mark only", "data-input": lo, onclick: () => jumpTo(lo) }, `only ${name(who)} right: ${lo}–${hi}`));
       }
+      if (spans.length > MAX_MARKS) out.push(el("span", { class: "mark same" }, `(+${spans.length - MAX_MARKS} shorter)`));
     }
   }
   $("#marks").replaceChildren(...out);
@@ -122,7 +176,7 @@ async function main() {
     if (e.key === "ArrowRight") setCursor(state.cursor + 1);
     else if (e.key === "ArrowLeft") setCursor(state.cursor - 1);
   });
-  window.addEventListener("resize", draw);
+  window.addEventListener("resize", () => { draw(); drawMap(); });
   runsTable();
   marks();
   const want = Number(params.get("step") || state.inputs[0]);

@@ -257,6 +257,13 @@ def track_of(store: RunStore) -> Track:
     c = series.scalars
     unit = store.meta.get("error_unit")
     pos = c["estimate_frame"] if unit == "frames" else c["estimate_s_m"]
+    kmap = load_map(store.meta["inputs"]["map"])
+    truth_s = np.asarray(c["truth_s_m"], dtype=np.float64)
+    truth_xy = np.full((len(truth_s), 2), np.nan)
+    known = np.isfinite(truth_s)
+    if known.any():
+        truth_xy[known] = kmap.point_at(truth_s[known])
+    route = kmap.frames_xy_m[np.unique(np.linspace(0, len(kmap.frames_xy_m) - 1, 800).astype(int))]
     return Track(
         align=c["frame_index"].astype(np.int64),
         position=np.asarray(pos, dtype=np.float64)[:, None],
@@ -265,6 +272,9 @@ def track_of(store: RunStore) -> Track:
         ess=np.asarray(c["ess"], dtype=np.float64) / max(1, int(store.meta["particles"])),
         tolerance=store.meta.get("tolerance"),
         unit=unit,
+        xy_m=np.asarray(series.estimate_xy_m, dtype=np.float64),
+        truth_xy_m=truth_xy,
+        route_xy_m=np.asarray(route, dtype=np.float64),
     )
 
 

@@ -31,6 +31,9 @@ class Track:
     localized: ``(T,)`` bool, the run said it knows where it is.
     ess: ``(T,)`` the particles' effective sample size, as a share of the particle count.
     tolerance, unit: what counts as right, and the unit of position and error.
+    xy_m, truth_xy_m: ``(T, 2)`` the estimate and the truth in the local frame [m] (NaN where
+        there is no truth), to draw the runs on one map.
+    route_xy_m: ``(R, 2)`` the mapped route a visual run follows (None for a SLAM run).
     """
 
     align: np.ndarray
@@ -40,6 +43,9 @@ class Track:
     ess: np.ndarray
     tolerance: float | None
     unit: str | None
+    xy_m: np.ndarray
+    truth_xy_m: np.ndarray
+    route_xy_m: np.ndarray | None = None
 
 
 def _runs(mask: np.ndarray, steps: np.ndarray) -> list[list[int]]:

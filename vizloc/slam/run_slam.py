@@ -389,6 +389,7 @@ def track_of(store: RunStore) -> Track:
     estimate's map x, y, its distance to the truth in the map frame (NaN without truth)."""
     n = len(store)
     xy, err, ess = np.zeros((n, 2)), np.full(n, np.nan), np.zeros(n)
+    truth_xy = np.full((n, 2), np.nan)
     n_particles = max(1, int(store.meta["config"]["n_particles"]))
     for k in range(n):
         rec = store.read(k, fields=("best_pose",))
@@ -396,8 +397,11 @@ def track_of(store: RunStore) -> Track:
         ess[k] = float(rec["ess"]) / n_particles
         truth = rec.get("truth_map_pose")
         if truth is not None:
+            truth_xy[k] = truth[:2]
             err[k] = float(np.hypot(xy[k, 0] - truth[0], xy[k, 1] - truth[1]))
-    return Track(np.arange(n), xy, err, np.ones(n, bool), ess, COMPARE_TOLERANCE_M, "m")
+    return Track(
+        np.arange(n), xy, err, np.ones(n, bool), ess, COMPARE_TOLERANCE_M, "m", xy, truth_xy
+    )
 
 
 FORK_FIXED = ("n_particles", "grid")  # the particle count; the grid's cells and rules
