@@ -119,7 +119,10 @@ function runsTable() {
   const keys = d.differing;
   const metric = (r) => {
     const m = r.metrics || {};
-    if (m.fraction_within_tolerance_after_convergence != null) return `${fmt(100 * m.fraction_within_tolerance_after_convergence, 1)} % within ±${m.tolerance} ${m.error_unit}`;
+    if (m.fraction_within_tolerance != null) {
+      const conv = m.converged_at_frame == null ? "never converged" : `converged at frame ${m.converged_at_frame}`;
+      return `${fmt(100 * m.fraction_within_tolerance, 1)} % of all frames within ±${m.tolerance} ${m.error_unit} (${conv})`;
+    }
     if (m.ate_rmse_m != null) return `ATE ${fmt(m.ate_rmse_m, 3)} m`;
     return "–";
   };
