@@ -81,6 +81,7 @@ def main() -> None:
         to_k = marks[args.at] - began
         whole = marks[-1] - began
         hist = sorted((tmp / "parent" / STORE_DIR / "checkpoints").glob("*.bin"))
+        hist_mb = sum(f.stat().st_size for f in hist) / 1e6
         t0 = time.perf_counter()
         with RunStore.open(tmp / "parent" / STORE_DIR) as store:
             child, fstore, start = start_fork(store, args.at, {}, tmp / "fork-store")
@@ -99,7 +100,7 @@ def main() -> None:
         f"| the parent: {args.steps:,} steps, 1,000 particles, {args.places:,} key frames | {whole:.1f} s |",
         f"| its steps 0 … {args.at:,} as computed (what a fork without checkpoints recomputes) | {to_k:.1f} s |",
         f"| a fork at step {args.at:,}: request to its first new step | {fork_s:.2f} s = **{fork_s / to_k:.3f}** of that |",
-        f"| checkpoints the parent's store kept | {len(hist)} ({sum(f.stat().st_size for f in hist) / 1e6:.1f} MB) |",
+        f"| checkpoints the parent's store kept | {len(hist)} ({hist_mb:.1f} MB) |",
     ]
     table = "\n".join(lines) + "\n"
     print(table)

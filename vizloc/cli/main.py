@@ -4,6 +4,7 @@
     vizloc localize --map MAP_DIR QUERY [--truth FILE | --truth index] [--scorer NAME]
                     [--particles N] [--seed S] [--checkpoint-every N] -o RUN_DIR
     vizloc resume RUN_DIR [--checkpoint-every N]
+    vizloc sweep SPEC.toml -o SWEEP_DIR [--address ADDR] [--max-parallel N]
     vizloc fork RUN_DIR --step K [--config FILE.toml] [--set KEY=VALUE ...] -o NEW_RUN
     vizloc eval [--data-dir DIR] [--quick] [--markdown FILE]
     vizloc synth -o DIR
@@ -29,6 +30,7 @@ from typing import Any
 from vizloc import __version__
 from vizloc.cli import fork as cli_fork
 from vizloc.cli import slam as cli_slam
+from vizloc.cli import sweep as cli_sweep
 from vizloc.cli import synth as cli_synth
 from vizloc.errors import VizlocError
 
@@ -275,6 +277,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     cli_slam.add_parser(sub)
     cli_fork.add_parser(sub)
+    cli_sweep.add_parser(sub)
     cli_synth.add_parser(sub)
     _register_plugins(sub)
     return parser
