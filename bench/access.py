@@ -30,6 +30,7 @@ import msgspec
 import viser
 import websockets
 import zstandard
+from readme_table import emit
 
 from app.settings import Settings
 from app.testing import LiveServer, free_port
@@ -141,14 +142,7 @@ def main() -> None:
     ]
     for name, values in rows:
         lines.append(f"| {name} | {len(values)} | {pct(values, 50):.2f} | {pct(values, 95):.2f} |")
-    table = "\n".join(lines) + "\n"
-    print(table)
-    if args.readme:
-        from vizloc.route.evaluate import replace_between_markers
-
-        replace_between_markers(
-            Path(args.readme), table, "<!-- bench-access:start -->", "<!-- bench-access:end -->"
-        )
+    emit(lines, args.readme, "bench-access")
 
 
 if __name__ == "__main__":

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from readme_table import emit
 
 from vizloc.route.engine import LocalizeConfig
 from vizloc.route.filter import RouteFilterConfig
@@ -102,14 +103,7 @@ def main() -> None:
         f"| a fork at step {args.at:,}: request to its first new step | {fork_s:.2f} s = **{fork_s / to_k:.3f}** of that |",
         f"| checkpoints the parent's store kept | {len(hist)} ({hist_mb:.1f} MB) |",
     ]
-    table = "\n".join(lines) + "\n"
-    print(table)
-    if args.readme:
-        from vizloc.route.evaluate import replace_between_markers
-
-        replace_between_markers(
-            Path(args.readme), table, "<!-- bench-fork:start -->", "<!-- bench-fork:end -->"
-        )
+    emit(lines, args.readme, "bench-fork")
 
 
 if __name__ == "__main__":

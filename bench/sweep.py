@@ -22,6 +22,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from readme_table import emit
 
 from vizloc.sweep.engine import run_sweep
 from vizloc.sweep.spec import load_spec
@@ -104,14 +105,7 @@ def main() -> None:
         f"| the same with a 2-process `ProcessPoolExecutor` | {times['pool']:.1f} s: Ray **{100 * overhead:+.1f} %** | ≤ +10 % |",
         f"| the driver's peak RSS after 1 / 2 Ray sweeps | {rss['ray1']:.0f} / {rss['ray2']:.0f} MB | flat |",
     ]
-    table = "\n".join(lines) + "\n"
-    print(table)
-    if args.readme:
-        from vizloc.route.evaluate import replace_between_markers
-
-        replace_between_markers(
-            Path(args.readme), table, "<!-- bench-sweep:start -->", "<!-- bench-sweep:end -->"
-        )
+    emit(lines, args.readme, "bench-sweep")
 
 
 if __name__ == "__main__":

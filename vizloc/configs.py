@@ -13,12 +13,34 @@ dotted key, e.g. to say which parameters two runs differ in.
 from __future__ import annotations
 
 import dataclasses
+import json
+import tomllib
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any, TypeVar
 
-from vizloc.errors import ConfigError
+from vizloc.errors import ConfigError, InputError
 
 C = TypeVar("C")
+
+
+def read_table(path: str | Path) -> dict[str, Any]:
+    """The table of a parameter file: JSON (``.json``) or TOML (anything else); InputError naming
+    the file (and the line, where the parser says it) when it cannot be read or parsed."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(p, f"cannot read: {getattr(exc, 'strerror', None) or exc}") from None
+    try:
+        values = json.loads(text) if p.suffix == ".json" else tomllib.loads(text)
+    except json.JSONDecodeError as exc:
+        raise InputError(p, exc.msg, exc.lineno) from None
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(p, f"not a TOML file: {exc}") from None
+    if not isinstance(values, dict):
+        raise InputError(p, "must hold a table (object) of parameters")
+    return values
 
 
 def nested(values: Mapping[str, Any]) -> dict[str, Any]:

@@ -49,8 +49,13 @@ def run_out(row: dict[str, Any]) -> RunOut:
     )
 
 
-def _checkpoints(state: AppState) -> CheckpointPolicy:
-    return CheckpointPolicy(state.settings.checkpoint_every, state.settings.checkpoint_min_s)
+def _spec(
+    state: AppState, rid: str, make_run: Callable[[], RunKind] | None, **fields: Any
+) -> RunSpec:
+    """The job spec of run ``rid`` with the server's checkpoint policy and run worker."""
+    policy = CheckpointPolicy(state.settings.checkpoint_every, state.settings.checkpoint_min_s)
+    worker = state.settings.run_worker
+    return RunSpec(rid, state.run_dir(rid), make_run, checkpoints=policy, worker=worker, **fields)
 
 
 @router.post("", status_code=202, response_model=RunOut, responses={404: {}, 409: {}, 422: {}})
@@ -63,14 +68,7 @@ def create_run(body: AnyRunCreate, state: StateDep) -> RunOut:
     row = state.catalog.add_run(
         id=rid, kind=kind.name, status="queued", path=str(state.run_dir(rid)), **fields
     )
-    spec = RunSpec(
-        rid,
-        state.run_dir(rid),
-        make_run,
-        delay_s=body.delay_s,
-        start_paused=body.start_paused,
-        checkpoints=_checkpoints(state),
-    )
+    spec = _spec(state, rid, make_run, delay_s=body.delay_s, start_paused=body.start_paused)
     state.runner.submit_run(spec)
     return run_out(row)
 
@@ -98,15 +96,9 @@ def resume_interrupted(state: AppState, row: dict[str, Any]) -> RunOut:
         make_run = adapter_of(row).resume(state, row)
     else:
         make_run = None  # a fork: made again from its parent
-    spec = RunSpec(
-        rid,
-        state.run_dir(rid),
-        make_run,
-        delay_s=float(row["config"].get("delay_s", 0.0)),
-        resume=store is not None,
-        checkpoints=_checkpoints(state),
-        fork=_fork_of(state, row),
-        worker=state.settings.run_worker,
+    delay_s = float(row["config"].get("delay_s", 0.0))
+    spec = _spec(
+        state, rid, make_run, delay_s=delay_s, resume=store is not None, fork=_fork_of(state, row)
     )
     if not state.catalog.claim_run(
         rid, "interrupted", status="queued", error=None, metrics=None, finished_at=None
@@ -170,16 +162,8 @@ def fork_run(body: ForkCreate, state: StateDep, row: RunRow) -> RunOut:
         config=body.model_dump(),
         **kept,
     )
-    spec = RunSpec(
-        rid,
-        state.run_dir(rid),
-        None,
-        delay_s=body.delay_s,
-        start_paused=body.start_paused,
-        checkpoints=_checkpoints(state),
-        fork=ForkFrom(state.run_dir(row["id"]), body.step, dict(body.params)),
-        worker=state.settings.run_worker,
-    )
+    fork = ForkFrom(state.run_dir(row["id"]), body.step, dict(body.params))
+    spec = _spec(state, rid, None, delay_s=body.delay_s, start_paused=body.start_paused, fork=fork)
     state.runner.submit_run(spec)
     return run_out(out)
 

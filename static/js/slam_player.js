@@ -232,23 +232,11 @@ function appendStep(msg) {
   s.truth.push(msg.truth_pose ? msg.truth_pose.slice(0, 2) : null);
 }
 
-function wire() {
-  timeline.wire();
-  for (const id of ["#l-scan", "#l-particles", "#l-trails", "#l-follow", "#l-whole"]) $(id).addEventListener("change", drawMap);
-}
-
 // Start the player on the run ``run`` (GET /api/runs/{id}) with the server's ``config``.
 export async function start(run, config) {
   $("#export-tum").href = `/api/runs/${runId}/trajectory.tum`;
   $("#export-csv").href = `/api/runs/${runId}/trajectory.csv`;
   $("#export-report").hidden = true;
-  state.final.push(...config.final_statuses);
-  wire();
-  const series = await api(`/api/runs/${runId}/series`);
-  state.viserPort = config.viser_port;
-  setStatus(run);
-  state.series = series;
-  // viser stays on loopback: the app proxies its client and socket at /viser/ (same origin, same token)
-  if (config.viser_port) $("#slam-viser").src = "/viser/";
-  timeline.start();
+  for (const id of ["#l-scan", "#l-particles", "#l-trails", "#l-follow", "#l-whole"]) $(id).addEventListener("change", drawMap);
+  await timeline.begin(run, config, "#slam-viser");
 }

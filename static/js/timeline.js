@@ -157,5 +157,18 @@ export function createTimeline(state, runId, opts) {
     if (nSteps()) setCursor(Math.min(state.cursor, nSteps() - 1), { push: false });
   }
 
-  return { nSteps, setCursor, reloadStep, wire, start };
+  // What every player does first with the run (GET /api/runs/{id}) and the server's config:
+  // the statuses, the controls, the series, the status line, the embedded viser client (viser
+  // stays on loopback: the app proxies its client and socket at /viser/, same origin and token).
+  async function begin(run, config, viserFrame) {
+    final.push(...config.final_statuses);
+    wire();
+    state.series = await api(`/api/runs/${runId}/series`);
+    state.viserPort = config.viser_port;
+    setStatus(run);
+    if (config.viser_port) $(viserFrame).src = "/viser/";
+    start();
+  }
+
+  return { nSteps, setCursor, reloadStep, wire, start, begin };
 }

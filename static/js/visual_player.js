@@ -97,23 +97,11 @@ function renderStep(s, sc, particles) {
   document.body.dataset.step = String(s.step);
 }
 
-function wire() {
-  timeline.wire();
-  $("#edges").addEventListener("change", () => timeline.reloadStep());
-}
-
 // Start the player on the run ``run`` (GET /api/runs/{id}) with the server's ``config``.
 export async function start(run, config) {
   for (const [id, name] of [["#export-tum", "trajectory.tum"], ["#export-csv", "trajectory.csv"], ["#export-report", "report.html"]]) {
     $(id).href = `/api/runs/${runId}/${name}`;
   }
-  state.final.push(...config.final_statuses);
-  wire();
-  const series = await api(`/api/runs/${runId}/series`);
-  state.viserPort = config.viser_port;
-  setStatus(run);
-  state.series = series;
-  // viser stays on loopback: the app proxies its client and socket at /viser/ (same origin, same token)
-  if (config.viser_port) $("#viser").src = "/viser/";
-  timeline.start();
+  $("#edges").addEventListener("change", () => timeline.reloadStep());
+  await timeline.begin(run, config, "#viser");
 }

@@ -15,24 +15,15 @@ import argparse
 import json
 import sys
 import tomllib
-from pathlib import Path
 from typing import Any
 
-from vizloc.configs import nested
-from vizloc.errors import ConfigError, InputError
+from vizloc.configs import nested, read_table
+from vizloc.errors import ConfigError
 
 
 def read_params(config: str | None, sets: list[str]) -> dict[str, Any]:
     """The parameters of ``--config FILE`` with every ``--set KEY=VALUE`` over them."""
-    params: dict[str, Any] = {}
-    if config is not None:
-        path = Path(config)
-        try:
-            params = tomllib.loads(path.read_text(encoding="utf-8"))
-        except OSError as exc:
-            raise InputError(path, f"cannot read: {exc.strerror}") from None
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-            raise InputError(path, f"not a TOML file: {exc}") from None
+    params: dict[str, Any] = {} if config is None else read_table(config)
     for item in sets:
         key, sep, text = item.partition("=")
         if not sep or not key.strip():

@@ -18,14 +18,11 @@ that does not parse raises :class:`~vizloc.errors.InputError` naming the file.
 from __future__ import annotations
 
 import dataclasses
-import json
-import tomllib
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from vizloc.configs import apply_mapping
-from vizloc.errors import InputError
+from vizloc.configs import apply_mapping, read_table
 from vizloc.slam.pf_slam import SlamConfig
 
 # parameters that were renamed: their old names are still read (files and stores written before)
@@ -39,23 +36,7 @@ def config_from_mapping(values: Mapping[str, Any], base: SlamConfig | None = Non
 
 def load_params(path: str | Path, base: SlamConfig | None = None) -> SlamConfig:
     """Read a parameter file (see module docstring) into a :class:`SlamConfig`."""
-    path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise InputError(path, f"cannot read: {exc.strerror}") from None
-    try:
-        if path.suffix == ".json":
-            values = json.loads(text)
-        else:
-            values = tomllib.loads(text)
-    except json.JSONDecodeError as exc:
-        raise InputError(path, exc.msg, exc.lineno) from None
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(path, str(exc)) from None
-    if not isinstance(values, dict):
-        raise InputError(path, "must hold a table (object) of parameters")
-    return config_from_mapping(values, base)
+    return config_from_mapping(read_table(path), base)
 
 
 def config_to_dict(cfg: SlamConfig) -> dict[str, Any]:

@@ -40,14 +40,13 @@ parameter that does not exist, an empty grid or a missing file is an error namin
 from __future__ import annotations
 
 import itertools
-import tomllib
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from vizloc.configs import apply_mapping
-from vizloc.errors import ConfigError, InputError
+from vizloc.configs import apply_mapping, read_table
+from vizloc.errors import ConfigError
 from vizloc.io.datasets import datasets_root
 from vizloc.route.engine import LocalizeConfig
 from vizloc.route.keyframes import MapBuildConfig
@@ -216,12 +215,7 @@ def config_for(case: Case, base: Mapping[str, Any], params: Mapping[str, Any]) -
 def load_spec(path: str | Path) -> SweepSpec:
     """Read and check a sweep spec (see the module docstring); nothing runs."""
     p = Path(path)
-    try:
-        raw = tomllib.loads(p.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise InputError(p, f"cannot read: {exc.strerror}") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(p, f"not a TOML file: {exc}") from None
+    raw = read_table(p)
     for key in raw:
         if key not in TOP_KEYS:
             raise ConfigError(key, f"unknown key of a sweep spec (known: {', '.join(TOP_KEYS)})")
