@@ -10,9 +10,16 @@ Rules (issue #5, "Access"):
 A request proves the token in one of three ways:
 
 ``Authorization: Bearer <token>``   scripts, ``curl``, WebSocket clients
-``Cookie: vizloc_token_<port>=…``   the browser, after a first page load with ``?token=``
-``?token=<token>``                  once: a GET or HEAD answers 303 to the same URL without
-                                    the token and sets the cookie (HttpOnly, SameSite=Strict)
+``Cookie: vizloc_token_<port>=…``   the browser, after a first page load with ``?token=``;
+                                    taken only from a request of the dashboard's own origin
+                                    (:func:`app.security.cookie_allowed`)
+``?token=<token>``                  once, and only on a GET or HEAD of a page (not ``/api/``,
+                                    not ``/viser``): 303 to the same URL without the token,
+                                    setting the cookie (HttpOnly, SameSite=Strict)
+
+The token is compared exactly (constant time): no surrounding space, one space after
+``Bearer``. Cross-site requests and foreign ``Host`` headers are refused before this, by
+:class:`app.security.RequestGuard`.
 
 Everything else gets 401 with the reason as ``{"detail": …}`` (a WebSocket handshake too, via
 the ASGI ``websocket.http.response`` extension). :class:`TokenAuth` is a plain ASGI middleware
@@ -32,8 +39,8 @@ from typing import Any
 from urllib.parse import parse_qsl, urlencode
 
 from pydantic import SecretStr
-from starlette.requests import cookie_parser
 
+from app.security import cookie_allowed, is_page_get
 from app.settings import Settings
 
 Scope = MutableMapping[str, Any]
@@ -93,9 +100,17 @@ class TokenAuth:
 
     def check(self, scope: Scope) -> tuple[str | None, bool]:
         """``(reason, from_query)``: reason is None when the request carries the token."""
-        query = parse_qsl(bytes(scope.get("query_string", b"")).decode("latin-1"))
+        query = parse_qsl(
+            bytes(scope.get("query_string", b"")).decode("latin-1"), keep_blank_values=True
+        )
         given = [v for k, v in query if k == QUERY_KEY]
         if given:
+            if not is_page_get(scope):
+                return (
+                    "?token= is taken only on a GET of a page (it turns into a cookie): "
+                    "send 'Authorization: Bearer <token>'",
+                    True,
+                )
             if self._matches(given[-1]):
                 return None, True
             return "the token given as ?token= is wrong", True
@@ -104,13 +119,18 @@ class TokenAuth:
             scheme, _, value = auth.partition(" ")
             if scheme.lower() != "bearer":
                 return f"Authorization: expected 'Bearer <token>', got {scheme!r}", False
-            if self._matches(value.strip()):
+            if self._matches(value):
                 return None, False
             return "the bearer token is wrong", False
-        # starlette's lenient parser: another app's odd cookie on this host must not hide ours
-        cookies = cookie_parser(_header(scope, b"cookie") or "")
-        if self.cookie in cookies:
-            if self._matches(cookies[self.cookie]):
+        cookie = _cookie(_header(scope, b"cookie") or "", self.cookie)
+        if cookie is not None:
+            if not cookie_allowed(scope):
+                return (
+                    "the token cookie counts only for requests of the dashboard's own pages; "
+                    "this one comes from another origin",
+                    False,
+                )
+            if self._matches(cookie):
                 return None, False
             return "the token cookie is stale (the server has a new token): open ?token=", False
         return (
@@ -152,6 +172,17 @@ class TokenAuth:
         ]
         await send({"type": "http.response.start", "status": 303, "headers": headers})
         await send({"type": "http.response.body", "body": b""})
+
+
+def _cookie(header: str, name: str) -> str | None:
+    """The value of cookie ``name`` exactly as sent (``a=1; b=2``: pairs split at ``"; "``),
+    the last one when repeated; other apps' odd cookies on this host do not hide it."""
+    value = None
+    for pair in header.split(";"):
+        key, sep, val = pair.lstrip(" ").partition("=")
+        if sep and key == name:
+            value = val
+    return value
 
 
 def _denial(reason: str) -> tuple[list[tuple[bytes, bytes]], bytes]:

@@ -3,8 +3,9 @@
 The lifespan opens the data folder (catalogue, job runner) and, unless ``settings.viser`` is
 false, starts the viser presenter on ``127.0.0.1:settings.viser_port`` (its own thread; always
 loopback, the pages reach it through ``/viser/``, :mod:`app.viser_proxy`); at shutdown it
-cancels the jobs and stops viser. The pages in ``static/`` are served at ``/``. With a token
-(``settings.token``; required off loopback) every request passes :class:`app.auth.TokenAuth`.
+cancels the jobs and stops viser. The pages in ``static/`` are served at ``/``. Every request
+first passes :class:`app.security.RequestGuard` (``Host``, origin, security headers); with a
+token (``settings.token``; required off loopback) then :class:`app.auth.TokenAuth`.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from app.auth import TokenAuth, document_token, is_loopback
 from app.limits import install_disk_full_handler
 from app.openapi_doc import complete_openapi
 from app.routes import maps, runs, slam, sources, steps, system
+from app.security import HostPolicy, RequestGuard
 from app.settings import Settings
 from app.state import AppState, CorruptRun
 from vizloc.errors import VizlocError
@@ -49,6 +51,7 @@ def create_app(settings: Settings | None = None, demo_drive: Path | None = None)
         if settings.viser:
             from app.scene import Presenter
 
+            viser_proxy.install_gate()  # viser's port answers only the /viser proxy
             state.presenter = Presenter("127.0.0.1", settings.viser_port)
         app.state.vizloc = state
         seeder = None
@@ -90,5 +93,6 @@ def create_app(settings: Settings | None = None, demo_drive: Path | None = None)
     if settings.token is not None:
         app.add_middleware(TokenAuth, token=settings.token.get_secret_value(), port=settings.port)
         document_token(app)
+    app.add_middleware(RequestGuard, policy=HostPolicy.from_settings(settings))  # outermost
     app.mount("/", StaticFiles(directory=STATIC_DIR, html=True), name="static")
     return app

@@ -11,6 +11,9 @@ variable                 default         meaning
 ``VIZLOC_MAX_JOBS``      ``2``           map builds and runs computing at once
 ``VIZLOC_MAX_UPLOAD_MB`` ``65536``       largest accepted upload
 ``VIZLOC_TOKEN``         (none)          access token; off loopback one is generated if unset
+``VIZLOC_ALLOWED_HOSTS`` (none)          more names the ``Host`` header may carry, comma-
+                                         separated (``dash.lan,.vpn.example``: a leading dot
+                                         takes every name under it); see app.security
 =======================  ==============  ===================================================
 
 ``VIZLOC_CHECKPOINT_EVERY`` (default 50) and ``VIZLOC_CHECKPOINT_MIN_S`` (default 1.0): a run
@@ -26,9 +29,13 @@ from pathlib import Path
 from typing import Annotated, Literal
 
 from pydantic import Field, SecretStr, field_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 _TOKEN_RE = re.compile(r"[A-Za-z0-9_.~-]{16,}")
+# a DNS name (labels of letters, digits and hyphens), optionally with a leading dot
+_HOST_NAME_RE = re.compile(
+    r"\.?([a-z0-9]([a-z0-9-]{0,61}[a-z0-9])?)(\.[a-z0-9]([a-z0-9-]{0,61}[a-z0-9])?)*"
+)
 
 
 class Settings(BaseSettings):
@@ -44,6 +51,29 @@ class Settings(BaseSettings):
     max_jobs: Annotated[int, Field(ge=1, le=64)] = 2
     max_upload_mb: Annotated[int, Field(ge=1)] = 65536
     token: SecretStr | None = None
+    # names a browser may use for this dashboard besides its bound address (app.security)
+    allowed_hosts: Annotated[tuple[str, ...], NoDecode] = ()
+
+    @field_validator("allowed_hosts", mode="before")
+    @classmethod
+    def _split_hosts(cls, v: object) -> object:
+        """``"a.lan, .vpn.example"`` → ``("a.lan", ".vpn.example")`` (lower case, no port)."""
+        if isinstance(v, str):
+            v = [part for part in v.split(",") if part.strip()]
+        if isinstance(v, list | tuple):
+            out = []
+            for item in v:
+                if not isinstance(item, str):
+                    raise ValueError("a host name must be a string")
+                name = item.strip().lower().rstrip(".")
+                if not _HOST_NAME_RE.fullmatch(name) or name == ".":
+                    raise ValueError(
+                        f"{item!r} is not a host name (letters, digits, '-' and '.'; no port, "
+                        "no '*'; a leading '.' takes every name under it)"
+                    )
+                out.append(name)
+            return tuple(out)
+        return v
 
     @field_validator("token")
     @classmethod

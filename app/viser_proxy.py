@@ -12,13 +12,28 @@ and the browser's token cookie travels with both, checked by :class:`app.auth.To
 * WebSocket ``/viser`` → ``websockets`` client to ``ws://127.0.0.1:<viser port>``, offering the
   browser's subprotocols (viser checks ``viser-v<version>``) and accepting the browser with the
   one viser chose; then messages are relayed both ways until either side closes.
+
+**viser's own port refuses everyone else.** Any local user (any process of any account on the
+machine) can connect to a loopback port, so listening on 127.0.0.1 alone would let them past
+the token. :func:`install_gate` wraps the handshake of every viser server this process
+starts (viser serves files and its socket from one ``websockets`` server; the wrapper sits in
+front of viser's own ``process_request``): a request without the header
+``X-Vizloc-Proxy: <PROXY_SECRET>`` — a per-process random secret, compared in constant time,
+sent only by this proxy over loopback and never to a browser — gets 403. A browser cannot
+set that header on a WebSocket, and a page of another origin never learns it.
+
+The page's CSP (:func:`app.security.viser_csp`) names viser's inline scripts by hash.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
-from typing import Annotated
+import hmac
+import http
+import secrets
+import threading
+from typing import Annotated, Any
 
 import httpx
 import websockets
@@ -30,6 +45,7 @@ from websockets.asyncio.client import ClientConnection
 from websockets.typing import Subprotocol
 
 from app.deps import StateDep, ws_state
+from app.security import viser_csp
 
 router = APIRouter(prefix="/viser", tags=["viser"])
 
@@ -37,6 +53,55 @@ UPSTREAM_HOST = "127.0.0.1"
 MAX_MESSAGE_BYTES = 50 * 1024 * 1024  # viser's own limit (client renders can be large)
 _PASSED_HEADERS = ("content-type", "cache-control", "last-modified", "etag")
 _RESERVED_CLOSE_CODES = (1005, 1006, 1015)  # may be reported, never sent
+
+SECRET_HEADER = "X-Vizloc-Proxy"
+PROXY_SECRET = secrets.token_urlsafe(32)  # per process: this proxy is its only holder
+_GATE_LOCK = threading.Lock()
+
+
+def _is_viser(process_request: Any) -> bool:
+    return "viser_http_server" in getattr(process_request, "__qualname__", "")
+
+
+def install_gate() -> None:
+    """Make every viser server started from now on refuse requests without the secret.
+
+    viser builds its server with ``websockets.asyncio.server.serve(…,
+    process_request=viser_http_server)`` (``viser/infra/_infra.py``); ``serve`` is looked up
+    on its module at start, so the wrapper installed here sees it. Servers whose
+    ``process_request`` is not viser's are started unchanged. Idempotent.
+    """
+    import websockets.asyncio.server as ws_server
+
+    with _GATE_LOCK:
+        if getattr(ws_server.serve, "vizloc_gate", False):
+            return
+        original = ws_server.serve
+
+        def serve(*args: Any, **kwargs: Any) -> Any:
+            inner = kwargs.get("process_request")
+            if _is_viser(inner):
+                kwargs["process_request"] = _gated(inner)
+            return original(*args, **kwargs)
+
+        serve.vizloc_gate = True  # type: ignore[attr-defined]
+        ws_server.serve = serve  # type: ignore[misc,assignment]
+
+
+def _gated(inner: Any) -> Any:
+    secret = PROXY_SECRET.encode()
+
+    def gate(connection: Any, request: Any) -> Any:
+        given = request.headers.get(SECRET_HEADER)
+        if given is None or not hmac.compare_digest(given.encode("latin-1"), secret):
+            return connection.respond(
+                http.HTTPStatus.FORBIDDEN,
+                "viser is reached through the dashboard's /viser/ proxy only\n",
+            )
+        return inner(connection, request)
+
+    gate.__qualname__ = f"vizloc_gate({inner.__qualname__})"
+    return gate
 
 
 def _viser_port(state: StateDep) -> int:
@@ -69,12 +134,20 @@ async def viser_file(
     async with httpx.AsyncClient(timeout=30, verify=False, trust_env=False) as client:
         try:
             upstream = await client.get(
-                url, params=request.query_params, headers={"accept-encoding": "identity"}
+                url,
+                params=request.query_params,
+                headers={"accept-encoding": "identity", SECRET_HEADER: PROXY_SECRET},
             )
         except httpx.HTTPError as exc:
             raise HTTPException(502, f"the viser server does not answer ({exc})") from None
     passed = {k: v for k, v in upstream.headers.items() if k.lower() in _PASSED_HEADERS}
-    return Response(upstream.content, status_code=upstream.status_code, headers=passed)
+    if upstream.status_code == 404:
+        raise HTTPException(404, f"{path!r}: not a file of the viser client")
+    if upstream.status_code != 200:
+        raise HTTPException(502, f"the viser server answered {upstream.status_code}")
+    page = upstream.content if passed.get("content-type", "").startswith("text/html") else None
+    passed["content-security-policy"] = viser_csp(page)
+    return Response(upstream.content, status_code=200, headers=passed)
 
 
 @router.websocket("")
@@ -90,6 +163,7 @@ async def viser_socket(websocket: WebSocket) -> None:
         upstream = await websockets.connect(
             f"ws://{UPSTREAM_HOST}:{state.presenter.port}",
             subprotocols=offered or None,
+            additional_headers={SECRET_HEADER: PROXY_SECRET},
             max_size=MAX_MESSAGE_BYTES,
             compression=None,
             open_timeout=10,

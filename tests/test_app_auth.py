@@ -32,6 +32,7 @@ from app.main import create_app
 from app.serve import access_message
 from app.settings import Settings
 from app.testing import LiveServer, free_port
+from app.viser_proxy import PROXY_SECRET, SECRET_HEADER
 
 TOKEN = "test-token-0123456789abcdef"
 BEARER = {"Authorization": f"Bearer {TOKEN}"}
@@ -177,8 +178,50 @@ def test_a_query_token_becomes_an_http_only_strict_cookie(anon: httpx.Client) ->
 def test_wrong_credentials_get_401_with_the_reason(
     server: LiveServer, how: dict[str, Any], reason: str
 ) -> None:
-    r = httpx.get(server.url + "/api/sources", **how)
+    r = httpx.get(server.url + "/run.html", **how)
     assert r.status_code == 401 and reason in r.json()["detail"]
+
+
+@pytest.mark.parametrize(
+    ("method", "path"),
+    [
+        ("GET", "/api/sources"),
+        ("POST", "/api/runs/run-x/cancel"),
+        ("POST", "/run.html"),
+        ("DELETE", "/api/sources/src-x"),
+    ],
+)
+def test_a_query_token_counts_only_on_a_get_of_a_page(
+    server: LiveServer, method: str, path: str
+) -> None:
+    """``?token=`` is how a person opens the printed link; an API call or a POST carrying it
+    (a link planted in a page, a token left in a log) is refused even when it is right."""
+    r = httpx.request(method, server.url + path, params={"token": TOKEN})
+    assert r.status_code == 401, (method, path, r.text)
+    assert "only on a GET of a page" in r.json()["detail"]
+    assert "set-cookie" not in r.headers
+
+
+@pytest.mark.parametrize(
+    "authorization",
+    # (a trailing space never arrives: HTTP parsers strip it from every header value)
+    [f"Bearer  {TOKEN}", f"Bearer {TOKEN} x", f"Bearer \t{TOKEN}", f"Bearer {TOKEN[:-1]}"],
+)
+def test_a_bearer_token_with_extra_spaces_is_refused(
+    server: LiveServer, authorization: str
+) -> None:
+    r = httpx.get(server.url + "/api/sources", headers={"Authorization": authorization})
+    assert r.status_code == 401, authorization
+    assert r.json()["detail"] == "the bearer token is wrong"
+
+
+def test_a_token_cookie_with_a_trailing_space_is_refused(server: LiveServer) -> None:
+    """The value as sent: ``name=<token> ; other=1`` is not the token."""
+    name = cookie_name(server.settings.port)
+    r = httpx.get(server.url + "/api/sources", headers={"Cookie": f"{name}={TOKEN} ; last=1"})
+    assert r.status_code == 401 and "stale" in r.json()["detail"]
+    r = httpx.get(server.url + "/api/sources", headers={"Cookie": f"{name}={TOKEN}; last=1"})
+    assert r.status_code == 200
 
 
 def test_the_cookie_is_found_beside_other_apps_odd_cookies(server: LiveServer) -> None:
@@ -217,7 +260,7 @@ def test_the_live_socket_is_refused_without_the_token(server: LiveServer) -> Non
 
     anon, wrong, route = asyncio.run(attempts())
     assert anon[0] == 401 and "access token" in anon[1]
-    assert wrong[0] == 401 and "?token= is wrong" in wrong[1]
+    assert wrong[0] == 401 and "?token= is taken only on a GET of a page" in wrong[1]
     assert route[0] == 403  # uvicorn's answer to the route's close-before-accept (code 4404)
 
 
@@ -264,7 +307,12 @@ def test_the_viser_client_is_served_through_the_proxy_only_with_the_token(
     assert viser_port != server.settings.port
     page = api.get("/viser/")
     assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
-    direct = httpx.get(f"http://127.0.0.1:{viser_port}/", headers={"Accept-Encoding": "identity"})
+    ident = {"Accept-Encoding": "identity"}
+    direct = httpx.get(f"http://127.0.0.1:{viser_port}/", headers=ident)
+    assert direct.status_code == 403, "viser's own port must answer only the proxy"
+    direct = httpx.get(
+        f"http://127.0.0.1:{viser_port}/", headers={**ident, SECRET_HEADER: PROXY_SECRET}
+    )
     assert page.content == direct.content  # viser's own client, byte for byte
     assert b"Viser client" in page.content
     assert anon.get("/viser/").status_code == 401

@@ -133,7 +133,7 @@ def test_upload_build_run_and_scrub_in_the_browser(
         assert _trail_pixels(png_k) > _trail_pixels(png_0) + 30
         # the .viser recording plays in viser's own client (offline player)
         rec = api.get(f"/api/runs/{run_id}/recording.viser", timeout=120)
-        assert rec.status_code == 200 and rec.headers["access-control-allow-origin"] == "*"
+        assert rec.status_code == 200 and "access-control-allow-origin" not in rec.headers
         link = page.locator("#export-viser").get_attribute("href")
         assert link is not None and link.startswith(f"{server.url}/viser/?playbackPath=")
         player = browser.new_page(viewport={"width": 900, "height": 600})

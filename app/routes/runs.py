@@ -271,8 +271,8 @@ def recording(state: StateDep, row: RunRow) -> FileResponse:
     """A ``.viser`` recording of the run for viser's offline player (``?playbackPath=``).
 
     Made on first request after the run ended (a private viser server replays the steps),
-    then cached in the run folder. Sent with ``Access-Control-Allow-Origin: *`` because the
-    viser client fetches it from its own port.
+    then cached in the run folder. viser's client plays it from ``/viser/?playbackPath=`` on
+    this origin, so it needs no CORS header (another origin may not read it).
     """
     if row["status"] not in ("done", "failed", "interrupted"):
         raise HTTPException(409, f"run {row['id']} is {row['status']}: record it once it ends")
@@ -296,5 +296,4 @@ def recording(state: StateDep, row: RunRow) -> FileResponse:
         path,
         media_type="application/octet-stream",
         filename=f"{row['id']}.viser",
-        headers={"Access-Control-Allow-Origin": "*"},
     )
