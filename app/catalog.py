@@ -94,6 +94,11 @@ def _encode(fields: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+class ReferenceGone(Exception):
+    """A row could not be added: the source or map it refers to was deleted meanwhile
+    (a ``DELETE /api/sources/{id}`` racing ``POST /api/maps``); the app answers 409."""
+
+
 class Catalog:
     """Sources, maps and runs of one data folder."""
 
@@ -136,8 +141,16 @@ class Catalog:
         enc = _encode(fields)
         cols = ", ".join(enc)
         marks = ", ".join("?" for _ in enc)
-        with self._tx() as db:
-            db.execute(f"INSERT INTO {table} ({cols}) VALUES ({marks})", tuple(enc.values()))
+        try:
+            with self._tx() as db:
+                db.execute(f"INSERT INTO {table} ({cols}) VALUES ({marks})", tuple(enc.values()))
+        except sqlite3.IntegrityError as exc:
+            if "FOREIGN KEY" not in str(exc):
+                raise
+            refs = [f"{k} {fields[k]}" for k in ("source_id", "map_id", "query_id") if k in fields]
+            raise ReferenceGone(
+                f"{' / '.join(refs)}: deleted while this request was being handled"
+            ) from None
         if table == "runs":
             self._forget_runs(fields["id"])
         got = self._get(table, fields["id"])
@@ -196,9 +209,21 @@ class Catalog:
     def update_source(self, id_: str, **fields: Any) -> None:
         self._update("sources", id_, fields)
 
-    def delete_source(self, id_: str) -> None:
+    def delete_source(self, id_: str) -> list[str]:
+        """Delete source ``id_`` unless a map or run uses it: the users then, else ``[]``.
+
+        The check and the delete are one write transaction (``BEGIN IMMEDIATE``), so a map
+        or run added at the same moment either comes first (and the delete is refused) or
+        finds the source gone (:class:`ReferenceGone`).
+        """
         with self._tx() as db:
-            db.execute("DELETE FROM sources WHERE id = ?", (id_,))
+            db.execute("BEGIN IMMEDIATE")
+            maps = db.execute("SELECT id FROM maps WHERE source_id = ?", (id_,)).fetchall()
+            runs = db.execute("SELECT id FROM runs WHERE query_id = ?", (id_,)).fetchall()
+            users = [r[0] for r in maps] + [r[0] for r in runs]
+            if not users:
+                db.execute("DELETE FROM sources WHERE id = ?", (id_,))
+        return users
 
     # -- maps ------------------------------------------------------------------------------
     def add_map(self, **fields: Any) -> dict[str, Any]:
@@ -271,8 +296,9 @@ class Catalog:
         """Jobs left active by a previous process become ``interrupted``; returns how many."""
         now = time.time()
         with self._tx() as db:
-            a = db.execute(
-                "UPDATE maps SET status = 'interrupted', updated_at = ? WHERE status IN (?, ?)",
+            a = db.execute(  # an unfinished build has no map folder: no key frames either
+                "UPDATE maps SET status = 'interrupted', keyframes = 0, updated_at = ? "
+                "WHERE status IN (?, ?)",
                 (now, *ACTIVE_MAP),
             ).rowcount
             b = db.execute(

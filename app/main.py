@@ -21,15 +21,26 @@ from fastapi.staticfiles import StaticFiles
 
 from app import viser_proxy
 from app.auth import TokenAuth, document_token, is_loopback
+from app.catalog import ReferenceGone
 from app.limits import install_disk_full_handler
 from app.openapi_doc import complete_openapi
 from app.routes import maps, runs, slam, sources, steps, system
 from app.security import HostPolicy, RequestGuard
 from app.settings import Settings
 from app.state import AppState, CorruptRun
-from vizloc.errors import VizlocError
+from vizloc.errors import InputError, VizlocError
 
 STATIC_DIR = Path(__file__).resolve().parent.parent / "static"
+
+
+def public_error(exc: VizlocError) -> str:
+    """The error for a client: a bad file is named by its file name, never its server path."""
+    if isinstance(exc, InputError):
+        name = Path(exc.path).name
+        return (
+            f"{name}:{exc.line}: {exc.reason}" if exc.line is not None else f"{name}: {exc.reason}"
+        )
+    return str(exc)
 
 
 def create_app(settings: Settings | None = None, demo_drive: Path | None = None) -> FastAPI:
@@ -80,7 +91,11 @@ def create_app(settings: Settings | None = None, demo_drive: Path | None = None)
 
     @app.exception_handler(VizlocError)
     async def vizloc_error(request: Request, exc: VizlocError) -> JSONResponse:
-        return JSONResponse({"detail": str(exc)}, status_code=422)
+        return JSONResponse({"detail": public_error(exc)}, status_code=422)
+
+    @app.exception_handler(ReferenceGone)
+    async def reference_gone(request: Request, exc: ReferenceGone) -> JSONResponse:
+        return JSONResponse({"detail": str(exc)}, status_code=409)
 
     @app.exception_handler(CorruptRun)
     async def corrupt_run(request: Request, exc: CorruptRun) -> JSONResponse:

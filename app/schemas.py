@@ -1,12 +1,42 @@
-"""Request and response models of the API (pydantic)."""
+"""Request and response models of the API (pydantic).
+
+Request bodies are validated strictly (``strict=True``): an integer field takes a JSON
+integer only — ``false``, ``1.0`` and ``"1"`` are 422 naming the field (pydantic's lax mode
+read ``{"start": false}`` as 0) — a boolean takes ``true``/``false`` only; a number field
+takes integers and decimals. Ranges that depend on two fields (``start < stop``) are checked
+by model validators here; those that depend on the catalogue (``start`` within the source's
+frames) by the routes, both before anything is queued.
+"""
 
 from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Discriminator,
+    Field,
+    Tag,
+    ValidationInfo,
+    field_validator,
+)
 
 from vizloc.preprocess import TEXTURE_MIN
+
+SEED_MAX = 2**63 - 1  # the catalogue keeps the seed as a SQLite INTEGER (signed 64-bit)
+
+
+def _stop_after_start(stop: int | None, info: ValidationInfo) -> int | None:
+    """``stop`` (exclusive) must leave at least one frame after ``start`` (a 422 at ``stop``)."""
+    start = info.data.get("start")  # absent when start itself was invalid
+    if stop is not None and isinstance(start, int) and stop <= start:
+        raise ValueError(f"stop ({stop}) must be greater than start ({start}): no frame between")
+    return stop
+
+
+class _In(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
 
 
 class _Out(BaseModel):
@@ -32,10 +62,8 @@ class SourceOut(_Out):
     created_at: float
 
 
-class MapCreate(BaseModel):
+class MapCreate(_In):
     """Build a key-frame map from a source (see vizloc.keyframes.MapBuildConfig)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     source_id: str
     keyframe_spacing_m: Annotated[float, Field(gt=0)] = 1.0
@@ -48,6 +76,8 @@ class MapCreate(BaseModel):
     start: Annotated[int, Field(ge=0)] = 0
     stop: Annotated[int | None, Field(ge=1)] = None
     stride: Annotated[int, Field(ge=1)] = 1
+
+    _stop = field_validator("stop")(_stop_after_start)
 
 
 class MapOut(_Out):
@@ -63,10 +93,8 @@ class MapOut(_Out):
     updated_at: float
 
 
-class RunCreate(BaseModel):
+class RunCreate(_In):
     """Localize a query source against a map (see vizloc.engine.LocalizeConfig)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     kind: Literal["visual"] = "visual"
     map_id: str
@@ -78,7 +106,7 @@ class RunCreate(BaseModel):
     tolerance: Annotated[float | None, Field(gt=0)] = None
     scorer: str = "patch-sad"
     particles: Annotated[int, Field(ge=10, le=1_000_000)] = 2000
-    seed: Annotated[int, Field(ge=0)] = 0
+    seed: Annotated[int, Field(ge=0, le=SEED_MAX)] = 0
     start: Annotated[int, Field(ge=0)] = 0
     stop: Annotated[int | None, Field(ge=1)] = None
     stride: Annotated[int, Field(ge=1)] = 1
@@ -87,29 +115,27 @@ class RunCreate(BaseModel):
     )
     start_paused: bool = False
 
+    _stop = field_validator("stop")(_stop_after_start)
 
-class OdometryNoiseIn(BaseModel):
+
+class OdometryNoiseIn(_In):
     """Gaussian noise added to every odometry increment (for logs whose odometry is the truth)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     sigma_xy_m: Annotated[float, Field(ge=0, le=10)] = 0.0
     sigma_yaw_rad: Annotated[float, Field(ge=0, le=3.2)] = 0.0
 
 
-class SlamRunCreate(BaseModel):
+class SlamRunCreate(_In):
     """PF-SLAM over a SLAM log source (see vizloc.slam.pf_slam.SlamConfig).
 
     ``params`` is nested like ``SlamConfig`` (``{"grid": {"cell_m": 0.1}, "beta": 0.5}``), the
     same as a ``vizloc slam --params`` file; ``particles`` overrides ``params.n_particles``.
     """
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
     kind: Literal["slam"]
     source_id: str
     particles: Annotated[int, Field(ge=1, le=100_000)] = 30
-    seed: Annotated[int, Field(ge=0)] = 0
+    seed: Annotated[int, Field(ge=0, le=SEED_MAX)] = 0
     odometry_noise: OdometryNoiseIn | None = None
     max_scans: Annotated[int | None, Field(ge=1)] = None
     snapshot_every: Annotated[
@@ -222,9 +248,7 @@ class SlamStepOut(_Out):
     particles: dict[str, list[float]] | None = None
 
 
-class SceneIn(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
+class SceneIn(_In):
     run_id: str
     step: Annotated[int, Field(ge=0)]
 

@@ -404,3 +404,13 @@ def viser_csp(page: bytes | None) -> str:
         "connect-src 'self' data: blob:; worker-src 'self' blob:; media-src 'self' data: blob:; "
         "object-src 'none'; base-uri 'none'; form-action 'none'; frame-ancestors 'self'"
     )
+
+
+# -- error texts -------------------------------------------------------------------------------
+_ABSOLUTE_PATH = re.compile(r"(?<![\w.~:/-])/(?:[^\s/:'\"()]+/)+([^\s/:'\"()]+)")
+
+
+def scrub_paths(text: str | None) -> str | None:
+    """``text`` with every absolute path cut to its last part (``/srv/data/sources/src-1/
+    drive.mp4: …`` → ``drive.mp4: …``): a job's error names the file, never where it is kept."""
+    return None if text is None else _ABSOLUTE_PATH.sub(r"\1", text)

@@ -8,12 +8,22 @@ from typing import Any
 from fastapi import APIRouter, HTTPException, Response
 from fastapi.responses import FileResponse
 
-from app.catalog import new_id
+from app.catalog import ACTIVE_MAP, new_id
 from app.deps import MapRow, StateDep, not_found, validated
 from app.schemas import MapCreate, MapOut
+from app.security import scrub_paths
 from vizloc.keyframes import MapBuildConfig
 
 router = APIRouter(prefix="/api/maps", tags=["maps"])
+
+
+def map_out(row: dict[str, Any]) -> MapOut:
+    """A map row for the client: key frames only for a map that has (or is building) them,
+    the error naming files, never server paths."""
+    keep = row["status"] == "done" or row["status"] in ACTIVE_MAP
+    return MapOut(
+        **{**row, "keyframes": row["keyframes"] if keep else 0, "error": scrub_paths(row["error"])}
+    )
 
 
 def _build_config(body: MapCreate, has_track: bool) -> MapBuildConfig:
@@ -41,6 +51,12 @@ def create_map(body: MapCreate, state: StateDep) -> MapOut:
         raise not_found("source", body.source_id)
     if src["kind"] == "slam":
         raise HTTPException(422, f"source_id: source {src['id']} is a SLAM log, not a drive")
+    if body.start >= src["frames"]:
+        raise HTTPException(
+            422,
+            f"start: {body.start} is beyond the source's {src['frames']} frames "
+            f"(0..{src['frames'] - 1})",
+        )
     track = Path(src["track_path"]) if body.use_track and src["track_path"] else None
     cfg = _build_config(body, track is not None)
     mid = new_id("map")
@@ -54,23 +70,23 @@ def create_map(body: MapCreate, state: StateDep) -> MapOut:
         config=config,
     )
     state.runner.submit_map(mid, Path(src["path"]), state.map_dir(mid), cfg, track)
-    return MapOut(**row)
+    return map_out(row)
 
 
 @router.get("", response_model=list[MapOut])
 def list_maps(state: StateDep) -> list[MapOut]:
-    return [MapOut(**r) for r in state.catalog.list_maps()]
+    return [map_out(r) for r in state.catalog.list_maps()]
 
 
 @router.get("/{map_id}", response_model=MapOut, responses={404: {}})
 def get_map(row: MapRow) -> MapOut:
-    return MapOut(**row)
+    return map_out(row)
 
 
 @router.post("/{map_id}/cancel", response_model=MapOut, responses={404: {}})
 def cancel_map(state: StateDep, row: MapRow) -> MapOut:
     state.runner.cancel(row["id"])
-    return MapOut(**row)
+    return map_out(row)
 
 
 def _done(row: dict[str, Any]) -> None:

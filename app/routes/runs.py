@@ -21,11 +21,12 @@ from fastapi import APIRouter, HTTPException
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse
 
-from app.catalog import FINAL_RUN, new_id
+from app.catalog import ACTIVE_RUN, FINAL_RUN, new_id
 from app.deps import RunRow, StateDep, not_found, validated
 from app.jobs import JobError, RunSpec
 from app.routes.slam import create_slam_run
 from app.schemas import AnyRunCreate, RunCreate, RunOut, SlamRunCreate
+from app.security import scrub_paths
 from vizloc.engine import LocalizeConfig
 from vizloc.report import REPORT_NAME, write_report
 from vizloc.route_filter import RouteFilterConfig
@@ -42,7 +43,8 @@ EXPORTS = {
 
 def run_out(row: dict[str, Any]) -> RunOut:
     total = row["total"] or 0
-    return RunOut(**row, progress=row["steps"] / total if total else 0.0)
+    fields = {**row, "error": scrub_paths(row["error"])}  # a file name, never a server path
+    return RunOut(**fields, progress=row["steps"] / total if total else 0.0)
 
 
 def _spec(
@@ -98,6 +100,11 @@ def create_run(body: AnyRunCreate, state: StateDep) -> RunOut:
         raise not_found("source", body.query_id)
     if q["kind"] == "slam":
         raise HTTPException(422, f"query_id: source {q['id']} is a SLAM log, not a drive video")
+    if body.start >= q["frames"]:
+        raise HTTPException(
+            422,
+            f"start: {body.start} is beyond the query's {q['frames']} frames (0..{q['frames'] - 1})",
+        )
     rid = new_id("run")
     spec = _spec(state, body, q, rid)
     row = state.catalog.add_run(
@@ -199,10 +206,12 @@ async def step_run(state: StateDep, row: RunRow) -> RunOut:
     return await _control(state, row["id"], "step")
 
 
-@router.post("/{run_id}/cancel", response_model=RunOut, responses={404: {}})
+@router.post("/{run_id}/cancel", response_model=RunOut, responses=_CONTROL_DOC)
 async def cancel_run(state: StateDep, row: RunRow) -> RunOut:
-    """Stop the run between steps (it becomes ``interrupted`` and keeps its steps)."""
-    state.runner.cancel(row["id"])
+    """Stop the run between steps (it becomes ``interrupted`` and keeps its steps); 409 for
+    a run that is not queued, running or paused (nothing to stop)."""
+    if not state.runner.cancel(row["id"]) and row["status"] not in ACTIVE_RUN:
+        raise HTTPException(409, f"run {row['id']} is {row['status']}: nothing to cancel")
     return run_out(row)
 
 

@@ -62,7 +62,8 @@ _CHUNK = 1 << 20
 
 
 def _safe_name(name: str | None, what: str) -> str:
-    base = name or ""
+    """The plain file name ``name``, without surrounding whitespace (422 when it is not one)."""
+    base = (name or "").strip()
     if "/" in base or "\\" in base:
         raise HTTPException(422, f"{what}: {name!r} holds a path separator; give a plain file name")
     if not _NAME.match(base) or "." not in base or base.endswith("."):
@@ -134,7 +135,9 @@ def _validate(
         unzip_images(media, folder, _is_image, lambda n: _safe_name(n, "zip member"), limit_mb)
         media = folder
     try:
-        meta = probe(media)
+        # decoded through once, frame by frame (memory stays flat): a drive whose frames do
+        # not all decode is refused now, naming the first bad frame, not at its map build
+        meta = probe(media, full=True)
         if track is not None:
             load_track(track)
     except VizlocError as exc:
@@ -334,11 +337,10 @@ async def put_track(request: Request, state: StateDep, row: SourceRow, filename:
 
 @router.delete("/{source_id}", status_code=204, responses={404: {}, 409: {"description": "in use"}})
 def delete_source(state: StateDep, row: SourceRow) -> Response:
-    users = state.catalog.source_users(row["id"])
+    users = state.catalog.delete_source(row["id"])  # refused, atomically, while in use
     if users:
         raise HTTPException(409, f"source {row['id']} is used by {', '.join(users)}")
     state.forget_source(row["id"])
-    state.catalog.delete_source(row["id"])
     shutil.rmtree(state.source_dir(row["id"]), ignore_errors=True)
     return Response(status_code=204)
 
