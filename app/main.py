@@ -27,6 +27,7 @@ from app.openapi_doc import complete_openapi
 from app.routes import maps, runs, slam, sources, steps, system
 from app.security import HostPolicy, RequestGuard
 from app.settings import Settings
+from app.sockets import SocketLimit
 from app.state import AppState, CorruptRun
 from vizloc.errors import InputError, VizlocError
 
@@ -105,6 +106,10 @@ def create_app(settings: Settings | None = None, demo_drive: Path | None = None)
     complete_openapi(app)
     for module in (sources, maps, runs, steps, slam, system, viser_proxy):
         app.include_router(module.router)
+    # innermost of the three: only sockets that passed the checks count against the bound
+    app.add_middleware(
+        SocketLimit, limits={"viser": settings.max_viewers, "live": settings.max_live}
+    )
     if settings.token is not None:
         app.add_middleware(TokenAuth, token=settings.token.get_secret_value(), port=settings.port)
         document_token(app)

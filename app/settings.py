@@ -11,6 +11,8 @@ variable                 default         meaning
 ``VIZLOC_MAX_JOBS``      ``2``           map builds and runs computing at once
 ``VIZLOC_MAX_UPLOAD_MB`` ``65536``       largest accepted upload
 ``VIZLOC_TOKEN``         (none)          access token; off loopback one is generated if unset
+``VIZLOC_MAX_VIEWERS``   ``16``          open 3-D views (``/viser`` sockets); the oldest goes
+``VIZLOC_MAX_LIVE``      ``64``          open live sockets of runs; the oldest goes
 ``VIZLOC_ALLOWED_HOSTS`` (none)          more names the ``Host`` header may carry, comma-
                                          separated (``dash.lan,.vpn.example``: a leading dot
                                          takes every name under it); see app.security
@@ -50,6 +52,8 @@ class Settings(BaseSettings):
     data_dir: Path = Path("vizloc-data")
     max_jobs: Annotated[int, Field(ge=1, le=64)] = 2
     max_upload_mb: Annotated[int, Field(ge=1)] = 65536
+    max_viewers: Annotated[int, Field(ge=1, le=1024)] = 16
+    max_live: Annotated[int, Field(ge=1, le=4096)] = 64
     token: SecretStr | None = None
     # names a browser may use for this dashboard besides its bound address (app.security)
     allowed_hosts: Annotated[tuple[str, ...], NoDecode] = ()

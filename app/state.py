@@ -2,7 +2,12 @@
 
 Caches keep what is costly to open per request: loaded key-frame maps, read-only RunStores
 (a reader sees the steps a live job appends) and open frame sources (a lock each: a decoder is
-not thread-safe). Folder layout under ``data_dir``::
+not thread-safe). Each is a bounded LRU (:data:`MAX_OPEN_STORES`, :data:`MAX_MAPS`,
+:data:`MAX_SOURCES`): a store holds two file descriptors, a source its decoder's, and 500
+runs read once each would otherwise keep 1,000 descriptors open (EMFILE under
+``ulimit -n 200`` after about 90 runs, then every route failed until a restart). An evicted
+store is not closed under a request still reading it: it is a :class:`_SharedStore`, closed
+when the last reference goes (at once in CPython). Folder layout under ``data_dir``::
 
     catalog.sqlite      the catalogue (app.catalog)
     uploads/            partial uploads (removed on success or failure)
@@ -14,6 +19,7 @@ not thread-safe). Folder layout under ``data_dir``::
 from __future__ import annotations
 
 import threading
+from collections import OrderedDict
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -32,6 +38,19 @@ from vizloc.store import RunStore, StoreCorrupt
 
 if TYPE_CHECKING:
     from app.scene import Presenter
+
+
+MAX_OPEN_STORES = 64  # read-only run stores kept open (2 descriptors each)
+MAX_MAPS = 8  # loaded key-frame maps kept in memory
+MAX_SOURCES = 16  # frame sources kept open (a decoder each)
+
+
+class _SharedStore(RunStore):
+    """A read-only store the requests share: the cache may evict it while a request (a live
+    socket, a long export) still reads it, so it closes itself when the last one is done."""
+
+    def __del__(self) -> None:
+        self.close()
 
 
 class CorruptRun(VizlocError):
@@ -56,9 +75,9 @@ class AppState:
         self.runner = JobRunner(self.catalog, settings.max_jobs)
         self.presenter: Presenter | None = None
         self._lock = threading.Lock()
-        self._maps: dict[str, KeyframeMap] = {}
-        self._stores: dict[str, RunStore] = {}
-        self._sources: dict[str, tuple[FrameSource, threading.Lock]] = {}
+        self._maps: OrderedDict[str, KeyframeMap] = OrderedDict()
+        self._stores: OrderedDict[str, RunStore] = OrderedDict()
+        self._sources: OrderedDict[str, tuple[FrameSource, threading.Lock]] = OrderedDict()
         self.images = ImageCache()  # encoded grid images of SLAM steps
 
     # -- paths -----------------------------------------------------------------------------
@@ -102,7 +121,20 @@ class AppState:
             km = self._maps.get(map_id)
             if km is None:
                 km = self._maps[map_id] = load_map(self.map_dir(map_id))
+                while len(self._maps) > MAX_MAPS:
+                    self._maps.popitem(last=False)
+            else:
+                self._maps.move_to_end(map_id)
             return km
+
+    def open_counts(self) -> dict[str, int]:
+        """How many stores, maps and sources the caches hold now."""
+        with self._lock:
+            return {
+                "stores": len(self._stores),
+                "maps": len(self._maps),
+                "sources": len(self._sources),
+            }
 
     def store(self, run_id: str) -> RunStore | None:
         """The run's store opened read-only, or None before the job created it.
@@ -112,6 +144,8 @@ class AppState:
         """
         with self._lock:
             st = self._stores.get(run_id)
+            if st is not None:
+                self._stores.move_to_end(run_id)
         if st is not None:
             return st
         row = self.catalog.get_run(run_id)
@@ -121,7 +155,7 @@ class AppState:
         if not (path / "meta.json").is_file():  # RunStore.create writes it last
             return None
         try:
-            st = RunStore.open(path)
+            st = _SharedStore.open(path)
         except StoreCorrupt as exc:
             raise self.corrupt(run_id, exc) from None
         try:
@@ -132,6 +166,8 @@ class AppState:
             raise self.corrupt(run_id, exc) from None
         with self._lock:
             other = self._stores.setdefault(run_id, st)
+            while len(self._stores) > MAX_OPEN_STORES:
+                self._stores.popitem(last=False)  # closed once no request holds it
         if other is not st:  # another request opened it meanwhile
             st.close()
         return other
@@ -154,10 +190,18 @@ class AppState:
     @contextmanager
     def source(self, source_id: str, path: Path) -> Iterator[FrameSource]:
         """An open frame source, used by one request at a time."""
+        evicted = []
         with self._lock:
             entry = self._sources.get(source_id)
             if entry is None:
                 entry = self._sources[source_id] = (open_source(path), threading.Lock())
+                while len(self._sources) > MAX_SOURCES:
+                    evicted.append(self._sources.popitem(last=False)[1])
+            else:
+                self._sources.move_to_end(source_id)
+        for src, lock in evicted:  # after the request using it (a closed source reopens)
+            with lock:
+                src.close()
         with entry[1]:
             yield entry[0]
 
