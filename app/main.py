@@ -25,7 +25,7 @@ from app.catalog import ReferenceGone
 from app.limits import install_disk_full_handler
 from app.openapi_doc import complete_openapi
 from app.routes import maps, runs, slam, sources, steps, system
-from app.security import HostPolicy, RequestGuard
+from app.security import HostPolicy, RequestGuard, document_guard
 from app.settings import Settings
 from app.sockets import SocketLimit
 from app.state import AppState, CorruptRun
@@ -114,5 +114,6 @@ def create_app(settings: Settings | None = None, demo_drive: Path | None = None)
         app.add_middleware(TokenAuth, token=settings.token.get_secret_value(), port=settings.port)
         document_token(app)
     app.add_middleware(RequestGuard, policy=HostPolicy.from_settings(settings))  # outermost
+    document_guard(app)
     app.mount("/", StaticFiles(directory=STATIC_DIR, html=True), name="static")
     return app

@@ -414,3 +414,26 @@ def scrub_paths(text: str | None) -> str | None:
     """``text`` with every absolute path cut to its last part (``/srv/data/sources/src-1/
     drive.mp4: …`` → ``drive.mp4: …``): a job's error names the file, never where it is kept."""
     return None if text is None else _ABSOLUTE_PATH.sub(r"\1", text)
+
+
+def document_guard(app: Any) -> None:
+    """Add the guard's answers to ``app``'s OpenAPI schema: 400 (a Host that is not this
+    dashboard) and 403 (a request from another origin) on every operation."""
+    build = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is not None:
+            cached: dict[str, Any] = app.openapi_schema
+            return cached
+        schema: dict[str, Any] = build()
+        host = {"description": "the Host header is not this dashboard (VIZLOC_ALLOWED_HOSTS)"}
+        cross = {"description": "sent by a page of another origin (Origin / Sec-Fetch-Site)"}
+        for item in schema.get("paths", {}).values():
+            for op in item.values():
+                if isinstance(op, dict) and "responses" in op:
+                    op["responses"].setdefault("400", host)
+                    op["responses"].setdefault("403", cross)
+        app.openapi_schema = schema
+        return schema
+
+    app.openapi = openapi
