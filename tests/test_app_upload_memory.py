@@ -83,3 +83,46 @@ def test_300_mb_raw_upload_raises_server_peak_rss_by_under_a_tenth_of_the_body(
     assert listed == []
     assert list((data / "uploads").iterdir()) == []  # the rejected body was removed
     assert BODY_MB / elapsed_s > 30, f"{BODY_MB / elapsed_s:.0f} MB/s"
+
+
+DECODE_FRAMES = 600  # 640×480: 553 MB of decoded BGR frames in all
+
+
+def _h264_640(path: Path, frames: int) -> None:
+    """An H.264 mp4 of moving noise (PyAV's libx264): every frame differs."""
+    import av
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    noise = rng.integers(0, 255, (480, 640 + frames, 3), dtype=np.uint8)
+    with av.open(str(path), "w") as box:
+        st = box.add_stream("libx264", rate=30)
+        st.width, st.height, st.pix_fmt = 640, 480, "yuv420p"
+        st.options = {"preset": "ultrafast"}
+        for i in range(frames):
+            img = np.ascontiguousarray(noise[:, i : i + 640])
+            for packet in st.encode(av.VideoFrame.from_ndarray(img, format="bgr24")):
+                box.mux(packet)
+        for packet in st.encode():
+            box.mux(packet)
+
+
+def test_decoding_an_upload_on_arrival_keeps_the_server_memory_flat(
+    server: tuple[subprocess.Popen[bytes], str, Path], tmp_path: Path
+) -> None:
+    """Every frame of an upload is decoded before it is catalogued (a bad frame refuses it),
+    one frame at a time: the server's peak RSS grows by a few frames, not the drive."""
+    proc, url, _ = server
+    video = tmp_path / "long.mp4"
+    _h264_640(video, DECODE_FRAMES)
+    all_frames_mb = DECODE_FRAMES * 640 * 480 * 3 / 2**20
+    with httpx.Client(base_url=url, timeout=120) as api:
+        api.get("/api/sources")
+        before_kb = vm_kb(proc.pid, "VmHWM")
+        r = api.post("/api/sources", params={"filename": video.name}, content=video.read_bytes())
+        after_kb = vm_kb(proc.pid, "VmHWM")
+    assert r.status_code == 201, r.text
+    assert r.json()["frames"] == DECODE_FRAMES
+    growth_mb = (after_kb - before_kb) / 1024
+    print(f"peak RSS +{growth_mb:.0f} MB decoding {all_frames_mb:.0f} MB of frames")
+    assert growth_mb < all_frames_mb / 8, f"peak RSS grew {growth_mb:.0f} MB"
