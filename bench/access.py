@@ -33,6 +33,7 @@ import zstandard
 
 from app.settings import Settings
 from app.testing import LiveServer, free_port
+from app.viser_proxy import PROXY_SECRET, SECRET_HEADER
 
 TOKEN = "bench-token-0123456789abcdef"
 BEARER = {"Authorization": f"Bearer {TOKEN}"}
@@ -63,7 +64,11 @@ def labels_in(frame: bytes) -> list[str]:
 async def delivery(srv: LiveServer, viser_port: int, updates: int) -> dict[str, list[float]]:
     server = srv.app.state.vizloc.presenter.server
     proto = [websockets.Subprotocol(f"viser-v{viser.__version__}")]
-    direct = await websockets.connect(f"ws://127.0.0.1:{viser_port}", subprotocols=proto)
+    direct = await websockets.connect(  # viser's port answers only with the proxy's secret
+        f"ws://127.0.0.1:{viser_port}",
+        subprotocols=proto,
+        additional_headers={SECRET_HEADER: PROXY_SECRET},
+    )
     proxied = await websockets.connect(
         srv.url.replace("http", "ws") + "/viser", subprotocols=proto, additional_headers=BEARER
     )
@@ -121,7 +126,8 @@ def main() -> None:
                 proxied_page = timed_gets(cb, "/viser/", 30, headers={**BEARER, **ident})
             # viser's HTTP server closes every connection after one response: no keep-alive
             with httpx.Client(limits=httpx.Limits(max_keepalive_connections=0)) as cd:
-                direct_page = timed_gets(cd, f"http://127.0.0.1:{viser_port}/", 30, headers=ident)
+                gate = {**ident, SECRET_HEADER: PROXY_SECRET}
+                direct_page = timed_gets(cd, f"http://127.0.0.1:{viser_port}/", 30, headers=gate)
             got = asyncio.run(delivery(b, viser_port, args.updates))
     rows = [
         ("GET /api/sources, no token", no_token),

@@ -24,6 +24,7 @@ from app.scene import (
 )
 from app.settings import Settings
 from app.testing import LiveServer, free_port
+from app.viser_proxy import PROXY_SECRET, SECRET_HEADER
 from vizloc.engine import LocalizeConfig
 from vizloc.keyframes import KeyframeMap, MapBuildConfig, build_map
 from vizloc.route_filter import RouteFilterConfig
@@ -169,7 +170,8 @@ def test_api_reports_the_port_viser_actually_took(tmp_path: Path) -> None:
         with LiveServer(settings) as srv, httpx.Client(base_url=srv.url) as api:
             port = api.get("/api/config").json()["viser_port"]
             assert port is not None and port != taken
-            page = httpx.get(f"http://127.0.0.1:{port}/", timeout=10)
+            gate = {SECRET_HEADER: PROXY_SECRET}  # viser's port answers only the /viser proxy
+            page = httpx.get(f"http://127.0.0.1:{port}/", timeout=10, headers=gate)
             assert page.status_code == 200 and "<html" in page.text.lower()
             scene = api.put("/api/scene", json={"run_id": "run-nope", "step": 0})
             assert scene.status_code == 404
