@@ -28,7 +28,15 @@ from typing import Any
 
 import httpx
 import pytest
-from helpers import ARTIFACTS, CHROMIUM, FLAGS, map_and_query, wait_status
+from helpers import (
+    ARTIFACTS,
+    CHROMIUM,
+    FLAGS,
+    map_and_query,
+    non_background_fraction,
+    settled,
+    wait_status,
+)
 from playwright.sync_api import Browser, sync_playwright
 
 from app.settings import Settings
@@ -257,3 +265,39 @@ def test_a_dns_rebinding_name_is_refused(
             assert api.get(f"/api/runs/{run_id}").json()["status"] == "paused"
     finally:
         context.close()
+
+
+def test_the_pages_and_the_3d_view_work_under_the_csp(
+    dashboard: tuple[LiveServer, dict[str, str], str, str], chromium: Browser
+) -> None:
+    """Every page and the proxied viser client load with the CSP in force; the only refusal
+    is viser's own ``Function()`` (its Gaussian-splat sorter, unused here)."""
+    srv, headers, map_id, query_id = dashboard
+    with httpx.Client(base_url=srv.url, timeout=60, headers=headers) as api:
+        body = {"map_id": map_id, "query_id": query_id, "particles": 200, "truth": "track"}
+        run_id = api.post("/api/runs", json=body).json()["id"]
+        wait_status(api, f"/api/runs/{run_id}", "done")
+    context = chromium.new_context(viewport={"width": 1400, "height": 1000})
+    messages: list[str] = []
+    try:
+        page = context.new_page()
+        page.on("console", lambda m: messages.append(m.text))
+        page.on("pageerror", lambda e: messages.append(f"pageerror {e}"))
+        if headers:
+            page.goto(f"{srv.url}/?token={TOKEN}")
+        for path in ("/", f"/map.html?map={map_id}", f"/run.html?run={run_id}&step=5"):
+            response = page.goto(srv.url + path)
+            assert response is not None and response.status == 200, path
+            assert "script-src 'self';" in response.headers["content-security-policy"]
+        page.wait_for_selector('body[data-scene-step="5"]', timeout=30_000)
+        page.frame_locator("#viser").locator("canvas").first.wait_for(timeout=30_000)
+        png = settled(
+            page.locator("#viser").screenshot, lambda b: non_background_fraction(b) > 0.02
+        )
+        (ARTIFACTS / "security-csp-viser.png").write_bytes(png)
+        assert non_background_fraction(png) > 0.02, "the 3-D view is blank under the CSP"
+    finally:
+        context.close()
+    refused = [m for m in messages if "Content Security Policy" in m]
+    assert all("'unsafe-eval'" in m for m in refused), refused
+    assert len(refused) <= 1, refused
