@@ -11,9 +11,14 @@ from __future__ import annotations
 import asyncio
 import base64
 import hashlib
+import os
 import re
 import socket
+import subprocess
+import sys
+import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import httpx
 import pytest
@@ -80,6 +85,41 @@ def _ws(server: LiveServer, path: str) -> str:
 )
 def test_the_host_policy(bound: str, allowed: tuple[str, ...], host: str, ok: bool) -> None:
     assert HostPolicy(bound, allowed).allows(host) is ok
+
+
+def test_bound_to_every_interface_the_printed_machine_name_passes() -> None:
+    """``vizloc serve --host 0.0.0.0`` prints ``http://<host name>:<port>/``."""
+    policy = HostPolicy("0.0.0.0")
+    assert policy.allows(f"{socket.gethostname()}:8000")
+    assert not policy.allows(f"{socket.gethostname()}.evil.example")
+
+
+def test_vizloc_serve_takes_the_names_from_the_environment(tmp_path: Path) -> None:
+    port = free_port()
+    env = {**os.environ, "VIZLOC_VISER": "false", "VIZLOC_ALLOWED_HOSTS": "dash.lan"}
+    cmd = [sys.executable, "-m", "vizloc.cli", "serve", "--port", str(port)]
+    proc = subprocess.Popen(
+        [*cmd, "--data-dir", str(tmp_path / "data")],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    url = f"http://127.0.0.1:{port}/api/sources"
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            assert proc.poll() is None, "vizloc serve exited"
+            try:
+                first = httpx.get(url, headers={"Host": f"dash.lan:{port}"}, timeout=5)
+                break
+            except httpx.TransportError:
+                assert time.monotonic() < deadline, "vizloc serve did not start"
+                time.sleep(0.2)
+        assert first.status_code == 200
+        assert httpx.get(url, headers={"Host": "evil.example"}).status_code == 400
+    finally:
+        proc.terminate()
+        proc.wait(30)
 
 
 def test_allowed_hosts_come_from_the_environment_and_are_checked(
