@@ -3,8 +3,9 @@
 The lifespan opens the data folder (catalogue, job runner) and, unless ``settings.viser`` is
 false, starts the viser presenter on ``127.0.0.1:settings.viser_port`` (its own thread; always
 loopback, the pages reach it through ``/viser/``, :mod:`app.viser_proxy`); at shutdown it
-cancels the jobs and stops viser. The pages in ``static/`` are served at ``/``. With a token
-(``settings.token``; required off loopback) every request passes :class:`app.auth.TokenAuth`.
+cancels the jobs and stops viser. The pages in ``static/`` are served at ``/``. Every request
+first passes :class:`app.security.RequestGuard` (``Host``, origin, security headers); with a
+token (``settings.token``; required off loopback) then :class:`app.auth.TokenAuth`.
 """
 
 from __future__ import annotations
@@ -20,15 +21,28 @@ from fastapi.staticfiles import StaticFiles
 
 from app import viser_proxy
 from app.auth import TokenAuth, document_token, is_loopback
+from app.catalog import ReferenceGone
 from app.kinds import all_adapters
 from app.limits import install_disk_full_handler
 from app.openapi_doc import complete_openapi
 from app.routes import compare, maps, runs, sources, steps, system
+from app.security import HostPolicy, RequestGuard, document_guard
 from app.settings import Settings
+from app.sockets import SocketLimit
 from app.state import AppState, CorruptRun
-from vizloc.errors import VizlocError
+from vizloc.errors import InputError, VizlocError
 
 STATIC_DIR = Path(__file__).resolve().parent.parent / "static"
+
+
+def public_error(exc: VizlocError) -> str:
+    """The error for a client: a bad file is named by its file name, never its server path."""
+    if isinstance(exc, InputError):
+        name = Path(exc.path).name
+        return (
+            f"{name}:{exc.line}: {exc.reason}" if exc.line is not None else f"{name}: {exc.reason}"
+        )
+    return str(exc)
 
 
 def create_app(settings: Settings | None = None, demo_drive: Path | None = None) -> FastAPI:
@@ -50,6 +64,7 @@ def create_app(settings: Settings | None = None, demo_drive: Path | None = None)
         if settings.viser:
             from app.scene import Presenter
 
+            viser_proxy.install_gate()  # viser's port answers only the /viser proxy
             state.presenter = Presenter("127.0.0.1", settings.viser_port)
         app.state.vizloc = state
         seeder = None
@@ -78,7 +93,11 @@ def create_app(settings: Settings | None = None, demo_drive: Path | None = None)
 
     @app.exception_handler(VizlocError)
     async def vizloc_error(request: Request, exc: VizlocError) -> JSONResponse:
-        return JSONResponse({"detail": str(exc)}, status_code=422)
+        return JSONResponse({"detail": public_error(exc)}, status_code=422)
+
+    @app.exception_handler(ReferenceGone)
+    async def reference_gone(request: Request, exc: ReferenceGone) -> JSONResponse:
+        return JSONResponse({"detail": str(exc)}, status_code=409)
 
     @app.exception_handler(CorruptRun)
     async def corrupt_run(request: Request, exc: CorruptRun) -> JSONResponse:
@@ -90,8 +109,14 @@ def create_app(settings: Settings | None = None, demo_drive: Path | None = None)
         app.include_router(module.router)
     for kind in all_adapters():  # the routes of one run kind only
         app.include_router(kind.router)
+    # innermost of the three: only sockets that passed the checks count against the bound
+    app.add_middleware(
+        SocketLimit, limits={"viser": settings.max_viewers, "live": settings.max_live}
+    )
     if settings.token is not None:
         app.add_middleware(TokenAuth, token=settings.token.get_secret_value(), port=settings.port)
         document_token(app)
+    app.add_middleware(RequestGuard, policy=HostPolicy.from_settings(settings))  # outermost
+    document_guard(app)
     app.mount("/", StaticFiles(directory=STATIC_DIR, html=True), name="static")
     return app

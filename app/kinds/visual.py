@@ -200,6 +200,12 @@ class VisualAdapter:
             raise not_found("source", body.query_id)
         if q["kind"] == "slam":
             raise HTTPException(422, f"query_id: source {q['id']} is a SLAM log, not a drive video")
+        if body.start >= q["frames"]:
+            raise HTTPException(
+                422,
+                f"start: {body.start} is beyond the query's {q['frames']} frames "
+                f"(0..{q['frames'] - 1})",
+            )
         truth, make = self._make_run(state, body, q)
         stop = min(body.stop or q["frames"], q["frames"])
         row = {

@@ -25,6 +25,7 @@ from app.deps import RunRow, StateDep
 from app.jobs import ForkFrom, JobError, RunSpec
 from app.kinds import adapter, adapter_of
 from app.schemas import AnyRunCreate, ForkCreate, PanelsOut, RunConfigOut, RunOut
+from app.security import scrub_paths
 from app.state import AppState
 from vizloc.errors import ConfigError
 from vizloc.run.checkpoint import checkpoint_steps
@@ -44,8 +45,9 @@ EXPORTS = {
 def run_out(row: dict[str, Any]) -> RunOut:
     total = row["total"] or 0
     label, quality = adapter_of(row).headline(row)
+    fields = {**row, "error": scrub_paths(row["error"])}  # a file name, never a server path
     return RunOut(
-        **row, label=label, quality=quality, progress=row["steps"] / total if total else 0.0
+        **fields, label=label, quality=quality, progress=row["steps"] / total if total else 0.0
     )
 
 
@@ -224,10 +226,12 @@ async def step_run(state: StateDep, row: RunRow) -> RunOut:
     return await _control(state, row["id"], "step")
 
 
-@router.post("/{run_id}/cancel", response_model=RunOut, responses={404: {}})
+@router.post("/{run_id}/cancel", response_model=RunOut, responses=_CONTROL_DOC)
 async def cancel_run(state: StateDep, row: RunRow) -> RunOut:
-    """Stop the run between steps (it becomes ``interrupted`` and keeps its steps)."""
-    state.runner.cancel(row["id"])
+    """Stop the run between steps (it becomes ``interrupted`` and keeps its steps); 409 for
+    a run that is not queued, running or paused (nothing to stop)."""
+    if not state.runner.cancel(row["id"]) and row["status"] not in ACTIVE_STATUSES:
+        raise HTTPException(409, f"run {row['id']} is {row['status']}: nothing to cancel")
     return run_out(row)
 
 
@@ -274,8 +278,8 @@ def recording(state: StateDep, row: RunRow) -> FileResponse:
     """A ``.viser`` recording of the run for viser's offline player (``?playbackPath=``).
 
     Made on first request after the run ended (a private viser server replays the steps),
-    then cached in the run folder. Sent with ``Access-Control-Allow-Origin: *`` because the
-    viser client fetches it from its own port.
+    then cached in the run folder. viser's client plays it from ``/viser/?playbackPath=`` on
+    this origin, so it needs no CORS header (another origin may not read it).
     """
     if row["status"] not in ("done", "failed", "interrupted"):
         raise HTTPException(409, f"run {row['id']} is {row['status']}: record it once it ends")
@@ -292,5 +296,4 @@ def recording(state: StateDep, row: RunRow) -> FileResponse:
         path,
         media_type="application/octet-stream",
         filename=f"{row['id']}.viser",
-        headers={"Access-Control-Allow-Origin": "*"},
     )

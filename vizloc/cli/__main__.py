@@ -1,0 +1,7 @@
+"""``python -m vizloc.cli``: the same as the ``vizloc`` command."""
+
+import sys
+
+from vizloc.cli.main import main
+
+sys.exit(main())
