@@ -175,6 +175,8 @@ class StepOut(_Out):
     resampled: bool
     injected: int
     converged: bool
+    localization: Literal["searching", "localized", "lost"]
+    outside_map: bool
     truth_s_m: float | None
     truth_frame: float | None
     truth_xy_m: list[float] | None

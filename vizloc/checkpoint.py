@@ -16,7 +16,8 @@ File format (``checkpoint.bin`` in the run store's folder)::
               ``has_t``, ``rng`` (the bit generator's state dict), ``key`` (the run's
               fingerprint); arrays ``particles`` (N, 2) f8, ``log_w`` (N,) f8,
               ``floats`` (3,) f8 = w_slow, w_fast, t_s, and ``kf_mean`` (M,) f8,
-              ``kf_count`` (M,) i8 when the filter keeps them
+              ``kf_count`` (M,) i8 when the filter keeps them; scalar ``localization`` and
+              arrays ``recent`` / ``recent_top`` f8 (the localization state and its memory)
 
 The file is written to a temporary name and renamed (optionally with fsync of the file and
 the folder), so after a crash it is the previous checkpoint or the new one, never half of one.
@@ -97,6 +98,11 @@ def encode_checkpoint(ckpt: Checkpoint, key: str = "") -> bytes:
     if st.kf_mean is not None and st.kf_count is not None:
         rec["kf_mean"] = np.asarray(st.kf_mean, dtype=np.float64)
         rec["kf_count"] = np.asarray(st.kf_count, dtype=np.int64)
+    rec["localization"] = st.localization
+    for name in ("recent", "recent_top"):
+        value = getattr(st, name)
+        if value is not None:
+            rec[name] = np.asarray(value, dtype=np.float64)
     body = encode_record(rec)
     return MAGIC + _CRC.pack(zlib.crc32(body)) + body
 
@@ -123,6 +129,9 @@ def decode_checkpoint(buf: bytes, where: str | Path = "checkpoint") -> tuple[Che
             t_s=float(floats[2]) if rec["has_t"] else None,
             kf_mean=None if kf_mean is None else np.array(kf_mean),
             kf_count=None if kf_count is None else np.array(kf_count),
+            localization=str(rec.get("localization", "searching")),
+            recent=None if rec.get("recent") is None else np.array(rec["recent"]),
+            recent_top=None if rec.get("recent_top") is None else np.array(rec["recent_top"]),
         )
         ckpt = Checkpoint(int(rec["steps"]), int(rec["next_frame"]), state, dict(rec["rng"]))
         restore_rng(ckpt.rng_state)  # refuses a state numpy cannot load

@@ -45,6 +45,9 @@ class Step:
     scored_idx / scores: ``(S,)`` key frames scored this step and their K(t).
     top_idx / top_scores: ``(k,)`` best-matching key frames, best first.
     error: absolute error in the run's ``error_unit`` (frames or metres), None without truth.
+    localization: ``searching`` (no fix yet), ``localized`` or ``lost`` (a fix was lost); see
+        :mod:`vizloc.route_filter`. ``converged`` is true exactly when it is ``localized``.
+    outside_map: the estimate lies beyond one of the map's ends (the vehicle left the route).
     """
 
     step: int
@@ -68,6 +71,8 @@ class Step:
     truth_s_m: float | None = None
     truth_frame: float | None = None
     error: float | None = None
+    localization: str = "searching"
+    outside_map: bool = False
 
     def to_record(self) -> dict[str, Any]:
         """A dict for :meth:`vizloc.store.RunStore.append`."""
@@ -151,7 +156,7 @@ class OdometrySpeed:
 class LocalizeConfig:
     """Parameters of a visual localization run."""
 
-    scorer: str = "patch-sad"
+    scorer: str = "sad-ncc"
     filter: rf.RouteFilterConfig = field(default_factory=rf.RouteFilterConfig)
     fps: float | None = None
     start: int = 0
@@ -329,6 +334,8 @@ def localize_step(
         truth_s_m=truth_s,
         truth_frame=truth_frame,
         error=error,
+        localization=upd.localization,
+        outside_map=upd.outside_map,
     )
     return new_state, step
 

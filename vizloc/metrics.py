@@ -53,6 +53,8 @@ _SCALARS: tuple[tuple[str, Any, Any], ...] = (
     ("resampled", np.bool_, False),
     ("injected", np.int64, 0),
     ("converged", np.bool_, False),
+    ("localization", np.dtype("<U9"), ""),
+    ("outside_map", np.bool_, False),
     ("truth_s_m", np.float64, np.nan),
     ("truth_frame", np.float64, np.nan),
     ("error", np.float64, np.nan),
@@ -317,7 +319,9 @@ def write_trajectory_csv(
     """Write ``t_s,x_m,y_m,yaw_rad`` plus one column per ``extra_columns`` item, atomically.
 
     ``t_s`` ``(N,)``, ``xy_m`` ``(N, 2)``, ``yaw_rad`` ``(N,)``, each extra column ``(N,)``
-    (numbers or bools; NaN is written as ``nan``). Values use ``%.10g``.
+    (numbers or bools; NaN is written as ``nan``; text columns, e.g. the localization state,
+    are written as they are and may not hold a comma, a quote or a line break). Numbers use
+    ``%.10g``.
     """
     t, xy, yaw = _pose_arrays(t_s, xy_m, yaw_rad)
     names = ["t_s", "x_m", "y_m", "yaw_rad"]
@@ -329,9 +333,23 @@ def write_trajectory_csv(
         if arr.shape != t.shape:
             raise ConfigError(f"extra_columns[{name!r}]", f"must have shape {t.shape}")
         names.append(name)
-        columns.append(arr.astype(np.float64))
-    table = np.column_stack(columns) if t.size else np.zeros((0, len(names)))
-    write_text_atomic(Path(path), ",".join(names) + "\n" + _format_rows(table, "%.10g", ","))
+        if arr.dtype.kind in "UO":
+            text = arr.astype(str)
+            if any(any(ch in v for ch in ',"\n\r') for v in text.tolist()):
+                raise ConfigError(f"extra_columns[{name!r}]", 'text may not hold , " or a newline')
+            columns.append(text)
+        else:
+            columns.append(arr.astype(np.float64))
+    text_cols = [i for i, c in enumerate(columns) if c.dtype.kind == "U"]
+    if not text_cols:
+        table = np.column_stack(columns) if t.size else np.zeros((0, len(names)))
+        body = _format_rows(table, "%.10g", ",")
+    else:
+        # numbers through one format string, with "%s" in the text columns
+        fmt = ",".join("%s" if i in text_cols else "%.10g" for i in range(len(columns))) + "\n"
+        cols = [c.tolist() for c in columns]
+        body = "".join(fmt % row for row in zip(*cols, strict=True))
+    write_text_atomic(Path(path), ",".join(names) + "\n" + body)
     return Path(path)
 
 

@@ -1,28 +1,56 @@
 """Visual localization along a mapped route with a particle filter (Schlachtman 2010, §3.2.8).
 
-State of particle i: arc length along the mapped route ``s_m`` and speed ``v_mps``.
+State of particle i: arc length along the mapped route ``s_m`` and a **signed** speed
+``v_mps`` (negative = the route driven backwards). The map covers ``[s_0, s_L]``; a particle
+may stand up to ``outside_margin_kf`` key-frame spacings beyond either end ("outside the map":
+it sees no key frame) and is re-drawn from the injection proposal once it goes further, so the
+route's ends are not sinks.
 
-Initialisation (global, no position prior): ``s ~ U[0, L]``; ``v ~ v_map · exp(N(0, σ²))``
-clipped to ``[v_min, v_max]``, with ``v_map`` the reference drive's median speed.
+Initialisation (global, no position prior): ``s ~ U[s_0, s_L]``; direction ``±1`` with
+probability ``1 - reverse_fraction`` / ``reverse_fraction``; ``|v| = v_map · exp(U[ln a, ln b])``
+(log-uniform between ``speed_prior_min_rel`` and ``speed_prior_max_rel`` times ``v_map``, the
+reference drive's median speed).
 
-Motion (constant speed with noise, or an odometry speed when one is given)::
+Motion (noisy constant speed, or an odometry speed when one is given)::
 
-    v' = clip(v + N(0, σ_v² dt), v_min, v_max)      (or v' = v_odo + N(0, σ_odo²))
+    v' = v · exp(N(0, σ_log² dt)) + N(0, σ_v² dt),  |v'| ≤ v_max   (or v' = ±v_odo + N(0, σ_odo²))
     s' = s + v' dt + N(0, σ_s² dt)
+
+The additive part lets a particle slow to a stop and turn; the multiplicative part lets a fast
+one change speed at the same relative rate as a slow one.
 
 Observation: the scorer's K(t) over the scored key frames is standardised against the
 background — ``z_j = (K_j - median) / (1.4826 MAD)`` of the randomly sampled (or all) key
-frames — then interpolated at each particle's arc length. The likelihood is bounded below so a
-single bad frame cannot kill every particle::
+frames — then interpolated at each particle's arc length (``z = 0``, the background, outside
+the map). The likelihood is bounded below so a single bad frame cannot kill every particle::
 
     L_i = exp(λ (z(s_i) - z_max)) + ε
 
 Weights are kept in log space. Resampling is systematic, when ESS < ``resample_ess_fraction``·N.
-Recovery from a kidnap follows AMCL's augmented MCL (Thrun et al., Probabilistic Robotics,
-Table 8.3): ``w_slow``/``w_fast`` track the mean likelihood; at resampling a fraction
-``max(0, 1 - w_fast / w_slow)`` of the particles is drawn afresh from the uniform prior.
 
-Once converged, only the key frames under the particles (plus a random sample that keeps the
+Injection (sensor resetting, Lenser & Veloso 2000, with AMCL's ``w_slow``/``w_fast`` of Thrun
+et al., Probabilistic Robotics, Table 8.3): every step a fraction
+``clip(1 - w_fast / w_slow, inject_min_fraction, max_inject_fraction)`` of the particles (drawn
+at random) is replaced by new hypotheses: half at the key frames that match this frame best
+(``top_inject`` of them, chosen ∝ ``exp(λ z)``), half uniform over the route. A new particle's
+speed is the displacement from a random best match of one of the last ``speed_history`` frames
+(so a hypothesis starts with the speed the matches imply, in either direction), or a draw from
+the initial prior. New particles take the mean weight.
+
+Localization state, from evidence that differs on and off the map (not from the spread alone):
+
+* ``mass``: the weight within ``converged_radius_kf`` spacings of the estimate;
+* ``fit``: the mean over the last ``agree_frames`` steps of z at the estimate — how far the
+  frame's match at the estimate stands out of the background distribution of K;
+* ``agree``: over those steps the estimate moved like one vehicle (every past estimate within
+  ``agree_radius_kf`` spacings of the straight line through the current estimate at the
+  weighted mean speed).
+
+``localized`` when ``mass ≥ converged_mass``, ``fit ≥ fit_min_z``, the steps agree and the
+estimate is on the map; otherwise ``searching`` before the first fix and ``lost`` after one.
+``outside_map`` says the estimate lies beyond one of the map's ends.
+
+Once localized, only the key frames under the particles (plus a random sample that keeps the
 background statistics honest) are scored, so the cost per frame stops growing with the map.
 """
 
@@ -35,16 +63,21 @@ import numpy as np
 from vizloc import pf
 from vizloc.errors import ConfigError
 
+STATES = ("searching", "localized", "lost")
+
 
 @dataclass(frozen=True)
 class RouteFilterConfig:
     """Parameters of the route particle filter (speeds relative to the map drive's ``v_map``).
 
     particles: number of particles N.
-    speed_min_rel, speed_max_rel: speed bounds, as multiples of ``v_map``.
-    speed_prior_sigma_log: the initial speed is ``v_map · exp(N(0, σ²))`` (log-normal about the
-        reference drive's speed: a vehicle on the same route tends to drive at a like speed).
-    speed_noise_rel: σ_v of the speed random walk, multiples of ``v_map`` per √s.
+    speed_max_rel: bound on ``|v|``, as a multiple of ``v_map``.
+    speed_prior_min_rel, speed_prior_max_rel: the initial ``|v|`` is log-uniform in this range
+        (multiples of ``v_map``).
+    reverse_fraction: share of the initial (and uniformly injected) particles driving the
+        route backwards.
+    speed_noise_rel: σ_v of the additive speed random walk, multiples of ``v_map`` per √s.
+    speed_noise_log: σ_log of the multiplicative speed random walk, per √s.
     resample_speed_jitter_log: at resampling, the second and later copies of a particle get
         their speed multiplied by ``exp(N(0, σ²))``.
     keyframe_mean_alpha, keyframe_mean_min_count: each key frame's running mean score over the
@@ -57,22 +90,29 @@ class RouteFilterConfig:
     likelihood_floor: ε, the floor of every particle's likelihood.
     resample_ess_fraction: resample when ESS < this · N.
     alpha_slow, alpha_fast: AMCL averaging rates of the mean likelihood.
-    max_inject_fraction: cap on the particles re-drawn per resampling.
-    converged_radius_kf: the filter calls itself converged when ``converged_mass`` of the weight
-        lies within this many key-frame spacings of the estimate.
-    converged_mass: see above.
-    subset_margin_kf: once converged, score key frames within the particle range ± this margin.
+    inject_min_fraction, max_inject_fraction: bounds of the share of particles re-drawn per step.
+    top_inject: best-matching key frames the data-driven half of the injection draws from.
+    speed_history: past frames whose best matches give an injected particle its speed.
+    outside_margin_kf: how far beyond the map's ends (key-frame spacings) a particle lives on.
+    converged_radius_kf: radius of the mode's neighbourhood, key-frame spacings.
+    converged_mass: weight that must lie in it for ``localized``.
+    fit_min_z: mean z at the estimate over the agreement window needed for ``localized``.
+    agree_frames: steps in the agreement window (1 = the current step only).
+    agree_radius_kf: tolerance of the agreement test, key-frame spacings.
+    subset_margin_kf: once localized, score key frames within the particle range ± this margin.
     subset_random: and this many random key frames besides.
     top_k: best-matching key frames recorded per step.
     """
 
     particles: int = 2000
-    speed_min_rel: float = 0.0
-    speed_max_rel: float = 2.5
-    speed_prior_sigma_log: float = 0.15
-    speed_noise_rel: float = 0.03
+    speed_max_rel: float = 5.0
+    speed_prior_min_rel: float = 0.3
+    speed_prior_max_rel: float = 4.0
+    reverse_fraction: float = 0.5
+    speed_noise_rel: float = 0.01
+    speed_noise_log: float = 0.01
     resample_speed_jitter_log: float = 0.05
-    keyframe_mean_alpha: float = 0.01
+    keyframe_mean_alpha: float = 0.03
     keyframe_mean_min_count: int = 5
     position_noise_kf: float = 0.3
     odometry_noise_rel: float = 0.05
@@ -81,9 +121,16 @@ class RouteFilterConfig:
     resample_ess_fraction: float = 0.5
     alpha_slow: float = 0.02
     alpha_fast: float = 0.3
+    inject_min_fraction: float = 0.02
     max_inject_fraction: float = 0.1
+    top_inject: int = 10
+    speed_history: int = 3
+    outside_margin_kf: float = 5.0
     converged_radius_kf: float = 3.0
     converged_mass: float = 0.6
+    fit_min_z: float = 2.0
+    agree_frames: int = 5
+    agree_radius_kf: float = 3.0
     subset_margin_kf: float = 10.0
     subset_random: int = 64
     top_k: int = 5
@@ -91,20 +138,43 @@ class RouteFilterConfig:
     def validate(self) -> None:
         checks = [
             ("particles", 10 <= self.particles <= 1_000_000, "must be in [10, 1e6]"),
-            ("speed_min_rel", self.speed_min_rel >= 0, "must be >= 0"),
-            ("speed_max_rel", self.speed_max_rel > self.speed_min_rel, "must exceed speed_min_rel"),
+            ("speed_max_rel", self.speed_max_rel > 0, "must be > 0"),
+            (
+                "speed_prior_min_rel",
+                0 < self.speed_prior_min_rel <= self.speed_prior_max_rel,
+                "need 0 < speed_prior_min_rel <= speed_prior_max_rel",
+            ),
+            (
+                "speed_prior_max_rel",
+                self.speed_prior_max_rel <= self.speed_max_rel,
+                "must be <= speed_max_rel",
+            ),
+            ("reverse_fraction", 0 <= self.reverse_fraction <= 1, "must be in [0, 1]"),
             ("speed_noise_rel", self.speed_noise_rel >= 0, "must be >= 0"),
+            ("speed_noise_log", self.speed_noise_log >= 0, "must be >= 0"),
             ("position_noise_kf", self.position_noise_kf >= 0, "must be >= 0"),
+            ("odometry_noise_rel", self.odometry_noise_rel >= 0, "must be >= 0"),
             ("likelihood_lambda", self.likelihood_lambda > 0, "must be > 0"),
             ("likelihood_floor", 0 < self.likelihood_floor < 1, "must be in (0, 1)"),
             ("resample_ess_fraction", 0 < self.resample_ess_fraction <= 1, "must be in (0, 1]"),
             ("alpha_slow", 0 < self.alpha_slow < self.alpha_fast <= 1, "need 0 < slow < fast ≤ 1"),
             ("max_inject_fraction", 0 <= self.max_inject_fraction <= 1, "must be in [0, 1]"),
+            (
+                "inject_min_fraction",
+                0 <= self.inject_min_fraction <= self.max_inject_fraction,
+                "must be in [0, max_inject_fraction]",
+            ),
+            ("top_inject", self.top_inject >= 1, "must be >= 1"),
+            ("speed_history", self.speed_history >= 1, "must be >= 1"),
+            ("outside_margin_kf", self.outside_margin_kf >= 0, "must be >= 0"),
             ("converged_mass", 0 < self.converged_mass <= 1, "must be in (0, 1]"),
             ("converged_radius_kf", self.converged_radius_kf > 0, "must be > 0"),
+            ("agree_frames", self.agree_frames >= 1, "must be >= 1"),
+            ("agree_radius_kf", self.agree_radius_kf > 0, "must be > 0"),
             ("subset_random", self.subset_random >= 8, "must be >= 8"),
             ("top_k", self.top_k >= 1, "must be >= 1"),
             ("keyframe_mean_alpha", 0 <= self.keyframe_mean_alpha <= 1, "must be in [0, 1]"),
+            ("keyframe_mean_min_count", self.keyframe_mean_min_count >= 0, "must be >= 0"),
             ("resample_speed_jitter_log", self.resample_speed_jitter_log >= 0, "must be >= 0"),
         ]
         for name, ok, msg in checks:
@@ -131,16 +201,25 @@ class RouteModel:
 
 @dataclass(frozen=True)
 class FilterState:
-    """The filter between steps. Arrays are never modified in place after construction."""
+    """The filter between steps. Arrays are never modified in place after construction.
 
-    particles: np.ndarray  # (N, 2) float64: s_m, v_mps
+    recent: ``(agree_frames, 3)`` rows ``(t_s, estimate_s_m, z at the estimate)`` of the last
+        steps, oldest first, NaN before the first ones.
+    recent_top: ``(speed_history, 1 + top_inject)`` rows ``(t_s, s_m of the best matches…)``
+        of the last frames, oldest first, NaN where unknown.
+    """
+
+    particles: np.ndarray  # (N, 2) float64: s_m, v_mps (signed)
     log_w: np.ndarray  # (N,) float64, normalised
     w_slow: float
     w_fast: float
-    converged: bool
+    converged: bool  # True exactly when ``localization == "localized"``
     t_s: float | None  # time of the last processed frame
     kf_mean: np.ndarray | None = None  # (M,) running mean K of each key frame
     kf_count: np.ndarray | None = None  # (M,) how many query frames scored it
+    localization: str = "searching"
+    recent: np.ndarray | None = None
+    recent_top: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -155,22 +234,35 @@ class Update:
     converged: bool
     mean_likelihood: float
     log_w: np.ndarray  # (N,) normalised log weights after the update, before resampling
+    localization: str = "searching"
+    outside_map: bool = False
+    mass: float = 0.0
+    fit_z: float = float("nan")
+    speed_mps: float = 0.0
+
+
+def _prior_speeds(
+    n: int, model: RouteModel, cfg: RouteFilterConfig, rng: np.random.Generator
+) -> np.ndarray:
+    """``(n,)`` signed speeds from the initial prior (log-uniform magnitude, either direction)."""
+    lo, hi = np.log(cfg.speed_prior_min_rel), np.log(cfg.speed_prior_max_rel)
+    mag = model.nominal_speed_mps * np.exp(rng.uniform(lo, hi, n))
+    sign = np.where(rng.random(n) < cfg.reverse_fraction, -1.0, 1.0)
+    return sign * mag
 
 
 def _uniform_particles(
     n: int, model: RouteModel, cfg: RouteFilterConfig, rng: np.random.Generator
 ) -> np.ndarray:
-    v_map = model.nominal_speed_mps
     s = rng.uniform(model.start_m, model.end_m, n)
-    v = v_map * np.exp(rng.normal(0.0, cfg.speed_prior_sigma_log, n))
-    v = np.clip(v, cfg.speed_min_rel * v_map, cfg.speed_max_rel * v_map)
-    return np.stack([s, v], axis=1)
+    return np.stack([s, _prior_speeds(n, model, cfg, rng)], axis=1)
 
 
 def init_state(model: RouteModel, cfg: RouteFilterConfig, rng: np.random.Generator) -> FilterState:
-    """Global initialisation: particles uniform over the whole route, equal weights."""
+    """Global initialisation: particles uniform over the whole route, both directions."""
     cfg.validate()
     n = cfg.particles
+    m = model.keyframe_s_m.shape[0]
     return FilterState(
         particles=_uniform_particles(n, model, cfg, rng),
         log_w=np.full(n, -np.log(n)),
@@ -178,9 +270,16 @@ def init_state(model: RouteModel, cfg: RouteFilterConfig, rng: np.random.Generat
         w_fast=0.0,
         converged=False,
         t_s=None,
-        kf_mean=np.zeros(model.keyframe_s_m.shape[0]),
-        kf_count=np.zeros(model.keyframe_s_m.shape[0], dtype=np.int64),
+        kf_mean=np.zeros(m),
+        kf_count=np.zeros(m, dtype=np.int64),
+        localization="searching",
+        recent=np.full((cfg.agree_frames, 3), np.nan),
+        recent_top=np.full((cfg.speed_history, 1 + cfg.top_inject), np.nan),
     )
+
+
+def _margin_m(model: RouteModel, cfg: RouteFilterConfig) -> float:
+    return cfg.outside_margin_kf * model.keyframe_spacing_m
 
 
 def predict(
@@ -191,21 +290,37 @@ def predict(
     rng: np.random.Generator,
     odometry_speed_mps: float | None = None,
 ) -> np.ndarray:
-    """Motion model: the propagated particles ``(N, 2)`` (a new array)."""
+    """Motion model: the propagated particles ``(N, 2)`` (a new array).
+
+    Particles that end up more than ``outside_margin_kf`` spacings beyond an end of the map are
+    re-drawn uniformly over the route (they are no hypothesis about the map any more).
+    """
     v_map = model.nominal_speed_mps
     n = state.particles.shape[0]
     dt = max(float(dt_s), 0.0)
     s = state.particles[:, 0]
     v = state.particles[:, 1]
     if odometry_speed_mps is not None:
-        v_new = odometry_speed_mps + rng.normal(0.0, cfg.odometry_noise_rel * v_map, n)
+        direction = np.where(v < 0, -1.0, 1.0)
+        v_new = direction * abs(odometry_speed_mps) + rng.normal(
+            0.0, cfg.odometry_noise_rel * v_map, n
+        )
     else:
-        v_new = v + rng.normal(0.0, cfg.speed_noise_rel * v_map * np.sqrt(dt), n)
-    v_new = np.clip(v_new, cfg.speed_min_rel * v_map, cfg.speed_max_rel * v_map)
+        root_dt = np.sqrt(dt)
+        v_new = v * np.exp(rng.normal(0.0, cfg.speed_noise_log * root_dt, n)) + rng.normal(
+            0.0, cfg.speed_noise_rel * v_map * root_dt, n
+        )
+    v_max = cfg.speed_max_rel * v_map
+    v_new = np.clip(v_new, -v_max, v_max)
     sigma_s = cfg.position_noise_kf * model.keyframe_spacing_m * np.sqrt(dt)
     s_new = s + v_new * dt + rng.normal(0.0, 1.0, n) * sigma_s
-    s_new = np.clip(s_new, model.start_m, model.end_m)
-    return np.stack([s_new, v_new], axis=1)
+    margin = _margin_m(model, cfg)
+    gone = (s_new < model.start_m - margin) | (s_new > model.end_m + margin)
+    out = np.stack([s_new, v_new], axis=1)
+    n_gone = int(np.count_nonzero(gone))
+    if n_gone:
+        out[gone] = _uniform_particles(n_gone, model, cfg, rng)
+    return out
 
 
 def keyframe_normalise(
@@ -234,11 +349,29 @@ def keyframe_normalise(
 def standard_scores(scores: np.ndarray, background: np.ndarray) -> np.ndarray:
     """``(S,)`` z-scores of K against the background sample (median / 1.4826·MAD)."""
     bg = np.asarray(background, dtype=np.float64)
+    bg = bg[np.isfinite(bg)]
+    if bg.size == 0:
+        return np.full(np.shape(scores), np.nan)
     med = float(np.median(bg))
     mad = float(np.median(np.abs(bg - med))) * 1.4826
     if not mad > 1e-12:
         mad = float(np.std(bg)) or 1.0
     return (np.asarray(scores, dtype=np.float64) - med) / mad
+
+
+def _clean_z(z_full: np.ndarray) -> np.ndarray | None:
+    """z with non-finite entries set to the frame's worst finite z; None if none is finite."""
+    finite = np.isfinite(z_full)
+    if not finite.any():
+        return None
+    return np.where(finite, z_full, np.min(z_full[finite]))
+
+
+def z_at(s_m: np.ndarray, z_clean: np.ndarray, model: RouteModel) -> np.ndarray:
+    """``(N,)`` z interpolated at arc lengths ``s_m``; 0 (the background) outside the map."""
+    z = np.interp(s_m, model.keyframe_s_m, z_clean)
+    outside = (s_m < model.start_m) | (s_m > model.end_m)
+    return np.where(outside, 0.0, z)
 
 
 def log_likelihood(
@@ -249,17 +382,16 @@ def log_likelihood(
 ) -> np.ndarray:
     """``(N,)`` log likelihood of each particle's arc length given z over all key frames ``(M,)``.
 
-    Key frames that were not scored carry z = 0 (the background level); non-finite z counts as
-    the frame's worst score, and a frame with no finite z at all is uninformative (all zeros).
+    Key frames that were not scored carry z = 0 (the background level), as does a particle
+    outside the map; non-finite z counts as the frame's worst score, and a frame with no finite
+    z at all is uninformative (all zeros).
     """
-    finite = np.isfinite(z_full)
-    if not finite.any():  # no information in this frame (e.g. every score -inf or NaN)
+    z_clean = _clean_z(z_full)
+    if z_clean is None:  # no information in this frame (e.g. every score -inf or NaN)
         return np.zeros(np.shape(s_m))
-    z_clean = np.where(finite, z_full, np.min(z_full[finite]))
-    z_at = np.interp(s_m, model.keyframe_s_m, z_clean)
-    z_max = float(np.max(z_clean))
-    like = np.exp(cfg.likelihood_lambda * (z_at - z_max)) + cfg.likelihood_floor
-    return np.log(like)
+    z_max = max(float(np.max(z_clean)), 0.0)
+    like = np.exp(cfg.likelihood_lambda * (z_at(s_m, z_clean, model) - z_max))
+    return np.log(like + cfg.likelihood_floor)
 
 
 def keyframes_to_score(
@@ -270,8 +402,8 @@ def keyframes_to_score(
 ) -> tuple[np.ndarray | None, np.ndarray | None]:
     """Which key frames to score this step: ``(subset, random_part)`` or ``(None, None)`` = all.
 
-    Once converged: every key frame within ``subset_margin_kf`` of a key frame that holds
-    particle weight (so two clusters cost two windows, not the whole stretch between them),
+    Once localized: every key frame within ``subset_margin_kf`` of a key frame that holds
+    more than two particles' worth of weight (so two clusters cost two windows, not the whole stretch between them),
     plus ``subset_random`` random key frames, which also estimate the background of K.
     """
     m = model.keyframe_s_m.shape[0]
@@ -279,7 +411,9 @@ def keyframes_to_score(
         return None, None
     w = pf.normalized_weights(state.log_w)
     nearest = np.clip(np.searchsorted(model.keyframe_s_m, state.particles[:, 0]), 0, m - 1)
-    held = np.bincount(nearest, weights=w, minlength=m) > 1.0 / len(w)
+    # more than two particles' worth of weight: the injected strays (one particle each) are
+    # not worth a window of their own
+    held = np.bincount(nearest, weights=w, minlength=m) > 2.0 / len(w)
     r = max(1, int(np.ceil(cfg.subset_margin_kf)))
     c = np.concatenate([[0], np.cumsum(held)])
     lo = np.clip(np.arange(m) - r, 0, m)
@@ -292,6 +426,87 @@ def keyframes_to_score(
     return subset, random_part
 
 
+def _top_matches(z_clean: np.ndarray, n: int) -> np.ndarray:
+    """Indices of the ``n`` highest z, best first."""
+    n = min(n, z_clean.size)
+    top = np.argpartition(-z_clean, n - 1)[:n]
+    return top[np.argsort(-z_clean[top], kind="stable")]
+
+
+def _injected(
+    n: int,
+    z_clean: np.ndarray | None,
+    top: np.ndarray,
+    t_s: float,
+    recent_top: np.ndarray | None,
+    model: RouteModel,
+    cfg: RouteFilterConfig,
+    rng: np.random.Generator,
+) -> np.ndarray:
+    """``(n, 2)`` new hypotheses: half at this frame's best matches, half uniform.
+
+    A data-driven particle's speed is its displacement from a random best match of a random
+    earlier frame (when that speed is within ``speed_max_rel``), else a prior draw.
+    """
+    out = _uniform_particles(n, model, cfg, rng)
+    if z_clean is None or top.size == 0:
+        return out
+    n_top = n // 2
+    zt = z_clean[top]
+    p = np.exp(cfg.likelihood_lambda * (zt - zt.max()))
+    pick = top[rng.choice(top.size, size=n_top, p=p / p.sum())]
+    spacing = model.keyframe_spacing_m
+    s = model.keyframe_s_m[pick] + rng.uniform(-0.5, 0.5, n_top) * spacing
+    v = out[:n_top, 1]
+    if recent_top is not None and np.isfinite(recent_top[:, 0]).any():
+        rows = np.flatnonzero(np.isfinite(recent_top[:, 0]) & (recent_top[:, 0] < t_s))
+        if rows.size:
+            r = rows[rng.integers(0, rows.size, n_top)]
+            c = 1 + rng.integers(0, recent_top.shape[1] - 1, n_top)
+            s_before = recent_top[r, c]
+            dt = t_s - recent_top[r, 0]
+            v_data = (model.keyframe_s_m[pick] - s_before) / dt
+            v_data = v_data + rng.normal(0.0, 1.0, n_top) * spacing / dt * 0.5
+            ok = np.isfinite(v_data) & (
+                np.abs(v_data) <= cfg.speed_max_rel * model.nominal_speed_mps
+            )
+            ok &= rng.random(n_top) < 0.75
+            v = np.where(ok, v_data, v)
+    out[:n_top, 0] = s
+    out[:n_top, 1] = v
+    return out
+
+
+def _shifted(rows: np.ndarray | None, new: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """``rows`` with its oldest row dropped and ``new`` appended (NaN-padded to ``shape``)."""
+    base = np.full(shape, np.nan) if rows is None or rows.shape != shape else rows
+    row = np.full(shape[1], np.nan)
+    row[: min(new.size, shape[1])] = new[: shape[1]]
+    return np.vstack([base[1:], row[None, :]])
+
+
+def _localization(
+    previous: str,
+    mass: float,
+    outside: bool,
+    recent: np.ndarray,
+    speed_mps: float,
+    model: RouteModel,
+    cfg: RouteFilterConfig,
+) -> tuple[str, float]:
+    """``(state, fit_z)`` from the mode's mass and the last steps' estimates and fits."""
+    fit_z = float(np.mean(recent[:, 2])) if np.isfinite(recent[:, 2]).all() else float("nan")
+    t_now, s_now = recent[-1, 0], recent[-1, 1]
+    line = s_now - speed_mps * (t_now - recent[:, 0])
+    agree = bool(
+        np.all(np.abs(recent[:, 1] - line) <= cfg.agree_radius_kf * model.keyframe_spacing_m)
+    )
+    ok = mass >= cfg.converged_mass and not outside and agree and fit_z >= cfg.fit_min_z
+    if ok:
+        return "localized", fit_z
+    return ("searching" if previous == "searching" else "lost"), fit_z
+
+
 def update(
     state: FilterState,
     particles: np.ndarray,
@@ -301,8 +516,9 @@ def update(
     cfg: RouteFilterConfig,
     rng: np.random.Generator,
 ) -> tuple[FilterState, Update]:
-    """Weight the predicted particles by the observation, estimate, resample, inject."""
+    """Weight the predicted particles by the observation, estimate, classify, resample, inject."""
     n = particles.shape[0]
+    z_clean = _clean_z(z_full)
     ll = log_likelihood(particles[:, 0], z_full, model, cfg)
     log_w = pf.log_normalize(state.log_w + ll)
     # AMCL's averages of the mean likelihood (linear), normalised to the best possible (1 + ε).
@@ -315,12 +531,19 @@ def update(
     )
 
     log_w_updated = log_w
-    estimate, spread, mass = _estimate(particles[:, 0], log_w, model, cfg)
-    converged = mass >= cfg.converged_mass
+    estimate, spread, mass, speed = _estimate(particles, log_w, model, cfg)
+    outside = estimate < model.start_m or estimate > model.end_m
+    fit_now = (
+        float("nan") if z_clean is None else float(z_at(np.array([estimate]), z_clean, model)[0])
+    )
+    recent = _shifted(state.recent, np.array([t_s, estimate, fit_now]), (cfg.agree_frames, 3))
+    localization, fit_z = _localization(
+        state.localization, mass, outside, recent, speed, model, cfg
+    )
+    converged = localization == "localized"
     ess = pf.effective_sample_size(log_w)
 
     resampled = ess < cfg.resample_ess_fraction * n
-    injected = 0
     new_particles = particles
     if resampled:
         idx = pf.systematic_resample(log_w, rng)
@@ -333,28 +556,45 @@ def update(
             n_dup = int(np.count_nonzero(dup))
             if n_dup:
                 new_particles = new_particles.copy()
-                v_map = model.nominal_speed_mps
+                v_max = cfg.speed_max_rel * model.nominal_speed_mps
                 v = new_particles[dup, 1] * np.exp(
                     rng.normal(0.0, cfg.resample_speed_jitter_log, n_dup)
                 )
-                new_particles[dup, 1] = np.clip(
-                    v, cfg.speed_min_rel * v_map, cfg.speed_max_rel * v_map
-                )
-        inject_frac = min(cfg.max_inject_fraction, max(0.0, 1.0 - w_fast / max(w_slow, 1e-300)))
-        injected = int(np.floor(inject_frac * n))
-        if injected > 0:
-            slots = rng.choice(n, size=injected, replace=False)
-            new_particles = new_particles.copy()
-            new_particles[slots] = _uniform_particles(injected, model, cfg, rng)
+                new_particles[dup, 1] = np.clip(v, -v_max, v_max)
         log_w = np.full(n, -np.log(n))
+    top = np.zeros(0, dtype=np.int64) if z_clean is None else _top_matches(z_clean, cfg.top_inject)
+    inject_frac = float(
+        np.clip(
+            1.0 - w_fast / max(w_slow, 1e-300), cfg.inject_min_fraction, cfg.max_inject_fraction
+        )
+    )
+    injected = int(np.floor(inject_frac * n))
+    if injected > 0:
+        slots = rng.choice(n, size=injected, replace=False)
+        new_particles = new_particles.copy()
+        new_particles[slots] = _injected(
+            injected, z_clean, top, t_s, state.recent_top, model, cfg, rng
+        )
+        # a new hypothesis takes the mean weight of the particles (1/N), then all renormalise
+        log_w = log_w.copy()
+        log_w[slots] = -np.log(n)
+        log_w = pf.log_normalize(log_w)
+    recent_top = _shifted(
+        state.recent_top,
+        np.concatenate([[t_s], model.keyframe_s_m[top]]),
+        (cfg.speed_history, 1 + cfg.top_inject),
+    )
     new_state = replace(
         state,
         particles=new_particles,
         log_w=log_w,
         w_slow=w_slow,
         w_fast=w_fast,
-        converged=bool(converged),
+        converged=converged,
         t_s=t_s,
+        localization=localization,
+        recent=recent,
+        recent_top=recent_top,
     )
     return new_state, Update(
         estimate_s_m=estimate,
@@ -362,28 +602,38 @@ def update(
         ess=ess,
         resampled=bool(resampled),
         injected=injected,
-        converged=bool(converged),
+        converged=converged,
         mean_likelihood=w_avg,
         log_w=log_w_updated,
+        localization=localization,
+        outside_map=bool(outside),
+        mass=mass,
+        fit_z=fit_z,
+        speed_mps=speed,
     )
 
 
 def _estimate(
-    s: np.ndarray, log_w: np.ndarray, model: RouteModel, cfg: RouteFilterConfig
-) -> tuple[float, float, float]:
+    particles: np.ndarray, log_w: np.ndarray, model: RouteModel, cfg: RouteFilterConfig
+) -> tuple[float, float, float, float]:
     """Mode-seeking estimate: the weighted mean inside the heaviest window.
 
-    Returns ``(estimate_s_m, spread_m, mass)``: spread is the weighted standard deviation
-    of the particles around the estimate within the window's neighbourhood (±5 radii), mass
-    the weight within ``converged_radius_kf`` spacings of the estimate.
+    Returns ``(estimate_s_m, spread_m, mass, speed_mps)``: spread is the weighted standard
+    deviation of the particles around the estimate within the window's neighbourhood (±5
+    radii), mass the weight within ``converged_radius_kf`` spacings of the estimate, speed the
+    weighted mean signed speed of those particles. The window ranges over the map and its
+    margins, so the estimate may lie outside the map.
     """
+    s = particles[:, 0]
     w = pf.normalized_weights(log_w)
     radius = cfg.converged_radius_kf * model.keyframe_spacing_m
-    n_bins = max(8, int(np.ceil((model.end_m - model.start_m) / radius)))
-    width = (model.end_m + 1e-9 - model.start_m) / n_bins
-    bins = np.clip(((s - model.start_m) / width).astype(np.int64), 0, n_bins - 1)
+    margin = _margin_m(model, cfg)
+    lo_m, hi_m = model.start_m - margin, model.end_m + margin
+    n_bins = max(8, int(np.ceil((hi_m - lo_m) / radius)))
+    width = (hi_m + 1e-9 - lo_m) / n_bins
+    bins = np.clip(((s - lo_m) / width).astype(np.int64), 0, n_bins - 1)
     hist = np.bincount(bins, weights=w, minlength=n_bins)
-    edges = model.start_m + width * np.arange(n_bins + 1)
+    edges = lo_m + width * np.arange(n_bins + 1)
     # Heaviest pair of adjacent bins (a window of 2 radii), then refine with the weighted mean.
     pair = hist[:-1] + hist[1:] if n_bins > 1 else hist
     b = int(np.argmax(pair))
@@ -395,10 +645,11 @@ def _estimate(
         centre = float(np.sum(w[near] * s[near]) / np.sum(w[near]))
     near = np.abs(s - centre) <= radius
     mass = float(np.sum(w[near]))
+    speed = float(np.sum(w[near] * particles[near, 1]) / mass) if mass > 0 else 0.0
     hood = np.abs(s - centre) <= 5 * radius
     wh = w[hood]
     spread = float(np.sqrt(np.sum(wh * (s[hood] - centre) ** 2) / max(np.sum(wh), 1e-300)))
     if mass < 0.5:  # multi-modal: report the global spread
         _mean, std = pf.weighted_mean_std(s, log_w)
         spread = max(spread, std)
-    return centre, spread, mass
+    return centre, spread, mass, speed

@@ -4,7 +4,8 @@ A run folder holds::
 
     store/            the RunStore (every Step; see vizloc.store)
     trajectory.csv    t_s,x_m,y_m,yaw_rad plus step, frame_index, estimate_s_m, spread_m, ess,
-                      converged, truth_s_m, error
+                      converged, truth_s_m, error, localization (searching / localized /
+                      lost), outside_map
     trajectory.tum    the estimate in TUM format (evo_ape reads it)
     metrics.json      frames, converged_at_frame, fraction_within_tolerance (overall and after
                       convergence), tolerance, median_error, error_unit, timings
@@ -130,7 +131,7 @@ def write_exports(
         raise VizlocError(f"{store.path}: the run has no steps")
     series = mx.read_series(store, score_rows=800)
     c = series.scalars
-    extra = {
+    extra: dict[str, np.ndarray] = {
         name: c[name].astype(np.float64)
         for name in (
             "step",
@@ -143,6 +144,8 @@ def write_exports(
             "error",
         )
     }
+    extra["localization"] = c["localization"]
+    extra["outside_map"] = c["outside_map"].astype(np.float64)
     mx.write_trajectory_csv(
         run_dir / "trajectory.csv", c["t_s"], series.estimate_xy_m, c["estimate_yaw_rad"], extra
     )

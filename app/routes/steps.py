@@ -103,6 +103,8 @@ def step_body(rec: Record, km: KeyframeMap, error_unit: str | None) -> dict[str,
         "resampled": bool(rec["resampled"]),
         "injected": int(rec["injected"]),
         "converged": bool(rec["converged"]),
+        "localization": str(rec.get("localization") or "searching"),
+        "outside_map": bool(rec.get("outside_map", False)),
         "truth_s_m": truth_s,
         "truth_frame": _opt(rec.get("truth_frame")),
         "truth_xy_m": truth_xy,
@@ -276,6 +278,7 @@ def summary(rec: Record) -> dict[str, Any]:
         "spread_m": float(rec["spread_m"]),
         "ess": float(rec["ess"]),
         "converged": bool(rec["converged"]),
+        "localization": str(rec.get("localization") or "searching"),
         "resampled": bool(rec["resampled"]),
     }
 
