@@ -119,3 +119,86 @@ def test_same_seed_same_updates():
 def test_invalid_parameters_name_the_field(field, value):
     with pytest.raises(ConfigError, match=field):
         replace(rf.RouteFilterConfig(), **{field: value}).validate()
+
+
+def run_states(truth: np.ndarray, seed: int = 0, peak: float = 3.0, cfg=None) -> list[rf.Update]:
+    """Like :func:`run`, but a NaN truth is a frame of another place (noise only)."""
+    cfg = cfg or rf.RouteFilterConfig()
+    rng = np.random.default_rng(seed)
+    state = rf.init_state(MODEL, cfg, rng)
+    out = []
+    for t, s_true in enumerate(truth):
+        parts = rf.predict(state, 1.0, MODEL, cfg, rng) if t else state.particles
+        k = rng.normal(0, 1, M) if np.isnan(s_true) else peaked_scores(s_true, rng, peak)
+        state, upd = rf.update(state, parts, rf.standard_scores(k, k), float(t), MODEL, cfg, rng)
+        assert upd.converged == (upd.localization == "localized") == state.converged
+        out.append(upd)
+    return out
+
+
+def test_initialisation_covers_both_directions_and_the_speed_range():
+    cfg = rf.RouteFilterConfig(particles=20000)
+    st = rf.init_state(MODEL, cfg, np.random.default_rng(0))
+    v = st.particles[:, 1]
+    assert 0.45 < np.mean(v < 0) < 0.55
+    assert np.abs(v).min() >= cfg.speed_prior_min_rel - 1e-9
+    assert np.abs(v).max() <= cfg.speed_prior_max_rel + 1e-9
+    assert st.localization == "searching"
+
+
+@pytest.mark.parametrize(
+    ("name", "truth"),
+    [
+        ("backwards", 250.0 - np.arange(120) * 1.0),
+        ("three times the map's speed", 10.0 + np.arange(90) * 3.0),
+        ("a third of it", 100.0 + np.arange(120) / 3.0),
+        ("stopping for 20 frames", np.concatenate([60 + np.arange(40.0), np.full(20, 100.0), 100 + np.arange(40.0)])),
+    ],
+)
+def test_the_filter_tracks_any_direction_and_speed(name, truth):
+    ups = run_states(truth, seed=3)
+    first = next(i for i, u in enumerate(ups) if u.localization == "localized")
+    assert first <= 20, name
+    err = np.abs(np.array([u.estimate_s_m for u in ups]) - truth)
+    assert np.mean(err[first:] <= 2.0) >= 0.9, name
+
+
+def test_route_ends_are_not_sinks_and_leaving_the_map_is_said():
+    # the vehicle drives off the end of the map (frames of unmapped places follow)
+    truth = np.concatenate([240.0 + np.arange(60), np.full(60, np.nan)])
+    cfg = rf.RouteFilterConfig()
+    rng = np.random.default_rng(4)
+    state = rf.init_state(MODEL, cfg, rng)
+    ups, on_last = [], []
+    for t, s_true in enumerate(truth):
+        parts = rf.predict(state, 1.0, MODEL, cfg, rng) if t else state.particles
+        k = rng.normal(0, 1, M) if np.isnan(s_true) else peaked_scores(s_true, rng)
+        state, upd = rf.update(state, parts, rf.standard_scores(k, k), float(t), MODEL, cfg, rng)
+        w = np.exp(upd.log_w)
+        on_last.append(float(np.sum(w[np.abs(parts[:, 0] - MODEL.end_m) <= 1.0])))
+        ups.append(upd)
+    assert any(u.localization == "localized" for u in ups[:60])
+    assert ups[62].outside_map or ups[62].localization != "localized"
+    assert not any(u.localization == "localized" for u in ups[70:])
+    assert all(u.localization == "lost" for u in ups[70:])
+    assert max(on_last[70:]) < 0.2  # no pile-up on the last key frame
+
+
+def test_off_the_map_the_filter_is_never_localized():
+    for seed in range(3):
+        ups = run_states(np.full(150, np.nan), seed=seed)
+        assert sum(u.localization == "localized" for u in ups) == 0
+        assert {u.localization for u in ups} == {"searching"}
+
+
+def test_a_kidnap_is_noticed_within_three_steps_and_recovered_within_ten():
+    truth = np.concatenate([20.0 + np.arange(60), 200.0 + np.arange(60)])
+    for seed in range(3):
+        ups = run_states(truth, seed=seed)
+        err = np.abs(np.array([u.estimate_s_m for u in ups]) - truth)
+        loc = np.array([u.localization == "localized" for u in ups])
+        assert loc[50:60].sum() >= 8
+        assert np.sum(loc[60:] & (err[60:] > 2.0)) <= 3, seed
+        back = int(np.flatnonzero(err[60:] <= 2.0)[0])
+        assert back <= 10, seed
+        assert ups[61].localization in ("localized", "lost")

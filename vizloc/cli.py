@@ -1,8 +1,11 @@
 """The ``vizloc`` command line: glue only, every command calls the library.
 
-    vizloc build-map SOURCE [--track FILE | --spacing-m X] [--keyframe-spacing-m X] -o MAP_DIR
-    vizloc localize --map MAP_DIR QUERY [--truth FILE | --truth index] [--scorer NAME]
-                    [--particles N] [--seed S] [--checkpoint-every N] -o RUN_DIR
+    vizloc build-map SOURCE [--track FILE | --spacing-m X] [--keyframe-spacing-m X]
+                     [--config FILE.toml] -o MAP_DIR
+    vizloc localize --map MAP_DIR QUERY [--truth FILE | --truth index] [--tolerance X]
+                    [--scorer NAME] [--particles N] [--config FILE.toml] [--seed S]
+                    [--checkpoint-every N] -o RUN_DIR
+    vizloc config [--defaults | --check FILE.toml]
     vizloc resume RUN_DIR [--checkpoint-every N]
     vizloc eval [--data-dir DIR] [--quick] [--markdown FILE]
     vizloc synth -o DIR
@@ -41,19 +44,19 @@ def _progress_printer(label: str, every_s: float = 1.0) -> Callable[..., None]:
     return show
 
 
+def _given(args: argparse.Namespace, names: Sequence[str]) -> dict[str, Any]:
+    """The options among ``names`` that were given on the command line (not None)."""
+    return {n: getattr(args, n) for n in names if getattr(args, n) is not None}
+
+
 def _cmd_build_map(args: argparse.Namespace) -> int:
+    from vizloc.configfile import load_section
     from vizloc.keyframes import BuildProgress, MapBuildConfig, build_map
 
-    cfg = MapBuildConfig(
-        keyframe_spacing_m=args.keyframe_spacing_m,
-        keyframe_every=args.keyframe_every,
-        spacing_m=args.spacing_m,
-        min_texture=args.min_texture,
-        fps=args.fps,
-        start=args.start,
-        stop=args.stop,
-        stride=args.stride,
-    )
+    base = load_section(args.config, "map", MapBuildConfig())
+    names = ["keyframe_spacing_m", "keyframe_every", "spacing_m", "min_texture", "fps"]
+    names += ["start", "stop", "stride"]
+    cfg = replace(base, **_given(args, names))
     show = _progress_printer("build-map")
 
     def progress(p: BuildProgress) -> None:
@@ -100,19 +103,14 @@ def _checkpoint_policy(args: argparse.Namespace) -> Any:
 
 
 def _cmd_localize(args: argparse.Namespace) -> int:
+    from vizloc.configfile import load_section
     from vizloc.engine import LocalizeConfig
-    from vizloc.route_filter import RouteFilterConfig
     from vizloc.runs import run_localization
 
-    fcfg = replace(RouteFilterConfig(), particles=args.particles)
-    cfg = LocalizeConfig(
-        scorer=args.scorer,
-        filter=fcfg,
-        fps=args.fps,
-        start=args.start,
-        stop=args.stop,
-        stride=args.stride,
-    )
+    base = load_section(args.config, "localize", LocalizeConfig())
+    fcfg = replace(base.filter, **_given(args, ("particles",)))
+    cfg = replace(base, filter=fcfg, **_given(args, ("scorer", "fps", "start", "stop", "stride")))
+    cfg.validate()
     progress, show = _step_printer("localize")
     m = run_localization(
         args.map,
@@ -151,6 +149,18 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_config(args: argparse.Namespace) -> int:
+    from vizloc.configfile import defaults_toml, load_section, sections
+
+    if args.check is not None:
+        for name, cls in sections().items():
+            load_section(args.check, name, cls())
+        print(f"{args.check}: ok")
+        return 0
+    print(defaults_toml(), end="")
+    return 0
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     from vizloc.demo import run_demo
 
@@ -183,9 +193,17 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument(
             "--fps", type=float, default=None, help="frame rate of an image folder (default 1)"
         )
-        p.add_argument("--start", type=int, default=0, help="first source frame")
+        p.add_argument("--start", type=int, default=None, help="first source frame (default 0)")
         p.add_argument("--stop", type=int, default=None, help="stop before this source frame")
-        p.add_argument("--stride", type=int, default=1, help="use every k-th frame")
+        p.add_argument("--stride", type=int, default=None, help="use every k-th frame (default 1)")
+
+    def config_arg(p: argparse.ArgumentParser, table: str) -> None:
+        p.add_argument(
+            "--config",
+            default=None,
+            help=f"TOML file whose [{table}] table sets the parameters (see `vizloc config "
+            "--defaults`); options given here override it",
+        )
 
     def checkpoint_args(p: argparse.ArgumentParser) -> None:
         p.add_argument(
@@ -208,17 +226,20 @@ def build_parser() -> argparse.ArgumentParser:
     g = b.add_mutually_exclusive_group()
     g.add_argument("--track", help="geo-reference track of the drive (CSV or GPX)")
     g.add_argument("--spacing-m", type=float, default=None, help="no track: frames this far apart")
-    b.add_argument("--keyframe-spacing-m", type=float, default=1.0, help="key frame every X m")
+    b.add_argument(
+        "--keyframe-spacing-m", type=float, default=None, help="key frame every X m (default 1)"
+    )
     b.add_argument(
         "--keyframe-every", type=int, default=None, help="key frame every k frames instead"
     )
     b.add_argument(
         "--min-texture",
         type=float,
-        default=TEXTURE_MIN,
+        default=None,
         help=f"skip frames whose texture score (mean gradient) is below (default {TEXTURE_MIN})",
     )
     frames_args(b)
+    config_arg(b, "map")
     b.add_argument("-o", "--output", required=True, help="map folder to create")
     b.set_defaults(func=_cmd_build_map)
 
@@ -227,15 +248,29 @@ def build_parser() -> argparse.ArgumentParser:
     loc = sub.add_parser("localize", help="localize a query drive against a map")
     loc.add_argument("--map", required=True, help="map folder from build-map")
     loc.add_argument("query", help="query video file or image folder")
-    loc.add_argument("--truth", default=None, help="'index' or a track file of the query drive")
-    loc.add_argument("--tolerance", type=float, default=None, help="error tolerance (frames or m)")
+    loc.add_argument(
+        "--truth",
+        default=None,
+        help="'index' (query frame i = reference frame i), a correspondence table (CSV with a "
+        "frame,ref_frame header, or VPR-Bench's ground_truth_new.npy), or a track file (CSV, "
+        "GPX) of the query drive",
+    )
+    loc.add_argument(
+        "--tolerance",
+        type=float,
+        default=None,
+        help="error tolerance: frames (index 2, table 2, .npy 0.5) or metres (track 5)",
+    )
     loc.add_argument(
         "--odometry", default=None, help="speed CSV (t_s,speed_mps) of the query drive"
     )
-    loc.add_argument("--scorer", choices=SCORER_NAMES, default="patch-sad")
-    loc.add_argument("--particles", type=int, default=2000)
+    loc.add_argument(
+        "--scorer", choices=SCORER_NAMES, default=None, help="image scorer (default combined)"
+    )
+    loc.add_argument("--particles", type=int, default=None, help="particles (default 2000)")
     loc.add_argument("--seed", type=int, default=0)
     frames_args(loc)
+    config_arg(loc, "localize")
     checkpoint_args(loc)
     loc.add_argument("-o", "--output", required=True, help="run folder to create")
     loc.set_defaults(func=_cmd_localize)
@@ -261,6 +296,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--readme", default=None, help="replace the table between markers in this README"
     )
     ev.set_defaults(func=_cmd_eval)
+
+    cf = sub.add_parser("config", help="print the default configuration as TOML")
+    cf.add_argument(
+        "--defaults", action="store_true", help="print the defaults (the default action)"
+    )
+    cf.add_argument("--check", default=None, help="check a config file instead and say ok")
+    cf.set_defaults(func=_cmd_config)
 
     d = sub.add_parser("demo", help="generate a drive, build its map, localize, report")
     d.add_argument("-o", "--output", default="vizloc-demo", help="demo folder")

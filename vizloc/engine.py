@@ -20,6 +20,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from vizloc import route_filter as rf
+from vizloc import truthfiles
 from vizloc.checkpoint import Checkpoint
 from vizloc.describe_process import described_frames
 from vizloc.errors import ConfigError, InputError
@@ -95,7 +96,13 @@ class Truth(Protocol):
 
     def at(self, frame_index: int, t_s: float) -> tuple[float, float]: ...
 
-    def error(self, step_est_s_m: float, est_frame: float, truth: tuple[float, float]) -> float: ...
+    def error(
+        self,
+        step_est_s_m: float,
+        est_frame: float,
+        truth: tuple[float, float],
+        frame_index: int | None = None,
+    ) -> float: ...
 
 
 @dataclass(frozen=True)
@@ -109,7 +116,13 @@ class IndexTruth:
     def at(self, frame_index: int, t_s: float) -> tuple[float, float]:
         return float(self.kmap.s_of_frame(np.array([frame_index]))[0]), float(frame_index)
 
-    def error(self, step_est_s_m: float, est_frame: float, truth: tuple[float, float]) -> float:
+    def error(
+        self,
+        step_est_s_m: float,
+        est_frame: float,
+        truth: tuple[float, float],
+        frame_index: int | None = None,
+    ) -> float:
         return abs(est_frame - truth[1])
 
 
@@ -127,16 +140,34 @@ class TrackTruth:
         s = float(self.kmap.project(xy)[0])
         return s, float(self.kmap.frame_at(np.array([s]))[0])
 
-    def error(self, step_est_s_m: float, est_frame: float, truth: tuple[float, float]) -> float:
+    def error(
+        self,
+        step_est_s_m: float,
+        est_frame: float,
+        truth: tuple[float, float],
+        frame_index: int | None = None,
+    ) -> float:
         return abs(step_est_s_m - truth[0])
 
 
-def make_truth(kmap: KeyframeMap, spec: str | Path | None, tolerance: float | None) -> Truth | None:
-    """``"index"`` (query frame i ↔ map-source frame i), a track file path, or None."""
+def make_truth(
+    kmap: KeyframeMap,
+    spec: str | Path | None,
+    tolerance: float | None,
+    query_frames: int | None = None,
+) -> Truth | None:
+    """The truth ``spec`` names, or None.
+
+    ``"index"`` (query frame i ↔ map-source frame i); a correspondence table (a CSV with a
+    ``frame,ref_frame`` header, or VPR-Bench's ``.npy``: :mod:`vizloc.truthfiles`, checked
+    against ``query_frames`` when given); or a track file (CSV or GPX) of the query drive.
+    """
     if spec is None:
         return None
     if str(spec) == "index":
         return IndexTruth(kmap, tolerance=2.0 if tolerance is None else tolerance)
+    if str(spec).lower().endswith(".npy") or truthfiles.is_correspondence_csv(spec):
+        return truthfiles.load_correspondence(kmap, spec, tolerance, query_frames)
     track = load_track(spec)
     return TrackTruth(kmap, track, tolerance=5.0 if tolerance is None else tolerance)
 
@@ -156,7 +187,7 @@ class OdometrySpeed:
 class LocalizeConfig:
     """Parameters of a visual localization run."""
 
-    scorer: str = "sad-ncc"
+    scorer: str = "combined"
     filter: rf.RouteFilterConfig = field(default_factory=rf.RouteFilterConfig)
     fps: float | None = None
     start: int = 0
@@ -310,8 +341,9 @@ def localize_step(
     truth_s = truth_frame = error = None
     if ctx.truth is not None:
         truth = ctx.truth.at(frame.index, frame.t_s)
-        truth_s, truth_frame = truth
-        error = float(ctx.truth.error(est_s, est_frame, truth))
+        if np.isfinite(truth[1]):  # a correspondence table may leave frames out
+            truth_s, truth_frame = truth
+            error = float(ctx.truth.error(est_s, est_frame, truth, frame.index))
     step = Step(
         step=step_index,
         frame_index=frame.index,

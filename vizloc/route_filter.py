@@ -13,7 +13,8 @@ reference drive's median speed).
 
 Motion (noisy constant speed, or an odometry speed when one is given)::
 
-    v' = v · exp(N(0, σ_log² dt)) + N(0, σ_v² dt),  |v'| ≤ v_max   (or v' = ±v_odo + N(0, σ_odo²))
+    v' = v · exp(N(0, σ_log² dt)) + N(0, σ_v² dt) [+ N(0, σ_jump²) with probability r·dt]
+    |v'| ≤ v_max                                    (or v' = ±v_odo + N(0, σ_odo²))
     s' = s + v' dt + N(0, σ_s² dt)
 
 The additive part lets a particle slow to a stop and turn; the multiplicative part lets a fast
@@ -31,11 +32,11 @@ Weights are kept in log space. Resampling is systematic, when ESS < ``resample_e
 Injection (sensor resetting, Lenser & Veloso 2000, with AMCL's ``w_slow``/``w_fast`` of Thrun
 et al., Probabilistic Robotics, Table 8.3): every step a fraction
 ``clip(1 - w_fast / w_slow, inject_min_fraction, max_inject_fraction)`` of the particles (drawn
-at random) is replaced by new hypotheses: half at the key frames that match this frame best
-(``top_inject`` of them, chosen ∝ ``exp(λ z)``), half uniform over the route. A new particle's
-speed is the displacement from a random best match of one of the last ``speed_history`` frames
-(so a hypothesis starts with the speed the matches imply, in either direction), or a draw from
-the initial prior. New particles take the mean weight.
+at random) is replaced by new hypotheses: half uniform over the route, half data-driven. Those
+start at a best match of this frame (one of ``top_inject``) with the speed that a best match of
+an earlier frame implies, kept only when a third of the last ``speed_history`` frames confirms
+it (a three-frame sequence match, in either direction and at any speed); without such a
+sequence, at the best matches with a prior speed. New particles take the mean weight.
 
 Localization state, from evidence that differs on and off the map (not from the spread alone):
 
@@ -78,6 +79,9 @@ class RouteFilterConfig:
         route backwards.
     speed_noise_rel: σ_v of the additive speed random walk, multiples of ``v_map`` per √s.
     speed_noise_log: σ_log of the multiplicative speed random walk, per √s.
+    speed_jump_rate, speed_jump_rel: a particle's speed also jumps by ``N(0, σ_jump²)``
+        (``speed_jump_rel`` multiples of ``v_map``) with probability ``rate · dt`` per step: a
+        heavy tail in the motion model, so a stop or a sudden change of pace is followed.
     resample_speed_jitter_log: at resampling, the second and later copies of a particle get
         their speed multiplied by ``exp(N(0, σ²))``.
     keyframe_mean_alpha, keyframe_mean_min_count: each key frame's running mean score over the
@@ -111,6 +115,8 @@ class RouteFilterConfig:
     reverse_fraction: float = 0.5
     speed_noise_rel: float = 0.01
     speed_noise_log: float = 0.01
+    speed_jump_rate: float = 0.02
+    speed_jump_rel: float = 0.5
     resample_speed_jitter_log: float = 0.05
     keyframe_mean_alpha: float = 0.03
     keyframe_mean_min_count: int = 5
@@ -152,6 +158,8 @@ class RouteFilterConfig:
             ("reverse_fraction", 0 <= self.reverse_fraction <= 1, "must be in [0, 1]"),
             ("speed_noise_rel", self.speed_noise_rel >= 0, "must be >= 0"),
             ("speed_noise_log", self.speed_noise_log >= 0, "must be >= 0"),
+            ("speed_jump_rate", 0 <= self.speed_jump_rate <= 1, "must be in [0, 1]"),
+            ("speed_jump_rel", self.speed_jump_rel >= 0, "must be >= 0"),
             ("position_noise_kf", self.position_noise_kf >= 0, "must be >= 0"),
             ("odometry_noise_rel", self.odometry_noise_rel >= 0, "must be >= 0"),
             ("likelihood_lambda", self.likelihood_lambda > 0, "must be > 0"),
@@ -310,6 +318,8 @@ def predict(
         v_new = v * np.exp(rng.normal(0.0, cfg.speed_noise_log * root_dt, n)) + rng.normal(
             0.0, cfg.speed_noise_rel * v_map * root_dt, n
         )
+        jump = rng.random(n) < min(1.0, cfg.speed_jump_rate * dt)
+        v_new = v_new + jump * rng.normal(0.0, cfg.speed_jump_rel * v_map, n)
     v_max = cfg.speed_max_rel * v_map
     v_new = np.clip(v_new, -v_max, v_max)
     sigma_s = cfg.position_noise_kf * model.keyframe_spacing_m * np.sqrt(dt)
@@ -433,6 +443,43 @@ def _top_matches(z_clean: np.ndarray, n: int) -> np.ndarray:
     return top[np.argsort(-z_clean[top], kind="stable")]
 
 
+def _speed_candidates(
+    s_now: np.ndarray,
+    t_s: float,
+    recent_top: np.ndarray | None,
+    model: RouteModel,
+    cfg: RouteFilterConfig,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(position_m (C,), speed_mps (C,))``: hypotheses the recent best matches agree on.
+
+    Every pair (a best match ``s_i`` of this frame, a best match of an earlier frame) implies a
+    speed ``v``; the pair is kept when a third frame confirms it (one of its best matches lies
+    within ``agree_radius_kf`` spacings of ``s_i - v (t - t')``): a three-frame sequence match,
+    the shortest that tells a moving vehicle from two chance matches.
+    """
+    empty = np.zeros(0), np.zeros(0)
+    if recent_top is None or s_now.size == 0:
+        return empty
+    rows = np.isfinite(recent_top[:, 0]) & (recent_top[:, 0] < t_s)
+    if np.count_nonzero(rows) < 2:
+        return empty
+    t_past = recent_top[rows, 0]  # (H,)
+    s_past = recent_top[rows, 1:]  # (H, k), NaN where fewer matches
+    dt = t_s - t_past  # (H,)
+    # v[h, i, j] = (s_now[i] - s_past[h, j]) / dt[h]
+    v = (s_now[None, :, None] - s_past[:, None, :]) / dt[:, None, None]
+    # predicted place at every past frame g: s_now[i] - v * dt[g]  -> (H, k, k, G)
+    pred = s_now[None, :, None, None] - v[..., None] * dt[None, None, None, :]
+    near = np.abs(pred[..., None] - s_past[None, None, None, :, :])  # (H, k, k, G, k)
+    radius = cfg.agree_radius_kf * model.keyframe_spacing_m
+    hit = np.nanmin(np.where(np.isnan(near), np.inf, near), axis=-1) <= radius  # (H, k, k, G)
+    own = np.eye(dt.size, dtype=bool)[:, None, None, :]  # the pair's own frame confirms nothing
+    confirmed = np.any(hit & ~own, axis=-1)
+    ok = confirmed & np.isfinite(v) & (np.abs(v) <= cfg.speed_max_rel * model.nominal_speed_mps)
+    h_idx, i_idx, j_idx = np.nonzero(ok)
+    return s_now[i_idx], v[h_idx, i_idx, j_idx]
+
+
 def _injected(
     n: int,
     z_clean: np.ndarray | None,
@@ -445,34 +492,26 @@ def _injected(
 ) -> np.ndarray:
     """``(n, 2)`` new hypotheses: half at this frame's best matches, half uniform.
 
-    A data-driven particle's speed is its displacement from a random best match of a random
-    earlier frame (when that speed is within ``speed_max_rel``), else a prior draw.
+    The data-driven half starts from the hypotheses three recent frames agree on
+    (:func:`_speed_candidates`) when there are any, else at the best matches (∝ ``exp(λ z)``)
+    with a prior speed.
     """
     out = _uniform_particles(n, model, cfg, rng)
     if z_clean is None or top.size == 0:
         return out
     n_top = n // 2
-    zt = z_clean[top]
-    p = np.exp(cfg.likelihood_lambda * (zt - zt.max()))
-    pick = top[rng.choice(top.size, size=n_top, p=p / p.sum())]
     spacing = model.keyframe_spacing_m
-    s = model.keyframe_s_m[pick] + rng.uniform(-0.5, 0.5, n_top) * spacing
-    v = out[:n_top, 1]
-    if recent_top is not None and np.isfinite(recent_top[:, 0]).any():
-        rows = np.flatnonzero(np.isfinite(recent_top[:, 0]) & (recent_top[:, 0] < t_s))
-        if rows.size:
-            r = rows[rng.integers(0, rows.size, n_top)]
-            c = 1 + rng.integers(0, recent_top.shape[1] - 1, n_top)
-            s_before = recent_top[r, c]
-            dt = t_s - recent_top[r, 0]
-            v_data = (model.keyframe_s_m[pick] - s_before) / dt
-            v_data = v_data + rng.normal(0.0, 1.0, n_top) * spacing / dt * 0.5
-            ok = np.isfinite(v_data) & (
-                np.abs(v_data) <= cfg.speed_max_rel * model.nominal_speed_mps
-            )
-            ok &= rng.random(n_top) < 0.75
-            v = np.where(ok, v_data, v)
-    out[:n_top, 0] = s
+    cand_s, cand_v = _speed_candidates(model.keyframe_s_m[top], t_s, recent_top, model, cfg)
+    if cand_s.size:
+        pick = rng.integers(0, cand_s.size, n_top)
+        s = cand_s[pick]
+        v = cand_v[pick] * np.exp(rng.normal(0.0, cfg.resample_speed_jitter_log, n_top))
+    else:
+        zt = z_clean[top]
+        p = np.exp(cfg.likelihood_lambda * (zt - zt.max()))
+        s = model.keyframe_s_m[top[rng.choice(top.size, size=n_top, p=p / p.sum())]]
+        v = out[:n_top, 1]
+    out[:n_top, 0] = s + rng.uniform(-0.5, 0.5, n_top) * spacing
     out[:n_top, 1] = v
     return out
 

@@ -49,6 +49,7 @@ from vizloc.run_loop import (
     partial_dir,
 )
 from vizloc.store import RunStore, StoreCorrupt, write_json_atomic
+from vizloc.truthfiles import query_frame_count
 
 STORE_DIR = "store"
 
@@ -218,7 +219,7 @@ def run_localization(
     ctx = make_context(
         kmap,
         cfg,
-        make_truth(kmap, truth, tolerance),
+        make_truth(kmap, truth, tolerance, query_frame_count(query, cfg.fps)),
         None if odometry is None else load_speed_csv(odometry),
     )
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -49,15 +49,8 @@ Point day→day with a lateral offset, day→night, Nordland summer→winter at 
 shift range of about ±10 % of the width (lateral offsets between traversals), Canny keeping only
 the strongest 5 % of gradients (snow, foliage and night noise give many weak edges).
 
-``sad-ncc`` — the default: both of the above on one frame, ``K = w·K_sad + (1 - w)·K_ncc`` with
-``w = 0.625``, the weights ∝ 1 / (std of each scorer's K over the key frames: 0.06 and 0.10), so
-each contributes the same contrast. The two fail on different frames (patch-sad on night and
-snow, edge-ncc on low-texture frames): argmax-K within tolerance, Gardens Point day_left →
-day_right 72 % / 56 % / 74 % (patch-sad / edge-ncc / sad-ncc), day_right → night_right
-19 / 42 / 41 %, Nordland summer → winter (whole route, ±1) 8 / 16 / 21 %. Its descriptor
-stacks the two: rows ``0 … h_ncc`` hold the edge-ncc descriptor, rows ``h_ncc …`` the patch-sad
-one (zero-padded to the edge-ncc width). It is a fixed linear combination per key frame, so
-subset and full scoring agree.
+``combined`` — the default, in :mod:`vizloc.scorers_robust`: HOG, local-contrast NCC and
+edge-ncc on one frame, K a fixed weighted sum of the three.
 
 References
 ----------
@@ -85,7 +78,7 @@ from vizloc.preprocess import (
     to_gray,
 )
 
-SCORER_NAMES = ("sad-ncc", "patch-sad", "edge-ncc")
+SCORER_NAMES = ("combined", "patch-sad", "edge-ncc")
 
 _SAD_LEVELS_PER_STD = 16.0  # uint8 quantisation of patch-normalised values: 1/16 std steps
 _EXPECTED_ABS_DIFF = 2.0 / np.sqrt(np.pi)  # E|a - b| for independent a, b ~ N(0, 1)
@@ -399,76 +392,6 @@ class PatchSadScorer:
         return k.reshape(-1, 2 * sy + 1, 2 * sx + 1)
 
 
-@dataclass(frozen=True)
-class SadNccConfig:
-    """The two scorers of ``sad-ncc`` and the weight of patch-sad's K (edge-ncc's is 1 - w)."""
-
-    sad: PatchSadConfig = PatchSadConfig()
-    ncc: EdgeNccConfig = EdgeNccConfig()
-    sad_weight: float = 0.625
-
-    def __post_init__(self) -> None:
-        if not 0.0 <= self.sad_weight <= 1.0:
-            raise ConfigError("sad_weight", f"must be in [0, 1], got {self.sad_weight}")
-        if self.sad.size_wh_px[0] > self.ncc.size_wh_px[0]:
-            raise ConfigError("sad.size_wh_px", "patch-sad may not be wider than edge-ncc")
-
-
-class SadNccScorer:
-    """``sad-ncc``: a weighted sum of patch-sad's and edge-ncc's K (see the module docstring)."""
-
-    name = "sad-ncc"
-
-    def __init__(self, cfg: SadNccConfig | None = None) -> None:
-        self.cfg = cfg if cfg is not None else SadNccConfig()
-        self._sad = PatchSadScorer(self.cfg.sad)
-        self._ncc = EdgeNccScorer(self.cfg.ncc)
-        # The two parts of the last map scored, as views (the same objects every frame, so
-        # patch-sad's quantised-centre cache holds).
-        self._parts: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
-
-    @property
-    def shape_hw(self) -> tuple[int, int]:
-        """Descriptor shape ``(h_ncc + h_sad, w_ncc)``."""
-        h_ncc, w_ncc = self._ncc.shape_hw
-        return h_ncc + self._sad.shape_hw[0], w_ncc
-
-    def describe(self, image: np.ndarray) -> np.ndarray:
-        """Frame → ``(h, w)`` float32: the edge-ncc descriptor above the patch-sad one."""
-        h_ncc, _ = self._ncc.shape_hw
-        h_sad, w_sad = self._sad.shape_hw
-        out = np.zeros(self.shape_hw, np.float32)
-        gray = to_gray(image)
-        out[:h_ncc] = self._ncc.describe(gray)
-        out[h_ncc : h_ncc + h_sad, :w_sad] = self._sad.describe(gray)
-        return out
-
-    def _split(self, refs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        if self._parts is not None and self._parts[0] is refs:
-            return self._parts[1], self._parts[2]
-        h_ncc, _ = self._ncc.shape_hw
-        h_sad, w_sad = self._sad.shape_hw
-        ncc = refs[:, :h_ncc]
-        sad = refs[:, h_ncc : h_ncc + h_sad, :w_sad]
-        self._parts = (refs, ncc, sad)
-        return ncc, sad
-
-    def score(
-        self, query: np.ndarray, refs: np.ndarray, index: np.ndarray | None = None
-    ) -> np.ndarray:
-        """``w·K_sad + (1 - w)·K_ncc`` of ``query (h, w)`` with ``refs (M, h, w)``: ``(M,)``/``(S,)``."""
-        q, r, idx = _check_refs(query, refs, index, self.shape_hw)
-        h_ncc, _ = self._ncc.shape_hw
-        h_sad, w_sad = self._sad.shape_hw
-        ref_ncc, ref_sad = self._split(refs if isinstance(refs, np.ndarray) else r)
-        k_ncc = self._ncc.score(q[:h_ncc], ref_ncc, idx)
-        k_sad = self._sad.score(
-            np.ascontiguousarray(q[h_ncc : h_ncc + h_sad, :w_sad]), ref_sad, idx
-        )
-        w = self.cfg.sad_weight
-        return (w * k_sad + (1.0 - w) * k_ncc).astype(np.float32)
-
-
 def _quantise(z: np.ndarray) -> np.ndarray:
     """``(R, n)`` patch-normalised values → uint8 at 1/16 std per level, 128 = 0.
 
@@ -478,14 +401,14 @@ def _quantise(z: np.ndarray) -> np.ndarray:
     return cv2.addWeighted(z, _SAD_LEVELS_PER_STD, z, 0.0, 128.0, dtype=cv2.CV_8U)
 
 
-def make_scorer(
-    name: str, cfg: EdgeNccConfig | PatchSadConfig | SadNccConfig | None = None
-) -> Scorer:
+def make_scorer(name: str, cfg: Any = None) -> Scorer:
     """The scorer called ``name`` (one of :data:`SCORER_NAMES`) with ``cfg`` or its defaults."""
-    if name == "sad-ncc":
-        if cfg is not None and not isinstance(cfg, SadNccConfig):
-            raise ConfigError("cfg", f"sad-ncc takes a SadNccConfig, got {type(cfg).__name__}")
-        return SadNccScorer(cfg)
+    if name == "combined":
+        from vizloc.scorers_robust import CombinedConfig, CombinedScorer
+
+        if cfg is not None and not isinstance(cfg, CombinedConfig):
+            raise ConfigError("cfg", f"combined takes a CombinedConfig, got {type(cfg).__name__}")
+        return CombinedScorer(cfg)
     if name == "edge-ncc":
         if cfg is not None and not isinstance(cfg, EdgeNccConfig):
             raise ConfigError("cfg", f"edge-ncc takes an EdgeNccConfig, got {type(cfg).__name__}")

@@ -1,0 +1,261 @@
+"""The default scorer, ``combined``: HOG, local-contrast NCC and edge-ncc, one weighted K.
+
+Three descriptors of one frame, each scored with a zero-mean normalised correlation maximised
+over a small shift search (as in :mod:`vizloc.scorers`), and summed with fixed weights::
+
+    K = w_hog · K_hog + w_lcn · K_lcn + w_edge · K_edge,   w ∝ (2, 1, 1) / std(K_part)
+
+(the stds of each part's K over the key frames, medians over the real pairs: 0.087, 0.045,
+0.10), so HOG carries half of the contrast and the other two a quarter each. Being a fixed
+linear combination per key frame, subset and full scoring agree.
+
+``hog`` — histograms of oriented gradients (Dalal & Triggs, CVPR 2005) on the grey frame
+resized to ``size_wh_px`` (128×64): central-difference gradients, ``bins`` unsigned
+orientations over [0, π) weighted by magnitude, summed over ``cell_px`` cells, each cell divided
+by the RMS cell energy of its 3×3 neighbourhood, clipped at 0.5 and square-rooted. The score
+is the NCC of the cell grids, the query moved by up to ``shift_cells`` cells sideways. Gradient
+orientation survives what changes brightness (night, exposure, gamma, snow's contrast) and the
+cells tolerate a few pixels of misalignment.
+
+``lcn`` — local contrast normalisation: the grey frame at 64×32, minus its Gaussian local mean
+(σ = ``lcn_sigma_px``), over its local standard deviation (+ 2 grey levels, so flat regions do
+not amplify noise); NCC with the edge-ncc shift search.
+
+Measured (argmax K after subtracting each key frame's mean, within tolerance; Gardens Point
+day_left → day_right, day_right → night_right, day_left → night_right ±2, Nordland summer →
+winter every 4th query frame against the whole route ±1)::
+
+    patch-sad   74 %  18 %   8 %  12 %
+    edge-ncc    60 %  42 %  16 %  15 %
+    hog         77 %  76 %  53 %  46 %
+    lcn         68 %  56 %  24 %  34 %
+    combined    84 %  82 %  52 %  52 %
+
+The descriptor is the three parts flattened and concatenated: shape ``(1, D)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from vizloc.errors import ConfigError
+from vizloc.preprocess import resize, to_gray
+from vizloc.scorers import EdgeNccConfig, EdgeNccScorer, Scorer, _check_refs, _ref_chunks
+
+_ORIENT_BINS_MAX = 36
+
+
+@dataclass(frozen=True)
+class HogConfig:
+    """size_wh_px: working image (width, height); cell_px: cell side; bins: orientations;
+    shift_cells: ± sideways search in cells; clip: cell values clipped here before the root."""
+
+    size_wh_px: tuple[int, int] = (128, 64)
+    cell_px: int = 8
+    bins: int = 9
+    shift_cells: int = 2
+    clip: float = 0.5
+
+    def __post_init__(self) -> None:
+        width, height = self.size_wh_px
+        if self.cell_px < 2 or width % self.cell_px or height % self.cell_px:
+            raise ConfigError("cell_px", f"must be >= 2 and divide {self.size_wh_px}")
+        if not 2 <= self.bins <= _ORIENT_BINS_MAX:
+            raise ConfigError("bins", f"must be in [2, {_ORIENT_BINS_MAX}], got {self.bins}")
+        cells_x = width // self.cell_px
+        if not 0 <= 2 * self.shift_cells <= cells_x - 2:
+            raise ConfigError("shift_cells", f"must be in [0, {(cells_x - 2) // 2}]")
+        if not self.clip > 0:
+            raise ConfigError("clip", f"must be > 0, got {self.clip}")
+
+
+@dataclass(frozen=True)
+class LcnConfig:
+    """The local-contrast NCC: its descriptor and shift search, and the local window σ."""
+
+    ncc: EdgeNccConfig = field(
+        default_factory=lambda: EdgeNccConfig(size_wh_px=(64, 32), shift_x_px=6, shift_y_px=1)
+    )
+    sigma_px: float = 2.0
+
+    def __post_init__(self) -> None:
+        if not self.sigma_px > 0:
+            raise ConfigError("sigma_px", f"must be > 0, got {self.sigma_px}")
+
+
+@dataclass(frozen=True)
+class CombinedConfig:
+    """The parts of ``combined`` and their weights (normalised to sum 1)."""
+
+    hog: HogConfig = field(default_factory=HogConfig)
+    lcn: LcnConfig = field(default_factory=LcnConfig)
+    edge: EdgeNccConfig = field(default_factory=EdgeNccConfig)
+    weights: tuple[float, float, float] = (0.416, 0.402, 0.182)
+
+    def __post_init__(self) -> None:
+        if len(self.weights) != 3 or min(self.weights) < 0 or sum(self.weights) <= 0:
+            raise ConfigError("weights", f"need 3 weights >= 0 with a positive sum: {self.weights}")
+
+
+def _unit_rows(x: np.ndarray) -> np.ndarray:
+    """Rows of ``x (R, n)`` to zero mean and unit L2 norm (flat rows to 0), float32."""
+    x = x.astype(np.float32)
+    x = x - x.mean(axis=1, keepdims=True)
+    norm = np.sqrt(np.sum(x * x, axis=1, keepdims=True))
+    return np.where(norm < 1e-9, 0.0, x / np.maximum(norm, 1e-9)).astype(np.float32)
+
+
+class HogScorer:
+    """HOG cells, NCC maximised over sideways shifts of whole cells."""
+
+    name = "hog"
+
+    def __init__(self, cfg: HogConfig | None = None) -> None:
+        self.cfg = cfg if cfg is not None else HogConfig()
+        # The normalised central windows of the last map scored (a map never changes).
+        self._cache: tuple[np.ndarray, np.ndarray] | None = None
+
+    @property
+    def shape_hw(self) -> tuple[int, int]:
+        """``(cells_y, cells_x · bins)``."""
+        c = self.cfg
+        return c.size_wh_px[1] // c.cell_px, (c.size_wh_px[0] // c.cell_px) * c.bins
+
+    def describe(self, image: np.ndarray) -> np.ndarray:
+        """Frame → ``(cells_y, cells_x · bins)`` float32 normalised cell histograms."""
+        c = self.cfg
+        gray = resize(to_gray(image), c.size_wh_px).astype(np.float32)
+        kernel = np.array([[-1.0, 0.0, 1.0]], np.float32)
+        gx = cv2.filter2D(gray, cv2.CV_32F, kernel, borderType=cv2.BORDER_REPLICATE)
+        gy = cv2.filter2D(gray, cv2.CV_32F, kernel.T, borderType=cv2.BORDER_REPLICATE)
+        mag = np.sqrt(gx * gx + gy * gy)
+        angle = np.mod(np.arctan2(gy, gx), np.pi)
+        b = np.minimum((angle * (c.bins / np.pi)).astype(np.int64), c.bins - 1)
+        height, width = gray.shape
+        cy, cx = height // c.cell_px, width // c.cell_px
+        # per-bin magnitude images summed over cells: (cy, cx, bins)
+        onehot = np.zeros((height * width, c.bins), np.float32)
+        onehot[np.arange(height * width), b.ravel()] = mag.ravel()
+        hist = onehot.reshape(cy, c.cell_px, cx, c.cell_px, c.bins).sum(axis=(1, 3))
+        energy = np.ascontiguousarray((hist * hist).sum(axis=2))
+        local = cv2.blur(energy, (3, 3), borderType=cv2.BORDER_REFLECT)
+        hist = hist / np.sqrt(local[..., None] * c.bins + 1e-3)
+        hist = np.sqrt(np.minimum(hist, c.clip))
+        return hist.reshape(cy, cx * c.bins).astype(np.float32)
+
+    def _centres(self, refs: np.ndarray, r: np.ndarray) -> np.ndarray:
+        """``(M, n)`` unit-norm central cell columns of every ref (cached per refs object)."""
+        if self._cache is not None and self._cache[0] is refs:
+            return self._cache[1]
+        c = self.cfg
+        cy, width = self.shape_hw
+        cx, s = width // c.bins, c.shift_cells
+        out = np.empty((r.shape[0], cy * (cx - 2 * s) * c.bins), np.float32)
+        pos = 0
+        for block in _ref_chunks(r, None, 4096):
+            n_blk = block.shape[0]
+            centre = block.reshape(n_blk, cy, cx, c.bins)[:, :, s : cx - s, :]
+            out[pos : pos + n_blk] = _unit_rows(centre.reshape(n_blk, -1))
+            pos += n_blk
+        self._cache = (refs, out)
+        return out
+
+    def score(
+        self, query: np.ndarray, refs: np.ndarray, index: np.ndarray | None = None
+    ) -> np.ndarray:
+        """NCC of the central cell columns of each ref with the query's shifted ones: ``(M,)``."""
+        c = self.cfg
+        q, r, idx = _check_refs(query, refs, index, self.shape_hw)
+        cy, width = self.shape_hw
+        cx, s = width // c.bins, c.shift_cells
+        q3 = q.reshape(cy, cx, c.bins)
+        shifts = [q3[:, s + d : cx - s + d, :].reshape(1, -1) for d in range(-s, s + 1)]
+        q_mat = np.ascontiguousarray(_unit_rows(np.concatenate(shifts, axis=0)).T)  # (n, S)
+        centres = self._centres(refs, r)
+        rows = centres if idx is None else centres[idx]
+        return np.clip((rows @ q_mat).max(axis=1, initial=-1.0), -1.0, 1.0)
+
+
+class LcnScorer(EdgeNccScorer):
+    """Local-contrast-normalised grey image, zero-mean NCC over the edge-ncc shift search."""
+
+    name = "lcn"
+
+    def __init__(self, cfg: LcnConfig | None = None) -> None:
+        self.lcn_cfg = cfg if cfg is not None else LcnConfig()
+        super().__init__(self.lcn_cfg.ncc)
+
+    def describe(self, image: np.ndarray) -> np.ndarray:
+        """Frame → ``(h, w)`` float32 contrast-normalised grey, central window unit-norm."""
+        c = self.cfg
+        width, height = c.size_wh_px
+        gray = resize(to_gray(image), (width, height)).astype(np.float32)
+        sigma = self.lcn_cfg.sigma_px
+        local_mean = cv2.GaussianBlur(gray, (0, 0), sigma, borderType=cv2.BORDER_REFLECT)
+        d = gray - local_mean
+        local_var = cv2.GaussianBlur(d * d, (0, 0), sigma, borderType=cv2.BORDER_REFLECT)
+        desc = (d / (np.sqrt(local_var) + 2.0)).astype(np.float64)
+        sy, sx = c.shift_y_px, c.shift_x_px
+        centre = desc[sy : height - sy, sx : width - sx]
+        norm = np.sqrt(np.sum((centre - centre.mean()) ** 2))
+        if norm < 1e-9:
+            return np.zeros((height, width), np.float32)
+        return ((desc - centre.mean()) / norm).astype(np.float32)
+
+
+class CombinedScorer:
+    """``combined``: the weighted sum of HOG, LCN and edge-ncc K (the module docstring)."""
+
+    name = "combined"
+
+    def __init__(self, cfg: CombinedConfig | None = None) -> None:
+        self.cfg = cfg if cfg is not None else CombinedConfig()
+        self._parts: tuple[Scorer, ...] = (
+            HogScorer(self.cfg.hog),
+            LcnScorer(self.cfg.lcn),
+            EdgeNccScorer(self.cfg.edge),
+        )
+        sizes = [int(np.prod(p.shape_hw)) for p in self._parts]
+        self._offsets = np.concatenate([[0], np.cumsum(sizes)])
+        total = float(sum(self.cfg.weights))
+        self._weights = tuple(w / total for w in self.cfg.weights)
+        self._views: tuple[np.ndarray, list[np.ndarray]] | None = None
+
+    @property
+    def shape_hw(self) -> tuple[int, int]:
+        """``(1, D)``: the three descriptors flattened end to end."""
+        return 1, int(self._offsets[-1])
+
+    def describe(self, image: np.ndarray) -> np.ndarray:
+        """Frame → ``(1, D)`` float32."""
+        gray = to_gray(image)
+        return np.concatenate([p.describe(gray).ravel() for p in self._parts])[None, :]
+
+    def _split(self, refs: np.ndarray) -> list[np.ndarray]:
+        """Each part's ``(M, h, w)`` float32 copy of ``refs`` (made once per refs object: the
+        parts' scorers then read contiguous blocks and keep their own caches)."""
+        if self._views is not None and self._views[0] is refs:
+            return self._views[1]
+        views = []
+        for p, a, b in zip(self._parts, self._offsets[:-1], self._offsets[1:], strict=True):
+            part = np.ascontiguousarray(refs[:, 0, a:b], dtype=np.float32)
+            views.append(part.reshape(refs.shape[0], *p.shape_hw))
+        self._views = (refs, views)
+        return views
+
+    def score(
+        self, query: np.ndarray, refs: np.ndarray, index: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Weighted K of ``query (1, D)`` against ``refs (M, 1, D)``: ``(M,)`` or ``(S,)``."""
+        q, r, idx = _check_refs(query, refs, index, self.shape_hw)
+        views = self._split(refs if isinstance(refs, np.ndarray) else r)
+        total = np.zeros(r.shape[0] if idx is None else idx.size, np.float64)
+        for p, w, a, b, view in zip(
+            self._parts, self._weights, self._offsets[:-1], self._offsets[1:], views, strict=True
+        ):
+            q_part = np.ascontiguousarray(q[0, a:b].reshape(p.shape_hw))
+            total += w * p.score(q_part, view, idx)
+        return total.astype(np.float32)
