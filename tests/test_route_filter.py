@@ -152,7 +152,10 @@ def test_initialisation_covers_both_directions_and_the_speed_range():
         ("backwards", 250.0 - np.arange(120) * 1.0),
         ("three times the map's speed", 10.0 + np.arange(90) * 3.0),
         ("a third of it", 100.0 + np.arange(120) / 3.0),
-        ("stopping for 20 frames", np.concatenate([60 + np.arange(40.0), np.full(20, 100.0), 100 + np.arange(40.0)])),
+        (
+            "stopping for 20 frames",
+            np.concatenate([60 + np.arange(40.0), np.full(20, 100.0), 100 + np.arange(40.0)]),
+        ),
     ],
 )
 def test_the_filter_tracks_any_direction_and_speed(name, truth):

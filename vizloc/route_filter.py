@@ -47,8 +47,8 @@ Localization state, from evidence that differs on and off the map (not from the 
   ``agree_radius_kf`` spacings of the straight line through the current estimate at the
   weighted mean speed).
 
-``localized`` when ``mass ≥ converged_mass``, ``fit ≥ fit_min_z``, the steps agree and the
-estimate is on the map; otherwise ``searching`` before the first fix and ``lost`` after one.
+``localized`` when ``mass ≥ converged_mass``, ``fit ≥ fit_min_z``, this frame's z at the
+estimate ``≥ fit_now_min_z``, the steps agree and the estimate is on the map; otherwise ``searching`` before the first fix and ``lost`` after one.
 ``outside_map`` says the estimate lies beyond one of the map's ends.
 
 Once localized, only the key frames under the particles (plus a random sample that keeps the
@@ -101,6 +101,7 @@ class RouteFilterConfig:
     converged_radius_kf: radius of the mode's neighbourhood, key-frame spacings.
     converged_mass: weight that must lie in it for ``localized``.
     fit_min_z: mean z at the estimate over the agreement window needed for ``localized``.
+    fit_now_min_z: and z at the estimate in this frame (a kidnap shows at once).
     agree_frames: steps in the agreement window (1 = the current step only).
     agree_radius_kf: tolerance of the agreement test, key-frame spacings.
     subset_margin_kf: once localized, score key frames within the particle range ± this margin.
@@ -135,6 +136,7 @@ class RouteFilterConfig:
     converged_radius_kf: float = 3.0
     converged_mass: float = 0.6
     fit_min_z: float = 2.0
+    fit_now_min_z: float = 0.5
     agree_frames: int = 5
     agree_radius_kf: float = 3.0
     subset_margin_kf: float = 10.0
@@ -541,6 +543,7 @@ def _localization(
         np.all(np.abs(recent[:, 1] - line) <= cfg.agree_radius_kf * model.keyframe_spacing_m)
     )
     ok = mass >= cfg.converged_mass and not outside and agree and fit_z >= cfg.fit_min_z
+    ok = ok and bool(recent[-1, 2] >= cfg.fit_now_min_z)
     if ok:
         return "localized", fit_z
     return ("searching" if previous == "searching" else "lost"), fit_z
