@@ -128,8 +128,8 @@ class RouteFilterConfig:
     resample_ess_fraction: float = 0.5
     alpha_slow: float = 0.02
     alpha_fast: float = 0.3
-    inject_min_fraction: float = 0.02
-    max_inject_fraction: float = 0.1
+    inject_min_fraction: float = 0.05
+    max_inject_fraction: float = 0.2
     top_inject: int = 10
     speed_history: int = 3
     outside_margin_kf: float = 5.0
