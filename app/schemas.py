@@ -76,7 +76,7 @@ class RunCreate(BaseModel):
         Field(description="ground truth: none, frame index, or the query source's track"),
     ] = "none"
     tolerance: Annotated[float | None, Field(gt=0)] = None
-    scorer: str = "patch-sad"
+    scorer: str = "combined"
     particles: Annotated[int, Field(ge=10, le=1_000_000)] = 2000
     seed: Annotated[int, Field(ge=0)] = 0
     start: Annotated[int, Field(ge=0)] = 0

@@ -27,7 +27,7 @@ def drive(route_folders, tmp_path_factory):
     return kmap, video
 
 
-@pytest.mark.parametrize("scorer", ["patch-sad", "edge-ncc"])
+@pytest.mark.parametrize("scorer", ["combined", "patch-sad", "edge-ncc"])
 def test_child_descriptors_equal_the_parents(drive, scorer):
     _, video = drive
     sc = make_scorer(scorer)

@@ -415,7 +415,7 @@ def keyframes_to_score(
     """Which key frames to score this step: ``(subset, random_part)`` or ``(None, None)`` = all.
 
     Once localized: every key frame within ``subset_margin_kf`` of a key frame that holds
-    more than two particles' worth of weight (so two clusters cost two windows, not the whole stretch between them),
+    at least 1 % of the weight (so two clusters cost two windows, not the whole stretch between them),
     plus ``subset_random`` random key frames, which also estimate the background of K.
     """
     m = model.keyframe_s_m.shape[0]
@@ -423,9 +423,10 @@ def keyframes_to_score(
         return None, None
     w = pf.normalized_weights(state.log_w)
     nearest = np.clip(np.searchsorted(model.keyframe_s_m, state.particles[:, 0]), 0, m - 1)
-    # more than two particles' worth of weight: the injected strays (one particle each) are
-    # not worth a window of their own
-    held = np.bincount(nearest, weights=w, minlength=m) > 2.0 / len(w)
+    # at least 1 % of the weight: the freshly injected hypotheses (a few particles each, at
+    # the mean weight) are not worth a window of their own; they are scored again once the
+    # filter is no longer localized
+    held = np.bincount(nearest, weights=w, minlength=m) >= 0.01
     r = max(1, int(np.ceil(cfg.subset_margin_kf)))
     c = np.concatenate([[0], np.cumsum(held)])
     lo = np.clip(np.arange(m) - r, 0, m)

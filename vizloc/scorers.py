@@ -49,8 +49,8 @@ Point day→day with a lateral offset, day→night, Nordland summer→winter at 
 shift range of about ±10 % of the width (lateral offsets between traversals), Canny keeping only
 the strongest 5 % of gradients (snow, foliage and night noise give many weak edges).
 
-``combined`` — the default, in :mod:`vizloc.scorers_robust`: HOG, local-contrast NCC and
-edge-ncc on one frame, K a fixed weighted sum of the three.
+``combined`` — the default, in :mod:`vizloc.scorers_robust`: HOG and local-contrast NCC on one
+frame, K a fixed weighted sum of the two.
 
 References
 ----------

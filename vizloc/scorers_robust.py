@@ -1,37 +1,39 @@
-"""The default scorer, ``combined``: HOG, local-contrast NCC and edge-ncc, one weighted K.
+"""The default scorer, ``combined``: HOG and local-contrast NCC, one weighted K.
 
-Three descriptors of one frame, each scored with a zero-mean normalised correlation maximised
+Two descriptors of one frame, each scored with a zero-mean normalised correlation maximised
 over a small shift search (as in :mod:`vizloc.scorers`), and summed with fixed weights::
 
-    K = w_hog · K_hog + w_lcn · K_lcn + w_edge · K_edge,   w ∝ (2, 1, 1) / std(K_part)
+    K = w_hog · K_hog + w_lcn · K_lcn,   w ∝ (2, 1) / std(K_part) = (0.51, 0.49)
 
-(the stds of each part's K over the key frames, medians over the real pairs: 0.087, 0.045,
-0.10), so HOG carries half of the contrast and the other two a quarter each. Being a fixed
-linear combination per key frame, subset and full scoring agree.
+(the stds of each part's K over the key frames, medians over the real pairs: 0.087 and 0.045),
+so HOG carries two thirds of the contrast. Being a fixed linear combination per key frame,
+subset and full scoring agree.
 
 ``hog`` — histograms of oriented gradients (Dalal & Triggs, CVPR 2005) on the grey frame
 resized to ``size_wh_px`` (128×64): central-difference gradients, ``bins`` unsigned
 orientations over [0, π) weighted by magnitude, summed over ``cell_px`` cells, each cell divided
 by the RMS cell energy of its 3×3 neighbourhood, clipped at 0.5 and square-rooted. The score
-is the NCC of the cell grids, the query moved by up to ``shift_cells`` cells sideways. Gradient
-orientation survives what changes brightness (night, exposure, gamma, snow's contrast) and the
-cells tolerate a few pixels of misalignment.
+is the NCC of the cell grids, the query moved by up to ``shift_cells`` cells sideways (±12 %
+of the width: lateral offsets, a cropped or shifted camera). Gradient orientation survives what
+changes brightness (night, exposure, gamma, snow's contrast) and the cells tolerate a few
+pixels of misalignment.
 
 ``lcn`` — local contrast normalisation: the grey frame at 64×32, minus its Gaussian local mean
-(σ = ``lcn_sigma_px``), over its local standard deviation (+ 2 grey levels, so flat regions do
-not amplify noise); NCC with the edge-ncc shift search.
+(σ = ``sigma_px``), over its local standard deviation (+ 2 grey levels, so flat regions do
+not amplify noise); NCC with the edge-ncc shift search (±6 × ±1 px).
 
 Measured (argmax K after subtracting each key frame's mean, within tolerance; Gardens Point
 day_left → day_right, day_right → night_right, day_left → night_right ±2, Nordland summer →
 winter every 4th query frame against the whole route ±1)::
 
-    patch-sad   74 %  18 %   8 %  12 %
-    edge-ncc    60 %  42 %  16 %  15 %
-    hog         77 %  76 %  53 %  46 %
-    lcn         68 %  56 %  24 %  34 %
-    combined    84 %  82 %  52 %  52 %
+    patch-sad              74 %  18 %   8 %  12 %
+    edge-ncc               60 %  42 %  16 %  15 %
+    hog                    77 %  76 %  53 %  46 %
+    lcn                    68 %  56 %  24 %  34 %
+    hog + lcn (combined)   82 %  79 %  50 %  55 %
+    hog + lcn + edge-ncc   84 %  82 %  52 %  52 %   (3× the describe cost: Canny)
 
-The descriptor is the three parts flattened and concatenated: shape ``(1, D)``.
+The descriptor is the two parts flattened and concatenated: shape ``(1, D)``.
 """
 
 from __future__ import annotations
@@ -88,16 +90,15 @@ class LcnConfig:
 
 @dataclass(frozen=True)
 class CombinedConfig:
-    """The parts of ``combined`` and their weights (normalised to sum 1)."""
+    """The parts of ``combined`` and their weights (HOG, LCN; normalised to sum 1)."""
 
     hog: HogConfig = field(default_factory=HogConfig)
     lcn: LcnConfig = field(default_factory=LcnConfig)
-    edge: EdgeNccConfig = field(default_factory=EdgeNccConfig)
-    weights: tuple[float, float, float] = (0.416, 0.402, 0.182)
+    weights: tuple[float, float] = (0.51, 0.49)
 
     def __post_init__(self) -> None:
-        if len(self.weights) != 3 or min(self.weights) < 0 or sum(self.weights) <= 0:
-            raise ConfigError("weights", f"need 3 weights >= 0 with a positive sum: {self.weights}")
+        if len(self.weights) != 2 or min(self.weights) < 0 or sum(self.weights) <= 0:
+            raise ConfigError("weights", f"need 2 weights >= 0 with a positive sum: {self.weights}")
 
 
 def _unit_rows(x: np.ndarray) -> np.ndarray:
@@ -131,15 +132,18 @@ class HogScorer:
         kernel = np.array([[-1.0, 0.0, 1.0]], np.float32)
         gx = cv2.filter2D(gray, cv2.CV_32F, kernel, borderType=cv2.BORDER_REPLICATE)
         gy = cv2.filter2D(gray, cv2.CV_32F, kernel.T, borderType=cv2.BORDER_REPLICATE)
-        mag = np.sqrt(gx * gx + gy * gy)
-        angle = np.mod(np.arctan2(gy, gx), np.pi)
-        b = np.minimum((angle * (c.bins / np.pi)).astype(np.int64), c.bins - 1)
+        mag, angle = cv2.cartToPolar(gx, gy)  # angle in [0, 2π)
+        b = (np.mod(angle, np.pi) * (c.bins / np.pi)).astype(np.int64)
+        np.minimum(b, c.bins - 1, out=b)
         height, width = gray.shape
         cy, cx = height // c.cell_px, width // c.cell_px
-        # per-bin magnitude images summed over cells: (cy, cx, bins)
-        onehot = np.zeros((height * width, c.bins), np.float32)
-        onehot[np.arange(height * width), b.ravel()] = mag.ravel()
-        hist = onehot.reshape(cy, c.cell_px, cx, c.cell_px, c.bins).sum(axis=(1, 3))
+        # histogram of (cell, bin) pairs weighted by magnitude: (cy, cx, bins)
+        rows = np.arange(height) // c.cell_px
+        cols = np.arange(width) // c.cell_px
+        cell = (rows[:, None] * cx + cols[None, :]) * c.bins
+        hist = np.bincount(
+            (cell + b).ravel(), weights=mag.ravel(), minlength=cy * cx * c.bins
+        ).reshape(cy, cx, c.bins)
         energy = np.ascontiguousarray((hist * hist).sum(axis=2))
         local = cv2.blur(energy, (3, 3), borderType=cv2.BORDER_REFLECT)
         hist = hist / np.sqrt(local[..., None] * c.bins + 1e-3)
@@ -207,17 +211,13 @@ class LcnScorer(EdgeNccScorer):
 
 
 class CombinedScorer:
-    """``combined``: the weighted sum of HOG, LCN and edge-ncc K (the module docstring)."""
+    """``combined``: the weighted sum of HOG's and LCN's K (the module docstring)."""
 
     name = "combined"
 
     def __init__(self, cfg: CombinedConfig | None = None) -> None:
         self.cfg = cfg if cfg is not None else CombinedConfig()
-        self._parts: tuple[Scorer, ...] = (
-            HogScorer(self.cfg.hog),
-            LcnScorer(self.cfg.lcn),
-            EdgeNccScorer(self.cfg.edge),
-        )
+        self._parts: tuple[Scorer, ...] = (HogScorer(self.cfg.hog), LcnScorer(self.cfg.lcn))
         sizes = [int(np.prod(p.shape_hw)) for p in self._parts]
         self._offsets = np.concatenate([[0], np.cumsum(sizes)])
         total = float(sum(self.cfg.weights))
@@ -226,7 +226,7 @@ class CombinedScorer:
 
     @property
     def shape_hw(self) -> tuple[int, int]:
-        """``(1, D)``: the three descriptors flattened end to end."""
+        """``(1, D)``: the two descriptors flattened end to end."""
         return 1, int(self._offsets[-1])
 
     def describe(self, image: np.ndarray) -> np.ndarray:
