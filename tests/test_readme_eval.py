@@ -1,8 +1,7 @@
 """The README's accuracy table is what `vizloc eval` gives now (rebuild it with
 `vizloc eval --readme README.md` when a change moves the numbers).
 
-The Gardens Point rows are recomputed here (about 40 s); the Nordland pair's rows take three
-minutes more and are left to `vizloc eval` itself (the same code, the same seed).
+Every pair is recomputed (about a minute on an idle machine).
 """
 
 from __future__ import annotations
@@ -20,15 +19,13 @@ def table_rows(text: str, prefix: str) -> list[str]:
 
 
 def test_the_readme_eval_table_is_what_vizloc_eval_gives(data_root):
-    prefix = "Gardens Point"
     rows = []
     with tempfile.TemporaryDirectory(prefix="vizloc-eval-test-") as work:
         for pair in pairs():
-            if pair.name.startswith(prefix):
-                rows.extend(evaluate_pair(pair, data_root, Path(work), seed=0))
-    got = table_rows(markdown_table(rows), prefix)
+            rows.extend(evaluate_pair(pair, data_root, Path(work), seed=0))
+    got = table_rows(markdown_table(rows), "")
     text = README.read_text(encoding="utf-8")
-    want = table_rows(text.split(README_START, 1)[1].split(README_END, 1)[0], prefix)
-    assert want, "no Gardens Point rows between the README's eval markers"
+    want = table_rows(text.split(README_START, 1)[1].split(README_END, 1)[0], "")
+    assert len(want) > 2, "no table between the README's eval markers"
     diff = [f"README: {w}\nnow:    {g}" for w, g in zip(want, got, strict=False) if w != g]
     assert len(got) == len(want) and not diff, "\n".join(diff) or f"{len(want)} vs {len(got)} rows"
