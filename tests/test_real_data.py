@@ -19,10 +19,11 @@ from vizloc.keyframes import MapBuildConfig, build_map
 from vizloc.sources import open_source, probe
 from vizloc.videoio import write_video
 
-# Floors of the older scorers with the current filter (a few points under the measured value).
-PATCH_DAY_FLOOR = 0.0
-PATCH_NIGHT_FLOOR = 0.0
-EDGE_NIGHT_FLOOR = 0.0
+# Floors of the older scorers with the current filter, a few points under the values measured
+# on these H.264 videos (seed 0): patch-sad day 0.959, patch-sad night 0.525, edge-ncc night 0.961.
+PATCH_DAY_FLOOR = 0.92
+PATCH_NIGHT_FLOOR = 0.48
+EDGE_NIGHT_FLOOR = 0.92
 
 
 def encode(folder: Path, out: Path, start: int = 0, stop: int | None = None) -> Path:
@@ -68,9 +69,9 @@ def test_gardens_point_videos_decode_as_h264_with_200_frames(gp):
 def test_gardens_point_day_left_to_day_right(gp):
     work, vids = gp
     kmap = build_map(vids["day_left"], work / "map_dl", MapBuildConfig(spacing_m=1.0))
-    s = filter_summary(kmap, vids["day_right"], "combined", 2.0)
+    s = filter_summary(kmap, vids["day_right"], "combined", 2.0)  # measured 0.980, at frame 4
     assert s["converged_at_frame"] is not None and s["converged_at_frame"] <= 15
-    assert s["fraction_within_tolerance_after_convergence"] >= 0.93
+    assert s["fraction_within_tolerance_after_convergence"] >= 0.95
     # the filter beats the single-frame best match
     from vizloc.evaluate import score_matrix
 
@@ -88,8 +89,9 @@ def test_gardens_point_day_right_to_night_right(gp):
     s = filter_summary(kmap, vids["night_right"], "combined", 2.0)
     s_patch = filter_summary(kmap, vids["night_right"], "patch-sad", 2.0)
     s_edge = filter_summary(kmap, vids["night_right"], "edge-ncc", 2.0)
-    assert s["fraction_within_tolerance_after_convergence"] >= 0.95
-    assert s["fraction_within_tolerance"] >= 0.9
+    # measured: combined 1.000 after convergence (frame 10), 0.990 over all frames
+    assert s["fraction_within_tolerance_after_convergence"] >= 0.96
+    assert s["fraction_within_tolerance"] >= 0.95
     assert s_patch["fraction_within_tolerance_after_convergence"] >= PATCH_NIGHT_FLOOR
     assert s_edge["fraction_within_tolerance_after_convergence"] >= EDGE_NIGHT_FLOOR
 
@@ -99,6 +101,7 @@ def test_nordland_summer_to_winter_1000_frames(data_root, tmp_path):
     summer = encode(root / "summer", tmp_path / "summer.mp4", 1000, 2000)
     winter = encode(root / "winter", tmp_path / "winter.mp4", 1000, 2000)
     kmap = build_map(summer, tmp_path / "map", MapBuildConfig(spacing_m=1.0))
-    s = filter_summary(kmap, winter, "combined", 1.0)
+    s = filter_summary(kmap, winter, "combined", 1.0)  # measured 0.977 (frame 16), 0.961 all
     assert s["frames"] == 1000
-    assert s["fraction_within_tolerance_after_convergence"] >= 0.9
+    assert s["fraction_within_tolerance_after_convergence"] >= 0.94
+    assert s["fraction_within_tolerance"] >= 0.92
