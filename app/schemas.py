@@ -106,7 +106,7 @@ class RunCreate(_In):
         Field(description="ground truth: none, frame index, or the query source's track"),
     ] = "none"
     tolerance: Annotated[float | None, Field(gt=0)] = None
-    scorer: str = "patch-sad"
+    scorer: str = "combined"
     particles: Annotated[int, Field(ge=10, le=1_000_000)] = 2000
     seed: Annotated[int, Field(ge=0, le=SEED_MAX)] = 0
     start: Annotated[int, Field(ge=0)] = 0
@@ -208,6 +208,8 @@ class StepOut(_Out):
     resampled: bool
     injected: int
     converged: bool
+    localization: Literal["searching", "localized", "lost"]
+    outside_map: bool
     truth_s_m: float | None
     truth_frame: float | None
     truth_xy_m: list[float] | None

@@ -32,7 +32,7 @@ from vizloc.io.videoio import write_video
 from vizloc.route import filter as rf
 from vizloc.route.engine import LocalizeConfig, localize, make_context, score_frame
 from vizloc.route.keyframes import MapBuildConfig, build_map, load_map
-from vizloc.route.scorers import make_scorer
+from vizloc.route.scoring import make_scorer
 from vizloc.run.store import RunStore
 from vizloc.synth.drive import SynthConfig, generate_drive
 

@@ -14,7 +14,7 @@ from vizloc.route import engine
 from vizloc.route.describe import NO_PIXELS, described_frames
 from vizloc.route.engine import IndexTruth, LocalizeConfig, described_query, localize, make_context
 from vizloc.route.keyframes import MapBuildConfig, build_map
-from vizloc.route.scorers import make_scorer
+from vizloc.route.scoring import make_scorer
 
 
 @pytest.fixture(scope="module")
@@ -27,7 +27,7 @@ def drive(route_folders, tmp_path_factory):
     return kmap, video
 
 
-@pytest.mark.parametrize("scorer", ["patch-sad", "edge-ncc"])
+@pytest.mark.parametrize("scorer", ["combined", "patch-sad", "edge-ncc"])
 def test_child_descriptors_equal_the_parents(drive, scorer):
     _, video = drive
     sc = make_scorer(scorer)

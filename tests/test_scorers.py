@@ -12,14 +12,13 @@ import pytest
 from vizloc.errors import ConfigError
 from vizloc.io.datasets import datasets_root
 from vizloc.route.scorers import (
-    SCORER_NAMES,
     EdgeNccConfig,
     EdgeNccScorer,
     PatchSadConfig,
     PatchSadScorer,
     Scorer,
-    make_scorer,
 )
+from vizloc.route.scoring import SCORER_NAMES, make_scorer
 
 
 def _canvas(seed: int, height: int, width: int) -> np.ndarray:

@@ -14,7 +14,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import tomllib
+import types
+import typing
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, TypeVar
@@ -67,42 +70,89 @@ def nested(values: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
+def _type_name(tp: Any) -> str:
+    return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
+
+
+def _convert(value: Any, tp: Any, key: str) -> Any:
+    """``value`` as the field type ``tp`` (a ConfigError naming ``key`` when it is not): an
+    integer field takes only integers, a float field integers or floats (finite), a bool only
+    true / false, an optional field its type, a tuple an array."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        errors = []
+        for arg in [a for a in typing.get_args(tp) if a is not type(None)]:
+            try:
+                return _convert(value, arg, key)
+            except ConfigError as exc:
+                errors.append(exc.reason)
+        raise ConfigError(key, " or ".join(errors))
+    if origin is tuple:
+        args: tuple[Any, ...] = typing.get_args(tp)
+        if not isinstance(value, list | tuple):
+            raise ConfigError(key, f"expected an array, got {type(value).__name__}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(v, args[0], key) for v in value)
+        if len(value) != len(args):
+            raise ConfigError(key, f"expected an array of {len(args)}, got {len(value)}")
+        return tuple(_convert(v, a, key) for v, a in zip(value, args, strict=True))
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(key, f"expected true or false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(key, f"expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(key, f"expected a number, got {value!r}")
+        if not math.isfinite(float(value)):
+            raise ConfigError(key, f"expected a finite number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(key, f"expected a string, got {value!r}")
+        return value
+    raise ConfigError(key, f"fields of type {_type_name(tp)} cannot be set from a file")
+
+
 def apply_mapping(
     base: C, values: Mapping[str, Any], prefix: str = "", renamed: Mapping[str, str] | None = None
 ) -> C:
-    """``base`` with ``values`` (nested or dotted, see the module docstring) put over it.
+    """``base`` with ``values`` (nested or dotted, see the module docstring) put over it, each
+    value checked against its field's type; then the dataclass's own checks (``__post_init__``,
+    ``validate``). Every ConfigError names the key in full, from ``prefix`` (e.g. ``"localize."``).
 
     ``renamed`` maps old top-level names to new ones (files written before a rename).
     """
     if not dataclasses.is_dataclass(base) or isinstance(base, type):
         raise TypeError(f"not a configuration dataclass: {base!r}")
+    hints = typing.get_type_hints(type(base))
     fields = {f.name for f in dataclasses.fields(base)}
     changes: dict[str, Any] = {}
     for old_key, value in nested(values).items():
         key = (renamed or {}).get(old_key, old_key)
         name = f"{prefix}{key}"
         if key not in fields:
-            raise ConfigError(name, f"unknown parameter (known: {', '.join(sorted(fields))})")
+            raise ConfigError(name, f"unknown key; it takes {', '.join(sorted(fields))}")
         current = getattr(base, key)
-        if dataclasses.is_dataclass(current):
+        if dataclasses.is_dataclass(current) and not isinstance(current, type):
             if not isinstance(value, Mapping):
-                raise ConfigError(name, "must be a table of parameters")
+                raise ConfigError(name, f"expected a table, got {type(value).__name__}")
             changes[key] = apply_mapping(current, value, f"{name}.")
-        elif isinstance(value, Mapping | list) or isinstance(value, bool) != isinstance(
-            current, bool
-        ):
-            raise ConfigError(name, f"must be a {type(current).__name__}, got {value!r}")
-        elif isinstance(current, int | float) and not isinstance(value, int | float):
-            raise ConfigError(name, f"must be a number, got {value!r}")
-        elif isinstance(current, int) and not isinstance(current, bool) and value != int(value):
-            raise ConfigError(name, f"must be an integer, got {value!r}")
-        elif isinstance(current, str) and not isinstance(value, str):
-            raise ConfigError(name, f"must be a string, got {value!r}")
-        elif isinstance(current, int) and not isinstance(current, bool):
-            changes[key] = int(value)
         else:
-            changes[key] = float(value) if isinstance(current, float) else value
-    return dataclasses.replace(base, **changes)
+            changes[key] = _convert(value, hints[key], name)
+    try:
+        out = dataclasses.replace(base, **changes)
+        validate = getattr(out, "validate", None)
+        if callable(validate):
+            validate()
+    except ConfigError as exc:
+        if not prefix or exc.field.startswith(prefix):
+            raise
+        raise ConfigError(f"{prefix}{exc.field}", exc.reason) from None
+    return out
 
 
 def flat_keys(values: Mapping[str, Any]) -> list[str]:

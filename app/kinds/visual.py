@@ -107,6 +107,8 @@ def step_body(rec: Record, km: KeyframeMap, error_unit: str | None) -> dict[str,
         "resampled": bool(rec["resampled"]),
         "injected": int(rec["injected"]),
         "converged": bool(rec["converged"]),
+        "localization": str(rec.get("localization") or "searching"),
+        "outside_map": bool(rec.get("outside_map", False)),
         "truth_s_m": truth_s,
         "truth_frame": _opt(rec.get("truth_frame")),
         "truth_xy_m": truth_xy,
@@ -286,6 +288,7 @@ class VisualAdapter:
         out["step"], out["frame_index"] = int(rec["step"]), int(rec["frame_index"])
         for name in SERIES_FLAGS:
             out[name] = bool(rec[name])
+        out["localization"] = str(rec.get("localization") or "searching")
         return out
 
     def show(

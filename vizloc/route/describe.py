@@ -17,7 +17,8 @@ from typing import Any
 import numpy as np
 
 from vizloc.io.sources import Frame, open_source
-from vizloc.route.scorers import Scorer, make_scorer
+from vizloc.route.scorers import Scorer
+from vizloc.route.scoring import make_scorer
 from vizloc.run.child_iter import iterate_in_child
 
 # Placeholder image of the frames this module yields: the pixels stay in the child.

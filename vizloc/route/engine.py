@@ -25,9 +25,11 @@ from vizloc.io.prefetch import prefetch
 from vizloc.io.sources import Frame, FrameSource, open_source
 from vizloc.io.trackio import read_track
 from vizloc.route import filter as rf
+from vizloc.route import truthfiles
 from vizloc.route.describe import described_frames
 from vizloc.route.keyframes import KeyframeMap
-from vizloc.route.scorers import SCORER_NAMES, Scorer, make_scorer
+from vizloc.route.scorers import Scorer
+from vizloc.route.scoring import SCORER_NAMES, make_scorer
 from vizloc.run.checkpoint import Checkpoint
 
 
@@ -46,6 +48,9 @@ class Step:
     scored_idx / scores: ``(S,)`` key frames scored this step and their K(t).
     top_idx / top_scores: ``(k,)`` best-matching key frames, best first.
     error: absolute error in the run's ``error_unit`` (frames or metres), None without truth.
+    localization: ``searching`` (no fix yet), ``localized`` or ``lost`` (a fix was lost); see
+        :mod:`vizloc.route.filter`. ``converged`` is true exactly when it is ``localized``.
+    outside_map: the estimate lies beyond one of the map's ends (the vehicle left the route).
     """
 
     step: int
@@ -69,6 +74,8 @@ class Step:
     truth_s_m: float | None = None
     truth_frame: float | None = None
     error: float | None = None
+    localization: str = "searching"
+    outside_map: bool = False
 
     def to_record(self) -> dict[str, Any]:
         """A dict for :meth:`vizloc.run.store.RunStore.append`."""
@@ -91,7 +98,13 @@ class Truth(Protocol):
 
     def at(self, frame_index: int, t_s: float) -> tuple[float, float]: ...
 
-    def error(self, step_est_s_m: float, est_frame: float, truth: tuple[float, float]) -> float: ...
+    def error(
+        self,
+        step_est_s_m: float,
+        est_frame: float,
+        truth: tuple[float, float],
+        frame_index: int | None = None,
+    ) -> float: ...
 
 
 @dataclass(frozen=True)
@@ -105,7 +118,13 @@ class IndexTruth:
     def at(self, frame_index: int, t_s: float) -> tuple[float, float]:
         return float(self.kmap.s_of_frame(np.array([frame_index]))[0]), float(frame_index)
 
-    def error(self, step_est_s_m: float, est_frame: float, truth: tuple[float, float]) -> float:
+    def error(
+        self,
+        step_est_s_m: float,
+        est_frame: float,
+        truth: tuple[float, float],
+        frame_index: int | None = None,
+    ) -> float:
         return abs(est_frame - truth[1])
 
 
@@ -123,16 +142,34 @@ class TrackTruth:
         s = float(self.kmap.project(xy)[0])
         return s, float(self.kmap.frame_at(np.array([s]))[0])
 
-    def error(self, step_est_s_m: float, est_frame: float, truth: tuple[float, float]) -> float:
+    def error(
+        self,
+        step_est_s_m: float,
+        est_frame: float,
+        truth: tuple[float, float],
+        frame_index: int | None = None,
+    ) -> float:
         return abs(step_est_s_m - truth[0])
 
 
-def make_truth(kmap: KeyframeMap, spec: str | Path | None, tolerance: float | None) -> Truth | None:
-    """``"index"`` (query frame i ↔ map-source frame i), a track file path, or None."""
+def make_truth(
+    kmap: KeyframeMap,
+    spec: str | Path | None,
+    tolerance: float | None,
+    query_frames: int | None = None,
+) -> Truth | None:
+    """The truth ``spec`` names, or None.
+
+    ``"index"`` (query frame i ↔ map-source frame i); a correspondence table (a CSV with a
+    ``frame,ref_frame`` header, or VPR-Bench's ``.npy``: :mod:`vizloc.route.truthfiles`, checked
+    against ``query_frames`` when given); or a track file (CSV or GPX) of the query drive.
+    """
     if spec is None:
         return None
     if str(spec) == "index":
         return IndexTruth(kmap, tolerance=2.0 if tolerance is None else tolerance)
+    if str(spec).lower().endswith(".npy") or truthfiles.is_correspondence_csv(spec):
+        return truthfiles.load_correspondence(kmap, spec, tolerance, query_frames)
     track = read_track(spec)
     return TrackTruth(kmap, track, tolerance=5.0 if tolerance is None else tolerance)
 
@@ -152,7 +189,7 @@ class OdometrySpeed:
 class LocalizeConfig:
     """Parameters of a visual localization run."""
 
-    scorer: str = "patch-sad"
+    scorer: str = "combined"
     filter: rf.RouteFilterConfig = field(default_factory=rf.RouteFilterConfig)
     fps: float | None = None
     start: int = 0
@@ -306,8 +343,9 @@ def localize_step(
     truth_s = truth_frame = error = None
     if ctx.truth is not None:
         truth = ctx.truth.at(frame.index, frame.t_s)
-        truth_s, truth_frame = truth
-        error = float(ctx.truth.error(est_s, est_frame, truth))
+        if np.isfinite(truth[1]):  # a correspondence table may leave frames out
+            truth_s, truth_frame = truth
+            error = float(ctx.truth.error(est_s, est_frame, truth, frame.index))
     step = Step(
         step=step_index,
         frame_index=frame.index,
@@ -330,6 +368,8 @@ def localize_step(
         truth_s_m=truth_s,
         truth_frame=truth_frame,
         error=error,
+        localization=upd.localization,
+        outside_map=upd.outside_map,
     )
     return new_state, step
 

@@ -30,11 +30,13 @@ from vizloc.io.sources import open_source
 from vizloc.route.baselines import seqslam, single_frame_best
 from vizloc.route.engine import IndexTruth, LocalizeConfig, localize, make_context
 from vizloc.route.keyframes import KeyframeMap, MapBuildConfig, build_map
-from vizloc.route.scorers import SCORER_NAMES, make_scorer
+from vizloc.route.scoring import SCORER_NAMES, make_scorer
 from vizloc.run import metrics as mx
 
 README_START = "<!-- eval:start -->"
 README_END = "<!-- eval:end -->"
+SUMMARY_START = "<!-- eval-summary:start -->"
+SUMMARY_END = "<!-- eval-summary:end -->"
 
 
 @dataclass(frozen=True)
@@ -167,6 +169,31 @@ def markdown_table(rows: list[dict[str, Any]]) -> str:
     return head + "\n".join(lines) + "\n"
 
 
+def summary_table(rows: list[dict[str, Any]]) -> str:
+    """The short accuracy table (the README's): per pair, the particle filter's share of all
+    frames within tolerance with each scorer, and the best baseline."""
+    scorers = list(dict.fromkeys(r["scorer"] for r in rows))
+    head = "| pair (tolerance) | " + " | ".join(f"particle filter, {s}" for s in scorers)
+    head += " | best baseline |\n|---|" + "---:|" * (len(scorers) + 1) + "\n"
+    lines = []
+    for pair in dict.fromkeys(r["pair"] for r in rows):
+        mine = [r for r in rows if r["pair"] == pair]
+        pf = {r["scorer"]: r for r in mine if r["method"] == "particle filter"}
+        base = [r for r in mine if r["method"] != "particle filter"]
+        best = max(base, key=lambda r: r.get("fraction_within_tolerance") or 0.0, default=None)
+        cells = [_pct(pf[s].get("fraction_within_tolerance")) if s in pf else "–" for s in scorers]
+        best_text = "–" if best is None else (
+            f"{_pct(best.get('fraction_within_tolerance'))} ({best['method'].split()[0]}, {best['scorer']})"
+        )  # fmt: skip
+        tol = mine[0]["tolerance"]
+        lines.append(
+            f"| {pair} (±{tol:g} {mine[0]['error_unit']}) | "
+            + " | ".join(cells)
+            + f" | {best_text} |"
+        )
+    return head + "\n".join(lines) + "\n"
+
+
 def replace_between_markers(
     path: Path, text: str, start: str = README_START, end: str = README_END
 ) -> None:
@@ -185,10 +212,12 @@ def run_eval(
     data_dir: str | Path | None = None,
     quick: bool = False,
     markdown: str | Path | None = None,
-    readme: str | Path | None = None,
+    readme: str | Path | list[str | Path] | None = None,
     seed: int = 0,
 ) -> list[dict[str, Any]]:
-    """Evaluate every pair; print the table (and write it where asked)."""
+    """Evaluate every pair; print the table and write it where asked: ``markdown`` gets the
+    table; each file of ``readme`` gets the full table between its ``eval`` markers and the
+    short one (:func:`summary_table`) between its ``eval-summary`` markers, whichever it has."""
     root = datasets_root(data_dir)
     work = Path(tempfile.mkdtemp(prefix="vizloc-eval-"))
     rows: list[dict[str, Any]] = []
@@ -205,8 +234,18 @@ def run_eval(
     print(text)
     if markdown:
         Path(markdown).write_text(text, encoding="utf-8")
-    if readme:
-        replace_between_markers(Path(readme), text)
+    summary = (
+        f"Produced by `{command}` (seed {seed}); share of all frames within the tolerance.\n\n"
+    )
+    summary += summary_table(rows)
+    for path in [readme] if isinstance(readme, str | Path) else readme or []:
+        content = Path(path).read_text(encoding="utf-8")
+        blocks = [(text, README_START, README_END), (summary, SUMMARY_START, SUMMARY_END)]
+        found = [b for b in blocks if b[1] in content and b[2] in content]
+        if not found:
+            raise VizlocError(f"{path}: neither the eval nor the eval-summary markers are there")
+        for block, start, end in found:
+            replace_between_markers(Path(path), block, start, end)
     return rows
 
 

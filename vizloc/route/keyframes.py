@@ -38,7 +38,8 @@ from vizloc.io.geo import Track, spaced_track, track_positions_at
 from vizloc.io.sources import open_source
 from vizloc.io.trackio import read_track
 from vizloc.route.preprocess import TEXTURE_MIN, texture_score, to_gray
-from vizloc.route.scorers import SCORER_NAMES, Scorer, make_scorer
+from vizloc.route.scorers import Scorer
+from vizloc.route.scoring import SCORER_NAMES, make_scorer
 from vizloc.run.store import write_json_atomic
 
 MAP_VERSION = 1

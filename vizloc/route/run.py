@@ -9,7 +9,8 @@ A run folder holds::
 
     store/            the RunStore (every Step; see vizloc.run.store)
     trajectory.csv    t_s,x_m,y_m,yaw_rad plus step, frame_index, estimate_s_m, spread_m, ess,
-                      converged, truth_s_m, error
+                      converged, truth_s_m, error, localization (searching / localized /
+                      lost), outside_map
     trajectory.tum    the estimate in TUM format (evo_ape reads it)
     metrics.json      frames, converged_at_frame, fraction_within_tolerance (overall and after
                       convergence), tolerance, median_error, error_unit, timings
@@ -44,6 +45,7 @@ from vizloc.route.filter import FilterState, RouteFilterConfig
 from vizloc.route.keyframes import load_map
 from vizloc.route.report import write_report
 from vizloc.route.speed import load_speed_csv
+from vizloc.route.truthfiles import query_frame_count
 from vizloc.route.worker import Records, records_here, records_in_child
 from vizloc.run import metrics as mx
 from vizloc.run.checkpoint import Checkpoint
@@ -94,7 +96,7 @@ def write_exports(
         raise VizlocError(f"{store.path}: the run has no steps")
     series = mx.read_series(store, score_rows=800)
     c = series.scalars
-    extra = {
+    extra: dict[str, np.ndarray] = {
         name: c[name].astype(np.float64)
         for name in (
             "step",
@@ -107,6 +109,8 @@ def write_exports(
             "error",
         )
     }
+    extra["localization"] = c["localization"]
+    extra["outside_map"] = c["outside_map"].astype(np.float64)
     mx.write_trajectory_csv(
         run_dir / "trajectory.csv", c["t_s"], series.estimate_xy_m, c["estimate_yaw_rad"], extra
     )
@@ -189,7 +193,7 @@ class VisualRun:
         self.ctx = make_context(
             kmap,
             self.cfg,
-            make_truth(kmap, truth, tolerance),
+            make_truth(kmap, truth, tolerance, query_frame_count(query, self.cfg.fps)),
             None if odometry is None else load_speed_csv(odometry),
         )
 

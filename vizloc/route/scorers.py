@@ -49,6 +49,9 @@ Point day→day with a lateral offset, day→night, Nordland summer→winter at 
 shift range of about ±10 % of the width (lateral offsets between traversals), Canny keeping only
 the strongest 5 % of gradients (snow, foliage and night noise give many weak edges).
 
+``combined`` — the default, in :mod:`vizloc.route.scorers_robust`: HOG and local-contrast NCC on one
+frame, K a fixed weighted sum of the two.
+
 References
 ----------
 M. P. Schlachtman, "Monocular vision and image correlation to accomplish autonomous
@@ -74,8 +77,6 @@ from vizloc.route.preprocess import (
     smooth,
     to_gray,
 )
-
-SCORER_NAMES = ("patch-sad", "edge-ncc")
 
 _SAD_LEVELS_PER_STD = 16.0  # uint8 quantisation of patch-normalised values: 1/16 std steps
 _EXPECTED_ABS_DIFF = 2.0 / np.sqrt(np.pi)  # E|a - b| for independent a, b ~ N(0, 1)
@@ -179,7 +180,7 @@ class PatchSadConfig:
         _check_chunk(self.chunk_refs)
 
 
-def _check_refs(
+def check_refs(
     query: np.ndarray, refs: np.ndarray, index: np.ndarray | None, shape_hw: tuple[int, int]
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     q = np.asarray(query, dtype=np.float32)
@@ -199,7 +200,7 @@ def _check_refs(
     return q, r, idx
 
 
-def _ref_chunks(refs: np.ndarray, index: np.ndarray | None, chunk: int) -> Iterator[np.ndarray]:
+def ref_chunks(refs: np.ndarray, index: np.ndarray | None, chunk: int) -> Iterator[np.ndarray]:
     """Contiguous float32 blocks of ``refs`` (``index`` rows gathered when given).
 
     Blocks of a contiguous float32 array are views; other dtypes and memory maps are converted
@@ -286,7 +287,7 @@ class EdgeNccScorer:
         """
         c = self.cfg
         height, width = self.shape_hw
-        q, r, idx = _check_refs(query, refs, index, self.shape_hw)
+        q, r, idx = check_refs(query, refs, index, self.shape_hw)
         sy, sx = c.shift_y_px, c.shift_x_px
         windows = _shift_windows(q, sx, sy)
         n_shift = windows.shape[0]
@@ -298,7 +299,7 @@ class EdgeNccScorer:
         q_mat = np.ascontiguousarray(padded.reshape(n_shift, -1).T)  # (h·w, S)
         out = np.empty((r.shape[0] if idx is None else idx.size, n_shift), np.float32)
         pos = 0
-        for block in _ref_chunks(r, idx, c.chunk_refs):
+        for block in ref_chunks(r, idx, c.chunk_refs):
             out[pos : pos + block.shape[0]] = block.reshape(block.shape[0], -1) @ q_mat
             pos += block.shape[0]
         np.clip(out, -1.0, 1.0, out=out)  # float32 rounding can overshoot ±1 by ~1e-6
@@ -332,7 +333,7 @@ class PatchSadScorer:
         n_pix = (height - 2 * sy) * (width - 2 * sx)
         out = np.empty((r.shape[0], n_pix), np.uint8)
         pos = 0
-        for block in _ref_chunks(r, None, c.chunk_refs):
+        for block in ref_chunks(r, None, c.chunk_refs):
             n_blk = block.shape[0]
             levels = _quantise(block.reshape(n_blk, -1)).reshape(n_blk, height, width)
             out[pos : pos + n_blk] = levels[:, sy : height - sy, sx : width - sx].reshape(
@@ -366,7 +367,7 @@ class PatchSadScorer:
         """
         c = self.cfg
         height, width = self.shape_hw
-        q, r, idx = _check_refs(query, refs, index, self.shape_hw)
+        q, r, idx = check_refs(query, refs, index, self.shape_hw)
         sy, sx = c.shift_y_px, c.shift_x_px
         n_pix = (height - 2 * sy) * (width - 2 * sx)
         windows = _quantise(_shift_windows(q, sx, sy).reshape(-1, n_pix))  # (S, n) uint8
@@ -396,16 +397,3 @@ def _quantise(z: np.ndarray) -> np.ndarray:
     """
     z = np.ascontiguousarray(z, dtype=np.float32)
     return cv2.addWeighted(z, _SAD_LEVELS_PER_STD, z, 0.0, 128.0, dtype=cv2.CV_8U)
-
-
-def make_scorer(name: str, cfg: EdgeNccConfig | PatchSadConfig | None = None) -> Scorer:
-    """The scorer called ``name`` (one of :data:`SCORER_NAMES`) with ``cfg`` or its defaults."""
-    if name == "edge-ncc":
-        if cfg is not None and not isinstance(cfg, EdgeNccConfig):
-            raise ConfigError("cfg", f"edge-ncc takes an EdgeNccConfig, got {type(cfg).__name__}")
-        return EdgeNccScorer(cfg)
-    if name == "patch-sad":
-        if cfg is not None and not isinstance(cfg, PatchSadConfig):
-            raise ConfigError("cfg", f"patch-sad takes a PatchSadConfig, got {type(cfg).__name__}")
-        return PatchSadScorer(cfg)
-    raise ConfigError("scorer", f"unknown scorer {name!r}; choose one of {', '.join(SCORER_NAMES)}")

@@ -24,6 +24,7 @@ from vizloc.route.engine import (
 )
 from vizloc.route.keyframes import load_map
 from vizloc.route.speed import load_speed_csv
+from vizloc.route.truthfiles import query_frame_count
 from vizloc.run.checkpoint import Checkpoint
 from vizloc.run.child_iter import iterate_in_child
 
@@ -62,5 +63,7 @@ def child_records(
 ) -> Records:
     kmap = load_map(inputs["map"])
     odometry = None if inputs["odometry"] is None else load_speed_csv(inputs["odometry"])
-    ctx = make_context(kmap, cfg, make_truth(kmap, inputs["truth"], inputs["tolerance"]), odometry)
+    frames = query_frame_count(inputs["query"], cfg.fps)
+    truth = make_truth(kmap, inputs["truth"], inputs["tolerance"], frames)
+    ctx = make_context(kmap, cfg, truth, odometry)
     yield from records_here(ctx, inputs["query"], start)
