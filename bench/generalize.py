@@ -44,7 +44,6 @@ from typing import Any
 
 import cv2
 import numpy as np
-from vizloc.route.truthfiles import CorrespondenceTruth
 
 from vizloc.io.datasets import datasets_root
 from vizloc.io.sources import IMAGE_EXTS, natural_key
@@ -52,6 +51,7 @@ from vizloc.route.baselines import seqslam, single_frame_best
 from vizloc.route.engine import LocalizeConfig, localize, make_context
 from vizloc.route.evaluate import replace_between_markers, score_matrix
 from vizloc.route.keyframes import KeyframeMap, MapBuildConfig, build_map
+from vizloc.route.truthfiles import CorrespondenceTruth
 
 WINDOW_SEED = 2026  # offsets of the Nordland windows
 README_START = "<!-- generalize:start -->"
