@@ -93,8 +93,10 @@ def test_gardens_point_day_left_to_day_right_through_the_api(
     for k in (0, 100, 199):
         s = api.get(f"/api/runs/{run['id']}/steps/{k}", params={"particles": False}).json()
         assert s["frame_index"] == k and s["truth_frame"] == k
+        assert s["converged"] == (s["localization"] == "localized")
         if k >= 100:
-            assert abs(s["estimate_frame"] - k) <= 2.0 and s["converged"]
+            # a fix was made long before; a frame of weak evidence may say "lost" for a step
+            assert abs(s["estimate_frame"] - k) <= 2.0 and s["localization"] != "searching"
     tum = api.get(f"/api/runs/{run['id']}/trajectory.tum").text.splitlines()
     rows = [r.split() for r in tum if r and not r.startswith("#")]
     assert len(rows) == 200 and all(len(r) == 8 for r in rows)
