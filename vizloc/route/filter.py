@@ -57,198 +57,36 @@ background statistics honest) are scored, so the cost per frame stops growing wi
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
 import numpy as np
 
 from vizloc import pf
-from vizloc.errors import ConfigError
+from vizloc.route.filter_types import STATES, FilterState, RouteFilterConfig, RouteModel, Update
+from vizloc.route.observation import (
+    clean_z,
+    keyframe_normalise,
+    log_likelihood,
+    standard_scores,
+    z_at,
+)
 
-STATES = ("searching", "localized", "lost")
-
-
-@dataclass(frozen=True)
-class RouteFilterConfig:
-    """Parameters of the route particle filter (speeds relative to the map drive's ``v_map``).
-
-    particles: number of particles N.
-    speed_max_rel: bound on ``|v|``, as a multiple of ``v_map``.
-    speed_prior_min_rel, speed_prior_max_rel: the initial ``|v|`` is log-uniform in this range
-        (multiples of ``v_map``).
-    reverse_fraction: share of the initial (and uniformly injected) particles driving the
-        route backwards.
-    speed_noise_rel: σ_v of the additive speed random walk, multiples of ``v_map`` per √s.
-    speed_noise_log: σ_log of the multiplicative speed random walk, per √s.
-    speed_jump_rate, speed_jump_rel: a particle's speed also jumps by ``N(0, σ_jump²)``
-        (``speed_jump_rel`` multiples of ``v_map``) with probability ``rate · dt`` per step: a
-        heavy tail in the motion model, so a stop or a sudden change of pace is followed.
-    resample_speed_jitter_log: at resampling, the second and later copies of a particle get
-        their speed multiplied by ``exp(N(0, σ²))``.
-    keyframe_mean_alpha, keyframe_mean_min_count: each key frame's running mean score over the
-        query frames that scored it (exponential, rate α, plain mean for the first 1/α) is
-        subtracted from its K once it has this many samples: a key frame that matches
-        everything (sky, fog, a blank wall) stops attracting the particles.
-    position_noise_kf: σ_s, in key-frame spacings per √s.
-    odometry_noise_rel: σ of an odometry speed, multiples of ``v_map``.
-    likelihood_lambda: λ, sharpness of the likelihood in standard scores.
-    likelihood_floor: ε, the floor of every particle's likelihood.
-    resample_ess_fraction: resample when ESS < this · N.
-    alpha_slow, alpha_fast: AMCL averaging rates of the mean likelihood.
-    inject_min_fraction, max_inject_fraction: bounds of the share of particles re-drawn per step.
-    top_inject: best-matching key frames the data-driven half of the injection draws from.
-    speed_history: past frames whose best matches give an injected particle its speed.
-    outside_margin_kf: how far beyond the map's ends (key-frame spacings) a particle lives on.
-    converged_radius_kf: radius of the mode's neighbourhood, key-frame spacings.
-    converged_mass: weight that must lie in it for ``localized``.
-    fit_min_z: mean z at the estimate over the agreement window needed for ``localized``.
-    fit_now_min_z: and z at the estimate in this frame (a kidnap shows at once).
-    agree_frames: steps in the agreement window (1 = the current step only).
-    agree_radius_kf: tolerance of the agreement test, key-frame spacings.
-    subset_margin_kf: once localized, score key frames within the particle range ± this margin.
-    subset_random: and this many random key frames besides.
-    top_k: best-matching key frames recorded per step.
-    """
-
-    particles: int = 2000
-    speed_max_rel: float = 5.0
-    speed_prior_min_rel: float = 0.3
-    speed_prior_max_rel: float = 4.0
-    reverse_fraction: float = 0.5
-    speed_noise_rel: float = 0.01
-    speed_noise_log: float = 0.01
-    speed_jump_rate: float = 0.02
-    speed_jump_rel: float = 0.5
-    resample_speed_jitter_log: float = 0.05
-    keyframe_mean_alpha: float = 0.03
-    keyframe_mean_min_count: int = 5
-    position_noise_kf: float = 0.3
-    odometry_noise_rel: float = 0.05
-    likelihood_lambda: float = 0.3
-    likelihood_floor: float = 1e-3
-    resample_ess_fraction: float = 0.5
-    alpha_slow: float = 0.02
-    alpha_fast: float = 0.3
-    inject_min_fraction: float = 0.05
-    max_inject_fraction: float = 0.2
-    top_inject: int = 10
-    speed_history: int = 3
-    outside_margin_kf: float = 5.0
-    converged_radius_kf: float = 3.0
-    converged_mass: float = 0.6
-    fit_min_z: float = 2.0
-    fit_now_min_z: float = 0.5
-    agree_frames: int = 5
-    agree_radius_kf: float = 3.0
-    subset_margin_kf: float = 10.0
-    subset_random: int = 64
-    top_k: int = 5
-
-    def validate(self) -> None:
-        checks = [
-            ("particles", 10 <= self.particles <= 1_000_000, "must be in [10, 1e6]"),
-            ("speed_max_rel", self.speed_max_rel > 0, "must be > 0"),
-            (
-                "speed_prior_min_rel",
-                0 < self.speed_prior_min_rel <= self.speed_prior_max_rel,
-                "need 0 < speed_prior_min_rel <= speed_prior_max_rel",
-            ),
-            (
-                "speed_prior_max_rel",
-                self.speed_prior_max_rel <= self.speed_max_rel,
-                "must be <= speed_max_rel",
-            ),
-            ("reverse_fraction", 0 <= self.reverse_fraction <= 1, "must be in [0, 1]"),
-            ("speed_noise_rel", self.speed_noise_rel >= 0, "must be >= 0"),
-            ("speed_noise_log", self.speed_noise_log >= 0, "must be >= 0"),
-            ("speed_jump_rate", 0 <= self.speed_jump_rate <= 1, "must be in [0, 1]"),
-            ("speed_jump_rel", self.speed_jump_rel >= 0, "must be >= 0"),
-            ("position_noise_kf", self.position_noise_kf >= 0, "must be >= 0"),
-            ("odometry_noise_rel", self.odometry_noise_rel >= 0, "must be >= 0"),
-            ("likelihood_lambda", self.likelihood_lambda > 0, "must be > 0"),
-            ("likelihood_floor", 0 < self.likelihood_floor < 1, "must be in (0, 1)"),
-            ("resample_ess_fraction", 0 < self.resample_ess_fraction <= 1, "must be in (0, 1]"),
-            ("alpha_slow", 0 < self.alpha_slow < self.alpha_fast <= 1, "need 0 < slow < fast ≤ 1"),
-            ("max_inject_fraction", 0 <= self.max_inject_fraction <= 1, "must be in [0, 1]"),
-            (
-                "inject_min_fraction",
-                0 <= self.inject_min_fraction <= self.max_inject_fraction,
-                "must be in [0, max_inject_fraction]",
-            ),
-            ("top_inject", self.top_inject >= 1, "must be >= 1"),
-            ("speed_history", self.speed_history >= 1, "must be >= 1"),
-            ("outside_margin_kf", self.outside_margin_kf >= 0, "must be >= 0"),
-            ("converged_mass", 0 < self.converged_mass <= 1, "must be in (0, 1]"),
-            ("converged_radius_kf", self.converged_radius_kf > 0, "must be > 0"),
-            ("agree_frames", self.agree_frames >= 1, "must be >= 1"),
-            ("agree_radius_kf", self.agree_radius_kf > 0, "must be > 0"),
-            ("subset_random", self.subset_random >= 8, "must be >= 8"),
-            ("top_k", self.top_k >= 1, "must be >= 1"),
-            ("keyframe_mean_alpha", 0 <= self.keyframe_mean_alpha <= 1, "must be in [0, 1]"),
-            ("keyframe_mean_min_count", self.keyframe_mean_min_count >= 0, "must be >= 0"),
-            ("resample_speed_jitter_log", self.resample_speed_jitter_log >= 0, "must be >= 0"),
-        ]
-        for name, ok, msg in checks:
-            if not ok:
-                raise ConfigError(name, f"{msg} (got {getattr(self, name)})")
-
-
-@dataclass(frozen=True)
-class RouteModel:
-    """What the filter knows of the map: key-frame arc lengths and the drive's speed."""
-
-    keyframe_s_m: np.ndarray  # (M,) increasing
-    nominal_speed_mps: float
-    keyframe_spacing_m: float
-
-    @property
-    def start_m(self) -> float:
-        return float(self.keyframe_s_m[0])
-
-    @property
-    def end_m(self) -> float:
-        return float(self.keyframe_s_m[-1])
-
-
-@dataclass(frozen=True)
-class FilterState:
-    """The filter between steps. Arrays are never modified in place after construction.
-
-    recent: ``(agree_frames, 3)`` rows ``(t_s, estimate_s_m, z at the estimate)`` of the last
-        steps, oldest first, NaN before the first ones.
-    recent_top: ``(speed_history, 1 + top_inject)`` rows ``(t_s, s_m of the best matches…)``
-        of the last frames, oldest first, NaN where unknown.
-    """
-
-    particles: np.ndarray  # (N, 2) float64: s_m, v_mps (signed)
-    log_w: np.ndarray  # (N,) float64, normalised
-    w_slow: float
-    w_fast: float
-    converged: bool  # True exactly when ``localization == "localized"``
-    t_s: float | None  # time of the last processed frame
-    kf_mean: np.ndarray | None = None  # (M,) running mean K of each key frame
-    kf_count: np.ndarray | None = None  # (M,) how many query frames scored it
-    localization: str = "searching"
-    recent: np.ndarray | None = None
-    recent_top: np.ndarray | None = None
-
-
-@dataclass(frozen=True)
-class Update:
-    """What one filter update did (the engine turns it into a :class:`~vizloc.route.engine.Step`)."""
-
-    estimate_s_m: float
-    spread_m: float
-    ess: float
-    resampled: bool
-    injected: int
-    converged: bool
-    mean_likelihood: float
-    log_w: np.ndarray  # (N,) normalised log weights after the update, before resampling
-    localization: str = "searching"
-    outside_map: bool = False
-    mass: float = 0.0
-    fit_z: float = float("nan")
-    speed_mps: float = 0.0
+__all__ = [
+    "STATES",
+    "FilterState",
+    "RouteFilterConfig",
+    "RouteModel",
+    "Update",
+    "clean_z",
+    "init_state",
+    "keyframe_normalise",
+    "keyframes_to_score",
+    "log_likelihood",
+    "predict",
+    "standard_scores",
+    "update",
+    "z_at",
+]
 
 
 def _prior_speeds(
@@ -333,77 +171,6 @@ def predict(
     if n_gone:
         out[gone] = _uniform_particles(n_gone, model, cfg, rng)
     return out
-
-
-def keyframe_normalise(
-    scores: np.ndarray, idx: np.ndarray, state: FilterState, cfg: RouteFilterConfig
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(K - mean_j (S,), new kf_mean (M,), new kf_count (M,))`` for scored key frames ``idx``.
-
-    The mean of key frame j is updated with ``w = max(α, 1 / (count_j + 1))`` (a plain mean
-    at first, then exponential); it is subtracted once ``count_j ≥ keyframe_mean_min_count``.
-    """
-    if state.kf_mean is None or state.kf_count is None:
-        return np.asarray(scores, dtype=np.float64), np.zeros(0), np.zeros(0, dtype=np.int64)
-    k = np.asarray(scores, dtype=np.float64)
-    mean = state.kf_mean[idx]
-    count = state.kf_count[idx]
-    adjusted = k - np.where(count >= cfg.keyframe_mean_min_count, mean, 0.0)
-    w = np.maximum(cfg.keyframe_mean_alpha, 1.0 / (count + 1.0))
-    new_mean = state.kf_mean.copy()
-    new_count = state.kf_count.copy()
-    finite = np.isfinite(k)
-    new_mean[idx[finite]] = (mean + w * (k - mean))[finite]
-    new_count[idx[finite]] = count[finite] + 1
-    return adjusted, new_mean, new_count
-
-
-def standard_scores(scores: np.ndarray, background: np.ndarray) -> np.ndarray:
-    """``(S,)`` z-scores of K against the background sample (median / 1.4826·MAD)."""
-    bg = np.asarray(background, dtype=np.float64)
-    bg = bg[np.isfinite(bg)]
-    if bg.size == 0:
-        return np.full(np.shape(scores), np.nan)
-    med = float(np.median(bg))
-    mad = float(np.median(np.abs(bg - med))) * 1.4826
-    if not mad > 1e-12:
-        mad = float(np.std(bg)) or 1.0
-    return (np.asarray(scores, dtype=np.float64) - med) / mad
-
-
-def _clean_z(z_full: np.ndarray) -> np.ndarray | None:
-    """z with non-finite entries set to the frame's worst finite z; None if none is finite."""
-    finite = np.isfinite(z_full)
-    if not finite.any():
-        return None
-    return np.where(finite, z_full, np.min(z_full[finite]))
-
-
-def z_at(s_m: np.ndarray, z_clean: np.ndarray, model: RouteModel) -> np.ndarray:
-    """``(N,)`` z interpolated at arc lengths ``s_m``; 0 (the background) outside the map."""
-    z = np.interp(s_m, model.keyframe_s_m, z_clean)
-    outside = (s_m < model.start_m) | (s_m > model.end_m)
-    return np.where(outside, 0.0, z)
-
-
-def log_likelihood(
-    s_m: np.ndarray,
-    z_full: np.ndarray,
-    model: RouteModel,
-    cfg: RouteFilterConfig,
-) -> np.ndarray:
-    """``(N,)`` log likelihood of each particle's arc length given z over all key frames ``(M,)``.
-
-    Key frames that were not scored carry z = 0 (the background level), as does a particle
-    outside the map; non-finite z counts as the frame's worst score, and a frame with no finite
-    z at all is uninformative (all zeros).
-    """
-    z_clean = _clean_z(z_full)
-    if z_clean is None:  # no information in this frame (e.g. every score -inf or NaN)
-        return np.zeros(np.shape(s_m))
-    z_max = max(float(np.max(z_clean)), 0.0)
-    like = np.exp(cfg.likelihood_lambda * (z_at(s_m, z_clean, model) - z_max))
-    return np.log(like + cfg.likelihood_floor)
 
 
 def keyframes_to_score(
@@ -561,7 +328,7 @@ def update(
 ) -> tuple[FilterState, Update]:
     """Weight the predicted particles by the observation, estimate, classify, resample, inject."""
     n = particles.shape[0]
-    z_clean = _clean_z(z_full)
+    z_clean = clean_z(z_full)
     ll = log_likelihood(particles[:, 0], z_full, model, cfg)
     log_w = pf.log_normalize(state.log_w + ll)
     # AMCL's averages of the mean likelihood (linear), normalised to the best possible (1 + ε).

@@ -1,0 +1,196 @@
+"""The route filter's values: its configuration, its model of the route, its state between
+steps and what one update did (:mod:`vizloc.route.filter` steps them)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from vizloc.errors import ConfigError
+
+STATES = ("searching", "localized", "lost")
+
+
+@dataclass(frozen=True)
+class RouteFilterConfig:
+    """Parameters of the route particle filter (speeds relative to the map drive's ``v_map``).
+
+    particles: number of particles N.
+    speed_max_rel: bound on ``|v|``, as a multiple of ``v_map``.
+    speed_prior_min_rel, speed_prior_max_rel: the initial ``|v|`` is log-uniform in this range
+        (multiples of ``v_map``).
+    reverse_fraction: share of the initial (and uniformly injected) particles driving the
+        route backwards.
+    speed_noise_rel: σ_v of the additive speed random walk, multiples of ``v_map`` per √s.
+    speed_noise_log: σ_log of the multiplicative speed random walk, per √s.
+    speed_jump_rate, speed_jump_rel: a particle's speed also jumps by ``N(0, σ_jump²)``
+        (``speed_jump_rel`` multiples of ``v_map``) with probability ``rate · dt`` per step: a
+        heavy tail in the motion model, so a stop or a sudden change of pace is followed.
+    resample_speed_jitter_log: at resampling, the second and later copies of a particle get
+        their speed multiplied by ``exp(N(0, σ²))``.
+    keyframe_mean_alpha, keyframe_mean_min_count: each key frame's running mean score over the
+        query frames that scored it (exponential, rate α, plain mean for the first 1/α) is
+        subtracted from its K once it has this many samples: a key frame that matches
+        everything (sky, fog, a blank wall) stops attracting the particles.
+    position_noise_kf: σ_s, in key-frame spacings per √s.
+    odometry_noise_rel: σ of an odometry speed, multiples of ``v_map``.
+    likelihood_lambda: λ, sharpness of the likelihood in standard scores.
+    likelihood_floor: ε, the floor of every particle's likelihood.
+    resample_ess_fraction: resample when ESS < this · N.
+    alpha_slow, alpha_fast: AMCL averaging rates of the mean likelihood.
+    inject_min_fraction, max_inject_fraction: bounds of the share of particles re-drawn per step.
+    top_inject: best-matching key frames the data-driven half of the injection draws from.
+    speed_history: past frames whose best matches give an injected particle its speed.
+    outside_margin_kf: how far beyond the map's ends (key-frame spacings) a particle lives on.
+    converged_radius_kf: radius of the mode's neighbourhood, key-frame spacings.
+    converged_mass: weight that must lie in it for ``localized``.
+    fit_min_z: mean z at the estimate over the agreement window needed for ``localized``.
+    fit_now_min_z: and z at the estimate in this frame (a kidnap shows at once).
+    agree_frames: steps in the agreement window (1 = the current step only).
+    agree_radius_kf: tolerance of the agreement test, key-frame spacings.
+    subset_margin_kf: once localized, score key frames within the particle range ± this margin.
+    subset_random: and this many random key frames besides.
+    top_k: best-matching key frames recorded per step.
+    """
+
+    particles: int = 2000
+    speed_max_rel: float = 5.0
+    speed_prior_min_rel: float = 0.3
+    speed_prior_max_rel: float = 4.0
+    reverse_fraction: float = 0.5
+    speed_noise_rel: float = 0.01
+    speed_noise_log: float = 0.01
+    speed_jump_rate: float = 0.02
+    speed_jump_rel: float = 0.5
+    resample_speed_jitter_log: float = 0.05
+    keyframe_mean_alpha: float = 0.03
+    keyframe_mean_min_count: int = 5
+    position_noise_kf: float = 0.3
+    odometry_noise_rel: float = 0.05
+    likelihood_lambda: float = 0.3
+    likelihood_floor: float = 1e-3
+    resample_ess_fraction: float = 0.5
+    alpha_slow: float = 0.02
+    alpha_fast: float = 0.3
+    inject_min_fraction: float = 0.05
+    max_inject_fraction: float = 0.2
+    top_inject: int = 10
+    speed_history: int = 3
+    outside_margin_kf: float = 5.0
+    converged_radius_kf: float = 3.0
+    converged_mass: float = 0.6
+    fit_min_z: float = 2.0
+    fit_now_min_z: float = 0.5
+    agree_frames: int = 5
+    agree_radius_kf: float = 3.0
+    subset_margin_kf: float = 10.0
+    subset_random: int = 64
+    top_k: int = 5
+
+    def validate(self) -> None:
+        checks = [
+            ("particles", 10 <= self.particles <= 1_000_000, "must be in [10, 1e6]"),
+            ("speed_max_rel", self.speed_max_rel > 0, "must be > 0"),
+            (
+                "speed_prior_min_rel",
+                0 < self.speed_prior_min_rel <= self.speed_prior_max_rel,
+                "need 0 < speed_prior_min_rel <= speed_prior_max_rel",
+            ),
+            (
+                "speed_prior_max_rel",
+                self.speed_prior_max_rel <= self.speed_max_rel,
+                "must be <= speed_max_rel",
+            ),
+            ("reverse_fraction", 0 <= self.reverse_fraction <= 1, "must be in [0, 1]"),
+            ("speed_noise_rel", self.speed_noise_rel >= 0, "must be >= 0"),
+            ("speed_noise_log", self.speed_noise_log >= 0, "must be >= 0"),
+            ("speed_jump_rate", 0 <= self.speed_jump_rate <= 1, "must be in [0, 1]"),
+            ("speed_jump_rel", self.speed_jump_rel >= 0, "must be >= 0"),
+            ("position_noise_kf", self.position_noise_kf >= 0, "must be >= 0"),
+            ("odometry_noise_rel", self.odometry_noise_rel >= 0, "must be >= 0"),
+            ("likelihood_lambda", self.likelihood_lambda > 0, "must be > 0"),
+            ("likelihood_floor", 0 < self.likelihood_floor < 1, "must be in (0, 1)"),
+            ("resample_ess_fraction", 0 < self.resample_ess_fraction <= 1, "must be in (0, 1]"),
+            ("alpha_slow", 0 < self.alpha_slow < self.alpha_fast <= 1, "need 0 < slow < fast ≤ 1"),
+            ("max_inject_fraction", 0 <= self.max_inject_fraction <= 1, "must be in [0, 1]"),
+            (
+                "inject_min_fraction",
+                0 <= self.inject_min_fraction <= self.max_inject_fraction,
+                "must be in [0, max_inject_fraction]",
+            ),
+            ("top_inject", self.top_inject >= 1, "must be >= 1"),
+            ("speed_history", self.speed_history >= 1, "must be >= 1"),
+            ("outside_margin_kf", self.outside_margin_kf >= 0, "must be >= 0"),
+            ("converged_mass", 0 < self.converged_mass <= 1, "must be in (0, 1]"),
+            ("converged_radius_kf", self.converged_radius_kf > 0, "must be > 0"),
+            ("agree_frames", self.agree_frames >= 1, "must be >= 1"),
+            ("agree_radius_kf", self.agree_radius_kf > 0, "must be > 0"),
+            ("subset_random", self.subset_random >= 8, "must be >= 8"),
+            ("top_k", self.top_k >= 1, "must be >= 1"),
+            ("keyframe_mean_alpha", 0 <= self.keyframe_mean_alpha <= 1, "must be in [0, 1]"),
+            ("keyframe_mean_min_count", self.keyframe_mean_min_count >= 0, "must be >= 0"),
+            ("resample_speed_jitter_log", self.resample_speed_jitter_log >= 0, "must be >= 0"),
+        ]
+        for name, ok, msg in checks:
+            if not ok:
+                raise ConfigError(name, f"{msg} (got {getattr(self, name)})")
+
+
+@dataclass(frozen=True)
+class RouteModel:
+    """What the filter knows of the map: key-frame arc lengths and the drive's speed."""
+
+    keyframe_s_m: np.ndarray  # (M,) increasing
+    nominal_speed_mps: float
+    keyframe_spacing_m: float
+
+    @property
+    def start_m(self) -> float:
+        return float(self.keyframe_s_m[0])
+
+    @property
+    def end_m(self) -> float:
+        return float(self.keyframe_s_m[-1])
+
+
+@dataclass(frozen=True)
+class FilterState:
+    """The filter between steps. Arrays are never modified in place after construction.
+
+    recent: ``(agree_frames, 3)`` rows ``(t_s, estimate_s_m, z at the estimate)`` of the last
+        steps, oldest first, NaN before the first ones.
+    recent_top: ``(speed_history, 1 + top_inject)`` rows ``(t_s, s_m of the best matches…)``
+        of the last frames, oldest first, NaN where unknown.
+    """
+
+    particles: np.ndarray  # (N, 2) float64: s_m, v_mps (signed)
+    log_w: np.ndarray  # (N,) float64, normalised
+    w_slow: float
+    w_fast: float
+    converged: bool  # True exactly when ``localization == "localized"``
+    t_s: float | None  # time of the last processed frame
+    kf_mean: np.ndarray | None = None  # (M,) running mean K of each key frame
+    kf_count: np.ndarray | None = None  # (M,) how many query frames scored it
+    localization: str = "searching"
+    recent: np.ndarray | None = None
+    recent_top: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class Update:
+    """What one filter update did (the engine turns it into a :class:`~vizloc.route.engine.Step`)."""
+
+    estimate_s_m: float
+    spread_m: float
+    ess: float
+    resampled: bool
+    injected: int
+    converged: bool
+    mean_likelihood: float
+    log_w: np.ndarray  # (N,) normalised log weights after the update, before resampling
+    localization: str = "searching"
+    outside_map: bool = False
+    mass: float = 0.0
+    fit_z: float = float("nan")
+    speed_mps: float = 0.0

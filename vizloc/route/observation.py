@@ -1,0 +1,82 @@
+"""The route filter's observation model: K(t) calibrated per key frame, standard scores
+against the frame's background, z at the particles, and the log likelihood.
+
+See :mod:`vizloc.route.filter` for the equations in context.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from vizloc.route.filter_types import FilterState, RouteFilterConfig, RouteModel
+
+
+def keyframe_normalise(
+    scores: np.ndarray, idx: np.ndarray, state: FilterState, cfg: RouteFilterConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(K - mean_j (S,), new kf_mean (M,), new kf_count (M,))`` for scored key frames ``idx``.
+
+    The mean of key frame j is updated with ``w = max(α, 1 / (count_j + 1))`` (a plain mean
+    at first, then exponential); it is subtracted once ``count_j ≥ keyframe_mean_min_count``.
+    """
+    if state.kf_mean is None or state.kf_count is None:
+        return np.asarray(scores, dtype=np.float64), np.zeros(0), np.zeros(0, dtype=np.int64)
+    k = np.asarray(scores, dtype=np.float64)
+    mean = state.kf_mean[idx]
+    count = state.kf_count[idx]
+    adjusted = k - np.where(count >= cfg.keyframe_mean_min_count, mean, 0.0)
+    w = np.maximum(cfg.keyframe_mean_alpha, 1.0 / (count + 1.0))
+    new_mean = state.kf_mean.copy()
+    new_count = state.kf_count.copy()
+    finite = np.isfinite(k)
+    new_mean[idx[finite]] = (mean + w * (k - mean))[finite]
+    new_count[idx[finite]] = count[finite] + 1
+    return adjusted, new_mean, new_count
+
+
+def standard_scores(scores: np.ndarray, background: np.ndarray) -> np.ndarray:
+    """``(S,)`` z-scores of K against the background sample (median / 1.4826·MAD)."""
+    bg = np.asarray(background, dtype=np.float64)
+    bg = bg[np.isfinite(bg)]
+    if bg.size == 0:
+        return np.full(np.shape(scores), np.nan)
+    med = float(np.median(bg))
+    mad = float(np.median(np.abs(bg - med))) * 1.4826
+    if not mad > 1e-12:
+        mad = float(np.std(bg)) or 1.0
+    return (np.asarray(scores, dtype=np.float64) - med) / mad
+
+
+def clean_z(z_full: np.ndarray) -> np.ndarray | None:
+    """z with non-finite entries set to the frame's worst finite z; None if none is finite."""
+    finite = np.isfinite(z_full)
+    if not finite.any():
+        return None
+    return np.where(finite, z_full, np.min(z_full[finite]))
+
+
+def z_at(s_m: np.ndarray, z_clean: np.ndarray, model: RouteModel) -> np.ndarray:
+    """``(N,)`` z interpolated at arc lengths ``s_m``; 0 (the background) outside the map."""
+    z = np.interp(s_m, model.keyframe_s_m, z_clean)
+    outside = (s_m < model.start_m) | (s_m > model.end_m)
+    return np.where(outside, 0.0, z)
+
+
+def log_likelihood(
+    s_m: np.ndarray,
+    z_full: np.ndarray,
+    model: RouteModel,
+    cfg: RouteFilterConfig,
+) -> np.ndarray:
+    """``(N,)`` log likelihood of each particle's arc length given z over all key frames ``(M,)``.
+
+    Key frames that were not scored carry z = 0 (the background level), as does a particle
+    outside the map; non-finite z counts as the frame's worst score, and a frame with no finite
+    z at all is uninformative (all zeros).
+    """
+    z_clean = clean_z(z_full)
+    if z_clean is None:  # no information in this frame (e.g. every score -inf or NaN)
+        return np.zeros(np.shape(s_m))
+    z_max = max(float(np.max(z_clean)), 0.0)
+    like = np.exp(cfg.likelihood_lambda * (z_at(s_m, z_clean, model) - z_max))
+    return np.log(like + cfg.likelihood_floor)
