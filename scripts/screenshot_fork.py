@@ -6,7 +6,7 @@ A real dashboard (uvicorn on loopback, a temporary data folder) gets Gardens Poi
 night_right as uploaded image zips (from ``$VIZLOC_DATASETS``), builds the map of day_left, runs
 night_right against it with the default configuration (frame-index truth, ±2 frames), forks that
 run at step 40 with the key frames' running mean adapting faster (``filter.keyframe_mean_alpha``
-0.01 → 0.1), and screenshots the compare view of the two at the first stretch where only the
+0.1), and screenshots the compare view of the two at the first stretch where only the
 fork is right. It prints both runs' share of frames within tolerance after the fork.
 """
 
