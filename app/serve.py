@@ -44,6 +44,8 @@ def serve(settings: Settings | None = None, demo_drive: Path | None = None) -> N
         port=settings.port,
         log_level="info",
         ws="websockets-sansio",
+        # on shutdown, live sockets and 3-D views get 5 s to close, then the runs are stopped
+        timeout_graceful_shutdown=5,
     )
     logging.getLogger("uvicorn.access").addFilter(RedactToken())
     print(access_message(settings, generated), flush=True)

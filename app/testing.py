@@ -33,9 +33,13 @@ class LiveServer:
             log_level="warning",
             ws="websockets-sansio",
             lifespan="on",
+            timeout_graceful_shutdown=5,  # as app.serve: a socket left open does not hold it
         )
         self.server = uvicorn.Server(config)
-        self.thread = threading.Thread(target=self.server.run, name="vizloc-test-server")
+        # a daemon: a server that does not stop fails its test (below), never hangs the process
+        self.thread = threading.Thread(
+            target=self.server.run, name="vizloc-test-server", daemon=True
+        )
         self.url = f"http://127.0.0.1:{self.settings.port}"
 
     def __enter__(self) -> LiveServer:
@@ -55,6 +59,10 @@ class LiveServer:
     ) -> None:
         self.server.should_exit = True
         self.thread.join(60)
+        if self.thread.is_alive():  # uvicorn still waits for a connection or a handler
+            self.server.force_exit = True
+            self.thread.join(10)
+            raise RuntimeError(f"the test server at {self.url} did not stop within 60 s")
 
 
 def vm_kb(pid: int, field: str) -> int:
