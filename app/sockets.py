@@ -9,6 +9,13 @@ handshake beyond the group's bound evicts the group's oldest socket: its client 
 frame with code 1013 ("try again later") and the reason, and its handler is cancelled (a
 live socket of a paused run never sends, so waiting for its next send would not end it).
 The new socket then proceeds as usual.
+
+The middleware also reads the socket's incoming messages itself (a bounded queue hands them
+to the handler): when the client goes (``websocket.disconnect``, also at server shutdown) and
+the handler has not ended :data:`GONE_GRACE_S` later, it is cancelled. A live socket of a
+paused run only polls and never sends or receives, so it would not learn that its client
+left: each closed tab left a coroutine polling for ever (and uvicorn waiting for it at
+shutdown).
 """
 
 from __future__ import annotations
@@ -27,6 +34,9 @@ Send = Callable[[Message], Awaitable[None]]
 ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
 
 EVICTED = 1013  # "try again later"
+CLOSE_WAIT_S = 5.0  # how long an evicted socket's close frame may wait for its send
+GONE_GRACE_S = 1.0  # a handler whose client left gets this long to end by itself
+QUEUE_MESSAGES = 64  # incoming messages read ahead for a handler
 _LIVE = re.compile(r"^/api/runs/[^/]+/live$")
 
 
@@ -48,12 +58,19 @@ class _Open:
         self.lock = asyncio.Lock()  # a close frame never lands inside another send
 
     async def evict(self, reason: str) -> None:
-        async with self.lock:
-            if not self.closed:
-                self.closed = True
-                with contextlib.suppress(Exception):  # the client may be gone already
-                    await self.send({"type": "websocket.close", "code": EVICTED, "reason": reason})
+        """Cancel the handler, then send the close frame (at most :data:`CLOSE_WAIT_S`).
+
+        The handler goes first: a send of its blocked on a client that does not read (a full
+        TCP buffer) holds the lock and would hold off the close frame for ever.
+        """
         self.task.cancel()
+        with contextlib.suppress(Exception):  # the client may be gone, or not read at all
+            async with asyncio.timeout(CLOSE_WAIT_S):
+                async with self.lock:
+                    if not self.closed:
+                        self.closed = True
+                        message = {"type": "websocket.close", "code": EVICTED, "reason": reason}
+                        await self.send(message)
 
 
 class SocketLimit:
@@ -64,6 +81,7 @@ class SocketLimit:
         self.limits = dict(limits)
         self.open: dict[str, OrderedDict[int, _Open]] = {g: OrderedDict() for g in limits}
         self.evicted: dict[str, int] = dict.fromkeys(limits, 0)
+        self._evicting: set[asyncio.Task[None]] = set()  # referenced until they end
 
     def counts(self) -> dict[str, int]:
         return {g: len(v) for g, v in self.open.items()}
@@ -84,10 +102,25 @@ class SocketLimit:
                     entry.closed = True
                 await send(message)
 
+        inbox: asyncio.Queue[Message] = asyncio.Queue(QUEUE_MESSAGES)
+
         async def handler() -> None:
-            await self.app(scope, receive, guarded_send)
+            await self.app(scope, inbox.get, guarded_send)
 
         task = asyncio.create_task(handler())
+
+        async def pump() -> None:
+            """Hand the client's messages to the handler; cancel it once the client left."""
+            while True:
+                message = await receive()
+                await inbox.put(message)
+                if message["type"] == "websocket.disconnect":
+                    break
+            with contextlib.suppress(asyncio.TimeoutError):
+                await asyncio.wait_for(asyncio.shield(task), GONE_GRACE_S)
+            task.cancel()
+
+        pumping = asyncio.create_task(pump())
         entry = _Open(task, send)
         sockets = self.open[group]
         sockets[id(entry)] = entry
@@ -95,7 +128,9 @@ class SocketLimit:
             _, oldest = sockets.popitem(last=False)
             self.evicted[group] += 1
             reason = f"more than {self.limits[group]} {group} sockets: the oldest was closed"
-            await oldest.evict(reason)
+            evicting = asyncio.create_task(oldest.evict(reason))  # the new socket goes on
+            self._evicting.add(evicting)
+            evicting.add_done_callback(self._evicting.discard)
         try:
             await task
         except asyncio.CancelledError:
@@ -106,7 +141,10 @@ class SocketLimit:
                 raise
         finally:
             sockets.pop(id(entry), None)
+            pumping.cancel()
             if not task.done():
                 task.cancel()
                 with contextlib.suppress(asyncio.CancelledError):
                     await task
+            with contextlib.suppress(asyncio.CancelledError, Exception):  # the client is gone
+                await pumping

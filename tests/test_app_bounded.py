@@ -224,3 +224,27 @@ def test_the_oldest_3d_view_is_evicted_beyond_the_bound(small_server: LiveServer
     code, one, after = asyncio.run(session())
     assert code == 1013
     assert (one, after) == (1, 1)  # the evicted viewer's socket to viser was closed
+
+
+def test_a_live_socket_of_a_paused_run_ends_when_its_client_leaves(tmp_path: Path) -> None:
+    """The handler of a paused run's live socket only polls (nothing to send); once its
+    client has gone it must end, or the server waits for it at shutdown (60 s here before)."""
+    srv = LiveServer(Settings(data_dir=tmp_path, viser=False))
+    with srv, httpx.Client(base_url=srv.url, timeout=60) as api:
+        src = api.post("/api/sources", params={"filename": "w.zip"}, content=_zip()).json()
+        r = api.post("/api/maps", json={"source_id": src["id"], "spacing_m": 1.0})
+        mp = wait_status(api, f"/api/maps/{r.json()['id']}", "done")
+        body = {"map_id": mp["id"], "query_id": src["id"], "particles": 20, "start_paused": True}
+        run = api.post("/api/runs", json=body).json()
+        wait_status(api, f"/api/runs/{run['id']}", "paused")
+        url = srv.url.replace("http://", "ws://") + f"/api/runs/{run['id']}/live"
+
+        async def visit() -> None:
+            async with websockets.connect(url, open_timeout=10) as ws:
+                await ws.recv()
+
+        for _ in range(3):
+            asyncio.run(visit())
+        stopping = time.monotonic()
+    took = time.monotonic() - stopping
+    assert not srv.thread.is_alive() and took < 15, f"shutdown took {took:.1f} s"
