@@ -57,7 +57,7 @@ def seed_demo(
         src_slam = import_local(state, d / "slam")
         noise = OdometryNoiseIn(sigma_xy_m=ODOMETRY_NOISE[0], sigma_yaw_rad=ODOMETRY_NOISE[1])
         body_slam = SlamRunCreate(
-            kind="slam", source_id=src_slam["id"], particles=slam_particles, odometry_noise=noise
+            kind="slam", source_id=src_slam["id"], n_particles=slam_particles, odometry_noise=noise
         )
         slam = create_run(body_slam, state)
         ids.update(slam_source=src_slam["id"], slam_run=slam.id)
@@ -65,7 +65,7 @@ def seed_demo(
         log.error("demo map %s did not build", kmap.id)
         return ids
     body = RunCreate(
-        map_id=kmap.id, query_id=src_query["id"], truth="track", particles=particles, seed=0
+        map_id=kmap.id, query_id=src_query["id"], truth="track", n_particles=particles, seed=0
     )
     # The live run starts first, so a viewer sees particles converge as soon as the map is
     # built; the finished run computes beside it (it is paced by nothing but the CPU).

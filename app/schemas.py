@@ -13,6 +13,7 @@ from __future__ import annotations
 from typing import Annotated, Any, Literal
 
 from pydantic import (
+    AliasChoices,
     BaseModel,
     ConfigDict,
     Discriminator,
@@ -34,6 +35,10 @@ def _stop_after_start(stop: int | None, info: ValidationInfo) -> int | None:
     if stop is not None and isinstance(start, int) and stop <= start:
         raise ValueError(f"stop ({stop}) must be greater than start ({start}): no frame between")
     return stop
+
+
+# the particle count; ``particles`` (its name before) is still read
+_N_PARTICLES = AliasChoices("n_particles", "particles")
 
 
 class _In(BaseModel):
@@ -107,7 +112,7 @@ class RunCreate(_In):
     ] = "none"
     tolerance: Annotated[float | None, Field(gt=0)] = None
     scorer: str = "combined"
-    particles: Annotated[int, Field(ge=10, le=1_000_000)] = 2000
+    n_particles: Annotated[int, Field(ge=10, le=1_000_000, validation_alias=_N_PARTICLES)] = 2000
     seed: Annotated[int, Field(ge=0, le=SEED_MAX)] = 0
     start: Annotated[int, Field(ge=0)] = 0
     stop: Annotated[int | None, Field(ge=1)] = None
@@ -131,12 +136,12 @@ class SlamRunCreate(_In):
     """PF-SLAM over a SLAM log source (see vizloc.slam.pf_slam.SlamConfig).
 
     ``params`` is nested like ``SlamConfig`` (``{"grid": {"cell_m": 0.1}, "beta": 0.5}``), the
-    same as a ``vizloc slam --params`` file; ``particles`` overrides ``params.n_particles``.
+    same as a ``vizloc slam --params`` file; ``n_particles`` overrides ``params.n_particles``.
     """
 
     kind: Literal["slam"]
     source_id: str
-    particles: Annotated[int, Field(ge=1, le=100_000)] = 30
+    n_particles: Annotated[int, Field(ge=1, le=100_000, validation_alias=_N_PARTICLES)] = 30
     seed: Annotated[int, Field(ge=0, le=SEED_MAX)] = 0
     odometry_noise: OdometryNoiseIn | None = None
     max_scans: Annotated[int | None, Field(ge=1)] = None

@@ -111,7 +111,7 @@ def main() -> int:
         ref = _places(root / "ref", args.keyframes, 1, 1.0, 0.0)
         query = _places(root / "query", args.keyframes, 2, 0.8, 8.0)
         kmap = build_map(ref, root / "map", MapBuildConfig(spacing_m=1.0))
-        cfg = LocalizeConfig(filter=RouteFilterConfig(particles=args.particles))
+        cfg = LocalizeConfig(filter=RouteFilterConfig(n_particles=args.particles))
         ctx = make_context(kmap, cfg, IndexTruth(kmap))
         ms, ck, rec = _measure(ctx, query, root / "run", args.steps)
         t = time.perf_counter()

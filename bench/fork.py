@@ -69,7 +69,7 @@ def main() -> None:
         ]
         query = write(tmp / "query", [q.astype(np.uint8) for q in noisy])
         build_map(ref, tmp / "map", MapBuildConfig(spacing_m=1.0, keyframe_spacing_m=1.0))
-        cfg = LocalizeConfig(filter=RouteFilterConfig(particles=1000))
+        cfg = LocalizeConfig(filter=RouteFilterConfig(n_particles=1000))
         parent = VisualRun(tmp / "map", query, cfg, seed=0)
         marks: list[float] = []
         began = time.perf_counter()

@@ -64,7 +64,7 @@ def start_run(api: httpx.Client, map_id: str, query_id: str, seed: int) -> str:
         "map_id": map_id,
         "query_id": query_id,
         "truth": "track",
-        "particles": PARTICLES,
+        "n_particles": PARTICLES,
         "seed": seed,
     }
     r = api.post("/api/runs", json=body)

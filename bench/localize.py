@@ -68,7 +68,7 @@ def decode_fps(video: Path) -> float:
 
 def pipeline_fps(map_dir: Path, video: Path, particles: int) -> float:
     kmap = load_map(map_dir)
-    cfg = LocalizeConfig(filter=replace(rf.RouteFilterConfig(), particles=particles))
+    cfg = LocalizeConfig(filter=replace(rf.RouteFilterConfig(), n_particles=particles))
     ctx = make_context(kmap, cfg)
     with tempfile.TemporaryDirectory() as tmp:
         store = RunStore.create(Path(tmp) / "store", {"kind": "visual"})
@@ -90,7 +90,7 @@ def scoring_cost_ms(m: int, frames: int = 200) -> float:
     descriptors = rng.standard_normal((m, *query.shape)).astype(np.float32)
     s = np.arange(m, dtype=np.float64)
     model = rf.RouteModel(s, 1.0, 1.0)
-    cfg = rf.RouteFilterConfig(particles=2000)
+    cfg = rf.RouteFilterConfig(n_particles=2000)
     state = rf.init_state(model, cfg, rng)
     parts = state.particles.copy()
     parts[:, 0] = rng.normal(m / 2, 2.0, len(parts))

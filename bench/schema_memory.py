@@ -56,7 +56,7 @@ def seed(data: Path, drive: Path) -> None:
             ids.append(res.json()["id"])
         m = api.post("/api/maps", json={"source_id": ids[0]}).json()
         wait_status(api, f"/api/maps/{m['id']}", "done")
-        body = {"map_id": m["id"], "query_id": ids[1], "particles": 200}
+        body = {"map_id": m["id"], "query_id": ids[1], "n_particles": 200}
         wait_status(api, f"/api/runs/{api.post('/api/runs', json=body).json()['id']}", "done")
 
 

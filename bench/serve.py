@@ -224,7 +224,7 @@ def live_delivery(
     srv: ServerProcess, api: httpx.Client, map_id: str, query_id: str, particles: int
 ) -> dict[str, Any]:
     """Start a run and follow it over the live WebSocket; rates of the job and the feed."""
-    body = {"map_id": map_id, "query_id": query_id, "truth": "track", "particles": particles}
+    body = {"map_id": map_id, "query_id": query_id, "truth": "track", "n_particles": particles}
     r = api.post("/api/runs", json=body)
     r.raise_for_status()
     rid = r.json()["id"]

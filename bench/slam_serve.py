@@ -67,7 +67,7 @@ def main() -> None:
             r.raise_for_status()
             upload_s = time.perf_counter() - t0
             src = r.json()
-            body = {"kind": "slam", "source_id": src["id"], "particles": args.particles}
+            body = {"kind": "slam", "source_id": src["id"], "n_particles": args.particles}
             t0 = time.perf_counter()
             run = api.post("/api/runs", json=body).json()
             while (run := api.get(f"/api/runs/{run['id']}").json())["status"] != "done":

@@ -50,7 +50,7 @@ def write_spec(root: Path, ref: Path, query: Path, trials: int) -> Path:
     spec.write_text(
         f'seeds = [0, 1]\n[[case]]\nname = "route"\nmap_source = "{ref}"\n'
         f'map = {{ spacing_m = 2.0, keyframe_spacing_m = 2.0 }}\nquery = "{query}"\n'
-        'truth = "index"\ntolerance = 2\n[base]\n"filter.particles" = 300\n'
+        'truth = "index"\ntolerance = 2\n[base]\n"filter.n_particles" = 300\n'
         f'[grid]\n"filter.likelihood_lambda" = [{lambdas}]\n'
     )
     return spec

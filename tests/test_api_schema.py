@@ -62,7 +62,7 @@ def seeded(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[LiveServe
         assert query.status_code == 201, query.text
         m = api.post("/api/maps", json={"source_id": src.json()["id"]})
         built = wait_status(api, f"/api/maps/{m.json()['id']}", "done")
-        body = {"map_id": built["id"], "query_id": query.json()["id"], "particles": 300}
+        body = {"map_id": built["id"], "query_id": query.json()["id"], "n_particles": 300}
         r = api.post("/api/runs", json={**body, "truth": "track"})
         run = wait_status(api, f"/api/runs/{r.json()['id']}", "done")
         ids = {
@@ -97,9 +97,9 @@ def _aim(case: Any, ids: dict[str, Any]) -> None:
                 case.body[name] = _real(case.body[name], ids[name])
         if case.path == "/api/runs" and case.method.upper() == "POST":
             # only valid values are made cheaper: an invalid one must still be refused
-            particles = case.body.get("particles")
+            particles = case.body.get("n_particles")
             if type(particles) is int and 10 <= particles <= 1_000_000:
-                case.body["particles"] = min(particles, 400)
+                case.body["n_particles"] = min(particles, 400)
             delay = case.body.get("delay_s")
             if type(delay) in (int, float) and 0 <= delay <= 10:
                 case.body["delay_s"] = 0.0

@@ -83,7 +83,7 @@ def _start_run(api: httpx.Client, built_map: dict, sources: dict, **extra: Any) 
         "map_id": built_map["id"],
         "query_id": sources["query"]["id"],
         "truth": "track",
-        "particles": PARTICLES,
+        "n_particles": PARTICLES,
         "seed": 7,
         **extra,
     }
@@ -182,7 +182,7 @@ def test_unknown_ids_are_404_and_bad_parameters_422(
     assert api.post("/api/runs/run-nope/pause").status_code == 404
     base = {"map_id": built_map["id"], "query_id": sources["query"]["id"]}
     assert api.post("/api/runs", json={**base, "map_id": "map-nope"}).status_code == 404
-    assert api.post("/api/runs", json={**base, "particles": 1}).status_code == 422
+    assert api.post("/api/runs", json={**base, "n_particles": 1}).status_code == 422
     r = api.post("/api/runs", json={**base, "scorer": "no-such-scorer"})
     assert r.status_code == 422 and "scorer" in r.json()["detail"]
     assert (
@@ -235,7 +235,7 @@ def test_finished_run_steps_equal_the_batch_engine(
     assert done_run["metrics"]["frames"] == n
     # the same seed through vizloc.route.engine.localize gives the very same steps
     kmap = load_map(Path(server.settings.data_dir) / "maps" / built_map["id"])
-    cfg = LocalizeConfig(filter=RouteFilterConfig(particles=PARTICLES))
+    cfg = LocalizeConfig(filter=RouteFilterConfig(n_particles=PARTICLES))
     ctx = make_context(kmap, cfg, make_truth(kmap, drive["dir"] / "query_track.csv", None))
     batch = list(localize(ctx, drive["dir"] / "query.mp4", seed=7))
     for k in (0, n // 2, n - 1):
@@ -356,6 +356,20 @@ def test_a_run_started_paused_waits_at_step_zero(
     assert end["steps"] == 1 and end["error"] == "cancelled"
     tum = api.get(f"{url}/trajectory.tum").text.splitlines()
     assert len([r for r in tum if r and not r.startswith("#")]) == 1
+
+
+def test_the_particle_count_s_former_name_is_still_taken(
+    api: httpx.Client, built_map: dict, sources: dict
+) -> None:
+    body = {"map_id": built_map["id"], "query_id": sources["query"]["id"], "start_paused": True}
+    run = api.post("/api/runs", json={**body, "particles": 37}).json()
+    url = f"/api/runs/{run['id']}"
+    _wait(api, url, ("paused",))
+    assert api.get(url).json()["config"]["n_particles"] == 37
+    assert api.post(f"{url}/step").json()["steps"] == 1
+    assert api.get(f"{url}/steps/0").json()["n_particles"] == 37
+    assert api.post(f"{url}/cancel").status_code == 200
+    _wait(api, url, ("interrupted",))
 
 
 def test_live_socket_delivers_every_step_in_order(

@@ -42,7 +42,7 @@ def run_id(server: LiveServer, tmp_path_factory: pytest.TempPathFactory) -> str:
     generate_drive(drive, SynthConfig(duration_s=6, fps=8, width_px=160, height_px=120))
     with httpx.Client(base_url=server.url, timeout=60, headers=BEARER) as api:
         map_id, query_id = map_and_query(api, drive, keyframe_spacing_m=2.0)
-        body = {"map_id": map_id, "query_id": query_id, "truth": "track", "particles": 400}
+        body = {"map_id": map_id, "query_id": query_id, "truth": "track", "n_particles": 400}
         run = api.post("/api/runs", json=body).json()
         wait_status(api, f"/api/runs/{run['id']}", "done")
         rid: str = run["id"]

@@ -59,7 +59,7 @@ def many_runs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[str]
             src = r.json()
             r = api.post("/api/maps", json={"source_id": src["id"], "spacing_m": 1.0})
             mp = wait_status(api, f"/api/maps/{r.json()['id']}", "done")
-            body = {"map_id": mp["id"], "query_id": src["id"], "particles": 20}
+            body = {"map_id": mp["id"], "query_id": src["id"], "n_particles": 20}
             run = wait_status(
                 api, f"/api/runs/{api.post('/api/runs', json=body).json()['id']}", "done"
             )
@@ -160,7 +160,7 @@ def test_the_oldest_live_socket_is_evicted_beyond_the_bound(small_server: LiveSe
         src = api.post("/api/sources", params={"filename": "w.zip"}, content=_zip()).json()
         r = api.post("/api/maps", json={"source_id": src["id"], "spacing_m": 1.0})
         mp = wait_status(api, f"/api/maps/{r.json()['id']}", "done")
-        body = {"map_id": mp["id"], "query_id": src["id"], "particles": 20, "start_paused": True}
+        body = {"map_id": mp["id"], "query_id": src["id"], "n_particles": 20, "start_paused": True}
         run = api.post("/api/runs", json=body).json()
         wait_status(api, f"/api/runs/{run['id']}", "paused")
     url = srv.url.replace("http://", "ws://") + f"/api/runs/{run['id']}/live"
@@ -234,7 +234,7 @@ def test_a_live_socket_of_a_paused_run_ends_when_its_client_leaves(tmp_path: Pat
         src = api.post("/api/sources", params={"filename": "w.zip"}, content=_zip()).json()
         r = api.post("/api/maps", json={"source_id": src["id"], "spacing_m": 1.0})
         mp = wait_status(api, f"/api/maps/{r.json()['id']}", "done")
-        body = {"map_id": mp["id"], "query_id": src["id"], "particles": 20, "start_paused": True}
+        body = {"map_id": mp["id"], "query_id": src["id"], "n_particles": 20, "start_paused": True}
         run = api.post("/api/runs", json=body).json()
         wait_status(api, f"/api/runs/{run['id']}", "paused")
         url = srv.url.replace("http://", "ws://") + f"/api/runs/{run['id']}/live"

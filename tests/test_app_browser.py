@@ -160,7 +160,7 @@ def test_step_button_advances_a_paused_run_one_step_at_a_time(
     page = browser.new_page(viewport={"width": 1400, "height": 1000})
     try:
         map_id, query_id = map_and_query(api, drive, keyframe_spacing_m=2.0)
-        body = {"map_id": map_id, "query_id": query_id, "truth": "track", "particles": 300}
+        body = {"map_id": map_id, "query_id": query_id, "truth": "track", "n_particles": 300}
         run = api.post("/api/runs", json={**body, "start_paused": True}).json()
         wait_status(api, f"/api/runs/{run['id']}", "paused")
         page.goto(f"{server.url}/run.html?run={run['id']}")

@@ -248,7 +248,7 @@ def test_kill_during_a_run_then_resume_gives_the_uninterrupted_steps(
         map_src = upload(api, drive / "map.mp4", drive / "map_track.csv")
         query = upload(api, drive / "query.mp4", drive / "query_track.csv")
         m = make_map(api, map_src["id"], timeout_s=120)
-        body = {"map_id": m["id"], "query_id": query["id"], "truth": "track", "particles": 300}
+        body = {"map_id": m["id"], "query_id": query["id"], "truth": "track", "n_particles": 300}
         run = api.post("/api/runs", json={**body, "seed": 3, "delay_s": 0.1}).json()
         _poll(api, f"/api/runs/{run['id']}", lambda b: b["steps"] >= 2 * CHECKPOINT_EVERY + 3)
         server.kill9()
@@ -319,7 +319,7 @@ def test_a_killed_slam_run_resumes_byte_identical_to_vizloc_slam(
         body = {
             "kind": "slam",
             "source_id": res.json()["id"],
-            "particles": 12,
+            "n_particles": 12,
             "seed": 5,
             "odometry_noise": {"sigma_xy_m": 0.02, "sigma_yaw_rad": 0.01},
             "params": params,

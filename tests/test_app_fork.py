@@ -29,7 +29,7 @@ def parent(api: httpx.Client, tmp_path_factory: pytest.TempPathFactory) -> dict[
     drive = tmp_path_factory.mktemp("fork-drive")
     generate_drive(drive, SynthConfig(duration_s=8, fps=8, width_px=128, height_px=96))
     map_id, query_id = map_and_query(api, drive, keyframe_spacing_m=2.0)
-    body = {"map_id": map_id, "query_id": query_id, "truth": "track", "particles": 300, "seed": 2}
+    body = {"map_id": map_id, "query_id": query_id, "truth": "track", "n_particles": 300, "seed": 2}
     run = api.post("/api/runs", json=body).json()
     return wait_status(api, f"/api/runs/{run['id']}", "done")
 
@@ -69,7 +69,7 @@ def test_a_fork_with_other_parameters_and_its_comparison(
     assert mine[: k + 1] == theirs[: k + 1] and mine[k + 1] != theirs[k + 1]
     assert fork["steps"] == parent["steps"] and fork["metrics"]["frames"] == parent["steps"]
     cfg = api.get(f"/api/runs/{fork['id']}/config").json()
-    assert cfg["config"]["filter.likelihood_lambda"] == 3.0 and "filter.particles" in cfg["fixed"]
+    assert cfg["config"]["filter.likelihood_lambda"] == 3.0 and "filter.n_particles" in cfg["fixed"]
     grand = _fork(api, fork["id"], step=k + 5)  # a fork of a fork
     assert _records(server, grand["id"]) == mine
     ids = f"{parent['id']},{fork['id']},{grand['id']}"
@@ -94,7 +94,7 @@ def test_what_a_fork_cannot_do_is_a_422_naming_it(
 ) -> None:
     url = f"/api/runs/{parent['id']}/fork"
     cases = [
-        ({"step": 5, "params": {"filter.particles": 10}}, "params.filter.particles"),
+        ({"step": 5, "params": {"filter.particles": 10}}, "params.filter.n_particles"),
         ({"step": 5, "params": {"scorer": "edge-ncc"}}, "params.scorer"),
         ({"step": 5, "params": {"filter.nope": 1}}, "params.filter.nope"),
         ({"step": 5, "params": {"filter.likelihood_lambda": -1}}, "likelihood_lambda"),
@@ -114,7 +114,7 @@ def test_what_a_fork_cannot_do_is_a_422_naming_it(
 def test_a_running_parent_forks_only_at_its_checkpointed_steps(
     api: httpx.Client, parent: dict[str, Any]
 ) -> None:
-    body = {k: parent["config"][k] for k in ("map_id", "query_id", "truth", "particles", "seed")}
+    body = {k: parent["config"][k] for k in ("map_id", "query_id", "truth", "n_particles", "seed")}
     live = api.post("/api/runs", json={**body, "delay_s": 0.15}).json()
     url = f"/api/runs/{live['id']}"
     poll(api, url, lambda b: b["steps"] >= 53)  # the checkpoint of step 50 is written

@@ -33,7 +33,7 @@ def parent(api: httpx.Client, tmp_path_factory: pytest.TempPathFactory) -> dict[
     drive = tmp_path_factory.mktemp("fork-web-drive")
     generate_drive(drive, SynthConfig(duration_s=8, fps=8, width_px=128, height_px=96))
     map_id, query_id = map_and_query(api, drive, keyframe_spacing_m=2.0)
-    body = {"map_id": map_id, "query_id": query_id, "truth": "track", "particles": 300, "seed": 1}
+    body = {"map_id": map_id, "query_id": query_id, "truth": "track", "n_particles": 300, "seed": 1}
     run = api.post("/api/runs", json=body).json()
     return wait_status(api, f"/api/runs/{run['id']}", "done")
 
@@ -48,7 +48,7 @@ def test_fork_here_lands_in_the_compare_view_at_the_fork_step(
         page.click("#fork-here")
         expect(page.locator("#fork-dialog")).to_be_visible()
         expect(page.locator("#fork-step")).to_have_value("15")
-        particles = page.locator("#fork-params input[name='filter.particles']")
+        particles = page.locator("#fork-params input[name='filter.n_particles']")
         expect(particles).to_be_disabled()
         expect(particles).to_have_value("300")
         page.fill("#fork-params input[name='filter.likelihood_lambda']", "2.5")

@@ -84,7 +84,7 @@ def built(api: httpx.Client) -> dict[str, Any]:
     r = api.post("/api/maps", json={"source_id": src["id"], "spacing_m": 1.0})
     assert r.status_code == 202, r.text
     mp = wait_status(api, f"/api/maps/{r.json()['id']}", "done")
-    body = {"map_id": mp["id"], "query_id": src["id"], "particles": 50}
+    body = {"map_id": mp["id"], "query_id": src["id"], "n_particles": 50}
     run = api.post("/api/runs", json=body).json()
     done = wait_status(api, f"/api/runs/{run['id']}", "done")
     return {"source": src, "map": mp, "run": done}
@@ -129,7 +129,7 @@ def test_a_seed_beyond_64_bits_is_422_for_both_kinds(
 
 def test_the_largest_seed_runs(api: httpx.Client, built: dict[str, Any]) -> None:
     body = {"map_id": built["map"]["id"], "query_id": built["source"]["id"], "seed": 2**63 - 1}
-    r = api.post("/api/runs", json={**body, "particles": 20})
+    r = api.post("/api/runs", json={**body, "n_particles": 20})
     assert r.status_code == 202, r.text
     assert wait_status(api, f"/api/runs/{r.json()['id']}", "done")["seed"] == 2**63 - 1
 

@@ -91,7 +91,7 @@ def test_a_paused_run_frees_its_slot_for_queued_jobs(tmp_path: Path, drive: Path
     settings = Settings(data_dir=tmp_path / "data", viser=False, max_jobs=1)
     with LiveServer(settings) as srv, httpx.Client(base_url=srv.url, timeout=60) as api:
         map_id, query_id = map_and_query(api, drive, keyframe_spacing_m=2.0, timeout_s=60)
-        body = {"map_id": map_id, "query_id": query_id, "particles": 200}
+        body = {"map_id": map_id, "query_id": query_id, "n_particles": 200}
         held = api.post("/api/runs", json={**body, "start_paused": True}).json()
         poll(api, f"/api/runs/{held['id']}", lambda b: b["status"] == "paused")
         # the only slot is free while the first run is parked: a second run computes to the end
@@ -111,7 +111,7 @@ def test_a_pause_while_a_run_waits_for_a_slot_holds(tmp_path: Path, drive: Path)
     settings = Settings(data_dir=tmp_path / "data", viser=False, max_jobs=1)
     with LiveServer(settings) as srv, httpx.Client(base_url=srv.url, timeout=60) as api:
         map_id, query_id = map_and_query(api, drive, keyframe_spacing_m=2.0, timeout_s=60)
-        body = {"map_id": map_id, "query_id": query_id, "particles": 200}
+        body = {"map_id": map_id, "query_id": query_id, "n_particles": 200}
         held = api.post("/api/runs", json={**body, "start_paused": True}).json()
         url = f"/api/runs/{held['id']}"
         poll(api, url, lambda b: b["status"] == "paused")

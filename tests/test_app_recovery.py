@@ -113,7 +113,7 @@ def test_a_damaged_run_folder_is_reported_corrupt_not_served(tmp_path: Path, dri
     with LiveServer(settings) as srv, httpx.Client(base_url=srv.url, timeout=60) as api:
         src = upload(api, drive / "map.mp4", drive / "map_track.csv")
         m = make_map(api, src["id"])
-        body = {"map_id": m["id"], "query_id": src["id"], "particles": 100, "truth": "index"}
+        body = {"map_id": m["id"], "query_id": src["id"], "n_particles": 100, "truth": "index"}
         for seed in range(5):
             runs.append(api.post("/api/runs", json={**body, "seed": seed}).json()["id"])
         for rid in runs:
@@ -173,7 +173,7 @@ def test_a_cancelled_run_checkpoints_where_it_stopped_and_resumes_exactly(
     with LiveServer(settings) as srv, httpx.Client(base_url=srv.url, timeout=60) as api:
         src = upload(api, drive / "map.mp4", drive / "map_track.csv")
         m = make_map(api, src["id"])
-        body = {"map_id": m["id"], "query_id": src["id"], "particles": 200, "seed": 9}
+        body = {"map_id": m["id"], "query_id": src["id"], "n_particles": 200, "seed": 9}
         run = api.post("/api/runs", json={**body, "delay_s": 0.05}).json()
         url = f"/api/runs/{run['id']}"
         _poll(api, url, lambda b: b["steps"] >= 5)

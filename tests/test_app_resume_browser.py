@@ -40,7 +40,7 @@ def spec(
     drive = tmp_path_factory.mktemp("resume-browser-drive")
     generate_drive(drive, SynthConfig(duration_s=10, fps=8, width_px=160, height_px=120))
     map_id, query_id = map_and_query(api, drive, keyframe_spacing_m=2.0)
-    body = {"map_id": map_id, "query_id": query_id, "truth": "track", "particles": 500, "seed": 5}
+    body = {"map_id": map_id, "query_id": query_id, "truth": "track", "n_particles": 500, "seed": 5}
     ref = api.post("/api/runs", json=body).json()
     done = wait_status(api, f"/api/runs/{ref['id']}", "done")
     steps_dat = _steps_dat(server, ref["id"])

@@ -47,7 +47,7 @@ def recorded(tmp_path_factory: pytest.TempPathFactory) -> tuple[KeyframeMap, Pat
         root / "map",
         root / "drive" / "query.mp4",
         root / "run",
-        LocalizeConfig(filter=RouteFilterConfig(particles=300)),
+        LocalizeConfig(filter=RouteFilterConfig(n_particles=300)),
         truth=root / "drive" / "query_track.csv",
     )
     return kmap, root / "run" / STORE_DIR

@@ -173,7 +173,7 @@ def dashboard(
 
 def _paused_run(srv: LiveServer, headers: dict[str, str], map_id: str, query_id: str) -> str:
     with httpx.Client(base_url=srv.url, timeout=60, headers=headers) as api:
-        body = {"map_id": map_id, "query_id": query_id, "particles": 200, "start_paused": True}
+        body = {"map_id": map_id, "query_id": query_id, "n_particles": 200, "start_paused": True}
         res = api.post("/api/runs", json=body)
         assert res.status_code == 202, res.text
         wait_status(api, f"/api/runs/{res.json()['id']}", "paused")
@@ -274,7 +274,7 @@ def test_the_pages_and_the_3d_view_work_under_the_csp(
     is viser's own ``Function()`` (its Gaussian-splat sorter, unused here)."""
     srv, headers, map_id, query_id = dashboard
     with httpx.Client(base_url=srv.url, timeout=60, headers=headers) as api:
-        body = {"map_id": map_id, "query_id": query_id, "particles": 200, "truth": "track"}
+        body = {"map_id": map_id, "query_id": query_id, "n_particles": 200, "truth": "track"}
         run_id = api.post("/api/runs", json=body).json()["id"]
         wait_status(api, f"/api/runs/{run_id}", "done")
     context = chromium.new_context(viewport={"width": 1400, "height": 1000})

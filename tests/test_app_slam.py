@@ -70,7 +70,7 @@ _wait = functools.partial(wait_status, timeout_s=120)
 
 @pytest.fixture(scope="module")
 def done_run(api: httpx.Client, log_source: dict[str, Any]) -> dict[str, Any]:
-    body = {"kind": "slam", "source_id": log_source["id"], "particles": PARTICLES, "seed": 3}
+    body = {"kind": "slam", "source_id": log_source["id"], "n_particles": PARTICLES, "seed": 3}
     r = api.post("/api/runs", json=body)
     assert r.status_code == 202, r.text
     return _wait(api, f"/api/runs/{r.json()['id']}", ("done",))
@@ -238,7 +238,7 @@ def test_a_paused_slam_run_steps_one_at_a_time_and_streams_live(
     body = {
         "kind": "slam",
         "source_id": log_source["id"],
-        "particles": 10,
+        "n_particles": 10,
         "start_paused": True,
         "odometry_noise": {"sigma_xy_m": 0.02, "sigma_yaw_rad": 0.01},
     }
@@ -326,7 +326,7 @@ def test_slam_run_parameters_are_validated_naming_the_field(
 ) -> None:
     sid = log_source["id"]
     cases = [
-        ({"kind": "slam", "source_id": sid, "particles": 0}, "particles"),
+        ({"kind": "slam", "source_id": sid, "n_particles": 0}, "particles"),
         ({"kind": "slam", "source_id": sid, "seed": -1}, "seed"),
         ({"kind": "slam", "source_id": sid, "odometry_noise": {"sigma_xy_m": -1}}, "sigma_xy_m"),
         ({"kind": "slam", "source_id": sid, "particle": 5}, "particle"),

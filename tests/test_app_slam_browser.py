@@ -152,7 +152,7 @@ def test_step_button_advances_a_paused_slam_run(
         if not sources:
             r = api.post(f"/api/sources?filename={log_file.name}", content=log_file.read_bytes())
             sources = [r.json()]
-        body = {"kind": "slam", "source_id": sources[0]["id"], "particles": 10}
+        body = {"kind": "slam", "source_id": sources[0]["id"], "n_particles": 10}
         run = api.post("/api/runs", json={**body, "start_paused": True}).json()
         wait_status(api, f"/api/runs/{run['id']}", "paused")
         page.goto(f"{server.url}/run.html?run={run['id']}")

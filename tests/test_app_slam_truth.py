@@ -76,7 +76,7 @@ def _upload(
 
 
 def _run(api: httpx.Client, source_id: str) -> dict[str, Any]:
-    body = {"kind": "slam", "source_id": source_id, "particles": PARTICLES, "seed": 0}
+    body = {"kind": "slam", "source_id": source_id, "n_particles": PARTICLES, "seed": 0}
     r = api.post("/api/runs", json=body)
     assert r.status_code == 202, r.text
     return _wait(api, f"/api/runs/{r.json()['id']}", ("done",))

@@ -304,6 +304,12 @@ def test_hostile_track_files_are_refused_naming_file_and_line(
         (
             "post",
             "/api/runs",
+            {"json": {"map_id": "m", "query_id": "q", "n_particles": 5}},
+            "n_particles",
+        ),
+        (
+            "post",
+            "/api/runs",
             {"json": {"map_id": "m", "query_id": "q", "particles": 5}},
             "particles",
         ),

@@ -28,7 +28,7 @@ def test_a_file_sets_nested_fields_and_keeps_the_other_defaults(tmp_path):
     p = tmp_path / "c.toml"
     p.write_text('[localize]\nscorer = "edge-ncc"\n[localize.filter]\nparticles = 500\n')
     cfg = load_section(p, "localize", LocalizeConfig())
-    assert cfg.scorer == "edge-ncc" and cfg.filter.particles == 500
+    assert cfg.scorer == "edge-ncc" and cfg.filter.n_particles == 500
     assert cfg.filter.likelihood_lambda == LocalizeConfig().filter.likelihood_lambda
     assert load_section(p, "map", MapBuildConfig()) == MapBuildConfig()
 
@@ -38,9 +38,9 @@ def test_a_file_sets_nested_fields_and_keeps_the_other_defaults(tmp_path):
     [
         ("[localize]\nscorr = 1\n", "localize.scorr"),
         ("[localize.filter]\nparticle = 5\n", "localize.filter.particle"),
-        ("[localize.filter]\nparticles = 2.5\n", "localize.filter.particles"),
+        ("[localize.filter]\nparticles = 2.5\n", "localize.filter.n_particles"),
         ('[localize.filter]\nlikelihood_lambda = "x"\n', "localize.filter.likelihood_lambda"),
-        ("[localize.filter]\nparticles = 3\n", "localize.filter.particles"),
+        ("[localize.filter]\nparticles = 3\n", "localize.filter.n_particles"),
         ("[localize]\nstride = 0\n", "localize.stride"),
         ('[localize]\nscorer = "sift"\n', "localize.scorer"),
         ("[map]\nkeyframe_spacing_m = -1\n", "map.keyframe_spacing_m"),
@@ -80,3 +80,15 @@ def test_build_map_reads_its_table_and_the_command_line_overrides_it(route_folde
 
     kmap = load_map(out)
     assert kmap.size == 10  # 20 frames 2 m apart, a key frame every 4 m
+
+
+def test_the_particle_count_s_former_name_is_still_read_at_any_depth(tmp_path):
+    from vizloc.route.run import config_from_meta, n_particles_of
+
+    p = tmp_path / "old.toml"
+    p.write_text("[localize.filter]\nparticles = 300\n")
+    assert load_section(p, "localize", LocalizeConfig()).filter.n_particles == 300
+    # a store written before the rename: its config and its metadata
+    old = {"scorer": "combined", "filter": {"particles": 400}}
+    assert config_from_meta(old).filter.n_particles == 400
+    assert n_particles_of({"particles": 400}) == 400 == n_particles_of({"n_particles": 400})

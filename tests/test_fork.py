@@ -33,7 +33,7 @@ def visual_parent(route_folders, tmp_path_factory: pytest.TempPathFactory) -> Pa
     ref, query = route_folders
     root = tmp_path_factory.mktemp("fork-visual")
     build_map(ref, root / "map", MapBuildConfig(spacing_m=2.0, keyframe_spacing_m=2.0))
-    cfg = LocalizeConfig(filter=RouteFilterConfig(particles=300))
+    cfg = LocalizeConfig(filter=RouteFilterConfig(n_particles=300))
     run_localization(
         root / "map", query, root / "parent", cfg, truth="index", tolerance=2.0, seed=4
     )
@@ -99,7 +99,7 @@ def test_a_fork_refuses_what_cannot_change_and_a_step_it_does_not_have(
     visual_parent: Path, slam_parent: Path, tmp_path: Path
 ) -> None:
     cases = [
-        (visual_parent, 5, {"filter.particles": 100}, "filter.particles"),
+        (visual_parent, 5, {"filter.particles": 100}, "filter.n_particles"),
         (visual_parent, 5, {"scorer": "edge-ncc"}, "scorer"),
         (visual_parent, 5, {"filter": {"likelihod_lambda": 1.0}}, "filter.likelihod_lambda"),
         (visual_parent, 5, {"filter.likelihood_lambda": "high"}, "filter.likelihood_lambda"),
@@ -152,7 +152,7 @@ def test_vizloc_fork_on_the_command_line(visual_parent: Path, tmp_path: Path) ->
          "--set", "filter.particles=10", "-o", str(tmp_path / "bad")],
         capture_output=True, text=True, timeout=300,
     )  # fmt: skip
-    assert bad.returncode == 2 and "filter.particles" in bad.stderr
+    assert bad.returncode == 2 and "filter.n_particles" in bad.stderr
     assert not (tmp_path / "bad").exists()
     tum = np.loadtxt(out / "trajectory.tum")
     assert tum.shape[0] == len(_records(out))

@@ -36,7 +36,7 @@ def run(
 
 
 def test_initialisation_is_uniform_over_the_whole_route():
-    st = rf.init_state(MODEL, rf.RouteFilterConfig(particles=20000), np.random.default_rng(0))
+    st = rf.init_state(MODEL, rf.RouteFilterConfig(n_particles=20000), np.random.default_rng(0))
     hist, _ = np.histogram(st.particles[:, 0], bins=10, range=(0, M - 1))
     assert hist.min() > 1700 and hist.max() < 2300
     assert np.allclose(np.exp(st.log_w).sum(), 1.0)
@@ -137,7 +137,7 @@ def run_states(truth: np.ndarray, seed: int = 0, peak: float = 3.0, cfg=None) ->
 
 
 def test_initialisation_covers_both_directions_and_the_speed_range():
-    cfg = rf.RouteFilterConfig(particles=20000)
+    cfg = rf.RouteFilterConfig(n_particles=20000)
     st = rf.init_state(MODEL, cfg, np.random.default_rng(0))
     v = st.particles[:, 1]
     assert 0.45 < np.mean(v < 0) < 0.55

@@ -40,7 +40,7 @@ def _spec(tmp: Path, ref: Path, query: Path, grid: str, seeds: str = "[0, 1]") -
         f'seeds = {seeds}\n\n[[case]]\nname = "route"\nmap_source = "{ref}"\n'
         "map = { spacing_m = 2.0, keyframe_spacing_m = 2.0 }\n"
         f'query = "{query}"\ntruth = "index"\ntolerance = 2\n\n'
-        '[base]\n"filter.particles" = 300\n\n'
+        '[base]\n"filter.n_particles" = 300\n\n'
         f'[grid]\n{grid}\n\n[goal]\nmetric = "fraction_within_tolerance"\nat_least = 0.8\n'
     )
     return spec
@@ -103,7 +103,7 @@ def test_a_sweep_runs_every_trial_as_an_ordinary_run(route_folders, tmp_path: Pa
     summary = (out / "summary.md").read_text()
     assert "filter.likelihood_lambda = 0.3" in summary and "of 2" in summary
     # the same trial made by `vizloc localize`'s library call is the same run, byte for byte
-    cfg = LocalizeConfig(filter=RouteFilterConfig(particles=300, likelihood_lambda=0.6))
+    cfg = LocalizeConfig(filter=RouteFilterConfig(n_particles=300, likelihood_lambda=0.6))
     ref_run = tmp_path / "localize"
     run_localization(map_folder(spec.cases[0], out), query, ref_run, cfg, "index", 2.0, seed=1)
     trial = out / rows[3]["run_dir"]

@@ -8,6 +8,9 @@ key, a wrong type or a table where a value belongs raises :class:`ConfigError` n
 (``filter.likelihod_lambda``); the dataclass's own checks (``__post_init__``) name the value
 that is out of range. :func:`flat` is the other way: every leaf of a configuration by its
 dotted key, e.g. to say which parameters two runs differ in.
+
+A dataclass whose fields were renamed lists them in a ``RENAMED`` class attribute (old name →
+new name); the old names are still read, at any depth (files and stores written before).
 """
 
 from __future__ import annotations
@@ -117,22 +120,23 @@ def _convert(value: Any, tp: Any, key: str) -> Any:
     raise ConfigError(key, f"fields of type {_type_name(tp)} cannot be set from a file")
 
 
-def apply_mapping(
-    base: C, values: Mapping[str, Any], prefix: str = "", renamed: Mapping[str, str] | None = None
-) -> C:
+def renamed_fields(cls: type, values: Mapping[str, Any]) -> dict[str, Any]:
+    """``values`` (the fields of a ``cls``) with old names replaced by ``cls.RENAMED``."""
+    renames: Mapping[str, str] = getattr(cls, "RENAMED", {})
+    return {renames.get(k, k): v for k, v in values.items()}
+
+
+def apply_mapping(base: C, values: Mapping[str, Any], prefix: str = "") -> C:
     """``base`` with ``values`` (nested or dotted, see the module docstring) put over it, each
     value checked against its field's type; then the dataclass's own checks (``__post_init__``,
     ``validate``). Every ConfigError names the key in full, from ``prefix`` (e.g. ``"localize."``).
-
-    ``renamed`` maps old top-level names to new ones (files written before a rename).
     """
     if not dataclasses.is_dataclass(base) or isinstance(base, type):
         raise TypeError(f"not a configuration dataclass: {base!r}")
     hints = typing.get_type_hints(type(base))
     fields = {f.name for f in dataclasses.fields(base)}
     changes: dict[str, Any] = {}
-    for old_key, value in nested(values).items():
-        key = (renamed or {}).get(old_key, old_key)
+    for key, value in renamed_fields(type(base), nested(values)).items():
         name = f"{prefix}{key}"
         if key not in fields:
             raise ConfigError(name, f"unknown key; it takes {', '.join(sorted(fields))}")
@@ -155,18 +159,21 @@ def apply_mapping(
     return out
 
 
-def flat_keys(values: Mapping[str, Any]) -> list[str]:
-    """The dotted keys of the leaves of ``values`` (nested or dotted)."""
+def flat_keys(values: Mapping[str, Any], base: Any = None) -> list[str]:
+    """The dotted keys of the leaves of ``values`` (nested or dotted); with ``base`` (the
+    configuration they go over), old names as its dataclasses' ``RENAMED`` say are replaced."""
 
-    def walk(node: Mapping[str, Any], prefix: str) -> list[str]:
+    def walk(node: Mapping[str, Any], prefix: str, cfg: Any) -> list[str]:
         out: list[str] = []
-        for key, value in node.items():
-            out += (
-                walk(value, f"{prefix}{key}.") if isinstance(value, Mapping) else [f"{prefix}{key}"]
-            )
+        items = renamed_fields(type(cfg), node) if dataclasses.is_dataclass(cfg) else node
+        for key, value in items.items():
+            if isinstance(value, Mapping):
+                out += walk(value, f"{prefix}{key}.", getattr(cfg, key, None))
+            else:
+                out.append(f"{prefix}{key}")
         return out
 
-    return walk(nested(values), "")
+    return walk(nested(values), "", base)
 
 
 def flat(cfg: Any, prefix: str = "") -> dict[str, Any]:

@@ -54,7 +54,7 @@ def slam_config(body: SlamRunCreate) -> SlamConfig:
     """The filter configuration of a request; HTTPException 422 naming the field."""
     try:
         cfg = config_from_mapping(body.params or {})
-        return dataclasses.replace(cfg, n_particles=body.particles)
+        return dataclasses.replace(cfg, n_particles=body.n_particles)
     except ConfigError as exc:
         where = "particles" if exc.field == "n_particles" else f"params.{exc.field}"
         raise HTTPException(422, f"{where}: {exc.reason}") from None

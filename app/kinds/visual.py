@@ -172,7 +172,7 @@ class VisualAdapter:
             truth = q["track_path"]
         cfg = LocalizeConfig(
             scorer=body.scorer,
-            filter=RouteFilterConfig(particles=body.particles),
+            filter=RouteFilterConfig(n_particles=body.n_particles),
             start=body.start,
             stop=body.stop,
             stride=body.stride,

@@ -130,7 +130,7 @@ function wire() {
     e.preventDefault();
     $("#slam-msg").textContent = "";
     const f = formJson(e.target);
-    const body = { kind: e.target.dataset.kind, source_id: f.source_id, particles: f.particles, seed: f.seed, delay_s: f.delay_s };
+    const body = { kind: e.target.dataset.kind, source_id: f.source_id, n_particles: f.particles, seed: f.seed, delay_s: f.delay_s };
     if (f.sigma_xy_m > 0 || f.sigma_yaw_rad > 0) body.odometry_noise = { sigma_xy_m: f.sigma_xy_m, sigma_yaw_rad: f.sigma_yaw_rad };
     try {
       const run = await api("/api/runs", { method: "POST", json: body });

@@ -3,7 +3,7 @@
     vizloc build-map SOURCE [--track FILE | --spacing-m X] [--keyframe-spacing-m X]
                      [--config FILE.toml] -o MAP_DIR
     vizloc localize --map MAP_DIR QUERY [--truth FILE | --truth index] [--tolerance X]
-                    [--scorer NAME] [--particles N] [--config FILE.toml] [--seed S]
+                    [--scorer NAME] [--n-particles N] [--config FILE.toml] [--seed S]
                     [--checkpoint-every N] -o RUN_DIR
     vizloc config [--defaults | --check FILE.toml]
     vizloc resume RUN_DIR [--checkpoint-every N]
@@ -11,7 +11,7 @@
     vizloc fork RUN_DIR --step K [--config FILE.toml] [--set KEY=VALUE ...] -o NEW_RUN
     vizloc eval [--data-dir DIR] [--quick] [--markdown FILE] [--readme FILE ...]
     vizloc synth -o DIR
-    vizloc slam LOG [--particles N] [--seed S] -o RUN_DIR
+    vizloc slam LOG [--n-particles N] [--seed S] -o RUN_DIR
     vizloc demo [-o DIR] [--serve]
     vizloc serve …    (registered by the dashboard, ``app.cli``)
 
@@ -124,7 +124,7 @@ def _cmd_localize(args: argparse.Namespace) -> int:
     from vizloc.run.folder import run_in_folder
 
     base = load_section(args.config, "localize", LocalizeConfig())
-    fcfg = replace(base.filter, **_given(args, ("particles",)))
+    fcfg = replace(base.filter, **_given(args, ("n_particles",)))
     cfg = replace(base, filter=fcfg, **_given(args, ("scorer", "fps", "start", "stop", "stride")))
     cfg.validate()
     progress, show = _step_printer("localize")
@@ -272,7 +272,9 @@ def build_parser() -> argparse.ArgumentParser:
     loc.add_argument(
         "--scorer", choices=SCORER_NAMES, default=None, help="image scorer (default combined)"
     )
-    loc.add_argument("--particles", type=int, default=None, help="particles (default 2000)")
+    loc.add_argument(
+        "--n-particles", "--particles", type=int, default=None, help="particles (default 2000)"
+    )
     loc.add_argument("--seed", type=int, default=0)
     frames_args(loc)
     config_arg(loc, "localize")

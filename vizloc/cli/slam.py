@@ -1,6 +1,6 @@
 """``vizloc slam``: particle-filter SLAM over a laser log into a run folder (glue only).
 
-    vizloc slam LOG [--params FILE] [--particles N] [--seed S]
+    vizloc slam LOG [--params FILE] [--n-particles N] [--seed S]
                     [--odometry-noise SIGMA_XY_M,SIGMA_YAW_RAD] [--cell-m X]
                     [--max-scans K] -o RUN_DIR
 
@@ -42,8 +42,8 @@ def parse_noise(text: str) -> OdometryNoise:
 def build_config(args: argparse.Namespace) -> SlamConfig:
     """The filter configuration from ``--params`` and the override flags."""
     cfg = load_params(args.params) if args.params else SlamConfig()
-    if args.particles is not None:
-        cfg = dataclasses.replace(cfg, n_particles=args.particles)
+    if args.n_particles is not None:
+        cfg = dataclasses.replace(cfg, n_particles=args.n_particles)
     if args.cell_m is not None:
         cfg = dataclasses.replace(cfg, grid=dataclasses.replace(cfg.grid, cell_m=args.cell_m))
     return cfg
@@ -78,7 +78,7 @@ def add_parser(subparsers: Any) -> None:
     p = subparsers.add_parser("slam", help="particle-filter SLAM over a laser log")
     p.add_argument("log", help="CARMEN .log/.log.gz, Intel raw .npz or a drive folder")
     p.add_argument("--params", help="TOML or JSON parameter file (nested like SlamConfig)")
-    p.add_argument("--particles", type=int, help="number of particles")
+    p.add_argument("--n-particles", "--particles", type=int, help="number of particles")
     p.add_argument("--seed", type=int, default=0, help="random seed (same seed, same run)")
     p.add_argument(
         "--odometry-noise",

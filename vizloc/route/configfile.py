@@ -9,11 +9,11 @@ One file may configure both commands; each reads its own table::
     scorer = "combined"
 
     [localize.filter]          # its RouteFilterConfig
-    particles = 2000
+    n_particles = 2000
 
 A key the dataclass does not have, a value of the wrong type or out of range is a
 :class:`~vizloc.errors.ConfigError` naming the key with its table, e.g.
-``localize.filter.particles: must be in [10, 1e6] (got 3)`` (the checks are
+``localize.filter.n_particles: must be in [10, 1e6] (got 3)`` (the checks are
 :func:`vizloc.configs.apply_mapping`'s, the same as a fork's, a sweep's or a SLAM parameter
 file's). :func:`defaults_toml` writes the defaults in the same layout (fields without a value,
 such as an unset ``stop``, are written as comments).

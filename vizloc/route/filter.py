@@ -109,7 +109,7 @@ def _uniform_particles(
 def init_state(model: RouteModel, cfg: RouteFilterConfig, rng: np.random.Generator) -> FilterState:
     """Global initialisation: particles uniform over the whole route, both directions."""
     cfg.validate()
-    n = cfg.particles
+    n = cfg.n_particles
     m = model.keyframe_s_m.shape[0]
     return FilterState(
         particles=_uniform_particles(n, model, cfg, rng),

@@ -4,6 +4,7 @@ steps and what one update did (:mod:`vizloc.route.filter` steps them)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -16,7 +17,7 @@ STATES = ("searching", "localized", "lost")
 class RouteFilterConfig:
     """Parameters of the route particle filter (speeds relative to the map drive's ``v_map``).
 
-    particles: number of particles N.
+    n_particles: number of particles N (``particles`` in files written before is still read).
     speed_max_rel: bound on ``|v|``, as a multiple of ``v_map``.
     speed_prior_min_rel, speed_prior_max_rel: the initial ``|v|`` is log-uniform in this range
         (multiples of ``v_map``).
@@ -54,7 +55,9 @@ class RouteFilterConfig:
     top_k: best-matching key frames recorded per step.
     """
 
-    particles: int = 2000
+    RENAMED: ClassVar[dict[str, str]] = {"particles": "n_particles"}
+
+    n_particles: int = 2000
     speed_max_rel: float = 5.0
     speed_prior_min_rel: float = 0.3
     speed_prior_max_rel: float = 4.0
@@ -90,7 +93,7 @@ class RouteFilterConfig:
 
     def validate(self) -> None:
         checks = [
-            ("particles", 10 <= self.particles <= 1_000_000, "must be in [10, 1e6]"),
+            ("n_particles", 10 <= self.n_particles <= 1_000_000, "must be in [10, 1e6]"),
             ("speed_max_rel", self.speed_max_rel > 0, "must be > 0"),
             (
                 "speed_prior_min_rel",

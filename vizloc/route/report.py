@@ -226,7 +226,7 @@ def _figures_html(
     else:
         out.append('<p class="note">No key-frame scores recorded.</p>')
     out.append("<h2>Particle spread and ESS</h2>")
-    n_particles = meta.get("particles")
+    n_particles = meta.get("n_particles", meta.get("particles"))
     png = filter_figure(
         step, c["spread_m"], c["ess"], c["resampled"], c["injected"], conv,
         n_particles if isinstance(n_particles, int) else None, dpi=cfg.dpi,

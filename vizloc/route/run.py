@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from vizloc.configs import apply_mapping, flat_keys
+from vizloc.configs import apply_mapping, flat_keys, renamed_fields
 from vizloc.errors import ConfigError, InputError, VizlocError
 from vizloc.io.sources import open_source
 from vizloc.route.engine import (
@@ -58,6 +58,11 @@ NAME = "visual"
 STATE_TYPES = {"FilterState": FilterState}
 
 
+def n_particles_of(meta: Mapping[str, Any]) -> int:
+    """The particle count of the run of a store's metadata (``particles`` in stores before)."""
+    return int(meta.get("n_particles", meta.get("particles", 0)))
+
+
 def run_meta(
     ctx: LocalizeContext, query: str | Path, seed: int, map_dir: str | Path
 ) -> dict[str, Any]:
@@ -68,7 +73,7 @@ def run_meta(
         "map": str(map_dir),
         "query": str(query),
         "scorer": ctx.cfg.scorer,
-        "particles": ctx.cfg.filter.particles,
+        "n_particles": ctx.cfg.filter.n_particles,
         "seed": seed,
         "error_unit": None if ctx.truth is None else ctx.truth.unit,
         "tolerance": None if ctx.truth is None else ctx.truth.tolerance,
@@ -149,7 +154,7 @@ def config_from_meta(cfg: Mapping[str, Any]) -> LocalizeConfig:
     """The :class:`LocalizeConfig` of a store's ``config`` (``asdict`` of it) back."""
     fields = dict(cfg)
     try:
-        fields["filter"] = RouteFilterConfig(**fields["filter"])
+        fields["filter"] = RouteFilterConfig(**renamed_fields(RouteFilterConfig, fields["filter"]))
         return LocalizeConfig(**fields)
     except (KeyError, TypeError) as exc:
         raise ValueError(f"the run's config does not fit this vizloc ({exc})") from None
@@ -273,7 +278,7 @@ def track_of(store: RunStore) -> Track:
         position=np.asarray(pos, dtype=np.float64)[:, None],
         error=np.asarray(c["error"], dtype=np.float64),
         localized=c["converged"].astype(bool),
-        ess=np.asarray(c["ess"], dtype=np.float64) / max(1, int(store.meta["particles"])),
+        ess=np.asarray(c["ess"], dtype=np.float64) / max(1, n_particles_of(store.meta)),
         tolerance=store.meta.get("tolerance"),
         unit=unit,
         xy_m=np.asarray(series.estimate_xy_m, dtype=np.float64),
@@ -282,7 +287,7 @@ def track_of(store: RunStore) -> Track:
     )
 
 
-FORK_FIXED = ("scorer", "filter.particles", "fps", "start", "stop", "stride")
+FORK_FIXED = ("scorer", "filter.n_particles", "fps", "start", "stop", "stride")
 
 
 def config_of(meta: Mapping[str, Any]) -> LocalizeConfig:
@@ -297,10 +302,11 @@ def fork_config(meta: Mapping[str, Any], params: Mapping[str, Any]) -> dict[str,
     either (the particle count, the frames read, the scorer whose calibration the state
     holds): a key among them is a ConfigError naming it, as is an unknown key or a bad value.
     """
-    for key in flat_keys(params):
+    parent = config_of(meta)
+    for key in flat_keys(params, parent):
         if key in FORK_FIXED:
             raise ConfigError(key, "cannot change in a fork (it is the parent's to step k)")
-    cfg = apply_mapping(config_of(meta), params)
+    cfg = apply_mapping(parent, params)
     cfg.validate()
     return asdict(cfg)
 

@@ -25,13 +25,10 @@ from typing import Any
 from vizloc.configs import apply_mapping, read_table
 from vizloc.slam.pf_slam import SlamConfig
 
-# parameters that were renamed: their old names are still read (files and stores written before)
-RENAMED = {"resample_ess_ratio": "resample_ess_fraction"}
-
 
 def config_from_mapping(values: Mapping[str, Any], base: SlamConfig | None = None) -> SlamConfig:
     """A :class:`SlamConfig` with ``values`` (nested mapping) applied over ``base``."""
-    return apply_mapping(base or SlamConfig(), values, renamed=RENAMED)
+    return apply_mapping(base or SlamConfig(), values)
 
 
 def load_params(path: str | Path, base: SlamConfig | None = None) -> SlamConfig:

@@ -38,7 +38,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -85,6 +85,8 @@ class SlamConfig:
     filter alone).
     The defaults were chosen on the Intel raw and CARMEN logs over seeds 0–4 (README).
     """
+
+    RENAMED: ClassVar[dict[str, str]] = {"resample_ess_ratio": "resample_ess_fraction"}
 
     n_particles: int = 30
     beta: float = 0.5

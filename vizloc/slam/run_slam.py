@@ -416,10 +416,11 @@ def fork_config(meta: Mapping[str, Any], params: Mapping[str, Any]) -> dict[str,
     """The configuration (as stored) of a fork of the SLAM run of ``meta`` with ``params``
     over it; a key under :data:`FORK_FIXED`, unknown, or with a bad value is a ConfigError
     naming it."""
-    for key in flat_keys(params):
+    parent = config_of(meta)
+    for key in flat_keys(params, parent):
         if key.split(".")[0] in FORK_FIXED:
             raise ConfigError(key, "cannot change in a fork (it is the parent's to step k)")
-    return config_to_dict(config_from_mapping(params, config_of(meta)))
+    return config_to_dict(config_from_mapping(params, parent))
 
 
 def forked(meta: Mapping[str, Any], params: Mapping[str, Any], worker: str = "thread") -> SlamRun:

@@ -19,7 +19,7 @@ Example::
     max_scans = 200
 
     [base]                                          # over every trial's defaults (optional)
-    "filter.particles" = 1000
+    "filter.n_particles" = 1000
 
     [grid]                                          # every combination, × seeds, × cases
     scorer = ["patch-sad", "edge-ncc"]
