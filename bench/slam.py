@@ -43,7 +43,7 @@ from vizloc.run.store import RunStore
 from vizloc.slam.grid import GridConfig
 from vizloc.slam.logs import open_log
 from vizloc.slam.motion import MotionNoise, predict
-from vizloc.slam.pf_slam import SlamConfig, _match_points, run
+from vizloc.slam.pf_slam import SlamConfig, match_points, run
 from vizloc.slam.replay import grid_at
 from vizloc.slam.run_slam import OdometryNoise, run_slam
 from vizloc.slam.scan_match import (
@@ -103,7 +103,7 @@ def bench_correlation(n_vector: int = 30, n_loop: int = 3) -> dict[str, Any]:
     rng = np.random.default_rng(1)
     cases = []
     for scan in scans[200:]:
-        points = _match_points(scan, cfg)
+        points = match_points(scan, cfg)
         poses = predict(state.particles, scan.odom_increment, MotionNoise(), rng)
         cases.append((poses, points))
     grid = state.grid

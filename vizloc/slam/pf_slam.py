@@ -19,7 +19,7 @@ contradicts bends it (a pose graph), redraws the map from the corrected poses an
 particles with the estimate before step 3. The step record then carries ``corrected_poses``
 (every step's corrected pose so far) and ``loop_step`` (the old step it closed on).
 
-With ``proposal="window_max"`` (the first version) steps 1–2 are instead: sample
+With ``proposal="window_max"`` (the plain window search) steps 1–2 are instead: sample
 ``x_i ← x_i ⊕ (u_t + ε_i)`` (:func:`vizloc.slam.motion.predict`), move to the window's best
 shift (optionally under the translation prior, :func:`motion_penalty`) and add
 ``β · C_i / 255`` to the log weight; with ``estimate="best"`` the particle of largest weight
@@ -76,7 +76,7 @@ class SlamConfig:
     ``proposal``: ``"optimal"`` (default) draws each particle from the Gaussian of odometry
     prior × scan likelihood over its window and weights it by the evidence
     (:mod:`vizloc.slam.proposal`); ``"optimal_grid"`` draws it from the window's cells instead;
-    ``"window_max"`` (the first version) samples the motion noise, moves each particle to its
+    ``"window_max"`` (the plain window search) samples the motion noise, moves each particle to its
     window's best shift (``motion_prior`` adds the translation prior there) and weights it by
     that maximum. ``estimate``: ``"mode_mean"`` (default, :func:`mode_estimate`) or ``"best"``
     (the particle of largest weight); the estimate is the pose whose scan enters the map.
@@ -295,7 +295,9 @@ def mode_estimate(
     return mode, pose
 
 
-def _match_points(scan: ScanInput, cfg: SlamConfig) -> np.ndarray:
+def match_points(scan: ScanInput, cfg: SlamConfig) -> np.ndarray:
+    """End points ``(M, 2)``, robot frame, of the valid beams within the matching range (every
+    ``match.beam_stride``-th): what a scan is correlated with."""
     r = np.asarray(scan.ranges_m, dtype=np.float64)
     keep = (
         np.asarray(scan.valid, dtype=bool)
@@ -371,7 +373,7 @@ def step(
     """One filter step (see the module docstring); ``state`` is left unchanged."""
     n = cfg.n_particles
     dr = compose(state.dead_reckoning, np.asarray(scan.odom_increment, dtype=np.float64))
-    points = _match_points(scan, cfg)
+    points = match_points(scan, cfg)
     if state.n_steps == 0:
         particles = state.particles.copy()
         log_w = pf.log_normalize(state.log_w)
