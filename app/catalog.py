@@ -31,7 +31,7 @@ import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, TypedDict, cast
 
 from vizloc.run.driver import ACTIVE_STATUSES, FINAL_STATUSES
 
@@ -69,6 +69,67 @@ _RUN_COLUMNS_V1 = (
     "id, map_id, query_id, status, path, steps, total, truth, seed, config_json, metrics_json, "
     "error, created_at, updated_at, started_at, finished_at"
 )
+
+
+class SourceRow(TypedDict):
+    """A source: a drive (``video`` / ``images``) or a laser log (``slam``)."""
+
+    id: str
+    name: str
+    kind: str
+    path: str
+    track_path: str | None
+    frames: int  # frames, or a log's scans
+    fps: float
+    width: int  # pixels, or a log's beams
+    height: int
+    duration_s: float
+    codec: str  # or a log's format
+    bytes: int
+    created_at: float
+
+
+class MapRow(TypedDict):
+    """A key-frame map built from a source; ``config`` is its MapBuildConfig as a dict."""
+
+    id: str
+    source_id: str
+    status: str
+    path: str
+    frames_read: int
+    frames_total: int
+    keyframes: int
+    config: dict[str, Any]
+    error: str | None
+    created_at: float
+    updated_at: float
+
+
+class RunRow(TypedDict):
+    """A run of a kind (:mod:`app.kinds`); ``config`` is its request body, ``metrics`` its
+    metrics once finished; ``parent_id`` / ``fork_step`` when it is a fork."""
+
+    id: str
+    kind: str
+    map_id: str | None
+    query_id: str
+    status: str
+    path: str
+    steps: int
+    total: int
+    truth: str | None
+    seed: int
+    config: dict[str, Any]
+    metrics: dict[str, Any] | None
+    error: str | None
+    created_at: float
+    updated_at: float
+    started_at: float | None
+    finished_at: float | None
+    parent_id: str | None
+    fork_step: int | None
+    name: str | None
+
 
 ACTIVE_MAP = ("queued", "building")
 ACTIVE_RUN = ACTIVE_STATUSES
@@ -202,14 +263,14 @@ class Catalog:
                 self._runs.pop(id_, None)
 
     # -- sources ---------------------------------------------------------------------------
-    def add_source(self, **fields: Any) -> dict[str, Any]:
-        return self._insert("sources", {"created_at": time.time(), **fields})
+    def add_source(self, **fields: Any) -> SourceRow:
+        return cast(SourceRow, self._insert("sources", {"created_at": time.time(), **fields}))
 
-    def get_source(self, id_: str) -> dict[str, Any] | None:
-        return self._get("sources", id_)
+    def get_source(self, id_: str) -> SourceRow | None:
+        return cast(SourceRow | None, self._get("sources", id_))
 
-    def list_sources(self) -> list[dict[str, Any]]:
-        return self._list("sources")
+    def list_sources(self) -> list[SourceRow]:
+        return cast(list[SourceRow], self._list("sources"))
 
     def source_users(self, id_: str) -> list[str]:
         """Ids of the maps and runs that use source ``id_``."""
@@ -238,25 +299,25 @@ class Catalog:
         return users
 
     # -- maps ------------------------------------------------------------------------------
-    def add_map(self, **fields: Any) -> dict[str, Any]:
+    def add_map(self, **fields: Any) -> MapRow:
         now = time.time()
-        return self._insert("maps", {"created_at": now, "updated_at": now, **fields})
+        return cast(MapRow, self._insert("maps", {"created_at": now, "updated_at": now, **fields}))
 
-    def get_map(self, id_: str) -> dict[str, Any] | None:
-        return self._get("maps", id_)
+    def get_map(self, id_: str) -> MapRow | None:
+        return cast(MapRow | None, self._get("maps", id_))
 
-    def list_maps(self) -> list[dict[str, Any]]:
-        return self._list("maps")
+    def list_maps(self) -> list[MapRow]:
+        return cast(list[MapRow], self._list("maps"))
 
     def update_map(self, id_: str, **fields: Any) -> None:
         self._update("maps", id_, fields)
 
     # -- runs ------------------------------------------------------------------------------
-    def add_run(self, **fields: Any) -> dict[str, Any]:
+    def add_run(self, **fields: Any) -> RunRow:
         now = time.time()
-        return self._insert("runs", {"created_at": now, "updated_at": now, **fields})
+        return cast(RunRow, self._insert("runs", {"created_at": now, "updated_at": now, **fields}))
 
-    def get_run(self, id_: str) -> dict[str, Any] | None:
+    def get_run(self, id_: str) -> RunRow | None:
         """The run's row (from memory once read; see the module docstring)."""
         row = self.peek_run(id_)
         if row is not None:
@@ -271,16 +332,16 @@ class Catalog:
         with self._runs_lock:
             if self._runs_gen == gen:  # no write since the read began: the row is current
                 self._runs[id_] = raw
-        return _row(raw)
+        return cast(RunRow, _row(raw))
 
-    def peek_run(self, id_: str) -> dict[str, Any] | None:
+    def peek_run(self, id_: str) -> RunRow | None:
         """The run's row if it is in memory, else None (never touches the database)."""
         with self._runs_lock:
             raw = self._runs.get(id_)
-        return _row(raw)
+        return cast(RunRow | None, _row(raw))
 
-    def list_runs(self) -> list[dict[str, Any]]:
-        return self._list("runs")
+    def list_runs(self) -> list[RunRow]:
+        return cast(list[RunRow], self._list("runs"))
 
     def update_run(self, id_: str, **fields: Any) -> None:
         self._update("runs", id_, fields)

@@ -13,6 +13,7 @@ from typing import Annotated, Any
 from fastapi import Depends, HTTPException, Path, Request, WebSocket
 from starlette.concurrency import run_in_threadpool
 
+from app.catalog import MapRow, RunRow, SourceRow
 from app.state import AppState
 from vizloc.errors import ConfigError
 
@@ -43,21 +44,21 @@ def not_found(kind: str, id_: str) -> HTTPException:
     return HTTPException(status_code=404, detail=f"{kind} {id_!r} not found")
 
 
-def get_source_row(state: StateDep, source_id: Annotated[str, Path()]) -> dict[str, Any]:
+def get_source_row(state: StateDep, source_id: Annotated[str, Path()]) -> SourceRow:
     row = state.catalog.get_source(source_id)
     if row is None:
         raise not_found("source", source_id)
     return row
 
 
-def get_map_row(state: StateDep, map_id: Annotated[str, Path()]) -> dict[str, Any]:
+def get_map_row(state: StateDep, map_id: Annotated[str, Path()]) -> MapRow:
     row = state.catalog.get_map(map_id)
     if row is None:
         raise not_found("map", map_id)
     return row
 
 
-async def get_run_row(state: StateDep, run_id: Annotated[str, Path()]) -> dict[str, Any]:
+async def get_run_row(state: StateDep, run_id: Annotated[str, Path()]) -> RunRow:
     row = state.final_run_row(run_id)
     if row is None:
         row = await run_in_threadpool(state.run_info, run_id)
@@ -66,6 +67,6 @@ async def get_run_row(state: StateDep, run_id: Annotated[str, Path()]) -> dict[s
     return row
 
 
-SourceRow = Annotated[dict[str, Any], Depends(get_source_row)]
-MapRow = Annotated[dict[str, Any], Depends(get_map_row)]
-RunRow = Annotated[dict[str, Any], Depends(get_run_row)]
+SourceDep = Annotated[SourceRow, Depends(get_source_row)]
+MapDep = Annotated[MapRow, Depends(get_map_row)]
+RunDep = Annotated[RunRow, Depends(get_run_row)]

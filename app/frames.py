@@ -8,6 +8,7 @@ from typing import Any
 import cv2
 from fastapi import HTTPException
 
+from app.catalog import SourceRow
 from vizloc.route.preprocess import canny_edges
 
 IMAGE_SOURCES = ("video", "images")  # source kinds made of image frames (a map, a query)
@@ -15,7 +16,7 @@ EDGE_BGR = (255, 255, 0)  # cyan edge overlay
 
 
 def jpeg_of_frame(
-    state: Any, row: dict[str, Any], index: int, width_px: int | None, edges: bool = False
+    state: Any, row: SourceRow, index: int, width_px: int | None, edges: bool = False
 ) -> bytes:
     """Frame ``index`` of a source as JPEG bytes (optionally resized to ``width_px``).
 

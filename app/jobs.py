@@ -29,7 +29,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypedDict
 
 from app.catalog import Catalog
 from app.live_maps import LiveKeyframes
@@ -48,6 +48,14 @@ log = logging.getLogger(__name__)
 
 _FLUSH_S = 0.25  # catalogue writes of progress at most this often
 _WAIT_S = 30.0  # longest a pause/step request waits for the worker
+
+
+class LiveCounters(TypedDict):
+    """What an active job knows ahead of the catalogue."""
+
+    status: str
+    steps: int
+    total: int
 
 
 @dataclass(frozen=True)
@@ -133,13 +141,13 @@ class JobRunner:
         with self._lock:
             return self._jobs.get(id_)
 
-    def live(self, id_: str) -> dict[str, Any] | None:
+    def live(self, id_: str) -> LiveCounters | None:
         """Status and counters of an active job, or None when it is not running here."""
         job = self._job(id_)
         if job is None or job.finished:
             return None
         with job.cond:
-            return {"status": job.status, "steps": job.steps, "total": job.total}
+            return LiveCounters(status=job.status, steps=job.steps, total=job.total)
 
     def building(self, map_id: str) -> LiveKeyframes | None:
         """The key frames selected so far by a build that is queued or running here."""

@@ -25,9 +25,8 @@ import logging
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
-from app.catalog import ACTIVE_MAP, ACTIVE_RUN, Catalog
+from app.catalog import ACTIVE_MAP, ACTIVE_RUN, Catalog, RunRow
 from vizloc.errors import VizlocError
 from vizloc.route.keyframes import load_map
 from vizloc.run.folder import STORE_DIR
@@ -143,7 +142,7 @@ def _recover_runs(data_dir: Path, catalog: Catalog, rec: Recovery) -> None:
             catalog.update_run(row["id"], steps=steps)
 
 
-def check_store(store_dir: Path, row: dict[str, Any]) -> tuple[str | None, int]:
+def check_store(store_dir: Path, row: RunRow) -> tuple[str | None, int]:
     """``(reason, steps)``: why the run's store is damaged (None when it is fine)."""
     try:
         with RunStore.open(store_dir) as store:

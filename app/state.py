@@ -25,7 +25,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from app.catalog import ACTIVE_RUN, FINAL_RUN, Catalog
+from app.catalog import ACTIVE_RUN, FINAL_RUN, Catalog, RunRow
 from app.image_cache import ImageCache
 from app.jobs import JobRunner
 from app.recovery import Recovery, mark_corrupt, recover
@@ -91,7 +91,7 @@ class AppState:
         return self.data_dir / "runs" / id_
 
     # -- runs ------------------------------------------------------------------------------
-    def run_info(self, id_: str) -> dict[str, Any] | None:
+    def run_info(self, id_: str) -> RunRow | None:
         """The catalogue row of a run, with the live counters of an active job."""
         row = self.catalog.get_run(id_)
         if row is None:
@@ -105,7 +105,7 @@ class AppState:
                 row = fresh if fresh is not None else row
         return row
 
-    def final_run_row(self, id_: str) -> dict[str, Any] | None:
+    def final_run_row(self, id_: str) -> RunRow | None:
         """The row of a run in a final status if the catalogue has it in memory, else None.
 
         Never blocks (no database, no job lock): the step routes call it on the event loop.

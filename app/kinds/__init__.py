@@ -35,6 +35,7 @@ import numpy as np
 from fastapi import APIRouter, HTTPException
 from pydantic import BaseModel
 
+from app.catalog import RunRow
 from app.kinds import slam, visual
 from app.scene import Presenter, Shown
 from app.state import AppState
@@ -52,18 +53,18 @@ class KindAdapter(Protocol):
     source_kinds: tuple[str, ...]
     router: APIRouter
 
-    def headline(self, row: dict[str, Any]) -> tuple[str, str | None]: ...
+    def headline(self, row: RunRow) -> tuple[str, str | None]: ...
 
     def start(
         self, state: AppState, body: BaseModel, run_id: str
     ) -> tuple[dict[str, Any], Callable[[], RunKind]]: ...
 
-    def resume(self, state: AppState, row: dict[str, Any]) -> Callable[[], RunKind]: ...
+    def resume(self, state: AppState, row: RunRow) -> Callable[[], RunKind]: ...
 
     def step_response(
         self,
         state: AppState,
-        row: dict[str, Any],
+        row: RunRow,
         store: RunStore,
         k: int,
         rec: Record,
@@ -72,17 +73,15 @@ class KindAdapter(Protocol):
 
     def particles_table(self, rec: Record) -> tuple[np.ndarray, str]: ...
 
-    def series(
-        self, state: AppState, row: dict[str, Any], store: RunStore | None
-    ) -> dict[str, Any]: ...
+    def series(self, state: AppState, row: RunRow, store: RunStore | None) -> dict[str, Any]: ...
 
     def summary(self, k: int, rec: Record) -> dict[str, Any]: ...
 
     def show(
-        self, presenter: Presenter, state: AppState, row: dict[str, Any], store: RunStore, k: int
+        self, presenter: Presenter, state: AppState, row: RunRow, store: RunStore, k: int
     ) -> Shown: ...
 
-    def record(self, state: AppState, row: dict[str, Any], store: RunStore, path: Path) -> None: ...
+    def record(self, state: AppState, row: RunRow, store: RunStore, path: Path) -> None: ...
 
 
 ADAPTERS: dict[str, KindAdapter] = {a.name: a for a in (visual.ADAPTER, slam.ADAPTER)}
@@ -96,7 +95,7 @@ def adapter(kind: str) -> KindAdapter:
     return found
 
 
-def adapter_of(row: dict[str, Any]) -> KindAdapter:
+def adapter_of(row: RunRow) -> KindAdapter:
     """The adapter of a run's catalogue row."""
     return adapter(str(row.get("kind") or "visual"))
 

@@ -28,7 +28,8 @@ from fastapi import APIRouter, HTTPException, Query, Response
 from fastapi.responses import FileResponse
 from pydantic import BaseModel
 
-from app.deps import RunRow, StateDep, not_found
+from app.catalog import RunRow, SourceRow
+from app.deps import RunDep, StateDep, not_found
 from app.scene import Presenter, Shown
 from app.scene_slam import record_slam_run, show_slam
 from app.schemas import SlamRunCreate, SlamStepOut
@@ -180,12 +181,12 @@ class SlamAdapter:
     source_kinds: tuple[str, ...] = ("slam",)
     router = router
 
-    def headline(self, row: dict[str, Any]) -> tuple[str, str | None]:
+    def headline(self, row: RunRow) -> tuple[str, str | None]:
         m = row.get("metrics")
         ate = None if not m else m.get("ate_rmse_m")
         return "PF-SLAM", None if ate is None else f"ATE {ate:.3f} m"
 
-    def _make_run(self, body: SlamRunCreate, src: dict[str, Any]) -> Callable[[], RunKind]:
+    def _make_run(self, body: SlamRunCreate, src: SourceRow) -> Callable[[], RunKind]:
         cfg = slam_config(body)
         noise = None
         if body.odometry_noise is not None:
@@ -220,7 +221,7 @@ class SlamAdapter:
         }
         return row, make
 
-    def resume(self, state: AppState, row: dict[str, Any]) -> Callable[[], RunKind]:
+    def resume(self, state: AppState, row: RunRow) -> Callable[[], RunKind]:
         src = state.catalog.get_source(row["query_id"])
         if src is None:
             raise HTTPException(409, f"run {row['id']}: its log {row['query_id']} was deleted")
@@ -235,7 +236,7 @@ class SlamAdapter:
     def step_response(
         self,
         state: AppState,
-        row: dict[str, Any],
+        row: RunRow,
         store: RunStore,
         k: int,
         rec: Record,
@@ -250,20 +251,18 @@ class SlamAdapter:
         table[:, 3] = rec["log_w"]
         return table, "x_m,y_m,yaw_rad,log_w"
 
-    def series(
-        self, state: AppState, row: dict[str, Any], store: RunStore | None
-    ) -> dict[str, Any]:
+    def series(self, state: AppState, row: RunRow, store: RunStore | None) -> dict[str, Any]:
         return slam_series(store)
 
     def summary(self, k: int, rec: Record) -> dict[str, Any]:
         return slam_summary(k, rec)
 
     def show(
-        self, presenter: Presenter, state: AppState, row: dict[str, Any], store: RunStore, k: int
+        self, presenter: Presenter, state: AppState, row: RunRow, store: RunStore, k: int
     ) -> Shown:
         return show_slam(presenter, row["id"], store, k, row["total"] or len(store))
 
-    def record(self, state: AppState, row: dict[str, Any], store: RunStore, path: Path) -> None:
+    def record(self, state: AppState, row: RunRow, store: RunStore, path: Path) -> None:
         record_slam_run(store, path)
 
 
@@ -271,7 +270,7 @@ ADAPTER = SlamAdapter()
 
 
 # -- routes of SLAM runs only ----------------------------------------------------------------
-def _slam_store(state: AppState, row: dict[str, Any], k: int | None = None) -> RunStore:
+def _slam_store(state: AppState, row: RunRow, k: int | None = None) -> RunStore:
     if row["kind"] != ADAPTER.name:
         raise HTTPException(409, f"run {row['id']} is a {row['kind']} run, not a SLAM run")
     store = state.store(row["id"])
@@ -303,7 +302,7 @@ def grid_png(store: RunStore, k: int, crop: bool = False) -> tuple[bytes, dict[s
 )
 def get_grid_png(
     state: StateDep,
-    row: RunRow,
+    row: RunDep,
     k: int,
     crop: Annotated[bool, Query(description="only the part holding known cells")] = False,
 ) -> Response:
@@ -322,7 +321,7 @@ def get_grid_png(
 
 
 @router.get("/{run_id}/steps/{k}/scan", responses={404: {}, **_NOT_SLAM})
-def get_scan(state: StateDep, row: RunRow, k: int) -> dict[str, Any]:
+def get_scan(state: StateDep, row: RunDep, k: int) -> dict[str, Any]:
     """The scan of step ``k`` in the map frame from the step's estimate ``origin``: beam end
     points ``endpoints_xy_m`` (B, 2) and ``hit`` (B,) (False: no return, drawn to max range)."""
     store = _slam_store(state, row, k)
@@ -345,7 +344,7 @@ def get_scan(state: StateDep, row: RunRow, k: int) -> dict[str, Any]:
     response_class=FileResponse,
     responses={200: {"content": {"image/png": {}}}, 404: {}, 409: {"description": "not finished"}},
 )
-def final_grid_png(state: StateDep, row: RunRow) -> FileResponse:
+def final_grid_png(state: StateDep, row: RunDep) -> FileResponse:
     """The final occupancy grid of a SLAM run (written when it ends)."""
     path = state.run_dir(row["id"]) / "grid.png"
     if row["kind"] != ADAPTER.name or not path.is_file():

@@ -20,7 +20,8 @@ from fastapi import APIRouter, HTTPException, Query, Response
 from fastapi.responses import FileResponse
 from pydantic import BaseModel
 
-from app.deps import RunRow, StateDep, not_found, validated
+from app.catalog import RunRow, SourceRow
+from app.deps import RunDep, StateDep, not_found, validated
 from app.frames import jpeg_of_frame
 from app.scene import Presenter, Shown
 from app.scene_route import record_run, show_route
@@ -53,6 +54,13 @@ SERIES_FLOATS = (
     "ess",
 )
 SERIES_FLAGS = ("converged", "resampled")
+
+
+def map_of(row: RunRow) -> str:
+    """The map id of a visual run's row."""
+    if row["map_id"] is None:
+        raise ValueError(f"visual run {row['id']!r} has no map")
+    return row["map_id"]
 
 
 def _opt(value: Any) -> float | None:
@@ -152,7 +160,7 @@ class VisualAdapter:
     source_kinds: tuple[str, ...] = ("video", "images")
     router = router
 
-    def headline(self, row: dict[str, Any]) -> tuple[str, str | None]:
+    def headline(self, row: RunRow) -> tuple[str, str | None]:
         m = row.get("metrics")
         quality = None
         if m and m.get("median_error") is not None:
@@ -160,7 +168,7 @@ class VisualAdapter:
         return str(row["map_id"]), quality
 
     def _make_run(
-        self, state: AppState, body: RunCreate, q: dict[str, Any]
+        self, state: AppState, body: RunCreate, q: SourceRow
     ) -> tuple[str | None, Callable[[], RunKind]]:
         """The truth of a request and the factory of its run (422 when invalid)."""
         truth: str | None = None
@@ -220,8 +228,8 @@ class VisualAdapter:
         }
         return row, make
 
-    def resume(self, state: AppState, row: dict[str, Any]) -> Callable[[], RunKind]:
-        m = state.catalog.get_map(row["map_id"])
+    def resume(self, state: AppState, row: RunRow) -> Callable[[], RunKind]:
+        m = state.catalog.get_map(map_of(row))
         if m is None or m["status"] != "done":
             raise HTTPException(409, f"run {row['id']}: its map {row['map_id']} is not available")
         q = state.catalog.get_source(row["query_id"])
@@ -240,13 +248,13 @@ class VisualAdapter:
     def step_response(
         self,
         state: AppState,
-        row: dict[str, Any],
+        row: RunRow,
         store: RunStore,
         k: int,
         rec: Record,
         particles: bool,
     ) -> bytes:
-        body = step_body(rec, state.kmap(row["map_id"]), store.meta.get("error_unit"))
+        body = step_body(rec, state.kmap(map_of(row)), store.meta.get("error_unit"))
         return step_bytes(body, rec if particles else None)
 
     def particles_table(self, rec: Record) -> tuple[np.ndarray, str]:
@@ -256,9 +264,7 @@ class VisualAdapter:
         table[:, 2] = rec["log_weights"]
         return table, "s_m,v_mps,log_w"
 
-    def series(
-        self, state: AppState, row: dict[str, Any], store: RunStore | None
-    ) -> dict[str, Any]:
+    def series(self, state: AppState, row: RunRow, store: RunStore | None) -> dict[str, Any]:
         """Per-step arrays (:data:`SERIES_FLOATS`, :data:`SERIES_FLAGS`; NaN → null), the same
         names as a live step's (:meth:`summary`)."""
         if store is None or len(store) == 0:
@@ -292,21 +298,21 @@ class VisualAdapter:
         return out
 
     def show(
-        self, presenter: Presenter, state: AppState, row: dict[str, Any], store: RunStore, k: int
+        self, presenter: Presenter, state: AppState, row: RunRow, store: RunStore, k: int
     ) -> Shown:
-        kmap = state.kmap(row["map_id"])
+        kmap = state.kmap(map_of(row))
         capacity = row["total"] or len(store)
-        return show_route(presenter, row["id"], row["map_id"], kmap, store, k, capacity)
+        return show_route(presenter, row["id"], map_of(row), kmap, store, k, capacity)
 
-    def record(self, state: AppState, row: dict[str, Any], store: RunStore, path: Path) -> None:
-        record_run(state.kmap(row["map_id"]), store, path)
+    def record(self, state: AppState, row: RunRow, store: RunStore, path: Path) -> None:
+        record_run(state.kmap(map_of(row)), store, path)
 
 
 ADAPTER = VisualAdapter()
 
 
 # -- routes of visual runs only ------------------------------------------------------------------
-def _visual_store(state: AppState, row: dict[str, Any], k: int) -> tuple[RunStore, Record]:
+def _visual_store(state: AppState, row: RunRow, k: int) -> tuple[RunStore, Record]:
     if row["kind"] != "visual":
         raise HTTPException(
             409, f"run {row['id']} is a {row['kind']} run: no key-frame map or frames"
@@ -319,10 +325,10 @@ def _visual_store(state: AppState, row: dict[str, Any], k: int) -> tuple[RunStor
 
 
 @router.get("/{run_id}/steps/{k}/scores", responses={404: {}, **_VISUAL_ONLY})
-async def get_scores(state: StateDep, row: RunRow, k: int) -> dict[str, Any]:
+async def get_scores(state: StateDep, row: RunDep, k: int) -> dict[str, Any]:
     """K(t) of step ``k`` over the map: the scored key frames, their arc length and score."""
     _, rec = _visual_store(state, row, k)
-    km = state.kmap(row["map_id"])
+    km = state.kmap(map_of(row))
     idx = rec["scored_idx"]
     return {
         "step": rec["step"],
@@ -342,7 +348,7 @@ async def get_scores(state: StateDep, row: RunRow, k: int) -> dict[str, Any]:
 )
 def get_frame(
     state: StateDep,
-    row: RunRow,
+    row: RunDep,
     k: int,
     width: Annotated[int | None, Query(ge=8, le=4096)] = None,
     edges: Annotated[bool, Query(description="overlay the Canny edges in cyan")] = False,
@@ -364,7 +370,7 @@ _REPORT_LOCK = threading.Lock()
     response_class=FileResponse,
     responses={404: {}, 409: {"description": "not finished"}},
 )
-def report_html(state: StateDep, row: RunRow) -> FileResponse:
+def report_html(state: StateDep, row: RunDep) -> FileResponse:
     """The run's HTML report (error, K(t), spread and ESS, particle snapshots).
 
     A visual run's report is rendered on first request once the run has ended, then kept in

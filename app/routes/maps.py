@@ -8,8 +8,8 @@ from typing import Any
 from fastapi import APIRouter, HTTPException, Response
 from fastapi.responses import FileResponse
 
-from app.catalog import ACTIVE_MAP, new_id
-from app.deps import MapRow, StateDep, not_found, validated
+from app.catalog import ACTIVE_MAP, MapRow, new_id
+from app.deps import MapDep, StateDep, not_found, validated
 from app.frames import IMAGE_SOURCES
 from app.schemas import MapCreate, MapOut
 from app.security import scrub_paths
@@ -18,12 +18,12 @@ from vizloc.route.keyframes import MapBuildConfig
 router = APIRouter(prefix="/api/maps", tags=["maps"])
 
 
-def map_out(row: dict[str, Any]) -> MapOut:
+def map_out(row: MapRow) -> MapOut:
     """A map row for the client: key frames only for a map that has (or is building) them,
     the error naming files, never server paths."""
     keep = row["status"] == "done" or row["status"] in ACTIVE_MAP
-    return MapOut(
-        **{**row, "keyframes": row["keyframes"] if keep else 0, "error": scrub_paths(row["error"])}
+    return MapOut.model_validate(
+        {**row, "keyframes": row["keyframes"] if keep else 0, "error": scrub_paths(row["error"])}
     )
 
 
@@ -80,23 +80,23 @@ def list_maps(state: StateDep) -> list[MapOut]:
 
 
 @router.get("/{map_id}", response_model=MapOut, responses={404: {}})
-def get_map(row: MapRow) -> MapOut:
+def get_map(row: MapDep) -> MapOut:
     return map_out(row)
 
 
 @router.post("/{map_id}/cancel", response_model=MapOut, responses={404: {}})
-def cancel_map(state: StateDep, row: MapRow) -> MapOut:
+def cancel_map(state: StateDep, row: MapDep) -> MapOut:
     state.runner.cancel(row["id"])
     return map_out(row)
 
 
-def _done(row: dict[str, Any]) -> None:
+def _done(row: MapRow) -> None:
     if row["status"] != "done":
         raise HTTPException(409, f"map {row['id']} is {row['status']}, not done")
 
 
 @router.get("/{map_id}/keyframes", responses={404: {}, 409: {"description": "not built"}})
-def keyframes(state: StateDep, row: MapRow) -> dict[str, Any]:
+def keyframes(state: StateDep, row: MapDep) -> dict[str, Any]:
     """Key frames of a map: ``s_m``, ``xy_m`` (M, 2), ``frame_index``, ``yaw_rad``.
 
     While the map builds, the key frames selected so far (``complete`` false; ``thumbnails``
@@ -123,7 +123,7 @@ def keyframes(state: StateDep, row: MapRow) -> dict[str, Any]:
     response_class=Response,
     responses={200: {"content": {"image/jpeg": {}}}, 404: {}, 409: {}},
 )
-def keyframe_thumbnail(state: StateDep, row: MapRow, k: int) -> Response:
+def keyframe_thumbnail(state: StateDep, row: MapDep, k: int) -> Response:
     """The JPEG thumbnail of key frame ``k`` (while building: one of the recent key frames)."""
     live = state.runner.building(row["id"]) if row["status"] in ("queued", "building") else None
     if live is not None:

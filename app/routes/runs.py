@@ -20,8 +20,8 @@ from fastapi import APIRouter, HTTPException
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse
 
-from app.catalog import new_id
-from app.deps import RunRow, StateDep
+from app.catalog import RunRow, new_id
+from app.deps import RunDep, StateDep
 from app.jobs import ForkFrom, JobError, RunSpec
 from app.kinds import adapter, adapter_of
 from app.schemas import AnyRunCreate, ForkCreate, PanelsOut, RunConfigOut, RunOut
@@ -42,12 +42,17 @@ EXPORTS = {
 }
 
 
-def run_out(row: dict[str, Any]) -> RunOut:
+def run_out(row: RunRow) -> RunOut:
     total = row["total"] or 0
     label, quality = adapter_of(row).headline(row)
-    fields = {**row, "error": scrub_paths(row["error"])}  # a file name, never a server path
-    return RunOut(
-        **fields, label=label, quality=quality, progress=row["steps"] / total if total else 0.0
+    return RunOut.model_validate(
+        {
+            **row,
+            "error": scrub_paths(row["error"]),  # a file name, never a server path
+            "label": label,
+            "quality": quality,
+            "progress": row["steps"] / total if total else 0.0,
+        }
     )
 
 
@@ -75,15 +80,14 @@ def create_run(body: AnyRunCreate, state: StateDep) -> RunOut:
     return run_out(row)
 
 
-def _fork_of(state: AppState, row: dict[str, Any]) -> ForkFrom | None:
-    if row.get("parent_id") is None:
+def _fork_of(state: AppState, row: RunRow) -> ForkFrom | None:
+    parent, step = row.get("parent_id"), row.get("fork_step")
+    if parent is None or step is None:
         return None
-    return ForkFrom(
-        state.run_dir(row["parent_id"]), int(row["fork_step"]), dict(row["config"]["params"])
-    )
+    return ForkFrom(state.run_dir(parent), step, dict(row["config"]["params"]))
 
 
-def resume_interrupted(state: AppState, row: dict[str, Any]) -> RunOut:
+def resume_interrupted(state: AppState, row: RunRow) -> RunOut:
     """Start an interrupted run's job again from its last checkpoint (409 when it cannot).
 
     The run is rebuilt from its store's metadata (configuration, seed, inputs); a run stopped
@@ -125,12 +129,12 @@ def list_runs(state: StateDep) -> list[RunOut]:
 
 
 @router.get("/{run_id}", response_model=RunOut, responses={404: {}})
-def get_run(row: RunRow) -> RunOut:
+def get_run(row: RunDep) -> RunOut:
     return run_out(row)
 
 
 @router.post("/{run_id}/fork", status_code=202, response_model=RunOut, responses={404: {}, 422: {}})
-def fork_run(body: ForkCreate, state: StateDep, row: RunRow) -> RunOut:
+def fork_run(body: ForkCreate, state: StateDep, row: RunDep) -> RunOut:
     """Start a fork of the run at ``step``: the run's steps ``0 … step``, then ``params`` over
     its configuration, from its exact state after ``step`` (a fork with no ``params`` is the
     run again, byte for byte). What a fork cannot change is a 422 naming it."""
@@ -171,7 +175,7 @@ def fork_run(body: ForkCreate, state: StateDep, row: RunRow) -> RunOut:
 
 
 @router.get("/{run_id}/config", response_model=RunConfigOut, responses={404: {}, 409: {}})
-def get_config(state: StateDep, row: RunRow) -> RunConfigOut:
+def get_config(state: StateDep, row: RunDep) -> RunConfigOut:
     """The run's whole configuration by dotted key (what a fork's ``params`` name) and the
     keys, or key prefixes, that a fork cannot change."""
     store = state.store(row["id"])
@@ -182,7 +186,7 @@ def get_config(state: StateDep, row: RunRow) -> RunConfigOut:
 
 
 @router.get("/{run_id}/panels", response_model=PanelsOut, responses={404: {}})
-def get_panels(row: RunRow) -> PanelsOut:
+def get_panels(row: RunDep) -> PanelsOut:
     """The run player's panels for this run's kind (the page builds itself from them)."""
     kind = adapter_of(row)
     return PanelsOut(kind=kind.name, panels=list(kind.panels))
@@ -205,13 +209,13 @@ _CONTROL_DOC: dict[int | str, dict[str, Any]] = {
 
 
 @router.post("/{run_id}/pause", response_model=RunOut, responses=_CONTROL_DOC)
-async def pause_run(state: StateDep, row: RunRow) -> RunOut:
+async def pause_run(state: StateDep, row: RunDep) -> RunOut:
     """Pause between two steps; the reply's ``steps`` is where it stopped."""
     return await _control(state, row["id"], "pause")
 
 
 @router.post("/{run_id}/resume", response_model=RunOut, responses=_CONTROL_DOC)
-async def resume_run(state: StateDep, row: RunRow) -> RunOut:
+async def resume_run(state: StateDep, row: RunDep) -> RunOut:
     """Resume a paused run; an ``interrupted`` one goes on from its last checkpoint."""
     if row["status"] == "interrupted" and state.runner.live(row["id"]) is None:
         return await run_in_threadpool(resume_interrupted, state, row)
@@ -221,13 +225,13 @@ async def resume_run(state: StateDep, row: RunRow) -> RunOut:
 
 
 @router.post("/{run_id}/step", response_model=RunOut, responses=_CONTROL_DOC)
-async def step_run(state: StateDep, row: RunRow) -> RunOut:
+async def step_run(state: StateDep, row: RunDep) -> RunOut:
     """Advance a paused run by exactly one filter step."""
     return await _control(state, row["id"], "step")
 
 
 @router.post("/{run_id}/cancel", response_model=RunOut, responses=_CONTROL_DOC)
-async def cancel_run(state: StateDep, row: RunRow) -> RunOut:
+async def cancel_run(state: StateDep, row: RunDep) -> RunOut:
     """Stop the run between steps (it becomes ``interrupted`` and keeps its steps); 409 for
     a run that is not queued, running or paused (nothing to stop)."""
     if not state.runner.cancel(row["id"]) and row["status"] not in ACTIVE_STATUSES:
@@ -235,7 +239,7 @@ async def cancel_run(state: StateDep, row: RunRow) -> RunOut:
     return run_out(row)
 
 
-def _export(state: Any, row: dict[str, Any], name: str) -> FileResponse:
+def _export(state: Any, row: RunRow, name: str) -> FileResponse:
     path = state.run_dir(row["id"]) / name
     if not path.is_file():
         raise HTTPException(409, f"run {row['id']} is {row['status']}: no {name} yet")
@@ -246,19 +250,19 @@ _EXPORT_DOC: dict[int | str, dict[str, Any]] = {404: {}, 409: {"description": "n
 
 
 @router.get("/{run_id}/trajectory.csv", response_class=FileResponse, responses=_EXPORT_DOC)
-def trajectory_csv(state: StateDep, row: RunRow) -> FileResponse:
+def trajectory_csv(state: StateDep, row: RunDep) -> FileResponse:
     """The estimate per step (see vizloc.route.run)."""
     return _export(state, row, "trajectory.csv")
 
 
 @router.get("/{run_id}/trajectory.tum", response_class=FileResponse, responses=_EXPORT_DOC)
-def trajectory_tum(state: StateDep, row: RunRow) -> FileResponse:
+def trajectory_tum(state: StateDep, row: RunDep) -> FileResponse:
     """TUM rows ``t x y z qx qy qz qw`` (evo reads it)."""
     return _export(state, row, "trajectory.tum")
 
 
 @router.get("/{run_id}/metrics.json", response_class=FileResponse, responses=_EXPORT_DOC)
-def metrics_json(state: StateDep, row: RunRow) -> FileResponse:
+def metrics_json(state: StateDep, row: RunDep) -> FileResponse:
     return _export(state, row, "metrics.json")
 
 
@@ -274,7 +278,7 @@ _RECORD_LOCK = threading.Lock()
         409: {"description": "the run is still computing, or the 3-D view is disabled"},
     },
 )
-def recording(state: StateDep, row: RunRow) -> FileResponse:
+def recording(state: StateDep, row: RunDep) -> FileResponse:
     """A ``.viser`` recording of the run for viser's offline player (``?playbackPath=``).
 
     Made on first request after the run ended (a private viser server replays the steps),

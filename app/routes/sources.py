@@ -26,8 +26,8 @@ from fastapi import APIRouter, HTTPException, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from starlette.datastructures import UploadFile
 
-from app.catalog import new_id
-from app.deps import SourceRow, StateDep
+from app.catalog import SourceRow, new_id
+from app.deps import SourceDep, StateDep
 from app.frames import IMAGE_SOURCES, jpeg_of_frame
 from app.kinds import feeds
 from app.limits import (
@@ -70,8 +70,10 @@ def _safe_name(name: str | None, what: str) -> str:
     return base
 
 
-def source_out(row: dict[str, Any]) -> SourceOut:
-    return SourceOut(**row, has_track=row["track_path"] is not None, feeds=feeds(row["kind"]))
+def source_out(row: SourceRow) -> SourceOut:
+    return SourceOut.model_validate(
+        {**row, "has_track": row["track_path"] is not None, "feeds": feeds(row["kind"])}
+    )
 
 
 def _is_image(name: str) -> bool:
@@ -160,7 +162,7 @@ def _validate(
 
 def ingest(
     state: AppState, tmp: Path, media: Path, track: Path | None, names: dict[str, str]
-) -> dict[str, Any]:
+) -> SourceRow:
     """Validate an upload folder ``tmp`` (media + optional track), move it, catalogue it.
 
     Raises HTTPException 422 with the reason; the caller removes ``tmp`` on failure.
@@ -180,7 +182,7 @@ def ingest(
     )
 
 
-def import_local(state: AppState, media: Path, track: Path | None = None) -> dict[str, Any]:
+def import_local(state: AppState, media: Path, track: Path | None = None) -> SourceRow:
     """Catalogue a video file (or image folder) and track from the local disk (copied)."""
     tmp = state.data_dir / "uploads" / new_id("up")
     tmp.mkdir()
@@ -276,7 +278,7 @@ def list_sources(state: StateDep) -> list[SourceOut]:
 
 
 @router.get("/{source_id}", response_model=SourceOut, responses={404: {}})
-def get_source(row: SourceRow) -> SourceOut:
+def get_source(row: SourceDep) -> SourceOut:
     return source_out(row)
 
 
@@ -291,7 +293,7 @@ def get_source(row: SourceRow) -> SourceOut:
         507: {"description": "the data folder's disk is full"},
     },
 )
-async def put_track(request: Request, state: StateDep, row: SourceRow, filename: str) -> SourceOut:
+async def put_track(request: Request, state: StateDep, row: SourceDep, filename: str) -> SourceOut:
     """Attach (or replace) the source's track: a raw CSV/GPX body; validated first.
 
     For an Intel-style ``.npz`` SLAM log, the body is its truth CSV (``raw_scan_index,x_m,
@@ -336,7 +338,7 @@ async def put_track(request: Request, state: StateDep, row: SourceRow, filename:
 
 
 @router.delete("/{source_id}", status_code=204, responses={404: {}, 409: {"description": "in use"}})
-def delete_source(state: StateDep, row: SourceRow) -> Response:
+def delete_source(state: StateDep, row: SourceDep) -> Response:
     users = state.catalog.delete_source(row["id"])  # refused, atomically, while in use
     if users:
         raise HTTPException(409, f"source {row['id']} is used by {', '.join(users)}")
@@ -352,7 +354,7 @@ def delete_source(state: StateDep, row: SourceRow) -> Response:
 )
 def source_frame(
     state: StateDep,
-    row: SourceRow,
+    row: SourceDep,
     index: int,
     width: Annotated[int | None, Query(ge=8, le=4096)] = None,
 ) -> Response:

@@ -13,7 +13,8 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, HTTPException, Query, Response, WebSocket, WebSocketDisconnect
 
-from app.deps import RunRow, StateDep, ws_state
+from app.catalog import RunRow
+from app.deps import RunDep, StateDep, ws_state
 from app.kinds import adapter_of
 from app.schemas import SlamStepOut, StepOut
 from app.state import AppState
@@ -27,7 +28,7 @@ _POLL_S = 0.05
 
 
 def _record(
-    state: AppState, row: dict[str, Any], k: int, fields: tuple[str, ...] | None = None
+    state: AppState, row: RunRow, k: int, fields: tuple[str, ...] | None = None
 ) -> tuple[RunStore, Record]:
     store = state.store(row["id"])
     n = 0 if store is None else len(store)
@@ -39,7 +40,7 @@ def _record(
 @router.get("/{run_id}/steps/{k}", response_model=StepOut | SlamStepOut, responses={404: {}})
 async def get_step(
     state: StateDep,
-    row: RunRow,
+    row: RunDep,
     k: int,
     particles: Annotated[bool, Query(description="include the particles as lists")] = True,
 ) -> Response:
@@ -57,7 +58,7 @@ async def get_step(
     response_class=Response,
     responses={200: {"content": {"application/octet-stream": {}}}, 404: {}},
 )
-async def get_particles(state: StateDep, row: RunRow, k: int) -> Response:
+async def get_particles(state: StateDep, row: RunDep, k: int) -> Response:
     """Particles of step ``k``: float32 LE rows, ``X-Particles`` of them, columns named by
     ``X-Columns`` (visual ``s_m,v_mps,log_w``; SLAM ``x_m,y_m,yaw_rad,log_w``)."""
     _, rec = _record(state, row, k)
@@ -70,7 +71,7 @@ async def get_particles(state: StateDep, row: RunRow, k: int) -> Response:
 
 
 @router.get("/{run_id}/series", responses={404: {}})
-def get_series(state: StateDep, row: RunRow) -> dict[str, Any]:
+def get_series(state: StateDep, row: RunDep) -> dict[str, Any]:
     """Per-step scalars for the charts (NaN → null): a visual run's error, spread, ESS,
     estimate and truth; a SLAM run's ``ess``, ``resampled``, ``score``, ``error_m`` and the
     trajectories ``slam``, ``dr`` (dead reckoning) and ``truth`` as ``[x_m, y_m]`` rows."""
