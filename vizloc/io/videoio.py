@@ -14,7 +14,8 @@ codec      encoder                        containers          notes
 
 Frames are ``(H, W, 3)`` uint8 BGR, all of one size. The file is written under a temporary
 name in the destination folder (``.NAME.partial.EXT``) and renamed at the end, so an error
-never leaves a half-written video behind. The PyAV codecs put a key frame every
+never leaves a half-written video behind (:func:`stream_mp4` writes H.264 into a fragmented
+MP4 as chunks of bytes instead, for a streamed download). The PyAV codecs put a key frame every
 ``KEYFRAME_INTERVAL_S`` (2 s), so a random-access read decodes at most 2 s of video.
 """
 
@@ -50,7 +51,7 @@ _PYAV = {
 _FOURCC = {"mp4v": "mp4v", "mjpg": "MJPG"}
 KEYFRAME_INTERVAL_S = 2.0  # PyAV codecs: a key frame every 2 s keeps seeking (scrubbing) cheap
 
-__all__ = ["CODECS", "encode_image_folder", "write_video"]
+__all__ = ["CODECS", "encode_image_folder", "stream_mp4", "write_video"]
 
 
 def _check_frame(frame: np.ndarray, index: int, shape: tuple[int, ...] | None) -> None:
@@ -128,6 +129,24 @@ def _write_pyav(
     crf: int | None,
     preset: str | None,
 ) -> int:
+    n = 0
+    for n in _encode_pyav(str(tmp), _muxer(tmp), frames, fps, codec, crf, preset, {}):
+        pass
+    return n
+
+
+def _encode_pyav(
+    target: str | _Sink,
+    muxer: str,
+    frames: Iterator[np.ndarray],
+    fps: float,
+    codec: str,
+    crf: int | None,
+    preset: str | None,
+    container_options: dict[str, str],
+) -> Iterator[int]:
+    """Encode ``frames`` into ``target`` (a path or a :class:`_Sink`); yields the number of
+    frames encoded after each one (the muxer has written what it could by then)."""
     first = _first(frames)
     h, w = first.shape[:2]
     if h % 2 or w % 2:
@@ -142,7 +161,7 @@ def _write_pyav(
         opts["preset"] = preset
     rate = Fraction(fps).limit_denominator(1001)
     n = 0
-    with av.open(str(tmp), "w", format=_muxer(tmp)) as out:
+    with av.open(target, "w", format=muxer, options=container_options) as out:
         stream = out.add_stream(name, rate=rate, options=opts)
         assert isinstance(stream, av.VideoStream)
         stream.width, stream.height, stream.pix_fmt = w, h, "yuv420p"
@@ -155,9 +174,62 @@ def _write_pyav(
             vf.time_base = 1 / rate
             out.mux(stream.encode(vf))
             n += 1
+            yield n
             frame = next(frames, None)
         out.mux(stream.encode(None))
-    return n
+    yield n
+
+
+class _Sink:
+    """A write-only file for PyAV's muxer that keeps what was written until it is taken."""
+
+    def __init__(self) -> None:
+        self._parts: list[bytes] = []
+
+    def write(self, data: bytes) -> int:
+        self._parts.append(bytes(data))
+        return len(data)
+
+    def flush(self) -> None:
+        """Nothing to flush: the parts wait for :meth:`take`."""
+
+    def take(self) -> bytes:
+        out = b"".join(self._parts)
+        self._parts.clear()
+        return out
+
+
+# fragmented MP4: a header with no sample table, then one fragment per key frame, so it is
+# written front to back and plays (and probes) without seeking
+_FRAGMENTED = {"movflags": "frag_keyframe+empty_moov+default_base_moof"}
+
+
+def stream_mp4(
+    frames: Iterable[np.ndarray], fps: float, *, crf: int | None = None, preset: str | None = None
+) -> Iterator[bytes]:
+    """H.264 in a fragmented MP4, as byte chunks while ``frames`` are encoded.
+
+    Each chunk is what the muxer wrote since the last one (empty ones are left out): the
+    header first, then a fragment about every ``KEYFRAME_INTERVAL_S``, so the memory held is
+    a couple of fragments whatever the length. Closing the iterator stops the encoder (and
+    closes ``frames`` if it is a generator). Browsers and PyAV play the result as it is.
+    """
+    if not (fps > 0 and np.isfinite(fps)):
+        raise ConfigError("fps", f"must be a positive frame rate, got {fps}")
+    sink = _Sink()
+    source = iter(frames)
+    try:
+        for _ in _encode_pyav(sink, "mp4", source, fps, "h264", crf, preset, dict(_FRAGMENTED)):
+            chunk = sink.take()
+            if chunk:
+                yield chunk
+        chunk = sink.take()
+        if chunk:
+            yield chunk
+    finally:
+        close = getattr(source, "close", None)
+        if close is not None:
+            close()
 
 
 def _muxer(p: Path) -> str:

@@ -335,6 +335,13 @@ def run_localization(
     return run_in_folder(run, out_dir, checkpoints, on_step)
 
 
+def clip_painter(store: RunStore, layout: str, steps: tuple[int, int]) -> Any:
+    """The video-clip painter of a visual run (:class:`vizloc.route.clip.VisualPainter`)."""
+    from vizloc.route.clip import VisualPainter  # OpenCV drawing, loaded for clips only
+
+    return VisualPainter(store, layout, steps)
+
+
 def read_metrics(run_dir: str | Path) -> dict[str, Any]:
     """metrics.json of a finished run."""
     p = Path(run_dir) / "metrics.json"

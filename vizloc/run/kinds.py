@@ -17,7 +17,9 @@ resume and the dashboard use nothing else of it. A kind module defines:
 ``FORK_FIXED``, ``fork_config(meta, params)``, ``forked(meta, params, worker)``
     what a fork cannot change (dotted keys or their first part), the stored configuration of a
     fork with ``params`` over the run's (a ConfigError names a bad key), and the fork's run
-    (:mod:`vizloc.run.fork`).
+    (:mod:`vizloc.run.fork`);
+``clip_painter(store, layout, steps)``
+    the :class:`FramePainter` of the run's video clips (:mod:`vizloc.media.clip`).
 
 The registry maps a name to the module by import string, so this layer never imports the
 kinds above it; a third kind is one more line in :data:`KIND_MODULES`.
@@ -30,6 +32,8 @@ from collections.abc import Generator, Mapping
 from pathlib import Path
 from types import ModuleType
 from typing import Any, Protocol
+
+import numpy as np
 
 from vizloc.configs import flat
 from vizloc.errors import VizlocError
@@ -92,6 +96,23 @@ class RunKind(Protocol):
         ...
 
 
+class FramePainter(Protocol):
+    """Draws one video frame per stored step of a run (a kind's ``clip_painter``)."""
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """``(width, height)`` of every frame (even numbers)."""
+        ...
+
+    def paint(self, k: int) -> np.ndarray:
+        """``(height, width, 3)`` uint8 BGR frame of step ``k`` (fastest in increasing k)."""
+        ...
+
+    def close(self) -> None:
+        """Release the files it reads (videos)."""
+        ...
+
+
 def kind_module(name: str) -> ModuleType:
     """The module of the kind ``name``."""
     path = KIND_MODULES.get(name)
@@ -123,6 +144,15 @@ def track_of(store: RunStore) -> Track:
     """What the run in ``store`` is compared on (its kind's ``track_of``)."""
     track: Track = kind_module(str(store.meta.get("kind", "visual"))).track_of(store)
     return track
+
+
+def clip_painter(store: RunStore, layout: str, steps: tuple[int, int]) -> FramePainter:
+    """The frame painter of the run in ``store`` for ``layout`` over the steps ``steps``
+    (first, last), from its kind's ``clip_painter``."""
+    painter: FramePainter = kind_module(str(store.meta.get("kind", "visual"))).clip_painter(
+        store, layout, steps
+    )
+    return painter
 
 
 def state_types(name: str) -> StateTypes:

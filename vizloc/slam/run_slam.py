@@ -427,6 +427,13 @@ def forked(meta: Mapping[str, Any], params: Mapping[str, Any], worker: str = "th
     return from_meta({**meta, "config": fork_config(meta, params)}, worker=worker)
 
 
+def clip_painter(store: RunStore, layout: str, steps: tuple[int, int]) -> Any:
+    """The video-clip painter of a SLAM run (:class:`vizloc.slam.clip.SlamPainter`)."""
+    from vizloc.slam.clip import SlamPainter
+
+    return SlamPainter(store, layout, steps)
+
+
 def run_slam(
     log: str | Path,
     out_dir: str | Path,

@@ -1,0 +1,282 @@
+"""Video frames of a PF-SLAM run's steps: the clip painter of the SLAM kind.
+
+One frame per stored step (numpy and OpenCV): the occupancy grid after the step, north up, in
+a view fixed for the whole clip (the known part of the grid at the clip's last step and every
+trajectory up to it), with the trajectories as known at the step — SLAM's estimate (red; after
+a loop closure the corrected one), dead reckoning (orange), the truth (green) —, the particles
+(coloured by weight), the scan from the estimate (cyan) and the robot. Layouts as the visual
+painter's (:mod:`vizloc.route.clip`): ``present`` (a band of big numbers: step, time, error,
+ESS, speed; the grid large) and ``panels`` (the grid, the step's numbers, error and ESS over
+the clip with a cursor).
+
+The grid is rebuilt incrementally while the steps are painted in order (the step's snapshot or
+its delta on the previous grid, :mod:`vizloc.slam.replay`), so a frame never replays from the
+last snapshot.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import cv2
+import numpy as np
+
+from vizloc.media import draw
+from vizloc.media.draw import Box, Figure
+from vizloc.run.store import RunStore
+from vizloc.slam.grid import GridConfig, OccupancyGrid
+from vizloc.slam.replay import (
+    GRID_FIELDS,
+    SNAPSHOT_KEY,
+    grid_at,
+    grid_image,
+    known_part,
+    scan_world,
+)
+
+SIZE = (1280, 720)  # (width, height)
+_TABLE_FIELDS = ("best_pose", "dead_reckoning", "corrected_poses", "loop_step")
+
+
+class SlamPainter:
+    """Paints step ``k`` of a SLAM run as a ``SIZE`` frame (see the module docstring);
+    ``steps`` is the clip's first and last step. Fastest in increasing ``k``."""
+
+    size = SIZE
+
+    def __init__(self, store: RunStore, layout: str, steps: tuple[int, int]) -> None:
+        self.store, self.layout, self.steps = store, layout, steps
+        self.cfg = GridConfig(**store.meta["config"]["grid"])
+        last = steps[1]
+        n = last + 1
+        self.online = np.full((n, 2), np.nan)
+        self.dr = np.full((n, 2), np.nan)
+        self.truth = np.full((n, 2), np.nan)
+        self.t_s = np.zeros(n)
+        self.ess = np.zeros(n)
+        self.closures: list[tuple[int, np.ndarray]] = []  # (step, corrected xy of steps 0…step)
+        for k in range(n):
+            rec = store.read(k, fields=_TABLE_FIELDS)
+            self.online[k] = np.asarray(rec["best_pose"], dtype=np.float64)[:2]
+            self.dr[k] = np.asarray(rec["dead_reckoning"], dtype=np.float64)[:2]
+            if rec.get("truth_map_pose") is not None:
+                self.truth[k] = np.asarray(rec["truth_map_pose"], dtype=np.float64)[:2]
+            self.t_s[k], self.ess[k] = float(rec["t_s"]), float(rec["ess"])
+            if rec.get("corrected_poses") is not None:
+                xy = np.asarray(rec["corrected_poses"], dtype=np.float64)[:, :2]
+                self.closures.append((k, xy))
+        self.error = np.hypot(*(self.online - self.truth).T)
+        self.n_particles = int(store.meta["config"]["n_particles"])
+        self._grid: OccupancyGrid | None = None
+        self._grid_k = -2
+        self._view = self._view_bounds(grid_at(store, last))
+        self._unknown = int(
+            grid_image(OccupancyGrid(np.zeros((1, 1), np.int16), (0, 0), 1), self.cfg)[0, 0]
+        )
+
+    def close(self) -> None:
+        self._grid = None
+
+    def _view_bounds(self, grid: OccupancyGrid) -> tuple[float, float, float, float]:
+        """``(x0, y0, x1, y1)`` m: every trajectory of the clip with a margin (at least 4 m, a
+        quarter of its extent), within the known part of the grid (long beams into the
+        unknown would leave the paths small)."""
+        g = known_part(grid)
+        h, w = g.shape
+        gx0, gy0 = g.origin_xy_m
+        gx1, gy1 = gx0 + w * g.cell_m, gy0 + h * g.cell_m
+        allp = np.concatenate([self.online, self.dr, self.truth])
+        allp = allp[np.isfinite(allp).all(axis=1)]
+        lo, hi = allp.min(axis=0), allp.max(axis=0)
+        pad = max(4.0, 0.25 * float(np.max(hi - lo)))
+        return (
+            float(max(lo[0] - pad, min(gx0, lo[0]))),
+            float(max(lo[1] - pad, min(gy0, lo[1]))),
+            float(min(hi[0] + pad, max(gx1, hi[0]))),
+            float(min(hi[1] + pad, max(gy1, hi[1]))),
+        )
+
+    # -- the grid --------------------------------------------------------------------------
+    def grid(self, k: int) -> OccupancyGrid:
+        """The grid after step ``k``: the previous one plus step k's delta when painting in order."""
+        if self._grid is not None and k == self._grid_k + 1:
+            rec = self.store.read(k, fields=GRID_FIELDS)
+            if rec.get(SNAPSHOT_KEY) is not None:
+                units = np.array(rec[SNAPSHOT_KEY], dtype=np.int16)
+                origin = (float(rec["grid_origin_xy_m"][0]), float(rec["grid_origin_xy_m"][1]))
+                self._grid = OccupancyGrid(units, origin, float(rec["grid_cell_m"]))
+            elif tuple(rec["grid_shape"]) == self._grid.shape:
+                flat = self._grid.units.reshape(-1)  # the painter's own copy: written in place
+                idx = np.cumsum(np.asarray(rec["grid_delta_gaps"], dtype=np.int64))
+                flat[idx] = np.asarray(rec["grid_delta_units"], dtype=np.int16)
+            else:
+                self._grid = grid_at(self.store, k)
+        elif k != self._grid_k:
+            g = grid_at(self.store, k)
+            self._grid = OccupancyGrid(np.array(g.units), g.origin_xy_m, g.cell_m)
+        self._grid_k = k
+        assert self._grid is not None
+        return self._grid
+
+    def _map(self, img: np.ndarray, k: int, rec: dict[str, Any], box: Box) -> None:
+        inner = draw.panel(img, box, "occupancy grid, north up")
+        x, y, w, h = inner
+        vx0, vy0, vx1, vy1 = self._view
+        scale = min(w / (vx1 - vx0), h / (vy1 - vy0))  # px per m
+        ox = x + (w - (vx1 - vx0) * scale) / 2
+        oy = y + (h - (vy1 - vy0) * scale) / 2
+
+        def px(p: np.ndarray) -> np.ndarray:
+            p = np.asarray(p, dtype=np.float64).reshape(-1, 2)
+            return np.stack([ox + (p[:, 0] - vx0) * scale, oy + (vy1 - p[:, 1]) * scale], axis=1)
+
+        g = self.grid(k)
+        gi = grid_image(g, self.cfg)  # (H, W), top row = highest y
+        gh = gi.shape[0]
+        c = g.cell_m * scale
+        a = np.array(
+            [
+                [c, 0.0, (g.origin_xy_m[0] - vx0) * scale + (ox - x) + 0.5 * c],
+                [0.0, c, (vy1 - g.origin_xy_m[1] - gh * g.cell_m) * scale + (oy - y) + 0.5 * c],
+            ]
+        )
+        interp = cv2.INTER_NEAREST if c >= 1 else cv2.INTER_LINEAR
+        warped = cv2.warpAffine(
+            gi, a, (w, h), flags=interp, borderMode=cv2.BORDER_CONSTANT, borderValue=self._unknown
+        )
+        img[y : y + h, x : x + w] = warped[:, :, None]
+        sub = img[y : y + h, x : x + w]
+        self._overlay(img, sub, k, rec, px, (x, y))
+
+    def _path(self, k: int) -> np.ndarray:
+        """SLAM's trajectory as known at step ``k``: the last loop closure's corrected poses up
+        to it, the online estimates after."""
+        best = None
+        for step, xy in self.closures:
+            if step > k:
+                break
+            best = xy
+        if best is None:
+            return self.online[: k + 1]
+        m = len(best) - 1
+        return np.concatenate([best[:m], self.online[m : k + 1]])
+
+    def _overlay(
+        self,
+        img: np.ndarray,
+        sub: np.ndarray,
+        k: int,
+        rec: dict[str, Any],
+        px: Any,
+        o: tuple[int, int],
+    ) -> None:
+        for xy, color in (
+            (self.truth[: k + 1], draw.GREEN),
+            (self.dr[: k + 1], draw.ORANGE),
+            (self._path(k), draw.RED),
+        ):
+            p = px(xy)
+            draw.polyline(img, p[:, 0], p[:, 1], color, 2)
+        pose = np.asarray(rec["best_pose"], dtype=np.float64)
+        if "scan_ranges_m" in rec:
+            ends, hit = scan_world(rec, pose)
+            e = np.rint(px(ends[hit])).astype(np.int64)
+            h, w = img.shape[:2]
+            ok = (e[:, 0] >= 1) & (e[:, 0] < w - 1) & (e[:, 1] >= 1) & (e[:, 1] < h - 1)
+            for dx, dy in ((0, 0), (1, 0), (0, 1), (1, 1)):
+                img[e[ok, 1] + dy, e[ok, 0] + dx] = draw.CYAN
+        parts = np.asarray(rec["particles"], dtype=np.float64)
+        lw = np.asarray(rec["log_w"], dtype=np.float64)
+        pp = np.rint(px(parts[:, :2])).astype(np.int64)
+        finite = np.isfinite(lw)
+        wts = np.where(finite, np.exp(lw - (lw[finite].max() if finite.any() else 0.0)), 0.0)
+        cols = np.rint(
+            np.array([120, 40, 30]) + np.sqrt(wts)[:, None] * np.array([-120, 170, 225])
+        ).astype(np.uint8)
+        h, w = img.shape[:2]
+        ok = (pp[:, 0] >= 1) & (pp[:, 0] < w - 1) & (pp[:, 1] >= 1) & (pp[:, 1] < h - 1)
+        for dx, dy in ((0, 0), (1, 0), (0, 1), (1, 1)):
+            img[pp[ok, 1] + dy, pp[ok, 0] + dx] = cols[ok]
+        c = px(pose[:2])[0]
+        yaw = float(pose[2])
+        size = 18.0
+        tri = np.array(
+            [
+                [c[0] + size * np.cos(yaw), c[1] - size * np.sin(yaw)],
+                [c[0] + 0.6 * size * np.cos(yaw + 2.5), c[1] - 0.6 * size * np.sin(yaw + 2.5)],
+                [c[0] + 0.6 * size * np.cos(yaw - 2.5), c[1] - 0.6 * size * np.sin(yaw - 2.5)],
+            ]
+        )
+        cv2.fillPoly(img, [np.rint(tri).astype(np.int32)], draw.RED, cv2.LINE_AA)
+        cv2.polylines(img, [np.rint(tri).astype(np.int32)], True, draw.INK, 1, cv2.LINE_AA)
+        self._legend(img, o)
+
+    def _legend(self, img: np.ndarray, o: tuple[int, int]) -> None:
+        x, y = o[0] + 8, o[1] + 8
+        img[y : y + 96, x : x + 190] = (img[y : y + 96, x : x + 190] * 0.3).astype(np.uint8)
+        for i, (label, color) in enumerate(
+            (
+                ("SLAM estimate", draw.RED),
+                ("dead reckoning", draw.ORANGE),
+                ("truth", draw.GREEN),
+                ("scan", draw.CYAN),
+            )
+        ):
+            yy = y + 18 + i * 22
+            cv2.line(img, (x + 8, yy - 5), (x + 34, yy - 5), color, 3, cv2.LINE_AA)
+            draw.text(img, label, (x + 42, yy), 0.5, draw.INK)
+
+    # -- numbers ---------------------------------------------------------------------------
+    def _speed(self, k: int) -> float:
+        if k == 0:
+            return float("nan")
+        dt = self.t_s[k] - self.t_s[k - 1]
+        d = float(np.hypot(*(self.online[k] - self.online[k - 1])))
+        return d / dt if dt > 0 else float("nan")
+
+    def _closures_at(self, k: int) -> int:
+        return sum(1 for step, _ in self.closures if step <= k)
+
+    def paint(self, k: int) -> np.ndarray:
+        rec = self.store.read(
+            k,
+            fields=(
+                "particles",
+                "log_w",
+                "best_pose",
+                "scan_ranges_m",
+                "scan_angles_rad",
+                "scan_valid",
+            ),
+        )
+        img = draw.canvas(*SIZE)
+        err = float(self.error[k])
+        figs = [
+            Figure("step", f"{k} / {len(self.store) - 1}"),
+            Figure("time", f"{draw.fmt(self.t_s[k], 1)} s"),
+            Figure("error", f"{draw.fmt(err, 2)} m"),
+            Figure("ESS", f"{draw.fmt(self.ess[k], 1)} / {self.n_particles}"),
+            Figure("speed", f"{draw.fmt(self._speed(k), 2)} m/s"),
+            Figure("loop closures", str(self._closures_at(k))),
+        ]
+        if self.layout == "present":
+            draw.number_band(img, (10, 8, 1260, 92), figs, 1.15)
+            self._map(img, k, rec, (10, 108, 1260, 604))
+            return img
+        self._map(img, k, rec, (10, 10, 760, 700))
+        inner = draw.panel(img, (780, 10, 490, 300), "step")
+        for i, f in enumerate(figs):
+            yy = inner[1] + 26 + i * 40
+            draw.text(img, f.label, (inner[0] + 8, yy), 0.65, draw.DIM)
+            draw.text(img, f.value, (inner[0] + 200, yy), 0.8, f.color)
+        lo, hi = self.steps
+        draw.series_chart(
+            img,
+            (780, 318, 490, 190),
+            "error to the truth (m)",
+            [(self.error, draw.RED)],
+            k,
+            (lo, hi),
+        )
+        draw.series_chart(img, (780, 516, 490, 196), "ESS", [(self.ess, draw.GREEN)], k, (lo, hi))
+        return img
