@@ -129,10 +129,8 @@ def _write_pyav(
     crf: int | None,
     preset: str | None,
 ) -> int:
-    n = 0
-    for n in _encode_pyav(str(tmp), _muxer(tmp), frames, fps, codec, crf, preset, {}):
-        pass
-    return n
+    counts = _encode_pyav(str(tmp), _muxer(tmp), frames, fps, codec, crf, preset, {})
+    return max(counts, default=0)
 
 
 def _encode_pyav(

@@ -164,7 +164,7 @@ class VisualPainter:
 
     def _scores(self, img: np.ndarray, rec: dict[str, Any], box: Box) -> None:
         inner = draw.panel(img, box, "K(t) over the route (arc length, m)")
-        x, y, w, h = inner
+        _, y, _, h = inner
         idx = np.asarray(rec["scored_idx"], dtype=np.int64)
         sc = np.asarray(rec["scores"], dtype=np.float64)
         full = np.full(self.kmap.size, np.nan)
