@@ -22,10 +22,11 @@ from fastapi.staticfiles import StaticFiles
 from app import viser_proxy
 from app.auth import TokenAuth, document_token, is_loopback
 from app.catalog import ReferenceGone
+from app.clips import ClipJobs
 from app.kinds import all_adapters
 from app.limits import install_disk_full_handler
 from app.openapi_doc import complete_openapi
-from app.routes import compare, maps, runs, sources, steps, system
+from app.routes import compare, maps, media, runs, sources, steps, system
 from app.security import HostPolicy, RequestGuard, document_guard
 from app.settings import Settings
 from app.sockets import SocketLimit
@@ -78,6 +79,7 @@ def create_app(settings: Settings | None = None, demo_drive: Path | None = None)
         try:
             yield
         finally:
+            app.state.clip_jobs.stop_all()
             state.close()
             if seeder is not None:
                 seeder.join(30)
@@ -90,6 +92,7 @@ def create_app(settings: Settings | None = None, demo_drive: Path | None = None)
         version="0.1.0",
         lifespan=lifespan,
     )
+    app.state.clip_jobs = ClipJobs()
 
     @app.exception_handler(VizlocError)
     async def vizloc_error(request: Request, exc: VizlocError) -> JSONResponse:
@@ -105,7 +108,7 @@ def create_app(settings: Settings | None = None, demo_drive: Path | None = None)
 
     install_disk_full_handler(app)
     complete_openapi(app)
-    for module in (sources, maps, runs, steps, compare, system, viser_proxy):
+    for module in (sources, maps, runs, steps, compare, system, media, viser_proxy):
         app.include_router(module.router)
     for kind in all_adapters():  # the routes of one run kind only
         app.include_router(kind.router)

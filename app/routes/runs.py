@@ -12,7 +12,6 @@ to the checkpoint's step and the steps from there on equal an uninterrupted run'
 
 from __future__ import annotations
 
-import threading
 from collections.abc import Callable
 from typing import Any
 
@@ -24,6 +23,7 @@ from app.catalog import new_id
 from app.deps import RunRow, StateDep
 from app.jobs import ForkFrom, JobError, RunSpec
 from app.kinds import adapter, adapter_of
+from app.recording import recording_file
 from app.schemas import AnyRunCreate, ForkCreate, PanelsOut, RunConfigOut, RunOut
 from app.security import scrub_paths
 from app.state import AppState
@@ -262,9 +262,6 @@ def metrics_json(state: StateDep, row: RunRow) -> FileResponse:
     return _export(state, row, "metrics.json")
 
 
-_RECORD_LOCK = threading.Lock()
-
-
 @router.get(
     "/{run_id}/recording.viser",
     response_class=FileResponse,
@@ -281,17 +278,7 @@ def recording(state: StateDep, row: RunRow) -> FileResponse:
     then cached in the run folder. viser's client plays it from ``/viser/?playbackPath=`` on
     this origin, so it needs no CORS header (another origin may not read it).
     """
-    if row["status"] not in ("done", "failed", "interrupted"):
-        raise HTTPException(409, f"run {row['id']} is {row['status']}: record it once it ends")
-    if not state.settings.viser:
-        raise HTTPException(409, "the 3-D view is disabled (VIZLOC_VISER=false)")
-    path = state.run_dir(row["id"]) / "recording.viser"
-    with _RECORD_LOCK:
-        if not path.is_file():
-            store = state.store(row["id"])
-            if store is None or len(store) == 0:
-                raise HTTPException(409, f"run {row['id']} has no steps")
-            adapter_of(row).record(state, row, store, path)
+    path = recording_file(state, row)
     return FileResponse(
         path,
         media_type="application/octet-stream",

@@ -13,6 +13,8 @@
     vizloc synth -o DIR
     vizloc slam LOG [--particles N] [--seed S] -o RUN_DIR
     vizloc demo [-o DIR] [--serve]
+    vizloc clip RUN_DIR [--from K] [--to L] [--fps F] [--layout present|panels] -o OUT.mp4
+    vizloc bundle RUN_DIR [--fps F] [--no-recording] -o OUT.zip
     vizloc serve …    (registered by the dashboard, ``app.cli``)
 
 Errors in the input (a file, a line, a parameter) print ``vizloc: error: …`` and exit with 2.
@@ -32,6 +34,7 @@ from typing import Any
 
 from vizloc import __version__
 from vizloc.cli import fork as cli_fork
+from vizloc.cli import media as cli_media
 from vizloc.cli import slam as cli_slam
 from vizloc.cli import sweep as cli_sweep
 from vizloc.cli import synth as cli_synth
@@ -323,6 +326,7 @@ def build_parser() -> argparse.ArgumentParser:
     cli_fork.add_parser(sub)
     cli_sweep.add_parser(sub)
     cli_synth.add_parser(sub)
+    cli_media.add_parsers(sub)
     _register_plugins(sub)
     return parser
 

@@ -142,6 +142,7 @@ def _encode_pyav(
     crf: int | None,
     preset: str | None,
     container_options: dict[str, str],
+    codec_options: dict[str, str] | None = None,
 ) -> Iterator[int]:
     """Encode ``frames`` into ``target`` (a path or a :class:`_Sink`); yields the number of
     frames encoded after each one (the muxer has written what it could by then)."""
@@ -150,7 +151,7 @@ def _encode_pyav(
     if h % 2 or w % 2:
         raise ConfigError("frames", f"{codec} (yuv420p) needs even width and height, got {w}x{h}")
     name, opts = _PYAV[codec]
-    opts = dict(opts)
+    opts = {**opts, **(codec_options or {})}
     if crf is not None:
         opts["crf"] = str(int(crf))
     if preset is not None:
@@ -200,6 +201,10 @@ class _Sink:
 # fragmented MP4: a header with no sample table, then one fragment per key frame, so it is
 # written front to back and plays (and probes) without seeking
 _FRAGMENTED = {"movflags": "frag_keyframe+empty_moov+default_base_moof"}
+# no B-frames: a fragmented MP4 has no edit list to hide their decoding delay, so with them
+# the first frame would show at 2 frame periods instead of 0 (a player seeking to frame i
+# by time would be 2 frames off)
+_NO_B_FRAMES = {"bf": "0"}
 
 
 def stream_mp4(
@@ -209,7 +214,8 @@ def stream_mp4(
 
     Each chunk is what the muxer wrote since the last one (empty ones are left out): the
     header first, then a fragment about every ``KEYFRAME_INTERVAL_S``, so the memory held is
-    a couple of fragments whatever the length. Closing the iterator stops the encoder (and
+    a couple of fragments whatever the length. Frame ``i`` is shown at ``i / fps`` (no
+    B-frames, whose delay would shift it). Closing the iterator stops the encoder (and
     closes ``frames`` if it is a generator). Browsers and PyAV play the result as it is.
     """
     if not (fps > 0 and np.isfinite(fps)):
@@ -217,7 +223,10 @@ def stream_mp4(
     sink = _Sink()
     source = iter(frames)
     try:
-        for _ in _encode_pyav(sink, "mp4", source, fps, "h264", crf, preset, dict(_FRAGMENTED)):
+        encoder = _encode_pyav(
+            sink, "mp4", source, fps, "h264", crf, preset, dict(_FRAGMENTED), _NO_B_FRAMES
+        )
+        for _ in encoder:
             chunk = sink.take()
             if chunk:
                 yield chunk

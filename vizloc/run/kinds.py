@@ -18,8 +18,9 @@ resume and the dashboard use nothing else of it. A kind module defines:
     what a fork cannot change (dotted keys or their first part), the stored configuration of a
     fork with ``params`` over the run's (a ConfigError names a bad key), and the fork's run
     (:mod:`vizloc.run.fork`);
-``clip_painter(store, layout, steps)``
-    the :class:`FramePainter` of the run's video clips (:mod:`vizloc.media.clip`).
+``clip_painter(store, layout, steps)``, ``step_numbers(store)``
+    the :class:`FramePainter` of the run's video clips (:mod:`vizloc.media.clip`), and every
+    step's numbers as the run player shows them (the offline bundle, :mod:`vizloc.media.bundle`).
 
 The registry maps a name to the module by import string, so this layer never imports the
 kinds above it; a third kind is one more line in :data:`KIND_MODULES`.
@@ -153,6 +154,12 @@ def clip_painter(store: RunStore, layout: str, steps: tuple[int, int]) -> FrameP
         store, layout, steps
     )
     return painter
+
+
+def step_numbers(store: RunStore) -> dict[str, Any]:
+    """Every step's numbers as the run player shows them (its kind's ``step_numbers``)."""
+    out: dict[str, Any] = kind_module(str(store.meta.get("kind", "visual"))).step_numbers(store)
+    return out
 
 
 def state_types(name: str) -> StateTypes:
