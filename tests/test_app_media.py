@@ -1,0 +1,417 @@
+"""Video clips and offline bundles through the dashboard API, on a real server with real data.
+
+A visual run of 200 Gardens Point frames (day_left mapped, day_right localized, truth by
+frame index), uploaded as zips of the real images, and a PF-SLAM run over the first scans of
+the real CARMEN aces log. Clips are probed with PyAV; the bundle is unzipped and opened from
+file:// in Chromium with every http request refused, and compared with the live run player.
+"""
+
+from __future__ import annotations
+
+import functools
+import gzip
+import hashlib
+import io
+import itertools
+import json
+import threading
+import time
+import zipfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import av
+import httpx
+import pytest
+from helpers import wait_status
+
+from app.settings import Settings
+from app.testing import LiveServer, free_port
+from vizloc.io.datasets import datasets_root
+
+PARTICLES = 500
+STEPS = 200
+ACES_LINES = 1400  # ≈ 63 scans
+
+_wait = functools.partial(wait_status, timeout_s=180)
+
+
+def _zip_of(folder: Path, dest: Path, count: int) -> Path:
+    with zipfile.ZipFile(dest, "w") as zf:
+        for p in sorted(folder.glob("*.jpg"))[:count]:
+            zf.write(p, p.name)
+    return dest
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
+    data = tmp_path_factory.mktemp("media-data")
+    with LiveServer(Settings(data_dir=data, viser_port=free_port())) as srv:
+        yield srv
+
+
+def _post_source(api: httpx.Client, path: Path) -> dict[str, Any]:
+    r = api.post("/api/sources", params={"filename": path.name}, content=path.read_bytes())
+    assert r.status_code == 201, r.text
+    return dict(r.json())
+
+
+@pytest.fixture(scope="module")
+def gp(api: httpx.Client, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """The Gardens Point map (day_left) and query (day_right) sources and the built map."""
+    root = datasets_root() / "gardens_point_walking"
+    if not root.is_dir():
+        pytest.fail(f"{root} is missing: set VIZLOC_DATASETS (see shared/data/SOURCES.md)")
+    tmp = tmp_path_factory.mktemp("gp")
+    ref = _post_source(api, _zip_of(root / "day_left", tmp / "day_left.zip", STEPS))
+    query = _post_source(api, _zip_of(root / "day_right", tmp / "day_right.zip", STEPS))
+    r = api.post("/api/maps", json={"source_id": ref["id"], "spacing_m": 1.0, "use_track": False})
+    assert r.status_code == 202, r.text
+    kmap = _wait(api, f"/api/maps/{r.json()['id']}", "done")
+    return {"map": kmap, "query": query}
+
+
+def _start_visual(api: httpx.Client, gp: dict[str, Any], **extra: Any) -> dict[str, Any]:
+    body = {
+        "map_id": gp["map"]["id"],
+        "query_id": gp["query"]["id"],
+        "truth": "index",
+        "particles": PARTICLES,
+        "seed": 1,
+        **extra,
+    }
+    r = api.post("/api/runs", json=body)
+    assert r.status_code == 202, r.text
+    return dict(r.json())
+
+
+@pytest.fixture(scope="module")
+def visual_run(api: httpx.Client, gp: dict[str, Any]) -> dict[str, Any]:
+    run = _start_visual(api, gp)
+    return _wait(api, f"/api/runs/{run['id']}", "done")
+
+
+@pytest.fixture(scope="module")
+def slam_run(api: httpx.Client, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    src = datasets_root() / "carmen_2d_laser/aces-corrected.log.gz"
+    if not src.is_file():
+        pytest.fail(f"{src} is missing: set VIZLOC_DATASETS (see shared/data/SOURCES.md)")
+    out = tmp_path_factory.mktemp("carmen") / "aces-corrected-head.log.gz"
+    with gzip.open(src, "rt") as fh, gzip.open(out, "wt") as w:
+        w.writelines(itertools.islice(fh, ACES_LINES))
+    log = _post_source(api, out)
+    body = {
+        "kind": "slam",
+        "source_id": log["id"],
+        "particles": 20,
+        "seed": 3,
+        "odometry_noise": {"sigma_xy_m": 0.03, "sigma_yaw_rad": 0.01},
+    }
+    r = api.post("/api/runs", json=body)
+    assert r.status_code == 202, r.text
+    return _wait(api, f"/api/runs/{r.json()['id']}", "done")
+
+
+def probe(data: bytes) -> tuple[str, int, int, int]:
+    """``(codec, frames decoded, width, height)`` of an MP4 in memory, by PyAV."""
+    with av.open(io.BytesIO(data)) as box:
+        stream = box.streams.video[0]
+        frames = sum(1 for _ in box.decode(stream))
+        return stream.codec_context.name, frames, stream.width, stream.height
+
+
+def _clip(api: httpx.Client, run_id: str, **params: Any) -> httpx.Response:
+    return api.get(f"/api/runs/{run_id}/clip.mp4", params=params, timeout=300)
+
+
+# -- clips ------------------------------------------------------------------------------------
+def test_a_200_step_clip_is_h264_with_one_frame_per_step(
+    api: httpx.Client, visual_run: dict[str, Any]
+) -> None:
+    assert visual_run["steps"] == STEPS
+    r = _clip(api, visual_run["id"], **{"from": 0, "to": STEPS - 1, "fps": 10, "layout": "present"})
+    assert r.status_code == 200, r.text
+    assert r.headers["content-type"] == "video/mp4"
+    assert r.headers["x-clip-frames"] == str(STEPS)
+    assert probe(r.content) == ("h264", STEPS, 1280, 720)
+    p = api.get(
+        f"/api/runs/{visual_run['id']}/clip/progress", params={"job": r.headers["x-clip-job"]}
+    ).json()
+    assert (p["status"], p["frames_done"], p["frames"]) == ("done", STEPS, STEPS)
+    assert p["bytes_sent"] == len(r.content)
+    with av.open(io.BytesIO(r.content)) as box:  # frame i at i / fps: no B-frame delay
+        times = [f.time for f in itertools.islice(box.decode(video=0), 3)]
+    assert times == [0.0, 0.1, 0.2]
+
+
+def test_a_slam_clip_has_the_panels_layout_size_and_range(
+    api: httpx.Client, slam_run: dict[str, Any]
+) -> None:
+    r = _clip(api, slam_run["id"], **{"from": 5, "to": 44, "layout": "panels"})
+    assert r.status_code == 200, r.text
+    assert (r.headers["x-clip-from"], r.headers["x-clip-to"]) == ("5", "44")
+    assert probe(r.content) == ("h264", 40, 1280, 720)
+
+
+@pytest.mark.parametrize(
+    ("params", "field"),
+    [
+        ({"from": 10, "to": 5}, "to"),
+        ({"from": -1}, "from"),
+        ({"to": STEPS}, "to"),
+        ({"fps": 0}, "fps"),
+        ({"fps": -3}, "fps"),
+        ({"fps": 1000}, "fps"),
+        ({"fps": "nan"}, "fps"),
+        ({"layout": "cinema"}, "layout"),
+        ({"job": "no spaces"}, "job"),
+    ],
+)
+def test_bad_clip_parameters_are_422_naming_the_parameter(
+    api: httpx.Client, visual_run: dict[str, Any], params: dict[str, Any], field: str
+) -> None:
+    r = _clip(api, visual_run["id"], **params)
+    assert r.status_code == 422, r.text
+    assert r.json()["detail"].startswith(f"{field}:"), r.json()
+
+
+def test_a_running_run_is_clipped_up_to_its_newest_step_and_409_past_it(
+    api: httpx.Client, gp: dict[str, Any]
+) -> None:
+    run = _start_visual(api, gp, start_paused=True)
+    url = f"/api/runs/{run['id']}"
+    _wait(api, url, "paused")
+    for _ in range(12):
+        assert api.post(f"{url}/step").status_code == 200
+    row = api.get(url).json()
+    stored = row["steps"]
+    assert row["status"] == "paused" and stored >= 12
+    past = _clip(api, run["id"], to=stored)
+    assert past.status_code == 409, past.text
+    assert f"newest step is {stored - 1}" in past.json()["detail"]
+    newest = _clip(api, run["id"])  # no `to`: up to the newest stored step
+    assert newest.status_code == 200, newest.text
+    assert newest.headers["x-clip-to"] == str(stored - 1)
+    assert probe(newest.content)[1] == stored
+    assert api.post(f"{url}/cancel").status_code == 200
+
+
+def test_cancel_stops_the_encoder_and_ends_the_stream_early(
+    api: httpx.Client, visual_run: dict[str, Any]
+) -> None:
+    run_id, job = visual_run["id"], "cancel-me"
+    got = 0
+    with api.stream(
+        "GET", f"/api/runs/{run_id}/clip.mp4", params={"job": job, "fps": 8}, timeout=120
+    ) as r:
+        assert r.status_code == 200
+        chunks = r.iter_bytes()
+        for chunk in chunks:
+            got += len(chunk)
+            if (
+                got
+                and api.get(f"/api/runs/{run_id}/clip/progress", params={"job": job}).json()[
+                    "frames_done"
+                ]
+                >= 20
+            ):
+                c = api.post(f"/api/runs/{run_id}/clip/cancel", params={"job": job})
+                assert c.status_code == 200, c.text
+                break
+        for chunk in chunks:  # the rest, until the server ends the response
+            got += len(chunk)
+    p = _progress_until(api, run_id, job, lambda p: p["status"] != "running")
+    assert p["status"] == "cancelled"
+    assert 20 <= p["frames_done"] < STEPS
+    again = api.post(f"/api/runs/{run_id}/clip/cancel", params={"job": job})
+    assert again.status_code == 409
+
+
+def _progress_until(api: httpx.Client, run_id: str, job: str, ok: Any) -> dict[str, Any]:
+    deadline = time.monotonic() + 30
+    while True:
+        p = dict(api.get(f"/api/runs/{run_id}/clip/progress", params={"job": job}).json())
+        if ok(p) or time.monotonic() > deadline:
+            return p
+        time.sleep(0.1)
+
+
+def test_a_client_that_leaves_stops_the_encoder(
+    server: LiveServer, visual_run: dict[str, Any]
+) -> None:
+    run_id, job = visual_run["id"], "leaver"
+    with httpx.Client(base_url=server.url, timeout=60) as client:
+        with client.stream("GET", f"/api/runs/{run_id}/clip.mp4", params={"job": job}) as r:
+            assert r.status_code == 200
+            next(r.iter_bytes())  # the first fragment, then hang up
+    with httpx.Client(base_url=server.url, timeout=60) as client:
+        p = _progress_until(client, run_id, job, lambda p: p["status"] != "running")
+        assert p["status"] == "cancelled", p
+        assert p["frames_done"] < STEPS
+        time.sleep(0.5)
+        assert not any(t.name == f"vizloc-clip-{job}" for t in threading.enumerate())
+
+
+def test_unknown_clip_jobs_are_404(api: httpx.Client, visual_run: dict[str, Any]) -> None:
+    url = f"/api/runs/{visual_run['id']}/clip"
+    assert api.get(f"{url}/progress", params={"job": "nope"}).status_code == 404
+    assert api.post(f"{url}/cancel", params={"job": "nope"}).status_code == 404
+    assert api.get("/api/runs/run-nope/clip.mp4").status_code == 404
+
+
+# -- bundles ------------------------------------------------------------------------------------
+def sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def unzip_bundle(api: httpx.Client, run: dict[str, Any], dest: Path) -> tuple[Path, dict[str, Any]]:
+    r = api.get(f"/api/runs/{run['id']}/bundle.zip", timeout=600)
+    assert r.status_code == 200, r.text
+    with zipfile.ZipFile(io.BytesIO(r.content)) as zf:
+        zf.extractall(dest)
+    folder = dest / run["id"]
+    return folder, json.loads((folder / "manifest.json").read_text(encoding="utf-8"))
+
+
+def check_manifest(folder: Path, manifest: dict[str, Any]) -> None:
+    """Every file of the bundle is in the manifest with its size and hash, and no other."""
+    on_disk = {p.relative_to(folder).as_posix() for p in folder.rglob("*") if p.is_file()} - {
+        "manifest.json"
+    }
+    assert set(manifest["files"]) == on_disk
+    for name, entry in manifest["files"].items():
+        assert entry["sha256"] == sha256(folder / name), name
+        assert entry["bytes"] == (folder / name).stat().st_size, name
+
+
+def live_numbers(page: Any, url: str, k: int, selectors: dict[str, str]) -> dict[str, str]:
+    page.goto(f"{url}&step={k}")
+    page.wait_for_selector(f"body[data-step='{k}']", timeout=30000)
+    return {label: page.inner_text(sel).strip() for label, sel in selectors.items()}
+
+
+def offline_numbers(page: Any, k: int) -> dict[str, str]:
+    rows = page.query_selector_all("#numbers > div")
+    return {
+        r.query_selector(".k").inner_text(): r.query_selector(".v").inner_text().strip()
+        for r in rows
+    }
+
+
+def scrub_offline(
+    browser: Any, folder: Path, steps: int, wanted: list[int]
+) -> dict[int, dict[str, str]]:
+    """Open the bundle's page from file:// with every http(s) request refused, move the slider
+    over every step (each frame shown, i.e. the video seeked to it), and read the numbers of
+    ``wanted`` steps."""
+    ctx = browser.new_context()
+    asked: list[str] = []
+    ctx.route("http*://**/*", lambda route: (asked.append(route.request.url), route.abort()))
+    page = ctx.new_page()
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    try:
+        page.goto((folder / "index.html").as_uri())
+        page.wait_for_selector("body[data-shown='0']", timeout=30000)
+        out = {}
+        for k in range(steps):
+            page.eval_on_selector(
+                "#scrub",
+                "(s, k) => { s.value = String(k); s.dispatchEvent(new Event('input')); }",
+                k,
+            )
+            page.wait_for_selector(f"body[data-step='{k}'][data-shown='{k}']", timeout=10000)
+            if k in wanted:
+                out[k] = offline_numbers(page, k)
+        page.keyboard.press("Home")
+        page.wait_for_selector("body[data-shown='0']", timeout=10000)
+        return out
+    finally:
+        ctx.close()
+        assert errors == [] and asked == [], (errors, asked)
+
+
+VISUAL_LIVE = {
+    "step": "#v-step",
+    "frame": "#v-frame",
+    "t (s)": "#v-t",
+    "estimate s (m)": "#v-est",
+    "truth s (m)": "#v-truth",
+    "error": "#v-error",
+    "spread (m)": "#v-spread",
+    "ESS": "#v-ess",
+}
+SLAM_LIVE = {
+    "step": "#s-step",
+    "scan": "#s-scan",
+    "t (s)": "#s-t",
+    "SLAM x, y (m) · yaw (°)": "#s-pose",
+    "dead reckoning x, y (m)": "#s-dr",
+    "truth x, y (m)": "#s-truth",
+    "error (m)": "#s-error",
+    "ESS": "#s-ess",
+}
+
+
+@pytest.mark.parametrize("kind", ["visual", "slam"])
+def test_the_bundle_plays_offline_and_shows_the_live_players_numbers(
+    request: pytest.FixtureRequest,
+    api: httpx.Client,
+    server: LiveServer,
+    browser: Any,
+    tmp_path: Path,
+    kind: str,
+) -> None:
+    run = request.getfixturevalue(f"{kind}_run")
+    selectors = VISUAL_LIVE if kind == "visual" else SLAM_LIVE
+    steps = run["steps"]
+    wanted = [0, steps // 2, steps - 1]
+    page = browser.new_page()
+    url = f"{server.url}/run.html?run={run['id']}"
+    live = {k: live_numbers(page, url, k, selectors) for k in wanted}
+    page.close()
+    folder, manifest = unzip_bundle(api, run, tmp_path)
+    check_manifest(folder, manifest)
+    assert manifest["run"]["steps"] == steps and manifest["clip"]["frames"] == steps
+    assert manifest["recording"]["file"] == "recording.viser"
+    assert manifest["vizloc_version"] and manifest["seed"] == run["seed"]
+    assert manifest["metrics"] == json.loads((folder / "metrics.json").read_text())
+    with av.open(str(folder / "clip.mp4")) as box:
+        assert sum(1 for _ in box.decode(video=0)) == steps
+    offline = scrub_offline(browser, folder, steps, wanted)
+    for k in wanted:
+        shown = {label: offline[k][label] for label in selectors}
+        assert shown == live[k], k
+
+
+def test_the_bundle_manifest_hashes_the_inputs(
+    api: httpx.Client,
+    server: LiveServer,
+    visual_run: dict[str, Any],
+    gp: dict[str, Any],
+    tmp_path: Path,
+) -> None:
+    _, manifest = unzip_bundle(api, visual_run, tmp_path)
+    inputs = manifest["inputs"]
+    assert inputs["truth"] == {"value": "index"}
+    data = Path(server.settings.data_dir)
+    query = data / "sources" / gp["query"]["id"] / "images"
+    files = {f["name"]: f["sha256"] for f in inputs["query"]["files"]}
+    assert len(files) == STEPS
+    assert files == {p.name: sha256(p) for p in query.iterdir()}
+    kmap = data / "maps" / gp["map"]["id"]
+    mapped = {f["name"]: f["sha256"] for f in inputs["map"]["files"]}
+    assert mapped == {
+        p.relative_to(kmap).as_posix(): sha256(p) for p in kmap.rglob("*") if p.is_file()
+    }
+    assert str(data) not in json.dumps(manifest)  # no server path in a shared file
+
+
+def test_a_running_run_has_no_bundle_yet(api: httpx.Client, gp: dict[str, Any]) -> None:
+    run = _start_visual(api, gp, start_paused=True)
+    url = f"/api/runs/{run['id']}"
+    _wait(api, url, "paused")
+    r = api.get(f"{url}/bundle.zip")
+    assert r.status_code == 409 and "once it ends" in r.json()["detail"]
+    assert api.post(f"{url}/cancel").status_code == 200
