@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import functools
 import gzip
-import hashlib
 import io
 import itertools
 import json
@@ -24,7 +23,8 @@ from typing import Any
 import av
 import httpx
 import pytest
-from helpers import wait_status
+from bundle_check import check_manifest, live_numbers, scrub_offline, sha256
+from helpers import shot, wait_status
 
 from app.settings import Settings
 from app.testing import LiveServer, free_port
@@ -261,10 +261,6 @@ def test_unknown_clip_jobs_are_404(api: httpx.Client, visual_run: dict[str, Any]
 
 
 # -- bundles ------------------------------------------------------------------------------------
-def sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
 def unzip_bundle(api: httpx.Client, run: dict[str, Any], dest: Path) -> tuple[Path, dict[str, Any]]:
     r = api.get(f"/api/runs/{run['id']}/bundle.zip", timeout=600)
     assert r.status_code == 200, r.text
@@ -272,64 +268,6 @@ def unzip_bundle(api: httpx.Client, run: dict[str, Any], dest: Path) -> tuple[Pa
         zf.extractall(dest)
     folder = dest / run["id"]
     return folder, json.loads((folder / "manifest.json").read_text(encoding="utf-8"))
-
-
-def check_manifest(folder: Path, manifest: dict[str, Any]) -> None:
-    """Every file of the bundle is in the manifest with its size and hash, and no other."""
-    on_disk = {p.relative_to(folder).as_posix() for p in folder.rglob("*") if p.is_file()} - {
-        "manifest.json"
-    }
-    assert set(manifest["files"]) == on_disk
-    for name, entry in manifest["files"].items():
-        assert entry["sha256"] == sha256(folder / name), name
-        assert entry["bytes"] == (folder / name).stat().st_size, name
-
-
-def live_numbers(page: Any, url: str, k: int, selectors: dict[str, str]) -> dict[str, str]:
-    page.goto(f"{url}&step={k}")
-    page.wait_for_selector(f"body[data-step='{k}']", timeout=30000)
-    return {label: page.inner_text(sel).strip() for label, sel in selectors.items()}
-
-
-def offline_numbers(page: Any, k: int) -> dict[str, str]:
-    rows = page.query_selector_all("#numbers > div")
-    return {
-        r.query_selector(".k").inner_text(): r.query_selector(".v").inner_text().strip()
-        for r in rows
-    }
-
-
-def scrub_offline(
-    browser: Any, folder: Path, steps: int, wanted: list[int]
-) -> dict[int, dict[str, str]]:
-    """Open the bundle's page from file:// with every http(s) request refused, move the slider
-    over every step (each frame shown, i.e. the video seeked to it), and read the numbers of
-    ``wanted`` steps."""
-    ctx = browser.new_context()
-    asked: list[str] = []
-    ctx.route("http*://**/*", lambda route: (asked.append(route.request.url), route.abort()))
-    page = ctx.new_page()
-    errors: list[str] = []
-    page.on("pageerror", lambda e: errors.append(str(e)))
-    try:
-        page.goto((folder / "index.html").as_uri())
-        page.wait_for_selector("body[data-shown='0']", timeout=30000)
-        out = {}
-        for k in range(steps):
-            page.eval_on_selector(
-                "#scrub",
-                "(s, k) => { s.value = String(k); s.dispatchEvent(new Event('input')); }",
-                k,
-            )
-            page.wait_for_selector(f"body[data-step='{k}'][data-shown='{k}']", timeout=10000)
-            if k in wanted:
-                out[k] = offline_numbers(page, k)
-        page.keyboard.press("Home")
-        page.wait_for_selector("body[data-shown='0']", timeout=10000)
-        return out
-    finally:
-        ctx.close()
-        assert errors == [] and asked == [], (errors, asked)
 
 
 VISUAL_LIVE = {
@@ -415,3 +353,30 @@ def test_a_running_run_has_no_bundle_yet(api: httpx.Client, gp: dict[str, Any]) 
     r = api.get(f"{url}/bundle.zip")
     assert r.status_code == 409 and "once it ends" in r.json()["detail"]
     assert api.post(f"{url}/cancel").status_code == 200
+
+
+def test_the_players_clip_button_renders_the_range_with_progress(
+    server: LiveServer, browser: Any, visual_run: dict[str, Any], tmp_path: Path
+) -> None:
+    page = browser.new_page(accept_downloads=True, viewport={"width": 1400, "height": 900})
+    page.goto(f"{server.url}/run.html?run={visual_run['id']}&step=50")
+    page.wait_for_selector("body[data-step='50']", timeout=30000)
+    page.click("#clip-open")
+    page.wait_for_function("document.querySelector('#clip-from').value === '50'")
+    assert page.input_value("#clip-to") == "199"  # 200 steps from the shown one, at most
+    page.fill("#clip-to", "89")
+    page.select_option("#clip-layout", "panels")
+    with page.expect_download(timeout=120000) as dl:
+        page.click("#clip-render")
+    path = tmp_path / "clip.mp4"
+    dl.value.save_as(path)
+    assert dl.value.suggested_filename == f"{visual_run['id']}-50-89-panels.mp4"
+    assert probe(path.read_bytes()) == ("h264", 40, 1280, 720)
+    assert page.inner_text("#clip-status").startswith("40 frames in")
+    shot(page, "media-clip-button.png")
+    page.fill("#clip-from", "120")
+    page.fill("#clip-to", "110")
+    page.click("#clip-render")
+    page.wait_for_function("document.querySelector('#clip-status').textContent.startsWith('422')")
+    assert "to: must be ≥ from (120)" in page.inner_text("#clip-status")
+    page.close()

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -34,20 +35,28 @@ STATE_COLORS: dict[str, Color] = {
     "searching": (40, 170, 240),
 }
 FONT = cv2.FONT_HERSHEY_DUPLEX
+_PANEL_PX = np.array(PANEL, np.uint8)  # an array fills a slice faster than a tuple
+
+
+@lru_cache(maxsize=4)
+def _blank(width: int, height: int) -> np.ndarray:
+    out = np.empty((height, width, 3), np.uint8)
+    out[:] = BG
+    out.flags.writeable = False
+    return out
 
 
 def canvas(width: int, height: int) -> np.ndarray:
-    """A new ``(height, width, 3)`` frame filled with the background colour."""
-    out = np.empty((height, width, 3), np.uint8)
-    out[:] = BG
-    return out
+    """A new ``(height, width, 3)`` frame filled with the background colour (a copy of a
+    kept blank frame: one memcpy)."""
+    return _blank(width, height).copy()
 
 
 def panel(img: np.ndarray, box: Box, title: str | None = None) -> Box:
     """Fill ``box`` with the panel colour, write ``title`` in its top left; the inner box below
     the title."""
     x, y, w, h = box
-    img[y : y + h, x : x + w] = PANEL
+    img[y : y + h, x : x + w] = _PANEL_PX
     if not title:
         return (x + 6, y + 6, w - 12, h - 12)
     text(img, title, (x + 8, y + 20), 0.55, DIM)
@@ -84,7 +93,7 @@ class Figure:
 def number_band(img: np.ndarray, box: Box, figures: Sequence[Figure], scale: float = 1.1) -> None:
     """The figures side by side in ``box``, each a small label over a big value."""
     x, y, w, h = box
-    img[y : y + h, x : x + w] = PANEL
+    img[y : y + h, x : x + w] = _PANEL_PX
     if not figures:
         return
     cell = w // len(figures)
@@ -105,8 +114,9 @@ def fit_image(img: np.ndarray, box: Box, image: np.ndarray | None) -> Box:
     ih, iw = image.shape[:2]
     s = min(w / iw, h / ih)
     nw, nh = max(1, int(iw * s)), max(1, int(ih * s))
-    interp = cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR
-    small = cv2.resize(image, (nw, nh), interpolation=interp)
+    # bilinear both ways: the frames shrink by less than 2× here, where it is as sharp as
+    # INTER_AREA at a fraction of its cost
+    small = cv2.resize(image, (nw, nh), interpolation=cv2.INTER_LINEAR)
     if small.ndim == 2:
         small = cv2.cvtColor(small, cv2.COLOR_GRAY2BGR)
     ox, oy = x + (w - nw) // 2, y + (h - nh) // 2

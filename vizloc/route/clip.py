@@ -167,12 +167,18 @@ class VisualPainter:
         _, y, _, h = inner
         idx = np.asarray(rec["scored_idx"], dtype=np.int64)
         sc = np.asarray(rec["scores"], dtype=np.float64)
-        full = np.full(self.kmap.size, np.nan)
-        full[idx] = sc
-        lo = min(0.0, float(np.nanmin(sc))) if sc.size else 0.0
-        hi = max(1.0, float(np.nanmax(sc))) if sc.size else 1.0
-        ay = draw.Axis(lo, hi, y + h - 2, y + 2)
-        draw.polyline(img, self._s_axis(inner)(self.kmap.s_m), ay(full), draw.BLUE, 1)
+        good = np.isfinite(sc)
+        idx, sc = idx[good], sc[good]
+        lo = min(0.0, float(sc.min())) if sc.size else 0.0
+        hi = max(float(sc.max()) * 1.05, 1e-6) if sc.size else 1.0
+        ay = draw.Axis(lo, hi, y + h - 2, y + 14)
+        draw.text(img, f"{hi:.3g}", (inner[0] + inner[2] - 60, y + 12), 0.42, draw.DIM)
+        # one stem per scored key frame, as the run player draws K (one polylines call)
+        xs = np.rint(self._s_axis(inner)(self.kmap.s_m[idx])).astype(np.int32)
+        y0 = np.full_like(xs, round(float(ay(max(lo, 0.0)))))
+        y1 = np.rint(ay(sc)).astype(np.int32)
+        stems = np.stack([np.stack([xs, y0], 1), np.stack([xs, y1], 1)], 1)
+        cv2.polylines(img, list(stems.reshape(-1, 2, 1, 2)), False, draw.BLUE, 2)
         self._markers(img, rec, inner)
 
     def _particles(self, img: np.ndarray, rec: dict[str, Any], box: Box) -> None:
