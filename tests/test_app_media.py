@@ -163,6 +163,7 @@ def test_a_slam_clip_has_the_panels_layout_size_and_range(
         ({"fps": 0}, "fps"),
         ({"fps": -3}, "fps"),
         ({"fps": 1000}, "fps"),
+        ({"fps": 1e-300}, "fps"),
         ({"fps": "nan"}, "fps"),
         ({"layout": "cinema"}, "layout"),
         ({"job": "no spaces"}, "job"),

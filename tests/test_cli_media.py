@@ -83,7 +83,7 @@ def test_clip_writes_the_range_as_h264(visual_dir: Path, tmp_path: Path) -> None
     [
         (("--from", 50, "--to", 10), "to: must be ≥ from (50)"),
         (("--to", 120), "to: the run has steps 0 … 119"),
-        (("--fps", 0), "fps: must be > 0"),
+        (("--fps", 0), "fps: must be from 0.5 to 60"),
     ],
 )
 def test_clip_refuses_a_bad_range_and_writes_nothing(

@@ -91,9 +91,7 @@ def get_clip(
         int | None,
         Query(alias="to", description="last step, included (default: the newest stored)"),
     ] = None,
-    fps: Annotated[
-        float, Query(description="frames (steps) per second, 0 < fps ≤ 60")
-    ] = DEFAULT_FPS,
+    fps: Annotated[float, Query(description="frames (steps) per second, 0.5 … 60")] = DEFAULT_FPS,
     layout: Annotated[str, Query(description="present (for an audience) or panels")] = "present",
     job: Annotated[
         str | None, Query(description="the client's name for the job (to follow its progress)")

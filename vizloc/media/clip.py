@@ -28,13 +28,19 @@ from pathlib import Path
 import numpy as np
 
 from vizloc.errors import ConfigError, VizlocError
+from vizloc.io.prefetch import prefetch
 from vizloc.io.videoio import stream_mp4, write_video
 from vizloc.run.kinds import clip_painter
 from vizloc.run.store import RunStore
 
 LAYOUTS = ("present", "panels")
 DEFAULT_FPS = 8.0
+MIN_FPS = 0.5  # a step every 2 s at the slowest (the encoder's time base needs a sane rate)
 MAX_FPS = 60.0  # a clip is one frame per step: faster than this is no longer watchable
+
+
+PRESET = "superfast"  # libx264: twice veryfast's speed here for ~30 % more bytes (bench/clip.py)
+PAINT_AHEAD = 4  # frames painted ahead of the encoder (2.7 MB each at 1280×720)
 
 
 class StepsNotStored(VizlocError):
@@ -73,8 +79,10 @@ def clip_range(
         raise ConfigError(
             "layout", f"unknown layout {layout!r}: expected one of {', '.join(LAYOUTS)}"
         )
-    if not (np.isfinite(fps) and 0 < fps <= MAX_FPS):
-        raise ConfigError("fps", f"must be > 0 and ≤ {MAX_FPS:g} frames per second, got {fps}")
+    if not (np.isfinite(fps) and MIN_FPS <= fps <= MAX_FPS):
+        raise ConfigError(
+            "fps", f"must be from {MIN_FPS:g} to {MAX_FPS:g} frames per second, got {fps}"
+        )
     if stored == 0:
         if active:
             raise StepsNotStored("the run has no stored step yet")
@@ -128,7 +136,18 @@ def stream_clip(
 ) -> Iterator[bytes]:
     """The clip as fragmented-MP4 byte chunks (:func:`vizloc.io.videoio.stream_mp4`); closing
     the iterator stops the painter and the encoder."""
-    return stream_mp4(clip_frames(store, clip, progress, cancel), clip.fps)
+    return stream_mp4(_painted(store, clip, progress, cancel), clip.fps, preset=PRESET)
+
+
+def _painted(
+    store: RunStore,
+    clip: ClipRange,
+    progress: Callable[[int], None] | None,
+    cancel: threading.Event | None = None,
+) -> Iterator[np.ndarray]:
+    """The frames painted on a thread of their own, a few ahead of the encoder (numpy, OpenCV
+    and x264 release the GIL: painting and encoding overlap on two cores)."""
+    return prefetch(clip_frames(store, clip, progress, cancel), depth=PAINT_AHEAD)
 
 
 def write_clip(
@@ -142,4 +161,4 @@ def write_clip(
     p = Path(out)
     if p.suffix.lower() != ".mp4":
         raise ConfigError("-o", f"the clip is an MP4 file: name it *.mp4, got {p.name}")
-    return write_video(p, clip_frames(store, clip, progress), clip.fps, "h264")
+    return write_video(p, _painted(store, clip, progress), clip.fps, "h264", preset=PRESET)

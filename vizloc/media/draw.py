@@ -90,18 +90,25 @@ class Figure:
     color: Color = INK
 
 
-def number_band(img: np.ndarray, box: Box, figures: Sequence[Figure], scale: float = 1.1) -> None:
-    """The figures side by side in ``box``, each a small label over a big value."""
+def number_band(
+    img: np.ndarray, box: Box, figures: Sequence[Figure], scale: float = 1.1, part: str = "both"
+) -> None:
+    """The figures side by side in ``box``, each a small label over a big value. ``part``:
+    ``"labels"`` fills the band and writes the labels (a painter's background, once),
+    ``"values"`` writes only the values (each frame), ``"both"`` all of it."""
     x, y, w, h = box
-    img[y : y + h, x : x + w] = _PANEL_PX
+    if part != "values":
+        img[y : y + h, x : x + w] = _PANEL_PX
     if not figures:
         return
     cell = w // len(figures)
     small = max(0.4, scale * 0.45)
     for i, f in enumerate(figures):
         cx = x + i * cell + 12
-        text(img, f.label, (cx, y + int(h * 0.36)), small, DIM)
-        text(img, f.value, (cx, y + int(h * 0.86)), scale, f.color, 2)
+        if part != "values":
+            text(img, f.label, (cx, y + int(h * 0.36)), small, DIM)
+        if part != "labels":
+            text(img, f.value, (cx, y + int(h * 0.86)), scale, f.color, 2)
 
 
 def fit_image(img: np.ndarray, box: Box, image: np.ndarray | None) -> Box:
@@ -203,13 +210,13 @@ def series_chart(
     box: Box,
     title: str,
     lines: Sequence[tuple[np.ndarray, Color]],
-    cursor: int,
     x_range: tuple[int, int],
     band: float | None = None,
-) -> None:
-    """A time-series panel: ``lines`` (per-step values, NaN gaps) over steps ``x_range``,
-    a cursor at step ``cursor``, the y top as a round number, ``band`` a dashed level (the
-    tolerance)."""
+) -> tuple[Axis, Box]:
+    """A time-series panel: ``lines`` (per-step values, NaN gaps) over steps ``x_range``, the
+    y top as a round number, ``band`` a dashed level (the tolerance). A clip's series are
+    known for its whole range, so a painter draws this once into its background; returns the
+    step axis and the plot box, for the cursor of each frame (:func:`cursor`)."""
     inner = panel(img, box, title)
     x, y, w, h = inner
     lo, hi = x_range
@@ -220,6 +227,7 @@ def series_chart(
     ax_x, ax_y = Axis(lo, max(hi, lo + 1), x + 36, x + w - 4), Axis(0.0, top, y + h - 4, y + 4)
     text(img, f"{top:g}", (x, y + 14), 0.42, DIM)
     text(img, "0", (x, y + h - 4), 0.42, DIM)
+    text(img, f"steps {lo}–{hi}", (x + w - 130, y + h - 6), 0.42, DIM)
     if band is not None and np.isfinite(band):
         yb = int(ax_y(band))
         for xs in range(x + 36, x + w - 4, 12):
@@ -228,4 +236,10 @@ def series_chart(
     for values, color in lines:
         v = np.minimum(values[lo : hi + 1], top * 1.05)
         polyline(img, ax_x(steps), ax_y(v), color, 2)
-    vline(img, float(ax_x(cursor)), (x, y, w, h), INK, 1)
+    return ax_x, inner
+
+
+def cursor(img: np.ndarray, chart: tuple[Axis, Box], step: int) -> None:
+    """The cursor of a :func:`series_chart` at ``step``."""
+    ax, box = chart
+    vline(img, float(ax(step)), box, INK, 1)

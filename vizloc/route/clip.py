@@ -82,8 +82,8 @@ class VisualPainter:
         self.n_particles = int(meta.get("particles") or 1)
         s0, s1 = float(self.kmap.s_m[0]), float(self.kmap.s_m[-1])
         self.s_range = (s0, max(s1, s0 + 1.0))
-        self._route_box: Box = (0, 0, 1, 1)
-        self._route_px: np.ndarray | None = None
+        self._bg: np.ndarray | None = None  # the static parts (_background)
+        self._box: dict[str, Any] = {}
 
     def close(self) -> None:
         self.query.close()
@@ -162,8 +162,7 @@ class VisualPainter:
             draw.vline(img, float(ax(truth)), box, draw.GREEN, 2)
         draw.vline(img, float(ax(rec["estimate_s_m"])), box, draw.RED, 2)
 
-    def _scores(self, img: np.ndarray, rec: dict[str, Any], box: Box) -> None:
-        inner = draw.panel(img, box, "K(t) over the route (arc length, m)")
+    def _scores(self, img: np.ndarray, rec: dict[str, Any], inner: Box) -> None:
         _, y, _, h = inner
         idx = np.asarray(rec["scored_idx"], dtype=np.int64)
         sc = np.asarray(rec["scores"], dtype=np.float64)
@@ -181,8 +180,7 @@ class VisualPainter:
         cv2.polylines(img, list(stems.reshape(-1, 2, 1, 2)), False, draw.BLUE, 2)
         self._markers(img, rec, inner)
 
-    def _particles(self, img: np.ndarray, rec: dict[str, Any], box: Box) -> None:
-        inner = draw.panel(img, box, "particle weight along the route")
+    def _particles(self, img: np.ndarray, rec: dict[str, Any], inner: Box) -> None:
         x, y, w, h = inner
         bins = max(8, w // 3)
         s = np.asarray(rec["particles"][:, 0], dtype=np.float64)
@@ -200,24 +198,23 @@ class VisualPainter:
         img[y : y + h, x : x + w][wide.astype(bool)] = draw.YELLOW
         self._markers(img, rec, inner)
 
-    def _route_map(self, img: np.ndarray, rec: dict[str, Any], box: Box) -> None:
-        """The route from above (north up), the particles on it, the estimate and the truth."""
-        inner = draw.panel(img, box, "route from above")
-        if self._route_px is None or self._route_box != inner:
-            xy = np.asarray(self.kmap.frames_xy_m, dtype=np.float64)
-            xy = xy[np.unique(np.linspace(0, len(xy) - 1, min(len(xy), 2000)).astype(int))]
-            lo, hi = xy.min(axis=0), xy.max(axis=0)
-            x, y, w, h = inner
-            scale = min((w - 16) / max(hi[0] - lo[0], 1e-6), (h - 16) / max(hi[1] - lo[1], 1e-6))
-            centre, mid = (lo + hi) / 2, np.array([x + w / 2, y + h / 2])
-            self._to_px = lambda p: np.stack(
-                [mid[0] + (p[:, 0] - centre[0]) * scale, mid[1] - (p[:, 1] - centre[1]) * scale],
-                axis=1,
-            )
-            self._route_px = self._to_px(xy)
-            self._route_box = inner
-        route = self._route_px
+    def _route_static(self, img: np.ndarray, inner: Box) -> None:
+        """The route from above (north up), drawn into the background once."""
+        xy = np.asarray(self.kmap.frames_xy_m, dtype=np.float64)
+        xy = xy[np.unique(np.linspace(0, len(xy) - 1, min(len(xy), 2000)).astype(int))]
+        lo, hi = xy.min(axis=0), xy.max(axis=0)
+        x, y, w, h = inner
+        scale = min((w - 16) / max(hi[0] - lo[0], 1e-6), (h - 16) / max(hi[1] - lo[1], 1e-6))
+        centre, mid = (lo + hi) / 2, np.array([x + w / 2, y + h / 2])
+        self._to_px = lambda p: np.stack(
+            [mid[0] + (p[:, 0] - centre[0]) * scale, mid[1] - (p[:, 1] - centre[1]) * scale],
+            axis=1,
+        )
+        route = self._to_px(xy)
         draw.polyline(img, route[:, 0], route[:, 1], (110, 110, 110), 3)
+
+    def _route_map(self, img: np.ndarray, rec: dict[str, Any], inner: Box) -> None:
+        """The particles on the route (coloured by weight), the estimate and the truth."""
         p = self._to_px(self.kmap.point_at(np.asarray(rec["particles"][:, 0])))
         lw = np.asarray(rec["log_weights"], dtype=np.float64)
         order = np.argsort(lw)  # the heaviest drawn last, on top
@@ -239,49 +236,97 @@ class VisualPainter:
         e = self._to_px(np.asarray(rec["estimate_xy_m"], dtype=np.float64)[None])[0]
         cv2.circle(img, (round(e[0]), round(e[1])), 6, draw.RED, -1, cv2.LINE_AA)
 
-    def _table(self, img: np.ndarray, k: int, rec: dict[str, Any], box: Box) -> None:
-        inner = draw.panel(img, box, "step")
+    _TABLE = (
+        "step",
+        "frame",
+        "t (s)",
+        "estimate s (m)",
+        "truth s (m)",
+        "error",
+        "spread (m)",
+        "ESS",
+        "state",
+        "speed (m/s)",
+    )
+
+    def _table(self, img: np.ndarray, k: int, rec: dict[str, Any], inner: Box) -> None:
         x, y, _, _ = inner
-        unit = self.unit
-        rows = [
-            ("step", str(k)),
-            ("frame", str(int(rec["frame_index"]))),
-            ("t (s)", draw.fmt(float(rec["t_s"]), 2)),
-            ("estimate s (m)", draw.fmt(float(rec["estimate_s_m"]), 2)),
-            ("truth s (m)", draw.fmt(rec.get("truth_s_m"), 2)),
-            ("error", f"{draw.fmt(rec.get('error'), 2)} {unit}".strip()),
-            ("spread (m)", draw.fmt(float(rec["spread_m"]), 2)),
-            ("ESS", draw.fmt(float(rec["ess"]), 1)),
-            ("state", str(rec.get("localization") or "searching")),
-            ("speed (m/s)", draw.fmt(_speed_mps(rec), 2)),
+        values = [
+            str(k),
+            str(int(rec["frame_index"])),
+            draw.fmt(float(rec["t_s"]), 2),
+            draw.fmt(float(rec["estimate_s_m"]), 2),
+            draw.fmt(rec.get("truth_s_m"), 2),
+            f"{draw.fmt(rec.get('error'), 2)} {self.unit}".strip(),
+            draw.fmt(float(rec["spread_m"]), 2),
+            draw.fmt(float(rec["ess"]), 1),
+            str(rec.get("localization") or "searching"),
+            draw.fmt(_speed_mps(rec), 2),
         ]
-        for i, (label, value) in enumerate(rows):
-            yy = y + 22 + i * 27
-            draw.text(img, label, (x + 6, yy), 0.6, draw.DIM)
+        for i, value in enumerate(values):
             color = draw.STATE_COLORS.get(value, draw.INK)
-            draw.text(img, value, (x + 190, yy), 0.65, color)
+            draw.text(img, value, (x + 190, y + 22 + i * 27), 0.65, color)
 
     # -- layouts ---------------------------------------------------------------------------
+    def _background(self) -> np.ndarray:
+        """The frame's static parts, drawn once: panels, titles, labels, the route, the
+        time series of the whole clip (a frame starts as a copy of it)."""
+        bg = draw.canvas(*SIZE)
+        lo, hi = self.steps
+        box: dict[str, Any] = {}
+        if self.layout == "present":
+            box["band"] = (10, 8, 1260, 92)
+            draw.number_band(
+                bg, box["band"], self._figures(lo, self.store.read(lo), True), 1.25, "labels"
+            )
+            box["query"], box["match"] = (10, 108, 625, 352), (645, 108, 625, 352)
+            box["route"] = draw.panel(bg, (10, 468, 400, 244), "route from above")
+            self._route_static(bg, box["route"])
+            box["scores"] = draw.panel(
+                bg, (420, 468, 850, 120), "K(t) over the route (arc length, m)"
+            )
+            box["particles"] = draw.panel(
+                bg, (420, 592, 850, 120), "particle weight along the route"
+            )
+        else:
+            box["query"], box["match"] = (10, 10, 420, 315), (440, 10, 420, 315)
+            box["table"] = draw.panel(bg, (870, 10, 400, 315), "step")
+            for i, label in enumerate(self._TABLE):
+                yy = box["table"][1] + 22 + i * 27
+                draw.text(bg, label, (box["table"][0] + 6, yy), 0.6, draw.DIM)
+            box["scores"] = draw.panel(
+                bg, (10, 333, 625, 185), "K(t) over the route (arc length, m)"
+            )
+            box["particles"] = draw.panel(
+                bg, (645, 333, 625, 185), "particle weight along the route"
+            )
+            tol = None if self.tolerance is None else float(self.tolerance)
+            lines = [(self.error, draw.RED), (self.spread, draw.BLUE)]
+            title = f"error ({self.unit or '–'}, red) and spread (m, blue)"
+            box["error"] = draw.series_chart(bg, (10, 526, 625, 186), title, lines, (lo, hi), tol)
+            box["ess"] = draw.series_chart(
+                bg, (645, 526, 625, 186), "ESS", [(self.ess, draw.GREEN)], (lo, hi)
+            )
+        self._box = box
+        bg.flags.writeable = False
+        return bg
+
     def paint(self, k: int) -> np.ndarray:
         rec = self.store.read(k)
-        img = draw.canvas(*SIZE)
-        lo, hi = self.steps
+        if self._bg is None:
+            self._bg = self._background()
+        img = self._bg.copy()
+        box = self._box
+        self._images(img, rec, box["query"], box["match"])
+        self._scores(img, rec, box["scores"])
+        self._particles(img, rec, box["particles"])
         if self.layout == "present":
-            draw.number_band(img, (10, 8, 1260, 92), self._figures(k, rec, big=True), 1.25)
-            self._images(img, rec, (10, 108, 625, 352), (645, 108, 625, 352))
-            self._route_map(img, rec, (10, 468, 400, 244))
-            self._scores(img, rec, (420, 468, 850, 120))
-            self._particles(img, rec, (420, 592, 850, 120))
-            return img
-        self._images(img, rec, (10, 10, 420, 315), (440, 10, 420, 315))
-        self._table(img, k, rec, (870, 10, 400, 315))
-        self._scores(img, rec, (10, 333, 625, 185))
-        self._particles(img, rec, (645, 333, 625, 185))
-        tol = None if self.tolerance is None else float(self.tolerance)
-        lines = [(self.error, draw.RED), (self.spread, draw.BLUE)]
-        title = f"error ({self.unit or '–'}, red) and spread (m, blue)"
-        draw.series_chart(img, (10, 526, 625, 186), title, lines, k, (lo, hi), tol)
-        draw.series_chart(img, (645, 526, 625, 186), "ESS", [(self.ess, draw.GREEN)], k, (lo, hi))
+            draw.number_band(img, box["band"], self._figures(k, rec, big=True), 1.25, "values")
+            self._route_map(img, rec, box["route"])
+        else:
+            self._table(img, k, rec, box["table"])
+            draw.cursor(img, box["error"], k)
+            draw.cursor(img, box["ess"], k)
         return img
 
 

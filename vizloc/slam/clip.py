@@ -16,6 +16,7 @@ last snapshot.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import cv2
@@ -30,6 +31,7 @@ from vizloc.slam.replay import (
     SNAPSHOT_KEY,
     grid_at,
     grid_image,
+    image_lut,
     known_part,
     scan_world,
 )
@@ -69,6 +71,9 @@ class SlamPainter:
         self.n_particles = int(store.meta["config"]["n_particles"])
         self._grid: OccupancyGrid | None = None
         self._grid_k = -2
+        self._img = np.zeros((1, 1), np.uint8)
+        self._bg: np.ndarray | None = None  # the static parts (_background)
+        self._box: dict[str, Any] = {}
         self._view = self._view_bounds(grid_at(store, last))
         self._unknown = int(
             grid_image(OccupancyGrid(np.zeros((1, 1), np.int16), (0, 0), 1), self.cfg)[0, 0]
@@ -98,55 +103,63 @@ class SlamPainter:
 
     # -- the grid --------------------------------------------------------------------------
     def grid(self, k: int) -> OccupancyGrid:
-        """The grid after step ``k``: the previous one plus step k's delta when painting in order."""
+        """The grid after step ``k``: the previous one plus step k's delta when painting in
+        order (its image, ``self._img``, is updated at the changed cells only)."""
         if self._grid is not None and k == self._grid_k + 1:
             rec = self.store.read(k, fields=GRID_FIELDS)
             if rec.get(SNAPSHOT_KEY) is not None:
                 units = np.array(rec[SNAPSHOT_KEY], dtype=np.int16)
                 origin = (float(rec["grid_origin_xy_m"][0]), float(rec["grid_origin_xy_m"][1]))
-                self._grid = OccupancyGrid(units, origin, float(rec["grid_cell_m"]))
+                self._set_grid(OccupancyGrid(units, origin, float(rec["grid_cell_m"])))
             elif tuple(rec["grid_shape"]) == self._grid.shape:
-                flat = self._grid.units.reshape(-1)  # the painter's own copy: written in place
+                h, w = self._grid.shape
                 idx = np.cumsum(np.asarray(rec["grid_delta_gaps"], dtype=np.int64))
-                flat[idx] = np.asarray(rec["grid_delta_units"], dtype=np.int16)
+                new = np.asarray(rec["grid_delta_units"], dtype=np.int16)
+                self._grid.units.reshape(-1)[idx] = new  # the painter's own copy
+                c = self.cfg
+                lut = image_lut(c)
+                self._img[h - 1 - idx // w, idx % w] = lut[
+                    np.clip(new, c.min_units, c.max_units) - c.min_units
+                ]
             else:
-                self._grid = grid_at(self.store, k)
+                self._set_grid(grid_at(self.store, k))
         elif k != self._grid_k:
-            g = grid_at(self.store, k)
-            self._grid = OccupancyGrid(np.array(g.units), g.origin_xy_m, g.cell_m)
+            self._set_grid(grid_at(self.store, k))
         self._grid_k = k
         assert self._grid is not None
         return self._grid
 
-    def _map(self, img: np.ndarray, k: int, rec: dict[str, Any], box: Box) -> None:
-        inner = draw.panel(img, box, "occupancy grid, north up")
+    def _set_grid(self, g: OccupancyGrid) -> None:
+        self._grid = OccupancyGrid(np.array(g.units), g.origin_xy_m, g.cell_m)
+        self._img = np.array(grid_image(self._grid, self.cfg))  # (H, W), top row = highest y
+
+    def _map(self, img: np.ndarray, k: int, rec: dict[str, Any], inner: Box) -> None:
         x, y, w, h = inner
         vx0, vy0, vx1, vy1 = self._view
         scale = min(w / (vx1 - vx0), h / (vy1 - vy0))  # px per m
-        ox = x + (w - (vx1 - vx0) * scale) / 2
-        oy = y + (h - (vy1 - vy0) * scale) / 2
+        tw, th = round((vx1 - vx0) * scale), round((vy1 - vy0) * scale)
+        ox, oy = x + (w - tw) // 2, y + (h - th) // 2
 
         def px(p: np.ndarray) -> np.ndarray:
             p = np.asarray(p, dtype=np.float64).reshape(-1, 2)
             return np.stack([ox + (p[:, 0] - vx0) * scale, oy + (vy1 - p[:, 1]) * scale], axis=1)
 
         g = self.grid(k)
-        gi = grid_image(g, self.cfg)  # (H, W), top row = highest y
-        gh = gi.shape[0]
-        c = g.cell_m * scale
-        a = np.array(
-            [
-                [c, 0.0, (g.origin_xy_m[0] - vx0) * scale + (ox - x) + 0.5 * c],
-                [0.0, c, (vy1 - g.origin_xy_m[1] - gh * g.cell_m) * scale + (oy - y) + 0.5 * c],
-            ]
-        )
-        interp = cv2.INTER_NEAREST if c >= 1 else cv2.INTER_LINEAR
-        warped = cv2.warpAffine(
-            gi, a, (w, h), flags=interp, borderMode=cv2.BORDER_CONSTANT, borderValue=self._unknown
-        )
-        img[y : y + h, x : x + w] = warped[:, :, None]
-        sub = img[y : y + h, x : x + w]
-        self._overlay(img, sub, k, rec, px, (x, y))
+        gh, gw = g.shape
+        # the view in image cells (north up), padded with unknown where it leaves the grid
+        c0 = math.floor((vx0 - g.origin_xy_m[0]) / g.cell_m)
+        c1 = math.ceil((vx1 - g.origin_xy_m[0]) / g.cell_m)
+        r0 = gh - math.ceil((vy1 - g.origin_xy_m[1]) / g.cell_m)
+        r1 = gh - math.floor((vy0 - g.origin_xy_m[1]) / g.cell_m)
+        crop = np.full((r1 - r0, c1 - c0), self._unknown, np.uint8)
+        a0, a1, b0, b1 = max(r0, 0), min(r1, gh), max(c0, 0), min(c1, gw)
+        if a0 < a1 and b0 < b1:
+            crop[a0 - r0 : a1 - r0, b0 - c0 : b1 - c0] = self._img[a0:a1, b0:b1]
+        # area averaging keeps one-cell walls visible when the view shrinks the grid
+        interp = cv2.INTER_AREA if tw < crop.shape[1] else cv2.INTER_NEAREST
+        view = cv2.resize(crop, (tw, th), interpolation=interp)
+        img[oy : oy + th, ox : ox + tw] = cv2.cvtColor(view, cv2.COLOR_GRAY2BGR)
+        self._overlay(img, k, rec, px, (x, y))
 
     def _path(self, k: int) -> np.ndarray:
         """SLAM's trajectory as known at step ``k``: the last loop closure's corrected poses up
@@ -164,7 +177,6 @@ class SlamPainter:
     def _overlay(
         self,
         img: np.ndarray,
-        sub: np.ndarray,
         k: int,
         rec: dict[str, Any],
         px: Any,
@@ -249,34 +261,54 @@ class SlamPainter:
                 "scan_valid",
             ),
         )
-        img = draw.canvas(*SIZE)
-        err = float(self.error[k])
-        figs = [
+        if self._bg is None:
+            self._bg = self._background()
+        img = self._bg.copy()
+        box = self._box
+        self._map(img, k, rec, box["map"])
+        figs = self._figures(k)
+        if self.layout == "present":
+            draw.number_band(img, box["band"], figs, 1.15, "values")
+            return img
+        inner = box["table"]
+        for i, f in enumerate(figs):
+            draw.text(img, f.value, (inner[0] + 200, inner[1] + 26 + i * 40), 0.8, f.color)
+        draw.cursor(img, box["error"], k)
+        draw.cursor(img, box["ess"], k)
+        return img
+
+    def _figures(self, k: int) -> list[Figure]:
+        return [
             Figure("step", f"{k} / {len(self.store) - 1}"),
             Figure("time", f"{draw.fmt(self.t_s[k], 1)} s"),
-            Figure("error", f"{draw.fmt(err, 2)} m"),
+            Figure("error", f"{draw.fmt(float(self.error[k]), 2)} m"),
             Figure("ESS", f"{draw.fmt(self.ess[k], 1)} / {self.n_particles}"),
             Figure("speed", f"{draw.fmt(self._speed(k), 2)} m/s"),
             Figure("loop closures", str(self._closures_at(k))),
         ]
-        if self.layout == "present":
-            draw.number_band(img, (10, 8, 1260, 92), figs, 1.15)
-            self._map(img, k, rec, (10, 108, 1260, 604))
-            return img
-        self._map(img, k, rec, (10, 10, 760, 700))
-        inner = draw.panel(img, (780, 10, 490, 300), "step")
-        for i, f in enumerate(figs):
-            yy = inner[1] + 26 + i * 40
-            draw.text(img, f.label, (inner[0] + 8, yy), 0.65, draw.DIM)
-            draw.text(img, f.value, (inner[0] + 200, yy), 0.8, f.color)
+
+    def _background(self) -> np.ndarray:
+        """The frame's static parts, drawn once: panels, titles, labels, the time series of
+        the whole clip (a frame starts as a copy of it)."""
+        bg = draw.canvas(*SIZE)
         lo, hi = self.steps
-        draw.series_chart(
-            img,
-            (780, 318, 490, 190),
-            "error to the truth (m)",
-            [(self.error, draw.RED)],
-            k,
-            (lo, hi),
-        )
-        draw.series_chart(img, (780, 516, 490, 196), "ESS", [(self.ess, draw.GREEN)], k, (lo, hi))
-        return img
+        title = "occupancy grid, north up"
+        box: dict[str, Any] = {}
+        if self.layout == "present":
+            box["band"] = (10, 8, 1260, 92)
+            draw.number_band(bg, box["band"], self._figures(lo), 1.15, "labels")
+            box["map"] = draw.panel(bg, (10, 108, 1260, 604), title)
+        else:
+            box["map"] = draw.panel(bg, (10, 10, 760, 700), title)
+            box["table"] = inner = draw.panel(bg, (780, 10, 490, 300), "step")
+            for i, f in enumerate(self._figures(lo)):
+                draw.text(bg, f.label, (inner[0] + 8, inner[1] + 26 + i * 40), 0.65, draw.DIM)
+            err = [(self.error, draw.RED)]
+            box["error"] = draw.series_chart(
+                bg, (780, 318, 490, 190), "error to the truth (m)", err, (lo, hi)
+            )
+            ess = [(self.ess, draw.GREEN)]
+            box["ess"] = draw.series_chart(bg, (780, 516, 490, 196), "ESS", ess, (lo, hi))
+        self._box = box
+        bg.flags.writeable = False
+        return bg

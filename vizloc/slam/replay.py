@@ -133,7 +133,7 @@ def scan_world(rec: Mapping[str, Any], pose: np.ndarray) -> tuple[np.ndarray, np
 
 
 @lru_cache(maxsize=8)
-def _image_lut(cfg: GridConfig) -> np.ndarray:
+def image_lut(cfg: GridConfig) -> np.ndarray:
     """``(max_units − min_units + 1,)`` uint8: the probability image value of every unit."""
     units = np.arange(cfg.min_units, cfg.max_units + 1, dtype=np.int16)[None, :]
     lut = probability_image(OccupancyGrid(units, (0.0, 0.0), cfg.cell_m), cfg)[0]
@@ -144,7 +144,7 @@ def _image_lut(cfg: GridConfig) -> np.ndarray:
 def grid_image(grid: OccupancyGrid, cfg: GridConfig) -> np.ndarray:
     """:func:`vizloc.slam.grid.probability_image` by table look-up (the same values, many times
     faster): ``(H, W)`` uint8, north up, free white, occupied black, unknown grey."""
-    lut = _image_lut(cfg)
+    lut = image_lut(cfg)
     units = np.clip(grid.units[::-1], cfg.min_units, cfg.max_units)
     if lut.size <= 256:  # OpenCV's 8-bit table look-up
         idx8 = (units - np.int16(cfg.min_units)).astype(np.uint8)
