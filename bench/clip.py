@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -36,11 +37,18 @@ def _child(run_dir: str, first: int, layout: str) -> None:
 
     store = RunStore.open(Path(run_dir) / "store")
     clip = clip_range(len(store), first, None, 8.0, layout)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), _cpu_s()
     size = sum(len(chunk) for chunk in stream_clip(store, clip))
-    seconds = time.perf_counter() - t0
+    seconds, cpu = time.perf_counter() - t0, _cpu_s() - c0
     hwm_kb = _vm("VmHWM")
-    print(json.dumps({"steps": clip.frames, "seconds": seconds, "bytes": size, "peak_kb": hwm_kb}))
+    out = {"steps": clip.frames, "seconds": seconds, "cpu_s": cpu, "bytes": size, "peak_kb": hwm_kb}
+    print(json.dumps(out))
+
+
+def _cpu_s() -> float:
+    """User + system CPU seconds of this process, every thread (painter, encoder) together."""
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
 
 
 def _vm(field: str) -> int:
@@ -84,7 +92,7 @@ def make_runs(root: Path, data: Path) -> list[tuple[str, Path, int, int]]:
         aces, root / "aces", SlamConfig(n_particles=30), odometry_noise=OdometryNoise(0.03, 0.01)
     )
     return [
-        ("visual, Gardens Point day_right (640×480 frames, 1,000 particles)", root / "gp", 150, 0),
+        ("visual, Gardens Point day_right (960×540 frames, 1,000 particles)", root / "gp", 150, 0),
         ("visual, Nordland winter (64×32 frames, 1,000 particles)", root / "nl", 1100, 0),
         ("PF-SLAM, CARMEN aces (30 particles)", root / "aces", 390, 0),
     ]
@@ -117,17 +125,24 @@ def main() -> None:
         f"2-core machine, layout `{args.layout}`, 1280×720 H.264; load average "
         f"{load_before[0]:.2f} at the start, {load_after[0]:.2f} at the end (the machine is shared).",
         "",
-        "| run | clip (steps) | render speed, short / long | peak memory, short / long | long / short |",
-        "|---|---|---:|---:|---:|",
+        "| run | clip (steps) | render speed, short / long (wall) | long clip per CPU-second | peak memory, short / long | long / short |",
+        "|---|---|---:|---:|---:|---:|",
     ]
     for label, a, b in rows:
         sa, sb = a["steps"] / a["seconds"], b["steps"] / b["seconds"]
         ma, mb = a["peak_kb"] / 1024, b["peak_kb"] / 1024
+        per_cpu = b["steps"] / b["cpu_s"]
         lines.append(
-            f"| {label} | {a['steps']:.0f} / {b['steps']:,.0f} | {sa:.1f} / **{sb:.1f}** steps/s "
-            f"| {ma:.0f} / {mb:.0f} MiB | **{mb / ma:.2f}** |"
+            f"| {label} | {a['steps']:.0f} / {b['steps']:,.0f} | {sa:.1f} / {sb:.1f} steps/s "
+            f"| **{per_cpu:.1f}** steps | {ma:.0f} / {mb:.0f} MiB | **{mb / ma:.2f}** |"
         )
-    lines += ["", "Goal: ≥ 20 steps/s; peak memory flat in the clip's length (long / short ≈ 1)."]
+    lines += [
+        "",
+        "Goal: ≥ 20 steps/s; peak memory flat in the clip's length (long / short ≈ 1). The wall "
+        "speed is what a loaded machine gave this process; steps per CPU-second (painter and "
+        "encoder threads together) is the load-independent cost: on an idle machine the wall "
+        "speed is at least that (the painter and x264 overlap on the two cores).",
+    ]
     emit(lines, args.readme, "bench-clip")
 
 

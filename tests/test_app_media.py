@@ -356,6 +356,13 @@ def test_a_running_run_has_no_bundle_yet(api: httpx.Client, gp: dict[str, Any]) 
     assert api.post(f"{url}/cancel").status_code == 200
 
 
+def _until(ok: Any, timeout_s: float = 30) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not ok():
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(0.1)
+
+
 def test_the_players_clip_button_renders_the_range_with_progress(
     server: LiveServer, browser: Any, visual_run: dict[str, Any], tmp_path: Path
 ) -> None:
@@ -363,7 +370,7 @@ def test_the_players_clip_button_renders_the_range_with_progress(
     page.goto(f"{server.url}/run.html?run={visual_run['id']}&step=50")
     page.wait_for_selector("body[data-step='50']", timeout=30000)
     page.click("#clip-open")
-    page.wait_for_function("document.querySelector('#clip-from').value === '50'")
+    _until(lambda: page.input_value("#clip-from") == "50")  # (the page's CSP forbids eval)
     assert page.input_value("#clip-to") == "199"  # 200 steps from the shown one, at most
     page.fill("#clip-to", "89")
     page.select_option("#clip-layout", "panels")
@@ -378,6 +385,6 @@ def test_the_players_clip_button_renders_the_range_with_progress(
     page.fill("#clip-from", "120")
     page.fill("#clip-to", "110")
     page.click("#clip-render")
-    page.wait_for_function("document.querySelector('#clip-status').textContent.startsWith('422')")
+    page.wait_for_selector("#clip-status:has-text('422')", timeout=60000)
     assert "to: must be ≥ from (120)" in page.inner_text("#clip-status")
     page.close()

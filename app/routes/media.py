@@ -77,7 +77,18 @@ _CLIP_DOC: dict[int | str, dict[str, Any]] = {
     404: {},
     409: {"description": "`to` is past the newest step of a run still computing"},
     422: {"description": "a bad parameter (named)"},
-    503: {"description": "as many clips as allowed are encoding"},
+    503: {
+        "description": "as many clips as allowed are encoding (Retry-After)",
+        "content": {
+            "application/json": {
+                "schema": {
+                    "type": "object",
+                    "properties": {"detail": {"type": "string"}},
+                    "required": ["detail"],
+                }
+            }
+        },
+    },
 }
 
 
