@@ -343,3 +343,33 @@ def _weight_colors(log_w: np.ndarray) -> np.ndarray:
     w = np.where(finite, np.exp(lw - lw[finite].max()), 0.0)
     t = np.sqrt(np.clip(w, 0.0, 1.0))[:, None]
     return np.rint(_LOW + t * (_HIGH - _LOW)).astype(np.uint8)
+
+
+# The run player's numbers of a step (static/run.html, visual_player.js), for the offline
+# bundle's page: (label, column, format, digits); formats in vizloc.media.bundle.
+STEP_NUMBERS = (
+    ("step", "step", "int", 0),
+    ("frame", "frame_index", "int", 0),
+    ("t (s)", "t_s", "num", 2),
+    ("estimate s (m)", "estimate_s_m", "num", 2),
+    ("truth s (m)", "truth_s_m", "num", 2),
+    ("error", "error", "num_unit", 2),
+    ("spread (m)", "spread_m", "num", 2),
+    ("ESS", "ess", "num", 1),
+    ("state", "localization", "text", 0),
+)
+
+
+def step_numbers(store: RunStore) -> dict[str, Any]:
+    """Every step's numbers as the run player shows them: ``fields`` (:data:`STEP_NUMBERS`)
+    and ``columns`` (one list per column, None where unknown), ``unit`` for ``num_unit``."""
+    c = read_series(store).scalars
+    cols: dict[str, list[Any]] = {}
+    for _, key, form, _ in STEP_NUMBERS:
+        if form == "text":
+            cols[key] = [str(v or "searching") for v in c[key].tolist()]
+        elif form == "int":
+            cols[key] = [int(v) for v in c[key].tolist()]
+        else:
+            cols[key] = [float(v) if np.isfinite(v) else None for v in c[key].tolist()]
+    return {"fields": STEP_NUMBERS, "columns": cols, "unit": store.meta.get("error_unit") or ""}

@@ -335,34 +335,11 @@ def run_localization(
     return run_in_folder(run, out_dir, checkpoints, on_step)
 
 
-# The run player's numbers of a step (static/run.html, visual_player.js), for the offline
-# bundle's page: (label, column, format, digits); formats in vizloc.media.bundle.
-STEP_NUMBERS = (
-    ("step", "step", "int", 0),
-    ("frame", "frame_index", "int", 0),
-    ("t (s)", "t_s", "num", 2),
-    ("estimate s (m)", "estimate_s_m", "num", 2),
-    ("truth s (m)", "truth_s_m", "num", 2),
-    ("error", "error", "num_unit", 2),
-    ("spread (m)", "spread_m", "num", 2),
-    ("ESS", "ess", "num", 1),
-    ("state", "localization", "text", 0),
-)
-
-
 def step_numbers(store: RunStore) -> dict[str, Any]:
-    """Every step's numbers as the run player shows them: ``fields`` (:data:`STEP_NUMBERS`)
-    and ``columns`` (one list per column, None where unknown), ``unit`` for ``num_unit``."""
-    c = mx.read_series(store).scalars
-    cols: dict[str, list[Any]] = {}
-    for _, key, form, _ in STEP_NUMBERS:
-        if form == "text":
-            cols[key] = [str(v or "searching") for v in c[key].tolist()]
-        elif form == "int":
-            cols[key] = [int(v) for v in c[key].tolist()]
-        else:
-            cols[key] = [float(v) if np.isfinite(v) else None for v in c[key].tolist()]
-    return {"fields": STEP_NUMBERS, "columns": cols, "unit": store.meta.get("error_unit") or ""}
+    """Every step's numbers as the run player shows them (:func:`vizloc.route.clip.step_numbers`)."""
+    from vizloc.route.clip import step_numbers as numbers
+
+    return numbers(store)
 
 
 def clip_painter(store: RunStore, layout: str, steps: tuple[int, int]) -> Any:

@@ -427,42 +427,11 @@ def forked(meta: Mapping[str, Any], params: Mapping[str, Any], worker: str = "th
     return from_meta({**meta, "config": fork_config(meta, params)}, worker=worker)
 
 
-# The run player's numbers of a step (static/run.html, slam_player.js), for the offline
-# bundle's page: (label, column, format, digits); formats in vizloc.media.bundle.
-STEP_NUMBERS = (
-    ("step", "step", "int", 0),
-    ("scan", "scan_index", "int", 0),
-    ("t (s)", "t_s", "num", 2),
-    ("SLAM x, y (m) · yaw (°)", "pose", "pose", 2),
-    ("dead reckoning x, y (m)", "dead_reckoning", "xy", 2),
-    ("truth x, y (m)", "truth_pose", "xy", 2),
-    ("error (m)", "error_m", "num", 3),
-    ("ESS", "ess", "of_particles", 1),
-)
-
-
 def step_numbers(store: RunStore) -> dict[str, Any]:
-    """Every step's numbers as the run player shows them (see :func:`vizloc.route.run.step_numbers`)."""
-    cols: dict[str, list[Any]] = {k: [] for _, k, _, _ in STEP_NUMBERS}
-    fields = ("best_pose", "dead_reckoning")
-    for k in range(len(store)):
-        rec = store.read(k, fields=fields)
-        pose = [float(v) for v in np.asarray(rec["best_pose"]).reshape(-1)[:3]]
-        truth = rec.get("truth_map_pose")
-        tp = None if truth is None else [float(v) for v in np.asarray(truth).reshape(-1)[:3]]
-        cols["step"].append(k)
-        cols["scan_index"].append(int(rec["index"]))
-        cols["t_s"].append(float(rec["t_s"]))
-        cols["pose"].append(pose)
-        cols["dead_reckoning"].append(
-            [float(v) for v in np.asarray(rec["dead_reckoning"]).reshape(-1)[:3]]
-        )
-        cols["truth_pose"].append(tp)
-        err = None if tp is None else float(np.hypot(pose[0] - tp[0], pose[1] - tp[1]))
-        cols["error_m"].append(err)
-        cols["ess"].append(float(rec["ess"]))
-    n = int(store.meta["config"]["n_particles"])
-    return {"fields": STEP_NUMBERS, "columns": cols, "unit": "m", "n_particles": n}
+    """Every step's numbers as the run player shows them (:func:`vizloc.slam.clip.step_numbers`)."""
+    from vizloc.slam.clip import step_numbers as numbers
+
+    return numbers(store)
 
 
 def clip_painter(store: RunStore, layout: str, steps: tuple[int, int]) -> Any:
