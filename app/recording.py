@@ -11,10 +11,10 @@ from __future__ import annotations
 import threading
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 from fastapi import HTTPException
 
+from app.catalog import RunRow
 from app.kinds import adapter_of
 from app.scene_route import record_run
 from app.scene_slam import record_slam_run
@@ -37,7 +37,7 @@ def record_store(store: RunStore, path: Path) -> int:
     return _RECORDERS[str(store.meta.get("kind", "visual"))](store, path)
 
 
-def recording_file(state: AppState, row: dict[str, Any]) -> Path:
+def recording_file(state: AppState, row: RunRow) -> Path:
     """The run's recording in its folder, made on first call after the run ended; 409 when the
     run is still computing, has no steps, or the 3-D view is disabled."""
     if row["status"] not in ("done", "failed", "interrupted"):

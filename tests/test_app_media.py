@@ -77,7 +77,7 @@ def _start_visual(api: httpx.Client, gp: dict[str, Any], **extra: Any) -> dict[s
         "map_id": gp["map"]["id"],
         "query_id": gp["query"]["id"],
         "truth": "index",
-        "particles": PARTICLES,
+        "n_particles": PARTICLES,
         "seed": 1,
         **extra,
     }
@@ -104,7 +104,7 @@ def slam_run(api: httpx.Client, tmp_path_factory: pytest.TempPathFactory) -> dic
     body = {
         "kind": "slam",
         "source_id": log["id"],
-        "particles": 20,
+        "n_particles": 20,
         "seed": 3,
         "odometry_noise": {"sigma_xy_m": 0.03, "sigma_yaw_rad": 0.01},
     }

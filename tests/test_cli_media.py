@@ -40,7 +40,7 @@ def visual_dir(
     tmp_path_factory: pytest.TempPathFactory,
 ) -> Path:
     out = tmp_path_factory.mktemp("runs") / "visual"
-    cfg = LocalizeConfig(filter=RouteFilterConfig(particles=300))
+    cfg = LocalizeConfig(filter=RouteFilterConfig(n_particles=300))
     run_localization(route_map.path, route_folders[1], out, cfg, truth="index", seed=2)
     return out
 

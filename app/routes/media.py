@@ -31,8 +31,9 @@ from fastapi import APIRouter, HTTPException, Query, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, StreamingResponse
 
+from app.catalog import RunRow
 from app.clips import Busy, ClipJob, ClipJobs, run_job
-from app.deps import RunRow, StateDep
+from app.deps import RunDep, StateDep
 from app.recording import recording_file
 from app.state import AppState
 from vizloc.errors import ConfigError
@@ -55,7 +56,7 @@ def clip_jobs(request: Request) -> ClipJobs:
 
 def _clip_of(
     state: AppState,
-    row: dict[str, Any],
+    row: RunRow,
     first: int | None,
     last: int | None,
     fps: float,
@@ -96,7 +97,7 @@ _CLIP_DOC: dict[int | str, dict[str, Any]] = {
 def get_clip(
     request: Request,
     state: StateDep,
-    row: RunRow,
+    row: RunDep,
     first: Annotated[int | None, Query(alias="from", description="first step (default 0)")] = None,
     last: Annotated[
         int | None,
@@ -139,7 +140,7 @@ def get_clip(
     return StreamingResponse(run_job(cj, chunks), media_type="video/mp4", headers=headers)
 
 
-def _job(request: Request, row: dict[str, Any], job: str) -> ClipJob:
+def _job(request: Request, row: RunRow, job: str) -> ClipJob:
     cj = clip_jobs(request).get(job)
     if cj is None or cj.run_id != row["id"]:
         raise HTTPException(404, f"no clip job {job!r} of run {row['id']}")
@@ -147,7 +148,7 @@ def _job(request: Request, row: dict[str, Any], job: str) -> ClipJob:
 
 
 @router.get("/{run_id}/clip/progress", responses={404: {}})
-def clip_progress(request: Request, row: RunRow, job: Annotated[str, Query()]) -> dict[str, Any]:
+def clip_progress(request: Request, row: RunDep, job: Annotated[str, Query()]) -> dict[str, Any]:
     """How far the clip job ``job`` got: status, frames done of frames, bytes sent."""
     return _job(request, row, job).progress()
 
@@ -155,7 +156,7 @@ def clip_progress(request: Request, row: RunRow, job: Annotated[str, Query()]) -
 @router.post(
     "/{run_id}/clip/cancel", responses={404: {}, 409: {"description": "the job has ended"}}
 )
-def clip_cancel(request: Request, row: RunRow, job: Annotated[str, Query()]) -> dict[str, Any]:
+def clip_cancel(request: Request, row: RunDep, job: Annotated[str, Query()]) -> dict[str, Any]:
     """Stop the clip job ``job`` between two frames (its response ends there)."""
     cj = _job(request, row, job)
     if cj.status != "running":
@@ -164,7 +165,7 @@ def clip_cancel(request: Request, row: RunRow, job: Annotated[str, Query()]) -> 
     return cj.progress()
 
 
-def _make_bundle(state: AppState, row: dict[str, Any]) -> FileResponse:
+def _make_bundle(state: AppState, row: RunRow) -> FileResponse:
     run_dir = state.run_dir(row["id"])
     path = run_dir / BUNDLE
     with _BUNDLE_LOCK:
@@ -195,7 +196,7 @@ def _copy(src: Path, dest: Path) -> None:
         409: {"description": "the run is still computing"},
     },
 )
-async def get_bundle(state: StateDep, row: RunRow) -> FileResponse:
+async def get_bundle(state: StateDep, row: RunDep) -> FileResponse:
     """The run's offline bundle: an HTML player that opens from the file system, the clip of
     every step, the ``.viser`` recording, the exports and a manifest with the sha256 of every
     input and bundle file. Made on first request after the run ended, then kept."""
