@@ -66,6 +66,25 @@ async def get_run_row(state: StateDep, run_id: Annotated[str, Path()]) -> dict[s
     return row
 
 
+def comparable_runs(state: AppState, ids: list[str]) -> list[dict[str, Any]]:
+    """The rows of runs ``ids`` that can be compared: 404 for an unknown one, 422 unless they
+    are of one kind over one input (the same query drive, the same laser log)."""
+    rows = []
+    for rid in ids:
+        row = state.run_info(rid)
+        if row is None:
+            raise not_found("run", rid)
+        rows.append(row)
+    kinds = {r["kind"] for r in rows}
+    inputs = {r["query_id"] for r in rows}
+    if len(kinds) > 1 or len(inputs) > 1:
+        raise HTTPException(
+            422, "runs: only runs of one kind over one input can be compared "
+            f"(kinds {sorted(kinds)}, inputs {sorted(inputs)})",
+        )  # fmt: skip
+    return rows
+
+
 SourceRow = Annotated[dict[str, Any], Depends(get_source_row)]
 MapRow = Annotated[dict[str, Any], Depends(get_map_row)]
 RunRow = Annotated[dict[str, Any], Depends(get_run_row)]

@@ -6,6 +6,7 @@ from pathlib import Path
 from typing import Any
 
 import cv2
+import numpy as np
 from fastapi import HTTPException
 
 from vizloc.route.preprocess import canny_edges
@@ -37,3 +38,18 @@ def jpeg_of_frame(
     if not ok:
         raise HTTPException(500, "JPEG encoding failed")
     return bytes(buf)
+
+
+def rgb_frame(state: Any, row: dict[str, Any], index: int, width_px: int) -> np.ndarray | None:
+    """Frame ``index`` of a source as ``(h, w, 3)`` uint8 RGB at most ``width_px`` wide (the
+    3-D view's query frustum), None when the source has no such frame."""
+    if row["kind"] not in IMAGE_SOURCES or not 0 <= index < row["frames"]:
+        return None
+    with state.source(row["id"], Path(row["path"])) as src:
+        image = src.read(index).image
+    if width_px < image.shape[1]:
+        h = max(1, round(image.shape[0] * width_px / image.shape[1]))
+        image = cv2.resize(image, (width_px, h), interpolation=cv2.INTER_AREA)
+    if image.ndim == 2:
+        image = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+    return np.ascontiguousarray(image[:, :, ::-1])

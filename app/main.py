@@ -25,7 +25,7 @@ from app.catalog import ReferenceGone
 from app.kinds import all_adapters
 from app.limits import install_disk_full_handler
 from app.openapi_doc import complete_openapi
-from app.routes import compare, maps, runs, sources, steps, system
+from app.routes import compare, maps, runs, sources, steps, system, views
 from app.security import HostPolicy, RequestGuard, document_guard
 from app.settings import Settings
 from app.sockets import SocketLimit
@@ -65,7 +65,9 @@ def create_app(settings: Settings | None = None, demo_drive: Path | None = None)
             from app.scene import Presenter
 
             viser_proxy.install_gate()  # viser's port answers only the /viser proxy
-            state.presenter = Presenter("127.0.0.1", settings.viser_port)
+            # views beyond the sockets: a tab reloading, a view made before its socket opens
+            views = 2 * settings.max_viewers
+            state.presenter = Presenter("127.0.0.1", settings.viser_port, max_views=views)
         app.state.vizloc = state
         seeder = None
         if demo_drive is not None and not state.catalog.list_sources():
@@ -105,7 +107,7 @@ def create_app(settings: Settings | None = None, demo_drive: Path | None = None)
 
     install_disk_full_handler(app)
     complete_openapi(app)
-    for module in (sources, maps, runs, steps, compare, system, viser_proxy):
+    for module in (sources, maps, runs, steps, compare, system, views, viser_proxy):
         app.include_router(module.router)
     for kind in all_adapters():  # the routes of one run kind only
         app.include_router(kind.router)

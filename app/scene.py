@@ -2,12 +2,14 @@
 
 A run kind draws itself through a *layers* object (:class:`Layers`: the visual route layers of
 :mod:`app.scene_route`, the SLAM layers of :mod:`app.scene_slam`), chosen by the kind's
-adapter (:mod:`app.kinds`). The presenter keeps the layers of what it shows: showing another
+adapter (:mod:`app.kinds`). A :class:`Viewport` keeps the layers of what it shows: showing another
 key (another map, another SLAM run) clears the scene and makes new layers; showing another
 step only changes properties. The helpers here (particle colours, trail segments, poses) are
 shared by every kind's layers. Positions are local metres (x east, y north, z up).
 
-Every viewer of the viser server sees the presenter's current run and step.
+Each browser tab has a view of its own (:mod:`app.scene_views`): its run, its step and its
+camera, drawn in its own viser client's scene; the server-wide scene is only drawn for
+recordings (:func:`record_steps`).
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from __future__ import annotations
 import socket
 import threading
 from collections.abc import Callable
+from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
@@ -76,34 +79,115 @@ def collapsed(full: np.ndarray, k: int) -> np.ndarray:
     return out
 
 
+class SceneTarget(Protocol):
+    """Where layers draw: the server's scene (every client; recordings) or one client's
+    (:class:`viser.ViserServer` and :class:`viser.ClientHandle` both are one)."""
+
+    @property
+    def scene(self) -> viser.SceneApi: ...
+
+    def atomic(self) -> AbstractContextManager[None]: ...
+
+
+@dataclass(frozen=True)
+class Focus:
+    """Where the camera modes look (:mod:`app.scene_views`): the estimate of the shown step,
+    the vehicle's size (the follow camera's unit) and the camera that frames the whole run."""
+
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    scale_m: float
+    overview: tuple[tuple[float, float, float], tuple[float, float, float]]  # position, look_at
+
+
+@dataclass(frozen=True)
+class LegendEntry:
+    """One line of a view's legend: a layer's name and its colour (CSS), or a ramp."""
+
+    name: str
+    color: str
+    ramp: str | None = None  # the colour at the other end of a ramp (particles by weight)
+
+
+def css(rgb: tuple[int, int, int]) -> str:
+    """``#rrggbb`` of an RGB triple."""
+    return "#{:02x}{:02x}{:02x}".format(*rgb)
+
+
+WEIGHT_LEGEND = LegendEntry("particles, light → heavy", "#1e2878", "#ffd200")  # _LOW → _HIGH
+
+
 class Layers(Protocol):
-    """What a run kind draws in the scene (one object per key the presenter shows)."""
+    """What a run kind draws in a scene (one object per key a viewport shows)."""
 
     def show(self, run_id: str, store: RunStore, k: int, capacity: int) -> int:
         """Show step ``k`` of run ``run_id`` (``capacity``: the steps the run will have);
         returns the number of particles shown."""
         ...
 
-    def look_at(self, store: RunStore) -> None:
-        """Point the cameras at what the run covers (when the layers are new)."""
+    def focus(self) -> Focus:
+        """Where the cameras look at the step shown last."""
+        ...
+
+    def legend(self) -> list[LegendEntry]:
+        """The layers drawn, with their colours."""
         ...
 
 
-class Presenter:
-    """Owns a :class:`viser.ViserServer` and the layers of the run it shows."""
+class Viewport:
+    """One scene (a :class:`SceneTarget`) and the layers of what it shows.
 
-    def __init__(self, host: str, port: int) -> None:
+    Showing another key (another map, another SLAM run) clears the scene and makes new
+    layers; showing another step only changes properties. Not thread-safe: its owner
+    serialises the calls (:class:`Presenter`, :class:`app.scene_views.View`).
+    """
+
+    def __init__(self, target: SceneTarget) -> None:
+        self.target = target
+        self.key: str | None = None
+        self.layers: Layers | None = None
+        self.fresh = False  # the last show made new layers
+        self.shown = Shown(None, None, 0)
+
+    def show(
+        self,
+        key: str,
+        make_layers: Callable[[SceneTarget], Layers],
+        run_id: str,
+        store: RunStore,
+        k: int,
+        capacity: int,
+    ) -> Shown:
+        """Show step ``k`` of run ``run_id`` with the layers of ``key`` (made by
+        ``make_layers`` and the scene cleared first when ``key`` is not the one shown)."""
+        self.fresh = key != self.key or self.layers is None
+        if self.fresh:
+            if self.layers is not None:
+                self.target.scene.reset()
+            self.layers = make_layers(self.target)
+            self.key = key
+        assert self.layers is not None
+        n = self.layers.show(run_id, store, k, capacity)
+        self.shown = Shown(run_id, k, n)
+        return self.shown
+
+
+class Presenter:
+    """Owns a :class:`viser.ViserServer`: its server-wide scene (recordings) and the views,
+    one per browser tab, each drawn in its own client's scene (:mod:`app.scene_views`)."""
+
+    def __init__(self, host: str, port: int, max_views: int = 32) -> None:
+        from app.scene_views import ViewRegistry  # the registry draws through Viewports
+
         self.server = viser.ViserServer(host=host, port=port, verbose=False)
         self.server.gui.configure_theme(
             show_share_button=False, show_logo=False, control_width="small"
         )
         self.server.scene.set_up_direction("+z")
         self._lock = threading.Lock()
-        self._key: str | None = None
-        self._layers: Layers | None = None
-        self._run_id: str | None = None
-        self._step: int | None = None
-        self._n = 0
+        self.viewport = Viewport(self.server)
+        self.views = ViewRegistry(self.server, max_views)
 
     @property
     def port(self) -> int:
@@ -112,41 +196,37 @@ class Presenter:
 
     def shown(self) -> Shown:
         with self._lock:
-            return Shown(self._run_id, self._step, self._n)
+            return self.viewport.shown
 
     @property
     def layers(self) -> Layers | None:
-        """The layers of what the scene shows now (None before the first step)."""
-        return self._layers
+        """The layers of what the server-wide scene shows (None before the first step)."""
+        return self.viewport.layers
 
     def stop(self) -> None:
+        self.views.close()
         self.server.stop()
 
     def show(
         self,
         key: str,
-        make_layers: Callable[[viser.ViserServer], Layers],
+        make_layers: Callable[[SceneTarget], Layers],
         run_id: str,
         store: RunStore,
         k: int,
         capacity: int,
     ) -> Shown:
-        """Show step ``k`` of run ``run_id`` with the layers of ``key`` (made by
-        ``make_layers`` and the scene cleared first when ``key`` is not the one shown)."""
+        """Show step ``k`` in the server-wide scene (:meth:`Viewport.show`); new layers set
+        the initial camera to frame the run."""
         with self._lock:
-            fresh = key != self._key or self._layers is None
-            if fresh:
-                if self._layers is not None:
-                    self.server.scene.reset()
-                self._layers = make_layers(self.server)
-                self._key = key
-            assert self._layers is not None
-            self._n = self._layers.show(run_id, store, k, capacity)
-            if fresh:
-                self._layers.look_at(store)
-            self._run_id = run_id
-            self._step = k
-            return Shown(run_id, k, self._n)
+            shown = self.viewport.show(key, make_layers, run_id, store, k, capacity)
+            if self.viewport.fresh and self.viewport.layers is not None:
+                cam = self.server.initial_camera
+                cam.position, cam.look_at = self.viewport.layers.focus().overview
+            return shown
+
+
+SceneView = Presenter | Viewport  # what a kind's layers are shown through
 
 
 def free_port() -> int:

@@ -16,6 +16,7 @@ z up); particles float ``PARTICLE_Z_M`` above the ground.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -23,10 +24,16 @@ import numpy as np
 import viser
 
 from app.scene import (
+    WEIGHT_LEGEND,
+    Focus,
+    LegendEntry,
     Presenter,
+    SceneTarget,
+    SceneView,
     Shown,
     camera_wxyz,
     collapsed,
+    css,
     record_steps,
     segments,
     weight_colors,
@@ -35,6 +42,8 @@ from app.scene import (
 from vizloc.route.keyframes import KeyframeMap
 from vizloc.run.store import RunStore
 
+QueryImage = Callable[[int], "np.ndarray | None"]  # frame index → (h, w, 3) uint8 RGB
+
 PARTICLE_Z_M = 0.4
 TRAIL_Z_M = 0.2
 
@@ -42,10 +51,16 @@ _ROUTE_POINTS = 2000
 MAX_FRUSTUMS = 150  # key-frame frustums with thumbnails (evenly chosen on longer maps)
 CAMERA_Z_M = 1.5
 BEST_RGB = (37, 99, 235)
+QUERY_RGB = EST_RGB = (220, 40, 40)
+TRUTH_RGB = (30, 200, 80)
+KEYFRAME_RGB = (40, 160, 60)
+ROUTE_RGB = (90, 90, 90)
+VEHICLE_M = (4.5, 1.8, 1.5)  # length, width, height of the estimate's vehicle
 BELIEF_Z_M = 0.1  # the heat line lies just above the route (z = 0)
 BELIEF_MAX_CELLS = 400  # cells of the belief line along the route
 # heat ramp from no belief to the heaviest cell, RGB stops at t = 0, 1/3, 2/3, 1
 _HEAT = np.array([[45, 45, 60], [150, 30, 110], [235, 80, 30], [255, 230, 70]], np.float64)
+_HEAT_LOW, _HEAT_HIGH = (45, 45, 60), (255, 230, 70)
 
 
 def belief_edges(kmap: KeyframeMap) -> np.ndarray:
@@ -121,8 +136,21 @@ def overview_camera(
 class RouteLayers:
     """The handles of the visual runs of one map in a viser scene (``/map/...``, ``/run/...``)."""
 
-    def __init__(self, server: viser.ViserServer, map_key: str, kmap: KeyframeMap) -> None:
-        self.server = server
+    def __init__(
+        self,
+        target: SceneTarget,
+        map_key: str,
+        kmap: KeyframeMap,
+        query_image: QueryImage | None = None,
+    ) -> None:
+        self.target = target
+        self._query_image = query_image
+        self._query: viser.CameraFrustumHandle | None = None
+        self._vehicle: viser.BoxHandle | None = None
+        self._thumbs: dict[int, np.ndarray | None] = {}
+        self._best_kf: int | None = None
+        self._frame_shown: int | None = None
+        self._focus = Focus(0.0, 0.0, 0.0, VEHICLE_M[0], overview_camera(kmap.xy_m))
         self._kmap = kmap
         self._map_key: str | None = None
         self._wanted_map = map_key
@@ -143,18 +171,18 @@ class RouteLayers:
 
     # -- static layers ---------------------------------------------------------------------
     def _set_map(self, key: str, kmap: KeyframeMap) -> None:
-        scene = self.server.scene
+        scene = self.target.scene
         xy = np.asarray(kmap.frames_xy_m, dtype=np.float64)
         if len(xy) > _ROUTE_POINTS:
             xy = xy[np.linspace(0, len(xy) - 1, _ROUTE_POINTS).round().astype(int)]
         scene.add_line_segments(
-            "/map/route", segments(xy, 0.0), (90, 90, 90), thickness=3.0, thickness_units="screen"
+            "/map/route", segments(xy, 0.0), ROUTE_RGB, thickness=3.0, thickness_units="screen"
         )
         kf = np.concatenate([kmap.xy_m, np.full((kmap.size, 1), 0.05)], axis=1)
         scene.add_point_cloud(
             "/map/keyframes",
             kf.astype(np.float32),
-            (40, 160, 60),
+            KEYFRAME_RGB,
             point_size=0.6,
             point_shape="circle",
         )
@@ -162,17 +190,12 @@ class RouteLayers:
         lo, hi = kmap.xy_m.min(axis=0), kmap.xy_m.max(axis=0)
         extent = float(max(hi - lo).max()) if kmap.size else 10.0
         self._add_belief(kmap, extent)
-        cam = self.server.initial_camera
-        cam.position, cam.look_at = overview_camera(kmap.xy_m)
-        for client in self.server.get_clients().values():
-            client.camera.look_at = cam.look_at
-            client.camera.position = cam.position
         self._point_size = max(0.4, extent / 120.0)
         self._map_key = key
 
     def _add_frustums(self, kmap: KeyframeMap) -> None:
         """Key-frame cameras with their thumbnails (sent once) and the best-match marker."""
-        scene = self.server.scene
+        scene = self.target.scene
         scale = float(np.clip(kmap.keyframe_spacing_m * 0.6, 0.3, 5.0))
         chosen = np.unique(np.linspace(0, kmap.size - 1, min(kmap.size, MAX_FRUSTUMS)).round())
         aspect = 4 / 3
@@ -195,9 +218,19 @@ class RouteLayers:
             "/run/best_match",
             fov=1.0,
             aspect=aspect,
-            scale=scale * 1.3,
+            scale=scale * 1.6,
             thickness=0.08,
             color=BEST_RGB,
+            visible=False,
+        )
+        # the query frame at the estimate: a camera on the vehicle, textured per step
+        self._query = scene.add_camera_frustum(
+            "/run/query_frame",
+            fov=1.0,
+            aspect=aspect,
+            scale=scale * 1.6,
+            thickness=0.08,
+            color=QUERY_RGB,
             visible=False,
         )
         self._frustum_of = {int(k) for k in chosen}
@@ -210,7 +243,7 @@ class RouteLayers:
         p = np.concatenate([ends, z], axis=1)
         segments = np.stack([p[:-1], p[1:]], axis=1).astype(np.float32)  # (B, 2, 3)
         colors = np.repeat(heat_colors(np.zeros(len(edges) - 1))[:, None, :], 2, axis=1)
-        self._belief = self.server.scene.add_line_segments(
+        self._belief = self.target.scene.add_line_segments(
             "/run/belief",
             segments,
             colors,
@@ -220,7 +253,7 @@ class RouteLayers:
         self._belief_edges = edges
 
     def _set_run(self, run_id: str, kmap: KeyframeMap, store: RunStore, capacity: int) -> None:
-        scene = self.server.scene
+        scene = self.target.scene
         n = len(store)
         est = np.full((max(capacity, n, 1), 2), np.nan)
         truth = np.full_like(est, np.nan)
@@ -233,7 +266,7 @@ class RouteLayers:
         self._est_trail = scene.add_line_segments(
             "/run/estimate_trail",
             self._est_full,
-            (220, 40, 40),
+            EST_RGB,
             thickness=4.0,
             thickness_units="screen",
         )
@@ -242,12 +275,20 @@ class RouteLayers:
             self._truth_trail = scene.add_line_segments(
                 "/run/truth_trail",
                 self._truth_full,
-                (30, 200, 80),
+                TRUTH_RGB,
                 thickness=3.0,
                 thickness_units="screen",
             )
         self._estimate = scene.add_frame(
             "/run/estimate", axes_length=3.0, axes_radius=0.25, origin_radius=0.6
+        )
+        length, width, height = VEHICLE_M
+        self._vehicle = scene.add_box(
+            "/run/estimate/vehicle",
+            color=EST_RGB,
+            dimensions=(length, width, height),
+            position=(0.0, 0.0, height / 2),
+            opacity=0.85,
         )
         self._cloud = None
         self._run_id = run_id
@@ -272,8 +313,32 @@ class RouteLayers:
         self._trails_len = n
 
     # -- per step --------------------------------------------------------------------------
-    def look_at(self, store: RunStore) -> None:
-        """The map's overview camera is set with the map's layers (:meth:`_set_map`)."""
+    def focus(self) -> Focus:
+        """The estimate of the step shown last; the overview frames the map's route."""
+        return self._focus
+
+    def legend(self) -> list[LegendEntry]:
+        out = [
+            LegendEntry("estimate, its trail and the query frame", css(EST_RGB)),
+            LegendEntry("truth trail", css(TRUTH_RGB)),
+            LegendEntry("best-matching key frame", css(BEST_RGB)),
+            LegendEntry("key frames of the map", css(KEYFRAME_RGB)),
+            LegendEntry("mapped route", css(ROUTE_RGB)),
+            WEIGHT_LEGEND,
+            LegendEntry("belief along the route, none → most", css(_HEAT_LOW), css(_HEAT_HIGH)),
+        ]
+        if self._truth_trail is None:
+            del out[1]
+        return out
+
+    def _thumb(self, k: int) -> np.ndarray | None:
+        """Key frame ``k``'s thumbnail (RGB), read once."""
+        if k not in self._thumbs:
+            if len(self._thumbs) > 4 * MAX_FRUSTUMS:
+                self._thumbs.clear()
+            thumb = cv2.imread(str(self._kmap.thumbnail_path(k)), cv2.IMREAD_COLOR)
+            self._thumbs[k] = None if thumb is None else np.ascontiguousarray(thumb[:, :, ::-1])
+        return self._thumbs[k]
 
     def show(self, run_id: str, store: RunStore, k: int, capacity: int) -> int:
         """Show step ``k`` of run ``run_id``; the map's layers are sent on the first step."""
@@ -298,9 +363,9 @@ class RouteLayers:
         colors = weight_colors(rec["log_weights"])
         yaw = float(rec["estimate_yaw_rad"])
         ex, ey = (float(v) for v in rec["estimate_xy_m"])
-        with self.server.atomic():
+        with self.target.atomic():
             if self._cloud is None or len(pts) != self._n:
-                self._cloud = self.server.scene.add_point_cloud(
+                self._cloud = self.target.scene.add_point_cloud(
                     "/run/particles",
                     pts.astype(np.float32),
                     colors,
@@ -322,31 +387,45 @@ class RouteLayers:
                 self._best.position = (
                     float(kmap.xy_m[best, 0]),
                     float(kmap.xy_m[best, 1]),
-                    CAMERA_Z_M,
+                    CAMERA_Z_M + 0.5,  # above the key frame's own frustum
                 )
                 self._best.wxyz = camera_wxyz(float(kmap.yaw_rad[best]))
+                if best != self._best_kf:
+                    self._best.image = self._thumb(best)
+                    self._best_kf = best
                 self._best.visible = True
+            if self._query is not None:
+                self._query.position = (ex, ey, CAMERA_Z_M + 0.5)
+                self._query.wxyz = camera_wxyz(yaw)
+                frame = int(rec["frame_index"])
+                if self._query_image is not None and frame != self._frame_shown:
+                    self._query.image = self._query_image(frame)
+                    self._frame_shown = frame
+                self._query.visible = True
             if self._belief is not None:
                 belief = belief_histogram(s, rec["log_weights"], self._belief_edges)
                 self._belief.colors = np.repeat(heat_colors(belief)[:, None, :], 2, axis=1)
         self._n = len(pts)
+        self._focus = Focus(ex, ey, yaw, VEHICLE_M[0], self._focus.overview)
         return self._n
 
 
 def show_route(
-    presenter: Presenter,
+    presenter: SceneView,
     run_id: str,
     map_key: str,
     kmap: KeyframeMap,
     store: RunStore,
     k: int,
     capacity: int,
+    query_image: QueryImage | None = None,
 ) -> Shown:
     """Show step ``k`` of the visual run ``run_id`` on the map ``map_key`` (its static layers
-    are sent again only when the map changes)."""
+    are sent again only when the map changes); ``query_image(frame_index)`` is the query
+    frame (RGB, small) the query frustum shows."""
     return presenter.show(
         f"map:{map_key}",
-        lambda server: RouteLayers(server, map_key, kmap),
+        lambda target: RouteLayers(target, map_key, kmap, query_image),
         run_id,
         store,
         k,

@@ -25,9 +25,15 @@ import numpy as np
 import viser
 
 from app.scene import (
+    WEIGHT_LEGEND,
+    Focus,
+    LegendEntry,
     Presenter,
+    SceneTarget,
+    SceneView,
     Shown,
     collapsed,
+    css,
     record_steps,
     segments,
     weight_colors,
@@ -45,6 +51,9 @@ SLAM_RGB = (217, 45, 32)
 DR_RGB = (247, 144, 9)
 TRUTH_RGB = (18, 183, 106)
 SCAN_RGB = (6, 174, 212)
+ROBOT_RGB = SLAM_RGB
+ROBOT_M = (0.5, 0.35, 0.25)  # length, width, height of the robot drawn at the estimate
+CAMERA_SCALE_M = 2.0  # the follow cameras' unit: a few metres, so the scan around stays in view
 _TRAIL_FIELDS = ("best_pose", "dead_reckoning", "corrected_poses")
 
 
@@ -79,8 +88,10 @@ def _filled(xy: np.ndarray, n: int) -> np.ndarray:
 class SlamLayers:
     """The handles of one SLAM run in a viser scene (``/slam/...``)."""
 
-    def __init__(self, server: viser.ViserServer) -> None:
-        self.server = server
+    def __init__(self, target: SceneTarget) -> None:
+        self.target = target
+        self._robot: viser.BoxHandle | None = None
+        self._focus = Focus(0.0, 0.0, 0.0, CAMERA_SCALE_M, ((0.0, -10.0, 20.0), (0.0, 0.0, 0.0)))
         self.capacity = 0
         self._known = 0
         self._xy: dict[str, np.ndarray] = {}
@@ -117,7 +128,7 @@ class SlamLayers:
         self._closures = []
         self._read_trails(store, 0, n)
         self._refill(n)
-        scene = self.server.scene
+        scene = self.target.scene
         for name, rgb, width in (
             ("truth", TRUTH_RGB, 3.0),
             ("dr", DR_RGB, 3.0),
@@ -164,7 +175,7 @@ class SlamLayers:
         key = (grid.shape, grid.origin_xy_m, grid.cell_m)
         centre = (grid.origin_xy_m[0] + width_m / 2, grid.origin_xy_m[1] + height_m / 2, 0.0)
         if self._grid is None or key != self._grid_key:
-            self._grid = self.server.scene.add_image(
+            self._grid = self.target.scene.add_image(
                 "/slam/grid", img, width_m, height_m, format="png", position=centre
             )
             self._grid_key = key
@@ -209,8 +220,8 @@ class SlamLayers:
             rays = np.stack([start, end], axis=1).astype(np.float32)
             if len(rays) == 0:
                 rays = np.zeros((1, 2, 3), np.float32)
-        scene = self.server.scene
-        with self.server.atomic():
+        scene = self.target.scene
+        with self.target.atomic():
             self._show_grid(store, k)
             for name, handle in self._trails.items():
                 handle.points = collapsed(self._trail(name, k), k)
@@ -239,31 +250,53 @@ class SlamLayers:
                 self._estimate = scene.add_frame(
                     "/slam/estimate", axes_length=0.6, axes_radius=0.04, origin_radius=0.08
                 )
+                length, width, height = ROBOT_M
+                self._robot = scene.add_box(
+                    "/slam/estimate/robot",
+                    color=ROBOT_RGB,
+                    dimensions=(length, width, height),
+                    position=(0.0, 0.0, height / 2),
+                    opacity=0.9,
+                )
             yaw = float(pose[2])
             self._estimate.position = (float(pose[0]), float(pose[1]), TRAIL_Z_M)
             self._estimate.wxyz = yaw_wxyz(yaw)
         self._n = len(pts)
+        self._focus = Focus(float(pose[0]), float(pose[1]), yaw, CAMERA_SCALE_M, self._overview())
         return self._n
 
-    def look_at(self, store: RunStore) -> None:
-        """Point the cameras at the part of the map the run covers (on a new run)."""
-        n = len(store)
-        if n == 0:
-            return
-        xy = self._xy["slam"][:n]
+    def _overview(self) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+        """A camera over the part of the map the run covers (tilted a little, north up)."""
+        xy = self._xy["slam"][: max(self._known, 1)]
         good = xy[np.isfinite(xy[:, 0])]
+        if len(good) == 0:
+            return (0.0, -10.0, 20.0), (0.0, 0.0, 0.0)
         lo, hi = good.min(axis=0) - 5.0, good.max(axis=0) + 5.0
         centre = (lo + hi) / 2
         extent = float(max(hi - lo))
-        cam = self.server.initial_camera
-        cam.look_at = (float(centre[0]), float(centre[1]), 0.0)
-        cam.position = (float(centre[0]), float(centre[1] - 0.3 * extent), 1.8 * extent + 5.0)
-        for client in self.server.get_clients().values():
-            client.camera.look_at = cam.look_at
-            client.camera.position = cam.position
+        look = (float(centre[0]), float(centre[1]), 0.0)
+        return (float(centre[0]), float(centre[1] - 0.3 * extent), 1.8 * extent + 5.0), look
+
+    def focus(self) -> Focus:
+        """The estimate of the step shown last; the overview frames the run's trajectory."""
+        return self._focus
+
+    def legend(self) -> list[LegendEntry]:
+        out = [
+            LegendEntry("SLAM estimate, its trajectory and the robot", css(SLAM_RGB)),
+            LegendEntry("dead reckoning", css(DR_RGB)),
+            LegendEntry("truth", css(TRUTH_RGB)),
+            LegendEntry("scan rays", css(SCAN_RGB)),
+            WEIGHT_LEGEND,
+            LegendEntry("occupancy grid: free, occupied", "#ffffff", "#000000"),
+        ]
+        truth = self._trails.get("truth")
+        if truth is None or not truth.visible:
+            del out[2]
+        return out
 
 
-def show_slam(presenter: Presenter, run_id: str, store: RunStore, k: int, capacity: int) -> Shown:
+def show_slam(presenter: SceneView, run_id: str, store: RunStore, k: int, capacity: int) -> Shown:
     """Show step ``k`` of the SLAM run ``run_id`` (a new run clears the scene)."""
     return presenter.show(f"slam:{run_id}", SlamLayers, run_id, store, k, capacity)
 

@@ -257,9 +257,36 @@ class SlamStepOut(_Out):
     particles: dict[str, list[float]] | None = None
 
 
-class SceneIn(_In):
+CameraMode = Literal["follow", "north", "route", "free"]
+
+
+class ViewCreate(_In):
+    """A new 3-D view (``POST /api/views``): its camera mode, viser's panel shown or not."""
+
+    camera: CameraMode = "follow"
+    panels: bool = False
+
+
+class ViewRunIn(_In):
+    """What a view shows: step ``step`` of run ``run_id``."""
+
     run_id: str
     step: Annotated[int, Field(ge=0)]
+
+
+class ViewCompareIn(_In):
+    """What a view shows: the runs ``runs`` (ids, 1 to 8) compared at input ``input``."""
+
+    runs: Annotated[list[str], Field(min_length=1, max_length=8)]
+    input: Annotated[int, Field(ge=0)]
+
+
+class ViewCameraIn(_In):
+    mode: CameraMode
+
+
+class ViewPanelsIn(_In):
+    shown: bool
 
 
 class ConfigOut(_Out):

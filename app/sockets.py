@@ -41,7 +41,7 @@ _LIVE = re.compile(r"^/api/runs/[^/]+/live$")
 
 
 def socket_group(path: str) -> str | None:
-    if path in ("/viser", "/viser/"):
+    if path in ("/viser", "/viser/") or path.startswith("/viser/views/"):
         return "viser"
     if _LIVE.match(path):
         return "live"

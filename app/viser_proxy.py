@@ -12,6 +12,11 @@ and the browser's token cookie travels with both, checked by :class:`app.auth.To
 * WebSocket ``/viser`` → ``websockets`` client to ``ws://127.0.0.1:<viser port>``, offering the
   browser's subprotocols (viser checks ``viser-v<version>``) and accepting the browser with the
   one viser chose; then messages are relayed both ways until either side closes.
+* A tab's own view (:mod:`app.scene_views`): its page ``/viser/views/<view id>/`` is the same
+  client, so its socket is ``/viser/views/<view id>``, relayed to ``ws://…/views/<view id>``;
+  viser's socket handler runs with that path in :data:`app.scene_views.VIEWER_PATH`
+  (:func:`install_gate` wraps it), where the registry binds the client to its view. A socket
+  of an unknown view is closed with :data:`UNKNOWN_VIEW`.
 
 **viser's own port refuses everyone else.** Any local user (any process of any account on the
 machine) can connect to a loopback port, so listening on 127.0.0.1 alone would let them past
@@ -31,6 +36,7 @@ import asyncio
 import contextlib
 import hmac
 import http
+import re
 import secrets
 import threading
 from typing import Annotated, Any
@@ -45,6 +51,7 @@ from websockets.asyncio.client import ClientConnection
 from websockets.typing import Subprotocol
 
 from app.deps import StateDep, ws_state
+from app.scene_views import VIEW_ID, VIEWER_PATH
 from app.security import viser_csp
 
 router = APIRouter(prefix="/viser", tags=["viser"])
@@ -53,6 +60,9 @@ UPSTREAM_HOST = "127.0.0.1"
 MAX_MESSAGE_BYTES = 50 * 1024 * 1024  # viser's own limit (client renders can be large)
 _PASSED_HEADERS = ("content-type", "cache-control", "last-modified", "etag")
 _RESERVED_CLOSE_CODES = (1005, 1006, 1015)  # may be reported, never sent
+
+UNKNOWN_VIEW = 4404  # close code: the socket names no view (evicted, deleted, never made)
+_VIEW_PAGE = re.compile(r"^views/(view-[0-9a-f]{12})/(.*)$")
 
 SECRET_HEADER = "X-Vizloc-Proxy"
 PROXY_SECRET = secrets.token_urlsafe(32)  # per process: this proxy is its only holder
@@ -82,6 +92,8 @@ def install_gate() -> None:
             inner = kwargs.get("process_request")
             if _is_viser(inner):
                 kwargs["process_request"] = _gated(inner)
+                if args:
+                    args = (_tells_path(args[0]), *args[1:])
             return original(*args, **kwargs)
 
         serve.vizloc_gate = True  # type: ignore[attr-defined]
@@ -102,6 +114,20 @@ def _gated(inner: Any) -> Any:
 
     gate.__qualname__ = f"vizloc_gate({inner.__qualname__})"
     return gate
+
+
+def _tells_path(handler: Any) -> Any:
+    """viser's socket handler, run with :data:`app.scene_views.VIEWER_PATH` set to the path
+    the socket was opened at (viser's connect callbacks run in the handler's context)."""
+
+    async def bound(connection: Any) -> None:
+        token = VIEWER_PATH.set(connection.request.path if connection.request else None)
+        try:
+            await handler(connection)
+        finally:
+            VIEWER_PATH.reset(token)
+
+    return bound
 
 
 def _viser_port(state: StateDep) -> int:
@@ -129,6 +155,9 @@ async def viser_file(
     """A file of viser's web client (``/viser/`` is its page), fetched from viser on loopback."""
     if any(part in ("..", ".") for part in path.replace("\\", "/").split("/")):
         raise HTTPException(404, f"{path!r}: not a file of the viser client")
+    view = _VIEW_PAGE.match(path)
+    if view is not None:  # a view's page: viser's own client, its socket at /viser/views/<id>
+        path = view.group(2)
     url = httpx.URL(scheme="http", host=UPSTREAM_HOST, port=_viser_port(state), path="/" + path)
     # plain HTTP to loopback: no certificates to load (~80 ms a client), no HTTP_PROXY detour
     async with httpx.AsyncClient(timeout=30, verify=False, trust_env=False) as client:
@@ -153,7 +182,28 @@ async def viser_file(
 @router.websocket("")
 @router.websocket("/")
 async def viser_socket(websocket: WebSocket) -> None:
-    """Relay the viser client's WebSocket to viser's loopback port, both ways."""
+    """Relay a viser client's WebSocket to viser's loopback port, both ways (a client bound to
+    no view: it sees the server-wide scene only)."""
+    await _relay_to(websocket, "/")
+
+
+@router.websocket("/views/{view_id}")
+async def viser_view_socket(websocket: WebSocket, view_id: str) -> None:
+    """Relay the socket of the viser client of view ``view_id`` to viser at ``/views/<id>``,
+    where the view registry binds the client to the view (:mod:`app.scene_views`)."""
+    state = ws_state(websocket)
+    if (
+        VIEW_ID.match(view_id) is None
+        or state.presenter is None
+        or state.presenter.views.get(view_id) is None
+    ):
+        await websocket.accept()  # so the client reads why: the view is gone
+        await websocket.close(code=UNKNOWN_VIEW, reason=f"no 3-D view {view_id[:40]}")
+        return
+    await _relay_to(websocket, f"/views/{view_id}")
+
+
+async def _relay_to(websocket: WebSocket, upstream_path: str) -> None:
     state = ws_state(websocket)
     if state.presenter is None:
         await websocket.close(code=1011, reason="the 3-D view is disabled")
@@ -161,7 +211,7 @@ async def viser_socket(websocket: WebSocket) -> None:
     offered = [Subprotocol(p) for p in websocket.scope.get("subprotocols", [])]
     try:
         upstream = await websockets.connect(
-            f"ws://{UPSTREAM_HOST}:{state.presenter.port}",
+            f"ws://{UPSTREAM_HOST}:{state.presenter.port}{upstream_path}",
             subprotocols=offered or None,
             additional_headers={SECRET_HEADER: PROXY_SECRET},
             max_size=MAX_MESSAGE_BYTES,

@@ -112,9 +112,13 @@ def test_upload_build_run_and_scrub_in_the_browser(
         expect(page.locator("#matches figure")).to_have_count(len(step["top"]))
         flag = re.compile(r"\bon\b") if step["converged"] else re.compile(r"^flag$")
         expect(page.locator("#f-converged")).to_have_class(flag)
-        # the presenter follows the cursor and the viser canvas shows something
+        # the tab's 3-D view follows the cursor and the viser canvas shows something; the
+        # camera frames the route (the follow camera would fill the view with the vehicle)
+        page.select_option(".scene-camera", "route")
+        page.wait_for_selector('body[data-scene-camera="route"]', timeout=30_000)
         page.wait_for_selector(f'body[data-scene-step="{k}"]', timeout=30_000)
-        assert api.get("/api/scene").json() == {"run_id": run_id, "step": k, "n_particles": 500}
+        view = api.get(f"/api/views/{page.locator('#viser').get_attribute('data-view')}").json()
+        assert (view["run_id"], view["step"], view["n_particles"]) == (run_id, k, 500)
         frame = page.frame_locator("#viser")
         frame.locator("canvas").first.wait_for(timeout=30_000)
         viser = page.locator("#viser").screenshot

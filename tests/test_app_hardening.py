@@ -232,7 +232,9 @@ def test_impossible_map_parameters_are_422_naming_the_field(
 
 
 def test_a_scene_step_given_as_a_boolean_is_422(api: httpx.Client, built: dict[str, Any]) -> None:
-    r = api.put("/api/scene", json={"run_id": built["run"]["id"], "step": False})
+    r = api.put(
+        "/api/views/view-000000000000/run", json={"run_id": built["run"]["id"], "step": False}
+    )
     assert r.status_code == 422 and _loc(r.json()["detail"])[-1] == "step"
 
 

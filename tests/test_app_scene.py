@@ -175,8 +175,9 @@ def test_api_reports_the_port_viser_actually_took(tmp_path: Path) -> None:
             gate = {SECRET_HEADER: PROXY_SECRET}  # viser's port answers only the /viser proxy
             page = httpx.get(f"http://127.0.0.1:{port}/", timeout=10, headers=gate)
             assert page.status_code == 200 and "<html" in page.text.lower()
-            scene = api.put("/api/scene", json={"run_id": "run-nope", "step": 0})
-            assert scene.status_code == 404
+            view = api.post("/api/views").json()
+            scene = api.put(f"/api/views/{view['id']}/run", json={"run_id": "run-nope", "step": 0})
+            assert scene.status_code == 404 and "run-nope" in scene.text
     finally:
         busy.close()
 

@@ -210,7 +210,7 @@ def test_two_host_headers_are_refused(server: LiveServer) -> None:
     [
         ("POST", "/api/runs/run-x/cancel"),
         ("POST", "/api/sources?filename=x.mp4"),
-        ("PUT", "/api/scene"),
+        ("PUT", "/api/views/view-000000000000/run"),
         ("DELETE", "/api/sources/src-x"),
         ("POST", "/api/maps"),
     ],

@@ -57,7 +57,7 @@ async (target) => {
     body, headers: type ? { "Content-Type": type } : undefined });
   await attempt("cancel", async () => (await fetch(`${target.base}/api/runs/${target.run}/cancel`, opts("POST"))).type);
   await attempt("upload", async () => (await fetch(`${target.base}/api/sources?filename=x.mp4`, opts("POST", "garbage", "text/plain"))).type);
-  await attempt("scene", async () => (await fetch(`${target.base}/api/scene`, { method: "PUT", credentials: "include", body: JSON.stringify({run_id: target.run, step: 0}) })).status);
+  await attempt("scene", async () => (await fetch(`${target.base}/api/views/view-000000000000/run`, { method: "PUT", credentials: "include", body: JSON.stringify({run_id: target.run, step: 0}) })).status);
   await attempt("delete", async () => (await fetch(`${target.base}/api/sources/${target.source}`, { method: "DELETE", credentials: "include" })).status);
   await attempt("token_post", async () => (await fetch(`${target.base}/api/runs/${target.run}/cancel?token=${target.guess}`, opts("POST"))).type);
   await attempt("read", async () => (await (await fetch(`${target.base}/api/runs`, { credentials: "include" })).text()).slice(0, 40));
@@ -209,7 +209,7 @@ def test_a_page_of_another_origin_cannot_make_the_dashboard_do_anything(
             for key in [
                 ("POST", f"/api/runs/{run_id}/cancel"),  # fetch, then the form
                 ("POST", "/api/sources"),
-                ("OPTIONS", "/api/scene"),  # the PUT's preflight
+                ("OPTIONS", "/api/views/view-000000000000/run"),  # the PUT's preflight
                 ("OPTIONS", f"/api/sources/{query_id}"),  # the DELETE's preflight
                 ("GET", "/api/runs"),
                 ("GET", f"/api/runs/{run_id}/recording.viser"),

@@ -118,8 +118,9 @@ def test_a_slam_run_scrubs_in_the_player(
             assert non_background_fraction(page.locator(chart).screenshot()) > 0.01, chart
         # the viser view follows the cursor and shows the grid and the layers
         page.wait_for_selector(f'body[data-scene-step="{k}"]', timeout=30_000)
-        scene = api.get("/api/scene").json()
-        assert scene == {"run_id": run_id, "step": k, "n_particles": 20}
+        view_id = page.locator("#slam-viser").get_attribute("data-view")
+        scene = api.get(f"/api/views/{view_id}").json()
+        assert (scene["run_id"], scene["step"], scene["n_particles"]) == (run_id, k, 20)
         page.frame_locator("#slam-viser").locator("canvas").first.wait_for(timeout=30_000)
         png_k = _viser_shot(page, lambda png: non_background_fraction(png) > 0.05)
         (ARTIFACTS / f"slam-viser-step{k}.png").write_bytes(png_k)
@@ -132,7 +133,7 @@ def test_a_slam_run_scrubs_in_the_player(
         assert changed_fraction(png_0, png_k) > 0.01, "the 3-D view did not follow the cursor"
         # the 3-D view and the recording go through the app's /viser/ proxy (viser stays on
         # loopback, behind the same token), never viser's own port
-        assert page.locator("#slam-viser").get_attribute("src") == "/viser/"
+        assert page.locator("#slam-viser").get_attribute("src") == f"/viser/views/{view_id}/"
         link = page.locator("#export-viser").get_attribute("href")
         assert link is not None and link.startswith(f"{server.url}/viser/?playbackPath=")
         rec = api.get(f"/api/runs/{run_id}/recording.viser", timeout=120)

@@ -307,7 +307,7 @@ def test_hostile_track_files_are_refused_naming_file_and_line(
             {"json": {"map_id": "m", "query_id": "q", "particles": 5}},
             "particles",
         ),
-        ("put", "/api/scene", {"json": {"run_id": "r", "step": -1}}, "step"),
+        ("put", "/api/views/view-000000000000/run", {"json": {"run_id": "r", "step": -1}}, "step"),
     ],
 )
 def test_invalid_parameters_are_422_naming_the_field(

@@ -14,7 +14,7 @@ never branch on the kind. An adapter provides (:class:`KindAdapter`):
 * ``series(state, row, store)``: the per-step arrays of ``GET …/series`` (empty ones before
   the first step), the names of a live step's values;
 * ``summary(k, rec)``: one step of the live feed (``summary_fields``: the arrays it reads);
-* ``show(presenter, state, row, store, k)`` and ``record(state, row, store, path)``: the viser
+* ``show(view, state, row, store, k)`` (a tab's viewport, or the server's scene) and ``record(state, row, store, path)``: the viser
   layers of a step, a ``.viser`` recording;
 * ``panels``: the run player's panels for the kind (the front end asks ``GET …/panels``);
 * ``headline(row)``: what the run is on and its result in a few words (the runs table);
@@ -36,7 +36,7 @@ from fastapi import APIRouter, HTTPException
 from pydantic import BaseModel
 
 from app.kinds import slam, visual
-from app.scene import Presenter, Shown
+from app.scene import SceneView, Shown
 from app.state import AppState
 from vizloc.run.kinds import Record, RunKind
 from vizloc.run.store import RunStore
@@ -79,7 +79,7 @@ class KindAdapter(Protocol):
     def summary(self, k: int, rec: Record) -> dict[str, Any]: ...
 
     def show(
-        self, presenter: Presenter, state: AppState, row: dict[str, Any], store: RunStore, k: int
+        self, view: SceneView, state: AppState, row: dict[str, Any], store: RunStore, k: int
     ) -> Shown: ...
 
     def record(self, state: AppState, row: dict[str, Any], store: RunStore, path: Path) -> None: ...

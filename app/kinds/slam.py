@@ -29,7 +29,7 @@ from fastapi.responses import FileResponse
 from pydantic import BaseModel
 
 from app.deps import RunRow, StateDep, not_found
-from app.scene import Presenter, Shown
+from app.scene import SceneView, Shown
 from app.scene_slam import record_slam_run, show_slam
 from app.schemas import SlamRunCreate, SlamStepOut
 from app.state import AppState
@@ -259,9 +259,9 @@ class SlamAdapter:
         return slam_summary(k, rec)
 
     def show(
-        self, presenter: Presenter, state: AppState, row: dict[str, Any], store: RunStore, k: int
+        self, view: SceneView, state: AppState, row: dict[str, Any], store: RunStore, k: int
     ) -> Shown:
-        return show_slam(presenter, row["id"], store, k, row["total"] or len(store))
+        return show_slam(view, row["id"], store, k, row["total"] or len(store))
 
     def record(self, state: AppState, row: dict[str, Any], store: RunStore, path: Path) -> None:
         record_slam_run(store, path)

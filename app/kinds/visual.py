@@ -21,8 +21,8 @@ from fastapi.responses import FileResponse
 from pydantic import BaseModel
 
 from app.deps import RunRow, StateDep, not_found, validated
-from app.frames import jpeg_of_frame
-from app.scene import Presenter, Shown
+from app.frames import jpeg_of_frame, rgb_frame
+from app.scene import SceneView, Shown
 from app.scene_route import record_run, show_route
 from app.schemas import RunCreate
 from app.state import AppState
@@ -35,6 +35,8 @@ from vizloc.run.driver import FINAL_STATUSES
 from vizloc.run.kinds import Record, RunKind
 from vizloc.run.metrics import read_series
 from vizloc.run.store import RunStore
+
+QUERY_FRUSTUM_PX = 192  # width of the query frame the 3-D view's query frustum shows
 
 router = APIRouter(prefix="/api/runs", tags=["steps"])
 _VISUAL_ONLY: dict[int | str, dict[str, Any]] = {
@@ -292,11 +294,16 @@ class VisualAdapter:
         return out
 
     def show(
-        self, presenter: Presenter, state: AppState, row: dict[str, Any], store: RunStore, k: int
+        self, view: SceneView, state: AppState, row: dict[str, Any], store: RunStore, k: int
     ) -> Shown:
         kmap = state.kmap(row["map_id"])
         capacity = row["total"] or len(store)
-        return show_route(presenter, row["id"], row["map_id"], kmap, store, k, capacity)
+        src = state.catalog.get_source(row["query_id"])
+
+        def query_image(frame: int) -> np.ndarray | None:
+            return None if src is None else rgb_frame(state, src, frame, QUERY_FRUSTUM_PX)
+
+        return show_route(view, row["id"], row["map_id"], kmap, store, k, capacity, query_image)
 
     def record(self, state: AppState, row: dict[str, Any], store: RunStore, path: Path) -> None:
         record_run(state.kmap(row["map_id"]), store, path)

@@ -17,7 +17,8 @@ from typing import Annotated, Any
 from fastapi import APIRouter, HTTPException, Query
 from fastapi.concurrency import run_in_threadpool
 
-from app.deps import StateDep, not_found
+from app.deps import StateDep, comparable_runs
+from app.scene_compare import run_color
 from app.state import AppState
 from vizloc.configs import flat
 from vizloc.run.compare import differing, divergence
@@ -32,20 +33,9 @@ def _finite(values: Any) -> list[float | None]:
 
 
 def compare_runs(state: AppState, ids: list[str]) -> dict[str, Any]:
-    rows = []
-    for rid in ids:
-        row = state.run_info(rid)
-        if row is None:
-            raise not_found("run", rid)
-        rows.append(row)
-    kinds = {r["kind"] for r in rows}
-    inputs = {r["query_id"] for r in rows}
-    if len(kinds) > 1 or len(inputs) > 1:
-        raise HTTPException(
-            422, "runs: only runs of one kind over one input can be compared "
-            f"(kinds {sorted(kinds)}, inputs {sorted(inputs)})",
-        )  # fmt: skip
-    tracks, configs, out_runs = [], [], []
+    rows = comparable_runs(state, ids)
+    tracks, configs = [], []
+    out_runs: list[dict[str, Any]] = []
     for row in rows:
         store = state.store(row["id"])
         if store is None or len(store) == 0:
@@ -65,6 +55,7 @@ def compare_runs(state: AppState, ids: list[str]) -> dict[str, Any]:
                 "fork_step": row.get("fork_step"),
                 "seed": row["seed"],
                 "metrics": metrics,
+                "color": run_color(len(out_runs)),  # the run's colour in 2-D and in 3-D
             }
         )
     keys = differing(configs)

@@ -2,16 +2,18 @@
 // (GET /api/compare): per run its error, estimate and localized flag by input, the parameters
 // in which they differ, and the divergence marks of each run against the first (where their
 // estimates part, where only one of the two is within tolerance). Clicking a mark or a chart
-// moves the cursor; the URL keeps it.
+// moves the cursor; the URL keeps it. The 3-D view (scene_view.js) draws every run's trail.
 import { api, el, fmt } from "./api.js";
 import { stepAt, timeSeries } from "./charts.js";
+import { attach as attachScene } from "./scene_view.js";
 
 const $ = (sel) => document.querySelector(sel);
-const COLORS = ["#d92d20", "#2563eb", "#067647", "#f79009", "#7a5af8", "#0e9384", "#c11574", "#475467"];
 const MAX_MARKS = 5; // stretches shown per run and pair
 const params = new URLSearchParams(location.search);
 const ids = (params.get("runs") || "").split(",").filter(Boolean);
-const state = { data: null, inputs: [], index: new Map(), cursor: 0 };
+const state = { data: null, inputs: [], index: new Map(), cursor: 0, scene: null };
+// a run's colour, the same in the charts, on the map and in the 3-D view (the server's palette)
+const color = (i) => state.data.runs[i].color;
 
 // Every run's values on the common timeline of inputs (null where a run has no step there).
 function aligned(runId, values) {
@@ -23,13 +25,13 @@ function aligned(runId, values) {
 
 function draw() {
   const d = state.data;
-  const lines = (f) => d.runs.map((r, i) => ({ values: aligned(r.id, f(d.series[r.id])), color: COLORS[i % COLORS.length] }));
+  const lines = (f) => d.runs.map((r, i) => ({ values: aligned(r.id, f(d.series[r.id])), color: color(i) }));
   timeSeries($("#chart-error"), lines((s) => s.error), state.cursor);
   timeSeries($("#chart-position"), lines((s) => s.position[0]), state.cursor);
   timeSeries($("#chart-ess"), lines((s) => s.ess), state.cursor);
   const bars = d.runs.map((r, i) => ({
     values: aligned(r.id, d.series[r.id].localized.map((on) => (on ? d.runs.length - i : null))),
-    color: COLORS[i % COLORS.length],
+    color: color(i),
   }));
   timeSeries($("#chart-state"), bars, state.cursor);
 }
@@ -73,11 +75,11 @@ function drawMap() {
   d.runs.forEach((r, i) => {
     const s = d.series[r.id];
     const upto = s.align.filter((a) => a <= input).length;
-    const color = COLORS[i % COLORS.length];
-    path(s.xy_m[0], s.xy_m[1], upto, color, 2, []);
+    const c = color(i);
+    path(s.xy_m[0], s.xy_m[1], upto, c, 2, []);
     const k = upto - 1;
     if (k >= 0 && s.xy_m[0][k] !== null) {
-      ctx.fillStyle = color;
+      ctx.fillStyle = c;
       ctx.beginPath(); ctx.arc(px(s.xy_m[0][k]), py(s.xy_m[1][k]), 5, 0, 2 * Math.PI); ctx.fill();
     }
   });
@@ -93,7 +95,7 @@ function showCursor() {
     const k = s.align.indexOf(input);
     const pos = k < 0 ? null : s.position.map((c) => fmt(c[k], 2)).join(", ");
     return el("tr", { "data-run": r.id },
-      el("td", {}, el("i", { class: "swatch", style: `background:${COLORS[i % COLORS.length]}` }), r.name || r.id),
+      el("td", {}, el("i", { class: "swatch", style: `background:${color(i)}` }), r.name || r.id),
       el("td", {}, k < 0 ? "–" : String(k)), el("td", {}, pos ?? "–"),
       el("td", {}, k < 0 ? "–" : fmt(s.error[k], 2)),
       el("td", {}, k < 0 ? "–" : s.localized[k] ? "localized" : "not localized"),
@@ -102,6 +104,21 @@ function showCursor() {
   document.body.dataset.cursor = String(input);
   draw();
   drawMap();
+  if (state.scene) state.scene.compare(ids, input);
+}
+
+// The 3-D view of the runs (one trail a run, in its colour); its legend names the runs and the
+// parameters in which they differ, as the runs table does.
+async function attach3d(config) {
+  if (!config.viser_port) { $("#compare-3d").hidden = true; return; }
+  const d = state.data;
+  state.scene = await attachScene($("#compare-viser"), { camera: "route" });
+  const note = (r) => d.differing.map((k) => `${k} = ${r.params[k]}`).join(", ");
+  state.scene.setLegend([
+    ...d.runs.map((r, i) => ({ name: r.name || r.id, color: color(i), note: note(r) })),
+    ...(d.series[d.runs[0].id].truth_xy_m[0].some((v) => v !== null) ? [{ name: "truth (first run)", color: "#12b76a" }] : []),
+    ...(d.route_xy_m ? [{ name: "mapped route", color: "#969696" }] : []),
+  ]);
 }
 
 function setCursor(i) {
@@ -129,7 +146,7 @@ function runsTable() {
   $("#runs thead").replaceChildren(el("tr", {}, el("th", {}, "run"), el("th", {}, "forked at"), el("th", {}, "status"),
     el("th", {}, "result"), ...keys.map((k) => el("th", {}, k))));
   $("#runs tbody").replaceChildren(...d.runs.map((r, i) => el("tr", { "data-run": r.id },
-    el("td", {}, el("i", { class: "swatch", style: `background:${COLORS[i % COLORS.length]}` }),
+    el("td", {}, el("i", { class: "swatch", style: `background:${color(i)}` }),
       el("a", { href: `run.html?run=${encodeURIComponent(r.id)}` }, r.name || r.id)),
     el("td", {}, r.parent_id ? `step ${r.fork_step} of ${r.parent_id}` : "–"),
     el("td", { class: `status-${r.status}` }, r.status), el("td", {}, metric(r)),
@@ -182,6 +199,7 @@ async function main() {
   window.addEventListener("resize", () => { draw(); drawMap(); });
   runsTable();
   marks();
+  await attach3d(await api("/api/config"));
   const want = Number(params.get("step") || state.inputs[0]);
   jumpTo(state.index.has(want) ? want : state.inputs[0]);
 }

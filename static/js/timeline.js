@@ -1,10 +1,11 @@
 // The timeline of a run player, shared by the visual player (player.js) and the PF-SLAM player
 // (slam_player.js): the scrub bar over the recorded steps with the URL as the state
 // (?run=…&step=…), play / pause at a speed, arrow keys and space, clicks on the time series,
-// the job controls (pause, resume, step), the live feed of an active run and the viser
-// presenter following the cursor. A player brings what differs: its series, panels and status.
+// the job controls (pause, resume, step), the live feed of an active run and the tab's own
+// 3-D view following the cursor (scene_view.js). A player brings what differs: its series, panels and status.
 import { api } from "./api.js";
 import { stepAt } from "./charts.js";
+import { attach as attachScene } from "./scene_view.js";
 
 const $ = (sel) => document.querySelector(sel);
 const BASE_RATE = 8; // steps per second at 1×
@@ -12,7 +13,7 @@ const BASE_RATE = 8; // steps per second at 1×
 // The cursor's part of a player's state: the step in the URL, nothing playing or in flight.
 export function timelineState() {
   const step = new URLSearchParams(location.search).get("step");
-  return { cursor: Number(step || 0), shown: null, loading: false, playing: null, sceneBusy: false, sceneWanted: null };
+  return { cursor: Number(step || 0), shown: null, loading: false, playing: null, scene: null };
 }
 
 // A timeline over ``state`` (timelineState() plus ``run``, ``series`` with a ``step`` array,
@@ -70,23 +71,9 @@ export function createTimeline(state, runId, opts) {
     loadStep();
   }
 
-  // Ask the presenter to show the cursor step (one request in flight; the latest wins).
-  async function syncScene() {
-    state.sceneWanted = state.cursor;
-    if (state.sceneBusy || !state.viserPort) return;
-    state.sceneBusy = true;
-    try {
-      while (state.sceneWanted !== null) {
-        const k = state.sceneWanted;
-        state.sceneWanted = null;
-        await api("/api/scene", { method: "PUT", json: { run_id: runId, step: k } });
-        document.body.dataset.sceneStep = String(k);
-      }
-    } catch (e) {
-      console.warn("scene", e);
-    } finally {
-      state.sceneBusy = false;
-    }
+  // This tab's 3-D view shows the cursor step (scene_view.js: one request in flight, the latest wins).
+  function syncScene() {
+    if (state.scene) state.scene.show(state.cursor);
   }
 
   function play(on) {
@@ -158,15 +145,15 @@ export function createTimeline(state, runId, opts) {
   }
 
   // What every player does first with the run (GET /api/runs/{id}) and the server's config:
-  // the statuses, the controls, the series, the status line, the embedded viser client (viser
-  // stays on loopback: the app proxies its client and socket at /viser/, same origin and token).
+  // the statuses, the controls, the series, the status line, this tab's 3-D view (viser stays
+  // on loopback: the app proxies its client and socket at /viser/, same origin and token).
   async function begin(run, config, viserFrame) {
     final.push(...config.final_statuses);
     wire();
     state.series = await api(`/api/runs/${runId}/series`);
     state.viserPort = config.viser_port;
     setStatus(run);
-    if (config.viser_port) $(viserFrame).src = "/viser/";
+    if (config.viser_port) state.scene = await attachScene($(viserFrame), { runId });
     start();
   }
 
