@@ -62,7 +62,7 @@ def create_app(settings: Settings | None = None, demo_drive: Path | None = None)
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         state = AppState(settings)
         if settings.viser:
-            from app.scene import Presenter
+            from app.scene_views import Presenter
 
             viser_proxy.install_gate()  # viser's port answers only the /viser proxy
             # views beyond the sockets: a tab reloading, a view made before its socket opens

@@ -1,4 +1,5 @@
-"""The viser presenter: a viewport that shows one run's layers at one step. A view, no algorithm.
+"""What the 3-D scenes share: a viewport that shows one run's layers at one step. A view, no
+algorithm.
 
 A run kind draws itself through a *layers* object (:class:`Layers`: the visual route layers of
 :mod:`app.scene_route`, the SLAM layers of :mod:`app.scene_slam`), chosen by the kind's
@@ -7,15 +8,14 @@ key (another map, another SLAM run) clears the scene and makes new layers; showi
 step only changes properties. The helpers here (particle colours, trail segments, poses) are
 shared by every kind's layers. Positions are local metres (x east, y north, z up).
 
-Each browser tab has a view of its own (:mod:`app.scene_views`): its run, its step and its
-camera, drawn in its own viser client's scene; the server-wide scene is only drawn for
-recordings (:func:`record_steps`).
+Each browser tab has a view of its own (:mod:`app.scene_views`, with the presenter that owns
+the viser server): its run, its step and its camera, drawn in its own viser client's scene; a
+server-wide scene is only drawn for recordings (:func:`record_steps`, on a private server).
 """
 
 from __future__ import annotations
 
 import socket
-import threading
 from collections.abc import Callable
 from contextlib import AbstractContextManager
 from dataclasses import dataclass
@@ -173,39 +173,9 @@ class Viewport:
         return self.shown
 
 
-class Presenter:
-    """Owns a :class:`viser.ViserServer`: its server-wide scene (recordings) and the views,
-    one per browser tab, each drawn in its own client's scene (:mod:`app.scene_views`)."""
-
-    def __init__(self, host: str, port: int, max_views: int = 32) -> None:
-        from app.scene_views import ViewRegistry  # the registry draws through Viewports
-
-        self.server = viser.ViserServer(host=host, port=port, verbose=False)
-        self.server.gui.configure_theme(
-            show_share_button=False, show_logo=False, control_width="small"
-        )
-        self.server.scene.set_up_direction("+z")
-        self._lock = threading.Lock()
-        self.viewport = Viewport(self.server)
-        self.views = ViewRegistry(self.server, max_views)
-
-    @property
-    def port(self) -> int:
-        """The port viser actually listens on (it moves off a busy one)."""
-        return int(self.server.get_port())
-
-    def shown(self) -> Shown:
-        with self._lock:
-            return self.viewport.shown
-
-    @property
-    def layers(self) -> Layers | None:
-        """The layers of what the server-wide scene shows (None before the first step)."""
-        return self.viewport.layers
-
-    def stop(self) -> None:
-        self.views.close()
-        self.server.stop()
+class SceneView(Protocol):
+    """What a kind's layers are shown through: a tab's :class:`Viewport`, or the presenter's
+    server-wide scene (:class:`app.scene_views.Presenter`)."""
 
     def show(
         self,
@@ -215,18 +185,7 @@ class Presenter:
         store: RunStore,
         k: int,
         capacity: int,
-    ) -> Shown:
-        """Show step ``k`` in the server-wide scene (:meth:`Viewport.show`); new layers set
-        the initial camera to frame the run."""
-        with self._lock:
-            shown = self.viewport.show(key, make_layers, run_id, store, k, capacity)
-            if self.viewport.fresh and self.viewport.layers is not None:
-                cam = self.server.initial_camera
-                cam.position, cam.look_at = self.viewport.layers.focus().overview
-            return shown
-
-
-SceneView = Presenter | Viewport  # what a kind's layers are shown through
+    ) -> Shown: ...
 
 
 def free_port() -> int:
@@ -236,28 +195,41 @@ def free_port() -> int:
         return int(sock.getsockname()[1])
 
 
+def new_server(host: str, port: int) -> viser.ViserServer:
+    """A viser server as the dashboard uses it: no share button or logo, z up."""
+    server = viser.ViserServer(host=host, port=port, verbose=False)
+    server.gui.configure_theme(show_share_button=False, show_logo=False, control_width="small")
+    server.scene.set_up_direction("+z")
+    return server
+
+
 def record_steps(
-    n: int, show: Callable[[Presenter, int], None], out_path: Path, fps: float, max_frames: int
+    n: int, show: Callable[[SceneView, int], None], out_path: Path, fps: float, max_frames: int
 ) -> int:
-    """Write a ``.viser`` recording of the ``n`` steps a ``show(presenter, k)`` draws.
+    """Write a ``.viser`` recording of the ``n`` steps a ``show(view, k)`` draws.
 
     A private viser server on a free loopback port replays the steps (at most ``max_frames``,
-    evenly chosen) through a :class:`Presenter`, ``1 / fps`` seconds apart, so the live view is
-    left alone. Returns the number of frames recorded; the file is written atomically.
+    evenly chosen) into its server-wide scene (a :class:`Viewport`), ``1 / fps`` seconds apart,
+    so the live views are left alone; its initial camera frames the run. Returns the number of
+    frames recorded; the file is written atomically.
     """
     if n == 0:
         raise ValueError("the run has no steps to record")
     steps = np.unique(np.linspace(0, n - 1, min(n, max_frames)).round().astype(int))
-    p = Presenter("127.0.0.1", free_port())
+    server = new_server("127.0.0.1", free_port())
     try:
-        show(p, int(steps[0]))
-        serializer = p.server.get_scene_serializer()
+        view = Viewport(server)
+        show(view, int(steps[0]))
+        if view.layers is not None:
+            cam = server.initial_camera
+            cam.position, cam.look_at = view.layers.focus().overview
+        serializer = server.get_scene_serializer()
         for k in steps:
-            show(p, int(k))
+            show(view, int(k))
             serializer.insert_sleep(1.0 / fps)
         data = serializer.serialize()
     finally:
-        p.stop()
+        server.stop()
     tmp = out_path.with_name(f".{out_path.name}.partial")
     tmp.write_bytes(data)
     tmp.replace(out_path)

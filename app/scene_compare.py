@@ -7,7 +7,9 @@ at its estimate there, in the run's colour (:data:`RUN_COLORS`, the colours of
 ``GET /api/compare`` too). The cursor is an *input* (query frame, scan index): a run shows its
 last step at or before it, so runs that skipped inputs stay aligned.
 
-Trails are fixed buffers sent once per comparison; moving the cursor collapses the segments
+Where runs agree, their trails lie on one another: each run's trail is drawn thinner and a
+little higher than the one before, so all colours show. Trails are fixed buffers sent once per
+comparison; moving the cursor collapses the segments
 after each run's step (:func:`app.scene.collapsed`), a property update. Positions are local
 metres (x east, y north, z up), from :func:`vizloc.run.kinds.track_of`.
 """
@@ -47,6 +49,8 @@ TRUTH_RGB = (18, 183, 106)
 ROUTE_RGB = (150, 150, 150)
 TRAIL_Z_M = 0.25  # each run a little higher than the one before, so equal trails stay visible
 TRAIL_STEP_Z_M = 0.05
+TRAIL_PX = 3.0  # the last run's trail width; each run before it TRAIL_STEP_PX wider
+TRAIL_STEP_PX = 3.0
 
 
 def run_color(i: int) -> str:
@@ -115,9 +119,12 @@ class CompareLayers:
         self._marks: list[viser.IcosphereHandle] = []
         for i, full in enumerate(self._full):
             rgb = _rgb(run_color(i))
+            # where runs agree their trails lie on one another: the first thickest, each next
+            # one thinner and higher, so every colour shows as a stripe
+            width = TRAIL_PX + TRAIL_STEP_PX * (len(tracks) - 1 - i)
             self._trails.append(
                 scene.add_line_segments(
-                    f"/compare/run{i}/trail", full, rgb, thickness=4.0, thickness_units="screen"
+                    f"/compare/run{i}/trail", full, rgb, thickness=width, thickness_units="screen"
                 )
             )
             self._marks.append(

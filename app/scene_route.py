@@ -3,9 +3,11 @@
 Static layers are sent once per map (the route polyline, key-frame positions, key-frame camera
 frustums with their thumbnails, at most ``MAX_FRUSTUMS``) or once per run
 (the trail buffers); per step only properties change: the particle cloud's points and colours
-(coloured by normalised weight, dark blue → yellow), the estimate's pose, the trails, and the
-blue best-match frustum moved onto the step's best key frame, and the belief heat line on the
-ground: the route cut into ``B`` cells of arc length (sent once per map as line segments), each
+(coloured by normalised weight, dark blue → yellow), the estimate's pose with a vehicle box,
+the trails, the red query frustum on the vehicle textured with the step's query frame
+(``query_image``), the blue best-match frustum moved onto the step's best key frame and
+textured with its thumbnail (both images sent only when they change), and the belief heat
+line on the ground: the route cut into ``B`` cells of arc length (sent once per map as line segments), each
 coloured per step by the particles' normalised weight in it (dark → red → yellow).
 
 A trail is a fixed buffer of ``capacity`` segments (the run's step count); showing step k
@@ -27,7 +29,6 @@ from app.scene import (
     WEIGHT_LEGEND,
     Focus,
     LegendEntry,
-    Presenter,
     SceneTarget,
     SceneView,
     Shown,
@@ -440,7 +441,7 @@ def record_run(
     at most ``max_frames`` evenly chosen steps (:func:`record_steps`)."""
     n = len(store)
 
-    def show(p: Presenter, k: int) -> None:
+    def show(p: SceneView, k: int) -> None:
         show_route(p, "recording", "recording", kmap, store, k, n)
 
     return record_steps(n, show, out_path, fps, max_frames)

@@ -9,7 +9,8 @@
   per step, sent once per run; showing step k collapses the segments after k onto point k. The
   SLAM trail is the trajectory as known at step k: the corrected poses of the last loop closure
   at or before k (``corrected_poses``), then the estimates after it;
-* the current scan rays from the estimate to each beam's return (cyan), and the estimate's frame.
+* the current scan rays from the estimate to each beam's return (cyan), and the estimate's frame
+  with the robot (a red box) on it.
 
 Positions are map-frame metres (the first scan at the origin), z up. The grid image's rows are
 north up (:func:`vizloc.slam.grid.probability_image`), which is the image's +y in viser.
@@ -28,7 +29,6 @@ from app.scene import (
     WEIGHT_LEGEND,
     Focus,
     LegendEntry,
-    Presenter,
     SceneTarget,
     SceneView,
     Shown,
@@ -309,7 +309,7 @@ def record_slam_run(
     number of frames recorded."""
     n = len(store)
 
-    def show(p: Presenter, k: int) -> None:
+    def show(p: SceneView, k: int) -> None:
         show_slam(p, "recording", store, k, n)
 
     return record_steps(n, show, out_path, fps, max_frames)

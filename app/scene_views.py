@@ -40,13 +40,16 @@ from typing import Any
 import numpy as np
 import viser
 
-from app.scene import Focus, LegendEntry, Shown, Viewport
+from app.scene import Focus, Layers, LegendEntry, SceneTarget, Shown, Viewport, new_server
+from vizloc.run.store import RunStore
 
 VIEW_ID = re.compile(r"^view-[0-9a-f]{12}$")
 CAMERA_MODES = ("follow", "north", "route", "free")
 FOLLOW_BEHIND = 3.0  # vehicle sizes behind the estimate (follow camera)
-FOLLOW_UP = 0.5  # height over the distance behind
-LOOK_AHEAD = 0.5  # the follow camera looks this share of the distance ahead of the estimate
+FOLLOW_UP = (
+    1.0  # height over the distance behind (45° down: over the key frames standing along the route)
+)
+LOOK_AHEAD = 0.3  # the follow camera looks this share of the distance ahead of the estimate
 NORTH_UP = 10.0  # vehicle sizes above the estimate (north-up camera)
 
 # The path viser's socket handler was reached at, e.g. ``/views/view-0123456789ab``: set by the
@@ -265,3 +268,50 @@ class ViewRegistry:
     def _release(view: View) -> None:
         with view.lock:
             view.client, view.viewport, view.draw = None, None, None
+
+
+class Presenter:
+    """Owns a :class:`viser.ViserServer`: its server-wide scene (recordings) and the views,
+    one per browser tab, each drawn in its own client's scene (:mod:`app.scene_views`)."""
+
+    def __init__(self, host: str, port: int, max_views: int = 32) -> None:
+        self.server = new_server(host, port)
+        self._lock = threading.Lock()
+        self.viewport = Viewport(self.server)
+        self.views = ViewRegistry(self.server, max_views)
+
+    @property
+    def port(self) -> int:
+        """The port viser actually listens on (it moves off a busy one)."""
+        return int(self.server.get_port())
+
+    def shown(self) -> Shown:
+        with self._lock:
+            return self.viewport.shown
+
+    @property
+    def layers(self) -> Layers | None:
+        """The layers of what the server-wide scene shows (None before the first step)."""
+        return self.viewport.layers
+
+    def stop(self) -> None:
+        self.views.close()
+        self.server.stop()
+
+    def show(
+        self,
+        key: str,
+        make_layers: Callable[[SceneTarget], Layers],
+        run_id: str,
+        store: RunStore,
+        k: int,
+        capacity: int,
+    ) -> Shown:
+        """Show step ``k`` in the server-wide scene (:meth:`Viewport.show`); new layers set
+        the initial camera to frame the run."""
+        with self._lock:
+            shown = self.viewport.show(key, make_layers, run_id, store, k, capacity)
+            if self.viewport.fresh and self.viewport.layers is not None:
+                cam = self.server.initial_camera
+                cam.position, cam.look_at = self.viewport.layers.focus().overview
+            return shown

@@ -11,7 +11,8 @@ variable                 default         meaning
 ``VIZLOC_MAX_JOBS``      ``2``           map builds and runs computing at once
 ``VIZLOC_MAX_UPLOAD_MB`` ``65536``       largest accepted upload
 ``VIZLOC_TOKEN``         (none)          access token; off loopback one is generated if unset
-``VIZLOC_MAX_VIEWERS``   ``16``          open 3-D views (``/viser`` sockets); the oldest goes
+``VIZLOC_MAX_VIEWERS``   ``16``          open 3-D views (``/viser`` sockets); the oldest goes;
+                                         twice as many views are kept (app.scene_views)
 ``VIZLOC_MAX_LIVE``      ``64``          open live sockets of runs; the oldest goes
 ``VIZLOC_ALLOWED_HOSTS`` (none)          more names the ``Host`` header may carry, comma-
                                          separated (``dash.lan,.vpn.example``: a leading dot

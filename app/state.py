@@ -37,7 +37,7 @@ from vizloc.run.folder import STORE_DIR
 from vizloc.run.store import RunStore, StoreCorrupt
 
 if TYPE_CHECKING:
-    from app.scene import Presenter
+    from app.scene_views import Presenter
 
 
 MAX_OPEN_STORES = 64  # read-only run stores kept open (2 descriptors each)

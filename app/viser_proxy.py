@@ -1,6 +1,6 @@
 """``/viser/``: the viser 3-D view through the app's own origin (and so behind its token).
 
-viser always listens on loopback (:class:`app.scene.Presenter`); the page's iframe loads
+viser always listens on loopback (:class:`app.scene_views.Presenter`); the page's iframe loads
 ``/viser/`` from the app instead of viser's port. viser's client builds its WebSocket URL
 from the page it was loaded from (``getDefaultServerFromUrl`` in viser's ``client/src/App.tsx``:
 the URL with ``http`` → ``ws``, the query and a trailing ``/`` cut off), so a client served at

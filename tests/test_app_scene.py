@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import viser.transforms
 
-from app.scene import Presenter, camera_wxyz, weight_colors
+from app.scene import camera_wxyz, weight_colors
 from app.scene_route import (
     PARTICLE_Z_M,
     belief_edges,
@@ -21,6 +21,7 @@ from app.scene_route import (
     record_run,
     show_route,
 )
+from app.scene_views import Presenter
 from app.settings import Settings
 from app.testing import LiveServer, free_port
 from app.viser_proxy import PROXY_SECRET, SECRET_HEADER

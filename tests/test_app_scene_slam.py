@@ -12,8 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.scene import Presenter, weight_colors
+from app.scene import weight_colors
 from app.scene_slam import PARTICLE_Z_M, grid_texture, show_slam
+from app.scene_views import Presenter
 from app.testing import free_port
 from vizloc.run.store import RunStore
 from vizloc.slam.grid import probability_image

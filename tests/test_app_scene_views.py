@@ -21,9 +21,9 @@ import pytest
 import viser
 import websockets
 
-from app.scene import Focus, Presenter, Viewport
+from app.scene import Focus, Viewport
 from app.scene_route import RouteLayers, show_route
-from app.scene_views import CAMERA_MODES, camera_pose, view_of_path
+from app.scene_views import CAMERA_MODES, Presenter, camera_pose, view_of_path
 from app.testing import free_port
 from app.viser_proxy import PROXY_SECRET, SECRET_HEADER, install_gate
 from vizloc.route.engine import LocalizeConfig

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from app.kinds.slam import slam_series, slam_step_json
-from app.scene import Presenter
 from app.scene_slam import show_slam
+from app.scene_views import Presenter
 from app.testing import free_port
 from vizloc.run.store import RunStore
 from vizloc.slam.params import config_from_mapping
