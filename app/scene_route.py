@@ -59,6 +59,7 @@ ROUTE_RGB = (90, 90, 90)
 VEHICLE_M = (4.5, 1.8, 1.5)  # length, width, height of the estimate's vehicle
 BELIEF_Z_M = 0.1  # the heat line lies just above the route (z = 0)
 BELIEF_MAX_CELLS = 400  # cells of the belief line along the route
+BELIEF_PX = 7.0  # its width on the screen
 # heat ramp from no belief to the heaviest cell, RGB stops at t = 0, 1/3, 2/3, 1
 _HEAT = np.array([[45, 45, 60], [150, 30, 110], [235, 80, 30], [255, 230, 70]], np.float64)
 _HEAT_LOW, _HEAT_HIGH = (45, 45, 60), (255, 230, 70)
@@ -190,7 +191,7 @@ class RouteLayers:
         self._add_frustums(kmap)
         lo, hi = kmap.xy_m.min(axis=0), kmap.xy_m.max(axis=0)
         extent = float(max(hi - lo).max()) if kmap.size else 10.0
-        self._add_belief(kmap, extent)
+        self._add_belief(kmap)
         self._point_size = max(0.4, extent / 120.0)
         self._map_key = key
 
@@ -236,7 +237,7 @@ class RouteLayers:
         )
         self._frustum_of = {int(k) for k in chosen}
 
-    def _add_belief(self, kmap: KeyframeMap, extent_m: float) -> None:
+    def _add_belief(self, kmap: KeyframeMap) -> None:
         """The belief heat line: one ground segment per arc-length cell, all cold until a step."""
         edges = belief_edges(kmap)
         ends = kmap.point_at(edges)  # (B + 1, 2)
@@ -248,8 +249,8 @@ class RouteLayers:
             "/run/belief",
             segments,
             colors,
-            thickness=float(np.clip(extent_m / 40.0, 1.5, 8.0)),
-            thickness_units="world",
+            thickness=BELIEF_PX,
+            thickness_units="screen",  # a world-wide band would fill a follow camera's view
         )
         self._belief_edges = edges
 
