@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 from helpers import ARTIFACTS, decode, map_and_query, settled, shot, wait_status
 from playwright.sync_api import Browser, Page, expect
+from test_app_scene_views import Client, until
 from test_app_slam import carmen_slice
 
 from app.scene_compare import CompareLayers, run_color
@@ -272,6 +273,18 @@ def test_a_view_of_the_api_is_bounded_and_bad_requests_are_refused(
     both = [runs["visual"]["id"], runs["slam"]["id"]]
     r = api.put(f"{url}/compare", json={"runs": both, "input": 0})
     assert r.status_code == 422 and "one kind over one input" in r.json()["detail"]
+    # a SLAM comparison draws the first run's grid under the trails once a client connects
+    r = api.put(f"{url}/compare", json={"runs": [runs["slam"]["id"]], "input": 30})
+    assert r.status_code == 200 and r.json()["runs"] == [runs["slam"]["id"]]
+    presenter = server.app.state.vizloc.presenter
+    client = Client(presenter.port, view["id"])
+    try:
+        until(lambda: presenter.views.get(view["id"]).describe()["drawn"])
+        layers = presenter.views.get(view["id"]).viewport.layers
+        assert isinstance(layers, CompareLayers) and len(layers._trails) == 1
+        assert [e.name for e in layers.legend()][:2] == [runs["slam"]["id"], "truth"]
+    finally:
+        client.close()
     listed = api.get("/api/views").json()
     assert listed["max_views"] == 2 * server.settings.max_viewers
     assert view["id"] in {v["id"] for v in listed["views"]}
