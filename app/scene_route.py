@@ -413,7 +413,7 @@ class RouteLayers:
 
 
 def show_route(
-    presenter: SceneView,
+    view: SceneView,
     run_id: str,
     map_key: str,
     kmap: KeyframeMap,
@@ -425,7 +425,7 @@ def show_route(
     """Show step ``k`` of the visual run ``run_id`` on the map ``map_key`` (its static layers
     are sent again only when the map changes); ``query_image(frame_index)`` is the query
     frame (RGB, small) the query frustum shows."""
-    return presenter.show(
+    return view.show(
         f"map:{map_key}",
         lambda target: RouteLayers(target, map_key, kmap, query_image),
         run_id,

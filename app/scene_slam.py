@@ -296,9 +296,9 @@ class SlamLayers:
         return out
 
 
-def show_slam(presenter: SceneView, run_id: str, store: RunStore, k: int, capacity: int) -> Shown:
+def show_slam(view: SceneView, run_id: str, store: RunStore, k: int, capacity: int) -> Shown:
     """Show step ``k`` of the SLAM run ``run_id`` (a new run clears the scene)."""
-    return presenter.show(f"slam:{run_id}", SlamLayers, run_id, store, k, capacity)
+    return view.show(f"slam:{run_id}", SlamLayers, run_id, store, k, capacity)
 
 
 def record_slam_run(
