@@ -96,7 +96,8 @@ def test_the_run_player_shows_the_3d_view_through_the_authenticated_proxy(
         assert [(c["httpOnly"], c["sameSite"]) for c in cookies] == [(True, "Strict")]
         page.wait_for_selector(f'body[data-step="{k}"]', timeout=30_000)
         page.wait_for_selector(f'body[data-scene-step="{k}"]', timeout=30_000)
-        assert page.locator("#viser").get_attribute("src") == "/viser/"
+        view_id = page.locator("#viser").get_attribute("data-view")
+        assert page.locator("#viser").get_attribute("src") == f"/viser/views/{view_id}/"
         frame = page.frame_locator("#viser")
         frame.locator("canvas").first.wait_for(timeout=30_000)
         png = settled(
@@ -109,7 +110,7 @@ def test_the_run_player_shows_the_3d_view_through_the_authenticated_proxy(
         # the viser client connected back through the app's origin, not viser's own port
         viser_port = httpx.get(f"{server.url}/api/config", headers=BEARER).json()["viser_port"]
         urls = [ws.url for ws in sockets]
-        assert f"ws://127.0.0.1:{server.settings.port}/viser" in urls, urls
+        assert f"ws://127.0.0.1:{server.settings.port}/viser/views/{view_id}" in urls, urls
         assert not any(f":{viser_port}" in u for u in urls), urls
         # the recording link plays through the proxy as well
         link = page.locator("#export-viser").get_attribute("href")
