@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import viser.transforms
 
-from app.scene import Presenter, camera_wxyz, weight_colors
+from app.scene import camera_wxyz, weight_colors
 from app.scene_route import (
     PARTICLE_Z_M,
     belief_edges,
@@ -21,6 +21,7 @@ from app.scene_route import (
     record_run,
     show_route,
 )
+from app.scene_views import Presenter
 from app.settings import Settings
 from app.testing import LiveServer, free_port
 from app.viser_proxy import PROXY_SECRET, SECRET_HEADER
@@ -175,8 +176,9 @@ def test_api_reports_the_port_viser_actually_took(tmp_path: Path) -> None:
             gate = {SECRET_HEADER: PROXY_SECRET}  # viser's port answers only the /viser proxy
             page = httpx.get(f"http://127.0.0.1:{port}/", timeout=10, headers=gate)
             assert page.status_code == 200 and "<html" in page.text.lower()
-            scene = api.put("/api/scene", json={"run_id": "run-nope", "step": 0})
-            assert scene.status_code == 404
+            view = api.post("/api/views").json()
+            scene = api.put(f"/api/views/{view['id']}/run", json={"run_id": "run-nope", "step": 0})
+            assert scene.status_code == 404 and "run-nope" in scene.text
     finally:
         busy.close()
 

@@ -30,7 +30,7 @@ from pydantic import BaseModel
 
 from app.catalog import RunRow, SourceRow
 from app.deps import RunDep, StateDep, not_found
-from app.scene import Presenter, Shown
+from app.scene import SceneView, Shown
 from app.scene_slam import record_slam_run, show_slam
 from app.schemas import SlamRunCreate, SlamStepOut
 from app.state import AppState
@@ -257,10 +257,8 @@ class SlamAdapter:
     def summary(self, k: int, rec: Record) -> dict[str, Any]:
         return slam_summary(k, rec)
 
-    def show(
-        self, presenter: Presenter, state: AppState, row: RunRow, store: RunStore, k: int
-    ) -> Shown:
-        return show_slam(presenter, row["id"], store, k, row["total"] or len(store))
+    def show(self, view: SceneView, state: AppState, row: RunRow, store: RunStore, k: int) -> Shown:
+        return show_slam(view, row["id"], store, k, row["total"] or len(store))
 
     def record(self, state: AppState, row: RunRow, store: RunStore, path: Path) -> None:
         record_slam_run(store, path)
