@@ -276,6 +276,24 @@ class PanelsOut(_Out):
     panels: list[str]
 
 
+class EventOut(_Out):
+    """One automatic bookmark of a run (:mod:`vizloc.run.events`)."""
+
+    step: int
+    kind: str = Field(
+        description="localized, lost, recovered, jump, kidnapped, error_above, "
+        "error_below or loop_closed"
+    )
+    caption: str
+
+
+class EventsOut(_Out):
+    """The bookmarks of a run's stored steps, in step order."""
+
+    steps: int = Field(description="the stored steps the events were found in")
+    events: list[EventOut]
+
+
 class ForkCreate(BaseModel):
     """A fork of a run at ``step``: the run's steps ``0 … step``, then ``params`` (nested or
     dotted keys of the run's configuration; see ``GET /api/runs/{id}/config``)."""

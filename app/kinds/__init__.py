@@ -13,6 +13,7 @@ never branch on the kind. An adapter provides (:class:`KindAdapter`):
 * ``particles_table(rec)``: ``(N, C)`` float32 rows and their column names (``particles.bin``);
 * ``series(state, row, store)``: the per-step arrays of ``GET …/series`` (empty ones before
   the first step), the names of a live step's values;
+* ``events(store)``: the run's automatic bookmarks (:mod:`vizloc.run.events`);
 * ``summary(k, rec)``: one step of the live feed (``summary_fields``: the arrays it reads);
 * ``show(presenter, state, row, store, k)`` and ``record(state, row, store, path)``: the viser
   layers of a step, a ``.viser`` recording;
@@ -38,6 +39,7 @@ from pydantic import BaseModel
 from app.kinds import slam, visual
 from app.scene import Presenter, Shown
 from app.state import AppState
+from vizloc.run.events import Event
 from vizloc.run.kinds import Record, RunKind
 from vizloc.run.store import RunStore
 
@@ -75,6 +77,8 @@ class KindAdapter(Protocol):
     def series(
         self, state: AppState, row: dict[str, Any], store: RunStore | None
     ) -> dict[str, Any]: ...
+
+    def events(self, store: RunStore) -> list[Event]: ...
 
     def summary(self, k: int, rec: Record) -> dict[str, Any]: ...
 

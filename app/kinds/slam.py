@@ -34,6 +34,7 @@ from app.scene_slam import record_slam_run, show_slam
 from app.schemas import SlamRunCreate, SlamStepOut
 from app.state import AppState
 from vizloc.errors import ConfigError
+from vizloc.run.events import Event, find_events
 from vizloc.run.kinds import Record, RunKind
 from vizloc.run.store import RunStore
 from vizloc.slam.grid import GridConfig
@@ -41,7 +42,7 @@ from vizloc.slam.params import config_from_mapping
 from vizloc.slam.pf_slam import SlamConfig
 from vizloc.slam.replay import grid_at, grid_image, known_part, scan_world
 from vizloc.slam.replay import grid_png as encode_grid_png
-from vizloc.slam.run_slam import OdometryNoise, SlamRun
+from vizloc.slam.run_slam import OdometryNoise, SlamRun, event_signals
 
 router = APIRouter(prefix="/api/runs", tags=["slam"])
 
@@ -249,6 +250,10 @@ class SlamAdapter:
         table[:, :3] = p
         table[:, 3] = rec["log_w"]
         return table, "x_m,y_m,yaw_rad,log_w"
+
+    def events(self, store: RunStore) -> list[Event]:
+        """The run's bookmarks: loop closures, the error crossing the tolerance."""
+        return find_events(event_signals(store))
 
     def series(
         self, state: AppState, row: dict[str, Any], store: RunStore | None

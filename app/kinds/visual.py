@@ -30,8 +30,9 @@ from vizloc.route.engine import LocalizeConfig
 from vizloc.route.filter import RouteFilterConfig
 from vizloc.route.keyframes import KeyframeMap
 from vizloc.route.report import REPORT_NAME, write_report
-from vizloc.route.run import VisualRun
+from vizloc.route.run import VisualRun, event_signals
 from vizloc.run.driver import FINAL_STATUSES
+from vizloc.run.events import Event, find_events
 from vizloc.run.kinds import Record, RunKind
 from vizloc.run.metrics import read_series
 from vizloc.run.store import RunStore
@@ -256,13 +257,19 @@ class VisualAdapter:
         table[:, 2] = rec["log_weights"]
         return table, "s_m,v_mps,log_w"
 
+    def events(self, store: RunStore) -> list[Event]:
+        """The run's bookmarks: localized, lost, recovered, jumps, the error crossing the
+        tolerance."""
+        return find_events(event_signals(store))
+
     def series(
         self, state: AppState, row: dict[str, Any], store: RunStore | None
     ) -> dict[str, Any]:
-        """Per-step arrays (:data:`SERIES_FLOATS`, :data:`SERIES_FLAGS`; NaN → null), the same
-        names as a live step's (:meth:`summary`)."""
+        """Per-step arrays (:data:`SERIES_FLOATS`, :data:`SERIES_FLAGS`, ``localization``;
+        NaN → null), the same names as a live step's (:meth:`summary`)."""
         if store is None or len(store) == 0:
-            empty: dict[str, Any] = {name: [] for name in (*SERIES_FLOATS, *SERIES_FLAGS)}
+            names = (*SERIES_FLOATS, *SERIES_FLAGS, "localization")
+            empty: dict[str, Any] = {name: [] for name in names}
             meta = {} if store is None else store.meta
             return {
                 "steps": 0,
@@ -276,6 +283,7 @@ class VisualAdapter:
             out[name] = _finite(series.scalars[name])
         for name in SERIES_FLAGS:
             out[name] = [bool(v) for v in series.scalars[name].tolist()]
+        out["localization"] = [str(v) or "searching" for v in series.scalars["localization"]]
         out["tolerance"] = store.meta.get("tolerance")
         return out
 
@@ -379,7 +387,14 @@ def report_html(state: StateDep, row: RunRow) -> FileResponse:
             if not path.is_file():
                 store = state.store(row["id"])
                 if store is not None and len(store):
-                    write_report(run_dir, store, json.loads(metrics.read_text(encoding="utf-8")))
+                    store.reload_meta()  # the status the job wrote when the run ended
+                    metrics_json = json.loads(metrics.read_text(encoding="utf-8"))
+                    write_report(run_dir, store, metrics_json, hide_paths=True)
     if not path.is_file():
         raise HTTPException(409, f"run {row['id']} is {row['status']}: no {REPORT_NAME} yet")
-    return FileResponse(path, media_type="text/html", filename=f"{row['id']}-{REPORT_NAME}")
+    return FileResponse(
+        path,
+        media_type="text/html",
+        filename=f"{row['id']}-{REPORT_NAME}",
+        content_disposition_type="inline",  # opened in the browser's tab, not downloaded
+    )

@@ -24,7 +24,15 @@ from app.catalog import new_id
 from app.deps import RunRow, StateDep
 from app.jobs import ForkFrom, JobError, RunSpec
 from app.kinds import adapter, adapter_of
-from app.schemas import AnyRunCreate, ForkCreate, PanelsOut, RunConfigOut, RunOut
+from app.schemas import (
+    AnyRunCreate,
+    EventOut,
+    EventsOut,
+    ForkCreate,
+    PanelsOut,
+    RunConfigOut,
+    RunOut,
+)
 from app.security import scrub_paths
 from app.state import AppState
 from vizloc.errors import ConfigError
@@ -186,6 +194,19 @@ def get_panels(row: RunRow) -> PanelsOut:
     """The run player's panels for this run's kind (the page builds itself from them)."""
     kind = adapter_of(row)
     return PanelsOut(kind=kind.name, panels=list(kind.panels))
+
+
+@router.get("/{run_id}/events", response_model=EventsOut, responses={404: {}, 409: {}})
+def get_events(state: StateDep, row: RunRow) -> EventsOut:
+    """The run's automatic bookmarks over its stored steps (a running run's grow with it):
+    where the filter localized, lost its fix and found it again, jumped, was kidnapped, where
+    the error crossed the tolerance and where a SLAM loop closed."""
+    store = state.store(row["id"])
+    if store is None or len(store) == 0:
+        return EventsOut(steps=0, events=[])
+    n = len(store)
+    events = adapter_of(row).events(store)
+    return EventsOut(steps=n, events=[EventOut(**e.as_dict()) for e in events if e.step < n])
 
 
 async def _control(state: Any, run_id: str, action: str) -> RunOut:

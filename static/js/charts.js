@@ -15,7 +15,22 @@ function setup(canvas) {
   return { ctx, w, h };
 }
 
-const PAD = { l: 42, r: 8, t: 8, b: 18 };
+export const PAD = { l: 42, r: 8, t: 8, b: 18 };
+
+// An axis value in at most 5 characters: 1980 → "1.98k", 0.5 → "0.5", 2e-5 → "2e-5".
+export function axisLabel(v) {
+  if (!Number.isFinite(v)) return "";
+  v = Number(v.toPrecision(3)); // 999.9 → 1000 → "1k"
+  const a = Math.abs(v);
+  const trim = (x) => String(Number(x.toPrecision(3)));
+  if (a === 0) return "0";
+  if (a >= 1e9) return `${trim(v / 1e9)}G`;
+  if (a >= 1e6) return `${trim(v / 1e6)}M`;
+  if (a >= 1000) return `${trim(v / 1e3)}k`;
+  if (a >= 0.01) return trim(v);
+  const [m, e] = v.toExponential(0).split("e");
+  return `${m}e${Number(e)}`;
+}
 
 function extent(arrays) {
   let lo = Infinity, hi = -Infinity;
@@ -32,8 +47,8 @@ function axes(ctx, w, h, x0, x1, y0, y1) {
   ctx.moveTo(PAD.l, PAD.t); ctx.lineTo(PAD.l, h - PAD.b); ctx.lineTo(w - PAD.r, h - PAD.b);
   ctx.stroke();
   ctx.textAlign = "right";
-  ctx.fillText(y1.toPrecision(3), PAD.l - 4, PAD.t + 8);
-  ctx.fillText(y0.toPrecision(3), PAD.l - 4, h - PAD.b);
+  ctx.fillText(axisLabel(y1), PAD.l - 4, PAD.t + 8);
+  ctx.fillText(axisLabel(y0), PAD.l - 4, h - PAD.b);
   ctx.textAlign = "left";
   ctx.fillText(String(Math.round(x0)), PAD.l, h - 4);
   ctx.textAlign = "right";

@@ -7,7 +7,10 @@ import { api, el } from "./api.js";
 const $ = (sel) => document.querySelector(sel);
 const runId = new URLSearchParams(location.search).get("run");
 
-function cursorStep() { return Number(new URLSearchParams(location.search).get("step") || 0); }
+function cursorStep() {
+  const step = new URLSearchParams(location.search).get("step") || "";
+  return /^\d+$/.test(step) ? Number(step) : 0;
+}
 
 function isFixed(key, fixed) { return fixed.some((f) => key === f || key.startsWith(`${f}.`)); }
 

@@ -4,6 +4,7 @@
 // truth trajectories, the ESS and error time series, and the viser view following the cursor.
 import { api, fmt } from "./api.js";
 import { timeSeries } from "./charts.js";
+import { speedText, wirePresenter } from "./presenter.js";
 import { createTimeline, timelineState } from "./timeline.js";
 
 const $ = (sel) => document.querySelector(sel);
@@ -239,4 +240,19 @@ export async function start(run, config) {
   $("#export-report").hidden = true;
   for (const id of ["#l-scan", "#l-particles", "#l-trails", "#l-follow", "#l-whole"]) $(id).addEventListener("change", drawMap);
   await timeline.begin(run, config, "#slam-viser");
+  wirePresenter(timeline, state, presentNumbers);
+}
+
+// The presenter's big numbers at step k, from the series: the error against the truth, the
+// last loop closure, the robot's speed.
+function presentNumbers(k) {
+  const s = state.series;
+  const err = s.error_m[k];
+  let loop = null;
+  for (const c of s.closures || []) if (c.step <= k) loop = c;
+  return {
+    error: err === null || err === undefined ? "no truth" : `${fmt(err, 2)} m`,
+    state: loop ? `mapping · loop closed at ${loop.step}` : "mapping",
+    speed: speedText((i) => s.slam[i] || null, s.t_s, k),
+  };
 }

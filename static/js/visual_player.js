@@ -4,6 +4,7 @@
 // presenter sync are the shared timeline (timeline.js).
 import { api, el, fmt } from "./api.js";
 import { particleHistogram, scoresChart, timeSeries } from "./charts.js";
+import { speedText, wirePresenter } from "./presenter.js";
 import { createTimeline, timelineState } from "./timeline.js";
 
 const $ = (sel) => document.querySelector(sel);
@@ -104,4 +105,17 @@ export async function start(run, config) {
   }
   $("#edges").addEventListener("change", () => timeline.reloadStep());
   await timeline.begin(run, config, "#viser");
+  wirePresenter(timeline, state, presentNumbers);
+}
+
+// The presenter's big numbers at step k, from the series.
+function presentNumbers(k) {
+  const s = state.series;
+  const err = s.error[k];
+  return {
+    error: err === null || err === undefined ? "–" : `${fmt(err, 1)} ${s.error_unit || ""}`,
+    state: s.localization ? s.localization[k] || "–" : (s.converged[k] ? "localized" : "searching"),
+    // the estimate's speed means something only once the filter knows where it is
+    speed: s.converged[k] ? speedText((i) => s.estimate_s_m[i], s.t_s, k, 8) : "–",
+  };
 }

@@ -1,6 +1,7 @@
 """The run report: one self-contained ``report.html`` with the thesis's figures for a run.
 
-Sections: metrics table; error graph (absent, and said so, when the run has no truth); K(t)
+Sections: the run's status and step count; metrics table; its events (the automatic
+bookmarks of :mod:`vizloc.run.events`); error graph (absent, and said so, when the run has no truth); K(t)
 for every key frame (image; plus curves for few key frames); particle spread and ESS;
 particle snapshots at the first step, the convergence step (the filter's own flag), the middle
 and the last step; the run parameters (nested metadata as dotted keys). The figures come from
@@ -28,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from vizloc.errors import ConfigError
+from vizloc.route.events import visual_signals
 from vizloc.route.report_figures import (
     error_figure,
     filter_figure,
@@ -36,6 +38,7 @@ from vizloc.route.report_figures import (
     scores_figure,
     snapshot_figure,
 )
+from vizloc.run.events import find_events
 from vizloc.run.metrics import RunSeries, read_series, write_text_atomic
 from vizloc.run.store import RunStore
 
@@ -165,33 +168,62 @@ border-bottom:1px solid #ddd;font-size:.9em}th{font-weight:600}img{max-width:100
 """
 
 
+def _name(path: Any) -> str:
+    """A file or folder's own name (the title never shows where it lies)."""
+    return Path(str(path)).name if path else ""
+
+
+def _without_paths(rows: Mapping[str, Any]) -> dict[str, Any]:
+    """``rows`` with every absolute path replaced by its file name."""
+    return {k: _name(v) if isinstance(v, str) and v.startswith("/") else v for k, v in rows.items()}
+
+
+def _events_html(series: RunSeries, meta: Mapping[str, Any]) -> str:
+    events = find_events(visual_signals(series, meta))
+    if not events:
+        return '<h2>Events</h2><p class="note">No events: the filter never localized.</p>'
+    rows = "".join(
+        f"<tr><td>{e.step}</td><td>{html.escape(e.kind)}</td><td>{html.escape(e.caption)}</td></tr>"
+        for e in events
+    )
+    return f"<h2>Events</h2><table><tr><th>step</th><th>event</th><th></th></tr>{rows}</table>"
+
+
 def render_report(
     store: RunStore,
     metrics: Mapping[str, Any],
     cfg: ReportConfig | None = None,
     series: RunSeries | None = None,
+    hide_paths: bool = False,
 ) -> str:
     """The report of ``store`` as an HTML string (see the module docstring).
 
     ``series`` may be passed when the caller already read the store with
     ``read_series(store, score_rows=cfg.max_score_rows)``; otherwise it is read here.
+    ``hide_paths``: the run parameters show file names instead of absolute paths (a report
+    served to others); the title always names the query and the map by their own names.
     """
     cfg = cfg or ReportConfig()
     meta = store.meta
     if series is None:
         series = read_series(store, score_rows=cfg.max_score_rows)
     n = len(series)
-    title = f"vizloc run report: {meta.get('query', '')} on {meta.get('map', '')}"
+    title = f"vizloc run report: {_name(meta.get('query'))} on {_name(meta.get('map'))}"
     out = [f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"]
     out.append(f"<style>{_CSS}</style></head><body><h1>{html.escape(title)}</h1>")
+    status = html.escape(str(meta.get("status") or "unknown"))
+    out.append(f"<p>status <b class='status'>{status}</b> · {n} steps</p>")
     out.append(f"<h2>Metrics</h2>{_table(metrics)}")
+    if n:
+        out.append(_events_html(series, meta))
     if n == 0:
         out.append('<p class="note">The run has no steps: no figures.</p>')
     else:
         hits = np.flatnonzero(series.scalars["converged"])
         conv = int(hits[0]) if hits.size else None
         out.append(_figures_html(store, series, meta, conv, cfg))
-    out.append(f"<h2>Run parameters</h2>{_table(_flatten(meta))}")
+    params = _flatten(meta)
+    out.append(f"<h2>Run parameters</h2>{_table(_without_paths(params) if hide_paths else params)}")
     out.append(f"<p>{n} steps.</p></body></html>\n")
     return "".join(out)
 
@@ -243,8 +275,9 @@ def write_report(
     metrics: Mapping[str, Any],
     cfg: ReportConfig | None = None,
     series: RunSeries | None = None,
+    hide_paths: bool = False,
 ) -> Path:
     """Write ``run_dir/report.html`` atomically (temp file + rename) and return its path."""
     target = Path(run_dir) / REPORT_NAME
-    write_text_atomic(target, render_report(store, metrics, cfg, series))
+    write_text_atomic(target, render_report(store, metrics, cfg, series, hide_paths))
     return target

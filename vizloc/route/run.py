@@ -41,6 +41,7 @@ from vizloc.route.engine import (
     make_truth,
     run_fingerprint,
 )
+from vizloc.route.events import visual_signals
 from vizloc.route.filter import FilterState, RouteFilterConfig
 from vizloc.route.keyframes import load_map
 from vizloc.route.report import write_report
@@ -51,6 +52,7 @@ from vizloc.run import metrics as mx
 from vizloc.run.checkpoint import Checkpoint
 from vizloc.run.compare import Track
 from vizloc.run.driver import CheckpointPolicy
+from vizloc.run.events import Signals
 from vizloc.run.folder import run_in_folder
 from vizloc.run.store import RunStore, write_json_atomic
 
@@ -280,6 +282,11 @@ def track_of(store: RunStore) -> Track:
         truth_xy_m=truth_xy,
         route_xy_m=np.asarray(route, dtype=np.float64),
     )
+
+
+def event_signals(store: RunStore) -> Signals:
+    """What the run's bookmarks are found in (:mod:`vizloc.run.events`)."""
+    return visual_signals(mx.read_series(store), store.meta)
 
 
 FORK_FIXED = ("scorer", "filter.particles", "fps", "start", "stop", "stride")

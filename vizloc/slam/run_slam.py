@@ -49,6 +49,7 @@ from vizloc.run import metrics as mx
 from vizloc.run.checkpoint import Checkpoint
 from vizloc.run.compare import Track
 from vizloc.run.driver import CheckpointPolicy
+from vizloc.run.events import Signals
 from vizloc.run.folder import run_in_folder
 from vizloc.run.store import RunStore, write_json_atomic
 from vizloc.slam.evaluate import ate_rmse, map_agreement
@@ -401,6 +402,28 @@ def track_of(store: RunStore) -> Track:
             err[k] = float(np.hypot(xy[k, 0] - truth[0], xy[k, 1] - truth[1]))
     return Track(
         np.arange(n), xy, err, np.ones(n, bool), ess, COMPARE_TOLERANCE_M, "m", xy, truth_xy
+    )
+
+
+def event_signals(store: RunStore) -> Signals:
+    """What a SLAM run's bookmarks are found in (:mod:`vizloc.run.events`): its loop closures
+    and its error against the truth crossing :data:`COMPARE_TOLERANCE_M`."""
+    track = track_of(store)
+    loops = []
+    for k in range(len(store)):
+        old = int(store.read(k, fields=()).get("loop_step", -1))
+        if old >= 0:
+            loops.append((k, old))
+    has_truth = bool(np.isfinite(track.error).any())
+    return Signals(
+        state=None,
+        position_m=track.xy_m,
+        truth_m=track.truth_xy_m if has_truth else None,
+        error=track.error,
+        tolerance=COMPARE_TOLERANCE_M if has_truth else None,
+        unit="m",
+        jump_m=None,
+        loops=np.asarray(loops, dtype=np.int64).reshape(-1, 2),
     )
 
 

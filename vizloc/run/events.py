@@ -1,0 +1,159 @@
+"""The automatic bookmarks of a run: the steps worth jumping to, found from its per-step values.
+
+A run kind gathers its :class:`Signals` from its store (``event_signals(store)`` in the kind's
+module: :mod:`vizloc.route.run`, :mod:`vizloc.slam.run_slam`); :func:`find_events` turns them
+into :class:`Event` values, in step order. What is found:
+
+``localized``
+    the filter says it knows where it is for the first time (``searching`` → ``localized``);
+``lost``, ``recovered``
+    a fix is lost (``localized`` → ``lost``), and found again (``lost`` → ``localized``);
+``jump``
+    the estimate moves by more than ``jump`` between two consecutive steps while the filter
+    says it is localized (a relocalization: the particles took another place);
+``kidnapped``
+    the truth moves by more than ``jump`` between two consecutive steps (the vehicle was
+    carried elsewhere, or the query stream was cut);
+``error_above``, ``error_below``
+    the error against the truth crosses the tolerance, upwards and back; a side must hold for
+    ``min_hold`` steps to count, so noise around the tolerance gives one event, not dozens;
+``loop_closed``
+    a SLAM loop closure: the trajectory before the step was corrected.
+
+Positions are in metres, errors in the run's ``unit`` (metres, or frames for frame-index
+truth); NaN where a step has none.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+KINDS = (
+    "localized",
+    "lost",
+    "recovered",
+    "jump",
+    "kidnapped",
+    "error_above",
+    "error_below",
+    "loop_closed",
+)
+
+
+@dataclass(frozen=True)
+class Signals:
+    """A run's per-step values that events are found in (``T`` steps).
+
+    state: ``(T,)`` str, ``searching`` / ``localized`` / ``lost`` (None: the kind has none).
+    position_m: ``(T, D)`` the estimate [m] (D = 1: arc length along a route; 2: map x, y).
+    truth_m: ``(T, D)`` the truth [m], NaN where unknown (None: the run has no truth).
+    error: ``(T,)`` the error against the truth in ``unit``, NaN where unknown.
+    tolerance: what counts as right, in ``unit`` (None: no tolerance events).
+    jump_m: a move between two steps above this is a jump [m] (None: no jump events).
+    loops: ``(L, 2)`` int rows ``(step, old step)`` of the loop closures.
+    """
+
+    state: np.ndarray | None
+    position_m: np.ndarray
+    truth_m: np.ndarray | None
+    error: np.ndarray
+    tolerance: float | None
+    unit: str | None
+    jump_m: float | None
+    loops: np.ndarray
+
+
+@dataclass(frozen=True)
+class Event:
+    """One bookmark: its step, its kind (one of :data:`KINDS`) and a caption."""
+
+    step: int
+    kind: str
+    caption: str
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"step": self.step, "kind": self.kind, "caption": self.caption}
+
+
+def _num(v: float, unit: str | None) -> str:
+    return f"{v:.3g} {unit or ''}".strip()
+
+
+def state_events(state: np.ndarray) -> list[Event]:
+    """Changes of the localization state: localized, lost, recovered."""
+    out: list[Event] = []
+    ever = False
+    for k in range(1, state.size) if state.size else ():
+        was, now = str(state[k - 1]), str(state[k])
+        if was == now:
+            continue
+        if now == "localized":
+            kind = "recovered" if ever else "localized"
+            ever = True
+            text = "fix found again" if kind == "recovered" else "localized"
+            out.append(Event(k, kind, text))
+        elif now == "lost":
+            out.append(Event(k, "lost", "fix lost"))
+    if state.size and str(state[0]) == "localized":
+        out.insert(0, Event(0, "localized", "localized"))
+    return out
+
+
+def jump_events(
+    values_m: np.ndarray, limit_m: float, kind: str, mask: np.ndarray | None
+) -> list[Event]:
+    """Steps where ``values_m`` ``(T, D)`` moved by more than ``limit_m`` since the step before
+    (only where ``mask`` holds at both steps, when given)."""
+    values = values_m.reshape(values_m.shape[0], -1)
+    if values.shape[0] < 2:
+        return []
+    d = np.linalg.norm(np.diff(values, axis=0), axis=1)
+    ok = np.isfinite(d) & (d > limit_m)
+    if mask is not None:
+        ok &= mask[1:] & mask[:-1]
+    what = "estimate jumped" if kind == "jump" else "truth jumped (kidnapped)"
+    return [Event(int(k) + 1, kind, f"{what} {_num(float(d[k]), 'm')}") for k in np.flatnonzero(ok)]
+
+
+def tolerance_events(
+    error: np.ndarray, tolerance: float, unit: str | None, min_hold: int
+) -> list[Event]:
+    """Crossings of the tolerance by ``error`` ``(T,)``: a step whose side (above or within)
+    differs from the side held so far, and whose next ``min_hold`` known errors (fewer at the
+    end of the run) are all on its side. The run starts on the side of its first known error.
+    """
+    known = np.flatnonzero(np.isfinite(error))
+    above = error[known] > tolerance
+    out: list[Event] = []
+    side = bool(above[0]) if above.size else None
+    for i, k in enumerate(known.tolist()):
+        now = bool(above[i])
+        if now == side or not np.all(above[i : i + min_hold] == now):
+            continue
+        kind, rel = ("error_above", "above") if now else ("error_below", "within")
+        text = f"error {rel} the tolerance ({_num(float(error[k]), unit)}, ±{tolerance:g})"
+        out.append(Event(k, kind, text))
+        side = now
+    return out
+
+
+def find_events(sig: Signals, min_hold: int = 3) -> list[Event]:
+    """Every event of a run's signals (see the module docstring), in step order."""
+    out: list[Event] = []
+    localized = None
+    if sig.state is not None:
+        out += state_events(sig.state)
+        localized = sig.state == "localized"
+    if sig.jump_m is not None:
+        out += jump_events(sig.position_m, sig.jump_m, "jump", localized)
+        if sig.truth_m is not None:
+            out += jump_events(sig.truth_m, sig.jump_m, "kidnapped", None)
+    if sig.tolerance is not None and np.isfinite(sig.error).any():
+        out += tolerance_events(sig.error, sig.tolerance, sig.unit, min_hold)
+    for step, old in sig.loops.reshape(-1, 2).tolist():
+        out.append(Event(int(step), "loop_closed", f"loop closed on step {int(old)}"))
+    order = {kind: i for i, kind in enumerate(KINDS)}
+    return sorted(out, key=lambda e: (e.step, order[e.kind]))
