@@ -313,3 +313,45 @@ def test_presenter_mode_shows_the_scene_large_big_numbers_and_plays(
         assert errors == []
     finally:
         page.close()
+
+
+def test_the_charts_zoom_together_keep_the_cursor_and_pick_a_step(
+    server: LiveServer, done_run: dict[str, Any], browser: Browser
+) -> None:
+    rid, n = done_run["id"], done_run["steps"]
+    errors: list[str] = []
+    page = _page(browser, errors)
+    try:
+        page.goto(f"{server.url}/run.html?run={rid}&step=30")
+        page.wait_for_selector('body[data-step="30"]', timeout=30_000)
+        err, ess = page.locator("#chart-error"), page.locator("#chart-ess")
+        expect(err).to_have_attribute("data-x-max", str(n - 1))
+        expect(err.locator(".u-legend")).to_contain_text("error (m)")
+        expect(ess.locator(".u-legend")).to_contain_text("ESS")
+        # the cursor line of step 30 sits where uPlot puts step 30
+        over = err.locator(".u-over").bounding_box()
+        line = err.locator(".chart-cursor").bounding_box()
+        assert over is not None and line is not None
+        assert abs(line["x"] - (over["x"] + over["width"] * 30 / (n - 1))) < 4
+        # drag over the first half of the error chart: both charts show those steps only
+        y = over["y"] + over["height"] / 2
+        page.mouse.move(over["x"] + 2, y)
+        page.mouse.down()
+        page.mouse.move(over["x"] + over["width"] / 2, y, steps=8)
+        page.mouse.up()
+        expect(ess).to_have_attribute("data-x-max", re.compile(r"^\d+$"))
+        hi = int(ess.get_attribute("data-x-max") or 0)
+        assert n // 2 - 3 <= hi <= n // 2 + 3, hi
+        assert err.get_attribute("data-x-max") == ess.get_attribute("data-x-max")
+        assert _step(page) == 30  # a drag picks no step
+        # a click picks the step under the pointer
+        page.mouse.click(over["x"] + over["width"] * 0.25, y)
+        k = round(0.25 * hi)
+        _wait_step(page, k - 2)
+        assert abs(_step(page) - k) <= 2
+        # a double click shows every step again
+        page.mouse.dblclick(over["x"] + over["width"] * 0.75, y)
+        expect(ess).to_have_attribute("data-x-max", str(n - 1))
+        assert errors == []
+    finally:
+        page.close()

@@ -1,4 +1,6 @@
-// Canvas charts of the run player: time series with a cursor, K over the map, a histogram.
+// Canvas charts of the visual run player over the map (K over the key frames, the particles'
+// histogram) and the short axis values every chart uses; the time series over the steps are
+// uPlot charts (series_chart.js).
 
 function setup(canvas) {
   const dpr = window.devicePixelRatio || 1;
@@ -63,33 +65,6 @@ function vline(ctx, x, h, color) {
   ctx.lineWidth = 1.5;
   ctx.beginPath(); ctx.moveTo(x, PAD.t); ctx.lineTo(x, h - PAD.b); ctx.stroke();
   ctx.lineWidth = 1;
-}
-
-// lines: [{values: number[] (null = gap), color}], cursor: step index or null.
-export function timeSeries(canvas, lines, cursor) {
-  const { ctx, w, h } = setup(canvas);
-  const n = Math.max(1, ...lines.map((l) => l.values.length));
-  const [y0, y1] = extent(lines.map((l) => l.values));
-  const { sx, sy } = axes(ctx, w, h, 0, Math.max(n - 1, 1), y0, y1);
-  for (const line of lines) {
-    ctx.strokeStyle = line.color;
-    ctx.beginPath();
-    let pen = false;
-    line.values.forEach((v, i) => {
-      if (v === null || !Number.isFinite(v)) { pen = false; return; }
-      if (pen) ctx.lineTo(sx(i), sy(v)); else ctx.moveTo(sx(i), sy(v));
-      pen = true;
-    });
-    ctx.stroke();
-  }
-  if (cursor !== null && cursor !== undefined) vline(ctx, sx(cursor), h, "#101828");
-}
-
-// Map a click on a time-series canvas to a step index.
-export function stepAt(canvas, event, n) {
-  const rect = canvas.getBoundingClientRect();
-  const frac = (event.clientX - rect.left - PAD.l) / (rect.width - PAD.l - PAD.r);
-  return Math.max(0, Math.min(n - 1, Math.round(frac * (n - 1))));
 }
 
 // K over the map: bars at key-frame arc lengths; markers {x, color}.

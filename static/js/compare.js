@@ -4,7 +4,7 @@
 // estimates part, where only one of the two is within tolerance). Clicking a mark or a chart
 // moves the cursor; the URL keeps it.
 import { api, el, fmt } from "./api.js";
-import { stepAt, timeSeries } from "./charts.js";
+import { chartGroup } from "./series_chart.js";
 
 const $ = (sel) => document.querySelector(sel);
 const COLORS = ["#d92d20", "#2563eb", "#067647", "#f79009", "#7a5af8", "#0e9384", "#c11574", "#475467"];
@@ -12,6 +12,8 @@ const MAX_MARKS = 5; // stretches shown per run and pair
 const params = new URLSearchParams(location.search);
 const ids = (params.get("runs") || "").split(",").filter(Boolean);
 const state = { data: null, inputs: [], index: new Map(), cursor: 0 };
+const charts = chartGroup((input) => jumpTo(nearestInput(input)));
+let made = null; // the four charts, made once the runs are known
 
 // Every run's values on the common timeline of inputs (null where a run has no step there).
 function aligned(runId, values) {
@@ -21,17 +23,33 @@ function aligned(runId, values) {
   return out;
 }
 
+// The input nearest to ``x`` (a click between two inputs of a strided run).
+function nearestInput(x) {
+  let best = state.inputs[0];
+  for (const input of state.inputs) if (Math.abs(input - x) < Math.abs(best - x)) best = input;
+  return best;
+}
+
+// The four time-series charts (one line per run, on the inputs): made and filled once, then
+// only the cursor moves.
 function draw() {
   const d = state.data;
-  const lines = (f) => d.runs.map((r, i) => ({ values: aligned(r.id, f(d.series[r.id])), color: COLORS[i % COLORS.length] }));
-  timeSeries($("#chart-error"), lines((s) => s.error), state.cursor);
-  timeSeries($("#chart-position"), lines((s) => s.position[0]), state.cursor);
-  timeSeries($("#chart-ess"), lines((s) => s.ess), state.cursor);
-  const bars = d.runs.map((r, i) => ({
-    values: aligned(r.id, d.series[r.id].localized.map((on) => (on ? d.runs.length - i : null))),
-    color: COLORS[i % COLORS.length],
-  }));
-  timeSeries($("#chart-state"), bars, state.cursor);
+  if (!made) {
+    const lines = (what, width) => d.runs.map((r, i) => ({ label: `${r.name || r.id} ${what}`.trim(), color: COLORS[i % COLORS.length], width }));
+    made = {
+      error: charts.add($("#chart-error"), lines("")),
+      position: charts.add($("#chart-position"), lines("")),
+      ess: charts.add($("#chart-ess"), lines("")),
+      state: charts.add($("#chart-state"), lines("", 4)),
+    };
+    const per = (f) => d.runs.map((r) => aligned(r.id, f(d.series[r.id])));
+    charts.setData(made.error, state.inputs, per((s) => s.error));
+    charts.setData(made.position, state.inputs, per((s) => s.position[0]));
+    charts.setData(made.ess, state.inputs, per((s) => s.ess));
+    const bars = d.runs.map((r, i) => aligned(r.id, d.series[r.id].localized.map((on) => (on ? d.runs.length - i : null))));
+    charts.setData(made.state, state.inputs, bars);
+  }
+  charts.setCursor(state.inputs[state.cursor]);
 }
 
 // Every run's estimate trail up to the cursor on one map (and the truth, and a visual run's
@@ -172,14 +190,11 @@ async function main() {
   $("#position-unit").textContent = d.unit ? `(${d.unit})` : "";
   $("#scrub").max = String(Math.max(0, state.inputs.length - 1));
   $("#scrub").addEventListener("input", (e) => setCursor(Number(e.target.value)));
-  for (const id of ["#chart-error", "#chart-position", "#chart-ess", "#chart-state"]) {
-    $(id).addEventListener("click", (e) => setCursor(stepAt($(id), e, state.inputs.length)));
-  }
   document.addEventListener("keydown", (e) => {
     if (e.key === "ArrowRight") setCursor(state.cursor + 1);
     else if (e.key === "ArrowLeft") setCursor(state.cursor - 1);
   });
-  window.addEventListener("resize", () => { draw(); drawMap(); });
+  window.addEventListener("resize", () => { charts.resize(); drawMap(); });
   runsTable();
   marks();
   const want = Number(params.get("step") || state.inputs[0]);

@@ -3,8 +3,8 @@
 // step drawn on a canvas under the scan rays, the particles and the SLAM / dead-reckoning /
 // truth trajectories, the ESS and error time series, and the viser view following the cursor.
 import { api, fmt } from "./api.js";
-import { timeSeries } from "./charts.js";
 import { speedText, wirePresenter } from "./presenter.js";
+import { chartGroup } from "./series_chart.js";
 import { createTimeline, timelineState } from "./timeline.js";
 
 const $ = (sel) => document.querySelector(sel);
@@ -25,10 +25,11 @@ const timeline = createTimeline(state, runId, {
   showStep,
   appendStep,
   setStatus,
-  charts: ["#chart-slam-ess", "#chart-slam-error"],
   keyTypes: ["range", "checkbox"],
-  onResize: () => { drawSeries(); drawMap(); },
+  onResize: () => { charts.resize(); drawMap(); },
 });
+const charts = chartGroup((k) => timeline.moveTo(k));
+let essChart = null, errorChart = null;
 
 // The SLAM trajectory as known at step k: the last loop closure's corrected poses at or
 // before k, then the estimates after it (the map of step k is drawn at these poses).
@@ -57,15 +58,22 @@ function setStatus(run) {
 
 function dist(a, b) { return a && b ? Math.hypot(a[0] - b[0], a[1] - b[1]) : null; }
 
+// The ESS and error charts: new data when steps came in, the cursor line always.
 function drawSeries() {
   const s = state.series;
   if (!s) return;
-  timeSeries($("#chart-slam-ess"), [{ values: s.ess, color: "#067647" }], state.cursor);
-  const drErr = s.dr.map((p, i) => dist(p, s.truth[i]));
-  timeSeries($("#chart-slam-error"), [
-    { values: drErr, color: COLORS.dr },
-    { values: s.error_m, color: COLORS.slam },
-  ], state.cursor);
+  if (!essChart) {
+    essChart = charts.add($("#chart-slam-ess"), [{ label: "ESS", color: "#067647" }]);
+    errorChart = charts.add($("#chart-slam-error"), [
+      { label: "dead reckoning (m)", color: COLORS.dr },
+      { label: "SLAM (m)", color: COLORS.slam },
+    ]);
+  }
+  if (essChart.n !== s.step.length) {
+    charts.setData(essChart, s.step, [s.ess]);
+    charts.setData(errorChart, s.step, [s.dr.map((p, i) => dist(p, s.truth[i])), s.error_m]);
+  }
+  charts.setCursor(state.cursor);
 }
 
 // The grid of a step, cropped to its known cells, and where it lies (X-Grid-* headers).

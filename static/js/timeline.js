@@ -2,11 +2,10 @@
 // player (slam_player.js): the scrub bar over the recorded steps with the URL as the state
 // (?run=…&step=…), the run's automatic bookmarks on it (GET /api/runs/{id}/events), play at a
 // speed (steps skipped, never fallen behind), keys (space, arrows, Home = step 0, End = the
-// newest step), clicks on the time series, "follow" of the newest step of a live run, the job
+// newest step), "follow" of the newest step of a live run, the job
 // controls (pause, resume, step), the live feed and the 3-D view following the cursor
 // (scene_embed.js). A player brings what differs: its series, panels and status.
 import { api } from "./api.js";
-import { stepAt } from "./charts.js";
 import { embedScene } from "./scene_embed.js";
 
 const $ = (sel) => document.querySelector(sel);
@@ -47,12 +46,11 @@ export function timelineState() {
 //   showStep(k)  fetch and show step k (async)
 //   appendStep(msg)  add a live step message to state.series
 //   setStatus(run)   show the run's status and enable its controls
-//   charts       selectors of time-series canvases a click on which moves the cursor
 //   keyTypes     input types whose key presses still move the cursor
 //   onResize()   redraw after the window changed size
 //   onCursor(k)  (optional) after the cursor moved (the presenter's numbers)
 export function createTimeline(state, runId, opts) {
-  const { final, drawSeries, showStep, appendStep, setStatus, charts, keyTypes, onResize } = opts;
+  const { final, drawSeries, showStep, appendStep, setStatus, keyTypes, onResize } = opts;
   const listeners = opts.onCursor ? [opts.onCursor] : [];
 
   function nSteps() { return state.series ? state.series.step.length : 0; }
@@ -232,9 +230,6 @@ export function createTimeline(state, runId, opts) {
     $("#job-pause").addEventListener("click", () => control("pause"));
     $("#job-resume").addEventListener("click", () => control("resume"));
     $("#job-step").addEventListener("click", () => control("step"));
-    for (const id of charts) {
-      $(id).addEventListener("click", (e) => moveTo(stepAt(e.currentTarget, e, nSteps())));
-    }
     document.addEventListener("keydown", onKey);
     window.addEventListener("resize", () => { onResize(); drawMarks(); });
   }

@@ -3,8 +3,9 @@
 // the presenter follows the cursor). The scrub bar, play, keys, job controls, live feed and
 // presenter sync are the shared timeline (timeline.js).
 import { api, el, fmt } from "./api.js";
-import { particleHistogram, scoresChart, timeSeries } from "./charts.js";
+import { particleHistogram, scoresChart } from "./charts.js";
 import { speedText, wirePresenter } from "./presenter.js";
+import { chartGroup } from "./series_chart.js";
 import { createTimeline, timelineState } from "./timeline.js";
 
 const $ = (sel) => document.querySelector(sel);
@@ -20,10 +21,11 @@ const timeline = createTimeline(state, runId, {
     for (const [name, values] of Object.entries(state.series)) if (Array.isArray(values)) values.push(msg[name]);
   },
   setStatus,
-  charts: ["#chart-error", "#chart-ess"],
   keyTypes: ["range"],
-  onResize: drawSeries,
+  onResize: () => charts.resize(),
 });
+const charts = chartGroup((k) => timeline.moveTo(k));
+let errorChart = null, essChart = null;
 
 function setStatus(run) {
   state.run = run;
@@ -41,14 +43,24 @@ function setStatus(run) {
   $("#job-step").disabled = run.status !== "paused";
 }
 
+// The error / spread and ESS charts: new data when steps came in, the cursor line always.
 function drawSeries() {
   const s = state.series;
   if (!s) return;
-  timeSeries($("#chart-error"), [
-    { values: s.error, color: "#d92d20" },
-    { values: s.spread_m, color: "#2563eb" },
-  ], state.cursor);
-  timeSeries($("#chart-ess"), [{ values: s.ess, color: "#067647" }], state.cursor);
+  if (!errorChart) {
+    errorChart = charts.add($("#chart-error"), [
+      { label: `error (${s.error_unit || "no truth"})`, color: "#d92d20" },
+      { label: "spread (m)", color: "#2563eb" },
+      { label: "tolerance", color: "#98a2b3", dash: [4, 4] },
+    ]);
+    essChart = charts.add($("#chart-ess"), [{ label: "ESS", color: "#067647" }]);
+  }
+  if (errorChart.n !== s.step.length) {
+    const tol = s.tolerance === null || s.tolerance === undefined ? null : s.tolerance;
+    charts.setData(errorChart, s.step, [s.error, s.spread_m, s.step.map(() => tol)]);
+    charts.setData(essChart, s.step, [s.ess]);
+  }
+  charts.setCursor(state.cursor);
 }
 
 // Fetch and show step k: its numbers, query frame, best matches, scores and particles.
