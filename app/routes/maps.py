@@ -13,7 +13,7 @@ from app.deps import MapRow, StateDep, not_found, validated
 from app.frames import IMAGE_SOURCES
 from app.schemas import MapCreate, MapOut
 from app.security import scrub_paths
-from vizloc.route.keyframes import MapBuildConfig
+from vizloc.route.keyframes import ASSUMED_SPACING_M, MapBuildConfig
 
 router = APIRouter(prefix="/api/maps", tags=["maps"])
 
@@ -62,6 +62,12 @@ def create_map(body: MapCreate, state: StateDep) -> MapOut:
     cfg = _build_config(body, track is not None)
     mid = new_id("map")
     config: dict[str, Any] = body.model_dump()
+    # what the map is geo-referenced with, as built: the track, or a frame spacing (given, or
+    # assumed for a drive without either; the map page says so)
+    config["use_track"] = track is not None
+    if track is None:
+        config["spacing_m"] = cfg.spacing_m or ASSUMED_SPACING_M
+        config["spacing_assumed"] = cfg.spacing_m is None
     row = state.catalog.add_map(
         id=mid,
         source_id=src["id"],

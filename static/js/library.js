@@ -11,6 +11,18 @@ function fillSelect(select, rows, label) {
   if (rows.some((r) => r.id === keep)) select.value = keep;
 }
 
+// Names for the tables: a source by its file name, a map by the source it was built from
+// (the ids stay in the tooltips and the links).
+const names = { sources: new Map(), maps: new Map() };
+function sourceName(id) { return names.sources.get(id)?.name ?? id ?? "–"; }
+function mapName(id) {
+  const m = names.maps.get(id);
+  if (!m) return id ?? "–";
+  const spacing = m.config && m.config.keyframe_spacing_m ? `, key frames every ${m.config.keyframe_spacing_m} m` : "";
+  return `${sourceName(m.source_id)}${spacing}`;
+}
+const named = (text, id) => el("span", { title: id || "" }, text);
+
 function progressCell(value) {
   const p = el("progress", { max: "1" });
   p.value = value;
@@ -19,12 +31,14 @@ function progressCell(value) {
 
 async function refresh() {
   const [sources, maps, runs] = await Promise.all([api("/api/sources"), api("/api/maps"), api("/api/runs")]);
+  names.sources = new Map(sources.map((x) => [x.id, x]));
+  names.maps = new Map(maps.map((x) => [x.id, x]));
   $("#sources tbody").replaceChildren(...sources.map((s) => el("tr", { "data-id": s.id },
     el("td", {}, s.id), el("td", {}, s.name), el("td", {}, s.frames), el("td", {}, mb(s.bytes)),
     el("td", {}, fmt(s.fps, 1)), el("td", {}, s.has_track ? "yes" : "no"),
     el("td", {}, el("button", { onclick: () => removeSource(s.id) }, "delete")))));
   $("#maps tbody").replaceChildren(...maps.map((m) => el("tr", { "data-id": m.id },
-    el("td", {}, el("a", { href: `map.html?map=${encodeURIComponent(m.id)}` }, m.id)), el("td", {}, m.source_id), el("td", { class: `status-${m.status}` }, m.status),
+    el("td", {}, el("a", { href: `map.html?map=${encodeURIComponent(m.id)}`, title: m.id }, mapName(m.id))), el("td", {}, named(sourceName(m.source_id), m.source_id)), el("td", { class: `status-${m.status}` }, m.status),
     progressCell(m.frames_total ? m.frames_read / m.frames_total : 0), el("td", {}, m.keyframes),
     el("td", { class: "error" }, m.error || ""))));
   const picked = new Set([...document.querySelectorAll("#runs input.pick:checked")].map((c) => c.value));
@@ -32,7 +46,7 @@ async function refresh() {
     el("td", {}, pickBox(r.id, picked.has(r.id)),
       el("a", { href: `run.html?run=${encodeURIComponent(r.id)}` }, r.name || r.id),
       r.parent_id ? el("small", { class: "sub" }, ` fork of ${r.parent_id} at ${r.fork_step}`) : ""),
-    el("td", {}, r.label), el("td", {}, r.query_id),
+    el("td", {}, r.map_id ? named(mapName(r.map_id), r.map_id) : r.label), el("td", {}, named(sourceName(r.query_id), r.query_id)),
     el("td", { class: `status-${r.status}` }, r.status), progressCell(r.progress),
     el("td", {}, r.quality || "–"),
     el("td", {}, el("a", { href: `run.html?run=${encodeURIComponent(r.id)}` }, "open player"),
@@ -44,10 +58,49 @@ async function refresh() {
   fillSelect($("#map-form [name=source_id]"), feeding($("#run-form")), (s) => `${s.name} (${s.id})`);
   fillSelect($("#run-form [name=query_id]"), feeding($("#run-form")), (s) => `${s.name} (${s.id})`);
   fillSelect($("#slam-form [name=source_id]"), feeding($("#slam-form")), (s) => `${s.name} (${s.frames} scans, ${s.id})`);
-  fillSelect($("#run-form [name=map_id]"), maps.filter((m) => m.status === "done"), (m) => `${m.id} (${m.keyframes} kf)`);
+  fillSelect($("#run-form [name=map_id]"), maps.filter((m) => m.status === "done"), (m) => `${mapName(m.id)} (${m.keyframes} kf)`);
+  formDefaults();
   const busy = maps.some((m) => ["queued", "building"].includes(m.status)) ||
     runs.some((r) => ["queued", "running"].includes(r.status));
   setTimeout(refresh, busy ? 500 : 3000);
+}
+
+// Defaults that follow what is selected (only while the viewer has not changed the field):
+// the query is another drive than the map's own; its truth is its track, else the frame
+// index when it has as many frames as the map's drive (aligned drives such as Gardens
+// Point), else none; a map of a drive without a track gets a frame spacing; a corrected
+// CARMEN log (odometry = truth) gets the README's odometry noise, and the form says so.
+const touched = new Set();
+function formDefaults() {
+  const runForm = $("#run-form");
+  const map = names.maps.get(runForm.querySelector("[name=map_id]").value);
+  const query = runForm.querySelector("[name=query_id]");
+  if (map && !touched.has(query) && query.value === map.source_id) {
+    const other = [...query.options].find((o) => o.value !== map.source_id);
+    if (other) query.value = other.value;
+  }
+  const q = names.sources.get(query.value);
+  const truth = runForm.querySelector("[name=truth]");
+  if (q && !touched.has(truth)) {
+    const aligned = map && names.sources.get(map.source_id)?.frames === q.frames;
+    truth.value = q.has_track ? "track" : aligned ? "index" : "none";
+  }
+  const trackOpt = [...truth.options].find((o) => o.value === "track");
+  if (trackOpt) trackOpt.disabled = Boolean(q && !q.has_track);
+  const src = names.sources.get($("#map-form [name=source_id]").value);
+  const spacing = $("#map-form [name=spacing_m]");
+  spacing.disabled = Boolean(src && src.has_track);
+  spacing.placeholder = src && src.has_track ? "from its track" : "1 (assumed)";
+  const log = names.sources.get($("#slam-form [name=source_id]").value);
+  const corrected = Boolean(log && log.codec === "carmen" && log.has_track && /corrected/i.test(log.name));
+  const note = $("#slam-note");
+  note.textContent = !log ? "" : corrected
+    ? `${log.name}: a corrected CARMEN log — its odometry is the corrected pose (the truth), so without noise dead reckoning is exact; the README adds σ 0.03 m / 0.01 rad.`
+    : `${log.name}: ${log.codec} log, ${log.frames} scans, ${log.has_track ? "with" : "no"} truth poses; its own odometry is used.`;
+  for (const [name, value] of [["sigma_xy_m", corrected ? "0.03" : "0"], ["sigma_yaw_rad", corrected ? "0.01" : "0"]]) {
+    const input = $(`#slam-form [name=${name}]`);
+    if (!touched.has(input)) input.value = value;
+  }
 }
 
 function pickBox(id, checked) {
@@ -99,12 +152,22 @@ function formJson(form) {
   const out = {};
   for (const [k, v] of new FormData(form).entries()) {
     const input = form.querySelector(`[name=${k}]`);
+    if (input && input.type === "number" && v === "") continue; // left empty: the server's default
     out[k] = input && input.type === "number" ? Number(v) : v;
   }
   return out;
 }
 
 function wire() {
+  for (const form of ["#map-form", "#run-form", "#slam-form"]) {
+    // a field the viewer set keeps its value until another map, drive or log is selected
+    $(form).addEventListener("change", (e) => {
+      const t = e.target;
+      if (["map_id", "query_id", "source_id"].includes(t.name)) touched.clear();
+      if (t.name !== "map_id" && t.name !== "source_id") touched.add(t);
+      formDefaults();
+    });
+  }
   $("#compare-runs").addEventListener("click", compareSelected);
   const drop = $("#drop");
   drop.addEventListener("dragover", (e) => { e.preventDefault(); drop.classList.add("over"); });

@@ -46,6 +46,13 @@ async function poll() {
   $("#map-progress").value = m.frames_total ? m.frames_read / m.frames_total : 0;
   $("#map-counts").textContent = `${m.frames_read} / ${m.frames_total} frames · ${m.keyframes} key frames`;
   $("#map-error").textContent = m.error || "";
+  const c = m.config;
+  $("#map-note").hidden = !c.spacing_assumed;
+  $("#map-note").textContent = c.spacing_assumed
+    ? `This drive has no track and no frame spacing was given: its frames are assumed ${c.spacing_m} m apart ` +
+      "along a straight line, so every distance and error in metres on this map follows from that assumption. " +
+      "Build it again with the frame spacing of the drive (library: \"frame spacing\") or upload its track."
+    : "";
   $("#map-params tbody").replaceChildren(...Object.entries(m.config).map(([k, v]) =>
     el("tr", {}, el("th", {}, k), el("td", {}, v === null ? "–" : String(v)))));
   if (m.status === "done") await showKeyframes();

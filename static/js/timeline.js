@@ -35,6 +35,7 @@ export function timelineState() {
     loading: false,
     playing: null,
     events: [],
+    stepError: false,
     scene: null,
   };
 }
@@ -98,8 +99,12 @@ export function createTimeline(state, runId, opts) {
         await showStep(k);
         state.shown = k;
       }
+      if (state.stepError) { state.stepError = false; message(""); }
     } catch (e) {
+      // said, and tried again in a second (a step of a live run may not be readable yet)
+      state.stepError = true;
       message(`step ${state.cursor} could not be shown: ${e.message}`);
+      setTimeout(() => { if (state.shown !== state.cursor) loadStep(); }, 1000);
     } finally {
       state.loading = false;
     }

@@ -58,12 +58,19 @@ def _given(args: argparse.Namespace, names: Sequence[str]) -> dict[str, Any]:
 
 def _cmd_build_map(args: argparse.Namespace) -> int:
     from vizloc.route.configfile import load_section
-    from vizloc.route.keyframes import BuildProgress, MapBuildConfig, build_map
+    from vizloc.route.keyframes import ASSUMED_SPACING_M, BuildProgress, MapBuildConfig, build_map
 
     base = load_section(args.config, "map", MapBuildConfig())
     names = ["keyframe_spacing_m", "keyframe_every", "spacing_m", "min_texture", "fps"]
     names += ["start", "stop", "stride"]
     cfg = replace(base, **_given(args, names))
+    if args.track is None and cfg.spacing_m is None:
+        print(
+            f"vizloc: warning: {args.source} has no track and no --spacing-m: its frames are "
+            f"assumed {ASSUMED_SPACING_M:g} m apart along a straight line (give --track FILE "
+            "or --spacing-m X)",
+            file=sys.stderr,
+        )
     show = _progress_printer("build-map")
 
     def progress(p: BuildProgress) -> None:

@@ -45,6 +45,9 @@ from vizloc.run.store import write_json_atomic
 MAP_VERSION = 1
 
 
+ASSUMED_SPACING_M = 1.0  # [m] frame spacing of a drive with no track and no spacing_m given
+
+
 @dataclass(frozen=True)
 class MapBuildConfig:
     """Parameters of the map builder.
@@ -318,7 +321,7 @@ def _build_into(
             )
         total = len(range(cfg.start, stop, cfg.stride))
         if trk is None:
-            trk = spaced_track(meta_src.frames, cfg.spacing_m or 1.0)
+            trk = spaced_track(meta_src.frames, cfg.spacing_m or ASSUMED_SPACING_M)
         frames_index: list[int] = []
         frames_t: list[float] = []
         frames_xy: list[np.ndarray] = []
