@@ -69,7 +69,12 @@ def events(api: httpx.Client, run_id: str) -> list[dict[str, Any]]:
 
 def scene_painted(page: Page, frame: str, timeout_s: float = 90) -> None:
     """Wait until the embedded 3-D view shows the step (the scene step set, the canvas up)."""
-    page.frame_locator(frame).locator("canvas").first.wait_for(timeout=timeout_s * 1000)
+    view = page.frame_locator(frame)
+    view.locator("canvas").first.wait_for(timeout=timeout_s * 1000)
+    # viser's notice that WebGL runs in software is about this headless browser, not the run
+    notice = view.locator(".mantine-Notification-root button")
+    if notice.count():
+        notice.first.click()
     page.wait_for_timeout(4000)  # software WebGL: let the scene settle
 
 

@@ -24,9 +24,9 @@ def _signals(**kw: object) -> Signals:
 
 
 def test_state_changes_give_localized_lost_and_recovered() -> None:
-    state = np.array(["searching"] * 3 + ["localized"] * 3 + ["lost"] * 2 + ["localized"] * 4)
+    state = np.array(["searching"] * 3 + ["localized"] * 3 + ["lost"] * 3 + ["localized"] * 3)
     got = [(e.step, e.kind) for e in find_events(_signals(state=state))]
-    assert got == [(3, "localized"), (6, "lost"), (8, "recovered")]
+    assert got == [(3, "localized"), (6, "lost"), (9, "recovered")]
 
 
 def test_a_jump_counts_only_while_localized_and_a_truth_jump_is_a_kidnap() -> None:
@@ -62,3 +62,12 @@ def test_unknown_errors_keep_their_side_and_loops_are_listed() -> None:
         (10, "loop_closed"),
     ]
     assert events[-1].caption == "loop closed on step 2"
+
+
+def test_a_state_must_hold_to_count() -> None:
+    state = np.array(
+        ["searching"] * 2 + ["localized"] * 4 + ["lost"] + ["localized"] * 3 + ["lost"] * 2
+    )
+    got = [(e.step, e.kind) for e in find_events(_signals(state=state))]
+    # the one-step loss at 6 is no event; the loss at 10 holds to the end of the run
+    assert got == [(2, "localized"), (10, "lost")]

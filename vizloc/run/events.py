@@ -8,6 +8,7 @@ into :class:`Event` values, in step order. What is found:
     the filter says it knows where it is for the first time (``searching`` → ``localized``);
 ``lost``, ``recovered``
     a fix is lost (``localized`` → ``lost``), and found again (``lost`` → ``localized``);
+    like the tolerance events below, a state must hold ``min_hold`` steps to count;
 ``jump``
     the estimate moves by more than ``jump`` between two consecutive steps while the filter
     says it is localized (a relocalization: the particles took another place);
@@ -82,23 +83,26 @@ def _num(v: float, unit: str | None) -> str:
     return f"{v:.3g} {unit or ''}".strip()
 
 
-def state_events(state: np.ndarray) -> list[Event]:
-    """Changes of the localization state: localized, lost, recovered."""
+def state_events(state: np.ndarray, min_hold: int = 1) -> list[Event]:
+    """Changes of the localization state that hold ``min_hold`` steps (fewer at the end of
+    the run): localized, lost, recovered. A shorter excursion is no event, and the state held
+    goes on."""
     out: list[Event] = []
-    ever = False
-    for k in range(1, state.size) if state.size else ():
-        was, now = str(state[k - 1]), str(state[k])
-        if was == now:
+    held = str(state[0]) if state.size else ""
+    ever = held == "localized"
+    if ever:
+        out.append(Event(0, "localized", "localized"))
+    for k in range(1, state.size):
+        now = str(state[k])
+        if now == held or not np.all(state[k : k + min_hold] == now):
             continue
+        held = now
         if now == "localized":
             kind = "recovered" if ever else "localized"
             ever = True
-            text = "fix found again" if kind == "recovered" else "localized"
-            out.append(Event(k, kind, text))
+            out.append(Event(k, kind, "fix found again" if kind == "recovered" else "localized"))
         elif now == "lost":
             out.append(Event(k, "lost", "fix lost"))
-    if state.size and str(state[0]) == "localized":
-        out.insert(0, Event(0, "localized", "localized"))
     return out
 
 
@@ -145,7 +149,7 @@ def find_events(sig: Signals, min_hold: int = 3) -> list[Event]:
     out: list[Event] = []
     localized = None
     if sig.state is not None:
-        out += state_events(sig.state)
+        out += state_events(sig.state, min_hold)
         localized = sig.state == "localized"
     if sig.jump_m is not None:
         out += jump_events(sig.position_m, sig.jump_m, "jump", localized)
