@@ -59,13 +59,13 @@ def serve_demo(folder: Path, settings: Settings | None = None) -> None:
     seeded with the map, a finished run and a live run (:func:`app.demo.seed_demo`), and a
     finished PF-SLAM run on the generated sensor drive ``folder/drive/slam``.
     """
-    from vizloc.synth.demo import ensure_sensor_drive
+    from vizloc.synth.demo import DEMO_DRIVE, ensure_sensor_drive
     from vizloc.synth.drive import generate_drive
 
     folder = Path(folder)
     drive = folder / "drive"
     if not (drive / "manifest.json").is_file():
-        generate_drive(drive)
+        generate_drive(drive, DEMO_DRIVE)
     ensure_sensor_drive(drive)
     base = settings or Settings()
     if "data_dir" not in base.model_fields_set:

@@ -83,25 +83,34 @@ def _num(v: float, unit: str | None) -> str:
     return f"{v:.3g} {unit or ''}".strip()
 
 
+def held_changes(values: np.ndarray, min_hold: int) -> list[tuple[int, Any]]:
+    """Where ``values`` ``(T,)`` changes to a value it then keeps ``min_hold`` steps (the last
+    stretch of the run counts however short): ``(index, value)`` pairs, the first value at
+    index 0 included. Shorter stretches are skipped: the value held goes on through them."""
+    if values.size == 0:
+        return []
+    starts = np.flatnonzero(np.r_[True, values[1:] != values[:-1]])
+    lengths = np.diff(np.r_[starts, values.size])
+    out: list[tuple[int, Any]] = [(0, values[0])]
+    last = starts.size - 1
+    for i in np.flatnonzero((lengths >= min_hold) | (np.arange(starts.size) == last)).tolist():
+        k = int(starts[i])
+        if values[k] != out[-1][1]:
+            out.append((k, values[k]))
+    return out
+
+
 def state_events(state: np.ndarray, min_hold: int = 1) -> list[Event]:
-    """Changes of the localization state that hold ``min_hold`` steps (fewer at the end of
-    the run): localized, lost, recovered. A shorter excursion is no event, and the state held
-    goes on."""
+    """Changes of the localization state that hold ``min_hold`` steps (:func:`held_changes`):
+    localized, lost, recovered."""
     out: list[Event] = []
-    held = str(state[0]) if state.size else ""
-    ever = held == "localized"
-    if ever:
-        out.append(Event(0, "localized", "localized"))
-    for k in range(1, state.size):
-        now = str(state[k])
-        if now == held or not np.all(state[k : k + min_hold] == now):
-            continue
-        held = now
+    ever = False
+    for k, now in held_changes(np.asarray(state).astype(str), min_hold):
         if now == "localized":
             kind = "recovered" if ever else "localized"
             ever = True
             out.append(Event(k, kind, "fix found again" if kind == "recovered" else "localized"))
-        elif now == "lost":
+        elif now == "lost" and k > 0:
             out.append(Event(k, "lost", "fix lost"))
     return out
 
@@ -125,22 +134,17 @@ def jump_events(
 def tolerance_events(
     error: np.ndarray, tolerance: float, unit: str | None, min_hold: int
 ) -> list[Event]:
-    """Crossings of the tolerance by ``error`` ``(T,)``: a step whose side (above or within)
-    differs from the side held so far, and whose next ``min_hold`` known errors (fewer at the
-    end of the run) are all on its side. The run starts on the side of its first known error.
+    """Crossings of the tolerance by ``error`` ``(T,)``: where the side (above or within) of
+    the known errors changes and holds ``min_hold`` known errors (:func:`held_changes`; NaN
+    steps keep the side they are on). The run starts on the side of its first known error.
     """
     known = np.flatnonzero(np.isfinite(error))
-    above = error[known] > tolerance
     out: list[Event] = []
-    side = bool(above[0]) if above.size else None
-    for i, k in enumerate(known.tolist()):
-        now = bool(above[i])
-        if now == side or not np.all(above[i : i + min_hold] == now):
-            continue
-        kind, rel = ("error_above", "above") if now else ("error_below", "within")
+    for i, above in held_changes(error[known] > tolerance, min_hold)[1:]:
+        k = int(known[i])
+        kind, rel = ("error_above", "above") if above else ("error_below", "within")
         text = f"error {rel} the tolerance ({_num(float(error[k]), unit)}, ±{tolerance:g})"
         out.append(Event(k, kind, text))
-        side = now
     return out
 
 

@@ -1,6 +1,8 @@
 """``vizloc demo``: the whole visual pipeline on a drive the project generates itself.
 
-1. ``vizloc synth``: two traversals of a procedural street (map and query videos, GPS tracks);
+1. ``vizloc synth``: two traversals of a procedural street (map and query videos, GPS tracks),
+   the query kidnapped once (:data:`DEMO_DRIVE`: 40 s in, it jumps 120 m ahead), so the run
+   shows the filter localizing from nothing, tracking, losing itself and finding itself again;
 2. ``vizloc build-map`` on the map drive with its GPS track;
 3. ``vizloc localize`` of the query drive, with its own track as ground truth;
 4. the run folder with trajectory, metrics and ``report.html``;
@@ -15,12 +17,14 @@ the dashboard (``app.serve.serve_demo``) opens on the same generated drive inste
 from __future__ import annotations
 
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 from vizloc.route.keyframes import MapBuildConfig, build_map
 from vizloc.route.run import read_metrics, run_localization
 from vizloc.synth.drive import SynthConfig, generate_drive
 
+DEMO_DRIVE = SynthConfig(query_jump_at_s=40.0, query_jump_m=120.0)
 KEYFRAME_SPACING_M = 2.0
 SENSOR_DRIVE_S = 20.0  # 200 LiDAR scans: a few seconds of SLAM
 SENSOR_DIR = "slam"
@@ -57,7 +61,7 @@ def prepare_demo(root: Path, seed: int = 0) -> dict[str, Path]:
     drive = root / "drive"
     if not (drive / "manifest.json").is_file():
         _say("generating the demo drive (two traversals of a procedural street)…")
-        generate_drive(drive, SynthConfig(seed=seed))
+        generate_drive(drive, replace(DEMO_DRIVE, seed=seed))
     map_dir = root / "map"
     if not (map_dir / "map.json").is_file():
         _say("building the key-frame map from the map drive…")
@@ -83,6 +87,27 @@ def prepare_demo(root: Path, seed: int = 0) -> dict[str, Path]:
     return {"drive": drive, "map": map_dir, "run": run_dir, "slam_run": slam_dir}
 
 
+def recovery_text(run_dir: Path) -> str:
+    """How the run came through the kidnap: where it happened, how soon it was right again."""
+    from vizloc.route.run import event_signals
+    from vizloc.run.events import find_events
+    from vizloc.run.store import RunStore
+
+    with RunStore.open(run_dir / "store") as store:
+        events = find_events(event_signals(store))
+    kidnap = next((e for e in events if e.kind == "kidnapped"), None)
+    if kidnap is None:
+        return "no kidnap in this drive"
+    back = next((e for e in events if e.step > kidnap.step and e.kind == "error_below"), None)
+    fix = next((e for e in events if e.step > kidnap.step and e.kind == "recovered"), None)
+    text = f"kidnapped at step {kidnap.step} ({kidnap.caption})"
+    if back is not None:
+        text += f"; within the tolerance again {back.step - kidnap.step} steps later"
+    if fix is not None:
+        text += f", localized again after {fix.step - kidnap.step} steps"
+    return text
+
+
 def run_demo(root: Path) -> dict[str, Path]:
     """Prepare the demo and print where everything is (``vizloc demo``; with ``--serve`` the
     dashboard, :mod:`app.cli`, serves it instead)."""
@@ -94,6 +119,7 @@ def run_demo(root: Path) -> dict[str, Path]:
         f"{100 * frac:.1f} % within ±{m['tolerance']:g} {m['error_unit']} after convergence; "
         f"median error {m.get('median_error_after_convergence') or 0:.2f} {m['error_unit']}"
     )
+    _say(recovery_text(paths["run"]))
     _say(f"report: {paths['run'] / 'report.html'}")
     sm = read_metrics(paths["slam_run"])
     _say(

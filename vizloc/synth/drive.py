@@ -10,7 +10,8 @@
   per-channel tone curve ``out = 255 · gain · cast_c · (in / 255)^gamma``.
 
 The query starts where the map starts and ends where it ends, so its ground truth covers the
-map route. Positions are local ENU metres (x east, y north, the route starts at the origin,
+map route. With ``query_jump_at_s`` it is cut there and goes on ``query_jump_m`` further along
+the route (a kidnapped vehicle: the filter has to find itself again). Positions are local ENU metres (x east, y north, the route starts at the origin,
 yaw counter-clockwise from +x), converted to WGS84 with :func:`vizloc.io.geo.enu_to_wgs84` about
 ``origin_lat_deg, origin_lon_deg``.
 
@@ -80,6 +81,9 @@ class SynthConfig:
     query_speed_swing: float = 0.45  # relative amplitude of the query's speed changes
     map_lateral_m: float = -4.5  # signed offset from the centreline, + = left
     lateral_offset_m: float = 1.5  # query minus map
+    # a kidnap: at this query time [s] the query jumps ahead along the route (None: no jump)
+    query_jump_at_s: float | None = None
+    query_jump_m: float = 0.0  # how far ahead [m]
     map_camera_height_m: float = 1.4
     query_camera_height_m: float = 1.55
     origin_lat_deg: float = 47.3769
@@ -102,6 +106,8 @@ class SynthConfig:
             "map_lateral_m": abs(self.map_lateral_m) < self.street.road_half_width_m,
             "lateral_offset_m": abs(self.map_lateral_m + self.lateral_offset_m)
             < self.street.road_half_width_m,
+            "query_jump_m": self.query_jump_m >= 0,
+            "query_jump_at_s": self.query_jump_at_s is None or self.query_jump_at_s > 0,
             "map_camera_height_m": 0.3 <= self.map_camera_height_m <= 5,
             "query_camera_height_m": 0.3 <= self.query_camera_height_m <= 5,
             "origin_lat_deg": abs(self.origin_lat_deg) <= 85,
@@ -166,6 +172,8 @@ def plan_drives(
     )
     v_q = np.maximum(v_q, 0.25 * cfg.query_speed_mps)
     s_q = np.concatenate([[0.0], np.cumsum(v_q[:-1]) * dt])
+    if cfg.query_jump_at_s is not None:  # the kidnap: every frame from then on further ahead
+        s_q = s_q + np.where(t_q >= cfg.query_jump_at_s, cfg.query_jump_m, 0.0)
     n_q = int(np.searchsorted(s_q, length)) + 1
     t_q, s_q = t_q[:n_q], np.minimum(s_q[:n_q], length)
     d_q = (
@@ -282,6 +290,9 @@ def generate_drive(out_dir: str | Path, cfg: SynthConfig | None = None) -> dict[
             "speed_mps_min": round(float(v_q.min()), 3),
             "speed_mps_max": round(float(v_q.max()), 3),
             "lateral_offset_m": cfg.lateral_offset_m,
+            "jump": None
+            if cfg.query_jump_at_s is None
+            else {"at_s": cfg.query_jump_at_s, "ahead_m": cfg.query_jump_m},
             "camera_height_m": cfg.query_camera_height_m,
             "light": {"name": "evening, left side in shade", **asdict(cfg.light)},
         },
