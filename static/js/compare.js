@@ -12,7 +12,7 @@ const MAX_MARKS = 5; // stretches shown per run and pair
 const params = new URLSearchParams(location.search);
 const ids = (params.get("runs") || "").split(",").filter(Boolean);
 const state = { data: null, inputs: [], index: new Map(), cursor: 0 };
-const charts = chartGroup((input) => jumpTo(nearestInput(input)));
+const charts = chartGroup((input) => jumpTo(nearestInput(input)), { xLabel: "input" });
 let made = null; // the four charts, made once the runs are known
 
 // Every run's values on the common timeline of inputs (null where a run has no step there).

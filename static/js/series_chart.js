@@ -9,8 +9,9 @@ import { axisLabel } from "./charts.js";
 const uPlot = globalThis.uPlot;
 let groups = 0;
 
-// A group of charts; ``onPick(k)`` gets the x value (step / input) a click picked.
-export function chartGroup(onPick) {
+// A group of charts; ``onPick(k)`` gets the x value (step / input) a click picked; ``xLabel``
+// names the x values in the legends.
+export function chartGroup(onPick, { xLabel = "step" } = {}) {
   const key = `steps-${++groups}`;
   const charts = [];
   let cursorX = null;
@@ -40,7 +41,7 @@ export function chartGroup(onPick) {
         { values: (u, splits) => splits.map(axisLabel), size: 46 },
       ],
       series: [
-        { label: "step", value: (u, v) => (v === null || v === undefined ? "–" : String(v)) },
+        { label: xLabel, value: (u, v) => (v === null || v === undefined ? "–" : String(v)) },
         ...lines.map((l) => ({
           label: l.label,
           stroke: l.color,

@@ -64,13 +64,21 @@ function drawSeries() {
 }
 
 // Fetch and show step k: its numbers, query frame, best matches, scores and particles.
+// The query frame is fetched and decoded beside the JSON, so the panels change together.
 async function showStep(k) {
+  const frame = new Image();
+  frame.src = frameUrl(k);
   const [step, scores, particles] = await Promise.all([
     api(`/api/runs/${runId}/steps/${k}?particles=false`),
     api(`/api/runs/${runId}/steps/${k}/scores`),
     fetchParticles(k),
+    frame.decode().catch(() => {}), // a frame that fails shows as the page's image does
   ]);
   renderStep(step, scores, particles);
+}
+
+function frameUrl(k) {
+  return `/api/runs/${runId}/steps/${k}/frame.jpg${$("#edges").checked ? "?edges=1" : ""}`;
 }
 
 // Particles of step k from the compact form: float32 rows (s_m, v_mps, log_w).
@@ -98,8 +106,7 @@ function renderStep(s, sc, particles) {
   $("#f-resampled").classList.toggle("on", s.resampled);
   $("#f-injected").classList.toggle("on", s.injected > 0);
   $("#f-injected").textContent = s.injected > 0 ? `injected ${s.injected}` : "injected";
-  const edges = $("#edges").checked ? "?edges=1" : "";
-  $("#query-frame").src = `/api/runs/${runId}/steps/${s.step}/frame.jpg${edges}`;
+  $("#query-frame").src = frameUrl(s.step);
   $("#matches").replaceChildren(...s.top.map((m, i) => el("figure", { class: i === 0 ? "best" : "" },
     el("img", { src: `/api/maps/${state.run.map_id}/keyframes/${m.keyframe}.jpg`, alt: `key frame ${m.keyframe}` }),
     el("figcaption", {}, `kf ${m.keyframe} · ${fmt(m.score, 3)}`))));
