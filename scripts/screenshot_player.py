@@ -13,7 +13,7 @@ day_left (no track: 1 m per frame, given), runs night_right against it (frame-in
 * ``presenter-slam.png``: presenter mode of the SLAM run a few steps after its first loop
   closure;
 * ``run-player-bookmarks.png``: the run player of the Gardens Point run, its bookmarks on the
-  scrub bar, at its first event after the start.
+  scrub bar, at the first time it found its fix again after losing it.
 
 It prints each run's events (``GET /api/runs/{id}/events``).
 """
@@ -116,7 +116,7 @@ def main() -> None:
         v_events, s_events = events(api, visual["id"]), events(api, slam["id"])
         localized = next(e["step"] for e in v_events if e["kind"] == "localized")
         loop = next(e["step"] for e in s_events if e["kind"] == "loop_closed")
-        first = next(e["step"] for e in v_events if e["step"] > 0)
+        first = next(e["step"] for e in v_events if e["kind"] == "recovered")
         with sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path="/usr/bin/chromium", args=FLAGS)
             page = browser.new_page(viewport={"width": 1600, "height": 900})
