@@ -171,6 +171,11 @@ def test_the_report_of_a_finished_run_opens_in_a_tab_with_its_status_and_no_path
         assert title.startswith("vizloc run report: query.mp4 on ") and "/" not in title
         expect(report.locator("p", has_text="status")).to_contain_text("status done")
         assert "running" not in report.locator("body").inner_text()
+        # the report lists the run's events, as the API does
+        events = api.get(f"/api/runs/{done_run['id']}/events").json()["events"]
+        rows = report.locator("h2:text('Events') + table tr")
+        expect(rows).to_have_count(len(events) + 1)
+        expect(rows.nth(1)).to_contain_text(events[0]["caption"])
         assert str(server.settings.data_dir) not in report.content()
         head = api.get(f"/api/runs/{done_run['id']}/report.html")
         assert head.headers["content-disposition"].startswith("inline")

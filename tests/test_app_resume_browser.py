@@ -9,6 +9,7 @@ Screenshots go to ``test-artifacts/`` (``run-player-interrupted.png``,
 
 from __future__ import annotations
 
+import re
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -83,9 +84,14 @@ def test_the_run_players_resume_button_finishes_an_interrupted_run(
         with page.expect_navigation():  # resuming reloads the player on the run
             page.click("#job-resume")
         expect(page.locator("#run-status")).to_contain_text(f"done · {n}/{n} steps", timeout=90_000)
-        # every step of the finished run is on the scrub bar; its last one can be shown
-        expect(page.locator("#cursor-label")).to_have_text(f"0 / {n - 1}", timeout=30_000)
+        # every step of the finished run is on the scrub bar (the reloaded player, opened on
+        # no step, followed the newest step); Home shows the first, End the last
+        expect(page.locator("#cursor-label")).to_have_text(
+            re.compile(rf"^\d+ / {n - 1}$"), timeout=30_000
+        )
         page.locator("#scrub").focus()
+        page.keyboard.press("Home")
+        expect(page.locator("#cursor-label")).to_have_text(f"0 / {n - 1}", timeout=30_000)
         page.keyboard.press("End")
         expect(page.locator("#cursor-label")).to_have_text(f"{n - 1} / {n - 1}", timeout=30_000)
         page.wait_for_selector(f'body[data-step="{n - 1}"]', timeout=30_000)
