@@ -352,8 +352,11 @@ def test_the_charts_zoom_together_keep_the_cursor_and_pick_a_step(
         # a click picks the step under the pointer
         page.mouse.click(over["x"] + over["width"] * 0.25, y)
         k = round(0.25 * hi)
-        _wait_step(page, k - 2)
-        assert abs(_step(page) - k) <= 2
+        deadline = time.monotonic() + 15
+        while _step(page) == 30:
+            assert time.monotonic() < deadline, "the click picked no step"
+            page.wait_for_timeout(50)
+        assert abs(_step(page) - k) <= 2, (_step(page), k)
         # a double click shows every step again
         page.mouse.dblclick(over["x"] + over["width"] * 0.75, y)
         expect(ess).to_have_attribute("data-x-max", str(n - 1))
