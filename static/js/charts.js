@@ -1,4 +1,6 @@
-// Canvas charts of the run player: time series with a cursor, K over the map, a histogram.
+// Canvas charts of the visual run player over the map (K over the key frames, the particles'
+// histogram) and the short axis values every chart uses; the time series over the steps are
+// uPlot charts (series_chart.js).
 
 function setup(canvas) {
   const dpr = window.devicePixelRatio || 1;
@@ -15,7 +17,22 @@ function setup(canvas) {
   return { ctx, w, h };
 }
 
-const PAD = { l: 42, r: 8, t: 8, b: 18 };
+export const PAD = { l: 42, r: 8, t: 8, b: 18 };
+
+// An axis value in at most 5 characters: 1980 → "1.98k", 0.5 → "0.5", 2e-5 → "2e-5".
+export function axisLabel(v) {
+  if (!Number.isFinite(v)) return "";
+  v = Number(v.toPrecision(3)); // 999.9 → 1000 → "1k"
+  const a = Math.abs(v);
+  const trim = (x) => String(Number(x.toPrecision(3)));
+  if (a === 0) return "0";
+  if (a >= 1e9) return `${trim(v / 1e9)}G`;
+  if (a >= 1e6) return `${trim(v / 1e6)}M`;
+  if (a >= 1000) return `${trim(v / 1e3)}k`;
+  if (a >= 0.01) return trim(v);
+  const [m, e] = v.toExponential(0).split("e");
+  return `${m}e${Number(e)}`;
+}
 
 function extent(arrays) {
   let lo = Infinity, hi = -Infinity;
@@ -32,8 +49,8 @@ function axes(ctx, w, h, x0, x1, y0, y1) {
   ctx.moveTo(PAD.l, PAD.t); ctx.lineTo(PAD.l, h - PAD.b); ctx.lineTo(w - PAD.r, h - PAD.b);
   ctx.stroke();
   ctx.textAlign = "right";
-  ctx.fillText(y1.toPrecision(3), PAD.l - 4, PAD.t + 8);
-  ctx.fillText(y0.toPrecision(3), PAD.l - 4, h - PAD.b);
+  ctx.fillText(axisLabel(y1), PAD.l - 4, PAD.t + 8);
+  ctx.fillText(axisLabel(y0), PAD.l - 4, h - PAD.b);
   ctx.textAlign = "left";
   ctx.fillText(String(Math.round(x0)), PAD.l, h - 4);
   ctx.textAlign = "right";
@@ -48,33 +65,6 @@ function vline(ctx, x, h, color) {
   ctx.lineWidth = 1.5;
   ctx.beginPath(); ctx.moveTo(x, PAD.t); ctx.lineTo(x, h - PAD.b); ctx.stroke();
   ctx.lineWidth = 1;
-}
-
-// lines: [{values: number[] (null = gap), color}], cursor: step index or null.
-export function timeSeries(canvas, lines, cursor) {
-  const { ctx, w, h } = setup(canvas);
-  const n = Math.max(1, ...lines.map((l) => l.values.length));
-  const [y0, y1] = extent(lines.map((l) => l.values));
-  const { sx, sy } = axes(ctx, w, h, 0, Math.max(n - 1, 1), y0, y1);
-  for (const line of lines) {
-    ctx.strokeStyle = line.color;
-    ctx.beginPath();
-    let pen = false;
-    line.values.forEach((v, i) => {
-      if (v === null || !Number.isFinite(v)) { pen = false; return; }
-      if (pen) ctx.lineTo(sx(i), sy(v)); else ctx.moveTo(sx(i), sy(v));
-      pen = true;
-    });
-    ctx.stroke();
-  }
-  if (cursor !== null && cursor !== undefined) vline(ctx, sx(cursor), h, "#101828");
-}
-
-// Map a click on a time-series canvas to a step index.
-export function stepAt(canvas, event, n) {
-  const rect = canvas.getBoundingClientRect();
-  const frac = (event.clientX - rect.left - PAD.l) / (rect.width - PAD.l - PAD.r);
-  return Math.max(0, Math.min(n - 1, Math.round(frac * (n - 1))));
 }
 
 // K over the map: bars at key-frame arc lengths; markers {x, color}.

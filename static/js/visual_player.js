@@ -3,7 +3,9 @@
 // the presenter follows the cursor). The scrub bar, play, keys, job controls, live feed and
 // presenter sync are the shared timeline (timeline.js).
 import { api, el, fmt } from "./api.js";
-import { particleHistogram, scoresChart, timeSeries } from "./charts.js";
+import { particleHistogram, scoresChart } from "./charts.js";
+import { speedText, wirePresenter } from "./presenter.js";
+import { chartGroup } from "./series_chart.js";
 import { createTimeline, timelineState } from "./timeline.js";
 
 const $ = (sel) => document.querySelector(sel);
@@ -19,10 +21,11 @@ const timeline = createTimeline(state, runId, {
     for (const [name, values] of Object.entries(state.series)) if (Array.isArray(values)) values.push(msg[name]);
   },
   setStatus,
-  charts: ["#chart-error", "#chart-ess"],
   keyTypes: ["range"],
-  onResize: drawSeries,
+  onResize: () => charts.resize(),
 });
+const charts = chartGroup((k) => timeline.moveTo(k));
+let errorChart = null, essChart = null;
 
 function setStatus(run) {
   state.run = run;
@@ -40,24 +43,42 @@ function setStatus(run) {
   $("#job-step").disabled = run.status !== "paused";
 }
 
+// The error / spread and ESS charts: new data when steps came in, the cursor line always.
 function drawSeries() {
   const s = state.series;
   if (!s) return;
-  timeSeries($("#chart-error"), [
-    { values: s.error, color: "#d92d20" },
-    { values: s.spread_m, color: "#2563eb" },
-  ], state.cursor);
-  timeSeries($("#chart-ess"), [{ values: s.ess, color: "#067647" }], state.cursor);
+  if (!errorChart) {
+    errorChart = charts.add($("#chart-error"), [
+      { label: `error (${s.error_unit || "no truth"})`, color: "#d92d20" },
+      { label: "spread (m)", color: "#2563eb" },
+      { label: "tolerance", color: "#98a2b3", dash: [4, 4] },
+    ]);
+    essChart = charts.add($("#chart-ess"), [{ label: "ESS", color: "#067647" }]);
+  }
+  if (errorChart.n !== s.step.length) {
+    const tol = s.tolerance === null || s.tolerance === undefined ? null : s.tolerance;
+    charts.setData(errorChart, s.step, [s.error, s.spread_m, s.step.map(() => tol)]);
+    charts.setData(essChart, s.step, [s.ess]);
+  }
+  charts.setCursor(state.cursor);
 }
 
 // Fetch and show step k: its numbers, query frame, best matches, scores and particles.
+// The query frame is fetched and decoded beside the JSON, so the panels change together.
 async function showStep(k) {
+  const frame = new Image();
+  frame.src = frameUrl(k);
   const [step, scores, particles] = await Promise.all([
     api(`/api/runs/${runId}/steps/${k}?particles=false`),
     api(`/api/runs/${runId}/steps/${k}/scores`),
     fetchParticles(k),
+    frame.decode().catch(() => {}), // a frame that fails shows as the page's image does
   ]);
   renderStep(step, scores, particles);
+}
+
+function frameUrl(k) {
+  return `/api/runs/${runId}/steps/${k}/frame.jpg${$("#edges").checked ? "?edges=1" : ""}`;
 }
 
 // Particles of step k from the compact form: float32 rows (s_m, v_mps, log_w).
@@ -85,8 +106,7 @@ function renderStep(s, sc, particles) {
   $("#f-resampled").classList.toggle("on", s.resampled);
   $("#f-injected").classList.toggle("on", s.injected > 0);
   $("#f-injected").textContent = s.injected > 0 ? `injected ${s.injected}` : "injected";
-  const edges = $("#edges").checked ? "?edges=1" : "";
-  $("#query-frame").src = `/api/runs/${runId}/steps/${s.step}/frame.jpg${edges}`;
+  $("#query-frame").src = frameUrl(s.step);
   $("#matches").replaceChildren(...s.top.map((m, i) => el("figure", { class: i === 0 ? "best" : "" },
     el("img", { src: `/api/maps/${state.run.map_id}/keyframes/${m.keyframe}.jpg`, alt: `key frame ${m.keyframe}` }),
     el("figcaption", {}, `kf ${m.keyframe} · ${fmt(m.score, 3)}`))));
@@ -104,4 +124,17 @@ export async function start(run, config) {
   }
   $("#edges").addEventListener("change", () => timeline.reloadStep());
   await timeline.begin(run, config, "#viser");
+  wirePresenter(timeline, state, presentNumbers);
+}
+
+// The presenter's big numbers at step k, from the series.
+function presentNumbers(k) {
+  const s = state.series;
+  const err = s.error[k];
+  return {
+    error: err === null || err === undefined ? "–" : `${fmt(err, 1)} ${s.error_unit || ""}`,
+    state: s.localization ? s.localization[k] || "–" : (s.converged[k] ? "localized" : "searching"),
+    // the estimate's speed means something only once the filter knows where it is
+    speed: s.converged[k] ? speedText((i) => s.estimate_s_m[i], s.t_s, k, 8) : "–",
+  };
 }
