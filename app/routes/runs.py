@@ -201,7 +201,7 @@ def get_panels(row: RunDep) -> PanelsOut:
 
 
 @router.get("/{run_id}/events", response_model=EventsOut, responses={404: {}, 409: {}})
-def get_events(state: StateDep, row: RunRow) -> EventsOut:
+def get_events(state: StateDep, row: RunDep) -> EventsOut:
     """The run's automatic bookmarks over its stored steps (a running run's grow with it):
     where the filter localized, lost its fix and found it again, jumped, was kidnapped, where
     the error crossed the tolerance and where a SLAM loop closed."""
