@@ -1,30 +1,37 @@
 """Sweep throughput on this machine: Ray with 1 and 2 workers, and a plain process pool.
 
     .venv/bin/python bench/sweep.py                     # 40 short visual trials
-    .venv/bin/python bench/sweep.py --readme docs/performance.md
+    .venv/bin/python bench/sweep.py --readme README.md  # and the table into README.md
 
 The same 40 trials (a generated 120-place route, 20 parameter sets × 2 seeds, 300 particles)
 run three times from scratch in one bench run: through ``run_sweep`` on a local Ray with one
 worker and with two, and through ``concurrent.futures.ProcessPoolExecutor`` with two processes
-calling the same trial function. It prints the throughput ratio of two Ray workers to one, Ray's
-overhead against the pool, and the driver's peak RSS after each (flat in the number of trials
-when results are streamed to the results file as they come).
+calling the same trial function (:func:`vizloc.sweep.trial.run_trial`). The map is built
+before any timing. Ray's start (``ray.init``, its workers' first import) is timed apart from the
+sweep; the pool's timing includes starting its processes. It prints the throughput ratio of two
+Ray workers to one, Ray's overhead against the pool (with and without Ray's start), the
+driver's resident memory after the first and the last quarter of the two-worker sweep's
+trials (flat when results are streamed to the results file, not kept), and the load average,
+since the ratios need an otherwise idle machine.
 """
 
 from __future__ import annotations
 
 import argparse
 import concurrent.futures
+import os
 import resource
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
 from readme_table import emit
 
-from vizloc.sweep.engine import run_sweep
+from vizloc.sweep.engine import run_sweep, start_ray, sweep_tasks
 from vizloc.sweep.spec import load_spec
 from vizloc.sweep.trial import ensure_map, run_trial
 
@@ -57,7 +64,14 @@ def write_spec(root: Path, ref: Path, query: Path, trials: int) -> Path:
 
 
 def rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    """The driver's resident memory now (MB)."""
+    pages = int(Path("/proc/self/statm").read_text().split()[1])
+    return pages * resource.getpagesize() / 2**20
+
+
+def sampler(marks: list[float]) -> Callable[[dict[str, Any]], None]:
+    """A sweep's ``on_result`` that notes the driver's memory after each trial."""
+    return lambda _result: marks.append(rss_mb())
 
 
 def main() -> None:
@@ -67,45 +81,58 @@ def main() -> None:
     args = ap.parse_args()
     import ray
 
+    load_before = os.getloadavg()
     with tempfile.TemporaryDirectory(prefix="vizloc-bench-sweep-") as tmp_name:
         root = Path(tmp_name)
         ref, query = places(root)
         spec = load_spec(write_spec(root, ref, query, args.trials))
-        ensure_map(spec.cases[0], root / "warm")  # decoders and caches warm before timing
-        times, rss = {}, {}
+        n = len(spec.trials())
+        times, starts, rss = {}, {}, {}
         for workers in (1, 2):
             out = root / f"ray{workers}"
-            ensure_map(spec.cases[0], out)
+            ensure_map(spec.cases[0], out)  # the map is not part of the timing
             t = time.perf_counter()
-            run_sweep(spec, out, max_parallel=workers, progress=False)
-            times[f"ray{workers}"] = time.perf_counter() - t
-            rss[f"ray{workers}"] = rss_mb()
+            start_ray(None, workers)
+            ray.get([ray.remote(num_cpus=1)(_warm).remote() for _ in range(workers)])
+            starts[workers] = time.perf_counter() - t
+            marks: list[float] = []
+            t = time.perf_counter()
+            run_sweep(spec, out, max_parallel=workers, progress=False, on_result=sampler(marks))
+            times[workers] = time.perf_counter() - t
+            rss[workers] = (marks[n // 4 - 1], marks[-1])
             ray.shutdown()
         out = root / "pool"
-        ensure_map(spec.cases[0], out)
+        tasks = sweep_tasks(spec, out, spec.trials())  # builds the map, untimed
         t = time.perf_counter()
         with concurrent.futures.ProcessPoolExecutor(2) as pool:
-            futures = [
-                pool.submit(run_trial, tr.id, tr.case, spec.base, tr.params, tr.seed, str(out))
-                for tr in spec.trials()
-            ]
-            results = [f.result() for f in futures]
+            results = list(pool.map(run_trial, tasks))
         times["pool"] = time.perf_counter() - t
-        assert all(r["status"] == "ok" for r in results)
-    n = len(spec.trials())
-    scale = times["ray1"] / times["ray2"]
-    overhead = times["ray2"] / times["pool"] - 1
+        assert all(r["status"] == "ok" for r in results), [r["error"] for r in results]
+    load_after = os.getloadavg()
+    scale = times[1] / times[2]
+    overhead = times[2] / times["pool"] - 1
+    overhead_start = (times[2] + starts[2]) / times["pool"] - 1
+    loads = f"{load_before[0]:.2f} before, {load_after[0]:.2f} after"
     lines = [
-        "Produced by `python bench/sweep.py --readme docs/performance.md` (one run on this "
-        "project's 2-core machine; Ray started inside the timing).",
+        "Produced by `python bench/sweep.py --readme README.md` (one run on this project's "
+        f"2-core machine; load average {loads}: the ratios need it idle).",
         "",
         "| measure | value | goal |",
         "|---|---|---|",
-        f"| {n} trials, Ray with 1 / 2 workers | {times['ray1']:.1f} / {times['ray2']:.1f} s: **{scale:.2f}×** | ≥ 1.7× |",
-        f"| the same with a 2-process `ProcessPoolExecutor` | {times['pool']:.1f} s: Ray **{100 * overhead:+.1f} %** | ≤ +10 % |",
-        f"| the driver's peak RSS after 1 / 2 Ray sweeps | {rss['ray1']:.0f} / {rss['ray2']:.0f} MB | flat |",
+        f"| {n} trials, Ray with 1 / 2 workers | {times[1]:.1f} / {times[2]:.1f} s: "
+        f"**{scale:.2f}×** | ≥ 1.7× |",
+        f"| the same with a 2-process `ProcessPoolExecutor` | {times['pool']:.1f} s: Ray "
+        f"**{100 * overhead:+.1f} %** ({100 * overhead_start:+.1f} % with Ray's "
+        f"{starts[2]:.1f} s start) | ≤ +10 % |",
+        f"| the driver's resident memory after {n // 4} / {n} trials (1 worker; 2 workers) | "
+        f"{rss[1][0]:.0f} / {rss[1][1]:.0f} MB; {rss[2][0]:.0f} / {rss[2][1]:.0f} MB | flat |",
     ]
     emit(lines, args.readme, "bench-sweep")
+
+
+def _warm() -> None:
+    """A Ray worker's first task: imports vizloc's trial code, as a trial would."""
+    import vizloc.sweep.trial  # noqa: F401
 
 
 if __name__ == "__main__":

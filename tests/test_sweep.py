@@ -74,6 +74,12 @@ def test_a_bad_spec_is_an_error_naming_it_before_anything_runs(
             "goal",
         ),
         ("seeds = [-1]\n[[case]]\nname='a'\nlog='x'", "seeds"),
+        (f"[[case]]\nname = 'a'\nmap_source = '{ref}'\nquery = '{query}'\n[grid]", "grid"),
+        (
+            f"[[case]]\nname = 'a'\nmap_source = '{ref}'\nquery = '{query}'\n"
+            "[goal]\nmetric = 'x'\nat_least = 'high'",
+            "goal.at_least",
+        ),
     ]:
         bad.write_text(text)
         with pytest.raises(ConfigError) as err:
@@ -111,6 +117,31 @@ def test_a_sweep_runs_every_trial_as_an_ordinary_run(route_folders, tmp_path: Pa
         assert (trial / name).read_bytes() == (ref_run / name).read_bytes(), name
     assert len(list((out / "maps").iterdir())) == 1  # the map was built once
     assert IndexTruth and MapBuildConfig  # the truth and map of the case
+
+
+def test_a_failing_trial_is_recorded_with_its_error_and_the_sweep_goes_on(
+    route_folders, tmp_path: Path, no_ray
+) -> None:
+    ref, query = route_folders
+    empty = tmp_path / "no-frames"
+    empty.mkdir()  # exists (the spec is fine) but holds no frame: the trial itself fails
+    spec = tmp_path / "two.toml"
+    spec.write_text(
+        f'[[case]]\nname = "broken"\nmap_source = "{ref}"\nmap = {{ spacing_m = 2.0 }}\n'
+        f'query = "{empty}"\ntruth = "index"\n\n'
+        f'[[case]]\nname = "route"\nmap_source = "{ref}"\nmap = {{ spacing_m = 2.0 }}\n'
+        f'query = "{query}"\ntruth = "index"\ntolerance = 2\n'
+        '[base]\n"filter.n_particles" = 200\n'
+    )
+    rows = run_sweep(load_spec(spec), tmp_path / "out", max_parallel=1, progress=False)
+    assert [(r["case"], r["status"]) for r in rows] == [("broken", "failed"), ("route", "ok")]
+    assert rows[0]["error"] and "no-frames" in rows[0]["error"]
+    assert rows[1]["frames"] == 120 and rows[1]["error"] is None
+    with open(tmp_path / "out" / "results.csv", newline="") as fh:
+        table = list(csv.DictReader(fh))
+    assert [r["status"] for r in table] == ["failed", "ok"] and table[0]["error"]
+    assert not (tmp_path / "out" / "trials" / "broken-p000-s0").exists()  # nothing half-made
+    assert "| (defaults) | 2 | 1 |" in (tmp_path / "out" / "summary.md").read_text()
 
 
 def test_a_killed_sweep_restarted_finishes_every_trial_exactly_once(

@@ -1,7 +1,8 @@
 """Running a sweep on Ray: maps first, then every trial as a Ray task; results as they come.
 
-``run_sweep(spec, SWEEP_DIR)`` starts Ray on this machine (one worker per core, or
-``max_parallel``) or joins a cluster (``address``: ``auto``, ``ray://HOST:PORT``, or a GCS
+``run_sweep(spec, SWEEP_DIR)`` runs a spec's trials; ``run_trials(tasks)`` runs any list of
+:class:`~vizloc.sweep.trial.TrialTask` (the benches' and the dashboard's trials). Both start
+Ray on this machine (one worker per core, or ``max_parallel``) or join a cluster (``address``: ``auto``, ``ray://HOST:PORT``, or a GCS
 address). Each trial is a task declaring one CPU; at most ``max_parallel`` are in flight. A
 cluster's nodes need vizloc installed and the same paths: the sweep folder and the spec's inputs
 on shared storage (NFS or the like), since a trial writes its run folder where the driver reads
@@ -26,14 +27,14 @@ import os
 import socket
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 from vizloc.errors import VizlocError
 from vizloc.run.metrics import write_text_atomic
 from vizloc.sweep.spec import SweepSpec, Trial
-from vizloc.sweep.trial import TRIALS_DIR, ensure_map, run_trial
+from vizloc.sweep.trial import TRIALS_DIR, TrialTask, run_trial, with_map
 
 RESULTS_LOG = "results.jsonl"
 
@@ -182,6 +183,62 @@ def _bar(done: int, total: int, failed: int, began: float) -> str:
     return f"\rsweep [{'#' * fill}{'-' * (width - fill)}] {done}/{total} trials, {failed} failed, eta {eta_text}"
 
 
+def run_trials(
+    tasks: Sequence[TrialTask],
+    address: str | None = None,
+    max_parallel: int | None = None,
+    on_result: Callable[[dict[str, Any]], None] | None = None,
+    on_submit: Callable[[TrialTask], None] | None = None,
+    stop: Callable[[], bool] | None = None,
+) -> list[dict[str, Any]]:
+    """Run ``tasks`` as Ray tasks of one CPU each, at most ``max_parallel`` (default: the
+    cluster's CPUs) in flight; the results (:func:`vizloc.sweep.trial.run_trial`) in the order
+    of ``tasks``. ``on_submit`` is called as a task is handed to Ray, ``on_result`` as one
+    finishes (in the order they finish). When ``stop()`` turns true the tasks in flight are
+    cancelled (their workers killed; an unfinished run folder stays partial) and the results
+    so far are returned. The caller builds the maps first (:func:`vizloc.sweep.trial.with_map`)."""
+    ray = start_ray(address, max_parallel)
+    remote = ray.remote(num_cpus=1)(run_trial)
+    limit = max_parallel or max(1, int(ray.cluster_resources().get("CPU", 1)))
+    queue = list(tasks)
+    pending: dict[Any, TrialTask] = {}
+    results: dict[str, dict[str, Any]] = {}
+    while queue or pending:
+        if stop is not None and stop():
+            for ref in pending:
+                ray.cancel(ref, force=True)
+            break
+        while queue and len(pending) < limit:
+            task = queue.pop(0)
+            pending[remote.remote(task)] = task
+            if on_submit is not None:
+                on_submit(task)
+        ready, _ = ray.wait(list(pending), num_returns=1, timeout=None if stop is None else 0.5)
+        for ref in ready:
+            pending.pop(ref)
+            result = ray.get(ref)
+            results[result["id"]] = result
+            if on_result is not None:
+                on_result(result)
+    return [results[t.id] for t in tasks if t.id in results]
+
+
+def sweep_tasks(spec: SweepSpec, sweep_dir: Path, trials: Sequence[Trial]) -> list[TrialTask]:
+    """The tasks of ``trials`` (their maps built, once each): run folders under ``trials/``."""
+    cases = {t.case.name: with_map(t.case, sweep_dir) for t in trials}
+    return [
+        TrialTask(
+            t.id,
+            cases[t.case.name],
+            spec.base,
+            t.params,
+            t.seed,
+            str(sweep_dir / TRIALS_DIR / t.id),
+        )
+        for t in trials
+    ]
+
+
 def run_sweep(
     spec: SweepSpec,
     sweep_dir: str | Path,
@@ -194,40 +251,26 @@ def run_sweep(
     the rows of ``results.csv``."""
     out = Path(sweep_dir)
     out.mkdir(parents=True, exist_ok=True)
-    ray = start_ray(address, max_parallel)
+    start_ray(address, max_parallel)  # an unreachable cluster fails before any map is built
     trials = spec.trials()
     results = {k: v for k, v in recorded(out).items() if v.get("status") == "ok"}
     todo = [t for t in trials if t.id not in results]
-    for case in {t.case.name: t.case for t in todo if t.case.kind == "visual"}.values():
-        ensure_map(case, out)  # once per map, before the trials that read it
-    task = ray.remote(num_cpus=1)(run_trial)
-    limit = max_parallel or max(1, int(ray.cluster_resources().get("CPU", 1)))
+    tasks = sweep_tasks(spec, out, todo)
     began, done, failed = time.monotonic(), len(trials) - len(todo), 0
-    pending: dict[Any, Trial] = {}
-    queue = list(todo)
 
-    def submit() -> None:
-        while queue and len(pending) < limit:
-            t = queue.pop(0)
-            ref = task.remote(t.id, t.case, spec.base, t.params, t.seed, str(out))
-            pending[ref] = t
-
-    submit()
-    while pending:
-        ready, _ = ray.wait(list(pending), num_returns=1)
-        for ref in ready:
-            pending.pop(ref)
-            result = ray.get(ref)
-            _record(out, result)
-            results[result["id"]] = result
-            done += 1
-            failed += result["status"] != "ok"
-            if on_result is not None:
-                on_result(result)
-            if progress:
-                print(_bar(done, len(trials), failed, began), end="", file=sys.stderr, flush=True)
+    def finished(result: dict[str, Any]) -> None:
+        nonlocal done, failed
+        _record(out, result)
+        results[result["id"]] = result
+        done += 1
+        failed += result["status"] != "ok"
+        if on_result is not None:
+            on_result(result)
+        if progress:
+            print(_bar(done, len(trials), failed, began), end="", file=sys.stderr, flush=True)
         write_results(spec, out, results)
-        submit()
+
+    run_trials(tasks, address, max_parallel, finished)
     if progress:
         print(file=sys.stderr)
     rows = write_results(spec, out, results)

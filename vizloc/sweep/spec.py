@@ -213,9 +213,16 @@ def config_for(case: Case, base: Mapping[str, Any], params: Mapping[str, Any]) -
 
 
 def load_spec(path: str | Path) -> SweepSpec:
-    """Read and check a sweep spec (see the module docstring); nothing runs."""
+    """Read and check a sweep spec file (see the module docstring); nothing runs."""
     p = Path(path)
-    raw = read_table(p)
+    return parse_spec(read_table(p), p.parent.resolve(), p.resolve())
+
+
+def parse_spec(raw: Mapping[str, Any], spec_dir: Path, path: Path | None = None) -> SweepSpec:
+    """Check a sweep spec already read into a table (TOML or JSON); relative paths are
+    looked up in ``spec_dir``, then in the datasets. ``path``: the spec's file, if any."""
+    if not isinstance(raw, Mapping):
+        raise ConfigError("spec", "must be a table (object) of the sweep's keys")
     for key in raw:
         if key not in TOP_KEYS:
             raise ConfigError(key, f"unknown key of a sweep spec (known: {', '.join(TOP_KEYS)})")
@@ -230,7 +237,7 @@ def load_spec(path: str | Path) -> SweepSpec:
     cases_raw = raw.get("case")
     if not isinstance(cases_raw, list) or not cases_raw:
         raise ConfigError("case", "a sweep needs at least one [[case]]")
-    cases = [_case(p.parent.resolve(), c, i) for i, c in enumerate(cases_raw)]
+    cases = [_case(spec_dir, c, i) for i, c in enumerate(cases_raw)]
     names = [c.name for c in cases]
     if len(set(names)) != len(names):
         raise ConfigError("case", f"case names must be distinct, got {names}")
@@ -258,8 +265,8 @@ def load_spec(path: str | Path) -> SweepSpec:
                 raise ConfigError(
                     f"grid.{key}", f"must be a non-empty list of values, got {values!r}"
                 )
-        if grid and not dotted:
-            raise ConfigError("grid", "is empty")
+        if "grid" in raw and not dotted:
+            raise ConfigError("grid", "is empty (leave [grid] out to run the defaults only)")
         keys_g = list(dotted)
         param_sets = [
             dict(zip(keys_g, combo, strict=True)) for combo in itertools.product(*dotted.values())
@@ -281,8 +288,12 @@ def load_spec(path: str | Path) -> SweepSpec:
                 raise ConfigError(f"goal.{key}", "unknown key (known: metric, at_least, at_most)")
         if ("at_least" in g) == ("at_most" in g):
             raise ConfigError("goal", "needs exactly one of at_least and at_most")
+        bound = "at_least" if "at_least" in g else "at_most"
+        if not isinstance(g[bound], int | float) or isinstance(g[bound], bool):
+            raise ConfigError(f"goal.{bound}", f"must be a number, got {g[bound]!r}")
         goal = Goal(str(g["metric"]), g.get("at_least"), g.get("at_most"))
-    return SweepSpec(p.resolve(), seeds, cases, dict(base), param_sets, keys, goal)
+    where = path if path is not None else spec_dir
+    return SweepSpec(where, seeds, cases, dict(base), param_sets, keys, goal)
 
 
 def _dotted(values: dict[str, Any], prefix: str = "") -> dict[str, Any]:

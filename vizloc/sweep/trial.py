@@ -13,6 +13,7 @@ import hashlib
 import json
 import time
 import traceback
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -50,42 +51,53 @@ def ensure_map(case: Case, sweep_dir: Path) -> Path:
     return folder
 
 
-def trial_run(
-    case: Case, base: dict[str, Any], params: dict[str, Any], seed: int, sweep_dir: Path
-) -> RunKind:
+@dataclass(frozen=True)
+class TrialTask:
+    """One trial to run anywhere (a Ray task, a process pool, this thread): the case, the
+    parameters over its defaults (``base``, then ``params``), the seed, and the run folder it
+    makes. A visual case names its map folder (``map_dir``; :func:`with_map` builds it)."""
+
+    id: str
+    case: Case
+    base: dict[str, Any]
+    params: dict[str, Any]
+    seed: int
+    folder: str
+
+
+def with_map(case: Case, sweep_dir: Path) -> Case:
+    """``case`` naming its map folder, built now if needed (a SLAM case as it is)."""
+    if case.kind != "visual":
+        return case
+    return replace(case, map_dir=ensure_map(case, sweep_dir))
+
+
+def trial_run(task: TrialTask) -> RunKind:
     """The run of one trial (the same as ``vizloc localize`` / ``vizloc slam`` would make)."""
-    cfg = config_for(case, base, params)
+    case = task.case
+    cfg = config_for(case, task.base, task.params)
     if case.kind == "slam":
         assert case.log is not None
         noise = None if case.odometry_noise is None else OdometryNoise(*case.odometry_noise)
-        return SlamRun(case.log, cfg, seed, noise, max_scans=case.max_scans)
-    assert case.query is not None
-    return VisualRun(
-        map_folder(case, sweep_dir), case.query, cfg, case.truth, case.tolerance, None, seed
-    )
+        return SlamRun(case.log, cfg, task.seed, noise, max_scans=case.max_scans)
+    assert case.query is not None and case.map_dir is not None, "with_map() first"
+    return VisualRun(case.map_dir, case.query, cfg, case.truth, case.tolerance, None, task.seed)
 
 
-def run_trial(
-    trial_id: str,
-    case: Case,
-    base: dict[str, Any],
-    params: dict[str, Any],
-    seed: int,
-    sweep_dir: str,
-) -> dict[str, Any]:
-    """Run (or read, or resume) one trial; its result: ``id``, ``status`` (``ok`` / ``failed``),
-    ``metrics``, ``wall_s``, ``error``. Never raises for the trial's own errors."""
+def run_trial(task: TrialTask) -> dict[str, Any]:
+    """Run (or read, or resume) one trial into ``task.folder``; its result: ``id``, ``status``
+    (``ok`` / ``failed``), ``metrics``, ``wall_s``, ``error``. Never raises for the trial's own
+    errors."""
     began = time.perf_counter()
-    folder = Path(sweep_dir) / TRIALS_DIR / trial_id
-    result: dict[str, Any] = {"id": trial_id, "status": "ok", "metrics": None, "error": None}
+    folder = Path(task.folder)
+    result: dict[str, Any] = {"id": task.id, "status": "ok", "metrics": None, "error": None}
     try:
         if (folder / "metrics.json").is_file():
             result["metrics"] = read_metrics(folder)
         elif partial_dir(folder).is_dir():
             result["metrics"], _ = resume_in_folder(folder)
         else:
-            run = trial_run(case, base, params, seed, Path(sweep_dir))
-            result["metrics"] = run_in_folder(run, folder, CheckpointPolicy())
+            result["metrics"] = run_in_folder(trial_run(task), folder, CheckpointPolicy())
     except Exception as exc:  # the trial's failure is its result
         result["status"] = "failed"
         result["error"] = f"{type(exc).__name__}: {exc}"
