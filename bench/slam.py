@@ -13,7 +13,9 @@ as the spread over ``--seeds`` (default 0–4): mean and worst ATE RMSE, worst m
 seed sets both the filter's generator and, for CARMEN, the odometry noise drawn onto the
 corrected increments. ``--spread-budget-s`` bounds the extra seeds' wall time: once it is spent,
 the seeds not yet run are skipped and the table names the seeds actually run. The spread runs
-come after every timed run, so ``--jobs`` never slows a timed one.
+come after every timed run, so ``--jobs`` never slows a timed one. Every run is a sweep trial
+(:func:`vizloc.sweep.engine.run_trials`: a Ray task making the run folder ``vizloc slam`` would
+make); one local Ray with ``--jobs`` workers runs them, the timed ones alone.
 
 ``corr``: 100 particles, 180 beams, 5 cm cells, a 9×9×9 (dx, dy, dyaw) window, on Intel raw
 scans matched against the map of the scans before them; the likelihood field is built once per
@@ -32,7 +34,7 @@ import shutil
 import sys
 import tempfile
 import time
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -45,7 +47,7 @@ from vizloc.slam.logs import open_log
 from vizloc.slam.motion import MotionNoise, predict
 from vizloc.slam.pf_slam import SlamConfig, _match_points, run
 from vizloc.slam.replay import grid_at
-from vizloc.slam.run_slam import OdometryNoise, run_slam
+from vizloc.slam.run_slam import OdometryNoise
 from vizloc.slam.scan_match import (
     LikelihoodField,
     MatchConfig,
@@ -53,6 +55,9 @@ from vizloc.slam.scan_match import (
     likelihood_field,
     match_window,
 )
+from vizloc.sweep.engine import run_trials, start_ray
+from vizloc.sweep.spec import Case
+from vizloc.sweep.trial import TrialTask
 
 CARMEN_NOISE = OdometryNoise(sigma_xy_m=0.03, sigma_yaw_rad=0.01)
 
@@ -204,24 +209,38 @@ def log_path(name: str) -> Path:
     return datasets_root() / "carmen_2d_laser" / f"{name}-corrected.log.gz"
 
 
+def task_of(name: str, seed: int, out_dir: Path, particles: int | None) -> TrialTask:
+    """One whole-log run as a sweep trial: Intel raw as is, a CARMEN log with
+    :data:`CARMEN_NOISE` (``vizloc slam`` with the same configuration makes the same folder)."""
+    noise = None if name == "intel_raw" else (CARMEN_NOISE.sigma_xy_m, CARMEN_NOISE.sigma_yaw_rad)
+    case = Case(name, "slam", log=log_path(name), odometry_noise=noise)
+    base = {} if particles is None else {"n_particles": particles}
+    return TrialTask(f"{name}-seed{seed}", case, base, {}, seed, str(out_dir))
+
+
+def run_tasks(tasks: Iterable[TrialTask], jobs: int = 1, keep: bool = True) -> list[dict[str, Any]]:
+    """The metrics of ``tasks`` run through the sweep engine, ``jobs`` at a time (Ray); a
+    failed trial stops the bench with its error. ``keep`` false: each run folder is removed
+    once its metrics are in (the spread's runs, to bound the disk)."""
+    folders: dict[str, str] = {}
+
+    def note(task: TrialTask) -> None:
+        folders[task.id] = task.folder
+
+    def done(result: dict[str, Any]) -> None:
+        if not keep:
+            shutil.rmtree(folders[result["id"]], ignore_errors=True)
+
+    results = run_trials(tasks, max_parallel=jobs, on_result=done, on_submit=note)
+    for r in results:
+        if r["status"] != "ok":
+            raise SystemExit(f"bench/slam.py: trial {r['id']} failed: {r['error']}")
+    return [r["metrics"] for r in results]
+
+
 def run_one(name: str, seed: int, out_dir: Path, particles: int | None) -> dict[str, Any]:
-    """One whole-log run: Intel raw as is, a CARMEN log with :data:`CARMEN_NOISE`."""
-    cfg = SlamConfig() if particles is None else SlamConfig(n_particles=particles)
-    noise = None if name == "intel_raw" else CARMEN_NOISE
-    return run_slam(log_path(name), out_dir, cfg, seed=seed, odometry_noise=noise)
-
-
-def _spread_task(
-    name: str, seed: int, tmp: str, particles: int | None, deadline: float
-) -> dict[str, Any] | None:
-    """A spread run, or None when the wall-clock ``deadline`` (epoch seconds) has passed."""
-    if time.time() >= deadline:
-        return None
-    out = Path(tmp) / f"{name}-seed{seed}"
-    try:
-        return run_one(name, seed, out, particles)
-    finally:
-        shutil.rmtree(out, ignore_errors=True)
+    """One whole-log run (a timed one: nothing else runs beside it)."""
+    return run_tasks([task_of(name, seed, out_dir, particles)])[0]
 
 
 def seed_spread(seeds: list[int], runs: dict[int, dict[str, Any] | None]) -> dict[str, Any]:
@@ -249,19 +268,19 @@ def bench_spread(
     jobs: int,
 ) -> dict[str, dict[str, Any]]:
     """Every log of ``first`` (its ``seeds[0]`` metrics) over the other seeds, ``jobs`` runs at
-    a time; runs not started within ``budget_s`` are skipped."""
+    a time through the sweep engine; runs not started within ``budget_s`` are skipped."""
     deadline = time.time() + budget_s
-    tasks = [(name, s) for s in seeds[1:] for name in first]
-    results: dict[tuple[str, int], dict[str, Any] | None] = {}
-    if jobs > 1 and tasks:
-        with ProcessPoolExecutor(max_workers=jobs) as pool:
-            futures = {
-                t: pool.submit(_spread_task, t[0], t[1], str(tmp), particles, deadline)
-                for t in tasks
-            }
-            results = {t: f.result() for t, f in futures.items()}
-    else:
-        results = {t: _spread_task(t[0], t[1], str(tmp), particles, deadline) for t in tasks}
+    order = [(name, s) for s in seeds[1:] for name in first]
+
+    def within_budget() -> Iterator[TrialTask]:  # taken as a slot frees
+        for name, s in order:
+            if time.time() >= deadline:
+                return
+            yield task_of(name, s, tmp / f"spread-{name}-seed{s}", particles)
+
+    metrics = run_tasks(within_budget(), jobs, keep=False)
+    results: dict[tuple[str, int], dict[str, Any] | None] = dict.fromkeys(order)
+    results.update(zip(order, metrics, strict=False))  # the first len(metrics) ran
     out = {}
     for name, m in first.items():
         runs: dict[int, dict[str, Any] | None] = {seeds[0]: m}
@@ -295,8 +314,8 @@ def bench_intel(tmp: Path, particles: int | None, seed: int) -> dict[str, Any]:
 def bench_carmen(tmp: Path, logs: list[str], seed: int) -> dict[str, Any]:
     """CARMEN corrected logs with Gaussian odometry noise (σ_xy 0.03 m, σ_yaw 0.01 rad per scan)."""
     out: dict[str, Any] = {}
-    for name in logs:
-        m = run_one(name, seed, tmp / name, None)
+    ran = run_tasks([task_of(name, seed, tmp / name, None) for name in logs])  # one at a time
+    for name, m in zip(logs, ran, strict=True):
         keys = (
             "scans",
             "seconds",
@@ -335,7 +354,7 @@ def main(argv: list[str] | None = None) -> int:
         help="wall-clock budget of the seeds after the first (default 3600)",
     )
     ap.add_argument(
-        "--jobs", type=int, default=1, help="spread runs at a time (processes, default 1)"
+        "--jobs", type=int, default=1, help="spread runs at a time (Ray workers, default 1)"
     )
     ap.add_argument("--json", help="also write the results to this file")
     ap.add_argument(
@@ -364,6 +383,8 @@ def main(argv: list[str] | None = None) -> int:
     if not seeds or min(seeds) < 0 or len(set(seeds)) != len(seeds):
         ap.error(f"--seeds: expected distinct integers ≥ 0, got {args.seeds!r}")
     results: dict[str, Any] = {"seeds": seeds}
+    if args.part != "corr":
+        start_ray(None, max(1, args.jobs))  # one local Ray for every run; timed runs go alone
     with tempfile.TemporaryDirectory(prefix="vizloc-bench-slam-") as tmp_name:
         tmp = Path(tmp_name)
         if args.part in ("all", "corr"):

@@ -27,7 +27,7 @@ import os
 import socket
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -184,7 +184,7 @@ def _bar(done: int, total: int, failed: int, began: float) -> str:
 
 
 def run_trials(
-    tasks: Sequence[TrialTask],
+    tasks: Iterable[TrialTask],
     address: str | None = None,
     max_parallel: int | None = None,
     on_result: Callable[[dict[str, Any]], None] | None = None,
@@ -193,26 +193,36 @@ def run_trials(
 ) -> list[dict[str, Any]]:
     """Run ``tasks`` as Ray tasks of one CPU each, at most ``max_parallel`` (default: the
     cluster's CPUs) in flight; the results (:func:`vizloc.sweep.trial.run_trial`) in the order
-    of ``tasks``. ``on_submit`` is called as a task is handed to Ray, ``on_result`` as one
-    finishes (in the order they finish). When ``stop()`` turns true the tasks in flight are
-    cancelled (their workers killed; an unfinished run folder stays partial) and the results
-    so far are returned. The caller builds the maps first (:func:`vizloc.sweep.trial.with_map`)."""
+    the tasks were taken. ``tasks`` is taken lazily, one as a slot frees (a generator may stop
+    giving tasks, e.g. at a time budget). ``on_submit`` is called as a task is handed to Ray,
+    ``on_result`` as one finishes (in the order they finish). When ``stop()`` turns true the
+    tasks in flight are cancelled (their workers killed; an unfinished run folder stays
+    partial) and the results so far are returned. A visual task names its map folder
+    (:func:`vizloc.sweep.trial.with_map` builds it once, before)."""
     ray = start_ray(address, max_parallel)
     remote = ray.remote(num_cpus=1)(run_trial)
     limit = max_parallel or max(1, int(ray.cluster_resources().get("CPU", 1)))
-    queue = list(tasks)
+    source = iter(tasks)
+    taken: list[str] = []
     pending: dict[Any, TrialTask] = {}
     results: dict[str, dict[str, Any]] = {}
-    while queue or pending:
+    more = True
+    while more or pending:
         if stop is not None and stop():
             for ref in pending:
                 ray.cancel(ref, force=True)
             break
-        while queue and len(pending) < limit:
-            task = queue.pop(0)
+        while more and len(pending) < limit:
+            task = next(source, None)
+            if task is None:
+                more = False
+                break
             pending[remote.remote(task)] = task
+            taken.append(task.id)
             if on_submit is not None:
                 on_submit(task)
+        if not pending:
+            break
         ready, _ = ray.wait(list(pending), num_returns=1, timeout=None if stop is None else 0.5)
         for ref in ready:
             pending.pop(ref)
@@ -220,7 +230,7 @@ def run_trials(
             results[result["id"]] = result
             if on_result is not None:
                 on_result(result)
-    return [results[t.id] for t in tasks if t.id in results]
+    return [results[i] for i in taken if i in results]
 
 
 def sweep_tasks(spec: SweepSpec, sweep_dir: Path, trials: Sequence[Trial]) -> list[TrialTask]:
