@@ -1,6 +1,6 @@
 """The SQLite catalogue of sources, maps and runs (stdlib ``sqlite3``).
 
-One file, ``<data_dir>/catalog.sqlite``, three tables. Every write is one transaction; a
+One file, ``<data_dir>/catalog.sqlite``, four tables. Every write is one transaction; a
 connection is opened per operation (cheap, and safe across the job threads). Rows come back as
 plain dicts; JSON columns (``*_json``) are decoded into the key without the suffix.
 
@@ -14,8 +14,13 @@ A run is ``kind`` ``visual`` (``map_id`` + ``query_id``, the query drive) or ``s
 (``query_id`` is the SLAM log source, no map). A source of ``kind`` ``slam`` is a laser log:
 ``frames`` counts its scans, ``width`` its beams, ``codec`` the log format.
 
+A ``sweep`` (:mod:`app.sweeps`) is a spec (``spec_json``: the checked spec with its cases'
+sources and maps by id) and its trials, which are ordinary run rows (``sweep_id``, ``trial``
+the trial's id in the spec): the run player and the compare view read them as any run.
+
 Statuses: a map is ``queued | building | done | failed | interrupted``; a run is
-``queued | running | paused | done | failed | interrupted | corrupt``. At start-up
+``queued | running | paused | done | failed | interrupted | corrupt``; a sweep is
+``queued | running | done | cancelled | interrupted``. At start-up
 (:mod:`app.recovery`) a job that was computing when the process died becomes ``interrupted``
 (its RunStore keeps every step that was completely written; a run resumes from its last
 checkpoint) and a run whose folder is damaged ``corrupt``.
@@ -55,7 +60,13 @@ CREATE TABLE IF NOT EXISTS runs (
     truth TEXT, seed INTEGER NOT NULL, config_json TEXT NOT NULL, metrics_json TEXT,
     error TEXT, created_at REAL NOT NULL, updated_at REAL NOT NULL,
     started_at REAL, finished_at REAL,
-    parent_id TEXT REFERENCES runs(id), fork_step INTEGER, name TEXT
+    parent_id TEXT REFERENCES runs(id), fork_step INTEGER, name TEXT,
+    sweep_id TEXT REFERENCES sweeps(id), trial TEXT
+);
+CREATE TABLE IF NOT EXISTS sweeps (
+    id TEXT PRIMARY KEY, name TEXT, status TEXT NOT NULL, spec_json TEXT NOT NULL,
+    total INTEGER NOT NULL, error TEXT, created_at REAL NOT NULL, updated_at REAL NOT NULL,
+    finished_at REAL
 );
 """
 # Columns added since (a catalogue without them gets them, empty).
@@ -63,6 +74,8 @@ _RUN_COLUMNS_ADDED = (
     "parent_id TEXT REFERENCES runs(id)",
     "fork_step INTEGER",
     "name TEXT",
+    "sweep_id TEXT REFERENCES sweeps(id)",
+    "trial TEXT",
 )
 # Catalogues written before SLAM runs: runs had no ``kind`` and a mandatory ``map_id``.
 _RUN_COLUMNS_V1 = (
@@ -71,6 +84,7 @@ _RUN_COLUMNS_V1 = (
 )
 
 ACTIVE_MAP = ("queued", "building")
+ACTIVE_SWEEP = ("queued", "running")
 ACTIVE_RUN = ACTIVE_STATUSES
 FINAL_RUN = FINAL_STATUSES
 
@@ -96,7 +110,7 @@ def _row(row: sqlite3.Row | dict[str, Any] | None) -> dict[str, Any] | None:
 def _encode(fields: dict[str, Any]) -> dict[str, Any]:
     out = {}
     for key, value in fields.items():
-        if key in ("config", "metrics"):
+        if key in ("config", "metrics", "spec"):
             out[f"{key}_json"] = None if value is None else json.dumps(value)
         else:
             out[key] = value
@@ -303,6 +317,40 @@ class Catalog:
         finally:
             self._forget_runs(id_)
 
+    def sweep_runs(self, sweep_id: str) -> list[dict[str, Any]]:
+        """The runs (trials) of sweep ``sweep_id``, in the spec's order (as they were added)."""
+        with self._tx() as db:
+            rows = db.execute("SELECT * FROM runs WHERE sweep_id = ? ORDER BY rowid", (sweep_id,))
+            return [r for r in map(_row, rows.fetchall()) if r is not None]
+
+    # -- sweeps ----------------------------------------------------------------------------
+    def add_sweep(self, runs: list[dict[str, Any]], **fields: Any) -> dict[str, Any]:
+        """A sweep and the rows of its trials (``runs``), in one transaction."""
+        now = time.time()
+        sweep = _encode({"created_at": now, "updated_at": now, **fields})
+        rows = [_encode({"created_at": now, "updated_at": now, **r}) for r in runs]
+        with self._tx() as db:
+            db.execute(
+                f"INSERT INTO sweeps ({', '.join(sweep)}) VALUES ({', '.join('?' * len(sweep))})",
+                tuple(sweep.values()),
+            )
+            for r in rows:
+                cols, marks = ", ".join(r), ", ".join("?" * len(r))
+                db.execute(f"INSERT INTO runs ({cols}) VALUES ({marks})", tuple(r.values()))
+        self._forget_runs()
+        got = self._get("sweeps", fields["id"])
+        assert got is not None
+        return got
+
+    def get_sweep(self, id_: str) -> dict[str, Any] | None:
+        return self._get("sweeps", id_)
+
+    def list_sweeps(self) -> list[dict[str, Any]]:
+        return self._list("sweeps")
+
+    def update_sweep(self, id_: str, **fields: Any) -> None:
+        self._update("sweeps", id_, fields)
+
     # -- start-up --------------------------------------------------------------------------
     def mark_interrupted(self) -> int:
         """Jobs left active by a previous process become ``interrupted``; returns how many."""
@@ -317,5 +365,9 @@ class Catalog:
                 "UPDATE runs SET status = 'interrupted', updated_at = ? WHERE status IN (?, ?, ?)",
                 (now, *ACTIVE_RUN),
             ).rowcount
+            c = db.execute(
+                "UPDATE sweeps SET status = 'interrupted', updated_at = ? WHERE status IN (?, ?)",
+                (now, *ACTIVE_SWEEP),
+            ).rowcount
         self._forget_runs()
-        return int(a) + int(b)
+        return int(a) + int(b) + int(c)

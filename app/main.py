@@ -25,11 +25,12 @@ from app.catalog import ReferenceGone
 from app.kinds import all_adapters
 from app.limits import install_disk_full_handler
 from app.openapi_doc import complete_openapi
-from app.routes import compare, maps, runs, sources, steps, system
+from app.routes import compare, maps, runs, sources, steps, sweeps, system
 from app.security import HostPolicy, RequestGuard, document_guard
 from app.settings import Settings
 from app.sockets import SocketLimit
 from app.state import AppState, CorruptRun
+from app.sweeps import SweepRunner
 from vizloc.errors import InputError, VizlocError
 
 STATIC_DIR = Path(__file__).resolve().parent.parent / "static"
@@ -67,6 +68,7 @@ def create_app(settings: Settings | None = None, demo_drive: Path | None = None)
             viser_proxy.install_gate()  # viser's port answers only the /viser proxy
             state.presenter = Presenter("127.0.0.1", settings.viser_port)
         app.state.vizloc = state
+        app.state.vizloc_sweeps = sweep_runner = SweepRunner(state)
         seeder = None
         if demo_drive is not None and not state.catalog.list_sources():
             from app.demo import seed_demo
@@ -78,6 +80,7 @@ def create_app(settings: Settings | None = None, demo_drive: Path | None = None)
         try:
             yield
         finally:
+            sweep_runner.shutdown()  # before the jobs: a sweep may wait for a map build
             state.close()
             if seeder is not None:
                 seeder.join(30)
@@ -105,7 +108,7 @@ def create_app(settings: Settings | None = None, demo_drive: Path | None = None)
 
     install_disk_full_handler(app)
     complete_openapi(app)
-    for module in (sources, maps, runs, steps, compare, system, viser_proxy):
+    for module in (sources, maps, runs, steps, compare, sweeps, system, viser_proxy):
         app.include_router(module.router)
     for kind in all_adapters():  # the routes of one run kind only
         app.include_router(kind.router)

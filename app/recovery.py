@@ -4,7 +4,9 @@
 
 * ``uploads/*``: partial uploads (a request that never finished) are removed.
 * ``maps/.<id>.building-*`` and ``runs/.<id>.running-*``: the temporary folders of builds that
-  never finished are removed. A map left ``queued``/``building`` whose folder is complete and
+  never finished are removed, and so are ``runs/.<id>.partial`` (a sweep trial's run folder
+  before its rename; the server's own sweeps are not resumed, and a sweep left ``queued`` or
+  ``running`` becomes ``interrupted``). A map left ``queued``/``building`` whose folder is complete and
   loads (the rename happened, the catalogue write did not) becomes ``done``; otherwise any
   folder is removed and it is ``interrupted``. A ``done`` map whose folder is gone or does not
   load becomes ``failed`` with the reason.
@@ -27,7 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from app.catalog import ACTIVE_MAP, ACTIVE_RUN, Catalog
+from app.catalog import ACTIVE_MAP, ACTIVE_RUN, ACTIVE_SWEEP, Catalog
 from vizloc.errors import VizlocError
 from vizloc.route.keyframes import load_map
 from vizloc.run.folder import STORE_DIR
@@ -59,10 +61,13 @@ def recover(data_dir: Path, catalog: Catalog) -> Recovery:
     rec = Recovery()
     for p in sorted((data_dir / "uploads").iterdir()):
         _remove(p, data_dir, rec)
-    for sub, marker in (("maps", ".building-"), ("runs", ".running-")):
+    for sub, marker in (("maps", ".building-"), ("runs", ".running-"), ("runs", ".partial")):
         for p in sorted((data_dir / sub).iterdir()):
             if p.name.startswith(".") and marker in p.name:
                 _remove(p, data_dir, rec)
+    for sweep in catalog.list_sweeps():
+        if sweep["status"] in ACTIVE_SWEEP:
+            catalog.update_sweep(sweep["id"], status="interrupted")
     _recover_sources(data_dir, catalog, rec)
     _recover_maps(data_dir, catalog, rec)
     _recover_runs(data_dir, catalog, rec)

@@ -189,6 +189,8 @@ class RunOut(_Out):
     parent_id: str | None = None  # a fork: the run it shares its first steps with
     fork_step: int | None = None  # … up to and including this step
     name: str | None = None
+    sweep_id: str | None = None  # a sweep's trial: the sweep …
+    trial: str | None = None  # … and the trial's id in its spec
 
 
 class Match(_Out):
@@ -302,3 +304,43 @@ class RunConfigOut(_Out):
     kind: str
     config: dict[str, Any]
     fixed: list[str]
+
+
+class SweepTrialOut(_Out):
+    """A trial of a sweep: its catalogued run and where it stands."""
+
+    run_id: str
+    trial: str  # its id in the spec: ``<case>-p<parameter set>-s<seed>``
+    case: str
+    seed: int
+    params: dict[str, Any]  # the grid's values of this trial, by dotted key
+    status: RunStatus
+    steps: int
+    total: int
+    metrics: dict[str, float]  # the finite numbers of its metrics.json
+    worst_step: int | None  # the step of its largest error (where the run player opens it)
+    error: str | None
+
+
+class SweepOut(_Out):
+    """A sweep (``POST /api/sweeps``): its progress and, from ``GET /api/sweeps/{id}``, its
+    trials (``None`` in the list)."""
+
+    id: str
+    name: str | None
+    status: Literal["queued", "running", "done", "cancelled", "interrupted", "failed"]
+    error: str | None
+    total: int
+    done: int
+    failed: int
+    running: int
+    queued: int
+    keys: list[str]  # the parameters that vary (the heatmap's axes, with ``case`` and ``seed``)
+    cases: list[str]
+    seeds: list[int]
+    goal: dict[str, Any] | None
+    metrics: list[str]  # the metric names the finished trials have
+    created_at: float
+    updated_at: float
+    finished_at: float | None
+    trials: list[SweepTrialOut] | None = None

@@ -20,6 +20,9 @@ variable                 default         meaning
 
 ``VIZLOC_CHECKPOINT_EVERY`` (default 50) and ``VIZLOC_CHECKPOINT_MIN_S`` (default 1.0): a run
 writes its resume checkpoint every that many steps but at most once per that many seconds.
+``VIZLOC_SWEEP_WORKERS`` (default 1): trials of the dashboard's sweeps computing at once (Ray
+workers; one sweep computes at a time); ``VIZLOC_SWEEP_ADDRESS`` (default none: a local Ray):
+the Ray cluster its trials run on (``auto``, ``ray://HOST:PORT``, ``HOST:PORT``).
 ``VIZLOC_RUN_WORKER`` (default ``process``): a visual run's filter computes in a child process
 (two runs and the server's requests then use separate cores), or ``thread`` on the job's thread.
 """
@@ -92,3 +95,5 @@ class Settings(BaseSettings):
     # Where a visual run's filter computes: in a child process (runs and requests do not
     # share one GIL) or on the job's thread.
     run_worker: Literal["process", "thread"] = "process"
+    sweep_workers: Annotated[int, Field(ge=1, le=1024)] = 1
+    sweep_address: str | None = None

@@ -224,14 +224,16 @@ def run_tasks(tasks: Iterable[TrialTask], jobs: int = 1, keep: bool = True) -> l
     once its metrics are in (the spread's runs, to bound the disk)."""
     folders: dict[str, str] = {}
 
-    def note(task: TrialTask) -> None:
-        folders[task.id] = task.folder
+    def noted() -> Iterator[TrialTask]:  # taken lazily by the engine
+        for task in tasks:
+            folders[task.id] = task.folder
+            yield task
 
     def done(result: dict[str, Any]) -> None:
         if not keep:
             shutil.rmtree(folders[result["id"]], ignore_errors=True)
 
-    results = run_trials(tasks, max_parallel=jobs, on_result=done, on_submit=note)
+    results = run_trials(noted(), max_parallel=jobs, on_result=done)
     for r in results:
         if r["status"] != "ok":
             raise SystemExit(f"bench/slam.py: trial {r['id']} failed: {r['error']}")

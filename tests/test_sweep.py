@@ -209,3 +209,16 @@ def test_an_unreachable_cluster_is_an_error_before_any_trial(
     with pytest.raises(VizlocError, match=r"127\.0\.0\.1:1"):
         run_sweep(spec, tmp_path / "out", address="127.0.0.1:1", progress=False)
     assert not (tmp_path / "out" / "trials").exists()
+
+
+def test_without_ray_a_sweep_says_how_to_install_it(
+    route_folders, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from vizloc.errors import VizlocError
+
+    ref, query = route_folders
+    spec = load_spec(_spec(tmp_path, ref, query, '"filter.likelihood_lambda" = [0.3]'))
+    monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` fails as if not installed
+    with pytest.raises(VizlocError, match=r"pip install 'vizloc\[scale\]'"):
+        run_sweep(spec, tmp_path / "out", progress=False)
+    assert not (tmp_path / "out" / "trials").exists()

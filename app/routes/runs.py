@@ -94,6 +94,11 @@ def resume_interrupted(state: AppState, row: dict[str, Any]) -> RunOut:
     if store is not None:
         meta, worker = store.meta, state.settings.run_worker
         make_run = lambda: from_meta(meta, worker)  # noqa: E731
+    elif row.get("sweep_id") is not None:  # killed before its folder was complete
+        raise HTTPException(
+            409, f"run {rid} is a trial of sweep {row['sweep_id']} that did not finish; "
+            "start the sweep again for it",
+        )  # fmt: skip
     elif row.get("parent_id") is None:
         make_run = adapter_of(row).resume(state, row)
     else:

@@ -27,7 +27,7 @@ import os
 import socket
 import sys
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Generator, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -183,53 +183,76 @@ def _bar(done: int, total: int, failed: int, began: float) -> str:
     return f"\rsweep [{'#' * fill}{'-' * (width - fill)}] {done}/{total} trials, {failed} failed, eta {eta_text}"
 
 
+TICK_S = 0.5  # trial_events yields a tick at least this often while trials compute
+
+
+def trial_events(
+    tasks: Iterable[TrialTask], address: str | None = None, max_parallel: int | None = None
+) -> Generator[tuple[str, Any], None, None]:
+    """Run ``tasks`` as Ray tasks of one CPU each, at most ``max_parallel`` (default: the
+    cluster's CPUs) in flight, and say what happens: ``("submitted", task id)`` as a task is
+    handed to Ray, ``("finished", result)`` as one ends (:func:`vizloc.sweep.trial.run_trial`'s
+    result, in the order they end) and ``("tick", None)`` at least every :data:`TICK_S` while
+    they compute. ``tasks`` is taken lazily, one as a slot frees (a generator may stop giving
+    tasks, e.g. at a time budget). Closing the generator cancels the tasks in flight (their
+    workers are killed; an unfinished run folder stays partial). A visual task names its map
+    folder (:func:`vizloc.sweep.trial.with_map` builds it once, before)."""
+    ray = start_ray(address, max_parallel)
+    remote = ray.remote(num_cpus=1)(run_trial)
+    limit = max_parallel or max(1, int(ray.cluster_resources().get("CPU", 1)))
+    source = iter(tasks)
+    pending: dict[Any, str] = {}
+    more = True
+    try:
+        while more or pending:
+            while more and len(pending) < limit:
+                task = next(source, None)
+                if task is None:
+                    more = False
+                    break
+                pending[remote.remote(task)] = task.id
+                yield "submitted", task.id
+            if not pending:
+                break
+            ready, _ = ray.wait(list(pending), num_returns=1, timeout=TICK_S)
+            if not ready:
+                yield "tick", None
+            for ref in ready:
+                pending.pop(ref)
+                yield "finished", ray.get(ref)
+    finally:
+        for ref in pending:  # closed early: stop what computes
+            ray.cancel(ref, force=True)
+
+
 def run_trials(
     tasks: Iterable[TrialTask],
     address: str | None = None,
     max_parallel: int | None = None,
     on_result: Callable[[dict[str, Any]], None] | None = None,
-    on_submit: Callable[[TrialTask], None] | None = None,
+    on_submit: Callable[[str], None] | None = None,
     stop: Callable[[], bool] | None = None,
 ) -> list[dict[str, Any]]:
-    """Run ``tasks`` as Ray tasks of one CPU each, at most ``max_parallel`` (default: the
-    cluster's CPUs) in flight; the results (:func:`vizloc.sweep.trial.run_trial`) in the order
-    the tasks were taken. ``tasks`` is taken lazily, one as a slot frees (a generator may stop
-    giving tasks, e.g. at a time budget). ``on_submit`` is called as a task is handed to Ray,
-    ``on_result`` as one finishes (in the order they finish). When ``stop()`` turns true the
-    tasks in flight are cancelled (their workers killed; an unfinished run folder stays
-    partial) and the results so far are returned. A visual task names its map folder
-    (:func:`vizloc.sweep.trial.with_map` builds it once, before)."""
-    ray = start_ray(address, max_parallel)
-    remote = ray.remote(num_cpus=1)(run_trial)
-    limit = max_parallel or max(1, int(ray.cluster_resources().get("CPU", 1)))
-    source = iter(tasks)
+    """:func:`trial_events` with callbacks: ``on_submit(task id)``, ``on_result(result)``;
+    when ``stop()`` turns true the tasks in flight are cancelled. The results in the order
+    the tasks were taken."""
     taken: list[str] = []
-    pending: dict[Any, TrialTask] = {}
     results: dict[str, dict[str, Any]] = {}
-    more = True
-    while more or pending:
-        if stop is not None and stop():
-            for ref in pending:
-                ray.cancel(ref, force=True)
-            break
-        while more and len(pending) < limit:
-            task = next(source, None)
-            if task is None:
-                more = False
+    events = trial_events(tasks, address, max_parallel)
+    try:
+        for kind, value in events:
+            if kind == "submitted":
+                taken.append(value)
+                if on_submit is not None:
+                    on_submit(value)
+            elif kind == "finished":
+                results[value["id"]] = value
+                if on_result is not None:
+                    on_result(value)
+            if stop is not None and stop():
                 break
-            pending[remote.remote(task)] = task
-            taken.append(task.id)
-            if on_submit is not None:
-                on_submit(task)
-        if not pending:
-            break
-        ready, _ = ray.wait(list(pending), num_returns=1, timeout=None if stop is None else 0.5)
-        for ref in ready:
-            pending.pop(ref)
-            result = ray.get(ref)
-            results[result["id"]] = result
-            if on_result is not None:
-                on_result(result)
+    finally:
+        events.close()
     return [results[i] for i in taken if i in results]
 
 
