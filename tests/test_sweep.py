@@ -17,10 +17,6 @@ import pytest
 import ray
 
 from vizloc.errors import ConfigError, InputError
-from vizloc.route.engine import IndexTruth, LocalizeConfig
-from vizloc.route.filter import RouteFilterConfig
-from vizloc.route.keyframes import MapBuildConfig
-from vizloc.route.run import run_localization
 from vizloc.slam.room import box_room, loop_poses, simulate, write_carmen
 from vizloc.sweep.engine import RESULTS_LOG, run_sweep
 from vizloc.sweep.spec import load_spec
@@ -108,15 +104,19 @@ def test_a_sweep_runs_every_trial_as_an_ordinary_run(route_folders, tmp_path: Pa
     assert "fraction_within_tolerance" in table[0]
     summary = (out / "summary.md").read_text()
     assert "filter.likelihood_lambda = 0.3" in summary and "of 2" in summary
-    # the same trial made by `vizloc localize`'s library call is the same run, byte for byte
-    cfg = LocalizeConfig(filter=RouteFilterConfig(n_particles=300, likelihood_lambda=0.6))
+    # the same trial made by `vizloc localize` is the same run, byte for byte
+    config = tmp_path / "lambda.toml"
+    config.write_text("[filter]\nn_particles = 300\nlikelihood_lambda = 0.6\n")
     ref_run = tmp_path / "localize"
-    run_localization(map_folder(spec.cases[0], out), query, ref_run, cfg, "index", 2.0, seed=1)
+    cli = [sys.executable, "-m", "vizloc.cli.main", "localize", "--map",
+           str(map_folder(spec.cases[0], out)), str(query), "--truth", "index", "--tolerance", "2",
+           "--config", str(config), "--seed", "1", "-o", str(ref_run)]  # fmt: skip
+    done = subprocess.run(cli, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
     trial = out / rows[3]["run_dir"]
     for name in ("trajectory.tum", "trajectory.csv", "store/steps.dat"):
         assert (trial / name).read_bytes() == (ref_run / name).read_bytes(), name
     assert len(list((out / "maps").iterdir())) == 1  # the map was built once
-    assert IndexTruth and MapBuildConfig  # the truth and map of the case
 
 
 def test_a_failing_trial_is_recorded_with_its_error_and_the_sweep_goes_on(

@@ -89,7 +89,8 @@ def _create(state: AppState, sweeps: SweepRunner, raw: Any, name: str | None) ->
     planned, rows, maps = make_plan(state, spec, refs, sid)
     saved = {
         "keys": spec.keys, "cases": [c.name for c in spec.cases], "seeds": spec.seeds,
-        "goal": None if spec.goal is None else asdict(spec.goal), "request": raw,
+        "goal": None if spec.goal is None else asdict(spec.goal),
+        "request": json.loads(json.dumps(raw, default=str)),  # a TOML date as its text
     }  # fmt: skip
     row = state.catalog.add_sweep(
         rows, id=sid, name=name, status="queued", spec=saved, total=len(rows)
@@ -98,7 +99,25 @@ def _create(state: AppState, sweeps: SweepRunner, raw: Any, name: str | None) ->
     return row
 
 
-@router.post("", status_code=202, response_model=SweepOut, responses={413: {}, 422: {}})
+_SPEC_BODY = {
+    "requestBody": {
+        "required": True,
+        "description": "the spec of `vizloc sweep` (docs/api.md#sweeps)",
+        "content": {
+            "application/toml": {"schema": {"type": "string"}},
+            "application/json": {"schema": {"type": "object"}},
+        },
+    }
+}
+
+
+@router.post(
+    "",
+    status_code=202,
+    response_model=SweepOut,
+    responses={413: {"description": "a spec over 1 MiB"}, 422: {}},
+    openapi_extra=_SPEC_BODY,
+)
 async def create_sweep(
     request: Request,
     state: StateDep,
