@@ -2,21 +2,21 @@
 
 A sweep (:mod:`app.sweep_plan`) is catalogued with a run row per trial (``queued``). Its thread
 waits for the maps it queued, then hands the trials to :func:`vizloc.sweep.engine.trial_events`
-in a child process (:mod:`vizloc.run.child_iter`; Ray's start forks helper processes, which a
-threaded server process must not do, and the server keeps no Ray state): Ray on this machine, or the cluster at ``VIZLOC_SWEEP_ADDRESS``, with at most
-``VIZLOC_SWEEP_WORKERS`` trials computing at once (default 1), and one sweep computing at a
-time (the others stay ``queued``), so a sweep takes a bounded share of the machine beside the
-dashboard's own jobs (``VIZLOC_MAX_JOBS``). Each trial makes its run folder
-``runs/<run id>/`` with the same code as ``vizloc sweep`` and ``vizloc localize`` (a Ray worker
-process writes it); as it is handed to Ray its row becomes ``running``, as it ends ``done``
-(steps, metrics, and its worst step — its largest error while it said it was localized —
-where the run player opens it) or
+in a child process (:mod:`vizloc.run.child_iter`: Ray's start forks helper processes, which a
+threaded server process must not do, and the server keeps no Ray state): Ray on this machine,
+or the cluster at ``VIZLOC_SWEEP_ADDRESS``, with at most ``VIZLOC_SWEEP_WORKERS`` trials
+computing at once (default 1), and one sweep computing at a time (the others stay
+``queued``), so a sweep takes a bounded share of the machine beside the dashboard's own jobs
+(``VIZLOC_MAX_JOBS``). Each trial makes its run folder ``runs/<run id>/`` with the same code
+as ``vizloc sweep`` and ``vizloc localize`` (a Ray worker process writes it); as it is handed
+to Ray its row becomes ``running``, as it ends ``done`` (steps, metrics, and its worst step —
+its largest error while it said it was localized — where the run player opens it) or
 ``failed`` with the trial's error.
 
 Cancelling stops the sweep: the trials in flight are killed (their partial folders removed),
 the ones not started and those become ``interrupted`` ("the sweep was cancelled"), the sweep
-``cancelled``. A server stopped during a sweep leaves it ``interrupted`` (start-up recovery);
-its finished trials stay as they are.
+``cancelled``. A server stopped during a sweep (or killed: start-up recovery) leaves it
+``interrupted``; its finished trials stay as they are.
 """
 
 from __future__ import annotations
@@ -76,6 +76,7 @@ class SweepRunner:
         self._lock = threading.Lock()
         self._cancel: dict[str, threading.Event] = {}
         self._threads: dict[str, threading.Thread] = {}
+        self._closing = False  # the server stops: a sweep stopped now is interrupted
 
     def submit(
         self, sweep_id: str, spec: SweepSpec, trials: list[PlannedTrial], maps: list[str]
@@ -107,6 +108,7 @@ class SweepRunner:
     def shutdown(self, timeout_s: float = 30.0) -> None:
         """Cancel every sweep and wait for their threads."""
         with self._lock:
+            self._closing = True
             stops, threads = list(self._cancel.values()), list(self._threads.values())
         for stop in stops:
             stop.set()
@@ -143,15 +145,19 @@ class SweepRunner:
                         TrialTask(p.run_id, case, spec.base, p.trial.params, p.trial.seed, folder)
                     )
                 self._compute(tasks, stop)
-                status = "cancelled" if stop.is_set() else "done"
+                status = self._stopped() if stop.is_set() else "done"
                 cat.update_sweep(sweep_id, status=status, finished_at=time.time())
             except _Cancelled:
-                cat.update_sweep(sweep_id, status="cancelled", finished_at=time.time())
+                cat.update_sweep(sweep_id, status=self._stopped(), finished_at=time.time())
             except Exception as exc:  # Ray cannot start, the cluster went away: the sweep's end
                 log.exception("sweep %s failed", sweep_id)
                 cat.update_sweep(sweep_id, status="failed", finished_at=time.time(), error=str(exc))
             finally:
-                self._close_trials(trials, CANCELLED if stop.is_set() else "the sweep failed")
+                why = "the server stopped" if self._closing else CANCELLED
+                self._close_trials(trials, why if stop.is_set() else "the sweep failed")
+
+    def _stopped(self) -> str:
+        return "interrupted" if self._closing else "cancelled"
 
     def _wait_maps(self, maps: list[str], stop: threading.Event) -> dict[str, str]:
         """Wait for the sweep's map builds; the failed ones with their error."""

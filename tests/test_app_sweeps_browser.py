@@ -59,6 +59,9 @@ def test_a_heatmap_cell_opens_its_trial_at_the_worst_step_and_two_cells_compare(
     server: LiveServer, sweep: dict[str, Any], browser: Browser
 ) -> None:
     page = browser.new_page(viewport={"width": 1300, "height": 1000})
+    errors: list[str] = []  # a CSP refusal or a script error shows here
+    page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+    page.on("pageerror", lambda e: errors.append(str(e)))
     try:
         page.goto(f"{server.url}/sweeps.html?sweep={sweep['id']}")
         expect(page.locator("body")).to_have_attribute("data-sweep-status", "done", timeout=30_000)
@@ -69,6 +72,7 @@ def test_a_heatmap_cell_opens_its_trial_at_the_worst_step_and_two_cells_compare(
         expect(cells).to_have_count(6)
         expect(page.locator("#trials tbody tr")).to_have_count(6)
         shot(page, "sweeps.png")
+        assert errors == []  # of the sweeps page
         # a cell shows its trial's metric (one seed, one case: the cell is one trial)
         t = _cell_trial(sweep, 0.6, 300)
         cell = page.locator("#heatmap td.cell[data-x='0.6'][data-y='300']")
@@ -81,6 +85,7 @@ def test_a_heatmap_cell_opens_its_trial_at_the_worst_step_and_two_cells_compare(
             "data-step", str(t["worst_step"]), timeout=30_000
         )
         # back on the sweep: select two cells, compare them
+        errors.clear()  # (the run player's own)
         page.goto(f"{server.url}/sweeps.html?sweep={sweep['id']}")
         expect(page.locator("body")).to_have_attribute("data-sweep-status", "done", timeout=30_000)
         a, b = _cell_trial(sweep, 0.2, 60), _cell_trial(sweep, 1.5, 300)
@@ -88,6 +93,7 @@ def test_a_heatmap_cell_opens_its_trial_at_the_worst_step_and_two_cells_compare(
         page.locator("#heatmap td.cell[data-x='0.2'][data-y='60']").click(modifiers=["Control"])
         page.locator("#heatmap td.cell[data-x='1.5'][data-y='300']").click(modifiers=["Shift"])
         expect(page.locator("#heatmap td.cell.selected")).to_have_count(2)
+        assert errors == []
         page.click("#compare-cells")
         page.wait_for_url("**/compare.html?runs=*", timeout=30_000)
         assert page.url.endswith(f"runs={a['run_id']},{b['run_id']}")

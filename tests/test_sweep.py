@@ -106,7 +106,7 @@ def test_a_sweep_runs_every_trial_as_an_ordinary_run(route_folders, tmp_path: Pa
     assert "filter.likelihood_lambda = 0.3" in summary and "of 2" in summary
     # the same trial made by `vizloc localize` is the same run, byte for byte
     config = tmp_path / "lambda.toml"
-    config.write_text("[filter]\nn_particles = 300\nlikelihood_lambda = 0.6\n")
+    config.write_text("[localize.filter]\nn_particles = 300\nlikelihood_lambda = 0.6\n")
     ref_run = tmp_path / "localize"
     cli = [sys.executable, "-m", "vizloc.cli.main", "localize", "--map",
            str(map_folder(spec.cases[0], out)), str(query), "--truth", "index", "--tolerance", "2",
