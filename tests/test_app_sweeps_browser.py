@@ -47,6 +47,16 @@ def sweep(api: httpx.Client, tmp_path_factory: pytest.TempPathFactory) -> dict[s
     return dict(done)
 
 
+def _real(errors: list[str]) -> list[str]:
+    """The page's errors but the browser's own request for /favicon.ico (the app has none)."""
+    failed = [e for e in errors if e[:1].isdigit()]
+    if all("/favicon.ico" in e for e in failed):  # its console line says only "404"
+        return [
+            e for e in errors if not e.startswith("Failed to load resource") and e not in failed
+        ]
+    return errors
+
+
 def _cell_trial(sweep: dict[str, Any], lam: float, n: int) -> dict[str, Any]:
     return next(
         t
@@ -59,9 +69,10 @@ def test_a_heatmap_cell_opens_its_trial_at_the_worst_step_and_two_cells_compare(
     server: LiveServer, sweep: dict[str, Any], browser: Browser
 ) -> None:
     page = browser.new_page(viewport={"width": 1300, "height": 1000})
-    errors: list[str] = []  # a CSP refusal or a script error shows here
+    errors: list[str] = []  # a CSP refusal, a script error or a failed request shows here
     page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
     page.on("pageerror", lambda e: errors.append(str(e)))
+    page.on("response", lambda r: errors.append(f"{r.status} {r.url}") if r.status >= 400 else None)
     try:
         page.goto(f"{server.url}/sweeps.html?sweep={sweep['id']}")
         expect(page.locator("body")).to_have_attribute("data-sweep-status", "done", timeout=30_000)
@@ -72,7 +83,7 @@ def test_a_heatmap_cell_opens_its_trial_at_the_worst_step_and_two_cells_compare(
         expect(cells).to_have_count(6)
         expect(page.locator("#trials tbody tr")).to_have_count(6)
         shot(page, "sweeps.png")
-        assert errors == []  # of the sweeps page
+        assert _real(errors) == []  # of the sweeps page
         # a cell shows its trial's metric (one seed, one case: the cell is one trial)
         t = _cell_trial(sweep, 0.6, 300)
         cell = page.locator("#heatmap td.cell[data-x='0.6'][data-y='300']")
@@ -93,7 +104,7 @@ def test_a_heatmap_cell_opens_its_trial_at_the_worst_step_and_two_cells_compare(
         page.locator("#heatmap td.cell[data-x='0.2'][data-y='60']").click(modifiers=["Control"])
         page.locator("#heatmap td.cell[data-x='1.5'][data-y='300']").click(modifiers=["Shift"])
         expect(page.locator("#heatmap td.cell.selected")).to_have_count(2)
-        assert errors == []
+        assert _real(errors) == []
         page.click("#compare-cells")
         page.wait_for_url("**/compare.html?runs=*", timeout=30_000)
         assert page.url.endswith(f"runs={a['run_id']},{b['run_id']}")

@@ -73,6 +73,7 @@ def start_ray(address: str | None, max_parallel: int | None) -> Any:
         if address is None:
             cpus = max_parallel or os.cpu_count() or 1
             ray.init(
+                address="local",  # a new instance, never another process's cluster here
                 num_cpus=cpus,
                 include_dashboard=False,
                 log_to_driver=False,
