@@ -4,8 +4,9 @@
 or as JSON) with the inputs of each case named in one of two ways:
 
 * by id, the dashboard's own: ``map_id`` (a built map), ``map_source_id`` (a drive to map, with
-  ``map`` its :class:`~vizloc.route.keyframes.MapBuildConfig` fields), ``query_id`` (the query
-  drive), ``log_id`` (a SLAM log);
+  ``map`` its :class:`~vizloc.route.keyframes.MapBuildConfig` fields; its track places the
+  frames unless ``spacing_m`` is given), ``query_id`` (the query drive), ``log_id`` (a SLAM
+  log);
 * by dataset path, relative to the server's datasets folder (``VIZLOC_DATASETS``):
   ``map_source``, ``query``, ``log``, and ``truth`` as a correspondence file. Absolute paths and
   ``..`` are refused: a client never names a file of the server's elsewhere.
@@ -227,12 +228,15 @@ def _queue_map(state: AppState, source_id: str, cfg: dict[str, Any], sweep_id: s
     src = state.catalog.get_source(source_id)
     assert src is not None
     build = apply_mapping(MapBuildConfig(), cfg)
+    # as the library page's map form: the source's track places the frames, unless a frame
+    # spacing is given
+    track = Path(src["track_path"]) if src["track_path"] and build.spacing_m is None else None
     mid = new_id("map")
     state.catalog.add_map(
         id=mid, source_id=source_id, status="queued", path=str(state.map_dir(mid)),
         frames_total=src["frames"], config={"source_id": source_id, **cfg, "sweep": sweep_id},
     )  # fmt: skip
-    state.runner.submit_map(mid, Path(src["path"]), state.map_dir(mid), build, None)
+    state.runner.submit_map(mid, Path(src["path"]), state.map_dir(mid), build, track)
     return mid
 
 

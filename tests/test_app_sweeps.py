@@ -13,13 +13,14 @@ from typing import Any
 
 import httpx
 import pytest
-from helpers import map_and_query, poll
+from helpers import map_and_query, poll, upload
 
 from app.settings import Settings
 from app.testing import LiveServer
 from vizloc.route.engine import LocalizeConfig
 from vizloc.route.filter import RouteFilterConfig
 from vizloc.route.run import run_localization
+from vizloc.slam.room import box_room, loop_poses, simulate, write_carmen
 from vizloc.synth.drive import SynthConfig, generate_drive
 
 
@@ -176,6 +177,46 @@ def test_a_sweep_runs_its_trials_as_catalogued_runs_with_live_progress(
         assert (data_dir / "runs" / b["run_id"] / name).read_bytes() == (
             ref_run / name
         ).read_bytes()
+
+
+def test_a_sweep_maps_a_source_by_id_and_runs_slam_logs_by_id(
+    api: httpx.Client, drive_ids: tuple[str, str], tmp_path: Path
+) -> None:
+    map_id, query_id = drive_ids
+    map_source = api.get(f"/api/maps/{map_id}").json()["source_id"]
+    visual = {
+        "case": [{"name": "mapped", "map_source_id": map_source, "map": {"keyframe_spacing_m": 3.0},
+                  "query_id": query_id, "truth": "track", "tolerance": 3.0}],
+        "base": {"filter.n_particles": 100},
+    }  # fmt: skip
+    poses = loop_poses(30)
+    log = write_carmen(tmp_path / "room-corrected.log.gz", poses, simulate(poses, box_room(), 90))
+    slam_source = upload(api, log)
+    assert slam_source["kind"] == "slam"
+    slam = {
+        "seeds": [0, 1],
+        "case": [{"name": "room", "log_id": slam_source["id"], "odometry_noise": [0.02, 0.01]}],
+        "base": {"n_particles": 8, "grid": {"initial_size_m": 12.0, "free_ray_max_m": 12.0}},
+    }
+    maps_before = len(api.get("/api/maps").json())
+    ids = [api.post("/api/sweeps", json=body).json()["id"] for body in (visual, slam)]
+    for sid in ids:
+        body = poll(api, f"/api/sweeps/{sid}", lambda b: b["status"] not in ("queued", "running"),
+                    timeout_s=600)  # fmt: skip
+        assert body["status"] == "done" and body["failed"] == 0, body
+    maps = api.get("/api/maps").json()
+    assert len(maps) == maps_before + 1  # the visual case's map, catalogued like any
+    built = next(m for m in maps if m["config"].get("sweep") == ids[0])
+    assert built["status"] == "done" and built["source_id"] == map_source
+    t = api.get(f"/api/sweeps/{ids[0]}").json()["trials"][0]
+    assert api.get(f"/api/runs/{t['run_id']}").json()["map_id"] == built["id"]
+    trials = api.get(f"/api/sweeps/{ids[1]}").json()["trials"]
+    assert [x["trial"] for x in trials] == ["room-p000-s0", "room-p000-s1"]
+    for x in trials:
+        run = api.get(f"/api/runs/{x['run_id']}").json()
+        assert run["kind"] == "slam" and run["steps"] == 30 and "ate_rmse_m" in x["metrics"]
+        assert x["worst_step"] is not None
+        assert api.get(f"/api/runs/{x['run_id']}/steps/{x['worst_step']}").status_code == 200
 
 
 def _children() -> list[str]:
