@@ -126,6 +126,7 @@ class SweepRunner:
     ) -> None:
         cat = self.state.catalog
         with self._turn:
+            fields: dict[str, Any] = {"status": "done"}
             try:
                 if stop.is_set():
                     raise _Cancelled
@@ -145,16 +146,18 @@ class SweepRunner:
                         TrialTask(p.run_id, case, spec.base, p.trial.params, p.trial.seed, folder)
                     )
                 self._compute(tasks, stop)
-                status = self._stopped() if stop.is_set() else "done"
-                cat.update_sweep(sweep_id, status=status, finished_at=time.time())
             except _Cancelled:
-                cat.update_sweep(sweep_id, status=self._stopped(), finished_at=time.time())
+                pass
             except Exception as exc:  # Ray cannot start, the cluster went away: the sweep's end
                 log.exception("sweep %s failed", sweep_id)
-                cat.update_sweep(sweep_id, status="failed", finished_at=time.time(), error=str(exc))
+                fields = {"status": "failed", "error": str(exc)}
             finally:
+                if stop.is_set():
+                    fields = {"status": self._stopped()}
                 why = "the server stopped" if self._closing else CANCELLED
                 self._close_trials(trials, why if stop.is_set() else "the sweep failed")
+                # last: a client that sees the sweep's end sees every trial's
+                cat.update_sweep(sweep_id, finished_at=time.time(), **fields)
 
     def _stopped(self) -> str:
         return "interrupted" if self._closing else "cancelled"
