@@ -6,7 +6,8 @@
 The same 40 trials (a generated 120-place route, 20 parameter sets × 2 seeds, 300 particles)
 run three times from scratch in one bench run: through ``run_sweep`` on a local Ray with one
 worker and with two, and through ``concurrent.futures.ProcessPoolExecutor`` with two processes
-calling the same trial function (:func:`vizloc.sweep.trial.run_trial`). The map is built
+calling the same trial function (:func:`vizloc.sweep.trial.run_trial`), started as Ray starts
+its workers (fresh processes, ``OMP_NUM_THREADS=1`` for a 1-CPU task). The map is built
 before any timing. Ray's start (``ray.init``, its workers' first import) is timed apart from the
 sweep; the pool's timing includes starting its processes. It prints the throughput ratio of two
 Ray workers to one, Ray's overhead against the pool (with and without Ray's start), the
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures
+import multiprocessing
 import os
 import resource
 import tempfile
@@ -103,8 +105,12 @@ def main() -> None:
             ray.shutdown()
         out = root / "pool"
         tasks = sweep_tasks(spec, out, spec.trials())  # builds the map, untimed
+        # the pool's workers as Ray's: fresh processes with one OpenMP thread per 1-CPU task
+        # (Ray sets OMP_NUM_THREADS; forked workers would inherit the driver's threads)
+        os.environ["OMP_NUM_THREADS"] = "1"
         t = time.perf_counter()
-        with concurrent.futures.ProcessPoolExecutor(2) as pool:
+        spawn = multiprocessing.get_context("spawn")
+        with concurrent.futures.ProcessPoolExecutor(2, mp_context=spawn) as pool:
             results = list(pool.map(run_trial, tasks))
         times["pool"] = time.perf_counter() - t
         assert all(r["status"] == "ok" for r in results), [r["error"] for r in results]
