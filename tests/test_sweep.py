@@ -17,10 +17,6 @@ import pytest
 import ray
 
 from vizloc.errors import ConfigError, InputError
-from vizloc.route.engine import IndexTruth, LocalizeConfig
-from vizloc.route.filter import RouteFilterConfig
-from vizloc.route.keyframes import MapBuildConfig
-from vizloc.route.run import run_localization
 from vizloc.slam.room import box_room, loop_poses, simulate, write_carmen
 from vizloc.sweep.engine import RESULTS_LOG, run_sweep
 from vizloc.sweep.spec import load_spec
@@ -74,6 +70,12 @@ def test_a_bad_spec_is_an_error_naming_it_before_anything_runs(
             "goal",
         ),
         ("seeds = [-1]\n[[case]]\nname='a'\nlog='x'", "seeds"),
+        (f"[[case]]\nname = 'a'\nmap_source = '{ref}'\nquery = '{query}'\n[grid]", "grid"),
+        (
+            f"[[case]]\nname = 'a'\nmap_source = '{ref}'\nquery = '{query}'\n"
+            "[goal]\nmetric = 'x'\nat_least = 'high'",
+            "goal.at_least",
+        ),
     ]:
         bad.write_text(text)
         with pytest.raises(ConfigError) as err:
@@ -102,15 +104,44 @@ def test_a_sweep_runs_every_trial_as_an_ordinary_run(route_folders, tmp_path: Pa
     assert "fraction_within_tolerance" in table[0]
     summary = (out / "summary.md").read_text()
     assert "filter.likelihood_lambda = 0.3" in summary and "of 2" in summary
-    # the same trial made by `vizloc localize`'s library call is the same run, byte for byte
-    cfg = LocalizeConfig(filter=RouteFilterConfig(n_particles=300, likelihood_lambda=0.6))
+    # the same trial made by `vizloc localize` is the same run, byte for byte
+    config = tmp_path / "lambda.toml"
+    config.write_text("[localize.filter]\nn_particles = 300\nlikelihood_lambda = 0.6\n")
     ref_run = tmp_path / "localize"
-    run_localization(map_folder(spec.cases[0], out), query, ref_run, cfg, "index", 2.0, seed=1)
+    cli = [sys.executable, "-m", "vizloc.cli.main", "localize", "--map",
+           str(map_folder(spec.cases[0], out)), str(query), "--truth", "index", "--tolerance", "2",
+           "--config", str(config), "--seed", "1", "-o", str(ref_run)]  # fmt: skip
+    done = subprocess.run(cli, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
     trial = out / rows[3]["run_dir"]
     for name in ("trajectory.tum", "trajectory.csv", "store/steps.dat"):
         assert (trial / name).read_bytes() == (ref_run / name).read_bytes(), name
     assert len(list((out / "maps").iterdir())) == 1  # the map was built once
-    assert IndexTruth and MapBuildConfig  # the truth and map of the case
+
+
+def test_a_failing_trial_is_recorded_with_its_error_and_the_sweep_goes_on(
+    route_folders, tmp_path: Path, no_ray
+) -> None:
+    ref, query = route_folders
+    empty = tmp_path / "no-frames"
+    empty.mkdir()  # exists (the spec is fine) but holds no frame: the trial itself fails
+    spec = tmp_path / "two.toml"
+    spec.write_text(
+        f'[[case]]\nname = "broken"\nmap_source = "{ref}"\nmap = {{ spacing_m = 2.0 }}\n'
+        f'query = "{empty}"\ntruth = "index"\n\n'
+        f'[[case]]\nname = "route"\nmap_source = "{ref}"\nmap = {{ spacing_m = 2.0 }}\n'
+        f'query = "{query}"\ntruth = "index"\ntolerance = 2\n'
+        '[base]\n"filter.n_particles" = 200\n'
+    )
+    rows = run_sweep(load_spec(spec), tmp_path / "out", max_parallel=1, progress=False)
+    assert [(r["case"], r["status"]) for r in rows] == [("broken", "failed"), ("route", "ok")]
+    assert rows[0]["error"] and "no-frames" in rows[0]["error"]
+    assert rows[1]["frames"] == 120 and rows[1]["error"] is None
+    with open(tmp_path / "out" / "results.csv", newline="") as fh:
+        table = list(csv.DictReader(fh))
+    assert [r["status"] for r in table] == ["failed", "ok"] and table[0]["error"]
+    assert not (tmp_path / "out" / "trials" / "broken-p000-s0").exists()  # nothing half-made
+    assert "| (defaults) | 2 | 1 |" in (tmp_path / "out" / "summary.md").read_text()
 
 
 def test_a_killed_sweep_restarted_finishes_every_trial_exactly_once(
@@ -177,4 +208,17 @@ def test_an_unreachable_cluster_is_an_error_before_any_trial(
     spec = load_spec(_spec(tmp_path, ref, query, '"filter.likelihood_lambda" = [0.3]'))
     with pytest.raises(VizlocError, match=r"127\.0\.0\.1:1"):
         run_sweep(spec, tmp_path / "out", address="127.0.0.1:1", progress=False)
+    assert not (tmp_path / "out" / "trials").exists()
+
+
+def test_without_ray_a_sweep_says_how_to_install_it(
+    route_folders, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from vizloc.errors import VizlocError
+
+    ref, query = route_folders
+    spec = load_spec(_spec(tmp_path, ref, query, '"filter.likelihood_lambda" = [0.3]'))
+    monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` fails as if not installed
+    with pytest.raises(VizlocError, match=r"pip install 'vizloc\[scale\]'"):
+        run_sweep(spec, tmp_path / "out", progress=False)
     assert not (tmp_path / "out" / "trials").exists()
