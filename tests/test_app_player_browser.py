@@ -333,7 +333,9 @@ def test_the_charts_zoom_together_keep_the_cursor_and_pick_a_step(
         expect(err).to_have_attribute("data-x-max", str(n - 1))
         expect(err.locator(".u-legend")).to_contain_text("error (m)")
         expect(ess.locator(".u-legend")).to_contain_text("ESS")
-        # the cursor line of step 30 sits where uPlot puts step 30
+        # the cursor line of step 30 sits where uPlot puts step 30 (the chart in view: the
+        # mouse acts inside the viewport only)
+        ess.scroll_into_view_if_needed()
         over = err.locator(".u-over").bounding_box()
         line = err.locator(".chart-cursor").bounding_box()
         assert over is not None and line is not None
