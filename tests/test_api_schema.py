@@ -140,6 +140,10 @@ def test_every_operation_answers_as_documented_and_never_5xx(
             check()
         except (Exception, BaseExceptionGroup) as exc:  # report every operation's failures
             failures.append(f"{label}: {str(exc).strip()[:1500]}")
+    # the evidence of a slow run (VIZLOC_SCHEMA_EXAMPLES=100): requests per operation
+    print(f"schemathesis: {len(calls)} operations, {sum(calls.values())} requests, per operation:")
+    for key, count in sorted(calls.items()):
+        print(f"  {count:5d}  {key}")
     assert len(calls) >= 25 and min(calls.values()) >= 1, (calls, failures[:3])
     assert not failures, "\n\n".join(failures)
 

@@ -10,7 +10,9 @@ from pathlib import Path
 import numpy as np
 
 from vizloc.cli.main import main
+from vizloc.route.filter_types import RouteFilterConfig
 from vizloc.run.metrics import read_tum
+from vizloc.run.store import RunStore
 
 
 def vizloc(*args: str) -> subprocess.CompletedProcess[str]:
@@ -123,27 +125,34 @@ def test_missing_map_and_bad_odometry_file_are_reported(route_folders, tmp_path)
     assert not (tmp_path / "run").exists()
 
 
+def _speed_share(run: Path, speed_mps: float, sigma_mps: float) -> list[float]:
+    """Per stored step after the first: the share of particles whose |v| lies within 4 σ of
+    ``speed_mps``."""
+    with RunStore.open(run / "store") as store:
+        out = []
+        for k in range(1, len(store)):
+            v = np.abs(np.asarray(store.read(k, ["particles"])["particles"])[:, 1])
+            out.append(float(np.mean(np.abs(v - speed_mps) < 4 * sigma_mps)))
+    return out
+
+
 def test_localize_with_a_speed_file_uses_it(route_folders, tmp_path: Path):
+    """The speed file drives the particles: with the right speed the run is accurate, with a
+    wrong one (twice the speed) the particles drive at the wrong speed, as told."""
     ref, query = route_folders
     assert main(["build-map", str(ref), "-o", str(tmp_path / "m")]) == 0
-    odo = tmp_path / "speed.csv"
-    odo.write_text("t_s,speed_mps\n0,1.0\n200,1.0\n")
-    assert (
-        main(
-            [
-                "localize",
-                "--map",
-                str(tmp_path / "m"),
-                str(query),
-                "--odometry",
-                str(odo),
-                "--truth",
-                "index",
-                "-o",
-                str(tmp_path / "run"),
-            ]
-        )
-        == 0
-    )
-    m = json.loads((tmp_path / "run" / "metrics.json").read_text())
-    assert m["fraction_within_tolerance_after_convergence"] >= 0.9
+    v_map = json.loads((tmp_path / "m" / "map.json").read_text())["nominal_speed_mps"]
+    sigma = RouteFilterConfig().odometry_noise_rel * v_map
+    for speed in (1.0, 2.0):
+        odo = tmp_path / f"speed{speed}.csv"
+        odo.write_text(f"t_s,speed_mps\n0,{speed}\n200,{speed}\n")
+        run = tmp_path / f"run{speed}"
+        args = ["localize", "--map", str(tmp_path / "m"), str(query), "--odometry", str(odo)]
+        assert main([*args, "--truth", "index", "-o", str(run)]) == 0
+        share = _speed_share(run, speed, sigma)
+        print(f"speed file {speed} m/s (v_map {v_map:.2f}): particles at its speed", min(share))
+        # all but some injected ones drive at its speed
+        assert min(share) >= 0.9  # measured 0.957 at 2 m/s, 0.999 at 1 m/s
+        if speed == 1.0:
+            m = json.loads((run / "metrics.json").read_text())
+            assert m["fraction_within_tolerance_after_convergence"] >= 0.9

@@ -71,9 +71,9 @@ def _localize_args(drive: dict[str, Path], out: Path) -> list[str | Path]:
     ]
 
 
-def _start_and_stop(drive: dict[str, Path], out: Path, sig: int, at_least: int) -> tuple[int, str]:
-    """Start ``vizloc localize -o out``, send ``sig`` once its checkpoint is at step
-    ``at_least`` or later; the process's exit status and standard error."""
+def _stopped_at(drive: dict[str, Path], out: Path, at_least: int) -> subprocess.Popen[bytes]:
+    """A ``vizloc localize -o out`` process held with SIGSTOP once its checkpoint is at step
+    ``at_least`` or later (the caller continues or kills it)."""
     proc = subprocess.Popen(
         [sys.executable, "-m", "vizloc.cli.main", *map(str, _localize_args(drive, out))],
         stdout=subprocess.DEVNULL,
@@ -95,11 +95,22 @@ def _start_and_stop(drive: dict[str, Path], out: Path, sig: int, at_least: int) 
             except Exception:  # a checkpoint being renamed into place: look again
                 ckpt = None
             if ckpt is not None and ckpt.steps >= at_least:
-                break
+                return proc
             assert time.monotonic() < deadline, "no checkpoint appeared"
             os.kill(proc.pid, signal.SIGCONT)
             time.sleep(0.005)
             os.kill(proc.pid, signal.SIGSTOP)
+    except BaseException:
+        proc.kill()
+        proc.wait(10)
+        raise
+
+
+def _start_and_stop(drive: dict[str, Path], out: Path, sig: int, at_least: int) -> tuple[int, str]:
+    """Start ``vizloc localize -o out``, send ``sig`` once its checkpoint is at step
+    ``at_least`` or later; the process's exit status and standard error."""
+    proc = _stopped_at(drive, out, at_least)
+    try:
         os.kill(proc.pid, sig)
         os.kill(proc.pid, signal.SIGCONT)
         proc.wait(60)
@@ -241,3 +252,37 @@ def test_resume_refuses_what_it_cannot_resume_naming_the_folder_and_changes_noth
         if before is not None:
             assert _tree_bytes(folder) == before, run
         assert not (run.exists() and run != folder and run != uninterrupted and run != plain)
+
+
+def test_a_run_another_process_is_computing_is_refused_and_left_alone(
+    drive: dict[str, Path], uninterrupted: Path, tmp_path: Path
+) -> None:
+    """While ``vizloc localize`` computes in its partial folder (held still here with SIGSTOP),
+    ``vizloc resume`` of that run is refused and changes nothing; the first process then
+    finishes to the uninterrupted bytes."""
+    out = tmp_path / "run"
+    proc = _stopped_at(drive, out, CHECKPOINT_EVERY)
+    try:
+        partial = partial_dir(out)
+        before = _tree_bytes(partial)
+        for target in (out, partial):
+            r = _vizloc("resume", target)
+            assert r.returncode == 2, r.stderr
+            assert "being computed by another process right now" in r.stderr, r.stderr
+            assert _tree_bytes(partial) == before  # the second process touched nothing
+        os.kill(proc.pid, signal.SIGCONT)
+        assert proc.wait(120) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+        assert proc.stderr is not None
+        proc.stderr.close()
+    for name in (DATA_NAME, INDEX_NAME):
+        assert (out / "store" / name).read_bytes() == (uninterrupted / "store" / name).read_bytes()
+    # and once the first process has died without finishing, the lock is gone with it
+    dead = tmp_path / "dead"
+    code, _ = _start_and_stop(drive, dead, signal.SIGKILL, CHECKPOINT_EVERY)
+    assert code == -signal.SIGKILL
+    r = _vizloc("resume", dead)
+    assert r.returncode == 0, r.stderr
