@@ -8,8 +8,12 @@ Screenshots go to ``test-artifacts/`` (git-ignored). Chromium renders WebGL in s
 
 from __future__ import annotations
 
+import io
 import mimetypes
+import struct
 import time
+import zipfile
+import zlib
 from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -134,3 +138,26 @@ def non_background_fraction(png: bytes) -> float:
 def changed_fraction(a: bytes, b: bytes) -> float:
     ia, ib = decode(a), decode(b)
     return float(np.mean(np.abs(ia - ib).sum(axis=2) > 30))
+
+
+def png_header_only(w: int, h: int) -> bytes:
+    """A valid 1-bit grey PNG of ``w``×``h`` whose pixel data deflates to almost nothing."""
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return (
+            struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+        )
+
+    z = zlib.compressobj(9)
+    row = b"\0" * (1 + (w + 7) // 8)
+    idat = b"".join(z.compress(row) for _ in range(h)) + z.flush()
+    ihdr = struct.pack(">IIBBBBB", w, h, 1, 0, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", idat) + chunk(b"IEND", b"")
+
+
+def zipped(members: dict[str, bytes], method: int = zipfile.ZIP_DEFLATED) -> bytes:
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", method) as zf:
+        for name, data in members.items():
+            zf.writestr(name, data)
+    return buf.getvalue()

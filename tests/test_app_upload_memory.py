@@ -17,6 +17,7 @@ from pathlib import Path
 
 import httpx
 import pytest
+from helpers import png_header_only, zipped
 
 from app.testing import free_port, vm_kb
 
@@ -126,3 +127,33 @@ def test_decoding_an_upload_on_arrival_keeps_the_server_memory_flat(
     growth_mb = (after_kb - before_kb) / 1024
     print(f"peak RSS +{growth_mb:.0f} MB decoding {all_frames_mb:.0f} MB of frames")
     assert growth_mb < all_frames_mb / 8, f"peak RSS grew {growth_mb:.0f} MB"
+
+
+@pytest.mark.parametrize(
+    ("w", "h", "reason"),
+    [
+        (8000, 8000, "absurd frame size 8000x8000: 64 M pixels, the limit is 50 M"),
+        (20000, 20000, "absurd frame size: the header announces over 179 M pixels"),
+    ],
+)
+def test_absurd_image_sizes_are_refused_from_the_header_before_decoding(
+    server: tuple[subprocess.Popen[bytes], str, Path], w: int, h: int, reason: str
+) -> None:
+    """A zip of one PNG of a few kB whose header announces ``w``×``h``: refused from the
+    header. Measured in the server's own fresh process, whose peak is its own."""
+    proc, url, data = server
+    body = zipped({"huge.png": png_header_only(w, h)})
+    with httpx.Client(base_url=url, timeout=60) as api:
+        api.get("/api/sources")
+        before_kb = vm_kb(proc.pid, "VmHWM")
+        r = api.post("/api/sources", params={"filename": "h.zip"}, content=body)
+        after_kb = vm_kb(proc.pid, "VmHWM")
+        listed = api.get("/api/sources").json()
+    assert r.status_code == 422, r.text
+    assert r.json()["detail"].startswith(f"h.zip/00000000_huge.png: {reason}")
+    assert listed == [] and list((data / "uploads").iterdir()) == []
+    # decoding would need w·h·3 bytes (192 MB / 1.2 GB); the peak grows by far less
+    decoded_kb = w * h * 3 // 1024
+    growth_kb = after_kb - before_kb
+    print(f"{w}x{h}: peak RSS +{growth_kb / 1024:.1f} MB ({decoded_kb / 1024:.0f} MB decoded)")
+    assert growth_kb < decoded_kb // 20

@@ -6,13 +6,10 @@ video, malformed track, unknown ids, raw-body 413) and tests/test_sources.py (co
 from __future__ import annotations
 
 import io
-import os
 import shutil
-import struct
 import subprocess
 import sys
 import zipfile
-import zlib
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -21,10 +18,11 @@ import cv2
 import httpx
 import numpy as np
 import pytest
+from helpers import png_header_only, zipped
 
 from app.limits import FREE_SPACE_RESERVE
 from app.settings import Settings
-from app.testing import LiveServer, vm_kb
+from app.testing import LiveServer
 from vizloc.errors import InputError
 from vizloc.io.trackio import MAX_TRACK_BYTES, read_track
 
@@ -36,29 +34,6 @@ def png(h: int = 48, w: int = 64, seed: int = 0) -> bytes:
     ok, buf = cv2.imencode(".png", img)
     assert ok
     return buf.tobytes()
-
-
-def png_header_only(w: int, h: int) -> bytes:
-    """A valid 1-bit grey PNG of ``w``×``h`` whose pixel data deflates to almost nothing."""
-
-    def chunk(kind: bytes, data: bytes) -> bytes:
-        return (
-            struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
-        )
-
-    z = zlib.compressobj(9)
-    row = b"\0" * (1 + (w + 7) // 8)
-    idat = b"".join(z.compress(row) for _ in range(h)) + z.flush()
-    ihdr = struct.pack(">IIBBBBB", w, h, 1, 0, 0, 0, 0)
-    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", idat) + chunk(b"IEND", b"")
-
-
-def zipped(members: dict[str, bytes], method: int = zipfile.ZIP_DEFLATED) -> bytes:
-    buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w", method) as zf:
-        for name, data in members.items():
-            zf.writestr(name, data)
-    return buf.getvalue()
 
 
 @pytest.fixture(scope="module")
@@ -116,11 +91,18 @@ def test_multipart_and_chunked_uploads_over_the_limit_are_413(
 def test_a_track_over_the_limit_is_413_and_keeps_the_old_track(
     api: httpx.Client, server: LiveServer, source: dict
 ) -> None:
-    body = b"t_s,x_m,y_m\n" + b"0,0,0\n" * ((LIMIT_MB << 20) // 6 + 10)
     url = f"/api/sources/{source['id']}/track"
+    old = b"t_s,x_m,y_m\n0,0,0\n1,1,0\n2,2,0\n"
+    r = api.put(url, params={"filename": "old.csv"}, content=old)
+    assert r.status_code == 200 and r.json()["has_track"], r.text
+    folder = Path(server.settings.data_dir) / "sources" / source["id"]
+    kept = {p.name: p.read_bytes() for p in folder.iterdir() if p.is_file()}
+    assert old in kept.values()  # the source really has a track to keep
+    body = b"t_s,x_m,y_m\n" + b"0,0,0\n" * ((LIMIT_MB << 20) // 6 + 10)
     put = lambda: api.put(url, params={"filename": "big.csv"}, content=body)  # noqa: E731
     refused(api, server, 413, put)
-    assert not list((Path(server.settings.data_dir) / "sources" / source["id"]).glob("*track*"))
+    assert {p.name: p.read_bytes() for p in folder.iterdir() if p.is_file()} == kept
+    assert api.get(f"/api/sources/{source['id']}").json()["has_track"]
 
 
 def test_a_track_file_over_64_mib_is_refused_before_it_is_read(tmp_path: Path) -> None:
@@ -216,25 +198,6 @@ def test_sensor_folder_zips_get_the_same_bomb_and_link_checks(
     assert refused(api, server, 422, send) == (
         "l.zip: member 'drive/encoder.csv' is a symbolic link"
     )
-
-
-@pytest.mark.parametrize(
-    ("w", "h", "reason"),
-    [
-        (8000, 8000, "absurd frame size 8000x8000: 64 M pixels, the limit is 50 M"),
-        (20000, 20000, "absurd frame size: the header announces over 179 M pixels"),
-    ],
-)
-def test_absurd_image_sizes_are_refused_from_the_header_before_decoding(
-    api: httpx.Client, server: LiveServer, w: int, h: int, reason: str
-) -> None:
-    body = zipped({"huge.png": png_header_only(w, h)})
-    hwm_kb = vm_kb(os.getpid(), "VmHWM")
-    send = lambda: api.post("/api/sources", params={"filename": "h.zip"}, content=body)  # noqa: E731
-    detail = refused(api, server, 422, send)
-    assert detail.startswith(f"h.zip/00000000_huge.png: {reason}")
-    # decoding would need w·h·3 bytes (192 MB / 1.2 GB); the peak did not move that much
-    assert vm_kb(os.getpid(), "VmHWM") - hwm_kb < w * h * 3 // 1024 // 4
 
 
 def test_a_huge_second_image_is_refused_when_read_not_decoded(tmp_path: Path) -> None:
