@@ -22,7 +22,7 @@ from vizloc.run import metrics as mx
 # Floors of the older scorers with the current filter, a few points under the values measured
 # on these H.264 videos (seed 0): patch-sad day 0.959, patch-sad night 0.525, edge-ncc night 0.961.
 PATCH_DAY_FLOOR = 0.92
-PATCH_NIGHT_FLOOR = 0.48
+PATCH_NIGHT_FLOOR = 0.50
 EDGE_NIGHT_FLOOR = 0.92
 
 

@@ -15,6 +15,11 @@ from vizloc.slam.grid import map_from_poses
 from vizloc.slam.logs import add_odometry_noise, open_log
 from vizloc.slam.pf_slam import SlamConfig, run
 
+# Ceilings a couple of centimetres over the figures measured (seed 0, printed by the tests):
+# Intel raw 300 scans 0.081 m, CARMEN intel-corrected 150 scans with odometry noise 0.138 m.
+SLAM_INTEL_RAW_ATE_M = 0.10
+SLAM_CARMEN_ATE_M = 0.15
+
 
 def _intel_raw():
     path = datasets_root() / "intel_lab_raw" / "intel_raw_scans_odometry.npz"
@@ -44,8 +49,9 @@ def test_intel_raw_prefix_slam_beats_dead_reckoning() -> None:
     assert len(truth) == 16
     slam, _ = ate_rmse(np.array(est), np.array(truth))
     dead, _ = ate_rmse(np.array(dr), np.array(truth))
+    print(f"intel raw 300 scans: ATE slam {slam:.3f} m, dead reckoning {dead:.3f} m")
     assert dead > 3.0  # the raw odometry drifts by metres within 300 scans
-    assert slam < 0.2
+    assert slam < SLAM_INTEL_RAW_ATE_M
 
 
 def test_carmen_intel_prefix_with_odometry_noise_tracks_the_corrected_poses() -> None:
@@ -65,7 +71,7 @@ def test_carmen_intel_prefix_with_odometry_noise_tracks_the_corrected_poses() ->
     slam, al = ate_rmse(est[:, :2], truth[:, :2])
     dead, _ = ate_rmse(dr[:, :2], truth[:, :2])
     print(f"carmen intel 150 scans: ATE slam {slam:.3f} m, dead reckoning {dead:.3f} m")
-    assert slam < 0.15
+    assert slam < SLAM_CARMEN_ATE_M
     assert dead > 2 * slam
     scans2, _ = open_log(log)
     ref = map_from_poses(itertools.islice(scans2, 150), list(truth), cfg.grid)

@@ -37,6 +37,7 @@ README_START = "<!-- eval:start -->"
 README_END = "<!-- eval:end -->"
 SUMMARY_START = "<!-- eval-summary:start -->"
 SUMMARY_END = "<!-- eval-summary:end -->"
+_MARKERS = ((README_START, README_END), (SUMMARY_START, SUMMARY_END))
 
 
 @dataclass(frozen=True)
@@ -219,6 +220,11 @@ def run_eval(
     table; each file of ``readme`` gets the full table between its ``eval`` markers and the
     short one (:func:`summary_table`) between its ``eval-summary`` markers, whichever it has."""
     root = datasets_root(data_dir)
+    readmes = [readme] if isinstance(readme, str | Path) else readme or []
+    for path in readmes:  # checked before a minute of evaluation, not after
+        content = Path(path).read_text(encoding="utf-8")
+        if not any(a in content and b in content for a, b in _MARKERS):
+            raise VizlocError(f"{path}: neither the eval nor the eval-summary markers are there")
     work = Path(tempfile.mkdtemp(prefix="vizloc-eval-"))
     rows: list[dict[str, Any]] = []
     try:
@@ -238,7 +244,7 @@ def run_eval(
         f"Produced by `{command}` (seed {seed}); share of all frames within the tolerance.\n\n"
     )
     summary += summary_table(rows)
-    for path in [readme] if isinstance(readme, str | Path) else readme or []:
+    for path in readmes:
         content = Path(path).read_text(encoding="utf-8")
         blocks = [(text, README_START, README_END), (summary, SUMMARY_START, SUMMARY_END)]
         found = [b for b in blocks if b[1] in content and b[2] in content]
