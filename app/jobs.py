@@ -37,6 +37,7 @@ from vizloc.errors import VizlocError
 from vizloc.route.keyframes import BuildProgress, MapBuildConfig, build_map
 from vizloc.route.report import REPORT_NAME
 from vizloc.run.checkpoint import Checkpoint
+from vizloc.run.child_iter import WorkerKilled
 from vizloc.run.driver import CheckpointPolicy, drive, finish
 from vizloc.run.folder import STORE_DIR
 from vizloc.run.fork import start_fork
@@ -264,6 +265,8 @@ class JobRunner:
         self._acquire_slot(job)
         try:
             self._run_body(job, spec)
+        except WorkerKilled as exc:  # kill -9 of the run's child: resumable like a crash
+            self._finish_run(job, "interrupted", error=str(exc))
         except (VizlocError, OSError, ValueError) as exc:
             self._finish_run(job, "failed", error=str(exc))
         except Exception as exc:

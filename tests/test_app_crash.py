@@ -290,6 +290,62 @@ def test_kill_during_a_run_then_resume_gives_the_uninterrupted_steps(
     _assert_catalogue_matches_folders(data)
 
 
+def worker_children(pid: int) -> list[int]:
+    """The run-worker child processes (``python -m vizloc.run.child_iter``) of process ``pid``."""
+    out = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        for child in (task / "children").read_text().split():
+            try:
+                cmd = Path(f"/proc/{child}/cmdline").read_bytes()
+            except FileNotFoundError:  # ended meanwhile
+                continue
+            if b"vizloc.run.child_iter" in cmd:
+                out.append(int(child))
+    return out
+
+
+def test_kill_of_a_runs_worker_process_interrupts_it_and_resume_gives_the_uninterrupted_steps(
+    server: ServerProcess, drive: Path
+) -> None:
+    """``kill -9`` of the child process that computes a visual run's steps (the server lives
+    on): the run is ``interrupted``, not ``failed``, and resumes byte-identical."""
+    data = server.data_dir
+    server.start()
+    assert server.proc is not None
+    with httpx.Client(base_url=server.url, timeout=60) as api:
+        map_src = upload(api, drive / "map.mp4", drive / "map_track.csv")
+        query = upload(api, drive / "query.mp4", drive / "query_track.csv")
+        m = make_map(api, map_src["id"], timeout_s=120)
+        # 5,000 particles: ~60 kB a step, so the child, which computes ahead into its pipe
+        # (1 MiB), is still there, blocked, while the run goes on step by step
+        body = {"map_id": m["id"], "query_id": query["id"], "truth": "track", "particles": 5000}
+        run = api.post("/api/runs", json={**body, "seed": 5, "delay_s": 0.1}).json()
+        url = f"/api/runs/{run['id']}"
+        _poll(api, url, lambda b: b["steps"] >= CHECKPOINT_EVERY + 3)
+        children = worker_children(server.proc.pid)
+        assert len(children) == 1, children
+        os.kill(children[0], signal.SIGKILL)
+        got = _poll(api, url, lambda b: b["status"] not in ("queued", "running", "paused"))
+        assert got["status"] == "interrupted", got
+        assert got["error"] == (
+            "the worker process was killed (signal 9); "
+            "the run can be resumed from its last checkpoint"
+        )
+        assert api.post(f"{url}/resume").status_code == 200
+        done = _poll(api, url, lambda b: b["status"] in ("done", "failed", "interrupted"))
+        assert done["status"] == "done" and done["steps"] == query["frames"], done
+        ref = api.post("/api/runs", json={**body, "seed": 5}).json()
+        _poll(api, f"/api/runs/{ref['id']}", lambda b: b["status"] == "done")
+    store_dir = data / "runs" / run["id"] / "store"
+    ref_dir = data / "runs" / ref["id"] / "store"
+    _assert_same_records(_records(store_dir), _records(ref_dir))
+    assert (store_dir / DATA_NAME).read_bytes() == (ref_dir / DATA_NAME).read_bytes()
+    for name in ("trajectory.tum", "trajectory.csv"):
+        assert (data / "runs" / run["id"] / name).read_bytes() == (
+            data / "runs" / ref["id"] / name
+        ).read_bytes()
+
+
 def test_a_killed_slam_run_resumes_byte_identical_to_vizloc_slam(
     server: ServerProcess, tmp_path: Path
 ) -> None:

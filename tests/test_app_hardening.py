@@ -18,7 +18,7 @@ import cv2
 import httpx
 import numpy as np
 import pytest
-from helpers import wait_status
+from helpers import poll, wait_status
 
 from app.catalog import Catalog, ReferenceGone
 from app.settings import Settings
@@ -249,6 +249,31 @@ def test_cancel_of_a_run_that_is_not_active_is_409(
     assert api.post(f"/api/runs/{live['id']}/cancel").status_code == 200
     wait_status(api, f"/api/runs/{live['id']}", "interrupted")
     assert api.post(f"/api/runs/{live['id']}/cancel").status_code == 409
+
+
+def test_cancel_of_a_map_that_is_not_queued_or_building_is_409(
+    api: httpx.Client, server: LiveServer, built: dict[str, Any]
+) -> None:
+    done = built["map"]["id"]
+    r = api.post(f"/api/maps/{done}/cancel")
+    assert r.status_code == 409 and r.json()["detail"] == f"map {done} is done: nothing to cancel"
+    # a build that waits for a slot (both held by runs that wait 10 s between steps) is queued:
+    # cancelling it is 200, then it is interrupted, and a second cancel is 409
+    body = {"map_id": done, "query_id": built["source"]["id"], "particles": 50, "delay_s": 10}
+    holders = [api.post("/api/runs", json=body).json()["id"] for _ in range(2)]
+    for rid in holders:
+        poll(api, f"/api/runs/{rid}", lambda b: b["status"] == "running" and b["steps"] >= 1)
+    queued = api.post("/api/maps", json={"source_id": built["source"]["id"]}).json()
+    assert api.get(f"/api/maps/{queued['id']}").json()["status"] == "queued"
+    assert api.post(f"/api/maps/{queued['id']}/cancel").status_code == 200
+    end = wait_status(api, f"/api/maps/{queued['id']}", "interrupted")
+    assert end["keyframes"] == 0
+    r = api.post(f"/api/maps/{queued['id']}/cancel")
+    assert r.status_code == 409 and "is interrupted: nothing to cancel" in r.json()["detail"]
+    for rid in holders:
+        assert api.post(f"/api/runs/{rid}/cancel").status_code == 200
+        wait_status(api, f"/api/runs/{rid}", "interrupted")
+    assert not (Path(server.settings.data_dir) / "maps" / queued["id"]).exists()
 
 
 def test_a_file_name_is_stored_without_surrounding_spaces(api: httpx.Client) -> None:

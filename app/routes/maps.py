@@ -84,9 +84,16 @@ def get_map(row: MapRow) -> MapOut:
     return map_out(row)
 
 
-@router.post("/{map_id}/cancel", response_model=MapOut, responses={404: {}})
+@router.post(
+    "/{map_id}/cancel",
+    response_model=MapOut,
+    responses={404: {}, 409: {"description": "not queued or building: nothing to cancel"}},
+)
 def cancel_map(state: StateDep, row: MapRow) -> MapOut:
-    state.runner.cancel(row["id"])
+    """Stop the build (the map becomes ``interrupted``, no folder is kept); 409 for a map that
+    is not queued or building."""
+    if not state.runner.cancel(row["id"]) and row["status"] not in ACTIVE_MAP:
+        raise HTTPException(409, f"map {row['id']} is {row['status']}: nothing to cancel")
     return map_out(row)
 
 

@@ -10,8 +10,9 @@ sends it the function's name and its (pickled) arguments on stdin; the child cal
 header (kind, length). The parent reads with blocking ``read`` calls (they release the GIL);
 the pipe buffer is the read-ahead, so a parent that stops reading parks the child. An
 exception in the child comes back as the same :class:`InputError` or :class:`ConfigError`
-(same message), anything else as a :class:`VizlocError` naming its type; closing the
-iterator early kills the child. Items and arguments must be picklable.
+(same message), anything else as a :class:`VizlocError` naming its type; a child killed by a
+signal is a :class:`WorkerKilled` (an interruption: the run resumes); closing the iterator
+early kills the child. Items and arguments must be picklable.
 """
 
 from __future__ import annotations
@@ -86,7 +87,7 @@ def _read_items(
         head = _read_exact(stream, _HEADER.size)
         payload = None if head is None else _read_exact(stream, _HEADER.unpack(head)[1])
         if head is None or payload is None:
-            raise VizlocError(_died(proc, err))
+            raise _died(proc, err)
         kind = _HEADER.unpack(head)[0]
         if kind == _DONE:
             return
@@ -95,12 +96,26 @@ def _read_items(
         yield pickle.loads(payload)
 
 
-def _died(proc: subprocess.Popen[bytes], err: IO[bytes]) -> str:
+class WorkerKilled(VizlocError):
+    """The child process was killed by a signal (``kill -9``, the OOM killer): an interruption,
+    not a failure of the work; a run of it resumes from its last checkpoint."""
+
+    def __init__(self, signal_number: int) -> None:
+        self.signal_number = signal_number
+        super().__init__(
+            f"the worker process was killed (signal {signal_number}); "
+            "the run can be resumed from its last checkpoint"
+        )
+
+
+def _died(proc: subprocess.Popen[bytes], err: IO[bytes]) -> VizlocError:
     code = proc.wait()
+    if code < 0:
+        return WorkerKilled(-code)
     err.seek(0)
     tail = err.read()[-2000:].decode("utf-8", "replace").strip()
-    return f"the worker process ended unexpectedly (exit code {code})" + (
-        f": {tail}" if tail else ""
+    return VizlocError(
+        f"the worker process ended unexpectedly (exit code {code})" + (f": {tail}" if tail else "")
     )
 
 

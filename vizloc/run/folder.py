@@ -22,6 +22,7 @@ from typing import Any
 
 from vizloc.errors import VizlocError
 from vizloc.run.checkpoint import Checkpoint
+from vizloc.run.child_iter import WorkerKilled
 from vizloc.run.driver import CheckpointPolicy, RunInterrupted, drive, finish
 from vizloc.run.kinds import Record, RunKind
 from vizloc.run.store import RunStore
@@ -94,8 +95,8 @@ def run_in_folder(
     try:
         with RunStore.create(partial / STORE_DIR, kind.meta()) as store:
             return complete(kind, store, kind.initial(), partial, out, policy, on_step)
-    except RunInterrupted:
-        raise  # the partial folder stays, checkpointed where it stopped
+    except (RunInterrupted, WorkerKilled):
+        raise  # the partial folder stays with its last checkpoint, for `vizloc resume`
     except BaseException:
         shutil.rmtree(partial, ignore_errors=True)
         raise
