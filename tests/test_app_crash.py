@@ -9,7 +9,6 @@ import functools
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -23,8 +22,7 @@ import numpy as np
 import pytest
 from helpers import make_map, poll, upload
 
-from app.catalog import Catalog
-from vizloc.route.keyframes import load_map
+from app.testing import ServerProcess, catalogue_problems, worker_children
 from vizloc.route.run import STATE_TYPES
 from vizloc.run.checkpoint import load_checkpoint
 from vizloc.run.store import DATA_NAME, RunStore
@@ -34,66 +32,10 @@ from vizloc.synth.drive import SynthConfig, generate_drive
 CHECKPOINT_EVERY = 10
 
 
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
-
-
-class ServerProcess:
-    """``python -m app`` on a free loopback port with its own data folder (no viser)."""
-
-    def __init__(self, data_dir: Path) -> None:
-        self.data_dir = data_dir
-        self.proc: subprocess.Popen[bytes] | None = None
-        self.url = ""
-
-    def start(self) -> ServerProcess:
-        port = _free_port()
-        env = {
-            **os.environ,
-            "VIZLOC_VISER": "false",
-            "VIZLOC_CHECKPOINT_EVERY": str(CHECKPOINT_EVERY),
-            "VIZLOC_CHECKPOINT_MIN_S": "0",
-        }
-        log = open(self.data_dir.parent / f"server-{port}.log", "wb")
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "app", "--port", str(port), "--data-dir", str(self.data_dir)],
-            env=env,
-            stdout=log,
-            stderr=subprocess.STDOUT,
-        )
-        log.close()
-        self.url = f"http://127.0.0.1:{port}"
-        deadline = time.monotonic() + 60
-        while True:
-            assert self.proc.poll() is None, f"the server exited ({self.proc.returncode})"
-            try:
-                if httpx.get(self.url + "/api/sources", timeout=2).status_code == 200:
-                    return self
-            except httpx.TransportError:
-                pass
-            assert time.monotonic() < deadline, "the server did not start"
-            time.sleep(0.1)
-
-    def kill9(self) -> None:
-        assert self.proc is not None
-        os.kill(self.proc.pid, signal.SIGKILL)
-        assert self.proc.wait(30) == -signal.SIGKILL
-
-    def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(60)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(10)
-
-
 @pytest.fixture()
 def server(tmp_path: Path) -> Iterator[ServerProcess]:
-    srv = ServerProcess(tmp_path / "data")
+    env = {"VIZLOC_CHECKPOINT_EVERY": str(CHECKPOINT_EVERY), "VIZLOC_CHECKPOINT_MIN_S": "0"}
+    srv = ServerProcess(tmp_path / "data", env)
     try:
         yield srv
     finally:
@@ -131,19 +73,7 @@ _poll = functools.partial(poll, timeout_s=120)
 
 def _assert_catalogue_matches_folders(data: Path) -> None:
     """No source row without its files, no source folder without a row, no temp leftovers."""
-    cat = Catalog(data / "catalog.sqlite")
-    rows = {r["id"]: r for r in cat.list_sources()}
-    assert sorted(p.name for p in (data / "sources").iterdir()) == sorted(rows)
-    for row in rows.values():
-        assert Path(row["path"]).exists(), row
-    assert list((data / "uploads").iterdir()) == []
-    assert [p.name for p in (data / "maps").iterdir() if p.name.startswith(".")] == []
-    for m in cat.list_maps():
-        folder = data / "maps" / m["id"]
-        if m["status"] == "done":
-            assert load_map(folder).size == m["keyframes"] > 0
-        else:
-            assert not folder.exists(), m
+    assert catalogue_problems(data) == []
 
 
 def test_kill_during_an_upload_leaves_no_partial_file_after_restart(
@@ -288,20 +218,6 @@ def test_kill_during_a_run_then_resume_gives_the_uninterrupted_steps(
         data / "runs" / ref["id"] / "store" / DATA_NAME
     ).read_bytes()
     _assert_catalogue_matches_folders(data)
-
-
-def worker_children(pid: int) -> list[int]:
-    """The run-worker child processes (``python -m vizloc.run.child_iter``) of process ``pid``."""
-    out = []
-    for task in Path(f"/proc/{pid}/task").iterdir():
-        for child in (task / "children").read_text().split():
-            try:
-                cmd = Path(f"/proc/{child}/cmdline").read_bytes()
-            except FileNotFoundError:  # ended meanwhile
-                continue
-            if b"vizloc.run.child_iter" in cmd:
-                out.append(int(child))
-    return out
 
 
 def test_kill_of_a_runs_worker_process_interrupts_it_and_resume_gives_the_uninterrupted_steps(
