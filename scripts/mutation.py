@@ -28,6 +28,7 @@ ROOT = Path(__file__).resolve().parent.parent
 MODULES: dict[str, list[str]] = {
     "vizloc/pf.py": ["tests/test_pf.py", "tests/test_route_filter_mechanics.py"],
     "vizloc/route/observation.py": [
+        "tests/test_observation.py",
         "tests/test_route_filter.py",
         "tests/test_route_filter_mechanics.py",
     ],
