@@ -22,7 +22,7 @@ import cv2
 import httpx
 import numpy as np
 import pytest
-from helpers import wait_status
+from helpers import poll, wait_status
 from websockets.sync.client import connect
 
 from app.settings import Settings
@@ -275,6 +275,34 @@ def test_a_paused_slam_run_steps_one_at_a_time_and_streams_live(
     # an interrupted run keeps and exports the steps it computed
     tum = api.get(f"/api/runs/{rid}/trajectory.tum").text.strip().splitlines()
     assert len([r for r in tum if not r.startswith("#")]) == done["steps"]
+
+
+def test_a_cancelled_slam_run_resumes_to_the_uninterrupted_bytes(
+    api: httpx.Client, server: LiveServer, log_source: dict[str, Any]
+) -> None:
+    """Cancel mid-run (it checkpoints where it stopped), resume: the store and the exports
+    are byte-identical to the same run never interrupted."""
+    body = {
+        "kind": "slam",
+        "source_id": log_source["id"],
+        "particles": 10,
+        "seed": 4,
+        "odometry_noise": {"sigma_xy_m": 0.02, "sigma_yaw_rad": 0.01},
+    }
+    rid = api.post("/api/runs", json={**body, "delay_s": 0.05}).json()["id"]
+    url = f"/api/runs/{rid}"
+    poll(api, url, lambda b: b["steps"] >= 5)
+    assert api.post(f"{url}/cancel").status_code == 200
+    cut = _wait(api, url, ("interrupted",))
+    assert 5 <= cut["steps"] < cut["total"]
+    assert api.post(f"{url}/resume").status_code == 200
+    done = _wait(api, url, ("done", "failed"))
+    assert done["status"] == "done" and done["steps"] == done["total"]
+    ref = api.post("/api/runs", json=body).json()["id"]
+    assert _wait(api, f"/api/runs/{ref}", ("done", "failed"))["status"] == "done"
+    runs = Path(server.settings.data_dir) / "runs"
+    for name in ("store/steps.dat", "store/steps.idx", "trajectory.tum"):
+        assert (runs / rid / name).read_bytes() == (runs / ref / name).read_bytes(), name
 
 
 def test_bad_logs_are_refused_with_a_reason_and_leave_nothing(
