@@ -2,6 +2,7 @@
 
 import json
 import os
+import struct
 import subprocess
 import sys
 import textwrap
@@ -10,7 +11,7 @@ import numpy as np
 import pytest
 
 from vizloc.errors import InputError, VizlocError
-from vizloc.run.store import DATA_NAME, INDEX_NAME, RunStore
+from vizloc.run.store import DATA_NAME, INDEX_NAME, RunStore, StoreCorrupt
 
 
 def _record(k: int) -> dict:
@@ -139,3 +140,121 @@ def test_reading_selected_fields_skips_the_other_arrays(tmp_path):
     assert rec["step"] == 4 and rec["converged"] is True
     assert "particles" not in rec and "grid" not in rec
     np.testing.assert_array_equal(rec["idx"], np.arange(4))
+
+
+# --------------------------------------------------------------------------- check, truncate
+def _store_of(tmp_path, n: int, **meta) -> RunStore:
+    store = RunStore.create(tmp_path / "run", {"kind": "visual", **meta})
+    for k in range(n):
+        store.append(_record(k))
+    return store
+
+
+def _reason(path, **kw) -> str:
+    with RunStore.open(path) as st, pytest.raises(StoreCorrupt) as err:
+        st.check(**kw)
+    return err.value.reason
+
+
+def test_check_passes_an_intact_store_and_an_empty_one(tmp_path):
+    with _store_of(tmp_path, 6, steps=6) as st:
+        st.check(expected_steps=6, finished=True)
+        st.check(expected_steps=0)
+    with RunStore.create(tmp_path / "empty", {"kind": "visual"}) as empty:
+        empty.check(expected_steps=0, finished=True)
+
+
+def test_check_refuses_fewer_steps_than_stored_or_finished_with(tmp_path):
+    _store_of(tmp_path, 6, steps=8).close()
+    path = tmp_path / "run"
+    assert _reason(path, expected_steps=7) == "6 readable steps, 7 were stored"
+    assert _reason(path, finished=True) == "6 readable steps, the run finished with 8"
+    with RunStore.open(path) as st:
+        st.check(expected_steps=6)  # not finished: the metadata's count is not asked for
+
+
+def test_check_refuses_a_torn_tail_only_in_a_finished_run(tmp_path):
+    _store_of(tmp_path, 6, steps=5).close()
+    path = tmp_path / "run"
+    with open(path / INDEX_NAME, "ab") as fh:
+        fh.write(b"\x01" * 10)  # half an index entry: a crash's mark
+    with RunStore.open(path) as st:
+        assert len(st) == 6 and st.torn == 1
+        st.check(expected_steps=6)
+    assert _reason(path, finished=True) == "the finished run has 1 torn index entries"
+
+
+def test_check_finds_index_entries_out_of_order_and_a_short_data_file(tmp_path):
+    _store_of(tmp_path, 5).close()
+    path = tmp_path / "run"
+    index = bytearray((path / INDEX_NAME).read_bytes())
+    good = bytes(index)
+    # entry 3 pointing 8 bytes further than where entry 2 ends
+    off = struct.unpack_from("<Q", index, 3 * 24)[0]
+    struct.pack_into("<Q", index, 3 * 24, off + 8)
+    (path / INDEX_NAME).write_bytes(bytes(index))
+    assert _reason(path) == "index entry 3 does not follow the one before"
+    index = bytearray(good)
+    struct.pack_into("<Q", index, 0, 4)  # the first record does not start at 0
+    (path / INDEX_NAME).write_bytes(bytes(index))
+    assert _reason(path) == "index entry 0 does not follow the one before"
+    (path / INDEX_NAME).write_bytes(good)
+    data = (path / DATA_NAME).read_bytes()
+    with RunStore.open(path) as st:  # a reader opened before the data file was cut
+        os.truncate(path / DATA_NAME, len(data) - 1)
+        with pytest.raises(StoreCorrupt) as err:
+            st.check()
+    assert err.value.reason == "the data file is shorter than its index"
+
+
+def test_check_reads_the_first_and_the_last_record(tmp_path):
+    _store_of(tmp_path, 5, steps=5).close()
+    path = tmp_path / "run"
+    with RunStore.open(path) as st:
+        first, last = st._entry(0)[0], st._entry(4)[0]
+    clean = (path / DATA_NAME).read_bytes()
+    data = bytearray(clean)
+    data[first + 3] ^= 0xFF
+    (path / DATA_NAME).write_bytes(bytes(data))
+    assert _reason(path) == "step 0 is corrupt (checksum mismatch)"
+    # a bad last record reads as a torn tail: fine while interrupted, damage once finished
+    data = bytearray(clean)
+    data[last + 3] ^= 0xFF
+    (path / DATA_NAME).write_bytes(bytes(data))
+    with RunStore.open(path) as st:
+        assert len(st) == 4
+        st.check(expected_steps=4)
+    assert _reason(path, finished=True) == "the finished run has 1 torn index entries"
+    (path / DATA_NAME).write_bytes(clean)
+    with RunStore.open(path) as st:
+        st.check(expected_steps=5, finished=True)
+
+
+def test_truncate_keeps_the_first_steps_and_appending_goes_on_after_them(tmp_path):
+    with _store_of(tmp_path, 6) as st:
+        size_at_4 = st._entry(3)[0] + st._entry(3)[1]
+        st.truncate(4)
+        assert len(st) == 4
+        assert os.path.getsize(tmp_path / "run" / DATA_NAME) == size_at_4
+        assert os.path.getsize(tmp_path / "run" / INDEX_NAME) == 4 * 24
+        assert st.append(_record(9)) == 4
+        assert st.read(4)["step"] == 9 and st.read(3)["step"] == 3
+        st.check()
+        with pytest.raises(IndexError, match="cannot truncate 5 steps to 6"):
+            st.truncate(6)
+        with pytest.raises(IndexError):
+            st.truncate(-1)
+        st.truncate(0)
+        assert len(st) == 0 and os.path.getsize(tmp_path / "run" / DATA_NAME) == 0
+    with RunStore.open(tmp_path / "run") as ro, pytest.raises(VizlocError, match="read-only"):
+        ro.truncate(0)
+
+
+def test_read_field_and_reload_meta(tmp_path):
+    with _store_of(tmp_path, 4) as st:
+        assert st.read_field("step") == [0, 1, 2, 3]
+        assert st.read_field("error", range(1, 3)) == [None, 2.0]
+        with RunStore.open(tmp_path / "run") as other:
+            st.update_meta(status="done", steps=4)
+            assert other.meta.get("status") is None
+            assert other.reload_meta()["status"] == "done" and other.meta["steps"] == 4
