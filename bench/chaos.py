@@ -1,12 +1,13 @@
 """Fault injection against a real dashboard process: random calls, bad uploads, racing deletes,
 ``kill -9`` of the server and of run workers, restarts; then every result is checked.
 
-    .venv/bin/python bench/chaos.py [--seconds 180] [--kills 24] [--seed 0] [--readme FILE]
+    .venv/bin/python bench/chaos.py [--seconds 180] [--kills 24] [--max-seconds 1200]
+                                    [--seed 0] [--readme FILE]
 
 Loopback only and bounded in time: the bench starts its own server (``python -m app`` on a
 free port of 127.0.0.1, viser off, checkpoints every 10 steps, a temp data folder:
 :class:`app.testing.ServerProcess`) over a generated drive, and for ``--seconds`` (and until
-``--kills`` kills) makes random calls from one client:
+``--kills`` kills, but at most ``--max-seconds``) makes random calls from one client:
 
 * uploads of the drive's videos with their tracks, and of corrupt media (an image zip with an
   undecodable frame, a video cut in half, random bytes named ``.mp4``), which must be 422;
@@ -286,15 +287,17 @@ def verify(chaos: Chaos, data: Path) -> dict[str, Any]:
     }
 
 
-def table(chaos: Chaos, result: dict[str, Any], seconds: float, load: str) -> list[str]:
+def table(
+    chaos: Chaos, result: dict[str, Any], seconds: float, kills: int, chaos_s: float, load: str
+) -> list[str]:
     ops = sum(chaos.ops.values())
     by_op = ", ".join(f"{k} {v}" for k, v in sorted(chaos.ops.items()))
     codes = ", ".join(f"{k}: {v}" for k, v in sorted(chaos.statuses.items()))
     five = sum(v for k, v in chaos.statuses.items() if k >= 500)
     bad = len(result["lost"]) + len(result["differ"])
     return [
-        f"Produced by `python bench/chaos.py --seconds {seconds:g} --readme FILE` "
-        f"(one client, load average {load} at the start).",
+        f"Produced by `python bench/chaos.py --seconds {seconds:g} --kills {kills} --readme FILE` "
+        f"(one client; {chaos_s:.0f} s of chaos; load average {load} at the start).",
         "",
         "| what | count |",
         "|---|---:|",
@@ -318,6 +321,9 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=180.0, help="length of the chaos phase")
     ap.add_argument("--kills", type=int, default=24, help="go on until this many kills")
+    ap.add_argument(
+        "--max-seconds", type=float, default=1200.0, help="give up on --kills after this long"
+    )
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--readme", help="write the table between its bench-chaos markers")
     args = ap.parse_args()
@@ -373,8 +379,8 @@ def _run(chaos: Chaos, args: argparse.Namespace, load: str, work: Path) -> int:
     next_kill = started + chaos.rng.uniform(0.3, 1.7) * gap
     print(f"chaos for {args.seconds:g} s (and {args.kills} kills)…", file=sys.stderr)
     while time.monotonic() - started < args.seconds or sum(chaos.kills.values()) < args.kills:
-        if time.monotonic() - started > 3 * args.seconds:
-            chaos.errors.append("not enough kills within three times --seconds")
+        if time.monotonic() - started > args.max_seconds:
+            chaos.errors.append(f"fewer than {args.kills} kills within --max-seconds")
             break
         if time.monotonic() >= next_kill:
             _note_interrupted(chaos)
@@ -397,7 +403,7 @@ def _run(chaos: Chaos, args: argparse.Namespace, load: str, work: Path) -> int:
     print("verifying: every finished run against an uninterrupted recompute…", file=sys.stderr)
     result = verify(chaos, work / "data")
     result["problems"] = sorted(set(result["problems"]) | set(problems_stopped))
-    lines = table(chaos, result, args.seconds, load)
+    lines = table(chaos, result, args.seconds, args.kills, chaos_s, load)
     emit(lines, args.readme, "bench-chaos")
     for line in (
         chaos.errors[:20] + result["problems"][:20] + result["lost"][:20] + result["differ"][:20]

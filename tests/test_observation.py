@@ -129,3 +129,24 @@ def test_a_frame_with_no_finite_z_says_nothing() -> None:
     s = np.array([[0.0, 1.0], [2.0, 3.0]])
     ll = log_likelihood(s, np.full(4, np.nan), MODEL, CFG)
     assert ll.shape == (2, 2) and np.all(ll == 0.0)
+
+
+def test_edges_of_the_calibration_and_of_the_scale() -> None:
+    # means without counts (or counts without means) is no calibration: scores pass through
+    st = replace(_state([1.0, 1.0, 1.0, 1.0], [9, 9, 9, 9]), kf_count=None)
+    out, mean, _ = keyframe_normalise(np.array([3.0]), np.array([0]), st, CFG)
+    np.testing.assert_array_equal(out, [3.0])
+    assert mean.shape == (0,)
+    # float32 scores below the count: still float64 out
+    st = _state([1.0, 1.0, 1.0, 1.0], [0, 0, 0, 0])
+    out, _, _ = keyframe_normalise(np.array([3.0], np.float32), np.array([0]), st, CFG)
+    assert out.dtype == np.float64
+    # a small MAD (0.1, under 1) is the scale; it is not replaced by the standard deviation
+    bg = np.array([0.1, 0.2, 0.3, 0.4, 10.0])
+    np.testing.assert_allclose(standard_scores(np.array([0.3 + 0.14826]), bg), [1.0])
+    # a float32 background is computed in float64
+    bg32 = np.array([0.1, 0.7, 1.3, 2.9], dtype=np.float32)
+    s = np.array([0.45, 2.0])
+    np.testing.assert_allclose(
+        standard_scores(s, bg32), standard_scores(s, bg32.astype(np.float64)), rtol=1e-15
+    )
