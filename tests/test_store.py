@@ -258,3 +258,83 @@ def test_read_field_and_reload_meta(tmp_path):
             st.update_meta(status="done", steps=4)
             assert other.meta.get("status") is None
             assert other.reload_meta()["status"] == "done" and other.meta["steps"] == 4
+
+
+def test_every_refusal_names_the_file_it_is_about(tmp_path):
+    (tmp_path / "x").mkdir()
+    with pytest.raises(InputError) as err:
+        RunStore.open(tmp_path / "x")
+    assert err.value.path == str(tmp_path / "x") and err.value.reason == (
+        "not a run store: meta.json is missing"
+    )
+    _store_of(tmp_path, 3, steps=4).close()
+    path = tmp_path / "run"
+    meta = (path / "meta.json").read_bytes()
+    for text, reason in ((b"[1, 2]", "corrupt run metadata: not a JSON object"), (b"{", None)):
+        (path / "meta.json").write_bytes(text)
+        with pytest.raises(InputError) as err:
+            RunStore.open(path)
+        assert err.value.path == str(path / "meta.json")
+        assert err.value.reason == reason or (
+            reason is None and err.value.reason.startswith("corrupt run metadata: ")
+        )
+    (path / "meta.json").write_bytes(meta)
+    with RunStore.open(path) as st:
+        with pytest.raises(StoreCorrupt) as err:
+            st.check(finished=True)
+        assert err.value.path == str(path)
+        with pytest.raises(StoreCorrupt) as err:
+            st.check(expected_steps=9)
+        assert err.value.path == str(path)
+        with pytest.raises(IndexError, match=r"^step 3 out of range \(run has 3 steps\)$"):
+            st.read(3)
+        with pytest.raises(IndexError, match=r"^step -1 out of range"):
+            st.read(-4)
+    data = bytearray((path / DATA_NAME).read_bytes())
+    data[3] ^= 0xFF
+    (path / DATA_NAME).write_bytes(bytes(data))
+    with RunStore.open(path) as st, pytest.raises(StoreCorrupt) as err:
+        st.read(0)
+    assert err.value.path == str(path / DATA_NAME)
+
+
+def test_check_names_the_index_or_the_data_file(tmp_path):
+    _store_of(tmp_path, 3).close()
+    path = tmp_path / "run"
+    index = bytearray((path / INDEX_NAME).read_bytes())
+    struct.pack_into("<Q", index, 0, 4)
+    (path / INDEX_NAME).write_bytes(bytes(index))
+    with RunStore.open(path) as st, pytest.raises(StoreCorrupt) as err:
+        st.check()
+    assert err.value.path == str(path / INDEX_NAME)
+    struct.pack_into("<Q", index, 0, 0)
+    (path / INDEX_NAME).write_bytes(bytes(index))
+    with RunStore.open(path) as st:
+        os.truncate(path / DATA_NAME, os.path.getsize(path / DATA_NAME) - 1)
+        with pytest.raises(StoreCorrupt) as err:
+            st.check()
+    assert err.value.path == str(path / DATA_NAME)
+
+
+def test_a_store_whose_only_record_is_torn_opens_empty_and_cut_back(tmp_path):
+    _store_of(tmp_path, 1).close()
+    path = tmp_path / "run"
+    size = os.path.getsize(path / DATA_NAME)
+    os.truncate(path / DATA_NAME, size - 5)  # the one record was not written out
+    with RunStore.open(path, writable=True) as st:
+        assert len(st) == 0
+        assert os.path.getsize(path / DATA_NAME) == 0
+        assert os.path.getsize(path / INDEX_NAME) == 0
+        assert st.append(_record(0)) == 0
+    with RunStore.open(path) as st:
+        assert len(st) == 1 and st.read(0)["step"] == 0
+
+
+def test_create_makes_missing_parents_and_takes_an_empty_folder(tmp_path):
+    with RunStore.create(tmp_path / "a" / "b" / "run", {"kind": "visual"}) as st:
+        assert len(st) == 0
+    (tmp_path / "empty").mkdir()
+    with RunStore.create(tmp_path / "empty", {"kind": "visual"}) as st:
+        st.append(_record(0))
+        st.truncate(1)  # to its own length: nothing changes
+        assert len(st) == 1 and st.read(0)["step"] == 0
