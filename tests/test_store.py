@@ -6,6 +6,7 @@ import struct
 import subprocess
 import sys
 import textwrap
+import zlib
 
 import numpy as np
 import pytest
@@ -338,3 +339,48 @@ def test_create_makes_missing_parents_and_takes_an_empty_folder(tmp_path):
         st.append(_record(0))
         st.truncate(1)  # to its own length: nothing changes
         assert len(st) == 1 and st.read(0)["step"] == 0
+
+
+def test_the_record_layout_is_pinned_byte_for_byte():
+    """The layout the byte-identical checks rest on: magic, header length, JSON header
+    (numpy scalars as numbers), arrays 8-byte aligned, compressed ones with zlib level 1."""
+    from vizloc.run.store import MAGIC, decode_record, encode_record
+
+    a = np.arange(3, dtype=np.int16)
+    g = np.zeros((20, 20), dtype=np.int8)
+    buf = encode_record({"k": np.int64(7), "a": a, "g": g}, compress=["g"])
+    header = (
+        b'{"s": {"k": 7}, "a": [["a", "<i2", [3], 6, false], ["g", "|i1", [20, 20], '
+        + str(len(zlib.compress(g.tobytes(), 1))).encode()
+        + b", true]]}"
+    )
+    head = MAGIC + struct.pack("<I", len(header)) + header
+    pad1 = b"\0" * ((-len(head)) % 8)
+    pos = len(head) + len(pad1) + 6
+    expected = head + pad1 + a.tobytes() + b"\0" * ((-pos) % 8) + zlib.compress(g.tobytes(), 1)
+    assert buf == expected
+    out = decode_record(buf)
+    assert out["k"] == 7 and not out["a"].flags.writeable and not out["g"].flags.writeable
+    np.testing.assert_array_equal(out["g"], g)
+    with pytest.raises(VizlocError, match=r"^not a vizloc step record \(bad magic\)$"):
+        decode_record(b"XXXX" + buf[4:])
+    with pytest.raises(VizlocError, match=r"^record field 'o': object arrays cannot be stored$"):
+        encode_record({"o": np.array([None, 1], dtype=object)})
+
+
+def test_meta_json_is_written_sorted_with_one_space_indent(tmp_path):
+    with RunStore.create(tmp_path / "run", {"b": np.float32(0.5), "a": tmp_path}) as st:
+        st.update_meta(c=np.arange(2))
+    text = (tmp_path / "run" / "meta.json").read_text(encoding="utf-8")
+    assert text == json.dumps({"a": str(tmp_path), "b": 0.5, "c": [0, 1]}, indent=1, sort_keys=True)
+
+
+def test_a_store_opened_to_read_refuses_writes_and_cannot_write(tmp_path):
+    _store_of(tmp_path, 2).close()
+    before = (tmp_path / "run" / DATA_NAME).read_bytes()
+    with RunStore.open(tmp_path / "run") as st:
+        with pytest.raises(VizlocError, match=r"run store is open read-only$"):
+            st.append(_record(5))
+        with pytest.raises(OSError):  # the descriptors themselves are read-only
+            os.write(st._data_fd, b"x")
+    assert (tmp_path / "run" / DATA_NAME).read_bytes() == before
