@@ -9,7 +9,6 @@ import functools
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -23,8 +22,7 @@ import numpy as np
 import pytest
 from helpers import make_map, poll, upload
 
-from app.catalog import Catalog
-from vizloc.route.keyframes import load_map
+from app.testing import ServerProcess, catalogue_problems, worker_children
 from vizloc.route.run import STATE_TYPES
 from vizloc.run.checkpoint import load_checkpoint
 from vizloc.run.store import DATA_NAME, RunStore
@@ -34,66 +32,10 @@ from vizloc.synth.drive import SynthConfig, generate_drive
 CHECKPOINT_EVERY = 10
 
 
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
-
-
-class ServerProcess:
-    """``python -m app`` on a free loopback port with its own data folder (no viser)."""
-
-    def __init__(self, data_dir: Path) -> None:
-        self.data_dir = data_dir
-        self.proc: subprocess.Popen[bytes] | None = None
-        self.url = ""
-
-    def start(self) -> ServerProcess:
-        port = _free_port()
-        env = {
-            **os.environ,
-            "VIZLOC_VISER": "false",
-            "VIZLOC_CHECKPOINT_EVERY": str(CHECKPOINT_EVERY),
-            "VIZLOC_CHECKPOINT_MIN_S": "0",
-        }
-        log = open(self.data_dir.parent / f"server-{port}.log", "wb")
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "app", "--port", str(port), "--data-dir", str(self.data_dir)],
-            env=env,
-            stdout=log,
-            stderr=subprocess.STDOUT,
-        )
-        log.close()
-        self.url = f"http://127.0.0.1:{port}"
-        deadline = time.monotonic() + 60
-        while True:
-            assert self.proc.poll() is None, f"the server exited ({self.proc.returncode})"
-            try:
-                if httpx.get(self.url + "/api/sources", timeout=2).status_code == 200:
-                    return self
-            except httpx.TransportError:
-                pass
-            assert time.monotonic() < deadline, "the server did not start"
-            time.sleep(0.1)
-
-    def kill9(self) -> None:
-        assert self.proc is not None
-        os.kill(self.proc.pid, signal.SIGKILL)
-        assert self.proc.wait(30) == -signal.SIGKILL
-
-    def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(60)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(10)
-
-
 @pytest.fixture()
 def server(tmp_path: Path) -> Iterator[ServerProcess]:
-    srv = ServerProcess(tmp_path / "data")
+    env = {"VIZLOC_CHECKPOINT_EVERY": str(CHECKPOINT_EVERY), "VIZLOC_CHECKPOINT_MIN_S": "0"}
+    srv = ServerProcess(tmp_path / "data", env)
     try:
         yield srv
     finally:
@@ -131,19 +73,7 @@ _poll = functools.partial(poll, timeout_s=120)
 
 def _assert_catalogue_matches_folders(data: Path) -> None:
     """No source row without its files, no source folder without a row, no temp leftovers."""
-    cat = Catalog(data / "catalog.sqlite")
-    rows = {r["id"]: r for r in cat.list_sources()}
-    assert sorted(p.name for p in (data / "sources").iterdir()) == sorted(rows)
-    for row in rows.values():
-        assert Path(row["path"]).exists(), row
-    assert list((data / "uploads").iterdir()) == []
-    assert [p.name for p in (data / "maps").iterdir() if p.name.startswith(".")] == []
-    for m in cat.list_maps():
-        folder = data / "maps" / m["id"]
-        if m["status"] == "done":
-            assert load_map(folder).size == m["keyframes"] > 0
-        else:
-            assert not folder.exists(), m
+    assert catalogue_problems(data) == []
 
 
 def test_kill_during_an_upload_leaves_no_partial_file_after_restart(
@@ -288,6 +218,48 @@ def test_kill_during_a_run_then_resume_gives_the_uninterrupted_steps(
         data / "runs" / ref["id"] / "store" / DATA_NAME
     ).read_bytes()
     _assert_catalogue_matches_folders(data)
+
+
+def test_kill_of_a_runs_worker_process_interrupts_it_and_resume_gives_the_uninterrupted_steps(
+    server: ServerProcess, drive: Path
+) -> None:
+    """``kill -9`` of the child process that computes a visual run's steps (the server lives
+    on): the run is ``interrupted``, not ``failed``, and resumes byte-identical."""
+    data = server.data_dir
+    server.start()
+    assert server.proc is not None
+    with httpx.Client(base_url=server.url, timeout=60) as api:
+        map_src = upload(api, drive / "map.mp4", drive / "map_track.csv")
+        query = upload(api, drive / "query.mp4", drive / "query_track.csv")
+        m = make_map(api, map_src["id"], timeout_s=120)
+        # 5,000 particles: ~60 kB a step, so the child, which computes ahead into its pipe
+        # (1 MiB), is still there, blocked, while the run goes on step by step
+        body = {"map_id": m["id"], "query_id": query["id"], "truth": "track", "n_particles": 5000}
+        run = api.post("/api/runs", json={**body, "seed": 5, "delay_s": 0.1}).json()
+        url = f"/api/runs/{run['id']}"
+        _poll(api, url, lambda b: b["steps"] >= CHECKPOINT_EVERY + 3)
+        children = worker_children(server.proc.pid)
+        assert len(children) == 1, children
+        os.kill(children[0], signal.SIGKILL)
+        got = _poll(api, url, lambda b: b["status"] not in ("queued", "running", "paused"))
+        assert got["status"] == "interrupted", got
+        assert got["error"] == (
+            "the worker process was killed (signal 9); "
+            "the run can be resumed from its last checkpoint"
+        )
+        assert api.post(f"{url}/resume").status_code == 200
+        done = _poll(api, url, lambda b: b["status"] in ("done", "failed", "interrupted"))
+        assert done["status"] == "done" and done["steps"] == query["frames"], done
+        ref = api.post("/api/runs", json={**body, "seed": 5}).json()
+        _poll(api, f"/api/runs/{ref['id']}", lambda b: b["status"] == "done")
+    store_dir = data / "runs" / run["id"] / "store"
+    ref_dir = data / "runs" / ref["id"] / "store"
+    _assert_same_records(_records(store_dir), _records(ref_dir))
+    assert (store_dir / DATA_NAME).read_bytes() == (ref_dir / DATA_NAME).read_bytes()
+    for name in ("trajectory.tum", "trajectory.csv"):
+        assert (data / "runs" / run["id"] / name).read_bytes() == (
+            data / "runs" / ref["id"] / name
+        ).read_bytes()
 
 
 def test_a_killed_slam_run_resumes_byte_identical_to_vizloc_slam(

@@ -2,15 +2,17 @@
 
 import json
 import os
+import struct
 import subprocess
 import sys
 import textwrap
+import zlib
 
 import numpy as np
 import pytest
 
 from vizloc.errors import InputError, VizlocError
-from vizloc.run.store import DATA_NAME, INDEX_NAME, RunStore
+from vizloc.run.store import DATA_NAME, INDEX_NAME, RunStore, StoreCorrupt
 
 
 def _record(k: int) -> dict:
@@ -139,3 +141,246 @@ def test_reading_selected_fields_skips_the_other_arrays(tmp_path):
     assert rec["step"] == 4 and rec["converged"] is True
     assert "particles" not in rec and "grid" not in rec
     np.testing.assert_array_equal(rec["idx"], np.arange(4))
+
+
+# --------------------------------------------------------------------------- check, truncate
+def _store_of(tmp_path, n: int, **meta) -> RunStore:
+    store = RunStore.create(tmp_path / "run", {"kind": "visual", **meta})
+    for k in range(n):
+        store.append(_record(k))
+    return store
+
+
+def _reason(path, **kw) -> str:
+    with RunStore.open(path) as st, pytest.raises(StoreCorrupt) as err:
+        st.check(**kw)
+    return err.value.reason
+
+
+def test_check_passes_an_intact_store_and_an_empty_one(tmp_path):
+    with _store_of(tmp_path, 6, steps=6) as st:
+        st.check(expected_steps=6, finished=True)
+        st.check(expected_steps=0)
+    with RunStore.create(tmp_path / "empty", {"kind": "visual"}) as empty:
+        empty.check(expected_steps=0, finished=True)
+
+
+def test_check_refuses_fewer_steps_than_stored_or_finished_with(tmp_path):
+    _store_of(tmp_path, 6, steps=8).close()
+    path = tmp_path / "run"
+    assert _reason(path, expected_steps=7) == "6 readable steps, 7 were stored"
+    assert _reason(path, finished=True) == "6 readable steps, the run finished with 8"
+    with RunStore.open(path) as st:
+        st.check(expected_steps=6)  # not finished: the metadata's count is not asked for
+
+
+def test_check_refuses_a_torn_tail_only_in_a_finished_run(tmp_path):
+    _store_of(tmp_path, 6, steps=5).close()
+    path = tmp_path / "run"
+    with open(path / INDEX_NAME, "ab") as fh:
+        fh.write(b"\x01" * 10)  # half an index entry: a crash's mark
+    with RunStore.open(path) as st:
+        assert len(st) == 6 and st.torn == 1
+        st.check(expected_steps=6)
+    assert _reason(path, finished=True) == "the finished run has 1 torn index entries"
+
+
+def test_check_finds_index_entries_out_of_order_and_a_short_data_file(tmp_path):
+    _store_of(tmp_path, 5).close()
+    path = tmp_path / "run"
+    index = bytearray((path / INDEX_NAME).read_bytes())
+    good = bytes(index)
+    # entry 3 pointing 8 bytes further than where entry 2 ends
+    off = struct.unpack_from("<Q", index, 3 * 24)[0]
+    struct.pack_into("<Q", index, 3 * 24, off + 8)
+    (path / INDEX_NAME).write_bytes(bytes(index))
+    assert _reason(path) == "index entry 3 does not follow the one before"
+    index = bytearray(good)
+    struct.pack_into("<Q", index, 0, 4)  # the first record does not start at 0
+    (path / INDEX_NAME).write_bytes(bytes(index))
+    assert _reason(path) == "index entry 0 does not follow the one before"
+    (path / INDEX_NAME).write_bytes(good)
+    data = (path / DATA_NAME).read_bytes()
+    with RunStore.open(path) as st:  # a reader opened before the data file was cut
+        os.truncate(path / DATA_NAME, len(data) - 1)
+        with pytest.raises(StoreCorrupt) as err:
+            st.check()
+    assert err.value.reason == "the data file is shorter than its index"
+
+
+def test_check_reads_the_first_and_the_last_record(tmp_path):
+    _store_of(tmp_path, 5, steps=5).close()
+    path = tmp_path / "run"
+    with RunStore.open(path) as st:
+        first, last = st._entry(0)[0], st._entry(4)[0]
+    clean = (path / DATA_NAME).read_bytes()
+    data = bytearray(clean)
+    data[first + 3] ^= 0xFF
+    (path / DATA_NAME).write_bytes(bytes(data))
+    assert _reason(path) == "step 0 is corrupt (checksum mismatch)"
+    # a bad last record reads as a torn tail: fine while interrupted, damage once finished
+    data = bytearray(clean)
+    data[last + 3] ^= 0xFF
+    (path / DATA_NAME).write_bytes(bytes(data))
+    with RunStore.open(path) as st:
+        assert len(st) == 4
+        st.check(expected_steps=4)
+    assert _reason(path, finished=True) == "the finished run has 1 torn index entries"
+    (path / DATA_NAME).write_bytes(clean)
+    with RunStore.open(path) as st:
+        st.check(expected_steps=5, finished=True)
+
+
+def test_truncate_keeps_the_first_steps_and_appending_goes_on_after_them(tmp_path):
+    with _store_of(tmp_path, 6) as st:
+        size_at_4 = st._entry(3)[0] + st._entry(3)[1]
+        st.truncate(4)
+        assert len(st) == 4
+        assert os.path.getsize(tmp_path / "run" / DATA_NAME) == size_at_4
+        assert os.path.getsize(tmp_path / "run" / INDEX_NAME) == 4 * 24
+        assert st.append(_record(9)) == 4
+        assert st.read(4)["step"] == 9 and st.read(3)["step"] == 3
+        st.check()
+        with pytest.raises(IndexError, match="cannot truncate 5 steps to 6"):
+            st.truncate(6)
+        with pytest.raises(IndexError):
+            st.truncate(-1)
+        st.truncate(0)
+        assert len(st) == 0 and os.path.getsize(tmp_path / "run" / DATA_NAME) == 0
+    with RunStore.open(tmp_path / "run") as ro, pytest.raises(VizlocError, match="read-only"):
+        ro.truncate(0)
+
+
+def test_read_field_and_reload_meta(tmp_path):
+    with _store_of(tmp_path, 4) as st:
+        assert st.read_field("step") == [0, 1, 2, 3]
+        assert st.read_field("error", range(1, 3)) == [None, 2.0]
+        with RunStore.open(tmp_path / "run") as other:
+            st.update_meta(status="done", steps=4)
+            assert other.meta.get("status") is None
+            assert other.reload_meta()["status"] == "done" and other.meta["steps"] == 4
+
+
+def test_every_refusal_names_the_file_it_is_about(tmp_path):
+    (tmp_path / "x").mkdir()
+    with pytest.raises(InputError) as err:
+        RunStore.open(tmp_path / "x")
+    assert err.value.path == str(tmp_path / "x") and err.value.reason == (
+        "not a run store: meta.json is missing"
+    )
+    _store_of(tmp_path, 3, steps=4).close()
+    path = tmp_path / "run"
+    meta = (path / "meta.json").read_bytes()
+    for text, reason in ((b"[1, 2]", "corrupt run metadata: not a JSON object"), (b"{", None)):
+        (path / "meta.json").write_bytes(text)
+        with pytest.raises(InputError) as err:
+            RunStore.open(path)
+        assert err.value.path == str(path / "meta.json")
+        assert err.value.reason == reason or (
+            reason is None and err.value.reason.startswith("corrupt run metadata: ")
+        )
+    (path / "meta.json").write_bytes(meta)
+    with RunStore.open(path) as st:
+        with pytest.raises(StoreCorrupt) as err:
+            st.check(finished=True)
+        assert err.value.path == str(path)
+        with pytest.raises(StoreCorrupt) as err:
+            st.check(expected_steps=9)
+        assert err.value.path == str(path)
+        with pytest.raises(IndexError, match=r"^step 3 out of range \(run has 3 steps\)$"):
+            st.read(3)
+        with pytest.raises(IndexError, match=r"^step -1 out of range"):
+            st.read(-4)
+    data = bytearray((path / DATA_NAME).read_bytes())
+    data[3] ^= 0xFF
+    (path / DATA_NAME).write_bytes(bytes(data))
+    with RunStore.open(path) as st, pytest.raises(StoreCorrupt) as err:
+        st.read(0)
+    assert err.value.path == str(path / DATA_NAME)
+
+
+def test_check_names_the_index_or_the_data_file(tmp_path):
+    _store_of(tmp_path, 3).close()
+    path = tmp_path / "run"
+    index = bytearray((path / INDEX_NAME).read_bytes())
+    struct.pack_into("<Q", index, 0, 4)
+    (path / INDEX_NAME).write_bytes(bytes(index))
+    with RunStore.open(path) as st, pytest.raises(StoreCorrupt) as err:
+        st.check()
+    assert err.value.path == str(path / INDEX_NAME)
+    struct.pack_into("<Q", index, 0, 0)
+    (path / INDEX_NAME).write_bytes(bytes(index))
+    with RunStore.open(path) as st:
+        os.truncate(path / DATA_NAME, os.path.getsize(path / DATA_NAME) - 1)
+        with pytest.raises(StoreCorrupt) as err:
+            st.check()
+    assert err.value.path == str(path / DATA_NAME)
+
+
+def test_a_store_whose_only_record_is_torn_opens_empty_and_cut_back(tmp_path):
+    _store_of(tmp_path, 1).close()
+    path = tmp_path / "run"
+    size = os.path.getsize(path / DATA_NAME)
+    os.truncate(path / DATA_NAME, size - 5)  # the one record was not written out
+    with RunStore.open(path, writable=True) as st:
+        assert len(st) == 0
+        assert os.path.getsize(path / DATA_NAME) == 0
+        assert os.path.getsize(path / INDEX_NAME) == 0
+        assert st.append(_record(0)) == 0
+    with RunStore.open(path) as st:
+        assert len(st) == 1 and st.read(0)["step"] == 0
+
+
+def test_create_makes_missing_parents_and_takes_an_empty_folder(tmp_path):
+    with RunStore.create(tmp_path / "a" / "b" / "run", {"kind": "visual"}) as st:
+        assert len(st) == 0
+    (tmp_path / "empty").mkdir()
+    with RunStore.create(tmp_path / "empty", {"kind": "visual"}) as st:
+        st.append(_record(0))
+        st.truncate(1)  # to its own length: nothing changes
+        assert len(st) == 1 and st.read(0)["step"] == 0
+
+
+def test_the_record_layout_is_pinned_byte_for_byte():
+    """The layout the byte-identical checks rest on: magic, header length, JSON header
+    (numpy scalars as numbers), arrays 8-byte aligned, compressed ones with zlib level 1."""
+    from vizloc.run.store import MAGIC, decode_record, encode_record
+
+    a = np.arange(3, dtype=np.int16)
+    g = np.zeros((20, 20), dtype=np.int8)
+    buf = encode_record({"k": np.int64(7), "a": a, "g": g}, compress=["g"])
+    header = (
+        b'{"s": {"k": 7}, "a": [["a", "<i2", [3], 6, false], ["g", "|i1", [20, 20], '
+        + str(len(zlib.compress(g.tobytes(), 1))).encode()
+        + b", true]]}"
+    )
+    head = MAGIC + struct.pack("<I", len(header)) + header
+    pad1 = b"\0" * ((-len(head)) % 8)
+    pos = len(head) + len(pad1) + 6
+    expected = head + pad1 + a.tobytes() + b"\0" * ((-pos) % 8) + zlib.compress(g.tobytes(), 1)
+    assert buf == expected
+    out = decode_record(buf)
+    assert out["k"] == 7 and not out["a"].flags.writeable and not out["g"].flags.writeable
+    np.testing.assert_array_equal(out["g"], g)
+    with pytest.raises(VizlocError, match=r"^not a vizloc step record \(bad magic\)$"):
+        decode_record(b"XXXX" + buf[4:])
+    with pytest.raises(VizlocError, match=r"^record field 'o': object arrays cannot be stored$"):
+        encode_record({"o": np.array([None, 1], dtype=object)})
+
+
+def test_meta_json_is_written_sorted_with_one_space_indent(tmp_path):
+    with RunStore.create(tmp_path / "run", {"b": np.float32(0.5), "a": tmp_path}) as st:
+        st.update_meta(c=np.arange(2))
+    text = (tmp_path / "run" / "meta.json").read_text(encoding="utf-8")
+    assert text == json.dumps({"a": str(tmp_path), "b": 0.5, "c": [0, 1]}, indent=1, sort_keys=True)
+
+
+def test_a_store_opened_to_read_refuses_writes_and_cannot_write(tmp_path):
+    _store_of(tmp_path, 2).close()
+    before = (tmp_path / "run" / DATA_NAME).read_bytes()
+    with RunStore.open(tmp_path / "run") as st:
+        with pytest.raises(VizlocError, match=r"run store is open read-only$"):
+            st.append(_record(5))
+        with pytest.raises(OSError):  # the descriptors themselves are read-only
+            os.write(st._data_fd, b"x")
+    assert (tmp_path / "run" / DATA_NAME).read_bytes() == before
