@@ -81,11 +81,11 @@ def make_runs(root: Path, data: Path) -> list[tuple[str, Path, int, int]]:
 
     gp = data / "gardens_point_walking"
     build_map(gp / "day_left", root / "gp-map", MapBuildConfig(spacing_m=1.0))
-    cfg = LocalizeConfig(filter=RouteFilterConfig(particles=1000))
+    cfg = LocalizeConfig(filter=RouteFilterConfig(n_particles=1000))
     run_localization(root / "gp-map", gp / "day_right", root / "gp", cfg, truth="index")
     nl = data / "nordland_trimmed"
     build_map(nl / "summer", root / "nl-map", MapBuildConfig(spacing_m=1.0, stop=1200))
-    cfg = LocalizeConfig(filter=RouteFilterConfig(particles=1000), stop=1200)
+    cfg = LocalizeConfig(filter=RouteFilterConfig(n_particles=1000), stop=1200)
     run_localization(root / "nl-map", nl / "winter", root / "nl", cfg, truth="index")
     aces = data / "carmen_2d_laser" / "aces-corrected.log.gz"
     run_slam(
