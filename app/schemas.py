@@ -65,6 +65,7 @@ class SourceOut(_Out):
     codec: str
     bytes: int
     has_track: bool
+    truth_table: str | None = None  # the uploaded truth table's file name (PUT …/truth)
     feeds: str  # the kind of run it is the input of ("visual", "slam")
     created_at: float
 
@@ -107,8 +108,11 @@ class RunCreate(_In):
     map_id: str
     query_id: str
     truth: Annotated[
-        Literal["none", "index", "track"],
-        Field(description="ground truth: none, frame index, or the query source's track"),
+        Literal["none", "index", "track", "table"],
+        Field(
+            description="ground truth: none, frame index, the query source's track, or its "
+            "truth table (a frame,ref_frame CSV or VPR-Bench .npy: PUT /api/sources/{id}/truth)"
+        ),
     ] = "none"
     tolerance: Annotated[float | None, Field(gt=0)] = None
     scorer: str = "combined"
@@ -117,6 +121,14 @@ class RunCreate(_In):
     start: Annotated[int, Field(ge=0)] = 0
     stop: Annotated[int | None, Field(ge=1)] = None
     stride: Annotated[int, Field(ge=1)] = 1
+    config: Annotated[
+        dict[str, Any] | None,
+        Field(
+            description="parameters nested like LocalizeConfig, as a --config file's [localize] "
+            'table (e.g. {"filter": {"likelihood_lambda": 0.4}}; dotted keys work too); the '
+            "fields above, when given, override it; a wrong key, type or value is 422 naming it"
+        ),
+    ] = None
     delay_s: Annotated[float, Field(ge=0, le=10, description="wait between steps (live demos)")] = (
         0.0
     )

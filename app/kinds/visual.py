@@ -11,6 +11,7 @@ import json
 import math
 import threading
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -26,11 +27,13 @@ from app.scene import Presenter, Shown
 from app.scene_route import record_run, show_route
 from app.schemas import RunCreate
 from app.state import AppState
+from vizloc.configs import apply_mapping
+from vizloc.errors import ConfigError, InputError
 from vizloc.route.engine import LocalizeConfig
-from vizloc.route.filter import RouteFilterConfig
 from vizloc.route.keyframes import KeyframeMap
 from vizloc.route.report import REPORT_NAME, write_report
 from vizloc.route.run import VisualRun
+from vizloc.route.truthfiles import load_correspondence, stored_table
 from vizloc.run.driver import FINAL_STATUSES
 from vizloc.run.kinds import Record, RunKind
 from vizloc.run.metrics import read_series
@@ -141,6 +144,46 @@ def step_bytes(body: dict[str, Any], rec: Record | None) -> bytes:
     return orjson.dumps({**body, "particles": arrays}, option=orjson.OPT_SERIALIZE_NUMPY)
 
 
+# -- the run's configuration ------------------------------------------------------------------
+_FLAT = ("scorer", "start", "stop", "stride")
+
+
+def localize_config(body: RunCreate) -> LocalizeConfig:
+    """The run's :class:`LocalizeConfig`: the defaults, ``body.config`` over them (nested like
+    the dataclass, as a ``--config`` file's ``[localize]`` table), and the flat fields the
+    request gives over that (as command-line options override a file). 422 naming the key."""
+    cfg = LocalizeConfig()
+    try:
+        if body.config:
+            cfg = apply_mapping(cfg, body.config, prefix="config.")
+        given = body.model_fields_set
+        if "n_particles" in given or not body.config:
+            cfg = replace(cfg, filter=replace(cfg.filter, n_particles=body.n_particles))
+        flat = {k: getattr(body, k) for k in _FLAT if k in given or not body.config}
+        cfg = validated(replace(cfg, **flat))
+    except ConfigError as exc:
+        raise HTTPException(422, str(exc)) from None
+    if cfg.stop is not None and cfg.stop <= cfg.start:
+        key = "stop" if "stop" in body.model_fields_set else "config.stop"
+        raise HTTPException(422, f"{key}: {cfg.stop} must be greater than start ({cfg.start})")
+    return cfg
+
+
+def _truth_table(state: AppState, body: RunCreate, q: dict[str, Any]) -> Path:
+    """The query's uploaded truth table, checked against the map (422 with the reason)."""
+    path = stored_table(state.source_dir(q["id"]))
+    if path is None:
+        raise HTTPException(
+            422, f"truth: source {q['id']} has no truth table (PUT /api/sources/{q['id']}/truth)"
+        )
+    try:
+        load_correspondence(state.kmap(body.map_id), path, body.tolerance, q["frames"])
+    except InputError as exc:
+        where = path.name if exc.line is None else f"{path.name}:{exc.line}"
+        raise HTTPException(422, f"truth: {where}: {exc.reason}") from None
+    return path
+
+
 # -- the adapter ------------------------------------------------------------------------------
 class VisualAdapter:
     """Visual route localization runs in the web layer (see :mod:`app.kinds`)."""
@@ -170,14 +213,9 @@ class VisualAdapter:
             if not q["track_path"]:
                 raise HTTPException(422, f"truth: source {q['id']} has no track")
             truth = q["track_path"]
-        cfg = LocalizeConfig(
-            scorer=body.scorer,
-            filter=RouteFilterConfig(n_particles=body.n_particles),
-            start=body.start,
-            stop=body.stop,
-            stride=body.stride,
-        )
-        validated(cfg)
+        elif body.truth == "table":
+            truth = str(_truth_table(state, body, q))
+        cfg = localize_config(body)
         map_dir, query = state.map_dir(body.map_id), Path(q["path"])
         worker = state.settings.run_worker
 
@@ -202,21 +240,26 @@ class VisualAdapter:
             raise not_found("source", body.query_id)
         if q["kind"] == "slam":
             raise HTTPException(422, f"query_id: source {q['id']} is a SLAM log, not a drive video")
-        if body.start >= q["frames"]:
+        cfg = localize_config(body)
+        if cfg.start >= q["frames"]:
             raise HTTPException(
                 422,
-                f"start: {body.start} is beyond the query's {q['frames']} frames "
-                f"(0..{q['frames'] - 1})",
+                f"{'start' if 'start' in body.model_fields_set else 'config.start'}: {cfg.start} "
+                f"is beyond the query's {q['frames']} frames (0..{q['frames'] - 1})",
             )
         truth, make = self._make_run(state, body, q)
-        stop = min(body.stop or q["frames"], q["frames"])
+        stop = min(cfg.stop or q["frames"], q["frames"])
+        # The flat fields as the run uses them (so the stored request, read again on resume,
+        # gives the same configuration whichever of the two said what)
+        flat = {"scorer": cfg.scorer, "n_particles": cfg.filter.n_particles}
+        flat.update(start=cfg.start, stop=cfg.stop, stride=cfg.stride)
         row = {
             "map_id": m["id"],
             "query_id": q["id"],
-            "total": len(range(body.start, stop, body.stride)),
+            "total": len(range(cfg.start, stop, cfg.stride)),
             "truth": body.truth if truth else None,
             "seed": body.seed,
-            "config": body.model_dump(),
+            "config": {**body.model_dump(), **flat},
         }
         return row, make
 
@@ -262,7 +305,8 @@ class VisualAdapter:
         """Per-step arrays (:data:`SERIES_FLOATS`, :data:`SERIES_FLAGS`; NaN → null), the same
         names as a live step's (:meth:`summary`)."""
         if store is None or len(store) == 0:
-            empty: dict[str, Any] = {name: [] for name in (*SERIES_FLOATS, *SERIES_FLAGS)}
+            names = (*SERIES_FLOATS, *SERIES_FLAGS, "localization")
+            empty: dict[str, Any] = {name: [] for name in names}
             meta = {} if store is None else store.meta
             return {
                 "steps": 0,
@@ -276,6 +320,8 @@ class VisualAdapter:
             out[name] = _finite(series.scalars[name])
         for name in SERIES_FLAGS:
             out[name] = [bool(v) for v in series.scalars[name].tolist()]
+        # the localization state of every step (steps stored before it existed: searching)
+        out["localization"] = [str(v) or "searching" for v in series.scalars["localization"]]
         out["tolerance"] = store.meta.get("tolerance")
         return out
 

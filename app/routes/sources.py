@@ -51,6 +51,7 @@ from app.state import AppState
 from vizloc.errors import InputError, VizlocError
 from vizloc.io.sources import IMAGE_EXTS, probe
 from vizloc.io.trackio import MAX_TRACK_BYTES, read_track
+from vizloc.route.truthfiles import check_table, stored_table
 from vizloc.slam.logs import MATCHES_CSV
 
 router = APIRouter(prefix="/api/sources", tags=["sources"])
@@ -70,8 +71,14 @@ def _safe_name(name: str | None, what: str) -> str:
     return base
 
 
-def source_out(row: dict[str, Any]) -> SourceOut:
-    return SourceOut(**row, has_track=row["track_path"] is not None, feeds=feeds(row["kind"]))
+def source_out(row: dict[str, Any], state: AppState) -> SourceOut:
+    table = stored_table(state.source_dir(row["id"]))
+    return SourceOut(
+        **row,
+        has_track=row["track_path"] is not None,
+        truth_table=None if table is None else table.name,
+        feeds=feeds(row["kind"]),
+    )
 
 
 def _is_image(name: str) -> bool:
@@ -267,17 +274,17 @@ async def upload_source(
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    return source_out(row)
+    return source_out(row, state)
 
 
 @router.get("", response_model=list[SourceOut])
 def list_sources(state: StateDep) -> list[SourceOut]:
-    return [source_out(r) for r in state.catalog.list_sources()]
+    return [source_out(r, state) for r in state.catalog.list_sources()]
 
 
 @router.get("/{source_id}", response_model=SourceOut, responses={404: {}})
-def get_source(row: SourceRow) -> SourceOut:
-    return source_out(row)
+def get_source(state: StateDep, row: SourceRow) -> SourceOut:
+    return source_out(row, state)
 
 
 @router.put(
@@ -332,7 +339,51 @@ async def put_track(request: Request, state: StateDep, row: SourceRow, filename:
     state.catalog.update_source(row["id"], track_path=str(final))
     new = state.catalog.get_source(row["id"])
     assert new is not None
-    return source_out(new)
+    return source_out(new, state)
+
+
+@router.put(
+    "/{source_id}/truth",
+    response_model=SourceOut,
+    responses={
+        404: {"description": "unknown source"},
+        409: {"description": "a SLAM log (its truth is a track)"},
+        413: {"description": "over the track or upload limit"},
+        422: {"description": "not a frame,ref_frame CSV or VPR-Bench .npy of this query"},
+        507: {"description": "the data folder's disk is full"},
+    },
+)
+async def put_truth(request: Request, state: StateDep, row: SourceRow, filename: str) -> SourceOut:
+    """Attach (or replace) the query's truth table: a raw body, a ``frame,ref_frame`` CSV or
+    VPR-Bench's ``ground_truth_new.npy`` (:mod:`vizloc.route.truthfiles`), checked against the
+    source's frames first (its reference frames against the map when a run starts with
+    ``truth: "table"``). A bad file is 422 naming its line; the table before stays."""
+    request = limited_request(request, min(state.settings.max_upload_mb, MAX_TRACK_BYTES >> 20))
+    require_free_space(state.data_dir, request)
+    if row["kind"] not in IMAGE_SOURCES:
+        raise HTTPException(409, f"source {row['id']} is a SLAM log: its truth is a track")
+    name = _safe_name(filename, "filename")
+    ext = Path(name).suffix.lower()
+    if ext not in (".csv", ".npy"):
+        raise HTTPException(422, f"truth {name!r}: expected a .csv or .npy file")
+    dest = state.source_dir(row["id"])
+    tmp = dest / f".truth-upload{ext}"
+    try:
+        with open(tmp, "wb") as out:
+            async for chunk in request.stream():
+                out.write(chunk)
+        try:
+            await run_in_threadpool(check_table, tmp, row["frames"])
+        except VizlocError as exc:
+            raise HTTPException(422, _reason(exc, dest, {tmp.name: name})) from None
+        old = stored_table(dest)
+        final = dest / f"truth{ext}"
+        tmp.replace(final)
+        if old is not None and old != final:
+            old.unlink(missing_ok=True)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return source_out(row, state)
 
 
 @router.delete("/{source_id}", status_code=204, responses={404: {}, 409: {"description": "in use"}})

@@ -104,6 +104,25 @@ function formJson(form) {
   return out;
 }
 
+// The run request of the form: its fields, the parameters (JSON nested like a --config file's
+// [localize] table; the server names a wrong key) and, when a truth table is chosen, that file
+// attached to the query first (PUT /api/sources/{id}/truth, checked there).
+async function runBody(form) {
+  const body = formJson(form);
+  delete body.truth_file;
+  const text = (body.config || "").trim();
+  delete body.config;
+  if (text) {
+    try { body.config = JSON.parse(text); } catch (err) { throw new Error(`parameters: not JSON (${err.message})`); }
+  }
+  const table = $("#truth-file").files[0];
+  if (table) {
+    const res = await fetch(`/api/sources/${encodeURIComponent(body.query_id)}/truth?filename=${encodeURIComponent(table.name)}`, { method: "PUT", body: table });
+    if (!res.ok) throw new Error(`truth table: ${(await res.json()).detail}`);
+  }
+  return body;
+}
+
 function wire() {
   $("#compare-runs").addEventListener("click", compareSelected);
   const drop = $("#drop");
@@ -141,7 +160,7 @@ function wire() {
     e.preventDefault();
     $("#run-msg").textContent = "";
     try {
-      const run = await api("/api/runs", { method: "POST", json: formJson(e.target) });
+      const run = await api("/api/runs", { method: "POST", json: await runBody(e.target) });
       location.href = `run.html?run=${encodeURIComponent(run.id)}`;
     } catch (err) { $("#run-msg").textContent = err.message; }
   });

@@ -20,6 +20,10 @@ means "the estimate rounds to one of the listed frames". Listed reference frames
 not have (Gardens Point's file lists 200 and 201 for its last rows) are dropped; a row left
 with none is an error.
 
+The ``.npy`` of object rows is a pickle; it is read with an unpickler that builds numpy arrays,
+dtypes and lists and nothing else (a pickle can name any callable; an uploaded file must not
+run code), so the file of an upload and the file of the command line are read the same way.
+
 Both readers refuse a missing column, a non-integer, a duplicate query frame, a query frame
 outside the query and a reference frame outside the map with an
 :class:`~vizloc.errors.InputError` naming the file and the line (the row, for ``.npy``).
@@ -28,8 +32,11 @@ outside the query and a reference frame outside the map with an
 from __future__ import annotations
 
 import csv
+import importlib
+import pickle
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -118,14 +125,54 @@ def read_correspondence_csv(
     return out
 
 
+# What an object array's pickle may name: numpy's array and dtype reconstruction (module
+# ``numpy.core`` in files written by numpy < 2, ``numpy._core`` since).
+_NUMPY_GLOBALS = {
+    ("numpy", "ndarray"),
+    ("numpy", "dtype"),
+    ("numpy.core.multiarray", "_reconstruct"),
+    ("numpy._core.multiarray", "_reconstruct"),
+    ("numpy.core.multiarray", "scalar"),
+    ("numpy._core.multiarray", "scalar"),
+}
+
+
+class _NumpyUnpickler(pickle.Unpickler):
+    """An unpickler that resolves only :data:`_NUMPY_GLOBALS`."""
+
+    def find_class(self, module: str, name: str) -> Any:
+        if (module, name) not in _NUMPY_GLOBALS:
+            raise pickle.UnpicklingError(f"it names {module}.{name}; only numpy arrays are read")
+        if module == "numpy.core.multiarray":  # numpy 2's name, without its deprecation warning
+            module = "numpy._core.multiarray"
+        return getattr(importlib.import_module(module), name)
+
+
+def load_npy(path: Path) -> np.ndarray:
+    """The array of a ``.npy`` file; an object array's pickle through :class:`_NumpyUnpickler`."""
+    with path.open("rb") as fh:
+        version = np.lib.format.read_magic(fh)
+        if version == (1, 0):
+            _shape, _fortran, dtype = np.lib.format.read_array_header_1_0(fh)
+        else:
+            _shape, _fortran, dtype = np.lib.format.read_array_header_2_0(fh)
+        if not dtype.hasobject:
+            fh.seek(0)
+            return np.asarray(np.load(fh, allow_pickle=False))
+        arr = _NumpyUnpickler(fh).load()
+    if not isinstance(arr, np.ndarray):
+        raise ValueError(f"it holds a {type(arr).__name__}, not an array")
+    return arr
+
+
 def read_vprbench_npy(
     path: str | Path, query_frames: int | None = None, map_frames: np.ndarray | None = None
 ) -> dict[int, np.ndarray]:
     """``{query frame: (k,) correct reference frames}`` from VPR-Bench's ``ground_truth_new.npy``."""
     p = Path(path)
     try:
-        arr = np.load(p, allow_pickle=True)
-    except (OSError, ValueError, EOFError) as exc:
+        arr = load_npy(p)
+    except (OSError, ValueError, EOFError, pickle.UnpicklingError) as exc:
         raise InputError(p, f"not a readable .npy file ({exc})") from None
     if arr.ndim != 2 or arr.shape[1] != 2 or arr.shape[0] == 0:
         raise InputError(p, f"expected rows [query_idx, [ref idx, ...]], got shape {arr.shape}")
@@ -208,3 +255,23 @@ def load_correspondence(
         return CorrespondenceTruth(kmap, table, 0.5 if tolerance is None else tolerance)
     table = read_correspondence_csv(p, query_frames, map_frames)
     return CorrespondenceTruth(kmap, table, 2.0 if tolerance is None else tolerance)
+
+
+#: File names a truth table is stored under beside a query (the dashboard's uploads).
+TABLE_NAMES = ("truth.csv", "truth.npy")
+
+
+def stored_table(folder: Path) -> Path | None:
+    """The truth table stored in ``folder`` (one of :data:`TABLE_NAMES`), or None."""
+    for name in TABLE_NAMES:
+        if (folder / name).is_file():
+            return folder / name
+    return None
+
+
+def check_table(path: Path, query_frames: int | None = None) -> int:
+    """The number of rows of the correspondence CSV or ``.npy`` at ``path``, checked against
+    the query's frame count (the map is checked when a run reads it); InputError otherwise."""
+    if path.suffix.lower() == ".npy":
+        return len(read_vprbench_npy(path, query_frames))
+    return len(read_correspondence_csv(path, query_frames))
