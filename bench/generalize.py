@@ -25,14 +25,22 @@ seed), within tolerance over all frames, and the first localized frame; beside i
 single-frame best match and the causal SeqSLAM search on the same K. ``--quick`` runs a subset
 (seed 0, the default scorer, shorter Nordland windows) in a few minutes.
 
+The filter runs are the trials of a sweep (:func:`vizloc.sweep.engine.run_sweep`: cases ×
+scorers × seeds as Ray tasks on this machine, ``--parallel`` at a time, each an ordinary run
+folder with a ``frame,ref_frame`` truth table), read back from their ``trajectory.csv``.
+
 Query folders are symbolic links (or, for the other camera, images written) in a temporary
-folder; nothing is copied into the repository. ``--readme`` replaces the table between
-``<!-- generalize:start -->`` and ``<!-- generalize:end -->``.
+folder; nothing is copied into the repository. ``--readme README.md`` writes the summary (one
+row per goal, :mod:`generalize_tables`) between the README's ``<!-- generalize-summary:start -->``
+/ ``end`` markers and the full table between ``<!-- generalize:start -->`` / ``end`` of
+``docs/localization.md`` beside it (``--docs`` names another file).
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
+import os
 import shutil
 import sys
 import tempfile
@@ -44,18 +52,20 @@ from typing import Any
 
 import cv2
 import numpy as np
+from generalize_tables import DOCS_MARKER, README_MARKER, full_table, summary_table
 
 from vizloc.io.datasets import datasets_root
 from vizloc.io.sources import IMAGE_EXTS, natural_key
 from vizloc.route.baselines import seqslam, single_frame_best
-from vizloc.route.engine import LocalizeConfig, localize, make_context
+from vizloc.route.engine import LocalizeConfig
 from vizloc.route.evaluate import replace_between_markers, score_matrix
 from vizloc.route.keyframes import KeyframeMap, MapBuildConfig, build_map
-from vizloc.route.truthfiles import CorrespondenceTruth
+from vizloc.sweep.engine import run_sweep
+from vizloc.sweep.spec import Case as SweepCase
+from vizloc.sweep.spec import SweepSpec
+from vizloc.sweep.trial import TRIALS_DIR
 
 WINDOW_SEED = 2026  # offsets of the Nordland windows
-README_START = "<!-- generalize:start -->"
-README_END = "<!-- generalize:end -->"
 NORDLAND_FRAMES = 3576
 DEFAULT_SCORER = LocalizeConfig().scorer
 
@@ -254,23 +264,13 @@ def build_maps(root: Path, work: Path, keys: set[str]) -> dict[str, KeyframeMap]
     return out
 
 
-def filter_run(
-    case: Case, kmap: KeyframeMap, query: Path, scorer: str, seed: int
-) -> dict[str, Any]:
-    truth = None
-    if case.ref_frames is not None:
-        table = {i: np.array([int(r)]) for i, r in enumerate(case.ref_frames)}
-        truth = CorrespondenceTruth(kmap, table, tolerance=case.tolerance)
-    ctx = make_context(kmap, LocalizeConfig(scorer=scorer), truth)
-    err, loc, outside = [], [], []
-    t0 = time.perf_counter()
-    for step in localize(ctx, query, seed=seed):
-        err.append(np.nan if step.error is None else step.error)
-        loc.append(step.localization == "localized")
-        outside.append(step.outside_map)
-    fps = len(err) / (time.perf_counter() - t0)
-    e, localized = np.asarray(err), np.asarray(loc)
-    out: dict[str, Any] = {"localized_share": float(localized.mean()), "frames_per_s": fps}
+def run_stats(case: Case, trajectory: Path) -> dict[str, Any]:
+    """The figures of one filter run of ``case`` from its ``trajectory.csv``."""
+    with trajectory.open(encoding="utf-8", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    e = np.array([float(r["error"]) for r in rows])
+    localized = np.array([r["localization"] == "localized" for r in rows])
+    out: dict[str, Any] = {"localized_share": float(localized.mean())}
     if case.ref_frames is None:
         return out
     ok = e <= case.tolerance
@@ -290,6 +290,52 @@ def filter_run(
     return out
 
 
+def filter_runs(
+    cases: list[Case],
+    queries: list[Path],
+    work: Path,
+    scorers: list[str],
+    seeds: list[int],
+    parallel: int,
+) -> None:
+    """Every case × scorer × seed as the trials of one sweep; each case's ``results``."""
+    trial_cases = []
+    for i, (case, query) in enumerate(zip(cases, queries, strict=True)):
+        truth = None
+        if case.ref_frames is not None:
+            truth = work / f"truth-{i:02d}.csv"
+            rows = "".join(f"{k},{int(r)}\n" for k, r in enumerate(case.ref_frames))
+            truth.write_text("frame,ref_frame\n" + rows, encoding="utf-8")
+        trial_cases.append(
+            SweepCase(
+                name=f"case{i:02d}",
+                kind="visual",
+                query=query,
+                map_dir=work / f"map_{case.map_key}",
+                truth=None if truth is None else str(truth),
+                tolerance=case.tolerance,
+            )
+        )
+    spec = SweepSpec(
+        path=work / "generalize.toml",
+        seeds=seeds,
+        cases=trial_cases,
+        base={},
+        param_sets=[{"scorer": s} for s in scorers],
+        keys=["scorer"],
+        goal=None,
+    )
+    sweep_dir = work / "sweep"
+    rows = run_sweep(spec, sweep_dir, max_parallel=parallel)
+    failed = [r for r in rows if r["status"] != "ok"]
+    if failed:
+        raise SystemExit(f"{len(failed)} trials failed, the first: {failed[0]['error']}")
+    for t in spec.trials():
+        case = cases[int(t.case.name[4:])]
+        stats = run_stats(case, sweep_dir / TRIALS_DIR / t.id / "trajectory.csv")
+        case.results.setdefault(t.params["scorer"], []).append(stats)
+
+
 def baseline_runs(case: Case, kmap: KeyframeMap, query: Path, scorer: str) -> dict[str, float]:
     if case.ref_frames is None:
         return {}
@@ -302,55 +348,15 @@ def baseline_runs(case: Case, kmap: KeyframeMap, query: Path, scorer: str) -> di
     return out
 
 
-def _pct(v: float | None) -> str:
-    return "–" if v is None else f"{100 * v:.0f}"
-
-
-def summarize(runs: list[dict[str, Any]], case: Case) -> str:
-    """One table cell: 'after (worst seed) / all, conv' or the off-map share or the kidnap."""
-    if case.ref_frames is None:
-        return f"{100 * np.mean([r['localized_share'] for r in runs]):.1f} % loc."
-    after = [r["after"] for r in runs]
-    cell = f"{_pct(float(np.mean(after)))} ({_pct(min(after))}) / {_pct(float(np.mean([r['all'] for r in runs])))}"
-    conv = [r["converged_at"] for r in runs]
-    cell += f", {max(conv) if None not in conv else 'never'}"
-    if case.jump_at is not None:
-        back = [r["back_after"] for r in runs]
-        wrong = [r["localized_wrong_after_jump"] for r in runs]
-        cell += f"; back {max(b if b is not None else 999 for b in back)}, wrong {max(wrong)}"
-    return cell
-
-
-def markdown(cases: list[Case], scorers: list[str], seeds: list[int], quick: bool) -> str:
-    cmd = "python bench/generalize.py" + (" --quick" if quick else "")
-    head = (
-        f"Produced by `{cmd}` (seeds {', '.join(map(str, seeds))}; Nordland window offsets from "
-        f"`default_rng({WINDOW_SEED})`). Filter cells: within tolerance after the first "
-        "`localized` step, mean (worst seed) / over all frames, first localized step (worst "
-        "seed); kidnap: steps from the jump until within tolerance, steps `localized` while "
-        "wrong after it. Baselines: within tolerance over all frames, on the default scorer's K.\n\n"
-    )
-    cols = [f"filter, {s}" for s in scorers] + [
-        f"single frame ({DEFAULT_SCORER})",
-        f"SeqSLAM ({DEFAULT_SCORER})",
-    ]
-    lines = ["| case | goal | " + " | ".join(cols) + " |", "|---|---|" + "---|" * len(cols)]
-    for case in cases:
-        cells = [summarize(case.results[s], case) if s in case.results else "–" for s in scorers]
-        base = case.results.get("baselines", {})
-        cells += [_pct(base.get("single")), _pct(base.get("seqslam"))]
-        tol = f" (±{case.tolerance:g})" if case.ref_frames is not None else ""
-        lines.append(f"| {case.name}{tol} | {case.goal} | " + " | ".join(cells) + " |")
-    return head + "\n".join(lines) + "\n"
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="a subset, seed 0, default scorer")
     ap.add_argument("--seeds", default=None, help="comma-separated seeds (default 0,1,2)")
     ap.add_argument("--scorers", default=None, help="comma-separated scorers (default all)")
-    ap.add_argument("--readme", default=None, help="write the table between the markers here")
-    ap.add_argument("--markdown", default=None, help="also write the table to this file")
+    ap.add_argument("--readme", default=None, help="write the summary between its markers")
+    ap.add_argument("--docs", default=None, help="the full table's file (docs/localization.md)")
+    ap.add_argument("--markdown", default=None, help="also write the full table to this file")
+    ap.add_argument("--parallel", type=int, default=os.cpu_count() or 1, help="trials at once")
     ap.add_argument("--data-dir", default=None)
     ap.add_argument("--only", default=None, help="run only cases whose name contains this")
     args = ap.parse_args(argv)
@@ -370,28 +376,29 @@ def main(argv: list[str] | None = None) -> int:
     started = time.perf_counter()
     try:
         maps = build_maps(root, work, {c.map_key for c in cases})
-        for case in cases:
-            t0 = time.perf_counter()
-            query = query_folder(case, work)
-            kmap = maps[case.map_key]
-            case.results["baselines"] = baseline_runs(case, kmap, query, DEFAULT_SCORER)
-            for scorer in scorers:
-                case.results[scorer] = [filter_run(case, kmap, query, scorer, s) for s in seeds]
-            cells = " | ".join(summarize(case.results[s], case) for s in scorers)
-            print(
-                f"{case.name}: {cells} ({time.perf_counter() - t0:.0f} s)",
-                file=sys.stderr,
-                flush=True,
+        queries = [query_folder(case, work) for case in cases]
+        for case, query in zip(cases, queries, strict=True):
+            case.results["baselines"] = baseline_runs(
+                case, maps[case.map_key], query, DEFAULT_SCORER
             )
+        filter_runs(cases, queries, work, scorers, seeds, args.parallel)
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    text = markdown(cases, scorers, seeds, args.quick)
-    text += f"\n({time.perf_counter() - started:.0f} s.)\n"
-    print(text)
+    cmd = " ".join(["python bench/generalize.py", *(sys.argv[1:] if argv is None else argv)])
+    text = full_table(cases, scorers, seeds, cmd, DEFAULT_SCORER, WINDOW_SEED)
+    text += f"\n({time.perf_counter() - started:.0f} s, {args.parallel} trials at a time.)\n"
+    summary = summary_table(cases, scorers[0], cmd) if scorers[0] == DEFAULT_SCORER else ""
+    print(summary + "\n" + text)
     if args.markdown:
         Path(args.markdown).write_text(text, encoding="utf-8")
     if args.readme:
-        replace_between_markers(Path(args.readme), text, README_START, README_END)
+        readme = Path(args.readme)
+        docs = Path(args.docs) if args.docs else readme.parent / "docs" / "localization.md"
+        marks = (f"<!-- {DOCS_MARKER}:start -->", f"<!-- {DOCS_MARKER}:end -->")
+        replace_between_markers(docs, text, *marks)
+        if summary:
+            marks = (f"<!-- {README_MARKER}:start -->", f"<!-- {README_MARKER}:end -->")
+            replace_between_markers(readme, summary, *marks)
     return 0
 
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 import functools
 import io
 import os
+import re
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -15,7 +16,8 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
-from helpers import map_and_query, poll, wait_status
+from helpers import map_and_query, poll, shot, wait_status
+from playwright.sync_api import Browser, expect
 
 from app.settings import Settings
 from app.testing import LiveServer
@@ -184,3 +186,44 @@ def test_a_truth_table_gives_the_error_in_frames_and_the_series_the_state(
     # converged is true exactly when the state is localized
     assert series["converged"] == [s == "localized" for s in series["localization"]]
     assert series["error"][n - 1] == pytest.approx(step["error"], abs=1e-6)
+
+
+def test_the_run_form_sends_the_parameters_and_the_truth_table(
+    server: LiveServer, api: httpx.Client, ids: dict[str, Any], browser: Browser, tmp_path: Path
+) -> None:
+    page = browser.new_page(viewport={"width": 1400, "height": 900})
+    try:
+        page.goto(server.url + "/")
+        page.wait_for_selector(
+            f"#run-form [name=map_id] option[value={ids['map']}]", state="attached"
+        )
+        page.select_option("#run-form [name=map_id]", ids["map"])
+        page.select_option("#run-form [name=query_id]", ids["query"])
+        # a wrong key: the server's reason shows beside the form, nothing starts
+        page.fill("#run-config", '{"filter": {"likelihod_lambda": 0.4}}')
+        page.click("#run-form button[type=submit]")
+        expect(page.locator("#run-msg")).to_contain_text("config.filter.likelihod_lambda")
+        page.fill("#run-config", "{filter: 1}")
+        page.click("#run-form button[type=submit]")
+        expect(page.locator("#run-msg")).to_contain_text("parameters: not JSON")
+        # the parameters and a truth table of the query, then the player
+        table = tmp_path / "drive_truth.csv"
+        table.write_bytes(
+            _csv([(i, min(i, 2 * (ids["keyframes"] - 1))) for i in range(ids["frames"])])
+        )
+        page.set_input_files("#truth-file", str(table))
+        page.select_option("#run-form [name=truth]", "table")
+        page.fill("#run-form [name=particles]", "80")
+        page.fill("#run-config", '{"filter": {"likelihood_lambda": 0.35}, "stride": 2}')
+        shot(page, "run-form-config.png")
+        page.click("#run-form button[type=submit]")
+        page.wait_for_url(re.compile(r"/run\.html\?run=run-"))
+        run_id = page.url.split("run=")[1].split("&")[0]
+        run = wait_status(api, f"/api/runs/{run_id}", "done")
+        assert run["truth"] == "table" and run["total"] == len(range(0, ids["frames"], 2))
+        got = _config(api, f"/api/runs/{run_id}")
+        assert got["filter.likelihood_lambda"] == 0.35 and got["filter.n_particles"] == 80
+        assert api.get(f"/api/sources/{ids['query']}").json()["truth_table"] == "truth.csv"
+        assert run["metrics"]["error_unit"] == "frames"
+    finally:
+        page.close()

@@ -110,7 +110,7 @@ def test_same_seed_same_updates():
 @pytest.mark.parametrize(
     ("field", "value"),
     [
-        ("particles", 1),
+        ("n_particles", 1),
         ("likelihood_floor", 0.0),
         ("speed_max_rel", -1.0),
         ("resample_ess_fraction", 2.0),

@@ -19,6 +19,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from vizloc.blas import one_blas_thread
 from vizloc.errors import ConfigError, InputError
 from vizloc.io.geo import Track, track_positions_at
 from vizloc.io.prefetch import prefetch
@@ -418,7 +419,8 @@ def localize_steps(
     described = described_query(ctx, src, start.next_frame)
     try:
         for k, (frame, query_desc) in enumerate(described, start=start.steps):
-            state, step = localize_step(state, frame, k, ctx, rng, query_desc)
+            with one_blas_thread():  # the step's products are small: see vizloc.blas
+                state, step = localize_step(state, frame, k, ctx, rng, query_desc)
             after = Checkpoint(
                 k + 1, frame.index + cfg.stride, state, dict(rng.bit_generator.state)
             )

@@ -51,6 +51,10 @@ Localization state, from evidence that differs on and off the map (not from the 
 estimate ``≥ fit_now_min_z``, the steps agree and the estimate is on the map; otherwise ``searching`` before the first fix and ``lost`` after one.
 ``outside_map`` says the estimate lies beyond one of the map's ends.
 
+The estimate is the weighted mean of the heaviest window of particles; before the first fix,
+while that window holds less than ``converged_mass``, it is this frame's best match instead
+(the particles are then mostly the uniform prior, and the posterior about the likelihood).
+
 Once localized, only the key frames under the particles (plus a random sample that keeps the
 background statistics honest) are scored, so the cost per frame stops growing with the map.
 """
@@ -352,6 +356,13 @@ def update(
     )
     converged = localization == "localized"
     ess = pf.effective_sample_size(log_w)
+    top = np.zeros(0, dtype=np.int64) if z_clean is None else _top_matches(z_clean, cfg.top_inject)
+    reported = estimate
+    if localization == "searching" and mass < cfg.converged_mass and top.size:
+        # Before the first fix the particles are spread thin over the route and both
+        # directions, and their heaviest window is mostly the prior: the posterior is then
+        # about the likelihood, whose maximum is this frame's best match.
+        reported = float(model.keyframe_s_m[top[0]])
 
     resampled = ess < cfg.resample_ess_fraction * n
     new_particles = particles
@@ -372,7 +383,6 @@ def update(
                 )
                 new_particles[dup, 1] = np.clip(v, -v_max, v_max)
         log_w = np.full(n, -np.log(n))
-    top = np.zeros(0, dtype=np.int64) if z_clean is None else _top_matches(z_clean, cfg.top_inject)
     inject_frac = float(
         np.clip(
             1.0 - w_fast / max(w_slow, 1e-300), cfg.inject_min_fraction, cfg.max_inject_fraction
@@ -407,7 +417,7 @@ def update(
         recent_top=recent_top,
     )
     return new_state, Update(
-        estimate_s_m=estimate,
+        estimate_s_m=reported,
         spread_m=spread,
         ess=ess,
         resampled=bool(resampled),
@@ -416,7 +426,7 @@ def update(
         mean_likelihood=w_avg,
         log_w=log_w_updated,
         localization=localization,
-        outside_map=bool(outside),
+        outside_map=bool(outside and reported == estimate),
         mass=mass,
         fit_z=fit_z,
         speed_mps=speed,
