@@ -7,7 +7,7 @@ operation (also routes added later), what the app does anyway:
 * an operation with a path id answers **404** for an unknown id;
 * an operation with parameters or a body answers **422** (FastAPI's validation error);
 * an operation with a JSON or multipart body answers **400** for one that cannot be parsed;
-* ``POST /api/sources`` and ``PUT /api/sources/{id}/track`` document their raw and multipart
+* ``POST /api/sources``, ``PUT /api/sources/{id}/track`` and ``…/truth`` document their raw and multipart
   bodies (read from the request stream, so FastAPI cannot see them).
 
 ``tests/test_api_schema.py`` runs schemathesis against the result: every status, content type
@@ -84,7 +84,9 @@ def _complete(path: str, method: str, op: dict[str, Any]) -> None:
     json_body = "application/json" in (op.get("requestBody") or {}).get("content", {})
     if path == "/api/sources" and method == "post":
         op["requestBody"] = UPLOAD_BODY
-    if path == "/api/sources/{source_id}/track" and method == "put":
+    if path in ("/api/sources/{source_id}/track", "/api/sources/{source_id}/truth") and (
+        method == "put"
+    ):
         op["requestBody"] = TRACK_BODY
     wanted = set()
     if any(p.get("in") == "path" for p in params):
