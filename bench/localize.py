@@ -17,6 +17,7 @@ Generated inputs are cached in ``--cache`` (default ``.vizloc-cache/bench``).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import subprocess
 import sys
@@ -27,8 +28,10 @@ from pathlib import Path
 
 import numpy as np
 
+import vizloc.blas
 from vizloc.io.sources import open_source, probe
 from vizloc.io.videoio import write_video
+from vizloc.route import engine
 from vizloc.route import filter as rf
 from vizloc.route.engine import LocalizeConfig, localize, make_context, score_frame
 from vizloc.route.keyframes import MapBuildConfig, build_map, load_map
@@ -66,10 +69,15 @@ def decode_fps(video: Path) -> float:
     return n / (time.perf_counter() - started)
 
 
-def pipeline_fps(map_dir: Path, video: Path, particles: int) -> float:
+def pipeline_fps(
+    map_dir: Path, video: Path, particles: int, stop: int | None = None, one_thread: bool = True
+) -> float:
+    """Frames/s of the whole pipeline; ``one_thread=False`` leaves BLAS its default threads
+    (``--blas-ab``: what :mod:`vizloc.blas` saves, in the same run)."""
     kmap = load_map(map_dir)
-    cfg = LocalizeConfig(filter=replace(rf.RouteFilterConfig(), n_particles=particles))
+    cfg = LocalizeConfig(filter=replace(rf.RouteFilterConfig(), n_particles=particles), stop=stop)
     ctx = make_context(kmap, cfg)
+    engine.one_blas_thread = vizloc.blas.one_blas_thread if one_thread else contextlib.nullcontext
     with tempfile.TemporaryDirectory() as tmp:
         store = RunStore.create(Path(tmp) / "store", {"kind": "visual"})
         started = time.perf_counter()
@@ -164,10 +172,21 @@ def main() -> int:
     ap.add_argument("--cache", default=".vizloc-cache/bench")
     ap.add_argument("--quick", action="store_true", help="skip the 10-minute RSS run")
     ap.add_argument("--readme", default=None, help="put the figures between the README's markers")
+    ap.add_argument(
+        "--blas-ab",
+        action="store_true",
+        help="only the pipeline on 600 frames, one BLAS thread vs the default, alternating twice",
+    )
     args = ap.parse_args()
     cache = Path(args.cache)
     cache.mkdir(parents=True, exist_ok=True)
     drive, map_dir = prepare(cache, 180.0)
+    if args.blas_ab:
+        for _ in range(2):
+            one = pipeline_fps(map_dir, drive / "query.mp4", 2000, 600, one_thread=True)
+            default = pipeline_fps(map_dir, drive / "query.mp4", 2000, 600, one_thread=False)
+            print(f"pipeline, one BLAS thread {one:.1f} frames/s; default threads {default:.1f}")
+        return 0
     print(f"map: {load_map(map_dir).size} key frames")
     query = drive / "query.mp4"
     meta = probe(query)
