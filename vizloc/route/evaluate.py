@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from vizloc.blas import one_blas_thread
 from vizloc.errors import VizlocError
 from vizloc.io.datasets import datasets_root
 from vizloc.io.sources import open_source
@@ -86,7 +87,7 @@ def score_matrix(
     refs = np.ascontiguousarray(kmap.descriptors(scorer_name))
     rows = []
     index = []
-    with open_source(query) as src:
+    with open_source(query) as src, one_blas_thread():  # small products: see vizloc.blas
         for frame in src.frames(start=start, stop=stop):
             rows.append(scorer.score(scorer.describe(frame.image), refs))
             index.append(frame.index)
