@@ -139,7 +139,7 @@ def summary_table(cases: list[Any], s: str, cmd: str) -> str:
     ):
         mine = [c for c in gp if any(k in c.name for k in keys)]
         if mine:
-            lines.append(_accuracy_row(label, f"≥ {floor:.0%}", floor, mine, s))
+            lines.append(_accuracy_row(label, f"≥ {100 * floor:.0f} %", floor, mine, s))
     variants = by_kind.get("variant", [])
     for label, goal, keys in (
         ("played backwards", "≥ 90 %", ("backwards",)),
