@@ -20,7 +20,7 @@ MODEL = rf.RouteModel(
 N = 400
 # no injection: the particles after an update are the resampled (or kept) ones only
 NO_INJECT = rf.RouteFilterConfig(
-    particles=N, inject_min_fraction=0.0, max_inject_fraction=0.0, resample_speed_jitter_log=0.0
+    n_particles=N, inject_min_fraction=0.0, max_inject_fraction=0.0, resample_speed_jitter_log=0.0
 )
 
 
