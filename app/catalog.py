@@ -208,8 +208,8 @@ class Catalog:
                         db.execute(f"ALTER TABLE runs ADD COLUMN {column}")
                 return
             db.execute("ALTER TABLE runs RENAME TO runs_v1")
-            create = _SCHEMA[_SCHEMA.index("CREATE TABLE IF NOT EXISTS runs") :]
-            db.execute(create.strip().rstrip(";"))
+            start = _SCHEMA.index("CREATE TABLE IF NOT EXISTS runs")
+            db.execute(_SCHEMA[start : _SCHEMA.index(");", start) + 1])  # that table only
             db.execute(
                 f"INSERT INTO runs ({_RUN_COLUMNS_V1}) SELECT {_RUN_COLUMNS_V1} FROM runs_v1"
             )
