@@ -109,9 +109,13 @@ def test_a_ctrl_c_while_clipping_leaves_no_file(visual_dir: Path, tmp_path: Path
         while "frame 25/" not in seen:  # progress: it is encoding
             assert time.monotonic() < deadline and proc.poll() is None, seen
             seen += os.read(proc.stderr.fileno(), 256).decode()
+        # frozen while it is looked at and signalled: a busy test machine cannot let the clip
+        # run to its end before the Ctrl-C arrives
+        proc.send_signal(signal.SIGSTOP)
         partial = list(tmp_path.iterdir())
         assert [p.name for p in partial] == [".c.partial.mp4"]  # written under a temporary name
         proc.send_signal(signal.SIGINT)
+        proc.send_signal(signal.SIGCONT)
         assert proc.wait(60) == 130
     assert list(tmp_path.iterdir()) == []
 
