@@ -97,12 +97,20 @@ def test_clip_refuses_a_bad_range_and_writes_nothing(
 
 def test_a_ctrl_c_while_clipping_leaves_no_file(visual_dir: Path, tmp_path: Path) -> None:
     out = tmp_path / "c.mp4"
-    with subprocess.Popen(
-        [*VIZLOC, "clip", str(visual_dir), "--fps", "30", "-o", str(out)],
-        stderr=subprocess.PIPE,
-        stdout=subprocess.DEVNULL,
-        text=True,
-    ) as proc:
+    # A child inherits an ignored SIGINT (an earlier test's library may have set it so in this
+    # process): Python then never turns Ctrl-C into KeyboardInterrupt. The CLI is started
+    # with the default disposition, as from a shell.
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        proc = subprocess.Popen(
+            [*VIZLOC, "clip", str(visual_dir), "--fps", "30", "-o", str(out)],
+            stderr=subprocess.PIPE,
+            stdout=subprocess.DEVNULL,
+            text=True,
+        )
+    finally:
+        signal.signal(signal.SIGINT, before)
+    with proc:
         assert proc.stderr is not None
         seen = ""
         deadline = time.monotonic() + 120
