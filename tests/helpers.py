@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import io
 import mimetypes
+import signal
 import struct
+import subprocess
 import time
 import zipfile
 import zlib
@@ -161,3 +163,12 @@ def zipped(members: dict[str, bytes], method: int = zipfile.ZIP_DEFLATED) -> byt
         for name, data in members.items():
             zf.writestr(name, data)
     return buf.getvalue()
+
+
+def interruptible_popen(args: list[str], **kw: Any) -> subprocess.Popen[Any]:
+    """``subprocess.Popen`` of a child that takes Ctrl-C as from a terminal: SIGINT is reset to
+    its default disposition in the child. A test run started in the background (CI) has SIGINT
+    ignored, which children inherit, and Python then never raises KeyboardInterrupt."""
+    return subprocess.Popen(
+        args, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL), **kw
+    )

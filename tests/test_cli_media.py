@@ -21,6 +21,7 @@ from typing import Any
 import av
 import pytest
 from bundle_check import check_manifest, scrub_offline, sha256
+from helpers import interruptible_popen
 
 from vizloc.io.datasets import datasets_root
 from vizloc.route.engine import LocalizeConfig
@@ -97,19 +98,12 @@ def test_clip_refuses_a_bad_range_and_writes_nothing(
 
 def test_a_ctrl_c_while_clipping_leaves_no_file(visual_dir: Path, tmp_path: Path) -> None:
     out = tmp_path / "c.mp4"
-    # A child inherits an ignored SIGINT (an earlier test's library may have set it so in this
-    # process): Python then never turns Ctrl-C into KeyboardInterrupt. The CLI is started
-    # with the default disposition, as from a shell.
-    before = signal.signal(signal.SIGINT, signal.default_int_handler)
-    try:
-        proc = subprocess.Popen(
-            [*VIZLOC, "clip", str(visual_dir), "--fps", "30", "-o", str(out)],
-            stderr=subprocess.PIPE,
-            stdout=subprocess.DEVNULL,
-            text=True,
-        )
-    finally:
-        signal.signal(signal.SIGINT, before)
+    proc = interruptible_popen(
+        [*VIZLOC, "clip", str(visual_dir), "--fps", "30", "-o", str(out)],
+        stderr=subprocess.PIPE,
+        stdout=subprocess.DEVNULL,
+        text=True,
+    )
     with proc:
         assert proc.stderr is not None
         seen = ""

@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 import pytest
+from helpers import interruptible_popen
 
 from vizloc.route.keyframes import MapBuildConfig, build_map
 from vizloc.route.run import STATE_TYPES
@@ -74,13 +75,10 @@ def _localize_args(drive: dict[str, Path], out: Path) -> list[str | Path]:
 def _stopped_at(drive: dict[str, Path], out: Path, at_least: int) -> subprocess.Popen[bytes]:
     """A ``vizloc localize -o out`` process held with SIGSTOP once its checkpoint is at step
     ``at_least`` or later (the caller continues or kills it)."""
-    proc = subprocess.Popen(
+    proc = interruptible_popen(
         [sys.executable, "-m", "vizloc.cli.main", *map(str, _localize_args(drive, out))],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
-        # a test run started in the background (CI) has SIGINT ignored, which its children
-        # inherit; Ctrl-C must reach this one as it reaches a run in a terminal
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     store = partial_dir(out) / "store"
     deadline = time.monotonic() + 120
