@@ -13,10 +13,12 @@ free port of 127.0.0.1, viser off, checkpoints every 10 steps, a temp data folde
   undecodable frame, a video cut in half, random bytes named ``.mp4``), which must be 422;
 * map builds, and an upload + build + delete of the same source at once (the delete races
   the build); deletes of random sources (in use: 409);
-* runs (random particles, seed, delay, started paused or not), pause / step / resume /
-  cancel of random runs, resume of interrupted ones, reads of random steps and series;
-* at random moments ``kill -9`` of the server (then a restart on the same data folder) or of
-  a computing run's worker process (the run becomes ``interrupted``).
+* runs of both kinds: visual runs over the drive and PF-SLAM runs over a simulated laser log
+  (random particles, seed, delay, started paused or not), pause / step / resume / cancel of
+  random runs, resume of interrupted ones, reads of random steps and series;
+* at random moments ``kill -9`` of the server (then a restart on the same data folder), of a
+  computing run's worker process (the run becomes ``interrupted``), or of the server in the
+  middle of a slow upload (the half-received file must not be catalogued).
 
 Then every interrupted or paused run is resumed until all are finished, the server is
 stopped and the data folder checked (:func:`app.testing.catalogue_problems`: nothing
@@ -36,10 +38,11 @@ import random
 import signal
 import sys
 import tempfile
+import threading
 import time
 import zipfile
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -50,11 +53,15 @@ from readme_table import emit
 
 from app.testing import ServerProcess, catalogue_problems, worker_children
 from vizloc.run.store import DATA_NAME, RunStore
+from vizloc.slam.room import box_room, loop_poses, simulate, write_carmen
 from vizloc.synth.drive import SynthConfig, generate_drive
 
 ACTIVE = ("queued", "running", "paused")
 FINAL = ("done", "failed", "interrupted", "corrupt")
 SETTLE_TIMEOUT_S = 600.0
+LOG_NAME = "room-corrected.log.gz"  # a simulated laser log, exact odometry: runs add noise
+SLAM_PARAMS = {"grid": {"initial_size_m": 12.0, "free_ray_max_m": 12.0}}
+KILLED_UPLOAD = "killed-midway.mp4"
 
 
 class Chaos:
@@ -66,7 +73,7 @@ class Chaos:
         self.corrupt = corrupt
         self.rng = random.Random(seed)
         self.api = httpx.Client(base_url=srv.url, timeout=60)
-        self.base: dict[str, str] = {}  # map_source, query, map: kept for the runs
+        self.base: dict[str, str] = {}  # map_source, query, map, log: kept for the runs
         self.extra_sources: list[str] = []
         self.maps: list[str] = []
         self.runs: dict[str, dict[str, Any]] = {}  # id -> the request body
@@ -103,16 +110,13 @@ class Chaos:
         r = self.call("upload", "POST", "/api/sources", (201,), files=self._files(name))
         return r.json()["id"] if r is not None and r.status_code == 201 else None
 
+    def upload_raw(self, op: str, name: str, data: bytes, ok: tuple[int, ...]) -> Any:
+        """A raw upload (the body is the file) named ``name``."""
+        return self.call(op, "POST", "/api/sources", ok, params={"filename": name}, content=data)
+
     def upload_corrupt(self) -> None:
         name = self.rng.choice(sorted(self.corrupt))
-        r = self.call(
-            "upload corrupt",
-            "POST",
-            "/api/sources",
-            (422,),
-            params={"filename": name},
-            content=self.corrupt[name],
-        )
+        r = self.upload_raw("upload corrupt", name, self.corrupt[name], (422,))
         if r is not None and r.status_code == 422:
             self.corrupt_refused += 1
 
@@ -150,17 +154,36 @@ class Chaos:
         listed = self.call("read", "GET", "/api/runs", (200,))
         if listed is None or sum(x["status"] in ACTIVE for x in listed.json()) >= 4:
             return
-        maps = self.done_maps()
-        body = {
-            "map_id": self.rng.choice(maps) if maps else self.base["map"],
-            "query_id": self.base["query"],
-            "truth": "track",
-            "particles": self.rng.choice([300, 1000, 2000]),
+        control = {
             "seed": self.rng.randrange(2**31),
             "delay_s": self.rng.choice([0.0, 0.02, 0.05]),
             "start_paused": self.rng.random() < 0.2,
         }
-        r = self.call("start run", "POST", "/api/runs", (202, 404, 409), json=body)
+        if self.rng.random() < 0.35:
+            body = {
+                "kind": "slam",
+                "source_id": self.base["log"],
+                "n_particles": self.rng.choice([6, 12, 20]),
+                "odometry_noise": {"sigma_xy_m": 0.02, "sigma_yaw_rad": 0.01},
+                "params": SLAM_PARAMS,
+                **control,
+            }
+        else:
+            maps = self.done_maps()
+            body = {
+                "map_id": self.rng.choice(maps) if maps else self.base["map"],
+                "query_id": self.base["query"],
+                "truth": "track",
+                "n_particles": self.rng.choice([300, 1000, 2000]),
+                **control,
+            }
+        r = self.call(
+            f"start {body.get('kind', 'visual')} run",
+            "POST",
+            "/api/runs",
+            (202, 404, 409),
+            json=body,
+        )
         if r is not None and r.status_code == 202:
             self.runs[r.json()["id"]] = body
 
@@ -197,6 +220,35 @@ class Chaos:
         self.restarts += 1
         self.api.close()
         self.api = httpx.Client(base_url=self.srv.url, timeout=60)
+
+    def kill_mid_upload(self) -> None:
+        """``kill -9`` of the server while a slow upload is half received; after the restart
+        the file must not be catalogued (checked at the end with the other corrupt names)."""
+        video = (self.drive / "map.mp4").read_bytes()
+        sent = threading.Event()
+
+        def body() -> Iterator[bytes]:
+            for i in range(0, len(video), 8192):
+                yield video[i : i + 8192]
+                if i >= len(video) // 3:
+                    sent.set()
+                    time.sleep(0.05)
+
+        def upload() -> None:
+            try:  # the server dies under it: a transport error is the expected end
+                with httpx.Client(base_url=self.srv.url, timeout=30) as api:
+                    api.post("/api/sources", params={"filename": KILLED_UPLOAD}, content=body())
+            except httpx.TransportError:
+                pass
+
+        self.ops["upload killed midway"] += 1
+        sender = threading.Thread(target=upload)
+        sender.start()
+        sent.wait(10)
+        self.srv.kill9()
+        self.kills["server mid-upload"] += 1
+        sender.join()
+        self.restart()
 
     def kill_worker(self) -> bool:
         children = worker_children(self.srv.pid)
@@ -253,7 +305,12 @@ def verify(chaos: Chaos, data: Path) -> dict[str, Any]:
     problems = catalogue_problems(data)
     rows = {r["id"]: r for r in chaos.api.get("/api/runs").json()}
     finished = [rid for rid in chaos.runs if rows.get(rid, {}).get("status") == "done"]
-    lost = [rid for rid in chaos.runs if rows.get(rid, {}).get("status") != "done"]
+    lost = [
+        f"{rid} ({chaos.runs[rid].get('kind', 'visual')}): "
+        + (f"{rows[rid]['status']}, {rows[rid]['error']}" if rid in rows else "not catalogued")
+        for rid in chaos.runs
+        if rows.get(rid, {}).get("status") != "done"
+    ]
     for rid in finished:
         try:
             with RunStore.open(data / "runs" / rid / "store") as st:
@@ -262,6 +319,8 @@ def verify(chaos: Chaos, data: Path) -> dict[str, Any]:
             problems.append(f"run {rid}: {exc}")
     names = {s["name"] for s in chaos.api.get("/api/sources").json()}
     problems += [f"corrupt upload {n} catalogued" for n in chaos.corrupt if n in names]
+    if KILLED_UPLOAD in names:
+        problems.append(f"the upload killed midway ({KILLED_UPLOAD}) was catalogued")
     differ = []
     for rid in finished:
         body = {k: v for k, v in chaos.runs[rid].items() if k not in ("delay_s", "start_paused")}
@@ -272,7 +331,7 @@ def verify(chaos: Chaos, data: Path) -> dict[str, Any]:
         if got["status"] != "done":
             differ.append(f"{rid}: the recompute {ref} is {got['status']}")
             continue
-        for name in (f"store/{DATA_NAME}", "trajectory.tum"):
+        for name in (f"store/{DATA_NAME}", "trajectory.tum"):  # both kinds write both
             a = (data / "runs" / rid / name).read_bytes()
             b = (data / "runs" / ref / name).read_bytes()
             if a != b:
@@ -295,6 +354,7 @@ def table(
     codes = ", ".join(f"{k}: {v}" for k, v in sorted(chaos.statuses.items()))
     five = sum(v for k, v in chaos.statuses.items() if k >= 500)
     bad = len(result["lost"]) + len(result["differ"])
+    kinds = Counter(body.get("kind", "visual") for body in chaos.runs.values())
     return [
         f"Produced by `python bench/chaos.py --seconds {seconds:g} --kills {kills} --readme FILE` "
         f"(one client; {chaos_s:.0f} s of chaos; load average {load} at the start).",
@@ -305,11 +365,12 @@ def table(
         f"| answers by status ({codes}) | {sum(chaos.statuses.values())} |",
         f"| kill -9 of the server | {chaos.kills['server']} |",
         f"| kill -9 of a run's worker process | {chaos.kills['run worker']} |",
+        f"| kill -9 of the server in the middle of an upload | {chaos.kills['server mid-upload']} |",
         f"| restarts of the server | {chaos.restarts} |",
         f"| 5xx answers | {five} |",
         f"| transport errors and unexpected answers | {len(chaos.errors) - five} |",
         f"| corrupt uploads refused (422) / tried | {chaos.corrupt_refused} / {chaos.ops['upload corrupt']} |",
-        f"| runs started | {len(chaos.runs)} |",
+        f"| runs started (visual / PF-SLAM) | {len(chaos.runs)} ({kinds['visual']} / {kinds['slam']}) |",
         f"| of them interrupted at least once (kill or cancel), resumed to the end | {result['resumed']} |",
         f"| runs finished, byte-identical to an uninterrupted recompute (`steps.dat`, `trajectory.tum`) | {len(result['finished']) - len(result['differ'])} / {len(result['finished'])} |",
         f"| lost or corrupt results | {bad} |",
@@ -334,6 +395,8 @@ def main() -> int:
         generate_drive(
             work / "drive", SynthConfig(duration_s=20, fps=8, width_px=128, height_px=96)
         )
+        poses = loop_poses(120)
+        write_carmen(work / LOG_NAME, poses, simulate(poses, box_room(), n_beams=180))
         env = {"VIZLOC_CHECKPOINT_EVERY": "10", "VIZLOC_CHECKPOINT_MIN_S": "0"}
         srv = ServerProcess(work / "data", env).start()
         chaos = Chaos(srv, work / "drive", corrupt_media(work / "drive"), args.seed)
@@ -358,11 +421,12 @@ def _run(chaos: Chaos, args: argparse.Namespace, load: str, work: Path) -> int:
     sid = chaos.upload_good("map.mp4")
     qid = chaos.upload_good("query.mp4")
     assert sid is not None and qid is not None, chaos.errors
+    log = chaos.upload_raw("upload", LOG_NAME, (work / LOG_NAME).read_bytes(), (201,))
     mid = chaos.build(sid)
-    assert mid is not None
+    assert mid is not None and log is not None and log.status_code == 201, chaos.errors
     while chaos.api.get(f"/api/maps/{mid}").json()["status"] != "done":
         time.sleep(0.2)
-    chaos.base = {"map_source": sid, "query": qid, "map": mid}
+    chaos.base = {"map_source": sid, "query": qid, "map": mid, "log": log.json()["id"]}
     ops: list[tuple[int, Callable[[], Any]]] = [
         (4, lambda: chaos.extra_sources.append(s) if (s := chaos.upload_good()) else None),
         (4, chaos.upload_corrupt),
@@ -384,7 +448,9 @@ def _run(chaos: Chaos, args: argparse.Namespace, load: str, work: Path) -> int:
             break
         if time.monotonic() >= next_kill:
             _note_interrupted(chaos)
-            if chaos.rng.random() < 0.5 or not chaos.kill_worker():
+            if (roll := chaos.rng.random()) < 0.15:
+                chaos.kill_mid_upload()
+            elif roll < 0.55 or not chaos.kill_worker():
                 chaos.kill_server()
             next_kill = time.monotonic() + chaos.rng.uniform(0.3, 1.7) * gap
             _note_interrupted(chaos)

@@ -18,7 +18,7 @@ from vizloc.route.engine import LocalizeConfig, initial_checkpoint, make_context
 from vizloc.route.keyframes import MapBuildConfig, build_map, load_map
 from vizloc.route.run import run_inputs
 from vizloc.route.worker import records_here, records_in_child
-from vizloc.run.child_iter import iterate_in_child
+from vizloc.run.child_iter import WorkerKilled, iterate_in_child
 
 
 @pytest.fixture(scope="module")
@@ -127,3 +127,28 @@ def test_the_run_worker_child_does_not_import_the_report_stack():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == ""
+
+
+def test_a_child_killed_before_it_reads_its_task_is_a_worker_killed() -> None:
+    # kill -9 of a run's child right after it started (the chaos bench's race): the parent's
+    # write of the task meets a closed pipe. That is an interruption, like a kill later on (a
+    # resumable run), not an OSError that fails the run.
+    before = set(_children_of(os.getpid()))
+    task = bytes(64 << 20)  # more than the pipe holds: the write waits for the child to read
+    killed = threading.Event()
+
+    def kill_the_child() -> None:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            for pid in set(_children_of(os.getpid())) - before:
+                os.kill(pid, signal.SIGKILL)
+                killed.set()
+                return
+            time.sleep(0.001)
+
+    killer = threading.Thread(target=kill_the_child)
+    killer.start()
+    with pytest.raises(WorkerKilled, match="signal 9"):
+        list(iterate_in_child("builtins:len", task))
+    killer.join()
+    assert killed.is_set()

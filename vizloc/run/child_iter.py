@@ -17,6 +17,7 @@ early kills the child. Items and arguments must be picklable.
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import json
 import os
@@ -54,15 +55,18 @@ def iterate_in_child(target: str, *args: Any) -> Generator[Any, None, None]:
         assert proc.stdin is not None and proc.stdout is not None
         try:
             _widen_pipe(proc.stdout)
-            proc.stdin.write(pickle.dumps((target, args), protocol=pickle.HIGHEST_PROTOCOL))
-            proc.stdin.close()
+            try:
+                proc.stdin.write(pickle.dumps((target, args), protocol=pickle.HIGHEST_PROTOCOL))
+                proc.stdin.close()
+            except BrokenPipeError:  # the child died before it had read its task
+                raise _died(proc, err) from None
             yield from _read_items(proc.stdout, proc, err)
         finally:
             if proc.poll() is None:
                 proc.kill()
             proc.wait()
             proc.stdout.close()
-            if not proc.stdin.closed:
+            with contextlib.suppress(BrokenPipeError):  # unflushed bytes for a dead child
                 proc.stdin.close()
 
 
