@@ -157,8 +157,8 @@ def patch_normalise(image: np.ndarray, patch_px: int) -> np.ndarray:
     # Block sums by reduceat: (..., nr, nc) tile sums of x and x², and the tile pixel counts.
     s1 = np.add.reduceat(np.add.reduceat(x, rows, axis=-2), cols, axis=-1)
     s2 = np.add.reduceat(np.add.reduceat(x * x, rows, axis=-2), cols, axis=-1)
-    rh = np.diff(np.append(rows, height))
-    cw = np.diff(np.append(cols, width))
+    rh = np.diff(np.append(rows, height)).astype(np.intp)
+    cw = np.diff(np.append(cols, width)).astype(np.intp)
     count = np.outer(rh, cw).astype(np.float64)
     mean = s1 / count
     var = np.maximum(s2 / count - mean * mean, 0.0)
