@@ -41,10 +41,13 @@ def log_normalize(log_w: np.ndarray) -> np.ndarray:
     ``(N,)`` float64. When no weight is finite (every likelihood ``-inf``), uniform ``-log N``.
     """
     lw = np.asarray(log_w, dtype=np.float64)
-    lw = np.where(np.isnan(lw), -np.inf, lw)
     n = lw.shape[0]
     if n == 0:
-        return lw
+        return lw.copy()
+    m = float(np.max(lw))
+    if np.isfinite(m):  # no NaN (the max would be NaN) and no +inf: logsumexp's sum, inlined
+        return lw - (m + float(np.log(np.sum(np.exp(lw - m)))))
+    lw = np.where(np.isnan(lw), -np.inf, lw)
     # +inf weights: those particles share all the mass.
     pos_inf = np.isposinf(lw)
     if pos_inf.any():

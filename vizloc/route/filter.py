@@ -206,8 +206,10 @@ def keyframes_to_score(
     if window.size + cfg.subset_random >= m // 2:
         return None, None
     random_part = rng.choice(m, size=cfg.subset_random, replace=False)
-    subset = np.union1d(window, random_part)
-    return subset, random_part
+    chosen = np.zeros(m, dtype=bool)  # the sorted union of both, as np.union1d gives it
+    chosen[window] = True
+    chosen[random_part] = True
+    return np.flatnonzero(chosen), random_part
 
 
 def _top_matches(z_clean: np.ndarray, n: int) -> np.ndarray:
@@ -246,7 +248,7 @@ def _speed_candidates(
     pred = s_now[None, :, None, None] - v[..., None] * dt[None, None, None, :]
     near = np.abs(pred[..., None] - s_past[None, None, None, :, :])  # (H, k, k, G, k)
     radius = cfg.agree_radius_kf * model.keyframe_spacing_m
-    hit = np.nanmin(np.where(np.isnan(near), np.inf, near), axis=-1) <= radius  # (H, k, k, G)
+    hit = np.any(near <= radius, axis=-1)  # (H, k, k, G); NaN (no match) is never near
     own = np.eye(dt.size, dtype=bool)[:, None, None, :]  # the pair's own frame confirms nothing
     confirmed = np.any(hit & ~own, axis=-1)
     ok = confirmed & np.isfinite(v) & (np.abs(v) <= cfg.speed_max_rel * model.nominal_speed_mps)
@@ -453,19 +455,22 @@ def _estimate(
     width = (hi_m + 1e-9 - lo_m) / n_bins
     bins = np.clip(((s - lo_m) / width).astype(np.int64), 0, n_bins - 1)
     hist = np.bincount(bins, weights=w, minlength=n_bins)
-    edges = lo_m + width * np.arange(n_bins + 1)
     # Heaviest pair of adjacent bins (a window of 2 radii), then refine with the weighted mean.
     pair = hist[:-1] + hist[1:] if n_bins > 1 else hist
     b = int(np.argmax(pair))
-    lo, hi = edges[b], edges[min(b + 2, n_bins)]
+    lo, hi = lo_m + width * b, lo_m + width * min(b + 2, n_bins)  # bin edges b and b + 2
     inside = (s >= lo) & (s <= hi)
-    centre = float(np.sum(w[inside] * s[inside]) / max(np.sum(w[inside]), 1e-300))
+    w_in = w[inside]
+    centre = float(np.sum(w_in * s[inside]) / max(np.sum(w_in), 1e-300))
     near = np.abs(s - centre) <= radius
-    if np.sum(w[near]) > 0:
-        centre = float(np.sum(w[near] * s[near]) / np.sum(w[near]))
+    w_near = w[near]
+    w_near_sum = np.sum(w_near)
+    if w_near_sum > 0:
+        centre = float(np.sum(w_near * s[near]) / w_near_sum)
     near = np.abs(s - centre) <= radius
-    mass = float(np.sum(w[near]))
-    speed = float(np.sum(w[near] * particles[near, 1]) / mass) if mass > 0 else 0.0
+    w_near = w[near]
+    mass = float(np.sum(w_near))
+    speed = float(np.sum(w_near * particles[near, 1]) / mass) if mass > 0 else 0.0
     hood = np.abs(s - centre) <= 5 * radius
     wh = w[hood]
     spread = float(np.sqrt(np.sum(wh * (s[hood] - centre) ** 2) / max(np.sum(wh), 1e-300)))

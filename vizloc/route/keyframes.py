@@ -130,6 +130,10 @@ class KeyframeMap:
     frames_s_m: np.ndarray
     frames_xy_m: np.ndarray
     _descriptors: dict[str, np.ndarray] = field(default_factory=dict)
+    # (yaw_rad, cos, sin) of the last heading_at: a step asks for one heading per frame
+    _yaw_cos_sin: tuple[np.ndarray, np.ndarray, np.ndarray] | None = field(
+        default=None, repr=False, compare=False
+    )
 
     @property
     def size(self) -> int:
@@ -176,8 +180,12 @@ class KeyframeMap:
     def heading_at(self, s_m: np.ndarray) -> np.ndarray:
         """``(N,)`` route heading (yaw, rad) at arc lengths ``s_m``."""
         s = np.asarray(s_m, dtype=np.float64)
-        c = np.interp(s, self.s_m, np.cos(self.yaw_rad))
-        n = np.interp(s, self.s_m, np.sin(self.yaw_rad))
+        cached = self._yaw_cos_sin
+        if cached is None or cached[0] is not self.yaw_rad:
+            cached = (self.yaw_rad, np.cos(self.yaw_rad), np.sin(self.yaw_rad))
+            self._yaw_cos_sin = cached
+        c = np.interp(s, self.s_m, cached[1])
+        n = np.interp(s, self.s_m, cached[2])
         return np.arctan2(n, c)
 
     def frame_at(self, s_m: np.ndarray) -> np.ndarray:

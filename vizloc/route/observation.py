@@ -37,19 +37,31 @@ def keyframe_normalise(
 def standard_scores(scores: np.ndarray, background: np.ndarray) -> np.ndarray:
     """``(S,)`` z-scores of K against the background sample (median / 1.4826·MAD)."""
     bg = np.asarray(background, dtype=np.float64)
-    bg = bg[np.isfinite(bg)]
+    if not np.isfinite(bg).all():
+        bg = bg[np.isfinite(bg)]
     if bg.size == 0:
         return np.full(np.shape(scores), np.nan)
-    med = float(np.median(bg))
-    mad = float(np.median(np.abs(bg - med))) * 1.4826
+    med = _median(bg)
+    mad = _median(np.abs(bg - med)) * 1.4826
     if not mad > 1e-12:
         mad = float(np.std(bg)) or 1.0
     return (np.asarray(scores, dtype=np.float64) - med) / mad
 
 
+def _median(x: np.ndarray) -> float:
+    """``np.median`` of a non-empty finite 1-D array (the same value, without its overhead)."""
+    half = x.size // 2
+    if x.size % 2:
+        return float(np.partition(x, half)[half])
+    part = np.partition(x, (half - 1, half))
+    return float((part[half - 1] + part[half]) / 2.0)
+
+
 def clean_z(z_full: np.ndarray) -> np.ndarray | None:
     """z with non-finite entries set to the frame's worst finite z; None if none is finite."""
     finite = np.isfinite(z_full)
+    if finite.all():
+        return np.array(z_full, copy=True)
     if not finite.any():
         return None
     return np.where(finite, z_full, np.min(z_full[finite]))

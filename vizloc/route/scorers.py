@@ -223,12 +223,15 @@ def _shift_windows(desc: np.ndarray, shift_x: int, shift_y: int) -> np.ndarray:
 
 
 def _unit_zero_mean(x: np.ndarray) -> np.ndarray:
-    """Each row of ``x (S, n)`` to zero mean and unit L2 norm; flat rows to 0 (float64)."""
-    x = x.astype(np.float64)
-    x = x - x.mean(axis=1, keepdims=True)
+    """Each row of ``x (S, n)`` (or ``(S, …)``, rows flattened) to zero mean and unit L2 norm;
+    flat rows to 0 (a new float64 array)."""
+    x = x.astype(np.float64).reshape(x.shape[0], -1)  # one copy, also from a strided view
+    x -= x.mean(axis=1, keepdims=True)
     norm = np.sqrt(np.sum(x * x, axis=1, keepdims=True))
-    flat = norm < 1e-9
-    return np.where(flat, 0.0, x / np.where(flat, 1.0, norm))
+    flat = norm[:, 0] < 1e-9
+    x /= np.where(flat[:, None], 1.0, norm)
+    x[flat] = 0.0
+    return x
 
 
 class EdgeNccScorer:
@@ -291,12 +294,14 @@ class EdgeNccScorer:
         sy, sx = c.shift_y_px, c.shift_x_px
         windows = _shift_windows(q, sx, sy)
         n_shift = windows.shape[0]
-        unit = _unit_zero_mean(windows.reshape(n_shift, -1))
+        unit = _unit_zero_mean(windows)
         # Zero-padding the windows to full size lets the (unnormalised) reference rows enter
         # the product as they are; their central windows are zero-mean, unit-norm already.
         padded = np.zeros((n_shift, height, width), np.float32)
         padded[:, sy : height - sy, sx : width - sx] = unit.reshape(windows.shape)
-        q_mat = np.ascontiguousarray(padded.reshape(n_shift, -1).T)  # (h·w, S)
+        # (h·w, S), a transposed view: BLAS takes it as it is (a contiguous copy gives the
+        # same products and costs a quarter of the scoring)
+        q_mat = padded.reshape(n_shift, -1).T
         out = np.empty((r.shape[0] if idx is None else idx.size, n_shift), np.float32)
         pos = 0
         for block in ref_chunks(r, idx, c.chunk_refs):
