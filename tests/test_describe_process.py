@@ -11,9 +11,10 @@ from vizloc.errors import ConfigError, InputError
 from vizloc.io.sources import open_source
 from vizloc.io.videoio import encode_image_folder
 from vizloc.route import engine
-from vizloc.route.describe import NO_PIXELS, described_frames
+from vizloc.route.describe import NO_PIXELS, described_frames, scoring_query
 from vizloc.route.engine import IndexTruth, LocalizeConfig, described_query, localize, make_context
 from vizloc.route.keyframes import MapBuildConfig, build_map
+from vizloc.route.scorers_robust import PreparedQuery
 from vizloc.route.scoring import make_scorer
 
 
@@ -39,6 +40,23 @@ def test_child_descriptors_equal_the_parents(drive, scorer):
         assert frame.t_s == ref.t_s
         assert frame.image is NO_PIXELS
         np.testing.assert_array_equal(desc, sc.describe(ref.image))
+
+
+def test_the_childs_scoring_queries_equal_the_parents(drive):
+    _, video = drive
+    sc = make_scorer("combined")
+    got = list(described_frames(video, sc, stop=6, prepare=True))
+    with open_source(video) as src:
+        want = [scoring_query(sc, sc.describe(f.image)) for f in src.frames(stop=6)]
+    assert len(got) == len(want) == 6
+    for (_, prepared), ref in zip(got, want, strict=True):
+        assert isinstance(prepared, PreparedQuery)
+        for name in ("descriptor", "hog", "lcn"):
+            np.testing.assert_array_equal(getattr(prepared, name), getattr(ref, name))
+    # a scorer without a query side of its own gets its descriptor
+    sad = make_scorer("patch-sad")
+    desc = sad.describe(np.zeros((64, 96, 3), np.uint8))
+    assert scoring_query(sad, desc) is desc
 
 
 def test_a_run_through_the_child_process_equals_the_threaded_run(drive):

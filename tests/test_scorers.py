@@ -125,6 +125,35 @@ def test_scoring_an_index_subset_equals_full_scoring_at_those_indices(name: str)
     assert scorer.score(query, refs, np.array([], int)).shape == (0,)
 
 
+def test_a_prepared_combined_query_scores_exactly_like_its_descriptor() -> None:
+    scorer = make_scorer("combined")
+    refs = _refs(scorer, 20, (256, 128))
+    for seed in (105, 106):
+        query = scorer.describe(_canvas(seed, 128, 256)[:, ::-1])
+        prepared = scorer.prepare(query)  # type: ignore[attr-defined]
+        assert np.array_equal(prepared.descriptor, query)
+        for index in (None, np.array([5, 0, 19, 5, 12]), np.array([], int)):
+            want = scorer.score(query, refs, index)
+            assert np.array_equal(scorer.score(prepared, refs, index), want)
+    # a query matrix of another shape is refused, naming the query
+    hog, lcn = scorer._hog_lcn  # type: ignore[attr-defined]
+    with pytest.raises(ConfigError, match="query"):
+        lcn.score_matrix(prepared.lcn[:-1], np.zeros((3, *lcn.shape_hw), np.float32))
+    with pytest.raises(ConfigError, match="query"):
+        hog.score_matrix(prepared.hog[:, :-1], np.zeros((3, *hog.shape_hw), np.float32))
+
+
+def test_edge_ncc_scores_from_its_query_matrix_like_from_the_descriptor() -> None:
+    scorer = EdgeNccScorer()
+    refs = _refs(scorer, 12, (256, 128))
+    query = scorer.describe(_canvas(107, 128, 256))
+    q_rows = scorer.query_matrix(query)
+    sy, sx = scorer.cfg.shift_y_px, scorer.cfg.shift_x_px
+    assert q_rows.shape == ((2 * sy + 1) * (2 * sx + 1), query.size)
+    assert np.allclose(np.linalg.norm(q_rows, axis=1), 1.0, atol=1e-5)
+    assert np.array_equal(scorer.score_matrix(q_rows, refs), scorer.score(query, refs))
+
+
 @pytest.mark.parametrize(
     ("small", "large"),
     [

@@ -34,11 +34,13 @@ def described_frames(
     start: int = 0,
     stop: int | None = None,
     stride: int = 1,
-) -> Generator[tuple[Frame, np.ndarray], None, None]:
+    prepare: bool = False,
+) -> Generator[tuple[Frame, Any], None, None]:
     """``(frame, scorer.describe(frame.image))`` for each frame, computed in a child process.
 
     The yielded frames carry :data:`NO_PIXELS` instead of their image. The descriptors are
-    the ones the parent would compute (same code, same libraries).
+    the ones the parent would compute (same code, same libraries). ``prepare``: yield
+    :func:`scoring_query` instead (the query side of the scoring done in the child too).
     """
     # The scorer's name and config, not the scorer: it caches arrays of the map it scored.
     items = iterate_in_child(
@@ -50,6 +52,7 @@ def described_frames(
         int(stride),
         scorer.name,
         scorer.cfg,
+        prepare,
     )
     try:
         for index, t_s, desc in items:
@@ -66,10 +69,24 @@ def describe_source(
     stride: int,
     scorer_name: str,
     scorer_cfg: Any,
-) -> Iterator[tuple[int, float, np.ndarray]]:
-    """``(index, t_s, descriptor)`` of each frame (what the child computes)."""
+    prepare: bool = False,
+) -> Iterator[tuple[int, float, Any]]:
+    """``(index, t_s, descriptor or scoring query)`` of each frame (what the child computes)."""
     scorer = make_scorer(scorer_name, scorer_cfg)
     with open_source(path, fps=fps) as src:
         for frame in src.frames(start=start, stop=stop, stride=stride):
             desc = np.ascontiguousarray(scorer.describe(frame.image), np.float32)
-            yield int(frame.index), float(frame.t_s), desc
+            yield (
+                int(frame.index),
+                float(frame.t_s),
+                scoring_query(scorer, desc) if prepare else desc,
+            )
+
+
+def scoring_query(scorer: Scorer, descriptor: np.ndarray) -> Any:
+    """What ``scorer.score`` takes for a frame's descriptor: the descriptor itself, or, for a
+    scorer with a ``prepare`` method (``combined``), the descriptor with the query side of the
+    scoring done (the same K; done where the frame is described, so the filter's process
+    does not: a quarter of the ``combined`` scoring)."""
+    prepare = getattr(scorer, "prepare", None)
+    return descriptor if prepare is None else prepare(descriptor)

@@ -27,7 +27,7 @@ from vizloc.io.sources import Frame, FrameSource, open_source
 from vizloc.io.trackio import read_track
 from vizloc.route import filter as rf
 from vizloc.route import truthfiles
-from vizloc.route.describe import described_frames
+from vizloc.route.describe import described_frames, scoring_query
 from vizloc.route.keyframes import KeyframeMap
 from vizloc.route.scorers import Scorer
 from vizloc.route.scoring import SCORER_NAMES, make_scorer
@@ -270,13 +270,14 @@ def score_frame(
     image: np.ndarray,
     state: rf.FilterState,
     rng: np.random.Generator,
-    query: np.ndarray | None = None,
+    query: Any = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, rf.FilterState]:
     """K(t) of a frame: ``(scored_idx (S,), scores (S,), z_full (M,), state)``.
 
     ``z_full`` holds the standard scores of the key-frame-normalised K (0 where not scored);
     the returned state carries the updated per-key-frame means. ``query`` is the frame's
-    descriptor when it was already computed (``ctx.scorer.describe``).
+    descriptor when it was already computed (``ctx.scorer.describe``, or its
+    :func:`~vizloc.route.describe.scoring_query`).
     """
     if query is None:
         query = ctx.scorer.describe(image)
@@ -308,11 +309,12 @@ def localize_step(
     step_index: int,
     ctx: LocalizeContext,
     rng: np.random.Generator,
-    query: np.ndarray | None = None,
+    query: Any = None,
 ) -> tuple[rf.FilterState, Step]:
     """One filter step on one query frame: predict, score, update. Pure but for ``rng``.
 
-    ``query``: the frame's descriptor, if computed ahead (the result is the same).
+    ``query``: the frame's descriptor (or its scoring query), if computed ahead (the result
+    is the same).
     """
     fcfg = ctx.cfg.filter
     dt = 0.0 if state.t_s is None else frame.t_s - state.t_s
@@ -431,8 +433,9 @@ def localize_steps(
 
 def described_query(
     ctx: LocalizeContext, src: FrameSource, first: int
-) -> Generator[tuple[Frame, np.ndarray], None, None]:
-    """``(frame, descriptor)`` of the query frames from ``first`` on, decoded ahead of the filter.
+) -> Generator[tuple[Frame, Any], None, None]:
+    """``(frame, query)`` of the query frames from ``first`` on, decoded ahead of the filter;
+    ``query`` is the frame's :func:`~vizloc.route.describe.scoring_query`.
 
     On a thread (:func:`vizloc.io.prefetch.prefetch`), or in a child process
     (:func:`vizloc.route.describe.described_frames`, frames without pixels) as the
@@ -447,10 +450,16 @@ def described_query(
     )
     if use_process:
         return described_frames(
-            src.meta.path, ctx.scorer, fps=c.fps, start=first, stop=c.stop, stride=c.stride
+            src.meta.path,
+            ctx.scorer,
+            fps=c.fps,
+            start=first,
+            stop=c.stop,
+            stride=c.stride,
+            prepare=True,
         )
     frames = src.frames(start=first, stop=c.stop, stride=c.stride)
-    return prefetch((f, ctx.scorer.describe(f.image)) for f in frames)
+    return prefetch((f, scoring_query(ctx.scorer, ctx.scorer.describe(f.image))) for f in frames)
 
 
 def localize(

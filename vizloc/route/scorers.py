@@ -183,10 +183,21 @@ class PatchSadConfig:
 def check_refs(
     query: np.ndarray, refs: np.ndarray, index: np.ndarray | None, shape_hw: tuple[int, int]
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    q = check_query(query, shape_hw)
+    return (q, *check_ref_stack(refs, index, shape_hw))
+
+
+def check_query(query: np.ndarray, shape_hw: tuple[int, int]) -> np.ndarray:
     q = np.asarray(query, dtype=np.float32)
-    r = refs if isinstance(refs, np.ndarray) else np.asarray(refs, dtype=np.float32)
     if q.shape != shape_hw:
         raise ConfigError("query", f"expected descriptor shape {shape_hw}, got {q.shape}")
+    return q
+
+
+def check_ref_stack(
+    refs: np.ndarray, index: np.ndarray | None, shape_hw: tuple[int, int]
+) -> tuple[np.ndarray, np.ndarray | None]:
+    r = refs if isinstance(refs, np.ndarray) else np.asarray(refs, dtype=np.float32)
     if r.ndim != 3 or r.shape[1:] != shape_hw:
         raise ConfigError("refs", f"expected (M, {shape_hw[0]}, {shape_hw[1]}), got {r.shape}")
     idx = None
@@ -197,7 +208,7 @@ def check_refs(
         idx = idx.astype(np.intp)
         if idx.size and (idx.min() < 0 or idx.max() >= r.shape[0]):
             raise ConfigError("index", f"key-frame indices must be in [0, {r.shape[0]})")
-    return q, r, idx
+    return r, idx
 
 
 def ref_chunks(refs: np.ndarray, index: np.ndarray | None, chunk: int) -> Iterator[np.ndarray]:
@@ -276,7 +287,13 @@ class EdgeNccScorer:
 
         Returns ``(M,)`` (or ``(S,)``) float32 in [-1, 1], the best over all shifts.
         """
-        k = self.score_shifts(query, refs, index)
+        return self.score_matrix(self.query_matrix(query), refs, index)
+
+    def score_matrix(
+        self, q_rows: np.ndarray, refs: np.ndarray, index: np.ndarray | None = None
+    ) -> np.ndarray:
+        """:meth:`score` from the :meth:`query_matrix` ``q_rows (S, h·w)``."""
+        k = self.score_shifts_matrix(q_rows, refs, index)
         return k.reshape(k.shape[0], k.shape[1] * k.shape[2]).max(axis=1, initial=-np.inf)
 
     def score_shifts(
@@ -288,20 +305,41 @@ class EdgeNccScorer:
         with the query window moved by ``(dx, dy)``: it peaks where the query shows the
         reference's content moved ``dx`` pixels right and ``dy`` down.
         """
+        return self.score_shifts_matrix(self.query_matrix(query), refs, index)
+
+    def query_matrix(self, query: np.ndarray) -> np.ndarray:
+        """The query side of the scoring: ``(S, h·w)`` float32, row s the query window at
+        shift s, zero-mean and unit-norm (normalised in float64), zero-padded to full size.
+
+        Zero-padding lets the (unnormalised) reference rows enter the product as they are:
+        their central windows are zero-mean, unit-norm already.
+        """
         c = self.cfg
         height, width = self.shape_hw
-        q, r, idx = check_refs(query, refs, index, self.shape_hw)
+        q = check_query(query, self.shape_hw)
         sy, sx = c.shift_y_px, c.shift_x_px
         windows = _shift_windows(q, sx, sy)
         n_shift = windows.shape[0]
-        unit = _unit_zero_mean(windows)
-        # Zero-padding the windows to full size lets the (unnormalised) reference rows enter
-        # the product as they are; their central windows are zero-mean, unit-norm already.
         padded = np.zeros((n_shift, height, width), np.float32)
-        padded[:, sy : height - sy, sx : width - sx] = unit.reshape(windows.shape)
+        padded[:, sy : height - sy, sx : width - sx] = _unit_zero_mean(windows).reshape(
+            windows.shape
+        )
+        return padded.reshape(n_shift, height * width)
+
+    def score_shifts_matrix(
+        self, q_rows: np.ndarray, refs: np.ndarray, index: np.ndarray | None = None
+    ) -> np.ndarray:
+        """:meth:`score_shifts` from the :meth:`query_matrix` ``q_rows (S, h·w)``."""
+        c = self.cfg
+        height, width = self.shape_hw
+        sy, sx = c.shift_y_px, c.shift_x_px
+        n_shift = (2 * sy + 1) * (2 * sx + 1)
+        if q_rows.shape != (n_shift, height * width):
+            raise ConfigError("query", f"expected a ({n_shift}, {height * width}) query matrix")
+        r, idx = check_ref_stack(refs, index, self.shape_hw)
         # (h·w, S), a transposed view: BLAS takes it as it is (a contiguous copy gives the
         # same products and costs a quarter of the scoring)
-        q_mat = padded.reshape(n_shift, -1).T
+        q_mat = q_rows.T
         out = np.empty((r.shape[0] if idx is None else idx.size, n_shift), np.float32)
         pos = 0
         for block in ref_chunks(r, idx, c.chunk_refs):

@@ -45,7 +45,14 @@ import numpy as np
 
 from vizloc.errors import ConfigError
 from vizloc.route.preprocess import resize, to_gray
-from vizloc.route.scorers import EdgeNccConfig, EdgeNccScorer, Scorer, check_refs, ref_chunks
+from vizloc.route.scorers import (
+    EdgeNccConfig,
+    EdgeNccScorer,
+    Scorer,
+    check_query,
+    check_ref_stack,
+    ref_chunks,
+)
 
 _ORIENT_BINS_MAX = 36
 
@@ -171,14 +178,30 @@ class HogScorer:
         self, query: np.ndarray, refs: np.ndarray, index: np.ndarray | None = None
     ) -> np.ndarray:
         """NCC of the central cell columns of each ref with the query's shifted ones: ``(M,)``."""
+        return self.score_matrix(self.query_matrix(query), refs, index)
+
+    def query_matrix(self, query: np.ndarray) -> np.ndarray:
+        """The query side of the scoring: ``(n, S)`` float32, column s the query's central
+        cell columns moved by shift s, zero-mean and unit-norm."""
         c = self.cfg
-        q, r, idx = check_refs(query, refs, index, self.shape_hw)
+        q = check_query(query, self.shape_hw)
         cy, width = self.shape_hw
         cx, s = width // c.bins, c.shift_cells
         q3 = q.reshape(cy, cx, c.bins)
         shifts = [q3[:, s + d : cx - s + d, :].reshape(1, -1) for d in range(-s, s + 1)]
-        q_mat = np.ascontiguousarray(_unit_rows(np.concatenate(shifts, axis=0)).T)  # (n, S)
+        return np.ascontiguousarray(_unit_rows(np.concatenate(shifts, axis=0)).T)
+
+    def score_matrix(
+        self, q_mat: np.ndarray, refs: np.ndarray, index: np.ndarray | None = None
+    ) -> np.ndarray:
+        """:meth:`score` from the :meth:`query_matrix` ``q_mat (n, S)``."""
+        r, idx = check_ref_stack(refs, index, self.shape_hw)
         centres = self._centres(refs, r)
+        if q_mat.shape != (centres.shape[1], 2 * self.cfg.shift_cells + 1):
+            raise ConfigError(
+                "query",
+                f"expected a {(centres.shape[1], 2 * self.cfg.shift_cells + 1)} query matrix",
+            )
         rows = centres if idx is None else centres[idx]
         return np.clip((rows @ q_mat).max(axis=1, initial=-1.0), -1.0, 1.0)
 
@@ -210,6 +233,16 @@ class LcnScorer(EdgeNccScorer):
         return ((desc - centre.mean()) / norm).astype(np.float32)
 
 
+@dataclass(frozen=True)
+class PreparedQuery:
+    """A ``combined`` query descriptor with the query side of its scoring done
+    (:meth:`CombinedScorer.prepare`): what :meth:`CombinedScorer.score` takes in its place."""
+
+    descriptor: np.ndarray  # (1, D) float32
+    hog: np.ndarray  # HogScorer.query_matrix of its HOG part
+    lcn: np.ndarray  # LcnScorer.query_matrix of its LCN part
+
+
 class CombinedScorer:
     """``combined``: the weighted sum of HOG's and LCN's K (the module docstring)."""
 
@@ -217,7 +250,8 @@ class CombinedScorer:
 
     def __init__(self, cfg: CombinedConfig | None = None) -> None:
         self.cfg = cfg if cfg is not None else CombinedConfig()
-        self._parts: tuple[Scorer, ...] = (HogScorer(self.cfg.hog), LcnScorer(self.cfg.lcn))
+        self._hog_lcn = (HogScorer(self.cfg.hog), LcnScorer(self.cfg.lcn))
+        self._parts: tuple[Scorer, ...] = self._hog_lcn
         sizes = [int(np.prod(p.shape_hw)) for p in self._parts]
         self._offsets = np.concatenate([[0], np.cumsum(sizes)])
         total = float(sum(self.cfg.weights))
@@ -246,16 +280,33 @@ class CombinedScorer:
         self._views = (refs, views)
         return views
 
+    def prepare(self, query: np.ndarray) -> PreparedQuery:
+        """The query side of :meth:`score` for ``query (1, D)``, done once per frame (where
+        the frame is described, :mod:`vizloc.route.describe`); scoring the result gives the
+        same K as scoring ``query``."""
+        q = check_query(query, self.shape_hw)
+        hog, lcn = self._hog_lcn
+        (a, b), (c, d) = zip(self._offsets[:-1], self._offsets[1:], strict=True)
+        return PreparedQuery(
+            descriptor=q,
+            hog=hog.query_matrix(np.ascontiguousarray(q[0, a:b].reshape(hog.shape_hw))),
+            lcn=lcn.query_matrix(np.ascontiguousarray(q[0, c:d].reshape(lcn.shape_hw))),
+        )
+
     def score(
-        self, query: np.ndarray, refs: np.ndarray, index: np.ndarray | None = None
+        self,
+        query: np.ndarray | PreparedQuery,
+        refs: np.ndarray,
+        index: np.ndarray | None = None,
     ) -> np.ndarray:
-        """Weighted K of ``query (1, D)`` against ``refs (M, 1, D)``: ``(M,)`` or ``(S,)``."""
-        q, r, idx = check_refs(query, refs, index, self.shape_hw)
-        views = self._split(refs if isinstance(refs, np.ndarray) else r)
+        """Weighted K of ``query (1, D)`` (or its :meth:`prepare`) against ``refs (M, 1, D)``:
+        ``(M,)`` or ``(S,)``."""
+        prepared = query if isinstance(query, PreparedQuery) else self.prepare(query)
+        r, idx = check_ref_stack(refs, index, self.shape_hw)
+        hog_view, lcn_view = self._split(refs if isinstance(refs, np.ndarray) else r)
+        hog, lcn = self._hog_lcn
+        w_hog, w_lcn = self._weights
         total = np.zeros(r.shape[0] if idx is None else idx.size, np.float64)
-        for p, w, a, b, view in zip(
-            self._parts, self._weights, self._offsets[:-1], self._offsets[1:], views, strict=True
-        ):
-            q_part = np.ascontiguousarray(q[0, a:b].reshape(p.shape_hw))
-            total += w * p.score(q_part, view, idx)
+        total += w_hog * hog.score_matrix(prepared.hog, hog_view, idx)
+        total += w_lcn * lcn.score_matrix(prepared.lcn, lcn_view, idx)
         return total.astype(np.float32)
