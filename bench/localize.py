@@ -1,6 +1,6 @@
 """Speed of visual localization, as ratios measured in one run (these machines are noisy).
 
-    python bench/localize.py [--cache DIR] [--quick]
+    python bench/localize.py [--cache DIR] [--quick] [--stages]
 
 1. Pipeline vs decode: frames/s of the whole pipeline (decode, describe, score against a
    1,000-key-frame map, filter with 2,000 particles, append every step to a RunStore) on a
@@ -11,6 +11,10 @@
 3. Peak RSS while localizing a 10-minute video (the query drive's frames looped), exports and
    report included, measured as the VmHWM of a fresh child process. Goal: ≤ 500 MB.
 
+``--stages`` prints only the CPU ms per frame of each stage of the pipeline (decode, describe,
+unpickle, filter step, store append), one after another in one process: where a frame's time
+goes.
+
 Generated inputs are cached in ``--cache`` (default ``.vizloc-cache/bench``).
 """
 
@@ -19,6 +23,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import pickle
 import subprocess
 import sys
 import tempfile
@@ -33,6 +38,7 @@ from vizloc.io.sources import open_source, probe
 from vizloc.io.videoio import write_video
 from vizloc.route import engine
 from vizloc.route import filter as rf
+from vizloc.route.describe import scoring_query
 from vizloc.route.engine import LocalizeConfig, localize, make_context, score_frame
 from vizloc.route.keyframes import MapBuildConfig, build_map, load_map
 from vizloc.route.scoring import make_scorer
@@ -88,6 +94,47 @@ def pipeline_fps(
         elapsed = time.perf_counter() - started
         store.close()
     return n / elapsed
+
+
+def stage_costs_ms(map_dir: Path, video: Path, frames: int = 300) -> dict[str, float]:
+    """CPU ms per frame of each stage of the pipeline, one after another in this process:
+    decode (a pass of its own, all of FFmpeg's threads counted); describe (the scorer's
+    descriptor, its scoring query and their pickling: what the describing child does); the
+    unpickling, the filter step and the store append (what the filter's process does), on
+    frames decoded beforehand. CPU time moves less with the machine's load than frame rates."""
+    kmap = load_map(map_dir)
+    ctx = make_context(kmap, LocalizeConfig())
+    clock = time.process_time
+    started = clock()
+    with open_source(video) as src:
+        n = sum(1 for _ in src.frames(stop=frames))
+    spent = {"decode": clock() - started}
+    spent.update(dict.fromkeys(("describe", "unpickle", "step", "append"), 0.0))
+    with open_source(video) as src:
+        decoded = list(src.frames(stop=frames))
+    start = engine.initial_checkpoint(ctx, 0)
+    rng, state = start.make_rng(), start.state
+    with tempfile.TemporaryDirectory() as tmp:
+        store = RunStore.create(Path(tmp) / "store", {"kind": "visual"})
+        for k, frame in enumerate(decoded):
+            t1 = clock()
+            sent = pickle.dumps(scoring_query(ctx.scorer, ctx.scorer.describe(frame.image)), 5)
+            t2 = clock()
+            query = pickle.loads(sent)
+            t3 = clock()
+            with vizloc.blas.one_blas_thread():
+                state, step = engine.localize_step(state, frame, k, ctx, rng, query)
+            t4 = clock()
+            store.append(step.to_record())
+            t5 = clock()
+            for name, dt in zip(
+                ("describe", "unpickle", "step", "append"),
+                (t2 - t1, t3 - t2, t4 - t3, t5 - t4),
+                strict=True,
+            ):
+                spent[name] += dt
+        store.close()
+    return {name: 1000 * total / n for name, total in spent.items()}
 
 
 def scoring_cost_ms(m: int, frames: int = 200) -> float:
@@ -177,10 +224,19 @@ def main() -> int:
         action="store_true",
         help="only the pipeline on 600 frames, one BLAS thread vs the default, alternating twice",
     )
+    ap.add_argument(
+        "--stages",
+        action="store_true",
+        help="only the CPU ms per frame of each stage (decode, describe, step, store append, …)",
+    )
     args = ap.parse_args()
     cache = Path(args.cache)
     cache.mkdir(parents=True, exist_ok=True)
     drive, map_dir = prepare(cache, 180.0)
+    if args.stages:
+        ms = stage_costs_ms(map_dir, drive / "query.mp4")
+        print("CPU per frame: " + ", ".join(f"{k} {v:.2f} ms" for k, v in ms.items()))
+        return 0
     if args.blas_ab:
         for _ in range(2):
             one = pipeline_fps(map_dir, drive / "query.mp4", 2000, 600, one_thread=True)
