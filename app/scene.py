@@ -20,7 +20,7 @@ from collections.abc import Callable
 from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 import viser
@@ -135,6 +135,14 @@ class Layers(Protocol):
         ...
 
 
+@runtime_checkable
+class Declutters(Protocol):
+    """Layers with clutter that a camera following the estimate hides (the key-frame frustums
+    of a visual map); the view tells them its camera mode after each draw."""
+
+    def declutter(self, on: bool) -> None: ...
+
+
 class Viewport:
     """One scene (a :class:`SceneTarget`) and the layers of what it shows.
 
@@ -201,6 +209,9 @@ def new_server(host: str, port: int) -> viser.ViserServer:
     server.gui.configure_theme(show_share_button=False, show_logo=False, control_width="small")
     server.scene.set_up_direction("+z")
     return server
+
+
+RECORD_FPS = 8.0  # frames per second of a run's .viser recording
 
 
 def record_steps(

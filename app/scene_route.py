@@ -1,7 +1,8 @@
 """The viser layers of visual runs: a view of their recorded steps on the map, no algorithm.
 
 Static layers are sent once per map (the route polyline, key-frame positions, key-frame camera
-frustums with their thumbnails, at most ``MAX_FRUSTUMS``) or once per run
+frustums with their thumbnails, at most ``MAX_FRUSTUMS``, under one group node that a follow
+camera hides: :meth:`RouteLayers.declutter`) or once per run
 (the trail buffers); per step only properties change: the particle cloud's points and colours
 (coloured by normalised weight, dark blue → yellow), the estimate's pose with a vehicle box,
 the trails, the red query frustum on the vehicle textured with the step's query frame
@@ -26,6 +27,7 @@ import numpy as np
 import viser
 
 from app.scene import (
+    RECORD_FPS,
     WEIGHT_LEGEND,
     Focus,
     LegendEntry,
@@ -168,6 +170,8 @@ class RouteLayers:
         self._point_size = 0.5
         self._best: viser.CameraFrustumHandle | None = None
         self._frustum_of: set[int] = set()
+        self._keyframes_cam: viser.FrameHandle | None = None
+        self._decluttered = False
         self._belief: viser.LineSegmentsHandle | None = None
         self._belief_edges = np.zeros(2)
 
@@ -201,6 +205,10 @@ class RouteLayers:
         scale = float(np.clip(kmap.keyframe_spacing_m * 0.6, 0.3, 5.0))
         chosen = np.unique(np.linspace(0, kmap.size - 1, min(kmap.size, MAX_FRUSTUMS)).round())
         aspect = 4 / 3
+        # the group of the map's frustums: one visibility flag hides them all (declutter)
+        self._keyframes_cam = scene.add_frame(
+            "/map/keyframes_cam", show_axes=False, visible=not self._decluttered
+        )
         for k in chosen.astype(int):
             thumb = cv2.imread(str(kmap.thumbnail_path(k)), cv2.IMREAD_COLOR)
             image = None if thumb is None else thumb[:, :, ::-1]
@@ -313,6 +321,17 @@ class RouteLayers:
         else:
             self._truth_full = None
         self._trails_len = n
+
+    def declutter(self, on: bool) -> None:
+        """Hide (``on``) or show the map's key-frame frustums. A camera behind the vehicle looks
+        along the route through every frustum standing on it, so the follow cameras hide them:
+        the matched key frame stays (the blue best-match frustum with its thumbnail), and so do
+        the key frames' positions on the ground (green points)."""
+        if on == self._decluttered:
+            return
+        self._decluttered = on
+        if self._keyframes_cam is not None:
+            self._keyframes_cam.visible = not on
 
     # -- per step --------------------------------------------------------------------------
     def focus(self) -> Focus:
@@ -436,7 +455,11 @@ def show_route(
 
 
 def record_run(
-    kmap: KeyframeMap, store: RunStore, out_path: Path, fps: float = 8.0, max_frames: int = 600
+    kmap: KeyframeMap,
+    store: RunStore,
+    out_path: Path,
+    fps: float = RECORD_FPS,
+    max_frames: int = 600,
 ) -> int:
     """Write a ``.viser`` recording of a run (played by viser's client with ``?playbackPath=``),
     at most ``max_frames`` evenly chosen steps (:func:`record_steps`)."""

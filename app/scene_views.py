@@ -21,7 +21,9 @@ recently (its page's next request gets 404 and asks for a new view).
 
 **Camera modes** (:func:`camera_pose`): ``follow`` — behind and above the estimate, looking
 along its heading; ``north`` — over the estimate, north up; ``route`` — the whole run framed
-(the layers' overview camera); ``free`` — framed once, then left to the user's mouse.
+(the layers' overview camera); ``free`` — framed once, then left to the user's mouse. The
+following modes declutter the layers that can (:class:`app.scene.Declutters`: a visual map's
+key-frame frustums are hidden, the matched key frame stays).
 viser's own panel (connection, scene tree, Save Canvas) starts minimised in every view.
 """
 
@@ -40,11 +42,21 @@ from typing import Any
 import numpy as np
 import viser
 
-from app.scene import Focus, Layers, LegendEntry, SceneTarget, Shown, Viewport, new_server
+from app.scene import (
+    Declutters,
+    Focus,
+    Layers,
+    LegendEntry,
+    SceneTarget,
+    Shown,
+    Viewport,
+    new_server,
+)
 from vizloc.run.store import RunStore
 
 VIEW_ID = re.compile(r"^view-[0-9a-f]{12}$")
 CAMERA_MODES = ("follow", "north", "route", "free")
+FOLLOWING = ("follow", "north")  # the modes that follow the estimate (and declutter)
 FOLLOW_BEHIND = 3.0  # vehicle sizes behind the estimate (follow camera)
 FOLLOW_UP = (
     1.0  # height over the distance behind (45° down: over the key frames standing along the route)
@@ -140,8 +152,13 @@ class View:
         if layers is None:
             return
         self.legend = layers.legend()
-        if self.viewport.fresh or camera_moved or self.camera in ("follow", "north"):
+        self._declutter(layers)
+        if self.viewport.fresh or camera_moved or self.camera in FOLLOWING:
             self._aim(layers.focus())
+
+    def _declutter(self, layers: Layers) -> None:
+        if isinstance(layers, Declutters):
+            layers.declutter(self.camera in FOLLOWING)
 
     def _aim(self, focus: Focus) -> None:
         client = self.client
@@ -229,6 +246,7 @@ class ViewRegistry:
         with view.lock:
             view.camera, view.used = mode, time.monotonic()
             if view.viewport is not None and view.viewport.layers is not None:
+                view._declutter(view.viewport.layers)
                 view._aim(view.viewport.layers.focus())
         return view
 

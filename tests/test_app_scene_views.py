@@ -256,3 +256,31 @@ def test_camera_modes_look_at_the_estimate_or_frame_the_route() -> None:
     assert look == (10.0, 20.0, 0.0) and pos[2] > 20 and pos[1] < 20.0 and pos[0] == 10.0
     assert camera_pose("route", f) == overview == camera_pose("free", f)
     assert set(CAMERA_MODES) == {"follow", "north", "route", "free"}
+
+
+def test_the_follow_cameras_hide_the_maps_frustums_and_keep_the_match(
+    presenter: Presenter, recorded: tuple[KeyframeMap, Path]
+) -> None:
+    kmap, store_path = recorded
+    view = presenter.views.create(camera="follow")
+    with RunStore.open(store_path) as store:
+        client = Client(presenter.port, view.id)
+        try:
+            presenter.views.show(view, _draw(kmap, store, 6), {"run_id": "run-a"})
+            until(lambda: view.shown.step == 6 and view.viewport is not None)
+            assert view.viewport is not None
+            layers = view.viewport.layers
+            assert isinstance(layers, RouteLayers) and layers._keyframes_cam is not None
+            group = layers._keyframes_cam
+            assert group.visible is False  # every key-frame frustum of the map hidden
+            assert layers._best is not None and layers._best.visible  # the match stays
+            assert layers._query is not None and layers._query.visible
+            presenter.views.set_camera(view, "route")
+            assert group.visible is True
+            presenter.views.set_camera(view, "north")
+            assert group.visible is False
+            presenter.views.set_camera(view, "free")
+            presenter.views.show(view, _draw(kmap, store, 7), {"run_id": "run-a"})
+            assert group.visible is True and view.shown.step == 7
+        finally:
+            client.close()
