@@ -1,8 +1,13 @@
 """The viser layers of a PF-SLAM run: a view of its recorded steps, no algorithm.
 
-* the occupancy grid of the cursor step on the ground (``z = 0``), an image texture of its
-  known part: sent only when the shown step changes, re-created only when that part grew;
-  grids are upscaled nearest-neighbour so cells stay sharp (at most ``GRID_MAX_PX`` a side);
+* the occupancy grid on the ground (``z = 0``), an image texture of its known part, upscaled
+  nearest-neighbour so cells stay sharp (at most ``GRID_MAX_PX`` a side). Every scan changes
+  the grid a little, and the image (rebuilt, PNG-encoded, sent) is most of a step's cost, so
+  the layers show the grid of step ``k − k mod grid_every`` (and of the run's last stored step
+  there): the image is sent once per ``grid_every`` steps while playing, never while the
+  cursor moves within those steps, and re-created only when the known part grew. With
+  ``grid_every = 1`` (recordings; ``VIZLOC_SCENE_GRID_EVERY=1`` in the dashboard) each step
+  shows its own grid;
 * the particles, a point cloud coloured by normalised weight (as visual runs), placed at the
   estimate with the points relative to it (viser sends points as float16);
 * the SLAM (red), dead-reckoning (orange) and truth (green) trails: fixed buffers of one segment
@@ -26,6 +31,7 @@ import numpy as np
 import viser
 
 from app.scene import (
+    RECORD_FPS,
     WEIGHT_LEGEND,
     Focus,
     LegendEntry,
@@ -88,8 +94,11 @@ def _filled(xy: np.ndarray, n: int) -> np.ndarray:
 class SlamLayers:
     """The handles of one SLAM run in a viser scene (``/slam/...``)."""
 
-    def __init__(self, target: SceneTarget) -> None:
+    def __init__(self, target: SceneTarget, grid_every: int = 1) -> None:
+        if grid_every < 1:
+            raise ValueError("grid_every must be at least 1")
         self.target = target
+        self.grid_every = grid_every
         self._robot: viser.BoxHandle | None = None
         self._focus = Focus(0.0, 0.0, 0.0, CAMERA_SCALE_M, ((0.0, -10.0, 20.0), (0.0, 0.0, 0.0)))
         self.capacity = 0
@@ -165,10 +174,15 @@ class SlamLayers:
         return self._bent[1]
 
     # -- per step --------------------------------------------------------------------------
+    def grid_step(self, k: int, n: int) -> int:
+        """The step whose grid step ``k`` shows (``n``: the steps stored; module docstring)."""
+        return k if k == n - 1 else k - k % self.grid_every
+
     def _show_grid(self, store: RunStore, k: int) -> None:
-        if self._grid_step == k:
-            return  # nothing changed: no image is sent
-        grid = known_part(grid_at(store, k))  # the unknown margin is not sent
+        g = self.grid_step(k, len(store))
+        if self._grid_step == g:
+            return  # the grid shown is that step's: no image is sent
+        grid = known_part(grid_at(store, g))  # the unknown margin is not sent
         img = grid_texture(grid_image(grid, GridConfig(**store.meta["config"]["grid"])))
         h, w = grid.shape
         width_m, height_m = w * grid.cell_m, h * grid.cell_m
@@ -181,7 +195,7 @@ class SlamLayers:
             self._grid_key = key
         else:
             self._grid.image = img
-        self._grid_step = k
+        self._grid_step = g
 
     def show(self, run_id: str, store: RunStore, k: int, capacity: int) -> int:
         """Show step ``k`` (the layers are one run's); returns the number of particles shown."""
@@ -296,13 +310,23 @@ class SlamLayers:
         return out
 
 
-def show_slam(view: SceneView, run_id: str, store: RunStore, k: int, capacity: int) -> Shown:
-    """Show step ``k`` of the SLAM run ``run_id`` (a new run clears the scene)."""
-    return view.show(f"slam:{run_id}", SlamLayers, run_id, store, k, capacity)
+def show_slam(
+    view: SceneView, run_id: str, store: RunStore, k: int, capacity: int, grid_every: int = 1
+) -> Shown:
+    """Show step ``k`` of the SLAM run ``run_id`` (a new run clears the scene); its grid is
+    that of step ``k − k mod grid_every`` (:meth:`SlamLayers.grid_step`)."""
+    return view.show(
+        f"slam:{run_id}",
+        lambda target: SlamLayers(target, grid_every),
+        run_id,
+        store,
+        k,
+        capacity,
+    )
 
 
 def record_slam_run(
-    store: RunStore, out_path: Path, fps: float = 8.0, max_frames: int = 600
+    store: RunStore, out_path: Path, fps: float = RECORD_FPS, max_frames: int = 600
 ) -> int:
     """A ``.viser`` recording of a SLAM run (as :func:`app.scene_route.record_run` for visual runs):
     at most ``max_frames`` evenly chosen steps (:func:`app.scene.record_steps`). Returns the

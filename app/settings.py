@@ -24,6 +24,8 @@ writes its resume checkpoint every that many steps but at most once per that man
 ``VIZLOC_SWEEP_WORKERS`` (default 1): trials of the dashboard's sweeps computing at once (Ray
 workers; one sweep computes at a time); ``VIZLOC_SWEEP_ADDRESS`` (default none: a local Ray):
 the Ray cluster its trials run on (``auto``, ``ray://HOST:PORT``, ``HOST:PORT``).
+``VIZLOC_SCENE_GRID_EVERY`` (default 10): a SLAM run's 3-D view shows the occupancy grid of
+every that many steps (the image is most of a step's cost; app.scene_slam); 1 = every step.
 ``VIZLOC_RUN_WORKER`` (default ``process``): a visual run's filter computes in a child process
 (two runs and the server's requests then use separate cores), or ``thread`` on the job's thread.
 """
@@ -58,6 +60,7 @@ class Settings(BaseSettings):
     max_upload_mb: Annotated[int, Field(ge=1)] = 65536
     max_viewers: Annotated[int, Field(ge=1, le=1024)] = 16
     max_live: Annotated[int, Field(ge=1, le=4096)] = 64
+    scene_grid_every: Annotated[int, Field(ge=1, le=100_000)] = 10
     token: SecretStr | None = None
     # names a browser may use for this dashboard besides its bound address (app.security)
     allowed_hosts: Annotated[tuple[str, ...], NoDecode] = ()

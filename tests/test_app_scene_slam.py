@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from app.scene import weight_colors
-from app.scene_slam import PARTICLE_Z_M, grid_texture, show_slam
+from app.scene_slam import PARTICLE_Z_M, SlamLayers, grid_texture, show_slam
 from app.scene_views import Presenter
 from app.testing import free_port
 from vizloc.run.store import RunStore
@@ -104,6 +104,35 @@ def test_the_grid_image_is_sent_only_when_the_step_changes(
     # another run starts from an empty scene with new layers
     show_slam(presenter, "run-b", store, 0, n)
     assert presenter.layers is not layers and presenter.shown().run_id == "run-b"
+
+
+def test_with_grid_every_the_grid_is_sent_once_per_that_many_steps(
+    presenter: Presenter, store: RunStore
+) -> None:
+    n = len(store)
+    assert n > 12
+    show_slam(presenter, "run-a", store, 3, n, grid_every=5)
+    layers = presenter.layers
+    assert layers is not None and layers._grid is not None
+    image = layers._grid.image
+    assert layers._grid_step == 0
+    assert np.array_equal(
+        image, grid_texture(probability_image(known_part(grid_at(store, 0)), CFG.grid))
+    )
+    show_slam(presenter, "run-a", store, 4, n, grid_every=5)  # the same grid: no image sent
+    assert layers._grid.image is image and layers._grid_step == 0
+    assert presenter.shown().step == 4  # the rest of the step is step 4's
+    show_slam(presenter, "run-a", store, 7, n, grid_every=5)
+    assert layers._grid_step == 5 and layers._grid.image is not image
+    want = grid_texture(probability_image(known_part(grid_at(store, 5)), CFG.grid))
+    assert np.array_equal(layers._grid.image, want)
+    last = n - 1
+    show_slam(presenter, "run-a", store, last, n, grid_every=5)  # the last step: its own grid
+    assert layers._grid_step == last
+    assert layers.grid_step(last - 1, n) == (last - 1) - (last - 1) % 5
+    assert layers.grid_every == 5
+    with pytest.raises(ValueError, match="grid_every"):
+        SlamLayers(presenter.server, grid_every=0)
 
 
 def test_the_texture_keeps_cells_sharp(tmp_path: Path) -> None:

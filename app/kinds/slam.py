@@ -263,10 +263,11 @@ class SlamAdapter:
         return slam_summary(k, rec)
 
     def show(self, view: SceneView, state: AppState, row: RunRow, store: RunStore, k: int) -> Shown:
-        return show_slam(view, row["id"], store, k, row["total"] or len(store))
+        capacity = row["total"] or len(store)
+        return show_slam(view, row["id"], store, k, capacity, state.settings.scene_grid_every)
 
-    def record(self, state: AppState, row: RunRow, store: RunStore, path: Path) -> None:
-        record_slam_run(store, path)
+    def record(self, state: AppState, row: RunRow, store: RunStore, path: Path) -> int:
+        return record_slam_run(store, path)
 
 
 ADAPTER = SlamAdapter()
