@@ -21,6 +21,7 @@ from fastapi.staticfiles import StaticFiles
 
 from app import viser_proxy
 from app.auth import TokenAuth, document_token, is_loopback
+from app.bundles import BundleJobs
 from app.catalog import ReferenceGone
 from app.clips import ClipJobs
 from app.kinds import all_adapters
@@ -85,6 +86,7 @@ def create_app(settings: Settings | None = None, demo_drive: Path | None = None)
         finally:
             sweep_runner.shutdown()  # before the jobs: a sweep may wait for a map build
             app.state.clip_jobs.stop_all()
+            app.state.bundle_jobs.stop_all()
             state.close()
             if seeder is not None:
                 seeder.join(30)
@@ -98,6 +100,7 @@ def create_app(settings: Settings | None = None, demo_drive: Path | None = None)
         lifespan=lifespan,
     )
     app.state.clip_jobs = ClipJobs()
+    app.state.bundle_jobs = BundleJobs()
 
     @app.exception_handler(VizlocError)
     async def vizloc_error(request: Request, exc: VizlocError) -> JSONResponse:

@@ -388,3 +388,131 @@ def test_the_players_clip_button_renders_the_range_with_progress(
     page.wait_for_selector("#clip-status:has-text('422')", timeout=60000)
     assert "to: must be ≥ from (120)" in page.inner_text("#clip-status")
     page.close()
+
+
+# -- bundles as jobs: progress, cancel, the recording's frames ----------------------------------
+def _run_dir(server: LiveServer, run: dict[str, Any]) -> Path:
+    return Path(server.settings.data_dir) / "runs" / run["id"]
+
+
+def _forget_bundle(server: LiveServer, run: dict[str, Any]) -> Path:
+    """Drop the run's kept bundle (made by an earlier test): the next request makes it."""
+    path = _run_dir(server, run) / "bundle.zip"
+    path.unlink(missing_ok=True)
+    return path
+
+
+def _bundle_until(api: httpx.Client, run_id: str, ok: Any, timeout_s: float = 120) -> Any:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        r = api.get(f"/api/runs/{run_id}/bundle/progress")
+        if r.status_code == 200 and ok(r.json()):
+            return r.json()
+        assert time.monotonic() < deadline, r.text
+        time.sleep(0.05)
+
+
+def test_a_bundle_job_reports_progress_and_a_cancel_keeps_no_zip(
+    api: httpx.Client, server: LiveServer, visual_run: dict[str, Any]
+) -> None:
+    run_id = visual_run["id"]
+    path = _forget_bundle(server, visual_run)
+    url = f"/api/runs/{run_id}/bundle"
+    started = api.post(url)
+    assert started.status_code == 202, started.text
+    assert started.json()["status"] == "running" and started.json()["frames"] == STEPS
+    p = _bundle_until(api, run_id, lambda p: p["stage"] == "clip" and p["frames_done"] >= 20)
+    assert 20 <= p["frames_done"] < STEPS and 0 < p["fraction"] < 1
+    again = api.post(url)  # the running job is joined, not started twice
+    assert again.status_code == 202 and again.json()["frames_done"] >= p["frames_done"]
+    c = api.post(f"{url}/cancel")
+    assert c.status_code == 200, c.text
+    p = _bundle_until(api, run_id, lambda p: p["status"] != "running")
+    assert p["status"] == "cancelled" and p["frames_done"] < STEPS, p
+    assert api.post(f"{url}/cancel").status_code == 409
+    time.sleep(0.3)
+    assert not path.exists() and not list(path.parent.glob(".bundle*"))  # no zip, no partial
+    assert not any(t.name == f"vizloc-bundle-{run_id}" for t in threading.enumerate())
+    # made again to the end: progress through every part, then the zip is kept
+    assert api.post(url).status_code == 202
+    stages = set()
+
+    def seen(p: dict[str, Any]) -> bool:
+        stages.add(p.get("stage"))
+        return bool(p["status"] != "running")
+
+    p = _bundle_until(api, run_id, seen, timeout_s=300)
+    assert p["status"] == "done" and p["kept"] and p["frames_done"] == STEPS, p
+    assert "clip" in stages
+    assert path.is_file() and p["bytes"] == path.stat().st_size
+    kept = api.post(url)
+    assert kept.status_code == 200 and kept.json()["kept"] is True
+    r = api.get(f"{url}.zip", timeout=60)
+    assert r.status_code == 200 and r.content == path.read_bytes()
+
+
+def test_a_bundle_request_whose_client_leaves_stops_the_job(
+    server: LiveServer, visual_run: dict[str, Any]
+) -> None:
+    run_id = visual_run["id"]
+    path = _forget_bundle(server, visual_run)
+    with httpx.Client(base_url=server.url, timeout=1.5) as client:
+        with pytest.raises(httpx.ReadTimeout):  # waits for the bundle, then gives up
+            client.get(f"/api/runs/{run_id}/bundle.zip")
+    with httpx.Client(base_url=server.url, timeout=30) as client:
+        p = _bundle_until(client, run_id, lambda p: p["status"] != "running", timeout_s=30)
+    assert p["status"] == "cancelled" and p["frames_done"] < STEPS, p
+    assert not path.exists()
+
+
+def test_the_manifest_counts_the_frames_of_a_recording_kept_from_before(
+    api: httpx.Client, server: LiveServer, visual_run: dict[str, Any], tmp_path: Path
+) -> None:
+    from app.recording import frames_path, header_of
+
+    run_dir = _run_dir(server, visual_run)
+    r = api.get(f"/api/runs/{visual_run['id']}/recording.viser", timeout=300)
+    assert r.status_code == 200  # kept in the run's folder by this request (or an earlier one)
+    recording = run_dir / "recording.viser"
+    assert recording.is_file()
+    header = header_of(recording)
+    frames = round(header["durationSeconds"] * 8)
+    assert frames == STEPS  # 200 steps: every one recorded (at most 600)
+    # as a recording kept by a build that wrote no frame count beside it
+    frames_path(recording).unlink(missing_ok=True)
+    _forget_bundle(server, visual_run)
+    _, manifest = unzip_bundle(api, visual_run, tmp_path)
+    assert manifest["recording"] == {"file": "recording.viser", "frames": STEPS}
+    assert json.loads(frames_path(recording).read_text())["frames"] == STEPS
+
+
+def test_the_players_bundle_button_shows_progress_and_downloads(
+    server: LiveServer, browser: Any, visual_run: dict[str, Any], tmp_path: Path
+) -> None:
+    _forget_bundle(server, visual_run)
+    page = browser.new_page(accept_downloads=True, viewport={"width": 1400, "height": 900})
+    page.goto(f"{server.url}/run.html?run={visual_run['id']}&step=5")
+    page.wait_for_selector("body[data-step='5']", timeout=30000)
+    # every text the status shows, recorded by the page (this process's server holds the GIL)
+    page.evaluate(
+        """() => {
+      window.bundleSeen = [];
+      const box = document.querySelector('#bundle-status');
+      new MutationObserver(() => window.bundleSeen.push(box.textContent))
+        .observe(box, { childList: true, characterData: true, subtree: true });
+    }"""
+    )
+    with page.expect_download(timeout=300000) as dl:
+        page.click("#bundle-make", timeout=120000)
+    path = tmp_path / "bundle.zip"
+    dl.value.save_as(path)
+    assert dl.value.suggested_filename == f"{visual_run['id']}-bundle.zip"
+    with zipfile.ZipFile(path) as zf:
+        assert f"{visual_run['id']}/manifest.json" in zf.namelist()
+    shown = page.evaluate("() => window.bundleSeen")
+    clipping = [s for s in shown if s.startswith("bundle: clipping")]
+    assert clipping, shown
+    assert clipping[-1].endswith("%)") and f"/ {STEPS} steps" in clipping[-1]
+    assert shown[-1] == "save the bundle"
+    page.wait_for_selector("#bundle-cancel", state="hidden")
+    page.close()

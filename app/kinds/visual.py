@@ -361,8 +361,8 @@ class VisualAdapter:
 
         return show_route(view, row["id"], map_of(row), kmap, store, k, capacity, query_image)
 
-    def record(self, state: AppState, row: RunRow, store: RunStore, path: Path) -> None:
-        record_run(state.kmap(map_of(row)), store, path)
+    def record(self, state: AppState, row: RunRow, store: RunStore, path: Path) -> int:
+        return record_run(state.kmap(map_of(row)), store, path)
 
 
 ADAPTER = VisualAdapter()

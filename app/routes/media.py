@@ -15,37 +15,41 @@
     stops the encoder between two frames (the response ends there). A client that disconnects
     stops it too.
 ``GET /api/runs/{id}/bundle.zip``
-    the run's offline bundle (:mod:`vizloc.media.bundle`): made on first request once the run
-    has ended and kept in its folder; 409 for a run still computing.
+    the run's offline bundle (:mod:`vizloc.media.bundle`): made once the run has ended and kept
+    in its folder; a request before it is kept waits for it to be made; 409 for a run still
+    computing.
+``POST /api/runs/{id}/bundle``, ``GET …/bundle/progress``, ``POST …/bundle/cancel``
+    the bundle made as a job (:mod:`app.bundles`): started (202, or 200 when kept), followed
+    (the part being made, clip frames done of frames), stopped between two clip frames.
 """
 
 from __future__ import annotations
 
 import re
 import shutil
-import threading
 from pathlib import Path
 from typing import Annotated, Any
 
-from fastapi import APIRouter, HTTPException, Query, Request
+from fastapi import APIRouter, HTTPException, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, StreamingResponse
 
+from app.bundles import BundleJob, BundleJobs
 from app.catalog import RunRow
 from app.clips import Busy, ClipJob, ClipJobs, run_job
 from app.deps import RunDep, StateDep
-from app.recording import recording_file
+from app.recording import recording_file, recording_frames
 from app.state import AppState
 from vizloc.errors import ConfigError
 from vizloc.media.bundle import write_bundle
 from vizloc.media.clip import DEFAULT_FPS, ClipRange, StepsNotStored, clip_range, stream_clip
 from vizloc.run.driver import ACTIVE_STATUSES
+from vizloc.run.store import RunStore
 
 router = APIRouter(prefix="/api/runs", tags=["media"])
 
 BUNDLE = "bundle.zip"
 _JOB_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
-_BUNDLE_LOCK = threading.Lock()
 
 
 def clip_jobs(request: Request) -> ClipJobs:
@@ -165,26 +169,58 @@ def clip_cancel(request: Request, row: RunDep, job: Annotated[str, Query()]) -> 
     return cj.progress()
 
 
-def _make_bundle(state: AppState, row: RunRow) -> FileResponse:
-    run_dir = state.run_dir(row["id"])
-    path = run_dir / BUNDLE
-    with _BUNDLE_LOCK:
-        if not path.is_file():
-            store = state.store(row["id"])
-            if store is None or len(store) == 0:
-                raise HTTPException(409, f"run {row['id']} has no steps")
-            recorder, why = None, "the 3-D view is disabled on this server (VIZLOC_VISER=false)"
-            if state.settings.viser:
+def bundle_jobs(request: Request) -> BundleJobs:
+    """The server's bundle jobs (made with the app, :func:`app.main.create_app`)."""
+    jobs: BundleJobs = request.app.state.bundle_jobs
+    return jobs
+
+
+def _bundle_path(state: AppState, row: RunRow) -> Path:
+    return state.run_dir(row["id"]) / BUNDLE
+
+
+def _bundle_job(request: Request, state: AppState, row: RunRow, asked: bool) -> BundleJob:
+    """The run's running bundle job, else a new one (409 for a run computing or stepless)."""
+    if row["status"] in ACTIVE_STATUSES:
+        raise HTTPException(409, f"run {row['id']} is {row['status']}: bundle it once it ends")
+    store = state.store(row["id"])
+    if store is None or len(store) == 0:
+        raise HTTPException(409, f"run {row['id']} has no steps")
+    path = _bundle_path(state, row)
+
+    def make(job: BundleJob) -> None:
+        def progress(i: int) -> None:
+            job.frames_done = i
+
+        def stage(name: str) -> None:
+            job.stage = name
+
+        recorder, why = None, "the 3-D view is disabled on this server (VIZLOC_VISER=false)"
+        if state.settings.viser:
+
+            def recorder(_store: RunStore, dest: Path) -> int:
                 recording = recording_file(state, row)
-                recorder = lambda _store, dest: _copy(recording, dest)  # noqa: E731
-                why = ""
-            write_bundle(store, path, row["id"], run_dir, recorder, why)
-    return FileResponse(path, media_type="application/zip", filename=f"{row['id']}-bundle.zip")
+                shutil.copyfile(recording, dest)
+                return recording_frames(recording)
+
+            why = ""
+        write_bundle(
+            store, path, row["id"], path.parent, recorder, why,
+            progress=progress, cancel=job.cancel, stage=stage,
+        )  # fmt: skip
+
+    return bundle_jobs(request).start(row["id"], len(store), make, asked)
 
 
-def _copy(src: Path, dest: Path) -> None:
-    """Copy the run's kept recording into the bundle (its frame count is not kept with it)."""
-    shutil.copyfile(src, dest)
+def _bundle_file(state: AppState, row: RunRow) -> FileResponse:
+    return FileResponse(
+        _bundle_path(state, row), media_type="application/zip", filename=f"{row['id']}-bundle.zip"
+    )
+
+
+def _kept(state: AppState, row: RunRow) -> dict[str, Any]:
+    size = _bundle_path(state, row).stat().st_size
+    return {"run_id": row["id"], "status": "done", "kept": True, "bytes": size}
 
 
 @router.get(
@@ -193,13 +229,75 @@ def _copy(src: Path, dest: Path) -> None:
     responses={
         200: {"content": {"application/zip": {}}},
         404: {},
+        409: {"description": "the run is still computing, or its bundle was cancelled"},
+        500: {"description": "the bundle failed (the reason)"},
+    },
+)
+async def get_bundle(request: Request, state: StateDep, row: RunDep) -> FileResponse:
+    """The run's offline bundle: an HTML player that opens from the file system, the clip of
+    every step, the ``.viser`` recording, the exports and a manifest with the sha256 of every
+    input and bundle file. Made after the run ended (on this request, or ``POST …/bundle``
+    with progress), then kept; this request waits for it (``…/bundle/progress`` follows it)."""
+    if _bundle_path(state, row).is_file():
+        return _bundle_file(state, row)
+    jobs = bundle_jobs(request)
+    job = await run_in_threadpool(_bundle_job, request, state, row, False)
+    jobs.wait_for(job)
+    try:
+        while not await run_in_threadpool(job.finished.wait, 0.5):
+            if await request.is_disconnected():
+                break
+    finally:
+        jobs.left(job)
+    if job.status == "done":
+        return _bundle_file(state, row)
+    if job.status == "failed":
+        raise HTTPException(500, f"the bundle of run {row['id']} failed: {job.error}")
+    raise HTTPException(409, f"the bundle of run {row['id']} was {job.status}")
+
+
+@router.post(
+    "/{run_id}/bundle",
+    status_code=202,
+    responses={
+        200: {"description": "the bundle is kept: download it"},
+        404: {},
         409: {"description": "the run is still computing"},
     },
 )
-async def get_bundle(state: StateDep, row: RunDep) -> FileResponse:
-    """The run's offline bundle: an HTML player that opens from the file system, the clip of
-    every step, the ``.viser`` recording, the exports and a manifest with the sha256 of every
-    input and bundle file. Made on first request after the run ended, then kept."""
-    if row["status"] in ACTIVE_STATUSES:
-        raise HTTPException(409, f"run {row['id']} is {row['status']}: bundle it once it ends")
-    return await run_in_threadpool(_make_bundle, state, row)
+def make_bundle(
+    request: Request, response: Response, state: StateDep, row: RunDep
+) -> dict[str, Any]:
+    """Start making the run's bundle (or join the job making it): 202 with its progress, 200
+    when it is kept already. Follow it with ``…/bundle/progress``, stop it with
+    ``…/bundle/cancel``; once ``done``, ``…/bundle.zip`` downloads it."""
+    if _bundle_path(state, row).is_file():
+        response.status_code = 200
+        return _kept(state, row)
+    return _bundle_job(request, state, row, asked=True).progress()
+
+
+@router.get("/{run_id}/bundle/progress", responses={404: {"description": "no bundle job"}})
+def bundle_progress(request: Request, state: StateDep, row: RunDep) -> dict[str, Any]:
+    """How far the run's bundle job got: status, the part being made (``clip``, ``recording``,
+    ``exports``), clip frames done of frames; ``done`` with ``kept`` once the zip is kept."""
+    job = bundle_jobs(request).get(row["id"])
+    if job is not None and job.status != "done":
+        return job.progress()
+    if _bundle_path(state, row).is_file():
+        return {**(job.progress() if job else {}), **_kept(state, row)}
+    raise HTTPException(404, f"no bundle job of run {row['id']}")
+
+
+@router.post(
+    "/{run_id}/bundle/cancel", responses={404: {}, 409: {"description": "the job has ended"}}
+)
+def bundle_cancel(request: Request, row: RunDep) -> dict[str, Any]:
+    """Stop the run's bundle job between two clip frames (no zip is kept)."""
+    job = bundle_jobs(request).get(row["id"])
+    if job is None:
+        raise HTTPException(404, f"no bundle job of run {row['id']}")
+    if job.status != "running":
+        raise HTTPException(409, f"the bundle job of run {row['id']} is {job.status}")
+    job.cancel.set()
+    return job.progress()

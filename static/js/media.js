@@ -1,8 +1,9 @@
 // The run player's "clip" and "bundle" buttons (run.html, #media-export): a video clip of a
 // step range rendered by the server (GET /api/runs/{id}/clip.mp4, streamed as it is encoded,
 // with its progress polled from …/clip/progress and a cancel button), and the offline bundle
-// (GET …/bundle.zip). Self-contained: it reads the shown step from body[data-step], which
-// every kind's player sets, and touches nothing else of the page.
+// (POST …/bundle starts it, …/bundle/progress is polled and shown, …/bundle/cancel stops it;
+// once done, GET …/bundle.zip downloads the kept zip). Self-contained: it reads the shown step
+// from body[data-step], which every kind's player sets, and touches nothing else of the page.
 import { api, el } from "./api.js";
 
 const runId = new URLSearchParams(location.search).get("run");
@@ -22,8 +23,42 @@ function mount(box) {
     "steps ", from, " – ", to, " at ", fps, " fps ", layout, " ", render, " ", cancel, " ", status);
   form.hidden = true;
   const open = el("button", { id: "clip-open", title: "an MP4 video of a range of steps, rendered by the server" }, "clip");
-  const bundle = el("a", { id: "bundle-link", href: `/api/runs/${runId}/bundle.zip`, title: "a zip that plays this run offline: player page, clip, 3-D recording, manifest" }, "bundle");
-  box.append(open, " ", bundle, " ", form);
+  const bundle = el("button", { id: "bundle-make", title: "a zip that plays this run offline: player page, clip, 3-D recording, manifest" }, "bundle");
+  const bundleCancel = el("button", { id: "bundle-cancel", hidden: "" }, "cancel bundle");
+  const bundleStatus = el("span", { id: "bundle-status", class: "sub" });
+  box.append(open, " ", bundle, " ", bundleCancel, " ", bundleStatus, " ", form);
+
+  const STAGES = { starting: "starting", clip: "clipping", recording: "recording the 3-D scene", exports: "adding the exports" };
+  function download() {
+    const a = el("a", { href: `/api/runs/${runId}/bundle.zip`, download: `${runId}-bundle.zip`, id: "bundle-save" }, "save the bundle");
+    bundleStatus.replaceChildren(a);
+    a.click();
+  }
+  bundleCancel.addEventListener("click", async () => {
+    try { await api(`/api/runs/${runId}/bundle/cancel`, { method: "POST" }); } catch { /* it ended */ }
+  });
+  bundle.addEventListener("click", async () => {
+    bundle.disabled = true;
+    try {
+      let p = await api(`/api/runs/${runId}/bundle`, { method: "POST" });
+      bundleCancel.hidden = false;
+      while (p.status === "running") {
+        const part = STAGES[p.stage] || p.stage;
+        bundleStatus.textContent = p.stage === "clip"
+          ? `bundle: ${part} ${p.frames_done} / ${p.frames} steps (${Math.floor(100 * p.fraction)} %)`
+          : `bundle: ${part}…`;
+        await new Promise((r) => setTimeout(r, 500));
+        p = await api(`/api/runs/${runId}/bundle/progress`);
+      }
+      if (p.status !== "done") throw new Error(`the bundle was ${p.status}${p.error ? `: ${p.error}` : ""}`);
+      download();
+    } catch (err) {
+      bundleStatus.textContent = String(err.message || err);
+    } finally {
+      bundle.disabled = false;
+      bundleCancel.hidden = true;
+    }
+  });
 
   open.addEventListener("click", async () => {
     form.hidden = !form.hidden;

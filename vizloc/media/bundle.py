@@ -37,6 +37,7 @@ import math
 import os
 import subprocess
 import tempfile
+import threading
 import zipfile
 from collections.abc import Callable, Iterator
 from importlib import resources
@@ -45,7 +46,7 @@ from typing import Any
 
 from vizloc import __version__
 from vizloc.errors import ConfigError, InputError
-from vizloc.media.clip import DEFAULT_FPS, clip_range, stream_clip
+from vizloc.media.clip import DEFAULT_FPS, ClipCancelled, clip_range, stream_clip
 from vizloc.run.kinds import step_numbers
 from vizloc.run.store import RunStore
 
@@ -180,6 +181,13 @@ def _now_tuple() -> tuple[int, int, int, int, int, int]:
     return (t.year, t.month, t.day, t.hour, t.minute, t.second)
 
 
+def _stage(stage: Callable[[str], None] | None, name: str, cancel: threading.Event | None) -> None:
+    if cancel is not None and cancel.is_set():
+        raise ClipCancelled(f"the bundle was cancelled before its {name}")
+    if stage is not None:
+        stage(name)
+
+
 def write_bundle(
     store: RunStore,
     out: str | Path,
@@ -189,13 +197,17 @@ def write_bundle(
     recorder_absent: str = "no 3-D recorder: the dashboard (app) is not installed",
     fps: float = DEFAULT_FPS,
     progress: Callable[[int], None] | None = None,
+    cancel: threading.Event | None = None,
+    stage: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """Write the bundle of the run in ``store`` to the zip ``out`` (atomically); the manifest.
 
     ``name``: the folder inside the zip (the run's name); ``exports_dir``: where the run's
     exports are (:data:`EXPORTS`; the run folder); ``recorder``: writes the ``.viser``
     recording (``recorder_absent`` says in the manifest why there is none); ``progress(i)``:
-    after each clip frame.
+    after each clip frame; ``stage(name)``: as each part begins (``clip``, ``recording``,
+    ``exports``); ``cancel``: set, it stops the bundle between two clip frames or two parts
+    (:class:`vizloc.media.clip.ClipCancelled`; no zip is left).
     """
     p = Path(out)
     if p.suffix.lower() != ".zip":
@@ -217,15 +229,18 @@ def write_bundle(
                 run_data(store, name, clip.fps), separators=(",", ":"), allow_nan=False
             )
             w.write_bytes("data/run.js", f"window.VIZLOC_RUN = {data};\n".encode())
-            w.write_chunks("clip.mp4", stream_clip(store, clip, progress))
+            _stage(stage, "clip", cancel)
+            w.write_chunks("clip.mp4", stream_clip(store, clip, progress, cancel))
             recording: dict[str, Any] = {"absent": recorder_absent}
             if recorder is not None:
+                _stage(stage, "recording", cancel)
                 with tempfile.TemporaryDirectory(dir=p.parent, prefix=f".{p.stem}.rec-") as td:
                     rec_path = Path(td) / "recording.viser"
                     frames = recorder(store, rec_path)
                     w.write_file("recording.viser", rec_path, compress=False)
                     recording = {"file": "recording.viser", "frames": frames}
             metrics = None
+            _stage(stage, "exports", cancel)
             for export in EXPORTS:
                 src = None if exports_dir is None else exports_dir / export
                 if src is not None and src.is_file():
