@@ -197,6 +197,9 @@ def test_the_follow_camera_moves_with_the_step_and_route_frames_the_run(
             (ARTIFACTS / f"scene-follow-{k}.png").write_bytes(png)
         gap = np.subtract(poses[k1]["position"], poses[k0]["position"])
         assert np.linalg.norm(gap[:2]) > 5.0  # the camera went along with the vehicle
+        layers = view.viewport.layers
+        assert isinstance(layers, RouteLayers) and layers._keyframes_cam is not None
+        assert layers._keyframes_cam.visible is False  # following: the map's frustums hidden
         shot(page, "scene-follow-player.png")
         # "whole route": the overview camera, and scrubbing no longer moves it
         page.select_option(".scene-camera", "route")
@@ -204,6 +207,7 @@ def test_the_follow_camera_moves_with_the_step_and_route_frames_the_run(
         overview = view.viewport.layers.focus().overview
         got = api.get(f"/api/views/{view.id}").json()
         np.testing.assert_allclose(got["camera_pose"]["position"], overview[0], atol=1e-3)
+        assert layers._keyframes_cam.visible is True  # the whole route: every frustum again
         _scrub(page, k0)
         assert api.get(f"/api/views/{view.id}").json()["camera_pose"] == got["camera_pose"]
     finally:
