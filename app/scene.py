@@ -79,6 +79,77 @@ def collapsed(full: np.ndarray, k: int) -> np.ndarray:
     return out
 
 
+TRAIL_CHUNK = 256  # segments per line-segments node of a ChunkedTrail
+
+
+class ChunkedTrail:
+    """A trail of fixed segments (one per step) drawn up to a step, as nodes of
+    :data:`TRAIL_CHUNK` segments each: showing step ``k`` draws the chunks before ``k``'s whole,
+    ``k``'s own collapsed after ``k`` (:func:`collapsed`) and hides the chunks after it. A
+    step then sends one chunk's points and the visibility of the chunks it crossed, not the
+    whole trail (a 10,000-step run's trail is 240 kB of points). ``set_full`` replaces the
+    segments (a live run grew); chunks are re-sent only where they changed."""
+
+    def __init__(
+        self,
+        scene: viser.SceneApi,
+        name: str,
+        full: np.ndarray,
+        color: tuple[int, int, int],
+        thickness: float,
+    ) -> None:
+        self.full = full
+        self._nodes: list[viser.LineSegmentsHandle] = []
+        self._sent: list[np.ndarray | None] = []  # the points each node has, None: hidden
+        for i in range(0, max(len(full), 1), TRAIL_CHUNK):
+            self._nodes.append(
+                scene.add_line_segments(
+                    f"{name}/{i // TRAIL_CHUNK:05d}",
+                    full[i : i + TRAIL_CHUNK],
+                    color,
+                    thickness=thickness,
+                    thickness_units="screen",
+                    visible=False,
+                )
+            )
+            self._sent.append(None)
+
+    def set_full(self, full: np.ndarray) -> None:
+        """New segments of the same count (the known part of a growing run)."""
+        if full.shape != self.full.shape:
+            raise ValueError("a trail keeps its segment count")
+        self.full = full
+
+    def show(self, k: int) -> None:
+        """Draw the segments up to step ``k``; the later ones are not drawn."""
+        here = collapsed(self.full, k)
+        c = min(k, len(self.full)) // TRAIL_CHUNK
+        for i, node in enumerate(self._nodes):
+            part = None if i > c else here[i * TRAIL_CHUNK : (i + 1) * TRAIL_CHUNK]
+            sent = self._sent[i]
+            if part is None:
+                if sent is not None:
+                    node.visible = False
+                    self._sent[i] = None
+                continue
+            if sent is None or not np.array_equal(sent, part):
+                node.points = part
+                self._sent[i] = part  # what the node has (kept while unchanged)
+            if sent is None:
+                node.visible = True
+
+    def drawn(self) -> np.ndarray:
+        """All segments as drawn now, the hidden ones collapsed onto the last drawn point
+        (what :func:`collapsed` gives for the step shown)."""
+        parts = [p for p in self._sent if p is not None]
+        if not parts:
+            return np.repeat(self.full[:1, :1], len(self.full), axis=0).repeat(2, axis=1)
+        shown = np.concatenate(parts)
+        tip = shown[-1, 1]
+        rest = np.broadcast_to(tip, (len(self.full) - len(shown), 2, 3))
+        return np.concatenate([shown, rest]).astype(np.float32)
+
+
 class SceneTarget(Protocol):
     """Where layers draw: the server's scene (every client; recordings) or one client's
     (:class:`viser.ViserServer` and :class:`viser.ClientHandle` both are one)."""

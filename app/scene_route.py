@@ -11,9 +11,10 @@ textured with its thumbnail (both images sent only when they change), and the be
 line on the ground: the route cut into ``B`` cells of arc length (sent once per map as line segments), each
 coloured per step by the particles' normalised weight in it (dark → red → yellow).
 
-A trail is a fixed buffer of ``capacity`` segments (the run's step count); showing step k
-collapses the segments after k onto the point of step k, so scrubbing never changes the number
-of segments and stays a property update. Positions are local ENU metres (x east, y north,
+A trail is a fixed buffer of ``capacity`` segments (the run's step count), drawn as chunks
+(:class:`app.scene.ChunkedTrail`): showing step k draws the chunks before k whole, k's own
+with the segments after k collapsed onto the point of step k, and hides the later ones, so
+scrubbing never adds nodes and a step sends one chunk's points, not the whole trail. Positions are local ENU metres (x east, y north,
 z up); particles float ``PARTICLE_Z_M`` above the ground.
 """
 
@@ -29,13 +30,13 @@ import viser
 from app.scene import (
     RECORD_FPS,
     WEIGHT_LEGEND,
+    ChunkedTrail,
     Focus,
     LegendEntry,
     SceneTarget,
     SceneView,
     Shown,
     camera_wxyz,
-    collapsed,
     css,
     record_steps,
     segments,
@@ -51,6 +52,7 @@ PARTICLE_Z_M = 0.4
 TRAIL_Z_M = 0.2
 
 _ROUTE_POINTS = 2000
+_TRAIL_FIELDS = ("estimate_xy_m", "truth_s_m")
 MAX_FRUSTUMS = 150  # key-frame frustums with thumbnails (evenly chosen on longer maps)
 CAMERA_Z_M = 1.5
 BEST_RGB = (37, 99, 235)
@@ -163,8 +165,8 @@ class RouteLayers:
         self._est_full = np.zeros((1, 2, 3), np.float32)
         self._truth_full: np.ndarray | None = None
         self._cloud: viser.PointCloudHandle | None = None
-        self._est_trail: viser.LineSegmentsHandle | None = None
-        self._truth_trail: viser.LineSegmentsHandle | None = None
+        self._est_trail: ChunkedTrail | None = None
+        self._truth_trail: ChunkedTrail | None = None
         self._estimate: viser.FrameHandle | None = None
         self._trails_len = 0
         self._point_size = 0.5
@@ -268,26 +270,16 @@ class RouteLayers:
         est = np.full((max(capacity, n, 1), 2), np.nan)
         truth = np.full_like(est, np.nan)
         for k in range(n):
-            rec = store.read(k)
+            rec = store.read(k, fields=_TRAIL_FIELDS)
             est[k] = rec["estimate_xy_m"]
             if rec.get("truth_s_m") is not None:
                 truth[k] = kmap.point_at(np.array([rec["truth_s_m"]]))[0]
         self._fill_trails(est, truth, n)
-        self._est_trail = scene.add_line_segments(
-            "/run/estimate_trail",
-            self._est_full,
-            EST_RGB,
-            thickness=4.0,
-            thickness_units="screen",
-        )
+        self._est_trail = ChunkedTrail(scene, "/run/estimate_trail", self._est_full, EST_RGB, 4.0)
         self._truth_trail = None
         if self._truth_full is not None:
-            self._truth_trail = scene.add_line_segments(
-                "/run/truth_trail",
-                self._truth_full,
-                TRUTH_RGB,
-                thickness=3.0,
-                thickness_units="screen",
+            self._truth_trail = ChunkedTrail(
+                scene, "/run/truth_trail", self._truth_full, TRUTH_RGB, 3.0
             )
         self._estimate = scene.add_frame(
             "/run/estimate", axes_length=3.0, axes_radius=0.25, origin_radius=0.6
@@ -372,11 +364,15 @@ class RouteLayers:
             self._set_run(run_id, kmap, store, capacity)
         elif n > self._trails_len:  # a live run grew: extend the buffers' known part
             for j in range(self._trails_len, n):
-                rec = store.read(j)
+                rec = store.read(j, fields=_TRAIL_FIELDS)
                 self._est_xy[j] = rec["estimate_xy_m"]
                 if rec.get("truth_s_m") is not None:
                     self._truth_xy[j] = kmap.point_at(np.array([rec["truth_s_m"]]))[0]
             self._fill_trails(self._est_xy, self._truth_xy, n)
+            if self._est_trail is not None:
+                self._est_trail.set_full(self._est_full)
+            if self._truth_trail is not None and self._truth_full is not None:
+                self._truth_trail.set_full(self._truth_full)
         rec = store.read(k)
         s = np.asarray(rec["particles"][:, 0], dtype=np.float64)
         xy = kmap.point_at(s)
@@ -398,9 +394,9 @@ class RouteLayers:
                 self._cloud.points = pts.astype(np.float32)
                 self._cloud.colors = colors
             assert self._est_trail is not None and self._estimate is not None
-            self._est_trail.points = collapsed(self._est_full, k)
-            if self._truth_trail is not None and self._truth_full is not None:
-                self._truth_trail.points = collapsed(self._truth_full, k)
+            self._est_trail.show(k)
+            if self._truth_trail is not None:
+                self._truth_trail.show(k)
             self._estimate.position = (ex, ey, TRAIL_Z_M)
             self._estimate.wxyz = yaw_wxyz(yaw)
             if self._best is not None and len(rec["top_idx"]):

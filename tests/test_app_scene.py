@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import viser.transforms
 
-from app.scene import camera_wxyz, weight_colors
+from app.scene import TRAIL_CHUNK, ChunkedTrail, camera_wxyz, collapsed, segments, weight_colors
 from app.scene_route import (
     PARTICLE_Z_M,
     belief_edges,
@@ -104,13 +104,44 @@ def test_scrubbing_updates_the_same_handles(
             assert best is not None and best.visible
             top = int(rec["top_idx"][0])
             np.testing.assert_allclose(best.position[:2], kmap.xy_m[top], atol=1e-6)
-            seg = trail.points
+            seg = trail.drawn()
             assert seg.shape == (n - 1, 2, 3)
+            np.testing.assert_allclose(seg, collapsed(trail.full, k), atol=1e-6)
             # segments after step k collapse onto the estimate of step k
             np.testing.assert_allclose(
                 seg[k:, :, :2].reshape(-1, 2) - rec["estimate_xy_m"], 0, atol=1e-3
             )
         assert presenter.shown().step == n // 2
+
+
+def test_a_chunked_trail_sends_one_chunk_per_step_and_hides_the_later_ones(
+    presenter: Presenter,
+) -> None:
+    n = 2 * TRAIL_CHUNK + 90  # three chunks, the last one short
+    xy = np.stack([np.arange(n + 1, dtype=np.float64), np.sin(np.arange(n + 1))], axis=1)
+    full = segments(xy, 0.2)
+    trail = ChunkedTrail(presenter.server.scene, "/t", full, (200, 0, 0), 2.0)
+    nodes = trail._nodes
+    assert len(nodes) == 3 and not any(node.visible for node in nodes)
+    for k in (0, 5, TRAIL_CHUNK - 1, TRAIL_CHUNK, TRAIL_CHUNK + 7, n - 1, n, 3, 2 * TRAIL_CHUNK):
+        trail.show(k)
+        np.testing.assert_allclose(trail.drawn(), collapsed(full, k), atol=1e-6)
+        c = k // TRAIL_CHUNK
+        assert [node.visible for node in nodes] == [i <= c for i in range(3)], k
+    trail.show(TRAIL_CHUNK + 10)
+    before = list(trail._sent)  # the points each node was last sent
+    trail.show(TRAIL_CHUNK + 20)  # within chunk 1: chunk 0 is not sent again
+    assert trail._sent[0] is before[0] and trail._sent[1] is not before[1]
+    np.testing.assert_allclose(
+        nodes[1].points, collapsed(full, TRAIL_CHUNK + 20)[TRAIL_CHUNK : 2 * TRAIL_CHUNK], atol=1e-6
+    )
+    grown = full.copy()
+    grown[-5:] += 1.0  # a live run's later segments known now: only the last chunk changes
+    trail.set_full(grown)
+    trail.show(n)
+    np.testing.assert_allclose(trail.drawn(), grown, atol=1e-6)
+    with pytest.raises(ValueError, match="segment count"):
+        trail.set_full(full[:-1])
 
 
 def test_belief_histogram_puts_each_particles_weight_in_its_cell() -> None:
