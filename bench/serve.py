@@ -84,14 +84,18 @@ uvicorn.run(app, host="127.0.0.1", port=int(sys.argv[1]), log_level="warning")
 
 
 class ServerProcess:
-    """``python -m app`` on a free loopback port (viser off), terminated on exit.
+    """``python -m app`` on a free loopback port (viser off unless ``env`` turns it on),
+    terminated on exit.
 
     With ``bare_out``, the server is :data:`BARE_APP` writing each body to that file instead.
     """
 
-    def __init__(self, data_dir: Path, bare_out: Path | None = None) -> None:
+    def __init__(
+        self, data_dir: Path, bare_out: Path | None = None, env: dict[str, str] | None = None
+    ) -> None:
         self.data_dir = data_dir
         self.bare_out = bare_out
+        self.env = {"VIZLOC_VISER": "false", **(env or {})}
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.proc: subprocess.Popen[bytes] | None = None
@@ -108,7 +112,7 @@ class ServerProcess:
         if self.bare_out is not None:
             cmd = [sys.executable, "-c", BARE_APP, str(self.port), str(self.bare_out)]
             ready = "/"
-        env = {**os.environ, "VIZLOC_VISER": "false"}
+        env = {**os.environ, **self.env}
         self.proc = subprocess.Popen(
             cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
         )
