@@ -116,7 +116,7 @@ def scoring_cost_ms(m: int, frames: int = 200) -> float:
     times = []
     for t in range(frames):
         t0 = time.perf_counter()
-        _, _, z, _ = score_frame(ctx, image, state, rng)  # type: ignore[arg-type]
+        _, _, z, _, _ = score_frame(ctx, image, state, rng)  # type: ignore[arg-type]
         new_state, _ = rf.update(state, state.particles, z, float(t), model, cfg, rng)
         times.append(time.perf_counter() - t0)
         state = replace(new_state, particles=parts, converged=True)

@@ -11,8 +11,10 @@ import pytest
 from vizloc.route import filter as rf
 from vizloc.route.observation import (
     clean_z,
+    competitors,
     keyframe_normalise,
     log_likelihood,
+    observation_weight,
     standard_scores,
     z_at,
 )
@@ -150,3 +152,41 @@ def test_edges_of_the_calibration_and_of_the_scale() -> None:
     np.testing.assert_allclose(
         standard_scores(s, bg32), standard_scores(s, bg32.astype(np.float64)), rtol=1e-15
     )
+
+
+# --------------------------------------------------------------------------- frame weight
+def test_competitors_count_the_key_frames_within_the_margin_of_the_best() -> None:
+    z = np.zeros(100)
+    z[10] = 6.0
+    z[[20, 30]] = 4.5  # within 2 of the best; 3.9 is not
+    z[40] = 3.9
+    assert competitors(z, None, 2.0) == 3.0
+    # a flat frame: every key frame as good as the best
+    assert competitors(np.ones(100), None, 2.0) == 100.0
+
+
+def test_competitors_from_a_random_sample_are_scaled_to_the_map() -> None:
+    z = np.zeros(1000)
+    z[500] = 8.0  # the best match, in the scored window
+    z[:100:2] = 7.0  # half of the sampled key frames compete
+    sampled = np.arange(100)
+    assert competitors(z, sampled, 2.0) == pytest.approx(500.0)
+    assert competitors(np.full(5, np.nan), None, 2.0) == 5.0  # nothing finite: all compete
+
+
+def test_the_weight_falls_as_the_square_root_of_the_competitors_with_a_floor() -> None:
+    cfg = replace(CFG, informative_competitors=30.0, observation_weight_min=0.05)
+    assert observation_weight(3.0, cfg) == 1.0
+    assert observation_weight(30.0, cfg) == 1.0
+    assert observation_weight(120.0, cfg) == pytest.approx(0.5)
+    assert observation_weight(1e9, cfg) == pytest.approx(0.05)
+    assert observation_weight(1e9, replace(cfg, informative_competitors=0.0)) == 1.0
+
+
+def test_the_weight_scales_lambda_of_the_likelihood() -> None:
+    z = np.array([0.0, 2.0, 4.0, 1.0])
+    s = np.array([0.0, 2.0])
+    full = log_likelihood(s, z, MODEL, CFG)
+    half = log_likelihood(s, z, MODEL, CFG, weight=0.5)
+    np.testing.assert_allclose(full, np.log(np.exp(0.3 * (np.array([0.0, 4.0]) - 4.0)) + 1e-3))
+    np.testing.assert_allclose(half, np.log(np.exp(0.15 * (np.array([0.0, 4.0]) - 4.0)) + 1e-3))

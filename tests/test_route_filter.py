@@ -205,3 +205,32 @@ def test_a_kidnap_is_noticed_within_three_steps_and_recovered_within_ten():
         back = int(np.flatnonzero(err[60:] <= 2.0)[0])
         assert back <= 10, seed
         assert ups[61].localization in ("localized", "lost")
+
+
+def test_the_mode_coasts_through_frames_that_match_many_places():
+    """30 frames in which 200 of the 300 key frames match by chance and the true one does not
+    (a featureless stretch): the frames' weight ω falls, and the mode rides its motion model
+    through them instead of dissolving into the chance matches."""
+
+    def held(cfg: rf.RouteFilterConfig, seed: int) -> float:
+        rng = np.random.default_rng(seed)
+        truth = 20.0 + np.arange(95)
+        state = rf.init_state(MODEL, cfg, rng)
+        err = []
+        for t, s_true in enumerate(truth):
+            parts = rf.predict(state, 1.0, MODEL, cfg, rng) if t else state.particles
+            if 50 <= t < 80:
+                k = rng.normal(0, 1, M)
+                k[rng.choice(M, 200, replace=False)] += 3.0
+            else:
+                k = peaked_scores(s_true, rng)
+            z = rf.standard_scores(k, k)
+            state, upd = rf.update(state, parts, z, float(t), MODEL, cfg, rng)
+            err.append(abs(upd.estimate_s_m - s_true))
+        return float(np.mean(np.array(err[50:80]) <= 2.0))
+
+    cfg = rf.RouteFilterConfig()
+    tempered = np.mean([held(cfg, seed) for seed in range(5)])
+    plain = np.mean([held(replace(cfg, informative_competitors=0.0), seed) for seed in range(5)])
+    assert tempered >= 0.85  # measured 0.88
+    assert plain <= tempered - 0.08  # measured 0.77: without the weight the mode dissolves

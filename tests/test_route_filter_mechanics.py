@@ -114,3 +114,23 @@ def test_without_odometry_the_speed_follows_a_small_random_walk() -> None:
     assert np.mean(np.abs(v)) == pytest.approx(0.5, abs=0.05)  # it keeps its own speed
     ds = out[:, 0] - st.particles[:, 0]
     assert np.mean(np.abs(ds)) == pytest.approx(1.0, rel=0.3)
+
+
+def _peaked(at: int) -> np.ndarray:
+    z = np.zeros(M)
+    z[at] = 6.0
+    return z
+
+
+def test_a_frame_that_matches_many_places_brings_fewer_new_hypotheses() -> None:
+    """The likelihood fell (w_fast ≪ w_slow): a distinctive frame injects the maximum share, a
+    featureless one (every key frame as good as the best: ω = √(60 / 300)) that share × ω."""
+    cfg = rf.RouteFilterConfig(n_particles=N)
+    st = replace(rf.init_state(MODEL, cfg, np.random.default_rng(0)), w_slow=1.0, w_fast=1e-3)
+
+    def injected(z_now: np.ndarray) -> int:
+        _, upd = rf.update(st, st.particles, z_now, 3.0, MODEL, cfg, np.random.default_rng(1))
+        return upd.injected
+
+    assert injected(_peaked(103)) == int(cfg.max_inject_fraction * N)
+    assert injected(np.ones(M)) == int(cfg.max_inject_fraction * np.sqrt(0.2) * N)

@@ -271,12 +271,13 @@ def score_frame(
     state: rf.FilterState,
     rng: np.random.Generator,
     query: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, rf.FilterState]:
-    """K(t) of a frame: ``(scored_idx (S,), scores (S,), z_full (M,), state)``.
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, rf.FilterState, np.ndarray | None]:
+    """K(t) of a frame: ``(scored_idx (S,), scores (S,), z_full (M,), state, sampled)``.
 
     ``z_full`` holds the standard scores of the key-frame-normalised K (0 where not scored);
-    the returned state carries the updated per-key-frame means. ``query`` is the frame's
-    descriptor when it was already computed (``ctx.scorer.describe``).
+    the returned state carries the updated per-key-frame means; ``sampled`` are the key frames
+    scored as a random sample of the map (None: every key frame was scored). ``query`` is the
+    frame's descriptor when it was already computed (``ctx.scorer.describe``).
     """
     if query is None:
         query = ctx.scorer.describe(image)
@@ -299,7 +300,7 @@ def score_frame(
     z_full[idx] = z
     if kf_mean.size:
         state = replace(state, kf_mean=kf_mean, kf_count=kf_count)
-    return idx, np.asarray(scores, dtype=np.float32), z_full, state
+    return idx, np.asarray(scores, dtype=np.float32), z_full, state, random_part
 
 
 def localize_step(
@@ -322,7 +323,7 @@ def localize_step(
         if state.t_s is not None
         else state.particles
     )
-    idx, scores, z_full, scored = score_frame(
+    idx, scores, z_full, scored, sampled = score_frame(
         ctx, frame.image, replace(state, particles=particles), rng, query
     )
     # `scored` carries the updated key-frame means; the update starts from the old particles.
@@ -334,6 +335,7 @@ def localize_step(
         ctx.model,
         fcfg,
         rng,
+        sampled=sampled,
     )
     k = min(fcfg.top_k, idx.size)
     top = np.argpartition(-scores, k - 1)[:k] if k < scores.size else np.arange(scores.size)

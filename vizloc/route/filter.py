@@ -25,9 +25,14 @@ background — ``z_j = (K_j - median) / (1.4826 MAD)`` of the randomly sampled (
 frames — then interpolated at each particle's arc length (``z = 0``, the background, outside
 the map). The likelihood is bounded below so a single bad frame cannot kill every particle::
 
-    L_i = exp(λ (z(s_i) - z_max)) + ε
+    L_i = exp(ω λ (z(s_i) - z_max)) + ε
 
-Weights are kept in log space. Resampling is systematic, when ESS < ``resample_ess_fraction``·N.
+ω ∈ (0, 1] is how much the frame tells: ``√(n₀ / n)`` (at most 1) when ``n`` key frames of the
+map (counted on the random sample once localized) match it within ``competitor_margin_z`` of
+its best match. A featureless frame (a snowed-in plain, fog) that matches hundreds of places
+moves the weights little and brings few new hypotheses, so the mode coasts on its motion
+model instead of dissolving into chance matches. Weights are kept in log space. Resampling
+is systematic, when ESS < ``resample_ess_fraction``·N.
 
 Injection (sensor resetting, Lenser & Veloso 2000, with AMCL's ``w_slow``/``w_fast`` of Thrun
 et al., Probabilistic Robotics, Table 8.3): every step a fraction
@@ -36,7 +41,8 @@ at random) is replaced by new hypotheses: half uniform over the route, half data
 start at a best match of this frame (one of ``top_inject``) with the speed that a best match of
 an earlier frame implies, kept only when a third of the last ``speed_history`` frames confirms
 it (a three-frame sequence match, in either direction and at any speed); without such a
-sequence, at the best matches with a prior speed. New particles take the mean weight.
+sequence, at the best matches with a prior speed. The share is multiplied by the frame's ω
+(above). New particles take the mean weight.
 
 Localization state, from evidence that differs on and off the map (not from the spread alone):
 
@@ -69,8 +75,10 @@ from vizloc import pf
 from vizloc.route.filter_types import STATES, FilterState, RouteFilterConfig, RouteModel, Update
 from vizloc.route.observation import (
     clean_z,
+    competitors,
     keyframe_normalise,
     log_likelihood,
+    observation_weight,
     standard_scores,
     z_at,
 )
@@ -82,10 +90,12 @@ __all__ = [
     "RouteModel",
     "Update",
     "clean_z",
+    "competitors",
     "init_state",
     "keyframe_normalise",
     "keyframes_to_score",
     "log_likelihood",
+    "observation_weight",
     "predict",
     "standard_scores",
     "update",
@@ -329,11 +339,18 @@ def update(
     model: RouteModel,
     cfg: RouteFilterConfig,
     rng: np.random.Generator,
+    sampled: np.ndarray | None = None,
 ) -> tuple[FilterState, Update]:
-    """Weight the predicted particles by the observation, estimate, classify, resample, inject."""
+    """Weight the predicted particles by the observation, estimate, classify, resample, inject.
+
+    ``sampled``: the key frames scored as a random sample of the map (None: all were scored),
+    from which the frame's weight ω is estimated
+    (:func:`~vizloc.route.observation.observation_weight`).
+    """
     n = particles.shape[0]
     z_clean = clean_z(z_full)
-    ll = log_likelihood(particles[:, 0], z_full, model, cfg)
+    weight = observation_weight(competitors(z_full, sampled, cfg.competitor_margin_z), cfg)
+    ll = log_likelihood(particles[:, 0], z_full, model, cfg, weight)
     log_w = pf.log_normalize(state.log_w + ll)
     # AMCL's averages of the mean likelihood (linear), normalised to the best possible (1 + ε).
     w_avg = float(np.mean(np.exp(ll))) / (1.0 + cfg.likelihood_floor)
@@ -388,7 +405,8 @@ def update(
             1.0 - w_fast / max(w_slow, 1e-300), cfg.inject_min_fraction, cfg.max_inject_fraction
         )
     )
-    injected = int(np.floor(inject_frac * n))
+    # a frame of little evidence (ω < 1) brings proportionally fewer new hypotheses
+    injected = int(np.floor(inject_frac * weight * n))
     if injected > 0:
         slots = rng.choice(n, size=injected, replace=False)
         new_particles = new_particles.copy()
@@ -430,6 +448,7 @@ def update(
         mass=mass,
         fit_z=fit_z,
         speed_mps=speed,
+        weight=weight,
     )
 
 

@@ -50,6 +50,12 @@ class RouteFilterConfig:
     fit_now_min_z: and z at the estimate in this frame (a kidnap shows at once).
     agree_frames: steps in the agreement window (1 = the current step only).
     agree_radius_kf: tolerance of the agreement test, key-frame spacings.
+    informative_competitors: when more key frames than this match a frame about as well as
+        its best match (within ``competitor_margin_z``), the frame's weight ω falls in
+        proportion (0 = off).
+    competitor_margin_z: that margin, in standard scores.
+    observation_weight_min: the floor of ω. ω scales λ and the share of injected particles,
+        so a mode coasts on its motion model through frames that tell little.
     subset_margin_kf: once localized, score key frames within the particle range ± this margin.
     subset_random: and this many random key frames besides.
     top_k: best-matching key frames recorded per step.
@@ -87,6 +93,9 @@ class RouteFilterConfig:
     fit_now_min_z: float = 0.5
     agree_frames: int = 5
     agree_radius_kf: float = 3.0
+    informative_competitors: float = 60.0
+    competitor_margin_z: float = 2.0
+    observation_weight_min: float = 0.05
     subset_margin_kf: float = 10.0
     subset_random: int = 64
     top_k: int = 5
@@ -133,6 +142,13 @@ class RouteFilterConfig:
             ("top_k", self.top_k >= 1, "must be >= 1"),
             ("keyframe_mean_alpha", 0 <= self.keyframe_mean_alpha <= 1, "must be in [0, 1]"),
             ("keyframe_mean_min_count", self.keyframe_mean_min_count >= 0, "must be >= 0"),
+            ("informative_competitors", self.informative_competitors >= 0, "must be >= 0"),
+            ("competitor_margin_z", self.competitor_margin_z > 0, "must be > 0"),
+            (
+                "observation_weight_min",
+                0 < self.observation_weight_min <= 1,
+                "must be in (0, 1]",
+            ),
             ("resample_speed_jitter_log", self.resample_speed_jitter_log >= 0, "must be >= 0"),
         ]
         for name, ok, msg in checks:
@@ -197,3 +213,4 @@ class Update:
     mass: float = 0.0
     fit_z: float = float("nan")
     speed_mps: float = 0.0
+    weight: float = 1.0

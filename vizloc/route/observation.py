@@ -1,5 +1,6 @@
 """The route filter's observation model: K(t) calibrated per key frame, standard scores
-against the frame's background, z at the particles, and the log likelihood.
+against the frame's background, z at the particles, how much a frame tells (its weight), and
+the log likelihood.
 
 See :mod:`vizloc.route.filter` for the equations in context.
 """
@@ -62,21 +63,50 @@ def z_at(s_m: np.ndarray, z_clean: np.ndarray, model: RouteModel) -> np.ndarray:
     return np.where(outside, 0.0, z)
 
 
+def competitors(z_full: np.ndarray, sampled: np.ndarray | None, margin_z: float) -> float:
+    """How many key frames of the map match this frame about as well as its best match.
+
+    The share of a random sample of key frames (``sampled``; None = every key frame was scored)
+    whose z lies within ``margin_z`` of the frame's best z, times the map's size: a few for a
+    frame that shows a distinctive place, hundreds for a featureless one (a snowed-in plain).
+    """
+    z_clean = clean_z(z_full)
+    if z_clean is None:
+        return float(z_full.size)
+    z_max = float(np.max(z_clean))
+    sample = z_clean if sampled is None or sampled.size == 0 else z_clean[sampled]
+    return float(np.mean(sample >= z_max - margin_z)) * z_full.size
+
+
+def observation_weight(n_competitors: float, cfg: RouteFilterConfig) -> float:
+    """The weight ω in [``observation_weight_min``, 1] of a frame's evidence.
+
+    ``ω = √(informative_competitors / n_competitors)`` (at most 1): when many places of the
+    map match a frame as well as its best match, the frame says little about which it shows.
+    """
+    if cfg.informative_competitors <= 0 or n_competitors <= 0:
+        return 1.0
+    ratio = min(1.0, cfg.informative_competitors / n_competitors)
+    return float(max(cfg.observation_weight_min, np.sqrt(ratio)))
+
+
 def log_likelihood(
     s_m: np.ndarray,
     z_full: np.ndarray,
     model: RouteModel,
     cfg: RouteFilterConfig,
+    weight: float = 1.0,
 ) -> np.ndarray:
     """``(N,)`` log likelihood of each particle's arc length given z over all key frames ``(M,)``.
 
     Key frames that were not scored carry z = 0 (the background level), as does a particle
     outside the map; non-finite z counts as the frame's worst score, and a frame with no finite
-    z at all is uninformative (all zeros).
+    z at all is uninformative (all zeros). ``weight`` (the frame's ω) scales λ: a frame of
+    little evidence moves the weights little, and the filter coasts on its motion model.
     """
     z_clean = clean_z(z_full)
     if z_clean is None:  # no information in this frame (e.g. every score -inf or NaN)
         return np.zeros(np.shape(s_m))
     z_max = max(float(np.max(z_clean)), 0.0)
-    like = np.exp(cfg.likelihood_lambda * (z_at(s_m, z_clean, model) - z_max))
+    like = np.exp(weight * cfg.likelihood_lambda * (z_at(s_m, z_clean, model) - z_max))
     return np.log(like + cfg.likelihood_floor)
