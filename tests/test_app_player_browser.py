@@ -77,11 +77,21 @@ def _wait_step(page: Page, at_least: int, timeout_s: float = 15) -> int:
     return k
 
 
+def _scroll_y(page: Page) -> int:
+    return int(page.evaluate("window.scrollY"))
+
+
+def _unscrolled(page: Page, y: int) -> int:
+    """Where the page stands at ``y`` if nothing scrolled it: the panels of another step may
+    make it shorter, and the browser then clamps the offset to the new bottom."""
+    return min(y, int(page.evaluate("document.documentElement.scrollHeight - innerHeight")))
+
+
 def test_a_live_run_opened_at_step_0_stays_there_until_follow_is_on(
     server: LiveServer, api: httpx.Client, inputs: tuple[str, str], browser: Browser
 ) -> None:
     map_id, query_id = inputs
-    body = {"map_id": map_id, "query_id": query_id, "n_particles": 300, "delay_s": 0.12}
+    body = {"map_id": map_id, "query_id": query_id, "n_particles": 300, "delay_s": 0.25}
     run = api.post("/api/runs", json={**body, "truth": "track"}).json()
     url = f"/api/runs/{run['id']}"
     poll(api, url, lambda r: r["steps"] >= 1)
@@ -107,16 +117,19 @@ def test_a_live_run_opened_at_step_0_stays_there_until_follow_is_on(
         # Home = step 0 (following stops), End = the newest step (following again); neither
         # scrolls the page
         page.set_viewport_size({"width": 1400, "height": 500})  # a page taller than the window
+        # scroll anchoring off: a panel above the fold that changes height with the step would
+        # move the offset by itself; what is checked is that the keys do not scroll
+        page.evaluate("document.documentElement.style.overflowAnchor = 'none'")
         page.evaluate("window.scrollTo(0, 100)")
-        y = page.evaluate("window.scrollY")
+        y = _scroll_y(page)
         page.locator("body").press("Home")
         page.wait_for_selector('body[data-step="0"]', timeout=10_000)
         expect(page.locator("#follow")).not_to_be_checked()
-        assert page.evaluate("window.scrollY") == y
+        assert _scroll_y(page) == _unscrolled(page, y)
         page.locator("body").press("End")
         expect(page.locator("#follow")).to_be_checked()
         _wait_step(page, 1, 10)
-        assert page.evaluate("window.scrollY") == y
+        assert _scroll_y(page) == _unscrolled(page, y)
         # a run opened with no step follows by itself; at its end the follow box goes away
         other = _page(browser, errors)
         try:
