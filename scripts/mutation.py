@@ -3,12 +3,19 @@
     python scripts/mutation.py                      # every module below, one after the other
     python scripts/mutation.py vizloc/pf.py         # one module
     python scripts/mutation.py --keep DIR app/auth.py   # keep the tree: `cd DIR && mutmut show NAME`
+    python scripts/mutation.py --sample 2 vizloc/route/filter.py  # the mutants numbered *0, *1
 
 Each module is mutated in a copy of the checked-in tree (a temporary folder, or ``--keep``),
 with mutmut's configuration written into the copy's ``pyproject.toml``: ``only_mutate`` the
 module, ``pytest_add_cli_args_test_selection`` its tests. One worker (``--max-children 1``):
-the machine is shared. Prints, per module, the mutants, killed, surviving and timed-out counts
-and the names of the survivors (see them with ``mutmut show NAME`` in the kept tree).
+the machine is shared. ``--sample K`` runs only the mutants whose number ends in a digit below
+K (about K tenths of them, spread over every function); the others count as "not checked".
+
+Prints, per module, the mutants, killed, equivalent (the survivors listed with the reason in
+``scripts/mutation_equivalent.toml``, each read by hand), surviving (the others: a test is
+missing) and the counts of the other mutmut states, then the names of the surviving mutants
+(see them with ``mutmut show NAME`` in the kept tree) and of listed equivalents that no longer
+survive (the list is stale: the module changed).
 """
 
 from __future__ import annotations
@@ -20,9 +27,11 @@ import subprocess
 import sys
 import tempfile
 import time
+import tomllib
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+EQUIVALENT = Path(__file__).with_name("mutation_equivalent.toml")
 
 # module -> the tests that cover it and run in seconds (slow end-to-end tests are left out)
 MODULES: dict[str, list[str]] = {
@@ -37,15 +46,10 @@ MODULES: dict[str, list[str]] = {
         "tests/test_route_filter_mechanics.py",
     ],
     "vizloc/run/store.py": ["tests/test_store.py"],
-    "vizloc/run/checkpoint.py": [
-        "tests/test_checkpoint.py",
-        "-k",
-        "round_trips or damaged or fingerprint or ahead or truncate",
-    ],
+    "vizloc/run/checkpoint.py": ["tests/test_checkpoint.py"],
     "vizloc/run/driver.py": [
-        "tests/test_slam_resume.py",
-        "-k",
-        "cut_by_its_gate or restores_the_whole",
+        "tests/test_run_driver.py",
+        "tests/test_slam_resume.py::test_a_slam_run_cut_by_its_gate_resumes_to_the_uninterrupted_records",
     ],
     "app/auth.py": ["tests/test_app_auth.py"],
 }
@@ -91,23 +95,50 @@ def _results(tree: Path) -> dict[str, list[str]]:
     return by_status
 
 
-def mutate(module: str, tree: Path) -> dict[str, list[str]]:
+def equivalent_mutants(module: str) -> dict[str, str]:
+    """The mutants of ``module`` read and found equivalent: name -> why."""
+    with EQUIVALENT.open("rb") as fh:
+        listed: dict[str, dict[str, str]] = tomllib.load(fh)
+    return dict(listed.get(module, {}))
+
+
+def summary(module: str, res: dict[str, list[str]], seconds: float) -> list[str]:
+    """The lines printed for one module (see the module docstring)."""
+    equivalent = equivalent_mutants(module)
+    survived = res.get("survived", [])
+    counts = {
+        "killed": len(res.get("killed", [])),
+        "equivalent": sum(name in equivalent for name in survived),
+        "surviving": sum(name not in equivalent for name in survived),
+    }
+    counts.update({k: len(v) for k, v in sorted(res.items()) if k not in ("killed", "survived")})
+    total = sum(len(v) for v in res.values())
+    text = ", ".join(f"{k} {v}" for k, v in counts.items())
+    lines = [f"{module}: {total} mutants: {text} ({seconds:.0f} s)"]
+    lines += [f"  surviving: {n}" for n in survived if n not in equivalent]
+    lines += [f"  {status}: {n}" for status in ("timeout", "no tests") for n in res.get(status, [])]
+    checked = set(res.get("killed", [])) | set(res.get("timeout", []))
+    lines += [f"  listed as equivalent but killed: {n}" for n in sorted(equivalent) if n in checked]
+    known = {n for names in res.values() for n in names}
+    lines += [f"  listed as equivalent, no such mutant: {n}" for n in sorted(set(equivalent) - known)]
+    return lines
+
+
+def mutate(module: str, tree: Path, sample: int | None = None) -> dict[str, list[str]]:
     tree.mkdir(parents=True, exist_ok=True)
     _copy_tree(tree)
     _configure(tree, module, MODULES[module])
     started = time.monotonic()
+    names = [] if sample is None else [f"*__mutmut_*[0-{sample - 1}]"]
     subprocess.run(
-        [sys.executable, "-m", "mutmut", "run", "--max-children", "1"],
+        [sys.executable, "-m", "mutmut", "run", "--max-children", "1", *names],
         cwd=tree,
         check=False,
         stdout=subprocess.DEVNULL,
     )
     res = _results(tree)
-    total = sum(len(v) for v in res.values())
-    counts = ", ".join(f"{k} {len(v)}" for k, v in sorted(res.items()))
-    print(f"{module}: {total} mutants: {counts} ({time.monotonic() - started:.0f} s)", flush=True)
-    for name in res.get("survived", []) + res.get("timeout", []) + res.get("no tests", []):
-        print(f"  {name}", flush=True)
+    for line in summary(module, res, time.monotonic() - started):
+        print(line, flush=True)
     return res
 
 
@@ -115,13 +146,20 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("modules", nargs="*", default=list(MODULES), choices=[*MODULES, []])
     ap.add_argument("--keep", type=Path, help="mutate in this folder and keep it")
+    ap.add_argument(
+        "--sample",
+        type=int,
+        choices=range(1, 10),
+        metavar="K",
+        help="only the mutants whose number ends in a digit below K (about K tenths)",
+    )
     args = ap.parse_args()
     for module in args.modules:
         if args.keep is not None:
-            mutate(module, args.keep / module.replace("/", "_"))
+            mutate(module, args.keep / module.replace("/", "_"), args.sample)
         else:
             with tempfile.TemporaryDirectory(prefix="vizloc-mutation-") as tmp:
-                mutate(module, Path(tmp))
+                mutate(module, Path(tmp), args.sample)
     return 0
 
 

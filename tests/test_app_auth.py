@@ -9,6 +9,7 @@ wire format); paths chosen by a client never reach a file.
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
 import os
 import re
@@ -27,7 +28,7 @@ import websockets
 import zstandard
 from pydantic import SecretStr, ValidationError
 
-from app.auth import RedactToken, cookie_name, is_loopback, with_token
+from app.auth import RedactToken, TokenAuth, cookie_name, is_loopback, with_token
 from app.main import create_app
 from app.serve import access_message
 from app.settings import Settings
@@ -90,7 +91,7 @@ def test_off_loopback_a_token_is_generated_once_per_start(host: str) -> None:
     b, gen_b = with_token(Settings(host=host))
     assert gen_a and gen_b and a.token is not None and b.token is not None
     token_a = a.token.get_secret_value()
-    assert len(token_a) >= 43 and re.fullmatch(r"[A-Za-z0-9_-]+", token_a)
+    assert len(token_a) == 43 and re.fullmatch(r"[A-Za-z0-9_-]+", token_a)
     assert token_a != b.token.get_secret_value()
     assert TOKEN not in repr(a)  # a SecretStr: never in a log line by accident
     kept, gen = with_token(Settings(host=host, token=TOKEN))
@@ -236,6 +237,84 @@ def test_the_redirect_keeps_the_path_as_sent(anon: httpx.Client) -> None:
     assert r.status_code == 303 and r.headers["location"] == "/run.html?run=a+b"
     r = anon.get(f"/viser/?token={TOKEN}")
     assert r.status_code == 303 and r.headers["location"] == "/viser/"
+
+
+def _through_auth(scope: dict[str, Any], incoming: list[dict[str, Any]] | None = None) -> list:
+    """The ASGI messages :class:`TokenAuth` sends for ``scope`` (the app behind it answers 204)."""
+    sent: list[dict[str, Any]] = []
+
+    async def app(scope: Any, receive: Any, send: Any) -> None:
+        await send({"type": "http.response.start", "status": 204, "headers": []})
+
+    async def receive() -> dict[str, Any]:
+        return (incoming or []).pop(0)
+
+    async def send(message: Any) -> None:
+        sent.append(message)
+
+    asyncio.run(TokenAuth(app, TOKEN, 8123)(scope, receive, send))
+    return sent
+
+
+def _page_get(**scope: Any) -> dict[str, Any]:
+    base = {"type": "http", "method": "GET", "path": "/run.html", "headers": [], "scheme": "http"}
+    return {**base, **scope}
+
+
+@pytest.mark.parametrize(
+    ("scope", "location", "secure"),
+    [
+        # the path as the client sent it (percent-encoded), the other parameters kept
+        (
+            {"path": "/a b.html", "raw_path": b"/a%20b.html", "query_string": b"x=1&token=T&y=2"},
+            b"/a%20b.html?x=1&y=2",
+            False,
+        ),
+        ({"path": "/p", "query_string": b"token=T"}, b"/p", False),  # no raw_path: the path
+        ({"path": "/p", "raw_path": None, "query_string": b"token=T"}, b"/p", False),
+        ({"path": "/p", "query_string": b"token=T", "scheme": "https"}, b"/p", True),
+    ],
+)
+def test_a_query_token_is_answered_with_exactly_this_redirect(
+    scope: dict[str, Any], location: bytes, secure: bool
+) -> None:
+    scope["query_string"] = scope["query_string"].replace(b"token=T", f"token={TOKEN}".encode())
+    cookie = f"vizloc_token_8123={TOKEN}; Path=/; HttpOnly; SameSite=Strict"
+    assert _through_auth(_page_get(**scope)) == [
+        {
+            "type": "http.response.start",
+            "status": 303,
+            "headers": [
+                (b"location", location),
+                (b"set-cookie", (cookie + ("; Secure" if secure else "")).encode()),
+                (b"cache-control", b"no-store"),
+                (b"content-length", b"0"),
+            ],
+        },
+        {"type": "http.response.body", "body": b""},
+    ]
+
+
+def test_a_refused_socket_gets_a_401_or_a_policy_close_without_the_extension() -> None:
+    ws = {"type": "websocket", "path": "/api/runs/r/live", "headers": []}
+    connect = [{"type": "websocket.connect"}]
+    reason = "this dashboard needs its access token"
+    with_ext = _through_auth({**ws, "extensions": {"websocket.http.response": {}}}, list(connect))
+    assert [m["type"] for m in with_ext] == [
+        "websocket.http.response.start",
+        "websocket.http.response.body",
+    ]
+    assert with_ext[0]["status"] == 401
+    headers = dict(with_ext[0]["headers"])
+    assert headers[b"content-type"] == b"application/json"
+    assert headers[b"www-authenticate"] == b'Bearer realm="vizloc"'
+    assert headers[b"content-length"] == str(len(with_ext[1]["body"])).encode()
+    assert reason in json.loads(with_ext[1]["body"])["detail"]
+    (closed,) = _through_auth(ws, list(connect))  # no "extensions" in the scope at all
+    assert closed["type"] == "websocket.close" and closed["code"] == 1008
+    assert closed["reason"].startswith(reason) and len(closed["reason"]) == 120
+    assert _through_auth({**ws, "extensions": {}}, list(connect))[0]["code"] == 1008
+    assert _through_auth(ws, [{"type": "websocket.disconnect"}]) == []  # gone: nothing to send
 
 
 def test_a_stale_cookie_is_named_as_such(server: LiveServer) -> None:
@@ -417,9 +496,19 @@ def test_the_access_log_never_repeats_the_token() -> None:
         "uvicorn.access", logging.INFO, __file__, 1, '%s - "%s %s HTTP/%s" %d', None, None
     )
     record.args = ("1.2.3.4:5", "GET", f"/run.html?run=a&token={TOKEN}&step=2", "1.1", 303)
-    RedactToken().filter(record)
-    line = record.getMessage()
-    assert TOKEN not in line and "/run.html?run=a&token=…&step=2" in line
+    logger = logging.getLogger("vizloc.test.access")
+    logger.propagate = False
+    lines: list[str] = []
+    handler = logging.Handler()
+    handler.emit = lambda r: lines.append(r.getMessage())  # type: ignore[method-assign]
+    logger.addHandler(handler)
+    logger.addFilter(RedactToken())
+    try:
+        logger.handle(record)  # the line is kept, with the token hidden
+    finally:
+        logger.removeHandler(handler)
+    assert len(lines) == 1 and TOKEN not in lines[0]
+    assert "/run.html?run=a&token=…&step=2" in lines[0]
 
 
 @pytest.mark.parametrize("via", ["flag", "env"])

@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import json
+import struct
 import subprocess
 import sys
 import textwrap
-from dataclasses import fields, replace
+import zlib
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -223,3 +227,253 @@ def test_truncate_cuts_a_store_back_and_a_reader_follows(tmp_path: Path) -> None
     with RunStore.open(tmp_path / "s") as again:
         again.check(expected_steps=7)
         assert len(again) == 7 and again.torn == 0
+
+
+# -- the state tree, the file and the history, on a small state of every node kind ----------------
+@dataclass(frozen=True)
+class Part:
+    values: np.ndarray
+    count: int
+
+
+@dataclass(frozen=True)
+class Whole:
+    part: Part
+    pair: tuple
+    items: list
+    scalar: Any
+    grid: np.ndarray
+    same: np.ndarray  # the very array of part.values
+
+
+TYPES = {"Part": Part, "Whole": Whole}
+
+
+def _whole(seed: int = 0) -> Whole:
+    rng = np.random.default_rng(seed)
+    values = rng.random(5)
+    grid = np.zeros((64, 64), dtype=np.int16)  # 4096 cells, a few known
+    grid[3, 4], grid[60, 1] = 7, -2
+    return Whole(
+        part=Part(values, 3),
+        pair=(None, True, "x", 2.5, float("nan")),
+        items=[np.int64(4), np.float32(0.5), [1, 2]],
+        scalar=float("-inf"),
+        grid=grid,
+        same=values,
+    )
+
+
+def test_a_state_tree_round_trips_every_node_kind_and_its_shared_arrays() -> None:
+    from vizloc.run.checkpoint import pack_tree, unpack_tree
+
+    state = _whole()
+    skeleton, arrays = pack_tree(state, TYPES)
+    assert skeleton["d"] == "Whole" and skeleton["f"]["part"]["d"] == "Part"
+    assert skeleton["f"]["same"] == skeleton["f"]["part"]["f"]["values"] == {"a": 0}
+    assert skeleton["f"]["grid"] == {"z": 1, "shape": [64, 64], "dtype": "<i2"}
+    assert skeleton["f"]["pair"]["t"][0] == {"v": None} and "l" in skeleton["f"]["items"]
+    assert len(arrays) == 3 and arrays[1].dtype == np.int32
+    assert arrays[1].tolist() == [3 * 64 + 4, 60 * 64 + 1] and arrays[2].tolist() == [7, -2]
+    back = unpack_tree(skeleton, {f"a{i}": a for i, a in enumerate(arrays)}, TYPES)
+    assert isinstance(back, Whole) and isinstance(back.part, Part) and back.part.count == 3
+    assert back.pair[:4] == (None, True, "x", 2.5) and np.isnan(back.pair[4])
+    assert isinstance(back.pair, tuple) and back.items == [4, 0.5, [1, 2]]
+    assert isinstance(back.items, list) and isinstance(back.items[2], list)
+    assert back.scalar == float("-inf")
+    np.testing.assert_array_equal(back.grid, state.grid)
+    assert back.grid.dtype == np.int16 and back.grid.shape == (64, 64)
+    assert back.same is back.part.values and back.part.values.flags.writeable
+    assert back.grid.flags.writeable
+    np.testing.assert_array_equal(back.same, state.part.values)
+
+
+@pytest.mark.parametrize(
+    ("shape", "dtype", "known", "sparse"),
+    [
+        ((4096,), np.uint8, 1023, True),  # fewer than a quarter known
+        ((4096,), np.uint8, 1024, False),  # a quarter
+        ((4095,), np.int32, 1, False),  # too small to bother
+        ((4096,), np.float64, 1, False),  # floats are never sparse
+        ((4096,), np.int64, 0, True),
+    ],
+)
+def test_only_big_mostly_zero_integer_arrays_are_stored_sparse(
+    shape: tuple, dtype: type, known: int, sparse: bool
+) -> None:
+    from vizloc.run.checkpoint import pack_tree, unpack_tree
+
+    grid = np.zeros(shape, dtype=dtype)
+    grid[:known] = 3
+    skeleton, arrays = pack_tree(Part(grid, 0), TYPES)
+    node = skeleton["f"]["values"]
+    assert ("z" in node) is sparse and len(arrays) == (2 if sparse else 1)
+    back = unpack_tree(skeleton, {f"a{i}": a for i, a in enumerate(arrays)}, TYPES)
+    np.testing.assert_array_equal(back.values, grid)
+    assert back.values.dtype == grid.dtype
+
+
+def test_a_state_tree_refuses_what_a_checkpoint_cannot_hold() -> None:
+    from vizloc.run.checkpoint import pack_tree, unpack_tree
+
+    with pytest.raises(TypeError, match=r"Whole is not one of the state types \['Part'\]"):
+        pack_tree(_whole(), {"Part": Part})
+    with pytest.raises(TypeError, match="a checkpoint cannot hold a set"):
+        pack_tree(Part(np.zeros(1), {1}), TYPES)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="unknown state type 'Other'"):
+        unpack_tree({"d": "Other", "f": {}}, {}, TYPES)
+    for bad in ([1], {}, {"a": 0, "b": 1, "c": 2, "d": 3}):
+        with pytest.raises(ValueError, match="bad state node"):
+            unpack_tree(bad, {"a0": np.zeros(1)}, TYPES)
+
+
+def _header(body: bytes) -> dict:
+    (hlen,) = struct.unpack_from("<I", body, 4)
+    return json.loads(body[8 : 8 + hlen])
+
+
+def test_the_checkpoint_file_compresses_integer_arrays_only() -> None:
+    from vizloc.run.checkpoint import MAGIC
+
+    state = Part(np.arange(50, dtype=np.int32), 1), np.ones(3, dtype=bool), np.ones(3)
+    ckpt = Checkpoint(7, 9, state, np.random.default_rng(1).bit_generator.state)
+    data = encode_checkpoint(ckpt, TYPES, "key")
+    assert data[:4] == MAGIC and struct.unpack_from("<I", data, 4)[0] == zlib.crc32(data[8:])
+    packed = {name: flag for name, _, _, _, flag in _header(data[8:])["a"]}
+    assert packed == {"a0": True, "a1": True, "a2": False}
+    back, key = decode_checkpoint(data, TYPES)
+    assert key == "key" and (back.steps, back.next_frame) == (7, 9)
+    assert back.rng_state == ckpt.rng_state
+    np.testing.assert_array_equal(back.state[0].values, np.arange(50))
+
+
+@pytest.mark.parametrize("name", ["PCG64", "PCG64DXSM", "Philox", "SFC64", "MT19937"])
+def test_every_numpy_bit_generator_is_restored_where_it_was(name: str) -> None:
+    rng = np.random.Generator(getattr(np.random, name)(3))
+    rng.random(10)
+    ckpt = Checkpoint(0, 0, None, rng.bit_generator.state)
+    again = ckpt.make_rng()
+    assert type(again.bit_generator).__name__ == name
+    np.testing.assert_array_equal(again.random(5), rng.random(5))
+
+
+def test_an_unknown_bit_generator_or_a_body_without_a_field_is_refused() -> None:
+    from vizloc.run.checkpoint import restore_rng
+    from vizloc.run.store import encode_record
+
+    with pytest.raises(ValueError, match="unknown bit generator 'Nope'"):
+        restore_rng({"bit_generator": "Nope"})
+    with pytest.raises(ValueError, match="unknown bit generator None"):
+        restore_rng([])  # type: ignore[arg-type]
+    body = encode_record({"steps": 1, "next_frame": 1, "key": "k", "tree": {"v": None}})
+    data = b"VZC2" + struct.pack("<I", zlib.crc32(body)) + body
+    with pytest.raises(InputError, match=r"here: checkpoint is corrupt \(KeyError: 'rng'\)"):
+        decode_checkpoint(data, TYPES, "here")
+    bad_rng = encode_record(
+        {"steps": 1, "next_frame": 1, "key": "k", "tree": {"v": None}, "rng": {"x": 1}}
+    )
+    data = b"VZC2" + struct.pack("<I", zlib.crc32(bad_rng)) + bad_rng
+    with pytest.raises(InputError, match=r"corrupt \(ValueError: unknown bit generator"):
+        decode_checkpoint(data, TYPES)
+
+
+def _ckpt(steps: int, seed: int = 0) -> Checkpoint:
+    return Checkpoint(
+        steps, steps + 1, _whole(seed), np.random.default_rng(seed).bit_generator.state
+    )
+
+
+@pytest.mark.parametrize("fsync", [True, False])
+def test_a_checkpoint_is_written_whole_under_its_name(tmp_path: Path, fsync: bool) -> None:
+    from vizloc.run.checkpoint import checkpoint_steps
+
+    size = save_checkpoint(tmp_path, _ckpt(4), TYPES, "k", fsync=fsync)
+    assert size == (tmp_path / CHECKPOINT_NAME).stat().st_size
+    assert [p.name for p in tmp_path.iterdir()] == [CHECKPOINT_NAME]  # no temp file left
+    save_checkpoint(tmp_path, _ckpt(9), TYPES, "k", fsync=fsync)
+    assert checkpoint_steps(tmp_path) == 9
+    got = load_checkpoint(tmp_path, TYPES, "k")
+    assert got is not None and got.steps == 9 and got.next_frame == 10
+
+
+def test_checkpoint_steps_reads_the_count_or_none(tmp_path: Path) -> None:
+    from vizloc.run.checkpoint import checkpoint_steps
+
+    assert checkpoint_steps(tmp_path) is None
+    save_checkpoint(tmp_path, _ckpt(12), TYPES, fsync=False)
+    assert checkpoint_steps(tmp_path) == 12
+    data = (tmp_path / CHECKPOINT_NAME).read_bytes()
+    for bad in (data[:7], b"VZC1" + data[4:], data[:-1] + bytes([data[-1] ^ 1])):
+        (tmp_path / CHECKPOINT_NAME).write_bytes(bad)
+        assert checkpoint_steps(tmp_path) is None
+
+
+def test_an_unreadable_checkpoint_is_refused_naming_it(tmp_path: Path) -> None:
+    (tmp_path / CHECKPOINT_NAME).mkdir()
+    with pytest.raises(InputError, match="cannot read checkpoint: Is a directory") as exc:
+        load_checkpoint(tmp_path, TYPES)
+    assert str(tmp_path / CHECKPOINT_NAME) in str(exc.value)
+
+
+def _keep(folder: Path, steps: int, budget: int | None = None, seed: int = 0) -> None:
+    from vizloc.run.checkpoint import keep_in_history
+
+    save_checkpoint(folder, _ckpt(steps, seed), TYPES, "k", fsync=False)
+    keep_in_history(folder, steps, budget_bytes=budget)
+
+
+def _kept(folder: Path) -> list[int]:
+    from vizloc.run.checkpoint import HISTORY_DIR
+
+    return sorted(int(p.stem) for p in (folder / HISTORY_DIR).glob("*.bin"))
+
+
+def test_the_history_keeps_each_checkpoint_as_a_link_and_thins_by_halves(tmp_path: Path) -> None:
+    from vizloc.run.checkpoint import HISTORY_DIR, HISTORY_MAX
+
+    _keep(tmp_path, 5)
+    kept = tmp_path / HISTORY_DIR / "000000005.bin"
+    assert kept.is_file() and kept.stat().st_ino == (tmp_path / CHECKPOINT_NAME).stat().st_ino
+    _keep(tmp_path, 5, seed=1)  # the same step again replaces it
+    assert _kept(tmp_path) == [5] and kept.read_bytes() == (tmp_path / CHECKPOINT_NAME).read_bytes()
+    for k in range(1, HISTORY_MAX + 1):
+        _keep(tmp_path, 5 + k)
+    # 33 kept: every other one between the first and the newest goes
+    assert _kept(tmp_path) == [5, *range(7, 5 + HISTORY_MAX, 2), 5 + HISTORY_MAX]
+    assert len(_kept(tmp_path)) == 17
+
+
+def test_the_history_is_thinned_to_its_budget_keeping_the_first_and_the_newest(
+    tmp_path: Path,
+) -> None:
+    _keep(tmp_path, 0)
+    size = (tmp_path / CHECKPOINT_NAME).stat().st_size
+    for k in range(1, 6):
+        _keep(tmp_path, k, budget=4 * size)
+    # four files fit exactly; the fifth went over: 1 and 3 (every other one inside) dropped
+    assert _kept(tmp_path) == [0, 2, 4, 5]
+    _keep(tmp_path, 6, budget=1)  # nothing fits: the first and the newest stay
+    assert _kept(tmp_path) == [0, 6]
+    _keep(tmp_path, 7, budget=1)
+    assert _kept(tmp_path) == [0, 7]
+    _keep(tmp_path, 8, budget=3 * size)
+    assert _kept(tmp_path) == [0, 7, 8]
+
+
+def test_the_nearest_kept_checkpoint_at_or_before_a_step_of_the_same_run(tmp_path: Path) -> None:
+    from vizloc.run.checkpoint import HISTORY_DIR, nearest_in_history
+
+    assert nearest_in_history(tmp_path, TYPES, "k", 100) is None
+    for k in (0, 10, 20, 30):
+        _keep(tmp_path, k)
+    hist = tmp_path / HISTORY_DIR
+    assert nearest_in_history(tmp_path, TYPES, "k", 25).steps == 20  # type: ignore[union-attr]
+    assert nearest_in_history(tmp_path, TYPES, "k", 20).steps == 20  # type: ignore[union-attr]
+    assert nearest_in_history(tmp_path, TYPES, "k", 9).steps == 0  # type: ignore[union-attr]
+    assert nearest_in_history(tmp_path, TYPES, "other", 30) is None
+    (hist / "000000020.bin").unlink()
+    (hist / "000000020.bin").write_bytes(b"garbage")  # a damaged one is passed over
+    (hist / "notes.bin").write_bytes(b"")
+    got = nearest_in_history(tmp_path, TYPES, "k", 29)
+    assert got is not None and got.steps == 10 and got.next_frame == 11
+    np.testing.assert_array_equal(got.state.grid, _whole().grid)

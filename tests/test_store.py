@@ -384,3 +384,88 @@ def test_a_store_opened_to_read_refuses_writes_and_cannot_write(tmp_path):
         with pytest.raises(OSError):  # the descriptors themselves are read-only
             os.write(st._data_fd, b"x")
     assert (tmp_path / "run" / DATA_NAME).read_bytes() == before
+
+
+def test_the_torn_tail_of_a_finished_run_is_refused_naming_the_run_folder(tmp_path):
+    _store_of(tmp_path, 2, steps=2).close()
+    path = tmp_path / "run"
+    with open(path / INDEX_NAME, "ab") as fh:
+        fh.write(b"\x01" * 10)
+    with RunStore.open(path) as st, pytest.raises(StoreCorrupt) as err:
+        st.check(finished=True)
+    assert err.value.path == str(path)
+
+
+def test_numpy_values_paths_and_nested_scalars_are_stored_as_json(tmp_path):
+    from pathlib import Path
+
+    rec = {"where": Path("/data/q"), "ids": [np.int64(3), np.float32(0.5)], "m": {"k": np.bool_(1)}}
+    meta = {"inputs": Path("/data/q"), "grid": np.arange(3), "seed": np.int64(7)}
+    with RunStore.create(tmp_path / "run", meta) as store:
+        store.append({**rec, "arr": np.zeros(2)})
+    with RunStore.open(tmp_path / "run") as store:
+        got = store.read(0)
+        assert (got["where"], got["ids"], got["m"]) == ("/data/q", [3, 0.5], {"k": True})
+        assert store.meta == {"inputs": "/data/q", "grid": [0, 1, 2], "seed": 7}
+    for value in (object(), {1, 2}):
+        with pytest.raises(TypeError, match=f"^not JSON serialisable: {type(value).__name__}$"):
+            store_path = tmp_path / f"bad-{type(value).__name__}"
+            RunStore.create(store_path, {}).append({"x": [value]})
+
+
+def _packed(raw: bytes) -> dict:
+    (hlen,) = struct.unpack_from("<I", raw, 4)
+    return {a[0]: a[4] for a in json.loads(raw[8 : 8 + hlen])["a"]}
+
+
+def test_append_compresses_exactly_the_arrays_asked_for(tmp_path):
+    with RunStore.create(tmp_path / "run", {}) as store:
+        store.append(_record(4), compress=("grid",))
+        store.append(_record(4))
+        assert _packed(store.read_raw(0)) == {"particles": False, "idx": False, "grid": True}
+        assert not any(_packed(store.read_raw(1)).values())
+        assert len(store.read_raw(0)) < len(store.read_raw(1)) - 1000
+        np.testing.assert_array_equal(store.read(0)["grid"], store.read(1)["grid"])
+
+
+def test_a_short_write_is_an_error_naming_the_data_file(tmp_path):
+    """A file size limit (``RLIMIT_FSIZE``, SIGXFSZ ignored) makes ``pwrite`` write part of it."""
+    path = tmp_path / "run"
+    script = textwrap.dedent(
+        f"""
+        import resource, signal, numpy as np
+        from vizloc.run.store import RunStore
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        store = RunStore.create({str(path)!r}, {{}})
+        store.append({{"a": np.zeros(100)}})
+        resource.setrlimit(resource.RLIMIT_FSIZE, (1500, 1500))
+        try:
+            store.append({{"a": np.ones(200)}})
+        except OSError as exc:
+            print(exc)
+        """
+    )
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True)
+    first = len(RunStore.open(path).read_raw(0))
+    assert (
+        out.stdout.strip() == f"{path / DATA_NAME}: short write ({1500 - first} of {first + 800})"
+    )
+    with RunStore.open(path) as store:
+        assert len(store) == 1  # the partial record has no index entry
+
+
+def test_sync_and_disk_bytes_on_an_open_store_and_a_closed_one_refuses_reads(tmp_path):
+    store = _store_of(tmp_path, 3)
+    store.sync()
+    path = tmp_path / "run"
+    sizes = sum(os.path.getsize(path / n) for n in ("meta.json", DATA_NAME, INDEX_NAME))
+    assert store.disk_bytes() == sizes and sizes > 3 * 24
+    reader = RunStore.open(path)
+    store.close()
+    reader.close()
+    reader.close()  # closing twice is harmless
+    for closed in (store, reader):  # its descriptors are gone, never another file's
+        with pytest.raises(OSError):
+            closed.read_raw(0)
+    with pytest.raises(OSError):
+        len(reader)
