@@ -101,6 +101,42 @@ def test_off_loopback_a_token_is_generated_once_per_start(host: str) -> None:
     assert TOKEN not in access_message(kept, False) and "?token=" in access_message(kept, False)
 
 
+@pytest.mark.parametrize("host", ["localhost.", "LocalHost", "LOCALHOST.", "[127.0.0.1]", "[::1]"])
+def test_loopback_names_in_any_case_and_bracketed_addresses_are_loopback(host: str) -> None:
+    assert is_loopback(host)
+
+
+@pytest.mark.parametrize(
+    "host", ["Xlocalhost", "localhostX", " localhost", "localhost.lan", "127.0.0.1X", "X::1"]
+)
+def test_a_host_that_only_resembles_loopback_is_not(host: str) -> None:
+    """Taking one for loopback would serve it without a token."""
+    assert not is_loopback(host)
+    assert with_token(Settings(host=host))[1]  # a token is generated for it
+
+
+def test_the_schema_documents_both_token_schemes_and_a_401_on_every_operation(
+    tmp_path: Path,
+) -> None:
+    app = create_app(Settings(data_dir=tmp_path, token=TOKEN, viser=False))
+    schema = app.openapi()
+    assert app.openapi() is schema  # built once
+    assert schema["components"]["securitySchemes"] == {
+        "bearer": {"type": "http", "scheme": "bearer"},
+        "cookie": {
+            "type": "apiKey",
+            "in": "cookie",
+            "name": "vizloc_token_<port>",
+            "description": "set by opening any page once with ?token=<token> (303 + Set-Cookie)",
+        },
+    }
+    assert schema["security"] == [{"bearer": []}, {"cookie": []}]
+    ops = [op for item in schema["paths"].values() for op in item.values()]
+    assert len(ops) >= 30
+    denied = {"description": "no token, or a wrong one (the reason is in `detail`)"}
+    assert all(op["responses"]["401"] == denied for op in ops)
+
+
 def test_an_app_off_loopback_without_a_token_is_refused() -> None:
     with pytest.raises(ValueError, match="not a loopback address: a token is required"):
         create_app(Settings(host="0.0.0.0"))
@@ -293,6 +329,31 @@ def test_a_query_token_is_answered_with_exactly_this_redirect(
         },
         {"type": "http.response.body", "body": b""},
     ]
+
+
+def test_an_empty_token_and_a_request_without_headers_are_refused() -> None:
+    with pytest.raises(ValueError, match=r"^the access token must not be empty$"):
+        TokenAuth(lambda *a: None, "", 1)  # type: ignore[arg-type, return-value]
+    (start, body) = _through_auth({"type": "http", "method": "GET", "path": "/"})
+    assert start["status"] == 401 and b"needs its access token" in body["body"]
+
+
+@pytest.mark.parametrize(
+    ("header", "value"),
+    [
+        ("a=1; vizloc_token_1=v; b=2", "v"),
+        ("vizloc_token_1=old; vizloc_token_1=new", "new"),  # the last one
+        ("vizloc_token_1=a=b", "a=b"),  # a value may hold "="
+        ("Xvizloc_token_1=v", None),  # another cookie whose name ends like it
+        ("a=1;\tvizloc_token_1=v", None),  # pairs are split at "; " only
+        ("vizloc_token_1", None),
+        ("", None),
+    ],
+)
+def test_the_token_cookie_is_read_exactly_as_sent(header: str, value: str | None) -> None:
+    from app.auth import _cookie
+
+    assert _cookie(header, "vizloc_token_1") == value
 
 
 def test_a_refused_socket_gets_a_401_or_a_policy_close_without_the_extension() -> None:

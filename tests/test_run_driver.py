@@ -155,7 +155,7 @@ def test_every_step_is_stored_in_order_and_reported(tmp_path: Path, reference: l
         (hlen,) = struct.unpack_from("<I", raw, 4)
         arrays = {a[0]: a for a in json.loads(raw[8 : 8 + hlen])["a"]}
         assert arrays["seen"][-1] is True
-    assert result.last.steps == 13 and result.computed == 13 and not result.stopped
+    assert result.last.steps == 13 and result.computed == 13 and result.stopped is False
     assert kind.closed == 1
 
 
@@ -164,10 +164,29 @@ def test_checkpoints_at_the_start_every_n_steps_from_it_and_where_it_stops(tmp_p
     with RunStore.create(tmp_path / "s", kind.meta()) as store:
         result = drive(kind, store, kind.initial(), EAGER)
         assert _history(store) == [0, 4, 8, 12, 13]
-        assert result.checkpoints == 5 and result.checkpoint_seconds > 0
+        assert result.checkpoints == 5
+        assert 0 < result.checkpoint_seconds <= result.seconds  # spent within the drive
         last = load_checkpoint(store.path, kind.state_types, kind.fingerprint())
         assert last is not None and last.steps == 13
         assert last.state.position == result.last.state.position
+
+
+def test_the_checkpoint_time_is_the_sum_over_every_checkpoint(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from vizloc.run import driver
+
+    real_save = driver.save_checkpoint
+
+    def slow_save(*args: Any, **kw: Any) -> int:
+        time.sleep(0.05)  # each checkpoint takes at least 50 ms
+        return real_save(*args, **kw)
+
+    monkeypatch.setattr(driver, "save_checkpoint", slow_save)
+    kind = WalkKind(total=13)
+    with RunStore.create(tmp_path / "s", kind.meta()) as store:
+        result = drive(kind, store, kind.initial(), EAGER)
+    assert result.checkpoints == 5 and 5 * 0.05 <= result.checkpoint_seconds <= result.seconds
 
 
 def test_the_rhythm_counts_from_the_checkpoint_a_drive_starts_at(tmp_path: Path) -> None:
@@ -183,7 +202,7 @@ def test_the_rhythm_counts_from_the_checkpoint_a_drive_starts_at(tmp_path: Path)
 @pytest.mark.parametrize(
     "policy",
     [
-        CheckpointPolicy(every=4, min_s=3600.0, fsync=False),  # not twice within an hour
+        CheckpointPolicy(every=4, min_s=30.0, fsync=False),  # not twice within 30 s
         CheckpointPolicy(every=4, min_s=0.0, max_share=1e-9, fsync=False),  # too costly
     ],
 )
@@ -217,7 +236,7 @@ def test_an_input_shorter_than_announced_ends_the_drive(tmp_path: Path) -> None:
     kind = WalkKind(total=13, short=9)
     with RunStore.create(tmp_path / "s", kind.meta()) as store:
         result = drive(kind, store, kind.initial(), EAGER)
-        assert len(store) == 9 and result.last.steps == 9 and not result.stopped
+        assert len(store) == 9 and result.last.steps == 9 and result.stopped is False
         assert _history(store)[-1] == 9
 
 

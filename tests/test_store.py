@@ -276,9 +276,10 @@ def test_every_refusal_names_the_file_it_is_about(tmp_path):
         with pytest.raises(InputError) as err:
             RunStore.open(path)
         assert err.value.path == str(path / "meta.json")
-        assert err.value.reason == reason or (
-            reason is None and err.value.reason.startswith("corrupt run metadata: ")
-        )
+        if reason is None:  # the JSON error follows
+            assert err.value.reason.startswith("corrupt run metadata: Expecting")
+        else:
+            assert err.value.reason == reason
     (path / "meta.json").write_bytes(meta)
     with RunStore.open(path) as st:
         with pytest.raises(StoreCorrupt) as err:
@@ -456,6 +457,7 @@ def test_a_short_write_is_an_error_naming_the_data_file(tmp_path):
 
 def test_sync_and_disk_bytes_on_an_open_store_and_a_closed_one_refuses_reads(tmp_path):
     store = _store_of(tmp_path, 3)
+    assert store.torn == 0  # a new store dropped nothing
     store.sync()
     path = tmp_path / "run"
     sizes = sum(os.path.getsize(path / n) for n in ("meta.json", DATA_NAME, INDEX_NAME))
@@ -469,3 +471,9 @@ def test_sync_and_disk_bytes_on_an_open_store_and_a_closed_one_refuses_reads(tmp
             closed.read_raw(0)
     with pytest.raises(OSError):
         len(reader)
+
+
+def test_an_index_entry_past_the_end_is_an_index_error_naming_it(tmp_path):
+    with _store_of(tmp_path, 2) as store, pytest.raises(IndexError) as err:
+        store._entry(2)
+    assert err.value.args == (2,)
