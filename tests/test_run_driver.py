@@ -156,6 +156,9 @@ def test_every_step_is_stored_in_order_and_reported(tmp_path: Path, reference: l
         arrays = {a[0]: a for a in json.loads(raw[8 : 8 + hlen])["a"]}
         assert arrays["seen"][-1] is True
     assert result.last.steps == 13 and result.computed == 13 and result.stopped is False
+    # the wall time of this drive (13 steps of STEP_S), most of it asleep: little CPU time
+    assert 13 * STEP_S <= result.seconds < 60
+    assert 0 <= result.cpu_seconds <= result.seconds
     assert kind.closed == 1
 
 
