@@ -446,7 +446,11 @@ def test_a_short_write_is_an_error_naming_the_data_file(tmp_path):
             print(exc)
         """
     )
-    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True)
+    # the child imports the very vizloc this process tests
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}
+    out = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, check=True, env=env
+    )
     first = len(RunStore.open(path).read_raw(0))
     assert (
         out.stdout.strip() == f"{path / DATA_NAME}: short write ({1500 - first} of {first + 800})"
