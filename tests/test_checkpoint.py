@@ -383,6 +383,30 @@ def _ckpt(steps: int, seed: int = 0) -> Checkpoint:
     )
 
 
+def test_a_checkpoint_is_flushed_by_default_and_is_a_plain_file(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import os
+    import stat
+
+    synced: list[str] = []
+    real_fsync = os.fsync
+
+    def fsync(fd: int) -> None:
+        synced.append(os.path.basename(os.readlink(f"/proc/self/fd/{fd}")))
+        real_fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    old_umask = os.umask(0o022)
+    try:
+        save_checkpoint(tmp_path, _ckpt(1), TYPES)
+    finally:
+        os.umask(old_umask)
+    # the file's bytes, then the folder's entry for it
+    assert synced == [f".{CHECKPOINT_NAME}.tmp{os.getpid()}", tmp_path.name]
+    assert stat.S_IMODE((tmp_path / CHECKPOINT_NAME).stat().st_mode) == 0o644
+
+
 @pytest.mark.parametrize("fsync", [True, False])
 def test_a_checkpoint_is_written_whole_under_its_name(tmp_path: Path, fsync: bool) -> None:
     from vizloc.run.checkpoint import checkpoint_steps
@@ -403,9 +427,24 @@ def test_checkpoint_steps_reads_the_count_or_none(tmp_path: Path) -> None:
     save_checkpoint(tmp_path, _ckpt(12), TYPES, fsync=False)
     assert checkpoint_steps(tmp_path) == 12
     data = (tmp_path / CHECKPOINT_NAME).read_bytes()
-    for bad in (data[:7], b"VZC1" + data[4:], data[:-1] + bytes([data[-1] ^ 1])):
+    assert decode_checkpoint(data, TYPES)[1] == ""  # saved without a key
+    from vizloc.run.store import encode_record
+
+    def sealed(body: bytes) -> bytes:  # a checksum that matches whatever follows
+        return b"VZC2" + struct.pack("<I", zlib.crc32(body)) + body
+
+    for bad in (
+        data[:7],
+        b"VZC1" + data[4:],
+        data[:-1] + bytes([data[-1] ^ 1]),
+        sealed(b""),
+        sealed(b"VZR1\x05"),
+        sealed(b"VZR1\x05\x00\x00\x00[1, 2"),
+        sealed(encode_record({"next_frame": 3})),
+        sealed(encode_record({"steps": "many"})),
+    ):
         (tmp_path / CHECKPOINT_NAME).write_bytes(bad)
-        assert checkpoint_steps(tmp_path) is None
+        assert checkpoint_steps(tmp_path) is None, bad
 
 
 def test_an_unreadable_checkpoint_is_refused_naming_it(tmp_path: Path) -> None:
@@ -473,7 +512,8 @@ def test_the_nearest_kept_checkpoint_at_or_before_a_step_of_the_same_run(tmp_pat
     assert nearest_in_history(tmp_path, TYPES, "other", 30) is None
     (hist / "000000020.bin").unlink()
     (hist / "000000020.bin").write_bytes(b"garbage")  # a damaged one is passed over
-    (hist / "notes.bin").write_bytes(b"")
+    for k in range(30):  # names that are no step count are passed over, wherever listed
+        (hist / f"notes-{k}.bin").write_bytes(b"")
     got = nearest_in_history(tmp_path, TYPES, "k", 29)
     assert got is not None and got.steps == 10 and got.next_frame == 11
     np.testing.assert_array_equal(got.state.grid, _whole().grid)

@@ -40,7 +40,7 @@ from typing import Any
 
 import numpy as np
 
-from vizloc.errors import InputError
+from vizloc.errors import InputError, VizlocError
 from vizloc.run.store import decode_record, encode_record
 
 MAGIC = b"VZC2"
@@ -310,7 +310,10 @@ def checkpoint_steps(folder: str | Path) -> int | None:
         return None
     if len(buf) < 8 or buf[:4] != MAGIC or zlib.crc32(buf[8:]) != _CRC.unpack_from(buf, 4)[0]:
         return None
-    return int(decode_record(buf[8:], fields=())["steps"])
+    try:
+        return int(decode_record(buf[8:], fields=())["steps"])
+    except (VizlocError, KeyError, TypeError, ValueError, struct.error):  # checksummed garbage
+        return None
 
 
 def load_checkpoint(
