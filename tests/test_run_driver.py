@@ -1,9 +1,9 @@
 """The run driver's mechanics on a small kind: the gate, the checkpoint rhythm, a Ctrl-C, finish.
 
 The kind below is a random walk: each step draws from the run's generator, so a checkpoint that
-is not where the driver says it is gives other numbers on resume. A step takes ``STEP_S``, far
-more than a checkpoint of this small state, so ``EAGER`` (every 4 steps, checkpoints allowed all
-of the time) checkpoints on every beat.
+is not where the driver says it is gives other numbers on resume. The driver's clock is
+:class:`Clock` here: time passes only while the kind computes a step (``STEP_S``), so the
+checkpoint rhythm does not depend on the machine's load.
 """
 
 from __future__ import annotations
@@ -12,7 +12,6 @@ import json
 import math
 import os
 import struct
-import time
 from collections.abc import Generator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,7 +34,44 @@ from vizloc.run.driver import (
 from vizloc.run.store import DATA_NAME, INDEX_NAME, RunStore
 
 EAGER = CheckpointPolicy(every=4, min_s=0.0, max_share=1.0, fsync=False)
-STEP_S = 0.03
+STEP_S = 1.0  # wall seconds of one step on the clock
+STEP_CPU_S = 0.25
+
+
+class Clock:
+    """Stands in for the ``time`` module in :mod:`vizloc.run.driver`: wall and CPU time advance
+    by one step's worth when the kind computes a step, and by whatever a test adds."""
+
+    def __init__(self) -> None:
+        self.wall = 1000.0  # far from 0: a sum taken for a difference shows
+        self.cpu = 300.0
+
+    def step(self) -> None:
+        self.wall += STEP_S
+        self.cpu += STEP_CPU_S
+
+    def monotonic(self) -> float:
+        return self.wall
+
+    def perf_counter(self) -> float:
+        return self.wall - 400.0  # another origin, the same rate
+
+    def process_time(self) -> float:
+        return self.cpu
+
+
+@pytest.fixture(autouse=True)
+def clock(monkeypatch: pytest.MonkeyPatch) -> Clock:
+    from vizloc.run import driver
+
+    fake = Clock()
+    monkeypatch.setattr(driver, "time", fake)
+    CLOCKS.append(fake)
+    yield fake
+    CLOCKS.pop()
+
+
+CLOCKS: list[Clock] = []  # the test's clock, which the kind's steps advance
 
 
 @dataclass(frozen=True)
@@ -78,7 +114,7 @@ class WalkKind:
             while k < (self.short if self.short is not None else self._total):
                 if k == self.interrupt_at:
                     raise KeyboardInterrupt
-                time.sleep(STEP_S)
+                CLOCKS[-1].step()
                 pos = state.position + float(rng.normal())
                 state = Walk(pos, np.append(state.seen, pos))
                 k += 1
@@ -156,9 +192,8 @@ def test_every_step_is_stored_in_order_and_reported(tmp_path: Path, reference: l
         arrays = {a[0]: a for a in json.loads(raw[8 : 8 + hlen])["a"]}
         assert arrays["seen"][-1] is True
     assert result.last.steps == 13 and result.computed == 13 and result.stopped is False
-    # the wall time of this drive (13 steps of STEP_S), most of it asleep: little CPU time
-    assert 13 * STEP_S <= result.seconds < 60
-    assert 0 <= result.cpu_seconds <= result.seconds
+    # the wall and CPU time of this drive: 13 steps on the clock
+    assert result.seconds == 13 * STEP_S and result.cpu_seconds == 13 * STEP_CPU_S
     assert kind.closed == 1
 
 
@@ -168,28 +203,49 @@ def test_checkpoints_at_the_start_every_n_steps_from_it_and_where_it_stops(tmp_p
         result = drive(kind, store, kind.initial(), EAGER)
         assert _history(store) == [0, 4, 8, 12, 13]
         assert result.checkpoints == 5
-        assert 0 < result.checkpoint_seconds <= result.seconds  # spent within the drive
+        assert result.checkpoint_seconds == 0.0  # no time passes on the clock but in steps
         last = load_checkpoint(store.path, kind.state_types, kind.fingerprint())
         assert last is not None and last.steps == 13
         assert last.state.position == result.last.state.position
 
 
 def test_the_checkpoint_time_is_the_sum_over_every_checkpoint(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, clock: Clock
 ) -> None:
     from vizloc.run import driver
 
     real_save = driver.save_checkpoint
 
     def slow_save(*args: Any, **kw: Any) -> int:
-        time.sleep(0.05)  # each checkpoint takes at least 50 ms
+        clock.wall += 0.5  # each checkpoint takes half a second
         return real_save(*args, **kw)
 
     monkeypatch.setattr(driver, "save_checkpoint", slow_save)
     kind = WalkKind(total=13)
     with RunStore.create(tmp_path / "s", kind.meta()) as store:
         result = drive(kind, store, kind.initial(), EAGER)
-    assert result.checkpoints == 5 and 5 * 0.05 <= result.checkpoint_seconds <= result.seconds
+    assert result.checkpoints == 5 and result.checkpoint_seconds == 5 * 0.5
+    assert result.seconds == 13 * STEP_S + 5 * 0.5
+
+
+def test_a_checkpoint_costlier_than_its_share_waits_longer(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, clock: Clock
+) -> None:
+    from vizloc.run import driver
+
+    real_save = driver.save_checkpoint
+
+    def slow_save(*args: Any, **kw: Any) -> int:
+        clock.wall += 0.5
+        return real_save(*args, **kw)
+
+    monkeypatch.setattr(driver, "save_checkpoint", slow_save)
+    kind = WalkKind(total=13)
+    # 0.5 s a checkpoint at most a tenth of the time: 5 s between two, so every other beat
+    policy = CheckpointPolicy(every=4, min_s=0.0, max_share=0.1, fsync=False)
+    with RunStore.create(tmp_path / "s", kind.meta()) as store:
+        drive(kind, store, kind.initial(), policy)
+        assert _history(store) == [0, 8, 13]
 
 
 def test_the_rhythm_counts_from_the_checkpoint_a_drive_starts_at(tmp_path: Path) -> None:
@@ -206,7 +262,8 @@ def test_the_rhythm_counts_from_the_checkpoint_a_drive_starts_at(tmp_path: Path)
     "policy",
     [
         CheckpointPolicy(every=4, min_s=30.0, fsync=False),  # not twice within 30 s
-        CheckpointPolicy(every=4, min_s=0.0, max_share=1e-9, fsync=False),  # too costly
+        CheckpointPolicy(every=4, min_s=13.0, fsync=False),  # the end comes first
+        CheckpointPolicy(every=20, min_s=0.0, fsync=False),  # no beat before the end
     ],
 )
 def test_checkpoints_wait_for_the_time_and_their_share(tmp_path: Path, policy) -> None:
@@ -328,3 +385,11 @@ def test_finish_sets_the_status_and_writes_the_exports(tmp_path: Path) -> None:
         assert store.meta["status"] == "interrupted" and store.meta["steps"] == 0
         assert stopped.exported == []
     assert RunStore.open(tmp_path / "t").meta["status"] == "interrupted"
+
+
+def test_a_checkpoint_is_written_as_soon_as_its_wait_is_over(tmp_path: Path) -> None:
+    policy = CheckpointPolicy(every=4, min_s=4.0, fsync=False)  # 4 steps of 1 s: just enough
+    kind = WalkKind(total=13)
+    with RunStore.create(tmp_path / "s", kind.meta()) as store:
+        drive(kind, store, kind.initial(), policy)
+        assert _history(store) == [0, 4, 8, 12, 13]
