@@ -1,5 +1,6 @@
 """RunStore: append-only record, O(1) random access, consistent after a crash."""
 
+import errno
 import json
 import os
 import struct
@@ -471,8 +472,9 @@ def test_sync_and_disk_bytes_on_an_open_store_and_a_closed_one_refuses_reads(tmp
     reader.close()
     reader.close()  # closing twice is harmless
     for closed in (store, reader):  # its descriptors are gone, never another file's
-        with pytest.raises(OSError):
+        with pytest.raises(OSError) as err:
             closed.read_raw(0)
+        assert err.value.errno == errno.EBADF
     with pytest.raises(OSError):
         len(reader)
 
