@@ -343,6 +343,7 @@ def test_the_checkpoint_file_compresses_integer_arrays_only() -> None:
     assert packed == {"a0": True, "a1": True, "a2": False}
     back, key = decode_checkpoint(data, TYPES)
     assert key == "key" and (back.steps, back.next_frame) == (7, 9)
+    assert decode_checkpoint(encode_checkpoint(ckpt, TYPES), TYPES)[1] == ""  # no key given
     assert back.rng_state == ckpt.rng_state
     np.testing.assert_array_equal(back.state[0].values, np.arange(50))
 
