@@ -137,6 +137,25 @@ def test_the_schema_documents_both_token_schemes_and_a_401_on_every_operation(
     assert all(op["responses"]["401"] == denied for op in ops)
 
 
+def test_the_token_schemes_are_added_to_a_bare_app_once() -> None:
+    """On its own (the dashboard wraps it again): no components yet, the schema built once."""
+    from fastapi import FastAPI
+
+    from app.auth import document_token
+
+    bare = FastAPI()
+
+    @bare.get("/ping")
+    def ping() -> str:
+        return "pong"
+
+    document_token(bare)
+    schema = bare.openapi()
+    assert bare.openapi() is schema and bare.openapi_schema is schema
+    assert set(schema["components"]["securitySchemes"]) == {"bearer", "cookie"}
+    assert schema["paths"]["/ping"]["get"]["responses"]["401"]["description"].startswith("no token")
+
+
 def test_an_app_off_loopback_without_a_token_is_refused() -> None:
     with pytest.raises(ValueError, match="not a loopback address: a token is required"):
         create_app(Settings(host="0.0.0.0"))
