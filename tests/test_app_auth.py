@@ -355,6 +355,23 @@ def test_an_empty_token_and_a_request_without_headers_are_refused() -> None:
         TokenAuth(lambda *a: None, "", 1)  # type: ignore[arg-type, return-value]
     (start, body) = _through_auth({"type": "http", "method": "GET", "path": "/"})
     assert start["status"] == 401 and b"needs its access token" in body["body"]
+    assert start["headers"] == [
+        (b"content-type", b"application/json"),
+        (b"content-length", str(len(body["body"])).encode()),
+        (b"www-authenticate", b'Bearer realm="vizloc"'),
+        (b"cache-control", b"no-store"),
+    ]
+
+
+def test_an_empty_query_token_is_a_wrong_one_even_beside_a_right_bearer() -> None:
+    bearer = [(b"authorization", f"Bearer {TOKEN}".encode())]
+    (start, body) = _through_auth(_page_get(query_string=b"token=", headers=bearer))
+    assert start["status"] == 401
+    assert json.loads(body["body"])["detail"] == "the token given as ?token= is wrong"
+    api = _page_get(path="/api/sources", query_string=b"token=", headers=bearer)
+    (start, body) = _through_auth(api)
+    assert start["status"] == 401 and b"only on a GET of a page" in body["body"]
+    assert _through_auth(_page_get(headers=bearer))[0]["status"] == 204  # passed to the app
 
 
 @pytest.mark.parametrize(
