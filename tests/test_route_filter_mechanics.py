@@ -114,3 +114,62 @@ def test_without_odometry_the_speed_follows_a_small_random_walk() -> None:
     assert np.mean(np.abs(v)) == pytest.approx(0.5, abs=0.05)  # it keeps its own speed
     ds = out[:, 0] - st.particles[:, 0]
     assert np.mean(np.abs(ds)) == pytest.approx(1.0, rel=0.3)
+
+
+def _localized_at(places: list[float], weights: list[float]) -> rf.FilterState:
+    """A localized state whose particles stand at ``places`` with those weights."""
+    st = rf.init_state(MODEL, NO_INJECT, np.random.default_rng(0))
+    reps = N // len(places)
+    s = np.repeat(np.asarray(places, dtype=np.float64), reps)
+    w = np.repeat(np.asarray(weights, dtype=np.float64) / reps, reps)
+    particles = np.stack([s, np.ones(s.size)], axis=1)
+    return replace(st, particles=particles, log_w=pf.log_normalize(np.log(w)), converged=True)
+
+
+def test_once_localized_the_key_frames_under_the_weight_and_a_random_sample_are_scored() -> None:
+    cfg = replace(NO_INJECT, subset_margin_kf=2.5, subset_random=10)  # windows of ±3 key frames
+    # clusters near the start, in the middle (between two key frames), past the end, and one
+    # holding less than 1 % of the weight, which gets no window of its own
+    st = _localized_at([1.0, 100.4, 250.0, 305.0], [0.3, 0.4, 0.005, 0.295])
+    subset, random_part = rf.keyframes_to_score(st, MODEL, cfg, np.random.default_rng(5))
+    assert subset is not None and random_part is not None
+    windows = set(range(0, 5)) | set(range(98, 105)) | set(range(296, 300))
+    assert windows <= set(subset.tolist())
+    assert set(subset.tolist()) == windows | set(random_part.tolist())
+    assert random_part.size == 10 and np.all((random_part >= 0) & (random_part < M))
+    np.testing.assert_array_equal(subset, np.unique(subset))  # sorted, each once
+    not_yet = replace(st, converged=False)  # before a fix every key frame is scored
+    assert rf.keyframes_to_score(not_yet, MODEL, cfg, np.random.default_rng(5)) == (None, None)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_the_random_key_frames_are_distinct(seed: int) -> None:
+    cfg = replace(NO_INJECT, subset_margin_kf=1.0, subset_random=64)
+    st = _localized_at([150.0], [1.0])
+    _, random_part = rf.keyframes_to_score(st, MODEL, cfg, np.random.default_rng(seed))
+    assert random_part is not None and np.unique(random_part).size == 64
+
+
+@pytest.mark.parametrize(("n_random", "scored_all"), [(10, False), (11, True)])
+def test_a_subset_of_half_the_map_or_more_scores_every_key_frame(
+    n_random: int, scored_all: bool
+) -> None:
+    # one window of 2·69 + 1 = 139 key frames; with 11 random ones that is M // 2 = 150
+    cfg = replace(NO_INJECT, subset_margin_kf=69.0, subset_random=n_random)
+    st = _localized_at([150.0], [1.0])
+    subset, _ = rf.keyframes_to_score(st, MODEL, cfg, np.random.default_rng(0))
+    assert (subset is None) == scored_all
+
+
+def test_a_speed_is_proposed_only_when_a_third_frame_confirms_it() -> None:
+    cfg = replace(NO_INJECT, top_inject=2, speed_history=3)
+    # best matches of the last frames (t, s of the best two): a vehicle at 2 m/s through
+    # 10 (t=1) and 12 (t=2), and chance matches elsewhere
+    recent_top = np.array([[1.0, 10.0, 250.0], [2.0, 12.0, 40.0], [3.0, 14.0, 90.0]])
+    s, v = rf._speed_candidates(np.array([16.0, 200.0]), 4.0, recent_top, MODEL, cfg)
+    assert list(zip(s.tolist(), v.tolist(), strict=True)).count((16.0, 2.0)) >= 1
+    assert 200.0 not in s.tolist()  # nothing earlier lines up with it
+    # a frame of the same time or later, or an unknown one, is not a past frame
+    later = recent_top.copy()
+    later[:2, 0] = [4.0, np.nan]
+    assert rf._speed_candidates(np.array([16.0]), 4.0, later, MODEL, cfg)[0].size == 0
