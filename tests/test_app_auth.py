@@ -370,7 +370,11 @@ def test_an_empty_query_token_is_a_wrong_one_even_beside_a_right_bearer() -> Non
     assert json.loads(body["body"])["detail"] == "the token given as ?token= is wrong"
     api = _page_get(path="/api/sources", query_string=b"token=", headers=bearer)
     (start, body) = _through_auth(api)
-    assert start["status"] == 401 and b"only on a GET of a page" in body["body"]
+    assert start["status"] == 401
+    assert json.loads(body["body"])["detail"] == (
+        "?token= is taken only on a GET of a page (it turns into a cookie): "
+        "send 'Authorization: Bearer <token>'"
+    )
     assert _through_auth(_page_get(headers=bearer))[0]["status"] == 204  # passed to the app
 
 
