@@ -123,7 +123,8 @@ def _localized_at(places: list[float], weights: list[float]) -> rf.FilterState:
     s = np.repeat(np.asarray(places, dtype=np.float64), reps)
     w = np.repeat(np.asarray(weights, dtype=np.float64) / reps, reps)
     particles = np.stack([s, np.ones(s.size)], axis=1)
-    return replace(st, particles=particles, log_w=pf.log_normalize(np.log(w)), converged=True)
+    log_w = pf.log_normalize(np.log(w))
+    return replace(st, particles=particles, log_w=log_w, converged=True, localization="localized")
 
 
 def test_once_localized_the_key_frames_under_the_weight_and_a_random_sample_are_scored() -> None:
@@ -173,3 +174,98 @@ def test_a_speed_is_proposed_only_when_a_third_frame_confirms_it() -> None:
     later = recent_top.copy()
     later[:2, 0] = [4.0, np.nan]
     assert rf._speed_candidates(np.array([16.0]), 4.0, later, MODEL, cfg)[0].size == 0
+
+
+def test_the_initial_state_is_uniform_both_ways_with_no_likelihood_seen_yet() -> None:
+    st = rf.init_state(MODEL, NO_INJECT, np.random.default_rng(0))
+    backwards = float(np.mean(st.particles[:, 1] < 0))
+    assert 0.4 < backwards < 0.6  # reverse_fraction 0.5: each particle draws its direction
+    assert st.w_slow == 0.0 and st.w_fast == 0.0  # the AMCL averages start from the first frame
+    assert st.kf_mean.shape == (M,) and not st.kf_mean.any()
+    assert st.kf_count.dtype == np.int64 and st.kf_count.shape == (M,) and not st.kf_count.any()
+
+
+@pytest.mark.parametrize("dt_s", [0.0, -1.0])
+def test_no_time_or_a_step_back_in_time_moves_nothing(dt_s: float) -> None:
+    st = _moving_state(0.5)
+    out = rf.predict(st, dt_s, MODEL, NO_INJECT, np.random.default_rng(4))
+    np.testing.assert_array_equal(out, st.particles)
+
+
+def test_only_particles_beyond_the_margin_are_drawn_again() -> None:
+    margin = NO_INJECT.outside_margin_kf * MODEL.keyframe_spacing_m
+    st = _moving_state(0.5)
+    s = np.tile([MODEL.start_m - margin / 2, MODEL.end_m - 1.0, MODEL.end_m + margin / 2], N)[:N]
+    s[:10] = MODEL.end_m + 2 * margin  # these left the map and its margin
+    st = replace(st, particles=np.stack([s, st.particles[:, 1]], axis=1))
+    out = rf.predict(st, 0.0, MODEL, NO_INJECT, np.random.default_rng(4))
+    np.testing.assert_array_equal(out[10:], st.particles[10:])
+    assert np.all((out[:10, 0] >= MODEL.start_m) & (out[:10, 0] <= MODEL.end_m))
+    assert np.all(np.isfinite(out[:10, 1])) and np.unique(out[:10, 0]).size == 10
+
+
+def test_a_speed_jump_is_drawn_for_each_particle() -> None:
+    cfg = replace(NO_INJECT, speed_noise_log=0.0, speed_noise_rel=0.0, speed_jump_rate=1e6)
+    st = _moving_state(0.5)
+    v = rf.predict(st, 1.0, MODEL, cfg, np.random.default_rng(4))[:, 1]
+    jumps = np.abs(v) - 0.5
+    assert np.unique(np.round(jumps, 12)).size > N // 2  # every particle jumped its own way
+
+
+def _recent(speed: float, z_last: float = 5.0) -> np.ndarray:
+    t = np.arange(5.0)
+    return np.stack([t, 10.0 + speed * t, np.r_[np.full(4, 5.0), z_last]], axis=1)
+
+
+def test_localized_when_the_estimates_move_like_one_vehicle_and_fit_now() -> None:
+    loc = rf._localization
+    assert loc("searching", 0.9, False, _recent(2.0), 2.0, MODEL, NO_INJECT) == ("localized", 5.0)
+    # the same track against the opposite speed: the estimates do not move like that
+    assert loc("searching", 0.9, False, _recent(2.0), -2.0, MODEL, NO_INJECT)[0] == "searching"
+    # a frame that does not fit now: searching before the first fix, lost after one
+    poor = _recent(2.0, z_last=0.0)
+    assert loc("searching", 0.9, False, poor, 2.0, MODEL, NO_INJECT)[0] == "searching"
+    assert loc("localized", 0.9, False, poor, 2.0, MODEL, NO_INJECT)[0] == "lost"
+    assert loc("lost", 0.3, False, _recent(2.0), 2.0, MODEL, NO_INJECT)[0] == "lost"
+    assert loc("localized", 0.9, True, _recent(2.0), 2.0, MODEL, NO_INJECT)[0] == "lost"
+
+
+def test_the_likelihood_averages_follow_amcl_and_set_the_injected_count() -> None:
+    cfg = replace(NO_INJECT, inject_min_fraction=0.0, max_inject_fraction=0.5)
+    st = replace(_localized_at([150.0], [1.0]), w_slow=0.8, w_fast=0.4)
+    new, upd = rf.update(st, st.particles, FLAT_Z, 1.0, MODEL, cfg, np.random.default_rng(1))
+    w = upd.mean_likelihood
+    assert new.w_slow == pytest.approx(0.8 + cfg.alpha_slow * (w - 0.8))
+    assert new.w_fast == pytest.approx(0.4 + cfg.alpha_fast * (w - 0.4))
+    frac = float(np.clip(1.0 - new.w_fast / new.w_slow, 0.0, 0.5))
+    assert 0 < frac < 0.5 and upd.injected == int(np.floor(frac * N))
+    first, _ = rf.update(
+        replace(st, w_slow=0.0, w_fast=0.0),
+        st.particles,
+        FLAT_Z,
+        1.0,
+        MODEL,
+        cfg,
+        np.random.default_rng(1),
+    )
+    assert first.w_slow == first.w_fast == pytest.approx(w)  # the first frame sets both
+
+
+def test_injected_particles_take_the_mean_weight() -> None:
+    cfg = replace(NO_INJECT, resample_ess_fraction=1.0, inject_min_fraction=0.1)
+    cfg = replace(cfg, max_inject_fraction=0.1)
+    st = _localized_at([150.0], [1.0])
+    new, upd = rf.update(st, st.particles, FLAT_Z, 1.0, MODEL, cfg, np.random.default_rng(1))
+    assert upd.injected == N // 10 and upd.resampled
+    assert int(np.sum(new.particles[:, 0] != 150.0)) >= N // 10 - 2  # new places
+    np.testing.assert_allclose(new.log_w, -np.log(N))  # resampled, then injected at 1/N
+    assert upd.converged is False and new.converged is False
+    assert upd.speed_mps == pytest.approx(1.0)  # the particles' speed at the estimate
+
+
+def test_a_spread_out_posterior_reports_at_least_its_global_spread() -> None:
+    st = _localized_at([100.0, 200.0, 250.0], [0.4, 0.3, 0.3])
+    _, upd = rf.update(st, st.particles, FLAT_Z, 1.0, MODEL, NO_INJECT, np.random.default_rng(1))
+    assert upd.estimate_s_m == pytest.approx(100.0) and upd.mass == pytest.approx(0.4)
+    _mean, std = pf.weighted_mean_std(st.particles[:, 0], st.log_w)
+    assert upd.spread_m >= std > 50
