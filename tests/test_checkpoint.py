@@ -518,3 +518,18 @@ def test_the_nearest_kept_checkpoint_at_or_before_a_step_of_the_same_run(tmp_pat
     got = nearest_in_history(tmp_path, TYPES, "k", 29)
     assert got is not None and got.steps == 10 and got.next_frame == 11
     np.testing.assert_array_equal(got.state.grid, _whole().grid)
+
+
+def test_a_damaged_or_foreign_checkpoint_is_refused_naming_its_file(tmp_path: Path) -> None:
+    from vizloc.run.checkpoint import CheckpointMismatch
+
+    save_checkpoint(tmp_path, _ckpt(3), TYPES, "mine", fsync=False)
+    with pytest.raises(CheckpointMismatch) as exc:
+        load_checkpoint(tmp_path, TYPES, "theirs")
+    assert exc.value.path == str(tmp_path / CHECKPOINT_NAME)
+    assert exc.value.reason == "checkpoint belongs to another run configuration"
+    (tmp_path / CHECKPOINT_NAME).write_bytes(b"VZC2" + bytes(20))
+    with pytest.raises(InputError) as exc:
+        load_checkpoint(tmp_path, TYPES)
+    assert exc.value.path == str(tmp_path / CHECKPOINT_NAME)
+    assert exc.value.reason == "checkpoint is corrupt (checksum mismatch)"

@@ -432,30 +432,25 @@ def test_append_compresses_exactly_the_arrays_asked_for(tmp_path):
 
 def test_a_short_write_is_an_error_naming_the_data_file(tmp_path):
     """A file size limit (``RLIMIT_FSIZE``, SIGXFSZ ignored) makes ``pwrite`` write part of it."""
+    import resource
+    import signal
+
     path = tmp_path / "run"
-    script = textwrap.dedent(
-        f"""
-        import resource, signal, numpy as np
-        from vizloc.run.store import RunStore
-        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
-        store = RunStore.create({str(path)!r}, {{}})
-        store.append({{"a": np.zeros(100)}})
-        resource.setrlimit(resource.RLIMIT_FSIZE, (1500, 1500))
+    with RunStore.create(path, {}) as store:
+        store.append({"a": np.zeros(100)})
+        first = len(store.read_raw(0))
+        old_limit = resource.getrlimit(resource.RLIMIT_FSIZE)
+        old_handler = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (1500, old_limit[1]))
         try:
-            store.append({{"a": np.ones(200)}})
-        except OSError as exc:
-            print(exc)
-        """
-    )
-    # the child imports the very vizloc this process tests
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}
-    out = subprocess.run(
-        [sys.executable, "-c", script], capture_output=True, text=True, check=True, env=env
-    )
-    first = len(RunStore.open(path).read_raw(0))
-    assert (
-        out.stdout.strip() == f"{path / DATA_NAME}: short write ({1500 - first} of {first + 800})"
-    )
+            with pytest.raises(OSError) as err:
+                store.append({"a": np.ones(200)})
+        finally:
+            resource.setrlimit(resource.RLIMIT_FSIZE, old_limit)
+            signal.signal(signal.SIGXFSZ, old_handler)
+        assert (
+            str(err.value) == f"{path / DATA_NAME}: short write ({1500 - first} of {first + 800})"
+        )
     with RunStore.open(path) as store:
         assert len(store) == 1  # the partial record has no index entry
 
