@@ -533,3 +533,17 @@ def test_a_damaged_or_foreign_checkpoint_is_refused_naming_its_file(tmp_path: Pa
         load_checkpoint(tmp_path, TYPES)
     assert exc.value.path == str(tmp_path / CHECKPOINT_NAME)
     assert exc.value.reason == "checkpoint is corrupt (checksum mismatch)"
+
+
+def test_a_checkpoint_without_a_record_is_corrupt_and_bad_magic_is_named() -> None:
+    with pytest.raises(InputError) as exc:
+        decode_checkpoint(b"NOPE" + bytes(20), TYPES)
+    assert (exc.value.path, exc.value.reason) == (
+        "checkpoint",
+        "not a vizloc checkpoint (bad magic)",
+    )
+    for body in (b"", b"VZR1\x05"):  # checksummed, but no record
+        data = b"VZC2" + struct.pack("<I", zlib.crc32(body)) + body
+        with pytest.raises(InputError) as exc:
+            decode_checkpoint(data, TYPES, "here")
+        assert exc.value.path == "here" and exc.value.reason.startswith("checkpoint is corrupt (")

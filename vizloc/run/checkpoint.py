@@ -204,7 +204,7 @@ def decode_checkpoint(
         ckpt = Checkpoint(int(rec["steps"]), int(rec["next_frame"]), state, dict(rec["rng"]))
         restore_rng(ckpt.rng_state)  # refuses a state numpy cannot load
         return ckpt, str(rec["key"])
-    except (KeyError, IndexError, TypeError, ValueError) as exc:
+    except (VizlocError, KeyError, IndexError, TypeError, ValueError, struct.error) as exc:
         raise InputError(where, f"checkpoint is corrupt ({type(exc).__name__}: {exc})") from None
 
 
