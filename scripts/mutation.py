@@ -4,6 +4,7 @@
     python scripts/mutation.py vizloc/pf.py         # one module
     python scripts/mutation.py --keep DIR app/auth.py   # keep the tree: `cd DIR && mutmut show NAME`
     python scripts/mutation.py --sample 2 vizloc/route/filter.py  # the mutants numbered *0, *1
+    python scripts/mutation.py --keep DIR --report   # the counts of the trees kept in DIR again
 
 Each module is mutated in a copy of the checked-in tree (a temporary folder, or ``--keep``),
 with mutmut's configuration written into the copy's ``pyproject.toml``: ``only_mutate`` the
@@ -100,7 +101,7 @@ def equivalent_mutants(module: str) -> dict[str, str]:
     return dict(listed.get(module, {}))
 
 
-def summary(module: str, res: dict[str, list[str]], seconds: float) -> list[str]:
+def summary(module: str, res: dict[str, list[str]], seconds: float | None) -> list[str]:
     """The lines printed for one module (see the module docstring)."""
     equivalent = equivalent_mutants(module)
     survived = res.get("survived", [])
@@ -112,13 +113,16 @@ def summary(module: str, res: dict[str, list[str]], seconds: float) -> list[str]
     counts.update({k: len(v) for k, v in sorted(res.items()) if k not in ("killed", "survived")})
     total = sum(len(v) for v in res.values())
     text = ", ".join(f"{k} {v}" for k, v in counts.items())
-    lines = [f"{module}: {total} mutants: {text} ({seconds:.0f} s)"]
+    took = "a kept tree's results" if seconds is None else f"{seconds:.0f} s"
+    lines = [f"{module}: {total} mutants: {text} ({took})"]
     lines += [f"  surviving: {n}" for n in survived if n not in equivalent]
     lines += [f"  {status}: {n}" for status in ("timeout", "no tests") for n in res.get(status, [])]
     checked = set(res.get("killed", [])) | set(res.get("timeout", []))
     lines += [f"  listed as equivalent but killed: {n}" for n in sorted(equivalent) if n in checked]
     known = {n for names in res.values() for n in names}
-    lines += [f"  listed as equivalent, no such mutant: {n}" for n in sorted(set(equivalent) - known)]
+    lines += [
+        f"  listed as equivalent, no such mutant: {n}" for n in sorted(set(equivalent) - known)
+    ]
     return lines
 
 
@@ -151,7 +155,20 @@ def main() -> int:
         metavar="K",
         help="only the mutants whose number ends in a digit below K (about K tenths)",
     )
+    ap.add_argument(
+        "--report",
+        action="store_true",
+        help="with --keep: print the counts of the trees kept there again, running nothing",
+    )
     args = ap.parse_args()
+    if args.report:
+        if args.keep is None:
+            ap.error("--report reads the trees of --keep DIR")
+        for module in args.modules:
+            res = _results(args.keep / module.replace("/", "_"))
+            for line in summary(module, res, None):
+                print(line, flush=True)
+        return 0
     for module in args.modules:
         if args.keep is not None:
             mutate(module, args.keep / module.replace("/", "_"), args.sample)
