@@ -396,6 +396,39 @@ def test_the_token_cookie_is_read_exactly_as_sent(header: str, value: str | None
     assert _cookie(header, "vizloc_token_1") == value
 
 
+@pytest.mark.parametrize(
+    ("headers", "detail"),
+    [
+        (
+            [],
+            "this dashboard needs its access token: open the URL printed at start "
+            "(…/?token=…) or send 'Authorization: Bearer <token>'",
+        ),
+        (
+            [(b"cookie", b"vizloc_token_8123=" + b"w" * 26)],
+            "the token cookie is stale (the server has a new token): open ?token=",
+        ),
+        (
+            [
+                (b"cookie", f"vizloc_token_8123={TOKEN}".encode()),
+                (b"sec-fetch-site", b"cross-site"),
+            ],
+            "the token cookie counts only for requests of the dashboard's own pages; "
+            "this one comes from another origin",
+        ),
+    ],
+)
+def test_each_refusal_says_exactly_why(headers: list, detail: str) -> None:
+    (start, body) = _through_auth(_page_get(headers=headers))
+    assert start["status"] == 401 and json.loads(body["body"])["detail"] == detail
+
+
+def test_a_head_with_the_query_token_is_redirected_too() -> None:
+    query = f"token={TOKEN}".encode()
+    (start, _) = _through_auth(_page_get(method="HEAD", query_string=query))
+    assert start["status"] == 303
+
+
 def test_a_refused_socket_gets_a_401_or_a_policy_close_without_the_extension() -> None:
     ws = {"type": "websocket", "path": "/api/runs/r/live", "headers": []}
     connect = [{"type": "websocket.connect"}]
