@@ -9,6 +9,7 @@ wire format); paths chosen by a client never reach a file.
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
 import os
 import re
@@ -27,7 +28,7 @@ import websockets
 import zstandard
 from pydantic import SecretStr, ValidationError
 
-from app.auth import RedactToken, cookie_name, is_loopback, with_token
+from app.auth import RedactToken, TokenAuth, cookie_name, is_loopback, with_token
 from app.main import create_app
 from app.serve import access_message
 from app.settings import Settings
@@ -90,7 +91,7 @@ def test_off_loopback_a_token_is_generated_once_per_start(host: str) -> None:
     b, gen_b = with_token(Settings(host=host))
     assert gen_a and gen_b and a.token is not None and b.token is not None
     token_a = a.token.get_secret_value()
-    assert len(token_a) >= 43 and re.fullmatch(r"[A-Za-z0-9_-]+", token_a)
+    assert len(token_a) == 43 and re.fullmatch(r"[A-Za-z0-9_-]+", token_a)
     assert token_a != b.token.get_secret_value()
     assert TOKEN not in repr(a)  # a SecretStr: never in a log line by accident
     kept, gen = with_token(Settings(host=host, token=TOKEN))
@@ -98,6 +99,61 @@ def test_off_loopback_a_token_is_generated_once_per_start(host: str) -> None:
     line = access_message(a, gen_a)
     assert f"?token={token_a}" in line
     assert TOKEN not in access_message(kept, False) and "?token=" in access_message(kept, False)
+
+
+@pytest.mark.parametrize("host", ["localhost.", "LocalHost", "LOCALHOST.", "[127.0.0.1]", "[::1]"])
+def test_loopback_names_in_any_case_and_bracketed_addresses_are_loopback(host: str) -> None:
+    assert is_loopback(host)
+
+
+@pytest.mark.parametrize(
+    "host", ["Xlocalhost", "localhostX", " localhost", "localhost.lan", "127.0.0.1X", "X::1"]
+)
+def test_a_host_that_only_resembles_loopback_is_not(host: str) -> None:
+    """Taking one for loopback would serve it without a token."""
+    assert not is_loopback(host)
+    assert with_token(Settings(host=host))[1]  # a token is generated for it
+
+
+def test_the_schema_documents_both_token_schemes_and_a_401_on_every_operation(
+    tmp_path: Path,
+) -> None:
+    app = create_app(Settings(data_dir=tmp_path, token=TOKEN, viser=False))
+    schema = app.openapi()
+    assert app.openapi() is schema  # built once
+    assert schema["components"]["securitySchemes"] == {
+        "bearer": {"type": "http", "scheme": "bearer"},
+        "cookie": {
+            "type": "apiKey",
+            "in": "cookie",
+            "name": "vizloc_token_<port>",
+            "description": "set by opening any page once with ?token=<token> (303 + Set-Cookie)",
+        },
+    }
+    assert schema["security"] == [{"bearer": []}, {"cookie": []}]
+    ops = [op for item in schema["paths"].values() for op in item.values()]
+    assert len(ops) >= 30
+    denied = {"description": "no token, or a wrong one (the reason is in `detail`)"}
+    assert all(op["responses"]["401"] == denied for op in ops)
+
+
+def test_the_token_schemes_are_added_to_a_bare_app_once() -> None:
+    """On its own (the dashboard wraps it again): no components yet, the schema built once."""
+    from fastapi import FastAPI
+
+    from app.auth import document_token
+
+    bare = FastAPI()
+
+    @bare.get("/ping")
+    def ping() -> str:
+        return "pong"
+
+    document_token(bare)
+    schema = bare.openapi()
+    assert bare.openapi() is schema and bare.openapi_schema is schema
+    assert set(schema["components"]["securitySchemes"]) == {"bearer", "cookie"}
+    assert schema["paths"]["/ping"]["get"]["responses"]["401"]["description"].startswith("no token")
 
 
 def test_an_app_off_loopback_without_a_token_is_refused() -> None:
@@ -236,6 +292,163 @@ def test_the_redirect_keeps_the_path_as_sent(anon: httpx.Client) -> None:
     assert r.status_code == 303 and r.headers["location"] == "/run.html?run=a+b"
     r = anon.get(f"/viser/?token={TOKEN}")
     assert r.status_code == 303 and r.headers["location"] == "/viser/"
+
+
+def _through_auth(scope: dict[str, Any], incoming: list[dict[str, Any]] | None = None) -> list:
+    """The ASGI messages :class:`TokenAuth` sends for ``scope`` (the app behind it answers 204)."""
+    sent: list[dict[str, Any]] = []
+
+    async def app(scope: Any, receive: Any, send: Any) -> None:
+        await send({"type": "http.response.start", "status": 204, "headers": []})
+
+    async def receive() -> dict[str, Any]:
+        return (incoming or []).pop(0)
+
+    async def send(message: Any) -> None:
+        sent.append(message)
+
+    asyncio.run(TokenAuth(app, TOKEN, 8123)(scope, receive, send))
+    return sent
+
+
+def _page_get(**scope: Any) -> dict[str, Any]:
+    base = {"type": "http", "method": "GET", "path": "/run.html", "headers": [], "scheme": "http"}
+    return {**base, **scope}
+
+
+@pytest.mark.parametrize(
+    ("scope", "location", "secure"),
+    [
+        # the path as the client sent it (percent-encoded), the other parameters kept
+        (
+            {"path": "/a b.html", "raw_path": b"/a%20b.html", "query_string": b"x=1&token=T&y=2"},
+            b"/a%20b.html?x=1&y=2",
+            False,
+        ),
+        ({"path": "/p", "query_string": b"token=T"}, b"/p", False),  # no raw_path: the path
+        ({"path": "/p", "raw_path": None, "query_string": b"token=T"}, b"/p", False),
+        ({"path": "/p", "query_string": b"token=T", "scheme": "https"}, b"/p", True),
+    ],
+)
+def test_a_query_token_is_answered_with_exactly_this_redirect(
+    scope: dict[str, Any], location: bytes, secure: bool
+) -> None:
+    scope["query_string"] = scope["query_string"].replace(b"token=T", f"token={TOKEN}".encode())
+    cookie = f"vizloc_token_8123={TOKEN}; Path=/; HttpOnly; SameSite=Strict"
+    assert _through_auth(_page_get(**scope)) == [
+        {
+            "type": "http.response.start",
+            "status": 303,
+            "headers": [
+                (b"location", location),
+                (b"set-cookie", (cookie + ("; Secure" if secure else "")).encode()),
+                (b"cache-control", b"no-store"),
+                (b"content-length", b"0"),
+            ],
+        },
+        {"type": "http.response.body", "body": b""},
+    ]
+
+
+def test_an_empty_token_and_a_request_without_headers_are_refused() -> None:
+    with pytest.raises(ValueError, match=r"^the access token must not be empty$"):
+        TokenAuth(lambda *a: None, "", 1)  # type: ignore[arg-type, return-value]
+    (start, body) = _through_auth({"type": "http", "method": "GET", "path": "/"})
+    assert start["status"] == 401 and b"needs its access token" in body["body"]
+    assert start["headers"] == [
+        (b"content-type", b"application/json"),
+        (b"content-length", str(len(body["body"])).encode()),
+        (b"www-authenticate", b'Bearer realm="vizloc"'),
+        (b"cache-control", b"no-store"),
+    ]
+
+
+def test_an_empty_query_token_is_a_wrong_one_even_beside_a_right_bearer() -> None:
+    bearer = [(b"authorization", f"Bearer {TOKEN}".encode())]
+    (start, body) = _through_auth(_page_get(query_string=b"token=", headers=bearer))
+    assert start["status"] == 401
+    assert json.loads(body["body"])["detail"] == "the token given as ?token= is wrong"
+    api = _page_get(path="/api/sources", query_string=b"token=", headers=bearer)
+    (start, body) = _through_auth(api)
+    assert start["status"] == 401
+    assert json.loads(body["body"])["detail"] == (
+        "?token= is taken only on a GET of a page (it turns into a cookie): "
+        "send 'Authorization: Bearer <token>'"
+    )
+    assert _through_auth(_page_get(headers=bearer))[0]["status"] == 204  # passed to the app
+
+
+@pytest.mark.parametrize(
+    ("header", "value"),
+    [
+        ("a=1; vizloc_token_1=v; b=2", "v"),
+        ("vizloc_token_1=old; vizloc_token_1=new", "new"),  # the last one
+        ("vizloc_token_1=a=b", "a=b"),  # a value may hold "="
+        ("Xvizloc_token_1=v", None),  # another cookie whose name ends like it
+        ("a=1;\tvizloc_token_1=v", None),  # pairs are split at "; " only
+        ("vizloc_token_1", None),
+        ("", None),
+    ],
+)
+def test_the_token_cookie_is_read_exactly_as_sent(header: str, value: str | None) -> None:
+    from app.auth import _cookie
+
+    assert _cookie(header, "vizloc_token_1") == value
+
+
+@pytest.mark.parametrize(
+    ("headers", "detail"),
+    [
+        (
+            [],
+            "this dashboard needs its access token: open the URL printed at start "
+            "(…/?token=…) or send 'Authorization: Bearer <token>'",
+        ),
+        (
+            [(b"cookie", b"vizloc_token_8123=" + b"w" * 26)],
+            "the token cookie is stale (the server has a new token): open ?token=",
+        ),
+        (
+            [
+                (b"cookie", f"vizloc_token_8123={TOKEN}".encode()),
+                (b"sec-fetch-site", b"cross-site"),
+            ],
+            "the token cookie counts only for requests of the dashboard's own pages; "
+            "this one comes from another origin",
+        ),
+    ],
+)
+def test_each_refusal_says_exactly_why(headers: list, detail: str) -> None:
+    (start, body) = _through_auth(_page_get(headers=headers))
+    assert start["status"] == 401 and json.loads(body["body"])["detail"] == detail
+
+
+def test_a_head_with_the_query_token_is_redirected_too() -> None:
+    query = f"token={TOKEN}".encode()
+    (start, _) = _through_auth(_page_get(method="HEAD", query_string=query))
+    assert start["status"] == 303
+
+
+def test_a_refused_socket_gets_a_401_or_a_policy_close_without_the_extension() -> None:
+    ws = {"type": "websocket", "path": "/api/runs/r/live", "headers": []}
+    connect = [{"type": "websocket.connect"}]
+    reason = "this dashboard needs its access token"
+    with_ext = _through_auth({**ws, "extensions": {"websocket.http.response": {}}}, list(connect))
+    assert [m["type"] for m in with_ext] == [
+        "websocket.http.response.start",
+        "websocket.http.response.body",
+    ]
+    assert with_ext[0]["status"] == 401
+    headers = dict(with_ext[0]["headers"])
+    assert headers[b"content-type"] == b"application/json"
+    assert headers[b"www-authenticate"] == b'Bearer realm="vizloc"'
+    assert headers[b"content-length"] == str(len(with_ext[1]["body"])).encode()
+    assert reason in json.loads(with_ext[1]["body"])["detail"]
+    (closed,) = _through_auth(ws, list(connect))  # no "extensions" in the scope at all
+    assert closed["type"] == "websocket.close" and closed["code"] == 1008
+    assert closed["reason"].startswith(reason) and len(closed["reason"]) == 120
+    assert _through_auth({**ws, "extensions": {}}, list(connect))[0]["code"] == 1008
+    assert _through_auth(ws, [{"type": "websocket.disconnect"}]) == []  # gone: nothing to send
 
 
 def test_a_stale_cookie_is_named_as_such(server: LiveServer) -> None:
@@ -417,9 +630,19 @@ def test_the_access_log_never_repeats_the_token() -> None:
         "uvicorn.access", logging.INFO, __file__, 1, '%s - "%s %s HTTP/%s" %d', None, None
     )
     record.args = ("1.2.3.4:5", "GET", f"/run.html?run=a&token={TOKEN}&step=2", "1.1", 303)
-    RedactToken().filter(record)
-    line = record.getMessage()
-    assert TOKEN not in line and "/run.html?run=a&token=…&step=2" in line
+    logger = logging.getLogger("vizloc.test.access")
+    logger.propagate = False
+    lines: list[str] = []
+    handler = logging.Handler()
+    handler.emit = lambda r: lines.append(r.getMessage())  # type: ignore[method-assign]
+    logger.addHandler(handler)
+    logger.addFilter(RedactToken())
+    try:
+        logger.handle(record)  # the line is kept, with the token hidden
+    finally:
+        logger.removeHandler(handler)
+    assert len(lines) == 1 and TOKEN not in lines[0]
+    assert "/run.html?run=a&token=…&step=2" in lines[0]
 
 
 @pytest.mark.parametrize("via", ["flag", "env"])

@@ -1,5 +1,6 @@
 """RunStore: append-only record, O(1) random access, consistent after a crash."""
 
+import errno
 import json
 import os
 import struct
@@ -276,9 +277,10 @@ def test_every_refusal_names_the_file_it_is_about(tmp_path):
         with pytest.raises(InputError) as err:
             RunStore.open(path)
         assert err.value.path == str(path / "meta.json")
-        assert err.value.reason == reason or (
-            reason is None and err.value.reason.startswith("corrupt run metadata: ")
-        )
+        if reason is None:  # the JSON error follows
+            assert err.value.reason.startswith("corrupt run metadata: Expecting")
+        else:
+            assert err.value.reason == reason
     (path / "meta.json").write_bytes(meta)
     with RunStore.open(path) as st:
         with pytest.raises(StoreCorrupt) as err:
@@ -384,3 +386,95 @@ def test_a_store_opened_to_read_refuses_writes_and_cannot_write(tmp_path):
         with pytest.raises(OSError):  # the descriptors themselves are read-only
             os.write(st._data_fd, b"x")
     assert (tmp_path / "run" / DATA_NAME).read_bytes() == before
+
+
+def test_the_torn_tail_of_a_finished_run_is_refused_naming_the_run_folder(tmp_path):
+    _store_of(tmp_path, 2, steps=2).close()
+    path = tmp_path / "run"
+    with open(path / INDEX_NAME, "ab") as fh:
+        fh.write(b"\x01" * 10)
+    with RunStore.open(path) as st, pytest.raises(StoreCorrupt) as err:
+        st.check(finished=True)
+    assert err.value.path == str(path)
+
+
+def test_numpy_values_paths_and_nested_scalars_are_stored_as_json(tmp_path):
+    from pathlib import Path
+
+    rec = {"where": Path("/data/q"), "ids": [np.int64(3), np.float32(0.5)], "m": {"k": np.bool_(1)}}
+    meta = {"inputs": Path("/data/q"), "grid": np.arange(3), "seed": np.int64(7)}
+    with RunStore.create(tmp_path / "run", meta) as store:
+        store.append({**rec, "arr": np.zeros(2)})
+    with RunStore.open(tmp_path / "run") as store:
+        got = store.read(0)
+        assert (got["where"], got["ids"], got["m"]) == ("/data/q", [3, 0.5], {"k": True})
+        assert store.meta == {"inputs": "/data/q", "grid": [0, 1, 2], "seed": 7}
+    for value in (object(), {1, 2}):
+        with pytest.raises(TypeError, match=f"^not JSON serialisable: {type(value).__name__}$"):
+            store_path = tmp_path / f"bad-{type(value).__name__}"
+            RunStore.create(store_path, {}).append({"x": [value]})
+
+
+def _packed(raw: bytes) -> dict:
+    (hlen,) = struct.unpack_from("<I", raw, 4)
+    return {a[0]: a[4] for a in json.loads(raw[8 : 8 + hlen])["a"]}
+
+
+def test_append_compresses_exactly_the_arrays_asked_for(tmp_path):
+    with RunStore.create(tmp_path / "run", {}) as store:
+        store.append(_record(4), compress=("grid",))
+        store.append(_record(4))
+        assert _packed(store.read_raw(0)) == {"particles": False, "idx": False, "grid": True}
+        assert not any(_packed(store.read_raw(1)).values())
+        assert len(store.read_raw(0)) < len(store.read_raw(1)) - 1000
+        np.testing.assert_array_equal(store.read(0)["grid"], store.read(1)["grid"])
+
+
+def test_a_short_write_is_an_error_naming_the_data_file(tmp_path):
+    """A file size limit (``RLIMIT_FSIZE``, SIGXFSZ ignored) makes ``pwrite`` write part of it."""
+    import resource
+    import signal
+
+    path = tmp_path / "run"
+    with RunStore.create(path, {}) as store:
+        store.append({"a": np.zeros(100)})
+        first = len(store.read_raw(0))
+        old_limit = resource.getrlimit(resource.RLIMIT_FSIZE)
+        old_handler = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (1500, old_limit[1]))
+        try:
+            with pytest.raises(OSError) as err:
+                store.append({"a": np.ones(200)})
+        finally:
+            resource.setrlimit(resource.RLIMIT_FSIZE, old_limit)
+            signal.signal(signal.SIGXFSZ, old_handler)
+        assert (
+            str(err.value) == f"{path / DATA_NAME}: short write ({1500 - first} of {first + 800})"
+        )
+    with RunStore.open(path) as store:
+        assert len(store) == 1  # the partial record has no index entry
+
+
+def test_sync_and_disk_bytes_on_an_open_store_and_a_closed_one_refuses_reads(tmp_path):
+    store = _store_of(tmp_path, 3)
+    assert store.torn == 0  # a new store dropped nothing
+    store.sync()
+    path = tmp_path / "run"
+    sizes = sum(os.path.getsize(path / n) for n in ("meta.json", DATA_NAME, INDEX_NAME))
+    assert store.disk_bytes() == sizes and sizes > 3 * 24
+    reader = RunStore.open(path)
+    store.close()
+    reader.close()
+    reader.close()  # closing twice is harmless
+    for closed in (store, reader):  # its descriptors are gone, never another file's
+        with pytest.raises(OSError) as err:
+            closed.read_raw(0)
+        assert err.value.errno == errno.EBADF
+    with pytest.raises(OSError):
+        len(reader)
+
+
+def test_an_index_entry_past_the_end_is_an_index_error_naming_it(tmp_path):
+    with _store_of(tmp_path, 2) as store, pytest.raises(IndexError) as err:
+        store._entry(2)
+    assert err.value.args == (2,)

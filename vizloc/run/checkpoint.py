@@ -40,7 +40,7 @@ from typing import Any
 
 import numpy as np
 
-from vizloc.errors import InputError
+from vizloc.errors import InputError, VizlocError
 from vizloc.run.store import decode_record, encode_record
 
 MAGIC = b"VZC2"
@@ -204,7 +204,7 @@ def decode_checkpoint(
         ckpt = Checkpoint(int(rec["steps"]), int(rec["next_frame"]), state, dict(rec["rng"]))
         restore_rng(ckpt.rng_state)  # refuses a state numpy cannot load
         return ckpt, str(rec["key"])
-    except (KeyError, IndexError, TypeError, ValueError) as exc:
+    except (VizlocError, KeyError, IndexError, TypeError, ValueError, struct.error) as exc:
         raise InputError(where, f"checkpoint is corrupt ({type(exc).__name__}: {exc})") from None
 
 
@@ -310,7 +310,10 @@ def checkpoint_steps(folder: str | Path) -> int | None:
         return None
     if len(buf) < 8 or buf[:4] != MAGIC or zlib.crc32(buf[8:]) != _CRC.unpack_from(buf, 4)[0]:
         return None
-    return int(decode_record(buf[8:], fields=())["steps"])
+    try:
+        return int(decode_record(buf[8:], fields=())["steps"])
+    except (VizlocError, KeyError, TypeError, ValueError, struct.error):  # checksummed garbage
+        return None
 
 
 def load_checkpoint(
