@@ -111,7 +111,9 @@ def start_fork(
             "step", f"must be a stored step of the parent run, 0 … {n - 1}, got {k!r}"
         )
     meta = parent.meta
-    parent_run = from_meta(meta)
+    # the shared steps are recomputed where the fork's steps compute (the dashboard: a child
+    # process, as its runs were), never with what the calling process holds
+    parent_run = from_meta(meta, worker)
     child = forked_run(meta, params, worker)
     start = state_after(parent, parent_run, int(k))
     fork = {
