@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import logging
 import math
-import shutil
 import threading
 import time
 from typing import Any
@@ -33,9 +32,10 @@ import numpy as np
 from app.state import AppState
 from app.sweep_plan import PlannedTrial, task_case
 from vizloc.run.child_iter import iterate_in_child
-from vizloc.run.folder import STORE_DIR, partial_dir
+from vizloc.run.folder import STORE_DIR, remove_partial
 from vizloc.run.kinds import track_of
 from vizloc.run.store import RunStore
+from vizloc.sweep.engine import CANCEL_WAIT_S
 from vizloc.sweep.spec import SweepSpec
 from vizloc.sweep.trial import TrialTask
 
@@ -184,7 +184,7 @@ class SweepRunner:
         settings = self.state.settings
         events = iterate_in_child(
             "vizloc.sweep.engine:trial_events", tasks, settings.sweep_address,
-            settings.sweep_workers,
+            settings.sweep_workers, grace_s=CANCEL_WAIT_S + 5,
         )  # fmt: skip
         try:
             for kind, value in events:
@@ -217,7 +217,7 @@ class SweepRunner:
         for p in trials:
             row = self.state.catalog.get_run(p.run_id)
             if row is not None and row["status"] in ("queued", "running"):
-                shutil.rmtree(partial_dir(self.state.run_dir(p.run_id)), ignore_errors=True)
+                remove_partial(self.state.run_dir(p.run_id))
                 self.state.catalog.update_run(
                     p.run_id, status="interrupted", error=why, finished_at=time.time()
                 )

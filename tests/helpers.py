@@ -9,6 +9,7 @@ Screenshots go to ``test-artifacts/`` (git-ignored). Chromium renders WebGL in s
 from __future__ import annotations
 
 import io
+import itertools
 import mimetypes
 import signal
 import struct
@@ -16,7 +17,7 @@ import subprocess
 import time
 import zipfile
 import zlib
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -172,3 +173,12 @@ def interruptible_popen(args: list[str], **kw: Any) -> subprocess.Popen[Any]:
     return subprocess.Popen(
         args, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL), **kw
     )
+
+
+def count_then_mark(path: str) -> Iterator[int]:
+    """Yields 0, 1, 2, … for ever; writes ``path`` when closed (a child's clean-up, seen from
+    outside)."""
+    try:
+        yield from itertools.count()
+    finally:
+        Path(path).write_text("closed")

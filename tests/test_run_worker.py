@@ -152,3 +152,29 @@ def test_a_child_killed_before_it_reads_its_task_is_a_worker_killed() -> None:
         list(iterate_in_child("builtins:len", task))
     killer.join()
     assert killed.is_set()
+
+
+@pytest.mark.parametrize("grace_s", [0.0, 20.0])
+def test_closing_early_with_a_grace_lets_the_child_clean_up(tmp_path, monkeypatch, grace_s):
+    # A sweep's child cancels its Ray workers and waits for them in a `finally`: closed with a
+    # grace it is asked to stop (SIGTERM) and that block runs; without one it is killed at once.
+    monkeypatch.setenv("PYTHONPATH", str(Path(__file__).parent))
+    mark = tmp_path / "closed"
+    items = iterate_in_child("helpers:count_then_mark", str(mark), grace_s=grace_s)
+    assert [next(items) for _ in range(3)] == [0, 1, 2]
+    items.close()
+    assert mark.exists() == (grace_s > 0)
+
+
+def test_a_child_terminated_mid_work_is_still_a_worker_killed(tmp_path, monkeypatch):
+    monkeypatch.setenv("PYTHONPATH", str(Path(__file__).parent))
+    before = set(_children_of(os.getpid()))
+    items = iterate_in_child("helpers:count_then_mark", str(tmp_path / "closed"))
+    next(items)
+    (child,) = set(_children_of(os.getpid())) - before
+    os.kill(child, signal.SIGTERM)
+    with pytest.raises(WorkerKilled) as info:
+        for _ in items:
+            pass
+    assert info.value.signal_number == signal.SIGTERM
+    assert (tmp_path / "closed").exists()  # it cleaned up on the way

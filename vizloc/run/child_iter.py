@@ -12,7 +12,9 @@ the pipe buffer is the read-ahead, so a parent that stops reading parks the chil
 exception in the child comes back as the same :class:`InputError` or :class:`ConfigError`
 (same message), anything else as a :class:`VizlocError` naming its type; a child killed by a
 signal is a :class:`WorkerKilled` (an interruption: the run resumes); closing the iterator
-early kills the child. Items and arguments must be picklable.
+early kills the child, at once or, with ``grace_s``, after asking it to stop (``SIGTERM``: the
+child's generator is closed, its ``finally`` blocks run) and waiting that long for it to end.
+Items and arguments must be picklable.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import importlib
 import json
 import os
 import pickle
+import signal
 import struct
 import subprocess
 import sys
@@ -38,9 +41,10 @@ _PIPE_BYTES = 1 << 20
 _F_SETPIPE_SZ = 1031  # Linux fcntl; elsewhere the default pipe size is kept
 
 
-def iterate_in_child(target: str, *args: Any) -> Generator[Any, None, None]:
+def iterate_in_child(target: str, *args: Any, grace_s: float = 0.0) -> Generator[Any, None, None]:
     """The items of ``module.function(*args)`` (``target`` = ``"module:function"``), computed
-    in a child process."""
+    in a child process; closed early, the child has ``grace_s`` to clean up before it is
+    killed."""
     env = dict(os.environ)
     package_root = str(Path(__file__).resolve().parent.parent)
     env["PYTHONPATH"] = os.pathsep.join(p for p in (package_root, env.get("PYTHONPATH")) if p)
@@ -62,12 +66,20 @@ def iterate_in_child(target: str, *args: Any) -> Generator[Any, None, None]:
                 raise _died(proc, err) from None
             yield from _read_items(proc.stdout, proc, err)
         finally:
-            if proc.poll() is None:
-                proc.kill()
-            proc.wait()
+            _stop(proc, grace_s)
             proc.stdout.close()
             with contextlib.suppress(BrokenPipeError):  # unflushed bytes for a dead child
                 proc.stdin.close()
+
+
+def _stop(proc: subprocess.Popen[bytes], grace_s: float) -> None:
+    if proc.poll() is None and grace_s > 0:
+        proc.terminate()
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            proc.wait(grace_s)
+    if proc.poll() is None:
+        proc.kill()
+    proc.wait()
 
 
 def _widen_pipe(stream: IO[bytes]) -> None:
@@ -160,8 +172,9 @@ def _child(stdin: IO[bytes], stdout: IO[bytes]) -> int:
     target, args = pickle.loads(stdin.read())
     module, _, name = target.partition(":")
     func = getattr(importlib.import_module(module), name)
+    items: Iterable[Any] = ()
     try:
-        items: Iterable[Any] = func(*args)
+        items = func(*args)
         for item in items:
             payload = pickle.dumps(item, protocol=pickle.HIGHEST_PROTOCOL)
             _write_all(stdout, _HEADER.pack(_ITEM, len(payload)))
@@ -171,12 +184,28 @@ def _child(stdin: IO[bytes], stdout: IO[bytes]) -> int:
         _write_all(stdout, _HEADER.pack(_ERROR, len(payload)) + payload)
     else:
         _write_all(stdout, _HEADER.pack(_DONE, 0))
+    finally:  # a generator left early (SIGTERM, a broken pipe) runs its `finally` blocks now
+        close = getattr(items, "close", None)
+        if close is not None:
+            close()
     stdout.flush()
     return 0
 
 
+class _Terminated(BaseException):
+    """``SIGTERM`` arrived: unwinds the generator (its ``finally`` blocks run)."""
+
+
+def _terminated(signum: int, frame: Any) -> None:
+    raise _Terminated
+
+
 if __name__ == "__main__":
+    signal.signal(signal.SIGTERM, _terminated)
     try:
         sys.exit(_child(sys.stdin.buffer, sys.stdout.buffer))
     except BrokenPipeError:  # the parent stopped reading (closed the iterator early)
         sys.exit(0)
+    except _Terminated:  # cleaned up; end as a terminated process does (WorkerKilled)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        os.kill(os.getpid(), signal.SIGTERM)

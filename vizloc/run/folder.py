@@ -16,6 +16,7 @@ from __future__ import annotations
 import fcntl
 import os
 import shutil
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -67,6 +68,29 @@ class FolderLock:
         if self._fd >= 0:
             os.close(self._fd)  # closing the descriptor drops the lock
             self._fd = -1
+
+
+def remove_partial(run_dir: str | Path, wait_s: float = 10.0) -> None:
+    """Remove ``run_dir``'s partial folder once no process computes in it (its lock is free),
+    waiting up to ``wait_s`` for one that is ending (a cancelled worker)."""
+    partial = partial_dir(run_dir)
+    deadline = time.monotonic() + wait_s
+    while partial.exists():
+        try:
+            lock = FolderLock(partial)
+        except FileNotFoundError:
+            return  # removed meanwhile
+        except VizlocError:  # locked: its process is still there
+            if time.monotonic() >= deadline:
+                break
+            time.sleep(0.05)
+            continue
+        try:
+            shutil.rmtree(partial, ignore_errors=True)
+        finally:
+            lock.release()
+        return
+    shutil.rmtree(partial, ignore_errors=True)
 
 
 def run_in_folder(

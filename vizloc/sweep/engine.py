@@ -185,6 +185,7 @@ def _bar(done: int, total: int, failed: int, began: float) -> str:
 
 
 TICK_S = 0.5  # trial_events yields a tick at least this often while trials compute
+CANCEL_WAIT_S = 20.0  # how long a closed trial_events waits for its cancelled workers
 
 
 def trial_events(
@@ -196,7 +197,8 @@ def trial_events(
     result, in the order they end) and ``("tick", None)`` at least every :data:`TICK_S` while
     they compute. ``tasks`` is taken lazily, one as a slot frees (a generator may stop giving
     tasks, e.g. at a time budget). Closing the generator cancels the tasks in flight (their
-    workers are killed; an unfinished run folder stays partial). A visual task names its map
+    workers are killed, and waited for up to :data:`CANCEL_WAIT_S`; an unfinished run folder
+    stays partial). A visual task names its map
     folder (:func:`vizloc.sweep.trial.with_map` builds it once, before)."""
     ray = start_ray(address, max_parallel)
     remote = ray.remote(num_cpus=1)(run_trial)
@@ -224,6 +226,8 @@ def trial_events(
     finally:
         for ref in pending:  # closed early: stop what computes
             ray.cancel(ref, force=True)
+        if pending:  # and wait until their workers are gone (a folder is theirs till then)
+            ray.wait(list(pending), num_returns=len(pending), timeout=CANCEL_WAIT_S)
 
 
 def run_trials(
