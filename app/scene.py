@@ -279,6 +279,7 @@ def new_server(host: str, port: int) -> viser.ViserServer:
     server = viser.ViserServer(host=host, port=port, verbose=False)
     server.gui.configure_theme(show_share_button=False, show_logo=False, control_width="small")
     server.scene.set_up_direction("+z")
+    server.scene.configure_default_lights(enabled=True, cast_shadow=False)
     return server
 
 
