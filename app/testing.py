@@ -17,6 +17,7 @@ import threading
 import time
 from pathlib import Path
 from types import TracebackType
+from typing import Any
 
 import httpx
 import uvicorn
@@ -197,3 +198,20 @@ def catalogue_problems(data: Path) -> list[str]:
         elif folder.exists():
             problems.append(f"map {m['id']} is {m['status']} but has a folder")
     return problems
+
+
+def viser_camera_message(width: int = 640, height: int = 480) -> dict[str, Any]:
+    """The first message viser's browser client sends: its camera (viser registers the client
+    on it). A test or bench that speaks viser's WebSocket protocol sends it first."""
+    return {
+        "type": "ViewerCameraMessage",
+        "wxyz": [1.0, 0.0, 0.0, 0.0],
+        "position": [1.5, -2.5, 3.5],
+        "fov": 1.0,
+        "near": 0.01,
+        "far": 1000.0,
+        "image_height": height,
+        "image_width": width,
+        "look_at": [0.0, 0.0, 0.0],
+        "up_direction": [0.0, 0.0, 1.0],
+    }

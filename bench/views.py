@@ -39,22 +39,11 @@ from readme_table import emit
 from serve import ServerProcess, prepare, wait_done
 from websockets.sync.client import connect
 
-from app.testing import free_port
+from app.testing import free_port, viser_camera_message
 from vizloc.io.datasets import datasets_root
 from vizloc.synth.drive import SynthConfig, generate_drive
 
-CAMERA: dict[str, Any] = {  # the first message viser's client sends (it registers the client)
-    "type": "ViewerCameraMessage",
-    "wxyz": [1.0, 0.0, 0.0, 0.0],
-    "position": [1.5, -2.5, 3.5],
-    "fov": 1.0,
-    "near": 0.01,
-    "far": 1000.0,
-    "image_height": 720,
-    "image_width": 1280,
-    "look_at": [0.0, 0.0, 0.0],
-    "up_direction": [0.0, 0.0, 1.0],
-}
+CAMERA = viser_camera_message(1280, 720)
 PARTICLES = 2_000
 SLAM_PARTICLES = 30
 

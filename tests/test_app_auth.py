@@ -32,7 +32,7 @@ from app.auth import RedactToken, TokenAuth, cookie_name, is_loopback, with_toke
 from app.main import create_app
 from app.serve import access_message
 from app.settings import Settings
-from app.testing import LiveServer, free_port
+from app.testing import LiveServer, free_port, viser_camera_message
 from app.viser_proxy import PROXY_SECRET, SECRET_HEADER
 
 TOKEN = "test-token-0123456789abcdef"
@@ -490,18 +490,7 @@ def _viser_messages(frame: bytes) -> list[dict[str, Any]]:
     return messages
 
 
-CAMERA: dict[str, Any] = {
-    "type": "ViewerCameraMessage",
-    "wxyz": [1.0, 0.0, 0.0, 0.0],
-    "position": [1.5, -2.5, 3.5],
-    "fov": 1.0,
-    "near": 0.01,
-    "far": 1000.0,
-    "image_height": 480,
-    "image_width": 640,
-    "look_at": [0.0, 0.0, 0.0],
-    "up_direction": [0.0, 0.0, 1.0],
-}
+CAMERA = viser_camera_message()
 
 
 def _camera_seen_by_viser(server: viser.ViserServer, timeout_s: float = 15) -> list[float]:

@@ -24,7 +24,7 @@ import websockets
 from app.scene import Focus, Viewport
 from app.scene_route import RouteLayers, show_route
 from app.scene_views import CAMERA_MODES, Presenter, camera_pose, view_of_path
-from app.testing import free_port
+from app.testing import free_port, viser_camera_message
 from app.viser_proxy import PROXY_SECRET, SECRET_HEADER, install_gate
 from vizloc.route.engine import LocalizeConfig
 from vizloc.route.filter import RouteFilterConfig
@@ -34,18 +34,7 @@ from vizloc.run.folder import STORE_DIR
 from vizloc.run.store import RunStore
 from vizloc.synth.drive import SynthConfig, generate_drive
 
-CAMERA: dict[str, Any] = {
-    "type": "ViewerCameraMessage",
-    "wxyz": [1.0, 0.0, 0.0, 0.0],
-    "position": [1.5, -2.5, 3.5],
-    "fov": 1.0,
-    "near": 0.01,
-    "far": 1000.0,
-    "image_height": 480,
-    "image_width": 640,
-    "look_at": [0.0, 0.0, 0.0],
-    "up_direction": [0.0, 0.0, 1.0],
-}
+CAMERA = viser_camera_message()
 
 
 @pytest.fixture(scope="module")
