@@ -313,6 +313,16 @@ def test_only_big_mostly_zero_integer_arrays_are_stored_sparse(
     assert back.values.dtype == grid.dtype
 
 
+def test_an_array_too_long_for_int32_indices_is_stored_whole() -> None:
+    # 2**31 zeros, a broadcast view (no memory): sparse, its indices would overflow int32.
+    from vizloc.run.checkpoint import pack_tree
+
+    huge = np.broadcast_to(np.uint8(0), (2**31,))
+    skeleton, arrays = pack_tree(Part(huge, 0), TYPES)
+    assert skeleton["f"]["values"] == {"a": 0}
+    assert len(arrays) == 1 and arrays[0] is huge
+
+
 def test_a_state_tree_refuses_what_a_checkpoint_cannot_hold() -> None:
     from vizloc.run.checkpoint import pack_tree, unpack_tree
 
