@@ -430,9 +430,11 @@ def test_a_bundle_job_reports_progress_and_a_cancel_keeps_no_zip(
     p = _bundle_until(api, run_id, lambda p: p["status"] != "running")
     assert p["status"] == "cancelled" and p["frames_done"] < STEPS, p
     assert api.post(f"{url}/cancel").status_code == 409
-    time.sleep(0.3)
     assert not path.exists() and not list(path.parent.glob(".bundle*"))  # no zip, no partial
-    assert not any(t.name == f"vizloc-bundle-{run_id}" for t in threading.enumerate())
+    job_threads = [t for t in threading.enumerate() if t.name == f"vizloc-bundle-{run_id}"]
+    for t in job_threads:  # ended "cancelled": its thread returns (promptly, even loaded)
+        t.join(30)
+    assert not any(t.is_alive() for t in job_threads)
     # made again to the end: progress through every part, then the zip is kept
     assert api.post(url).status_code == 202
     stages = set()
