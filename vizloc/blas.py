@@ -5,13 +5,23 @@ A step multiplies a few hundred descriptor rows by a few dozen shifted query win
 product over every core and spins its threads while it waits for them; beside the process
 that decodes the query (and on a machine shared with other work) those threads wait for a
 core, and one product took 56 ms (median) instead of 0.35 ms on one thread (measured on the
-project's loaded 2-core machine). :func:`one_blas_thread` sets the BLAS libraries numpy
-loaded to one thread for a block and restores their count afterwards (about 30 µs).
+project's loaded 2-core machine). :func:`one_blas_thread` puts the BLAS libraries numpy and
+OpenCV loaded on one thread for a block and restores their count afterwards (about 30 µs).
+
+It also makes a step's results independent of where it runs: OpenBLAS sums a product split
+over threads in another order (a run's particles differ from step ~30 on with two threads).
+So the setting must hold on whichever thread computes. OpenBLAS (pthreads build) has one
+thread pool per process, and threadpoolctl lets only one Python thread set its size (the
+first to set it; the others' calls silently do nothing): a run computed on a server's thread,
+after the main thread had set the size once, used every core. Here the blocks of every thread
+share one setting: the first block to enter sets one thread (taking threadpoolctl's control
+for itself), the last to leave restores the count.
 """
 
 from __future__ import annotations
 
 import functools
+import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
@@ -26,15 +36,33 @@ def _blas_libraries() -> tuple[Any, ...]:
     return tuple(ThreadpoolController().select(user_api="blas").lib_controllers)
 
 
+def _set(libs: tuple[Any, ...], counts: list[int]) -> None:
+    for lib, n in zip(libs, counts, strict=True):
+        take_control = getattr(lib, "clear_controlling_thread", None)
+        if take_control is not None:  # OpenBLAS: only a controlling thread's limit is applied
+            take_control(force=True)
+        lib.set_num_threads(n)
+
+
+_lock = threading.Lock()
+_holders = 0  # blocks inside one_blas_thread now, on every thread
+_restore: list[int] = []  # the counts from before the first of them
+
+
 @contextmanager
 def one_blas_thread() -> Iterator[None]:
-    """Run the block with every BLAS library numpy uses on one thread."""
+    """Run the block with every BLAS library numpy and OpenCV use on one thread."""
+    global _holders, _restore
     libs = _blas_libraries()
-    before = [lib.get_num_threads() for lib in libs]
-    for lib in libs:
-        lib.set_num_threads(1)
+    with _lock:
+        if _holders == 0:
+            _restore = [lib.get_num_threads() for lib in libs]
+            _set(libs, [1] * len(libs))
+        _holders += 1
     try:
         yield
     finally:
-        for lib, n in zip(libs, before, strict=True):
-            lib.set_num_threads(n)
+        with _lock:
+            _holders -= 1
+            if _holders == 0:
+                _set(libs, _restore)
