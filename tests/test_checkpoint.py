@@ -314,10 +314,11 @@ def test_only_big_mostly_zero_integer_arrays_are_stored_sparse(
 
 
 def test_an_array_too_long_for_int32_indices_is_stored_whole() -> None:
-    # 2**31 zeros, a broadcast view (no memory): sparse, its indices would overflow int32.
+    # 2**31 + 1 zeros, a broadcast view (no memory): sparse, its last index would overflow
+    # int32 (2**31 values would still fit; the bound is kept one below, see the equivalents).
     from vizloc.run.checkpoint import pack_tree
 
-    huge = np.broadcast_to(np.uint8(0), (2**31,))
+    huge = np.broadcast_to(np.uint8(0), (2**31 + 1,))
     skeleton, arrays = pack_tree(Part(huge, 0), TYPES)
     assert skeleton["f"]["values"] == {"a": 0}
     assert len(arrays) == 1 and arrays[0] is huge
