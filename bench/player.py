@@ -20,6 +20,9 @@ own 3-D view bound to the run and following the cursor (camera ``follow``), as a
    counted by an init script in the iframe) and two of the iframe's animation frames after it
    (three.js drew it). The "panels painted" time does not wait for the 3-D frame; the 3-D
    view's own time is the last column. p50 / p95 / max; goal p95 ≤ 100 ms on an idle machine.
+   The 3-D view is timed twice: with software compositing (``--disable-gpu``, a machine
+   without a GPU: each WebGL frame is read back into the page's process, whose next paint
+   waits for it) and composited by the GPU process (as with a GPU; SwiftShader here).
 2. **Playback** (3-D view off): ``--play-s`` seconds of play at 1× (8 steps/s) and 4×
    (32 steps/s): the cursor's rate against the nominal one (it holds by skipping steps a slow
    paint cannot show) and how many distinct steps were painted per second. Goal: within 10 %.
@@ -161,8 +164,13 @@ def percentile(values: list[float], q: float) -> float:
     return s[min(len(s) - 1, round(q / 100 * (len(s) - 1)))]
 
 
-def _browser(pw: Any) -> Any:
-    return pw.chromium.launch(executable_path=CHROMIUM, args=FLAGS, headless=True)
+def _browser(pw: Any, gpu_compositing: bool = False) -> Any:
+    """Chromium as on a machine without a GPU (software compositing: a WebGL frame is read
+    back to the page's process), or with ``gpu_compositing`` as on one with a GPU (the page
+    is composited by the GPU process, SwiftShader here; a WebGL frame is handed over, not
+    read back)."""
+    flags = [f for f in FLAGS if not (gpu_compositing and f == "--disable-gpu")]
+    return pw.chromium.launch(executable_path=CHROMIUM, args=flags, headless=True)
 
 
 def _open(browser: Any, url: str) -> Any:
@@ -199,11 +207,13 @@ def measure(url: str, moves: int, play_s: float) -> dict[str, Any]:
     return {"latency_ms": lat, "play": play}
 
 
-def measure_3d(url: str, moves: int, quiet_ms: float = 150.0) -> dict[str, list[float]]:
+def measure_3d(
+    url: str, moves: int, quiet_ms: float = 150.0, gpu_compositing: bool = False
+) -> dict[str, list[float]]:
     """Scrub in Chromium on ``url`` with the page's 3-D view bound and following the step."""
     targets = _targets(moves)
     with sync_playwright() as pw:
-        browser = _browser(pw)
+        browser = _browser(pw, gpu_compositing)
         page = _open(browser, url)
         page.wait_for_selector('body[data-scene-step="0"]', timeout=120_000)
         page.frame_locator(".scene-view iframe").locator("canvas").first.wait_for(timeout=60_000)
@@ -220,24 +230,11 @@ def _row(what: str, lat: list[float], moves: int) -> str:
     )
 
 
-def table(
-    res: dict[str, Any], on: dict[str, list[Any]], moves: int, load: tuple[float, float, float]
-) -> list[str]:
-    run = f"{STEPS:,}-step run, {PARTICLES:,} particles"
+def _rows_3d(on: dict[str, list[Any]], moves: int, how: str) -> list[str]:
     scene = [v for v in on["scene"] if v is not None]
-    lines = [
-        "Produced by `python bench/player.py --readme docs/performance.md` on this project's "
-        f"2-core machine (load average {load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f} at the "
-        "end; Chromium with software rendering, WebGL by SwiftShader).",
-        "",
-        "| measure | value | goal |",
-        "|---|---|---|",
-        _row(f"scrub, 3-D view off: slider move → panels painted, {run}", res["latency_ms"], moves),
-        _row(
-            "scrub, 3-D view on (bound, camera `follow`): slider move → panels painted",
-            on["panels"],
-            moves,
-        ),
+    return [
+        _row(f"scrub, 3-D view on (bound, camera `follow`, {how}): slider move → panels painted",
+             on["panels"], moves),
         _row("… slider move → the view's `PUT /api/views/{id}/run` answered", on["put"], moves),
         _row(
             "… slider move → the 3-D scene updated in viser's client and drawn "
@@ -245,6 +242,28 @@ def table(
             scene,
             moves,
         ),
+    ]  # fmt: skip
+
+
+def table(
+    res: dict[str, Any],
+    on: dict[str, list[Any]],
+    on_gpu: dict[str, list[Any]],
+    moves: int,
+    load: tuple[float, float, float],
+) -> list[str]:
+    run = f"{STEPS:,}-step run, {PARTICLES:,} particles"
+    lines = [
+        "Produced by `python bench/player.py --readme docs/performance.md` on this project's "
+        f"2-core machine (load average {load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f} at the "
+        "end; no GPU: Chromium's WebGL is SwiftShader, compositing in software as on a machine "
+        "without a GPU, or by the GPU process as on one with a GPU).",
+        "",
+        "| measure | value | goal |",
+        "|---|---|---|",
+        _row(f"scrub, 3-D view off: slider move → panels painted, {run}", res["latency_ms"], moves),
+        *_rows_3d(on, moves, "software compositing"),
+        *_rows_3d(on_gpu, moves, "GPU-process compositing"),
     ]
     for speed, p in res["play"].items():
         nominal = BASE_RATE * speed
@@ -278,7 +297,9 @@ def main() -> int:
         with ServerProcess(s.work / "data", env=env) as srv:
             print("scrubbing in Chromium (3-D view on)…", file=sys.stderr)
             on = measure_3d(srv.url + page, args.moves)
-    emit(table(res, on, args.moves, os.getloadavg()), args.readme, "bench-player")
+            print("… again, composited by the GPU process…", file=sys.stderr)
+            on_gpu = measure_3d(srv.url + page, args.moves, gpu_compositing=True)
+    emit(table(res, on, on_gpu, args.moves, os.getloadavg()), args.readme, "bench-player")
     return 0
 
 
