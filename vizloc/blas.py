@@ -37,11 +37,16 @@ def _blas_libraries() -> tuple[Any, ...]:
 
 
 def _set(libs: tuple[Any, ...], counts: list[int]) -> None:
+    """Set each library's count from this thread, whichever thread threadpoolctl let set it
+    before (OpenBLAS: only the controlling thread's limit is applied); control is released
+    after, so that any thread (a ``threadpool_limits`` block) can set it next."""
     for lib, n in zip(libs, counts, strict=True):
-        take_control = getattr(lib, "clear_controlling_thread", None)
-        if take_control is not None:  # OpenBLAS: only a controlling thread's limit is applied
-            take_control(force=True)
+        control = getattr(lib, "clear_controlling_thread", None)
+        if control is not None:
+            control(force=True)
         lib.set_num_threads(n)
+        if control is not None:
+            control()
 
 
 _lock = threading.Lock()
