@@ -106,25 +106,23 @@ def test_store_written_by_a_killed_process_reads_every_complete_step(tmp_path):
 
 
 def test_closing_a_store_twice_closes_no_other_descriptor(tmp_path):
-    # In a child: a second close must not close what the first one's numbers are now (here
-    # standard output), and a read after close fails on a closed store, not another file.
-    script = textwrap.dedent(
-        f"""
-        import os
-        from vizloc.run.store import RunStore
-        s = RunStore.create({str(tmp_path / "run")!r}, {{"kind": "test"}})
-        s.append({{"step": 0}})
+    # A second close must not close what the first one's numbers are now: standard output
+    # here (kept aside and put back, so that pytest's capture survives a store that does).
+    saved = os.dup(1)
+    try:
+        before = os.fstat(1)
+        s = RunStore.create(tmp_path / "run", {"kind": "test"})
+        s.append({"step": 0})
         s.close()
         s.close()
-        try:
-            s.read(0)
-        except OSError as exc:
-            os.write(1, f"closed {{exc.errno}}".encode())
-        """
-    )
-    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, check=False)
-    assert proc.returncode == 0, proc.stderr
-    assert proc.stdout == f"closed {errno.EBADF}".encode()
+        after = os.fstat(1)  # OSError (EBADF) had the store closed it
+        assert (after.st_dev, after.st_ino) == (before.st_dev, before.st_ino)
+        with pytest.raises(OSError) as info:
+            s.read(0)  # a closed store, not another file
+        assert info.value.errno == errno.EBADF
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
 
 
 def test_reader_sees_steps_appended_after_it_opened(tmp_path):
