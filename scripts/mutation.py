@@ -42,8 +42,12 @@ MODULES: dict[str, list[str]] = {
         "tests/test_route_filter.py",
         "tests/test_route_filter_mechanics.py",
     ],
-    # the mechanics only (3 s): the behaviour tests of test_route_filter.py take 15 s a mutant
-    "vizloc/route/filter.py": ["tests/test_route_filter_mechanics.py"],
+    # the mechanics and the units (4 s): the behaviour tests of test_route_filter.py take 15 s a
+    # mutant
+    "vizloc/route/filter.py": [
+        "tests/test_route_filter_units.py",
+        "tests/test_route_filter_mechanics.py",
+    ],
     "vizloc/run/store.py": ["tests/test_store.py"],
     "vizloc/run/checkpoint.py": ["tests/test_checkpoint.py"],
     "vizloc/run/driver.py": [

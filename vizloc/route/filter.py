@@ -463,7 +463,8 @@ def _estimate(
     deviation of the particles around the estimate within the window's neighbourhood (±5
     radii), mass the weight within ``converged_radius_kf`` spacings of the estimate, speed the
     weighted mean signed speed of those particles. The window ranges over the map and its
-    margins, so the estimate may lie outside the map.
+    margins, so the estimate may lie outside the map; particles beyond the margins (which
+    :func:`predict` never returns) count in the end bins.
     """
     s = particles[:, 0]
     w = pf.normalized_weights(log_w)
@@ -478,7 +479,8 @@ def _estimate(
     pair = hist[:-1] + hist[1:] if n_bins > 1 else hist
     b = int(np.argmax(pair))
     lo, hi = lo_m + width * b, lo_m + width * min(b + 2, n_bins)  # bin edges b and b + 2
-    inside = (s >= lo) & (s <= hi)
+    # the end bins also hold the particles beyond the margins (clipped into them above)
+    inside = ((s >= lo) | (b == 0)) & ((s <= hi) | (b + 2 >= n_bins))
     w_in = w[inside]
     centre = float(np.sum(w_in * s[inside]) / max(np.sum(w_in), 1e-300))
     near = np.abs(s - centre) <= radius

@@ -1,0 +1,558 @@
+"""The route filter's functions on small hand-built inputs, value for value.
+
+tests/test_route_filter_mechanics.py checks each rule of the filter on a 300-key-frame map with
+unit spacing and unit speed; here the map starts at 100 m, its key frames are 2 m apart and
+the drive's speed is 1.5 m/s, so a spacing or a speed used the wrong way round (``/`` for
+``*``) changes the numbers. Each test pins exact outputs: the bounds of every comparison on
+both sides, and, where the filter draws random numbers, the documented equations evaluated
+on the same draws (a generator of the same seed, drawn in the order the docstring of
+:func:`vizloc.route.filter.predict` and :func:`~vizloc.route.filter._injected` lists them).
+"""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from vizloc import pf
+from vizloc.route import filter as rf
+
+KF = 100.0 + 2.0 * np.arange(51)  # 100 … 200 m, 2 m apart
+MODEL = rf.RouteModel(keyframe_s_m=KF, nominal_speed_mps=1.5, keyframe_spacing_m=2.0)
+V_MAX = 7.5  # speed_max_rel 5 × 1.5 m/s
+MARGIN = 10.0  # outside_margin_kf 5 × 2 m
+RADIUS = 6.0  # converged_radius_kf 3 × 2 m
+CFG = rf.RouteFilterConfig(
+    n_particles=16,
+    speed_max_rel=5.0,
+    outside_margin_kf=5.0,
+    converged_radius_kf=3.0,
+    agree_radius_kf=1.5,  # 3 m
+    top_inject=4,
+    speed_history=3,
+    agree_frames=4,
+)
+
+
+def _rng(seed: int = 0) -> np.random.Generator:
+    return np.random.default_rng(seed)
+
+
+# --- the initial state -----------------------------------------------------------------
+
+
+def test_prior_speeds_are_log_uniform_between_the_bounds_in_both_directions() -> None:
+    cfg = replace(CFG, speed_prior_min_rel=0.5, speed_prior_max_rel=3.0, reverse_fraction=0.25)
+    v = rf._prior_speeds(4000, MODEL, cfg, _rng(1))
+    mag = np.abs(v)
+    for part in (mag[v > 0], mag[v < 0]):  # each direction over the whole range
+        assert 0.75 <= part.min() < 0.76 and 4.45 < part.max() <= 4.5  # 0.5 … 3 × 1.5 m/s
+    rel = np.log(mag / 1.5)  # uniform over [ln 0.5, ln 3]: its mean is the middle
+    assert float(np.mean(rel)) == pytest.approx((np.log(0.5) + np.log(3.0)) / 2, abs=0.03)
+    assert np.unique(mag).size == mag.size  # each particle draws its own
+    assert float(np.mean(v < 0)) == pytest.approx(0.25, abs=0.02)
+    assert set(np.sign(v).tolist()) == {-1.0, 1.0}
+
+
+def test_the_initial_state_holds_no_history_and_uniform_weights() -> None:
+    st = rf.init_state(MODEL, CFG, _rng(0))
+    assert st.particles.shape == (16, 2)
+    assert np.all((st.particles[:, 0] >= 100.0) & (st.particles[:, 0] <= 200.0))
+    np.testing.assert_array_equal(st.log_w, np.full(16, -np.log(16)))
+    assert st.converged is False and st.localization == "searching" and st.t_s is None
+    assert st.recent is not None and st.recent.shape == (4, 3) and np.isnan(st.recent).all()
+    assert st.recent_top is not None and st.recent_top.shape == (3, 5)
+    assert np.isnan(st.recent_top).all()
+
+
+def test_the_margin_is_in_key_frame_spacings() -> None:
+    assert rf._margin_m(MODEL, CFG) == MARGIN
+
+
+# --- the motion model ------------------------------------------------------------------
+
+
+def _state(particles: np.ndarray, log_w: np.ndarray | None = None) -> rf.FilterState:
+    n = particles.shape[0]
+    st = rf.init_state(MODEL, replace(CFG, n_particles=max(n, 10)), _rng(0))
+    lw = np.full(n, -np.log(n)) if log_w is None else pf.log_normalize(log_w)
+    return replace(st, particles=np.asarray(particles, dtype=np.float64), log_w=lw)
+
+
+def _some_particles(n: int = 12) -> np.ndarray:
+    s = np.linspace(120.0, 180.0, n)
+    v = np.linspace(-3.0, 3.0, n)
+    return np.stack([s, v], axis=1)
+
+
+def test_predict_applies_the_documented_motion_model_to_each_particle() -> None:
+    cfg = replace(
+        CFG,
+        speed_noise_log=0.1,
+        speed_noise_rel=0.2,
+        speed_jump_rate=0.4,
+        speed_jump_rel=0.5,
+        position_noise_kf=0.3,
+    )
+    p = _some_particles()
+    dt, n = 1.5, p.shape[0]
+    out = rf.predict(_state(p), dt, MODEL, cfg, _rng(7))
+    # v' = v·exp(N(0, σ_log² dt)) + N(0, σ_v² dt) [+ N(0, σ_jump²) with probability r·dt]
+    # s' = s + v' dt + N(0, σ_s² dt), with σ_v, σ_jump in v_map and σ_s in spacings
+    g = _rng(7)
+    log_noise = g.normal(0.0, 0.1 * np.sqrt(dt), n)
+    add_noise = g.normal(0.0, 0.2 * 1.5 * np.sqrt(dt), n)
+    jumps = g.random(n) < 0.4 * dt
+    jump = g.normal(0.0, 0.5 * 1.5, n)
+    v = np.clip(p[:, 1] * np.exp(log_noise) + add_noise + jumps * jump, -V_MAX, V_MAX)
+    s = p[:, 0] + v * dt + g.normal(0.0, 1.0, n) * 0.3 * 2.0 * np.sqrt(dt)
+    assert 0 < jumps.sum() < n  # some particles jumped, some did not
+    np.testing.assert_allclose(out, np.stack([s, v], axis=1), rtol=0, atol=1e-12)
+
+
+def test_predict_with_odometry_drives_each_particle_at_that_speed_in_its_own_direction() -> None:
+    cfg = replace(CFG, odometry_noise_rel=0.1, position_noise_kf=0.25)
+    p = _some_particles()
+    p[3, 1] = 0.0  # standing still counts as forwards
+    dt, n = 2.0, p.shape[0]
+    out = rf.predict(_state(p), dt, MODEL, cfg, _rng(3), odometry_speed_mps=-2.0)
+    g = _rng(3)
+    direction = np.where(p[:, 1] < 0, -1.0, 1.0)
+    v = direction * 2.0 + g.normal(0.0, 0.1 * 1.5, n)  # σ_odo in v_map
+    s = p[:, 0] + v * dt + g.normal(0.0, 1.0, n) * 0.25 * 2.0 * np.sqrt(dt)
+    assert direction[3] == 1.0
+    np.testing.assert_allclose(out, np.stack([s, v], axis=1), rtol=0, atol=1e-12)
+
+
+def test_predict_clips_the_speed_at_v_max_both_ways() -> None:
+    cfg = replace(CFG, speed_noise_log=0.0, speed_noise_rel=0.0, speed_jump_rate=0.0)
+    cfg = replace(cfg, position_noise_kf=0.0)
+    p = np.array([[150.0, 30.0], [150.0, -30.0], [150.0, 7.0], [150.0, -7.0]])
+    out = rf.predict(_state(p), 0.5, MODEL, cfg, _rng(0))
+    np.testing.assert_array_equal(out[:, 1], [V_MAX, -V_MAX, 7.0, -7.0])
+    np.testing.assert_array_equal(out[:, 0], 150.0 + 0.5 * out[:, 1])
+
+
+def test_a_particle_exactly_at_the_margin_stays_one_beyond_it_is_drawn_again() -> None:
+    lo, hi = 100.0 - MARGIN, 200.0 + MARGIN
+    p = np.array([[lo, 1.0], [hi, 1.0], [lo - 0.5, 1.0], [hi + 0.5, 1.0]])
+    out = rf.predict(_state(p), 0.0, MODEL, CFG, _rng(0))
+    np.testing.assert_array_equal(out[:2], p[:2])
+    assert np.all((out[2:, 0] >= 100.0) & (out[2:, 0] <= 200.0))
+
+
+# --- which key frames are scored -------------------------------------------------------
+
+
+def _localized(places: list[float], n: int = 16) -> rf.FilterState:
+    s = np.repeat(np.asarray(places, dtype=np.float64), n // len(places))
+    st = _state(np.stack([s, np.ones(s.size)], axis=1))
+    return replace(st, converged=True, localization="localized")
+
+
+@pytest.mark.parametrize(
+    ("place", "margin_kf", "window"),
+    [
+        (100.0, 0.5, {0, 1}),  # at the first key frame, a window of ±1 (at least 1)
+        (90.0, 1.0, {0, 1}),  # before the map: the first key frame holds it
+        (200.0, 1.0, {49, 50}),  # at the last
+        (150.5, 1.5, {24, 25, 26, 27, 28}),  # between key frames: the next one, ±2
+    ],
+)
+def test_the_window_scored_is_the_key_frames_around_the_weight(
+    place: float, margin_kf: float, window: set[int]
+) -> None:
+    cfg = replace(CFG, subset_margin_kf=margin_kf, subset_random=8)
+    subset, random_part = rf.keyframes_to_score(_localized([place]), MODEL, cfg, _rng(2))
+    assert subset is not None and random_part is not None
+    assert set(subset.tolist()) == window | set(random_part.tolist())
+    assert subset.dtype == np.int64 and random_part.size == 8
+
+
+@pytest.mark.parametrize(("margin_kf", "scored_all"), [(8.0, True), (7.0, False)])
+def test_half_an_odd_map_rounds_down(margin_kf: float, scored_all: bool) -> None:
+    # 51 key frames: M // 2 = 25 = a window of 2·8 + 1 and 8 random ones
+    cfg = replace(CFG, subset_margin_kf=margin_kf, subset_random=8)
+    subset, _ = rf.keyframes_to_score(_localized([150.0]), MODEL, cfg, _rng(0))
+    assert (subset is None) == scored_all
+
+
+# --- the best matches ------------------------------------------------------------------
+
+
+def test_the_top_matches_are_the_highest_z_best_first() -> None:
+    g = _rng(5)
+    for size in (1, 2, 3, 7, 20, 51):
+        for _ in range(20):
+            z = g.normal(0.0, 1.0, size)
+            for n in range(1, size + 2):
+                want = np.argsort(-z)[: min(n, size)]
+                np.testing.assert_array_equal(rf._top_matches(z, n), want)
+
+
+# --- the speeds three frames agree on --------------------------------------------------
+
+
+def test_speed_candidates_are_exactly_the_confirmed_pairs() -> None:
+    # a vehicle at 2 m/s through 124 (t=1), 126, 128 and 130 (t=4); 160 at t=4 with 157 at
+    # t=3 implies 3 m/s, which no third frame confirms
+    recent_top = np.array([[1.0, 124.0, 190.0], [2.0, 126.0, 100.0], [3.0, 128.0, 157.0]])
+    s, v = rf._speed_candidates(np.array([130.0, 160.0]), 4.0, recent_top, MODEL, CFG)
+    np.testing.assert_array_equal(s, [130.0, 130.0, 130.0])
+    np.testing.assert_array_equal(v, [2.0, 2.0, 2.0])
+
+
+def test_a_confirmation_at_exactly_the_radius_counts_and_two_past_frames_suffice() -> None:
+    # 130 at t=3: with 128 (t=2) it implies 2 m/s, which puts the vehicle at 126 at t=1,
+    # where 123 lies exactly 3 m (the radius) away; with 123 it implies 3.5 m/s, 126.5 at t=2
+    recent_top = np.array([[1.0, 123.0], [2.0, 128.0]])
+    s, v = rf._speed_candidates(np.array([130.0]), 3.0, recent_top, MODEL, CFG)
+    np.testing.assert_array_equal(s, [130.0, 130.0])
+    np.testing.assert_array_equal(v, [3.5, 2.0])
+    tighter = replace(CFG, agree_radius_kf=1.4)  # 2.8 m: only the 3.5 m/s pair is confirmed
+    s, v = rf._speed_candidates(np.array([130.0]), 3.0, recent_top, MODEL, tighter)
+    np.testing.assert_array_equal(v, [3.5])
+
+
+def test_a_speed_of_exactly_v_max_is_a_candidate_and_no_more() -> None:
+    recent_top = np.array([[1.0, 115.0], [2.0, 122.5]])
+    s, v = rf._speed_candidates(np.array([130.0]), 3.0, recent_top, MODEL, CFG)
+    np.testing.assert_array_equal(s, [130.0, 130.0])
+    np.testing.assert_array_equal(v, [V_MAX, V_MAX])
+    slower = replace(CFG, speed_max_rel=4.99)
+    assert rf._speed_candidates(np.array([130.0]), 3.0, recent_top, MODEL, slower)[0].size == 0
+
+
+def test_no_history_or_no_matches_give_no_candidates() -> None:
+    for s_now, recent in [(np.array([130.0]), None), (np.zeros(0), np.ones((3, 2)))]:
+        s, v = rf._speed_candidates(s_now, 3.0, recent, MODEL, CFG)
+        assert s.shape == (0,) and v.shape == (0,)
+    one_past = np.array([[np.nan, np.nan], [2.0, 128.0]])
+    assert rf._speed_candidates(np.array([130.0]), 3.0, one_past, MODEL, CFG)[0].size == 0
+
+
+# --- injection -------------------------------------------------------------------------
+
+
+def _recent_top_two_vehicles() -> np.ndarray:
+    # two vehicles every frame confirms: at 2 m/s through 130 at t=4, at -1 m/s through 170
+    return np.array(
+        [[1.0, 124.0, 173.0], [2.0, 126.0, 172.0], [3.0, 128.0, 171.0]], dtype=np.float64
+    )
+
+
+def test_injection_starts_half_at_the_confirmed_speeds() -> None:
+    cfg = replace(CFG, resample_speed_jitter_log=0.05)
+    z = np.zeros(51)
+    z[15], z[35] = 4.0, 3.0  # the best matches: 130 m and 170 m
+    top = rf._top_matches(z, 2)
+    n = 41  # n // 2 = 20 data-driven
+    out = rf._injected(n, z, top, 4.0, _recent_top_two_vehicles(), MODEL, cfg, _rng(9))
+    g = _rng(9)
+    want = rf._uniform_particles(n, MODEL, cfg, g)
+    cand_s, cand_v = np.tile([130.0, 170.0], 3), np.tile([2.0, -1.0], 3)  # per past frame
+    pick = g.integers(0, 6, 20)  # a candidate each, uniformly
+    v = cand_v[pick] * np.exp(g.normal(0.0, 0.05, 20))
+    want[:20, 0] = cand_s[pick] + g.uniform(-0.5, 0.5, 20) * 2.0  # within half a spacing
+    want[:20, 1] = v
+    np.testing.assert_array_equal(out, want)
+    assert set(cand_s[pick].tolist()) == {130.0, 170.0}
+
+
+def test_injection_without_a_sequence_starts_at_the_best_matches_with_a_prior_speed() -> None:
+    z = np.zeros(51)
+    z[[5, 20, 40]] = [6.0, 3.0, 5.0]
+    top = rf._top_matches(z, 3)
+    n = 31
+    out = rf._injected(n, z, top, 4.0, None, MODEL, CFG, _rng(4))
+    g = _rng(4)
+    want = rf._uniform_particles(n, MODEL, CFG, g)
+    p = np.exp(CFG.likelihood_lambda * (z[top] - 6.0))  # ∝ exp(λ z)
+    at = KF[top[g.choice(3, size=15, p=p / p.sum())]]
+    want[:15, 0] = at + g.uniform(-0.5, 0.5, 15) * 2.0
+    np.testing.assert_array_equal(out, want)
+
+
+def test_injection_at_very_high_z_does_not_overflow() -> None:
+    z = np.zeros(51)
+    z[[5, 6]] = [3000.0, 2999.0]
+    out = rf._injected(20, z, rf._top_matches(z, 2), 4.0, None, MODEL, CFG, _rng(4))
+    assert np.all(np.abs(out[:10, 0] - 111.0) <= 2.0) and np.isfinite(out).all()
+
+
+def test_injection_without_matches_is_uniform() -> None:
+    z = np.zeros(51)
+    for z_clean, top in [(None, np.array([3])), (z, np.zeros(0, dtype=np.int64))]:
+        out = rf._injected(10, z_clean, top, 4.0, _recent_top_two_vehicles(), MODEL, CFG, _rng(1))
+        np.testing.assert_array_equal(out, rf._uniform_particles(10, MODEL, CFG, _rng(1)))
+
+
+# --- the history rows ------------------------------------------------------------------
+
+
+def test_shifted_drops_the_oldest_row_and_pads_the_new_one() -> None:
+    rows = np.array([[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]])
+    np.testing.assert_array_equal(
+        rf._shifted(rows, np.array([7.0, 8.0]), (2, 3)), [[4.0, 5.0, 6.0], [7.0, 8.0, np.nan]]
+    )
+    np.testing.assert_array_equal(
+        rf._shifted(rows, np.arange(5.0), (2, 3)), [[4.0, 5.0, 6.0], [0.0, 1.0, 2.0]]
+    )
+    for old in (None, np.ones((3, 3))):  # none yet, or of another shape: start afresh
+        out = rf._shifted(old, np.array([7.0]), (2, 3))
+        assert out.dtype == np.float64
+        np.testing.assert_array_equal(out, [[np.nan] * 3, [7.0, np.nan, np.nan]])
+
+
+# --- the localization state ------------------------------------------------------------
+
+
+def test_localized_at_exactly_every_bound() -> None:
+    # 5 m/s through 125 at t=3; the first estimate exactly 3 m (the agreement radius) off that
+    # line; the mean fit exactly fit_min_z (2.0), this frame's exactly fit_now_min_z (0.5)
+    recent = np.array([[0.0, 113.0, 2.5], [1.0, 115.0, 2.5], [2.0, 120.0, 2.5], [3.0, 125.0, 0.5]])
+    loc = rf._localization
+    assert loc("searching", 0.6, False, recent, 5.0, MODEL, CFG) == ("localized", 2.0)
+    off = recent.copy()
+    off[0, 1] = 113.01
+    assert loc("searching", 0.6, False, off, 5.0, MODEL, CFG)[0] == "searching"
+    state, fit = loc("lost", 0.6, False, np.r_[recent[:3], [[3.0, 125.0, np.nan]]], 5.0, MODEL, CFG)
+    assert state == "lost" and np.isnan(fit)
+
+
+# --- one update ------------------------------------------------------------------------
+
+NO_INJECT = replace(CFG, inject_min_fraction=0.0, max_inject_fraction=0.0)
+ALL_NAN = np.full(51, np.nan)  # a frame with no finite score: the likelihood is flat (0)
+
+
+def _spread_particles(n: int = 16) -> np.ndarray:
+    return np.stack([np.linspace(105.0, 195.0, n), np.linspace(-4.0, 4.0, n) + 0.25], axis=1)
+
+
+def test_update_weights_by_the_likelihood_with_the_samples_evidence_weight() -> None:
+    cfg = replace(NO_INJECT, informative_competitors=5.0)
+    p = _spread_particles()
+    st = _state(p, np.linspace(0.0, 1.0, 16))
+    z = np.zeros(51)
+    z[:20] = 6.0  # 20 key frames match as well as the best; all 10 sampled ones do
+    sampled = np.arange(10)
+    _, upd = rf.update(st, p, z, 1.0, MODEL, cfg, _rng(0), sampled=sampled)
+    assert upd.weight == np.sqrt(5.0 / 51.0)  # the sample's share (1) × 51 competitors
+    _, full = rf.update(st, p, z, 1.0, MODEL, cfg, _rng(0))
+    assert full.weight == np.sqrt(5.0 / 20.0)
+    ll = rf.log_likelihood(p[:, 0], z, MODEL, cfg, upd.weight)
+    np.testing.assert_allclose(upd.log_w, pf.log_normalize(st.log_w + ll), rtol=0, atol=1e-12)
+    assert upd.mean_likelihood == pytest.approx(np.mean(np.exp(ll)) / (1.0 + 1e-3), rel=1e-12)
+    flat, _ = rf.update(st, p, np.zeros(51), 1.0, MODEL, cfg, _rng(0))
+    assert flat.w_slow == flat.w_fast == pytest.approx(1.0, rel=1e-12)  # the best possible
+
+
+def test_before_the_first_fix_the_best_match_is_reported() -> None:
+    p = _spread_particles()
+    z = np.zeros(51)
+    z[[30, 10]] = [5.0, 4.0]
+    st = _state(p)
+    new, upd = rf.update(st, p, z, 1.0, MODEL, NO_INJECT, _rng(0))
+    assert upd.estimate_s_m == 160.0 and upd.localization == "searching"
+    assert new.localization == "searching" and not upd.outside_map
+    assert upd.mass < NO_INJECT.converged_mass
+    lost = replace(st, localization="lost")  # after a fix: the particles' estimate
+    _, upd = rf.update(lost, p, z, 1.0, MODEL, NO_INJECT, _rng(0))
+    assert upd.estimate_s_m != 160.0 and upd.localization == "lost"
+    np.testing.assert_array_equal(rf._estimate(p, upd.log_w, MODEL, NO_INJECT)[0], upd.estimate_s_m)
+
+
+def test_a_mass_of_exactly_converged_mass_reports_the_particles_estimate() -> None:
+    cfg = replace(NO_INJECT, converged_mass=0.5)
+    s = np.r_[np.full(8, 150.0), np.linspace(105.0, 125.0, 8)]
+    p = np.stack([s, np.ones(16)], axis=1)
+    z = np.zeros(51)
+    z[40] = 5.0  # 180 m: z at the particles is 0, their weights stay 1/16
+    _, upd = rf.update(
+        _state(p), p, np.where(np.arange(51) == 40, 5.0, 0.0), 1.0, MODEL, cfg, _rng(0)
+    )
+    assert upd.mass == 0.5 and upd.estimate_s_m == 150.0
+
+
+@pytest.mark.parametrize(
+    ("place", "outside"), [(100.0, False), (200.0, False), (95.0, True), (205.0, True)]
+)
+def test_outside_the_map_means_beyond_an_end_and_is_never_localized(
+    place: float, outside: bool
+) -> None:
+    cfg = replace(NO_INJECT, fit_min_z=0.0, fit_now_min_z=0.0)
+    p = np.stack([np.full(16, place), np.ones(16)], axis=1)
+    recent = np.stack([np.arange(4.0) - 1.0, place - 3.0 + np.arange(4.0), np.zeros(4)], axis=1)
+    st = replace(_state(p), localization="localized", converged=True, recent=recent, t_s=2.0)
+    new, upd = rf.update(st, p, np.zeros(51), 3.0, MODEL, cfg, _rng(0))
+    assert upd.estimate_s_m == place and upd.mass == 1.0
+    assert upd.outside_map is outside
+    assert upd.localization == new.localization == ("lost" if outside else "localized")
+    assert upd.converged is new.converged is (not outside)
+
+
+def test_an_update_records_the_step_in_the_state() -> None:
+    p = np.stack([np.full(16, 130.0), np.full(16, 2.0)], axis=1)
+    recent = np.array([[-1.0, 122.0, 4.0], [0.0, 124.0, 4.0], [1.0, 126.0, 4.0], [2.0, 128.0, 4.0]])
+    recent_top = np.array([[0.0, 1.0, 2.0, 3.0, 4.0], [1.0, 5.0, 6.0, 7.0, 8.0], [2.0] * 5])
+    st = replace(_state(p), localization="lost", recent=recent, recent_top=recent_top, t_s=2.0)
+    z = np.zeros(51)
+    z[[15, 3, 7, 30]] = [4.0, 3.0, 2.0, 1.0]
+    new, upd = rf.update(st, p, z, 3.0, MODEL, NO_INJECT, _rng(0))
+    assert upd.localization == new.localization == "localized" and upd.converged and new.converged
+    assert upd.fit_z == 4.0 and upd.speed_mps == 2.0 and upd.estimate_s_m == 130.0
+    assert new.t_s == 3.0
+    np.testing.assert_array_equal(new.recent, np.r_[recent[1:], [[3.0, 130.0, 4.0]]])
+    np.testing.assert_array_equal(
+        new.recent_top, np.r_[recent_top[1:], [[3.0, 130.0, 106.0, 114.0, 160.0]]]
+    )
+
+
+def test_a_frame_without_a_finite_score_moves_nothing_and_draws_nothing() -> None:
+    cfg = replace(NO_INJECT, resample_ess_fraction=1.0)  # ESS exactly N: not below it
+    p = _spread_particles()
+    st = _state(p)
+    rng = _rng(0)
+    before = rng.bit_generator.state
+    new, upd = rf.update(st, p, ALL_NAN, 1.0, MODEL, cfg, rng)
+    assert rng.bit_generator.state == before
+    assert not upd.resampled and upd.ess == 16.0 and upd.injected == 0
+    np.testing.assert_array_equal(new.particles, p)
+    np.testing.assert_array_equal(new.log_w, st.log_w)
+    assert np.isnan(upd.fit_z) and upd.localization == "searching"
+    assert upd.estimate_s_m == rf._estimate(p, st.log_w, MODEL, cfg)[0]
+    assert new.recent_top is not None
+    np.testing.assert_array_equal(new.recent_top[-1], [1.0] + [np.nan] * 4)
+
+
+def test_without_resampling_or_injection_the_updated_weights_are_kept_as_they_are() -> None:
+    p = _spread_particles()
+    st = _state(p, np.linspace(0.0, 0.3, 16))
+    g = _rng(8)
+    for _ in range(20):
+        z = g.normal(0.0, 2.0, 51)
+        new, upd = rf.update(
+            st, p, z, 1.0, MODEL, replace(NO_INJECT, resample_ess_fraction=0.01), g
+        )
+        assert not upd.resampled and upd.injected == 0
+        np.testing.assert_array_equal(new.log_w, upd.log_w)
+
+
+@pytest.mark.parametrize("share", [1 / 16, 0.5])
+def test_exactly_the_injected_count_of_particles_is_replaced(share: float) -> None:
+    cfg = replace(CFG, inject_min_fraction=share, max_inject_fraction=share)
+    cfg = replace(cfg, resample_ess_fraction=0.01, resample_speed_jitter_log=0.0)
+    p = _spread_particles()
+    st = replace(_state(p), recent_top=_recent_top_two_vehicles())
+    z = np.zeros(51)
+    z[15] = 6.0  # one distinctive match (ω = 1) at 130 m, where a vehicle drives at 2 m/s
+    new, upd = rf.update(st, p, z, 4.0, MODEL, cfg, _rng(3))
+    k = int(share * 16)
+    assert upd.injected == k and upd.weight == 1.0
+    changed = np.any(new.particles != p, axis=1)
+    assert int(changed.sum()) == k and np.isfinite(new.particles).all()
+    fresh = new.particles[changed]
+    at_match = np.abs(fresh[:, 0] - 130.0) <= 1.0
+    assert int(at_match.sum()) >= k // 2
+    np.testing.assert_array_equal(fresh[at_match, 1][: k // 2], 2.0)  # the sequence's speed
+
+
+def test_resampling_jitters_the_second_copies_within_v_max_both_ways() -> None:
+    cfg = replace(NO_INJECT, resample_ess_fraction=1.0, resample_speed_jitter_log=0.05)
+    p = _spread_particles()
+    p[3], p[11] = [130.0, 7.4], [160.0, -7.4]
+    log_w = np.full(16, -200.0)
+    log_w[[3, 11]] = 0.0
+    st = _state(p, log_w)
+    new, upd = rf.update(st, p, ALL_NAN, 1.0, MODEL, cfg, _rng(6))
+    g = _rng(6)
+    idx = pf.systematic_resample(st.log_w, g)
+    dup = np.r_[False, idx[1:] == idx[:-1]]
+    want = p[idx].copy()
+    want[dup, 1] = np.clip(
+        want[dup, 1] * np.exp(g.normal(0.0, 0.05, int(dup.sum()))), -V_MAX, V_MAX
+    )
+    assert upd.resampled and int(np.sum(~dup)) == 2  # one first copy of each
+    np.testing.assert_array_equal(new.particles, want)
+    assert {V_MAX, -V_MAX} <= set(new.particles[:, 1].tolist())  # clipped on both sides
+
+
+def test_resampling_without_jitter_copies_even_a_particle_beyond_v_max() -> None:
+    cfg = replace(NO_INJECT, resample_ess_fraction=1.0, resample_speed_jitter_log=0.0)
+    p = _spread_particles()
+    p[5, 1] = 9.0
+    log_w = np.full(16, -200.0)
+    log_w[5] = 0.0
+    new, upd = rf.update(_state(p, log_w), p, ALL_NAN, 1.0, MODEL, cfg, _rng(6))
+    assert upd.resampled
+    np.testing.assert_array_equal(new.particles, np.tile(p[5], (16, 1)))
+
+
+# --- the estimate ----------------------------------------------------------------------
+
+
+def _est(
+    s: list[float], w: list[float] | None = None, v: list[float] | None = None
+) -> tuple[float, float, float, float]:
+    pos = np.asarray(s, dtype=np.float64)
+    speeds = np.ones(pos.size) if v is None else np.asarray(v, dtype=np.float64)
+    log_w = np.zeros(pos.size) if w is None else np.log(np.asarray(w, dtype=np.float64))
+    return rf._estimate(np.stack([pos, speeds], axis=1), log_w, MODEL, CFG)
+
+
+# The map and its margins span 90 … 210 m: 20 bins of 6 m (the radius). The estimate is the
+# weighted mean inside the heaviest pair of adjacent bins, refined once to the weighted mean
+# within the radius of it; the mass, the speed and (within 5 radii) the spread are taken
+# around that.
+
+
+def test_the_heaviest_window_by_weight_not_by_count() -> None:
+    s = [120.0] * 12 + [170.0] * 4
+    est = _est(s, [0.1 / 12] * 12 + [0.9 / 4] * 4, [1.0] * 12 + [2.0, 3.0, 2.5, 2.5])
+    assert est == pytest.approx((170.0, 0.0, 0.9, 2.5), rel=1e-12, abs=1e-12)
+
+
+def test_the_window_mean_is_refined_within_the_radius() -> None:
+    # bins 9 and 10 (144 … 156 m) hold 150, 153, 156: mean 153; within 6 m of 153 lie all four
+    est = _est([150.0, 153.0, 156.0, 159.0])
+    assert est == pytest.approx((154.5, np.sqrt(11.25), 1.0, 1.0), rel=1e-12)
+
+
+def test_the_heaviest_pair_of_bins_not_the_heaviest_bin() -> None:
+    # bins 9 … 12 hold 0.2, 0.3, 0.35, 0.15: the pair (10, 11) = 0.65 wins, 150 … 162 m
+    est = _est([150.0, 155.0, 160.0, 165.0], [0.2, 0.3, 0.35, 0.15])
+    centre = (0.3 * 155.0 + 0.35 * 160.0) / 0.65
+    spread = np.sqrt(
+        sum(w * (x - centre) ** 2 for x, w in [(150, 0.2), (155, 0.3), (160, 0.35), (165, 0.15)])
+    )
+    assert est == pytest.approx((centre, spread, 0.65, 1.0), rel=1e-12)
+
+
+def test_the_spread_is_taken_within_five_radii_of_the_estimate() -> None:
+    # 183 lies exactly 30 m (5 radii) from the estimate 153, 185 beyond
+    s = [150.0] * 8 + [156.0] * 4 + [180.0, 183.0, 185.0, 200.0]
+    est = _est(s, [0.05] * 8 + [0.1] * 4 + [0.05] * 4)
+    spread = np.sqrt((0.4 * 9 + 0.4 * 9 + 0.05 * 27**2 + 0.05 * 30**2) / 0.9)
+    assert est == pytest.approx((153.0, spread, 0.8, 1.0), rel=1e-12)
+
+
+def test_a_mass_of_half_or_more_reports_the_local_spread_below_the_global_one() -> None:
+    assert _est([150.0] * 8 + [190.0] * 8) == (150.0, 0.0, 0.5, 1.0)
+    s = [150.0] * 7 + [190.0] * 7 + [120.0] * 2
+    est = _est(s)  # less than half: at least the global spread
+    _mean, std = pf.weighted_mean_std(np.array(s), np.zeros(16))
+    assert est[0] == 150.0 and est[1] == pytest.approx(std, rel=1e-12) and est[2] == 7 / 16
+
+
+def test_the_speed_is_the_weighted_mean_within_the_radius() -> None:
+    est = _est([150.0, 152.0, 154.0, 190.0], None, [1.0, 2.0, 4.0, 8.0])
+    assert est == pytest.approx((152.0, np.sqrt(8.0 / 3.0), 0.75, 7.0 / 3.0), rel=1e-12)
+
+
+def test_particles_beyond_the_margins_count_in_the_end_bins() -> None:
+    # update is given predicted particles, which predict keeps within the margins; others
+    # (a caller's own) fall in the first or last bin, not out of the estimate
+    assert _est([80.0, 80.0, 80.0, 150.0]) == pytest.approx((80.0, 0.0, 0.75, 1.0))
+    assert _est([150.0, 220.0, 220.0, 220.0]) == pytest.approx((220.0, 0.0, 0.75, 1.0))
+    assert _est([85.0, 91.0, 150.0, 150.0, 150.0])[0] == pytest.approx(150.0)
