@@ -182,10 +182,10 @@ def test_half_an_odd_map_rounds_down(margin_kf: float, scored_all: bool) -> None
 
 def test_the_top_matches_are_the_highest_z_best_first() -> None:
     g = _rng(5)
-    for size in (1, 2, 3, 7, 20, 51):
+    for size in (1, 2, 3, 7, 20, 51, 300, 2000):
         for _ in range(20):
             z = g.normal(0.0, 1.0, size)
-            for n in range(1, size + 2):
+            for n in sorted({1, 2, 3, 10, size - 1, size, size + 1} - {0}):
                 want = np.argsort(-z)[: min(n, size)]
                 np.testing.assert_array_equal(rf._top_matches(z, n), want)
 
@@ -556,3 +556,57 @@ def test_particles_beyond_the_margins_count_in_the_end_bins() -> None:
     assert _est([80.0, 80.0, 80.0, 150.0]) == pytest.approx((80.0, 0.0, 0.75, 1.0))
     assert _est([150.0, 220.0, 220.0, 220.0]) == pytest.approx((220.0, 0.0, 0.75, 1.0))
     assert _est([85.0, 91.0, 150.0, 150.0, 150.0])[0] == pytest.approx(150.0)
+
+
+def test_no_particle_within_the_radius_of_the_window_mean_gives_no_mass() -> None:
+    # the bins are (120 m + 1e-9) / 20 wide, a hair over the 6 m radius: two particles two bin
+    # widths apart (the first window's edges) are each just beyond the radius of their mean
+    width = (210.0 + 1e-9 - 90.0) / 20
+    s = [90.0, 90.0 + width * 2]
+    centre, spread, mass, speed = _est(s, None, [3.0, 3.0])
+    assert centre == pytest.approx(90.0 + width) and centre - 90.0 > RADIUS
+    assert mass == 0.0 and speed == 0.0 and spread == pytest.approx(width)
+
+
+def test_a_short_map_still_has_eight_bins() -> None:
+    # a radius of 20 m: the 120 m of map and margins are 6 radii, but at least 8 bins (of 15 m)
+    # are made, so 90 and 120 m share the first pair of bins (90 … 120 m)
+    cfg = replace(CFG, converged_radius_kf=10.0)
+    est = rf._estimate(np.array([[90.0, 1.0], [120.0, 1.0]]), np.zeros(2), MODEL, cfg)
+    assert est == pytest.approx((105.0, 15.0, 1.0, 1.0), rel=1e-12)
+
+
+@pytest.mark.parametrize(
+    ("s", "w", "want"),
+    [
+        # bins from 90 m (the map's start less the margin): 95 m is in the first, 114 m in the
+        # fifth; and 123 m (bins 5 … 6) and 150 m, 27 m apart
+        ([95.0, 114.0], [2 / 3, 1 / 3], (95.0, np.sqrt(19.0**2 / 3), 2 / 3, 1.0)),
+        ([123.0, 150.0], [2 / 3, 1 / 3], (123.0, np.sqrt(27.0**2 / 3), 2 / 3, 1.0)),
+        # 90 m is in the first bin, 108 m in the third: the first pair (90 … 102 m) wins a tie
+        ([90.0, 108.0], [0.5, 0.5], (90.0, 9.0 * np.sqrt(2.0), 0.5, 1.0)),
+        # 162.3 m is in bin 12 (162 … 168 m) with 170.4 m in bin 13: one window of 6 m bins
+        ([170.4, 162.3], [0.5, 0.5], (166.35, 4.05, 1.0, 1.0)),
+        # the window 192 … 204 m (bins 17, 18) is not the last: 209.3 m (bin 19) is left out
+        (
+            [209.3, 200.3, 193.5],
+            [1 / 3] * 3,
+            (196.9, np.sqrt((12.4**2 + 2 * 3.4**2) / 3), 2 / 3, 1),
+        ),
+        # 102 m lies exactly the radius (6 m) from the estimate 96 m: within it
+        ([102.0, 93.0], [1 / 3, 2 / 3], (96.0, np.sqrt(18.0), 1.0, 1.0)),
+        # 219 m, beyond the margin, counts in the last bin with 210 m
+        ([219.0, 210.0], [2 / 3, 1 / 3], (216.0, np.sqrt(18.0), 1.0, 1.0)),
+    ],
+)
+def test_the_bins_start_at_the_margin_and_are_one_radius_wide(
+    s: list[float], w: list[float], want: tuple[float, float, float, float]
+) -> None:
+    assert _est(s, w) == pytest.approx(want, rel=1e-9)
+
+
+def test_a_particle_on_the_windows_lower_edge_is_inside_it() -> None:
+    width = (210.0 + 1e-9 - 90.0) / 20
+    edge = 90.0 + width * 10  # the lower edge of bin 10, and of the window (bins 10, 11)
+    est = _est([edge, edge + 9.0])
+    assert est == pytest.approx((edge + 4.5, 4.5, 1.0, 1.0), rel=1e-12)
