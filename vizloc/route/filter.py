@@ -479,7 +479,6 @@ def _estimate(
     pair = hist[:-1] + hist[1:] if n_bins > 1 else hist
     b = int(np.argmax(pair))
     lo, hi = lo_m + width * b, lo_m + width * min(b + 2, n_bins)  # bin edges b and b + 2
-    # the end bins also hold the particles beyond the margins (clipped into them above)
     inside = ((s >= lo) | (b == 0)) & ((s <= hi) | (b + 2 >= n_bins))
     w_in = w[inside]
     centre = float(np.sum(w_in * s[inside]) / max(np.sum(w_in), 1e-300))
