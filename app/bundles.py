@@ -16,36 +16,30 @@ kept so its end can be read, at most :data:`KEEP_JOBS` of them.
 from __future__ import annotations
 
 import threading
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+from app.media_jobs import JobTable, MediaJob
 from vizloc.media.clip import ClipCancelled
 
 KEEP_JOBS = 256
 
 
 @dataclass
-class BundleJob:
+class BundleJob(MediaJob):
     """One run's bundle being made (or its end)."""
 
     run_id: str
     frames: int  # the clip's frames: every stored step
-    status: str = "running"  # running | done | cancelled | failed
     stage: str = "starting"  # starting | clip | recording | exports (while running)
     frames_done: int = 0
-    error: str | None = None
-    started: float = field(default_factory=time.monotonic)
-    ended: float | None = None
     asked: bool = False  # a POST asked for it: no waiting client is needed to keep it going
     waiting: int = 0  # GET …/bundle.zip requests waiting for it
-    cancel: threading.Event = field(default_factory=threading.Event)
     finished: threading.Event = field(default_factory=threading.Event)
 
     def progress(self) -> dict[str, Any]:
         """The job as ``GET …/bundle/progress`` answers it."""
-        end = self.ended if self.ended is not None else time.monotonic()
         return {
             "run_id": self.run_id,
             "status": self.status,
@@ -53,29 +47,23 @@ class BundleJob:
             "frames_done": self.frames_done,
             "frames": self.frames,
             "fraction": self.frames_done / max(self.frames, 1),
-            "seconds": round(end - self.started, 3),
+            "seconds": self.seconds(),
             "error": self.error,
         }
 
     def finish(self, status: str, error: str | None = None) -> None:
-        if self.status == "running":
-            self.status, self.error, self.ended = status, error, time.monotonic()
+        super().finish(status, error)
         self.finished.set()
 
 
 Make = Callable[[BundleJob], None]  # writes the bundle, reporting into the job
 
 
-class BundleJobs:
-    """The bundle jobs of the server, one per run at a time (thread-safe)."""
+class BundleJobs(JobTable[BundleJob]):
+    """The bundle jobs of the server, one per run at a time, by run (thread-safe)."""
 
     def __init__(self) -> None:
-        self._jobs: dict[str, BundleJob] = {}
-        self._lock = threading.Lock()
-
-    def get(self, run_id: str) -> BundleJob | None:
-        with self._lock:
-            return self._jobs.get(run_id)
+        super().__init__(KEEP_JOBS)
 
     def start(self, run_id: str, frames: int, make: Make, asked: bool) -> BundleJob:
         """The running job of ``run_id``, else a new one running ``make(job)`` on a thread.
@@ -105,19 +93,6 @@ class BundleJobs:
             job.waiting -= 1
             if job.waiting <= 0 and not job.asked and job.status == "running":
                 job.cancel.set()
-
-    def _expire(self) -> None:
-        ended = sorted(
-            (j for j in self._jobs.values() if j.ended is not None), key=lambda j: j.ended or 0
-        )
-        for j in ended[: max(0, len(ended) - KEEP_JOBS)]:
-            del self._jobs[j.run_id]
-
-    def stop_all(self) -> None:
-        """Cancel every running job (server shutdown)."""
-        with self._lock:
-            for j in self._jobs.values():
-                j.cancel.set()
 
 
 def _run(job: BundleJob, make: Make) -> None:

@@ -18,13 +18,13 @@ from __future__ import annotations
 import queue
 import secrets
 import threading
-import time
 from collections.abc import AsyncIterator, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 from starlette.concurrency import run_in_threadpool
 
+from app.media_jobs import JobTable, MediaJob
 from vizloc.media.clip import ClipCancelled, ClipRange
 
 KEEP_S = 600.0
@@ -34,24 +34,18 @@ _END = b""
 
 
 @dataclass
-class ClipJob:
+class ClipJob(MediaJob):
     """One clip being encoded (or finished): what it is and how far it got."""
 
     id: str
     run_id: str
     clip: ClipRange
-    status: str = "running"  # running | done | cancelled | failed
     frames_done: int = 0
     bytes_sent: int = 0
-    error: str | None = None
-    started: float = field(default_factory=time.monotonic)
-    ended: float | None = None
-    cancel: threading.Event = field(default_factory=threading.Event)
 
     def progress(self) -> dict[str, Any]:
         """The job as ``GET …/clip/progress`` answers it."""
         c = self.clip
-        end = self.ended if self.ended is not None else time.monotonic()
         return {
             "job": self.id,
             "run_id": self.run_id,
@@ -64,30 +58,21 @@ class ClipJob:
             "fps": c.fps,
             "layout": c.layout,
             "bytes_sent": self.bytes_sent,
-            "seconds": round(end - self.started, 3),
+            "seconds": self.seconds(),
             "error": self.error,
         }
-
-    def finish(self, status: str, error: str | None = None) -> None:
-        if self.status == "running":
-            self.status, self.error, self.ended = status, error, time.monotonic()
 
 
 class Busy(Exception):
     """As many clips as allowed are encoding."""
 
 
-class ClipJobs:
-    """The clip jobs of the server (thread-safe)."""
+class ClipJobs(JobTable[ClipJob]):
+    """The clip jobs of the server, by job (thread-safe)."""
 
     def __init__(self, max_active: int = 2) -> None:
+        super().__init__(KEEP_JOBS, KEEP_S)
         self.max_active = max_active
-        self._jobs: dict[str, ClipJob] = {}
-        self._lock = threading.Lock()
-
-    def get(self, job_id: str) -> ClipJob | None:
-        with self._lock:
-            return self._jobs.get(job_id)
 
     def start(self, run_id: str, clip: ClipRange, job_id: str | None) -> ClipJob:
         """A new running job (``job_id``: the client's name for it, else a random one).
@@ -103,24 +88,6 @@ class ClipJobs:
             job = ClipJob(jid, run_id, clip)
             self._jobs[jid] = job
             return job
-
-    def _expire(self) -> None:
-        now = time.monotonic()
-        ended = [j for j in self._jobs.values() if j.ended is not None]
-        for j in ended:
-            if now - (j.ended or now) > KEEP_S:
-                del self._jobs[j.id]
-        ended = sorted(
-            (j for j in self._jobs.values() if j.ended is not None), key=lambda j: j.ended or 0
-        )
-        for j in ended[: max(0, len(ended) - KEEP_JOBS)]:
-            del self._jobs[j.id]
-
-    def stop_all(self) -> None:
-        """Cancel every running job (server shutdown)."""
-        with self._lock:
-            for j in self._jobs.values():
-                j.cancel.set()
 
 
 def run_job(job: ClipJob, chunks: Iterator[bytes]) -> AsyncIterator[bytes]:
