@@ -495,6 +495,10 @@ def test_the_players_bundle_button_shows_progress_and_downloads(
     page = browser.new_page(accept_downloads=True, viewport={"width": 1400, "height": 900})
     page.goto(f"{server.url}/run.html?run={visual_run['id']}&step=5")
     page.wait_for_selector("body[data-step='5']", timeout=30000)
+    # the 3-D view loaded first: viser's start-up (its client, WebGL shaders compiled by
+    # SwiftShader) holds the page's thread for 3–7 s here, and the polls with it
+    page.wait_for_selector("body[data-scene-step='5']", timeout=60000)
+    page.frame_locator(".scene-view iframe").locator("canvas").first.wait_for(timeout=60000)
     # every text the status shows, recorded by the page (this process's server holds the GIL)
     page.evaluate(
         """() => {
