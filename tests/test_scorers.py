@@ -18,6 +18,7 @@ from vizloc.route.scorers import (
     PatchSadScorer,
     Scorer,
 )
+from vizloc.route.scorers_robust import CombinedConfig, CombinedScorer, LcnScorer, zoomed
 from vizloc.route.scoring import SCORER_NAMES, make_scorer
 
 
@@ -141,6 +142,41 @@ def test_a_prepared_combined_query_scores_exactly_like_its_descriptor() -> None:
         lcn.score_matrix(prepared.lcn[:-1], np.zeros((3, *lcn.shape_hw), np.float32))
     with pytest.raises(ConfigError, match="query"):
         hog.score_matrix(prepared.hog[:, :-1], np.zeros((3, *hog.shape_hw), np.float32))
+
+
+@pytest.mark.parametrize("narrower", ["query", "map"])
+def test_the_combined_scale_search_finds_a_camera_zoomed_either_way(narrower: str) -> None:
+    """A camera with an 8 % narrower field of view, as the query or as the map's camera:
+    the scale search lifts the true key frame's K, and hardly any other's."""
+    scene = _canvas(11, 240, 480)
+    near = zoomed(scene, 1.08)
+    query, mapped = (near, scene) if narrower == "query" else (scene, near)
+    others = [_canvas(200 + i, 240, 480) for i in range(10)]
+    got = {}
+    for zoom in (None, 1.055):
+        scorer = CombinedScorer(CombinedConfig(zoom=zoom))
+        refs = np.stack([scorer.describe(im) for im in [mapped, *others]])
+        got[zoom] = scorer.score(scorer.describe(query), refs)
+    without, with_search = got[None], got[1.055]
+    assert with_search[0] > without[0] + 0.1  # measured 0.65 → 0.85 both ways
+    assert with_search[1:].max() < without[1:].max() + 0.05
+    assert int(np.argmax(with_search)) == 0
+
+
+def test_the_combined_descriptor_carries_the_zoomed_view_only_with_the_scale_search() -> None:
+    plain = CombinedScorer(CombinedConfig(zoom=None))
+    search = CombinedScorer()
+    image = _canvas(12, 120, 240)
+    lcn = int(np.prod(LcnScorer().shape_hw))
+    assert search.describe(image).shape[1] == plain.describe(image).shape[1] + lcn
+    # the parts both share are the same numbers
+    np.testing.assert_array_equal(
+        search.describe(image)[:, : plain.shape_hw[1]], plain.describe(image)
+    )
+    with pytest.raises(ConfigError, match="zoom"):
+        CombinedConfig(zoom=1.0)
+    with pytest.raises(ConfigError, match="zoom_step_px"):
+        CombinedConfig(zoom_step_px=0)
 
 
 def test_edge_ncc_scores_from_its_query_matrix_like_from_the_descriptor() -> None:

@@ -22,6 +22,16 @@ pixels of misalignment.
 (σ = ``sigma_px``), over its local standard deviation (+ 2 grey levels, so flat regions do
 not amplify noise); NCC with the edge-ncc shift search (±6 × ±1 px).
 
+The scale search (``zoom``, 1.055): another camera's field of view (a crop, another lens)
+shows the scene enlarged or shrunk, which the 64×32 grid's shift search does not cover. The
+descriptor also carries LCN of the zoomed view (:func:`zoomed`: the central 1/1.055 of the
+HOG-sized grey image enlarged back), and K_lcn is the best of the query's LCN and its zoomed
+view against the key frame's LCN, and of the query's LCN against the key frame's zoomed view:
+symmetric, so a query camera 5–10 % narrower or wider than the map's is covered alike. The
+zoomed comparisons search every 2nd sideways shift (``zoom_step_px``; 2.1× the LCN product
+of no search). A larger step confuses a zoom with a step along the route: 1.11 both ways
+lost 4 points on Gardens Point day_right → day_left (95 → 91 %).
+
 Measured (argmax K after subtracting each key frame's mean, within tolerance; Gardens Point
 day_left → day_right, day_right → night_right, day_left → night_right ±2, Nordland summer →
 winter every 4th query frame against the whole route ±1)::
@@ -97,15 +107,22 @@ class LcnConfig:
 
 @dataclass(frozen=True)
 class CombinedConfig:
-    """The parts of ``combined`` and their weights (HOG, LCN; normalised to sum 1)."""
+    """The parts of ``combined`` and their weights (HOG, LCN; normalised to sum 1);
+    ``zoom``: the scale of LCN's zoomed view (the scale search; None: none)."""
 
     hog: HogConfig = field(default_factory=HogConfig)
     lcn: LcnConfig = field(default_factory=LcnConfig)
     weights: tuple[float, float] = (0.51, 0.49)
+    zoom: float | None = 1.055
+    zoom_step_px: int = 2  # the zoomed comparisons' sideways shifts: every n-th of LCN's
 
     def __post_init__(self) -> None:
         if len(self.weights) != 2 or min(self.weights) < 0 or sum(self.weights) <= 0:
             raise ConfigError("weights", f"need 2 weights >= 0 with a positive sum: {self.weights}")
+        if self.zoom is not None and not 1.0 < self.zoom <= 1.5:
+            raise ConfigError("zoom", f"must be in (1, 1.5] or None, got {self.zoom}")
+        if not 1 <= self.zoom_step_px <= 4:
+            raise ConfigError("zoom_step_px", f"must be in [1, 4], got {self.zoom_step_px}")
 
 
 def _unit_rows(x: np.ndarray) -> np.ndarray:
@@ -233,6 +250,55 @@ class LcnScorer(EdgeNccScorer):
         return ((desc - centre.mean()) / norm).astype(np.float32)
 
 
+def zoomed(gray: np.ndarray, zoom: float) -> np.ndarray:
+    """The central ``1 / zoom`` of ``gray`` enlarged to its size (bilinear): the view of a
+    camera with a narrower field of view (by ``zoom``) from the same place."""
+    height, width = gray.shape
+    m = cv2.getRotationMatrix2D(((width - 1) / 2.0, (height - 1) / 2.0), 0.0, zoom)
+    return cv2.warpAffine(
+        gray, m, (width, height), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT
+    )
+
+
+def _lcn_query_rows(lcn: LcnScorer, blocks: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+    """LCN query rows of several descriptors, stacked: for each ``(desc (h, w), shifts)``,
+    the rows of :meth:`LcnScorer.query_matrix` of ``desc`` at the ``shifts`` (indices into
+    its rows), in that order: ``(Σ shifts, h·w)`` float32."""
+    c = lcn.cfg
+    height, width = lcn.shape_hw
+    sy, sx = c.shift_y_px, c.shift_x_px
+    hc, wc = height - 2 * sy, width - 2 * sx
+    windows = np.concatenate(
+        [
+            np.lib.stride_tricks.sliding_window_view(d, (hc, wc)).reshape(-1, hc * wc)[sel]
+            for d, sel in blocks
+        ]
+    ).astype(np.float64)
+    windows -= windows.mean(axis=1, keepdims=True)
+    norm = np.sqrt(np.sum(windows * windows, axis=1, keepdims=True))
+    flat = norm[:, 0] < 1e-9
+    windows /= np.where(flat[:, None], 1.0, norm)
+    windows[flat] = 0.0
+    rows = np.zeros((windows.shape[0], height, width), np.float32)
+    rows[:, sy : height - sy, sx : width - sx] = windows.reshape(-1, hc, wc)
+    return rows.reshape(windows.shape[0], height * width)
+
+
+def _max_ncc(
+    refs: np.ndarray, index: np.ndarray | None, q_rows: np.ndarray, chunk: int
+) -> np.ndarray:
+    """``(M,)`` or ``(S,)``: the best NCC of each ref with the rows of ``q_rows (n, h·w)``."""
+    count = refs.shape[0] if index is None else index.size
+    out = np.empty(count, np.float32)
+    q_mat = q_rows.T  # a transposed view: BLAS takes it as it is
+    pos = 0
+    for block in ref_chunks(refs, index, chunk):
+        n_blk = block.shape[0]
+        out[pos : pos + n_blk] = (block.reshape(n_blk, -1) @ q_mat).max(axis=1, initial=-1.0)
+        pos += n_blk
+    return np.clip(out, -1.0, 1.0)  # float32 rounding can overshoot ±1 by ~1e-6
+
+
 @dataclass(frozen=True)
 class PreparedQuery:
     """A ``combined`` query descriptor with the query side of its scoring done
@@ -240,7 +306,9 @@ class PreparedQuery:
 
     descriptor: np.ndarray  # (1, D) float32
     hog: np.ndarray  # HogScorer.query_matrix of its HOG part
-    lcn: np.ndarray  # LcnScorer.query_matrix of its LCN part
+    # LcnScorer.query_matrix of its LCN part (S, h·w); with the scale search, its rows
+    # ordered as CombinedScorer.prepare says, after those of its zoomed view's
+    lcn: np.ndarray
 
 
 class CombinedScorer:
@@ -251,7 +319,9 @@ class CombinedScorer:
     def __init__(self, cfg: CombinedConfig | None = None) -> None:
         self.cfg = cfg if cfg is not None else CombinedConfig()
         self._hog_lcn = (HogScorer(self.cfg.hog), LcnScorer(self.cfg.lcn))
-        self._parts: tuple[Scorer, ...] = self._hog_lcn
+        # the zoomed view's part is LCN's again
+        zoom = () if self.cfg.zoom is None else self._hog_lcn[1:]
+        self._parts: tuple[Scorer, ...] = self._hog_lcn + zoom
         sizes = [int(np.prod(p.shape_hw)) for p in self._parts]
         self._offsets = np.concatenate([[0], np.cumsum(sizes)])
         total = float(sum(self.cfg.weights))
@@ -264,9 +334,15 @@ class CombinedScorer:
         return 1, int(self._offsets[-1])
 
     def describe(self, image: np.ndarray) -> np.ndarray:
-        """Frame → ``(1, D)`` float32."""
+        """Frame → ``(1, D)`` float32: HOG, LCN and (with the scale search) LCN of the
+        :func:`zoomed` HOG-sized grey image."""
         gray = to_gray(image)
-        return np.concatenate([p.describe(gray).ravel() for p in self._parts])[None, :]
+        hog, lcn = self._hog_lcn
+        small = resize(gray, hog.cfg.size_wh_px)  # what HOG describes
+        parts = [hog.describe(small), lcn.describe(gray)]
+        if self.cfg.zoom is not None:
+            parts.append(lcn.describe(zoomed(small, self.cfg.zoom)))
+        return np.concatenate([p.ravel() for p in parts])[None, :]
 
     def _split(self, refs: np.ndarray) -> list[np.ndarray]:
         """Each part's ``(M, h, w)`` float32 copy of ``refs`` (made once per refs object: the
@@ -286,12 +362,34 @@ class CombinedScorer:
         same K as scoring ``query``."""
         q = check_query(query, self.shape_hw)
         hog, lcn = self._hog_lcn
-        (a, b), (c, d) = zip(self._offsets[:-1], self._offsets[1:], strict=True)
+        (a, b), (c, d), *zoom_part = zip(self._offsets[:-1], self._offsets[1:], strict=True)
+        lcn_desc = q[0, c:d].reshape(lcn.shape_hw)
+        if zoom_part:
+            # [zoomed view at the stepped shifts | LCN at the stepped shifts | LCN's other
+            # shifts]: the key frame's LCN meets all rows, its zoomed view the middle block
+            (e, f) = zoom_part[0]
+            stepped, others = self._stepped_rows()
+            zoom_desc = q[0, e:f].reshape(lcn.shape_hw)
+            lcn_rows = _lcn_query_rows(
+                lcn, [(zoom_desc, stepped), (lcn_desc, stepped), (lcn_desc, others)]
+            )
+        else:
+            lcn_rows = lcn.query_matrix(np.ascontiguousarray(lcn_desc))
         return PreparedQuery(
             descriptor=q,
             hog=hog.query_matrix(np.ascontiguousarray(q[0, a:b].reshape(hog.shape_hw))),
-            lcn=lcn.query_matrix(np.ascontiguousarray(q[0, c:d].reshape(lcn.shape_hw))),
+            lcn=lcn_rows,
         )
+
+    def _stepped_rows(self) -> tuple[np.ndarray, np.ndarray]:
+        """Rows of LCN's query matrix at every ``zoom_step_px``-th sideways shift, and the
+        others."""
+        c = self._hog_lcn[1].cfg
+        n_x = 2 * c.shift_x_px + 1
+        grid = np.arange((2 * c.shift_y_px + 1) * n_x).reshape(-1, n_x)
+        stepped = np.zeros(grid.shape, bool)
+        stepped[:, :: self.cfg.zoom_step_px] = True
+        return grid[stepped], grid[~stepped]
 
     def score(
         self,
@@ -303,10 +401,22 @@ class CombinedScorer:
         ``(M,)`` or ``(S,)``."""
         prepared = query if isinstance(query, PreparedQuery) else self.prepare(query)
         r, idx = check_ref_stack(refs, index, self.shape_hw)
-        hog_view, lcn_view = self._split(refs if isinstance(refs, np.ndarray) else r)
+        views = self._split(refs if isinstance(refs, np.ndarray) else r)
         hog, lcn = self._hog_lcn
         w_hog, w_lcn = self._weights
         total = np.zeros(r.shape[0] if idx is None else idx.size, np.float64)
-        total += w_hog * hog.score_matrix(prepared.hog, hog_view, idx)
-        total += w_lcn * lcn.score_matrix(prepared.lcn, lcn_view, idx)
+        total += w_hog * hog.score_matrix(prepared.hog, views[0], idx)
+        if self.cfg.zoom is None:
+            total += w_lcn * lcn.score_matrix(prepared.lcn, views[1], idx)
+            return total.astype(np.float32)
+        # the scale search: the best of the query's LCN and its zoomed view against the key
+        # frame's LCN, and of the query's LCN against the key frame's zoomed view
+        stepped, others = self._stepped_rows()
+        n_step, n_rows = stepped.size, 2 * stepped.size + others.size
+        if prepared.lcn.shape != (n_rows, views[1][0].size):
+            raise ConfigError("query", f"expected a ({n_rows}, {views[1][0].size}) query matrix")
+        chunk = lcn.cfg.chunk_refs
+        k = _max_ncc(views[1], idx, prepared.lcn, chunk)
+        k_zoomed_ref = _max_ncc(views[2], idx, prepared.lcn[n_step : 2 * n_step], chunk)
+        total += w_lcn * np.maximum(k, k_zoomed_ref)
         return total.astype(np.float32)
