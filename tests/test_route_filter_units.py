@@ -190,6 +190,22 @@ def test_the_top_matches_are_the_highest_z_best_first() -> None:
                 np.testing.assert_array_equal(rf._top_matches(z, n), want)
 
 
+def test_tied_top_matches_keep_one_order_whatever_sort_the_cpu_has() -> None:
+    # Once localized most key frames are unscored (z = 0): ties are common, and which of them
+    # make the top decides what is injected. NumPy's default sort orders ties by its algorithm
+    # (and, with x86-simd-sort, by the CPU); the top keeps argpartition's order for them.
+    g = _rng(6)
+    for _ in range(300):
+        size = int(g.integers(20, 300))
+        n = int(g.integers(17, size))
+        z = g.integers(0, 3, size).astype(float)
+        got = rf._top_matches(z, n).tolist()
+        assert np.all(np.diff(z[got]) <= 0)
+        parted = np.argpartition(-z, n - 1)[:n].tolist()
+        for value in (2.0, 1.0, 0.0):
+            assert [k for k in got if z[k] == value] == [k for k in parted if z[k] == value]
+
+
 # --- the speeds three frames agree on --------------------------------------------------
 
 
