@@ -24,6 +24,7 @@ import argparse
 import contextlib
 import json
 import pickle
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -34,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 import vizloc.blas
+from vizloc.errors import InputError
 from vizloc.io.sources import open_source, probe
 from vizloc.io.videoio import write_video
 from vizloc.route import engine
@@ -53,6 +55,12 @@ def prepare(cache: Path, duration_s: float) -> tuple[Path, Path]:
         print(f"generating a {duration_s:.0f} s drive…", file=sys.stderr)
         generate_drive(drive, SynthConfig(duration_s=duration_s))
     map_dir = cache / f"map-{int(duration_s)}s-1000kf"
+    if (map_dir / "map.json").is_file():
+        try:
+            make_context(load_map(map_dir), LocalizeConfig())
+        except InputError as exc:  # made by another version of the descriptors
+            print(f"{exc.reason}: rebuilding it", file=sys.stderr)
+            shutil.rmtree(map_dir)
     if not (map_dir / "map.json").is_file():
         manifest = json.loads((drive / "manifest.json").read_text())
         every = max(1, manifest["map"]["frames"] // 1000)
