@@ -241,6 +241,14 @@ def test_chart_functions_return_pngs_of_the_requested_size() -> None:
     assert _decode(png).shape[:2] == (230, 250)  # 5 x 4.6 in: a narrow cloud adds the zoom panel
 
 
+def test_an_error_figure_of_a_run_converged_at_its_last_step_is_drawn() -> None:
+    # the "after convergence" panel of one step (its x range was empty: a warning, an error
+    # under the test suite's settings, and a report that failed)
+    error = np.array([40.0, 30.0, 20.0, 10.0, 0.5])
+    png = error_figure(np.arange(5), error, 2.0, "frames", 4, dpi=50)
+    assert _decode(png).shape[:2] == (275, 500)  # 10 x 5.5 in: with the zoom panel
+
+
 def test_report_config_rejects_nonpositive_sizes() -> None:
     with pytest.raises(ConfigError) as info:
         ReportConfig(max_score_rows=0)
