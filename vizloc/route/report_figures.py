@@ -85,6 +85,7 @@ def error_figure(
         ax.set_ylim(bottom=0.0)
         if i == 1:
             top = max(2.0 * tolerance, after_top * 1.1, 1e-9)
+            assert converged_at_step is not None  # a zoom panel shows the steps after it
             last = step[-1] if step.size else 1
             ax.set_xlim(converged_at_step, max(last, converged_at_step + 1))  # one step wide
             ax.set_ylim(0.0, top)
