@@ -322,6 +322,7 @@ class CombinedScorer:
         # the zoomed view's part is LCN's again
         zoom = () if self.cfg.zoom is None else self._hog_lcn[1:]
         self._parts: tuple[Scorer, ...] = self._hog_lcn + zoom
+        self._stepped, self._others = self._stepped_rows()  # fixed by the config
         sizes = [int(np.prod(p.shape_hw)) for p in self._parts]
         self._offsets = np.concatenate([[0], np.cumsum(sizes)])
         total = float(sum(self.cfg.weights))
@@ -368,7 +369,7 @@ class CombinedScorer:
             # [zoomed view at the stepped shifts | LCN at the stepped shifts | LCN's other
             # shifts]: the key frame's LCN meets all rows, its zoomed view the middle block
             (e, f) = zoom_part[0]
-            stepped, others = self._stepped_rows()
+            stepped, others = self._stepped, self._others
             zoom_desc = q[0, e:f].reshape(lcn.shape_hw)
             lcn_rows = _lcn_query_rows(
                 lcn, [(zoom_desc, stepped), (lcn_desc, stepped), (lcn_desc, others)]
@@ -411,7 +412,7 @@ class CombinedScorer:
             return total.astype(np.float32)
         # the scale search: the best of the query's LCN and its zoomed view against the key
         # frame's LCN, and of the query's LCN against the key frame's zoomed view
-        stepped, others = self._stepped_rows()
+        stepped, others = self._stepped, self._others
         n_step, n_rows = stepped.size, 2 * stepped.size + others.size
         if prepared.lcn.shape != (n_rows, views[1][0].size):
             raise ConfigError("query", f"expected a ({n_rows}, {views[1][0].size}) query matrix")
