@@ -23,7 +23,7 @@ from helpers import (
     shot,
     wait_status,
 )
-from playwright.sync_api import Browser, Page, expect
+from playwright.sync_api import Browser, Page, Route, expect
 from test_app_slam import carmen_slice
 
 from app.settings import Settings
@@ -156,8 +156,18 @@ def test_step_button_advances_a_paused_slam_run(
         body = {"kind": "slam", "source_id": sources[0]["id"], "n_particles": 10}
         run = api.post("/api/runs", json={**body, "start_paused": True}).json()
         wait_status(api, f"/api/runs/{run['id']}", "paused")
+        # until the player has its run and config, no control can be clicked (a click
+        # before its handler is wired would be lost): hold the config request there
+        held: list[Route] = []
+        page.route("**/api/config", held.append)
         page.goto(f"{server.url}/run.html?run={run['id']}")
+        while not held:
+            page.wait_for_timeout(50)
+        for control in ("#job-step", "#job-pause", "#job-resume", "#play", "#fork-here"):
+            expect(page.locator(control)).to_be_disabled()
+        held[0].continue_()
         expect(page.locator("#job-step")).to_be_enabled(timeout=30_000)
+        expect(page.locator("#play")).to_be_enabled(timeout=30_000)
         for k in range(3):
             page.click("#job-step")
             page.wait_for_selector(f'body[data-step="{k}"]', timeout=30_000)
