@@ -62,7 +62,7 @@ stormy winter nights", ICRA 2012.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
@@ -225,6 +225,23 @@ def ref_chunks(refs: np.ndarray, index: np.ndarray | None, chunk: int) -> Iterat
             yield np.ascontiguousarray(refs[index[start : start + chunk]], dtype=np.float32)
 
 
+def ncc_blocks(
+    refs: np.ndarray, index: np.ndarray | None, q_rows: np.ndarray, chunk: int
+) -> Iterator[tuple[slice, np.ndarray]]:
+    """The products of the reference descriptors (``refs`` or ``refs[index]``, ``chunk`` at a
+    time) with the query rows ``q_rows (n, h·w)``: ``(rows of the output, (block, n) float32)``.
+
+    The query rows enter as a transposed view (BLAS takes it as it is; a contiguous copy gives
+    the same products and costs a quarter of the scoring).
+    """
+    q_mat = q_rows.T
+    pos = 0
+    for block in ref_chunks(refs, index, chunk):
+        n_blk = block.shape[0]
+        yield slice(pos, pos + n_blk), block.reshape(n_blk, -1) @ q_mat
+        pos += n_blk
+
+
 def _shift_windows(desc: np.ndarray, shift_x: int, shift_y: int) -> np.ndarray:
     """All ``(2·sy+1)·(2·sx+1)`` windows of the size of the central window: ``(S, hc, wc)``."""
     height, width = desc.shape
@@ -314,17 +331,26 @@ class EdgeNccScorer:
         Zero-padding lets the (unnormalised) reference rows enter the product as they are:
         their central windows are zero-mean, unit-norm already.
         """
+        return self.query_rows([(query, None)])
+
+    def query_rows(self, blocks: Sequence[tuple[np.ndarray, np.ndarray | None]]) -> np.ndarray:
+        """Query rows of several descriptors, stacked: for each ``(desc (h, w), shifts)`` the
+        rows of :meth:`query_matrix` of ``desc`` at ``shifts`` (indices into its rows, in that
+        order; None = all): ``(Σ shifts, h·w)`` float32."""
         c = self.cfg
         height, width = self.shape_hw
-        q = check_query(query, self.shape_hw)
         sy, sx = c.shift_y_px, c.shift_x_px
-        windows = _shift_windows(q, sx, sy)
-        n_shift = windows.shape[0]
-        padded = np.zeros((n_shift, height, width), np.float32)
+        parts = []
+        for desc, shifts in blocks:
+            windows = _shift_windows(check_query(desc, self.shape_hw), sx, sy)
+            parts.append(windows if shifts is None else windows[shifts])
+        windows = parts[0] if len(parts) == 1 else np.concatenate(parts)
+        n_rows = windows.shape[0]
+        padded = np.zeros((n_rows, height, width), np.float32)
         padded[:, sy : height - sy, sx : width - sx] = _unit_zero_mean(windows).reshape(
             windows.shape
         )
-        return padded.reshape(n_shift, height * width)
+        return padded.reshape(n_rows, height * width)
 
     def score_shifts_matrix(
         self, q_rows: np.ndarray, refs: np.ndarray, index: np.ndarray | None = None
@@ -337,14 +363,9 @@ class EdgeNccScorer:
         if q_rows.shape != (n_shift, height * width):
             raise ConfigError("query", f"expected a ({n_shift}, {height * width}) query matrix")
         r, idx = check_ref_stack(refs, index, self.shape_hw)
-        # (h·w, S), a transposed view: BLAS takes it as it is (a contiguous copy gives the
-        # same products and costs a quarter of the scoring)
-        q_mat = q_rows.T
         out = np.empty((r.shape[0] if idx is None else idx.size, n_shift), np.float32)
-        pos = 0
-        for block in ref_chunks(r, idx, c.chunk_refs):
-            out[pos : pos + block.shape[0]] = block.reshape(block.shape[0], -1) @ q_mat
-            pos += block.shape[0]
+        for rows, products in ncc_blocks(r, idx, q_rows, c.chunk_refs):
+            out[rows] = products
         np.clip(out, -1.0, 1.0, out=out)  # float32 rounding can overshoot ±1 by ~1e-6
         return out.reshape(-1, 2 * sy + 1, 2 * sx + 1)
 

@@ -61,6 +61,7 @@ from vizloc.route.scorers import (
     Scorer,
     check_query,
     check_ref_stack,
+    ncc_blocks,
     ref_chunks,
 )
 
@@ -260,42 +261,13 @@ def zoomed(gray: np.ndarray, zoom: float) -> np.ndarray:
     )
 
 
-def _lcn_query_rows(lcn: LcnScorer, blocks: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
-    """LCN query rows of several descriptors, stacked: for each ``(desc (h, w), shifts)``,
-    the rows of :meth:`LcnScorer.query_matrix` of ``desc`` at the ``shifts`` (indices into
-    its rows), in that order: ``(Σ shifts, h·w)`` float32."""
-    c = lcn.cfg
-    height, width = lcn.shape_hw
-    sy, sx = c.shift_y_px, c.shift_x_px
-    hc, wc = height - 2 * sy, width - 2 * sx
-    windows = np.concatenate(
-        [
-            np.lib.stride_tricks.sliding_window_view(d, (hc, wc)).reshape(-1, hc * wc)[sel]
-            for d, sel in blocks
-        ]
-    ).astype(np.float64)
-    windows -= windows.mean(axis=1, keepdims=True)
-    norm = np.sqrt(np.sum(windows * windows, axis=1, keepdims=True))
-    flat = norm[:, 0] < 1e-9
-    windows /= np.where(flat[:, None], 1.0, norm)
-    windows[flat] = 0.0
-    rows = np.zeros((windows.shape[0], height, width), np.float32)
-    rows[:, sy : height - sy, sx : width - sx] = windows.reshape(-1, hc, wc)
-    return rows.reshape(windows.shape[0], height * width)
-
-
 def _max_ncc(
     refs: np.ndarray, index: np.ndarray | None, q_rows: np.ndarray, chunk: int
 ) -> np.ndarray:
     """``(M,)`` or ``(S,)``: the best NCC of each ref with the rows of ``q_rows (n, h·w)``."""
-    count = refs.shape[0] if index is None else index.size
-    out = np.empty(count, np.float32)
-    q_mat = q_rows.T  # a transposed view: BLAS takes it as it is
-    pos = 0
-    for block in ref_chunks(refs, index, chunk):
-        n_blk = block.shape[0]
-        out[pos : pos + n_blk] = (block.reshape(n_blk, -1) @ q_mat).max(axis=1, initial=-1.0)
-        pos += n_blk
+    out = np.empty(refs.shape[0] if index is None else index.size, np.float32)
+    for rows, products in ncc_blocks(refs, index, q_rows, chunk):
+        out[rows] = products.max(axis=1, initial=-1.0)
     return np.clip(out, -1.0, 1.0)  # float32 rounding can overshoot ±1 by ~1e-6
 
 
@@ -371,8 +343,8 @@ class CombinedScorer:
             (e, f) = zoom_part[0]
             stepped, others = self._stepped, self._others
             zoom_desc = q[0, e:f].reshape(lcn.shape_hw)
-            lcn_rows = _lcn_query_rows(
-                lcn, [(zoom_desc, stepped), (lcn_desc, stepped), (lcn_desc, others)]
+            lcn_rows = lcn.query_rows(
+                [(zoom_desc, stepped), (lcn_desc, stepped), (lcn_desc, others)]
             )
         else:
             lcn_rows = lcn.query_matrix(np.ascontiguousarray(lcn_desc))
