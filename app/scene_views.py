@@ -24,7 +24,8 @@ along its heading; ``north`` — over the estimate, north up; ``route`` — the 
 (the layers' overview camera); ``free`` — framed once, then left to the user's mouse. The
 following modes declutter the layers that can (:class:`app.scene.Declutters`: a visual map's
 key-frame frustums are hidden, the matched key frame stays).
-viser's own panel (connection, scene tree, Save Canvas) starts minimised in every view.
+viser's own panel (connection, scene tree, Save Canvas) starts minimised in every view; its
+bar names what the view shows (:func:`panel_label`) instead of viser's "Connected".
 """
 
 from __future__ import annotations
@@ -97,6 +98,18 @@ def camera_pose(mode: str, focus: Focus) -> Pose:
     return (x - d * c, y - d * s, FOLLOW_UP * d), (x + ahead * c, y + ahead * s, 0.0)
 
 
+def panel_label(shown: Shown, what: dict[str, Any]) -> str:
+    """The caption of a view's minimised viser panel (in place of viser's "Connected"): what the
+    view shows, e.g. ``run-… · step 12`` or ``3 runs · input 40``."""
+    runs = what.get("runs")
+    if isinstance(runs, list) and runs:
+        where = "" if what.get("input") is None else f" · input {what['input']}"
+        return f"{len(runs)} runs{where}"
+    if shown.run_id is None:
+        return "3-D view"
+    return shown.run_id if shown.step is None else f"{shown.run_id} · step {shown.step}"
+
+
 @dataclass(eq=False)
 class View:
     """One tab's view: what it shows, its camera mode, its client (None while none is bound)."""
@@ -112,6 +125,7 @@ class View:
     legend: list[LegendEntry] = field(default_factory=list)
     used: float = field(default_factory=time.monotonic)
     connects: int = 0  # clients bound so far (a reconnect redraws)
+    label: str | None = None  # the caption its client's panel shows (:func:`panel_label`)
     lock: threading.RLock = field(default_factory=threading.RLock)
 
     @property
@@ -148,6 +162,10 @@ class View:
         if self.viewport is None or self.draw is None:
             return
         self.shown = self.draw(self.viewport)
+        label = panel_label(self.shown, self.what)
+        if self.client is not None and label != self.label:
+            self.label = label
+            self.client.gui.set_panel_label(label)
         layers = self.viewport.layers
         if layers is None:
             return
@@ -267,6 +285,7 @@ class ViewRegistry:
         with view.lock:
             view.client = client  # a second client of the same view takes it over
             view.viewport = Viewport(client)
+            view.label = None  # a new client has viser's own caption
             view.connects += 1
             view._show_panels()
             view._redraw()

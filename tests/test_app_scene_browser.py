@@ -160,6 +160,10 @@ def test_viser_panel_is_minimised_and_the_toggle_shows_it(
         _connected(api, view)
         save = frame.get_by_text("Save Canvas")
         expect(save).to_be_hidden(timeout=30_000)
+        # the minimised panel's bar names what the view shows, not viser's "Connected"
+        run_id = runs["visual"]["id"]
+        expect(frame.get_by_text(f"{run_id} · step 3", exact=True)).to_be_visible(timeout=30_000)
+        expect(frame.get_by_text("Connected", exact=True)).to_have_count(0)
         page.check(".scene-panels")
         page.wait_for_selector('body[data-scene-panels="true"]')
         expect(save).to_be_visible(timeout=30_000)
