@@ -10,8 +10,10 @@
   shows its own grid;
 * the particles, a point cloud coloured by normalised weight (as visual runs), placed at the
   estimate with the points relative to it (viser sends points as float16);
-* the SLAM (red), dead-reckoning (orange) and truth (green) trails: fixed buffers of one segment
-  per step, sent once per run; showing step k collapses the segments after k onto point k. The
+* the SLAM (red), dead-reckoning (orange) and truth (green) trails: one segment per step, in
+  chunks (:class:`app.scene.ChunkedTrail`): showing step k sends the chunk of k (its segments
+  after k collapsed onto point k) and the visibility of the chunks it crossed, not the whole
+  trail; a chunk whose segments changed (a loop closure bent the trajectory) is sent again. The
   SLAM trail is the trajectory as known at step k: the corrected poses of the last loop closure
   at or before k (``corrected_poses``), then the estimates after it;
 * the current scan rays from the estimate to each beam's return (cyan), and the estimate's frame
@@ -33,12 +35,12 @@ import viser
 from app.scene import (
     RECORD_FPS,
     WEIGHT_LEGEND,
+    ChunkedTrail,
     Focus,
     LegendEntry,
     SceneTarget,
     SceneView,
     Shown,
-    collapsed,
     css,
     record_steps,
     segments,
@@ -107,7 +109,8 @@ class SlamLayers:
         self._full: dict[str, np.ndarray] = {}
         self._closures: list[tuple[int, np.ndarray]] = []  # (step, corrected xy of steps ≤ it)
         self._bent: tuple[int, np.ndarray] | None = None  # (closure index, its SLAM segments)
-        self._trails: dict[str, viser.LineSegmentsHandle] = {}
+        self._trails: dict[str, ChunkedTrail] = {}
+        self._has_truth = False  # the truth trail is drawn only for a run with truth
         self._grid: viser.ImageHandle | None = None
         self._grid_key: tuple[Any, ...] | None = None
         self._grid_step: int | None = None
@@ -143,14 +146,10 @@ class SlamLayers:
             ("dr", DR_RGB, 3.0),
             ("slam", SLAM_RGB, 4.0),
         ):
-            self._trails[name] = scene.add_line_segments(
-                f"/slam/trail_{name}",
-                self._full[name],
-                rgb,
-                thickness=width,
-                thickness_units="screen",
-                visible=name != "truth" or bool(np.isfinite(self._xy["truth"][:, 0]).any()),
+            self._trails[name] = ChunkedTrail(
+                scene, f"/slam/trail_{name}", self._full[name], rgb, width
             )
+        self._has_truth = bool(np.isfinite(self._xy["truth"][:, 0]).any())
 
     def _refill(self, n: int) -> None:
         self._full = {k: segments(_filled(v, n), TRAIL_Z_M) for k, v in self._xy.items()}
@@ -205,8 +204,7 @@ class SlamLayers:
         elif n > self._known:  # a live run grew
             self._read_trails(store, self._known, n)
             self._refill(n)
-            if np.isfinite(self._xy["truth"][:, 0]).any():
-                self._trails["truth"].visible = True
+            self._has_truth = bool(np.isfinite(self._xy["truth"][:, 0]).any())
         rec = store.read(
             k,
             fields=(
@@ -237,8 +235,11 @@ class SlamLayers:
         scene = self.target.scene
         with self.target.atomic():
             self._show_grid(store, k)
-            for name, handle in self._trails.items():
-                handle.points = collapsed(self._trail(name, k), k)
+            for name, trail in self._trails.items():
+                if name == "truth" and not self._has_truth:
+                    continue
+                trail.set_full(self._trail(name, k))
+                trail.show(k)
             if self._cloud is None or len(pts) != self._n:
                 self._cloud = scene.add_point_cloud(
                     "/slam/particles",
@@ -304,8 +305,7 @@ class SlamLayers:
             WEIGHT_LEGEND,
             LegendEntry("occupancy grid: free, occupied", "#ffffff", "#000000"),
         ]
-        truth = self._trails.get("truth")
-        if truth is None or not truth.visible:
+        if not self._has_truth:
             del out[2]
         return out
 

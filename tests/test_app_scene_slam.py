@@ -75,7 +75,7 @@ def test_a_step_shows_its_grid_particles_trails_and_scan(
     assert np.allclose(pts[:, 2], PARTICLE_Z_M)
     assert np.array_equal(np.asarray(layers._cloud.colors), weight_colors(rec["log_w"]))
     # the trail shows the path up to k and nothing after it
-    slam = np.asarray(layers._trails["slam"].points)
+    slam = np.asarray(layers._trails["slam"].drawn())
     assert slam.shape == (n - 1, 2, 3)
     assert np.allclose(slam[k - 1, 1, :2], rec["best_pose"][:2], atol=1e-5)
     assert np.allclose(slam[k:, :, :2], rec["best_pose"][:2], atol=1e-5)

@@ -120,15 +120,15 @@ def test_the_viser_slam_trail_follows_the_corrections(run_dir: Path) -> None:
             show_slam(presenter, "loops", store, c - 1, n)
             layers = presenter.layers
             assert layers is not None
-            before = np.asarray(layers._trails["slam"].points)[:, 1, :2]
+            before = np.asarray(layers._trails["slam"].drawn())[:, 1, :2]
             np.testing.assert_allclose(before[: c - 1], online[1:c], atol=1e-4)
             show_slam(presenter, "loops", store, c, n)
-            at = np.asarray(layers._trails["slam"].points)[:, 1, :2]
+            at = np.asarray(layers._trails["slam"].drawn())[:, 1, :2]
             np.testing.assert_allclose(at[:c], corrected[1:], atol=1e-4)
             # past the last closure: its poses, then the estimates after it
             last = max(k for k, r in enumerate(recs) if r["corrected_poses"] is not None)
             show_slam(presenter, "loops", store, n - 1, n)
-            end = np.asarray(layers._trails["slam"].points)[:, 1, :2]
+            end = np.asarray(layers._trails["slam"].drawn())[:, 1, :2]
             final = np.asarray(recs[last]["corrected_poses"])[:, :2]
             np.testing.assert_allclose(end[:last], final[1:], atol=1e-4)
             np.testing.assert_allclose(end[last:], online[last + 1 :], atol=1e-4)
