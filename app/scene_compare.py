@@ -8,9 +8,9 @@ at its estimate there, in the run's colour (:data:`RUN_COLORS`, the colours of
 last step at or before it, so runs that skipped inputs stay aligned.
 
 Where runs agree, their trails lie on one another: each run's trail is drawn thinner and a
-little higher than the one before, so all colours show. Trails are fixed buffers sent once per
-comparison; moving the cursor collapses the segments
-after each run's step (:func:`app.scene.collapsed`), a property update. Positions are local
+little higher than the one before, so all colours show. Trails are chunked
+(:class:`app.scene.ChunkedTrail`): moving the cursor sends each run the chunk of its step (the
+segments after it collapsed onto it) and the visibility of the chunks it crossed. Positions are local
 metres (x east, y north, z up), from :func:`vizloc.run.kinds.track_of`.
 """
 
@@ -20,12 +20,12 @@ import numpy as np
 import viser
 
 from app.scene import (
+    ChunkedTrail,
     Focus,
     LegendEntry,
     SceneTarget,
     SceneView,
     Shown,
-    collapsed,
     segments,
 )
 from app.scene_route import overview_camera
@@ -111,22 +111,15 @@ class CompareLayers:
             self._add_grid(first_store)
         self._truth = None
         if self._truth_full is not None:
-            self._truth = scene.add_line_segments(
-                "/compare/truth", self._truth_full, TRUTH_RGB, thickness=3.0,
-                thickness_units="screen",
-            )  # fmt: skip
-        self._trails: list[viser.LineSegmentsHandle] = []
+            self._truth = ChunkedTrail(scene, "/compare/truth", self._truth_full, TRUTH_RGB, 3.0)
+        self._trails: list[ChunkedTrail] = []
         self._marks: list[viser.IcosphereHandle] = []
         for i, full in enumerate(self._full):
             rgb = _rgb(run_color(i))
             # where runs agree their trails lie on one another: the first thickest, each next
             # one thinner and higher, so every colour shows as a stripe
             width = TRAIL_PX + TRAIL_STEP_PX * (len(tracks) - 1 - i)
-            self._trails.append(
-                scene.add_line_segments(
-                    f"/compare/run{i}/trail", full, rgb, thickness=width, thickness_units="screen"
-                )
-            )
+            self._trails.append(ChunkedTrail(scene, f"/compare/run{i}/trail", full, rgb, width))
             self._marks.append(
                 scene.add_icosphere(
                     f"/compare/run{i}/estimate", radius=self._scale_m * 0.6, color=rgb
@@ -151,7 +144,7 @@ class CompareLayers:
             for i, t in enumerate(self.tracks):
                 upto = int(np.searchsorted(t.align, k, side="right"))  # steps at inputs ≤ k
                 j = max(upto - 1, 0)
-                self._trails[i].points = collapsed(self._full[i], j)
+                self._trails[i].show(j)
                 xy = _filled(t.xy_m)
                 x, y = (float(v) for v in xy[j])
                 self._marks[i].position = (x, y, TRAIL_Z_M + i * TRAIL_STEP_Z_M)
@@ -163,7 +156,7 @@ class CompareLayers:
             if self._truth is not None and self._truth_full is not None:
                 t0 = self.tracks[0]
                 j0 = max(int(np.searchsorted(t0.align, k, side="right")) - 1, 0)
-                self._truth.points = collapsed(self._truth_full, j0)
+                self._truth.show(j0)
         if heading_of is not None:
             x, y, yaw = heading_of
             self._focus = Focus(x, y, yaw, self._scale_m, self._focus.overview)

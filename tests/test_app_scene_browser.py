@@ -239,7 +239,7 @@ def test_compare_draws_one_3d_trail_per_run_with_a_legend_of_the_runs(
         for i, rid in enumerate(ids):
             s = cmp["series"][rid]
             j = s["align"].index(40)
-            tip = layers._trails[i].points[-1, 1, :2]
+            tip = layers._trails[i].drawn()[-1, 1, :2]
             np.testing.assert_allclose(tip, [s["xy_m"][0][j], s["xy_m"][1][j]], atol=0.05)
             assert cmp["runs"][i]["color"] == run_color(i)
         legend = page.locator(".scene-legend li")
