@@ -10,8 +10,8 @@ last step at or before it, so runs that skipped inputs stay aligned.
 Where runs agree, their trails lie on one another: each run's trail is drawn thinner and a
 little higher than the one before, so all colours show. Trails are chunked
 (:class:`app.scene.ChunkedTrail`): moving the cursor sends each run the chunk of its step (the
-segments after it collapsed onto it) and the visibility of the chunks it crossed. Positions are local
-metres (x east, y north, z up), from :func:`vizloc.run.kinds.track_of`.
+segments after it collapsed onto it) and the visibility of the chunks it crossed. Positions
+are local metres (x east, y north, z up), from :func:`vizloc.run.kinds.track_of`.
 """
 
 from __future__ import annotations
@@ -153,7 +153,7 @@ class CompareLayers:
                     back = xy[max(j - 3, 0)]
                     yaw = float(np.arctan2(y - back[1], x - back[0])) if j else 0.0
                     heading_of = (x, y, yaw)
-            if self._truth is not None and self._truth_full is not None:
+            if self._truth is not None:
                 t0 = self.tracks[0]
                 j0 = max(int(np.searchsorted(t0.align, k, side="right")) - 1, 0)
                 self._truth.show(j0)

@@ -161,8 +161,11 @@ def test_step_button_advances_a_paused_slam_run(
         held: list[Route] = []
         page.route("**/api/config", held.append)
         page.goto(f"{server.url}/run.html?run={run['id']}")
-        while not held:
+        for _ in range(600):  # at most 30 s
+            if held:
+                break
             page.wait_for_timeout(50)
+        assert held, "the player never asked for /api/config"
         for control in ("#job-step", "#job-pause", "#job-resume", "#play", "#fork-here"):
             expect(page.locator(control)).to_be_disabled()
         held[0].continue_()

@@ -39,8 +39,8 @@ async function main() {
   wireForks(run);
   const player = await import(`./${panels.kind}_player.js`);
   await player.start(run, config);
-  // the page's buttons are disabled until their handlers are wired (a click before is not lost:
-  // it cannot happen); the job controls follow the run's status (the player's setStatus)
+  // the page's buttons start disabled, so none can be clicked before its handler is wired;
+  // these three work from now on, the job controls follow the run's status (setStatus)
   for (const id of ["#play", "#present", "#fork-here"]) document.querySelector(id).disabled = false;
   document.body.dataset.player = panels.kind;
 }
