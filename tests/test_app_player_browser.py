@@ -115,7 +115,9 @@ def test_a_live_run_opened_at_step_0_stays_there_until_follow_is_on(
         n = api.get(url).json()["steps"]
         assert _step(page) >= min(n - 3, first + 1)
         # Home = step 0 (following stops), End = the newest step (following again); neither
-        # scrolls the page
+        # scrolls the page. The run is paused meanwhile: follow is offered only while a run is
+        # active, and on a loaded machine the run could otherwise end before End is pressed.
+        assert api.post(f"{url}/pause").status_code == 200
         page.set_viewport_size({"width": 1400, "height": 500})  # a page taller than the window
         # scroll anchoring off: a panel above the fold that changes height with the step would
         # move the offset by itself; what is checked is that the keys do not scroll
@@ -130,6 +132,7 @@ def test_a_live_run_opened_at_step_0_stays_there_until_follow_is_on(
         expect(page.locator("#follow")).to_be_checked()
         _wait_step(page, 1, 10)
         assert _scroll_y(page) == _unscrolled(page, y)
+        assert api.post(f"{url}/resume").status_code == 200
         # a run opened with no step follows by itself; at its end the follow box goes away
         other = _page(browser, errors)
         try:
