@@ -45,6 +45,30 @@ def test_untextured_frames_are_skipped_and_counted(route_folders, tmp_path):
     assert not set(kmap.frame_index.tolist()) & {5, 6, 7, 8}
 
 
+def test_the_map_keeps_each_key_frames_texture_and_the_filter_sees_it_relative(
+    route_folders, tmp_path
+):
+    import cv2
+
+    from vizloc.route.preprocess import texture_score
+
+    ref, _ = route_folders
+    files = sorted(ref.glob("*.png"), key=lambda p: int(p.stem[5:]))[:20]
+    kmap = build_map(ref, tmp_path / "m", MapBuildConfig(spacing_m=1.0, stop=20))
+    want = [texture_score(cv2.imread(str(files[i]))) for i in kmap.frame_index]
+    np.testing.assert_allclose(kmap.texture, want, rtol=1e-12)
+    np.testing.assert_allclose(load_map(kmap.path).texture, want, rtol=1e-12)
+    model = make_context(kmap, LocalizeConfig()).model
+    np.testing.assert_allclose(model.keyframe_texture_rel, np.asarray(want) / np.median(want))
+    # a map built before the texture was kept: loaded without it, the filter does not scale ω
+    kf = dict(np.load(kmap.path / "keyframes.npz"))
+    del kf["texture"]
+    np.savez(kmap.path / "keyframes.npz", **kf)
+    old = load_map(kmap.path)
+    assert old.texture is None
+    assert make_context(old, LocalizeConfig()).model.keyframe_texture_rel is None
+
+
 def test_cancelled_or_failed_build_leaves_no_map_folder(route_folders, tmp_path):
     ref, _ = route_folders
     calls = []

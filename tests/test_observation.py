@@ -14,6 +14,7 @@ from vizloc.route.observation import (
     competitors,
     keyframe_normalise,
     log_likelihood,
+    map_informativeness,
     observation_weight,
     standard_scores,
     z_at,
@@ -190,3 +191,26 @@ def test_the_weight_scales_lambda_of_the_likelihood() -> None:
     half = log_likelihood(s, z, MODEL, CFG, weight=0.5)
     np.testing.assert_allclose(full, np.log(np.exp(0.3 * (np.array([0.0, 4.0]) - 4.0)) + 1e-3))
     np.testing.assert_allclose(half, np.log(np.exp(0.15 * (np.array([0.0, 4.0]) - 4.0)) + 1e-3))
+
+
+# --------------------------------------------------------------------------- bland map stretches
+def test_the_map_informativeness_is_the_texture_around_the_estimate_over_the_threshold() -> None:
+    s = np.arange(10.0)
+    tex = np.array([1.0, 1.0, 0.2, 0.2, 0.2, 0.2, 0.2, 1.5, 1.5, 1.5])
+    model = rf.RouteModel(s, 1.0, 1.0, keyframe_texture_rel=tex)
+    cfg = replace(CFG, bland_texture_rel=0.8, bland_power=2.0)
+    # five key frames around 4.0 (key frames 2–6) show 0.2: (0.2 / 0.8)² of the evidence
+    assert map_informativeness(4.0, model, cfg) == pytest.approx((0.2 / 0.8) ** 2, rel=1e-12)
+    # around 8.0 (key frames 6–9: the window is cut at the map's end): mean 1.175, above 0.8
+    assert map_informativeness(8.0, model, cfg) == 1.0
+    # around 1.0 (key frame 1): key frames 0–3, the window cut at the map's start; mean 0.6
+    assert map_informativeness(1.0, model, cfg) == pytest.approx((0.6 / 0.8) ** 2, rel=1e-12)
+
+
+def test_without_texture_figures_power_zero_or_no_estimate_the_map_says_nothing() -> None:
+    tex = np.full(4, 0.01)
+    bland = rf.RouteModel(MODEL.keyframe_s_m, 1.0, 1.0, keyframe_texture_rel=tex)
+    assert map_informativeness(1.0, MODEL, CFG) == 1.0  # a map built without them
+    assert map_informativeness(1.0, bland, replace(CFG, bland_power=0.0)) == 1.0
+    assert map_informativeness(float("nan"), bland, CFG) == 1.0
+    assert map_informativeness(1.0, bland, CFG) < 1e-6

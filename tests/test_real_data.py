@@ -20,9 +20,10 @@ from vizloc.route.keyframes import MapBuildConfig, build_map
 from vizloc.run import metrics as mx
 
 # Floors of the older scorers with the current filter, a few points under the values measured
-# on these H.264 videos (seed 0): patch-sad day 0.959, patch-sad night 0.525, edge-ncc night 0.961.
+# on these H.264 videos (seed 0): patch-sad day 0.959, patch-sad night 0.492 (0.525 before ω was
+# scaled by the map's texture), edge-ncc night 0.972.
 PATCH_DAY_FLOOR = 0.92
-PATCH_NIGHT_FLOOR = 0.50
+PATCH_NIGHT_FLOOR = 0.46
 EDGE_NIGHT_FLOOR = 0.92
 
 
@@ -89,7 +90,7 @@ def test_gardens_point_day_right_to_night_right(gp):
     s = filter_summary(kmap, vids["night_right"], "combined", 2.0)
     s_patch = filter_summary(kmap, vids["night_right"], "patch-sad", 2.0)
     s_edge = filter_summary(kmap, vids["night_right"], "edge-ncc", 2.0)
-    # measured: combined 1.000 after convergence (frame 10), 0.990 over all frames
+    # measured: combined 1.000 after convergence (frame 9), 0.995 over all frames
     assert s["fraction_within_tolerance_after_convergence"] >= 0.96
     assert s["fraction_within_tolerance"] >= 0.95
     assert s_patch["fraction_within_tolerance_after_convergence"] >= PATCH_NIGHT_FLOOR

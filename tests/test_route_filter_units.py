@@ -364,6 +364,31 @@ def test_update_weights_by_the_likelihood_with_the_samples_evidence_weight() -> 
     assert flat.w_slow == flat.w_fast == pytest.approx(1.0, rel=1e-12)  # the best possible
 
 
+def test_a_mode_over_a_bland_stretch_of_the_map_weighs_the_frame_less() -> None:
+    # key frames 130–150 m show a fifth of the map's median texture (a snowed-in plain)
+    tex = np.where((KF >= 130.0) & (KF <= 150.0), 0.2, 1.0)
+    bland = replace(MODEL, keyframe_texture_rel=tex)
+    cfg = replace(NO_INJECT, bland_texture_rel=1.0, bland_power=1.0)
+    p = _spread_particles()
+    z = np.zeros(51)
+    z[5] = 6.0  # one distinct match: ω = 1 from the frame itself
+    recent = np.full((cfg.agree_frames, 3), np.nan)
+    st = replace(_state(p), recent=recent.copy(), localization="localized")
+    st.recent[-1] = [0.0, 140.0, 3.0]  # the last estimate: in the bland stretch
+    _, upd = rf.update(st, p, z, 1.0, bland, cfg, _rng(0))
+    assert upd.weight == pytest.approx(0.2, rel=1e-12)
+    ll = rf.log_likelihood(p[:, 0], z, bland, cfg, upd.weight)
+    np.testing.assert_allclose(upd.log_w, pf.log_normalize(st.log_w + ll), rtol=0, atol=1e-12)
+    far = replace(st, recent=recent.copy())
+    far.recent[-1] = [0.0, 190.0, 3.0]  # a textured stretch: the frame counts in full
+    assert rf.update(far, p, z, 1.0, bland, cfg, _rng(0))[1].weight == 1.0
+    # before the first fix there is no mode to keep
+    searching = replace(st, localization="searching")
+    assert rf.update(searching, p, z, 1.0, bland, cfg, _rng(0))[1].weight == 1.0
+    floor = replace(cfg, bland_power=20.0)  # never below the floor of ω
+    assert rf.update(st, p, z, 1.0, bland, floor, _rng(0))[1].weight == cfg.observation_weight_min
+
+
 def test_before_the_first_fix_the_best_match_is_reported() -> None:
     p = _spread_particles()
     z = np.zeros(51)

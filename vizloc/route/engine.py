@@ -248,10 +248,16 @@ def make_context(
 ) -> LocalizeContext:
     """Bind a map, a scorer and the run's configuration."""
     cfg.validate()
+    texture_rel = None
+    if kmap.texture is not None and kmap.texture.shape == (kmap.size,):
+        median = float(np.median(kmap.texture))
+        if median > 0:
+            texture_rel = np.asarray(kmap.texture, dtype=np.float64) / median
     model = rf.RouteModel(
         keyframe_s_m=np.asarray(kmap.s_m, dtype=np.float64),
         nominal_speed_mps=kmap.nominal_speed_mps,
         keyframe_spacing_m=kmap.keyframe_spacing_m,
+        keyframe_texture_rel=texture_rel,
     )
     descriptors = np.ascontiguousarray(kmap.descriptors(cfg.scorer))
     scorer = make_scorer(cfg.scorer)

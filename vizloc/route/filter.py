@@ -31,7 +31,11 @@ the map). The likelihood is bounded below so a single bad frame cannot kill ever
 map (counted on the random sample once localized) match it within ``competitor_margin_z`` of
 its best match. A featureless frame (a snowed-in plain, fog) that matches hundreds of places
 moves the weights little and brings few new hypotheses, so the mode coasts on its motion
-model instead of dissolving into chance matches. Weights are kept in log space. Resampling
+model instead of dissolving into chance matches. Once the filter has a mode, ω is also scaled
+by how much texture the map shows around the last estimate
+(:func:`~vizloc.route.observation.map_informativeness`): where the *map* is bland (a winter
+map's snowed-in plain), even a distinct query frame scores low at its true key frame, and
+that is no evidence against the mode. Weights are kept in log space. Resampling
 is systematic, when ESS < ``resample_ess_fraction``·N.
 
 Injection (sensor resetting, Lenser & Veloso 2000, with AMCL's ``w_slow``/``w_fast`` of Thrun
@@ -78,6 +82,7 @@ from vizloc.route.observation import (
     competitors,
     keyframe_normalise,
     log_likelihood,
+    map_informativeness,
     observation_weight,
     standard_scores,
     z_at,
@@ -352,6 +357,10 @@ def update(
     n = particles.shape[0]
     z_clean = clean_z(z_full)
     weight = observation_weight(competitors(z_full, sampled, cfg.competitor_margin_z), cfg)
+    if state.localization != "searching" and state.recent is not None:
+        # a mode to keep: does the map show little around it?
+        informative = map_informativeness(float(state.recent[-1, 1]), model, cfg)
+        weight = max(cfg.observation_weight_min, weight * informative)
     ll = log_likelihood(particles[:, 0], z_full, model, cfg, weight)
     log_w = pf.log_normalize(state.log_w + ll)
     # AMCL's averages of the mean likelihood (linear), normalised to the best possible (1 + ε).

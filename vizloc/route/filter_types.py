@@ -56,6 +56,12 @@ class RouteFilterConfig:
     competitor_margin_z: that margin, in standard scores.
     observation_weight_min: the floor of ω. ω scales λ and the share of injected particles,
         so a mode coasts on its motion model through frames that tell little.
+    bland_texture_rel, bland_power: a map stretch of little texture (snow, fog, a plain) tells
+        little about where a query is, even when the query frame is distinct: once the filter
+        has a mode, ω is also scaled by ``min(1, t / bland_texture_rel)^bland_power`` for
+        ``t`` the mean texture of the key frames around the last estimate, relative to the
+        map's median key frame (:func:`~vizloc.route.observation.map_informativeness`;
+        ``bland_power`` 0 = off, and maps without texture figures are not scaled).
     subset_margin_kf: once localized, score key frames within the particle range ± this margin.
     subset_random: and this many random key frames besides.
     top_k: best-matching key frames recorded per step.
@@ -96,6 +102,8 @@ class RouteFilterConfig:
     informative_competitors: float = 60.0
     competitor_margin_z: float = 2.0
     observation_weight_min: float = 0.05
+    bland_texture_rel: float = 1.2
+    bland_power: float = 4.0
     subset_margin_kf: float = 10.0
     subset_random: int = 64
     top_k: int = 5
@@ -149,6 +157,8 @@ class RouteFilterConfig:
                 0 < self.observation_weight_min <= 1,
                 "must be in (0, 1]",
             ),
+            ("bland_texture_rel", self.bland_texture_rel > 0, "must be > 0"),
+            ("bland_power", 0 <= self.bland_power <= 100, "must be in [0, 100]"),
             ("resample_speed_jitter_log", self.resample_speed_jitter_log >= 0, "must be >= 0"),
         ]
         for name, ok, msg in checks:
@@ -158,11 +168,14 @@ class RouteFilterConfig:
 
 @dataclass(frozen=True)
 class RouteModel:
-    """What the filter knows of the map: key-frame arc lengths and the drive's speed."""
+    """What the filter knows of the map: key-frame arc lengths, the drive's speed and how much
+    texture each key frame shows."""
 
     keyframe_s_m: np.ndarray  # (M,) increasing
     nominal_speed_mps: float
     keyframe_spacing_m: float
+    # (M,) each key frame's texture score over the map's median (None: the map has none)
+    keyframe_texture_rel: np.ndarray | None = None
 
     @property
     def start_m(self) -> float:

@@ -10,7 +10,8 @@ A map folder holds::
     map.json          metadata: source, track, parameters, counts, descriptor shapes, version
     keyframes.npz     per key frame (M,): frame_index, t_s, s_m (arc length along the drive),
                       xy_m (M, 2) local metres (x east, y north), yaw_rad, lat_lon_deg (M, 2)
-                      (NaN without a geographic track)
+                      (NaN without a geographic track), texture (its texture_score; absent
+                      from maps built before it was kept)
     frames.npz        per source frame seen (F,): frame_index, t_s, s_m, xy_m — maps a source
                       frame index to its place (used for --truth index)
     desc_<scorer>.npy (M, h, w) float32 descriptors for each scorer (memory-mapped on load)
@@ -129,6 +130,7 @@ class KeyframeMap:
     frames_t_s: np.ndarray
     frames_s_m: np.ndarray
     frames_xy_m: np.ndarray
+    texture: np.ndarray | None = None  # (M,) texture_score of each key frame, if the map has it
     _descriptors: dict[str, np.ndarray] = field(default_factory=dict)
     # (yaw_rad, cos, sin) of the last heading_at: a step asks for one heading per frame
     _yaw_cos_sin: tuple[np.ndarray, np.ndarray, np.ndarray] | None = field(
@@ -249,6 +251,7 @@ def load_map(path: str | Path) -> KeyframeMap:
         frames_t_s=fr["t_s"],
         frames_s_m=fr["s_m"],
         frames_xy_m=fr["xy_m"],
+        texture=kf["texture"] if "texture" in kf.files else None,
     )
 
 
@@ -334,6 +337,7 @@ def _build_into(
         frames_t: list[float] = []
         frames_xy: list[np.ndarray] = []
         kf_rows: list[int] = []  # positions in the frames_* lists
+        kf_texture: list[float] = []
         descs: dict[str, list[np.ndarray]] = {s.name: [] for s in scorers}
         skipped = 0
         s_acc = 0.0
@@ -355,7 +359,8 @@ def _build_into(
             gray = to_gray(frame.image)
             added: int | None = None
             thumb: bytes | None = None
-            if texture_score(gray) < cfg.min_texture:
+            texture = texture_score(gray)
+            if texture < cfg.min_texture:
                 skipped += 1
             else:
                 if cfg.keyframe_every is not None:
@@ -367,6 +372,7 @@ def _build_into(
                     last_kf_s = s_acc
                     added = len(kf_rows)
                     kf_rows.append(len(frames_index) - 1)
+                    kf_texture.append(texture)
                     for sc in scorers:
                         descs[sc.name].append(sc.describe(frame.image))
                     thumb = _thumbnail(frame.image, cfg.thumb_width_px)
@@ -412,6 +418,7 @@ def _build_into(
         xy_m=f_xy[rows],
         yaw_rad=yaw_all[rows],
         lat_lon_deg=lat_lon,
+        texture=np.asarray(kf_texture, dtype=np.float64),
     )
     np.savez(tmp / "frames.npz", frame_index=f_index, t_s=f_t, s_m=f_s, xy_m=f_xy)
     shapes = {}

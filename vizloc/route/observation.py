@@ -102,6 +102,23 @@ def observation_weight(n_competitors: float, cfg: RouteFilterConfig) -> float:
     return float(max(cfg.observation_weight_min, np.sqrt(ratio)))
 
 
+def map_informativeness(s_m: float, model: RouteModel, cfg: RouteFilterConfig) -> float:
+    """How much the map can tell near arc length ``s_m``, in [0, 1] (it scales ω).
+
+    ``min(1, t / bland_texture_rel)^bland_power``, ``t`` the mean relative texture of the
+    five key frames around ``s_m``: a winter map's snowed-in plain shows little, so a query
+    frame there scores low at the true key frame and about as high at chance places elsewhere;
+    taking that as evidence against the mode dissolves it, while a bland stretch says nothing.
+    1 without texture figures, with ``bland_power`` 0, or for a non-finite ``s_m``.
+    """
+    tex = model.keyframe_texture_rel
+    if tex is None or cfg.bland_power == 0 or not np.isfinite(s_m):
+        return 1.0
+    j = int(np.clip(np.searchsorted(model.keyframe_s_m, s_m), 0, tex.size - 1))
+    t = float(np.mean(tex[max(0, j - 2) : j + 3]))
+    return min(1.0, t / cfg.bland_texture_rel) ** cfg.bland_power
+
+
 def log_likelihood(
     s_m: np.ndarray,
     z_full: np.ndarray,
