@@ -7,6 +7,7 @@ Screenshots go to ``test-artifacts/`` (git-ignored).
 
 from __future__ import annotations
 
+import contextlib
 import re
 import time
 from collections.abc import Iterator
@@ -17,6 +18,7 @@ import httpx
 import pytest
 from helpers import map_and_query, poll, shot, wait_status
 from playwright.sync_api import Browser, Page, expect
+from playwright.sync_api import TimeoutError as PlaywrightTimeout
 
 from app.settings import Settings
 from app.testing import LiveServer, free_port
@@ -244,7 +246,10 @@ def test_no_page_asks_for_a_missing_favicon(
     try:
         for path in ("/", f"/run.html?run={done_run['id']}", "/compare.html", "/map.html"):
             page.goto(server.url + path)
-            page.wait_for_load_state("networkidle")
+            # a page that polls (the library while another test's run is still going, under
+            # load) may never go idle; its first requests have all been answered by then
+            with contextlib.suppress(PlaywrightTimeout):
+                page.wait_for_load_state("networkidle", timeout=10_000)
         assert missing == []
         assert icons and set(icons) == {200}
         assert httpx.get(f"{server.url}/favicon.ico").status_code == 200

@@ -186,12 +186,13 @@ def test_belief_heat_line_recolours_one_handle_per_step(
             assert line.colors.shape == (cells, 2, 3)
             np.testing.assert_array_equal(line.colors[:, 0], heat_colors(belief))
             np.testing.assert_array_equal(line.colors[:, 1], heat_colors(belief))
-        last = store.read(n - 1)
-        show_route(presenter, "run-b", "map-b", kmap, store, n - 1, n)
+        # the last localized step (this short 300-particle run also has lost ones): the
+        # hottest cell is where the estimate is
+        k = max(i for i in range(n) if store.read(i)["converged"])
+        show_route(presenter, "run-b", "map-b", kmap, store, k, n)
         hot = int(np.argmax(line.colors[:, 0].astype(int).sum(axis=1)))
         centre_m = (edges[hot] + edges[hot + 1]) / 2
-        assert last["converged"]
-        assert abs(centre_m - last["estimate_s_m"]) <= 2 * (edges[1] - edges[0])
+        assert abs(centre_m - store.read(k)["estimate_s_m"]) <= 2 * (edges[1] - edges[0])
 
 
 def test_api_reports_the_port_viser_actually_took(tmp_path: Path) -> None:

@@ -81,6 +81,7 @@ from vizloc.route.observation import (
     clean_z,
     competitors,
     keyframe_normalise,
+    keyframes_to_score,
     log_likelihood,
     map_informativeness,
     observation_weight,
@@ -190,41 +191,6 @@ def predict(
     if n_gone:
         out[gone] = _uniform_particles(n_gone, model, cfg, rng)
     return out
-
-
-def keyframes_to_score(
-    state: FilterState,
-    model: RouteModel,
-    cfg: RouteFilterConfig,
-    rng: np.random.Generator,
-) -> tuple[np.ndarray | None, np.ndarray | None]:
-    """Which key frames to score this step: ``(subset, random_part)`` or ``(None, None)`` = all.
-
-    Once localized: every key frame within ``subset_margin_kf`` of a key frame that holds
-    at least 1 % of the weight (so two clusters cost two windows, not the whole stretch between them),
-    plus ``subset_random`` random key frames, which also estimate the background of K.
-    """
-    m = model.keyframe_s_m.shape[0]
-    if not state.converged:
-        return None, None
-    w = pf.normalized_weights(state.log_w)
-    nearest = np.clip(np.searchsorted(model.keyframe_s_m, state.particles[:, 0]), 0, m - 1)
-    # at least 1 % of the weight: the freshly injected hypotheses (a few particles each, at
-    # the mean weight) are not worth a window of their own; they are scored again once the
-    # filter is no longer localized
-    held = np.bincount(nearest, weights=w, minlength=m) >= 0.01
-    r = max(1, int(np.ceil(cfg.subset_margin_kf)))
-    c = np.concatenate([[0], np.cumsum(held)])
-    lo = np.clip(np.arange(m) - r, 0, m)
-    hi = np.clip(np.arange(m) + r + 1, 0, m)
-    window = np.flatnonzero(c[hi] - c[lo] > 0)
-    if window.size + cfg.subset_random >= m // 2:
-        return None, None
-    random_part = rng.choice(m, size=cfg.subset_random, replace=False)
-    chosen = np.zeros(m, dtype=bool)  # the sorted union of both, as np.union1d gives it
-    chosen[window] = True
-    chosen[random_part] = True
-    return np.flatnonzero(chosen), random_part
 
 
 def _top_matches(z_clean: np.ndarray, n: int) -> np.ndarray:

@@ -1,6 +1,6 @@
-"""The route filter's observation model: K(t) calibrated per key frame, standard scores
-against the frame's background, z at the particles, how much a frame tells (its weight), and
-the log likelihood.
+"""The route filter's observation model: which key frames a step scores, K(t) calibrated per
+key frame, standard scores against the frame's background, z at the particles, how much a frame
+tells (its weight) and the map around the estimate, and the log likelihood.
 
 See :mod:`vizloc.route.filter` for the equations in context.
 """
@@ -9,7 +9,43 @@ from __future__ import annotations
 
 import numpy as np
 
+from vizloc import pf
 from vizloc.route.filter_types import FilterState, RouteFilterConfig, RouteModel
+
+
+def keyframes_to_score(
+    state: FilterState,
+    model: RouteModel,
+    cfg: RouteFilterConfig,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """Which key frames to score this step: ``(subset, random_part)`` or ``(None, None)`` = all.
+
+    Once localized: every key frame within ``subset_margin_kf`` of a key frame that holds
+    at least 1 % of the weight (so two clusters cost two windows, not the whole stretch between them),
+    plus ``subset_random`` random key frames, which also estimate the background of K.
+    """
+    m = model.keyframe_s_m.shape[0]
+    if not state.converged:
+        return None, None
+    w = pf.normalized_weights(state.log_w)
+    nearest = np.clip(np.searchsorted(model.keyframe_s_m, state.particles[:, 0]), 0, m - 1)
+    # at least 1 % of the weight: the freshly injected hypotheses (a few particles each, at
+    # the mean weight) are not worth a window of their own; they are scored again once the
+    # filter is no longer localized
+    held = np.bincount(nearest, weights=w, minlength=m) >= 0.01
+    r = max(1, int(np.ceil(cfg.subset_margin_kf)))
+    c = np.concatenate([[0], np.cumsum(held)])
+    lo = np.clip(np.arange(m) - r, 0, m)
+    hi = np.clip(np.arange(m) + r + 1, 0, m)
+    window = np.flatnonzero(c[hi] - c[lo] > 0)
+    if window.size + cfg.subset_random >= m // 2:
+        return None, None
+    random_part = rng.choice(m, size=cfg.subset_random, replace=False)
+    chosen = np.zeros(m, dtype=bool)  # the sorted union of both, as np.union1d gives it
+    chosen[window] = True
+    chosen[random_part] = True
+    return np.flatnonzero(chosen), random_part
 
 
 def keyframe_normalise(
