@@ -22,6 +22,10 @@ class InputError(VizlocError):
         where = f"{self.path}:{line}" if line is not None else self.path
         super().__init__(f"{where}: {message}")
 
+    def __reduce__(self) -> tuple[type, tuple[str, str, int | None]]:
+        # what a process pool needs to send the error back from a worker as itself
+        return type(self), (self.path, self.reason, self.line)
+
 
 class ConfigError(VizlocError, ValueError):
     """A wrong parameter: the message names the field and the accepted range."""
@@ -30,3 +34,6 @@ class ConfigError(VizlocError, ValueError):
         self.field = field
         self.reason = message
         super().__init__(f"{field}: {message}")
+
+    def __reduce__(self) -> tuple[type, tuple[str, str]]:
+        return type(self), (self.field, self.reason)
