@@ -1,14 +1,17 @@
 """Generalization bench: the visual localizer on cases nobody tuned it on, one configuration.
 
     python bench/generalize.py [--quick] [--seeds 0,1,2] [--scorers combined,patch-sad,edge-ncc]
-                               [--readme README.md] [--data-dir DIR]
+                               [--readme README.md] [--data-dir DIR] [--only TEXT]
+                               [--window-seed 2026] [--windows 3]
 
 Cases (maps of one key frame per reference frame, frames 1 m / 1 s apart; truth is a
 ``frame,ref_frame`` correspondence, so reversed, subsampled and cut queries are scored right):
 
 * Nordland summer → winter and winter → summer, 1,000-frame windows at offsets drawn from
   ``numpy.random.default_rng(WINDOW_SEED)`` in [0, 2576], always against a map of the **whole**
-  route of the other season (±1 frame); and all 3,576 frames summer → winter.
+  route of the other season (±1 frame); and all 3,576 frames summer → winter. Held-out
+  windows: ``--window-seed S --windows K --only window --markdown FILE`` (the README's tables
+  come from the default seed only).
 * Gardens Point: all 6 ordered pairs of day_left / day_right / night_right (±2 frames).
 * day_right against day_left: played backwards (199 → 0), every 2nd and every 3rd frame,
   every frame twice, starting at frame 100, and a kidnap (0–99 then 150–199).
@@ -107,12 +110,14 @@ def other_camera(image: np.ndarray) -> np.ndarray:
     return cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
 
 
-def window_offsets(n: int, length: int) -> list[int]:
-    rng = np.random.default_rng(WINDOW_SEED)
+def window_offsets(n: int, length: int, seed: int = WINDOW_SEED) -> list[int]:
+    rng = np.random.default_rng(seed)
     return sorted(int(o) for o in rng.integers(0, NORDLAND_FRAMES - length + 1, n))
 
 
-def make_cases(root: Path, quick: bool) -> list[Case]:
+def make_cases(
+    root: Path, quick: bool, window_seed: int = WINDOW_SEED, windows: int = 3
+) -> list[Case]:
     gp = root / "gardens_point_walking"
     nl = root / "nordland_trimmed"
     f = {name: image_files(gp / name) for name in ("day_left", "day_right", "night_right")}
@@ -121,7 +126,7 @@ def make_cases(root: Path, quick: bool) -> list[Case]:
     cases: list[Case] = []
     length = 300 if quick else 1000
     for ref, q in (("summer", "winter"), ("winter", "summer")):
-        for o in window_offsets(1 if quick else 3, length):
+        for o in window_offsets(1 if quick else windows, length, window_seed):
             sl = np.arange(o, o + length)
             cases.append(
                 Case(
@@ -359,7 +364,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--parallel", type=int, default=os.cpu_count() or 1, help="trials at once")
     ap.add_argument("--data-dir", default=None)
     ap.add_argument("--only", default=None, help="run only cases whose name contains this")
+    ap.add_argument(
+        "--window-seed",
+        type=int,
+        default=WINDOW_SEED,
+        help=f"seed of the Nordland window offsets (default {WINDOW_SEED}; another draws held-out windows)",
+    )
+    ap.add_argument("--windows", type=int, default=3, help="Nordland windows per direction")
     args = ap.parse_args(argv)
+    if args.windows < 1:
+        ap.error("--windows must be >= 1")
     from vizloc.route.scoring import SCORER_NAMES
 
     seeds = [0] if args.quick else [0, 1, 2]
@@ -369,7 +383,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.scorers:
         scorers = args.scorers.split(",")
     root = datasets_root(args.data_dir)
-    cases = make_cases(root, args.quick)
+    cases = make_cases(root, args.quick, args.window_seed, args.windows)
     if args.only:
         cases = [c for c in cases if args.only in c.name]
     work = Path(tempfile.mkdtemp(prefix="vizloc-generalize-"))
@@ -385,7 +399,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         shutil.rmtree(work, ignore_errors=True)
     cmd = " ".join(["python bench/generalize.py", *(sys.argv[1:] if argv is None else argv)])
-    text = full_table(cases, scorers, seeds, cmd, DEFAULT_SCORER, WINDOW_SEED)
+    text = full_table(cases, scorers, seeds, cmd, DEFAULT_SCORER, args.window_seed)
     text += f"\n({time.perf_counter() - started:.0f} s, {args.parallel} trials at a time.)\n"
     summary = summary_table(cases, scorers[0], cmd) if scorers[0] == DEFAULT_SCORER else ""
     print(summary + "\n" + text)

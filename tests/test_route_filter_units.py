@@ -213,26 +213,28 @@ def test_speed_candidates_are_exactly_the_confirmed_pairs() -> None:
     # a vehicle at 2 m/s through 124 (t=1), 126, 128 and 130 (t=4); 160 at t=4 with 157 at
     # t=3 implies 3 m/s, which no third frame confirms
     recent_top = np.array([[1.0, 124.0, 190.0], [2.0, 126.0, 100.0], [3.0, 128.0, 157.0]])
-    s, v = rf._speed_candidates(np.array([130.0, 160.0]), 4.0, recent_top, MODEL, CFG)
+    s, v, dt = rf._speed_candidates(np.array([130.0, 160.0]), 4.0, recent_top, MODEL, CFG)
     np.testing.assert_array_equal(s, [130.0, 130.0, 130.0])
     np.testing.assert_array_equal(v, [2.0, 2.0, 2.0])
+    np.testing.assert_array_equal(dt, [3.0, 2.0, 1.0])  # with 124 (t=1), 126 (t=2), 128 (t=3)
 
 
 def test_a_confirmation_at_exactly_the_radius_counts_and_two_past_frames_suffice() -> None:
     # 130 at t=3: with 128 (t=2) it implies 2 m/s, which puts the vehicle at 126 at t=1,
     # where 123 lies exactly 3 m (the radius) away; with 123 it implies 3.5 m/s, 126.5 at t=2
     recent_top = np.array([[1.0, 123.0], [2.0, 128.0]])
-    s, v = rf._speed_candidates(np.array([130.0]), 3.0, recent_top, MODEL, CFG)
+    s, v, dt = rf._speed_candidates(np.array([130.0]), 3.0, recent_top, MODEL, CFG)
     np.testing.assert_array_equal(s, [130.0, 130.0])
     np.testing.assert_array_equal(v, [3.5, 2.0])
+    np.testing.assert_array_equal(dt, [2.0, 1.0])
     tighter = replace(CFG, agree_radius_kf=1.4)  # 2.8 m: only the 3.5 m/s pair is confirmed
-    s, v = rf._speed_candidates(np.array([130.0]), 3.0, recent_top, MODEL, tighter)
+    s, v, _ = rf._speed_candidates(np.array([130.0]), 3.0, recent_top, MODEL, tighter)
     np.testing.assert_array_equal(v, [3.5])
 
 
 def test_a_speed_of_exactly_v_max_is_a_candidate_and_no_more() -> None:
     recent_top = np.array([[1.0, 115.0], [2.0, 122.5]])
-    s, v = rf._speed_candidates(np.array([130.0]), 3.0, recent_top, MODEL, CFG)
+    s, v, _ = rf._speed_candidates(np.array([130.0]), 3.0, recent_top, MODEL, CFG)
     np.testing.assert_array_equal(s, [130.0, 130.0])
     np.testing.assert_array_equal(v, [V_MAX, V_MAX])
     slower = replace(CFG, speed_max_rel=4.99)
@@ -241,8 +243,8 @@ def test_a_speed_of_exactly_v_max_is_a_candidate_and_no_more() -> None:
 
 def test_no_history_or_no_matches_give_no_candidates() -> None:
     for s_now, recent in [(np.array([130.0]), None), (np.zeros(0), np.ones((3, 2)))]:
-        s, v = rf._speed_candidates(s_now, 3.0, recent, MODEL, CFG)
-        assert s.shape == (0,) and v.shape == (0,)
+        s, v, dt = rf._speed_candidates(s_now, 3.0, recent, MODEL, CFG)
+        assert s.shape == (0,) and v.shape == (0,) and dt.shape == (0,)
     one_past = np.array([[np.nan, np.nan], [2.0, 128.0]])
     assert rf._speed_candidates(np.array([130.0]), 3.0, one_past, MODEL, CFG)[0].size == 0
 
@@ -267,8 +269,11 @@ def test_injection_starts_half_at_the_confirmed_speeds() -> None:
     g = _rng(9)
     want = rf._uniform_particles(n, MODEL, cfg, g)
     cand_s, cand_v = np.tile([130.0, 170.0], 3), np.tile([2.0, -1.0], 3)  # per past frame
+    cand_dt = np.repeat([3.0, 2.0, 1.0], 2)  # t=1, 2, 3 against t=4
     pick = g.integers(0, 6, 20)  # a candidate each, uniformly
     v = cand_v[pick] * np.exp(g.normal(0.0, 0.05, 20))
+    # a spacing's uncertainty over the pair's Δt: σ = 0.2 · 2 m / Δt
+    v = v + g.normal(0.0, 1.0, 20) * (cfg.inject_speed_jitter_kf * 2.0 / cand_dt[pick])
     want[:20, 0] = cand_s[pick] + g.uniform(-0.5, 0.5, 20) * 2.0  # within half a spacing
     want[:20, 1] = v
     np.testing.assert_array_equal(out, want)
@@ -484,6 +489,7 @@ def test_without_resampling_or_injection_the_updated_weights_are_kept_as_they_ar
 def test_exactly_the_injected_count_of_particles_is_replaced(share: float) -> None:
     cfg = replace(CFG, inject_min_fraction=share, max_inject_fraction=share)
     cfg = replace(cfg, resample_ess_fraction=0.01, resample_speed_jitter_log=0.0)
+    cfg = replace(cfg, inject_speed_jitter_kf=0.0)
     p = _spread_particles()
     st = replace(_state(p), recent_top=_recent_top_two_vehicles())
     z = np.zeros(51)

@@ -44,8 +44,9 @@ et al., Probabilistic Robotics, Table 8.3): every step a fraction
 at random) is replaced by new hypotheses: half uniform over the route, half data-driven. Those
 start at a best match of this frame (one of ``top_inject``) with the speed that a best match of
 an earlier frame implies, kept only when a third of the last ``speed_history`` frames confirms
-it (a three-frame sequence match, in either direction and at any speed); without such a
-sequence, at the best matches with a prior speed. The share is multiplied by the frame's ω
+it (a three-frame sequence match, in either direction and at any speed), give or take
+``inject_speed_jitter_kf`` key-frame spacings over the two matches' Δt (each match is
+uncertain by about a spacing); without such a sequence, at the best matches with a prior speed. The share is multiplied by the frame's ω
 (above). New particles take the mean weight.
 
 Localization state, from evidence that differs on and off the map (not from the spread alone):
@@ -206,15 +207,16 @@ def _speed_candidates(
     recent_top: np.ndarray | None,
     model: RouteModel,
     cfg: RouteFilterConfig,
-) -> tuple[np.ndarray, np.ndarray]:
-    """``(position_m (C,), speed_mps (C,))``: hypotheses the recent best matches agree on.
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(position_m (C,), speed_mps (C,), dt_s (C,))``: hypotheses the recent best matches
+    agree on, and the time between the two matches that gave each its speed.
 
     Every pair (a best match ``s_i`` of this frame, a best match of an earlier frame) implies a
     speed ``v``; the pair is kept when a third frame confirms it (one of its best matches lies
     within ``agree_radius_kf`` spacings of ``s_i - v (t - t')``): a three-frame sequence match,
     the shortest that tells a moving vehicle from two chance matches.
     """
-    empty = np.zeros(0), np.zeros(0)
+    empty = np.zeros(0), np.zeros(0), np.zeros(0)
     if recent_top is None or s_now.size == 0:
         return empty
     rows = np.isfinite(recent_top[:, 0]) & (recent_top[:, 0] < t_s)
@@ -234,7 +236,7 @@ def _speed_candidates(
     confirmed = np.any(hit & ~own, axis=-1)
     ok = confirmed & np.isfinite(v) & (np.abs(v) <= cfg.speed_max_rel * model.nominal_speed_mps)
     h_idx, i_idx, j_idx = np.nonzero(ok)
-    return s_now[i_idx], v[h_idx, i_idx, j_idx]
+    return s_now[i_idx], v[h_idx, i_idx, j_idx], dt[h_idx]
 
 
 def _injected(
@@ -258,11 +260,16 @@ def _injected(
         return out
     n_top = n // 2
     spacing = model.keyframe_spacing_m
-    cand_s, cand_v = _speed_candidates(model.keyframe_s_m[top], t_s, recent_top, model, cfg)
+    cand_s, cand_v, cand_dt = _speed_candidates(
+        model.keyframe_s_m[top], t_s, recent_top, model, cfg
+    )
     if cand_s.size:
         pick = rng.integers(0, cand_s.size, n_top)
         s = cand_s[pick]
         v = cand_v[pick] * np.exp(rng.normal(0.0, cfg.resample_speed_jitter_log, n_top))
+        # each match is uncertain by about a spacing: so is the speed, over the pair's Δt
+        sigma_v = cfg.inject_speed_jitter_kf * spacing / cand_dt[pick]
+        v = v + rng.normal(0.0, 1.0, n_top) * sigma_v
     else:
         zt = z_clean[top]
         p = np.exp(cfg.likelihood_lambda * (zt - zt.max()))

@@ -43,6 +43,10 @@ class RouteFilterConfig:
     inject_min_fraction, max_inject_fraction: bounds of the share of particles re-drawn per step.
     top_inject: best-matching key frames the data-driven half of the injection draws from.
     speed_history: past frames whose best matches give an injected particle its speed.
+    inject_speed_jitter_kf: that speed comes from two matches ``Δt`` apart, each uncertain by
+        about a key-frame spacing; the injected particle's speed gets ``N(0, σ²)`` added,
+        ``σ = inject_speed_jitter_kf · spacing / Δt``, so the right speed is among the
+        hypotheses even when the low motion noise would take long to find it.
     outside_margin_kf: how far beyond the map's ends (key-frame spacings) a particle lives on.
     converged_radius_kf: radius of the mode's neighbourhood, key-frame spacings.
     converged_mass: weight that must lie in it for ``localized``.
@@ -74,14 +78,14 @@ class RouteFilterConfig:
     speed_prior_min_rel: float = 0.3
     speed_prior_max_rel: float = 4.0
     reverse_fraction: float = 0.5
-    speed_noise_rel: float = 0.01
-    speed_noise_log: float = 0.01
+    speed_noise_rel: float = 0.005
+    speed_noise_log: float = 0.005
     speed_jump_rate: float = 0.02
     speed_jump_rel: float = 0.5
     resample_speed_jitter_log: float = 0.05
     keyframe_mean_alpha: float = 0.03
     keyframe_mean_min_count: int = 5
-    position_noise_kf: float = 0.3
+    position_noise_kf: float = 0.15
     odometry_noise_rel: float = 0.05
     likelihood_lambda: float = 0.3
     likelihood_floor: float = 1e-3
@@ -92,6 +96,7 @@ class RouteFilterConfig:
     max_inject_fraction: float = 0.2
     top_inject: int = 10
     speed_history: int = 3
+    inject_speed_jitter_kf: float = 0.2
     outside_margin_kf: float = 5.0
     converged_radius_kf: float = 3.0
     converged_mass: float = 0.6
@@ -160,6 +165,7 @@ class RouteFilterConfig:
             ("bland_texture_rel", self.bland_texture_rel > 0, "must be > 0"),
             ("bland_power", 0 <= self.bland_power <= 100, "must be in [0, 100]"),
             ("resample_speed_jitter_log", self.resample_speed_jitter_log >= 0, "must be >= 0"),
+            ("inject_speed_jitter_kf", self.inject_speed_jitter_kf >= 0, "must be >= 0"),
         ]
         for name, ok, msg in checks:
             if not ok:
