@@ -152,7 +152,7 @@ def test_localize_with_a_speed_file_uses_it(route_folders, tmp_path: Path):
         share = _speed_share(run, speed, sigma)
         print(f"speed file {speed} m/s (v_map {v_map:.2f}): particles at its speed", min(share))
         # all but some injected ones drive at its speed
-        assert min(share) >= 0.9  # measured 0.957 at 2 m/s, 0.999 at 1 m/s
+        assert min(share) >= 0.95  # measured 0.9995 at 2 m/s, 0.999 at 1 m/s
         if speed == 1.0:
             m = json.loads((run / "metrics.json").read_text())
             assert m["fraction_within_tolerance_after_convergence"] >= 0.9

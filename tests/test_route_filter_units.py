@@ -141,6 +141,21 @@ def test_a_particle_exactly_at_the_margin_stays_one_beyond_it_is_drawn_again() -
     assert np.all((out[2:, 0] >= 100.0) & (out[2:, 0] <= 200.0))
 
 
+def test_a_particle_drawn_again_under_odometry_drives_at_the_odometry_speed() -> None:
+    cfg = replace(CFG, odometry_noise_rel=0.01)
+    hi = 200.0 + MARGIN
+    p = np.array([[150.0, 2.0], [hi + 0.5, 2.0]] * 20)  # every second one leaves the map
+    out = rf.predict(_state(p), 0.0, MODEL, cfg, _rng(5), odometry_speed_mps=3.0)
+    fresh = out[1::2]
+    assert np.all((fresh[:, 0] >= 100.0) & (fresh[:, 0] <= 200.0))  # drawn over the route
+    sigma = 0.01 * 1.5  # σ_odo in v_map
+    np.testing.assert_array_less(np.abs(np.abs(fresh[:, 1]) - 3.0), 5 * sigma)
+    assert (fresh[:, 1] < 0).any() and (fresh[:, 1] > 0).any()  # both directions, as drawn
+    # without odometry a fresh particle takes the prior's speed (log-uniform 0.3–4 × v_map)
+    free = rf.predict(_state(p), 0.0, MODEL, cfg, _rng(5))[1::2]
+    assert np.std(np.abs(free[:, 1])) > 10 * sigma
+
+
 # --- which key frames are scored -------------------------------------------------------
 
 

@@ -162,7 +162,8 @@ def predict(
     """Motion model: the propagated particles ``(N, 2)`` (a new array).
 
     Particles that end up more than ``outside_margin_kf`` spacings beyond an end of the map are
-    re-drawn uniformly over the route (they are no hypothesis about the map any more).
+    re-drawn uniformly over the route (they are no hypothesis about the map any more); with an
+    odometry speed, at that speed in the direction they are drawn with.
     """
     v_map = model.nominal_speed_mps
     n = state.particles.shape[0]
@@ -190,7 +191,17 @@ def predict(
     out = np.stack([s_new, v_new], axis=1)
     n_gone = int(np.count_nonzero(gone))
     if n_gone:
-        out[gone] = _uniform_particles(n_gone, model, cfg, rng)
+        fresh = _uniform_particles(n_gone, model, cfg, rng)
+        if odometry_speed_mps is not None:
+            # a fresh hypothesis is about the place only: it drives at the odometry's speed
+            # like every other particle, in the direction it was drawn with
+            fresh[:, 1] = np.clip(
+                np.where(fresh[:, 1] < 0, -1.0, 1.0) * abs(odometry_speed_mps)
+                + rng.normal(0.0, cfg.odometry_noise_rel * v_map, n_gone),
+                -v_max,
+                v_max,
+            )
+        out[gone] = fresh
     return out
 
 
