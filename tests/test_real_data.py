@@ -20,9 +20,10 @@ from vizloc.route.keyframes import MapBuildConfig, build_map
 from vizloc.run import metrics as mx
 
 # Floors of the older scorers with the current filter, a few points under the values measured
-# on these H.264 videos (seed 0): patch-sad day 0.959, patch-sad night 0.492 (0.525 before ω was
-# scaled by the map's texture), edge-ncc night 0.972.
-PATCH_DAY_FLOOR = 0.92
+# on these H.264 videos (seed 0): patch-sad day 0.883 (0.959 before the motion noise was
+# halved), patch-sad night 0.492 (0.525 before ω was scaled by the map's texture), edge-ncc
+# night 0.972.
+PATCH_DAY_FLOOR = 0.85
 PATCH_NIGHT_FLOOR = 0.46
 EDGE_NIGHT_FLOOR = 0.92
 

@@ -147,23 +147,28 @@ def test_initialisation_covers_both_directions_and_the_speed_range():
 
 
 @pytest.mark.parametrize(
-    ("name", "truth"),
+    ("name", "truth", "goal"),
     [
-        ("backwards", 250.0 - np.arange(120) * 1.0),
-        ("three times the map's speed", 10.0 + np.arange(90) * 3.0),
-        ("a third of it", 100.0 + np.arange(120) / 3.0),
+        ("backwards", 250.0 - np.arange(120) * 1.0, 0.9),
+        ("three times the map's speed", 10.0 + np.arange(90) * 3.0, 0.9),
+        ("a third of it", 100.0 + np.arange(120) / 3.0, 0.9),
+        # A stop costs the low-noise motion model a few frames at each end of it: measured
+        # 0.88 (seed 3; 0.88-0.91 on seeds 0-4). A speed jump rate of 0.05/s tracks it better
+        # (0.93-0.96) but lets a coasting mode dissolve on real data (Nordland winter → summer
+        # [2435, 3435) 93.8 → 86.6 %, docs/localization.md).
         (
             "stopping for 20 frames",
             np.concatenate([60 + np.arange(40.0), np.full(20, 100.0), 100 + np.arange(40.0)]),
+            0.85,
         ),
     ],
 )
-def test_the_filter_tracks_any_direction_and_speed(name, truth):
+def test_the_filter_tracks_any_direction_and_speed(name, truth, goal):
     ups = run_states(truth, seed=3)
     first = next(i for i, u in enumerate(ups) if u.localization == "localized")
     assert first <= 20, name
     err = np.abs(np.array([u.estimate_s_m for u in ups]) - truth)
-    assert np.mean(err[first:] <= 2.0) >= 0.9, name
+    assert np.mean(err[first:] <= 2.0) >= goal, name
 
 
 def test_route_ends_are_not_sinks_and_leaving_the_map_is_said():
@@ -208,18 +213,18 @@ def test_a_kidnap_is_noticed_within_three_steps_and_recovered_within_ten():
 
 
 def test_the_mode_coasts_through_frames_that_match_many_places():
-    """30 frames in which 200 of the 300 key frames match by chance and the true one does not
+    """40 frames in which 200 of the 300 key frames match by chance and the true one does not
     (a featureless stretch): the frames' weight ω falls, and the mode rides its motion model
     through them instead of dissolving into the chance matches."""
 
     def held(cfg: rf.RouteFilterConfig, seed: int) -> float:
         rng = np.random.default_rng(seed)
-        truth = 20.0 + np.arange(95)
+        truth = 20.0 + np.arange(105)
         state = rf.init_state(MODEL, cfg, rng)
         err = []
         for t, s_true in enumerate(truth):
             parts = rf.predict(state, 1.0, MODEL, cfg, rng) if t else state.particles
-            if 50 <= t < 80:
+            if 50 <= t < 90:
                 k = rng.normal(0, 1, M)
                 k[rng.choice(M, 200, replace=False)] += 3.0
             else:
@@ -227,10 +232,10 @@ def test_the_mode_coasts_through_frames_that_match_many_places():
             z = rf.standard_scores(k, k)
             state, upd = rf.update(state, parts, z, float(t), MODEL, cfg, rng)
             err.append(abs(upd.estimate_s_m - s_true))
-        return float(np.mean(np.array(err[50:80]) <= 2.0))
+        return float(np.mean(np.array(err[50:90]) <= 2.0))
 
     cfg = rf.RouteFilterConfig()
     tempered = np.mean([held(cfg, seed) for seed in range(5)])
     plain = np.mean([held(replace(cfg, informative_competitors=0.0), seed) for seed in range(5)])
-    assert tempered >= 0.85  # measured 0.88
-    assert plain <= tempered - 0.08  # measured 0.77: without the weight the mode dissolves
+    assert tempered >= 0.9  # measured 0.945
+    assert plain <= tempered - 0.08  # measured 0.805: without the weight the mode dissolves
