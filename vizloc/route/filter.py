@@ -46,8 +46,8 @@ start at a best match of this frame (one of ``top_inject``) with the speed that 
 an earlier frame implies, kept only when a third of the last ``speed_history`` frames confirms
 it (a three-frame sequence match, in either direction and at any speed), give or take
 ``inject_speed_jitter_kf`` key-frame spacings over the two matches' Δt (each match is
-uncertain by about a spacing); without such a sequence, at the best matches with a prior speed. The share is multiplied by the frame's ω
-(above). New particles take the mean weight.
+uncertain by about a spacing); without such a sequence, at the best matches with a prior
+speed. The share is multiplied by the frame's ω (above). New particles take the mean weight.
 
 Localization state, from evidence that differs on and off the map (not from the spread alone):
 
@@ -171,10 +171,7 @@ def predict(
     s = state.particles[:, 0]
     v = state.particles[:, 1]
     if odometry_speed_mps is not None:
-        direction = np.where(v < 0, -1.0, 1.0)
-        v_new = direction * abs(odometry_speed_mps) + rng.normal(
-            0.0, cfg.odometry_noise_rel * v_map, n
-        )
+        v_new = _odometry_speeds(v, odometry_speed_mps, v_map, cfg, rng)
     else:
         root_dt = np.sqrt(dt)
         v_new = v * np.exp(rng.normal(0.0, cfg.speed_noise_log * root_dt, n)) + rng.normal(
@@ -195,14 +192,25 @@ def predict(
         if odometry_speed_mps is not None:
             # a fresh hypothesis is about the place only: it drives at the odometry's speed
             # like every other particle, in the direction it was drawn with
-            fresh[:, 1] = np.clip(
-                np.where(fresh[:, 1] < 0, -1.0, 1.0) * abs(odometry_speed_mps)
-                + rng.normal(0.0, cfg.odometry_noise_rel * v_map, n_gone),
-                -v_max,
-                v_max,
-            )
+            speeds = _odometry_speeds(fresh[:, 1], odometry_speed_mps, v_map, cfg, rng)
+            fresh[:, 1] = np.clip(speeds, -v_max, v_max)
         out[gone] = fresh
     return out
+
+
+def _odometry_speeds(
+    v: np.ndarray,
+    odometry_speed_mps: float,
+    v_map: float,
+    cfg: RouteFilterConfig,
+    rng: np.random.Generator,
+) -> np.ndarray:
+    """The odometry's speed in each particle's own direction (the sign of ``v``; 0 is
+    forwards), with the odometry's noise."""
+    direction = np.where(v < 0, -1.0, 1.0)
+    return direction * abs(odometry_speed_mps) + rng.normal(
+        0.0, cfg.odometry_noise_rel * v_map, v.size
+    )
 
 
 def _top_matches(z_clean: np.ndarray, n: int) -> np.ndarray:
