@@ -205,8 +205,7 @@ def _odometry_speeds(
     cfg: RouteFilterConfig,
     rng: np.random.Generator,
 ) -> np.ndarray:
-    """The odometry's speed in each particle's own direction (the sign of ``v``; 0 is
-    forwards), with the odometry's noise."""
+    """The odometry's speed with its noise, in each particle's direction (0 is forwards)."""
     direction = np.where(v < 0, -1.0, 1.0)
     return direction * abs(odometry_speed_mps) + rng.normal(
         0.0, cfg.odometry_noise_rel * v_map, v.size
