@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 import vizloc.blas
+from vizloc.allocator import keep_freed_memory
 from vizloc.errors import InputError
 from vizloc.io.sources import open_source, probe
 from vizloc.io.videoio import write_video
@@ -238,6 +239,8 @@ def main() -> int:
         help="only the CPU ms per frame of each stage (decode, describe, step, store append, …)",
     )
     args = ap.parse_args()
+    # The allocator setting a run makes (vizloc.allocator), for the decode-only baseline too.
+    keep_freed_memory()
     cache = Path(args.cache)
     cache.mkdir(parents=True, exist_ok=True)
     drive, map_dir = prepare(cache, 180.0)

@@ -199,3 +199,32 @@ def test_texture_threshold_separates_nordland_tunnel_frames_from_daylight_frames
     tunnel_scores = [texture_score(_read_grey(p)) for p in tunnel]
     day_scores = [texture_score(_read_grey(p)) for p in daylight]
     assert max(tunnel_scores) < TEXTURE_MIN < min(day_scores)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    h_src=st.integers(16, 600),
+    w_src=st.integers(16, 800),
+    size=st.sampled_from([(128, 64), (64, 32), (48, 24), (32, 16)]),
+    seed=st.integers(0, 2**16),
+)
+def test_resize_gives_opencvs_area_average_bit_for_bit(
+    h_src: int, w_src: int, size: tuple[int, int], seed: int
+) -> None:
+    # resize repeats rows or columns where that turns a fractional area average into an
+    # integer one (640×480 → 128×64); the result must be exactly OpenCV's own.
+    image = np.random.default_rng(seed).integers(0, 256, (h_src, w_src), dtype=np.uint8)
+    want = cv2.resize(
+        image,
+        size,
+        interpolation=cv2.INTER_AREA if size[0] <= w_src and size[1] <= h_src else cv2.INTER_LINEAR,
+    )
+    assert np.array_equal(resize(image, size), want)
+
+
+@pytest.mark.parametrize("shape", [(480, 640), (960, 640), (480, 1280), (240, 320), (480, 640, 3)])
+def test_resize_of_the_repeated_cases_is_opencvs_area_average(shape: tuple[int, ...]) -> None:
+    image = np.random.default_rng(1).integers(0, 256, shape, dtype=np.uint8)
+    for size in ((128, 64), (64, 32)):
+        want = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+        assert np.array_equal(resize(image, size), want)

@@ -14,8 +14,10 @@ from collections.abc import Generator, Iterator
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
+from vizloc.allocator import keep_freed_memory
 from vizloc.io.sources import Frame, open_source
 from vizloc.route.scorers import Scorer
 from vizloc.route.scoring import make_scorer
@@ -72,6 +74,10 @@ def describe_source(
     prepare: bool = False,
 ) -> Iterator[tuple[int, float, Any]]:
     """``(index, t_s, descriptor or scoring query)`` of each frame (what the child computes)."""
+    keep_freed_memory()
+    # The other core computes the filter: OpenCV's worker threads would only wait for it
+    # (measured: the child's kernel time 0.75 → 0.3 ms per frame, spent spinning).
+    cv2.setNumThreads(1)
     scorer = make_scorer(scorer_name, scorer_cfg)
     with open_source(path, fps=fps) as src:
         for frame in src.frames(start=start, stop=stop, stride=stride):

@@ -19,6 +19,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from vizloc.allocator import keep_freed_memory
 from vizloc.blas import one_blas_thread
 from vizloc.errors import ConfigError, InputError
 from vizloc.io.geo import Track, track_positions_at
@@ -424,6 +425,7 @@ def localize_steps(
     stops when the generator is closed.
     """
     cfg = ctx.cfg
+    keep_freed_memory()  # this process computes the steps
     rng = start.make_rng()
     state = start.state
     described = described_query(ctx, src, start.next_frame)

@@ -25,6 +25,8 @@ Images are numpy arrays in OpenCV's layout: ``(H, W)`` grey or ``(H, W, 3)`` BGR
 
 from __future__ import annotations
 
+import math
+
 import cv2
 import numpy as np
 
@@ -81,8 +83,30 @@ def resize(image: np.ndarray, size_wh_px: tuple[int, int]) -> np.ndarray:
     if arr.shape[1] == width and arr.shape[0] == height:
         return arr.copy()
     shrinking = width <= arr.shape[1] and height <= arr.shape[0]
+    arr = np.ascontiguousarray(arr)
+    if shrinking and arr.dtype == np.uint8:
+        arr = _integer_area_input(arr, width, height)
     interp = cv2.INTER_AREA if shrinking else cv2.INTER_LINEAR
-    return cv2.resize(np.ascontiguousarray(arr), (width, height), interpolation=interp)
+    return cv2.resize(arr, (width, height), interpolation=interp)
+
+
+def _integer_area_input(arr: np.ndarray, width: int, height: int) -> np.ndarray:
+    """``arr`` with its rows (or columns) repeated twice when that makes the area averaging
+    to ``(width, height)`` an integer one (640×480 → 128×64: 5 × 7.5 becomes 5 × 15).
+
+    OpenCV averages integer blocks about 3× faster than fractional ones. A row repeated
+    twice weighs each source pixel as the fractional average does, so the result is the same
+    exact average; it is also rounded the same when the block's area is odd (the exact
+    value is then never half-way between two grey levels): the only case used.
+    """
+    h_src, w_src = arr.shape[:2]
+    up_x, up_y = width // math.gcd(w_src, width), height // math.gcd(h_src, height)
+    if up_x * up_y != 2:  # already integer (OpenCV's fast path), or a copy too large
+        return arr
+    block_x, block_y = w_src * up_x // width, h_src * up_y // height
+    if (block_x * block_y) % 2 == 0:
+        return arr
+    return np.repeat(arr, 2, axis=0 if up_y == 2 else 1)
 
 
 def auto_canny_thresholds(
