@@ -4,8 +4,9 @@
 
 1. Pipeline vs decode: frames/s of the whole pipeline (decode, describe, score against a
    1,000-key-frame map, filter with 2,000 particles, append every step to a RunStore) on a
-   3-minute 640×480 H.264 query video, against decode-only frames/s of the same file.
-   Goal: ratio ≥ 0.5.
+   3-minute 640×480 H.264 query video, against decode-only frames/s of the same file (both
+   with the allocator setting a run makes, :mod:`vizloc.allocator`), measured in turn
+   ``--rounds`` times; the median ratio. Goal: ratio ≥ 0.5.
 2. Scoring cost per frame once converged at 1k, 10k and 50k key frames (random descriptors,
    particles concentrated as after convergence). Goal: 50k ≤ 3 × the 1k cost.
 3. Peak RSS while localizing a 10-minute video (the query drive's frames looped), exports and
@@ -227,6 +228,12 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cache", default=".vizloc-cache/bench")
     ap.add_argument("--quick", action="store_true", help="skip the 10-minute RSS run")
+    ap.add_argument(
+        "--rounds",
+        type=int,
+        default=3,
+        help="decode-only and pipeline runs, in turn (median ratio)",
+    )
     ap.add_argument("--readme", default=None, help="put the figures between the README's markers")
     ap.add_argument(
         "--blas-ab",
@@ -261,14 +268,23 @@ def main() -> int:
         f"query video: {meta.frames} frames, {meta.width}x{meta.height} {meta.codec}, {meta.duration_s:.0f} s"
     )
     n_kf = load_map(map_dir).size
-    dec = decode_fps(query)
-    pipe = pipeline_fps(map_dir, query, 2000)
+    pairs = []  # (decode only, pipeline), in turn: the machine's speed drifts by ±20 %
+    for k in range(args.rounds):
+        pairs.append((decode_fps(query), pipeline_fps(map_dir, query, 2000)))
+        print(
+            f"   round {k + 1}: decode only {pairs[-1][0]:.1f}, pipeline {pairs[-1][1]:.1f} frames/s"
+        )
+    ratios = sorted(pipe / dec for dec, pipe in pairs)
+    dec, pipe = (float(np.median([p[i] for p in pairs])) for i in (0, 1))
+    ratio = float(np.median(ratios))
+    spread = f" ({ratios[0]:.2f}–{ratios[-1]:.2f})" if len(ratios) > 1 else ""
     lines = [
         f"| whole pipeline vs decode only ({meta.duration_s / 60:.1f}-min 640×480 H.264, {n_kf} key frames, "
-        f"2,000 particles) | {pipe:.0f} vs {dec:.0f} frames/s | **{pipe / dec:.2f}** | ≥ 0.5 |"
+        f"2,000 particles; median of {len(pairs)} rounds in turn) | {pipe:.0f} vs {dec:.0f} frames/s "
+        f"| **{ratio:.2f}**{spread} | ≥ 0.5 |"
     ]
     print(
-        f"1. decode only {dec:.1f} frames/s; whole pipeline {pipe:.1f} frames/s; ratio {pipe / dec:.2f} (goal >= 0.5)"
+        f"1. decode only {dec:.1f} frames/s; whole pipeline {pipe:.1f} frames/s; ratio {ratio:.2f}{spread} (goal >= 0.5)"
     )
     costs = {m: scoring_cost_ms(m) for m in (1000, 10000, 50000)}
     ratio = costs[50000] / costs[1000]

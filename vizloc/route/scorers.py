@@ -250,16 +250,14 @@ def _shift_windows(desc: np.ndarray, shift_x: int, shift_y: int) -> np.ndarray:
     return views.reshape(-1, hc, wc)
 
 
-def _unit_zero_mean(x: np.ndarray) -> np.ndarray:
-    """Each row of ``x (S, n)`` (or ``(S, …)``, rows flattened) to zero mean and unit L2 norm;
-    flat rows to 0 (a new float64 array)."""
-    x = x.astype(np.float64).reshape(x.shape[0], -1)  # one copy, also from a strided view
-    x -= x.mean(axis=1, keepdims=True)
-    norm = np.sqrt(np.sum(x * x, axis=1, keepdims=True))
-    flat = norm[:, 0] < 1e-9
-    x /= np.where(flat[:, None], 1.0, norm)
-    x[flat] = 0.0
-    return x
+def _window_stats(desc: np.ndarray, hc: int, wc: int) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and L2 norm about the mean of every ``(hc, wc)`` window of ``desc (h, w)``:
+    ``(mean, norm)``, each ``(h - hc + 1, w - wc + 1)`` float64, from integral images."""
+    sums = []
+    for c in cv2.integral2(desc, sdepth=cv2.CV_64F, sqdepth=cv2.CV_64F):
+        sums.append(c[hc:, wc:] - c[:-hc, wc:] - c[hc:, :-wc] + c[:-hc, :-wc])
+    mean = sums[0] / (hc * wc)
+    return mean, np.sqrt(np.maximum(sums[1] - sums[0] * mean, 0.0))
 
 
 class EdgeNccScorer:
@@ -340,17 +338,47 @@ class EdgeNccScorer:
         c = self.cfg
         height, width = self.shape_hw
         sy, sx = c.shift_y_px, c.shift_x_px
-        parts = []
-        for desc, shifts in blocks:
-            windows = _shift_windows(check_query(desc, self.shape_hw), sx, sy)
-            parts.append(windows if shifts is None else windows[shifts])
-        windows = parts[0] if len(parts) == 1 else np.concatenate(parts)
-        n_rows = windows.shape[0]
-        padded = np.zeros((n_rows, height, width), np.float32)
-        padded[:, sy : height - sy, sx : width - sx] = _unit_zero_mean(windows).reshape(
-            windows.shape
+        rows = self.window_rows(blocks)
+        padded = np.zeros((rows.shape[0], height, width), np.float32)
+        padded[:, sy : height - sy, sx : width - sx] = rows.reshape(
+            rows.shape[0], height - 2 * sy, width - 2 * sx
         )
-        return padded.reshape(n_rows, height * width)
+        return padded.reshape(rows.shape[0], height * width)
+
+    def window_rows(self, blocks: Sequence[tuple[np.ndarray, np.ndarray | None]]) -> np.ndarray:
+        """:meth:`query_rows` without the zero padding: the rows' central windows,
+        ``(Σ shifts, hc·wc)`` float32, to be multiplied with the references'
+        :meth:`central_windows` (the same products, without a quarter of zeros)."""
+        c = self.cfg
+        height, width = self.shape_hw
+        hc, wc = height - 2 * c.shift_y_px, width - 2 * c.shift_x_px
+        n_x = 2 * c.shift_x_px + 1
+        n_all = (2 * c.shift_y_px + 1) * n_x
+        chosen = [
+            np.arange(n_all) if shifts is None else np.asarray(shifts) for _, shifts in blocks
+        ]
+        out = np.empty((sum(k.size for k in chosen), hc, wc), np.float32)
+        pos = 0
+        for (desc, _), shifts in zip(blocks, chosen, strict=True):
+            q = check_query(desc, self.shape_hw)
+            windows = np.lib.stride_tricks.sliding_window_view(q, (hc, wc))
+            mean, norm = _window_stats(q, hc, wc)
+            iy, ix = np.divmod(shifts, n_x)
+            rows = out[pos : pos + shifts.size]
+            rows[...] = windows[iy, ix]
+            # zero mean, unit norm (flat windows to 0)
+            inv = np.where(norm[iy, ix] < 1e-9, 0.0, 1.0 / np.maximum(norm[iy, ix], 1e-9))
+            rows -= mean[iy, ix].astype(np.float32)[:, None, None]
+            rows *= inv.astype(np.float32)[:, None, None]
+            pos += shifts.size
+        return out.reshape(out.shape[0], hc * wc)
+
+    def central_windows(self, refs: np.ndarray) -> np.ndarray:
+        """``(M, hc, wc)`` float32 contiguous central windows of ``refs (M, h, w)``: all of a
+        reference that meets a query row."""
+        sy, sx = self.cfg.shift_y_px, self.cfg.shift_x_px
+        height, width = self.shape_hw
+        return np.ascontiguousarray(refs[:, sy : height - sy, sx : width - sx], dtype=np.float32)
 
     def score_shifts_matrix(
         self, q_rows: np.ndarray, refs: np.ndarray, index: np.ndarray | None = None

@@ -278,7 +278,7 @@ class PreparedQuery:
 
     descriptor: np.ndarray  # (1, D) float32
     hog: np.ndarray  # HogScorer.query_matrix of its HOG part
-    # LcnScorer.query_matrix of its LCN part (S, h·w); with the scale search, its rows
+    # LcnScorer.window_rows of its LCN part (S, hc·wc); with the scale search, its rows
     # ordered as CombinedScorer.prepare says, after those of its zoomed view's
     lcn: np.ndarray
 
@@ -318,14 +318,18 @@ class CombinedScorer:
         return np.concatenate([p.ravel() for p in parts])[None, :]
 
     def _split(self, refs: np.ndarray) -> list[np.ndarray]:
-        """Each part's ``(M, h, w)`` float32 copy of ``refs`` (made once per refs object: the
-        parts' scorers then read contiguous blocks and keep their own caches)."""
+        """Each part's float32 copy of ``refs`` (made once per refs object: the parts' scorers
+        then read contiguous blocks and keep their own caches): HOG's ``(M, h, w)``, and of
+        the LCN parts only the :meth:`~LcnScorer.central_windows` their query rows meet."""
         if self._views is not None and self._views[0] is refs:
             return self._views[1]
         views = []
         for p, a, b in zip(self._parts, self._offsets[:-1], self._offsets[1:], strict=True):
-            part = np.ascontiguousarray(refs[:, 0, a:b], dtype=np.float32)
-            views.append(part.reshape(refs.shape[0], *p.shape_hw))
+            part = refs[:, 0, a:b].reshape(refs.shape[0], *p.shape_hw)
+            if isinstance(p, LcnScorer):
+                views.append(p.central_windows(part))
+            else:
+                views.append(np.ascontiguousarray(part, dtype=np.float32))
         self._views = (refs, views)
         return views
 
@@ -343,11 +347,11 @@ class CombinedScorer:
             (e, f) = zoom_part[0]
             stepped, others = self._stepped, self._others
             zoom_desc = q[0, e:f].reshape(lcn.shape_hw)
-            lcn_rows = lcn.query_rows(
+            lcn_rows = lcn.window_rows(
                 [(zoom_desc, stepped), (lcn_desc, stepped), (lcn_desc, others)]
             )
         else:
-            lcn_rows = lcn.query_matrix(np.ascontiguousarray(lcn_desc))
+            lcn_rows = lcn.window_rows([(lcn_desc, None)])
         return PreparedQuery(
             descriptor=q,
             hog=hog.query_matrix(np.ascontiguousarray(q[0, a:b].reshape(hog.shape_hw))),
@@ -379,17 +383,18 @@ class CombinedScorer:
         w_hog, w_lcn = self._weights
         total = np.zeros(r.shape[0] if idx is None else idx.size, np.float64)
         total += w_hog * hog.score_matrix(prepared.hog, views[0], idx)
+        chunk = lcn.cfg.chunk_refs
+        stepped, others = self._stepped, self._others
+        n_step = stepped.size
+        n_rows = n_step + others.size if self.cfg.zoom is None else 2 * n_step + others.size
+        if prepared.lcn.shape != (n_rows, views[1][0].size):
+            raise ConfigError("query", f"expected a ({n_rows}, {views[1][0].size}) query matrix")
+        k = _max_ncc(views[1], idx, prepared.lcn, chunk)
         if self.cfg.zoom is None:
-            total += w_lcn * lcn.score_matrix(prepared.lcn, views[1], idx)
+            total += w_lcn * k
             return total.astype(np.float32)
         # the scale search: the best of the query's LCN and its zoomed view against the key
         # frame's LCN, and of the query's LCN against the key frame's zoomed view
-        stepped, others = self._stepped, self._others
-        n_step, n_rows = stepped.size, 2 * stepped.size + others.size
-        if prepared.lcn.shape != (n_rows, views[1][0].size):
-            raise ConfigError("query", f"expected a ({n_rows}, {views[1][0].size}) query matrix")
-        chunk = lcn.cfg.chunk_refs
-        k = _max_ncc(views[1], idx, prepared.lcn, chunk)
         k_zoomed_ref = _max_ncc(views[2], idx, prepared.lcn[n_step : 2 * n_step], chunk)
         total += w_lcn * np.maximum(k, k_zoomed_ref)
         return total.astype(np.float32)
