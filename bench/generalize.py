@@ -2,7 +2,7 @@
 
     python bench/generalize.py [--quick] [--seeds 0,1,2] [--scorers combined,patch-sad,edge-ncc]
                                [--readme README.md] [--data-dir DIR] [--only TEXT]
-                               [--window-seed 2026] [--windows 3]
+                               [--window-seed 2026] [--windows 3] [--held-out --markdown FILE]
 
 Cases (maps of one key frame per reference frame, frames 1 m / 1 s apart; truth is a
 ``frame,ref_frame`` correspondence, so reversed, subsampled and cut queries are scored right):
@@ -232,6 +232,85 @@ def make_cases(
     return cases
 
 
+def camera_b(image: np.ndarray) -> np.ndarray:
+    """A second camera, for the held-out set: gamma 1.3, 0.8× exposure, 8 % crop, −4° roll,
+    JPEG q20, blur σ 1.0."""
+    img = image.astype(np.float32) / 255.0
+    img = np.clip(0.8 * img**1.3, 0.0, 1.0)
+    h, w = img.shape[:2]
+    dy, dx = int(0.04 * h), int(0.04 * w)
+    img = cv2.resize(img[dy : h - dy, dx : w - dx], (w, h), interpolation=cv2.INTER_LINEAR)
+    rot = cv2.getRotationMatrix2D((w / 2, h / 2), -4.0, 1.0)
+    img = cv2.GaussianBlur(
+        cv2.warpAffine(img, rot, (w, h), borderMode=cv2.BORDER_REFLECT), (0, 0), 1.0
+    )
+    ok, buf = cv2.imencode(
+        ".jpg", (img * 255.0 + 0.5).astype(np.uint8), [cv2.IMWRITE_JPEG_QUALITY, 20]
+    )
+    assert ok
+    return cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+
+
+def held_out_cases(root: Path) -> list[Case]:
+    """Cases of the same kinds as the README's, on other pairs, speeds and cameras (``--held-out``:
+    read from the full table; the README's summary is not written from them)."""
+    gp = root / "gardens_point_walking"
+    f = {name: image_files(gp / name) for name in ("day_left", "day_right", "night_right")}
+    idx = np.arange(200)
+    cases = [
+        Case(
+            "Gardens Point day_left → day_right",
+            "gp pair",
+            "gp_day_right",
+            f["day_left"],
+            idx,
+            2,
+            "≥ 95 %",
+        )
+    ]
+    variants = [
+        ("day_left", "day_right", "every 4th frame", idx[::4], "≥ 90 %", None),
+        ("day_left", "day_right", "each frame three times", np.repeat(idx, 3), "≥ 90 %", None),
+        ("day_left", "day_right", "backwards, every 2nd frame", idx[::-2], "≥ 90 %", None),
+        ("day_right", "night_right", "backwards (199 → 0)", idx[::-1], "≥ 90 %", None),
+        ("day_right", "day_left", "from frame 60", idx[60:], "≥ 95 %, localized ≤ 15", None),
+        (
+            "day_right",
+            "day_left",
+            "kidnap back: 100–199, then 20–99",
+            np.r_[100:200, 20:100],
+            "back ≤ 10, wrong ≤ 3",
+            100,
+        ),
+    ]
+    for ref, q, label, order, goal, jump in variants:
+        cases.append(
+            Case(
+                f"{q} {label} vs {ref}",
+                "variant",
+                f"gp_{ref}",
+                [f[q][i] for i in order],
+                order,
+                2,
+                goal,
+                jump_at=jump,
+            )
+        )
+    cases.append(
+        Case(
+            "day_left through camera B vs day_right",
+            "camera",
+            "gp_day_right",
+            f["day_left"],
+            idx,
+            2,
+            "≤ 5 pts below the original",
+            transform=camera_b,
+        )
+    )
+    return cases
+
+
 def query_folder(case: Case, work: Path) -> Path:
     """The case's frames as a folder: symbolic links, or transformed images."""
     folder = work / f"q{abs(hash(case.name)) % 10**10}"
@@ -371,9 +450,16 @@ def main(argv: list[str] | None = None) -> int:
         help=f"seed of the Nordland window offsets (default {WINDOW_SEED}; another draws held-out windows)",
     )
     ap.add_argument("--windows", type=int, default=3, help="Nordland windows per direction")
+    ap.add_argument(
+        "--held-out",
+        action="store_true",
+        help="other pairs, speeds and a second camera instead (with --markdown; no README summary)",
+    )
     args = ap.parse_args(argv)
     if args.windows < 1:
         ap.error("--windows must be >= 1")
+    if args.held_out and args.readme:
+        ap.error("--held-out writes no README table: use --markdown FILE")
     from vizloc.route.scoring import SCORER_NAMES
 
     seeds = [0] if args.quick else [0, 1, 2]
@@ -383,7 +469,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.scorers:
         scorers = args.scorers.split(",")
     root = datasets_root(args.data_dir)
-    cases = make_cases(root, args.quick, args.window_seed, args.windows)
+    if args.held_out:
+        cases = held_out_cases(root)
+    else:
+        cases = make_cases(root, args.quick, args.window_seed, args.windows)
     if args.only:
         cases = [c for c in cases if args.only in c.name]
     work = Path(tempfile.mkdtemp(prefix="vizloc-generalize-"))
@@ -401,7 +490,8 @@ def main(argv: list[str] | None = None) -> int:
     cmd = " ".join(["python bench/generalize.py", *(sys.argv[1:] if argv is None else argv)])
     text = full_table(cases, scorers, seeds, cmd, DEFAULT_SCORER, args.window_seed)
     text += f"\n({time.perf_counter() - started:.0f} s, {args.parallel} trials at a time.)\n"
-    summary = summary_table(cases, scorers[0], cmd) if scorers[0] == DEFAULT_SCORER else ""
+    default_cases = scorers[0] == DEFAULT_SCORER and not args.held_out
+    summary = summary_table(cases, scorers[0], cmd) if default_cases else ""
     print(summary + "\n" + text)
     if args.markdown:
         Path(args.markdown).write_text(text, encoding="utf-8")
