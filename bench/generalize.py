@@ -259,7 +259,7 @@ def held_out_cases(root: Path) -> list[Case]:
     idx = np.arange(200)
     cases = [
         Case(
-            "Gardens Point day_left → day_right",
+            "Gardens Point day_right → day_left",
             "gp pair",
             "gp_day_right",
             f["day_left"],
