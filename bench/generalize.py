@@ -2,7 +2,8 @@
 
     python bench/generalize.py [--quick] [--seeds 0,1,2] [--scorers combined,patch-sad,edge-ncc]
                                [--readme README.md] [--data-dir DIR] [--only TEXT]
-                               [--window-seed 2026] [--windows 3] [--held-out --markdown FILE]
+                               [--window-seed 2026] [--windows 3]
+                               [--held-out --docs docs/localization.md]
 
 Cases (maps of one key frame per reference frame, frames 1 m / 1 s apart; truth is a
 ``frame,ref_frame`` correspondence, so reversed, subsampled and cut queries are scored right):
@@ -55,7 +56,7 @@ from typing import Any
 
 import cv2
 import numpy as np
-from generalize_tables import DOCS_MARKER, README_MARKER, full_table, summary_table
+from generalize_tables import DOCS_MARKER, HELD_OUT_MARKER, README_MARKER, full_table, summary_table
 
 from vizloc.io.datasets import datasets_root
 from vizloc.io.sources import IMAGE_EXTS, natural_key
@@ -459,7 +460,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.windows < 1:
         ap.error("--windows must be >= 1")
     if args.held_out and args.readme:
-        ap.error("--held-out writes no README table: use --markdown FILE")
+        ap.error("--held-out writes no README table: use --docs FILE or --markdown FILE")
     from vizloc.route.scoring import SCORER_NAMES
 
     seeds = [0] if args.quick else [0, 1, 2]
@@ -495,6 +496,9 @@ def main(argv: list[str] | None = None) -> int:
     print(summary + "\n" + text)
     if args.markdown:
         Path(args.markdown).write_text(text, encoding="utf-8")
+    if args.held_out and args.docs:
+        marks = (f"<!-- {HELD_OUT_MARKER}:start -->", f"<!-- {HELD_OUT_MARKER}:end -->")
+        replace_between_markers(Path(args.docs), text, *marks)
     if args.readme:
         readme = Path(args.readme)
         docs = Path(args.docs) if args.docs else readme.parent / "docs" / "localization.md"

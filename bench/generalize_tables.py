@@ -15,6 +15,7 @@ import numpy as np
 
 README_MARKER = "generalize-summary"
 DOCS_MARKER = "generalize"
+HELD_OUT_MARKER = "generalize-held-out"  # the --held-out table in docs/localization.md
 
 
 def _pct(v: float | None) -> str:
@@ -194,7 +195,7 @@ def summary_table(cases: list[Any], s: str, cmd: str) -> str:
             _row(
                 "day_right through another camera vs day_left (±2)",
                 "within 5 points of the original",
-                f"{_pct(cam)} % vs {_pct(ref)} % ({100 * (cam - ref):+.0f} points)",
+                f"{100 * cam:.1f} % vs {100 * ref:.1f} % ({100 * (cam - ref):+.1f} points)",
                 cam >= ref - 0.05,
             )
         )
