@@ -250,8 +250,13 @@ def test_a_cancelled_sweep_stops_and_leaves_no_partial_run(
     assert body["done"] < body["total"] == 48
     again = api.post(f"/api/sweeps/{sweep['id']}/cancel")
     assert again.status_code == 409
-    left = next(t for t in body["trials"] if t["status"] == "interrupted")
-    assert left["error"] == "the sweep was cancelled"
+    interrupted = [t for t in body["trials"] if t["status"] == "interrupted"]
+    assert all(t["error"] == "the sweep was cancelled" for t in interrupted)
+    # A trial stopped before its run folder was complete cannot be resumed on its own (a
+    # trial that had made its store can: it goes on from its checkpoint like any run).
+    unmade = [t for t in interrupted if not (data_dir / "runs" / t["run_id"] / "store").exists()]
+    assert unmade, "every interrupted trial had started"
+    left = unmade[0]
     res = api.post(f"/api/runs/{left['run_id']}/resume")
     assert res.status_code == 409 and sweep["id"] in res.json()["detail"]
     run = api.get(f"/api/runs/{left['run_id']}").json()
