@@ -18,7 +18,11 @@ echo "== ruff format --check"; .venv/bin/ruff format --check vizloc app tests be
 echo "== mypy"; .venv/bin/mypy vizloc app
 echo "== pytest"
 set +e
-.venv/bin/python -m pytest -W error -p no:cacheprovider "$@"
+# FastAPI builds a route's parameters on its first request and silences pydantic's warning
+# about their aliases with warnings.catch_warnings, which is not thread-safe: beside a test's
+# own threads the silencing can be undone, and -W error turned it into an HTTP 500.
+.venv/bin/python -m pytest -W error -W "ignore::pydantic.warnings.UnsupportedFieldAttributeWarning" \
+  -p no:cacheprovider "$@"
 rc=$?
 set -e
 if [ "$rc" -eq 5 ]; then echo "pytest collected no tests"; exit 1; fi

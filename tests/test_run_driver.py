@@ -323,6 +323,35 @@ def test_a_ctrl_c_checkpoints_where_the_run_stopped_and_names_its_folder(
         assert _positions(store) == reference
 
 
+@pytest.mark.parametrize("written", [False, True])
+def test_a_ctrl_c_inside_the_append_checkpoints_the_last_step_stored(
+    tmp_path: Path, reference: list[float], written: bool
+) -> None:
+    # The signal lands at the start of step 5's append (nothing stored), or just after its
+    # record is written (stored, the loop not told yet): the checkpoint follows the store.
+    kind = WalkKind(total=13)
+    with RunStore.create(tmp_path / "run" / "s", kind.meta()) as store:
+        append = store.append
+
+        def interrupted_append(record: dict[str, Any], **kw: Any) -> None:
+            if record["step"] == 5:
+                if written:
+                    append(record, **kw)
+                raise KeyboardInterrupt
+            append(record, **kw)
+
+        store.append = interrupted_append  # type: ignore[method-assign]
+        with pytest.raises(RunInterrupted) as exc:
+            drive(kind, store, kind.initial(), EAGER)
+        stored = 6 if written else 5
+        assert len(store) == stored and exc.value.steps == stored
+        ckpt = load_checkpoint(store.path, kind.state_types, kind.fingerprint())
+        assert ckpt is not None and ckpt.steps == stored
+        store.append = append  # type: ignore[method-assign]
+        drive(WalkKind(), store, ckpt, EAGER)
+        assert _positions(store) == reference
+
+
 def test_the_checkpoint_never_points_past_what_the_disk_holds(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -155,6 +155,7 @@ def drive(
     last, saved_at = start, time.monotonic()
     stopped = False
     steps = kind.steps(start)
+    pending: Checkpoint | None = None  # the checkpoint after a record not yet known stored
     try:
         while last.steps < total:
             if gate is not None and not gate():
@@ -163,8 +164,9 @@ def drive(
             item = next(steps, None)
             if item is None:
                 break
-            record, last = item
+            record, pending = item
             store.append(record, compress=kind.compress)
+            last, pending = pending, None
             if on_step is not None:
                 on_step(record)
             wait_s = max(policy.min_s, cost / policy.max_share)
@@ -174,6 +176,10 @@ def drive(
                 saved_at = time.monotonic()
     except KeyboardInterrupt:
         steps.close()
+        # A Ctrl-C can land between a step and its append, or inside the append: the
+        # checkpoint is the one after the last step the store holds.
+        if pending is not None and len(store) == pending.steps:
+            last = pending
         checkpoint(last)
         store.update_meta(status="interrupted", steps=len(store))
         raise RunInterrupted(run_dir or store.path.parent, last.steps) from None
