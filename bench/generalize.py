@@ -95,20 +95,34 @@ def image_files(folder: Path) -> list[Path]:
     return sorted(files, key=lambda p: natural_key(p.name))
 
 
-def other_camera(image: np.ndarray) -> np.ndarray:
-    """Another camera: gamma 0.7, 1.3× exposure, 10 % crop, 3° roll, JPEG q15, blur σ 1.5."""
+def through_camera(
+    image: np.ndarray,
+    gamma: float,
+    exposure: float,
+    margin: float,
+    roll_deg: float,
+    blur_px: float,
+    jpeg_quality: int,
+) -> np.ndarray:
+    """``image`` as another camera takes it: ``exposure · x^gamma``, ``margin`` of each side
+    cropped off (and enlarged back), rolled, blurred, JPEG-compressed."""
     img = image.astype(np.float32) / 255.0
-    img = np.clip(1.3 * img**0.7, 0.0, 1.0)
+    img = np.clip(exposure * img**gamma, 0.0, 1.0)
     h, w = img.shape[:2]
-    dy, dx = int(0.05 * h), int(0.05 * w)
+    dy, dx = int(margin * h), int(margin * w)
     img = cv2.resize(img[dy : h - dy, dx : w - dx], (w, h), interpolation=cv2.INTER_LINEAR)
-    rot = cv2.getRotationMatrix2D((w / 2, h / 2), 3.0, 1.0)
+    rot = cv2.getRotationMatrix2D((w / 2, h / 2), roll_deg, 1.0)
     img = cv2.warpAffine(img, rot, (w, h), borderMode=cv2.BORDER_REFLECT)
-    img = cv2.GaussianBlur(img, (0, 0), 1.5)
+    img = cv2.GaussianBlur(img, (0, 0), blur_px)
     out = (img * 255.0 + 0.5).astype(np.uint8)
-    ok, buf = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, 15])
+    ok, buf = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
     assert ok
     return cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+
+
+def other_camera(image: np.ndarray) -> np.ndarray:
+    """Another camera: gamma 0.7, 1.3× exposure, 10 % crop, 3° roll, JPEG q15, blur σ 1.5."""
+    return through_camera(image, 0.7, 1.3, 0.05, 3.0, 1.5, 15)
 
 
 def window_offsets(n: int, length: int, seed: int = WINDOW_SEED) -> list[int]:
@@ -236,20 +250,7 @@ def make_cases(
 def camera_b(image: np.ndarray) -> np.ndarray:
     """A second camera, for the held-out set: gamma 1.3, 0.8× exposure, 8 % crop, −4° roll,
     JPEG q20, blur σ 1.0."""
-    img = image.astype(np.float32) / 255.0
-    img = np.clip(0.8 * img**1.3, 0.0, 1.0)
-    h, w = img.shape[:2]
-    dy, dx = int(0.04 * h), int(0.04 * w)
-    img = cv2.resize(img[dy : h - dy, dx : w - dx], (w, h), interpolation=cv2.INTER_LINEAR)
-    rot = cv2.getRotationMatrix2D((w / 2, h / 2), -4.0, 1.0)
-    img = cv2.GaussianBlur(
-        cv2.warpAffine(img, rot, (w, h), borderMode=cv2.BORDER_REFLECT), (0, 0), 1.0
-    )
-    ok, buf = cv2.imencode(
-        ".jpg", (img * 255.0 + 0.5).astype(np.uint8), [cv2.IMWRITE_JPEG_QUALITY, 20]
-    )
-    assert ok
-    return cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+    return through_camera(image, 1.3, 0.8, 0.04, -4.0, 1.0, 20)
 
 
 def held_out_cases(root: Path) -> list[Case]:

@@ -359,15 +359,19 @@ class EdgeNccScorer:
         ]
         out = np.empty((sum(k.size for k in chosen), hc, wc), np.float32)
         pos = 0
+        stats: dict[int, tuple[np.ndarray, ...]] = {}  # per descriptor (one may come twice)
         for (desc, _), shifts in zip(blocks, chosen, strict=True):
-            q = check_query(desc, self.shape_hw)
-            windows = np.lib.stride_tricks.sliding_window_view(q, (hc, wc))
-            mean, norm = _window_stats(q, hc, wc)
+            if id(desc) not in stats:
+                q = check_query(desc, self.shape_hw)
+                windows = np.lib.stride_tricks.sliding_window_view(q, (hc, wc))
+                stats[id(desc)] = (windows, *_window_stats(q, hc, wc))
+            windows, mean, norm = stats[id(desc)]
             iy, ix = np.divmod(shifts, n_x)
             rows = out[pos : pos + shifts.size]
             rows[...] = windows[iy, ix]
             # zero mean, unit norm (flat windows to 0)
-            inv = np.where(norm[iy, ix] < 1e-9, 0.0, 1.0 / np.maximum(norm[iy, ix], 1e-9))
+            n = norm[iy, ix]
+            inv = np.where(n < 1e-9, 0.0, 1.0 / np.maximum(n, 1e-9))
             rows -= mean[iy, ix].astype(np.float32)[:, None, None]
             rows *= inv.astype(np.float32)[:, None, None]
             pos += shifts.size
