@@ -107,10 +107,8 @@ def through_camera(
     """``image`` as another camera takes it: ``exposure · x^gamma``, ``margin`` of each side
     cropped off (and enlarged back), rolled, blurred, JPEG-compressed."""
     img = image.astype(np.float32) / 255.0
-    img = np.clip(exposure * img**gamma, 0.0, 1.0)
+    img = cropped(np.clip(exposure * img**gamma, 0.0, 1.0), margin)
     h, w = img.shape[:2]
-    dy, dx = int(margin * h), int(margin * w)
-    img = cv2.resize(img[dy : h - dy, dx : w - dx], (w, h), interpolation=cv2.INTER_LINEAR)
     rot = cv2.getRotationMatrix2D((w / 2, h / 2), roll_deg, 1.0)
     img = cv2.warpAffine(img, rot, (w, h), borderMode=cv2.BORDER_REFLECT)
     img = cv2.GaussianBlur(img, (0, 0), blur_px)
@@ -118,6 +116,23 @@ def through_camera(
     ok, buf = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
     assert ok
     return cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+
+
+def cropped(image: np.ndarray, margin: float) -> np.ndarray:
+    """``image`` with ``margin`` of each side cut off, enlarged back to its size (a narrower
+    field of view: a zoom of ``1 / (1 - 2 margin)``)."""
+    h, w = image.shape[:2]
+    dy, dx = int(margin * h), int(margin * w)
+    return cv2.resize(image[dy : h - dy, dx : w - dx], (w, h), interpolation=cv2.INTER_LINEAR)
+
+
+def uncropped(image: np.ndarray, margin: float) -> np.ndarray:
+    """:func:`cropped` undone as far as it can be: shrunk about the centre by the crop's
+    scale, the lost border mirrored. The scale is known here (an oracle): what a run whose
+    camera scale was estimated right would see."""
+    h, w = image.shape[:2]
+    m = cv2.getRotationMatrix2D(((w - 1) / 2.0, (h - 1) / 2.0), 0.0, 1.0 - 2.0 * margin)
+    return cv2.warpAffine(image, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
 
 
 def other_camera(image: np.ndarray) -> np.ndarray:
@@ -296,6 +311,22 @@ def held_out_cases(root: Path) -> list[Case]:
                 2,
                 goal,
                 jump_at=jump,
+            )
+        )
+    for label, transform in (
+        ("an 8 % crop", lambda im: cropped(im, 0.04)),
+        ("an 8 % crop, its scale undone (oracle)", lambda im: uncropped(cropped(im, 0.04), 0.04)),
+    ):
+        cases.append(
+            Case(
+                f"day_left through {label} vs day_right",
+                "camera",
+                "gp_day_right",
+                f["day_left"],
+                idx,
+                2,
+                "≤ 5 pts below the original",
+                transform=transform,
             )
         )
     cases.append(
