@@ -36,7 +36,6 @@ import numpy as np
 
 from vizloc.io.sources import open_source
 from vizloc.route.engine import (
-    IndexTruth,
     LocalizeConfig,
     LocalizeContext,
     initial_checkpoint,
@@ -48,6 +47,7 @@ from vizloc.route.evaluate import replace_between_markers
 from vizloc.route.filter import RouteFilterConfig
 from vizloc.route.keyframes import MapBuildConfig, build_map
 from vizloc.route.run import STATE_TYPES, VisualRun, run_meta
+from vizloc.route.truth import IndexTruth
 from vizloc.run.checkpoint import save_checkpoint
 from vizloc.run.resume import open_for_resume
 from vizloc.run.store import RunStore

@@ -19,9 +19,10 @@ from websockets.sync.client import connect
 
 from app.settings import Settings
 from app.testing import LiveServer
-from vizloc.route.engine import LocalizeConfig, localize, make_context, make_truth
+from vizloc.route.engine import LocalizeConfig, localize, make_context
 from vizloc.route.filter import RouteFilterConfig
 from vizloc.route.keyframes import load_map
+from vizloc.route.truth import make_truth
 from vizloc.synth.drive import SynthConfig, generate_drive
 
 PARTICLES = 400

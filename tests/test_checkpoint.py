@@ -18,7 +18,6 @@ import pytest
 from vizloc.errors import InputError
 from vizloc.io.sources import open_source
 from vizloc.route.engine import (
-    IndexTruth,
     LocalizeConfig,
     Step,
     initial_checkpoint,
@@ -29,6 +28,7 @@ from vizloc.route.engine import (
 )
 from vizloc.route.filter import FilterState
 from vizloc.route.run import STATE_TYPES, VisualRun, run_meta
+from vizloc.route.truth import IndexTruth
 from vizloc.run.checkpoint import (
     CHECKPOINT_NAME,
     Checkpoint,
@@ -149,7 +149,8 @@ def test_a_store_killed_mid_run_resumes_from_its_checkpoint_to_identical_steps(
     script = textwrap.dedent(
         f"""
         import os
-        from vizloc.route.engine import IndexTruth, LocalizeConfig, initial_checkpoint, localize_steps
+        from vizloc.route.engine import LocalizeConfig, initial_checkpoint, localize_steps
+        from vizloc.route.truth import IndexTruth
         from vizloc.route.engine import make_context, run_fingerprint
         from vizloc.run.checkpoint import save_checkpoint
         from vizloc.route.keyframes import load_map

@@ -12,10 +12,11 @@ from vizloc.io.sources import open_source
 from vizloc.io.videoio import encode_image_folder
 from vizloc.route import engine
 from vizloc.route.describe import NO_PIXELS, described_frames, scoring_query
-from vizloc.route.engine import IndexTruth, LocalizeConfig, described_query, localize, make_context
+from vizloc.route.engine import LocalizeConfig, described_query, localize, make_context
 from vizloc.route.keyframes import MapBuildConfig, build_map
 from vizloc.route.scorers_robust import PreparedQuery
 from vizloc.route.scoring import make_scorer
+from vizloc.route.truth import IndexTruth
 
 
 @pytest.fixture(scope="module")

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 from vizloc.errors import ConfigError, InputError, VizlocError
-from vizloc.route.engine import IndexTruth, LocalizeConfig, Step, localize, make_context
+from vizloc.route.engine import LocalizeConfig, Step, localize, make_context
 from vizloc.route.keyframes import MapBuildConfig, build_map, load_map
+from vizloc.route.truth import IndexTruth
 
 
 def test_map_has_a_key_frame_every_spacing_with_thumbnails_and_descriptors(route_map):

@@ -15,8 +15,9 @@ import pytest
 from vizloc.io.sources import open_source, probe
 from vizloc.io.videoio import write_video
 from vizloc.route.baselines import single_frame_best
-from vizloc.route.engine import IndexTruth, LocalizeConfig, localize, make_context
+from vizloc.route.engine import LocalizeConfig, localize, make_context
 from vizloc.route.keyframes import MapBuildConfig, build_map
+from vizloc.route.truth import IndexTruth
 from vizloc.run import metrics as mx
 
 # Floors of the older scorers with the current filter, a few points under the values measured

@@ -14,9 +14,10 @@ import numpy as np
 import pytest
 
 from vizloc.errors import InputError, VizlocError
-from vizloc.route.engine import LocalizeConfig, initial_checkpoint, make_context, make_truth
+from vizloc.route.engine import LocalizeConfig, initial_checkpoint, make_context
 from vizloc.route.keyframes import MapBuildConfig, build_map, load_map
 from vizloc.route.run import run_inputs
+from vizloc.route.truth import make_truth
 from vizloc.route.worker import records_here, records_in_child
 from vizloc.run.child_iter import WorkerKilled, iterate_in_child
 

@@ -12,8 +12,9 @@ import pytest
 
 from app.kinds.visual import particle_lists, step_body, step_bytes
 from app.schemas import Match, StepOut
-from vizloc.route.engine import LocalizeConfig, initial_checkpoint, make_context, make_truth
+from vizloc.route.engine import LocalizeConfig, initial_checkpoint, make_context
 from vizloc.route.keyframes import KeyframeMap
+from vizloc.route.truth import make_truth
 from vizloc.route.worker import records_here
 from vizloc.run.store import decode_record, encode_record
 

@@ -135,7 +135,8 @@ def _cmd_localize(args: argparse.Namespace) -> int:
 
     base = load_section(args.config, "localize", LocalizeConfig())
     fcfg = replace(base.filter, **_given(args, ("n_particles",)))
-    cfg = replace(base, filter=fcfg, **_given(args, ("scorer", "fps", "start", "stop", "stride")))
+    given = _given(args, ("scorer", "fps", "start", "stop", "stride", "query_scale"))
+    cfg = replace(base, filter=fcfg, **given)
     cfg.validate()
     progress, show = _step_printer("localize")
     policy = _checkpoint_policy(args)
@@ -284,6 +285,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     loc.add_argument(
         "--n-particles", "--particles", type=int, default=None, help="particles (default 2000)"
+    )
+    loc.add_argument(
+        "--query-scale",
+        type=float,
+        default=None,
+        help="the query camera's scale relative to the map's, if known: 0.92 undoes an 8 %% crop "
+        "(default 1; combined scorer)",
     )
     loc.add_argument("--seed", type=int, default=0)
     frames_args(loc)

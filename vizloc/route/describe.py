@@ -37,6 +37,7 @@ def described_frames(
     stop: int | None = None,
     stride: int = 1,
     prepare: bool = False,
+    scale: float = 1.0,
 ) -> Generator[tuple[Frame, Any], None, None]:
     """``(frame, scorer.describe(frame.image))`` for each frame, computed in a child process.
 
@@ -55,6 +56,7 @@ def described_frames(
         scorer.name,
         scorer.cfg,
         prepare,
+        float(scale),
     )
     try:
         for index, t_s, desc in items:
@@ -72,6 +74,7 @@ def describe_source(
     scorer_name: str,
     scorer_cfg: Any,
     prepare: bool = False,
+    scale: float = 1.0,
 ) -> Iterator[tuple[int, float, Any]]:
     """``(index, t_s, descriptor or scoring query)`` of each frame (what the child computes)."""
     keep_freed_memory()
@@ -81,12 +84,25 @@ def describe_source(
     scorer = make_scorer(scorer_name, scorer_cfg)
     with open_source(path, fps=fps) as src:
         for frame in src.frames(start=start, stop=stop, stride=stride):
-            desc = np.ascontiguousarray(scorer.describe(frame.image), np.float32)
+            desc = np.ascontiguousarray(describe_at(scorer, frame.image, scale), np.float32)
             yield (
                 int(frame.index),
                 float(frame.t_s),
                 scoring_query(scorer, desc) if prepare else desc,
             )
+
+
+def describes_at_scale(scorer: Scorer) -> bool:
+    """Whether ``scorer`` describes a frame at a query scale (``combined``)."""
+    return bool(getattr(scorer, "describes_at_scale", False))
+
+
+def describe_at(scorer: Scorer, image: np.ndarray, scale: float) -> np.ndarray:
+    """``scorer.describe(image)`` at the query ``scale`` (``LocalizeConfig.query_scale``); at
+    1, every scorer's own description."""
+    if scale == 1.0:
+        return scorer.describe(image)
+    return scorer.describe(image, scale=scale)  # type: ignore[call-arg]
 
 
 def scoring_query(scorer: Scorer, descriptor: np.ndarray) -> Any:

@@ -15,23 +15,24 @@ import os
 from collections.abc import Generator, Iterator
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
 from vizloc.allocator import keep_freed_memory
 from vizloc.blas import one_blas_thread
 from vizloc.errors import ConfigError, InputError
-from vizloc.io.geo import Track, track_positions_at
 from vizloc.io.prefetch import prefetch
 from vizloc.io.sources import Frame, FrameSource, open_source
-from vizloc.io.trackio import read_track
 from vizloc.route import filter as rf
-from vizloc.route import truthfiles
-from vizloc.route.describe import described_frames, scoring_query
+from vizloc.route.describe import describe_at, described_frames, describes_at_scale, scoring_query
 from vizloc.route.keyframes import KeyframeMap
 from vizloc.route.scorers import Scorer
 from vizloc.route.scoring import SCORER_NAMES, make_scorer
+from vizloc.route.truth import IndexTruth as IndexTruth  # the engine's entry points, too
+from vizloc.route.truth import TrackTruth as TrackTruth
+from vizloc.route.truth import Truth
+from vizloc.route.truth import make_truth as make_truth
 from vizloc.run.checkpoint import Checkpoint
 
 
@@ -89,93 +90,6 @@ class Step:
         return cls(**{name: rec[name] for name in cls.__dataclass_fields__ if name in rec})
 
 
-class Truth(Protocol):
-    """Ground truth of a query frame: ``(truth_s_m, truth_frame)`` and the error unit."""
-
-    @property
-    def unit(self) -> str: ...
-
-    @property
-    def tolerance(self) -> float: ...
-
-    def at(self, frame_index: int, t_s: float) -> tuple[float, float]: ...
-
-    def error(
-        self,
-        step_est_s_m: float,
-        est_frame: float,
-        truth: tuple[float, float],
-        frame_index: int | None = None,
-    ) -> float: ...
-
-
-@dataclass(frozen=True)
-class IndexTruth:
-    """Query frame i shows the place of reference-drive frame i (Gardens Point, Nordland)."""
-
-    kmap: KeyframeMap
-    tolerance: float = 2.0
-    unit: str = "frames"
-
-    def at(self, frame_index: int, t_s: float) -> tuple[float, float]:
-        return float(self.kmap.s_of_frame(np.array([frame_index]))[0]), float(frame_index)
-
-    def error(
-        self,
-        step_est_s_m: float,
-        est_frame: float,
-        truth: tuple[float, float],
-        frame_index: int | None = None,
-    ) -> float:
-        return abs(est_frame - truth[1])
-
-
-@dataclass(frozen=True)
-class TrackTruth:
-    """The query drive's own track, projected onto the mapped route; error along the route."""
-
-    kmap: KeyframeMap
-    track: Track
-    tolerance: float = 5.0
-    unit: str = "m"
-
-    def at(self, frame_index: int, t_s: float) -> tuple[float, float]:
-        xy = track_positions_at(self.track, np.array([frame_index]), np.array([t_s]), clamp=True)
-        s = float(self.kmap.project(xy)[0])
-        return s, float(self.kmap.frame_at(np.array([s]))[0])
-
-    def error(
-        self,
-        step_est_s_m: float,
-        est_frame: float,
-        truth: tuple[float, float],
-        frame_index: int | None = None,
-    ) -> float:
-        return abs(step_est_s_m - truth[0])
-
-
-def make_truth(
-    kmap: KeyframeMap,
-    spec: str | Path | None,
-    tolerance: float | None,
-    query_frames: int | None = None,
-) -> Truth | None:
-    """The truth ``spec`` names, or None.
-
-    ``"index"`` (query frame i ↔ map-source frame i); a correspondence table (a CSV with a
-    ``frame,ref_frame`` header, or VPR-Bench's ``.npy``: :mod:`vizloc.route.truthfiles`, checked
-    against ``query_frames`` when given); or a track file (CSV or GPX) of the query drive.
-    """
-    if spec is None:
-        return None
-    if str(spec) == "index":
-        return IndexTruth(kmap, tolerance=2.0 if tolerance is None else tolerance)
-    if str(spec).lower().endswith(".npy") or truthfiles.is_correspondence_csv(spec):
-        return truthfiles.load_correspondence(kmap, spec, tolerance, query_frames)
-    track = read_track(spec)
-    return TrackTruth(kmap, track, tolerance=5.0 if tolerance is None else tolerance)
-
-
 @dataclass(frozen=True)
 class OdometrySpeed:
     """Speed measurements of the query drive, ``t_s (K,)`` and ``speed_mps (K,)``."""
@@ -202,6 +116,10 @@ class LocalizeConfig:
     # for queries of at least PROCESS_MIN_PIXELS (frames × pixels per frame) on a machine
     # with two or more cores.
     frame_worker: str = "auto"
+    # The query camera's scale relative to the map's camera, when it is known: each query
+    # frame is scaled about its centre by it before it is described (0.92 undoes a crop of
+    # 8 % of each dimension; 1: the frames as they are). Only the combined scorer takes it.
+    query_scale: float = 1.0
 
     def validate(self) -> None:
         if self.scorer not in SCORER_NAMES:
@@ -215,6 +133,8 @@ class LocalizeConfig:
                 "frame_worker",
                 f"must be one of {', '.join(FRAME_WORKERS)}, got {self.frame_worker!r}",
             )
+        if not 0.5 <= self.query_scale <= 2.0:
+            raise ConfigError("query_scale", f"must be in [0.5, 2], got {self.query_scale}")
         self.filter.validate()
 
 
@@ -262,6 +182,10 @@ def make_context(
     )
     descriptors = np.ascontiguousarray(kmap.descriptors(cfg.scorer))
     scorer = make_scorer(cfg.scorer)
+    if cfg.query_scale != 1.0 and not describes_at_scale(scorer):
+        raise ConfigError(
+            "query_scale", f"the {cfg.scorer} scorer describes frames at scale 1 only"
+        )
     want = scorer.describe(np.zeros((64, 64, 3), dtype=np.uint8)).shape
     if descriptors.shape[1:] != want:
         raise InputError(
@@ -288,7 +212,7 @@ def score_frame(
     :func:`~vizloc.route.describe.scoring_query`).
     """
     if query is None:
-        query = ctx.scorer.describe(image)
+        query = describe_at(ctx.scorer, image, ctx.cfg.query_scale)
     m = ctx.descriptors.shape[0]
     subset, random_part = rf.keyframes_to_score(state, ctx.model, ctx.cfg.filter, rng)
     if subset is None:
@@ -445,7 +369,8 @@ def described_query(
     ctx: LocalizeContext, src: FrameSource, first: int
 ) -> Generator[tuple[Frame, Any], None, None]:
     """``(frame, query)`` of the query frames from ``first`` on, decoded ahead of the filter;
-    ``query`` is the frame's :func:`~vizloc.route.describe.scoring_query`.
+    ``query`` is the frame's :func:`~vizloc.route.describe.scoring_query`, described at the
+    configuration's ``query_scale``.
 
     On a thread (:func:`vizloc.io.prefetch.prefetch`), or in a child process
     (:func:`vizloc.route.describe.described_frames`, frames without pixels) as the
@@ -467,9 +392,13 @@ def described_query(
             stop=c.stop,
             stride=c.stride,
             prepare=True,
+            scale=c.query_scale,
         )
     frames = src.frames(start=first, stop=c.stop, stride=c.stride)
-    return prefetch((f, scoring_query(ctx.scorer, ctx.scorer.describe(f.image))) for f in frames)
+    return prefetch(
+        (f, scoring_query(ctx.scorer, describe_at(ctx.scorer, f.image, c.query_scale)))
+        for f in frames
+    )
 
 
 def localize(

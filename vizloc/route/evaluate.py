@@ -29,9 +29,10 @@ from vizloc.errors import VizlocError
 from vizloc.io.datasets import datasets_root
 from vizloc.io.sources import open_source
 from vizloc.route.baselines import seqslam, single_frame_best
-from vizloc.route.engine import IndexTruth, LocalizeConfig, localize, make_context
+from vizloc.route.engine import LocalizeConfig, localize, make_context
 from vizloc.route.keyframes import KeyframeMap, MapBuildConfig, build_map
 from vizloc.route.scoring import SCORER_NAMES, make_scorer
+from vizloc.route.truth import IndexTruth
 from vizloc.run import metrics as mx
 
 README_START = "<!-- eval:start -->"

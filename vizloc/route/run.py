@@ -38,7 +38,6 @@ from vizloc.route.engine import (
     Step,
     initial_checkpoint,
     make_context,
-    make_truth,
     run_fingerprint,
 )
 from vizloc.route.events import visual_signals
@@ -46,6 +45,7 @@ from vizloc.route.filter import FilterState, RouteFilterConfig
 from vizloc.route.keyframes import load_map
 from vizloc.route.report import write_report
 from vizloc.route.speed import load_speed_csv
+from vizloc.route.truth import make_truth
 from vizloc.route.truthfiles import query_frame_count
 from vizloc.route.worker import Records, records_here, records_in_child
 from vizloc.run import metrics as mx

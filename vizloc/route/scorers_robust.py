@@ -287,6 +287,7 @@ class CombinedScorer:
     """``combined``: the weighted sum of HOG's and LCN's K (the module docstring)."""
 
     name = "combined"
+    describes_at_scale = True  # describe() takes a query scale
 
     def __init__(self, cfg: CombinedConfig | None = None) -> None:
         self.cfg = cfg if cfg is not None else CombinedConfig()
@@ -306,13 +307,22 @@ class CombinedScorer:
         """``(1, D)``: the two descriptors flattened end to end."""
         return 1, int(self._offsets[-1])
 
-    def describe(self, image: np.ndarray) -> np.ndarray:
+    def describe(self, image: np.ndarray, scale: float = 1.0) -> np.ndarray:
         """Frame → ``(1, D)`` float32: HOG, LCN and (with the scale search) LCN of the
-        :func:`zoomed` HOG-sized grey image."""
+        :func:`zoomed` HOG-sized grey image.
+
+        ``scale``: the frame is first scaled about its centre by this factor (HOG-sized, the
+        lost border mirrored, and LCN taken from that image): a query camera's scale relative
+        to the map's (``LocalizeConfig.query_scale``; 0.92 undoes an 8 % crop).
+        """
         gray = to_gray(image)
         hog, lcn = self._hog_lcn
         small = resize(gray, hog.cfg.size_wh_px)  # what HOG describes
-        parts = [hog.describe(small), lcn.describe(gray)]
+        if scale == 1.0:
+            parts = [hog.describe(small), lcn.describe(gray)]
+        else:
+            small = zoomed(small, scale)
+            parts = [hog.describe(small), lcn.describe(small)]
         if self.cfg.zoom is not None:
             parts.append(lcn.describe(zoomed(small, self.cfg.zoom)))
         return np.concatenate([p.ravel() for p in parts])[None, :]

@@ -15,15 +15,10 @@ from pathlib import Path
 from typing import Any
 
 from vizloc.io.sources import open_source
-from vizloc.route.engine import (
-    LocalizeConfig,
-    LocalizeContext,
-    localize_steps,
-    make_context,
-    make_truth,
-)
+from vizloc.route.engine import LocalizeConfig, LocalizeContext, localize_steps, make_context
 from vizloc.route.keyframes import load_map
 from vizloc.route.speed import load_speed_csv
+from vizloc.route.truth import make_truth
 from vizloc.route.truthfiles import query_frame_count
 from vizloc.run.checkpoint import Checkpoint
 from vizloc.run.child_iter import iterate_in_child
