@@ -106,6 +106,8 @@ def test_the_config_object_sets_the_filter_as_a_config_file_does(
         ({"scorer": "sift"}, "scorer: unknown scorer 'sift'"),
         ({"start": 5, "stop": 3}, "config.stop: 3 must be greater than start (5)"),
         ({"start": 10_000}, "config.start: 10000 is beyond the query's"),
+        ({"query_scale": 3}, "query_scale: must be in [0.5, 2]"),
+        ({"scorer": "patch-sad", "query_scale": 0.9}, "query_scale: the patch-sad scorer"),
     ],
 )
 def test_a_wrong_parameter_is_422_naming_it_and_starts_nothing(

@@ -97,6 +97,6 @@ def test_a_query_scale_out_of_range_is_an_error_naming_it(value):
         LocalizeConfig(query_scale=value).validate()
 
 
-def test_a_scale_with_a_scorer_that_cannot_scale_is_an_error(route_map):
-    with pytest.raises(ConfigError, match="query_scale"):
-        make_context(route_map, LocalizeConfig(scorer="patch-sad", query_scale=0.9))
+def test_a_scale_with_a_scorer_that_cannot_scale_is_an_error():
+    with pytest.raises(ConfigError, match="query_scale: the patch-sad scorer"):
+        LocalizeConfig(scorer="patch-sad", query_scale=0.9).validate()

@@ -135,6 +135,10 @@ class LocalizeConfig:
             )
         if not 0.5 <= self.query_scale <= 2.0:
             raise ConfigError("query_scale", f"must be in [0.5, 2], got {self.query_scale}")
+        if self.query_scale != 1.0 and not describes_at_scale(make_scorer(self.scorer)):
+            raise ConfigError(
+                "query_scale", f"the {self.scorer} scorer describes frames at scale 1 only"
+            )
         self.filter.validate()
 
 
@@ -182,10 +186,6 @@ def make_context(
     )
     descriptors = np.ascontiguousarray(kmap.descriptors(cfg.scorer))
     scorer = make_scorer(cfg.scorer)
-    if cfg.query_scale != 1.0 and not describes_at_scale(scorer):
-        raise ConfigError(
-            "query_scale", f"the {cfg.scorer} scorer describes frames at scale 1 only"
-        )
     want = scorer.describe(np.zeros((64, 64, 3), dtype=np.uint8)).shape
     if descriptors.shape[1:] != want:
         raise InputError(
