@@ -216,6 +216,7 @@ def test_the_run_form_sends_the_parameters_and_the_truth_table(
         page.set_input_files("#truth-file", str(table))
         page.select_option("#run-form [name=truth]", "table")
         page.fill("#run-form [name=particles]", "80")
+        page.fill("#run-form [name=query_scale]", "0.95")
         page.fill("#run-config", '{"filter": {"likelihood_lambda": 0.35}, "stride": 2}')
         shot(page, "run-form-config.png")
         page.click("#run-form button[type=submit]")
@@ -225,6 +226,7 @@ def test_the_run_form_sends_the_parameters_and_the_truth_table(
         assert run["truth"] == "table" and run["total"] == len(range(0, ids["frames"], 2))
         got = _config(api, f"/api/runs/{run_id}")
         assert got["filter.likelihood_lambda"] == 0.35 and got["filter.n_particles"] == 80
+        assert got["query_scale"] == 0.95  # the camera scale field goes with the parameters
         assert api.get(f"/api/sources/{ids['query']}").json()["truth_table"] == "truth.csv"
         assert run["metrics"]["error_unit"] == "frames"
     finally:

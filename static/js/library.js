@@ -169,6 +169,10 @@ async function runBody(form) {
   if (text) {
     try { body.config = JSON.parse(text); } catch (err) { throw new Error(`parameters: not JSON (${err.message})`); }
   }
+  if (body.query_scale !== undefined) { // a LocalizeConfig key: it goes with the parameters
+    body.config = { ...(body.config || {}), query_scale: body.query_scale };
+  }
+  delete body.query_scale;
   const table = $("#truth-file").files[0];
   if (table) {
     const res = await fetch(`/api/sources/${encodeURIComponent(body.query_id)}/truth?filename=${encodeURIComponent(table.name)}`, { method: "PUT", body: table });
