@@ -3,7 +3,7 @@
     python bench/generalize.py [--quick] [--seeds 0,1,2] [--scorers combined,patch-sad,edge-ncc]
                                [--readme README.md] [--data-dir DIR] [--only TEXT]
                                [--window-seed 2026] [--windows 3]
-                               [--held-out --docs docs/localization.md]
+                               [--held-out --docs docs/localization.md] [--set KEY=VALUE ...]
 
 Cases (maps of one key frame per reference frame, frames 1 m / 1 s apart; truth is a
 ``frame,ref_frame`` correspondence, so reversed, subsampled and cut queries are scored right):
@@ -34,7 +34,9 @@ scorers × seeds as Ray tasks on this machine, ``--parallel`` at a time, each an
 folder with a ``frame,ref_frame`` truth table), read back from their ``trajectory.csv``.
 
 Query folders are symbolic links (or, for the other camera, images written) in a temporary
-folder; nothing is copied into the repository. ``--readme README.md`` writes the summary (one
+folder; nothing is copied into the repository. ``--set KEY=VALUE`` (repeatable, as ``vizloc fork`` takes it: ``query_scale=0.92``) runs the
+filter with other parameters (the baselines stay at the defaults); its tables go to
+``--markdown`` only. ``--readme README.md`` writes the summary (one
 row per goal, :mod:`generalize_tables`) between the README's ``<!-- generalize-summary:start -->``
 / ``end`` markers and the full table between ``<!-- generalize:start -->`` / ``end`` of
 ``docs/localization.md`` beside it (``--docs`` names another file).
@@ -58,6 +60,9 @@ import cv2
 import numpy as np
 from generalize_tables import DOCS_MARKER, HELD_OUT_MARKER, README_MARKER, full_table, summary_table
 
+from vizloc.cli.fork import read_params
+from vizloc.configs import apply_mapping
+from vizloc.errors import ConfigError
 from vizloc.io.datasets import datasets_root
 from vizloc.io.sources import IMAGE_EXTS, natural_key
 from vizloc.route.baselines import seqslam, single_frame_best
@@ -414,8 +419,10 @@ def filter_runs(
     scorers: list[str],
     seeds: list[int],
     parallel: int,
+    base: dict[str, Any] | None = None,
 ) -> None:
-    """Every case × scorer × seed as the trials of one sweep; each case's ``results``."""
+    """Every case × scorer × seed as the trials of one sweep; each case's ``results``;
+    ``base``: parameters over the defaults of every run (nested like ``LocalizeConfig``)."""
     trial_cases = []
     for i, (case, query) in enumerate(zip(cases, queries, strict=True)):
         truth = None
@@ -437,7 +444,7 @@ def filter_runs(
         path=work / "generalize.toml",
         seeds=seeds,
         cases=trial_cases,
-        base={},
+        base=dict(base or {}),
         param_sets=[{"scorer": s} for s in scorers],
         keys=["scorer"],
         goal=None,
@@ -488,7 +495,22 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="other pairs, speeds and a second camera instead (with --markdown; no README summary)",
     )
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a parameter of every filter run, as vizloc fork takes it (query_scale=0.92, "
+        "filter.n_particles=500; with --markdown only: the tables are the defaults')",
+    )
     args = ap.parse_args(argv)
+    if args.set and (args.readme or args.docs):
+        ap.error("--set writes no README or docs table (they are the defaults'): use --markdown")
+    try:
+        base = read_params(None, args.set)
+        apply_mapping(LocalizeConfig(), base)  # a wrong key or value stops here, before any work
+    except ConfigError as exc:
+        ap.error(str(exc))
     if args.windows < 1:
         ap.error("--windows must be >= 1")
     if args.held_out and args.readme:
@@ -517,7 +539,7 @@ def main(argv: list[str] | None = None) -> int:
             case.results["baselines"] = baseline_runs(
                 case, maps[case.map_key], query, DEFAULT_SCORER
             )
-        filter_runs(cases, queries, work, scorers, seeds, args.parallel)
+        filter_runs(cases, queries, work, scorers, seeds, args.parallel, base)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     cmd = " ".join(["python bench/generalize.py", *(sys.argv[1:] if argv is None else argv)])
