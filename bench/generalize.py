@@ -34,10 +34,11 @@ scorers × seeds as Ray tasks on this machine, ``--parallel`` at a time, each an
 folder with a ``frame,ref_frame`` truth table), read back from their ``trajectory.csv``.
 
 Query folders are symbolic links (or, for the other camera, images written) in a temporary
-folder; nothing is copied into the repository. ``--set KEY=VALUE`` (repeatable, as ``vizloc fork`` takes it: ``query_scale=0.92``) runs the
-filter with other parameters (the baselines stay at the defaults); its tables go to
-``--markdown`` only. ``--readme README.md`` writes the summary (one
-row per goal, :mod:`generalize_tables`) between the README's ``<!-- generalize-summary:start -->``
+folder; nothing is copied into the repository. ``--set KEY=VALUE`` (repeatable, as ``vizloc
+fork`` takes it: ``query_scale=0.92``) runs the filter with other parameters (the baselines
+stay at the defaults); its tables go to ``--markdown`` only. ``--readme README.md`` writes the
+summary (one row per goal, :mod:`generalize_tables`) between the README's
+``<!-- generalize-summary:start -->``
 / ``end`` markers and the full table between ``<!-- generalize:start -->`` / ``end`` of
 ``docs/localization.md`` beside it (``--docs`` names another file).
 """
@@ -69,6 +70,7 @@ from vizloc.route.baselines import seqslam, single_frame_best
 from vizloc.route.engine import LocalizeConfig
 from vizloc.route.evaluate import replace_between_markers, score_matrix
 from vizloc.route.keyframes import KeyframeMap, MapBuildConfig, build_map
+from vizloc.route.scorers_robust import zoomed
 from vizloc.sweep.engine import run_sweep
 from vizloc.sweep.spec import Case as SweepCase
 from vizloc.sweep.spec import SweepSpec
@@ -133,11 +135,8 @@ def cropped(image: np.ndarray, margin: float) -> np.ndarray:
 
 def uncropped(image: np.ndarray, margin: float) -> np.ndarray:
     """:func:`cropped` undone as far as it can be: shrunk about the centre by the crop's
-    scale, the lost border mirrored. The scale is known here (an oracle): what a run whose
-    camera scale was estimated right would see."""
-    h, w = image.shape[:2]
-    m = cv2.getRotationMatrix2D(((w - 1) / 2.0, (h - 1) / 2.0), 0.0, 1.0 - 2.0 * margin)
-    return cv2.warpAffine(image, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    scale, the lost border mirrored (an oracle: the scale is known here)."""
+    return zoomed(image, 1.0 - 2.0 * margin)
 
 
 def other_camera(image: np.ndarray) -> np.ndarray:

@@ -254,7 +254,7 @@ class LcnScorer(EdgeNccScorer):
 def zoomed(gray: np.ndarray, zoom: float) -> np.ndarray:
     """The central ``1 / zoom`` of ``gray`` enlarged to its size (bilinear): the view of a
     camera with a narrower field of view (by ``zoom``) from the same place."""
-    height, width = gray.shape
+    height, width = gray.shape[:2]  # a grey or a colour image
     m = cv2.getRotationMatrix2D(((width - 1) / 2.0, (height - 1) / 2.0), 0.0, zoom)
     return cv2.warpAffine(
         gray, m, (width, height), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT
