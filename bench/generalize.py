@@ -15,7 +15,8 @@ Cases (maps of one key frame per reference frame, frames 1 m / 1 s apart; truth 
   come from the default seed only).
 * Gardens Point: all 6 ordered pairs of day_left / day_right / night_right (±2 frames).
 * day_right against day_left: played backwards (199 → 0), every 2nd and every 3rd frame,
-  every frame twice, starting at frame 100, and a kidnap (0–99 then 150–199).
+  every frame twice, stopping for 30 frames at frame 100, starting at frame 100, and a kidnap
+  (0–99 then 150–199).
 * Off the map: 150 Nordland winter frames (every 20th) against the Gardens Point day_left map,
   and Gardens Point night_right against the Nordland summer map: the share of steps
   ``localized`` (goal ≤ 1 %).
@@ -213,6 +214,7 @@ def make_cases(
         variants[1:1] = [
             ("every 2nd frame", idx[::2], "≥ 90 %"),
             ("every frame twice", np.repeat(idx, 2), "≥ 90 %"),
+            ("stopping for 30 frames at frame 100", np.r_[0:101, [100] * 30, 101:200], "≥ 90 %"),
             ("from frame 100", idx[100:], "≥ 95 %, localized ≤ 15"),
         ]
     for label, order, goal in variants:
@@ -293,6 +295,14 @@ def held_out_cases(root: Path) -> list[Case]:
         ("day_left", "day_right", "every 4th frame", idx[::4], "≥ 90 %", None),
         ("day_left", "day_right", "each frame three times", np.repeat(idx, 3), "≥ 90 %", None),
         ("day_left", "day_right", "backwards, every 2nd frame", idx[::-2], "≥ 90 %", None),
+        (
+            "day_right",
+            "night_right",
+            "stopping for 60 frames at frame 50",
+            np.r_[0:51, [50] * 60, 51:200],
+            "≥ 90 %",
+            None,
+        ),
         ("day_right", "night_right", "backwards (199 → 0)", idx[::-1], "≥ 90 %", None),
         ("day_right", "day_left", "from frame 60", idx[60:], "≥ 95 %, localized ≤ 15", None),
         (

@@ -144,7 +144,7 @@ def summary_table(cases: list[Any], s: str, cmd: str) -> str:
     variants = by_kind.get("variant", [])
     for label, goal, keys in (
         ("played backwards", "≥ 90 %", ("backwards",)),
-        ("every 2nd / 3rd frame, every frame twice", "≥ 90 %", ("every",)),
+        ("every 2nd / 3rd frame, every frame twice, a stop", "≥ 90 %", ("every", "stopping")),
     ):
         mine = [c for c in variants if any(k in c.name for k in keys)]
         if mine:

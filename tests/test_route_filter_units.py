@@ -16,6 +16,7 @@ import pytest
 
 from vizloc import pf
 from vizloc.route import filter as rf
+from vizloc.route.estimate import estimate_mode, margin_m, top_matches
 
 KF = 100.0 + 2.0 * np.arange(51)  # 100 … 200 m, 2 m apart
 MODEL = rf.RouteModel(keyframe_s_m=KF, nominal_speed_mps=1.5, keyframe_spacing_m=2.0)
@@ -66,7 +67,7 @@ def test_the_initial_state_holds_no_history_and_uniform_weights() -> None:
 
 
 def test_the_margin_is_in_key_frame_spacings() -> None:
-    assert rf._margin_m(MODEL, CFG) == MARGIN
+    assert margin_m(MODEL, CFG) == MARGIN
 
 
 # --- the motion model ------------------------------------------------------------------
@@ -202,7 +203,7 @@ def test_the_top_matches_are_the_highest_z_best_first() -> None:
             z = g.normal(0.0, 1.0, size)
             for n in sorted({1, 2, 3, 10, size - 1, size, size + 1} - {0}):
                 want = np.argsort(-z)[: min(n, size)]
-                np.testing.assert_array_equal(rf._top_matches(z, n), want)
+                np.testing.assert_array_equal(top_matches(z, n), want)
 
 
 def test_tied_top_matches_keep_one_order_whatever_sort_the_cpu_has() -> None:
@@ -214,7 +215,7 @@ def test_tied_top_matches_keep_one_order_whatever_sort_the_cpu_has() -> None:
         size = int(g.integers(20, 300))
         n = int(g.integers(17, size))
         z = g.integers(0, 3, size).astype(float)
-        got = rf._top_matches(z, n).tolist()
+        got = top_matches(z, n).tolist()
         assert np.all(np.diff(z[got]) <= 0)
         parted = np.argpartition(-z, n - 1)[:n].tolist()
         for value in (2.0, 1.0, 0.0):
@@ -278,7 +279,7 @@ def test_injection_starts_half_at_the_confirmed_speeds() -> None:
     cfg = replace(CFG, resample_speed_jitter_log=0.05)
     z = np.zeros(51)
     z[15], z[35] = 4.0, 3.0  # the best matches: 130 m and 170 m
-    top = rf._top_matches(z, 2)
+    top = top_matches(z, 2)
     n = 41  # n // 2 = 20 data-driven
     out = rf._injected(n, z, top, 4.0, _recent_top_two_vehicles(), MODEL, cfg, _rng(9))
     g = _rng(9)
@@ -298,7 +299,7 @@ def test_injection_starts_half_at_the_confirmed_speeds() -> None:
 def test_injection_without_a_sequence_starts_at_the_best_matches_with_a_prior_speed() -> None:
     z = np.zeros(51)
     z[[5, 20, 40]] = [6.0, 3.0, 5.0]
-    top = rf._top_matches(z, 3)
+    top = top_matches(z, 3)
     n = 31
     out = rf._injected(n, z, top, 4.0, None, MODEL, CFG, _rng(4))
     g = _rng(4)
@@ -312,7 +313,7 @@ def test_injection_without_a_sequence_starts_at_the_best_matches_with_a_prior_sp
 def test_injection_at_very_high_z_does_not_overflow() -> None:
     z = np.zeros(51)
     z[[5, 6]] = [3000.0, 2999.0]
-    out = rf._injected(20, z, rf._top_matches(z, 2), 4.0, None, MODEL, CFG, _rng(4))
+    out = rf._injected(20, z, top_matches(z, 2), 4.0, None, MODEL, CFG, _rng(4))
     assert np.all(np.abs(out[:10, 0] - 111.0) <= 2.0) and np.isfinite(out).all()
 
 
@@ -421,7 +422,9 @@ def test_before_the_first_fix_the_best_match_is_reported() -> None:
     lost = replace(st, localization="lost")  # after a fix: the particles' estimate
     _, upd = rf.update(lost, p, z, 1.0, MODEL, NO_INJECT, _rng(0))
     assert upd.estimate_s_m != 160.0 and upd.localization == "lost"
-    np.testing.assert_array_equal(rf._estimate(p, upd.log_w, MODEL, NO_INJECT)[0], upd.estimate_s_m)
+    np.testing.assert_array_equal(
+        estimate_mode(p, upd.log_w, MODEL, NO_INJECT)[0], upd.estimate_s_m
+    )
 
 
 def test_a_mass_of_exactly_converged_mass_reports_the_particles_estimate() -> None:
@@ -482,7 +485,7 @@ def test_a_frame_without_a_finite_score_moves_nothing_and_draws_nothing() -> Non
     np.testing.assert_array_equal(new.particles, p)
     np.testing.assert_array_equal(new.log_w, st.log_w)
     assert np.isnan(upd.fit_z) and upd.localization == "searching"
-    assert upd.estimate_s_m == rf._estimate(p, st.log_w, MODEL, cfg)[0]
+    assert upd.estimate_s_m == estimate_mode(p, st.log_w, MODEL, cfg)[0]
     assert new.recent_top is not None
     np.testing.assert_array_equal(new.recent_top[-1], [1.0] + [np.nan] * 4)
 
@@ -560,7 +563,7 @@ def _est(
     pos = np.asarray(s, dtype=np.float64)
     speeds = np.ones(pos.size) if v is None else np.asarray(v, dtype=np.float64)
     log_w = np.zeros(pos.size) if w is None else np.log(np.asarray(w, dtype=np.float64))
-    return rf._estimate(np.stack([pos, speeds], axis=1), log_w, MODEL, CFG)
+    return estimate_mode(np.stack([pos, speeds], axis=1), log_w, MODEL, CFG)
 
 
 # The map and its margins span 90 … 210 m: 20 bins of 6 m (the radius). The estimate is the
@@ -634,7 +637,7 @@ def test_a_short_map_still_has_eight_bins() -> None:
     # a radius of 20 m: the 120 m of map and margins are 6 radii, but at least 8 bins (of 15 m)
     # are made, so 90 and 120 m share the first pair of bins (90 … 120 m)
     cfg = replace(CFG, converged_radius_kf=10.0)
-    est = rf._estimate(np.array([[90.0, 1.0], [120.0, 1.0]]), np.zeros(2), MODEL, cfg)
+    est = estimate_mode(np.array([[90.0, 1.0], [120.0, 1.0]]), np.zeros(2), MODEL, cfg)
     assert est == pytest.approx((105.0, 15.0, 1.0, 1.0), rel=1e-12)
 
 

@@ -25,6 +25,7 @@ from vizloc.errors import ConfigError, InputError
 from vizloc.io.prefetch import prefetch
 from vizloc.io.sources import Frame, FrameSource, open_source
 from vizloc.route import filter as rf
+from vizloc.route import stops
 from vizloc.route.describe import describe_at, described_frames, describes_at_scale, scoring_query
 from vizloc.route.keyframes import KeyframeMap
 from vizloc.route.scorers import Scorer
@@ -178,12 +179,6 @@ def make_context(
         median = float(np.median(kmap.texture))
         if median > 0:
             texture_rel = np.asarray(kmap.texture, dtype=np.float64) / median
-    model = rf.RouteModel(
-        keyframe_s_m=np.asarray(kmap.s_m, dtype=np.float64),
-        nominal_speed_mps=kmap.nominal_speed_mps,
-        keyframe_spacing_m=kmap.keyframe_spacing_m,
-        keyframe_texture_rel=texture_rel,
-    )
     descriptors = np.ascontiguousarray(kmap.descriptors(cfg.scorer))
     scorer = make_scorer(cfg.scorer)
     want = scorer.describe(np.zeros((64, 64, 3), dtype=np.uint8)).shape
@@ -193,6 +188,13 @@ def make_context(
             f"the map's {cfg.scorer} descriptors are {descriptors.shape[1:]}, this vizloc makes {want}: "
             "rebuild the map with this version",
         )
+    model = rf.RouteModel(
+        keyframe_s_m=np.asarray(kmap.s_m, dtype=np.float64),
+        nominal_speed_mps=kmap.nominal_speed_mps,
+        keyframe_spacing_m=kmap.keyframe_spacing_m,
+        keyframe_texture_rel=texture_rel,
+        keyframe_change=stops.keyframe_changes(descriptors),
+    )
     return LocalizeContext(kmap, model, scorer, descriptors, cfg, truth, odometry)
 
 
@@ -250,26 +252,35 @@ def localize_step(
     """
     fcfg = ctx.cfg.filter
     dt = 0.0 if state.t_s is None else frame.t_s - state.t_s
-    odo = None if ctx.odometry is None else ctx.odometry.at(frame.t_s)
-    particles = (
-        rf.predict(state, dt, ctx.model, fcfg, rng, odo)
-        if state.t_s is not None
-        else state.particles
-    )
-    idx, scores, z_full, scored, sampled = score_frame(
-        ctx, frame.image, replace(state, particles=particles), rng, query
-    )
-    # `scored` carries the updated key-frame means; the update starts from the old particles.
-    new_state, upd = rf.update(
-        replace(scored, particles=state.particles),
-        particles,
-        z_full,
-        frame.t_s,
-        ctx.model,
-        fcfg,
-        rng,
-        sampled=sampled,
-    )
+    if query is None:
+        query = describe_at(ctx.scorer, frame.image, ctx.cfg.query_scale)
+    now = stops.unit(stops.descriptor_of(query))
+    if stops.standing(state, now, ctx.model, fcfg):
+        idx, scores, z_full, _, _ = score_frame(ctx, frame.image, state, rng, query)
+        particles = state.particles
+        new_state, upd = stops.hold(state, dt, z_full, ctx.model, fcfg)
+    else:
+        odo = None if ctx.odometry is None else ctx.odometry.at(frame.t_s)
+        particles = (
+            rf.predict(state, dt, ctx.model, fcfg, rng, odo)
+            if state.t_s is not None
+            else state.particles
+        )
+        idx, scores, z_full, scored, sampled = score_frame(
+            ctx, frame.image, replace(state, particles=particles), rng, query
+        )
+        # `scored` carries the updated key-frame means; the update starts from the old particles.
+        new_state, upd = rf.update(
+            replace(scored, particles=state.particles),
+            particles,
+            z_full,
+            frame.t_s,
+            ctx.model,
+            fcfg,
+            rng,
+            sampled=sampled,
+        )
+        new_state = replace(new_state, last_query=now)  # a stop is measured from its start
     k = min(fcfg.top_k, idx.size)
     top = np.argpartition(-scores, k - 1)[:k] if k < scores.size else np.arange(scores.size)
     order = top[np.argsort(-scores[top], kind="stable")]

@@ -77,6 +77,7 @@ from dataclasses import replace
 import numpy as np
 
 from vizloc import pf
+from vizloc.route.estimate import estimate_mode, margin_m, reported_estimate, top_matches
 from vizloc.route.filter_types import STATES, FilterState, RouteFilterConfig, RouteModel, Update
 from vizloc.route.observation import (
     clean_z,
@@ -147,10 +148,6 @@ def init_state(model: RouteModel, cfg: RouteFilterConfig, rng: np.random.Generat
     )
 
 
-def _margin_m(model: RouteModel, cfg: RouteFilterConfig) -> float:
-    return cfg.outside_margin_kf * model.keyframe_spacing_m
-
-
 def predict(
     state: FilterState,
     dt_s: float,
@@ -183,7 +180,7 @@ def predict(
     v_new = np.clip(v_new, -v_max, v_max)
     sigma_s = cfg.position_noise_kf * model.keyframe_spacing_m * np.sqrt(dt)
     s_new = s + v_new * dt + rng.normal(0.0, 1.0, n) * sigma_s
-    margin = _margin_m(model, cfg)
+    margin = margin_m(model, cfg)
     gone = (s_new < model.start_m - margin) | (s_new > model.end_m + margin)
     out = np.stack([s_new, v_new], axis=1)
     n_gone = int(np.count_nonzero(gone))
@@ -210,13 +207,6 @@ def _odometry_speeds(
     return direction * abs(odometry_speed_mps) + rng.normal(
         0.0, cfg.odometry_noise_rel * v_map, v.size
     )
-
-
-def _top_matches(z_clean: np.ndarray, n: int) -> np.ndarray:
-    """Indices of the ``n`` highest z, best first."""
-    n = min(n, z_clean.size)
-    top = np.argpartition(-z_clean, n - 1)[:n]
-    return top[np.argsort(-z_clean[top], kind="stable")]
 
 
 def _speed_candidates(
@@ -364,7 +354,7 @@ def update(
     )
 
     log_w_updated = log_w
-    estimate, spread, mass, speed = _estimate(particles, log_w, model, cfg)
+    estimate, spread, mass, speed = estimate_mode(particles, log_w, model, cfg)
     outside = estimate < model.start_m or estimate > model.end_m
     fit_now = (
         float("nan") if z_clean is None else float(z_at(np.array([estimate]), z_clean, model)[0])
@@ -375,13 +365,8 @@ def update(
     )
     converged = localization == "localized"
     ess = pf.effective_sample_size(log_w)
-    top = np.zeros(0, dtype=np.int64) if z_clean is None else _top_matches(z_clean, cfg.top_inject)
-    reported = estimate
-    if localization == "searching" and mass < cfg.converged_mass and top.size:
-        # Before the first fix the particles are spread thin over the route and both
-        # directions, and their heaviest window is mostly the prior: the posterior is then
-        # about the likelihood, whose maximum is this frame's best match.
-        reported = float(model.keyframe_s_m[top[0]])
+    top = np.zeros(0, dtype=np.int64) if z_clean is None else top_matches(z_clean, cfg.top_inject)
+    reported = reported_estimate(localization, estimate, mass, top, model, cfg)
 
     resampled = ess < cfg.resample_ess_fraction * n
     new_particles = particles
@@ -452,49 +437,3 @@ def update(
         speed_mps=speed,
         weight=weight,
     )
-
-
-def _estimate(
-    particles: np.ndarray, log_w: np.ndarray, model: RouteModel, cfg: RouteFilterConfig
-) -> tuple[float, float, float, float]:
-    """Mode-seeking estimate: the weighted mean inside the heaviest window.
-
-    Returns ``(estimate_s_m, spread_m, mass, speed_mps)``: spread is the weighted standard
-    deviation of the particles around the estimate within the window's neighbourhood (±5
-    radii), mass the weight within ``converged_radius_kf`` spacings of the estimate, speed the
-    weighted mean signed speed of those particles. The window ranges over the map and its
-    margins, so the estimate may lie outside the map; particles beyond the margins (which
-    :func:`predict` never returns) count in the end bins.
-    """
-    s = particles[:, 0]
-    w = pf.normalized_weights(log_w)
-    radius = cfg.converged_radius_kf * model.keyframe_spacing_m
-    margin = _margin_m(model, cfg)
-    lo_m, hi_m = model.start_m - margin, model.end_m + margin
-    n_bins = max(8, int(np.ceil((hi_m - lo_m) / radius)))
-    width = (hi_m + 1e-9 - lo_m) / n_bins
-    bins = np.clip(((s - lo_m) / width).astype(np.int64), 0, n_bins - 1)
-    hist = np.bincount(bins, weights=w, minlength=n_bins)
-    # Heaviest pair of adjacent bins (a window of 2 radii), then refine with the weighted mean.
-    pair = hist[:-1] + hist[1:] if n_bins > 1 else hist
-    b = int(np.argmax(pair))
-    lo, hi = lo_m + width * b, lo_m + width * min(b + 2, n_bins)  # bin edges b and b + 2
-    inside = ((s >= lo) | (b == 0)) & ((s <= hi) | (b + 2 >= n_bins))
-    w_in = w[inside]
-    centre = float(np.sum(w_in * s[inside]) / max(np.sum(w_in), 1e-300))
-    near = np.abs(s - centre) <= radius
-    w_near = w[near]
-    w_near_sum = np.sum(w_near)
-    if w_near_sum > 0:
-        centre = float(np.sum(w_near * s[near]) / w_near_sum)
-    near = np.abs(s - centre) <= radius
-    w_near = w[near]
-    mass = float(np.sum(w_near))
-    speed = float(np.sum(w_near * particles[near, 1]) / mass) if mass > 0 else 0.0
-    hood = np.abs(s - centre) <= 5 * radius
-    wh = w[hood]
-    spread = float(np.sqrt(np.sum(wh * (s[hood] - centre) ** 2) / max(np.sum(wh), 1e-300)))
-    if mass < 0.5:  # multi-modal: report the global spread
-        _mean, std = pf.weighted_mean_std(s, log_w)
-        spread = max(spread, std)
-    return centre, spread, mass, speed

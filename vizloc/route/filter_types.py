@@ -66,6 +66,12 @@ class RouteFilterConfig:
         ``t`` the mean texture of the key frames around the last estimate, relative to the
         map's median key frame (:func:`~vizloc.route.observation.map_informativeness`;
         ``bland_power`` 0 = off, and maps without texture figures are not scaled).
+    stop_max_change, stop_map_min_change: a query frame that differs from the last frame the
+        filter moved on by less than ``stop_max_change`` (1 − the NCC of their descriptors)
+        shows a vehicle standing still: where the map moves on (its key frames around the
+        estimate differ from their neighbours by at least ``stop_map_min_change``), the step
+        holds the filter where it is, its clock stopped (:mod:`vizloc.route.stops`);
+        ``stop_max_change`` 0 = off.
     subset_margin_kf: once localized, score key frames within the particle range ± this margin.
     subset_random: and this many random key frames besides.
     top_k: best-matching key frames recorded per step.
@@ -109,6 +115,8 @@ class RouteFilterConfig:
     observation_weight_min: float = 0.05
     bland_texture_rel: float = 1.2
     bland_power: float = 4.0
+    stop_max_change: float = 0.01
+    stop_map_min_change: float = 0.05
     subset_margin_kf: float = 10.0
     subset_random: int = 64
     top_k: int = 5
@@ -164,6 +172,8 @@ class RouteFilterConfig:
             ),
             ("bland_texture_rel", self.bland_texture_rel > 0, "must be > 0"),
             ("bland_power", 0 <= self.bland_power <= 100, "must be in [0, 100]"),
+            ("stop_max_change", 0 <= self.stop_max_change < 1, "must be in [0, 1)"),
+            ("stop_map_min_change", 0 <= self.stop_map_min_change <= 2, "must be in [0, 2]"),
             ("resample_speed_jitter_log", self.resample_speed_jitter_log >= 0, "must be >= 0"),
             ("inject_speed_jitter_kf", self.inject_speed_jitter_kf >= 0, "must be >= 0"),
         ]
@@ -182,6 +192,9 @@ class RouteModel:
     keyframe_spacing_m: float
     # (M,) each key frame's texture score over the map's median (None: the map has none)
     keyframe_texture_rel: np.ndarray | None = None
+    # (M,) how much each key frame's descriptor differs from its successor's (the last key
+    # frame: from its predecessor's), 1 − NCC (None: not known; :mod:`vizloc.route.stops`)
+    keyframe_change: np.ndarray | None = None
 
     @property
     def start_m(self) -> float:
@@ -213,6 +226,9 @@ class FilterState:
     localization: str = "searching"
     recent: np.ndarray | None = None
     recent_top: np.ndarray | None = None
+    # the descriptor of the last frame the filter moved on, zero-mean and unit-norm
+    # (:func:`~vizloc.route.stops.unit`): where a stop started
+    last_query: np.ndarray | None = None
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,153 @@
+"""A vehicle standing still (vizloc.route.stops): a real Gardens Point drive that stops for
+30 frames, as repeated images and as an H.264 video with sensor noise, stays localized through
+the stop and after it; a repeated frame holds the filter only where the map moves on; the hold
+keeps the belief and stops the clock."""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from vizloc.io.videoio import write_video
+from vizloc.route import filter as rf
+from vizloc.route import stops
+from vizloc.route.engine import LocalizeConfig, localize, make_context
+from vizloc.route.keyframes import MapBuildConfig, build_map
+from vizloc.route.scoring import make_scorer
+
+STOP_AT, STOP_FRAMES = 100, 30
+# the query's frames: the drive, standing at frame 100 for 30 more frames
+ORDER = np.r_[0 : STOP_AT + 1, np.full(STOP_FRAMES, STOP_AT), STOP_AT + 1 : 200]
+HELD = slice(STOP_AT + 2, STOP_AT + 1 + STOP_FRAMES)  # steps of the stop after its first
+
+
+@pytest.fixture(scope="module")
+def gp(data_root, tmp_path_factory):
+    """The day_left map; day_right with the stop, as an image folder and as a noisy video."""
+    root = data_root / "gardens_point_walking"
+    work = tmp_path_factory.mktemp("stops")
+    kmap = build_map(root / "day_left", work / "map", MapBuildConfig(spacing_m=1.0))
+    files = sorted((root / "day_right").iterdir())
+    folder = work / "repeated"
+    folder.mkdir()
+    for i, k in enumerate(ORDER):
+        (folder / f"{i:06d}{files[k].suffix}").symlink_to(files[k])
+    rng = np.random.default_rng(0)
+
+    def frames():
+        for k in ORDER:  # a standing camera's picture still changes by its noise
+            image = cv2.resize(cv2.imread(str(files[k])), (480, 270), interpolation=cv2.INTER_AREA)
+            noise = rng.normal(0.0, 3.0, image.shape)
+            yield np.clip(image + noise, 0, 255).astype(np.uint8)
+
+    video = work / "stop.mp4"
+    write_video(video, frames(), fps=1.0)
+    return kmap, folder, video
+
+
+def _run(kmap, query: Path, cfg: LocalizeConfig, seed: int = 0):
+    """``(within ±2 after the first localized step, estimates in frames, states)``."""
+    steps = list(localize(make_context(kmap, cfg), query, seed=seed))
+    est = np.array([s.estimate_frame for s in steps])
+    states = [s.localization for s in steps]
+    first = states.index("localized")
+    ok = np.abs(est - ORDER) <= 2.0
+    return float(ok[first:].mean()), est, states
+
+
+def test_a_stop_of_repeated_frames_holds_the_estimate_where_the_vehicle_stands(gp):
+    kmap, folder, _ = gp
+    off = replace(LocalizeConfig().filter, stop_max_change=0.0)
+    for seed in (0, 1):
+        held, est, states = _run(kmap, folder, LocalizeConfig(), seed)
+        coasted, _, _ = _run(kmap, folder, LocalizeConfig(filter=off), seed)
+        print(f"seed {seed}: held {held:.3f}, without the hold {coasted:.3f}")
+        # measured (seeds 0, 1): 1.000 / 1.000 held, 0.865 / 0.861 without
+        assert held >= 0.97
+        assert held >= coasted + 0.08
+        assert np.all(est[HELD] == est[HELD.start])  # the belief does not move while it stands
+        assert abs(est[HELD.start] - STOP_AT) <= 1.0
+        assert len(set(states[HELD])) == 1  # nor does its state
+
+
+def test_a_noisy_standing_camera_in_a_video_is_held_too(gp):
+    kmap, _, video = gp
+    held, est, _ = _run(kmap, video, LocalizeConfig())
+    assert held >= 0.95
+    assert np.ptp(est[HELD]) <= 0.5
+
+
+def test_the_threshold_parts_a_standing_camera_from_a_moving_one(gp):
+    """The premise of ``stop_max_change``: measured on the video's decoded frames."""
+    _, _, video = gp
+    from vizloc.io.sources import open_source
+
+    scorer = make_scorer("combined")
+    with open_source(video) as src:
+        units = [stops.unit(scorer.describe(f.image)) for f in src.frames()]
+    change = np.array([1.0 - float(a @ b) for a, b in itertools.pairwise(units)])
+    standing = ORDER[1:] == ORDER[:-1]
+    limit = rf.RouteFilterConfig().stop_max_change
+    print(f"standing ≤ {change[standing].max():.4f}, moving ≥ {change[~standing].min():.4f}")
+    assert change[standing].max() < 0.75 * limit
+    assert change[~standing].min() > 5 * limit
+
+
+def test_keyframe_changes_are_one_minus_the_ncc_of_neighbours_across_chunks(monkeypatch):
+    desc = np.random.default_rng(1).normal(size=(11, 1, 40)).astype(np.float32)
+    desc[5] = desc[4] * 3 + 1  # the same picture: no change
+    monkeypatch.setattr(stops, "_CHUNK_ROWS", 4)
+    got = stops.keyframe_changes(desc)
+    units = [stops.unit(d) for d in desc]
+    want = [1.0 - float(a @ b) for a, b in itertools.pairwise(units)]
+    np.testing.assert_allclose(got, [*want, want[-1]], atol=1e-6)
+    assert got[4] == pytest.approx(0.0, abs=1e-6)
+    assert stops.keyframe_changes(desc[:1]).tolist() == [0.0]
+
+
+MODEL = rf.RouteModel(
+    keyframe_s_m=np.arange(20.0),
+    nominal_speed_mps=1.0,
+    keyframe_spacing_m=1.0,
+    keyframe_change=np.r_[np.full(10, 0.2), np.full(10, 0.001)],  # the map stood from 10 on
+)
+CFG = rf.RouteFilterConfig(n_particles=50)
+
+
+def _state(estimate: float, localization: str = "localized") -> rf.FilterState:
+    state = rf.init_state(MODEL, CFG, np.random.default_rng(0))
+    recent = np.array([[t, estimate - 4 + t, 3.0] for t in range(5)], dtype=float)
+    unit = stops.unit(np.arange(30.0))
+    return replace(state, t_s=4.0, recent=recent, localization=localization, last_query=unit)
+
+
+def test_a_repeated_frame_holds_only_where_the_map_moves_on():
+    same, other = stops.unit(np.arange(30.0)), stops.unit(np.arange(30.0) ** 2)
+    assert stops.standing(_state(5.0), same, MODEL, CFG)
+    assert not stops.standing(_state(5.0), other, MODEL, CFG)  # it moved
+    assert not stops.standing(_state(15.0), same, MODEL, CFG)  # where the map stood too
+    assert stops.standing(_state(15.0, "searching"), same, MODEL, CFG)  # no fix: no place
+    off = replace(CFG, stop_max_change=0.0)
+    assert not stops.standing(_state(5.0), same, MODEL, off)
+    assert not stops.standing(replace(_state(5.0), last_query=None), same, MODEL, CFG)
+
+
+def test_the_hold_keeps_the_belief_and_stops_the_clock():
+    state = _state(5.0)
+    z = np.zeros(20)
+    z[7] = 5.0
+    held, upd = stops.hold(state, 1.5, z, MODEL, CFG)
+    assert held.particles is state.particles and held.log_w is state.log_w
+    assert held.t_s == 5.5 and held.localization == "localized"
+    np.testing.assert_array_equal(held.recent[:, 0], state.recent[:, 0] + 1.5)
+    np.testing.assert_array_equal(held.recent[:, 1:], state.recent[:, 1:])
+    assert np.array_equal(held.recent_top[:, 1:], state.recent_top[:, 1:], equal_nan=True)
+    assert upd.injected == 0 and not upd.resampled and upd.localization == "localized"
+    # before the first fix it reports this frame's best match, as a step does
+    _, searching = stops.hold(replace(state, localization="searching"), 1.0, z, MODEL, CFG)
+    assert searching.estimate_s_m == 7.0

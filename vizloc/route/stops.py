@@ -1,0 +1,149 @@
+"""A vehicle standing still: query frames that repeat the one where it stopped.
+
+While a vehicle stands, its camera sends the same picture again and again (up to sensor noise,
+compression and whatever moves in front of it). Such a frame is no new evidence about the
+place, and the vehicle did not move while it was taken. The constant-speed motion model cannot
+know that: it would carry the particles on at the speed they had, and after a stop of a few
+seconds the estimate would stand metres ahead of the vehicle, waiting for the evidence to pull
+it back. So a step whose frame barely differs from the frame where the filter last moved
+(:func:`standing`) *holds* the filter instead (:func:`hold`): the particles, their weights and
+the localization state stay as they are, and the filter's clock stops (the stop's time is cut
+out of its history), so that when the vehicle drives on, it goes on from where it stood at the
+speed it had.
+
+"Barely differs" is measured on the scorer's own descriptor, as 1 − the normalised correlation
+of this frame's and that frame's: an exact repeat is 0, a standing camera's noise (σ 3 grey
+levels at 480×270, through H.264) 0.003–0.005, while a frame of the route's next metre differs
+by 0.07–0.3 (Gardens Point, Nordland) and a frame of the bench's 12 frames/s video drive by at
+least 0.02 (``stop_max_change`` is 0.01). The comparison is with the frame where the filter
+last moved, not with the one before: a vehicle creeping forward by less than that per frame
+still adds up to a step the filter takes.
+
+A map can stand still too: a reference drive that waited at a station holds a run of key frames
+that all show the same place. A query that stands at such a place cannot say where along that
+run it is, and a query taken in step with the map (Nordland's seasons are aligned frame by
+frame, stops included) moves along the run with the map. So a step holds only where the map
+moves on: where the key frames around the estimate differ from their neighbours by at least
+``stop_map_min_change`` (:func:`keyframe_changes`, computed once per map); before the first fix
+it always holds (a repeated frame tells nothing new there either).
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+
+from vizloc import pf
+from vizloc.route.estimate import estimate_mode, reported_estimate, top_matches
+from vizloc.route.filter_types import FilterState, RouteFilterConfig, RouteModel, Update
+from vizloc.route.observation import clean_z
+
+_CHUNK_ROWS = 4096  # key frames normalised at a time by keyframe_changes
+
+
+def descriptor_of(query: Any) -> np.ndarray:
+    """The descriptor of a frame's query (its scoring query carries it as ``descriptor``)."""
+    return np.asarray(getattr(query, "descriptor", query))
+
+
+def unit(descriptor: np.ndarray) -> np.ndarray:
+    """``descriptor`` flattened, zero-mean and unit-norm (float32; all zeros if it is flat)."""
+    x = np.asarray(descriptor, dtype=np.float64).ravel()
+    x = x - x.mean()
+    norm = float(np.linalg.norm(x))
+    return (x / norm if norm > 0 else np.zeros_like(x)).astype(np.float32)
+
+
+def keyframe_changes(descriptors: np.ndarray) -> np.ndarray:
+    """``(M,)``: 1 − NCC of each key frame's descriptor and its successor's (the last key
+    frame's: its predecessor's). 0 for a map of one key frame."""
+    m = descriptors.shape[0]
+    if m < 2:
+        return np.zeros(m)
+    flat = descriptors.reshape(m, -1)
+    ncc = np.empty(m - 1)
+    previous = None
+    for lo in range(0, m, _CHUNK_ROWS):
+        rows = flat[lo : lo + _CHUNK_ROWS].astype(np.float64)
+        rows -= rows.mean(axis=1, keepdims=True)
+        norms = np.linalg.norm(rows, axis=1, keepdims=True)
+        rows = np.divide(rows, norms, out=np.zeros_like(rows), where=norms > 0)
+        if previous is not None:
+            ncc[lo - 1] = float(previous @ rows[0])
+        ncc[lo : lo + rows.shape[0] - 1] = np.einsum("ij,ij->i", rows[:-1], rows[1:])
+        previous = rows[-1]
+    change = 1.0 - ncc
+    return np.concatenate([change, change[-1:]])
+
+
+def standing(
+    state: FilterState, now: np.ndarray, model: RouteModel, cfg: RouteFilterConfig
+) -> bool:
+    """Whether this frame (``now``, its :func:`unit` descriptor) shows the vehicle standing
+    where the map moves on: the step is then a :func:`hold`."""
+    before = state.last_query
+    if cfg.stop_max_change <= 0 or before is None or before.shape != now.shape:
+        return False
+    if 1.0 - float(before @ now) >= cfg.stop_max_change:
+        return False
+    change = model.keyframe_change
+    if state.localization == "searching" or state.recent is None or change is None:
+        return True
+    estimate = float(state.recent[-1, 1])
+    if not np.isfinite(estimate):
+        return True
+    j = int(np.clip(np.searchsorted(model.keyframe_s_m, estimate), 0, change.size - 1))
+    return bool(np.min(change[max(j - 1, 0) : j + 2]) >= cfg.stop_map_min_change)
+
+
+def hold(
+    state: FilterState,
+    dt_s: float,
+    z_full: np.ndarray,
+    model: RouteModel,
+    cfg: RouteFilterConfig,
+) -> tuple[FilterState, Update]:
+    """A step of a vehicle standing still: the belief unchanged, the clock stopped.
+
+    The particles, weights, AMCL averages and localization state stay; the times in the
+    state's history move on by ``dt_s``, so the next step's motion and speed checks see no
+    stop. The step reports the belief as it is (``z_full``, this frame's scores, only gives
+    the best match that is reported before the first fix).
+    """
+    shift = max(float(dt_s), 0.0)
+
+    def later(rows: np.ndarray | None) -> np.ndarray | None:
+        if rows is None:
+            return None
+        out = rows.copy()
+        out[:, 0] += shift
+        return out
+
+    estimate, spread, mass, speed = estimate_mode(state.particles, state.log_w, model, cfg)
+    z_clean = clean_z(z_full)
+    top = np.zeros(0, dtype=np.int64) if z_clean is None else top_matches(z_clean, cfg.top_inject)
+    reported = reported_estimate(state.localization, estimate, mass, top, model, cfg)
+    outside = estimate < model.start_m or estimate > model.end_m
+    new_state = replace(
+        state,
+        t_s=None if state.t_s is None else state.t_s + shift,
+        recent=later(state.recent),
+        recent_top=later(state.recent_top),
+    )
+    return new_state, Update(
+        estimate_s_m=reported,
+        spread_m=spread,
+        ess=pf.effective_sample_size(state.log_w),
+        resampled=False,
+        injected=0,
+        converged=state.converged,
+        mean_likelihood=float("nan"),
+        log_w=state.log_w,
+        localization=state.localization,
+        outside_map=bool(outside and reported == estimate),
+        mass=mass,
+        speed_mps=speed,
+        weight=0.0,
+    )
