@@ -229,6 +229,7 @@ class StepOut(_Out):
     converged: bool
     localization: Literal["searching", "localized", "lost"]
     outside_map: bool
+    standing: bool
     truth_s_m: float | None
     truth_frame: float | None
     truth_xy_m: list[float] | None

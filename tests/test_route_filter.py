@@ -152,10 +152,12 @@ def test_initialisation_covers_both_directions_and_the_speed_range():
         ("backwards", 250.0 - np.arange(120) * 1.0, 0.9),
         ("three times the map's speed", 10.0 + np.arange(90) * 3.0, 0.9),
         ("a third of it", 100.0 + np.arange(120) / 3.0, 0.9),
-        # A stop costs the low-noise motion model a few frames at each end of it: measured
-        # 0.88 (seed 3; 0.88-0.91 on seeds 0-4). A speed jump rate of 0.05/s tracks it better
-        # (0.93-0.96) but lets a coasting mode dissolve on real data (Nordland winter → summer
-        # [2435, 3435) 93.8 → 86.6 %, docs/localization.md).
+        # A stop the filter is not told of costs the low-noise motion model a few frames at
+        # each end of it: measured 0.88 (seed 3; 0.88-0.91 on seeds 0-4). A speed jump rate of
+        # 0.05/s tracks it better (0.93-0.96) but lets a coasting mode dissolve on real data
+        # (Nordland winter → summer [2435, 3435) 93.8 → 86.6 %, docs/localization.md). With
+        # frames, the engine sees the stop: a standing camera holds the filter
+        # (vizloc.route.stops, tests/test_stops.py).
         (
             "stopping for 20 frames",
             np.concatenate([60 + np.arange(40.0), np.full(20, 100.0), 100 + np.arange(40.0)]),

@@ -48,7 +48,7 @@ def _pydantic_step(rec: dict, km: KeyframeMap, unit: str | None) -> dict:
     truth_xy = None if truth_s is None else km.point_at(np.array([truth_s]))[0].tolist()
     scalars = (
         "step frame_index t_s estimate_s_m estimate_yaw_rad estimate_frame spread_m ess "
-        "resampled injected converged localization outside_map"
+        "resampled injected converged localization outside_map standing"
     ).split()
     return StepOut(
         **{name: rec[name] for name in scalars},

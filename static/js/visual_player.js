@@ -106,6 +106,7 @@ function renderStep(s, sc, particles) {
   $("#f-resampled").classList.toggle("on", s.resampled);
   $("#f-injected").classList.toggle("on", s.injected > 0);
   $("#f-injected").textContent = s.injected > 0 ? `injected ${s.injected}` : "injected";
+  $("#f-standing").classList.toggle("on", Boolean(s.standing));
   $("#query-frame").src = frameUrl(s.step);
   $("#matches").replaceChildren(...s.top.map((m, i) => el("figure", { class: i === 0 ? "best" : "" },
     el("img", { src: `/api/maps/${state.run.map_id}/keyframes/${m.keyframe}.jpg`, alt: `key frame ${m.keyframe}` }),

@@ -55,6 +55,8 @@ class Step:
     localization: ``searching`` (no fix yet), ``localized`` or ``lost`` (a fix was lost); see
         :mod:`vizloc.route.filter`. ``converged`` is true exactly when it is ``localized``.
     outside_map: the estimate lies beyond one of the map's ends (the vehicle left the route).
+    standing: the frame showed the vehicle standing still, and the step held the filter
+        (:mod:`vizloc.route.stops`).
     """
 
     step: int
@@ -80,6 +82,7 @@ class Step:
     error: float | None = None
     localization: str = "searching"
     outside_map: bool = False
+    standing: bool = False
 
     def to_record(self) -> dict[str, Any]:
         """A dict for :meth:`vizloc.run.store.RunStore.append`."""
@@ -255,7 +258,8 @@ def localize_step(
     if query is None:
         query = describe_at(ctx.scorer, frame.image, ctx.cfg.query_scale)
     now = stops.unit(stops.descriptor_of(query))
-    if stops.standing(state, now, ctx.model, fcfg):
+    standing = stops.standing(state, now, ctx.model, fcfg)
+    if standing:
         idx, scores, z_full, _, _ = score_frame(ctx, frame.image, state, rng, query)
         particles = state.particles
         new_state, upd = stops.hold(state, dt, z_full, ctx.model, fcfg)
@@ -317,6 +321,7 @@ def localize_step(
         error=error,
         localization=upd.localization,
         outside_map=upd.outside_map,
+        standing=standing,
     )
     return new_state, step
 

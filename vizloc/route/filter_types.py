@@ -115,7 +115,7 @@ class RouteFilterConfig:
     observation_weight_min: float = 0.05
     bland_texture_rel: float = 1.2
     bland_power: float = 4.0
-    stop_max_change: float = 0.01
+    stop_max_change: float = 0.006
     stop_map_min_change: float = 0.05
     subset_margin_kf: float = 10.0
     subset_random: int = 64

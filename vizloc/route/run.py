@@ -10,7 +10,7 @@ A run folder holds::
     store/            the RunStore (every Step; see vizloc.run.store)
     trajectory.csv    t_s,x_m,y_m,yaw_rad plus step, frame_index, estimate_s_m, spread_m, ess,
                       converged, truth_s_m, error, localization (searching / localized /
-                      lost), outside_map
+                      lost), outside_map, standing
     trajectory.tum    the estimate in TUM format (evo_ape reads it)
     metrics.json      frames, converged_at_frame, fraction_within_tolerance (overall and after
                       convergence), tolerance, median_error, error_unit, timings
@@ -118,6 +118,7 @@ def write_exports(
     }
     extra["localization"] = c["localization"]
     extra["outside_map"] = c["outside_map"].astype(np.float64)
+    extra["standing"] = c["standing"].astype(np.float64)
     mx.write_trajectory_csv(
         run_dir / "trajectory.csv", c["t_s"], series.estimate_xy_m, c["estimate_yaw_rad"], extra
     )

@@ -12,12 +12,15 @@ out of its history), so that when the vehicle drives on, it goes on from where i
 speed it had.
 
 "Barely differs" is measured on the scorer's own descriptor, as 1 − the normalised correlation
-of this frame's and that frame's: an exact repeat is 0, a standing camera's noise (σ 3 grey
-levels at 480×270, through H.264) 0.003–0.005, while a frame of the route's next metre differs
-by 0.07–0.3 (Gardens Point, Nordland) and a frame of the bench's 12 frames/s video drive by at
-least 0.02 (``stop_max_change`` is 0.01). The comparison is with the frame where the filter
-last moved, not with the one before: a vehicle creeping forward by less than that per frame
-still adds up to a step the filter takes.
+of this frame's and that frame's. An exact repeat is 0; a standing camera's noise through H.264
+(480×270 to 960×540, measured on Gardens Point frames) is at most 0.001 at σ 1 grey level,
+0.0025 at σ 2 and 0.006 at σ 3 (0.0044 at σ 2 for the stop of a drive encoded as one video,
+``tests/test_stops.py``): a noisier camera's stop is partly held. A frame of the route's next metre differs by 0.07–0.3 (Gardens
+Point, Nordland), a frame of the bench's 12 frames/s video drive by at least 0.02, and
+Nordland's slowest frames (a summer train creeping into a station, frames 712–728) by 0.008.
+``stop_max_change`` is 0.006. The comparison is with the frame where the filter last moved,
+not with the one before: a vehicle creeping forward by less than that per frame still adds up
+to a step the filter takes.
 
 A map can stand still too: a reference drive that waited at a station holds a run of key frames
 that all show the same place. A query that stands at such a place cannot say where along that

@@ -55,6 +55,7 @@ _SCALARS: tuple[tuple[str, Any, Any], ...] = (
     ("converged", np.bool_, False),
     ("localization", np.dtype("<U9"), ""),
     ("outside_map", np.bool_, False),
+    ("standing", np.bool_, False),
     ("truth_s_m", np.float64, np.nan),
     ("truth_frame", np.float64, np.nan),
     ("error", np.float64, np.nan),
