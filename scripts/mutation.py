@@ -52,12 +52,7 @@ MODULES: dict[str, list[str]] = {
         "tests/test_route_filter_units.py",
         "tests/test_route_filter_mechanics.py",
     ],
-    # the unit tests of the hold (the real-data ones take 15 s a mutant)
-    "vizloc/route/stops.py": [
-        "tests/test_stops.py::test_keyframe_changes_are_one_minus_the_ncc_of_neighbours_across_chunks",
-        "tests/test_stops.py::test_a_repeated_frame_holds_only_where_the_map_moves_on",
-        "tests/test_stops.py::test_the_hold_keeps_the_belief_and_stops_the_clock",
-    ],
+    "vizloc/route/stops.py": ["tests/test_stops_units.py"],
     "vizloc/run/store.py": ["tests/test_store.py"],
     "vizloc/run/checkpoint.py": ["tests/test_checkpoint.py"],
     "vizloc/run/driver.py": [

@@ -1,7 +1,6 @@
 """A vehicle standing still (vizloc.route.stops): a real Gardens Point drive that stops for
 30 frames, as repeated images and as an H.264 video with sensor noise, stays localized through
-the stop and after it; a repeated frame holds the filter only where the map moves on; the hold
-keeps the belief and stops the clock."""
+the stop and after it (the parts: test_stops_units.py)."""
 
 from __future__ import annotations
 
@@ -96,58 +95,3 @@ def test_the_threshold_parts_a_standing_camera_from_a_moving_one(gp):
     print(f"standing ≤ {change[standing].max():.4f}, moving ≥ {change[~standing].min():.4f}")
     assert change[standing].max() < limit  # measured 0.0044 (σ 2), limit 0.006
     assert change[~standing].min() > 5 * limit
-
-
-def test_keyframe_changes_are_one_minus_the_ncc_of_neighbours_across_chunks(monkeypatch):
-    desc = np.random.default_rng(1).normal(size=(11, 1, 40)).astype(np.float32)
-    desc[5] = desc[4] * 3 + 1  # the same picture: no change
-    monkeypatch.setattr(stops, "_CHUNK_ROWS", 4)
-    got = stops.keyframe_changes(desc)
-    units = [stops.unit(d) for d in desc]
-    want = [1.0 - float(a @ b) for a, b in itertools.pairwise(units)]
-    np.testing.assert_allclose(got, [*want, want[-1]], atol=1e-6)
-    assert got[4] == pytest.approx(0.0, abs=1e-6)
-    assert stops.keyframe_changes(desc[:1]).tolist() == [0.0]
-
-
-MODEL = rf.RouteModel(
-    keyframe_s_m=np.arange(20.0),
-    nominal_speed_mps=1.0,
-    keyframe_spacing_m=1.0,
-    keyframe_change=np.r_[np.full(10, 0.2), np.full(10, 0.001)],  # the map stood from 10 on
-)
-CFG = rf.RouteFilterConfig(n_particles=50)
-
-
-def _state(estimate: float, localization: str = "localized") -> rf.FilterState:
-    state = rf.init_state(MODEL, CFG, np.random.default_rng(0))
-    recent = np.array([[t, estimate - 4 + t, 3.0] for t in range(5)], dtype=float)
-    unit = stops.unit(np.arange(30.0))
-    return replace(state, t_s=4.0, recent=recent, localization=localization, last_query=unit)
-
-
-def test_a_repeated_frame_holds_only_where_the_map_moves_on():
-    same, other = stops.unit(np.arange(30.0)), stops.unit(np.arange(30.0) ** 2)
-    assert stops.standing(_state(5.0), same, MODEL, CFG)
-    assert not stops.standing(_state(5.0), other, MODEL, CFG)  # it moved
-    assert not stops.standing(_state(15.0), same, MODEL, CFG)  # where the map stood too
-    assert stops.standing(_state(15.0, "searching"), same, MODEL, CFG)  # no fix: no place
-    off = replace(CFG, stop_max_change=0.0)
-    assert not stops.standing(_state(5.0), same, MODEL, off)
-    assert not stops.standing(replace(_state(5.0), last_query=None), same, MODEL, CFG)
-
-
-def test_the_hold_keeps_the_belief_and_stops_the_clock():
-    state = _state(5.0)
-    z = np.zeros(20)
-    z[7] = 5.0
-    held, upd = stops.hold(state, 1.5, z, MODEL, CFG)
-    assert held.particles is state.particles and held.log_w is state.log_w
-    assert held.t_s == 5.5 and held.localization == "localized"
-    np.testing.assert_array_equal(held.recent[:, 0], state.recent[:, 0] + 1.5)
-    np.testing.assert_array_equal(held.recent[:, 1:], state.recent[:, 1:])
-    assert np.array_equal(held.recent_top[:, 1:], state.recent_top[:, 1:], equal_nan=True)
-    assert upd.injected == 0 and not upd.resampled and upd.localization == "localized"
-    # before the first fix it reports this frame's best match, as a step does
-    _, searching = stops.hold(replace(state, localization="searching"), 1.0, z, MODEL, CFG)
-    assert searching.estimate_s_m == 7.0
