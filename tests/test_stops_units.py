@@ -41,6 +41,17 @@ def test_keyframe_changes_of_flat_and_faint_descriptors():
     assert np.isfinite(got).all()
 
 
+def test_the_changes_are_computed_in_double_precision():
+    """float32 sums over a real descriptor's 5,248 values would be off by ~1e-7."""
+    desc = np.random.default_rng(6).random((3, 1, 5248)).astype(np.float32)
+    ref = desc.reshape(3, -1).astype(np.float64)
+    ref -= ref.mean(axis=1, keepdims=True)
+    ref /= np.linalg.norm(ref, axis=1, keepdims=True)
+    want = 1.0 - np.einsum("ij,ij->i", ref[:-1], ref[1:])
+    np.testing.assert_allclose(stops.keyframe_changes(desc)[:2], want, rtol=0, atol=1e-13)
+    np.testing.assert_array_equal(stops.unit(desc[0]), ref[0].astype(np.float32))
+
+
 def test_unit_is_zero_mean_unit_norm_float32_and_zero_for_a_flat_descriptor():
     u = stops.unit(np.array([[0.0, 0.1, 0.2]]))  # a norm below 1 after centering
     assert u.dtype == np.float32

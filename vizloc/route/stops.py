@@ -72,7 +72,7 @@ def keyframe_changes(descriptors: np.ndarray) -> np.ndarray:
         rows = flat[lo : lo + _CHUNK_ROWS].astype(np.float64)
         rows -= rows.mean(axis=1, keepdims=True)
         norms = np.linalg.norm(rows, axis=1, keepdims=True)
-        rows = np.divide(rows, norms, out=np.zeros_like(rows), where=norms > 0)
+        rows /= np.where(norms > 0, norms, 1.0)  # a flat key frame stays all zeros
         if previous is not None:
             ncc[lo - 1] = float(previous @ rows[0])
         ncc[lo : lo + rows.shape[0] - 1] = np.einsum("ij,ij->i", rows[:-1], rows[1:])
