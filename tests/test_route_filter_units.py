@@ -155,6 +155,10 @@ def test_a_particle_drawn_again_under_odometry_drives_at_the_odometry_speed() ->
     # without odometry a fresh particle takes the prior's speed (log-uniform 0.3–4 × v_map)
     free = rf.predict(_state(p), 0.0, MODEL, cfg, _rng(5))[1::2]
     assert np.std(np.abs(free[:, 1])) > 10 * sigma
+    # an odometry speed beyond v_max: the fresh particles too are held to ±v_max
+    fast = rf.predict(_state(p), 0.0, MODEL, cfg, _rng(5), odometry_speed_mps=2 * V_MAX)[1::2]
+    assert np.abs(fast[:, 1]).max() == V_MAX
+    assert (fast[:, 1] == -V_MAX).any() and (fast[:, 1] == V_MAX).any()
 
 
 # --- which key frames are scored -------------------------------------------------------
