@@ -74,6 +74,13 @@ def test_a_stop_of_repeated_frames_holds_the_estimate_where_the_vehicle_stands(g
         assert len(set(states[HELD])) == 1  # nor does its state
 
 
+def test_with_another_scorer_a_stop_is_left_to_the_motion_model(gp):
+    kmap, folder, _ = gp
+    steps = list(localize(make_context(kmap, LocalizeConfig(scorer="edge-ncc")), folder, seed=0))
+    assert not any(s.standing for s in steps)
+    assert make_context(kmap, LocalizeConfig(scorer="edge-ncc")).model.keyframe_change is None
+
+
 def test_a_noisy_standing_camera_in_a_video_is_held_too(gp):
     kmap, _, video = gp
     held, est, _ = _run(kmap, video, LocalizeConfig())

@@ -60,6 +60,14 @@ def test_unit_is_zero_mean_unit_norm_float32_and_zero_for_a_flat_descriptor():
     assert flat.dtype == np.float32 and flat.tolist() == [0.0] * 5
 
 
+def test_only_the_default_scorer_tells_stops():
+    assert [stops.tells_stops(make_scorer(n)) for n in ("combined", "patch-sad", "edge-ncc")] == [
+        True,
+        False,
+        False,
+    ]
+
+
 def test_a_query_s_descriptor_is_its_scoring_query_s():
     scorer = make_scorer("combined")
     desc = scorer.describe(np.random.default_rng(3).integers(0, 255, (64, 96, 3), dtype=np.uint8))

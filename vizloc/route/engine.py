@@ -196,7 +196,7 @@ def make_context(
         nominal_speed_mps=kmap.nominal_speed_mps,
         keyframe_spacing_m=kmap.keyframe_spacing_m,
         keyframe_texture_rel=texture_rel,
-        keyframe_change=stops.keyframe_changes(descriptors),
+        keyframe_change=stops.keyframe_changes(descriptors) if stops.tells_stops(scorer) else None,
     )
     return LocalizeContext(kmap, model, scorer, descriptors, cfg, truth, odometry)
 
@@ -258,7 +258,7 @@ def localize_step(
     if query is None:
         query = describe_at(ctx.scorer, frame.image, ctx.cfg.query_scale)
     now = stops.unit(stops.descriptor_of(query))
-    standing = stops.standing(state, now, ctx.model, fcfg)
+    standing = stops.tells_stops(ctx.scorer) and stops.standing(state, now, ctx.model, fcfg)
     if standing:
         idx, scores, z_full, _, _ = score_frame(ctx, frame.image, state, rng, query)
         particles = state.particles

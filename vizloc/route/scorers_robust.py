@@ -288,6 +288,9 @@ class CombinedScorer:
 
     name = "combined"
     describes_at_scale = True  # describe() takes a query scale
+    # RouteFilterConfig.stop_max_change / stop_map_min_change are measured on this descriptor
+    # (vizloc.route.stops): a standing camera holds the filter only with it
+    tells_stops = True
 
     def __init__(self, cfg: CombinedConfig | None = None) -> None:
         self.cfg = cfg if cfg is not None else CombinedConfig()

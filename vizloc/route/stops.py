@@ -29,6 +29,11 @@ frame, stops included) moves along the run with the map. So a step holds only wh
 moves on: where the key frames around the estimate differ from their neighbours by at least
 ``stop_map_min_change`` (:func:`keyframe_changes`, computed once per map); before the first fix
 it always holds (a repeated frame tells nothing new there either).
+
+The thresholds are measured on the default scorer's descriptor (``combined``); the other
+scorers' descriptors change by other amounts (patch-sad's grey patches barely change while a
+Nordland train creeps: the hold cost it 0.5 points on ``vizloc eval``'s Nordland window,
+edge-ncc 3), so with them a stop is left to the motion model (:func:`tells_stops`).
 """
 
 from __future__ import annotations
@@ -44,6 +49,12 @@ from vizloc.route.filter_types import FilterState, RouteFilterConfig, RouteModel
 from vizloc.route.observation import clean_z
 
 _CHUNK_ROWS = 4096  # key frames normalised at a time by keyframe_changes
+
+
+def tells_stops(scorer: Any) -> bool:
+    """Whether the stop thresholds hold for ``scorer``'s descriptor (``combined``: they were
+    measured on it; with another scorer a stop is left to the motion model)."""
+    return bool(getattr(scorer, "tells_stops", False))
 
 
 def descriptor_of(query: Any) -> np.ndarray:
