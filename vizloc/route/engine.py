@@ -257,8 +257,9 @@ def localize_step(
     dt = 0.0 if state.t_s is None else frame.t_s - state.t_s
     if query is None:
         query = describe_at(ctx.scorer, frame.image, ctx.cfg.query_scale)
-    now = stops.unit(stops.descriptor_of(query))
-    standing = stops.tells_stops(ctx.scorer) and stops.standing(state, now, ctx.model, fcfg)
+    # the descriptor a stop is told by (None: this scorer's does not tell one)
+    now = stops.unit(stops.descriptor_of(query)) if stops.tells_stops(ctx.scorer) else None
+    standing = now is not None and stops.standing(state, now, ctx.model, fcfg)
     if standing:
         idx, scores, z_full, _, _ = score_frame(ctx, frame.image, state, rng, query)
         particles = state.particles
