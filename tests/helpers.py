@@ -182,3 +182,11 @@ def count_then_mark(path: str) -> Iterator[int]:
         yield from itertools.count()
     finally:
         Path(path).write_text("closed")
+
+
+def counted_items(path: str, n: int, size: int) -> Iterator[bytes]:
+    """``n`` items of ``size`` bytes (item i filled with i % 256); writes to ``path`` how many
+    it has handed over so far (how far a child ran ahead of its reader, seen from outside)."""
+    for i in range(n):
+        yield bytes([i % 256]) * size
+        Path(path).write_text(str(i + 1))

@@ -179,3 +179,60 @@ def test_a_child_terminated_mid_work_is_still_a_worker_killed(tmp_path, monkeypa
             pass
     assert info.value.signal_number == signal.SIGTERM
     assert (tmp_path / "closed").exists()  # it cleaned up on the way
+
+
+def _handed_over(path: Path) -> int:
+    try:
+        return int(path.read_text() or 0)
+    except (FileNotFoundError, ValueError):  # not written yet, or caught mid-write
+        return 0
+
+
+@pytest.mark.parametrize("read_ahead", [0, 12])
+def test_read_ahead_lets_the_child_run_ahead_of_a_busy_reader(tmp_path, monkeypatch, read_ahead):
+    # Items of 0.5 MB: the 1 MB pipe alone holds two, so a reader busy for a while parks the
+    # child after about three; reading ahead on a thread it goes on to the queue's depth.
+    monkeypatch.setenv("PYTHONPATH", str(Path(__file__).parent))
+    count = tmp_path / "count"
+    size = 512 << 10
+    items = iterate_in_child("helpers:counted_items", str(count), 30, size, read_ahead=read_ahead)
+    first = next(items)
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline and _handed_over(count) < read_ahead + 1:
+        time.sleep(0.05)
+    time.sleep(0.5)  # then whatever more it would do
+    ahead = _handed_over(count)
+    if read_ahead:
+        assert read_ahead + 1 <= ahead <= read_ahead + 5  # the queue, the thread's item, the pipe
+    else:
+        assert ahead <= 5
+    rest = list(items)
+    assert [first, *rest] == [bytes([i]) * size for i in range(30)]
+
+
+def test_closed_early_a_read_ahead_ends_its_thread_and_the_child(tmp_path, monkeypatch):
+    monkeypatch.setenv("PYTHONPATH", str(Path(__file__).parent))
+    before = set(_children_of(os.getpid()))
+    items = iterate_in_child(
+        "helpers:counted_items", str(tmp_path / "count"), 1000, 256 << 10, read_ahead=4
+    )
+    next(items)
+    assert len(set(_children_of(os.getpid())) - before) == 1
+    time.sleep(0.3)  # the thread's queue is full and the child parked on the pipe
+    items.close()
+    assert set(_children_of(os.getpid())) - before == set()
+    assert not [t for t in threading.enumerate() if t.name == "child-read-ahead"]
+
+
+def test_errors_and_kills_come_through_a_read_ahead(tmp_path, monkeypatch):
+    with pytest.raises(VizlocError, match="ZeroDivisionError"):
+        list(iterate_in_child("operator:truediv", 1, 0, read_ahead=4))
+    monkeypatch.setenv("PYTHONPATH", str(Path(__file__).parent))
+    before = set(_children_of(os.getpid()))
+    items = iterate_in_child("helpers:count_then_mark", str(tmp_path / "closed"), read_ahead=4)
+    next(items)
+    (child,) = set(_children_of(os.getpid())) - before
+    os.kill(child, signal.SIGKILL)
+    with pytest.raises(WorkerKilled, match="signal 9"):
+        for _ in items:
+            pass

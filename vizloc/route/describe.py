@@ -23,6 +23,11 @@ from vizloc.route.scorers import Scorer
 from vizloc.route.scoring import make_scorer
 from vizloc.run.child_iter import iterate_in_child
 
+# Frames read ahead of the filter (a prepared query is ~0.4 MB: ~13 MB at most). The pipe
+# alone holds two: a filter busy for a few frames (a step scoring the whole map) parked the
+# child, and its decoding was lost time (measured: 8 % of the pipeline's rate).
+READ_AHEAD_FRAMES = 32
+
 # Placeholder image of the frames this module yields: the pixels stay in the child.
 NO_PIXELS = np.zeros((0, 0, 3), np.uint8)
 NO_PIXELS.flags.writeable = False
@@ -57,6 +62,7 @@ def described_frames(
         scorer.cfg,
         prepare,
         float(scale),
+        read_ahead=READ_AHEAD_FRAMES,
     )
     try:
         for index, t_s, desc in items:

@@ -24,12 +24,14 @@ import importlib
 import json
 import os
 import pickle
+import queue
 import signal
 import struct
 import subprocess
 import sys
 import tempfile
-from collections.abc import Generator, Iterable
+import threading
+from collections.abc import Generator, Iterable, Iterator
 from pathlib import Path
 from typing import IO, Any
 
@@ -41,10 +43,14 @@ _PIPE_BYTES = 1 << 20
 _F_SETPIPE_SZ = 1031  # Linux fcntl; elsewhere the default pipe size is kept
 
 
-def iterate_in_child(target: str, *args: Any, grace_s: float = 0.0) -> Generator[Any, None, None]:
+def iterate_in_child(
+    target: str, *args: Any, grace_s: float = 0.0, read_ahead: int = 0
+) -> Generator[Any, None, None]:
     """The items of ``module.function(*args)`` (``target`` = ``"module:function"``), computed
     in a child process; closed early, the child has ``grace_s`` to clean up before it is
-    killed."""
+    killed. ``read_ahead``: up to this many items are read from the pipe on a thread and kept
+    (:class:`_ReadAhead`), so a child whose items are large is not parked by the pipe's
+    buffer while the parent is busy; 0 = the pipe's buffer is the read-ahead."""
     env = dict(os.environ)
     package_root = str(Path(__file__).resolve().parent.parent)
     env["PYTHONPATH"] = os.pathsep.join(p for p in (package_root, env.get("PYTHONPATH")) if p)
@@ -57,6 +63,7 @@ def iterate_in_child(target: str, *args: Any, grace_s: float = 0.0) -> Generator
             env=env,
         )
         assert proc.stdin is not None and proc.stdout is not None
+        ahead = None
         try:
             _widen_pipe(proc.stdout)
             try:
@@ -64,9 +71,16 @@ def iterate_in_child(target: str, *args: Any, grace_s: float = 0.0) -> Generator
                 proc.stdin.close()
             except BrokenPipeError:  # the child died before it had read its task
                 raise _died(proc, err) from None
-            yield from _read_items(proc.stdout, proc, err)
+            if read_ahead > 0:
+                ahead = _ReadAhead(proc.stdout, read_ahead)
+            messages = _messages(proc.stdout) if ahead is None else ahead.messages()
+            yield from _read_items(messages, proc, err)
         finally:
+            if ahead is not None:
+                ahead.stop()
             _stop(proc, grace_s)
+            if ahead is not None:
+                ahead.join()  # its read ended with the child's pipe
             proc.stdout.close()
             with contextlib.suppress(BrokenPipeError):  # unflushed bytes for a dead child
                 proc.stdin.close()
@@ -96,20 +110,79 @@ def _read_exact(stream: IO[bytes], n: int) -> bytes | None:
     return data if data is not None and len(data) == n else None
 
 
-def _read_items(
-    stream: IO[bytes], proc: subprocess.Popen[bytes], err: IO[bytes]
-) -> Generator[Any, None, None]:
+def _messages(stream: IO[bytes]) -> Iterator[tuple[int, bytes] | None]:
+    """The child's messages ``(kind, payload)`` as they are read; None: the pipe ended early."""
     while True:
         head = _read_exact(stream, _HEADER.size)
         payload = None if head is None else _read_exact(stream, _HEADER.unpack(head)[1])
         if head is None or payload is None:
-            raise _died(proc, err)
+            yield None
+            return
         kind = _HEADER.unpack(head)[0]
+        yield kind, payload
+        if kind != _ITEM:
+            return
+
+
+class _ReadAhead:
+    """The child's messages read on a thread into a queue of up to ``depth``.
+
+    The thread's reads release the GIL; it holds it only to hand a message over. When the
+    queue is full the thread stops reading, so the pipe fills and parks the child again.
+    """
+
+    def __init__(self, stream: IO[bytes], depth: int) -> None:
+        self._box: queue.Queue[tuple[int, bytes] | None] = queue.Queue(maxsize=depth)
+        self._stopped = threading.Event()
+        self._thread = threading.Thread(
+            target=self._read, args=(stream,), name="child-read-ahead", daemon=True
+        )
+        self._thread.start()
+
+    def _read(self, stream: IO[bytes]) -> None:
+        try:
+            for message in _messages(stream):
+                if not self._put(message):
+                    return
+        except (OSError, ValueError):  # the pipe was closed under the read
+            self._put(None)
+
+    def _put(self, message: tuple[int, bytes] | None) -> bool:
+        while not self._stopped.is_set():
+            try:
+                self._box.put(message, timeout=0.05)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def messages(self) -> Iterator[tuple[int, bytes] | None]:
+        while True:
+            message = self._box.get()
+            yield message
+            if message is None or message[0] != _ITEM:
+                return
+
+    def stop(self) -> None:
+        self._stopped.set()
+
+    def join(self) -> None:
+        self._thread.join(timeout=10.0)
+
+
+def _read_items(
+    messages: Iterable[tuple[int, bytes] | None], proc: subprocess.Popen[bytes], err: IO[bytes]
+) -> Generator[Any, None, None]:
+    for message in messages:
+        if message is None:
+            raise _died(proc, err)
+        kind, payload = message
         if kind == _DONE:
             return
         if kind == _ERROR:
             raise _error_from(json.loads(payload))
         yield pickle.loads(payload)
+    raise _died(proc, err)
 
 
 class WorkerKilled(VizlocError):
