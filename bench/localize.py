@@ -24,7 +24,9 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import os
 import pickle
+import resource
 import shutil
 import subprocess
 import sys
@@ -90,20 +92,38 @@ def pipeline_fps(
 ) -> float:
     """Frames/s of the whole pipeline; ``one_thread=False`` leaves BLAS its default threads
     (``--blas-ab``: what :mod:`vizloc.blas` saves, in the same run)."""
+    return pipeline_run(map_dir, video, particles, stop, one_thread)[0]
+
+
+def pipeline_run(
+    map_dir: Path, video: Path, particles: int, stop: int | None = None, one_thread: bool = True
+) -> tuple[float, float, float]:
+    """``(frames/s, CPU ms per frame of this process, of the describing child)``: where a
+    frame's time goes in the real pipeline (user + system time, the child's once it ended)."""
     kmap = load_map(map_dir)
     cfg = LocalizeConfig(filter=replace(rf.RouteFilterConfig(), n_particles=particles), stop=stop)
     ctx = make_context(kmap, cfg)
     engine.one_blas_thread = vizloc.blas.one_blas_thread if one_thread else contextlib.nullcontext
     with tempfile.TemporaryDirectory() as tmp:
         store = RunStore.create(Path(tmp) / "store", {"kind": "visual"})
+        before = [
+            resource.getrusage(who) for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)
+        ]
         started = time.perf_counter()
         n = 0
         for step in localize(ctx, video, seed=0):
             store.append(step.to_record())
             n += 1
         elapsed = time.perf_counter() - started
+        after = [
+            resource.getrusage(who) for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)
+        ]
         store.close()
-    return n / elapsed
+    own, child = (
+        1000 * (b.ru_utime + b.ru_stime - a.ru_utime - a.ru_stime) / n
+        for a, b in zip(before, after, strict=True)
+    )
+    return n / elapsed, own, child
 
 
 def stage_costs_ms(map_dir: Path, video: Path, frames: int = 300) -> dict[str, float]:
@@ -268,12 +288,20 @@ def main() -> int:
         f"query video: {meta.frames} frames, {meta.width}x{meta.height} {meta.codec}, {meta.duration_s:.0f} s"
     )
     n_kf = load_map(map_dir).size
+    load_before = os.getloadavg()[0]
     pairs = []  # (decode only, pipeline), in turn: the machine's speed drifts by ±20 %
+    cpu = []  # CPU ms per frame in the pipeline: (the filter's process, the describing child)
     for k in range(args.rounds):
-        pairs.append((decode_fps(query), pipeline_fps(map_dir, query, 2000)))
+        dec_fps = decode_fps(query)
+        pipe_fps, own_ms, child_ms = pipeline_run(map_dir, query, 2000)
+        pairs.append((dec_fps, pipe_fps))
+        cpu.append((own_ms, child_ms))
         print(
-            f"   round {k + 1}: decode only {pairs[-1][0]:.1f}, pipeline {pairs[-1][1]:.1f} frames/s"
+            f"   round {k + 1}: decode only {dec_fps:.1f}, pipeline {pipe_fps:.1f} frames/s "
+            f"({1000 / pipe_fps:.2f} ms a frame; CPU ms a frame: filter's process {own_ms:.2f}, "
+            f"describing child {child_ms:.2f})"
         )
+    own_ms, child_ms = (float(np.median([c[i] for c in cpu])) for i in (0, 1))
     ratios = sorted(pipe / dec for dec, pipe in pairs)
     dec, pipe = (float(np.median([p[i] for p in pairs])) for i in (0, 1))
     ratio = float(np.median(ratios))
@@ -281,7 +309,9 @@ def main() -> int:
     lines = [
         f"| whole pipeline vs decode only ({meta.duration_s / 60:.1f}-min 640×480 H.264, {n_kf} key frames, "
         f"2,000 particles; median of {len(pairs)} rounds in turn) | {pipe:.0f} vs {dec:.0f} frames/s "
-        f"| **{ratio:.2f}**{spread} | ≥ 0.5 |"
+        f"| **{ratio:.2f}**{spread} | ≥ 0.5 |",
+        f"| … a frame's CPU in the pipeline: the filter's process, the decoding and describing "
+        f"child (a frame lasts {1000 / pipe:.2f} ms) | {own_ms:.2f} + {child_ms:.2f} ms | – | – |",
     ]
     print(
         f"1. decode only {dec:.1f} frames/s; whole pipeline {pipe:.1f} frames/s; ratio {ratio:.2f}{spread} (goal >= 0.5)"
@@ -313,7 +343,8 @@ def main() -> int:
         )
     table = (
         "Produced by `python bench/localize.py --readme README.md` on this project's 2-core machine "
-        "(each ratio is measured within one run).\n\n| measure | figures | ratio | goal |\n|---|---|---:|---|\n"
+        f"(each ratio is measured within one run; load average {load_before:.2f} before the "
+        f"pipeline rounds, {os.getloadavg()[0]:.2f} at the end).\n\n| measure | figures | ratio | goal |\n|---|---|---:|---|\n"
         + "\n".join(lines)
         + "\n"
     )
