@@ -7,8 +7,9 @@
    3-minute 640×480 H.264 query video, against decode-only frames/s of the same file (both
    with the allocator setting a run makes, :mod:`vizloc.allocator`), measured in turn
    ``--rounds`` times; the median ratio. Goal: ratio ≥ 0.5.
-2. Scoring cost per frame once converged at 1k, 10k and 50k key frames (random descriptors,
-   particles concentrated as after convergence). Goal: 50k ≤ 3 × the 1k cost.
+2. Scoring cost per frame once converged at 1k, 10k and 50k key frames (random descriptors of
+   the default scorer, particles concentrated as after convergence). Goal: 50k ≤ 3 × the 1k
+   cost.
 3. Peak RSS while localizing a 10-minute video (the query drive's frames looped), exports and
    report included, measured as the VmHWM of a fresh child process. Goal: ≤ 500 MB.
 
@@ -168,11 +169,14 @@ def stage_costs_ms(map_dir: Path, video: Path, frames: int = 300) -> dict[str, f
 
 
 def scoring_cost_ms(m: int, frames: int = 200) -> float:
-    """Mean ms per converged step (score subset + update) with ``m`` random key frames."""
+    """Median ms per converged step (score the subset + update) with ``m`` random key frames,
+    the default scorer, its query prepared beforehand and one BLAS thread, as in a run."""
     rng = np.random.default_rng(0)
-    scorer = make_scorer("patch-sad")
-    query = scorer.describe(rng.integers(0, 255, (480, 640, 3), dtype=np.uint8))
-    descriptors = rng.standard_normal((m, *query.shape)).astype(np.float32)
+    scorer = make_scorer(LocalizeConfig().scorer)
+    image = rng.integers(0, 255, (480, 640, 3), dtype=np.uint8)
+    descriptor = scorer.describe(image)
+    query = scoring_query(scorer, descriptor)
+    descriptors = rng.standard_normal((m, *descriptor.shape)).astype(np.float32)
     s = np.arange(m, dtype=np.float64)
     model = rf.RouteModel(s, 1.0, 1.0)
     cfg = rf.RouteFilterConfig(n_particles=2000)
@@ -189,14 +193,14 @@ def scoring_cost_ms(m: int, frames: int = 200) -> float:
     ctx.descriptors = descriptors  # type: ignore[attr-defined]
     ctx.model = model  # type: ignore[attr-defined]
     ctx.cfg = LocalizeConfig(filter=cfg)  # type: ignore[attr-defined]
-    image = rng.integers(0, 255, (480, 640, 3), dtype=np.uint8)
     times = []
-    for t in range(frames):
-        t0 = time.perf_counter()
-        _, _, z, _, _ = score_frame(ctx, image, state, rng)  # type: ignore[arg-type]
-        new_state, _ = rf.update(state, state.particles, z, float(t), model, cfg, rng)
-        times.append(time.perf_counter() - t0)
-        state = replace(new_state, particles=parts, converged=True)
+    with vizloc.blas.one_blas_thread():
+        for t in range(frames):
+            t0 = time.perf_counter()
+            _, _, z, _, _ = score_frame(ctx, image, state, rng, query)  # type: ignore[arg-type]
+            new_state, _ = rf.update(state, state.particles, z, float(t), model, cfg, rng)
+            times.append(time.perf_counter() - t0)
+            state = replace(new_state, particles=parts, converged=True)
     return 1000 * float(np.median(times))
 
 
@@ -324,7 +328,7 @@ def main() -> int:
         + f"; 50k / 1k = {ratio:.2f} (goal <= 3)"
     )
     lines.append(
-        "| converged step cost at 1k / 10k / 50k key frames | "
+        "| converged step cost at 1k / 10k / 50k key frames (the default scorer) | "
         + " / ".join(f"{c:.2f}" for c in costs.values())
         + f" ms | **{ratio:.2f}** (50k / 1k) | ≤ 3 |"
     )
