@@ -98,9 +98,10 @@ def pipeline_fps(
 
 def pipeline_run(
     map_dir: Path, video: Path, particles: int, stop: int | None = None, one_thread: bool = True
-) -> tuple[float, float, float]:
-    """``(frames/s, CPU ms per frame of this process, of the describing child)``: where a
-    frame's time goes in the real pipeline (user + system time, the child's once it ended)."""
+) -> tuple[float, float, float, float]:
+    """``(frames/s, CPU ms per frame of this process, of the describing child, share of the
+    steps that scored every key frame)``: where a frame's time goes in the real pipeline (user
+    + system time, the child's once it ended)."""
     kmap = load_map(map_dir)
     cfg = LocalizeConfig(filter=replace(rf.RouteFilterConfig(), n_particles=particles), stop=stop)
     ctx = make_context(kmap, cfg)
@@ -112,9 +113,11 @@ def pipeline_run(
         ]
         started = time.perf_counter()
         n = 0
+        whole = 0  # steps that scored every key frame
         for step in localize(ctx, video, seed=0):
             store.append(step.to_record())
             n += 1
+            whole += step.scored_idx.size == kmap.size
         elapsed = time.perf_counter() - started
         after = [
             resource.getrusage(who) for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)
@@ -124,7 +127,7 @@ def pipeline_run(
         1000 * (b.ru_utime + b.ru_stime - a.ru_utime - a.ru_stime) / n
         for a, b in zip(before, after, strict=True)
     )
-    return n / elapsed, own, child
+    return n / elapsed, own, child, whole / n
 
 
 def stage_costs_ms(map_dir: Path, video: Path, frames: int = 300) -> dict[str, float]:
@@ -168,9 +171,11 @@ def stage_costs_ms(map_dir: Path, video: Path, frames: int = 300) -> dict[str, f
     return {name: 1000 * total / n for name, total in spent.items()}
 
 
-def scoring_cost_ms(m: int, frames: int = 200) -> float:
+def scoring_cost_ms(m: int, frames: int = 200, whole_map: bool = False) -> float:
     """Median ms per converged step (score the subset + update) with ``m`` random key frames,
-    the default scorer, its query prepared beforehand and one BLAS thread, as in a run."""
+    the default scorer, its query prepared beforehand and one BLAS thread, as in a run;
+    ``whole_map``: a step that is not localized (searching or lost), which scores every key
+    frame."""
     rng = np.random.default_rng(0)
     scorer = make_scorer(LocalizeConfig().scorer)
     image = rng.integers(0, 255, (480, 640, 3), dtype=np.uint8)
@@ -183,7 +188,7 @@ def scoring_cost_ms(m: int, frames: int = 200) -> float:
     state = rf.init_state(model, cfg, rng)
     parts = state.particles.copy()
     parts[:, 0] = rng.normal(m / 2, 2.0, len(parts))
-    state = replace(state, particles=parts, converged=True)
+    state = replace(state, particles=parts, converged=not whole_map)
 
     class Ctx:  # the fields score_frame reads
         pass
@@ -200,7 +205,7 @@ def scoring_cost_ms(m: int, frames: int = 200) -> float:
             _, _, z, _, _ = score_frame(ctx, image, state, rng, query)  # type: ignore[arg-type]
             new_state, _ = rf.update(state, state.particles, z, float(t), model, cfg, rng)
             times.append(time.perf_counter() - t0)
-            state = replace(new_state, particles=parts, converged=True)
+            state = replace(new_state, particles=parts, converged=not whole_map)
     return 1000 * float(np.median(times))
 
 
@@ -297,7 +302,7 @@ def main() -> int:
     cpu = []  # CPU ms per frame in the pipeline: (the filter's process, the describing child)
     for k in range(args.rounds):
         dec_fps = decode_fps(query)
-        pipe_fps, own_ms, child_ms = pipeline_run(map_dir, query, 2000)
+        pipe_fps, own_ms, child_ms, whole_share = pipeline_run(map_dir, query, 2000)
         pairs.append((dec_fps, pipe_fps))
         cpu.append((own_ms, child_ms))
         print(
@@ -331,6 +336,16 @@ def main() -> int:
         "| converged step cost at 1k / 10k / 50k key frames (the default scorer) | "
         + " / ".join(f"{c:.2f}" for c in costs.values())
         + f" ms | **{ratio:.2f}** (50k / 1k) | ≤ 3 |"
+    )
+    whole = {m: scoring_cost_ms(m, frames=5, whole_map=True) for m in (1000, 10000, 50000)}
+    print(
+        "   a step scoring the whole map: "
+        + ", ".join(f"{m // 1000}k {c:.1f} ms" for m, c in whole.items())
+    )
+    lines.append(
+        "| … a step that scores the whole map (searching, or lost: "
+        f"{100 * whole_share:.0f} % of the bench query's steps) "
+        "at 1k / 10k / 50k | " + " / ".join(f"{c:.1f}" for c in whole.values()) + " ms | – | – |"
     )
     if not args.quick:
         long_video = loop_video(query, cache / "query-10min.mp4", 10.0)
