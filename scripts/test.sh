@@ -16,6 +16,12 @@ fi
 echo "== ruff check"; .venv/bin/ruff check vizloc app tests bench
 echo "== ruff format --check"; .venv/bin/ruff format --check vizloc app tests bench
 echo "== mypy"; .venv/bin/mypy vizloc app
+# The same floating-point kernels on every x86-64 machine: NumPy's AVX-512 exp/log/… round
+# differently in the last bit from its AVX2 ones, and a particle filter amplifies that (on an
+# AVX-512 machine vizloc eval's patch-sad and edge-ncc Nordland rows moved by up to 0.7
+# points). The README's tables are produced with the same settings.
+export NPY_DISABLE_CPU_FEATURES="X86_V4 AVX512_ICL AVX512_SPR"
+export OPENBLAS_CORETYPE="${OPENBLAS_CORETYPE:-Haswell}"
 echo "== pytest"
 set +e
 # FastAPI builds a route's parameters on its first request and silences pydantic's warning

@@ -93,7 +93,9 @@ def test_a_live_run_opened_at_step_0_stays_there_until_follow_is_on(
     server: LiveServer, api: httpx.Client, inputs: tuple[str, str], browser: Browser
 ) -> None:
     map_id, query_id = inputs
-    body = {"map_id": map_id, "query_id": query_id, "n_particles": 300, "delay_s": 0.25}
+    # 80 frames at 0.4 s: the run must still be computing when "follow" is ticked (at 0.25 s
+    # it once ended first, on a machine loaded by other work, and the follow box went away)
+    body = {"map_id": map_id, "query_id": query_id, "n_particles": 300, "delay_s": 0.4}
     run = api.post("/api/runs", json={**body, "truth": "track"}).json()
     url = f"/api/runs/{run['id']}"
     poll(api, url, lambda r: r["steps"] >= 1)
