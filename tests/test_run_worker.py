@@ -221,7 +221,7 @@ def test_closed_early_a_read_ahead_ends_its_thread_and_the_child(tmp_path, monke
     time.sleep(0.3)  # the thread's queue is full and the child parked on the pipe
     items.close()
     assert set(_children_of(os.getpid())) - before == set()
-    assert not [t for t in threading.enumerate() if t.name == "child-read-ahead"]
+    assert not [t for t in threading.enumerate() if t.name == "vizloc-prefetch"]
 
 
 def test_errors_and_kills_come_through_a_read_ahead(tmp_path, monkeypatch):

@@ -24,18 +24,17 @@ import importlib
 import json
 import os
 import pickle
-import queue
 import signal
 import struct
 import subprocess
 import sys
 import tempfile
-import threading
 from collections.abc import Generator, Iterable, Iterator
 from pathlib import Path
 from typing import IO, Any
 
 from vizloc.errors import ConfigError, InputError, VizlocError
+from vizloc.io.prefetch import prefetch
 
 _HEADER = struct.Struct("<bQ")  # kind, payload bytes
 _ITEM, _DONE, _ERROR = 0, 1, 2
@@ -49,8 +48,9 @@ def iterate_in_child(
     """The items of ``module.function(*args)`` (``target`` = ``"module:function"``), computed
     in a child process; closed early, the child has ``grace_s`` to clean up before it is
     killed. ``read_ahead``: up to this many items are read from the pipe on a thread and kept
-    (:class:`_ReadAhead`), so a child whose items are large is not parked by the pipe's
-    buffer while the parent is busy; 0 = the pipe's buffer is the read-ahead."""
+    (:func:`~vizloc.io.prefetch.prefetch`; its reads release the GIL), so a child whose items
+    are large is not parked by the pipe's buffer while the parent is busy; when the queue is
+    full the pipe fills and parks the child again. 0 = the pipe's buffer is the read-ahead."""
     env = dict(os.environ)
     package_root = str(Path(__file__).resolve().parent.parent)
     env["PYTHONPATH"] = os.pathsep.join(p for p in (package_root, env.get("PYTHONPATH")) if p)
@@ -63,7 +63,7 @@ def iterate_in_child(
             env=env,
         )
         assert proc.stdin is not None and proc.stdout is not None
-        ahead = None
+        messages: Iterator[tuple[int, bytes] | None] = iter(())
         try:
             _widen_pipe(proc.stdout)
             try:
@@ -71,16 +71,15 @@ def iterate_in_child(
                 proc.stdin.close()
             except BrokenPipeError:  # the child died before it had read its task
                 raise _died(proc, err) from None
+            messages = _messages(proc.stdout)
             if read_ahead > 0:
-                ahead = _ReadAhead(proc.stdout, read_ahead)
-            messages = _messages(proc.stdout) if ahead is None else ahead.messages()
+                messages = prefetch(messages, read_ahead)
             yield from _read_items(messages, proc, err)
         finally:
-            if ahead is not None:
-                ahead.stop()
             _stop(proc, grace_s)
-            if ahead is not None:
-                ahead.join()  # its read ended with the child's pipe
+            close = getattr(messages, "close", None)
+            if close is not None:  # after the child: a read-ahead's last read ends with its pipe
+                close()
             proc.stdout.close()
             with contextlib.suppress(BrokenPipeError):  # unflushed bytes for a dead child
                 proc.stdin.close()
@@ -122,52 +121,6 @@ def _messages(stream: IO[bytes]) -> Iterator[tuple[int, bytes] | None]:
         yield kind, payload
         if kind != _ITEM:
             return
-
-
-class _ReadAhead:
-    """The child's messages read on a thread into a queue of up to ``depth``.
-
-    The thread's reads release the GIL; it holds it only to hand a message over. When the
-    queue is full the thread stops reading, so the pipe fills and parks the child again.
-    """
-
-    def __init__(self, stream: IO[bytes], depth: int) -> None:
-        self._box: queue.Queue[tuple[int, bytes] | None] = queue.Queue(maxsize=depth)
-        self._stopped = threading.Event()
-        self._thread = threading.Thread(
-            target=self._read, args=(stream,), name="child-read-ahead", daemon=True
-        )
-        self._thread.start()
-
-    def _read(self, stream: IO[bytes]) -> None:
-        try:
-            for message in _messages(stream):
-                if not self._put(message):
-                    return
-        except (OSError, ValueError):  # the pipe was closed under the read
-            self._put(None)
-
-    def _put(self, message: tuple[int, bytes] | None) -> bool:
-        while not self._stopped.is_set():
-            try:
-                self._box.put(message, timeout=0.05)
-                return True
-            except queue.Full:
-                continue
-        return False
-
-    def messages(self) -> Iterator[tuple[int, bytes] | None]:
-        while True:
-            message = self._box.get()
-            yield message
-            if message is None or message[0] != _ITEM:
-                return
-
-    def stop(self) -> None:
-        self._stopped.set()
-
-    def join(self) -> None:
-        self._thread.join(timeout=10.0)
 
 
 def _read_items(
