@@ -71,6 +71,20 @@ def test_only_scored_finite_key_frames_update_and_the_state_is_not_touched() -> 
     np.testing.assert_array_equal(st.kf_count, [7, 7, 7, 7])
 
 
+def test_once_localized_only_the_random_sample_updates_the_means() -> None:
+    # key frames 0-2 scored because the particles are there, 3 as the map's random sample:
+    # all four are calibrated, but only 3 learns (0-2 would learn their own match's score)
+    st = _state([1.0, 1.0, 1.0, 1.0], [9, 9, 9, 9])
+    scores = np.array([6.0, 8.0, 6.0, 2.0])
+    out, mean, count = keyframe_normalise(
+        scores, np.array([0, 1, 2, 3]), st, CFG, background=np.array([3])
+    )
+    np.testing.assert_array_equal(out, [5.0, 7.0, 5.0, 1.0])
+    np.testing.assert_array_equal(mean[:3], [1.0, 1.0, 1.0])
+    assert mean[3] == pytest.approx(1.0 + 0.1 * 1.0)
+    np.testing.assert_array_equal(count, [9, 9, 9, 10])
+
+
 # --------------------------------------------------------------------------- standard scores
 def test_standard_scores_are_median_and_mad_of_the_finite_background() -> None:
     bg = np.array([1.0, 2.0, 3.0, 4.0, 100.0, np.nan, -np.inf])  # MAD of |bg - 3|: 1

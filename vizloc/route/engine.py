@@ -226,13 +226,14 @@ def score_frame(
     else:
         idx = subset
         scores = ctx.scorer.score(query, ctx.descriptors, index=subset)
-    adjusted, kf_mean, kf_count = rf.keyframe_normalise(scores, idx, state, ctx.cfg.filter)
-    if subset is None:
-        background = adjusted
-    else:
+    sample = None  # positions in idx of the map's random sample (None: all were scored)
+    if subset is not None:
         assert random_part is not None
-        background = adjusted[np.searchsorted(subset, random_part)]
-    z = rf.standard_scores(adjusted, background)
+        sample = np.searchsorted(subset, random_part)
+    adjusted, kf_mean, kf_count = rf.keyframe_normalise(
+        scores, idx, state, ctx.cfg.filter, background=sample
+    )
+    z = rf.standard_scores(adjusted, adjusted if sample is None else adjusted[sample])
     z_full = np.zeros(m)
     z_full[idx] = z
     if kf_mean.size:

@@ -31,9 +31,10 @@ class RouteFilterConfig:
     resample_speed_jitter_log: at resampling, the second and later copies of a particle get
         their speed multiplied by ``exp(N(0, σ²))``.
     keyframe_mean_alpha, keyframe_mean_min_count: each key frame's running mean score over the
-        query frames that scored it (exponential, rate α, plain mean for the first 1/α) is
-        subtracted from its K once it has this many samples: a key frame that matches
-        everything (sky, fog, a blank wall) stops attracting the particles.
+        query frames that scored it as background (every key frame when a step scores the
+        whole map, only the random sample once localized) is subtracted from its K once it
+        has this many samples (exponential, rate α, plain mean for the first 1/α): a key frame
+        that matches everything (sky, fog, a blank wall) stops attracting the particles.
     position_noise_kf: σ_s, in key-frame spacings per √s.
     odometry_noise_rel: σ of an odometry speed, multiples of ``v_map``.
     likelihood_lambda: λ, sharpness of the likelihood in standard scores.

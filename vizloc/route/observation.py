@@ -49,12 +49,21 @@ def keyframes_to_score(
 
 
 def keyframe_normalise(
-    scores: np.ndarray, idx: np.ndarray, state: FilterState, cfg: RouteFilterConfig
+    scores: np.ndarray,
+    idx: np.ndarray,
+    state: FilterState,
+    cfg: RouteFilterConfig,
+    background: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(K - mean_j (S,), new kf_mean (M,), new kf_count (M,))`` for scored key frames ``idx``.
 
     The mean of key frame j is updated with ``w = max(α, 1 / (count_j + 1))`` (a plain mean
     at first, then exponential); it is subtracted once ``count_j ≥ keyframe_mean_min_count``.
+    ``background``: positions in ``idx`` of the key frames scored as the frame's random
+    sample of the map (None: every key frame was scored); only those update their means. A
+    mean is a key frame's score against frames of *other* places: the key frames under the
+    particles, scored because the query is there, would learn the scores of their own matches
+    and lose them when the query comes back (a route driven twice, a kidnap backwards).
     """
     if state.kf_mean is None or state.kf_count is None:
         return np.asarray(scores, dtype=np.float64), np.zeros(0), np.zeros(0, dtype=np.int64)
@@ -65,9 +74,13 @@ def keyframe_normalise(
     w = np.maximum(cfg.keyframe_mean_alpha, 1.0 / (count + 1.0))
     new_mean = state.kf_mean.copy()
     new_count = state.kf_count.copy()
-    finite = np.isfinite(k)
-    new_mean[idx[finite]] = (mean + w * (k - mean))[finite]
-    new_count[idx[finite]] = count[finite] + 1
+    learn = np.isfinite(k)
+    if background is not None:
+        sampled = np.zeros(k.size, dtype=bool)
+        sampled[background] = True
+        learn &= sampled
+    new_mean[idx[learn]] = (mean + w * (k - mean))[learn]
+    new_count[idx[learn]] = count[learn] + 1
     return adjusted, new_mean, new_count
 
 
