@@ -274,6 +274,13 @@ def camera_b(image: np.ndarray) -> np.ndarray:
     return through_camera(image, 1.3, 0.8, 0.04, -4.0, 1.0, 20)
 
 
+def wide_rows(image: np.ndarray) -> np.ndarray:
+    """A 16:9 camera with the map camera's horizontal field of view: the central 75 % of the
+    rows of a 4:3 frame."""
+    h = image.shape[0]
+    return image[h // 8 : h - h // 8]
+
+
 def held_out_cases(root: Path) -> list[Case]:
     """Cases of the same kinds as the README's, on other pairs, speeds and cameras (``--held-out``:
     read from the full table; the README's summary is not written from them)."""
@@ -313,6 +320,22 @@ def held_out_cases(root: Path) -> list[Case]:
             "back ≤ 10, wrong ≤ 3",
             100,
         ),
+        (
+            "day_left",
+            "day_right",
+            "kidnap back: 0–149, then 80–199",
+            np.r_[0:150, 80:200],
+            "back ≤ 10, wrong ≤ 3",
+            150,
+        ),
+        (
+            "day_left",
+            "day_right",
+            "every 2nd frame, kidnap: 0–98, then 150–198",
+            np.r_[0:100:2, 150:200:2],
+            "back ≤ 10, wrong ≤ 3",
+            50,
+        ),
     ]
     for ref, q, label, order, goal, jump in variants:
         cases.append(
@@ -343,18 +366,23 @@ def held_out_cases(root: Path) -> list[Case]:
                 transform=transform,
             )
         )
-    cases.append(
-        Case(
-            "day_left through camera B vs day_right",
-            "camera",
-            "gp_day_right",
-            f["day_left"],
-            idx,
-            2,
-            "≤ 5 pts below the original",
-            transform=camera_b,
+    for q, ref, label, transform in (
+        ("day_left", "day_right", "camera B", camera_b),
+        ("night_right", "day_left", "camera B", camera_b),
+        ("day_left", "day_right", "a 16:9 camera (the central 75 % of rows)", wide_rows),
+    ):
+        cases.append(
+            Case(
+                f"{q} through {label} vs {ref}",
+                "camera",
+                f"gp_{ref}",
+                f[q],
+                idx,
+                2,
+                "≤ 5 pts below the original",
+                transform=transform,
+            )
         )
-    )
     return cases
 
 

@@ -139,6 +139,33 @@ def test_once_converged_only_the_keyframes_under_the_particles_are_scored(route_
     assert np.mean([s.error <= 2.0 for s in steps[conv:]]) >= 0.9
 
 
+def test_once_converged_the_key_frames_under_the_particles_do_not_learn_their_own_match(
+    route_map, route_folders
+):
+    """A key frame's running mean is its score against other places: once localized only the
+    map's random sample updates it, so the key frame the query is at keeps its contrast (and
+    has it again when the query comes back)."""
+    from dataclasses import replace
+
+    from vizloc.io.sources import open_source
+    from vizloc.route.engine import initial_checkpoint, localize_steps
+    from vizloc.route.filter import RouteFilterConfig
+
+    _, query = route_folders
+    fcfg = replace(RouteFilterConfig(), subset_random=8, subset_margin_kf=3.0)
+    ctx = make_context(route_map, LocalizeConfig(filter=fcfg), IndexTruth(route_map))
+    with open_source(query) as src:
+        pairs = list(localize_steps(ctx, src, initial_checkpoint(ctx, 0)))
+    learned = []  # per localized step that scored a subset: did the key frame it is at learn?
+    for (_, before), (step, after) in zip(pairs, pairs[1:]):
+        if step.converged and step.scored_idx.size < route_map.size:
+            at = int(np.argmin(np.abs(route_map.s_m - step.estimate_s_m)))
+            learned.append(after.state.kf_count[at] > before.state.kf_count[at])
+    assert len(learned) >= 50
+    # only when it was drawn into the random sample: 8 of 120 key frames a step
+    assert np.mean(learned) <= 0.2
+
+
 def test_a_yielded_step_is_read_only_and_not_changed_by_later_steps(route_map, route_folders):
     _, query = route_folders
     ctx = make_context(route_map, LocalizeConfig(), None)
