@@ -1,5 +1,6 @@
 """Run engine and map builder on a generated drive: determinism, immutability, atomic maps."""
 
+import itertools
 from pathlib import Path
 
 import numpy as np
@@ -157,7 +158,7 @@ def test_once_converged_the_key_frames_under_the_particles_do_not_learn_their_ow
     with open_source(query) as src:
         pairs = list(localize_steps(ctx, src, initial_checkpoint(ctx, 0)))
     learned = []  # per localized step that scored a subset: did the key frame it is at learn?
-    for (_, before), (step, after) in zip(pairs, pairs[1:]):
+    for (_, before), (step, after) in itertools.pairwise(pairs):
         if step.converged and step.scored_idx.size < route_map.size:
             at = int(np.argmin(np.abs(route_map.s_m - step.estimate_s_m)))
             learned.append(after.state.kf_count[at] > before.state.kf_count[at])
