@@ -313,6 +313,14 @@ def held_out_cases(root: Path) -> list[Case]:
         ("day_right", "night_right", "backwards (199 → 0)", idx[::-1], "≥ 90 %", None),
         ("day_right", "day_left", "from frame 60", idx[60:], "≥ 95 %, localized ≤ 15", None),
         (
+            "day_left",
+            "day_right",
+            "at 2.5× (frames 0, 2.5, 5, … rounded)",
+            np.round(np.arange(0, 199.5, 2.5)).astype(int),
+            "≥ 90 %",
+            None,
+        ),
+        (
             "day_right",
             "day_left",
             "kidnap back: 100–199, then 20–99",
@@ -350,6 +358,19 @@ def held_out_cases(root: Path) -> list[Case]:
                 jump_at=jump,
             )
         )
+    nf = {name: image_files(root / "nordland_trimmed" / name) for name in ("summer", "winter")}
+    backwards = np.arange(2900, 2300, -1)  # through the snowed-in plain, 2680-2830
+    cases.append(
+        Case(
+            "Nordland summer backwards 2900 → 2300 vs the winter map",
+            "variant",
+            "nl_winter",
+            [nf["summer"][i] for i in backwards],
+            backwards,
+            1,
+            "≥ 90 %",
+        )
+    )
     for label, transform in (
         ("an 8 % crop", lambda im: cropped(im, 0.04)),
         ("an 8 % crop, its scale undone (oracle)", lambda im: uncropped(cropped(im, 0.04), 0.04)),
