@@ -134,6 +134,28 @@ def test_predict_clips_the_speed_at_v_max_both_ways() -> None:
     np.testing.assert_array_equal(out[:, 0], 150.0 + 0.5 * out[:, 1])
 
 
+def test_a_moving_cameras_step_lifts_slow_particles_to_the_least_speed_their_way() -> None:
+    cfg = replace(CFG, speed_noise_log=0.0, speed_noise_rel=0.0, speed_jump_rate=0.0)
+    cfg = replace(cfg, position_noise_kf=0.0, speed_min_rel=0.2)  # 0.3 m/s
+    p = np.array([[150.0, 0.0], [150.0, 0.1], [150.0, -0.29], [150.0, 0.3], [150.0, -2.0]])
+    out = rf.predict(_state(p), 1.0, MODEL, cfg, _rng(0), moving=True)
+    np.testing.assert_allclose(out[:, 1], [0.3, 0.3, -0.3, 0.3, -2.0])  # 0 counts as forwards
+    np.testing.assert_allclose(out[:, 0], 150.0 + out[:, 1])
+    standing_possible = rf.predict(_state(p), 1.0, MODEL, cfg, _rng(0))  # not said to move
+    np.testing.assert_array_equal(standing_possible[:, 1], p[:, 1])
+    odometry = rf.predict(_state(p), 1.0, MODEL, cfg, _rng(0), 0.0, moving=True)
+    assert np.abs(odometry[:, 1]).max() < 0.3  # an odometry's speed is taken as it is
+
+
+def test_the_least_speed_must_lie_in_the_prior_range() -> None:
+    from vizloc.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="speed_min_rel"):
+        replace(CFG, speed_min_rel=0.5).validate()  # above speed_prior_min_rel 0.3
+    with pytest.raises(ConfigError, match="speed_min_rel"):
+        replace(CFG, speed_min_rel=-0.1).validate()
+
+
 def test_a_particle_exactly_at_the_margin_stays_one_beyond_it_is_drawn_again() -> None:
     lo, hi = 100.0 - MARGIN, 200.0 + MARGIN
     p = np.array([[lo, 1.0], [hi, 1.0], [lo - 0.5, 1.0], [hi + 0.5, 1.0]])
@@ -259,6 +281,16 @@ def test_a_speed_of_exactly_v_max_is_a_candidate_and_no_more() -> None:
     np.testing.assert_array_equal(v, [V_MAX, V_MAX])
     slower = replace(CFG, speed_max_rel=4.99)
     assert rf._speed_candidates(np.array([130.0]), 3.0, recent_top, MODEL, slower)[0].size == 0
+
+
+def test_a_moving_cameras_candidates_are_at_least_the_least_speed() -> None:
+    # 130 matched at t=1, 2 and 3 (a bland key frame that matches everything): 0 m/s; and a
+    # vehicle at 2 m/s through 124, 126, 128
+    recent_top = np.array([[1.0, 130.0, 124.0], [2.0, 130.0, 126.0], [3.0, 130.0, 128.0]])
+    _, v, _ = rf._speed_candidates(np.array([130.0]), 4.0, recent_top, MODEL, CFG)
+    assert 0.0 in v and 2.0 in v
+    _, v, _ = rf._speed_candidates(np.array([130.0]), 4.0, recent_top, MODEL, CFG, 0.3)
+    assert 0.0 not in v and set(v.tolist()) == {2.0}
 
 
 def test_no_history_or_no_matches_give_no_candidates() -> None:

@@ -267,8 +267,10 @@ def localize_step(
         new_state, upd = stops.hold(state, dt, z_full, ctx.model, fcfg)
     else:
         odo = None if ctx.odometry is None else ctx.odometry.at(frame.t_s)
+        # where the stop logic holds a standing camera's steps, this one shows it moving
+        moving = now is not None and fcfg.stop_max_change > 0 and odo is None
         particles = (
-            rf.predict(state, dt, ctx.model, fcfg, rng, odo)
+            rf.predict(state, dt, ctx.model, fcfg, rng, odo, moving=moving)
             if state.t_s is not None
             else state.particles
         )
@@ -285,6 +287,7 @@ def localize_step(
             fcfg,
             rng,
             sampled=sampled,
+            moving=moving,
         )
         new_state = replace(new_state, last_query=now)  # a stop is measured from its start
     k = min(fcfg.top_k, idx.size)

@@ -18,7 +18,11 @@ Motion (noisy constant speed, or an odometry speed when one is given)::
     s' = s + v' dt + N(0, σ_s² dt)
 
 The additive part lets a particle slow to a stop and turn; the multiplicative part lets a fast
-one change speed at the same relative rate as a slow one.
+one change speed at the same relative rate as a slow one. Where the stop logic holds the steps
+of a standing camera (:mod:`vizloc.route.stops`), a step it did not hold shows the camera
+moving, and then ``|v'| ≥ v_min = speed_min_rel · v_map`` (the direction kept): a hypothesis
+that stands on one key frame — three frames best matched by the same bland key frame — does not
+explain a camera that moves.
 
 Observation: the scorer's K(t) over the scored key frames is standardised against the
 background — ``z_j = (K_j - median) / (1.4826 MAD)`` of the randomly sampled (or all) key
@@ -155,12 +159,15 @@ def predict(
     cfg: RouteFilterConfig,
     rng: np.random.Generator,
     odometry_speed_mps: float | None = None,
+    moving: bool = False,
 ) -> np.ndarray:
     """Motion model: the propagated particles ``(N, 2)`` (a new array).
 
     Particles that end up more than ``outside_margin_kf`` spacings beyond an end of the map are
     re-drawn uniformly over the route (they are no hypothesis about the map any more); with an
-    odometry speed, at that speed in the direction they are drawn with.
+    odometry speed, at that speed in the direction they are drawn with. ``moving``: the frame
+    shows the camera moving (the stop logic did not hold the step), so without an odometry
+    speed no particle is slower than ``speed_min_rel`` (its direction kept).
     """
     v_map = model.nominal_speed_mps
     n = state.particles.shape[0]
@@ -178,6 +185,9 @@ def predict(
         v_new = v_new + jump * rng.normal(0.0, cfg.speed_jump_rel * v_map, n)
     v_max = cfg.speed_max_rel * v_map
     v_new = np.clip(v_new, -v_max, v_max)
+    if moving and odometry_speed_mps is None and cfg.speed_min_rel > 0:
+        v_min = cfg.speed_min_rel * v_map
+        v_new = np.where(np.abs(v_new) < v_min, np.where(v_new < 0, -v_min, v_min), v_new)
     sigma_s = cfg.position_noise_kf * model.keyframe_spacing_m * np.sqrt(dt)
     s_new = s + v_new * dt + rng.normal(0.0, 1.0, n) * sigma_s
     margin = margin_m(model, cfg)
@@ -215,9 +225,11 @@ def _speed_candidates(
     recent_top: np.ndarray | None,
     model: RouteModel,
     cfg: RouteFilterConfig,
+    min_speed_mps: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(position_m (C,), speed_mps (C,), dt_s (C,))``: hypotheses the recent best matches
-    agree on, and the time between the two matches that gave each its speed.
+    agree on, and the time between the two matches that gave each its speed (at least
+    ``min_speed_mps``: a moving camera's sequence does not stand on one key frame).
 
     Every pair (a best match ``s_i`` of this frame, a best match of an earlier frame) implies a
     speed ``v``; the pair is kept when a third frame confirms it (one of its best matches lies
@@ -242,7 +254,9 @@ def _speed_candidates(
     hit = np.any(near <= radius, axis=-1)  # (H, k, k, G); NaN (no match) is never near
     own = np.eye(dt.size, dtype=bool)[:, None, None, :]  # the pair's own frame confirms nothing
     confirmed = np.any(hit & ~own, axis=-1)
-    ok = confirmed & np.isfinite(v) & (np.abs(v) <= cfg.speed_max_rel * model.nominal_speed_mps)
+    speed = np.abs(v)
+    ok = confirmed & (speed <= cfg.speed_max_rel * model.nominal_speed_mps)
+    ok &= speed >= min_speed_mps  # NaN (no match) fails both
     h_idx, i_idx, j_idx = np.nonzero(ok)
     return s_now[i_idx], v[h_idx, i_idx, j_idx], dt[h_idx]
 
@@ -256,12 +270,13 @@ def _injected(
     model: RouteModel,
     cfg: RouteFilterConfig,
     rng: np.random.Generator,
+    min_speed_mps: float = 0.0,
 ) -> np.ndarray:
     """``(n, 2)`` new hypotheses: half at this frame's best matches, half uniform.
 
     The data-driven half starts from the hypotheses three recent frames agree on
-    (:func:`_speed_candidates`) when there are any, else at the best matches (∝ ``exp(λ z)``)
-    with a prior speed.
+    (:func:`_speed_candidates`, at least ``min_speed_mps``) when there are any, else at the
+    best matches (∝ ``exp(λ z)``) with a prior speed.
     """
     out = _uniform_particles(n, model, cfg, rng)
     if z_clean is None or top.size == 0:
@@ -269,7 +284,7 @@ def _injected(
     n_top = n // 2
     spacing = model.keyframe_spacing_m
     cand_s, cand_v, cand_dt = _speed_candidates(
-        model.keyframe_s_m[top], t_s, recent_top, model, cfg
+        model.keyframe_s_m[top], t_s, recent_top, model, cfg, min_speed_mps
     )
     if cand_s.size:
         pick = rng.integers(0, cand_s.size, n_top)
@@ -328,12 +343,14 @@ def update(
     cfg: RouteFilterConfig,
     rng: np.random.Generator,
     sampled: np.ndarray | None = None,
+    moving: bool = False,
 ) -> tuple[FilterState, Update]:
     """Weight the predicted particles by the observation, estimate, classify, resample, inject.
 
     ``sampled``: the key frames scored as a random sample of the map (None: all were scored),
     from which the frame's weight ω is estimated
-    (:func:`~vizloc.route.observation.observation_weight`).
+    (:func:`~vizloc.route.observation.observation_weight`). ``moving``: the frame shows the
+    camera moving (:func:`predict`), so no new hypothesis is slower than ``speed_min_rel``.
     """
     n = particles.shape[0]
     z_clean = clean_z(z_full)
@@ -397,8 +414,9 @@ def update(
     if injected > 0:
         slots = rng.choice(n, size=injected, replace=False)
         new_particles = new_particles.copy()
+        min_speed = cfg.speed_min_rel * model.nominal_speed_mps if moving else 0.0
         new_particles[slots] = _injected(
-            injected, z_clean, top, t_s, state.recent_top, model, cfg, rng
+            injected, z_clean, top, t_s, state.recent_top, model, cfg, rng, min_speed
         )
         # a new hypothesis takes the mean weight of the particles (1/N), then all renormalise
         log_w = log_w.copy()

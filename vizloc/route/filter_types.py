@@ -30,6 +30,12 @@ class RouteFilterConfig:
         heavy tail in the motion model, so a stop or a sudden change of pace is followed.
     resample_speed_jitter_log: at resampling, the second and later copies of a particle get
         their speed multiplied by ``exp(N(0, σ²))``.
+    speed_min_rel: the least ``|v|`` of a hypothesis (multiples of ``v_map``) in a step of a
+        moving camera: where the stop logic holds the steps of a standing one (the ``combined``
+        scorer, ``stop_max_change`` > 0; :mod:`vizloc.route.stops`), a step it did not hold
+        shows the vehicle moving, so slower speeds are lifted to it (their direction kept) and
+        a sequence match implying less gives no speed candidate. Not applied with an odometry
+        speed or without the stop logic; 0 = off.
     keyframe_mean_alpha, keyframe_mean_min_count: each key frame's running mean score over the
         query frames that scored it as background (every key frame when a step scores the
         whole map, only the random sample once localized) is subtracted from its K once it
@@ -90,6 +96,7 @@ class RouteFilterConfig:
     speed_jump_rate: float = 0.02
     speed_jump_rel: float = 0.5
     resample_speed_jitter_log: float = 0.05
+    speed_min_rel: float = 0.1
     keyframe_mean_alpha: float = 0.03
     keyframe_mean_min_count: int = 5
     position_noise_kf: float = 0.15
@@ -135,6 +142,11 @@ class RouteFilterConfig:
                 "speed_prior_max_rel",
                 self.speed_prior_max_rel <= self.speed_max_rel,
                 "must be <= speed_max_rel",
+            ),
+            (
+                "speed_min_rel",
+                0 <= self.speed_min_rel <= self.speed_prior_min_rel,
+                "must be in [0, speed_prior_min_rel]",
             ),
             ("reverse_fraction", 0 <= self.reverse_fraction <= 1, "must be in [0, 1]"),
             ("speed_noise_rel", self.speed_noise_rel >= 0, "must be >= 0"),
