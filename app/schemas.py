@@ -328,7 +328,7 @@ class EventOut(_Out):
 
     step: int
     kind: str = Field(
-        description="localized, lost, recovered, jump, kidnapped, error_above, "
+        description="localized, lost, recovered, left_map, jump, kidnapped, error_above, "
         "error_below or loop_closed"
     )
     caption: str

@@ -274,7 +274,9 @@ def test_bookmarks_on_the_timeline_jump_to_their_step(
         marks = page.locator("#event-marks .event-mark")
         expect(marks).to_have_count(len(kinds))
         target = events["events"][-1]
-        mark = page.locator(f'#event-marks .event-mark[data-step="{target["step"]}"]').first
+        # its own mark: events of other kinds may share its step (lost and left_map)
+        at = f'.event-mark.kind-{target["kind"]}[data-step="{target["step"]}"]'
+        mark = page.locator(f"#event-marks {at}")
         assert target["caption"] in (mark.get_attribute("title") or "")
         mark.click()
         page.wait_for_selector(f'body[data-step="{target["step"]}"]', timeout=30_000)

@@ -71,3 +71,20 @@ def test_a_state_must_hold_to_count() -> None:
     got = [(e.step, e.kind) for e in find_events(_signals(state=state))]
     # the one-step loss at 6 is no event; the loss at 10 holds to the end of the run
     assert got == [(2, "localized"), (10, "lost")]
+
+
+def test_leaving_the_map_after_a_fix_is_an_event_and_a_margin_before_one_is_not() -> None:
+    state = np.array(["searching"] * 3 + ["localized"] * 4 + ["lost"] * 5)
+    outside = np.zeros(12, dtype=int)
+    outside[[0, 1]] = 1  # before the first fix: a mode in the margin, no vehicle that left
+    outside[8:] = 1  # after it: off the map to the end of the run
+    events = find_events(_signals(state=state, outside=outside))
+    assert [(e.step, e.kind) for e in events] == [(3, "localized"), (7, "lost"), (8, "left_map")]
+    assert events[-1].caption == "left the map: beyond its end"
+    outside[8:] = -1
+    assert find_events(_signals(state=state, outside=outside))[-1].caption == (
+        "left the map: before its start"
+    )
+    blip = np.zeros(12, dtype=int)
+    blip[9] = 1  # one step beyond an end does not hold
+    assert all(e.kind != "left_map" for e in find_events(_signals(state=state, outside=blip)))

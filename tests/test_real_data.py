@@ -108,3 +108,33 @@ def test_nordland_summer_to_winter_1000_frames(data_root, tmp_path):
     assert s["frames"] == 1000
     assert s["fraction_within_tolerance_after_convergence"] >= 0.94
     assert s["fraction_within_tolerance"] >= 0.92
+
+
+def test_a_nordland_query_that_drives_off_the_end_of_the_map_is_said_to_be_beyond_it(
+    data_root, tmp_path
+):
+    # map: summer frames [0, 400); query: winter frames [250, 550), so its last 150 frames lie
+    # beyond the map's end
+    root = data_root / "nordland_trimmed"
+    images = sorted(p for p in (root / "summer").iterdir() if p.suffix == ".png")
+    ref = tmp_path / "ref"
+    ref.mkdir()
+    for i, p in enumerate(images[:400]):
+        (ref / f"{i:05d}.png").symlink_to(p)
+    winter = sorted(p for p in (root / "winter").iterdir() if p.suffix == ".png")
+    query = tmp_path / "query"
+    query.mkdir()
+    for i, p in enumerate(winter[250:550]):
+        (query / f"{i:05d}.png").symlink_to(p)
+    kmap = build_map(ref, tmp_path / "map", MapBuildConfig(spacing_m=1.0))
+    steps = list(localize(make_context(kmap, LocalizeConfig()), query, seed=0))
+    on_map = steps[:150]
+    beyond = steps[160:]  # more than the filter's margin past the end (5 key frames)
+    localized = [s.localization == "localized" for s in on_map]
+    assert any(localized) and not any(s.outside_map for s in on_map[localized.index(True) :])
+    # measured: 74 % of these steps beyond the end, none localized; the rest hold a mode on
+    # the map (winter frames 507-535 at summer frames 221-227, which match well)
+    assert np.mean([s.outside_map for s in beyond]) >= 0.7
+    assert np.mean([s.localization == "localized" for s in beyond]) <= 0.01
+    assert all(s.estimate_s_m >= kmap.s_m[-1] for s in beyond if s.outside_map)
+    assert all(s.estimate_s_m < kmap.s_m[-1] for s in beyond if not s.outside_map)

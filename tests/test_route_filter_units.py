@@ -492,6 +492,55 @@ def test_outside_the_map_means_beyond_an_end_and_is_never_localized(
     assert upd.converged is new.converged is (not outside)
 
 
+def test_a_vehicle_that_left_the_map_stays_beyond_that_end_until_it_is_localized_again() -> None:
+    cfg = replace(NO_INJECT, fit_min_z=0.0, fit_now_min_z=0.0)
+    recent = np.stack([np.arange(4.0) - 1.0, 202.0 + np.arange(4.0), np.zeros(4)], axis=1)
+    beyond = np.stack([np.full(16, 206.0), np.ones(16)], axis=1)
+    st = replace(_state(beyond), localization="localized", converged=True, recent=recent, t_s=2.0)
+    new, upd = rf.update(st, beyond, np.zeros(51), 3.0, MODEL, cfg, _rng(0))
+    assert new.left_map == 1 and upd.outside_map and upd.estimate_s_m == 206.0
+    assert upd.localization == "lost"
+    # the particles that followed it are gone (drawn again over the route): the step says the
+    # vehicle is beyond the end and reports the end, while nothing is localized
+    gone = np.stack([np.linspace(101.0, 199.0, 16), np.ones(16)], axis=1)
+    new, upd = rf.update(replace(new, particles=gone), gone, np.zeros(51), 4.0, MODEL, cfg, _rng(0))
+    assert new.left_map == 1 and upd.outside_map and upd.estimate_s_m == 200.0
+    assert upd.localization == "lost" and upd.mass < 0.2
+    # a new mode on the map (a kidnap at the map's end) is reported where it is, the vehicle
+    # no longer beyond the end, before it is a fix
+    mode = np.r_[np.full(4, 150.0), np.linspace(101.0, 199.0, 12)]
+    inside = np.stack([mode, np.ones(16)], axis=1)
+    new, upd = rf.update(
+        replace(new, particles=inside), inside, np.zeros(51), 4.5, MODEL, cfg, _rng(0)
+    )
+    assert new.left_map == 1 and not upd.outside_map and upd.localization == "lost"
+    assert upd.mass >= 0.2 and abs(upd.estimate_s_m - 150.0) < 6.0
+    # localized again on the map: on the map
+    on = np.stack([np.full(16, 160.0), np.ones(16)], axis=1)
+    again = np.stack([np.arange(4.0) + 2.0, 157.0 + np.arange(4.0), np.full(4, 3.0)], axis=1)
+    st = replace(new, particles=on, recent=again, t_s=5.0)
+    new, upd = rf.update(st, on, np.zeros(51), 6.0, MODEL, cfg, _rng(0))
+    assert upd.localization == "localized" and new.left_map == 0 and not upd.outside_map
+    assert upd.estimate_s_m == 160.0
+
+
+def test_the_start_is_an_end_too_and_only_a_fix_leaves_the_map() -> None:
+    cfg = replace(NO_INJECT, fit_min_z=0.0, fit_now_min_z=0.0)
+    before = np.stack([np.full(16, 95.0), -np.ones(16)], axis=1)
+    recent = np.stack([np.arange(4.0) - 1.0, 98.0 - np.arange(4.0), np.zeros(4)], axis=1)
+    fix = replace(_state(before), localization="localized", recent=recent, t_s=2.0)
+    new, upd = rf.update(fix, before, np.zeros(51), 3.0, MODEL, cfg, _rng(0))
+    assert new.left_map == -1 and upd.outside_map and upd.estimate_s_m == 95.0
+    gone = np.stack([np.linspace(101.0, 199.0, 16), np.ones(16)], axis=1)
+    _, upd = rf.update(replace(new, particles=gone), gone, np.zeros(51), 4.0, MODEL, cfg, _rng(0))
+    assert upd.outside_map and upd.estimate_s_m == 100.0
+    # a mode in the margin before a first fix, or while lost, is no vehicle that left
+    for previous in ("searching", "lost"):
+        st = replace(fix, localization=previous)
+        new, upd = rf.update(st, before, np.zeros(51), 3.0, MODEL, cfg, _rng(0))
+        assert new.left_map == 0 and upd.localization == previous
+
+
 def test_an_update_records_the_step_in_the_state() -> None:
     p = np.stack([np.full(16, 130.0), np.full(16, 2.0)], axis=1)
     recent = np.array([[-1.0, 122.0, 4.0], [0.0, 124.0, 4.0], [1.0, 126.0, 4.0], [2.0, 128.0, 4.0]])

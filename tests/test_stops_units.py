@@ -203,3 +203,16 @@ def test_the_hold_says_when_the_estimate_is_beyond_an_end(where, outside):
     _, upd = stops.hold(state, 1.0, np.zeros(20), MODEL, CFG)
     assert upd.estimate_s_m == where
     assert upd.outside_map is outside
+
+
+def test_a_hold_after_the_vehicle_left_the_map_keeps_it_beyond_that_end():
+    beyond = replace(
+        _state(5.0, "lost"), particles=np.array([[20.5, 1.0]]), log_w=np.zeros(1), left_map=1
+    )
+    held, upd = stops.hold(beyond, 1.0, np.zeros(20), MODEL, CFG)
+    assert held.left_map == 1 and upd.outside_map and upd.estimate_s_m == 20.5
+    # a mode on the map is a hypothesis of its own: reported there, not beyond the end
+    _, upd = stops.hold(
+        replace(beyond, particles=np.array([[8.0, 1.0]])), 1.0, np.zeros(20), MODEL, CFG
+    )
+    assert not upd.outside_map and upd.estimate_s_m == 8.0

@@ -59,7 +59,7 @@ SERIES_FLOATS = (
     "spread_m",
     "ess",
 )
-SERIES_FLAGS = ("converged", "resampled")
+SERIES_FLAGS = ("converged", "resampled", "outside_map")
 
 
 def map_of(row: RunRow) -> str:
@@ -348,7 +348,7 @@ class VisualAdapter:
             out[name] = None if v is None or not math.isfinite(float(v)) else float(v)
         out["step"], out["frame_index"] = int(rec["step"]), int(rec["frame_index"])
         for name in SERIES_FLAGS:
-            out[name] = bool(rec[name])
+            out[name] = bool(rec.get(name, False))
         out["localization"] = str(rec.get("localization") or "searching")
         return out
 

@@ -107,6 +107,7 @@ function renderStep(s, sc, particles) {
   $("#f-injected").classList.toggle("on", s.injected > 0);
   $("#f-injected").textContent = s.injected > 0 ? `injected ${s.injected}` : "injected";
   $("#f-standing").classList.toggle("on", Boolean(s.standing));
+  $("#f-outside").classList.toggle("on", Boolean(s.outside_map));
   $("#query-frame").src = frameUrl(s.step);
   $("#matches").replaceChildren(...s.top.map((m, i) => el("figure", { class: i === 0 ? "best" : "" },
     el("img", { src: `/api/maps/${state.run.map_id}/keyframes/${m.keyframe}.jpg`, alt: `key frame ${m.keyframe}` }),
@@ -128,13 +129,19 @@ export async function start(run, config) {
   wirePresenter(timeline, state, presentNumbers);
 }
 
+// The localization state at step k, and whether the vehicle is beyond an end of the map.
+function stateText(s, k) {
+  const st = s.localization ? s.localization[k] || "–" : (s.converged[k] ? "localized" : "searching");
+  return s.outside_map && s.outside_map[k] ? `${st} · off the map` : st;
+}
+
 // The presenter's big numbers at step k, from the series.
 function presentNumbers(k) {
   const s = state.series;
   const err = s.error[k];
   return {
     error: err === null || err === undefined ? "–" : `${fmt(err, 1)} ${s.error_unit || ""}`,
-    state: s.localization ? s.localization[k] || "–" : (s.converged[k] ? "localized" : "searching"),
+    state: stateText(s, k),
     // the estimate's speed means something only once the filter knows where it is
     speed: s.converged[k] ? speedText((i) => s.estimate_s_m[i], s.t_s, k, 8) : "–",
   };

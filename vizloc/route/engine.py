@@ -54,7 +54,9 @@ class Step:
     error: absolute error in the run's ``error_unit`` (frames or metres), None without truth.
     localization: ``searching`` (no fix yet), ``localized`` or ``lost`` (a fix was lost); see
         :mod:`vizloc.route.filter`. ``converged`` is true exactly when it is ``localized``.
-    outside_map: the estimate lies beyond one of the map's ends (the vehicle left the route).
+    outside_map: the vehicle is beyond one of the map's ends: the estimate lies there, or the
+        estimate left the map through it and the filter has not been localized since (the
+        step's estimate is then that end, or beyond it).
     standing: the frame showed the vehicle standing still, and the step held the filter
         (:mod:`vizloc.route.stops`).
     """

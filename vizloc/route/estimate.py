@@ -82,3 +82,57 @@ def reported_estimate(
     if localization == "searching" and mass < cfg.converged_mass and top.size:
         return float(model.keyframe_s_m[top[0]])
     return estimate
+
+
+# The weight near the particles' mode on the map that makes it a hypothesis of its own after the
+# vehicle left the map (a third of the 0.6 a fix needs): a kidnap at the map's end forms a new
+# mode with 0.2-0.3 before it is a fix, while off the map the particles' heaviest window holds
+# 0.02-0.17 on 90 % of the steps (Nordland queries driving 300-600 frames past the end of a
+# 1,000-frame map)
+NEW_MODE_MASS = 0.2
+
+
+def side_of_map(s_m: float, model: RouteModel) -> int:
+    """``-1`` before the map's start, ``+1`` beyond its end, ``0`` on it."""
+    return -1 if s_m < model.start_m else (1 if s_m > model.end_m else 0)
+
+
+def left_map_after(
+    left_map: int, previous: str, localization: str, estimate: float, model: RouteModel
+) -> int:
+    """The end of the map the vehicle left it through, after this step (0: none).
+
+    Set when the estimate of a ``localized`` filter goes beyond an end (the mode it trusted
+    drove off the map; a lost mode that drifts past an end is no such evidence); kept while
+    the filter is not ``localized`` again, so a vehicle that left the map stays beyond its end
+    even once the particles that followed it are re-drawn over the route."""
+    if localization == "localized":
+        return 0
+    side = side_of_map(estimate, model)
+    if side and previous == "localized":
+        return side
+    return left_map
+
+
+def reported_position(
+    localization: str,
+    estimate: float,
+    mass: float,
+    top: np.ndarray,
+    left_map: int,
+    model: RouteModel,
+    cfg: RouteFilterConfig,
+) -> tuple[float, bool]:
+    """``(the estimate a step reports, whether it says the vehicle is beyond an end of the
+    map)``. After the vehicle left the map (``left_map``, :func:`left_map_after`) and until it
+    is localized again: the estimate while it is still beyond that end, else the end itself,
+    unless the particles hold a new hypothesis on the map (a kidnap at the map's end: at least
+    :data:`NEW_MODE_MASS` of the weight near their estimate). Otherwise :func:`reported_estimate`, beyond an end when that is the particles' estimate
+    and it lies there."""
+    side = side_of_map(estimate, model)
+    new_mode = side == 0 and mass >= NEW_MODE_MASS
+    if left_map and localization != "localized" and not new_mode:
+        end = model.end_m if left_map > 0 else model.start_m
+        return (estimate if side == left_map else end), True
+    reported = reported_estimate(localization, estimate, mass, top, model, cfg)
+    return reported, bool(side != 0 and reported == estimate)

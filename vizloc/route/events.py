@@ -40,4 +40,14 @@ def visual_signals(series: RunSeries, meta: Mapping[str, Any]) -> Signals:
         unit=meta.get("error_unit"),
         jump_m=jump_limit_m(list(meta.get("keyframe_s_m") or [])),
         loops=np.zeros((0, 2), dtype=np.int64),
+        outside=_side(np.asarray(c["outside_map"], dtype=bool), c, meta),
     )
+
+
+def _side(outside: np.ndarray, c: Mapping[str, np.ndarray], meta: Mapping[str, Any]) -> np.ndarray:
+    """``(T,)`` -1 / +1 where the vehicle is before the map's start / beyond its end, else 0
+    (a step beyond an end reports that end or a place past it)."""
+    ends = list(meta.get("keyframe_s_m") or [])
+    mid = 0.5 * (float(ends[0]) + float(ends[-1])) if ends else 0.0
+    estimate = np.asarray(c["estimate_s_m"], dtype=np.float64)
+    return np.where(outside, np.where(estimate < mid, -1, 1), 0)

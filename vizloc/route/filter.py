@@ -64,7 +64,10 @@ Localization state, from evidence that differs on and off the map (not from the 
 
 ``localized`` when ``mass ≥ converged_mass``, ``fit ≥ fit_min_z``, this frame's z at the
 estimate ``≥ fit_now_min_z``, the steps agree and the estimate is on the map; otherwise ``searching`` before the first fix and ``lost`` after one.
-``outside_map`` says the estimate lies beyond one of the map's ends.
+``outside_map`` says the vehicle is beyond one of the map's ends: the estimate lies there, or,
+after a fix, the estimate left the map through that end and the filter has not been
+``localized`` since (the step then reports the estimate while it is beyond the end, else the
+end itself: the particles that followed the vehicle are re-drawn once past the margin).
 
 The estimate is the weighted mean of the heaviest window of particles; before the first fix,
 while that window holds less than ``converged_mass``, it is this frame's best match instead
@@ -81,7 +84,13 @@ from dataclasses import replace
 import numpy as np
 
 from vizloc import pf
-from vizloc.route.estimate import estimate_mode, margin_m, reported_estimate, top_matches
+from vizloc.route.estimate import (
+    estimate_mode,
+    left_map_after,
+    margin_m,
+    reported_position,
+    top_matches,
+)
 from vizloc.route.filter_types import STATES, FilterState, RouteFilterConfig, RouteModel, Update
 from vizloc.route.observation import (
     clean_z,
@@ -383,7 +392,10 @@ def update(
     converged = localization == "localized"
     ess = pf.effective_sample_size(log_w)
     top = np.zeros(0, dtype=np.int64) if z_clean is None else top_matches(z_clean, cfg.top_inject)
-    reported = reported_estimate(localization, estimate, mass, top, model, cfg)
+    left_map = left_map_after(state.left_map, state.localization, localization, estimate, model)
+    reported, outside_map = reported_position(
+        localization, estimate, mass, top, left_map, model, cfg
+    )
 
     resampled = ess < cfg.resample_ess_fraction * n
     new_particles = particles
@@ -438,6 +450,7 @@ def update(
         localization=localization,
         recent=recent,
         recent_top=recent_top,
+        left_map=left_map,
     )
     return new_state, Update(
         estimate_s_m=reported,
@@ -449,7 +462,7 @@ def update(
         mean_likelihood=w_avg,
         log_w=log_w_updated,
         localization=localization,
-        outside_map=bool(outside and reported == estimate),
+        outside_map=outside_map,
         mass=mass,
         fit_z=fit_z,
         speed_mps=speed,

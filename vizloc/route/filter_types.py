@@ -242,6 +242,9 @@ class FilterState:
     # the descriptor of the last frame the filter moved on, zero-mean and unit-norm
     # (:func:`~vizloc.route.stops.unit`): where a stop started
     last_query: np.ndarray | None = None
+    # the end of the map the vehicle left it through and has not been localized since: -1 its
+    # start, +1 its end, 0 none (:func:`~vizloc.route.estimate.left_map_after`)
+    left_map: int = 0
 
 
 @dataclass(frozen=True)

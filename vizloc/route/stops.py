@@ -44,7 +44,7 @@ from typing import Any
 import numpy as np
 
 from vizloc import pf
-from vizloc.route.estimate import estimate_mode, reported_estimate, top_matches
+from vizloc.route.estimate import estimate_mode, reported_position, top_matches
 from vizloc.route.filter_types import FilterState, RouteFilterConfig, RouteModel, Update
 from vizloc.route.observation import clean_z
 
@@ -138,8 +138,9 @@ def hold(
     estimate, spread, mass, speed = estimate_mode(state.particles, state.log_w, model, cfg)
     z_clean = clean_z(z_full)
     top = np.zeros(0, dtype=np.int64) if z_clean is None else top_matches(z_clean, cfg.top_inject)
-    reported = reported_estimate(state.localization, estimate, mass, top, model, cfg)
-    outside = estimate < model.start_m or estimate > model.end_m
+    reported, outside_map = reported_position(
+        state.localization, estimate, mass, top, state.left_map, model, cfg
+    )
     new_state = replace(
         state,
         t_s=None if state.t_s is None else state.t_s + shift,
@@ -156,7 +157,7 @@ def hold(
         mean_likelihood=float("nan"),
         log_w=state.log_w,
         localization=state.localization,
-        outside_map=bool(outside and reported == estimate),
+        outside_map=outside_map,
         mass=mass,
         speed_mps=speed,
         weight=0.0,

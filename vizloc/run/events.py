@@ -9,6 +9,9 @@ into :class:`Event` values, in step order. What is found:
 ``lost``, ``recovered``
     a fix is lost (``localized`` → ``lost``), and found again (``lost`` → ``localized``);
     like the tolerance events below, a state must hold ``min_hold`` steps to count;
+``left_map``
+    the filter says the vehicle is beyond an end of the map (``outside_map``), after a first
+    fix, and that holds ``min_hold`` steps: it drove off the mapped route;
 ``jump``
     the estimate moves by more than ``jump`` between two consecutive steps while the filter
     says it is localized (a relocalization: the particles took another place);
@@ -36,6 +39,7 @@ KINDS = (
     "localized",
     "lost",
     "recovered",
+    "left_map",
     "jump",
     "kidnapped",
     "error_above",
@@ -55,6 +59,8 @@ class Signals:
     tolerance: what counts as right, in ``unit`` (None: no tolerance events).
     jump_m: a move between two steps above this is a jump [m] (None: no jump events).
     loops: ``(L, 2)`` int rows ``(step, old step)`` of the loop closures.
+    outside: ``(T,)`` int, the vehicle is before the map's start (-1), beyond its end (+1) or
+        on it (0) (None: the kind has no ends).
     """
 
     state: np.ndarray | None
@@ -65,6 +71,7 @@ class Signals:
     unit: str | None
     jump_m: float | None
     loops: np.ndarray
+    outside: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -115,6 +122,23 @@ def state_events(state: np.ndarray, min_hold: int = 1) -> list[Event]:
     return out
 
 
+def left_map_events(outside: np.ndarray, state: np.ndarray | None, min_hold: int) -> list[Event]:
+    """Where the vehicle goes beyond an end of the map (``outside`` ``(T,)``: -1, 0, +1) after
+    a first fix (``state`` ``localized`` at an earlier step, when given) and stays beyond that
+    end ``min_hold`` steps."""
+    fixed = (
+        np.ones(outside.size, dtype=bool)
+        if state is None
+        else np.maximum.accumulate(np.asarray(state).astype(str) == "localized")
+    )
+    out: list[Event] = []
+    for k, side in held_changes(np.sign(np.asarray(outside, dtype=np.int64)), min_hold):
+        if side and fixed[k]:
+            where = "beyond its end" if side > 0 else "before its start"
+            out.append(Event(k, "left_map", f"left the map: {where}"))
+    return out
+
+
 def jump_events(
     values_m: np.ndarray, limit_m: float, kind: str, mask: np.ndarray | None
 ) -> list[Event]:
@@ -155,6 +179,8 @@ def find_events(sig: Signals, min_hold: int = 3) -> list[Event]:
     if sig.state is not None:
         out += state_events(sig.state, min_hold)
         localized = sig.state == "localized"
+    if sig.outside is not None:
+        out += left_map_events(sig.outside, sig.state, min_hold)
     if sig.jump_m is not None:
         out += jump_events(sig.position_m, sig.jump_m, "jump", localized)
         if sig.truth_m is not None:
