@@ -312,6 +312,9 @@ def held_out_cases(root: Path) -> list[Case]:
         ),
         ("day_right", "night_right", "backwards (199 → 0)", idx[::-1], "≥ 90 %", None),
         ("day_right", "day_left", "from frame 60", idx[60:], "≥ 95 %, localized ≤ 15", None),
+        # a start in front of a weak stretch (frames 85–95) and a night start
+        ("day_right", "day_left", "from frame 80", idx[80:], "≥ 95 %, localized ≤ 15", None),
+        ("day_left", "night_right", "from frame 100", idx[100:], "≥ 70 %, localized ≤ 15", None),
         (
             "day_left",
             "day_right",
