@@ -87,7 +87,7 @@ def reported_estimate(
 # The weight near the particles' mode on the map that makes it a hypothesis of its own after the
 # vehicle left the map (a third of the 0.6 a fix needs): a kidnap at the map's end forms a new
 # mode with 0.2-0.3 before it is a fix, while off the map the particles' heaviest window holds
-# 0.02-0.17 on 90 % of the steps (Nordland queries driving 300-600 frames past the end of a
+# 0.02-0.17 on 90 % of the steps (Nordland queries driving 100-400 frames past an end of a
 # 1,000-frame map)
 NEW_MODE_MASS = 0.2
 
@@ -124,11 +124,14 @@ def reported_position(
     cfg: RouteFilterConfig,
 ) -> tuple[float, bool]:
     """``(the estimate a step reports, whether it says the vehicle is beyond an end of the
-    map)``. After the vehicle left the map (``left_map``, :func:`left_map_after`) and until it
-    is localized again: the estimate while it is still beyond that end, else the end itself,
+    map)``.
+
+    After the vehicle left the map (``left_map``, :func:`left_map_after`) and until it is
+    localized again: the estimate while it is still beyond that end, else the end itself,
     unless the particles hold a new hypothesis on the map (a kidnap at the map's end: at least
-    :data:`NEW_MODE_MASS` of the weight near their estimate). Otherwise :func:`reported_estimate`, beyond an end when that is the particles' estimate
-    and it lies there."""
+    :data:`NEW_MODE_MASS` of the weight near their estimate). Otherwise
+    :func:`reported_estimate`, beyond an end when that is the particles' estimate and it lies
+    there."""
     side = side_of_map(estimate, model)
     new_mode = side == 0 and mass >= NEW_MODE_MASS
     if left_map and localization != "localized" and not new_mode:

@@ -89,6 +89,7 @@ from vizloc.route.estimate import (
     left_map_after,
     margin_m,
     reported_position,
+    side_of_map,
     top_matches,
 )
 from vizloc.route.filter_types import STATES, FilterState, RouteFilterConfig, RouteModel, Update
@@ -381,7 +382,7 @@ def update(
 
     log_w_updated = log_w
     estimate, spread, mass, speed = estimate_mode(particles, log_w, model, cfg)
-    outside = estimate < model.start_m or estimate > model.end_m
+    outside = side_of_map(estimate, model) != 0
     fit_now = (
         float("nan") if z_clean is None else float(z_at(np.array([estimate]), z_clean, model)[0])
     )
