@@ -317,7 +317,8 @@ def test_injection_starts_half_at_the_confirmed_speeds() -> None:
     z[15], z[35] = 4.0, 3.0  # the best matches: 130 m and 170 m
     top = top_matches(z, 2)
     n = 41  # n // 2 = 20 data-driven
-    out = rf._injected(n, z, top, 4.0, _recent_top_two_vehicles(), MODEL, cfg, _rng(9))
+    cands = rf._speed_candidates(KF[top], 4.0, _recent_top_two_vehicles(), MODEL, cfg)
+    out = rf._injected(n, z, top, cands, MODEL, cfg, _rng(9))
     g = _rng(9)
     want = rf._uniform_particles(n, MODEL, cfg, g)
     cand_s, cand_v = np.tile([130.0, 170.0], 3), np.tile([2.0, -1.0], 3)  # per past frame
@@ -337,7 +338,9 @@ def test_injection_without_a_sequence_starts_at_the_best_matches_with_a_prior_sp
     z[[5, 20, 40]] = [6.0, 3.0, 5.0]
     top = top_matches(z, 3)
     n = 31
-    out = rf._injected(n, z, top, 4.0, None, MODEL, CFG, _rng(4))
+    out = rf._injected(
+        n, z, top, rf._speed_candidates(KF[top], 4.0, None, MODEL, CFG), MODEL, CFG, _rng(4)
+    )
     g = _rng(4)
     want = rf._uniform_particles(n, MODEL, CFG, g)
     p = np.exp(CFG.likelihood_lambda * (z[top] - 6.0))  # ∝ exp(λ z)
@@ -349,14 +352,18 @@ def test_injection_without_a_sequence_starts_at_the_best_matches_with_a_prior_sp
 def test_injection_at_very_high_z_does_not_overflow() -> None:
     z = np.zeros(51)
     z[[5, 6]] = [3000.0, 2999.0]
-    out = rf._injected(20, z, top_matches(z, 2), 4.0, None, MODEL, CFG, _rng(4))
+    top = top_matches(z, 2)
+    out = rf._injected(
+        20, z, top, rf._speed_candidates(KF[top], 4.0, None, MODEL, CFG), MODEL, CFG, _rng(4)
+    )
     assert np.all(np.abs(out[:10, 0] - 111.0) <= 2.0) and np.isfinite(out).all()
 
 
 def test_injection_without_matches_is_uniform() -> None:
     z = np.zeros(51)
     for z_clean, top in [(None, np.array([3])), (z, np.zeros(0, dtype=np.int64))]:
-        out = rf._injected(10, z_clean, top, 4.0, _recent_top_two_vehicles(), MODEL, CFG, _rng(1))
+        cands = rf._speed_candidates(KF[top], 4.0, _recent_top_two_vehicles(), MODEL, CFG)
+        out = rf._injected(10, z_clean, top, cands, MODEL, CFG, _rng(1))
         np.testing.assert_array_equal(out, rf._uniform_particles(10, MODEL, CFG, _rng(1)))
 
 
@@ -444,6 +451,56 @@ def test_a_mode_over_a_bland_stretch_of_the_map_weighs_the_frame_less() -> None:
     assert rf.update(searching, p, z, 1.0, bland, cfg, _rng(0))[1].weight == 1.0
     floor = replace(cfg, bland_power=20.0)  # never below the floor of ω
     assert rf.update(st, p, z, 1.0, bland, floor, _rng(0))[1].weight == cfg.observation_weight_min
+
+
+def test_a_sequence_match_elsewhere_that_outscores_the_mode_twice_lifts_the_bland_factor() -> None:
+    # the mode at 140 m over a plainish stretch (half the median texture: ω × 0.5, above its
+    # floor); a vehicle seen at 174, 176 and 178 m (t = 1–3) is best matched at 180 m now (z 6)
+    tex = np.where((KF >= 130.0) & (KF <= 150.0), 0.5, 1.0)
+    plain = replace(MODEL, keyframe_texture_rel=tex)
+    cfg = replace(CFG, bland_texture_rel=1.0, bland_power=1.0, alternative_z=3.0)
+    cfg = replace(cfg, inject_min_fraction=0.0, max_inject_fraction=0.5)
+    p = _spread_particles()
+    z = np.zeros(51)
+    z[40] = 6.0  # 180 m
+    z[20] = 2.9  # 140 m, the mode's key frame: 3.1 below the match elsewhere
+    recent = np.full((cfg.agree_frames, 3), np.nan)
+    recent[-1] = [3.0, 140.0, 3.0]
+    recent_top = np.full((3, 5), np.nan)
+    recent_top[:, 0], recent_top[:, 1] = [1.0, 2.0, 3.0], [174.0, 176.0, 178.0]
+    st = replace(_state(p), recent=recent, recent_top=recent_top, localization="lost")
+    once, upd = rf.update(st, p, z, 4.0, plain, cfg, _rng(0))
+    assert once.alternative_steps == 1 and upd.weight == pytest.approx(0.5, rel=1e-12)
+    twice, upd = rf.update(replace(st, alternative_steps=1), p, z, 4.0, plain, cfg, _rng(0))
+    assert twice.alternative_steps == 2 and upd.weight == 1.0
+    assert upd.injected == 8  # max_inject_fraction of the 16, whatever w_fast / w_slow say
+    ll = rf.log_likelihood(p[:, 0], z, plain, cfg, 1.0)
+    np.testing.assert_allclose(upd.log_w, pf.log_normalize(st.log_w + ll), rtol=0, atol=1e-12)
+    # the count goes on, and starts again on a step without such a match
+    assert rf.update(twice, p, z, 4.0, plain, cfg, _rng(0))[0].alternative_steps == 3
+    assert rf.update(twice, p, np.zeros(51), 4.0, plain, cfg, _rng(0))[0].alternative_steps == 0
+
+    def steps(
+        state: rf.FilterState, zz: np.ndarray, model: rf.RouteModel, c: rf.RouteFilterConfig = cfg
+    ) -> int:
+        return rf.update(replace(state, alternative_steps=1), p, zz, 4.0, model, c, _rng(0))[
+            0
+        ].alternative_steps
+
+    near = z.copy()
+    near[20] = 3.1  # the mode's key frame within alternative_z of the match: no alternative
+    assert steps(st, near, plain) == 0
+    low = z.copy()
+    low[40] = 2.9  # below alternative_z
+    assert steps(st, low, plain) == 0
+    no_sequence = replace(st, recent_top=np.full((3, 5), np.nan))  # one frame's match only
+    assert steps(no_sequence, z, plain) == 0
+    floor = replace(MODEL, keyframe_texture_rel=np.where(tex < 1.0, 0.05, 1.0))
+    assert steps(st, z, floor) == 0  # a snowed-in plain: chance sequences score so
+    assert steps(replace(st, localization="searching"), z, plain) == 0  # no mode yet
+    off = replace(cfg, alternative_steps=0)
+    assert steps(st, z, plain, off) == 0
+    assert rf.update(st, p, z, 4.0, plain, off, _rng(0))[1].weight == pytest.approx(0.5)
 
 
 def test_before_the_first_fix_the_best_match_is_reported() -> None:

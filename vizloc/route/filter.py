@@ -39,8 +39,12 @@ model instead of dissolving into chance matches. Once the filter has a mode, ω 
 by how much texture the map shows around the last estimate
 (:func:`~vizloc.route.observation.map_informativeness`): where the *map* is bland (a winter
 map's snowed-in plain), even a distinct query frame scores low at its true key frame, and
-that is no evidence against the mode. Weights are kept in log space. Resampling
-is systematic, when ESS < ``resample_ess_fraction``·N.
+that is no evidence against the mode. Unless the vehicle was carried elsewhere: when a
+three-frame sequence match ends at a key frame that scores ``alternative_z`` above every key
+frame near the mode (and at least that), on ``alternative_steps`` steps in a row, ω is not
+scaled by the map's texture and the most particles are injected (:func:`_outscored`; not
+where the texture factor is at its floor, where chance sequences score so). Weights are kept
+in log space. Resampling is systematic, when ESS < ``resample_ess_fraction``·N.
 
 Injection (sensor resetting, Lenser & Veloso 2000, with AMCL's ``w_slow``/``w_fast`` of Thrun
 et al., Probabilistic Robotics, Table 8.3): every step a fraction
@@ -275,27 +279,23 @@ def _injected(
     n: int,
     z_clean: np.ndarray | None,
     top: np.ndarray,
-    t_s: float,
-    recent_top: np.ndarray | None,
+    candidates: tuple[np.ndarray, np.ndarray, np.ndarray],
     model: RouteModel,
     cfg: RouteFilterConfig,
     rng: np.random.Generator,
-    min_speed_mps: float = 0.0,
 ) -> np.ndarray:
     """``(n, 2)`` new hypotheses: half at this frame's best matches, half uniform.
 
     The data-driven half starts from the hypotheses three recent frames agree on
-    (:func:`_speed_candidates`, at least ``min_speed_mps``) when there are any, else at the
-    best matches (∝ ``exp(λ z)``) with a prior speed.
+    (``candidates``: :func:`_speed_candidates` of the best matches ``top``) when there are
+    any, else at the best matches (∝ ``exp(λ z)``) with a prior speed.
     """
     out = _uniform_particles(n, model, cfg, rng)
     if z_clean is None or top.size == 0:
         return out
     n_top = n // 2
     spacing = model.keyframe_spacing_m
-    cand_s, cand_v, cand_dt = _speed_candidates(
-        model.keyframe_s_m[top], t_s, recent_top, model, cfg, min_speed_mps
-    )
+    cand_s, cand_v, cand_dt = candidates
     if cand_s.size:
         pick = rng.integers(0, cand_s.size, n_top)
         s = cand_s[pick]
@@ -311,6 +311,28 @@ def _injected(
     out[:n_top, 0] = s + rng.uniform(-0.5, 0.5, n_top) * spacing
     out[:n_top, 1] = v
     return out
+
+
+def _outscored(
+    last_m: float,
+    z_clean: np.ndarray | None,
+    cand_s: np.ndarray,
+    model: RouteModel,
+    cfg: RouteFilterConfig,
+) -> bool:
+    """Whether a three-frame sequence match (``cand_s``: the places of
+    :func:`_speed_candidates`) ends at a key frame whose z is at least ``alternative_z`` and
+    that much above every key frame near ``last_m`` (within ``converged_radius_kf`` + 1
+    spacings: the mode and the step it moved since)."""
+    if z_clean is None or cand_s.size == 0 or not np.isfinite(last_m):
+        return False
+    z_cand = z_clean[np.clip(np.searchsorted(model.keyframe_s_m, cand_s), 0, z_clean.size - 1)]
+    if z_cand.max() < cfg.alternative_z:
+        return False
+    radius = (cfg.converged_radius_kf + 1) * model.keyframe_spacing_m
+    near = np.abs(model.keyframe_s_m - last_m) <= radius
+    z_near = float(np.max(z_clean[near])) if near.any() else 0.0
+    return bool(np.any((z_cand >= cfg.alternative_z) & (z_cand - z_near >= cfg.alternative_z)))
 
 
 def _shifted(rows: np.ndarray | None, new: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
@@ -365,10 +387,25 @@ def update(
     n = particles.shape[0]
     z_clean = clean_z(z_full)
     weight = observation_weight(competitors(z_full, sampled, cfg.competitor_margin_z), cfg)
+    top = np.zeros(0, dtype=np.int64) if z_clean is None else top_matches(z_clean, cfg.top_inject)
+    min_speed = cfg.speed_min_rel * model.nominal_speed_mps if moving else 0.0
+    candidates = _speed_candidates(
+        model.keyframe_s_m[top], t_s, state.recent_top, model, cfg, min_speed
+    )
+    alternative = 0  # steps in a row with a sequence match elsewhere outscoring the mode
     if state.localization != "searching" and state.recent is not None:
         # a mode to keep: does the map show little around it?
-        informative = map_informativeness(float(state.recent[-1, 1]), model, cfg)
-        weight = max(cfg.observation_weight_min, weight * informative)
+        last = float(state.recent[-1, 1])
+        informative = map_informativeness(last, model, cfg)
+        if (
+            cfg.alternative_steps > 0
+            and informative > cfg.observation_weight_min
+            and _outscored(last, z_clean, candidates[0], model, cfg)
+        ):
+            alternative = state.alternative_steps + 1
+        if alternative < cfg.alternative_steps or cfg.alternative_steps == 0:
+            weight = max(cfg.observation_weight_min, weight * informative)
+    carried = cfg.alternative_steps > 0 and alternative >= cfg.alternative_steps
     ll = log_likelihood(particles[:, 0], z_full, model, cfg, weight)
     log_w = pf.log_normalize(state.log_w + ll)
     # AMCL's averages of the mean likelihood (linear), normalised to the best possible (1 + ε).
@@ -392,7 +429,6 @@ def update(
     )
     converged = localization == "localized"
     ess = pf.effective_sample_size(log_w)
-    top = np.zeros(0, dtype=np.int64) if z_clean is None else top_matches(z_clean, cfg.top_inject)
     left_map = left_map_after(state.left_map, state.localization, localization, estimate, model)
     reported, outside_map = reported_position(
         localization, estimate, mass, top, left_map, model, cfg
@@ -422,15 +458,14 @@ def update(
             1.0 - w_fast / max(w_slow, 1e-300), cfg.inject_min_fraction, cfg.max_inject_fraction
         )
     )
+    if carried:
+        inject_frac = cfg.max_inject_fraction
     # a frame of little evidence (ω < 1) brings proportionally fewer new hypotheses
     injected = int(np.floor(inject_frac * weight * n))
     if injected > 0:
         slots = rng.choice(n, size=injected, replace=False)
         new_particles = new_particles.copy()
-        min_speed = cfg.speed_min_rel * model.nominal_speed_mps if moving else 0.0
-        new_particles[slots] = _injected(
-            injected, z_clean, top, t_s, state.recent_top, model, cfg, rng, min_speed
-        )
+        new_particles[slots] = _injected(injected, z_clean, top, candidates, model, cfg, rng)
         # a new hypothesis takes the mean weight of the particles (1/N), then all renormalise
         log_w = log_w.copy()
         log_w[slots] = -np.log(n)
@@ -452,6 +487,7 @@ def update(
         recent=recent,
         recent_top=recent_top,
         left_map=left_map,
+        alternative_steps=alternative,
     )
     return new_state, Update(
         estimate_s_m=reported,

@@ -73,6 +73,14 @@ class RouteFilterConfig:
         ``t`` the mean texture of the key frames around the last estimate, relative to the
         map's median key frame (:func:`~vizloc.route.observation.map_informativeness`;
         ``bland_power`` 0 = off, and maps without texture figures are not scaled).
+    alternative_z, alternative_steps: a sequence match elsewhere that outscores the mode — a
+        three-frame match (as the injection's) whose key frame's z is at least
+        ``alternative_z`` and that much above every key frame near the last estimate — on
+        ``alternative_steps`` steps in a row, after a fix, lifts the map's bland factor and
+        injects ``max_inject_fraction`` of the particles: the vehicle was carried elsewhere (a
+        kidnap), and the old place's plainness is no reason to doubt the new one. Not where the
+        factor is at its floor (a snowed-in plain, where chance sequences score so);
+        ``alternative_steps`` 0 = off.
     stop_max_change, stop_map_min_change: a query frame that differs from the last frame the
         filter moved on by less than ``stop_max_change`` (1 − the NCC of their descriptors)
         shows a vehicle standing still: where the map moves on (its key frames around the
@@ -123,6 +131,8 @@ class RouteFilterConfig:
     observation_weight_min: float = 0.05
     bland_texture_rel: float = 1.2
     bland_power: float = 4.0
+    alternative_z: float = 3.0
+    alternative_steps: int = 2
     stop_max_change: float = 0.006
     stop_map_min_change: float = 0.05
     subset_margin_kf: float = 10.0
@@ -166,6 +176,8 @@ class RouteFilterConfig:
                 "must be in [0, max_inject_fraction]",
             ),
             ("top_inject", self.top_inject >= 1, "must be >= 1"),
+            ("alternative_z", self.alternative_z > 0, "must be > 0"),
+            ("alternative_steps", self.alternative_steps >= 0, "must be >= 0"),
             ("speed_history", self.speed_history >= 1, "must be >= 1"),
             ("outside_margin_kf", self.outside_margin_kf >= 0, "must be >= 0"),
             ("converged_mass", 0 < self.converged_mass <= 1, "must be in (0, 1]"),
@@ -245,6 +257,8 @@ class FilterState:
     # the end of the map the vehicle left it through and has not been localized since: -1 its
     # start, +1 its end, 0 none (:func:`~vizloc.route.estimate.left_map_after`)
     left_map: int = 0
+    # steps in a row on which a sequence match elsewhere outscored the mode (:func:`update`)
+    alternative_steps: int = 0
 
 
 @dataclass(frozen=True)
