@@ -347,6 +347,40 @@ def held_out_cases(root: Path) -> list[Case]:
             "back ≤ 10, wrong ≤ 3",
             50,
         ),
+        # kidnaps onto a map whose plainer half held the old mode (RouteFilterConfig
+        # alternative_z): forward and back, both ways, and onto a night query
+        (
+            "day_right",
+            "day_left",
+            "kidnap: 0–49, then 100–199",
+            np.r_[0:50, 100:200],
+            "back ≤ 10, wrong ≤ 3",
+            50,
+        ),
+        (
+            "day_left",
+            "day_right",
+            "kidnap back: 0–179, then 60–199",
+            np.r_[0:180, 60:200],
+            "back ≤ 10, wrong ≤ 3",
+            180,
+        ),
+        (
+            "day_right",
+            "day_left",
+            "kidnap: 0–79, then 130–199",
+            np.r_[0:80, 130:200],
+            "back ≤ 10, wrong ≤ 3",
+            80,
+        ),
+        (
+            "night_right",
+            "day_right",
+            "kidnap: 0–69, then 130–199",
+            np.r_[0:70, 130:200],
+            "back ≤ 10, wrong ≤ 3",
+            70,
+        ),
     ]
     for ref, q, label, order, goal, jump in variants:
         cases.append(
