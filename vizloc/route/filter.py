@@ -393,6 +393,7 @@ def update(
         model.keyframe_s_m[top], t_s, state.recent_top, model, cfg, min_speed
     )
     alternative = 0  # steps in a row with a sequence match elsewhere outscoring the mode
+    carried = False  # for alternative_steps of them: the vehicle was carried elsewhere
     if state.localization != "searching" and state.recent is not None:
         # a mode to keep: does the map show little around it?
         last = float(state.recent[-1, 1])
@@ -403,9 +404,9 @@ def update(
             and _outscored(last, z_clean, candidates[0], model, cfg)
         ):
             alternative = state.alternative_steps + 1
-        if alternative < cfg.alternative_steps or cfg.alternative_steps == 0:
+        carried = cfg.alternative_steps > 0 and alternative >= cfg.alternative_steps
+        if not carried:
             weight = max(cfg.observation_weight_min, weight * informative)
-    carried = cfg.alternative_steps > 0 and alternative >= cfg.alternative_steps
     ll = log_likelihood(particles[:, 0], z_full, model, cfg, weight)
     log_w = pf.log_normalize(state.log_w + ll)
     # AMCL's averages of the mean likelihood (linear), normalised to the best possible (1 + ε).
