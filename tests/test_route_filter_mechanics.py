@@ -12,6 +12,7 @@ import pytest
 
 from vizloc import pf
 from vizloc.route import filter as rf
+from vizloc.route import hypotheses as hyp
 
 M = 300
 MODEL = rf.RouteModel(
@@ -187,13 +188,13 @@ def test_a_speed_is_proposed_only_when_a_third_frame_confirms_it() -> None:
     # best matches of the last frames (t, s of the best two): a vehicle at 2 m/s through
     # 10 (t=1) and 12 (t=2), and chance matches elsewhere
     recent_top = np.array([[1.0, 10.0, 250.0], [2.0, 12.0, 40.0], [3.0, 14.0, 90.0]])
-    s, v, _ = rf._speed_candidates(np.array([16.0, 200.0]), 4.0, recent_top, MODEL, cfg)
+    s, v, _ = hyp.speed_candidates(np.array([16.0, 200.0]), 4.0, recent_top, MODEL, cfg)
     assert list(zip(s.tolist(), v.tolist(), strict=True)).count((16.0, 2.0)) >= 1
     assert 200.0 not in s.tolist()  # nothing earlier lines up with it
     # a frame of the same time or later, or an unknown one, is not a past frame
     later = recent_top.copy()
     later[:2, 0] = [4.0, np.nan]
-    assert rf._speed_candidates(np.array([16.0]), 4.0, later, MODEL, cfg)[0].size == 0
+    assert hyp.speed_candidates(np.array([16.0]), 4.0, later, MODEL, cfg)[0].size == 0
 
 
 def test_the_initial_state_is_uniform_both_ways_with_no_likelihood_seen_yet() -> None:

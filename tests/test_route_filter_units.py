@@ -16,6 +16,7 @@ import pytest
 
 from vizloc import pf
 from vizloc.route import filter as rf
+from vizloc.route import hypotheses as hyp
 from vizloc.route.estimate import estimate_mode, margin_m, top_matches
 
 KF = 100.0 + 2.0 * np.arange(51)  # 100 … 200 m, 2 m apart
@@ -44,7 +45,7 @@ def _rng(seed: int = 0) -> np.random.Generator:
 
 def test_prior_speeds_are_log_uniform_between_the_bounds_in_both_directions() -> None:
     cfg = replace(CFG, speed_prior_min_rel=0.5, speed_prior_max_rel=3.0, reverse_fraction=0.25)
-    v = rf._prior_speeds(4000, MODEL, cfg, _rng(1))
+    v = hyp.prior_speeds(4000, MODEL, cfg, _rng(1))
     mag = np.abs(v)
     for part in (mag[v > 0], mag[v < 0]):  # each direction over the whole range
         assert 0.75 <= part.min() < 0.76 and 4.45 < part.max() <= 4.5  # 0.5 … 3 × 1.5 m/s
@@ -255,7 +256,7 @@ def test_speed_candidates_are_exactly_the_confirmed_pairs() -> None:
     # a vehicle at 2 m/s through 124 (t=1), 126, 128 and 130 (t=4); 160 at t=4 with 157 at
     # t=3 implies 3 m/s, which no third frame confirms
     recent_top = np.array([[1.0, 124.0, 190.0], [2.0, 126.0, 100.0], [3.0, 128.0, 157.0]])
-    s, v, dt = rf._speed_candidates(np.array([130.0, 160.0]), 4.0, recent_top, MODEL, CFG)
+    s, v, dt = hyp.speed_candidates(np.array([130.0, 160.0]), 4.0, recent_top, MODEL, CFG)
     np.testing.assert_array_equal(s, [130.0, 130.0, 130.0])
     np.testing.assert_array_equal(v, [2.0, 2.0, 2.0])
     np.testing.assert_array_equal(dt, [3.0, 2.0, 1.0])  # with 124 (t=1), 126 (t=2), 128 (t=3)
@@ -265,40 +266,40 @@ def test_a_confirmation_at_exactly_the_radius_counts_and_two_past_frames_suffice
     # 130 at t=3: with 128 (t=2) it implies 2 m/s, which puts the vehicle at 126 at t=1,
     # where 123 lies exactly 3 m (the radius) away; with 123 it implies 3.5 m/s, 126.5 at t=2
     recent_top = np.array([[1.0, 123.0], [2.0, 128.0]])
-    s, v, dt = rf._speed_candidates(np.array([130.0]), 3.0, recent_top, MODEL, CFG)
+    s, v, dt = hyp.speed_candidates(np.array([130.0]), 3.0, recent_top, MODEL, CFG)
     np.testing.assert_array_equal(s, [130.0, 130.0])
     np.testing.assert_array_equal(v, [3.5, 2.0])
     np.testing.assert_array_equal(dt, [2.0, 1.0])
     tighter = replace(CFG, agree_radius_kf=1.4)  # 2.8 m: only the 3.5 m/s pair is confirmed
-    s, v, _ = rf._speed_candidates(np.array([130.0]), 3.0, recent_top, MODEL, tighter)
+    s, v, _ = hyp.speed_candidates(np.array([130.0]), 3.0, recent_top, MODEL, tighter)
     np.testing.assert_array_equal(v, [3.5])
 
 
 def test_a_speed_of_exactly_v_max_is_a_candidate_and_no_more() -> None:
     recent_top = np.array([[1.0, 115.0], [2.0, 122.5]])
-    s, v, _ = rf._speed_candidates(np.array([130.0]), 3.0, recent_top, MODEL, CFG)
+    s, v, _ = hyp.speed_candidates(np.array([130.0]), 3.0, recent_top, MODEL, CFG)
     np.testing.assert_array_equal(s, [130.0, 130.0])
     np.testing.assert_array_equal(v, [V_MAX, V_MAX])
     slower = replace(CFG, speed_max_rel=4.99)
-    assert rf._speed_candidates(np.array([130.0]), 3.0, recent_top, MODEL, slower)[0].size == 0
+    assert hyp.speed_candidates(np.array([130.0]), 3.0, recent_top, MODEL, slower)[0].size == 0
 
 
 def test_a_moving_cameras_candidates_are_at_least_the_least_speed() -> None:
     # 130 matched at t=1, 2 and 3 (a bland key frame that matches everything): 0 m/s; and a
     # vehicle at 2 m/s through 124, 126, 128
     recent_top = np.array([[1.0, 130.0, 124.0], [2.0, 130.0, 126.0], [3.0, 130.0, 128.0]])
-    _, v, _ = rf._speed_candidates(np.array([130.0]), 4.0, recent_top, MODEL, CFG)
+    _, v, _ = hyp.speed_candidates(np.array([130.0]), 4.0, recent_top, MODEL, CFG)
     assert 0.0 in v and 2.0 in v
-    _, v, _ = rf._speed_candidates(np.array([130.0]), 4.0, recent_top, MODEL, CFG, 0.3)
+    _, v, _ = hyp.speed_candidates(np.array([130.0]), 4.0, recent_top, MODEL, CFG, 0.3)
     assert 0.0 not in v and set(v.tolist()) == {2.0}
 
 
 def test_no_history_or_no_matches_give_no_candidates() -> None:
     for s_now, recent in [(np.array([130.0]), None), (np.zeros(0), np.ones((3, 2)))]:
-        s, v, dt = rf._speed_candidates(s_now, 3.0, recent, MODEL, CFG)
+        s, v, dt = hyp.speed_candidates(s_now, 3.0, recent, MODEL, CFG)
         assert s.shape == (0,) and v.shape == (0,) and dt.shape == (0,)
     one_past = np.array([[np.nan, np.nan], [2.0, 128.0]])
-    assert rf._speed_candidates(np.array([130.0]), 3.0, one_past, MODEL, CFG)[0].size == 0
+    assert hyp.speed_candidates(np.array([130.0]), 3.0, one_past, MODEL, CFG)[0].size == 0
 
 
 # --- injection -------------------------------------------------------------------------
@@ -317,10 +318,10 @@ def test_injection_starts_half_at_the_confirmed_speeds() -> None:
     z[15], z[35] = 4.0, 3.0  # the best matches: 130 m and 170 m
     top = top_matches(z, 2)
     n = 41  # n // 2 = 20 data-driven
-    cands = rf._speed_candidates(KF[top], 4.0, _recent_top_two_vehicles(), MODEL, cfg)
-    out = rf._injected(n, z, top, cands, MODEL, cfg, _rng(9))
+    cands = hyp.speed_candidates(KF[top], 4.0, _recent_top_two_vehicles(), MODEL, cfg)
+    out = hyp.injected_particles(n, z, top, cands, MODEL, cfg, _rng(9))
     g = _rng(9)
-    want = rf._uniform_particles(n, MODEL, cfg, g)
+    want = hyp.uniform_particles(n, MODEL, cfg, g)
     cand_s, cand_v = np.tile([130.0, 170.0], 3), np.tile([2.0, -1.0], 3)  # per past frame
     cand_dt = np.repeat([3.0, 2.0, 1.0], 2)  # t=1, 2, 3 against t=4
     pick = g.integers(0, 6, 20)  # a candidate each, uniformly
@@ -338,11 +339,11 @@ def test_injection_without_a_sequence_starts_at_the_best_matches_with_a_prior_sp
     z[[5, 20, 40]] = [6.0, 3.0, 5.0]
     top = top_matches(z, 3)
     n = 31
-    out = rf._injected(
-        n, z, top, rf._speed_candidates(KF[top], 4.0, None, MODEL, CFG), MODEL, CFG, _rng(4)
+    out = hyp.injected_particles(
+        n, z, top, hyp.speed_candidates(KF[top], 4.0, None, MODEL, CFG), MODEL, CFG, _rng(4)
     )
     g = _rng(4)
-    want = rf._uniform_particles(n, MODEL, CFG, g)
+    want = hyp.uniform_particles(n, MODEL, CFG, g)
     p = np.exp(CFG.likelihood_lambda * (z[top] - 6.0))  # ∝ exp(λ z)
     at = KF[top[g.choice(3, size=15, p=p / p.sum())]]
     want[:15, 0] = at + g.uniform(-0.5, 0.5, 15) * 2.0
@@ -353,8 +354,8 @@ def test_injection_at_very_high_z_does_not_overflow() -> None:
     z = np.zeros(51)
     z[[5, 6]] = [3000.0, 2999.0]
     top = top_matches(z, 2)
-    out = rf._injected(
-        20, z, top, rf._speed_candidates(KF[top], 4.0, None, MODEL, CFG), MODEL, CFG, _rng(4)
+    out = hyp.injected_particles(
+        20, z, top, hyp.speed_candidates(KF[top], 4.0, None, MODEL, CFG), MODEL, CFG, _rng(4)
     )
     assert np.all(np.abs(out[:10, 0] - 111.0) <= 2.0) and np.isfinite(out).all()
 
@@ -362,9 +363,9 @@ def test_injection_at_very_high_z_does_not_overflow() -> None:
 def test_injection_without_matches_is_uniform() -> None:
     z = np.zeros(51)
     for z_clean, top in [(None, np.array([3])), (z, np.zeros(0, dtype=np.int64))]:
-        cands = rf._speed_candidates(KF[top], 4.0, _recent_top_two_vehicles(), MODEL, CFG)
-        out = rf._injected(10, z_clean, top, cands, MODEL, CFG, _rng(1))
-        np.testing.assert_array_equal(out, rf._uniform_particles(10, MODEL, CFG, _rng(1)))
+        cands = hyp.speed_candidates(KF[top], 4.0, _recent_top_two_vehicles(), MODEL, CFG)
+        out = hyp.injected_particles(10, z_clean, top, cands, MODEL, CFG, _rng(1))
+        np.testing.assert_array_equal(out, hyp.uniform_particles(10, MODEL, CFG, _rng(1)))
 
 
 # --- the history rows ------------------------------------------------------------------
@@ -476,9 +477,20 @@ def test_a_sequence_match_elsewhere_that_outscores_the_mode_twice_lifts_the_blan
     assert upd.injected == 8  # max_inject_fraction of the 16, whatever w_fast / w_slow say
     ll = rf.log_likelihood(p[:, 0], z, plain, cfg, 1.0)
     np.testing.assert_allclose(upd.log_w, pf.log_normalize(st.log_w + ll), rtol=0, atol=1e-12)
-    # the count goes on, and starts again on a step without such a match
+    # the count goes on while the match does
     assert rf.update(twice, p, z, 4.0, plain, cfg, _rng(0))[0].alternative_steps == 3
-    assert rf.update(twice, p, np.zeros(51), 4.0, plain, cfg, _rng(0))[0].alternative_steps == 0
+    # without it, the lift holds while the filter stays lost, alternative_hold (5) steps more
+    other = np.zeros(51)
+    other[5] = 6.0  # a distinct frame at 110 m, which no sequence confirms
+    for before, after, weight in [(2, 3, 1.0), (6, 7, 1.0), (7, 0, 0.5)]:
+        new, upd = rf.update(
+            replace(st, alternative_steps=before), p, other, 4.0, plain, cfg, _rng(0)
+        )
+        assert new.alternative_steps == after and upd.weight == pytest.approx(weight, rel=1e-12)
+        assert upd.injected == (8 if after else 0)
+    fixed = replace(st, alternative_steps=2, localization="localized")  # a fix ends it
+    new, upd = rf.update(fixed, p, other, 4.0, plain, cfg, _rng(0))
+    assert new.alternative_steps == 0 and upd.weight == pytest.approx(0.5, rel=1e-12)
 
     def steps(
         state: rf.FilterState, zz: np.ndarray, model: rf.RouteModel, c: rf.RouteFilterConfig = cfg

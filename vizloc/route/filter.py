@@ -42,8 +42,9 @@ map's snowed-in plain), even a distinct query frame scores low at its true key f
 that is no evidence against the mode. Unless the vehicle was carried elsewhere: when a
 three-frame sequence match ends at a key frame that scores ``alternative_z`` above every key
 frame near the mode (and at least that), on ``alternative_steps`` steps in a row, ω is not
-scaled by the map's texture and the most particles are injected (:func:`_outscored`; not
-where the texture factor is at its floor, where chance sequences score so). Weights are kept
+scaled by the map's texture and the most particles are injected (:func:`~vizloc.route.hypotheses.outscored`; not
+where the texture factor is at its floor, where chance sequences score so), and so for up to
+``alternative_hold`` more steps while the filter stays lost. Weights are kept
 in log space. Resampling is systematic, when ESS < ``resample_ess_fraction``·N.
 
 Injection (sensor resetting, Lenser & Veloso 2000, with AMCL's ``w_slow``/``w_fast`` of Thrun
@@ -97,6 +98,12 @@ from vizloc.route.estimate import (
     top_matches,
 )
 from vizloc.route.filter_types import STATES, FilterState, RouteFilterConfig, RouteModel, Update
+from vizloc.route.hypotheses import (
+    injected_particles,
+    outscored,
+    speed_candidates,
+    uniform_particles,
+)
 from vizloc.route.observation import (
     clean_z,
     competitors,
@@ -129,30 +136,13 @@ __all__ = [
 ]
 
 
-def _prior_speeds(
-    n: int, model: RouteModel, cfg: RouteFilterConfig, rng: np.random.Generator
-) -> np.ndarray:
-    """``(n,)`` signed speeds from the initial prior (log-uniform magnitude, either direction)."""
-    lo, hi = np.log(cfg.speed_prior_min_rel), np.log(cfg.speed_prior_max_rel)
-    mag = model.nominal_speed_mps * np.exp(rng.uniform(lo, hi, n))
-    sign = np.where(rng.random(n) < cfg.reverse_fraction, -1.0, 1.0)
-    return sign * mag
-
-
-def _uniform_particles(
-    n: int, model: RouteModel, cfg: RouteFilterConfig, rng: np.random.Generator
-) -> np.ndarray:
-    s = rng.uniform(model.start_m, model.end_m, n)
-    return np.stack([s, _prior_speeds(n, model, cfg, rng)], axis=1)
-
-
 def init_state(model: RouteModel, cfg: RouteFilterConfig, rng: np.random.Generator) -> FilterState:
     """Global initialisation: particles uniform over the whole route, both directions."""
     cfg.validate()
     n = cfg.n_particles
     m = model.keyframe_s_m.shape[0]
     return FilterState(
-        particles=_uniform_particles(n, model, cfg, rng),
+        particles=uniform_particles(n, model, cfg, rng),
         log_w=np.full(n, -np.log(n)),
         w_slow=0.0,
         w_fast=0.0,
@@ -209,7 +199,7 @@ def predict(
     out = np.stack([s_new, v_new], axis=1)
     n_gone = int(np.count_nonzero(gone))
     if n_gone:
-        fresh = _uniform_particles(n_gone, model, cfg, rng)
+        fresh = uniform_particles(n_gone, model, cfg, rng)
         if odometry_speed_mps is not None:
             # a fresh hypothesis is about the place only: it drives at the odometry's speed
             # like every other particle, in the direction it was drawn with
@@ -231,108 +221,6 @@ def _odometry_speeds(
     return direction * abs(odometry_speed_mps) + rng.normal(
         0.0, cfg.odometry_noise_rel * v_map, v.size
     )
-
-
-def _speed_candidates(
-    s_now: np.ndarray,
-    t_s: float,
-    recent_top: np.ndarray | None,
-    model: RouteModel,
-    cfg: RouteFilterConfig,
-    min_speed_mps: float = 0.0,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(position_m (C,), speed_mps (C,), dt_s (C,))``: hypotheses the recent best matches
-    agree on, and the time between the two matches that gave each its speed (at least
-    ``min_speed_mps``: a moving camera's sequence does not stand on one key frame).
-
-    Every pair (a best match ``s_i`` of this frame, a best match of an earlier frame) implies a
-    speed ``v``; the pair is kept when a third frame confirms it (one of its best matches lies
-    within ``agree_radius_kf`` spacings of ``s_i - v (t - t')``): a three-frame sequence match,
-    the shortest that tells a moving vehicle from two chance matches.
-    """
-    empty = np.zeros(0), np.zeros(0), np.zeros(0)
-    if recent_top is None or s_now.size == 0:
-        return empty
-    rows = np.isfinite(recent_top[:, 0]) & (recent_top[:, 0] < t_s)
-    if np.count_nonzero(rows) < 2:
-        return empty
-    t_past = recent_top[rows, 0]  # (H,)
-    s_past = recent_top[rows, 1:]  # (H, k), NaN where fewer matches
-    dt = t_s - t_past  # (H,)
-    # v[h, i, j] = (s_now[i] - s_past[h, j]) / dt[h]
-    v = (s_now[None, :, None] - s_past[:, None, :]) / dt[:, None, None]
-    # predicted place at every past frame g: s_now[i] - v * dt[g]  -> (H, k, k, G)
-    pred = s_now[None, :, None, None] - v[..., None] * dt[None, None, None, :]
-    near = np.abs(pred[..., None] - s_past[None, None, None, :, :])  # (H, k, k, G, k)
-    radius = cfg.agree_radius_kf * model.keyframe_spacing_m
-    hit = np.any(near <= radius, axis=-1)  # (H, k, k, G); NaN (no match) is never near
-    own = np.eye(dt.size, dtype=bool)[:, None, None, :]  # the pair's own frame confirms nothing
-    confirmed = np.any(hit & ~own, axis=-1)
-    speed = np.abs(v)
-    ok = confirmed & (speed <= cfg.speed_max_rel * model.nominal_speed_mps)
-    ok &= speed >= min_speed_mps  # NaN (no match) fails both
-    h_idx, i_idx, j_idx = np.nonzero(ok)
-    return s_now[i_idx], v[h_idx, i_idx, j_idx], dt[h_idx]
-
-
-def _injected(
-    n: int,
-    z_clean: np.ndarray | None,
-    top: np.ndarray,
-    candidates: tuple[np.ndarray, np.ndarray, np.ndarray],
-    model: RouteModel,
-    cfg: RouteFilterConfig,
-    rng: np.random.Generator,
-) -> np.ndarray:
-    """``(n, 2)`` new hypotheses: half at this frame's best matches, half uniform.
-
-    The data-driven half starts from the hypotheses three recent frames agree on
-    (``candidates``: :func:`_speed_candidates` of the best matches ``top``) when there are
-    any, else at the best matches (∝ ``exp(λ z)``) with a prior speed.
-    """
-    out = _uniform_particles(n, model, cfg, rng)
-    if z_clean is None or top.size == 0:
-        return out
-    n_top = n // 2
-    spacing = model.keyframe_spacing_m
-    cand_s, cand_v, cand_dt = candidates
-    if cand_s.size:
-        pick = rng.integers(0, cand_s.size, n_top)
-        s = cand_s[pick]
-        v = cand_v[pick] * np.exp(rng.normal(0.0, cfg.resample_speed_jitter_log, n_top))
-        # each match is uncertain by about a spacing: so is the speed, over the pair's Δt
-        sigma_v = cfg.inject_speed_jitter_kf * spacing / cand_dt[pick]
-        v = v + rng.normal(0.0, 1.0, n_top) * sigma_v
-    else:
-        zt = z_clean[top]
-        p = np.exp(cfg.likelihood_lambda * (zt - zt.max()))
-        s = model.keyframe_s_m[top[rng.choice(top.size, size=n_top, p=p / p.sum())]]
-        v = out[:n_top, 1]
-    out[:n_top, 0] = s + rng.uniform(-0.5, 0.5, n_top) * spacing
-    out[:n_top, 1] = v
-    return out
-
-
-def _outscored(
-    last_m: float,
-    z_clean: np.ndarray | None,
-    cand_s: np.ndarray,
-    model: RouteModel,
-    cfg: RouteFilterConfig,
-) -> bool:
-    """Whether a three-frame sequence match (``cand_s``: the places of
-    :func:`_speed_candidates`) ends at a key frame whose z is at least ``alternative_z`` and
-    that much above every key frame near ``last_m`` (within ``converged_radius_kf`` + 1
-    spacings: the mode and the step it moved since)."""
-    if z_clean is None or cand_s.size == 0 or not np.isfinite(last_m):
-        return False
-    z_cand = z_clean[np.clip(np.searchsorted(model.keyframe_s_m, cand_s), 0, z_clean.size - 1)]
-    if z_cand.max() < cfg.alternative_z:
-        return False
-    radius = (cfg.converged_radius_kf + 1) * model.keyframe_spacing_m
-    near = np.abs(model.keyframe_s_m - last_m) <= radius
-    z_near = float(np.max(z_clean[near])) if near.any() else 0.0
-    return bool(np.any((z_cand >= cfg.alternative_z) & (z_cand - z_near >= cfg.alternative_z)))
 
 
 def _shifted(rows: np.ndarray | None, new: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
@@ -389,7 +277,7 @@ def update(
     weight = observation_weight(competitors(z_full, sampled, cfg.competitor_margin_z), cfg)
     top = np.zeros(0, dtype=np.int64) if z_clean is None else top_matches(z_clean, cfg.top_inject)
     min_speed = cfg.speed_min_rel * model.nominal_speed_mps if moving else 0.0
-    candidates = _speed_candidates(
+    candidates = speed_candidates(
         model.keyframe_s_m[top], t_s, state.recent_top, model, cfg, min_speed
     )
     alternative = 0  # steps in a row with a sequence match elsewhere outscoring the mode
@@ -401,8 +289,18 @@ def update(
         if (
             cfg.alternative_steps > 0
             and informative > cfg.observation_weight_min
-            and _outscored(last, z_clean, candidates[0], model, cfg)
+            and outscored(last, z_clean, candidates[0], model, cfg)
         ):
+            alternative = state.alternative_steps + 1
+        elif (
+            cfg.alternative_steps > 0
+            and state.localization == "lost"
+            and cfg.alternative_steps
+            <= state.alternative_steps
+            < cfg.alternative_steps + cfg.alternative_hold
+        ):
+            # carried on the last step and no fix since: the new place's frames may match
+            # weakly for a while (a stretch of plain frames), the lift holds
             alternative = state.alternative_steps + 1
         carried = cfg.alternative_steps > 0 and alternative >= cfg.alternative_steps
         if not carried:
@@ -466,7 +364,9 @@ def update(
     if injected > 0:
         slots = rng.choice(n, size=injected, replace=False)
         new_particles = new_particles.copy()
-        new_particles[slots] = _injected(injected, z_clean, top, candidates, model, cfg, rng)
+        new_particles[slots] = injected_particles(
+            injected, z_clean, top, candidates, model, cfg, rng
+        )
         # a new hypothesis takes the mean weight of the particles (1/N), then all renormalise
         log_w = log_w.copy()
         log_w[slots] = -np.log(n)

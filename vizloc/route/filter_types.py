@@ -81,6 +81,8 @@ class RouteFilterConfig:
         kidnap), and the old place's plainness is no reason to doubt the new one. Not where the
         factor is at its floor (a snowed-in plain, where chance sequences score so);
         ``alternative_steps`` 0 = off.
+    alternative_hold: and so on up to this many more steps while the filter stays ``lost``
+        (the new place's next frames may match weakly for a while).
     stop_max_change, stop_map_min_change: a query frame that differs from the last frame the
         filter moved on by less than ``stop_max_change`` (1 − the NCC of their descriptors)
         shows a vehicle standing still: where the map moves on (its key frames around the
@@ -133,6 +135,7 @@ class RouteFilterConfig:
     bland_power: float = 4.0
     alternative_z: float = 3.0
     alternative_steps: int = 2
+    alternative_hold: int = 5
     stop_max_change: float = 0.006
     stop_map_min_change: float = 0.05
     subset_margin_kf: float = 10.0
@@ -178,6 +181,7 @@ class RouteFilterConfig:
             ("top_inject", self.top_inject >= 1, "must be >= 1"),
             ("alternative_z", self.alternative_z > 0, "must be > 0"),
             ("alternative_steps", self.alternative_steps >= 0, "must be >= 0"),
+            ("alternative_hold", self.alternative_hold >= 0, "must be >= 0"),
             ("speed_history", self.speed_history >= 1, "must be >= 1"),
             ("outside_margin_kf", self.outside_margin_kf >= 0, "must be >= 0"),
             ("converged_mass", 0 < self.converged_mass <= 1, "must be in (0, 1]"),
