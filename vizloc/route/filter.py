@@ -42,10 +42,11 @@ map's snowed-in plain), even a distinct query frame scores low at its true key f
 that is no evidence against the mode. Unless the vehicle was carried elsewhere: when a
 three-frame sequence match ends at a key frame that scores ``alternative_z`` above every key
 frame near the mode (and at least that), on ``alternative_steps`` steps in a row, ω is not
-scaled by the map's texture and the most particles are injected (:func:`~vizloc.route.hypotheses.outscored`; not
-where the texture factor is at its floor, where chance sequences score so), and so for up to
-``alternative_hold`` more steps while the filter stays lost. Weights are kept
-in log space. Resampling is systematic, when ESS < ``resample_ess_fraction``·N.
+scaled by the map's texture and the most particles are injected, and so for up to
+``alternative_hold`` more steps while the filter stays lost
+(:func:`~vizloc.route.hypotheses.alternative_run`; not where the texture factor is at its
+floor, where chance sequences score so). Weights are kept in log space. Resampling is
+systematic, when ESS < ``resample_ess_fraction``·N.
 
 Injection (sensor resetting, Lenser & Veloso 2000, with AMCL's ``w_slow``/``w_fast`` of Thrun
 et al., Probabilistic Robotics, Table 8.3): every step a fraction
@@ -99,8 +100,8 @@ from vizloc.route.estimate import (
 )
 from vizloc.route.filter_types import STATES, FilterState, RouteFilterConfig, RouteModel, Update
 from vizloc.route.hypotheses import (
+    alternative_run,
     injected_particles,
-    outscored,
     speed_candidates,
     uniform_particles,
 )
@@ -286,22 +287,16 @@ def update(
         # a mode to keep: does the map show little around it?
         last = float(state.recent[-1, 1])
         informative = map_informativeness(last, model, cfg)
-        if (
-            cfg.alternative_steps > 0
-            and informative > cfg.observation_weight_min
-            and outscored(last, z_clean, candidates[0], model, cfg)
-        ):
-            alternative = state.alternative_steps + 1
-        elif (
-            cfg.alternative_steps > 0
-            and state.localization == "lost"
-            and cfg.alternative_steps
-            <= state.alternative_steps
-            < cfg.alternative_steps + cfg.alternative_hold
-        ):
-            # carried on the last step and no fix since: the new place's frames may match
-            # weakly for a while (a stretch of plain frames), the lift holds
-            alternative = state.alternative_steps + 1
+        alternative = alternative_run(
+            state.alternative_steps,
+            state.localization == "lost",
+            informative,
+            last,
+            z_clean,
+            candidates[0],
+            model,
+            cfg,
+        )
         carried = cfg.alternative_steps > 0 and alternative >= cfg.alternative_steps
         if not carried:
             weight = max(cfg.observation_weight_min, weight * informative)

@@ -16,6 +16,7 @@ import numpy as np
 from vizloc.route.filter_types import RouteFilterConfig, RouteModel
 
 __all__ = [
+    "alternative_run",
     "injected_particles",
     "outscored",
     "prior_speeds",
@@ -141,3 +142,26 @@ def outscored(
     near = np.abs(model.keyframe_s_m - last_m) <= radius
     z_near = float(np.max(z_clean[near])) if near.any() else 0.0
     return bool(np.any((z_cand >= cfg.alternative_z) & (z_cand - z_near >= cfg.alternative_z)))
+
+
+def alternative_run(
+    previous: int,
+    lost: bool,
+    informative: float,
+    last_m: float,
+    z_clean: np.ndarray | None,
+    cand_s: np.ndarray,
+    model: RouteModel,
+    cfg: RouteFilterConfig,
+) -> int:
+    """Steps in a row on which a sequence match elsewhere outscored the mode (:func:`outscored`;
+    not where the map's texture factor ``informative`` is at its floor, a snowed-in plain where
+    chance sequences score so), ``previous`` before this step. Once the run reached
+    ``alternative_steps`` it holds for up to ``alternative_hold`` more steps while the filter is
+    ``lost`` (the new place's next frames may match weakly for a while); 0 when off."""
+    if cfg.alternative_steps == 0:
+        return 0
+    if informative > cfg.observation_weight_min and outscored(last_m, z_clean, cand_s, model, cfg):
+        return previous + 1
+    held = cfg.alternative_steps <= previous < cfg.alternative_steps + cfg.alternative_hold
+    return previous + 1 if lost and held else 0
