@@ -4,6 +4,7 @@
                                [--readme README.md] [--data-dir DIR] [--only TEXT]
                                [--window-seed 2026] [--windows 3]
                                [--held-out --docs docs/localization.md] [--set KEY=VALUE ...]
+                               [--survey starts|kidnaps|cameras --docs docs/localization.md]
 
 Cases (maps of one key frame per reference frame, frames 1 m / 1 s apart; truth is a
 ``frame,ref_frame`` correspondence, so reversed, subsampled and cut queries are scored right):
@@ -591,6 +592,12 @@ def main(argv: list[str] | None = None) -> int:
         help="other pairs, speeds and a second camera instead (with --markdown; no README summary)",
     )
     ap.add_argument(
+        "--survey",
+        default=None,
+        metavar="KIND",
+        help="many cases of one kind instead (starts, kidnaps, cameras: bench/generalize_survey.py)",
+    )
+    ap.add_argument(
         "--set",
         action="append",
         default=[],
@@ -599,6 +606,8 @@ def main(argv: list[str] | None = None) -> int:
         "filter.n_particles=500; with --markdown only: the tables are the defaults')",
     )
     args = ap.parse_args(argv)
+    import generalize_survey  # it builds on this module's cases (a cycle at the top)
+
     if args.set and (args.readme or args.docs):
         ap.error("--set writes no README or docs table (they are the defaults'): use --markdown")
     try:
@@ -610,6 +619,10 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--windows must be >= 1")
     if args.held_out and args.readme:
         ap.error("--held-out writes no README table: use --docs FILE or --markdown FILE")
+    if args.survey is not None and (args.readme or args.held_out):
+        ap.error("--survey writes no README table and is no held-out run: use --docs or --markdown")
+    if args.survey is not None and args.survey not in generalize_survey.SURVEYS:
+        ap.error(f"--survey takes one of {', '.join(generalize_survey.SURVEYS)}")
     from vizloc.route.scoring import SCORER_NAMES
 
     seeds = [0] if args.quick else [0, 1, 2]
@@ -619,7 +632,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.scorers:
         scorers = args.scorers.split(",")
     root = datasets_root(args.data_dir)
-    if args.held_out:
+    if args.survey is not None:
+        cases = generalize_survey.survey_cases(root, args.survey)
+    elif args.held_out:
         cases = held_out_cases(root)
     else:
         cases = make_cases(root, args.quick, args.window_seed, args.windows)
@@ -631,13 +646,26 @@ def main(argv: list[str] | None = None) -> int:
         maps = build_maps(root, work, {c.map_key for c in cases})
         queries = [query_folder(case, work) for case in cases]
         for case, query in zip(cases, queries, strict=True):
-            case.results["baselines"] = baseline_runs(
-                case, maps[case.map_key], query, DEFAULT_SCORER
-            )
+            if args.survey is None:  # a survey's table shows the filter only
+                case.results["baselines"] = baseline_runs(
+                    case, maps[case.map_key], query, DEFAULT_SCORER
+                )
         filter_runs(cases, queries, work, scorers, seeds, args.parallel, base)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     cmd = " ".join(["python bench/generalize.py", *(sys.argv[1:] if argv is None else argv)])
+    if args.survey is not None:
+        text = generalize_survey.survey_table(cases, scorers[0], cmd)
+        text += f"\n({time.perf_counter() - started:.0f} s, {args.parallel} trials at a time.)\n"
+        print(text)
+        if args.markdown:
+            Path(args.markdown).write_text(text, encoding="utf-8")
+        if args.docs:
+            mark = f"generalize-survey-{args.survey}"
+            replace_between_markers(
+                Path(args.docs), text, f"<!-- {mark}:start -->", f"<!-- {mark}:end -->"
+            )
+        return 0
     text = full_table(cases, scorers, seeds, cmd, DEFAULT_SCORER, args.window_seed)
     text += f"\n({time.perf_counter() - started:.0f} s, {args.parallel} trials at a time.)\n"
     default_cases = scorers[0] == DEFAULT_SCORER and not args.held_out
