@@ -114,6 +114,8 @@ def test_same_seed_same_updates():
         ("likelihood_floor", 0.0),
         ("speed_max_rel", -1.0),
         ("resample_ess_fraction", 2.0),
+        ("inject_speed_sigma_log", -0.1),
+        ("inject_speed_floor", 0.0),
     ],
 )
 def test_invalid_parameters_name_the_field(field, value):

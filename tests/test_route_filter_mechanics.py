@@ -286,6 +286,27 @@ def test_injected_particles_take_the_mean_weight() -> None:
     assert upd.speed_mps == pytest.approx(1.0)  # the particles' speed at the estimate
 
 
+def test_after_a_fix_new_hypotheses_elsewhere_drive_at_the_modes_speed() -> None:
+    """A frame that matches only 100 key frames away (a kidnap): the hypotheses injected there
+    keep the speed the localized mode had (1 m/s); before a first fix they take the prior's
+    (either direction, 0.3–4×)."""
+    cfg = replace(NO_INJECT, inject_min_fraction=0.5, max_inject_fraction=0.5)
+    fixed = _localized_at([150.0], [1.0])
+    searching = replace(fixed, localization="searching", converged=False)
+    speeds = {}
+    for name, st in (("fixed", fixed), ("searching", searching)):
+        new, upd = rf.update(
+            st, st.particles, _peaked(250), 1.0, MODEL, cfg, np.random.default_rng(3)
+        )
+        there = np.abs(new.particles[:, 0] - 250.0) <= 1.0
+        assert upd.injected > 0 and np.count_nonzero(there) >= 30
+        speeds[name] = new.particles[there, 1]
+    rel = np.log(speeds["fixed"])  # all forwards, about 1 m/s
+    assert np.all(speeds["fixed"] > 0) and abs(float(np.median(rel))) < 0.05
+    assert float(np.std(rel)) == pytest.approx(0.2, abs=0.05)
+    assert np.mean(speeds["searching"] < 0) > 0.3  # the prior: both ways
+
+
 def test_a_spread_out_posterior_reports_at_least_its_global_spread() -> None:
     st = _localized_at([100.0, 200.0, 250.0], [0.4, 0.3, 0.3])
     _, upd = rf.update(st, st.particles, FLAT_Z, 1.0, MODEL, NO_INJECT, np.random.default_rng(1))

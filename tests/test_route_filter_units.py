@@ -350,6 +350,59 @@ def test_injection_without_a_sequence_starts_at_the_best_matches_with_a_prior_sp
     np.testing.assert_array_equal(out, want)
 
 
+def test_after_a_fix_injection_draws_the_sequences_by_the_modes_speed() -> None:
+    cfg = replace(CFG, resample_speed_jitter_log=0.05)
+    z = np.zeros(51)
+    z[15], z[35] = 4.0, 3.0  # the best matches: 130 m (at 2 m/s) and 170 m (at -1 m/s)
+    top = top_matches(z, 2)
+    cands = hyp.speed_candidates(KF[top], 4.0, _recent_top_two_vehicles(), MODEL, cfg)
+    out = hyp.injected_particles(41, z, top, cands, MODEL, cfg, _rng(9), speed_mps=1.6)
+    g = _rng(9)
+    want = hyp.uniform_particles(41, MODEL, cfg, g)
+    cand_s, cand_v = np.tile([130.0, 170.0], 3), np.tile([2.0, -1.0], 3)
+    cand_dt = np.repeat([3.0, 2.0, 1.0], 2)
+    # the mode drives at 1.6 m/s: exp(-½ (ln(2 / 1.6) / 0.2)²) + 0.05, and the floor only for
+    # the vehicle driving the other way
+    p = np.where(cand_v > 0, np.exp(-0.5 * (np.log(2.0 / 1.6) / 0.2) ** 2), 0.0) + 0.05
+    pick = g.choice(6, size=20, p=p / p.sum())
+    v = cand_v[pick] * np.exp(g.normal(0.0, 0.05, 20))
+    v = v + g.normal(0.0, 1.0, 20) * (cfg.inject_speed_jitter_kf * 2.0 / cand_dt[pick])
+    want[:20, 0] = cand_s[pick] + g.uniform(-0.5, 0.5, 20) * 2.0
+    want[:20, 1] = v
+    np.testing.assert_array_equal(out, want)
+    assert float(np.mean(cand_s[pick] == 130.0)) >= 0.8  # 0.61 / 0.66 of the draws' weight
+    # the mode going the other way at 1 m/s picks the other vehicle
+    back = hyp.injected_particles(41, z, top, cands, MODEL, cfg, _rng(9), speed_mps=-1.0)
+    assert float(np.mean(np.abs(back[:20, 0] - 170.0) <= 1.0)) >= 0.9
+
+
+def test_after_a_fix_a_best_match_without_a_sequence_takes_the_modes_speed() -> None:
+    z = np.zeros(51)
+    z[[5, 20, 40]] = [6.0, 3.0, 5.0]
+    top = top_matches(z, 3)
+    cands = hyp.speed_candidates(KF[top], 4.0, None, MODEL, CFG)
+    out = hyp.injected_particles(31, z, top, cands, MODEL, CFG, _rng(4), speed_mps=-1.5)
+    g = _rng(4)
+    want = hyp.uniform_particles(31, MODEL, CFG, g)
+    p = np.exp(CFG.likelihood_lambda * (z[top] - 6.0))
+    at = KF[top[g.choice(3, size=15, p=p / p.sum())]]
+    want[:15, 1] = -1.5 * np.exp(g.normal(0.0, CFG.inject_speed_sigma_log, 15))
+    want[:15, 0] = at + g.uniform(-0.5, 0.5, 15) * 2.0
+    np.testing.assert_array_equal(out, want)
+
+
+def test_the_modes_speed_is_not_kept_when_off_standing_or_unknown() -> None:
+    z = np.zeros(51)
+    z[15], z[35] = 4.0, 3.0
+    top = top_matches(z, 2)
+    cands = hyp.speed_candidates(KF[top], 4.0, _recent_top_two_vehicles(), MODEL, CFG)
+    plain = hyp.injected_particles(41, z, top, cands, MODEL, CFG, _rng(9))
+    off = replace(CFG, inject_speed_sigma_log=0.0)
+    for cfg, speed in ((off, 1.6), (CFG, 0.0), (CFG, float("nan")), (CFG, None)):
+        out = hyp.injected_particles(41, z, top, cands, MODEL, cfg, _rng(9), speed_mps=speed)
+        np.testing.assert_array_equal(out, plain)
+
+
 def test_injection_at_very_high_z_does_not_overflow() -> None:
     z = np.zeros(51)
     z[[5, 6]] = [3000.0, 2999.0]

@@ -57,7 +57,11 @@ an earlier frame implies, kept only when a third of the last ``speed_history`` f
 it (a three-frame sequence match, in either direction and at any speed), give or take
 ``inject_speed_jitter_kf`` key-frame spacings over the two matches' Δt (each match is
 uncertain by about a spacing); without such a sequence, at the best matches with a prior
-speed. The share is multiplied by the frame's ω (above). New particles take the mean weight.
+speed. After a fix, the data-driven half keeps the mode's speed: the sequence matches are drawn
+by how well their speed agrees with it (``inject_speed_sigma_log``, ``inject_speed_floor``),
+and a best match without one takes it, since a vehicle the filter finds elsewhere (a kidnap)
+drives on at the speed it had. The share is multiplied by the frame's ω (above). New particles
+take the mean weight.
 
 Localization state, from evidence that differs on and off the map (not from the spread alone):
 
@@ -359,8 +363,10 @@ def update(
     if injected > 0:
         slots = rng.choice(n, size=injected, replace=False)
         new_particles = new_particles.copy()
+        # after a fix, the new hypotheses keep the mode's speed (a kidnap leaves it as it was)
+        mode_speed = None if state.localization == "searching" else speed
         new_particles[slots] = injected_particles(
-            injected, z_clean, top, candidates, model, cfg, rng
+            injected, z_clean, top, candidates, model, cfg, rng, mode_speed
         )
         # a new hypothesis takes the mean weight of the particles (1/N), then all renormalise
         log_w = log_w.copy()

@@ -54,6 +54,12 @@ class RouteFilterConfig:
         about a key-frame spacing; the injected particle's speed gets ``N(0, σ²)`` added,
         ``σ = inject_speed_jitter_kf · spacing / Δt``, so the right speed is among the
         hypotheses even when the low motion noise would take long to find it.
+    inject_speed_sigma_log, inject_speed_floor: after a fix, the data-driven half of the
+        injection keeps the speed of the mode (the vehicle's speed does not change when the
+        filter finds it elsewhere): a sequence match is drawn with probability ∝
+        ``exp(-½ (ln(|v| / |v_mode|) / σ)²) + floor`` (the first term 0 in the other
+        direction), and a best match without one takes ``v_mode · exp(N(0, σ²))``;
+        ``inject_speed_sigma_log`` 0 = off (the matches uniformly, the prior's speeds).
     outside_margin_kf: how far beyond the map's ends (key-frame spacings) a particle lives on.
     converged_radius_kf: radius of the mode's neighbourhood, key-frame spacings.
     converged_mass: weight that must lie in it for ``localized``.
@@ -121,6 +127,8 @@ class RouteFilterConfig:
     top_inject: int = 10
     speed_history: int = 3
     inject_speed_jitter_kf: float = 0.2
+    inject_speed_sigma_log: float = 0.2
+    inject_speed_floor: float = 0.05
     outside_margin_kf: float = 5.0
     converged_radius_kf: float = 3.0
     converged_mass: float = 0.6
@@ -179,6 +187,8 @@ class RouteFilterConfig:
                 "must be in [0, max_inject_fraction]",
             ),
             ("top_inject", self.top_inject >= 1, "must be >= 1"),
+            ("inject_speed_sigma_log", self.inject_speed_sigma_log >= 0, "must be >= 0"),
+            ("inject_speed_floor", self.inject_speed_floor > 0, "must be > 0"),
             ("alternative_z", self.alternative_z > 0, "must be > 0"),
             ("alternative_steps", self.alternative_steps >= 0, "must be >= 0"),
             ("alternative_hold", self.alternative_hold >= 0, "must be >= 0"),

@@ -18,6 +18,7 @@ from vizloc.route.filter_types import RouteFilterConfig, RouteModel
 __all__ = [
     "alternative_run",
     "injected_particles",
+    "keeps_speed",
     "outscored",
     "prior_speeds",
     "speed_candidates",
@@ -84,6 +85,30 @@ def speed_candidates(
     return s_now[i_idx], v[h_idx, i_idx, j_idx], dt[h_idx]
 
 
+def keeps_speed(cfg: RouteFilterConfig, speed_mps: float | None) -> bool:
+    """Whether new hypotheses keep ``speed_mps``, the mode's (None before the first fix)."""
+    return cfg.inject_speed_sigma_log > 0 and speed_mps is not None and abs(speed_mps) > 1e-9
+
+
+def _picks(
+    cand_v: np.ndarray,
+    n: int,
+    speed_mps: float | None,
+    cfg: RouteFilterConfig,
+    rng: np.random.Generator,
+) -> np.ndarray:
+    """``(n,)`` indices into the sequence matches: uniformly, or, keeping the mode's speed,
+    ∝ ``exp(-½ (ln(|v| / |v_mode|) / σ)²)`` in its direction, plus the floor."""
+    if not keeps_speed(cfg, speed_mps):
+        return rng.integers(0, cand_v.size, n)
+    assert speed_mps is not None
+    with np.errstate(divide="ignore"):
+        ratio = np.log(np.abs(cand_v) / abs(speed_mps)) / cfg.inject_speed_sigma_log
+    same_way = np.sign(cand_v) == np.sign(speed_mps)
+    p = np.where(same_way, np.exp(-0.5 * ratio**2), 0.0) + cfg.inject_speed_floor
+    return rng.choice(cand_v.size, size=n, p=p / p.sum())
+
+
 def injected_particles(
     n: int,
     z_clean: np.ndarray | None,
@@ -92,12 +117,17 @@ def injected_particles(
     model: RouteModel,
     cfg: RouteFilterConfig,
     rng: np.random.Generator,
+    speed_mps: float | None = None,
 ) -> np.ndarray:
     """``(n, 2)`` new hypotheses: half at this frame's best matches, half uniform.
 
     The data-driven half starts from the hypotheses three recent frames agree on
     (``candidates``: :func:`speed_candidates` of the best matches ``top``) when there are
-    any, else at the best matches (∝ ``exp(λ z)``) with a prior speed.
+    any, else at the best matches (∝ ``exp(λ z)``) with a prior speed. ``speed_mps``: the
+    mode's speed once the filter had a fix (None before): then the sequence matches are drawn
+    by how well their speed agrees with it, and a best match without one takes that speed
+    (``inject_speed_sigma_log``, ``inject_speed_floor``): a vehicle found elsewhere, after a
+    kidnap, drives on at the speed it had.
     """
     out = uniform_particles(n, model, cfg, rng)
     if z_clean is None or top.size == 0:
@@ -106,7 +136,7 @@ def injected_particles(
     spacing = model.keyframe_spacing_m
     cand_s, cand_v, cand_dt = candidates
     if cand_s.size:
-        pick = rng.integers(0, cand_s.size, n_top)
+        pick = _picks(cand_v, n_top, speed_mps, cfg, rng)
         s = cand_s[pick]
         v = cand_v[pick] * np.exp(rng.normal(0.0, cfg.resample_speed_jitter_log, n_top))
         # each match is uncertain by about a spacing: so is the speed, over the pair's Δt
@@ -117,6 +147,9 @@ def injected_particles(
         p = np.exp(cfg.likelihood_lambda * (zt - zt.max()))
         s = model.keyframe_s_m[top[rng.choice(top.size, size=n_top, p=p / p.sum())]]
         v = out[:n_top, 1]
+        if keeps_speed(cfg, speed_mps):
+            assert speed_mps is not None
+            v = speed_mps * np.exp(rng.normal(0.0, cfg.inject_speed_sigma_log, n_top))
     out[:n_top, 0] = s + rng.uniform(-0.5, 0.5, n_top) * spacing
     out[:n_top, 1] = v
     return out
