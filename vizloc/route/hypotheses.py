@@ -18,7 +18,6 @@ from vizloc.route.filter_types import RouteFilterConfig, RouteModel
 __all__ = [
     "alternative_run",
     "injected_particles",
-    "keeps_speed",
     "outscored",
     "prior_speeds",
     "speed_candidates",
@@ -85,26 +84,28 @@ def speed_candidates(
     return s_now[i_idx], v[h_idx, i_idx, j_idx], dt[h_idx]
 
 
-def keeps_speed(cfg: RouteFilterConfig, speed_mps: float | None) -> bool:
-    """Whether new hypotheses keep ``speed_mps``, the mode's (None before the first fix)."""
-    return cfg.inject_speed_sigma_log > 0 and speed_mps is not None and abs(speed_mps) > 1e-9
+def _kept_speed(cfg: RouteFilterConfig, speed_mps: float | None) -> float | None:
+    """The mode's speed ``speed_mps`` if new hypotheses keep it (None before the first fix,
+    for a standing or unknown mode, or with ``inject_speed_sigma_log`` 0), else None."""
+    if cfg.inject_speed_sigma_log > 0 and speed_mps is not None and abs(speed_mps) > 1e-9:
+        return speed_mps
+    return None
 
 
 def _picks(
     cand_v: np.ndarray,
     n: int,
-    speed_mps: float | None,
+    kept: float | None,
     cfg: RouteFilterConfig,
     rng: np.random.Generator,
 ) -> np.ndarray:
-    """``(n,)`` indices into the sequence matches: uniformly, or, keeping the mode's speed,
-    ∝ ``exp(-½ (ln(|v| / |v_mode|) / σ)²)`` in its direction, plus the floor."""
-    if not keeps_speed(cfg, speed_mps):
+    """``(n,)`` indices into the sequence matches: uniformly, or, keeping the mode's speed
+    ``kept``, ∝ ``exp(-½ (ln(|v| / |v_mode|) / σ)²)`` in its direction, plus the floor."""
+    if kept is None:
         return rng.integers(0, cand_v.size, n)
-    assert speed_mps is not None
     with np.errstate(divide="ignore"):
-        ratio = np.log(np.abs(cand_v) / abs(speed_mps)) / cfg.inject_speed_sigma_log
-    same_way = np.sign(cand_v) == np.sign(speed_mps)
+        ratio = np.log(np.abs(cand_v) / abs(kept)) / cfg.inject_speed_sigma_log
+    same_way = np.sign(cand_v) == np.sign(kept)
     p = np.where(same_way, np.exp(-0.5 * ratio**2), 0.0) + cfg.inject_speed_floor
     return rng.choice(cand_v.size, size=n, p=p / p.sum())
 
@@ -135,8 +136,9 @@ def injected_particles(
     n_top = n // 2
     spacing = model.keyframe_spacing_m
     cand_s, cand_v, cand_dt = candidates
+    kept = _kept_speed(cfg, speed_mps)
     if cand_s.size:
-        pick = _picks(cand_v, n_top, speed_mps, cfg, rng)
+        pick = _picks(cand_v, n_top, kept, cfg, rng)
         s = cand_s[pick]
         v = cand_v[pick] * np.exp(rng.normal(0.0, cfg.resample_speed_jitter_log, n_top))
         # each match is uncertain by about a spacing: so is the speed, over the pair's Δt
@@ -147,9 +149,8 @@ def injected_particles(
         p = np.exp(cfg.likelihood_lambda * (zt - zt.max()))
         s = model.keyframe_s_m[top[rng.choice(top.size, size=n_top, p=p / p.sum())]]
         v = out[:n_top, 1]
-        if keeps_speed(cfg, speed_mps):
-            assert speed_mps is not None
-            v = speed_mps * np.exp(rng.normal(0.0, cfg.inject_speed_sigma_log, n_top))
+        if kept is not None:
+            v = kept * np.exp(rng.normal(0.0, cfg.inject_speed_sigma_log, n_top))
     out[:n_top, 0] = s + rng.uniform(-0.5, 0.5, n_top) * spacing
     out[:n_top, 1] = v
     return out
