@@ -36,6 +36,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 import vizloc.blas
@@ -79,11 +80,14 @@ def prepare(cache: Path, duration_s: float) -> tuple[Path, Path]:
     return drive, map_dir
 
 
-def decode_fps(video: Path) -> float:
+def decode_fps(video: Path, color: bool = True) -> float:
+    """Frames/s of decoding alone: the colour frames with FFmpeg's own threading (the
+    baseline), or ``color=False`` the grey ones on one thread (what the describing child
+    decodes)."""
     started = time.perf_counter()
     n = 0
-    with open_source(video) as src:
-        for _ in src.frames():
+    with open_source(video, threads=0 if color else 1) as src:
+        for _ in src.frames(color=color):
             n += 1
     return n / (time.perf_counter() - started)
 
@@ -132,27 +136,30 @@ def pipeline_run(
 
 def stage_costs_ms(map_dir: Path, video: Path, frames: int = 300) -> dict[str, float]:
     """CPU ms per frame of each stage of the pipeline, one after another in this process:
-    decode (a pass of its own, all of FFmpeg's threads counted); describe (the scorer's
-    descriptor, its scoring query and their pickling: what the describing child does); the
-    unpickling, the filter step and the store append (what the filter's process does), on
-    frames decoded beforehand. CPU time moves less with the machine's load than frame rates."""
+    decode (a pass of its own: the grey frames on one thread, as the describing child decodes
+    them); describe (the scorer's descriptor, its scoring query and their pickling, OpenCV on
+    one thread: what the describing child does); the unpickling, the filter step and the store
+    append (what the filter's process does), on frames decoded beforehand. CPU time moves less
+    with the machine's load than frame rates."""
     kmap = load_map(map_dir)
     ctx = make_context(kmap, LocalizeConfig())
+    cv2.setNumThreads(1)  # as in the describing child (vizloc.route.describe)
     clock = time.process_time
     started = clock()
-    with open_source(video) as src:
-        n = sum(1 for _ in src.frames(stop=frames))
+    with open_source(video, threads=1) as src:  # as the describing child decodes
+        n = sum(1 for _ in src.frames(stop=frames, color=False))
     spent = {"decode": clock() - started}
     spent.update(dict.fromkeys(("describe", "unpickle", "step", "append"), 0.0))
     with open_source(video) as src:
-        decoded = list(src.frames(stop=frames))
+        decoded = list(src.frames(stop=frames, color=False))
     start = engine.initial_checkpoint(ctx, 0)
     rng, state = start.make_rng(), start.state
     with tempfile.TemporaryDirectory() as tmp:
         store = RunStore.create(Path(tmp) / "store", {"kind": "visual"})
         for k, frame in enumerate(decoded):
             t1 = clock()
-            sent = pickle.dumps(scoring_query(ctx.scorer, ctx.scorer.describe(frame.image)), 5)
+            described = ctx.scorer.describe(frame.gray_image())
+            sent = pickle.dumps(scoring_query(ctx.scorer, described), 5)
             t2 = clock()
             query = pickle.loads(sent)
             t3 = clock()
@@ -300,13 +307,16 @@ def main() -> int:
     load_before = os.getloadavg()[0]
     pairs = []  # (decode only, pipeline), in turn: the machine's speed drifts by ±20 %
     cpu = []  # CPU ms per frame in the pipeline: (the filter's process, the describing child)
+    grey = []  # decoding the grey frames alone, on one thread (what the child decodes)
     for k in range(args.rounds):
         dec_fps = decode_fps(query)
+        grey.append(decode_fps(query, color=False))
         pipe_fps, own_ms, child_ms, whole_share = pipeline_run(map_dir, query, 2000)
         pairs.append((dec_fps, pipe_fps))
         cpu.append((own_ms, child_ms))
         print(
-            f"   round {k + 1}: decode only {dec_fps:.1f}, pipeline {pipe_fps:.1f} frames/s "
+            f"   round {k + 1}: decode only {dec_fps:.1f} (grey, one thread: {grey[-1]:.1f}), "
+            f"pipeline {pipe_fps:.1f} frames/s "
             f"({1000 / pipe_fps:.2f} ms a frame; CPU ms a frame: filter's process {own_ms:.2f}, "
             f"describing child {child_ms:.2f})"
         )
@@ -315,10 +325,13 @@ def main() -> int:
     dec, pipe = (float(np.median([p[i] for p in pairs])) for i in (0, 1))
     ratio = float(np.median(ratios))
     spread = f" ({ratios[0]:.2f}–{ratios[-1]:.2f})" if len(ratios) > 1 else ""
+    grey_ratio = float(np.median([p[1] / g for p, g in zip(pairs, grey, strict=True)]))
     lines = [
         f"| whole pipeline vs decode only ({meta.duration_s / 60:.1f}-min 640×480 H.264, {n_kf} key frames, "
         f"2,000 particles; median of {len(pairs)} rounds in turn) | {pipe:.0f} vs {dec:.0f} frames/s "
         f"| **{ratio:.2f}**{spread} | ≥ 0.5 |",
+        f"| … against decoding only the grey frames, on one thread (what the describing child "
+        f"decodes) | {pipe:.0f} vs {float(np.median(grey)):.0f} frames/s | {grey_ratio:.2f} | – |",
         f"| … a frame's CPU in the pipeline: the filter's process, the decoding and describing "
         f"child (a frame lasts {1000 / pipe:.2f} ms) | {own_ms:.2f} + {child_ms:.2f} ms | – | – |",
     ]

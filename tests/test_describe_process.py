@@ -40,7 +40,7 @@ def test_child_descriptors_equal_the_parents(drive, scorer):
     for (frame, desc), ref in zip(got, want, strict=True):
         assert frame.t_s == ref.t_s
         assert frame.image is NO_PIXELS
-        np.testing.assert_array_equal(desc, sc.describe(ref.image))
+        np.testing.assert_array_equal(desc, sc.describe(ref.gray_image()))
 
 
 def test_the_childs_scoring_queries_equal_the_parents(drive):
@@ -48,7 +48,7 @@ def test_the_childs_scoring_queries_equal_the_parents(drive):
     sc = make_scorer("combined")
     got = list(described_frames(video, sc, stop=6, prepare=True))
     with open_source(video) as src:
-        want = [scoring_query(sc, sc.describe(f.image)) for f in src.frames(stop=6)]
+        want = [scoring_query(sc, sc.describe(f.gray_image())) for f in src.frames(stop=6)]
     assert len(got) == len(want) == 6
     for (_, prepared), ref in zip(got, want, strict=True):
         assert isinstance(prepared, PreparedQuery)
@@ -123,7 +123,7 @@ def test_auto_describes_in_a_child_only_above_the_pixel_threshold(drive, monkeyp
         frames = described_query(ctx, src, 0)
         first, _ = next(frames)
         frames.close()
-        assert first.image is not NO_PIXELS and first.image.shape == (64, 96, 3)
+        assert first.image is not NO_PIXELS and first.image.shape == (64, 96)  # its grey image
         monkeypatch.setattr(engine, "PROCESS_MIN_PIXELS", 120 * 96 * 64)  # exactly this query
         frames = described_query(ctx, src, 0)
         first, _ = next(frames)

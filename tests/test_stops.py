@@ -95,7 +95,7 @@ def test_the_threshold_parts_a_standing_camera_from_a_moving_one(gp):
 
     scorer = make_scorer("combined")
     with open_source(video) as src:
-        units = [stops.unit(scorer.describe(f.image)) for f in src.frames()]
+        units = [stops.unit(scorer.describe(f.gray_image())) for f in src.frames()]
     change = np.array([1.0 - float(a @ b) for a, b in itertools.pairwise(units)])
     standing = ORDER[1:] == ORDER[:-1]
     limit = rf.RouteFilterConfig().stop_max_change

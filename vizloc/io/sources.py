@@ -22,6 +22,13 @@ size. Images are decoded as 3-channel BGR (grey files are expanded). Each image'
 from its header (Pillow, no decoding) first, so an absurd size (say 20000×20000) is refused
 before a gigabyte of pixels is allocated; videos are checked on their stream header.
 
+Every frame also carries its grey image, what the descriptors are computed from: a video's
+luma plane as the decoder gives it (limited-range luma stretched to 0–255: the grey image
+FFmpeg's own conversion gives, without converting the colour), an image's BGR → grey.
+``frames(color=False)`` skips the colour image altogether (``image`` is then the grey one):
+a frame described and never shown costs about 30 % less to decode (2.6 → 1.85 ms of CPU for
+a 640×480 H.264 frame, the fastest of 6 runs each, in turn).
+
 Every problem raises :class:`vizloc.errors.InputError` naming the file (the image, for a bad
 image in a folder) and what is wrong.
 """
@@ -83,11 +90,46 @@ class SourceMeta:
 
 @dataclass(frozen=True)
 class Frame:
-    """One frame: ``index`` (0-based), ``t_s`` seconds, ``image`` ``(H, W, 3)`` uint8 BGR."""
+    """One frame: ``index`` (0-based), ``t_s`` seconds, ``image`` ``(H, W, 3)`` uint8 BGR (or
+    the grey image, from ``frames(color=False)``), ``gray`` ``(H, W)`` uint8 (the module
+    docstring; None where a frame was made without one)."""
 
     index: int
     t_s: float
     image: np.ndarray
+    gray: np.ndarray | None = None
+
+    def gray_image(self) -> np.ndarray:
+        """What the frame is described from: ``gray``, else ``image`` turned grey."""
+        if self.gray is not None:
+            return self.gray
+        if self.image.ndim == 2:
+            return self.image
+        return cv2.cvtColor(np.ascontiguousarray(self.image), cv2.COLOR_BGR2GRAY)
+
+
+# Limited-range luma (16–235) to 0–255, rounded: what FFmpeg's conversion to grey does.
+_LIMITED_TO_FULL = np.clip(np.round((np.arange(256) - 16) * (255 / 219)), 0, 255).astype(np.uint8)
+# 8-bit formats whose first plane is the luma, limited range unless the frame says otherwise
+_LUMA_FIRST = frozenset(
+    ("yuv420p", "yuv422p", "yuv444p", "yuv440p", "yuv411p", "yuv410p", "nv12", "nv21")
+)
+_LUMA_FIRST_FULL = frozenset(("yuvj420p", "yuvj422p", "yuvj444p", "yuvj440p", "yuvj411p"))
+_COLOR_RANGE_FULL = 2  # AVCOL_RANGE_JPEG
+
+
+def _luma(vf: av.VideoFrame) -> np.ndarray:
+    """The ``(H, W)`` uint8 grey image of a decoded frame, from its luma plane where it has
+    one (no colour conversion), else FFmpeg's conversion to grey."""
+    name = vf.format.name
+    if name not in _LUMA_FIRST and name not in _LUMA_FIRST_FULL:
+        return vf.to_ndarray(format="gray")
+    plane = vf.planes[0]
+    rows = np.frombuffer(memoryview(plane), np.uint8).reshape(-1, plane.line_size)
+    y = rows[: vf.height, : vf.width]
+    if name in _LUMA_FIRST_FULL or vf.color_range == _COLOR_RANGE_FULL:
+        return y.copy()
+    return cv2.LUT(y, _LIMITED_TO_FULL)
 
 
 def natural_key(name: str) -> tuple[object, ...]:
@@ -283,21 +325,24 @@ def probe(path: str | Path, *, fps: float | None = None, full: bool = False) -> 
     """
     with open_source(path, fps=fps) as src:
         if full:
-            for _ in src.frames():
+            for _ in src.frames(color=False):
                 pass
         return src.meta
 
 
-def open_source(path: str | Path, *, fps: float | None = None) -> FrameSource:
-    """Open a video file or an image folder as a :class:`FrameSource` (validates it first)."""
+def open_source(path: str | Path, *, fps: float | None = None, threads: int = 0) -> FrameSource:
+    """Open a video file or an image folder as a :class:`FrameSource` (validates it first);
+    ``threads``: a video's decoding threads (0: FFmpeg's choice, one per core)."""
     _check_fps(fps)
+    if threads < 0:
+        raise ConfigError("threads", f"must be >= 0, got {threads}")
     p = Path(path)
     if not p.exists():
         raise InputError(p, "does not exist")
     if p.is_dir():
         meta, files = _scan_images(p, fps)
         return ImageFolderSource(meta, files)
-    return VideoSource(_scan_video(p, fps))
+    return VideoSource(_scan_video(p, fps), threads)
 
 
 # --------------------------------------------------------------------------- sources
@@ -312,9 +357,10 @@ class FrameSource:
     meta: SourceMeta
 
     def frames(
-        self, *, start: int = 0, stop: int | None = None, stride: int = 1
+        self, *, start: int = 0, stop: int | None = None, stride: int = 1, color: bool = True
     ) -> Iterator[Frame]:
-        """Stream frames ``start, start + stride, …`` below ``stop`` (default: the end)."""
+        """Stream frames ``start, start + stride, …`` below ``stop`` (default: the end);
+        ``color=False``: without their colour image (``image`` is the grey one)."""
         raise NotImplementedError
 
     def read(self, index: int) -> Frame:
@@ -356,15 +402,16 @@ class ImageFolderSource(FrameSource):
         self.meta = meta
         self.files = tuple(files)
 
-    def _frame(self, i: int) -> Frame:
+    def _frame(self, i: int, color: bool = True) -> Frame:
         img = _read_image(self.files[i], (self.meta.height, self.meta.width))
-        return Frame(index=i, t_s=i / self.meta.fps, image=img)
+        gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+        return Frame(index=i, t_s=i / self.meta.fps, image=img if color else gray, gray=gray)
 
     def frames(
-        self, *, start: int = 0, stop: int | None = None, stride: int = 1
+        self, *, start: int = 0, stop: int | None = None, stride: int = 1, color: bool = True
     ) -> Iterator[Frame]:
         for i in self._range(start, stop, stride):
-            yield self._frame(i)
+            yield self._frame(i, color)
 
     def read(self, index: int) -> Frame:
         return self._frame(self._check_index(index))
@@ -373,8 +420,9 @@ class ImageFolderSource(FrameSource):
 class VideoSource(FrameSource):
     """Frames from a video file, decoded with PyAV; seeks to the key frame before a target."""
 
-    def __init__(self, index: _VideoIndex) -> None:
+    def __init__(self, index: _VideoIndex, threads: int = 0) -> None:
         self.meta = index.meta
+        self._threads = threads
         self._path = Path(index.meta.path)
         self._pts = index.pts
         self._t_s = index.t_s
@@ -382,7 +430,9 @@ class VideoSource(FrameSource):
         self._reader: Generator[Frame, None, None] | None = None
         self._next = 0
 
-    def _decode(self, start: int, seek: bool = True) -> Generator[Frame, None, None]:
+    def _decode(
+        self, start: int, seek: bool = True, color: bool = True
+    ) -> Generator[Frame, None, None]:
         """Frames ``start, start + 1, …`` until the data ends; raises on early end or bad data.
 
         If a seek lands past ``start`` (a container with a poor index), decoding restarts
@@ -394,6 +444,8 @@ class VideoSource(FrameSource):
         try:
             stream = box.streams.video[0]
             stream.thread_type = "AUTO"
+            if self._threads:
+                stream.codec_context.thread_count = self._threads
             if start > 0 and seek:
                 box.seek(int(self._pts[start]), stream=stream, backward=True, any_frame=False)
             last = -1
@@ -401,7 +453,7 @@ class VideoSource(FrameSource):
                 i = self._index_of.get(int(vf.pts), last + 1) if vf.pts is not None else last + 1
                 if last == -1 and i > start and seek and start > 0:
                     box.close()
-                    yield from self._decode(start, seek=False)
+                    yield from self._decode(start, seek=False, color=color)
                     return
                 last = i
                 if i < start:
@@ -409,7 +461,9 @@ class VideoSource(FrameSource):
                 if i >= n:
                     break
                 expect = i + 1
-                yield Frame(index=i, t_s=float(self._t_s[i]), image=vf.to_ndarray(format="bgr24"))
+                gray = _luma(vf)
+                image = vf.to_ndarray(format="bgr24") if color else gray
+                yield Frame(index=i, t_s=float(self._t_s[i]), image=image, gray=gray)
         except av.error.FFmpegError as exc:
             raise InputError(
                 self._path,
@@ -425,12 +479,12 @@ class VideoSource(FrameSource):
             )
 
     def frames(
-        self, *, start: int = 0, stop: int | None = None, stride: int = 1
+        self, *, start: int = 0, stop: int | None = None, stride: int = 1, color: bool = True
     ) -> Iterator[Frame]:
         wanted = self._range(start, stop, stride)
         if not wanted:
             return
-        gen = self._decode(wanted.start)
+        gen = self._decode(wanted.start, color=color)
         try:
             for frame in gen:
                 if frame.index >= wanted.stop:

@@ -88,9 +88,13 @@ def describe_source(
     # (measured: the child's kernel time 0.75 → 0.3 ms per frame, spent spinning).
     cv2.setNumThreads(1)
     scorer = make_scorer(scorer_name, scorer_cfg)
-    with open_source(path, fps=fps) as src:
-        for frame in src.frames(start=start, stop=stop, stride=stride):
-            desc = np.ascontiguousarray(describe_at(scorer, frame.image, scale), np.float32)
+    # One decoding thread, and no colour image: the child has one core's worth of time (the
+    # filter computes on the other), FFmpeg's second thread would wait for the filter's core,
+    # and the grey image is all a descriptor needs (measured on 640×480 H.264, this function
+    # and the pickling: 4.7 → 3.7 ms of CPU per frame, medians of 5 runs in turn).
+    with open_source(path, fps=fps, threads=1) as src:
+        for frame in src.frames(start=start, stop=stop, stride=stride, color=False):
+            desc = np.ascontiguousarray(describe_at(scorer, frame.gray_image(), scale), np.float32)
             yield (
                 int(frame.index),
                 float(frame.t_s),

@@ -259,7 +259,7 @@ def localize_step(
     fcfg = ctx.cfg.filter
     dt = 0.0 if state.t_s is None else frame.t_s - state.t_s
     if query is None:
-        query = describe_at(ctx.scorer, frame.image, ctx.cfg.query_scale)
+        query = describe_at(ctx.scorer, frame.gray_image(), ctx.cfg.query_scale)
     # the descriptor a stop is told by (None: this scorer's does not tell one)
     now = stops.unit(stops.descriptor_of(query)) if stops.tells_stops(ctx.scorer) else None
     standing = now is not None and stops.standing(state, now, ctx.model, fcfg)
@@ -417,9 +417,9 @@ def described_query(
             prepare=True,
             scale=c.query_scale,
         )
-    frames = src.frames(start=first, stop=c.stop, stride=c.stride)
+    frames = src.frames(start=first, stop=c.stop, stride=c.stride, color=False)
     return prefetch(
-        (f, scoring_query(ctx.scorer, describe_at(ctx.scorer, f.image, c.query_scale)))
+        (f, scoring_query(ctx.scorer, describe_at(ctx.scorer, f.gray_image(), c.query_scale)))
         for f in frames
     )
 

@@ -90,8 +90,8 @@ def score_matrix(
     rows = []
     index = []
     with open_source(query) as src, one_blas_thread():  # small products: see vizloc.blas
-        for frame in src.frames(start=start, stop=stop):
-            rows.append(scorer.score(scorer.describe(frame.image), refs))
+        for frame in src.frames(start=start, stop=stop, color=False):
+            rows.append(scorer.score(scorer.describe(frame.gray_image()), refs))
             index.append(frame.index)
     return np.stack(rows), np.asarray(index)
 

@@ -38,7 +38,7 @@ from vizloc.errors import ConfigError, InputError, VizlocError
 from vizloc.io.geo import Track, spaced_track, track_positions_at
 from vizloc.io.sources import open_source
 from vizloc.io.trackio import read_track
-from vizloc.route.preprocess import TEXTURE_MIN, texture_score, to_gray
+from vizloc.route.preprocess import TEXTURE_MIN, texture_score
 from vizloc.route.scorers import Scorer
 from vizloc.route.scoring import SCORER_NAMES, make_scorer
 from vizloc.run.store import write_json_atomic
@@ -356,7 +356,7 @@ def _build_into(
             frames_t.append(frame.t_s)
             frames_xy.append(np.asarray(xy, dtype=np.float64))
             s_list.append(s_acc)
-            gray = to_gray(frame.image)
+            gray = frame.gray_image()
             added: int | None = None
             thumb: bytes | None = None
             texture = texture_score(gray)
@@ -374,7 +374,7 @@ def _build_into(
                     kf_rows.append(len(frames_index) - 1)
                     kf_texture.append(texture)
                     for sc in scorers:
-                        descs[sc.name].append(sc.describe(frame.image))
+                        descs[sc.name].append(sc.describe(gray))
                     thumb = _thumbnail(frame.image, cfg.thumb_width_px)
                     (tmp / "thumbs" / f"{added:06d}.jpg").write_bytes(thumb)
             if progress is not None:
