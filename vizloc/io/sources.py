@@ -51,6 +51,7 @@ import numpy as np
 import PIL.Image
 
 from vizloc.errors import ConfigError, InputError
+from vizloc.io.luma import luma
 
 MIN_SIDE_PX = 8
 MAX_SIDE_PX = 16384
@@ -106,30 +107,6 @@ class Frame:
         if self.image.ndim == 2:
             return self.image
         return cv2.cvtColor(np.ascontiguousarray(self.image), cv2.COLOR_BGR2GRAY)
-
-
-# Limited-range luma (16–235) to 0–255, rounded: what FFmpeg's conversion to grey does.
-_LIMITED_TO_FULL = np.clip(np.round((np.arange(256) - 16) * (255 / 219)), 0, 255).astype(np.uint8)
-# 8-bit formats whose first plane is the luma, limited range unless the frame says otherwise
-_LUMA_FIRST = frozenset(
-    ("yuv420p", "yuv422p", "yuv444p", "yuv440p", "yuv411p", "yuv410p", "nv12", "nv21")
-)
-_LUMA_FIRST_FULL = frozenset(("yuvj420p", "yuvj422p", "yuvj444p", "yuvj440p", "yuvj411p"))
-_COLOR_RANGE_FULL = 2  # AVCOL_RANGE_JPEG
-
-
-def _luma(vf: av.VideoFrame) -> np.ndarray:
-    """The ``(H, W)`` uint8 grey image of a decoded frame, from its luma plane where it has
-    one (no colour conversion), else FFmpeg's conversion to grey."""
-    name = vf.format.name
-    if name not in _LUMA_FIRST and name not in _LUMA_FIRST_FULL:
-        return vf.to_ndarray(format="gray")
-    plane = vf.planes[0]
-    rows = np.frombuffer(memoryview(plane), np.uint8).reshape(-1, plane.line_size)
-    y = rows[: vf.height, : vf.width]
-    if name in _LUMA_FIRST_FULL or vf.color_range == _COLOR_RANGE_FULL:
-        return y.copy()
-    return cv2.LUT(y, _LIMITED_TO_FULL)
 
 
 def natural_key(name: str) -> tuple[object, ...]:
@@ -461,7 +438,7 @@ class VideoSource(FrameSource):
                 if i >= n:
                     break
                 expect = i + 1
-                gray = _luma(vf)
+                gray = luma(vf)
                 image = vf.to_ndarray(format="bgr24") if color else gray
                 yield Frame(index=i, t_s=float(self._t_s[i]), image=image, gray=gray)
         except av.error.FFmpegError as exc:
