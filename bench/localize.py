@@ -8,8 +8,8 @@
    with the allocator setting a run makes, :mod:`vizloc.allocator`), measured in turn
    ``--rounds`` times; the median ratio. Goal: ratio ≥ 0.5.
 2. Scoring cost per frame once converged at 1k, 10k and 50k key frames (random descriptors of
-   the default scorer, particles concentrated as after convergence). Goal: 50k ≤ 3 × the 1k
-   cost.
+   the default scorer, particles concentrated as after convergence; the three sizes measured
+   in turn). Goal: 50k ≤ 3 × the 1k cost.
 3. Peak RSS while localizing a 10-minute video (the query drive's frames looped), exports and
    report included, measured as the VmHWM of a fresh child process. Goal: ≤ 500 MB.
 
@@ -33,6 +33,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
@@ -178,11 +179,11 @@ def stage_costs_ms(map_dir: Path, video: Path, frames: int = 300) -> dict[str, f
     return {name: 1000 * total / n for name, total in spent.items()}
 
 
-def scoring_cost_ms(m: int, frames: int = 200, whole_map: bool = False) -> float:
-    """Median ms per converged step (score the subset + update) with ``m`` random key frames,
-    the default scorer, its query prepared beforehand and one BLAS thread, as in a run;
-    ``whole_map``: a step that is not localized (searching or lost), which scores every key
-    frame."""
+def _converged_steps(m: int, whole_map: bool) -> Callable[[int], list[float]]:
+    """A function timing ``n`` steps (score the subset + update; seconds each) with ``m``
+    random key frames, the default scorer, its query prepared beforehand and one BLAS
+    thread, as in a run; ``whole_map``: steps that are not localized (searching or lost),
+    which score every key frame."""
     rng = np.random.default_rng(0)
     scorer = make_scorer(LocalizeConfig().scorer)
     image = rng.integers(0, 255, (480, 640, 3), dtype=np.uint8)
@@ -205,15 +206,34 @@ def scoring_cost_ms(m: int, frames: int = 200, whole_map: bool = False) -> float
     ctx.descriptors = descriptors  # type: ignore[attr-defined]
     ctx.model = model  # type: ignore[attr-defined]
     ctx.cfg = LocalizeConfig(filter=cfg)  # type: ignore[attr-defined]
-    times = []
-    with vizloc.blas.one_blas_thread():
-        for t in range(frames):
-            t0 = time.perf_counter()
-            _, _, z, _, _ = score_frame(ctx, image, state, rng, query)  # type: ignore[arg-type]
-            new_state, _ = rf.update(state, state.particles, z, float(t), model, cfg, rng)
-            times.append(time.perf_counter() - t0)
-            state = replace(new_state, particles=parts, converged=not whole_map)
-    return 1000 * float(np.median(times))
+
+    def run(n: int) -> list[float]:
+        nonlocal state
+        times = []
+        with vizloc.blas.one_blas_thread():
+            for t in range(n):
+                t0 = time.perf_counter()
+                _, _, z, _, _ = score_frame(ctx, image, state, rng, query)  # type: ignore[arg-type]
+                new_state, _ = rf.update(state, state.particles, z, float(t), model, cfg, rng)
+                times.append(time.perf_counter() - t0)
+                state = replace(new_state, particles=parts, converged=not whole_map)
+        return times
+
+    return run
+
+
+def scoring_costs_ms(
+    sizes: tuple[int, ...], frames: int, whole_map: bool = False, rounds: int = 4
+) -> dict[int, float]:
+    """Median ms per step for each map size in ``sizes`` (:func:`_converged_steps`), the
+    sizes measured in turn, ``rounds`` times ``frames / rounds`` steps each (the machine's
+    speed drifts: a ratio of sizes measured one after the other moved from 1.1 to 2.5)."""
+    runs = {m: _converged_steps(m, whole_map) for m in sizes}
+    times: dict[int, list[float]] = {m: [] for m in sizes}
+    for _ in range(rounds):
+        for m, run in runs.items():
+            times[m] += run(max(1, frames // rounds))
+    return {m: 1000 * float(np.median(t)) for m, t in times.items()}
 
 
 def loop_video(src_video: Path, out: Path, minutes: float) -> Path:
@@ -338,7 +358,7 @@ def main() -> int:
     print(
         f"1. decode only {dec:.1f} frames/s; whole pipeline {pipe:.1f} frames/s; ratio {ratio:.2f}{spread} (goal >= 0.5)"
     )
-    costs = {m: scoring_cost_ms(m) for m in (1000, 10000, 50000)}
+    costs = scoring_costs_ms((1000, 10000, 50000), 200)
     ratio = costs[50000] / costs[1000]
     print(
         "2. converged step cost: "
@@ -350,7 +370,7 @@ def main() -> int:
         + " / ".join(f"{c:.2f}" for c in costs.values())
         + f" ms | **{ratio:.2f}** (50k / 1k) | ≤ 3 |"
     )
-    whole = {m: scoring_cost_ms(m, frames=5, whole_map=True) for m in (1000, 10000, 50000)}
+    whole = scoring_costs_ms((1000, 10000, 50000), 8, whole_map=True)
     print(
         "   a step scoring the whole map: "
         + ", ".join(f"{m // 1000}k {c:.1f} ms" for m, c in whole.items())
