@@ -287,7 +287,7 @@ def main() -> int:
     ap.add_argument(
         "--rounds",
         type=int,
-        default=3,
+        default=5,
         help="decode-only and pipeline runs, in turn (median ratio)",
     )
     ap.add_argument("--readme", default=None, help="put the figures between the README's markers")
