@@ -140,20 +140,24 @@ def test_deleting_a_source_while_a_map_of_it_is_posted_is_never_a_5xx(
     """40 races of ``DELETE /api/sources/{id}`` against ``POST /api/maps`` on it (a barrier
     releases both at once); every pair ends consistently: 204 + 404/409, or 202 + 409."""
     outcomes: dict[tuple[int, int], int] = {}
+    queued: list[str] = []  # the maps that won their race: built in the background
     for i in range(40):
         src = _upload(api, f"race{i}.zip", _frames_zip(4))
         barrier = threading.Barrier(2)
-        got: dict[str, int] = {}
+        got: dict[str, Any] = {}
 
-        def delete(sid: str = src["id"], out: dict[str, int] = got, barrier: Any = barrier) -> None:
+        def delete(sid: str = src["id"], out: dict[str, Any] = got, barrier: Any = barrier) -> None:
             with httpx.Client(base_url=server.url, timeout=60) as c:
                 barrier.wait()
                 out["delete"] = c.delete(f"/api/sources/{sid}").status_code
 
-        def build(sid: str = src["id"], out: dict[str, int] = got, barrier: Any = barrier) -> None:
+        def build(sid: str = src["id"], out: dict[str, Any] = got, barrier: Any = barrier) -> None:
             with httpx.Client(base_url=server.url, timeout=60) as c:
                 barrier.wait()
-                out["map"] = c.post("/api/maps", json={"source_id": sid}).status_code
+                r = c.post("/api/maps", json={"source_id": sid})
+                out["map"] = r.status_code
+                if r.status_code == 202:
+                    out["map_id"] = r.json()["id"]
 
         threads = [threading.Thread(target=delete), threading.Thread(target=build)]
         for t in threads:
@@ -165,7 +169,13 @@ def test_deleting_a_source_while_a_map_of_it_is_posted_is_never_a_5xx(
         assert pair in ((204, 404), (204, 409), (409, 202)), (i, pair)
         gone = api.get(f"/api/sources/{src['id']}").status_code == 404
         assert gone == (pair[0] == 204), (i, pair)
+        if "map_id" in got:
+            queued.append(got["map_id"])
     print("race outcomes (delete, map):", outcomes)
+    # the next tests compare the catalogue before and after a request: these builds must not
+    # finish in the middle of one (a loaded machine finished one there)
+    for map_id in queued:
+        wait_status(api, f"/api/maps/{map_id}", "done")
 
 
 def test_the_catalogue_refuses_a_map_of_a_deleted_source(tmp_path: Path) -> None:
