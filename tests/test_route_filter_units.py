@@ -17,7 +17,7 @@ import pytest
 from vizloc import pf
 from vizloc.route import filter as rf
 from vizloc.route import hypotheses as hyp
-from vizloc.route.estimate import estimate_mode, margin_m, top_matches
+from vizloc.route.estimate import NEW_MODE_MASS, estimate_mode, margin_m, top_matches
 
 KF = 100.0 + 2.0 * np.arange(51)  # 100 … 200 m, 2 m apart
 MODEL = rf.RouteModel(keyframe_s_m=KF, nominal_speed_mps=1.5, keyframe_spacing_m=2.0)
@@ -475,11 +475,36 @@ def test_update_weights_by_the_likelihood_with_the_samples_evidence_weight() -> 
     assert upd.weight == np.sqrt(5.0 / 51.0)  # the sample's share (1) × 51 competitors
     _, full = rf.update(st, p, z, 1.0, MODEL, cfg, _rng(0))
     assert full.weight == np.sqrt(5.0 / 20.0)
-    ll = rf.log_likelihood(p[:, 0], z, MODEL, cfg, upd.weight)
+    searching = replace(cfg, likelihood_lambda=cfg.search_lambda)  # no fix yet: the sharper λ
+    ll = rf.log_likelihood(p[:, 0], z, MODEL, searching, upd.weight)
     np.testing.assert_allclose(upd.log_w, pf.log_normalize(st.log_w + ll), rtol=0, atol=1e-12)
     assert upd.mean_likelihood == pytest.approx(np.mean(np.exp(ll)) / (1.0 + 1e-3), rel=1e-12)
     flat, _ = rf.update(st, p, np.zeros(51), 1.0, MODEL, cfg, _rng(0))
     assert flat.w_slow == flat.w_fast == pytest.approx(1.0, rel=1e-12)  # the best possible
+
+
+@pytest.mark.parametrize(
+    ("localization", "search_lambda", "lam"),
+    [
+        ("searching", 0.5, 0.5),
+        ("lost", 0.5, 0.3),  # after a fix: the gentler λ, so a coasting mode holds
+        ("localized", 0.5, 0.3),
+        ("searching", 0.0, 0.3),  # 0: likelihood_lambda throughout
+    ],
+)
+def test_the_likelihood_is_sharper_before_the_first_fix(
+    localization: str, search_lambda: float, lam: float
+) -> None:
+    cfg = replace(NO_INJECT, likelihood_lambda=0.3, search_lambda=search_lambda)
+    p = _spread_particles()
+    z = np.zeros(51)
+    z[30] = 5.0
+    st = replace(_state(p), localization=localization)
+    _, upd = rf.update(st, p, z, 1.0, MODEL, cfg, _rng(0))
+    ll = rf.log_likelihood(p[:, 0], z, MODEL, replace(cfg, likelihood_lambda=lam), upd.weight)
+    np.testing.assert_allclose(upd.log_w, pf.log_normalize(st.log_w + ll), rtol=0, atol=1e-12)
+    other = rf.log_likelihood(p[:, 0], z, MODEL, replace(cfg, likelihood_lambda=0.8 - lam), 1.0)
+    assert not np.allclose(ll, other)  # the two λ give different weights here
 
 
 def test_a_mode_over_a_bland_stretch_of_the_map_weighs_the_frame_less() -> None:
@@ -569,14 +594,14 @@ def test_a_sequence_match_elsewhere_that_outscores_the_mode_twice_lifts_the_blan
 
 
 def test_before_the_first_fix_the_best_match_is_reported() -> None:
-    p = _spread_particles()
+    p = _spread_particles(96)
     z = np.zeros(51)
-    z[[30, 10]] = [5.0, 4.0]
+    z[[30, 10]] = [3.0, 2.0]
     st = _state(p)
     new, upd = rf.update(st, p, z, 1.0, MODEL, NO_INJECT, _rng(0))
     assert upd.estimate_s_m == 160.0 and upd.localization == "searching"
     assert new.localization == "searching" and not upd.outside_map
-    assert upd.mass < NO_INJECT.converged_mass
+    assert upd.mass < NEW_MODE_MASS  # no hypothesis of its own yet
     lost = replace(st, localization="lost")  # after a fix: the particles' estimate
     _, upd = rf.update(lost, p, z, 1.0, MODEL, NO_INJECT, _rng(0))
     assert upd.estimate_s_m != 160.0 and upd.localization == "lost"
@@ -585,16 +610,17 @@ def test_before_the_first_fix_the_best_match_is_reported() -> None:
     )
 
 
-def test_a_mass_of_exactly_converged_mass_reports_the_particles_estimate() -> None:
-    cfg = replace(NO_INJECT, converged_mass=0.5)
-    s = np.r_[np.full(8, 150.0), np.linspace(105.0, 125.0, 8)]
-    p = np.stack([s, np.ones(16)], axis=1)
-    z = np.zeros(51)
-    z[40] = 5.0  # 180 m: z at the particles is 0, their weights stay 1/16
-    _, upd = rf.update(
-        _state(p), p, np.where(np.arange(51) == 40, 5.0, 0.0), 1.0, MODEL, cfg, _rng(0)
-    )
-    assert upd.mass == 0.5 and upd.estimate_s_m == 150.0
+def test_before_the_first_fix_a_mode_of_its_own_is_reported() -> None:
+    # 2 of 8 particles at 150 m, the others each alone in their window: a mode of 0.25
+    s = np.r_[150.0, 150.0, 102.0, 118.0, 134.0, 166.0, 182.0, 198.0]
+    p = np.stack([s, np.ones(8)], axis=1)
+    z = np.where(np.arange(51) == 40, 5.0, 0.0)  # 180 m: z at the particles is 0
+    _, upd = rf.update(_state(p), p, z, 1.0, MODEL, NO_INJECT, _rng(0))
+    assert upd.mass == pytest.approx(0.25) and upd.estimate_s_m == 150.0
+    assert upd.localization == "searching"
+    # one of them at 150 m: each window holds 1/7 < NEW_MODE_MASS, so the best match
+    _, below = rf.update(_state(p[1:]), p[1:], z, 1.0, MODEL, NO_INJECT, _rng(0))
+    assert below.mass < NEW_MODE_MASS and below.estimate_s_m == 180.0
 
 
 @pytest.mark.parametrize(

@@ -66,6 +66,14 @@ def estimate_mode(
     return centre, spread, mass, speed
 
 
+# The weight near the particles' mode on the map that makes it a hypothesis of its own after the
+# vehicle left the map (a third of the 0.6 a fix needs): a kidnap at the map's end forms a new
+# mode with 0.2-0.3 before it is a fix, while off the map the particles' heaviest window holds
+# 0.02-0.17 on 90 % of the steps (Nordland queries driving 100-400 frames past an end of a
+# 1,000-frame map)
+NEW_MODE_MASS = 0.2
+
+
 def reported_estimate(
     localization: str,
     estimate: float,
@@ -75,21 +83,16 @@ def reported_estimate(
     cfg: RouteFilterConfig,
 ) -> float:
     """The estimate a step reports: the particles' (:func:`estimate_mode`), or, before the
-    first fix while their heaviest window holds less than ``converged_mass``, this frame's best
-    match ``top[0]``: the particles are then spread thin over the route and both directions,
-    their heaviest window is mostly the prior, and the posterior is about the likelihood,
-    whose maximum is that match."""
-    if localization == "searching" and mass < cfg.converged_mass and top.size:
+    first fix while their heaviest window holds less than :data:`NEW_MODE_MASS`, this frame's
+    best match ``top[0]``: the particles are then spread thin over the route and both
+    directions, their heaviest window is mostly the prior, and the posterior is about the
+    likelihood, whose maximum is that match. A window holding that much (a uniform prior puts
+    6 / M there, M the key frames) is a hypothesis the last frames formed, and a better guess
+    than one frame's best match (measured: docs/localization.md, "The estimate before the
+    first fix")."""
+    if localization == "searching" and mass < NEW_MODE_MASS and top.size:
         return float(model.keyframe_s_m[top[0]])
     return estimate
-
-
-# The weight near the particles' mode on the map that makes it a hypothesis of its own after the
-# vehicle left the map (a third of the 0.6 a fix needs): a kidnap at the map's end forms a new
-# mode with 0.2-0.3 before it is a fix, while off the map the particles' heaviest window holds
-# 0.02-0.17 on 90 % of the steps (Nordland queries driving 100-400 frames past an end of a
-# 1,000-frame map)
-NEW_MODE_MASS = 0.2
 
 
 def side_of_map(s_m: float, model: RouteModel) -> int:

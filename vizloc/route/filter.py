@@ -31,6 +31,10 @@ the map). The likelihood is bounded below so a single bad frame cannot kill ever
 
     L_i = exp(ω λ (z(s_i) - z_max)) + ε
 
+λ is ``search_lambda`` before the first fix, so it is found in fewer frames, and the gentler
+``likelihood_lambda`` after it, so a mode holds through chance matches (also while lost: a
+mode coasting through a featureless stretch).
+
 ω ∈ (0, 1] is how much the frame tells: ``√(n₀ / n)`` (at most 1) when ``n`` key frames of the
 map (counted on the random sample once localized) match it within ``competitor_margin_z`` of
 its best match. A featureless frame (a snowed-in plain, fog) that matches hundreds of places
@@ -80,8 +84,9 @@ after a fix, the estimate left the map through that end and the filter has not b
 end itself: the particles that followed the vehicle are re-drawn once past the margin).
 
 The estimate is the weighted mean of the heaviest window of particles; before the first fix,
-while that window holds less than ``converged_mass``, it is this frame's best match instead
-(the particles are then mostly the uniform prior, and the posterior about the likelihood).
+while that window holds less than 0.2 of the weight (``NEW_MODE_MASS``), it is this frame's
+best match instead (the particles are then mostly the uniform prior, and the posterior about
+the likelihood).
 
 Once localized, only the key frames under the particles (plus a random sample that keeps the
 background statistics honest) are scored, so the cost per frame stops growing with the map.
@@ -278,6 +283,9 @@ def update(
     camera moving (:func:`predict`), so no new hypothesis is slower than ``speed_min_rel``.
     """
     n = particles.shape[0]
+    if cfg.search_lambda > 0 and state.localization == "searching":
+        # no fix yet: the sharper likelihood finds the first sooner (RouteFilterConfig)
+        cfg = replace(cfg, likelihood_lambda=cfg.search_lambda)
     z_clean = clean_z(z_full)
     weight = observation_weight(competitors(z_full, sampled, cfg.competitor_margin_z), cfg)
     top = np.zeros(0, dtype=np.int64) if z_clean is None else top_matches(z_clean, cfg.top_inject)

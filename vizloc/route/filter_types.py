@@ -43,7 +43,12 @@ class RouteFilterConfig:
         that matches everything (sky, fog, a blank wall) stops attracting the particles.
     position_noise_kf: σ_s, in key-frame spacings per √s.
     odometry_noise_rel: σ of an odometry speed, multiples of ``v_map``.
-    likelihood_lambda: λ, sharpness of the likelihood in standard scores.
+    likelihood_lambda: λ, sharpness of the likelihood in standard scores, after the first fix.
+    search_lambda: λ before the first fix (``searching``): the particles gather on a
+        hypothesis the frames agree on in fewer frames, so the first fix is found sooner;
+        after it, the gentler ``likelihood_lambda`` keeps a mode through chance matches, also
+        while ``lost`` (a mode coasting through a featureless stretch). 0 =
+        ``likelihood_lambda`` throughout.
     likelihood_floor: ε, the floor of every particle's likelihood.
     resample_ess_fraction: resample when ESS < this · N.
     alpha_slow, alpha_fast: AMCL averaging rates of the mean likelihood.
@@ -118,6 +123,7 @@ class RouteFilterConfig:
     position_noise_kf: float = 0.15
     odometry_noise_rel: float = 0.05
     likelihood_lambda: float = 0.3
+    search_lambda: float = 0.5
     likelihood_floor: float = 1e-3
     resample_ess_fraction: float = 0.5
     alpha_slow: float = 0.02
@@ -177,6 +183,7 @@ class RouteFilterConfig:
             ("position_noise_kf", self.position_noise_kf >= 0, "must be >= 0"),
             ("odometry_noise_rel", self.odometry_noise_rel >= 0, "must be >= 0"),
             ("likelihood_lambda", self.likelihood_lambda > 0, "must be > 0"),
+            ("search_lambda", self.search_lambda >= 0, "must be >= 0"),
             ("likelihood_floor", 0 < self.likelihood_floor < 1, "must be in (0, 1)"),
             ("resample_ess_fraction", 0 < self.resample_ess_fraction <= 1, "must be in (0, 1]"),
             ("alpha_slow", 0 < self.alpha_slow < self.alpha_fast <= 1, "need 0 < slow < fast ≤ 1"),
