@@ -484,23 +484,29 @@ def test_update_weights_by_the_likelihood_with_the_samples_evidence_weight() -> 
 
 
 @pytest.mark.parametrize(
-    ("localization", "search_lambda", "lam"),
+    ("localization", "search_steps", "search_lambda", "lam"),
     [
-        ("searching", 0.5, 0.5),
-        ("lost", 0.5, 0.3),  # after a fix: the gentler λ, so a coasting mode holds
-        ("localized", 0.5, 0.3),
-        ("searching", 0.0, 0.3),  # 0: likelihood_lambda throughout
+        ("searching", 0, 0.5, 0.5),
+        ("searching", 19, 0.5, 0.5),  # the 20th step of the search
+        ("searching", 20, 0.5, 0.3),  # a long search may be off the map: the gentler λ
+        ("lost", 0, 0.5, 0.3),  # after a fix: the gentler λ, so a coasting mode holds
+        ("localized", 0, 0.5, 0.3),
+        ("searching", 0, 0.0, 0.3),  # 0: likelihood_lambda throughout
     ],
 )
-def test_the_likelihood_is_sharper_before_the_first_fix(
-    localization: str, search_lambda: float, lam: float
+def test_the_likelihood_is_sharper_over_the_first_steps_of_the_search(
+    localization: str, search_steps: int, search_lambda: float, lam: float
 ) -> None:
-    cfg = replace(NO_INJECT, likelihood_lambda=0.3, search_lambda=search_lambda)
+    cfg = replace(
+        NO_INJECT, likelihood_lambda=0.3, search_lambda=search_lambda, search_lambda_steps=20
+    )
     p = _spread_particles()
     z = np.zeros(51)
     z[30] = 5.0
-    st = replace(_state(p), localization=localization)
-    _, upd = rf.update(st, p, z, 1.0, MODEL, cfg, _rng(0))
+    st = replace(_state(p), localization=localization, search_steps=search_steps)
+    new, upd = rf.update(st, p, z, 1.0, MODEL, cfg, _rng(0))
+    # a step of the search counts (the first fix may come with it), any other does not
+    assert new.search_steps == search_steps + (localization == "searching")
     ll = rf.log_likelihood(p[:, 0], z, MODEL, replace(cfg, likelihood_lambda=lam), upd.weight)
     np.testing.assert_allclose(upd.log_w, pf.log_normalize(st.log_w + ll), rtol=0, atol=1e-12)
     other = rf.log_likelihood(p[:, 0], z, MODEL, replace(cfg, likelihood_lambda=0.8 - lam), 1.0)

@@ -31,9 +31,11 @@ the map). The likelihood is bounded below so a single bad frame cannot kill ever
 
     L_i = exp(ω λ (z(s_i) - z_max)) + ε
 
-λ is ``search_lambda`` before the first fix, so it is found in fewer frames, and the gentler
-``likelihood_lambda`` after it, so a mode holds through chance matches (also while lost: a
-mode coasting through a featureless stretch).
+λ is ``search_lambda`` over the first ``search_lambda_steps`` steps of the search for the
+first fix, so a query that starts on the map is found in fewer frames, and the gentler
+``likelihood_lambda`` otherwise: a long search may be off the map, where a sharper λ turns
+look-alike sequences into fixes, and after the fix a mode holds through chance matches (also
+while lost: a mode coasting through a featureless stretch).
 
 ω ∈ (0, 1] is how much the frame tells: ``√(n₀ / n)`` (at most 1) when ``n`` key frames of the
 map (counted on the random sample once localized) match it within ``competitor_margin_z`` of
@@ -283,8 +285,9 @@ def update(
     camera moving (:func:`predict`), so no new hypothesis is slower than ``speed_min_rel``.
     """
     n = particles.shape[0]
-    if cfg.search_lambda > 0 and state.localization == "searching":
-        # no fix yet: the sharper likelihood finds the first sooner (RouteFilterConfig)
+    searching = state.localization == "searching"
+    if cfg.search_lambda > 0 and searching and state.search_steps < cfg.search_lambda_steps:
+        # the first frames of the search: the sharper likelihood finds a fix sooner
         cfg = replace(cfg, likelihood_lambda=cfg.search_lambda)
     z_clean = clean_z(z_full)
     weight = observation_weight(competitors(z_full, sampled, cfg.competitor_margin_z), cfg)
@@ -398,6 +401,7 @@ def update(
         recent_top=recent_top,
         left_map=left_map,
         alternative_steps=alternative,
+        search_steps=state.search_steps + 1 if searching else state.search_steps,
     )
     return new_state, Update(
         estimate_s_m=reported,

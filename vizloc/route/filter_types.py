@@ -44,10 +44,13 @@ class RouteFilterConfig:
     position_noise_kf: σ_s, in key-frame spacings per √s.
     odometry_noise_rel: σ of an odometry speed, multiples of ``v_map``.
     likelihood_lambda: λ, sharpness of the likelihood in standard scores, after the first fix.
-    search_lambda: λ before the first fix (``searching``): the particles gather on a
-        hypothesis the frames agree on in fewer frames, so the first fix is found sooner;
-        after it, the gentler ``likelihood_lambda`` keeps a mode through chance matches, also
-        while ``lost`` (a mode coasting through a featureless stretch). 0 =
+    search_lambda, search_lambda_steps: λ over the first ``search_lambda_steps`` steps of
+        the search for the first fix: the particles gather on a hypothesis the frames agree on
+        in fewer frames, so a query that starts on the map is found sooner. A search that has
+        found nothing in that many frames may well be off the map, where the sharper λ would
+        turn look-alike sequences into fixes, so it goes on at ``likelihood_lambda``; after
+        the first fix the gentler λ keeps a mode through chance matches, also while ``lost``
+        (a mode coasting through a featureless stretch). ``search_lambda`` 0 =
         ``likelihood_lambda`` throughout.
     likelihood_floor: ε, the floor of every particle's likelihood.
     resample_ess_fraction: resample when ESS < this · N.
@@ -124,6 +127,7 @@ class RouteFilterConfig:
     odometry_noise_rel: float = 0.05
     likelihood_lambda: float = 0.3
     search_lambda: float = 0.5
+    search_lambda_steps: int = 20
     likelihood_floor: float = 1e-3
     resample_ess_fraction: float = 0.5
     alpha_slow: float = 0.02
@@ -184,6 +188,7 @@ class RouteFilterConfig:
             ("odometry_noise_rel", self.odometry_noise_rel >= 0, "must be >= 0"),
             ("likelihood_lambda", self.likelihood_lambda > 0, "must be > 0"),
             ("search_lambda", self.search_lambda >= 0, "must be >= 0"),
+            ("search_lambda_steps", self.search_lambda_steps >= 0, "must be >= 0"),
             ("likelihood_floor", 0 < self.likelihood_floor < 1, "must be in (0, 1)"),
             ("resample_ess_fraction", 0 < self.resample_ess_fraction <= 1, "must be in (0, 1]"),
             ("alpha_slow", 0 < self.alpha_slow < self.alpha_fast <= 1, "need 0 < slow < fast ≤ 1"),
@@ -280,6 +285,8 @@ class FilterState:
     left_map: int = 0
     # steps in a row on which a sequence match elsewhere outscored the mode (:func:`update`)
     alternative_steps: int = 0
+    # steps of the search for the first fix so far (:func:`update`)
+    search_steps: int = 0
 
 
 @dataclass(frozen=True)
