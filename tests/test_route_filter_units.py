@@ -17,7 +17,13 @@ import pytest
 from vizloc import pf
 from vizloc.route import filter as rf
 from vizloc.route import hypotheses as hyp
-from vizloc.route.estimate import NEW_MODE_MASS, estimate_mode, margin_m, top_matches
+from vizloc.route.estimate import (
+    NEW_MODE_MASS,
+    estimate_mode,
+    margin_m,
+    own_mode_mass,
+    top_matches,
+)
 
 KF = 100.0 + 2.0 * np.arange(51)  # 100 … 200 m, 2 m apart
 MODEL = rf.RouteModel(keyframe_s_m=KF, nominal_speed_mps=1.5, keyframe_spacing_m=2.0)
@@ -481,6 +487,15 @@ def test_update_weights_by_the_likelihood_with_the_samples_evidence_weight() -> 
     assert upd.mean_likelihood == pytest.approx(np.mean(np.exp(ll)) / (1.0 + 1e-3), rel=1e-12)
     flat, _ = rf.update(st, p, np.zeros(51), 1.0, MODEL, cfg, _rng(0))
     assert flat.w_slow == flat.w_fast == pytest.approx(1.0, rel=1e-12)  # the best possible
+
+
+def test_a_mode_of_its_own_holds_twice_the_uniform_share_on_a_short_map() -> None:
+    # 51 key frames 2 m apart: a window of 12 m in 120 (the map and its margins), 0.1 uniform
+    assert own_mode_mass(MODEL, NO_INJECT) == pytest.approx(NEW_MODE_MASS)
+    short = rf.RouteModel(np.arange(20.0), 1.0, 1.0)  # 6 m in 29: the prior alone holds 0.21
+    assert own_mode_mass(short, NO_INJECT) == pytest.approx(2 * 6 / 29)
+    long = rf.RouteModel(np.arange(3000.0), 1.0, 1.0)
+    assert own_mode_mass(long, NO_INJECT) == NEW_MODE_MASS
 
 
 @pytest.mark.parametrize(

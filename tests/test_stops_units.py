@@ -185,7 +185,9 @@ def test_the_hold_keeps_the_belief_and_stops_the_clock():
     assert back.t_s == 4.0
     first, _ = stops.hold(replace(state, t_s=None), 1.0, z, MODEL, CFG)
     assert first.t_s is None
-    # before the first fix it reports this frame's best match, as a step does
+    # before the first fix, while the particles hold no mode of their own (on this map of 20
+    # key frames, twice the 0.21 of the window a uniform prior fills), it reports this frame's
+    # best match, as a step does
     _, searching = stops.hold(replace(state, localization="searching"), 1.0, z, MODEL, CFG)
     assert searching.estimate_s_m == 7.0 and searching.outside_map is False
     # without any score, the particles' estimate

@@ -83,16 +83,25 @@ def reported_estimate(
     cfg: RouteFilterConfig,
 ) -> float:
     """The estimate a step reports: the particles' (:func:`estimate_mode`), or, before the
-    first fix while their heaviest window holds less than :data:`NEW_MODE_MASS`, this frame's
+    first fix while their heaviest window holds less than :func:`own_mode_mass`, this frame's
     best match ``top[0]``: the particles are then spread thin over the route and both
     directions, their heaviest window is mostly the prior, and the posterior is about the
-    likelihood, whose maximum is that match. A window holding that much (a uniform prior puts
-    6 / M there, M the key frames) is a hypothesis the last frames formed, and a better guess
-    than one frame's best match (measured: docs/localization.md, "The estimate before the
-    first fix")."""
-    if localization == "searching" and mass < NEW_MODE_MASS and top.size:
+    likelihood, whose maximum is that match. A window holding that much is a hypothesis the
+    last frames formed, and a better guess than one frame's best match (measured:
+    docs/localization.md, "A sharper search")."""
+    if localization == "searching" and mass < own_mode_mass(model, cfg) and top.size:
         return float(model.keyframe_s_m[top[0]])
     return estimate
+
+
+def own_mode_mass(model: RouteModel, cfg: RouteFilterConfig) -> float:
+    """The weight the particles' heaviest window must hold to be a hypothesis of its own
+    before the first fix: :data:`NEW_MODE_MASS`, or twice what a uniform prior puts in the
+    window (2 radii of the map and its margins, 6 / (M + 9) for M key frames) where that is
+    more: on a map of fewer than ~50 key frames the prior alone would hold 0.2 there."""
+    window = 2 * cfg.converged_radius_kf * model.keyframe_spacing_m
+    span = model.end_m - model.start_m + 2 * margin_m(model, cfg)
+    return max(NEW_MODE_MASS, min(1.0, 2 * window / max(span, 1e-9)))
 
 
 def side_of_map(s_m: float, model: RouteModel) -> int:
