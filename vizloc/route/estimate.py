@@ -66,8 +66,9 @@ def estimate_mode(
     return centre, spread, mass, speed
 
 
-# The weight near the particles' mode on the map that makes it a hypothesis of its own after the
-# vehicle left the map (a third of the 0.6 a fix needs): a kidnap at the map's end forms a new
+# The weight near the particles' mode on the map that makes it a hypothesis of its own, before
+# the first fix (:func:`own_mode_mass`) and after the vehicle left the map (a third of the 0.6 a
+# fix needs): a kidnap at the map's end forms a new
 # mode with 0.2-0.3 before it is a fix, while off the map the particles' heaviest window holds
 # 0.02-0.17 on 90 % of the steps (Nordland queries driving 100-400 frames past an end of a
 # 1,000-frame map)

@@ -86,9 +86,9 @@ after a fix, the estimate left the map through that end and the filter has not b
 end itself: the particles that followed the vehicle are re-drawn once past the margin).
 
 The estimate is the weighted mean of the heaviest window of particles; before the first fix,
-while that window holds less than 0.2 of the weight (``NEW_MODE_MASS``), it is this frame's
-best match instead (the particles are then mostly the uniform prior, and the posterior about
-the likelihood).
+while that window holds less than 0.2 of the weight (``own_mode_mass``: more on a map of
+fewer than ~50 key frames), it is this frame's best match instead (the particles are then
+mostly the uniform prior, and the posterior about the likelihood).
 
 Once localized, only the key frames under the particles (plus a random sample that keeps the
 background statistics honest) are scored, so the cost per frame stops growing with the map.
