@@ -276,8 +276,8 @@ def camera_b(image: np.ndarray) -> np.ndarray:
 
 
 def wide_rows(image: np.ndarray) -> np.ndarray:
-    """A 16:9 camera with the map camera's horizontal field of view: the central 75 % of the
-    rows of a 4:3 frame."""
+    """A wider camera with the map camera's horizontal field of view: the central 75 % of the
+    rows (Gardens Point's 960×540, 16:9, becomes 960×405, 2.37:1)."""
     h = image.shape[0]
     return image[h // 8 : h - h // 8]
 
@@ -428,7 +428,7 @@ def held_out_cases(root: Path) -> list[Case]:
     for q, ref, label, transform in (
         ("day_left", "day_right", "camera B", camera_b),
         ("night_right", "day_left", "camera B", camera_b),
-        ("day_left", "day_right", "a 16:9 camera (the central 75 % of rows)", wide_rows),
+        ("day_left", "day_right", "a wider camera (the central 75 % of rows)", wide_rows),
     ):
         cases.append(
             Case(

@@ -8,7 +8,8 @@ a kind the README's table shows once, so a claim about the kind rests on more th
   back, day and night, one query played backwards, one at every 2nd frame); goal: within
   tolerance again ≤ 10 frames after the jump, ≤ 3 steps ``localized`` while wrong.
 * ``cameras``: every Gardens Point ordered pair through three other cameras (the README's, a
-  second one and a 16:9 one), beside the pair itself; goal: within 5 points of the original.
+  second one and a wider one: the central 75 % of the rows), beside the pair itself; goal:
+  within 5 points of the original.
 
 The table (one row per case: the full table's cell, its goal, met or not) and a first line
 counting the cases that meet their goal go between ``<!-- generalize-survey-KIND:start -->`` /
@@ -54,7 +55,7 @@ KIDNAPS = (
 CAMERAS = (
     ("another camera", other_camera),
     ("camera B", camera_b),
-    ("a 16:9 camera", wide_rows),
+    ("a wider camera", wide_rows),
 )
 
 
@@ -129,7 +130,8 @@ def survey_cases(root: Path, kind: str) -> list[Case]:
 
 
 def _met(case: Case, runs: list[dict[str, Any]], original: dict[str, float]) -> bool | None:
-    """Whether ``case`` meets its goal (None: it is the original a camera is held against)."""
+    """Whether ``case`` meets its goal (None: it is the original a camera is held against, or
+    a camera whose original was not run)."""
     if case.kind == "kidnap":
         back = max(r["back_after"] if r["back_after"] is not None else 999 for r in runs)
         return back <= 10 and max(r["localized_wrong_after_jump"] for r in runs) <= 3
@@ -140,6 +142,8 @@ def _met(case: Case, runs: list[dict[str, Any]], original: dict[str, float]) -> 
         return _within(mean, worst, all_, floor) and None not in conv and max(conv) <= 15
     if case.kind == "camera":
         plain = case.name.split(" through ")[0] + " vs " + case.name.split(" vs ")[-1]
+        if plain not in original:  # left out of this run (``--only``): nothing to hold it against
+            return None
         return mean >= original[plain] - 0.05
     return None
 

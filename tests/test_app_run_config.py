@@ -108,6 +108,7 @@ def test_the_config_object_sets_the_filter_as_a_config_file_does(
         ({"start": 10_000}, "config.start: 10000 is beyond the query's"),
         ({"query_scale": 3}, "query_scale: must be in [0.5, 2]"),
         ({"scorer": "patch-sad", "query_scale": 0.9}, "query_scale: the patch-sad scorer"),
+        ({"query_aspect": "zoom"}, "query_aspect: must be one of fit, stretch"),
     ],
 )
 def test_a_wrong_parameter_is_422_naming_it_and_starts_nothing(

@@ -135,7 +135,9 @@ def _cmd_localize(args: argparse.Namespace) -> int:
 
     base = load_section(args.config, "localize", LocalizeConfig())
     fcfg = replace(base.filter, **_given(args, ("n_particles",)))
-    given = _given(args, ("scorer", "fps", "start", "stop", "stride", "query_scale"))
+    given = _given(
+        args, ("scorer", "fps", "start", "stop", "stride", "query_scale", "query_aspect")
+    )
     cfg = replace(base, filter=fcfg, **given)
     cfg.validate()
     progress, show = _step_printer("localize")
@@ -292,6 +294,14 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="the query camera's scale relative to the map's, if known: 0.92 undoes an 8 %% crop "
         "(default 1; combined scorer)",
+    )
+    loc.add_argument(
+        "--query-aspect",
+        default=None,
+        metavar="{fit,stretch}",
+        help="a query of another aspect ratio than the map's frames: fit (default) takes it to "
+        "share the map camera's horizontal field of view and crops or mirrors rows to the map's "
+        "aspect; stretch resizes it as it is",
     )
     loc.add_argument("--seed", type=int, default=0)
     frames_args(loc)

@@ -19,6 +19,7 @@ import numpy as np
 
 from vizloc.allocator import keep_freed_memory
 from vizloc.io.sources import Frame, open_source
+from vizloc.route.preprocess import fit_aspect
 from vizloc.route.scorers import Scorer
 from vizloc.route.scoring import make_scorer
 from vizloc.run.child_iter import iterate_in_child
@@ -43,6 +44,7 @@ def described_frames(
     stride: int = 1,
     prepare: bool = False,
     scale: float = 1.0,
+    aspect: float | None = None,
 ) -> Generator[tuple[Frame, Any], None, None]:
     """``(frame, scorer.describe(frame.image))`` for each frame, computed in a child process.
 
@@ -62,6 +64,7 @@ def described_frames(
         scorer.cfg,
         prepare,
         float(scale),
+        None if aspect is None else float(aspect),
         read_ahead=READ_AHEAD_FRAMES,
     )
     try:
@@ -81,6 +84,7 @@ def describe_source(
     scorer_cfg: Any,
     prepare: bool = False,
     scale: float = 1.0,
+    aspect: float | None = None,
 ) -> Iterator[tuple[int, float, Any]]:
     """``(index, t_s, descriptor or scoring query)`` of each frame (what the child computes)."""
     keep_freed_memory()
@@ -94,7 +98,9 @@ def describe_source(
     # and the pickling: 4.7 → 3.7 ms of CPU per frame, medians of 5 runs in turn).
     with open_source(path, fps=fps, threads=1) as src:
         for frame in src.frames(start=start, stop=stop, stride=stride, color=False):
-            desc = np.ascontiguousarray(describe_at(scorer, frame.gray_image(), scale), np.float32)
+            desc = np.ascontiguousarray(
+                describe_at(scorer, frame.gray_image(), scale, aspect), np.float32
+            )
             yield (
                 int(frame.index),
                 float(frame.t_s),
@@ -107,9 +113,15 @@ def describes_at_scale(scorer: Scorer) -> bool:
     return bool(getattr(scorer, "describes_at_scale", False))
 
 
-def describe_at(scorer: Scorer, image: np.ndarray, scale: float) -> np.ndarray:
-    """``scorer.describe(image)`` at the query ``scale`` (``LocalizeConfig.query_scale``); at
-    1, every scorer's own description."""
+def describe_at(
+    scorer: Scorer, image: np.ndarray, scale: float, aspect: float | None = None
+) -> np.ndarray:
+    """``scorer.describe(image)`` at the query ``scale`` (``LocalizeConfig.query_scale``),
+    the image first fitted to the map's ``aspect`` ratio (width / height) when one is given
+    (:func:`~vizloc.route.preprocess.fit_aspect`; ``LocalizeConfig.query_aspect``). At scale
+    1 and no aspect, every scorer's own description."""
+    if aspect is not None:
+        image = fit_aspect(image, aspect)
     if scale == 1.0:
         return scorer.describe(image)
     return scorer.describe(image, scale=scale)  # type: ignore[call-arg]

@@ -126,6 +126,11 @@ class LocalizeConfig:
     # frame is scaled about its centre by it before it is described (0.92 undoes a crop of
     # 8 % of each dimension; 1: the frames as they are). Only the combined scorer takes it.
     query_scale: float = 1.0
+    # A query frame of another aspect ratio than the map's frames: "fit" takes the query
+    # camera to share the map camera's horizontal field of view, and crops or mirrors rows
+    # about the centre to the map's aspect before it is described (a 16:9 video against a
+    # 4:3 map: its frames are the map's central 75 % of rows); "stretch" resizes it as it is.
+    query_aspect: str = "fit"
 
     def validate(self) -> None:
         if self.scorer not in SCORER_NAMES:
@@ -139,6 +144,11 @@ class LocalizeConfig:
                 "frame_worker",
                 f"must be one of {', '.join(FRAME_WORKERS)}, got {self.frame_worker!r}",
             )
+        if self.query_aspect not in QUERY_ASPECTS:
+            raise ConfigError(
+                "query_aspect",
+                f"must be one of {', '.join(QUERY_ASPECTS)}, got {self.query_aspect!r}",
+            )
         if not 0.5 <= self.query_scale <= 2.0:
             raise ConfigError("query_scale", f"must be in [0.5, 2], got {self.query_scale}")
         if self.query_scale != 1.0 and not describes_at_scale(make_scorer(self.scorer)):
@@ -149,6 +159,7 @@ class LocalizeConfig:
 
 
 FRAME_WORKERS = ("auto", "process", "thread")
+QUERY_ASPECTS = ("fit", "stretch")
 # A describing child process costs ~0.25 s of CPU to start, and pickling every descriptor
 # across a pipe; it pays off when decoding + describing is real work beside the filter. That
 # work is about 0.27 ms + 7 ns per pixel per frame (2.4 ms for a 640×480 H.264 frame, 0.4 ms
@@ -169,6 +180,12 @@ class LocalizeContext:
     cfg: LocalizeConfig
     truth: Truth | None = None
     odometry: OdometrySpeed | None = None
+    # the map frames' width / height a query frame is fitted to (None: described as it is)
+    aspect: float | None = None
+
+    def describe(self, image: np.ndarray) -> np.ndarray:
+        """A query frame's descriptor, as the run's configuration says (its scale, aspect)."""
+        return describe_at(self.scorer, image, self.cfg.query_scale, self.aspect)
 
 
 def make_context(
@@ -200,7 +217,8 @@ def make_context(
         keyframe_texture_rel=texture_rel,
         keyframe_change=stops.keyframe_changes(descriptors) if stops.tells_stops(scorer) else None,
     )
-    return LocalizeContext(kmap, model, scorer, descriptors, cfg, truth, odometry)
+    aspect = kmap.frame_aspect if cfg.query_aspect == "fit" else None
+    return LocalizeContext(kmap, model, scorer, descriptors, cfg, truth, odometry, aspect)
 
 
 def score_frame(
@@ -219,7 +237,7 @@ def score_frame(
     :func:`~vizloc.route.describe.scoring_query`).
     """
     if query is None:
-        query = describe_at(ctx.scorer, image, ctx.cfg.query_scale)
+        query = ctx.describe(image)
     m = ctx.descriptors.shape[0]
     subset, random_part = rf.keyframes_to_score(state, ctx.model, ctx.cfg.filter, rng)
     if subset is None:
@@ -259,7 +277,7 @@ def localize_step(
     fcfg = ctx.cfg.filter
     dt = 0.0 if state.t_s is None else frame.t_s - state.t_s
     if query is None:
-        query = describe_at(ctx.scorer, frame.gray_image(), ctx.cfg.query_scale)
+        query = ctx.describe(frame.gray_image())
     # the descriptor a stop is told by (None: this scorer's does not tell one)
     now = stops.unit(stops.descriptor_of(query)) if stops.tells_stops(ctx.scorer) else None
     standing = now is not None and stops.standing(state, now, ctx.model, fcfg)
@@ -392,8 +410,8 @@ def described_query(
     ctx: LocalizeContext, src: FrameSource, first: int
 ) -> Generator[tuple[Frame, Any], None, None]:
     """``(frame, query)`` of the query frames from ``first`` on, decoded ahead of the filter;
-    ``query`` is the frame's :func:`~vizloc.route.describe.scoring_query`, described at the
-    configuration's ``query_scale``.
+    ``query`` is the frame's :func:`~vizloc.route.describe.scoring_query`, described as
+    :meth:`LocalizeContext.describe` says.
 
     On a thread (:func:`vizloc.io.prefetch.prefetch`), or in a child process
     (:func:`vizloc.route.describe.described_frames`, frames without pixels) as the
@@ -416,12 +434,10 @@ def described_query(
             stride=c.stride,
             prepare=True,
             scale=c.query_scale,
+            aspect=ctx.aspect,
         )
     frames = src.frames(start=first, stop=c.stop, stride=c.stride, color=False)
-    return prefetch(
-        (f, scoring_query(ctx.scorer, describe_at(ctx.scorer, f.gray_image(), c.query_scale)))
-        for f in frames
-    )
+    return prefetch((f, scoring_query(ctx.scorer, ctx.describe(f.gray_image()))) for f in frames)
 
 
 def localize(

@@ -153,6 +153,15 @@ class KeyframeMap:
         return float(self.meta["nominal_speed_mps"])
 
     @property
+    def frame_aspect(self) -> float | None:
+        """Width over height of the reference drive's frames (None: the map does not say)."""
+        meta = self.meta.get("source_meta") or {}
+        width, height = meta.get("width"), meta.get("height")
+        if not isinstance(width, int) or not isinstance(height, int) or min(width, height) < 1:
+            return None
+        return width / height
+
+    @property
     def keyframe_spacing_m(self) -> float:
         """Median arc-length gap between consecutive key frames."""
         if self.size < 2:

@@ -6,6 +6,8 @@ Images are numpy arrays in OpenCV's layout: ``(H, W)`` grey or ``(H, W, 3)`` BGR
 * :func:`to_gray` — BGR/BGRA/grey → ``(H, W)`` uint8 (ITU-R BT.601 luma, ``cv2.cvtColor``).
 * :func:`resize` — to an exact ``(width_px, height_px)``; area averaging when shrinking
   (it is the anti-aliasing filter), bilinear when enlarging.
+* :func:`fit_aspect` — rows cropped or mirrored about the centre to another aspect ratio: a
+  camera of another aspect ratio with the same horizontal field of view.
 * :func:`canny_edges` — Canny (1986) edge map, 0/255 uint8, as in Schlachtman (2010) §3.1.3:
   grey scale → edge image before image correlation. :func:`auto_canny_thresholds` picks the
   hysteresis thresholds from the image's own gradient statistics so that one setting works on
@@ -88,6 +90,30 @@ def resize(image: np.ndarray, size_wh_px: tuple[int, int]) -> np.ndarray:
         arr = _integer_area_input(arr, width, height)
     interp = cv2.INTER_AREA if shrinking else cv2.INTER_LINEAR
     return cv2.resize(arr, (width, height), interpolation=interp)
+
+
+# Aspect ratios closer than this are taken as the same (a row or two of rounding).
+ASPECT_TOLERANCE = 0.01
+
+
+def fit_aspect(image: np.ndarray, aspect_wh: float) -> np.ndarray:
+    """``image`` with rows cropped or added about its centre so that its width over height is
+    ``aspect_wh``: the view of a camera with the same horizontal field of view and that aspect
+    ratio (a 16:9 video from a 4:3 sensor shows its central 75 % of rows). Added rows mirror
+    the image's own (``BORDER_REFLECT``). Unchanged when the ratios differ by at most
+    :data:`ASPECT_TOLERANCE`."""
+    arr = _check_image(image)
+    if not aspect_wh > 0:
+        raise ConfigError("aspect_wh", f"must be > 0, got {aspect_wh}")
+    height, width = arr.shape[:2]
+    rows = max(1, round(width / aspect_wh))
+    if abs(width / height / aspect_wh - 1.0) <= ASPECT_TOLERANCE or rows == height:
+        return arr
+    if rows < height:
+        top = (height - rows) // 2
+        return arr[top : top + rows]
+    top = (rows - height) // 2
+    return cv2.copyMakeBorder(arr, top, rows - height - top, 0, 0, cv2.BORDER_REFLECT)
 
 
 def _integer_area_input(arr: np.ndarray, width: int, height: int) -> np.ndarray:
