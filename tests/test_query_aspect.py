@@ -117,3 +117,14 @@ def test_an_unknown_query_aspect_is_an_error_naming_it(value):
 def test_a_bad_aspect_ratio_is_an_error():
     with pytest.raises(ConfigError, match="aspect_wh"):
         fit_aspect(np.zeros((4, 4), np.uint8), 0.0)
+
+
+def test_a_run_stored_before_the_setting_keeps_its_stretched_frames():
+    from dataclasses import asdict
+
+    from vizloc.route.run import config_from_meta
+
+    stored = asdict(LocalizeConfig())
+    assert config_from_meta(stored).query_aspect == "fit"
+    del stored["query_aspect"]  # a store written before query_aspect existed
+    assert config_from_meta(stored).query_aspect == "stretch"

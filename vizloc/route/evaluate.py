@@ -29,6 +29,7 @@ from vizloc.errors import VizlocError
 from vizloc.io.datasets import datasets_root
 from vizloc.io.sources import open_source
 from vizloc.route.baselines import seqslam, single_frame_best
+from vizloc.route.describe import describe_at
 from vizloc.route.engine import LocalizeConfig, localize, make_context
 from vizloc.route.keyframes import KeyframeMap, MapBuildConfig, build_map
 from vizloc.route.scoring import SCORER_NAMES, make_scorer
@@ -84,14 +85,17 @@ def pairs(quick: bool = False) -> list[Pair]:
 def score_matrix(
     kmap: KeyframeMap, scorer_name: str, query: Path, start: int, stop: int | None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """``(T, M)`` K of every query frame against every key frame, and the frame indices ``(T,)``."""
+    """``(T, M)`` K of every query frame against every key frame, and the frame indices ``(T,)``;
+    the frames described as a run describes them at the default ``query_aspect`` (fitted to
+    the map's aspect ratio)."""
     scorer = make_scorer(scorer_name)
+    aspect = kmap.frame_aspect
     refs = np.ascontiguousarray(kmap.descriptors(scorer_name))
     rows = []
     index = []
     with open_source(query) as src, one_blas_thread():  # small products: see vizloc.blas
         for frame in src.frames(start=start, stop=stop, color=False):
-            rows.append(scorer.score(scorer.describe(frame.gray_image()), refs))
+            rows.append(scorer.score(describe_at(scorer, frame.gray_image(), 1.0, aspect), refs))
             index.append(frame.index)
     return np.stack(rows), np.asarray(index)
 

@@ -156,6 +156,8 @@ def run_inputs(
 def config_from_meta(cfg: Mapping[str, Any]) -> LocalizeConfig:
     """The :class:`LocalizeConfig` of a store's ``config`` (``asdict`` of it) back."""
     fields = dict(cfg)
+    # a run stored before query_aspect described every query frame as it was (stretched)
+    fields.setdefault("query_aspect", "stretch")
     try:
         fields["filter"] = RouteFilterConfig(**renamed_fields(RouteFilterConfig, fields["filter"]))
         return LocalizeConfig(**fields)
