@@ -4,7 +4,7 @@
                                [--readme README.md] [--data-dir DIR] [--only TEXT]
                                [--window-seed 2026] [--windows 3]
                                [--held-out --docs docs/localization.md] [--set KEY=VALUE ...]
-                               [--survey starts|kidnaps|cameras --docs docs/localization.md]
+                               [--survey starts|kidnaps|cameras|offmap --docs docs/localization.md]
 
 Cases (maps of one key frame per reference frame, frames 1 m / 1 s apart; truth is a
 ``frame,ref_frame`` correspondence, so reversed, subsampled and cut queries are scored right):
@@ -461,7 +461,17 @@ def query_folder(case: Case, work: Path) -> Path:
     return folder
 
 
+def linked_frames(files: list[Path], folder: Path) -> Path:
+    """``folder`` of symbolic links to ``files``, numbered in their order."""
+    folder.mkdir(parents=True, exist_ok=True)
+    for i, src in enumerate(files):
+        (folder / f"{i:06d}{src.suffix.lower()}").symlink_to(src.resolve())
+    return folder
+
+
 def build_maps(root: Path, work: Path, keys: set[str]) -> dict[str, KeyframeMap]:
+    """The maps of ``keys``: a drive's name (``folders`` below) for its whole route, or the
+    name and a slice of its frames (``"nl_summer[0:1500]"``) for a map of part of it."""
     folders = {
         "gp_day_left": root / "gardens_point_walking/day_left",
         "gp_day_right": root / "gardens_point_walking/day_right",
@@ -472,8 +482,13 @@ def build_maps(root: Path, work: Path, keys: set[str]) -> dict[str, KeyframeMap]
     out = {}
     for key in sorted(keys):
         t0 = time.perf_counter()
+        name, _, part = key.partition("[")
+        source = folders[name]
+        if part:  # "nl_summer[0:1500]": a map of those frames of the drive only
+            start, stop = (int(v) for v in part.rstrip("]").split(":"))
+            source = linked_frames(image_files(source)[start:stop], work / f"src_{key}")
         out[key] = build_map(
-            folders[key], work / f"map_{key}", MapBuildConfig(spacing_m=1.0, keyframe_spacing_m=1.0)
+            source, work / f"map_{key}", MapBuildConfig(spacing_m=1.0, keyframe_spacing_m=1.0)
         )
         print(
             f"map {key}: {out[key].size} key frames, {time.perf_counter() - t0:.1f} s",
@@ -595,7 +610,7 @@ def main(argv: list[str] | None = None) -> int:
         "--survey",
         default=None,
         metavar="KIND",
-        help="many cases of one kind instead (starts, kidnaps, cameras: bench/generalize_survey.py)",
+        help="many cases of one kind instead (starts, kidnaps, cameras, offmap: bench/generalize_survey.py)",
     )
     ap.add_argument(
         "--set",

@@ -10,6 +10,9 @@ a kind the README's table shows once, so a claim about the kind rests on more th
 * ``cameras``: every Gardens Point ordered pair through three other cameras (the README's, a
   second one and a wider one: the central 75 % of the rows), beside the pair itself; goal:
   within 5 points of the original.
+* ``offmap``: queries of places a map does not hold (9): Nordland stretches of one season or
+  the other against a map of another part of the same route, and one dataset against the
+  other's map; goal: ≤ 1 % of steps ``localized`` on every seed.
 
 The table (one row per case: the full table's cell, its goal, met or not) and a first line
 counting the cases that meet their goal go between ``<!-- generalize-survey-KIND:start -->`` /
@@ -25,7 +28,7 @@ import numpy as np
 from generalize import Case, camera_b, image_files, other_camera, wide_rows
 from generalize_tables import _agg, _within, cell
 
-SURVEYS = ("starts", "kidnaps", "cameras")
+SURVEYS = ("starts", "kidnaps", "cameras", "offmap")
 NAMES = ("day_left", "day_right", "night_right")
 # the accuracy goal of a Gardens Point pair (its two names in either order)
 PAIR_FLOOR = {
@@ -52,6 +55,26 @@ KIDNAPS = (
     ("day_right", "day_left", ((30, 131, 1), (190, 200, 1))),
     ("day_right", "day_left", ((0, 99, 2), (150, 199, 2))),
 )
+# (query drive, its frames (start, stop, step), map): places the map does not hold. The
+# Nordland maps hold part of the route; its seasons' frames are aligned, so a stretch of
+# either season outside the map's frames is off it.
+OFFMAP = (
+    ("nl_summer", (2000, 2200, 1), "nl_summer[0:1500]"),
+    ("nl_winter", (2500, 2700, 1), "nl_summer[0:1500]"),
+    ("nl_winter", (1600, 1800, 1), "nl_summer[0:1500]"),
+    ("nl_summer", (200, 400, 1), "nl_winter[1800:3576]"),
+    ("nl_winter", (600, 800, 1), "nl_winter[1800:3576]"),
+    ("nl_summer", (1000, 1300, 2), "nl_winter[1800:3576]"),
+    ("gp_day_right", (0, 200, 1), "nl_winter"),
+    ("gp_night_right", (0, 200, 1), "nl_summer"),
+    ("nl_summer", (3000, 3576, 4), "gp_night_right"),
+)
+DRIVES = {
+    "gp_day_right": "gardens_point_walking/day_right",
+    "gp_night_right": "gardens_point_walking/night_right",
+    "nl_summer": "nordland_trimmed/summer",
+    "nl_winter": "nordland_trimmed/winter",
+}
 CAMERAS = (
     ("another camera", other_camera),
     ("camera B", camera_b),
@@ -124,6 +147,21 @@ def survey_cases(root: Path, kind: str) -> list[Case]:
                         transform=transform,
                     )
                 )
+    elif kind == "offmap":
+        for drive, (a, b, step), map_key in OFFMAP:
+            files = image_files(root / DRIVES[drive])[a:b:step]
+            every = "" if step == 1 else f" every {step}"
+            cases.append(
+                Case(
+                    f"{drive} {a}–{b - 1}{every} vs the {map_key} map",
+                    "off-map",
+                    map_key,
+                    files,
+                    None,
+                    2,
+                    "≤ 1 % localized (every seed)",
+                )
+            )
     else:
         raise ValueError(f"unknown survey {kind!r}; choose one of {', '.join(SURVEYS)}")
     return cases
@@ -135,6 +173,8 @@ def _met(case: Case, runs: list[dict[str, Any]], original: dict[str, float]) -> 
     if case.kind == "kidnap":
         back = max(r["back_after"] if r["back_after"] is not None else 999 for r in runs)
         return back <= 10 and max(r["localized_wrong_after_jump"] for r in runs) <= 3
+    if case.kind == "off-map":
+        return max(r["localized_share"] for r in runs) <= 0.01
     mean, worst, all_ = _agg(runs)
     if case.kind == "start":
         conv = [r["converged_at"] for r in runs]

@@ -308,6 +308,7 @@ def localize_step(
             rng,
             sampled=sampled,
             moving=moving,
+            novelty=stops.novelty(state, now, fcfg),
         )
         new_state = replace(new_state, last_query=now)  # a stop is measured from its start
     k = min(fcfg.top_k, idx.size)

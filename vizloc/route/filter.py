@@ -276,6 +276,7 @@ def update(
     rng: np.random.Generator,
     sampled: np.ndarray | None = None,
     moving: bool = False,
+    novelty: float = 1.0,
 ) -> tuple[FilterState, Update]:
     """Weight the predicted particles by the observation, estimate, classify, resample, inject.
 
@@ -283,6 +284,8 @@ def update(
     from which the frame's weight ω is estimated
     (:func:`~vizloc.route.observation.observation_weight`). ``moving``: the frame shows the
     camera moving (:func:`predict`), so no new hypothesis is slower than ``speed_min_rel``.
+    ``novelty``: the share of the frame that is new since the last one the filter moved on
+    (``RouteFilterConfig.novelty_change``); it scales ω.
     """
     n = particles.shape[0]
     searching = state.localization == "searching"
@@ -291,6 +294,7 @@ def update(
         cfg = replace(cfg, likelihood_lambda=cfg.search_lambda)
     z_clean = clean_z(z_full)
     weight = observation_weight(competitors(z_full, sampled, cfg.competitor_margin_z), cfg)
+    weight = max(cfg.observation_weight_min, weight * novelty)
     top = np.zeros(0, dtype=np.int64) if z_clean is None else top_matches(z_clean, cfg.top_inject)
     min_speed = cfg.speed_min_rel * model.nominal_speed_mps if moving else 0.0
     candidates = speed_candidates(

@@ -103,6 +103,12 @@ class RouteFilterConfig:
         estimate differ from their neighbours by at least ``stop_map_min_change``), the step
         holds the filter where it is, its clock stopped (:mod:`vizloc.route.stops`);
         ``stop_max_change`` 0 = off.
+    novelty_change: a frame that differs from the last one the filter moved on by less than
+        this (1 − the NCC of their descriptors, as ``stop_max_change`` measures it) repeats most
+        of that frame's evidence: ω is scaled by the change over ``novelty_change``. A train
+        creeping into a station sends near-copies of one picture, and a chance match of it
+        would otherwise be counted again with every copy, until it looked like a place;
+        0 = off. Only with a scorer that tells stops (``combined``).
     subset_margin_kf: once localized, score key frames within the particle range ± this margin.
     subset_random: and this many random key frames besides.
     top_k: best-matching key frames recorded per step.
@@ -156,6 +162,7 @@ class RouteFilterConfig:
     alternative_hold: int = 5
     stop_max_change: float = 0.006
     stop_map_min_change: float = 0.05
+    novelty_change: float = 0.02
     subset_margin_kf: float = 10.0
     subset_random: int = 64
     top_k: int = 5
@@ -225,6 +232,7 @@ class RouteFilterConfig:
             ("bland_power", 0 <= self.bland_power <= 100, "must be in [0, 100]"),
             ("stop_max_change", 0 <= self.stop_max_change < 1, "must be in [0, 1)"),
             ("stop_map_min_change", 0 <= self.stop_map_min_change <= 2, "must be in [0, 2]"),
+            ("novelty_change", 0 <= self.novelty_change < 1, "must be in [0, 1)"),
             ("resample_speed_jitter_log", self.resample_speed_jitter_log >= 0, "must be >= 0"),
             ("inject_speed_jitter_kf", self.inject_speed_jitter_kf >= 0, "must be >= 0"),
         ]

@@ -30,6 +30,11 @@ moves on: where the key frames around the estimate differ from their neighbours 
 ``stop_map_min_change`` (:func:`keyframe_changes`, computed once per map); before the first fix
 it always holds (a repeated frame tells nothing new there either).
 
+A vehicle creeping (a frame differs from the last one by more than ``stop_max_change`` but by
+less than ``novelty_change``) is not held, but its frame repeats most of the last one's
+evidence: :func:`novelty` is the share that is new, and the update scales the frame's weight by
+it, so a chance match of a near-copied picture is not counted again with every copy.
+
 The thresholds are measured on the default scorer's descriptor (``combined``); the other
 scorers' descriptors change by other amounts (patch-sad's grey patches barely change while a
 Nordland train creeps: the hold cost it 0.5 points on ``vizloc eval``'s Nordland window,
@@ -92,15 +97,34 @@ def keyframe_changes(descriptors: np.ndarray) -> np.ndarray:
     return np.concatenate([change, change[-1:]])
 
 
+def change_since_moved(state: FilterState, now: np.ndarray | None) -> float | None:
+    """1 − the NCC of this frame (``now``, its :func:`unit` descriptor) and the last frame
+    the filter moved on (None: no such frame to compare)."""
+    before = state.last_query
+    if now is None or before is None or before.shape != now.shape:
+        return None
+    return 1.0 - float(before @ now)
+
+
+def novelty(state: FilterState, now: np.ndarray | None, cfg: RouteFilterConfig) -> float:
+    """How much of this frame is new since the last frame the filter moved on, in [0, 1]: its
+    :func:`change_since_moved` over ``novelty_change``, at most 1 (1 without a frame to
+    compare, or with ``novelty_change`` 0). A train creeping into a station sends near-copies
+    of one picture: the update scales ω by this, so that a chance match of the picture is not
+    counted again with every copy (``RouteFilterConfig.novelty_change``)."""
+    change = change_since_moved(state, now)
+    if cfg.novelty_change <= 0 or change is None:
+        return 1.0
+    return float(np.clip(change / cfg.novelty_change, 0.0, 1.0))
+
+
 def standing(
     state: FilterState, now: np.ndarray, model: RouteModel, cfg: RouteFilterConfig
 ) -> bool:
     """Whether this frame (``now``, its :func:`unit` descriptor) shows the vehicle standing
     where the map moves on: the step is then a :func:`hold`."""
-    before = state.last_query
-    if cfg.stop_max_change <= 0 or before is None or before.shape != now.shape:
-        return False
-    if 1.0 - float(before @ now) >= cfg.stop_max_change:
+    moved = change_since_moved(state, now)
+    if cfg.stop_max_change <= 0 or moved is None or moved >= cfg.stop_max_change:
         return False
     change = model.keyframe_change
     if state.localization == "searching" or state.recent is None or change is None:
