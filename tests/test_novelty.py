@@ -46,10 +46,10 @@ def _state(last_query: np.ndarray | None) -> rf.FilterState:
 @pytest.mark.parametrize(
     ("change", "novelty_change", "expected"),
     [
-        (0.01, 0.02, 0.5),  # a creeping train: half of the frame is new
-        (0.005, 0.02, 0.25),
-        (0.02, 0.02, 1.0),
-        (0.3, 0.02, 1.0),  # the route's next metre: all new
+        (0.0075, 0.015, 0.5),  # a creeping train: half of the frame is new
+        (0.003, 0.015, 0.2),
+        (0.015, 0.015, 1.0),
+        (0.3, 0.015, 1.0),  # the route's next metre: all new
         (0.01, 0.0, 1.0),  # off
     ],
 )

@@ -162,7 +162,7 @@ class RouteFilterConfig:
     alternative_hold: int = 5
     stop_max_change: float = 0.006
     stop_map_min_change: float = 0.05
-    novelty_change: float = 0.02
+    novelty_change: float = 0.015
     subset_margin_kf: float = 10.0
     subset_random: int = 64
     top_k: int = 5
