@@ -53,6 +53,40 @@ def test_the_cameras_survey_holds_each_pair_beside_its_cameras(gp_root):
         gs.survey_cases(gp_root, "weather")
 
 
+def test_the_offmap_survey_holds_places_its_maps_do_not(tmp_path):
+    for name in ("summer", "winter"):
+        folder = tmp_path / "nordland_trimmed" / name
+        folder.mkdir(parents=True)
+        for i in range(3576):
+            (folder / f"images-{i:05d}.png").touch()
+    for name in gs.NAMES:
+        folder = tmp_path / "gardens_point_walking" / name
+        folder.mkdir(parents=True)
+        for i in range(200):
+            (folder / f"Image{i:03d}.jpg").touch()
+    cases = gs.survey_cases(tmp_path, "offmap")
+    assert len(cases) == 9 and all(c.kind == "off-map" and c.ref_frames is None for c in cases)
+    for c in cases:
+        name, _, part = c.map_key.partition("[")
+        if part and c.name.startswith("nl_"):  # a map of a slice: the query lies outside it
+            start, stop = (int(v) for v in part.rstrip("]").split(":"))
+            shown = [int(f.stem.split("-")[1]) for f in c.frames]
+            assert all(not start <= i < stop for i in shown), c.name
+        else:  # the other dataset's map
+            assert c.name[:2] != c.map_key[:2], c.name
+
+
+def test_off_the_map_is_judged_by_the_worst_seed_and_a_camera_needs_its_original(gp_root):
+    off = gs.survey_cases(gp_root, "cameras")[:2]  # a pair and one of its cameras
+    for c, shares in zip(off, ([0.0, 0.0], [0.0, 0.02]), strict=True):
+        c.kind = "off-map"
+        c.ref_frames = None
+        c.results["combined"] = [{"localized_share": s} for s in shares]
+    assert [gs._met(c, c.results["combined"], {}) for c in off] == [True, False]
+    camera = gs.survey_cases(gp_root, "cameras")[1]
+    assert gs._met(camera, _runs([0.9], 0.9, 4), {}) is None  # its original left out (--only)
+
+
 def _runs(after, all_, first, back=None, wrong=0):
     return [
         {

@@ -23,16 +23,12 @@ CFG = rf.RouteFilterConfig(
 )
 
 
-def _unit(x: np.ndarray) -> np.ndarray:
-    return stops.unit(x)
-
-
 def _pair(change: float) -> tuple[np.ndarray, np.ndarray]:
     """Two unit descriptors whose 1 − NCC is ``change``."""
     rng = np.random.default_rng(0)
-    a = _unit(rng.normal(size=400))
+    a = stops.unit(rng.normal(size=400))
     b = rng.normal(size=400)
-    b = _unit(b - (b @ a) * a)  # orthogonal to a
+    b = stops.unit(b - (b @ a) * a)  # orthogonal to a
     cos = 1.0 - change
     return a, (cos * a + np.sqrt(1.0 - cos * cos) * b).astype(np.float32)
 
