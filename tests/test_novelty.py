@@ -1,6 +1,8 @@
 """A frame that repeats most of the last one (RouteFilterConfig.novelty_change): its evidence is
 counted by the share that is new, so a train creeping into a station off the map does not turn
-one chance match of its picture into a fix; frames of a moving vehicle count in full."""
+one chance match of its picture into a fix; frames of a moving vehicle count in full. Before a
+fix the share is also measured against the query's own pace (novelty_typical_rel), so a train
+slowing into a station counts its slow frames by the share they are new to it."""
 
 from __future__ import annotations
 
@@ -121,3 +123,87 @@ def test_a_train_standing_off_the_map_is_not_localized(nordland_stop) -> None:
     # measured: 0 on seeds 0–5; without the factor 0.02 and 0.06 (false fixes at the stops)
     assert max(shares) <= 0.01
     assert max(before) > 0.01
+
+
+@pytest.fixture(scope="module")
+def slowing_train(data_root: Path, tmp_path_factory):
+    """The Gardens Point night map, and Nordland summer frames 3000–3575, every 4th: a train
+    slowing into a station (query steps ~60–75 differ from the one before by 0.025–0.04, its
+    other steps by ~0.3), a place the map does not hold."""
+    work = tmp_path_factory.mktemp("slowing")
+    kmap = build_map(
+        data_root / "gardens_point_walking" / "night_right",
+        work / "map",
+        MapBuildConfig(spacing_m=1.0, keyframe_spacing_m=1.0),
+    )
+    summer = sorted((data_root / "nordland_trimmed" / "summer").iterdir())
+    return kmap, _linked(summer[3000:3576:4], work / "summer")
+
+
+def test_a_train_slowing_off_the_map_is_not_localized(slowing_train) -> None:
+    kmap, query = slowing_train
+    shares = [_localized_share(kmap, query, LocalizeConfig(), seed) for seed in range(3)]
+    absolute = LocalizeConfig(filter=replace(rf.RouteFilterConfig(), novelty_typical_rel=0.0))
+    before = _localized_share(kmap, query, absolute, 0)
+    print(f"localized: {shares}; with the absolute scale only, seed 0: {before}")
+    # measured: 0 on seeds 0–2; with novelty_change alone 0.104 (steps 65–79 on one key frame)
+    assert max(shares) <= 0.01
+    assert before > 0.01
+
+
+def _with_history(changes: list[float], localization: str = "searching") -> rf.FilterState:
+    history = np.full(32, np.nan)
+    if changes:
+        history[-len(changes) :] = changes
+    return replace(_state(None), recent_changes=history, localization=localization)
+
+
+RELATIVE = CFG  # the default novelty_typical_rel, 0.25
+ABSOLUTE = replace(CFG, novelty_typical_rel=0.0)
+
+
+@pytest.mark.parametrize(
+    ("history", "localization", "expected"),
+    [
+        ([0.3] * 32, "searching", 0.4),  # a tenth of the query's typical change: 0.03 / 0.075
+        ([0.3] * 32, "lost", 1.0),  # after a fix: only the absolute scale, a mode coasts on
+        ([0.3] * 32, "localized", 1.0),
+        ([0.3] * 7, "searching", 1.0),  # too few frames to say what is typical
+        ([0.1] * 32, "searching", 1.0),  # a slow query's slow frame is all new to it
+    ],
+)
+def test_a_frame_changing_far_less_than_the_query_usually_does_counts_less_before_a_fix(
+    history: list[float], localization: str, expected: float
+) -> None:
+    before, now = _pair(0.03)  # a frame 0.03 from the last one the filter moved on
+    st = replace(_with_history(history, localization), last_query=before)
+    assert stops.change_since_moved(st, now) == pytest.approx(0.03, abs=1e-5)
+    assert stops.novelty(st, now, RELATIVE) == pytest.approx(expected, rel=1e-3)
+    assert stops.novelty(st, now, ABSOLUTE) == 1.0  # 0.03 ≥ novelty_change
+
+
+def test_the_changes_the_filter_moved_on_are_kept_for_novelty_history_frames() -> None:
+    st = _state(None)
+    _, now = _pair(0.2)
+    for k in range(40):
+        st = stops.moved_on(st, now, 0.01 * k, RELATIVE)
+    assert st.recent_changes is not None and st.recent_changes.shape == (32,)
+    np.testing.assert_allclose(st.recent_changes, 0.01 * np.arange(8, 40))
+    assert st.last_query is now
+    off = stops.moved_on(_state(None), now, 0.2, ABSOLUTE)
+    assert off.recent_changes is None and off.last_query is now  # nothing kept when off
+    with pytest.raises(Exception, match="novelty_typical_rel"):
+        replace(CFG, novelty_typical_rel=1.5).validate()
+
+
+def test_a_run_stored_before_the_novelty_settings_resumes_without_them() -> None:
+    from dataclasses import asdict
+
+    from vizloc.route.run import config_from_meta
+
+    stored = asdict(LocalizeConfig())
+    assert config_from_meta(stored).filter == LocalizeConfig().filter
+    for name in ("novelty_change", "novelty_typical_rel"):
+        del stored["filter"][name]  # a store written before the setting existed
+    back = config_from_meta(stored).filter
+    assert back.novelty_change == 0.0 and back.novelty_typical_rel == 0.0

@@ -310,7 +310,8 @@ def localize_step(
             moving=moving,
             novelty=stops.novelty(state, now, fcfg),
         )
-        new_state = replace(new_state, last_query=now)  # a stop is measured from its start
+        # a stop is measured from here
+        new_state = stops.moved_on(new_state, now, stops.change_since_moved(state, now), fcfg)
     k = min(fcfg.top_k, idx.size)
     top = np.argpartition(-scores, k - 1)[:k] if k < scores.size else np.arange(scores.size)
     order = top[np.argsort(-scores[top], kind="stable")]

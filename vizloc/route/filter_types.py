@@ -109,6 +109,12 @@ class RouteFilterConfig:
         creeping into a station sends near-copies of one picture, and a chance match of it
         would otherwise be counted again with every copy, until it looked like a place;
         0 = off. Only with a scorer that tells stops (``combined``).
+    novelty_typical_rel, novelty_history: before the first fix, the novelty's scale is at
+        least ``novelty_typical_rel`` times the median change of the last ``novelty_history``
+        frames the filter moved on (from 8 of them on): a train slowing into a station sends
+        frames a tenth as new as its usual ones, though above ``novelty_change``, and a chance
+        match of them would otherwise build a fix off the map. A query that is slow
+        throughout keeps its own slow frames in full. 0 = off.
     subset_margin_kf: once localized, score key frames within the particle range ± this margin.
     subset_random: and this many random key frames besides.
     top_k: best-matching key frames recorded per step.
@@ -163,6 +169,8 @@ class RouteFilterConfig:
     stop_max_change: float = 0.006
     stop_map_min_change: float = 0.05
     novelty_change: float = 0.015
+    novelty_typical_rel: float = 0.25
+    novelty_history: int = 32
     subset_margin_kf: float = 10.0
     subset_random: int = 64
     top_k: int = 5
@@ -233,6 +241,8 @@ class RouteFilterConfig:
             ("stop_max_change", 0 <= self.stop_max_change < 1, "must be in [0, 1)"),
             ("stop_map_min_change", 0 <= self.stop_map_min_change <= 2, "must be in [0, 2]"),
             ("novelty_change", 0 <= self.novelty_change < 1, "must be in [0, 1)"),
+            ("novelty_typical_rel", 0 <= self.novelty_typical_rel <= 1, "must be in [0, 1]"),
+            ("novelty_history", self.novelty_history >= 1, "must be >= 1"),
             ("resample_speed_jitter_log", self.resample_speed_jitter_log >= 0, "must be >= 0"),
             ("inject_speed_jitter_kf", self.inject_speed_jitter_kf >= 0, "must be >= 0"),
         ]
@@ -288,6 +298,8 @@ class FilterState:
     # the descriptor of the last frame the filter moved on, zero-mean and unit-norm
     # (:func:`~vizloc.route.stops.unit`): where a stop started
     last_query: np.ndarray | None = None
+    # the changes (1 − NCC) of the last frames the filter moved on, oldest first, NaN before
+    recent_changes: np.ndarray | None = None
     # the end of the map the vehicle left it through and has not been localized since: -1 its
     # start, +1 its end, 0 none (:func:`~vizloc.route.estimate.left_map_after`)
     left_map: int = 0

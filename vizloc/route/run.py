@@ -153,13 +153,20 @@ def run_inputs(
     }
 
 
+# RouteFilterConfig fields added since runs were first stored, and the value that turns each off
+_FILTER_ADDED_OFF = ("novelty_change", "novelty_typical_rel")
+
+
 def config_from_meta(cfg: Mapping[str, Any]) -> LocalizeConfig:
     """The :class:`LocalizeConfig` of a store's ``config`` (``asdict`` of it) back."""
     fields = dict(cfg)
     # a run stored before query_aspect described every query frame as it was (stretched)
     fields.setdefault("query_aspect", "stretch")
     try:
-        fields["filter"] = RouteFilterConfig(**renamed_fields(RouteFilterConfig, fields["filter"]))
+        stored = dict(renamed_fields(RouteFilterConfig, fields["filter"]))
+        for name in _FILTER_ADDED_OFF:  # a run stored before these existed ran without them
+            stored.setdefault(name, 0.0)
+        fields["filter"] = RouteFilterConfig(**stored)
         return LocalizeConfig(**fields)
     except (KeyError, TypeError) as exc:
         raise ValueError(f"the run's config does not fit this vizloc ({exc})") from None

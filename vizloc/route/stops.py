@@ -34,6 +34,14 @@ A vehicle creeping (a frame differs from the last one by more than ``stop_max_ch
 less than ``novelty_change``) is not held, but its frame repeats most of the last one's
 evidence: :func:`novelty` is the share that is new, and the update scales the frame's weight by
 it, so a chance match of a near-copied picture is not counted again with every copy.
+Before the first fix the share is also measured against the query's own pace: a train
+slowing into a station sends frames that differ from the one before by 0.025–0.04 where its
+usual frames differ by 0.3, and twenty of them matching one key frame of another place by
+chance would make a fix there. A frame changing by less than ``novelty_typical_rel`` of the
+median change of the last frames (:func:`typical_change`) counts by that share. Gardens
+Point's frames never change by less than 0.35 of that median, so a walker's frames count in
+full; once localized only the absolute scale applies, and a mode coasts through a slow
+stretch as before.
 
 The thresholds are measured on the default scorer's descriptor (``combined``); the other
 scorers' descriptors change by other amounts (patch-sad's grey patches barely change while a
@@ -54,6 +62,7 @@ from vizloc.route.filter_types import FilterState, RouteFilterConfig, RouteModel
 from vizloc.route.observation import clean_z
 
 _CHUNK_ROWS = 4096  # key frames normalised at a time by keyframe_changes
+_TYPICAL_MIN_FRAMES = 8  # changes typical_change needs before it tells a query's pace
 
 
 def tells_stops(scorer: Any) -> bool:
@@ -111,11 +120,39 @@ def novelty(state: FilterState, now: np.ndarray | None, cfg: RouteFilterConfig) 
     :func:`change_since_moved` over ``novelty_change``, at most 1 (1 without a frame to
     compare, or with ``novelty_change`` 0). A train creeping into a station sends near-copies
     of one picture: the update scales ω by this, so that a chance match of the picture is not
-    counted again with every copy (``RouteFilterConfig.novelty_change``)."""
+    counted again with every copy (``RouteFilterConfig.novelty_change``). Before the first fix
+    the scale is also relative to the query's own pace (:func:`typical_change`)."""
     change = change_since_moved(state, now)
     if cfg.novelty_change <= 0 or change is None:
         return 1.0
-    return float(np.clip(change / cfg.novelty_change, 0.0, 1.0))
+    scale = cfg.novelty_change
+    if state.localization == "searching":
+        scale = max(scale, cfg.novelty_typical_rel * typical_change(state))
+    return float(np.clip(change / scale, 0.0, 1.0))
+
+
+def typical_change(state: FilterState) -> float:
+    """The median change of the last frames the filter moved on (``recent_changes``), or 0
+    while fewer than :data:`_TYPICAL_MIN_FRAMES` of them are known."""
+    past = state.recent_changes
+    if past is None:
+        return 0.0
+    known = past[np.isfinite(past)]
+    return float(np.median(known)) if known.size >= min(_TYPICAL_MIN_FRAMES, past.size) else 0.0
+
+
+def moved_on(
+    state: FilterState, now: np.ndarray | None, change: float | None, cfg: RouteFilterConfig
+) -> FilterState:
+    """``state`` after a step the filter moved on with the frame ``now``: a stop is measured
+    from it, and its ``change`` joins the history :func:`novelty` compares with."""
+    history = state.recent_changes
+    if change is not None and cfg.novelty_typical_rel > 0:
+        n = cfg.novelty_history
+        if history is None or history.size != n:
+            history = np.full(n, np.nan)
+        history = np.concatenate([history[1:], [change]])
+    return replace(state, last_query=now, recent_changes=history)
 
 
 def standing(
