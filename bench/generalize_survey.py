@@ -10,9 +10,10 @@ a kind the README's table shows once, so a claim about the kind rests on more th
 * ``cameras``: every Gardens Point ordered pair through three other cameras (the README's, a
   second one and a wider one: the central 75 % of the rows), beside the pair itself; goal:
   within 5 points of the original.
-* ``offmap``: queries of places a map does not hold (9): Nordland stretches of one season or
-  the other against a map of another part of the same route, and one dataset against the
-  other's map; goal: ≤ 1 % of steps ``localized`` on every seed.
+* ``offmap``: queries of places a map does not hold (13): Nordland stretches of one season or
+  the other against a map of another part of the same route, one dataset against the other's
+  map, and trains slowing into a station against either; goal: ≤ 1 % of steps ``localized``
+  on every seed.
 
 The table (one row per case: the full table's cell, its goal, met or not) and a first line
 counting the cases that meet their goal go between ``<!-- generalize-survey-KIND:start -->`` /
@@ -68,6 +69,11 @@ OFFMAP = (
     ("gp_day_right", (0, 200, 1), "nl_winter"),
     ("gp_night_right", (0, 200, 1), "nl_summer"),
     ("nl_summer", (3000, 3576, 4), "gp_night_right"),
+    # trains slowing into a station (frames differing from the one before by 0.01–0.05)
+    ("nl_winter", (3100, 3400, 2), "gp_night_right"),
+    ("nl_summer", (1900, 2100, 1), "gp_day_right"),
+    ("nl_winter", (3150, 3400, 1), "nl_summer[0:1500]"),
+    ("nl_summer", (450, 650, 1), "gp_day_left"),
 )
 DRIVES = {
     "gp_day_right": "gardens_point_walking/day_right",

@@ -65,7 +65,7 @@ def test_the_offmap_survey_holds_places_its_maps_do_not(tmp_path):
         for i in range(200):
             (folder / f"Image{i:03d}.jpg").touch()
     cases = gs.survey_cases(tmp_path, "offmap")
-    assert len(cases) == 9 and all(c.kind == "off-map" and c.ref_frames is None for c in cases)
+    assert len(cases) == 13 and all(c.kind == "off-map" and c.ref_frames is None for c in cases)
     for c in cases:
         name, _, part = c.map_key.partition("[")
         if part and c.name.startswith("nl_"):  # a map of a slice: the query lies outside it
