@@ -196,14 +196,15 @@ def test_the_changes_the_filter_moved_on_are_kept_for_novelty_history_frames() -
         replace(CFG, novelty_typical_rel=1.5).validate()
 
 
-def test_a_run_stored_before_the_novelty_settings_resumes_without_them() -> None:
+def test_a_run_stored_before_the_newer_settings_resumes_without_them() -> None:
     from dataclasses import asdict
 
     from vizloc.route.run import config_from_meta
 
     stored = asdict(LocalizeConfig())
     assert config_from_meta(stored).filter == LocalizeConfig().filter
-    for name in ("novelty_change", "novelty_typical_rel"):
+    added = ("novelty_change", "novelty_typical_rel", "relocalize_now_min_z")
+    for name in added:
         del stored["filter"][name]  # a store written before the setting existed
     back = config_from_meta(stored).filter
-    assert back.novelty_change == 0.0 and back.novelty_typical_rel == 0.0
+    assert all(getattr(back, name) == 0.0 for name in added)

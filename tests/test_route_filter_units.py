@@ -460,6 +460,23 @@ def test_localized_at_exactly_every_bound() -> None:
     assert state == "lost" and np.isnan(fit)
 
 
+def test_a_lost_fix_comes_back_only_on_this_frames_word() -> None:
+    # the window's mean fit is high (the frames before a kidnap), this frame's z at the
+    # estimate is only fit_now_min_z: enough for a first fix, not to take a lost one back
+    recent = np.array([[0.0, 110.0, 4.0], [1.0, 115.0, 4.0], [2.0, 120.0, 4.0], [3.0, 125.0, 0.5]])
+    loc = rf._localization
+    assert loc("searching", 0.9, False, recent, 5.0, MODEL, CFG)[0] == "localized"
+    assert loc("localized", 0.9, False, recent, 5.0, MODEL, CFG)[0] == "localized"
+    assert loc("lost", 0.9, False, recent, 5.0, MODEL, CFG)[0] == "lost"
+    now = recent.copy()
+    now[-1, 2] = CFG.relocalize_now_min_z  # this frame matches at the estimate again
+    assert loc("lost", 0.9, False, now, 5.0, MODEL, CFG)[0] == "localized"
+    off = replace(CFG, relocalize_now_min_z=0.0)  # never below fit_now_min_z
+    assert loc("lost", 0.9, False, recent, 5.0, MODEL, off)[0] == "localized"
+    recent[-1, 2] = 0.49
+    assert loc("lost", 0.9, False, recent, 5.0, MODEL, off)[0] == "lost"
+
+
 # --- one update ------------------------------------------------------------------------
 
 NO_INJECT = replace(CFG, inject_min_fraction=0.0, max_inject_fraction=0.0)
@@ -650,7 +667,7 @@ def test_before_the_first_fix_a_mode_of_its_own_is_reported() -> None:
 def test_outside_the_map_means_beyond_an_end_and_is_never_localized(
     place: float, outside: bool
 ) -> None:
-    cfg = replace(NO_INJECT, fit_min_z=0.0, fit_now_min_z=0.0)
+    cfg = replace(NO_INJECT, fit_min_z=0.0, fit_now_min_z=0.0, relocalize_now_min_z=0.0)
     p = np.stack([np.full(16, place), np.ones(16)], axis=1)
     recent = np.stack([np.arange(4.0) - 1.0, place - 3.0 + np.arange(4.0), np.zeros(4)], axis=1)
     st = replace(_state(p), localization="localized", converged=True, recent=recent, t_s=2.0)
@@ -662,7 +679,7 @@ def test_outside_the_map_means_beyond_an_end_and_is_never_localized(
 
 
 def test_a_vehicle_that_left_the_map_stays_beyond_that_end_until_it_is_localized_again() -> None:
-    cfg = replace(NO_INJECT, fit_min_z=0.0, fit_now_min_z=0.0)
+    cfg = replace(NO_INJECT, fit_min_z=0.0, fit_now_min_z=0.0, relocalize_now_min_z=0.0)
     recent = np.stack([np.arange(4.0) - 1.0, 202.0 + np.arange(4.0), np.zeros(4)], axis=1)
     beyond = np.stack([np.full(16, 206.0), np.ones(16)], axis=1)
     st = replace(_state(beyond), localization="localized", converged=True, recent=recent, t_s=2.0)
@@ -694,7 +711,7 @@ def test_a_vehicle_that_left_the_map_stays_beyond_that_end_until_it_is_localized
 
 
 def test_the_start_is_an_end_too_and_only_a_fix_leaves_the_map() -> None:
-    cfg = replace(NO_INJECT, fit_min_z=0.0, fit_now_min_z=0.0)
+    cfg = replace(NO_INJECT, fit_min_z=0.0, fit_now_min_z=0.0, relocalize_now_min_z=0.0)
     before = np.stack([np.full(16, 95.0), -np.ones(16)], axis=1)
     recent = np.stack([np.arange(4.0) - 1.0, 98.0 - np.arange(4.0), np.zeros(4)], axis=1)
     fix = replace(_state(before), localization="localized", recent=recent, t_s=2.0)

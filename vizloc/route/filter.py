@@ -79,7 +79,9 @@ Localization state, from evidence that differs on and off the map (not from the 
   weighted mean speed).
 
 ``localized`` when ``mass ≥ converged_mass``, ``fit ≥ fit_min_z``, this frame's z at the
-estimate ``≥ fit_now_min_z``, the steps agree and the estimate is on the map; otherwise ``searching`` before the first fix and ``lost`` after one.
+estimate ``≥ fit_now_min_z`` (``≥ relocalize_now_min_z`` once the fix was lost), the steps agree
+and the estimate is on the map; otherwise ``searching`` before the first fix and ``lost`` after
+one.
 ``outside_map`` says the vehicle is beyond one of the map's ends: the estimate lies there, or,
 after a fix, the estimate left the map through that end and the filter has not been
 ``localized`` since (the step then reports the estimate while it is beyond the end, else the
@@ -260,7 +262,10 @@ def _localization(
         np.all(np.abs(recent[:, 1] - line) <= cfg.agree_radius_kf * model.keyframe_spacing_m)
     )
     ok = mass >= cfg.converged_mass and not outside and agree and fit_z >= cfg.fit_min_z
-    ok = ok and bool(recent[-1, 2] >= cfg.fit_now_min_z)
+    now_min_z = cfg.fit_now_min_z
+    if previous == "lost":  # back to localized on this frame's word, not only the window's
+        now_min_z = max(now_min_z, cfg.relocalize_now_min_z)
+    ok = ok and bool(recent[-1, 2] >= now_min_z)
     if ok:
         return "localized", fit_z
     return ("searching" if previous == "searching" else "lost"), fit_z

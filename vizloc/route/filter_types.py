@@ -73,6 +73,10 @@ class RouteFilterConfig:
     converged_mass: weight that must lie in it for ``localized``.
     fit_min_z: mean z at the estimate over the agreement window needed for ``localized``.
     fit_now_min_z: and z at the estimate in this frame (a kidnap shows at once).
+    relocalize_now_min_z: once a fix was lost, z at the estimate in this frame needed to be
+        ``localized`` again (never less than ``fit_now_min_z``): the window's mean fit still
+        holds the frames from before a kidnap, and the old place's mode is not taken back on
+        their word while this frame matches elsewhere.
     agree_frames: steps in the agreement window (1 = the current step only).
     agree_radius_kf: tolerance of the agreement test, key-frame spacings.
     informative_competitors: when more key frames than this match a frame about as well as
@@ -156,6 +160,7 @@ class RouteFilterConfig:
     converged_mass: float = 0.6
     fit_min_z: float = 2.0
     fit_now_min_z: float = 0.5
+    relocalize_now_min_z: float = 2.0
     agree_frames: int = 5
     agree_radius_kf: float = 3.0
     informative_competitors: float = 60.0
@@ -223,6 +228,7 @@ class RouteFilterConfig:
             ("outside_margin_kf", self.outside_margin_kf >= 0, "must be >= 0"),
             ("converged_mass", 0 < self.converged_mass <= 1, "must be in (0, 1]"),
             ("converged_radius_kf", self.converged_radius_kf > 0, "must be > 0"),
+            ("relocalize_now_min_z", self.relocalize_now_min_z >= 0, "must be >= 0"),
             ("agree_frames", self.agree_frames >= 1, "must be >= 1"),
             ("agree_radius_kf", self.agree_radius_kf > 0, "must be > 0"),
             ("subset_random", self.subset_random >= 8, "must be >= 8"),

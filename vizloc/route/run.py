@@ -153,8 +153,8 @@ def run_inputs(
     }
 
 
-# RouteFilterConfig fields added since runs were first stored, and the value that turns each off
-_FILTER_ADDED_OFF = ("novelty_change", "novelty_typical_rel")
+# RouteFilterConfig fields added since runs were first stored; 0 turns each off
+_FILTER_ADDED_OFF = ("novelty_change", "novelty_typical_rel", "relocalize_now_min_z")
 
 
 def config_from_meta(cfg: Mapping[str, Any]) -> LocalizeConfig:
