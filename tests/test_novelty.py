@@ -57,13 +57,16 @@ def test_the_new_share_of_a_frame_is_its_change_over_novelty_change(
     before, now = _pair(change)
     assert stops.change_since_moved(_state(before), now) == pytest.approx(change, abs=1e-5)
     cfg = replace(CFG, novelty_change=novelty_change)
-    assert stops.novelty(_state(before), now, cfg) == pytest.approx(expected, rel=1e-3)
+    assert stops.novelty(
+        _state(before), stops.change_since_moved(_state(before), now), cfg
+    ) == pytest.approx(expected, rel=1e-3)
 
 
 def test_a_first_frame_or_a_scorer_without_stops_counts_in_full() -> None:
     _, now = _pair(0.001)
-    assert stops.novelty(_state(None), now, CFG) == 1.0  # nothing to compare with
-    assert stops.novelty(_state(now), None, CFG) == 1.0  # no descriptor that tells a stop
+    for st, frame in ((_state(None), now), (_state(now), None)):  # nothing to compare with,
+        # or no descriptor that tells a stop
+        assert stops.novelty(st, stops.change_since_moved(st, frame), CFG) == 1.0
 
 
 def test_the_update_scales_the_frame_weight_by_its_novelty() -> None:
@@ -178,8 +181,12 @@ def test_a_frame_changing_far_less_than_the_query_usually_does_counts_less_befor
     before, now = _pair(0.03)  # a frame 0.03 from the last one the filter moved on
     st = replace(_with_history(history, localization), last_query=before)
     assert stops.change_since_moved(st, now) == pytest.approx(0.03, abs=1e-5)
-    assert stops.novelty(st, now, RELATIVE) == pytest.approx(expected, rel=1e-3)
-    assert stops.novelty(st, now, ABSOLUTE) == 1.0  # 0.03 ≥ novelty_change
+    assert stops.novelty(st, stops.change_since_moved(st, now), RELATIVE) == pytest.approx(
+        expected, rel=1e-3
+    )
+    assert (
+        stops.novelty(st, stops.change_since_moved(st, now), ABSOLUTE) == 1.0
+    )  # 0.03 ≥ novelty_change
 
 
 def test_the_changes_the_filter_moved_on_are_kept_for_novelty_history_frames() -> None:

@@ -286,6 +286,7 @@ def localize_step(
         particles = state.particles
         new_state, upd = stops.hold(state, dt, z_full, ctx.model, fcfg)
     else:
+        change = stops.change_since_moved(state, now)  # the frame's novelty, and its history
         odo = None if ctx.odometry is None else ctx.odometry.at(frame.t_s)
         # where the stop logic holds a standing camera's steps, this one shows it moving
         moving = now is not None and fcfg.stop_max_change > 0 and odo is None
@@ -308,10 +309,9 @@ def localize_step(
             rng,
             sampled=sampled,
             moving=moving,
-            novelty=stops.novelty(state, now, fcfg),
+            novelty=stops.novelty(state, change, fcfg),
         )
-        # a stop is measured from here
-        new_state = stops.moved_on(new_state, now, stops.change_since_moved(state, now), fcfg)
+        new_state = stops.moved_on(new_state, now, change, fcfg)  # a stop is measured from here
     k = min(fcfg.top_k, idx.size)
     top = np.argpartition(-scores, k - 1)[:k] if k < scores.size else np.arange(scores.size)
     order = top[np.argsort(-scores[top], kind="stable")]

@@ -115,14 +115,13 @@ def change_since_moved(state: FilterState, now: np.ndarray | None) -> float | No
     return 1.0 - float(before @ now)
 
 
-def novelty(state: FilterState, now: np.ndarray | None, cfg: RouteFilterConfig) -> float:
+def novelty(state: FilterState, change: float | None, cfg: RouteFilterConfig) -> float:
     """How much of this frame is new since the last frame the filter moved on, in [0, 1]: its
-    :func:`change_since_moved` over ``novelty_change``, at most 1 (1 without a frame to
-    compare, or with ``novelty_change`` 0). A train creeping into a station sends near-copies
+    ``change`` (:func:`change_since_moved`) over ``novelty_change``, at most 1 (1 without a
+    frame to compare, ``change`` None, or with ``novelty_change`` 0). A train creeping into a station sends near-copies
     of one picture: the update scales ω by this, so that a chance match of the picture is not
     counted again with every copy (``RouteFilterConfig.novelty_change``). Before the first fix
     the scale is also relative to the query's own pace (:func:`typical_change`)."""
-    change = change_since_moved(state, now)
     if cfg.novelty_change <= 0 or change is None:
         return 1.0
     scale = cfg.novelty_change
